@@ -1,0 +1,65 @@
+#!/usr/bin/env bash
+# One-time (idempotent) setup of what cargo cannot fetch: the MuJoCo shared library from
+# the official PyPI wheel, and the Mesa EGL libraries for headless rendering.
+# Nothing is downloaded from anywhere but PyPI and Debian's package archive.
+set -euo pipefail
+
+MUJOCO_VERSION="3.17.0"
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+dest="$root/third_party/mujoco"
+lib="$dest/lib"
+
+say() { printf 'setup: %s\n' "$*"; }
+fail() { printf 'setup: error: %s\n' "$*" >&2; exit 1; }
+
+# --- MuJoCo ---------------------------------------------------------------------------
+if [ -f "$lib/libmujoco.so.$MUJOCO_VERSION" ] && [ -L "$lib/libmujoco.so" ] \
+   && [ -f "$dest/include/mujoco/mujoco.h" ]; then
+  say "MuJoCo $MUJOCO_VERSION already in $lib"
+else
+  command -v python3 >/dev/null || fail "python3 is needed to fetch the MuJoCo wheel from PyPI; install python3 and pip"
+  tmp="$(mktemp -d)"
+  trap 'rm -rf "$tmp"' EXIT
+  say "downloading the mujoco==$MUJOCO_VERSION wheel from PyPI (no dependencies)"
+  python3 -m pip download --quiet --no-deps --only-binary=:all: "mujoco==$MUJOCO_VERSION" -d "$tmp" \
+    || fail "pip could not download mujoco==$MUJOCO_VERSION; check that PyPI is reachable"
+  wheel="$(ls "$tmp"/mujoco-"$MUJOCO_VERSION"-*.whl 2>/dev/null | head -n 1)"
+  [ -n "$wheel" ] || fail "no mujoco wheel for this platform was downloaded into $tmp"
+  say "extracting libmujoco and headers from $(basename "$wheel")"
+  python3 - "$wheel" "$tmp/x" <<'PY'
+import sys, zipfile
+wheel, out = sys.argv[1], sys.argv[2]
+with zipfile.ZipFile(wheel) as z:
+    names = [n for n in z.namelist() if n.startswith("mujoco/libmujoco.so") or n.startswith("mujoco/include/")]
+    if not names:
+        sys.exit("the wheel has no mujoco/libmujoco.so")
+    for n in names:
+        z.extract(n, out)
+PY
+  rm -rf "$dest.partial"
+  mkdir -p "$dest.partial/lib"
+  cp "$tmp/x/mujoco/libmujoco.so.$MUJOCO_VERSION" "$dest.partial/lib/" \
+    || fail "the wheel did not contain libmujoco.so.$MUJOCO_VERSION"
+  ln -sf "libmujoco.so.$MUJOCO_VERSION" "$dest.partial/lib/libmujoco.so"
+  cp -r "$tmp/x/mujoco/include" "$dest.partial/include"
+  rm -rf "$dest"
+  mv "$dest.partial" "$dest"   # the folder appears complete or not at all
+  say "MuJoCo $MUJOCO_VERSION installed in $lib"
+fi
+
+# --- EGL (headless OpenGL through Mesa) -----------------------------------------------
+have_lib() { ldconfig -p 2>/dev/null | grep -q "$1"; }
+if have_lib 'libEGL.so.1' && have_lib 'libEGL_mesa.so.0' && [ -d /usr/lib/x86_64-linux-gnu/dri ] ; then
+  say "EGL (Mesa) present"
+else
+  pkgs="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1"
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    say "installing $pkgs from Debian"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $pkgs >/dev/null \
+      || fail "apt-get could not install $pkgs"
+  else
+    fail "headless rendering needs Mesa's EGL; run: sudo apt-get install $pkgs"
+  fi
+fi
+
+say "done"

@@ -1,0 +1,121 @@
+//! The simulator benchmark: raw physics steps/s, rendered frames/s at two sizes, and
+//! expert episodes/s per core. Reports medians over repeats, since this machine is shared.
+
+use std::time::Instant;
+
+use crate::env::Env;
+use crate::error::SimError;
+use crate::operator::OperatorKind;
+use crate::record::{run_episode, EpisodeJob, RecordSettings};
+use crate::render::{RenderQuality, Renderer};
+use crate::scene::SceneSpec;
+use crate::suite::{Split, Suite};
+
+/// Benchmark figures (medians).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct SimBench {
+    /// Physics steps per second on a tabletop scene, arm holding still.
+    pub physics_steps_per_sec: f64,
+    /// Control steps per second (200 physics sub-steps and IK each), no rendering.
+    pub control_steps_per_sec: f64,
+    /// Rendered frames per second at 128x128, shadows off, one physics step between frames.
+    pub frames_per_sec_128: f64,
+    /// The same at 224x224.
+    pub frames_per_sec_224: f64,
+    /// The same at 128x128 with shadows and 4x multisampling on.
+    pub frames_per_sec_128_shadows: f64,
+    /// Recorded expert episodes per second on one core (128x128, all tasks in turn).
+    pub expert_episodes_per_sec: f64,
+    /// Mean control steps per benchmarked episode.
+    pub mean_episode_steps: f64,
+    /// Share of episode time in physics and control.
+    pub physics_share: f64,
+    /// Share of episode time in rendering.
+    pub render_share: f64,
+    /// Repeats each figure is the median of.
+    pub repeats: usize,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+fn frames_per_sec(env: &mut Env, size: u32, quality: RenderQuality, frames: u32) -> Result<f64, SimError> {
+    let mut r = Renderer::new(env.model(), "front", size, size, quality)?;
+    r.render(env.data_mut())?;
+    let t = Instant::now();
+    for _ in 0..frames {
+        env.data_mut().step();
+        r.render(env.data_mut())?;
+    }
+    Ok(f64::from(frames) / t.elapsed().as_secs_f64())
+}
+
+/// Runs the benchmark; `scale` multiplies the work (1 = about half a minute here).
+pub fn run(suite: &Suite, repeats: usize, scale: u32) -> Result<SimBench, SimError> {
+    let repeats = repeats.max(1);
+    let scale = scale.max(1);
+    let spec = SceneSpec::sample(suite, "block_on_mat", Split::Train, 1)?;
+    let mut env = Env::new(suite, spec.clone())?;
+    env.unstow()?;
+    let (mut phys, mut ctrl, mut f128, mut f224, mut fsh) = (vec![], vec![], vec![], vec![], vec![]);
+    for _ in 0..repeats {
+        let n = 20_000 * scale;
+        let t = Instant::now();
+        for _ in 0..n {
+            env.data_mut().step();
+        }
+        phys.push(f64::from(n) / t.elapsed().as_secs_f64());
+
+        let mut e = Env::new(suite, spec.clone())?;
+        e.unstow()?;
+        let hold = protocol::Action { delta: vec![0.0; 4], gripper_closed: false, terminate: false };
+        let steps = 20 * scale;
+        let t = Instant::now();
+        for _ in 0..steps {
+            e.step(&hold)?;
+        }
+        ctrl.push(f64::from(steps) / t.elapsed().as_secs_f64());
+
+        f128.push(frames_per_sec(&mut env, 128, RenderQuality::default(), 200 * scale)?);
+        f224.push(frames_per_sec(&mut env, 224, RenderQuality::default(), 200 * scale)?);
+        fsh.push(frames_per_sec(&mut env, 128, RenderQuality { shadows: true, multisample: true }, 30 * scale)?);
+    }
+
+    let tasks: Vec<&str> = suite.tasks.iter().map(|t| t.name.as_str()).collect();
+    let mut renderer = None;
+    let (mut eps, mut steps, mut physics, mut render) = (vec![], 0u64, 0.0, 0.0);
+    let mut count = 0u64;
+    for rep in 0..repeats {
+        let t = Instant::now();
+        let mut n = 0u32;
+        for (i, task) in tasks.iter().enumerate() {
+            let split = suite.memberships(task).into_iter().next().unwrap_or(Split::Train);
+            let job = EpisodeJob { task: task.to_string(), split, seed: (rep * 1000 + i) as u64, operator: OperatorKind::Expert };
+            let mut op = job.operator.build(job.seed);
+            let (ep, timing) = run_episode(suite, &job, op.as_mut(), &mut renderer, RecordSettings::default())?;
+            // Include the MCAP encoding: it is part of recording an episode.
+            let _bytes = ep.to_mcap(std::path::Path::new("bench"))?;
+            steps += u64::from(ep.result.steps);
+            physics += timing.physics_secs;
+            render += timing.render_secs;
+            n += 1;
+            count += 1;
+        }
+        eps.push(f64::from(n) / t.elapsed().as_secs_f64());
+    }
+    let total = physics + render;
+    Ok(SimBench {
+        physics_steps_per_sec: median(phys),
+        control_steps_per_sec: median(ctrl),
+        frames_per_sec_128: median(f128),
+        frames_per_sec_224: median(f224),
+        frames_per_sec_128_shadows: median(fsh),
+        expert_episodes_per_sec: median(eps),
+        mean_episode_steps: steps as f64 / count.max(1) as f64,
+        physics_share: physics / total,
+        render_share: render / total,
+        repeats,
+    })
+}

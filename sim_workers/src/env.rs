@@ -1,0 +1,515 @@
+//! The tabletop environment: a MuJoCo model and state for one scene, end-effector control
+//! at the suite's control rate through differential IK, and the task's success check.
+
+use mujoco_rs::prelude::*;
+use protocol::{Action, ActionSpace};
+use serde::{Deserialize, Serialize};
+
+use crate::control::{dls_step, pose_error, yaw_of};
+use crate::error::SimError;
+use crate::scene::{self, SceneSpec, FINGER_OPEN, MAT_HALF, SPILL_CELL};
+use crate::suite::{Family, Shape, Suite};
+
+/// Joint angles of the stowed arm: facing away from the table, folded behind the robot,
+/// out of the camera's view (the paper's first frame shows no robot).
+pub const STOW_POSE: [f64; 5] = [std::f64::consts::PI, 1.0, 1.6, std::f64::consts::PI - 2.6, 0.0];
+/// Where the gripper waits after unstowing, before the first action.
+pub const READY_EE: [f64; 3] = [0.12, -0.2, 0.25];
+/// IK update period in physics steps.
+const IK_EVERY: u32 = 4;
+/// Share of the control period over which the target moves; the rest lets the arm settle.
+const MOVE_SHARE: f64 = 0.6;
+/// The commanded end-effector target stays in this box (x, y, z), metres.
+pub const WORKSPACE: [[f64; 2]; 3] = [[-0.45, 0.45], [-0.38, 0.32], [0.018, 0.45]];
+/// The commanded yaw stays within this many radians of zero.
+pub const YAW_LIMIT: f64 = 1.7;
+const MAX_DQ: f64 = 0.15;
+
+/// Why an episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EndReason {
+    /// The success check passed.
+    Success,
+    /// The operator or policy asked to terminate.
+    Terminated,
+    /// The task's step limit was reached.
+    StepLimit,
+}
+
+/// What one control step did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StepOutcome {
+    /// Whether the task is accomplished now.
+    pub success: bool,
+    /// Set when the episode is over.
+    pub done: Option<EndReason>,
+}
+
+/// Proprioception and commands, recorded at every control step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RobotState {
+    /// Measured grip-centre position, metres.
+    pub ee_pos: [f64; 3],
+    /// Measured gripper yaw, radians.
+    pub ee_yaw: f64,
+    /// Distance between the fingers, metres.
+    pub gripper_width: f64,
+    /// Whether the gripper is commanded closed.
+    pub gripper_closed: bool,
+    /// Commanded grip-centre target.
+    pub target_pos: [f64; 3],
+    /// Commanded yaw.
+    pub target_yaw: f64,
+    /// Arm joint angles.
+    pub arm_q: [f64; 5],
+}
+
+/// Pose of one object or fixture, recorded for exact point tracks later.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BodyPose {
+    /// Body name.
+    pub name: String,
+    /// World position.
+    pub pos: [f64; 3],
+    /// World orientation quaternion (w, x, y, z).
+    pub quat: [f64; 4],
+}
+
+struct Ids {
+    arm_qpos: [usize; 5],
+    arm_dof: [usize; 5],
+    finger_qpos: [usize; 2],
+    ee_site: usize,
+    objects: Vec<usize>,
+    drawer_q: usize,
+    door_q: usize,
+    button_q: usize,
+    spill_mocap: Vec<usize>,
+    tracked: Vec<(String, usize)>,
+}
+
+fn id(model: &MjModel, kind: MjtObjBase, label: &'static str, name: &str) -> Result<usize, SimError> {
+    model.name_to_id(kind, name).ok_or_else(|| SimError::MissingElement { kind: label, name: name.to_string() })
+}
+
+fn qpos_of(model: &MjModel, joint: &str) -> Result<usize, SimError> {
+    let j = id(model, MjtObjBase::mjOBJ_JOINT, "joint", joint)?;
+    Ok(model.jnt_qposadr()[j] as usize)
+}
+
+fn dof_of(model: &MjModel, joint: &str) -> Result<usize, SimError> {
+    let j = id(model, MjtObjBase::mjOBJ_JOINT, "joint", joint)?;
+    Ok(model.jnt_dofadr()[j] as usize)
+}
+
+impl Ids {
+    fn find(model: &MjModel, spec: &SceneSpec) -> Result<Self, SimError> {
+        let joints = ["j1", "j2", "j3", "j4", "j5"];
+        let mut arm_qpos = [0; 5];
+        let mut arm_dof = [0; 5];
+        for (k, j) in joints.iter().enumerate() {
+            arm_qpos[k] = qpos_of(model, j)?;
+            arm_dof[k] = dof_of(model, j)?;
+        }
+        let objects = spec
+            .objects
+            .iter()
+            .map(|o| id(model, MjtObjBase::mjOBJ_BODY, "body", &o.body_name()))
+            .collect::<Result<Vec<_>, _>>()?;
+        let (nx, ny) = scene::SPILL_CELLS;
+        let mut spill_mocap = Vec::new();
+        for i in 0..nx * ny {
+            let b = id(model, MjtObjBase::mjOBJ_BODY, "body", &format!("spill_{i}"))?;
+            spill_mocap.push(model.body_mocapid()[b] as usize);
+        }
+        let mut tracked = Vec::new();
+        for name in spec.objects.iter().filter(|o| o.on_table).map(|o| o.body_name()).chain(
+            ["drawer", "door", "button", "hand", "finger_l", "finger_r", "link2", "link3", "link4"].map(String::from),
+        ) {
+            let b = id(model, MjtObjBase::mjOBJ_BODY, "body", &name)?;
+            tracked.push((name, b));
+        }
+        Ok(Ids {
+            arm_qpos,
+            arm_dof,
+            finger_qpos: [qpos_of(model, "finger_l")?, qpos_of(model, "finger_r")?],
+            ee_site: id(model, MjtObjBase::mjOBJ_SITE, "site", "ee")?,
+            objects,
+            drawer_q: qpos_of(model, "drawer")?,
+            door_q: qpos_of(model, "door")?,
+            button_q: qpos_of(model, "button")?,
+            spill_mocap,
+            tracked,
+        })
+    }
+}
+
+/// One episode's simulation.
+pub struct Env {
+    spec: SceneSpec,
+    data: MjData<Box<MjModel>>,
+    ids: Ids,
+    action_space: ActionSpace,
+    substeps: u32,
+    max_steps: u32,
+    target_pos: [f64; 3],
+    target_yaw: f64,
+    gripper_closed: bool,
+    steps: u32,
+    rest: Option<[f64; 3]>,
+    pressed: bool,
+    wiped: Vec<bool>,
+    physics_steps: u64,
+}
+
+impl std::fmt::Debug for Env {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Env").field("task", &self.spec.task).field("seed", &self.spec.seed).field("steps", &self.steps).finish()
+    }
+}
+
+impl Env {
+    /// Builds the scene's model and puts the arm in its stowed pose. The state is then the
+    /// one the first frame shows; call [`Env::unstow`] before the first action.
+    pub fn new(suite: &Suite, spec: SceneSpec) -> Result<Self, SimError> {
+        let xml = spec.to_mjcf();
+        let model = MjModel::from_xml_string(&xml)
+            .map_err(|e| SimError::Model { what: format!("task {} seed {}", spec.task, spec.seed), message: e.to_string() })?;
+        let task = suite.task_or_err(&spec.task)?;
+        let ids = Ids::find(&model, &spec)?;
+        let mut data = MjData::new(Box::new(model));
+        {
+            let qpos = data.qpos_mut();
+            for (k, &adr) in ids.arm_qpos.iter().enumerate() {
+                qpos[adr] = STOW_POSE[k];
+            }
+            qpos[ids.finger_qpos[0]] = FINGER_OPEN;
+            qpos[ids.finger_qpos[1]] = FINGER_OPEN;
+            qpos[ids.drawer_q] = spec.fixtures.drawer_open;
+            qpos[ids.door_q] = spec.fixtures.door_open;
+        }
+        {
+            let ctrl = data.ctrl_mut();
+            ctrl[..5].copy_from_slice(&STOW_POSE);
+            ctrl[5] = FINGER_OPEN;
+            ctrl[6] = FINGER_OPEN;
+        }
+        data.forward();
+        let n_cells = ids.spill_mocap.len();
+        let wiped = (0..n_cells).map(|i| spec.spill_cells().get(i).is_none()).collect();
+        Ok(Env {
+            spec,
+            data,
+            ids,
+            action_space: suite.action.clone(),
+            substeps: suite.substeps,
+            max_steps: task.max_steps,
+            target_pos: READY_EE,
+            target_yaw: 0.0,
+            gripper_closed: false,
+            steps: 0,
+            rest: None,
+            pressed: false,
+            wiped,
+            physics_steps: 0,
+        })
+    }
+
+    /// The scene this episode runs.
+    pub fn spec(&self) -> &SceneSpec {
+        &self.spec
+    }
+
+    /// The compiled model.
+    pub fn model(&self) -> &MjModel {
+        self.data.model()
+    }
+
+    /// The simulation state (for rendering).
+    pub fn data_mut(&mut self) -> &mut MjData<Box<MjModel>> {
+        &mut self.data
+    }
+
+    /// The simulation state.
+    pub fn data(&self) -> &MjData<Box<MjModel>> {
+        &self.data
+    }
+
+    /// Control steps taken so far.
+    pub fn steps(&self) -> u32 {
+        self.steps
+    }
+
+    /// The task's step limit.
+    pub fn max_steps(&self) -> u32 {
+        self.max_steps
+    }
+
+    /// Physics steps taken so far (unstowing included).
+    pub fn physics_steps(&self) -> u64 {
+        self.physics_steps
+    }
+
+    /// The commanded end-effector target.
+    pub fn target(&self) -> ([f64; 3], f64) {
+        (self.target_pos, self.target_yaw)
+    }
+
+    /// Brings the arm from its stowed pose to the ready pose in joint space (about 1.2 s of
+    /// simulated time) and lets the objects settle. Deterministic.
+    pub fn unstow(&mut self) -> Result<(), SimError> {
+        let ready = self.solve_ready()?;
+        let dt = self.data.model().opt().timestep;
+        let phase = |secs: f64| (secs / dt).round() as u32;
+        let (fold, swing, hold) = (phase(0.45), phase(0.6), phase(0.2));
+        let smooth = |t: f64| t * t * (3.0 - 2.0 * t);
+        let mut q = STOW_POSE;
+        for i in 0..fold + swing + hold {
+            if i < fold {
+                let s = smooth(f64::from(i + 1) / f64::from(fold));
+                for k in 1..5 {
+                    q[k] = STOW_POSE[k] + s * (ready[k] - STOW_POSE[k]);
+                }
+            } else if i < fold + swing {
+                let s = smooth(f64::from(i + 1 - fold) / f64::from(swing));
+                q[0] = STOW_POSE[0] + s * (ready[0] - STOW_POSE[0]);
+            }
+            self.data.ctrl_mut()[..5].copy_from_slice(&q);
+            self.data.step();
+            self.physics_steps += 1;
+        }
+        let (pos, yaw) = self.ee_pose();
+        self.target_pos = pos;
+        self.target_yaw = yaw;
+        self.rest = self.spec.target.map(|i| self.data.xpos()[self.ids.objects[i]]);
+        Ok(())
+    }
+
+    /// Joint angles that put the grip centre at [`READY_EE`], pointing down, yaw 0; found by
+    /// iterating the IK on the kinematics alone.
+    fn solve_ready(&mut self) -> Result<[f64; 5], SimError> {
+        let saved: Vec<f64> = self.data.qpos().to_vec();
+        let mut q = [0.4, 0.5, 1.7, std::f64::consts::PI - 2.2, 0.0];
+        let nv = self.data.model().nv() as usize;
+        let mut miss = f64::INFINITY;
+        for _ in 0..200 {
+            for (k, &adr) in self.ids.arm_qpos.iter().enumerate() {
+                self.data.qpos_mut()[adr] = q[k];
+            }
+            self.data.forward();
+            let pos = self.data.site_xpos()[self.ids.ee_site];
+            let xmat = self.data.site_xmat()[self.ids.ee_site];
+            let err = pose_error(&pos, &xmat, &READY_EE, 0.0);
+            miss = err.iter().map(|e| e * e).sum::<f64>().sqrt();
+            if miss < 1e-6 {
+                break;
+            }
+            let (jacp, jacr) = self.data.jac_site(true, true, self.ids.ee_site);
+            let dq = dls_step(&jacp, &jacr, nv, &self.ids.arm_dof, &err);
+            for k in 0..5 {
+                q[k] += dq[k].clamp(-0.3, 0.3);
+            }
+        }
+        self.data.qpos_mut().copy_from_slice(&saved);
+        self.data.forward();
+        // A ready pose the IK cannot reach means the arm model is broken.
+        if miss > 1e-3 {
+            return Err(SimError::Model { what: "ready pose".into(), message: format!("IK missed the ready pose by {miss:.4}") });
+        }
+        Ok(q)
+    }
+
+    /// Measured grip-centre position and yaw.
+    pub fn ee_pose(&self) -> ([f64; 3], f64) {
+        let p = self.data.site_xpos()[self.ids.ee_site];
+        let m = self.data.site_xmat()[self.ids.ee_site];
+        (p, yaw_of(&m))
+    }
+
+    /// Position and orientation of a body by index into the scene's objects.
+    pub fn object_pose(&self, index: usize) -> Option<([f64; 3], [f64; 4])> {
+        let b = *self.ids.objects.get(index)?;
+        Some((self.data.xpos()[b], self.data.xquat()[b]))
+    }
+
+    /// The drawer's opening (m), the door's angle (rad) and the button's depression (m).
+    pub fn fixture_state(&self) -> (f64, f64, f64) {
+        let q = self.data.qpos();
+        (q[self.ids.drawer_q], q[self.ids.door_q], -q[self.ids.button_q])
+    }
+
+    /// Share of the spill wiped so far (1 when there is no spill).
+    pub fn wiped_share(&self) -> f64 {
+        if self.wiped.is_empty() {
+            return 1.0;
+        }
+        self.wiped.iter().filter(|w| **w).count() as f64 / self.wiped.len() as f64
+    }
+
+    /// Proprioception and commands.
+    pub fn robot_state(&self) -> RobotState {
+        let (ee_pos, ee_yaw) = self.ee_pose();
+        let q = self.data.qpos();
+        let mut arm_q = [0.0; 5];
+        for (k, &adr) in self.ids.arm_qpos.iter().enumerate() {
+            arm_q[k] = q[adr];
+        }
+        RobotState {
+            ee_pos,
+            ee_yaw,
+            gripper_width: q[self.ids.finger_qpos[0]] + q[self.ids.finger_qpos[1]],
+            gripper_closed: self.gripper_closed,
+            target_pos: self.target_pos,
+            target_yaw: self.target_yaw,
+            arm_q,
+        }
+    }
+
+    /// Poses of the objects on the table, the fixtures' moving parts and the arm's links.
+    pub fn body_poses(&self) -> Vec<BodyPose> {
+        self.ids
+            .tracked
+            .iter()
+            .map(|(name, b)| BodyPose { name: name.clone(), pos: self.data.xpos()[*b], quat: self.data.xquat()[*b] })
+            .collect()
+    }
+
+    /// Applies one action: moves the end-effector target by the (clipped) deltas over the
+    /// control period, commands the gripper, and checks the task.
+    pub fn step(&mut self, action: &Action) -> Result<StepOutcome, SimError> {
+        let delta = self.action_space.clip(&action.delta)?;
+        let from = self.target_pos;
+        let from_yaw = self.target_yaw;
+        let mut to = from;
+        for k in 0..3 {
+            to[k] = (from[k] + delta.get(k).copied().unwrap_or(0.0)).clamp(WORKSPACE[k][0], WORKSPACE[k][1]);
+        }
+        let to_yaw = (from_yaw + delta.get(3).copied().unwrap_or(0.0)).clamp(-YAW_LIMIT, YAW_LIMIT);
+        self.gripper_closed = action.gripper_closed;
+        let finger = if action.gripper_closed { 0.0 } else { FINGER_OPEN };
+        self.data.ctrl_mut()[5] = finger;
+        self.data.ctrl_mut()[6] = finger;
+        let nv = self.data.model().nv() as usize;
+        let move_steps = (f64::from(self.substeps) * MOVE_SHARE).max(1.0);
+        for k in 0..self.substeps {
+            if k % IK_EVERY == 0 {
+                let s = (f64::from(k + IK_EVERY) / move_steps).min(1.0);
+                let goal = [from[0] + s * (to[0] - from[0]), from[1] + s * (to[1] - from[1]), from[2] + s * (to[2] - from[2])];
+                let goal_yaw = from_yaw + s * (to_yaw - from_yaw);
+                self.ik_update(&goal, goal_yaw, nv);
+                self.track_progress();
+            }
+            self.data.step();
+            self.physics_steps += 1;
+        }
+        self.target_pos = to;
+        self.target_yaw = to_yaw;
+        self.steps += 1;
+        self.track_progress();
+        let success = self.success();
+        let done = if success {
+            Some(EndReason::Success)
+        } else if action.terminate {
+            Some(EndReason::Terminated)
+        } else if self.steps >= self.max_steps {
+            Some(EndReason::StepLimit)
+        } else {
+            None
+        };
+        Ok(StepOutcome { success, done })
+    }
+
+    fn ik_update(&mut self, goal: &[f64; 3], yaw: f64, nv: usize) {
+        let pos = self.data.site_xpos()[self.ids.ee_site];
+        let xmat = self.data.site_xmat()[self.ids.ee_site];
+        let err = pose_error(&pos, &xmat, goal, yaw);
+        let (jacp, jacr) = self.data.jac_site(true, true, self.ids.ee_site);
+        let dq = dls_step(&jacp, &jacr, nv, &self.ids.arm_dof, &err);
+        let model = self.data.model();
+        let mut ctrl = [0.0; 5];
+        for k in 0..5 {
+            let q = self.data.qpos()[self.ids.arm_qpos[k]];
+            let range = model.actuator_ctrlrange()[k];
+            ctrl[k] = (q + dq[k].clamp(-MAX_DQ, MAX_DQ)).clamp(range[0], range[1]);
+        }
+        self.data.ctrl_mut()[..5].copy_from_slice(&ctrl);
+    }
+
+    /// Latches the button press and marks wiped spill cells.
+    fn track_progress(&mut self) {
+        if -self.data.qpos()[self.ids.button_q] >= 0.008 {
+            self.pressed = true;
+        }
+        if self.spec.spill.is_none() {
+            return;
+        }
+        let Some(sponge) = self.spec.objects.iter().position(|o| o.shape == Shape::Sponge) else { return };
+        let o = &self.spec.objects[sponge];
+        let b = self.ids.objects[sponge];
+        let p = self.data.xpos()[b];
+        let m = self.data.xmat()[b];
+        let (hx, hy, hz) = (0.045 * o.scale, 0.028 * o.scale, 0.016 * o.scale);
+        // Flat enough and touching the table.
+        if m[8] < 0.9 || p[2] - hz > 0.012 {
+            return;
+        }
+        let cells = self.spec.spill_cells();
+        for (i, c) in cells.iter().enumerate() {
+            if self.wiped[i] {
+                continue;
+            }
+            let d = [c[0] - p[0], c[1] - p[1]];
+            // Local coordinates: project on the sponge's x and y axes (columns of xmat).
+            let lx = d[0] * m[0] + d[1] * m[3];
+            let ly = d[0] * m[1] + d[1] * m[4];
+            if lx.abs() < hx + SPILL_CELL.0 * 0.25 && ly.abs() < hy + SPILL_CELL.1 * 0.25 {
+                self.wiped[i] = true;
+                let mocap = self.ids.spill_mocap[i];
+                // Under the table top: out of sight, and no model change.
+                self.data.mocap_pos_mut()[mocap] = [c[0], c[1], -0.2];
+            }
+        }
+    }
+
+    /// The task's success check on the current state.
+    pub fn success(&self) -> bool {
+        let (drawer, door, _button) = self.fixture_state();
+        let target = self.spec.target.and_then(|i| Some((i, self.object_pose(i)?)));
+        let upright = |quat: &[f64; 4]| 1.0 - 2.0 * (quat[1] * quat[1] + quat[2] * quat[2]) > 0.85;
+        match self.spec.family {
+            Family::Pick => match (target, self.rest) {
+                (Some((_, (p, _))), Some(rest)) => p[2] - rest[2] >= 0.06,
+                _ => false,
+            },
+            Family::PickPlace => match (target, self.rest) {
+                (Some((_, (p, q))), Some(rest)) => {
+                    (p[0] - self.spec.mat[0]).abs() <= MAT_HALF
+                        && (p[1] - self.spec.mat[1]).abs() <= MAT_HALF
+                        && (p[2] - rest[2]).abs() < 0.02
+                        && upright(&q)
+                        && !self.gripper_closed
+                }
+                _ => false,
+            },
+            Family::Push => match (target, self.rest) {
+                (Some((_, (p, q))), Some(rest)) => {
+                    let dir = scene::push_direction(&self.spec.instruction);
+                    (p[0] - rest[0]) * dir >= 0.08 && p[2] - rest[2] < 0.02 && upright(&q)
+                }
+                _ => false,
+            },
+            Family::SlideOpen => drawer >= 0.08,
+            Family::SlideClose => drawer <= 0.015,
+            Family::HingeOpen => door >= 1.0,
+            Family::HingeClose => door <= 0.15,
+            Family::Press => self.pressed,
+            Family::Wipe => self.wiped_share() >= 0.8,
+        }
+    }
+
+    /// Resting pose of the target object after unstowing, if the task has one.
+    pub fn target_rest(&self) -> Option<[f64; 3]> {
+        self.rest
+    }
+}

@@ -1,0 +1,92 @@
+//! The simulator's error type. Every variant names the thing that went wrong and the fix.
+
+use std::path::PathBuf;
+
+/// Errors of the simulator library.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// The task suite file is malformed or inconsistent.
+    #[error("task suite {origin}: {message}")]
+    Suite {
+        /// The file (or `builtin suite.toml`).
+        origin: String,
+        /// What is wrong, with line and column where the parser knows them.
+        message: String,
+    },
+    /// A task name that the suite does not define.
+    #[error("unknown task `{name}`; the suite's tasks are: {known} (see `g2a sim tasks`)")]
+    UnknownTask {
+        /// The name asked for.
+        name: String,
+        /// The names that exist.
+        known: String,
+    },
+    /// A level or split name that does not exist.
+    #[error("unknown level `{0}`; use train, teleop, MG, G, OTG or MTG")]
+    UnknownLevel(String),
+    /// A task asked for in a level that does not contain it.
+    #[error("task `{task}` is not part of {split}; {split} has: {tasks}")]
+    TaskNotInLevel {
+        /// The task.
+        task: String,
+        /// The split or level.
+        split: String,
+        /// The tasks it has.
+        tasks: String,
+    },
+    /// A seed range that is empty or overflows.
+    #[error("seed range {0} is empty or overflows; give START..END with START < END, or a count")]
+    BadSeeds(String),
+    /// MuJoCo refused a model.
+    #[error("MuJoCo could not load the scene model ({what}): {message}")]
+    Model {
+        /// Which model.
+        what: String,
+        /// MuJoCo's message.
+        message: String,
+    },
+    /// A model file could not be read or parsed.
+    #[error("MuJoCo could not load {}: {message}; check that the file is valid MJCF", path.display())]
+    ModelFile {
+        /// The file.
+        path: PathBuf,
+        /// MuJoCo's message.
+        message: String,
+    },
+    /// The model lacks a body, joint, site or camera the simulator needs.
+    #[error("the scene model has no {kind} named `{name}`; it must come from the tabletop scene builder")]
+    MissingElement {
+        /// body, joint, site, geom, camera or actuator.
+        kind: &'static str,
+        /// The name.
+        name: String,
+    },
+    /// No EGL library or device for headless rendering.
+    #[error("headless rendering is unavailable: {0}. Install Mesa's EGL (`apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1`, or run scripts/setup.sh)")]
+    Egl(String),
+    /// Rendering failed after the context was created.
+    #[error("rendering failed: {0}")]
+    Render(String),
+    /// An action that does not fit the suite's action space.
+    #[error("invalid action: {0}")]
+    Action(#[from] protocol::ActionError),
+    /// A file could not be read or written.
+    #[error("{what} failed for {}: {source}", path.display())]
+    Io {
+        /// What was being done.
+        what: String,
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// An episode file is not a valid gen2act MCAP recording.
+    #[error("{} is not a valid episode recording: {message}", path.display())]
+    Episode {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+}

@@ -1,0 +1,28 @@
+//! The MuJoCo tabletop simulator of gen2act: the task suite, seeded scene generation,
+//! end-effector control through differential IK, the scripted expert and teleop operator,
+//! headless rendering (RGB, depth, segmentation) and MCAP episode recording.
+//!
+//! This crate is a library that takes inputs and writes files. It never talks to the
+//! network, the coordinator or the artifact store; the worker daemon wraps it.
+
+pub mod bench;
+pub mod control;
+pub mod env;
+pub mod episode;
+pub mod error;
+pub mod operator;
+pub mod preview;
+pub mod record;
+pub mod render;
+pub mod rng;
+pub mod scene;
+pub mod suite;
+
+pub use env::{EndReason, Env, RobotState, StepOutcome};
+pub use error::SimError;
+pub use operator::{Expert, Operator, OperatorKind, Teleop};
+pub use render::{DepthSeg, Frame, RenderQuality, Renderer};
+pub use scene::SceneSpec;
+pub use suite::{Family, Level, Split, Suite, Task};
+pub use episode::Episode;
+pub use record::{record_many, run_episode, EpisodeJob, RecordSettings, Recorded};

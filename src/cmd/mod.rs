@@ -1,0 +1,5 @@
+//! One module per top-level subcommand.
+
+pub mod bench;
+pub mod demo;
+pub mod sim;
