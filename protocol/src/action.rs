@@ -167,11 +167,7 @@ impl ActionSpace {
     }
 
     fn check_len(&self, got: usize) -> Result<(), ActionError> {
-        if got == self.dims.len() {
-            Ok(())
-        } else {
-            Err(ActionError::WrongLength { expected: self.dims.len(), got })
-        }
+        if got == self.dims.len() { Ok(()) } else { Err(ActionError::WrongLength { expected: self.dims.len(), got }) }
     }
 }
 

@@ -6,7 +6,7 @@ use std::time::Instant;
 use crate::env::Env;
 use crate::error::SimError;
 use crate::operator::OperatorKind;
-use crate::record::{run_episode, EpisodeJob, RecordSettings};
+use crate::record::{EpisodeJob, RecordSettings, run_episode};
 use crate::render::{RenderQuality, Renderer};
 use crate::scene::SceneSpec;
 use crate::suite::{Split, Suite};
@@ -92,7 +92,12 @@ pub fn run(suite: &Suite, repeats: usize, scale: u32) -> Result<SimBench, SimErr
         let mut n = 0u32;
         for (i, task) in tasks.iter().enumerate() {
             let split = suite.memberships(task).into_iter().next().unwrap_or(Split::Train);
-            let job = EpisodeJob { task: task.to_string(), split, seed: (rep * 1000 + i) as u64, operator: OperatorKind::Expert };
+            let job = EpisodeJob {
+                task: task.to_string(),
+                split,
+                seed: (rep * 1000 + i) as u64,
+                operator: OperatorKind::Expert,
+            };
             let mut op = job.operator.build(job.seed);
             let (ep, timing) = run_episode(suite, &job, op.as_mut(), &mut renderer, RecordSettings::default())?;
             // Include the MCAP encoding: it is part of recording an episode.
@@ -118,4 +123,103 @@ pub fn run(suite: &Suite, repeats: usize, scale: u32) -> Result<SimBench, SimErr
         render_share: render / total,
         repeats,
     })
+}
+
+/// Success of a demonstrator on one task over a range of seeds.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct TaskSuccess {
+    /// Task name.
+    pub task: String,
+    /// The split or level the seeds were drawn in.
+    pub split: String,
+    /// Successful episodes.
+    pub successes: u32,
+    /// Episodes run.
+    pub episodes: u32,
+    /// Mean control steps per episode.
+    pub mean_steps: f64,
+}
+
+/// Runs `operator` on every task (in each task's first split) for `seeds`, without
+/// rendering, on `threads` threads; results are sorted by task order in the suite.
+pub fn operator_success(
+    suite: &Suite,
+    seeds: std::ops::Range<u64>,
+    operator: OperatorKind,
+    threads: usize,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<TaskSuccess>, SimError> {
+    use std::sync::Mutex;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let jobs: Vec<(usize, Split, u64)> = suite
+        .tasks
+        .iter()
+        .enumerate()
+        .flat_map(|(i, t)| {
+            let split = if operator == OperatorKind::Teleop && suite.teleop.tasks.contains(&t.name) {
+                Split::Teleop
+            } else {
+                suite.memberships(&t.name).into_iter().next().unwrap_or(Split::Train)
+            };
+            seeds.clone().map(move |s| (i, split, s))
+        })
+        .collect();
+    let next = AtomicUsize::new(0);
+    let out: Mutex<Vec<(usize, Split, bool, u32)>> = Mutex::new(Vec::new());
+    let failure: Mutex<Option<SimError>> = Mutex::new(None);
+    std::thread::scope(|s| {
+        for _ in 0..threads.max(1) {
+            s.spawn(|| {
+                while let Some(&(i, split, seed)) = jobs.get(next.fetch_add(1, Ordering::SeqCst)) {
+                    let run = || -> Result<(bool, u32), SimError> {
+                        let spec = SceneSpec::sample(suite, &suite.tasks[i].name, split, seed)?;
+                        let mut env = Env::new(suite, spec)?;
+                        env.unstow()?;
+                        let mut op = operator.build(seed);
+                        loop {
+                            let a = op.act(&env);
+                            if let Some(r) = env.step(&a)?.done {
+                                return Ok((r == crate::env::EndReason::Success, env.steps()));
+                            }
+                        }
+                    };
+                    match run() {
+                        Ok((ok, steps)) => {
+                            if let Ok(mut o) = out.lock() {
+                                o.push((i, split, ok, steps));
+                            }
+                            progress();
+                        }
+                        Err(e) => {
+                            if let Ok(mut f) = failure.lock() {
+                                f.get_or_insert(e);
+                            }
+                            return;
+                        }
+                    }
+                }
+            });
+        }
+    });
+    if let Some(e) = failure.into_inner().ok().flatten() {
+        return Err(e);
+    }
+    let out = out.into_inner().unwrap_or_default();
+    Ok(suite
+        .tasks
+        .iter()
+        .enumerate()
+        .filter_map(|(i, t)| {
+            let rows: Vec<_> = out.iter().filter(|r| r.0 == i).collect();
+            let first = rows.first()?;
+            let n = rows.len() as u32;
+            Some(TaskSuccess {
+                task: t.name.clone(),
+                split: first.1.to_string(),
+                successes: rows.iter().filter(|r| r.2).count() as u32,
+                episodes: n,
+                mean_steps: rows.iter().map(|r| f64::from(r.3)).sum::<f64>() / f64::from(n),
+            })
+        })
+        .collect())
 }

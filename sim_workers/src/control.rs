@@ -1,6 +1,9 @@
 //! Differential inverse kinematics: damped least squares on the end-effector site's
 //! Jacobian, for a position target and a gripper pointing straight down with a given yaw.
 
+// Index loops read like the formulas of small dense linear algebra.
+#![allow(clippy::needless_range_loop)]
+
 /// Weight of the orientation error against the position error (metres vs radians).
 const ROT_WEIGHT: f64 = 0.35;
 /// Damping of the least-squares solve.

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::control::{dls_step, pose_error, yaw_of};
 use crate::error::SimError;
-use crate::scene::{self, SceneSpec, FINGER_OPEN, MAT_HALF, SPILL_CELL};
+use crate::scene::{self, FINGER_OPEN, MAT_HALF, SPILL_CELL, SceneSpec};
 use crate::suite::{Family, Shape, Suite};
 
 /// Joint angles of the stowed arm: facing away from the table, folded behind the robot,
@@ -145,6 +145,18 @@ impl Ids {
     }
 }
 
+/// Compiles MJCF text; `what` names the model in the error.
+pub fn compile(xml: &str, what: &str) -> Result<MjModel, SimError> {
+    MjModel::from_xml_string(xml).map_err(|e| SimError::Model { what: what.to_string(), message: e.to_string() })
+}
+
+/// Loads an MJCF file, for example to check a hand-edited scene.
+pub fn load_mjcf(path: &std::path::Path) -> Result<MjModel, SimError> {
+    let xml = std::fs::read_to_string(path)
+        .map_err(|e| SimError::ModelFile { path: path.to_path_buf(), message: e.to_string() })?;
+    MjModel::from_xml_string(&xml).map_err(|e| SimError::ModelFile { path: path.to_path_buf(), message: e.to_string() })
+}
+
 /// One episode's simulation.
 pub struct Env {
     spec: SceneSpec,
@@ -165,7 +177,11 @@ pub struct Env {
 
 impl std::fmt::Debug for Env {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Env").field("task", &self.spec.task).field("seed", &self.spec.seed).field("steps", &self.steps).finish()
+        f.debug_struct("Env")
+            .field("task", &self.spec.task)
+            .field("seed", &self.spec.seed)
+            .field("steps", &self.steps)
+            .finish()
     }
 }
 
@@ -173,9 +189,7 @@ impl Env {
     /// Builds the scene's model and puts the arm in its stowed pose. The state is then the
     /// one the first frame shows; call [`Env::unstow`] before the first action.
     pub fn new(suite: &Suite, spec: SceneSpec) -> Result<Self, SimError> {
-        let xml = spec.to_mjcf();
-        let model = MjModel::from_xml_string(&xml)
-            .map_err(|e| SimError::Model { what: format!("task {} seed {}", spec.task, spec.seed), message: e.to_string() })?;
+        let model = compile(&spec.to_mjcf(), &format!("task {} seed {}", spec.task, spec.seed))?;
         let task = suite.task_or_err(&spec.task)?;
         let ids = Ids::find(&model, &spec)?;
         let mut data = MjData::new(Box::new(model));
@@ -315,7 +329,10 @@ impl Env {
         self.data.forward();
         // A ready pose the IK cannot reach means the arm model is broken.
         if miss > 1e-3 {
-            return Err(SimError::Model { what: "ready pose".into(), message: format!("IK missed the ready pose by {miss:.4}") });
+            return Err(SimError::Model {
+                what: "ready pose".into(),
+                message: format!("IK missed the ready pose by {miss:.4}"),
+            });
         }
         Ok(q)
     }
@@ -395,7 +412,8 @@ impl Env {
         for k in 0..self.substeps {
             if k % IK_EVERY == 0 {
                 let s = (f64::from(k + IK_EVERY) / move_steps).min(1.0);
-                let goal = [from[0] + s * (to[0] - from[0]), from[1] + s * (to[1] - from[1]), from[2] + s * (to[2] - from[2])];
+                let goal =
+                    [from[0] + s * (to[0] - from[0]), from[1] + s * (to[1] - from[1]), from[2] + s * (to[2] - from[2])];
                 let goal_yaw = from_yaw + s * (to_yaw - from_yaw);
                 self.ik_update(&goal, goal_yaw, nv);
                 self.track_progress();

@@ -146,7 +146,9 @@ impl Episode {
                 .library(LIBRARY)
                 .compression_threads(0);
             let mut w = opts.create(&mut buf).map_err(&err)?;
-            let img_schema = w.add_schema("foxglove.CompressedImage", "jsonschema", COMPRESSED_IMAGE_SCHEMA.as_bytes()).map_err(&err)?;
+            let img_schema = w
+                .add_schema("foxglove.CompressedImage", "jsonschema", COMPRESSED_IMAGE_SCHEMA.as_bytes())
+                .map_err(&err)?;
             let none = BTreeMap::new();
             let ch = |w: &mut mcap::Writer<_>, topic: &str, title: &str| -> Result<u16, SimError> {
                 let s = w.add_schema(title, "jsonschema", schema_for(title).as_bytes()).map_err(&err)?;
@@ -162,8 +164,11 @@ impl Episode {
             let mut seq = 0u32;
             let mut put = |w: &mut mcap::Writer<_>, channel_id: u16, t: u64, data: &[u8]| -> Result<(), SimError> {
                 seq += 1;
-                w.write_to_known_channel(&mcap::records::MessageHeader { channel_id, sequence: seq, log_time: t, publish_time: t }, data)
-                    .map_err(&err)
+                w.write_to_known_channel(
+                    &mcap::records::MessageHeader { channel_id, sequence: seq, log_time: t, publish_time: t },
+                    data,
+                )
+                .map_err(&err)
             };
             let hz = self.info.control_hz;
             let image = |f: &Frame, t: u64| {
@@ -204,7 +209,8 @@ impl Episode {
             .into_iter()
             .map(|(k, v)| (k.to_string(), v))
             .collect();
-            w.write_metadata(&mcap::records::Metadata { name: "gen2act.episode".into(), metadata: meta }).map_err(&err)?;
+            w.write_metadata(&mcap::records::Metadata { name: "gen2act.episode".into(), metadata: meta })
+                .map_err(&err)?;
             w.finish().map_err(&err)?;
         }
         Ok(buf.into_inner())
@@ -218,7 +224,11 @@ impl Episode {
 
     /// Reads an episode written by [`Episode::write`].
     pub fn read(path: &Path) -> Result<Self, SimError> {
-        let bytes = std::fs::read(path).map_err(|e| SimError::Io { what: "reading the episode".into(), path: path.to_path_buf(), source: e })?;
+        let bytes = std::fs::read(path).map_err(|e| SimError::Io {
+            what: "reading the episode".into(),
+            path: path.to_path_buf(),
+            source: e,
+        })?;
         Self::from_mcap(&bytes, path)
     }
 
@@ -236,7 +246,9 @@ impl Episode {
             let parse_err = |e: serde_json::Error| bad(format!("message on {topic}: {e}"));
             let image = |data: &[u8]| -> Result<Frame, SimError> {
                 let img: CompressedImage = serde_json::from_slice(data).map_err(parse_err)?;
-                let png = base64::engine::general_purpose::STANDARD.decode(img.data).map_err(|e| bad(format!("image on {topic}: {e}")))?;
+                let png = base64::engine::general_purpose::STANDARD
+                    .decode(img.data)
+                    .map_err(|e| bad(format!("image on {topic}: {e}")))?;
                 decode_png(&png).map_err(|e| bad(format!("image on {topic}: {e}")))
             };
             match topic {
@@ -260,7 +272,12 @@ impl Episode {
         let result = result.ok_or_else(|| bad("no /episode/result message (was the recording cut short?)".into()))?;
         let first_frame = first.ok_or_else(|| bad("no /camera/first_frame image".into()))?;
         if frames.len() != actions.len() + 1 || states.len() != frames.len() {
-            return Err(bad(format!("{} frames, {} states and {} actions do not line up", frames.len(), states.len(), actions.len())));
+            return Err(bad(format!(
+                "{} frames, {} states and {} actions do not line up",
+                frames.len(),
+                states.len(),
+                actions.len()
+            )));
         }
         Ok(Episode { info, first_frame, frames, states, poses, actions, result })
     }

@@ -37,6 +37,22 @@ pub enum SimError {
     /// A seed range that is empty or overflows.
     #[error("seed range {0} is empty or overflows; give START..END with START < END, or a count")]
     BadSeeds(String),
+    /// A scene distribution too crowded to place a task's objects.
+    #[error(
+        "scene `{scene}` has no room for the {what} of task `{task}` (seed {seed}, {attempts} draws); widen its object_region or lower its distractors"
+    )]
+    NoRoom {
+        /// The scene distribution.
+        scene: String,
+        /// The task.
+        task: String,
+        /// The seed.
+        seed: u64,
+        /// What did not fit.
+        what: String,
+        /// Draws tried.
+        attempts: u32,
+    },
     /// MuJoCo refused a model.
     #[error("MuJoCo could not load the scene model ({what}): {message}")]
     Model {
@@ -62,7 +78,9 @@ pub enum SimError {
         name: String,
     },
     /// No EGL library or device for headless rendering.
-    #[error("headless rendering is unavailable: {0}. Install Mesa's EGL (`apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1`, or run scripts/setup.sh)")]
+    #[error(
+        "headless rendering is unavailable: {0}. Install Mesa's EGL (`apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1`, or run scripts/setup.sh)"
+    )]
     Egl(String),
     /// Rendering failed after the context was created.
     #[error("rendering failed: {0}")]

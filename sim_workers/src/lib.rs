@@ -19,10 +19,10 @@ pub mod scene;
 pub mod suite;
 
 pub use env::{EndReason, Env, RobotState, StepOutcome};
+pub use episode::Episode;
 pub use error::SimError;
 pub use operator::{Expert, Operator, OperatorKind, Teleop};
+pub use record::{EpisodeJob, RecordSettings, Recorded, record_many, run_episode};
 pub use render::{DepthSeg, Frame, RenderQuality, Renderer};
 pub use scene::SceneSpec;
 pub use suite::{Family, Level, Split, Suite, Task};
-pub use episode::Episode;
-pub use record::{record_many, run_episode, EpisodeJob, RecordSettings, Recorded};

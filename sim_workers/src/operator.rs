@@ -139,7 +139,8 @@ pub fn plan(env: &Env) -> Vec<Waypoint> {
                     w.push(loose(wp([first[0] - 0.02, first[1], z + 0.05], yaw, true), 0.03));
                     for r in 0..ny {
                         let (a, b) = (cells[r * nx], cells[r * nx + nx - 1]);
-                        let (start, end) = if r % 2 == 0 { (a[0] - 0.02, b[0] + 0.02) } else { (b[0] + 0.02, a[0] - 0.02) };
+                        let (start, end) =
+                            if r % 2 == 0 { (a[0] - 0.02, b[0] + 0.02) } else { (b[0] + 0.02, a[0] - 0.02) };
                         w.push(loose(wp([start, a[1], press], yaw, true), 0.02));
                         w.push(loose(wp([end, a[1], press], yaw, true), 0.02));
                     }

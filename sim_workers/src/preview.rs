@@ -104,7 +104,10 @@ pub fn write_apng(path: &Path, frames: &[Frame], fps: u16) -> Result<(), SimErro
         let mut w = enc.write_header().map_err(enc_err(path))?;
         for f in frames {
             if f.width != first.width || f.height != first.height {
-                return Err(SimError::Render(format!("frames of different sizes cannot be animated into {}", path.display())));
+                return Err(SimError::Render(format!(
+                    "frames of different sizes cannot be animated into {}",
+                    path.display()
+                )));
             }
             w.write_image_data(&f.rgb).map_err(enc_err(path))?;
         }

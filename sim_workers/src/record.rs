@@ -2,16 +2,16 @@
 //! thread, threads named `g2a-sim-N`).
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use crate::env::{EndReason, Env};
-use crate::episode::{Episode, EpisodeInfo, EpisodeResult, RecordedAction, FORMAT_VERSION};
+use crate::episode::{Episode, EpisodeInfo, EpisodeResult, FORMAT_VERSION, RecordedAction};
 use crate::error::SimError;
 use crate::operator::{Operator, OperatorKind};
 use crate::render::{RenderQuality, Renderer};
-use crate::scene::{SceneSpec, CAMERA_FOVY_DEG};
+use crate::scene::{CAMERA_FOVY_DEG, SceneSpec};
 use crate::suite::{Split, Suite};
 
 /// Which episode to run.
@@ -79,7 +79,9 @@ pub fn run_episode(
             r.prepare(env.model())?;
             r
         }
-        None => renderer.insert(Renderer::new(env.model(), "front", settings.width, settings.height, settings.quality)?),
+        None => {
+            renderer.insert(Renderer::new(env.model(), "front", settings.width, settings.height, settings.quality)?)
+        }
     };
     timing.setup_secs = t0.elapsed().as_secs_f64();
 
@@ -103,7 +105,12 @@ pub fn run_episode(
         let tokens = suite.action.encode(&delta)?;
         let outcome = env.step(&action)?;
         timing.physics_secs += t.elapsed().as_secs_f64();
-        actions.push(RecordedAction { delta, tokens, gripper_closed: action.gripper_closed, terminate: action.terminate });
+        actions.push(RecordedAction {
+            delta,
+            tokens,
+            gripper_closed: action.gripper_closed,
+            terminate: action.terminate,
+        });
         if let Some(reason) = outcome.done {
             break reason;
         }
@@ -133,7 +140,12 @@ pub fn run_episode(
         camera_xmat: env.data().cam_xmat()[cam],
         action_space: suite.action.clone(),
     };
-    let result = EpisodeResult { success: reason == EndReason::Success, steps: env.steps(), reason, physics_steps: env.physics_steps() };
+    let result = EpisodeResult {
+        success: reason == EndReason::Success,
+        steps: env.steps(),
+        reason,
+        physics_steps: env.physics_steps(),
+    };
     Ok((Episode { info, first_frame, frames, states, poses, actions, result }, timing))
 }
 
@@ -161,8 +173,11 @@ pub fn record_many(
     threads: usize,
     progress: &(dyn Fn(&Recorded) + Sync),
 ) -> Result<Vec<Recorded>, SimError> {
-    std::fs::create_dir_all(out_dir)
-        .map_err(|e| SimError::Io { what: "creating the output folder".into(), path: out_dir.to_path_buf(), source: e })?;
+    std::fs::create_dir_all(out_dir).map_err(|e| SimError::Io {
+        what: "creating the output folder".into(),
+        path: out_dir.to_path_buf(),
+        source: e,
+    })?;
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<Recorded>>> = Mutex::new(vec![None; jobs.len()]);
     let failure: Mutex<Option<SimError>> = Mutex::new(None);

@@ -11,8 +11,8 @@
 use std::marker::PhantomData;
 
 use khronos_egl as egl;
-use mujoco_rs::prelude::*;
 use mujoco_rs::mujoco_c::{mjtCatBit, mjtObj, mjtRndFlag};
+use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::traits::ModelType;
 
 use crate::error::SimError;
@@ -68,12 +68,16 @@ struct EglContext {
 
 impl EglContext {
     fn new() -> Result<Self, SimError> {
+        // `G2A_EGL_LIBRARY` picks another vendor's libEGL (a GPU driver's, say).
+        let lib = std::env::var("G2A_EGL_LIBRARY").unwrap_or_else(|_| "libEGL.so.1".to_string());
         // SAFETY: loading libEGL runs its initialisers, which have no preconditions.
-        let egl = unsafe { egl::DynamicInstance::<egl::EGL1_5>::load_required() }
-            .map_err(|e| SimError::Egl(format!("could not load libEGL.so.1 ({e})")))?;
+        let egl = unsafe { egl::DynamicInstance::<egl::EGL1_5>::load_required_from_filename(&lib) }
+            .map_err(|e| SimError::Egl(format!("could not load {lib} ({e})")))?;
         // SAFETY: the surfaceless platform takes the default (null) native display.
-        let display = unsafe { egl.get_platform_display(EGL_PLATFORM_SURFACELESS_MESA, egl::DEFAULT_DISPLAY, &[egl::ATTRIB_NONE]) }
-            .map_err(|e| SimError::Egl(format!("no surfaceless EGL display ({e})")))?;
+        let display = unsafe {
+            egl.get_platform_display(EGL_PLATFORM_SURFACELESS_MESA, egl::DEFAULT_DISPLAY, &[egl::ATTRIB_NONE])
+        }
+        .map_err(|e| SimError::Egl(format!("no surfaceless EGL display ({e})")))?;
         egl.initialize(display).map_err(|e| SimError::Egl(format!("eglInitialize failed ({e})")))?;
         let attrs = [
             egl::SURFACE_TYPE,
@@ -140,7 +144,13 @@ impl std::fmt::Debug for Renderer {
 impl Renderer {
     /// Creates a GL context on this thread and MuJoCo's rendering resources for `model`,
     /// drawing `width` x `height` images from the camera named `camera`.
-    pub fn new(model: &MjModel, camera: &str, width: u32, height: u32, quality: RenderQuality) -> Result<Self, SimError> {
+    pub fn new(
+        model: &MjModel,
+        camera: &str,
+        width: u32,
+        height: u32,
+        quality: RenderQuality,
+    ) -> Result<Self, SimError> {
         if width == 0 || height == 0 || width > 2048 || height > 2048 {
             return Err(SimError::Render(format!("image size {width}x{height} is outside 1..=2048 pixels")));
         }
@@ -149,9 +159,8 @@ impl Renderer {
         let cam_id = model
             .name_to_id(MjtObjBase::mjOBJ_CAMERA, camera)
             .ok_or_else(|| SimError::MissingElement { kind: "camera", name: camera.to_string() })?;
-        let mut opt = MjvOption::default();
         // Group 5 holds sites and helpers that must never show.
-        opt.sitegroup = [0; 6];
+        let opt = MjvOption { sitegroup: [0; 6], ..Default::default() };
         let scene = MjvScene::new(model, 2000);
         Ok(Renderer {
             ctx,

@@ -41,6 +41,8 @@ pub const FIXTURE_DEPTH: f64 = 0.14;
 pub const DOOR_WIDTH: f64 = 0.18;
 /// The handles stand this far in front of the door and the drawer.
 pub const HANDLE_STANDOFF: f64 = 0.06;
+/// Scene draws tried before a crowded scene distribution is reported.
+const MAX_ATTEMPTS: u32 = 32;
 /// Points along a push lane, as fractions of the push, that must be free.
 const LANE_STOPS: [f64; 7] = [-0.6, -0.3, 0.25, 0.5, 0.75, 1.0, 0.0];
 /// Where unused objects are parked, out of the camera's view.
@@ -190,14 +192,26 @@ fn outside_fixture_sweeps(f: &Fixtures, c: [f64; 2], r: f64) -> bool {
 }
 
 impl SceneSpec {
-    /// Draws the scene of `task` in `split` for `seed`.
+    /// Draws the scene of `task` in `split` for `seed`. A draw whose objects do not fit is
+    /// drawn again from the same seed's stream, so the result stays a function of the seed.
     pub fn sample(suite: &Suite, task_name: &str, split: Split, seed: u64) -> Result<Self, SimError> {
+        let mut last = None;
+        for attempt in 0..MAX_ATTEMPTS {
+            match Self::sample_attempt(suite, task_name, split, seed, attempt) {
+                Err(e @ SimError::NoRoom { .. }) => last = Some(e),
+                other => return other,
+            }
+        }
+        Err(last.unwrap_or(SimError::BadSeeds(seed.to_string())))
+    }
+
+    fn sample_attempt(suite: &Suite, task_name: &str, split: Split, seed: u64, attempt: u32) -> Result<Self, SimError> {
         suite.check_membership(task_name, split)?;
         let task = suite.task_or_err(task_name)?;
         let draw = suite.draw(split);
         // Suite parsing guarantees the scene distribution exists.
         let dist = &suite.scenes[&draw.scene];
-        let mut rng = SimRng::new(seed, &format!("scene/{}/{}/{}", suite.name, task.name, split));
+        let mut rng = SimRng::new(seed, &format!("scene/{}/{}/{}/{attempt}", suite.name, task.name, split));
 
         let j = dist.fixture_jitter;
         let jit = |rng: &mut SimRng| rng.uniform(-j, j);
@@ -211,7 +225,8 @@ impl SceneSpec {
 
         // Which object types may appear as distractors: those of the split's own tasks, so
         // that the robot data never shows an object type that OTG reserves.
-        let mut allowed: Vec<&str> = draw.tasks.iter().filter_map(|t| suite.task(t)).map(|t| t.object.as_str()).collect();
+        let mut allowed: Vec<&str> =
+            draw.tasks.iter().filter_map(|t| suite.task(t)).map(|t| t.object.as_str()).collect();
         allowed.extend(suite.train.tasks.iter().filter_map(|t| suite.task(t)).map(|t| t.object.as_str()));
         allowed.sort_unstable();
         allowed.dedup();
@@ -278,12 +293,12 @@ impl SceneSpec {
             pick_instance(&mut rng, o, InstanceSet::Train);
         }
 
-        let place_err = |what: &str| SimError::Suite {
-            origin: suite.name.clone(),
-            message: format!(
-                "scene `{}` has no room for the {what} of task `{}` (seed {seed}); widen its object_region",
-                draw.scene, task.name
-            ),
+        let place_err = |what: &str| SimError::NoRoom {
+            scene: draw.scene.clone(),
+            task: task.name.clone(),
+            seed,
+            what: what.to_string(),
+            attempts: MAX_ATTEMPTS,
         };
 
         // The target first (a push needs a free lane), then the spill and the mat.
@@ -311,7 +326,8 @@ impl SceneSpec {
             None
         };
         let mat = place(&mut rng, &mut discs, MAT_HALF * 1.2, None).ok_or_else(|| place_err("mat"))?;
-        let n_distractors = dist.distractors.low + rng.index((dist.distractors.high - dist.distractors.low + 1) as usize) as u32;
+        let n_distractors =
+            dist.distractors.low + rng.index((dist.distractors.high - dist.distractors.low + 1) as usize) as u32;
         for _ in 0..n_distractors {
             let candidates: Vec<usize> = objects
                 .iter()
@@ -650,10 +666,19 @@ fn write_object(x: &mut String, o: &PlacedObject) {
     let m = |v: f64| f5(v * s);
     match o.shape {
         Shape::Box => {
-            let _ = writeln!(x, r#"      <geom class="obj" type="box" size="{0} {0} {0}" rgba="{rgba}" density="900"/>"#, m(0.022));
+            let _ = writeln!(
+                x,
+                r#"      <geom class="obj" type="box" size="{0} {0} {0}" rgba="{rgba}" density="900"/>"#,
+                m(0.022)
+            );
         }
         Shape::Cylinder => {
-            let _ = writeln!(x, r#"      <geom class="obj" type="cylinder" size="{} {}" rgba="{rgba}" density="450"/>"#, m(0.029), m(0.042));
+            let _ = writeln!(
+                x,
+                r#"      <geom class="obj" type="cylinder" size="{} {}" rgba="{rgba}" density="450"/>"#,
+                m(0.029),
+                m(0.042)
+            );
             let _ = writeln!(
                 x,
                 r#"      <geom class="decor" type="cylinder" size="{} {}" pos="0 0 {}" rgba="0.85 0.85 0.85 1"/>"#,
@@ -663,14 +688,40 @@ fn write_object(x: &mut String, o: &PlacedObject) {
             );
         }
         Shape::Mug => {
-            let _ = writeln!(x, r#"      <geom class="obj" type="cylinder" size="{} {}" rgba="{rgba}" density="500"/>"#, m(0.03), m(0.04));
-            let _ = writeln!(x, r#"      <geom class="obj" type="box" size="{} {} {}" pos="{} 0 0" rgba="{rgba}" density="500"/>"#, m(0.005), m(0.007), m(0.026), m(0.05));
+            let _ = writeln!(
+                x,
+                r#"      <geom class="obj" type="cylinder" size="{} {}" rgba="{rgba}" density="500"/>"#,
+                m(0.03),
+                m(0.04)
+            );
+            let _ = writeln!(
+                x,
+                r#"      <geom class="obj" type="box" size="{} {} {}" pos="{} 0 0" rgba="{rgba}" density="500"/>"#,
+                m(0.005),
+                m(0.007),
+                m(0.026),
+                m(0.05)
+            );
             for z in [0.022, -0.022] {
-                let _ = writeln!(x, r#"      <geom class="obj" type="box" size="{} {} {}" pos="{} 0 {}" rgba="{rgba}" density="500"/>"#, m(0.011), m(0.007), m(0.005), m(0.04), m(z));
+                let _ = writeln!(
+                    x,
+                    r#"      <geom class="obj" type="box" size="{} {} {}" pos="{} 0 {}" rgba="{rgba}" density="500"/>"#,
+                    m(0.011),
+                    m(0.007),
+                    m(0.005),
+                    m(0.04),
+                    m(z)
+                );
             }
         }
         Shape::Bowl => {
-            let _ = writeln!(x, r#"      <geom class="obj" type="cylinder" size="{} {}" pos="0 0 {}" rgba="{rgba}" density="600"/>"#, m(0.042), m(0.004), m(-0.016));
+            let _ = writeln!(
+                x,
+                r#"      <geom class="obj" type="cylinder" size="{} {}" pos="0 0 {}" rgba="{rgba}" density="600"/>"#,
+                m(0.042),
+                m(0.004),
+                m(-0.016)
+            );
             for k in 0..10 {
                 let a = f64::from(k) * std::f64::consts::TAU / 10.0;
                 let (ca, sa) = ((a / 2.0).cos(), (a / 2.0).sin());
@@ -689,7 +740,13 @@ fn write_object(x: &mut String, o: &PlacedObject) {
             }
         }
         Shape::Sponge => {
-            let _ = writeln!(x, r#"      <geom class="obj" type="box" size="{} {} {}" rgba="{rgba}" density="150"/>"#, m(0.045), m(0.028), m(0.016));
+            let _ = writeln!(
+                x,
+                r#"      <geom class="obj" type="box" size="{} {} {}" rgba="{rgba}" density="150"/>"#,
+                m(0.045),
+                m(0.028),
+                m(0.016)
+            );
         }
     }
     x.push_str("    </body>\n");

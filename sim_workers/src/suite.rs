@@ -392,8 +392,11 @@ impl Suite {
 
     /// Reads a suite file.
     pub fn load(path: &Path) -> Result<Self, SimError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| SimError::Io { what: "reading the task suite".into(), path: path.to_path_buf(), source: e })?;
+        let text = std::fs::read_to_string(path).map_err(|e| SimError::Io {
+            what: "reading the task suite".into(),
+            path: path.to_path_buf(),
+            source: e,
+        })?;
         Self::parse(&text, &path.display().to_string())
     }
 
@@ -445,7 +448,10 @@ impl Suite {
                 )));
             }
             if s.distractors.high > 2 {
-                return Err(bad(format!("scene `{name}` asks for up to {} distractors; at most 2 fit", s.distractors.high)));
+                return Err(bad(format!(
+                    "scene `{name}` asks for up to {} distractors; at most 2 fit",
+                    s.distractors.high
+                )));
             }
         }
         let mut seen = BTreeSet::new();
@@ -455,7 +461,10 @@ impl Suite {
             }
             match t.family.target() {
                 TargetKind::FreeObject if !file.objects.contains_key(&t.object) => {
-                    return Err(bad(format!("task `{}` manipulates `{}`, which `[objects]` does not define", t.name, t.object)));
+                    return Err(bad(format!(
+                        "task `{}` manipulates `{}`, which `[objects]` does not define",
+                        t.name, t.object
+                    )));
                 }
                 TargetKind::Fixture(f) if Fixture::parse(&t.object) != Some(f) => {
                     return Err(bad(format!(
@@ -526,8 +535,10 @@ impl Suite {
     /// Checks that each level is what its name claims, against the training split.
     fn check_levels(&self) -> Result<(), String> {
         let train_tasks: BTreeSet<&str> = self.train.tasks.iter().map(String::as_str).collect();
-        let train_objects: BTreeSet<&str> = self.train.tasks.iter().filter_map(|t| self.task(t)).map(|t| t.object.as_str()).collect();
-        let train_families: BTreeSet<Family> = self.train.tasks.iter().filter_map(|t| self.task(t)).map(|t| t.family).collect();
+        let train_objects: BTreeSet<&str> =
+            self.train.tasks.iter().filter_map(|t| self.task(t)).map(|t| t.object.as_str()).collect();
+        let train_families: BTreeSet<Family> =
+            self.train.tasks.iter().filter_map(|t| self.task(t)).map(|t| t.family).collect();
         if self.train.instances != InstanceSet::Train {
             return Err("the train split must use `train` instances".into());
         }
@@ -550,7 +561,10 @@ impl Suite {
             }
             let wants_novel = *level == Level::G;
             if (draw.instances == InstanceSet::Novel) != wants_novel {
-                return Err(format!("level {level} must use `{}` instances", if wants_novel { "novel" } else { "train" }));
+                return Err(format!(
+                    "level {level} must use `{}` instances",
+                    if wants_novel { "novel" } else { "train" }
+                ));
             }
             if *level == Level::MG && draw.scene == self.train.scene {
                 return Err("level MG must use a scene distribution other than the train split's".into());
@@ -560,7 +574,9 @@ impl Suite {
             if let Some(t) = self.task(name)
                 && (!train_objects.contains(t.object.as_str()) || !train_families.contains(&t.family))
             {
-                return Err(format!("teleop task `{name}` would leak an unseen object type or motion into co-training"));
+                return Err(format!(
+                    "teleop task `{name}` would leak an unseen object type or motion into co-training"
+                ));
             }
         }
         Ok(())
@@ -596,7 +612,11 @@ impl Suite {
         if draw.tasks.iter().any(|t| t == task) {
             Ok(())
         } else {
-            Err(SimError::TaskNotInLevel { task: task.to_string(), split: split.to_string(), tasks: draw.tasks.join(", ") })
+            Err(SimError::TaskNotInLevel {
+                task: task.to_string(),
+                split: split.to_string(),
+                tasks: draw.tasks.join(", "),
+            })
         }
     }
 

@@ -7,6 +7,27 @@ use clap::{Args, Subcommand};
 pub enum BenchCommand {
     /// Physics steps/s, rendered frames/s and expert episodes/s per core.
     Sim(SimBenchArgs),
+    /// The expert's (or teleop operator's) success rate on every task over many seeds.
+    Expert(ExpertBenchArgs),
+}
+
+/// `g2a bench expert`.
+#[derive(Debug, Args)]
+pub struct ExpertBenchArgs {
+    #[command(flatten)]
+    suite: super::sim::SuiteArg,
+    /// Seeds per task.
+    #[arg(long, default_value_t = 100)]
+    seeds: u64,
+    /// Benchmark the teleop operator instead of the expert.
+    #[arg(long)]
+    teleop: bool,
+    /// Threads; default: all cores.
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
 }
 
 /// `g2a bench sim`.
@@ -37,10 +58,57 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
                 println!("frames/s 128x128            {:>9.1}", b.frames_per_sec_128);
                 println!("frames/s 224x224            {:>9.1}", b.frames_per_sec_224);
                 println!("frames/s 128x128 shadows+MSAA {:>7.1}", b.frames_per_sec_128_shadows);
-                println!("expert episodes/s per core  {:>9.2}  ({:.1} steps each; physics {:.0}%, render {:.0}%)", b.expert_episodes_per_sec, b.mean_episode_steps, b.physics_share * 100.0, b.render_share * 100.0);
+                println!(
+                    "expert episodes/s per core  {:>9.2}  ({:.1} steps each; physics {:.0}%, render {:.0}%)",
+                    b.expert_episodes_per_sec,
+                    b.mean_episode_steps,
+                    b.physics_share * 100.0,
+                    b.render_share * 100.0
+                );
                 println!("(medians of {} repeats)", b.repeats);
             }
             Ok(())
         }
+        BenchCommand::Expert(a) => expert(a),
     }
+}
+
+fn expert(a: ExpertBenchArgs) -> anyhow::Result<()> {
+    use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
+    let suite = a.suite.load()?;
+    let op = if a.teleop { sim_workers::OperatorKind::Teleop } else { sim_workers::OperatorKind::Expert };
+    let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    let bar = indicatif::ProgressBar::new(a.seeds * suite.tasks.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} {msg} [{bar:30}] {pos}/{len} episodes (eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar.set_message(op.as_str());
+    let start = std::time::Instant::now();
+    let rows = sim_workers::bench::operator_success(&suite, 0..a.seeds, op, threads, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    let mut t = Table::new();
+    t.load_preset(UTF8_FULL_CONDENSED).set_header(["task", "split", "success", "rate", "mean steps"]);
+    for r in &rows {
+        t.add_row([
+            r.task.clone(),
+            r.split.clone(),
+            format!("{}/{}", r.successes, r.episodes),
+            format!("{:.0}%", 100.0 * f64::from(r.successes) / f64::from(r.episodes)),
+            format!("{:.1}", r.mean_steps),
+        ]);
+    }
+    println!("{t}");
+    println!(
+        "{} over {} seeds per task in {:.0} s on {threads} threads",
+        op.as_str(),
+        a.seeds,
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
 }

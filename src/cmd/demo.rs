@@ -42,6 +42,10 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
             preview(&r.path, &out)?;
         }
     }
-    println!("episodes in {}, previews (first frame | rollout, animated PNG) in {}", episodes.display(), previews.display());
+    println!(
+        "episodes in {}, previews (first frame | rollout, animated PNG) in {}",
+        episodes.display(),
+        previews.display()
+    );
     Ok(())
 }

@@ -151,10 +151,24 @@ fn tasks(a: TasksArgs) -> anyhow::Result<()> {
     for r in &rows {
         let s = |k: &str| r[k].as_str().unwrap_or_default().to_string();
         let splits: Vec<&str> = r["splits"].as_array().into_iter().flatten().filter_map(|v| v.as_str()).collect();
-        table.add_row([s("task"), s("instruction"), s("family"), s("object"), r["max_steps"].to_string(), splits.join(" ")]);
+        table.add_row([
+            s("task"),
+            s("instruction"),
+            s("family"),
+            s("object"),
+            r["max_steps"].to_string(),
+            splits.join(" "),
+        ]);
     }
     println!("{table}");
-    println!("suite {} v{}: {} tasks, control at {} Hz, {} physics sub-steps per action", suite.name, suite.version, suite.tasks.len(), suite.control_hz, suite.substeps);
+    println!(
+        "suite {} v{}: {} tasks, control at {} Hz, {} physics sub-steps per action",
+        suite.name,
+        suite.version,
+        suite.tasks.len(),
+        suite.control_hz,
+        suite.substeps
+    );
     for l in sim_workers::Level::ALL {
         println!("  {l:<3}  {}", suite.draw(Split::Eval(l)).description);
     }
@@ -179,7 +193,13 @@ pub fn parse_seeds(seeds: Option<&str>, episodes: u64) -> anyhow::Result<std::op
 }
 
 /// Builds the jobs of a `record` call, checking every name first.
-pub fn jobs(suite: &Suite, task: &str, level: &str, seeds: std::ops::Range<u64>, operator: Option<OperatorKind>) -> anyhow::Result<Vec<EpisodeJob>> {
+pub fn jobs(
+    suite: &Suite,
+    task: &str,
+    level: &str,
+    seeds: std::ops::Range<u64>,
+    operator: Option<OperatorKind>,
+) -> anyhow::Result<Vec<EpisodeJob>> {
     let split = Split::parse(level)?;
     let tasks: Vec<String> = if task == "all" {
         suite.draw(split).tasks.clone()
@@ -195,23 +215,32 @@ pub fn jobs(suite: &Suite, task: &str, level: &str, seeds: std::ops::Range<u64>,
 }
 
 /// Records jobs with a progress bar; returns the recordings.
-pub fn record_jobs(suite: &Suite, jobs: &[EpisodeJob], out: &Path, settings: RecordSettings, threads: usize) -> anyhow::Result<Vec<sim_workers::Recorded>> {
+pub fn record_jobs(
+    suite: &Suite,
+    jobs: &[EpisodeJob],
+    out: &Path,
+    settings: RecordSettings,
+    threads: usize,
+) -> anyhow::Result<Vec<sim_workers::Recorded>> {
     let bar = ProgressBar::new(jobs.len() as u64);
     bar.set_style(
-        ProgressStyle::with_template("{spinner} recording [{bar:30}] {pos}/{len} episodes ({per_sec}, eta {eta}) {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{spinner} recording [{bar:30}] {pos}/{len} episodes ({per_sec}, eta {eta}) {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
     );
     let done = std::sync::atomic::AtomicU64::new(0);
     let ok = std::sync::atomic::AtomicU64::new(0);
     let recorded = sim_workers::record_many(suite, jobs, out, settings, threads, &|r| {
         let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-        let s = ok.fetch_add(u64::from(r.result.success), std::sync::atomic::Ordering::Relaxed) + u64::from(r.result.success);
+        let s = ok.fetch_add(u64::from(r.result.success), std::sync::atomic::Ordering::Relaxed)
+            + u64::from(r.result.success);
         bar.set_position(n);
         bar.set_message(format!("{s}/{n} succeeded"));
     });
     bar.finish_and_clear();
-    Ok(recorded.with_context(|| format!("recording into {}", out.display()))?)
+    recorded.with_context(|| format!("recording into {}", out.display()))
 }
 
 fn record(a: RecordArgs) -> anyhow::Result<()> {
@@ -219,7 +248,11 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
     let seeds = parse_seeds(a.seeds.as_deref(), a.episodes)?;
     let jobs = jobs(&suite, &a.task, &a.level, seeds, a.operator.map(Into::into))?;
     let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-    let settings = RecordSettings { width: a.size, height: a.size, quality: RenderQuality { shadows: a.shadows, multisample: a.multisample } };
+    let settings = RecordSettings {
+        width: a.size,
+        height: a.size,
+        quality: RenderQuality { shadows: a.shadows, multisample: a.multisample },
+    };
     let start = std::time::Instant::now();
     let recorded = record_jobs(&suite, &jobs, &a.out, settings, threads)?;
     summarize(&recorded, start.elapsed().as_secs_f64(), a.json)
@@ -255,7 +288,8 @@ pub fn summarize(recorded: &[sim_workers::Recorded], secs: f64, json: bool) -> a
 /// Writes the preview of one episode.
 pub fn preview(episode: &Path, out: &Path) -> anyhow::Result<()> {
     let ep = sim_workers::Episode::read(episode)?;
-    let frames: Vec<sim_workers::Frame> = ep.frames.iter().map(|f| sim_workers::preview::hstack(&[&ep.first_frame, f])).collect();
+    let frames: Vec<sim_workers::Frame> =
+        ep.frames.iter().map(|f| sim_workers::preview::hstack(&[&ep.first_frame, f])).collect();
     sim_workers::preview::write_apng(out, &frames, ep.info.control_hz.round().max(1.0) as u16)?;
     Ok(())
 }

@@ -1,0 +1,35 @@
+# gen2act: the two commands of the README are `make demo` and `make test`.
+# Builds go to a persistent folder outside the clone so repeated runs (and CI) reuse them.
+CARGO_TARGET_DIR ?= $(HOME)/.cache/gen2act/target
+export CARGO_TARGET_DIR
+CARGO ?= cargo
+
+.PHONY: setup build demo test lint bench
+
+setup:
+	@scripts/setup.sh
+
+build: setup
+	$(CARGO) build --release --bin g2a
+
+## The main job: record demonstrations of every task and write previews (out/demo).
+demo: build
+	$(CARGO_TARGET_DIR)/release/g2a demo --out out/demo
+
+## The test suite (nextest when installed, cargo test otherwise).
+test: setup
+	@if $(CARGO) nextest --version >/dev/null 2>&1; then \
+		$(CARGO) nextest run --workspace --no-fail-fast; \
+	else \
+		echo "cargo-nextest not found; using cargo test"; \
+		$(CARGO) test --workspace --no-fail-fast; \
+	fi
+
+lint: setup
+	$(CARGO) fmt --all -- --check
+	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+## Figures for the README.
+bench: build
+	$(CARGO_TARGET_DIR)/release/g2a bench sim
+	$(CARGO_TARGET_DIR)/release/g2a bench expert --seeds 100

@@ -1,0 +1,99 @@
+//! MCAP episodes round-trip, are written atomically, and bad files are named.
+
+mod common;
+
+use sim_workers::{Episode, EpisodeJob, OperatorKind, RecordSettings, Split, record_many};
+
+fn record(dir: &std::path::Path, jobs: &[EpisodeJob]) -> Vec<sim_workers::Recorded> {
+    let settings = RecordSettings { width: 64, height: 64, ..Default::default() };
+    record_many(&common::suite(), jobs, dir, settings, 2, &|_| {}).expect("record")
+}
+
+#[test]
+fn episode_round_trips_through_mcap() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let job = EpisodeJob { task: "block_on_mat".into(), split: Split::Train, seed: 3, operator: OperatorKind::Expert };
+    let rec = record(dir.path(), std::slice::from_ref(&job));
+    let path = &rec[0].path;
+    let ep = Episode::read(path).expect("read");
+    assert!(ep.result.success);
+    assert_eq!(ep.frames.len(), ep.actions.len() + 1);
+    assert_eq!(ep.states.len(), ep.frames.len());
+    assert_eq!(ep.info.scene.task, "block_on_mat");
+    assert_eq!(ep.info.scene.seed, 3);
+    assert_eq!((ep.first_frame.width, ep.first_frame.height), (64, 64));
+    assert!(ep.actions.last().expect("action").terminate, "the final step of a success carries terminate");
+    assert!(ep.actions[..ep.actions.len() - 1].iter().all(|a| !a.terminate));
+    let space = &ep.info.action_space;
+    for a in &ep.actions {
+        let decoded = space.decode(&a.tokens).expect("decode");
+        for (k, (x, y)) in a.delta.iter().zip(&decoded).enumerate() {
+            assert!((x - y).abs() <= space.bin_width(k).expect("dim") / 2.0 + 1e-12);
+        }
+    }
+    // Writing what was read gives the same bytes: nothing is lost on the way.
+    let again = dir.path().join("again.mcap");
+    ep.write(&again).expect("write");
+    let (a, b) = (std::fs::read(path).expect("a"), std::fs::read(&again).expect("b"));
+    assert!(a == b, "rewriting a read episode changed it ({} vs {} bytes)", a.len(), b.len());
+    assert_eq!(Episode::read(&again).expect("reread"), ep);
+}
+
+#[test]
+fn foxglove_image_channels_use_the_foxglove_schema() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let job = EpisodeJob { task: "pick_block".into(), split: Split::Train, seed: 1, operator: OperatorKind::Expert };
+    let rec = record(dir.path(), &[job]);
+    let bytes = std::fs::read(&rec[0].path).expect("read");
+    let mut seen = std::collections::BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).expect("stream") {
+        let m = m.expect("message");
+        let schema = m.channel.schema.as_ref().map(|s| (s.name.clone(), s.encoding.clone()));
+        seen.insert(m.channel.topic.clone(), (schema, m.channel.message_encoding.clone()));
+    }
+    let img = Some(("foxglove.CompressedImage".to_string(), "jsonschema".to_string()));
+    assert_eq!(seen["/camera/front"], (img.clone(), "json".to_string()));
+    assert_eq!(seen["/camera/first_frame"], (img, "json".to_string()));
+    for topic in ["/robot/state", "/action", "/episode/info", "/episode/result", "/scene/poses"] {
+        assert!(seen.contains_key(topic), "missing {topic}");
+    }
+}
+
+#[test]
+fn truncated_or_foreign_files_are_refused_with_their_name() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let job = EpisodeJob { task: "pick_block".into(), split: Split::Train, seed: 2, operator: OperatorKind::Expert };
+    let rec = record(dir.path(), &[job]);
+    let bytes = std::fs::read(&rec[0].path).expect("read");
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).expect("write");
+    let err = Episode::read(&cut).expect_err("truncated").to_string();
+    assert!(err.contains("cut.mcap"), "{err}");
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, b"not an mcap file").expect("write");
+    assert!(Episode::read(&junk).expect_err("junk").to_string().contains("junk.mcap"));
+}
+
+#[test]
+fn parallel_recording_leaves_only_complete_files() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let jobs: Vec<EpisodeJob> = (0..4)
+        .map(|seed| EpisodeJob {
+            task: "press_button".into(),
+            split: Split::Eval(sim_workers::Level::MTG),
+            seed,
+            operator: OperatorKind::Expert,
+        })
+        .collect();
+    let rec = record(dir.path(), &jobs);
+    assert_eq!(rec.len(), 4);
+    let names: Vec<String> = std::fs::read_dir(dir.path())
+        .expect("dir")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names.len(), 4, "{names:?}");
+    assert!(names.iter().all(|n| n.ends_with(".mcap")), "{names:?}");
+    for r in &rec {
+        Episode::read(&r.path).expect("every file is a whole episode");
+    }
+}

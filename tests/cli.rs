@@ -1,0 +1,80 @@
+//! End-to-end tests of the `g2a` binary: real processes, real files.
+
+use std::process::Command;
+
+fn g2a(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_g2a")).args(args).output().expect("run g2a")
+}
+
+fn stderr(o: &std::process::Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn sim_tasks_lists_the_suite_as_json() {
+    let o = g2a(&["sim", "tasks", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rows: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    let rows = rows.as_array().expect("array");
+    assert!(rows.len() >= 12);
+    assert!(rows.iter().any(|r| r["task"] == "open_door" && r["splits"][0] == "MTG"));
+}
+
+#[test]
+fn record_then_preview() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let out = dir.path().join("eps");
+    let o = g2a(&[
+        "sim",
+        "record",
+        "--task",
+        "push_block",
+        "--level",
+        "G",
+        "--seeds",
+        "3..5",
+        "--size",
+        "64",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    assert_eq!(summary["tasks"][0]["episodes"], 2);
+    assert_eq!(summary["tasks"][0]["successes"], 2);
+    let mut files: Vec<_> = std::fs::read_dir(&out).expect("dir").map(|e| e.expect("entry").path()).collect();
+    files.sort();
+    assert_eq!(files.len(), 2);
+    let png = dir.path().join("preview.png");
+    let o = g2a(&["sim", "preview", files[0].to_str().expect("utf8"), "--out", png.to_str().expect("utf8")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let bytes = std::fs::read(&png).expect("png");
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    assert!(bytes.windows(4).any(|w| w == b"acTL"), "the preview is an animated PNG");
+}
+
+#[test]
+fn bad_input_exits_non_zero_with_a_named_error_and_writes_nothing() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let out = dir.path().join("none");
+    let o_str = out.to_str().expect("utf8");
+    let cases: [(&[&str], &str); 4] = [
+        (&["sim", "record", "--task", "juggle", "--out", o_str], "juggle"),
+        (&["sim", "record", "--task", "pick_block", "--level", "XG", "--out", o_str], "XG"),
+        (&["sim", "record", "--task", "pick_block", "--seeds", "9..3", "--out", o_str], "9..3"),
+        (&["sim", "record", "--task", "wipe_spill", "--level", "train", "--out", o_str], "wipe_spill"),
+    ];
+    for (args, needle) in cases {
+        let o = g2a(args);
+        assert!(!o.status.success(), "{args:?} should fail");
+        let e = stderr(&o);
+        assert!(e.starts_with("error: ") && e.contains(needle), "{args:?}: {e}");
+        assert!(!out.exists(), "{args:?} left output behind");
+    }
+    let bad_suite = dir.path().join("suite.toml");
+    std::fs::write(&bad_suite, "name = 3").expect("write");
+    let o = g2a(&["sim", "tasks", "--suite", bad_suite.to_str().expect("utf8")]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("suite.toml"), "{}", stderr(&o));
+}
