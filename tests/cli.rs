@@ -78,3 +78,31 @@ fn bad_input_exits_non_zero_with_a_named_error_and_writes_nothing() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("suite.toml"), "{}", stderr(&o));
 }
+
+#[test]
+fn scene_exports_mjcf_that_loads_and_check_names_a_broken_file() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let xml = dir.path().join("scene.xml");
+    let o = g2a(&[
+        "sim",
+        "scene",
+        "--task",
+        "open_door",
+        "--level",
+        "MTG",
+        "--seed",
+        "4",
+        "--out",
+        xml.to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = g2a(&["sim", "scene", "--check", xml.to_str().expect("utf8")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("actuators"));
+    let broken = dir.path().join("broken.xml");
+    let text = std::fs::read_to_string(&xml).expect("read").replace("</worldbody>", "");
+    std::fs::write(&broken, text).expect("write");
+    let o = g2a(&["sim", "scene", "--check", broken.to_str().expect("utf8")]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("broken.xml"), "{}", stderr(&o));
+}

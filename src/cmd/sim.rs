@@ -17,6 +17,30 @@ pub enum SimCommand {
     Record(RecordArgs),
     /// Write an animated PNG of an episode (first frame | rollout) so a person can look.
     Preview(PreviewArgs),
+    /// Write the MJCF of one scene (to open in MuJoCo's viewer), or check an MJCF file.
+    Scene(SceneArgs),
+}
+
+/// `g2a sim scene`.
+#[derive(Debug, Args)]
+pub struct SceneArgs {
+    #[command(flatten)]
+    suite: SuiteArg,
+    /// Task name.
+    #[arg(long, required_unless_present = "check")]
+    task: Option<String>,
+    /// Split or level.
+    #[arg(long, default_value = "train")]
+    level: String,
+    /// Scene seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output MJCF file (default: standard output).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Instead: load this MJCF file with MuJoCo and report what it holds.
+    #[arg(long, value_name = "FILE", conflicts_with = "task")]
+    check: Option<PathBuf>,
 }
 
 /// Where the task suite comes from.
@@ -120,6 +144,7 @@ pub fn run(cmd: SimCommand) -> anyhow::Result<()> {
     match cmd {
         SimCommand::Tasks(a) => tasks(a),
         SimCommand::Record(a) => record(a),
+        SimCommand::Scene(a) => scene(a),
         SimCommand::Preview(a) => {
             let out = a.out.unwrap_or_else(|| a.episode.with_extension("png"));
             preview(&a.episode, &out)?;
@@ -127,6 +152,35 @@ pub fn run(cmd: SimCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+fn scene(a: SceneArgs) -> anyhow::Result<()> {
+    if let Some(path) = &a.check {
+        let m = sim_workers::env::load_mjcf(path)?;
+        println!(
+            "{}: {} bodies, {} geoms, {} joints, {} actuators, {} cameras, timestep {} s",
+            path.display(),
+            m.nbody(),
+            m.ngeom(),
+            m.njnt(),
+            m.nu(),
+            m.ncam(),
+            m.opt().timestep
+        );
+        return Ok(());
+    }
+    let suite = a.suite.load()?;
+    let task = a.task.as_deref().unwrap_or_default();
+    let spec = sim_workers::SceneSpec::sample(&suite, task, Split::parse(&a.level)?, a.seed)?;
+    let xml = spec.to_mjcf();
+    match &a.out {
+        Some(p) => {
+            sim_workers::preview::write_atomic(p, xml.as_bytes())?;
+            eprintln!("wrote {} ({})", p.display(), spec.instruction);
+        }
+        None => print!("{xml}"),
+    }
+    Ok(())
 }
 
 fn tasks(a: TasksArgs) -> anyhow::Result<()> {
