@@ -223,3 +223,100 @@ pub fn operator_success(
         })
         .collect())
 }
+
+/// Generation and tracking figures (medians).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct DataBench {
+    /// Generated human videos per second on one core (32 frames at 128x128, all tasks).
+    pub videos_per_sec: f64,
+    /// Generated video frames per second on one core.
+    pub video_frames_per_sec: f64,
+    /// The same with the simulator truth for exact tracks (depth and segmentation per frame).
+    pub videos_with_truth_per_sec: f64,
+    /// Exact-track point-frames per second.
+    pub exact_point_frames_per_sec: f64,
+    /// Lucas-Kanade point-frames per second (rayon over this machine's cores).
+    pub lk_point_frames_per_sec: f64,
+    /// Lucas-Kanade median error against exact tracks, pixels (uniform queries).
+    pub lk_median_px: f64,
+    /// Its 90th percentile, pixels.
+    pub lk_p90_px: f64,
+    /// Share of exactly visible samples LK kept.
+    pub lk_kept: f64,
+    /// Repeats.
+    pub repeats: usize,
+}
+
+/// Benchmarks the human-video generator and the trackers.
+pub fn data(suite: &Suite, repeats: usize) -> Result<DataBench, SimError> {
+    use crate::human::{GenerationRequest, SimHumanConfig, SimHumanGenerator, prompt_for};
+    use crate::lk::LucasKanade;
+    use crate::tracks::{Tracker, exact_tracks, sample_queries, track_error};
+    let repeats = repeats.max(1);
+    let mut g = SimHumanGenerator::new(suite.clone(), SimHumanConfig::default());
+    let tasks: Vec<(String, Split)> = suite
+        .tasks
+        .iter()
+        .map(|t| (t.name.clone(), suite.memberships(&t.name).into_iter().next().unwrap_or(Split::Train)))
+        .collect();
+    let (mut vps, mut vtps, mut eps, mut lps) = (vec![], vec![], vec![], vec![]);
+    let (mut med, mut p90, mut kept) = (vec![], vec![], vec![]);
+    let frames = 32u32;
+    for rep in 0..repeats {
+        let mut reqs = Vec::new();
+        for (i, (task, split)) in tasks.iter().enumerate() {
+            let spec = SceneSpec::sample(suite, task, *split, (rep * 100 + i) as u64)?;
+            reqs.push(GenerationRequest {
+                first_frame: g.first_frame(&spec)?,
+                prompt: prompt_for(&spec.instruction),
+                seed: rep as u64,
+                frames,
+                fps: 8.0,
+                scene: Some(spec),
+            });
+        }
+        let t = Instant::now();
+        for r in &reqs {
+            g.generate_with_truth(r, false)?;
+        }
+        vps.push(reqs.len() as f64 / t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        let mut made = Vec::new();
+        for r in reqs.iter().take(4) {
+            made.push(g.generate_with_truth(r, true)?);
+        }
+        vtps.push(made.len() as f64 / t.elapsed().as_secs_f64());
+        let mut rng = crate::rng::SimRng::new(rep as u64, "bench-queries");
+        let (mut exact_secs, mut lk_secs, mut samples) = (0.0, 0.0, 0usize);
+        for (video, truth) in &made {
+            let Some(truth) = truth else { continue };
+            let q = sample_queries(&truth.depth_seg[0], truth.width, truth.height, &[], 0.0, 256, &mut rng);
+            let t = Instant::now();
+            let exact = exact_tracks(truth, &q).map_err(|e| SimError::Render(e.to_string()))?;
+            exact_secs += t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let lk = LucasKanade::default().track(&video.frames, &q).map_err(|e| SimError::Render(e.to_string()))?;
+            lk_secs += t.elapsed().as_secs_f64();
+            samples += q.len() * video.frames.len();
+            if let Some((m, p, k)) = track_error(&lk, &exact, 0.0) {
+                med.push(m);
+                p90.push(p);
+                kept.push(k);
+            }
+        }
+        eps.push(samples as f64 / exact_secs);
+        lps.push(samples as f64 / lk_secs);
+    }
+    let v = median(vps);
+    Ok(DataBench {
+        videos_per_sec: v,
+        video_frames_per_sec: v * f64::from(frames),
+        videos_with_truth_per_sec: median(vtps),
+        exact_point_frames_per_sec: median(eps),
+        lk_point_frames_per_sec: median(lps),
+        lk_median_px: median(med),
+        lk_p90_px: median(p90),
+        lk_kept: median(kept),
+        repeats,
+    })
+}

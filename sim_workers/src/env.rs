@@ -82,9 +82,12 @@ struct Ids {
     finger_qpos: [usize; 2],
     ee_site: usize,
     objects: Vec<usize>,
+    object_qpos: Vec<usize>,
+    object_dof: Vec<usize>,
     drawer_q: usize,
     door_q: usize,
     button_q: usize,
+    fixture_dof: [usize; 3],
     spill_mocap: Vec<usize>,
     tracked: Vec<(String, usize)>,
 }
@@ -117,6 +120,8 @@ impl Ids {
             .iter()
             .map(|o| id(model, MjtObjBase::mjOBJ_BODY, "body", &o.body_name()))
             .collect::<Result<Vec<_>, _>>()?;
+        let object_qpos = spec.objects.iter().map(|o| qpos_of(model, &o.body_name())).collect::<Result<Vec<_>, _>>()?;
+        let object_dof = spec.objects.iter().map(|o| dof_of(model, &o.body_name())).collect::<Result<Vec<_>, _>>()?;
         let (nx, ny) = scene::SPILL_CELLS;
         let mut spill_mocap = Vec::new();
         for i in 0..nx * ny {
@@ -136,9 +141,12 @@ impl Ids {
             finger_qpos: [qpos_of(model, "finger_l")?, qpos_of(model, "finger_r")?],
             ee_site: id(model, MjtObjBase::mjOBJ_SITE, "site", "ee")?,
             objects,
+            object_qpos,
+            object_dof,
             drawer_q: qpos_of(model, "drawer")?,
             door_q: qpos_of(model, "door")?,
             button_q: qpos_of(model, "button")?,
+            fixture_dof: [dof_of(model, "drawer")?, dof_of(model, "door")?, dof_of(model, "button")?],
             spill_mocap,
             tracked,
         })
@@ -455,7 +463,7 @@ impl Env {
     }
 
     /// Latches the button press and marks wiped spill cells.
-    fn track_progress(&mut self) {
+    pub(crate) fn track_progress(&mut self) {
         if -self.data.qpos()[self.ids.button_q] >= 0.008 {
             self.pressed = true;
         }
@@ -524,6 +532,44 @@ impl Env {
             Family::Press => self.pressed,
             Family::Wipe => self.wiped_share() >= 0.8,
         }
+    }
+
+    /// Sets a free object's pose and stops it (kinematic manipulation by the human hand).
+    pub(crate) fn set_object_pose(&mut self, index: usize, pos: [f64; 3], quat: [f64; 4]) {
+        let (Some(&q), Some(&v)) = (self.ids.object_qpos.get(index), self.ids.object_dof.get(index)) else { return };
+        self.data.qpos_mut()[q..q + 3].copy_from_slice(&pos);
+        self.data.qpos_mut()[q + 3..q + 7].copy_from_slice(&quat);
+        self.data.qvel_mut()[v..v + 6].fill(0.0);
+    }
+
+    /// Sets the drawer's opening, the door's angle and the button's depression (None keeps
+    /// one as it is), and stops them.
+    pub(crate) fn set_fixtures(&mut self, drawer: Option<f64>, door: Option<f64>, button_depth: Option<f64>) {
+        let targets =
+            [(self.ids.drawer_q, drawer), (self.ids.door_q, door), (self.ids.button_q, button_depth.map(|d| -d))];
+        for ((q, value), v) in targets.into_iter().zip(self.ids.fixture_dof) {
+            if let Some(value) = value {
+                self.data.qpos_mut()[q] = value;
+                self.data.qvel_mut()[v] = 0.0;
+            }
+        }
+    }
+
+    /// Moves a mocap body (by body name) to a pose.
+    pub(crate) fn set_mocap(&mut self, body: &str, pos: [f64; 3], quat: [f64; 4]) -> Result<(), SimError> {
+        let b = id(self.data.model(), MjtObjBase::mjOBJ_BODY, "body", body)?;
+        let Ok(m) = usize::try_from(self.data.model().body_mocapid()[b]) else {
+            return Err(SimError::MissingElement { kind: "mocap body", name: body.to_string() });
+        };
+        self.data.mocap_pos_mut()[m] = pos;
+        self.data.mocap_quat_mut()[m] = quat;
+        Ok(())
+    }
+
+    /// Advances the physics by one step, outside of a control step.
+    pub(crate) fn physics_step(&mut self) {
+        self.data.step();
+        self.physics_steps += 1;
     }
 
     /// Resting pose of the target object after unstowing, if the task has one.

@@ -67,6 +67,25 @@ pub fn hstack(frames: &[&Frame]) -> Frame {
     Frame { width, height, rgb }
 }
 
+/// Tiles frames of one size into a grid with `cols` columns (a contact sheet).
+pub fn grid(frames: &[&Frame], cols: usize) -> Frame {
+    let cols = cols.max(1);
+    let rows: Vec<Frame> = frames.chunks(cols).map(hstack).collect();
+    let width = rows.iter().map(|r| r.width).max().unwrap_or(0);
+    let height: u32 = rows.iter().map(|r| r.height).sum();
+    let mut rgb = vec![0u8; (width * height * 3) as usize];
+    let mut y0 = 0;
+    for r in &rows {
+        for v in 0..r.height {
+            let src = &r.rgb[(v * r.width * 3) as usize..((v + 1) * r.width * 3) as usize];
+            let dst = (((y0 + v) * width) * 3) as usize;
+            rgb[dst..dst + src.len()].copy_from_slice(src);
+        }
+        y0 += r.height;
+    }
+    Frame { width, height, rgb }
+}
+
 /// Writes an atomic file: a temporary sibling first, renamed into place when complete.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SimError> {
     let tmp = partial_path(path);

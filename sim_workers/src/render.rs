@@ -51,6 +51,17 @@ impl Frame {
     }
 }
 
+/// Changes applied to one render only: what a generated video may need that the physical
+/// scene does not have (a moving camera, an object whose look morphs).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ViewTweaks {
+    /// Camera position and rotation (row-major; columns: image right, image up, backwards)
+    /// instead of the model camera's.
+    pub camera: Option<([f64; 3], [f64; 9])>,
+    /// Geoms drawn with another colour and a size multiplier: (geom id, rgba, scale).
+    pub geoms: Vec<(usize, [f32; 4], f32)>,
+}
+
 /// Depth in metres and per-pixel geom ids of one view, rows top to bottom.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DepthSeg {
@@ -212,10 +223,32 @@ impl Renderer {
         MjrRectangle { left: 0, bottom: 0, width: self.width as i32, height: self.height as i32 }
     }
 
-    fn draw<M: ModelType>(&mut self, data: &mut MjData<M>, segment: bool) {
+    fn draw<M: ModelType>(&mut self, data: &mut MjData<M>, segment: bool, tweaks: &ViewTweaks) {
         self.scene.update_with_catmask(data, &self.opt, &self.pert, &mut self.cam, mjtCatBit::mjCAT_ALL as i32);
-        // SAFETY: only the render flags array of the scene is written, within its bounds.
-        let flags = unsafe { &mut self.scene.ffi_mut().flags };
+        // SAFETY: the scene was just updated, so `geoms` holds `ngeom` initialised entries
+        // and `camera` its two eyes; only their plain numeric fields are written.
+        let scene = unsafe { self.scene.ffi_mut() };
+        if !tweaks.geoms.is_empty() {
+            let n = usize::try_from(scene.ngeom).unwrap_or(0);
+            // SAFETY: as above.
+            let geoms = unsafe { std::slice::from_raw_parts_mut(scene.geoms, n) };
+            for g in geoms.iter_mut().filter(|g| g.objtype == mjtObj::mjOBJ_GEOM as i32) {
+                if let Some((_, rgba, scale)) = tweaks.geoms.iter().find(|t| t.0 as i32 == g.objid) {
+                    g.rgba = *rgba;
+                    for k in 0..3 {
+                        g.size[k] *= *scale;
+                    }
+                }
+            }
+        }
+        if let Some((pos, m)) = tweaks.camera {
+            for eye in scene.camera.iter_mut() {
+                eye.pos = pos.map(|v| v as f32);
+                eye.forward = [-m[2] as f32, -m[5] as f32, -m[8] as f32];
+                eye.up = [m[1] as f32, m[4] as f32, m[7] as f32];
+            }
+        }
+        let flags = &mut scene.flags;
         flags[mjtRndFlag::mjRND_SHADOW as usize] = u8::from(self.quality.shadows && !segment);
         flags[mjtRndFlag::mjRND_SEGMENT as usize] = u8::from(segment);
         flags[mjtRndFlag::mjRND_IDCOLOR as usize] = u8::from(segment);
@@ -226,8 +259,13 @@ impl Renderer {
 
     /// Renders the RGB image of the current state of `data`.
     pub fn render<M: ModelType>(&mut self, data: &mut MjData<M>) -> Result<Frame, SimError> {
+        self.render_view(data, &ViewTweaks::default())
+    }
+
+    /// Renders the RGB image with per-render tweaks.
+    pub fn render_view<M: ModelType>(&mut self, data: &mut MjData<M>, tweaks: &ViewTweaks) -> Result<Frame, SimError> {
         self.check(data.model())?;
-        self.draw(data, false);
+        self.draw(data, false, tweaks);
         let mut rgb = vec![0u8; (self.width * self.height * 3) as usize];
         let vp = self.viewport();
         self.ctx.read_pixels(Some(&mut rgb), None, &vp).map_err(|e| SimError::Render(e.to_string()))?;
@@ -237,11 +275,20 @@ impl Renderer {
 
     /// Renders depth (metres along the camera axis) and per-pixel geom ids.
     pub fn render_depth_seg<M: ModelType>(&mut self, data: &mut MjData<M>) -> Result<DepthSeg, SimError> {
+        self.render_depth_seg_view(data, &ViewTweaks::default())
+    }
+
+    /// Renders depth and geom ids with per-render tweaks.
+    pub fn render_depth_seg_view<M: ModelType>(
+        &mut self,
+        data: &mut MjData<M>,
+        tweaks: &ViewTweaks,
+    ) -> Result<DepthSeg, SimError> {
         self.check(data.model())?;
         let n = (self.width * self.height) as usize;
         let vp = self.viewport();
 
-        self.draw(data, false);
+        self.draw(data, false, tweaks);
         let mut depth = vec![0f32; n];
         self.ctx.read_pixels(None, Some(&mut depth), &vp).map_err(|e| SimError::Render(e.to_string()))?;
         flip_rows(&mut depth, self.width as usize);
@@ -253,7 +300,7 @@ impl Renderer {
             *d = near / (1.0 - *d * (1.0 - near / far));
         }
 
-        self.draw(data, true);
+        self.draw(data, true, tweaks);
         let mut seg_rgb = vec![0u8; n * 3];
         self.ctx.read_pixels(Some(&mut seg_rgb), None, &vp).map_err(|e| SimError::Render(e.to_string()))?;
         flip_rows(&mut seg_rgb, self.width as usize * 3);

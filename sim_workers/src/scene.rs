@@ -423,7 +423,9 @@ impl SceneSpec {
   <asset>
     <texture name="table_tex" type="2d" builtin="checker" width="64" height="64" rgb1="{t00} {t01} {t02}" rgb2="{t10} {t11} {t12}"/>
     <material name="table_mat" texture="table_tex" texrepeat="6 4" specular="0.1" shininess="0.2"/>
-  </asset>
+    <!-- Objects are speckled, as real ones are textured: point trackers need texture. -->
+    <texture name="obj_tex" type="cube" builtin="checker" width="8" height="8" rgb1="1 1 1" rgb2="0.7 0.7 0.7" mark="random" random="0.25" markrgb="0.25 0.25 0.25"/>
+{obj_assets}  </asset>
   <default>
     <geom friction="1.0 0.01 0.001" solref="0.01 1"/>
     <default class="arm">
@@ -455,6 +457,17 @@ impl SceneSpec {
     <geom name="mat" class="decor" type="box" size="{mh} {mh} 0.0015" pos="{mx} {my} 0.0015" rgba="0.20 0.62 0.28 1"/>
 "#,
             dt = self.timestep,
+            obj_assets = self.objects.iter().fold(String::new(), |mut a, o| {
+                let _ = writeln!(
+                    a,
+                    r#"    <material name="mat_{}" texture="obj_tex" rgba="{} {} {} 1" specular="0.2"/>"#,
+                    shape_key(o.shape),
+                    f3(o.rgb[0]),
+                    f3(o.rgb[1]),
+                    f3(o.rgb[2])
+                );
+                a
+            }),
             fovy = CAMERA_FOVY_DEG,
             t00 = f3(t[0][0]),
             t01 = f3(t[0][1]),
@@ -483,6 +496,7 @@ impl SceneSpec {
             write_object(&mut x, o);
         }
         self.write_spill(&mut x);
+        write_human(&mut x);
         x.push_str("  </worldbody>\n");
         write_actuators(&mut x);
         x.push_str("</mujoco>\n");
@@ -634,6 +648,33 @@ impl SceneSpec {
     }
 }
 
+/// Where the human hand and forearm wait, out of the camera's view, when not in use.
+pub const HUMAN_PARK: [f64; 3] = [-1.6, 0.6, -0.5];
+
+/// A human hand and forearm (skin-coloured capsules and boxes), driven kinematically by
+/// mocap by the human-video generator: a different embodiment from the robot. The hand's
+/// frame origin is its grip point; the fingers and thumb hang below the palm around it.
+fn write_human(x: &mut String) {
+    let [px, py, pz] = HUMAN_PARK;
+    let skin = "0.87 0.67 0.53 1";
+    let _ = write!(
+        x,
+        r#"    <body name="human_hand" mocap="true" pos="{px} {py} {pz}">
+      <geom name="human_palm" class="decor" type="box" size="0.042 0.046 0.013" pos="-0.012 0 0.04" rgba="{skin}"/>
+      <geom class="decor" type="capsule" fromto="0.03 -0.033 0.038 0.046 -0.036 0.0" size="0.0085" rgba="{skin}"/>
+      <geom class="decor" type="capsule" fromto="0.032 -0.011 0.038 0.05 -0.012 -0.004" size="0.009" rgba="{skin}"/>
+      <geom class="decor" type="capsule" fromto="0.032 0.011 0.038 0.05 0.012 -0.003" size="0.009" rgba="{skin}"/>
+      <geom class="decor" type="capsule" fromto="0.03 0.033 0.038 0.044 0.036 0.004" size="0.008" rgba="{skin}"/>
+      <geom class="decor" type="capsule" fromto="-0.03 -0.05 0.034 -0.012 -0.042 -0.002" size="0.0095" rgba="{skin}"/>
+    </body>
+    <body name="human_forearm" mocap="true" pos="{px} {py} {pz}">
+      <geom name="human_forearm" class="decor" type="capsule" fromto="0 0 0 0 0 0.26" size="0.03" rgba="{skin}"/>
+      <geom name="human_sleeve" class="decor" type="capsule" fromto="0 0 0.24 0 0 0.5" size="0.038" rgba="0.25 0.35 0.55 1"/>
+    </body>
+"#
+    );
+}
+
 fn push_lane(task: &Task) -> Option<[f64; 2]> {
     if task.family != Family::Push {
         return None;
@@ -649,8 +690,8 @@ pub fn push_direction(instruction: &str) -> f64 {
 
 fn write_object(x: &mut String, o: &PlacedObject) {
     let s = o.scale;
-    let [r, g, b] = o.rgb;
-    let rgba = format!("{} {} {} 1", f3(r), f3(g), f3(b));
+    // The colour is in the object's material (declared with the assets).
+    let material = format!("mat_{}", shape_key(o.shape));
     let (c, sn) = ((o.yaw / 2.0).cos(), (o.yaw / 2.0).sin());
     let _ = writeln!(
         x,
@@ -668,14 +709,14 @@ fn write_object(x: &mut String, o: &PlacedObject) {
         Shape::Box => {
             let _ = writeln!(
                 x,
-                r#"      <geom class="obj" type="box" size="{0} {0} {0}" rgba="{rgba}" density="900"/>"#,
+                r#"      <geom class="obj" type="box" size="{0} {0} {0}" material="{material}" density="900"/>"#,
                 m(0.022)
             );
         }
         Shape::Cylinder => {
             let _ = writeln!(
                 x,
-                r#"      <geom class="obj" type="cylinder" size="{} {}" rgba="{rgba}" density="450"/>"#,
+                r#"      <geom class="obj" type="cylinder" size="{} {}" material="{material}" density="450"/>"#,
                 m(0.029),
                 m(0.042)
             );
@@ -690,13 +731,13 @@ fn write_object(x: &mut String, o: &PlacedObject) {
         Shape::Mug => {
             let _ = writeln!(
                 x,
-                r#"      <geom class="obj" type="cylinder" size="{} {}" rgba="{rgba}" density="500"/>"#,
+                r#"      <geom class="obj" type="cylinder" size="{} {}" material="{material}" density="500"/>"#,
                 m(0.03),
                 m(0.04)
             );
             let _ = writeln!(
                 x,
-                r#"      <geom class="obj" type="box" size="{} {} {}" pos="{} 0 0" rgba="{rgba}" density="500"/>"#,
+                r#"      <geom class="obj" type="box" size="{} {} {}" pos="{} 0 0" material="{material}" density="500"/>"#,
                 m(0.005),
                 m(0.007),
                 m(0.026),
@@ -705,7 +746,7 @@ fn write_object(x: &mut String, o: &PlacedObject) {
             for z in [0.022, -0.022] {
                 let _ = writeln!(
                     x,
-                    r#"      <geom class="obj" type="box" size="{} {} {}" pos="{} 0 {}" rgba="{rgba}" density="500"/>"#,
+                    r#"      <geom class="obj" type="box" size="{} {} {}" pos="{} 0 {}" material="{material}" density="500"/>"#,
                     m(0.011),
                     m(0.007),
                     m(0.005),
@@ -717,7 +758,7 @@ fn write_object(x: &mut String, o: &PlacedObject) {
         Shape::Bowl => {
             let _ = writeln!(
                 x,
-                r#"      <geom class="obj" type="cylinder" size="{} {}" pos="0 0 {}" rgba="{rgba}" density="600"/>"#,
+                r#"      <geom class="obj" type="cylinder" size="{} {}" pos="0 0 {}" material="{material}" density="600"/>"#,
                 m(0.042),
                 m(0.004),
                 m(-0.016)
@@ -727,7 +768,7 @@ fn write_object(x: &mut String, o: &PlacedObject) {
                 let (ca, sa) = ((a / 2.0).cos(), (a / 2.0).sin());
                 let _ = writeln!(
                     x,
-                    r#"      <geom class="obj" type="box" size="{} {} {}" pos="{} {} {}" quat="{} 0 0 {}" rgba="{rgba}" density="600"/>"#,
+                    r#"      <geom class="obj" type="box" size="{} {} {}" pos="{} {} {}" quat="{} 0 0 {}" material="{material}" density="600"/>"#,
                     m(0.005),
                     m(0.019),
                     m(0.018),
@@ -742,7 +783,7 @@ fn write_object(x: &mut String, o: &PlacedObject) {
         Shape::Sponge => {
             let _ = writeln!(
                 x,
-                r#"      <geom class="obj" type="box" size="{} {} {}" rgba="{rgba}" density="150"/>"#,
+                r#"      <geom class="obj" type="box" size="{} {} {}" material="{material}" density="150"/>"#,
                 m(0.045),
                 m(0.028),
                 m(0.016)

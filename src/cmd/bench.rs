@@ -9,6 +9,8 @@ pub enum BenchCommand {
     Sim(SimBenchArgs),
     /// The expert's (or teleop operator's) success rate on every task over many seeds.
     Expert(ExpertBenchArgs),
+    /// Generated human videos per second and tracked points per second.
+    Datagen(SimBenchArgs),
 }
 
 /// `g2a bench expert`.
@@ -70,6 +72,30 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             Ok(())
         }
         BenchCommand::Expert(a) => expert(a),
+        BenchCommand::Datagen(a) => {
+            let suite = a.suite.load()?;
+            eprintln!("benchmarking generation and tracking ({} repeats)...", a.repeats);
+            let b = sim_workers::bench::data(&suite, a.repeats)?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&b)?);
+            } else {
+                println!(
+                    "generated videos/s per core       {:>8.2}  ({:.0} frames/s; 32 frames, 128x128)",
+                    b.videos_per_sec, b.video_frames_per_sec
+                );
+                println!("  with simulator truth             {:>8.2}", b.videos_with_truth_per_sec);
+                println!("exact track point-frames/s        {:>8.0}", b.exact_point_frames_per_sec);
+                println!("Lucas-Kanade point-frames/s       {:>8.0}", b.lk_point_frames_per_sec);
+                println!(
+                    "LK error vs exact (uniform points) median {:.2} px, p90 {:.2} px, kept {:.0}%",
+                    b.lk_median_px,
+                    b.lk_p90_px,
+                    b.lk_kept * 100.0
+                );
+                println!("(medians of {} repeats)", b.repeats);
+            }
+            Ok(())
+        }
     }
 }
 

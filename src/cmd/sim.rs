@@ -19,6 +19,60 @@ pub enum SimCommand {
     Preview(PreviewArgs),
     /// Write the MJCF of one scene (to open in MuJoCo's viewer), or check an MJCF file.
     Scene(SceneArgs),
+    /// Generate the human video of one scene with the built-in simulator generator.
+    Human(HumanArgs),
+}
+
+/// Which generation to make.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum KindArg {
+    /// A plausible video.
+    Plausible,
+    /// The hand acts on the wrong object.
+    WrongObject,
+    /// The motion stops partway.
+    StopsHalfway,
+    /// The camera drifts.
+    CameraMoves,
+    /// The object morphs.
+    Morphs,
+}
+
+/// `g2a sim human`.
+#[derive(Debug, Args)]
+pub struct HumanArgs {
+    #[command(flatten)]
+    suite: SuiteArg,
+    /// Task name.
+    #[arg(long)]
+    task: String,
+    /// Split or level.
+    #[arg(long, default_value = "train")]
+    level: String,
+    /// Scene seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Generation seed (default: the scene seed).
+    #[arg(long)]
+    gen_seed: Option<u64>,
+    /// Frames, the first included.
+    #[arg(long, default_value_t = 32)]
+    frames: u32,
+    /// Frame rate.
+    #[arg(long, default_value_t = 8.0)]
+    fps: f64,
+    /// Image side, pixels.
+    #[arg(long, default_value_t = 128)]
+    size: u32,
+    /// Force a kind of generation (default: plausible).
+    #[arg(long, value_enum, default_value = "plausible")]
+    kind: KindArg,
+    /// Output animated PNG.
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write a contact sheet (every fourth frame) to this PNG.
+    #[arg(long)]
+    sheet: Option<PathBuf>,
 }
 
 /// `g2a sim scene`.
@@ -145,6 +199,7 @@ pub fn run(cmd: SimCommand) -> anyhow::Result<()> {
         SimCommand::Tasks(a) => tasks(a),
         SimCommand::Record(a) => record(a),
         SimCommand::Scene(a) => scene(a),
+        SimCommand::Human(a) => human(a),
         SimCommand::Preview(a) => {
             let out = a.out.unwrap_or_else(|| a.episode.with_extension("png"));
             preview(&a.episode, &out)?;
@@ -152,6 +207,43 @@ pub fn run(cmd: SimCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+fn human(a: HumanArgs) -> anyhow::Result<()> {
+    use sim_workers::{Plausibility, SimHumanConfig, SimHumanGenerator, VideoGenerator, human::prompt_for};
+    let suite = a.suite.load()?;
+    let spec = sim_workers::SceneSpec::sample(&suite, &a.task, Split::parse(&a.level)?, a.seed)?;
+    let kind = match a.kind {
+        KindArg::Plausible => None,
+        KindArg::WrongObject => Some(Plausibility::WrongObject),
+        KindArg::StopsHalfway => Some(Plausibility::StopsHalfway),
+        KindArg::CameraMoves => Some(Plausibility::CameraMoves),
+        KindArg::Morphs => Some(Plausibility::Morphs),
+    };
+    let config = SimHumanConfig {
+        implausible_rate: if kind.is_some() { 1.0 } else { 0.0 },
+        kinds: kind.into_iter().collect(),
+        width: a.size,
+        height: a.size,
+    };
+    let mut generator = SimHumanGenerator::new(suite, config);
+    let first_frame = generator.first_frame(&spec)?;
+    let request = sim_workers::GenerationRequest {
+        first_frame,
+        prompt: prompt_for(&spec.instruction),
+        seed: a.gen_seed.unwrap_or(a.seed),
+        frames: a.frames,
+        fps: a.fps,
+        scene: Some(spec),
+    };
+    let video = generator.generate(&request)?;
+    sim_workers::preview::write_apng(&a.out, &video.frames, a.fps.round().max(1.0) as u16)?;
+    if let Some(sheet) = &a.sheet {
+        let picks: Vec<&sim_workers::Frame> = video.frames.iter().step_by(4).collect();
+        sim_workers::preview::write_png(sheet, &sim_workers::preview::grid(&picks, 4))?;
+    }
+    println!("{}: \"{}\" ({:?}), {} frames", a.out.display(), video.prompt, video.plausibility, video.frames.len());
+    Ok(())
 }
 
 fn scene(a: SceneArgs) -> anyhow::Result<()> {
