@@ -25,6 +25,8 @@ enum Command {
         #[command(subcommand)]
         command: cmd::bench::BenchCommand,
     },
+    /// Record demonstrations, generate human videos, track points: a paired dataset.
+    Datagen(cmd::datagen::DatagenArgs),
     /// The main job on this machine: record demonstrations of every task and write previews.
     Demo(cmd::demo::DemoArgs),
 }
@@ -34,6 +36,7 @@ fn main() {
     let result = match cli.command {
         Command::Sim { command } => cmd::sim::run(command),
         Command::Bench { command } => cmd::bench::run(command),
+        Command::Datagen(args) => cmd::datagen::run(args),
         Command::Demo(args) => cmd::demo::run(args),
     };
     if let Err(e) = result {

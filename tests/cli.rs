@@ -106,3 +106,37 @@ fn scene_exports_mjcf_that_loads_and_check_names_a_broken_file() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("broken.xml"), "{}", stderr(&o));
 }
+
+#[test]
+fn datagen_writes_a_manifest_and_refuses_bad_shares() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let out = dir.path().join("ds");
+    let o = g2a(&[
+        "datagen",
+        "--tasks",
+        "press_button",
+        "--split",
+        "MTG",
+        "--episodes",
+        "2",
+        "--size",
+        "48",
+        "--frames",
+        "6",
+        "--queries",
+        "8",
+        "--implausible",
+        "1",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).expect("manifest")).expect("json");
+    let pairs = m["pairs"].as_array().expect("pairs");
+    assert_eq!(pairs.len(), 2);
+    assert!(pairs.iter().all(|p| p["plausibility"] != "plausible"), "every video was to be implausible");
+    let o = g2a(&["datagen", "--implausible", "1.5", "--out", out.to_str().expect("utf8")]);
+    assert!(!o.status.success() && stderr(&o).contains("--implausible"));
+}

@@ -572,6 +572,11 @@ impl Env {
         self.physics_steps += 1;
     }
 
+    /// Body id of the manipulated free object, if the task has one.
+    pub fn target_body(&self) -> Option<usize> {
+        self.spec.target.and_then(|i| self.ids.objects.get(i).copied())
+    }
+
     /// Resting pose of the target object after unstowing, if the task has one.
     pub fn target_rest(&self) -> Option<[f64; 3]> {
         self.rest

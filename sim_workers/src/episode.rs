@@ -110,13 +110,31 @@ struct CompressedImage {
     format: String,
 }
 
-const COMPRESSED_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.CompressedImage","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"data":{"type":"string","contentEncoding":"base64"},"format":{"type":"string"}}}"#;
+/// A `foxglove.CompressedImage` JSON message holding `f` as PNG.
+pub(crate) fn image_message(f: &Frame, t_ns: u64, frame_id: &str) -> Vec<u8> {
+    json(&CompressedImage {
+        timestamp: stamp(t_ns),
+        frame_id: frame_id.into(),
+        data: base64::engine::general_purpose::STANDARD.encode(png_bytes(f)),
+        format: "png".into(),
+    })
+}
 
-fn schema_for(title: &str) -> String {
+/// Decodes a `foxglove.CompressedImage` JSON message.
+pub(crate) fn decode_image(data: &[u8]) -> Result<Frame, String> {
+    let img: CompressedImage = serde_json::from_slice(data).map_err(|e| e.to_string())?;
+    let png = base64::engine::general_purpose::STANDARD.decode(img.data).map_err(|e| e.to_string())?;
+    decode_png(&png)
+}
+
+/// The JSON schema of `foxglove.CompressedImage`.
+pub(crate) const IMAGE_SCHEMA: &str = r#"{"title":"foxglove.CompressedImage","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"data":{"type":"string","contentEncoding":"base64"},"format":{"type":"string"}}}"#;
+
+pub(crate) fn schema_for(title: &str) -> String {
     format!(r#"{{"title":"{title}","type":"object"}}"#)
 }
 
-fn ns(step: usize, hz: f64) -> u64 {
+pub(crate) fn ns(step: usize, hz: f64) -> u64 {
     (step as f64 / hz * 1e9).round() as u64
 }
 
@@ -124,12 +142,12 @@ fn stamp(t_ns: u64) -> Stamp {
     Stamp { sec: (t_ns / 1_000_000_000) as u32, nsec: (t_ns % 1_000_000_000) as u32 }
 }
 
-fn mcap_err(path: &Path) -> impl Fn(mcap::McapError) -> SimError {
+pub(crate) fn mcap_err(path: &Path) -> impl Fn(mcap::McapError) -> SimError {
     let path = path.to_path_buf();
     move |e| SimError::Episode { path: path.clone(), message: e.to_string() }
 }
 
-fn json<T: Serialize>(v: &T) -> Vec<u8> {
+pub(crate) fn json<T: Serialize>(v: &T) -> Vec<u8> {
     // Serialising these plain structs cannot fail.
     serde_json::to_vec(v).unwrap_or_default()
 }
@@ -146,9 +164,8 @@ impl Episode {
                 .library(LIBRARY)
                 .compression_threads(0);
             let mut w = opts.create(&mut buf).map_err(&err)?;
-            let img_schema = w
-                .add_schema("foxglove.CompressedImage", "jsonschema", COMPRESSED_IMAGE_SCHEMA.as_bytes())
-                .map_err(&err)?;
+            let img_schema =
+                w.add_schema("foxglove.CompressedImage", "jsonschema", IMAGE_SCHEMA.as_bytes()).map_err(&err)?;
             let none = BTreeMap::new();
             let ch = |w: &mut mcap::Writer<_>, topic: &str, title: &str| -> Result<u16, SimError> {
                 let s = w.add_schema(title, "jsonschema", schema_for(title).as_bytes()).map_err(&err)?;
@@ -171,14 +188,7 @@ impl Episode {
                 .map_err(&err)
             };
             let hz = self.info.control_hz;
-            let image = |f: &Frame, t: u64| {
-                json(&CompressedImage {
-                    timestamp: stamp(t),
-                    frame_id: "front".into(),
-                    data: base64::engine::general_purpose::STANDARD.encode(png_bytes(f)),
-                    format: "png".into(),
-                })
-            };
+            let image = |f: &Frame, t: u64| image_message(f, t, "front");
             put(&mut w, info, 0, &json(&self.info))?;
             put(&mut w, first, 0, &image(&self.first_frame, 0))?;
             for (t, f) in self.frames.iter().enumerate() {
@@ -244,13 +254,7 @@ impl Episode {
             let msg = msg.map_err(|e| bad(e.to_string()))?;
             let topic = msg.channel.topic.as_str();
             let parse_err = |e: serde_json::Error| bad(format!("message on {topic}: {e}"));
-            let image = |data: &[u8]| -> Result<Frame, SimError> {
-                let img: CompressedImage = serde_json::from_slice(data).map_err(parse_err)?;
-                let png = base64::engine::general_purpose::STANDARD
-                    .decode(img.data)
-                    .map_err(|e| bad(format!("image on {topic}: {e}")))?;
-                decode_png(&png).map_err(|e| bad(format!("image on {topic}: {e}")))
-            };
+            let image = |data: &[u8]| decode_image(data).map_err(|e| bad(format!("image on {topic}: {e}")));
             match topic {
                 "/episode/info" => info = Some(serde_json::from_slice(&msg.data).map_err(parse_err)?),
                 "/camera/first_frame" => first = Some(image(&msg.data)?),

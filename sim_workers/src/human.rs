@@ -16,10 +16,11 @@ use serde::{Deserialize, Serialize};
 use crate::env::Env;
 use crate::error::SimError;
 use crate::operator::{Waypoint, plan};
-use crate::render::{DepthSeg, Frame, RenderQuality, Renderer, ViewTweaks};
+use crate::render::{Frame, RenderQuality, Renderer, ViewTweaks};
 use crate::rng::{SimRng, fnv1a};
 use crate::scene::{self, DOOR_WIDTH, FIXTURE_DEPTH, SceneSpec};
 use crate::suite::{Family, Suite};
+use crate::tracks::SimTruth;
 
 /// The prompt the paper uses for a task: "A person {task}, static camera".
 pub fn prompt_for(instruction: &str) -> String {
@@ -113,29 +114,6 @@ pub fn cache_key(generator: &str, version: u32, request: &GenerationRequest) -> 
     let a = fnv1a(&bytes);
     let b = fnv1a(&[bytes.as_slice(), b"#2"].concat());
     format!("{a:016x}{b:016x}")
-}
-
-/// Per-frame simulator state behind a generated video, for exact point tracks.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SimTruth {
-    /// Camera position per frame.
-    pub camera_pos: Vec<[f64; 3]>,
-    /// Camera rotation per frame (row-major; columns right, up, backwards).
-    pub camera_xmat: Vec<[f64; 9]>,
-    /// Vertical field of view, degrees.
-    pub fovy_deg: f64,
-    /// Body positions per frame, indexed by body id.
-    pub body_pos: Vec<Vec<[f64; 3]>>,
-    /// Body rotations per frame (row-major).
-    pub body_xmat: Vec<Vec<[f64; 9]>>,
-    /// Depth and geom ids per frame.
-    pub depth_seg: Vec<DepthSeg>,
-    /// The body of each geom.
-    pub geom_body: Vec<usize>,
-    /// Image width.
-    pub width: u32,
-    /// Image height.
-    pub height: u32,
 }
 
 /// Settings of the built-in generator.
@@ -371,17 +349,7 @@ impl SimHumanGenerator {
 
         let dt = env.model().opt().timestep;
         let mut frames = Vec::with_capacity(request.frames as usize);
-        let mut tr = truth.then(|| SimTruth {
-            camera_pos: Vec::new(),
-            camera_xmat: Vec::new(),
-            fovy_deg: scene::CAMERA_FOVY_DEG,
-            body_pos: Vec::new(),
-            body_xmat: Vec::new(),
-            depth_seg: Vec::new(),
-            geom_body: env.model().geom_bodyid().iter().map(|&b| b as usize).collect(),
-            width: self.config.width,
-            height: self.config.height,
-        });
+        let mut tr = truth.then(|| SimTruth::for_env(&env, self.config.width, self.config.height));
         let mut grip: Option<Grip> = None;
         let mut t = 0.0;
         for k in 0..request.frames {
@@ -417,12 +385,8 @@ impl SimHumanGenerator {
             let r = self.renderer_for(&env)?;
             frames.push(r.render_view(env.data_mut(), &tweaks)?);
             if let Some(tr) = tr.as_mut() {
-                tr.depth_seg.push(r.render_depth_seg_view(env.data_mut(), &tweaks)?);
-                let (p, m) = tweaks.camera.unwrap_or((cam_pos0, cam_xmat0));
-                tr.camera_pos.push(p);
-                tr.camera_xmat.push(m);
-                tr.body_pos.push(env.data().xpos().to_vec());
-                tr.body_xmat.push(env.data().xmat().to_vec());
+                let seen = r.render_depth_seg_view(env.data_mut(), &tweaks)?;
+                tr.push(&env, seen, tweaks.camera.unwrap_or((cam_pos0, cam_xmat0)));
             }
         }
         let video = GeneratedVideo {

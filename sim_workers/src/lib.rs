@@ -7,12 +7,14 @@
 
 pub mod bench;
 pub mod control;
+pub mod datagen;
 pub mod env;
 pub mod episode;
 pub mod error;
 pub mod human;
 pub mod lk;
 pub mod operator;
+pub mod pair;
 pub mod preview;
 pub mod record;
 pub mod render;

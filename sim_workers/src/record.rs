@@ -10,9 +10,10 @@ use crate::env::{EndReason, Env};
 use crate::episode::{Episode, EpisodeInfo, EpisodeResult, FORMAT_VERSION, RecordedAction};
 use crate::error::SimError;
 use crate::operator::{Operator, OperatorKind};
-use crate::render::{RenderQuality, Renderer};
+use crate::render::{Frame, RenderQuality, Renderer};
 use crate::scene::{CAMERA_FOVY_DEG, SceneSpec};
 use crate::suite::{Split, Suite};
+use crate::tracks::SimTruth;
 
 /// Which episode to run.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -70,6 +71,19 @@ pub fn run_episode(
     renderer: &mut Option<Renderer>,
     settings: RecordSettings,
 ) -> Result<(Episode, EpisodeTiming), SimError> {
+    run_episode_with_truth(suite, job, op, renderer, settings, false).map(|(e, t, _)| (e, t))
+}
+
+/// Runs one episode and, when `truth` is set, also keeps the simulator state behind each
+/// observation frame (depth, segmentation, body poses, camera) for exact robot tracks.
+pub fn run_episode_with_truth(
+    suite: &Suite,
+    job: &EpisodeJob,
+    op: &mut dyn Operator,
+    renderer: &mut Option<Renderer>,
+    settings: RecordSettings,
+    truth: bool,
+) -> Result<(Episode, EpisodeTiming, Option<SimTruth>), SimError> {
     let mut timing = EpisodeTiming::default();
     let t0 = Instant::now();
     let spec = SceneSpec::sample(suite, &job.task, job.split, job.seed)?;
@@ -92,10 +106,20 @@ pub fn run_episode(
     env.unstow()?;
     timing.physics_secs += t.elapsed().as_secs_f64();
 
+    let cam = env.model().name_to_id(mujoco_rs::prelude::MjtObjBase::mjOBJ_CAMERA, "front").unwrap_or(0);
+    let mut tr = truth.then(|| SimTruth::for_env(&env, settings.width, settings.height));
+    let observe = |env: &mut Env, r: &mut Renderer, tr: &mut Option<SimTruth>| -> Result<Frame, SimError> {
+        let frame = r.render(env.data_mut())?;
+        if let Some(tr) = tr.as_mut() {
+            let seen = r.render_depth_seg(env.data_mut())?;
+            tr.push(env, seen, (env.data().cam_xpos()[cam], env.data().cam_xmat()[cam]));
+        }
+        Ok(frame)
+    };
     let (mut frames, mut states, mut poses, mut actions) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let reason = loop {
         let t = Instant::now();
-        frames.push(r.render(env.data_mut())?);
+        frames.push(observe(&mut env, r, &mut tr)?);
         timing.render_secs += t.elapsed().as_secs_f64();
         states.push(env.robot_state());
         poses.push(env.body_poses());
@@ -122,12 +146,11 @@ pub fn run_episode(
         last.terminate = true;
     }
     let t = Instant::now();
-    frames.push(r.render(env.data_mut())?);
+    frames.push(observe(&mut env, r, &mut tr)?);
     timing.render_secs += t.elapsed().as_secs_f64();
     states.push(env.robot_state());
     poses.push(env.body_poses());
 
-    let cam = env.model().name_to_id(mujoco_rs::prelude::MjtObjBase::mjOBJ_CAMERA, "front").unwrap_or(0);
     let info = EpisodeInfo {
         format_version: FORMAT_VERSION,
         scene: env.spec().clone(),
@@ -146,7 +169,7 @@ pub fn run_episode(
         reason,
         physics_steps: env.physics_steps(),
     };
-    Ok((Episode { info, first_frame, frames, states, poses, actions, result }, timing))
+    Ok((Episode { info, first_frame, frames, states, poses, actions, result }, timing, tr))
 }
 
 /// The outcome of one recorded episode.

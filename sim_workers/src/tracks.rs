@@ -6,9 +6,33 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::human::SimTruth;
 use crate::render::{DepthSeg, Frame};
 use crate::rng::SimRng;
+
+/// Per-frame simulator state behind a video (generated or recorded), for exact point tracks.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimTruth {
+    /// Camera position per frame.
+    pub camera_pos: Vec<[f64; 3]>,
+    /// Camera rotation per frame (row-major; columns right, up, backwards).
+    pub camera_xmat: Vec<[f64; 9]>,
+    /// Vertical field of view, degrees.
+    pub fovy_deg: f64,
+    /// Body positions per frame, indexed by body id.
+    pub body_pos: Vec<Vec<[f64; 3]>>,
+    /// Body rotations per frame (row-major).
+    pub body_xmat: Vec<Vec<[f64; 9]>>,
+    /// Depth and geom ids per frame.
+    pub depth_seg: Vec<DepthSeg>,
+    /// The body of each geom.
+    pub geom_body: Vec<usize>,
+    /// The body of the task's manipulated object, if it has one.
+    pub target_body: Option<usize>,
+    /// Image width.
+    pub width: u32,
+    /// Image height.
+    pub height: u32,
+}
 
 /// Errors from tracking.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -186,6 +210,39 @@ pub fn exact_tracks(truth: &SimTruth, queries: &[[f32; 2]]) -> Result<Tracks, Tr
         }
     }
     Ok(Tracks { frames: t_len, points: queries.len(), xy, visible })
+}
+
+impl SimTruth {
+    /// An empty record for the scene of `env`, for images of `width` x `height`.
+    pub fn for_env(env: &crate::env::Env, width: u32, height: u32) -> Self {
+        SimTruth {
+            camera_pos: Vec::new(),
+            camera_xmat: Vec::new(),
+            fovy_deg: crate::scene::CAMERA_FOVY_DEG,
+            body_pos: Vec::new(),
+            body_xmat: Vec::new(),
+            depth_seg: Vec::new(),
+            geom_body: env.model().geom_bodyid().iter().map(|&b| b as usize).collect(),
+            target_body: env.target_body(),
+            width,
+            height,
+        }
+    }
+
+    /// Appends the state behind one frame: what the renderer saw and from where.
+    pub fn push(&mut self, env: &crate::env::Env, seen: DepthSeg, camera: ([f64; 3], [f64; 9])) {
+        self.depth_seg.push(seen);
+        self.camera_pos.push(camera.0);
+        self.camera_xmat.push(camera.1);
+        self.body_pos.push(env.data().xpos().to_vec());
+        self.body_xmat.push(env.data().xmat().to_vec());
+    }
+
+    /// The geoms of the manipulated object.
+    pub fn target_geoms(&self) -> Vec<usize> {
+        let Some(b) = self.target_body else { return Vec::new() };
+        (0..self.geom_body.len()).filter(|&g| self.geom_body[g] == b).collect()
+    }
 }
 
 /// Samples `n` query points of a first frame: a share `on_share` on the pixels of the

@@ -4,7 +4,8 @@
 mod common;
 
 use mujoco_rs::prelude::*;
-use sim_workers::human::{SimTruth, cache_key, prompt_for};
+use sim_workers::human::{cache_key, prompt_for};
+use sim_workers::tracks::SimTruth;
 use sim_workers::{
     EpisodeJob, GenerationRequest, Level, OperatorKind, Plausibility, RecordSettings, SceneSpec, SimHumanConfig,
     SimHumanGenerator, Split, Suite, VideoGenerator, run_episode,

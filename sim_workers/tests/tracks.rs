@@ -4,8 +4,9 @@
 mod common;
 
 use mujoco_rs::prelude::*;
-use sim_workers::human::{SimTruth, prompt_for};
+use sim_workers::human::prompt_for;
 use sim_workers::rng::SimRng;
+use sim_workers::tracks::SimTruth;
 use sim_workers::tracks::{exact_tracks, sample_queries, track_error};
 use sim_workers::{
     Frame, GeneratedVideo, GenerationRequest, Level, LucasKanade, SceneSpec, SimHumanConfig, SimHumanGenerator, Split,

@@ -1,5 +1,7 @@
 //! `g2a demo`: the main job on this machine for now. It records demonstrations of every
-//! task in the suite (robot data, teleop data and each level) and writes previews.
+//! task in the suite (robot data, teleop data and each level) with previews, then builds a
+//! small paired dataset (robot demos, generated human videos, point tracks) from the robot
+//! data split, with a preview of each task's generated video.
 
 use std::path::PathBuf;
 
@@ -45,6 +47,37 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     println!(
         "episodes in {}, previews (first frame | rollout, animated PNG) in {}",
         episodes.display(),
+        previews.display()
+    );
+
+    let dataset = a.out.join("dataset");
+    let cfg = sim_workers::datagen::DatagenConfig {
+        jobs: sim_workers::datagen::jobs_for(&suite, Split::Train, &[], 0..a.episodes)?,
+        record: RecordSettings::default(),
+        video_frames: 32,
+        video_fps: 8.0,
+        implausible_rate: 0.2,
+        queries: 128,
+        object_share: 0.5,
+    };
+    let bar = indicatif::ProgressBar::new(cfg.jobs.len() as u64);
+    let manifest = sim_workers::datagen::run(&suite, &cfg, &dataset, threads, &|_| bar.inc(1))?;
+    bar.finish_and_clear();
+    let mut shown = std::collections::BTreeSet::new();
+    for rec in &manifest.pairs {
+        if shown.insert(rec.task.clone()) {
+            let (episode, pair) = sim_workers::datagen::read_checked(&dataset, rec)?;
+            let first = &episode.first_frame;
+            let frames: Vec<sim_workers::Frame> =
+                pair.frames.iter().map(|f| sim_workers::preview::hstack(&[first, f])).collect();
+            sim_workers::preview::write_apng(&previews.join(format!("{}_human.png", rec.task)), &frames, 8)?;
+        }
+    }
+    let plausible = manifest.pairs.iter().filter(|p| p.plausibility.is_plausible()).count();
+    println!(
+        "paired dataset: {} pairs ({plausible} with plausible videos) in {}; human-video previews in {}",
+        manifest.pairs.len(),
+        dataset.display(),
         previews.display()
     );
     Ok(())

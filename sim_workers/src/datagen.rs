@@ -1,0 +1,326 @@
+//! Local dataset generation (steps 1-3 of the method, without a cluster): record robot
+//! demonstrations, generate a human video for each from its first frame, track points on
+//! both, and write the paired dataset with its manifest.
+//!
+//! Layout of a dataset folder: `episodes/*.mcap` (robot), `pairs/*.mcap` (video and
+//! tracks), `manifest.json` (written last, atomically: a folder with a manifest is whole).
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use serde::{Deserialize, Serialize};
+
+use crate::episode::Episode;
+use crate::error::SimError;
+use crate::human::{
+    GenerationRequest, Plausibility, SimHumanConfig, SimHumanGenerator, VideoGenerator, cache_key, prompt_for,
+};
+use crate::pair::{EpisodeLink, GenerationInfo, PAIR_FORMAT_VERSION, Pair, QueryTracks};
+use crate::preview::write_atomic;
+use crate::record::{EpisodeJob, RecordSettings, run_episode_with_truth};
+use crate::rng::SimRng;
+use crate::suite::{Split, Suite};
+use crate::tracks::{SimTruth, TrackError, exact_tracks, sample_queries};
+
+/// Manifest format version.
+pub const MANIFEST_VERSION: u32 = 1;
+
+/// What to generate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatagenConfig {
+    /// The episodes to record.
+    pub jobs: Vec<EpisodeJob>,
+    /// Image size and quality (robot and human videos alike).
+    pub record: RecordSettings,
+    /// Frames of each generated video.
+    pub video_frames: u32,
+    /// Their rate.
+    pub video_fps: f64,
+    /// Share of implausible generations.
+    pub implausible_rate: f64,
+    /// Query points per track set (the paper samples random points of the first frame).
+    pub queries: usize,
+    /// Share of the queries placed on the manipulated object.
+    pub object_share: f64,
+}
+
+/// One line of the manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairRecord {
+    /// Robot episode file, under `episodes/`.
+    pub episode: String,
+    /// Pair file, under `pairs/`.
+    pub pair: String,
+    /// Task.
+    pub task: String,
+    /// Split or level the scene was drawn from.
+    pub split: String,
+    /// Motion family.
+    pub family: String,
+    /// Manipulated object type or fixture.
+    pub object: String,
+    /// Scene seed.
+    pub seed: u64,
+    /// The instruction.
+    pub instruction: String,
+    /// Who demonstrated.
+    pub operator: String,
+    /// Whether the demonstration succeeded.
+    pub success: bool,
+    /// Control steps of the demonstration.
+    pub steps: u32,
+    /// Plausibility label of the generated video.
+    pub plausibility: Plausibility,
+}
+
+/// The dataset manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    /// Manifest version.
+    pub version: u32,
+    /// Suite name.
+    pub suite: String,
+    /// Suite version.
+    pub suite_version: u32,
+    /// Generator identity and version.
+    pub generator: String,
+    /// Generator version.
+    pub generator_version: u32,
+    /// Pairs, sorted by (split, task, seed, operator).
+    pub pairs: Vec<PairRecord>,
+}
+
+impl Manifest {
+    /// Reads `manifest.json` from a dataset folder, checking that every file it lists exists.
+    pub fn read(dir: &Path) -> Result<Self, SimError> {
+        let path = dir.join("manifest.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| SimError::Io {
+            what: "reading the dataset manifest".into(),
+            path: path.clone(),
+            source: e,
+        })?;
+        let m: Manifest = serde_json::from_str(&text)
+            .map_err(|e| SimError::Episode { path: path.clone(), message: e.to_string() })?;
+        if m.version != MANIFEST_VERSION {
+            return Err(SimError::Episode {
+                path,
+                message: format!("manifest version {} is not {MANIFEST_VERSION}", m.version),
+            });
+        }
+        for p in &m.pairs {
+            for f in [dir.join("episodes").join(&p.episode), dir.join("pairs").join(&p.pair)] {
+                if !f.is_file() {
+                    return Err(SimError::Episode { path: f, message: "listed in the manifest but missing".into() });
+                }
+            }
+        }
+        Ok(m)
+    }
+}
+
+fn track_err(e: TrackError) -> SimError {
+    SimError::Render(format!("tracking failed: {e}"))
+}
+
+fn hex(bytes: &[u8]) -> String {
+    blake3::hash(bytes).to_hex().to_string()
+}
+
+/// Query points and exact tracks of one video's truth.
+fn tracks_of(truth: &SimTruth, cfg: &DatagenConfig, rng: &mut SimRng) -> Result<QueryTracks, SimError> {
+    let first = truth.depth_seg.first().ok_or_else(|| track_err(TrackError::NoFrames))?;
+    let queries =
+        sample_queries(first, truth.width, truth.height, &truth.target_geoms(), cfg.object_share, cfg.queries, rng);
+    let tracks = exact_tracks(truth, &queries).map_err(track_err)?;
+    Ok(QueryTracks { queries, tracks })
+}
+
+/// Generates one pair: records the episode, generates and tracks.
+fn one(
+    suite: &Suite,
+    job: &EpisodeJob,
+    cfg: &DatagenConfig,
+    out: &Path,
+    renderer: &mut Option<crate::render::Renderer>,
+    generator: &mut SimHumanGenerator,
+) -> Result<PairRecord, SimError> {
+    let mut op = job.operator.build(job.seed);
+    let (episode, _, robot_truth) = run_episode_with_truth(suite, job, op.as_mut(), renderer, cfg.record, true)?;
+    let robot_truth = robot_truth.ok_or_else(|| SimError::Render("no robot truth".into()))?;
+    let spec = episode.info.scene.clone();
+    let episode_file = job.file_name();
+    let episode_path = out.join("episodes").join(&episode_file);
+    let bytes = episode.to_mcap(&episode_path)?;
+    write_atomic(&episode_path, &bytes)?;
+
+    let request = GenerationRequest {
+        first_frame: episode.first_frame.clone(),
+        prompt: prompt_for(&spec.instruction),
+        seed: crate::rng::fnv1a(format!("gen/{}/{}", job.task, job.seed).as_bytes()),
+        frames: cfg.video_frames,
+        fps: cfg.video_fps,
+        scene: Some(spec.clone()),
+    };
+    let (video, human_truth) = generator.generate_with_truth(&request, true)?;
+    let human_truth = human_truth.ok_or_else(|| SimError::Render("no generation truth".into()))?;
+
+    let mut rng = SimRng::new(job.seed, &format!("queries/{}", job.task));
+    let tau_g = tracks_of(&human_truth, cfg, &mut rng)?;
+    let tau_r = tracks_of(&robot_truth, cfg, &mut rng)?;
+    let pair_file = episode_file.replace(".mcap", ".pair.mcap");
+    let pair = Pair {
+        info: GenerationInfo {
+            format_version: PAIR_FORMAT_VERSION,
+            generator: video.generator.clone(),
+            generator_version: video.generator_version,
+            prompt: video.prompt.clone(),
+            seed: video.seed,
+            fps: video.fps,
+            cache_key: cache_key(generator.id(), generator.version(), &request),
+            plausibility: video.plausibility,
+        },
+        episode: EpisodeLink { file: episode_file.clone(), blake3: hex(&bytes) },
+        frames: video.frames,
+        tau_g,
+        tau_r,
+    };
+    pair.write(&out.join("pairs").join(&pair_file))?;
+    Ok(PairRecord {
+        episode: episode_file,
+        pair: pair_file,
+        task: spec.task.clone(),
+        split: spec.split.to_string(),
+        family: spec.family.as_str().to_string(),
+        object: suite.task(&spec.task).map(|t| t.object.clone()).unwrap_or_default(),
+        seed: spec.seed,
+        instruction: spec.instruction.clone(),
+        operator: job.operator.as_str().to_string(),
+        success: episode.result.success,
+        steps: episode.result.steps,
+        plausibility: video.plausibility,
+    })
+}
+
+/// Runs dataset generation into `out` on `threads` threads (each with its own renderer
+/// and generator); `progress` is called after each pair. The manifest is written last.
+pub fn run(
+    suite: &Suite,
+    cfg: &DatagenConfig,
+    out: &Path,
+    threads: usize,
+    progress: &(dyn Fn(&PairRecord) + Sync),
+) -> Result<Manifest, SimError> {
+    for sub in ["episodes", "pairs"] {
+        let d = out.join(sub);
+        std::fs::create_dir_all(&d).map_err(|e| SimError::Io {
+            what: "creating the dataset folder".into(),
+            path: d,
+            source: e,
+        })?;
+    }
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<PairRecord>> = Mutex::new(Vec::new());
+    let failure: Mutex<Option<SimError>> = Mutex::new(None);
+    let gen_config = SimHumanConfig {
+        implausible_rate: cfg.implausible_rate,
+        width: cfg.record.width,
+        height: cfg.record.height,
+        ..Default::default()
+    };
+    std::thread::scope(|s| {
+        for n in 0..threads.clamp(1, cfg.jobs.len().max(1)) {
+            let (next, results, failure, gen_config) = (&next, &results, &failure, gen_config.clone());
+            let spawned = std::thread::Builder::new().name(format!("g2a-datagen-{n}")).spawn_scoped(s, move || {
+                let mut renderer = None;
+                let mut generator = SimHumanGenerator::new(suite.clone(), gen_config);
+                while let Some(job) = cfg.jobs.get(next.fetch_add(1, Ordering::SeqCst)) {
+                    if failure.lock().map(|f| f.is_some()).unwrap_or(true) {
+                        return;
+                    }
+                    match one(suite, job, cfg, out, &mut renderer, &mut generator) {
+                        Ok(rec) => {
+                            progress(&rec);
+                            if let Ok(mut r) = results.lock() {
+                                r.push(rec);
+                            }
+                        }
+                        Err(e) => {
+                            if let Ok(mut f) = failure.lock() {
+                                f.get_or_insert(e);
+                            }
+                            return;
+                        }
+                    }
+                }
+            });
+            if let Err(e) = spawned
+                && let Ok(mut f) = failure.lock()
+            {
+                f.get_or_insert(SimError::Render(format!("could not start a datagen thread: {e}")));
+            }
+        }
+    });
+    if let Some(e) = failure.into_inner().ok().flatten() {
+        return Err(e);
+    }
+    let mut pairs = results.into_inner().unwrap_or_default();
+    pairs.sort_by(|a, b| (&a.split, &a.task, a.seed, &a.operator).cmp(&(&b.split, &b.task, b.seed, &b.operator)));
+    let probe = SimHumanGenerator::new(suite.clone(), SimHumanConfig::default());
+    let manifest = Manifest {
+        version: MANIFEST_VERSION,
+        suite: suite.name.clone(),
+        suite_version: suite.version,
+        generator: probe.id().to_string(),
+        generator_version: probe.version(),
+        pairs,
+    };
+    let text = serde_json::to_vec_pretty(&manifest).unwrap_or_default();
+    write_atomic(&out.join("manifest.json"), &text)?;
+    Ok(manifest)
+}
+
+/// The default jobs: `episodes` seeds of every task of `split`, with the split's operator.
+pub fn jobs_for(
+    suite: &Suite,
+    split: Split,
+    tasks: &[String],
+    seeds: std::ops::Range<u64>,
+) -> Result<Vec<EpisodeJob>, SimError> {
+    let names: Vec<String> = if tasks.is_empty() { suite.draw(split).tasks.clone() } else { tasks.to_vec() };
+    for t in &names {
+        suite.check_membership(t, split)?;
+    }
+    let operator = if split == Split::Teleop {
+        crate::operator::OperatorKind::Teleop
+    } else {
+        crate::operator::OperatorKind::Expert
+    };
+    Ok(names
+        .iter()
+        .flat_map(|t| seeds.clone().map(move |seed| EpisodeJob { task: t.clone(), split, seed, operator }))
+        .collect())
+}
+
+/// Where the robot episode of a manifest line lives.
+pub fn episode_path(dir: &Path, rec: &PairRecord) -> PathBuf {
+    dir.join("episodes").join(&rec.episode)
+}
+
+/// Reads the robot episode of a manifest line and checks it against the pair's hash.
+pub fn read_checked(dir: &Path, rec: &PairRecord) -> Result<(Episode, Pair), SimError> {
+    let pair = Pair::read(&dir.join("pairs").join(&rec.pair))?;
+    let path = episode_path(dir, rec);
+    let bytes = std::fs::read(&path).map_err(|e| SimError::Io {
+        what: "reading the episode".into(),
+        path: path.clone(),
+        source: e,
+    })?;
+    if hex(&bytes) != pair.episode.blake3 {
+        return Err(SimError::Episode {
+            path,
+            message: "its BLAKE3 hash differs from the one its pair recorded".into(),
+        });
+    }
+    Ok((Episode::from_mcap(&bytes, &path)?, pair))
+}

@@ -1,0 +1,166 @@
+//! The paired sample of the dataset: for one robot episode, the generated human video,
+//! its point tracks tau_g, the robot video's tracks tau_r, and the link to the episode's
+//! MCAP (by file name and BLAKE3 hash). One MCAP file per pair, written atomically.
+
+use std::collections::BTreeMap;
+use std::io::Cursor;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::episode::{IMAGE_SCHEMA, decode_image, image_message, json, mcap_err, ns, schema_for};
+use crate::error::SimError;
+use crate::human::Plausibility;
+use crate::preview::write_atomic;
+use crate::render::Frame;
+use crate::tracks::Tracks;
+
+/// Pair format version, stored in every file.
+pub const PAIR_FORMAT_VERSION: u32 = 1;
+
+/// What was generated, and how.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GenerationInfo {
+    /// Pair format version.
+    pub format_version: u32,
+    /// Generator identity.
+    pub generator: String,
+    /// Generator version.
+    pub generator_version: u32,
+    /// The prompt.
+    pub prompt: String,
+    /// Generation seed.
+    pub seed: u64,
+    /// Frame rate.
+    pub fps: f64,
+    /// The generation's cache key.
+    pub cache_key: String,
+    /// Plausibility label.
+    pub plausibility: Plausibility,
+}
+
+/// The robot episode a pair belongs to.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeLink {
+    /// File name of the episode MCAP, relative to the dataset's episode folder.
+    pub file: String,
+    /// BLAKE3 of its bytes, hex.
+    pub blake3: String,
+}
+
+/// Tracks with the query points they started from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct QueryTracks {
+    /// Query points of the first frame, pixels.
+    pub queries: Vec<[f32; 2]>,
+    /// The tracks.
+    pub tracks: Tracks,
+}
+
+/// One paired sample.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pair {
+    /// The generation record.
+    pub info: GenerationInfo,
+    /// The robot episode.
+    pub episode: EpisodeLink,
+    /// The generated human video.
+    pub frames: Vec<Frame>,
+    /// Tracks on the generated video.
+    pub tau_g: QueryTracks,
+    /// Tracks on the robot video.
+    pub tau_r: QueryTracks,
+}
+
+impl Pair {
+    /// Writes the pair to `path` atomically.
+    pub fn write(&self, path: &Path) -> Result<(), SimError> {
+        let err = mcap_err(path);
+        let mut buf = Cursor::new(Vec::new());
+        {
+            let opts = mcap::WriteOptions::new()
+                .compression(Some(mcap::Compression::Zstd))
+                .profile("")
+                .library("gen2act-pair");
+            let mut w = opts.create(&mut buf).map_err(&err)?;
+            let none = BTreeMap::new();
+            let img = w.add_schema("foxglove.CompressedImage", "jsonschema", IMAGE_SCHEMA.as_bytes()).map_err(&err)?;
+            let video = w.add_channel(img, "/human/video", "json", &none).map_err(&err)?;
+            let mut ch = |topic: &str, title: &str| -> Result<u16, SimError> {
+                let s = w.add_schema(title, "jsonschema", schema_for(title).as_bytes()).map_err(&err)?;
+                w.add_channel(s, topic, "json", &none).map_err(&err)
+            };
+            let info = ch("/human/generation", "gen2act.GenerationInfo")?;
+            let link = ch("/pair/episode", "gen2act.EpisodeLink")?;
+            let tg = ch("/tracks/tau_g", "gen2act.QueryTracks")?;
+            let trr = ch("/tracks/tau_r", "gen2act.QueryTracks")?;
+            let mut seq = 0u32;
+            let mut put = |w: &mut mcap::Writer<_>, channel_id: u16, t: u64, data: &[u8]| -> Result<(), SimError> {
+                seq += 1;
+                w.write_to_known_channel(
+                    &mcap::records::MessageHeader { channel_id, sequence: seq, log_time: t, publish_time: t },
+                    data,
+                )
+                .map_err(&err)
+            };
+            put(&mut w, info, 0, &json(&self.info))?;
+            put(&mut w, link, 0, &json(&self.episode))?;
+            for (k, f) in self.frames.iter().enumerate() {
+                let t = ns(k, self.info.fps);
+                put(&mut w, video, t, &image_message(f, t, "human"))?;
+            }
+            put(&mut w, tg, 0, &json(&self.tau_g))?;
+            put(&mut w, trr, 0, &json(&self.tau_r))?;
+            w.finish().map_err(&err)?;
+        }
+        write_atomic(path, &buf.into_inner())
+    }
+
+    /// Reads a pair written by [`Pair::write`].
+    pub fn read(path: &Path) -> Result<Self, SimError> {
+        let bad = |message: String| SimError::Episode { path: PathBuf::from(path), message };
+        let bytes = std::fs::read(path).map_err(|e| SimError::Io {
+            what: "reading the pair".into(),
+            path: path.to_path_buf(),
+            source: e,
+        })?;
+        let (mut info, mut episode, mut tau_g, mut tau_r, mut frames) = (None, None, None, None, Vec::new());
+        for msg in mcap::MessageStream::new(&bytes).map_err(|e| bad(e.to_string()))? {
+            let msg = msg.map_err(|e| bad(e.to_string()))?;
+            let topic = msg.channel.topic.as_str();
+            let pe = |e: serde_json::Error| bad(format!("message on {topic}: {e}"));
+            match topic {
+                "/human/generation" => info = Some(serde_json::from_slice::<GenerationInfo>(&msg.data).map_err(pe)?),
+                "/pair/episode" => episode = Some(serde_json::from_slice(&msg.data).map_err(pe)?),
+                "/tracks/tau_g" => tau_g = Some(serde_json::from_slice(&msg.data).map_err(pe)?),
+                "/tracks/tau_r" => tau_r = Some(serde_json::from_slice(&msg.data).map_err(pe)?),
+                "/human/video" => {
+                    frames.push(decode_image(&msg.data).map_err(|e| bad(format!("image on {topic}: {e}")))?)
+                }
+                _ => {}
+            }
+        }
+        let info = info.ok_or_else(|| bad("no /human/generation message".into()))?;
+        if info.format_version != PAIR_FORMAT_VERSION {
+            return Err(bad(format!(
+                "pair format version {} is not {PAIR_FORMAT_VERSION}; regenerate it",
+                info.format_version
+            )));
+        }
+        let pair = Pair {
+            info,
+            episode: episode.ok_or_else(|| bad("no /pair/episode message".into()))?,
+            frames,
+            tau_g: tau_g.ok_or_else(|| bad("no /tracks/tau_g message".into()))?,
+            tau_r: tau_r.ok_or_else(|| bad("no /tracks/tau_r message".into()))?,
+        };
+        if pair.tau_g.tracks.frames != pair.frames.len() {
+            return Err(bad(format!(
+                "tau_g covers {} frames but the video has {}",
+                pair.tau_g.tracks.frames,
+                pair.frames.len()
+            )));
+        }
+        Ok(pair)
+    }
+}

@@ -1,0 +1,78 @@
+//! Local dataset generation: episodes, generated videos and tracks, and a manifest that
+//! lists them consistently; reproducible; tampering is caught.
+
+mod common;
+
+use sim_workers::datagen::{DatagenConfig, Manifest, jobs_for, read_checked};
+use sim_workers::{RecordSettings, Split};
+
+fn config(suite: &sim_workers::Suite) -> DatagenConfig {
+    DatagenConfig {
+        jobs: jobs_for(suite, Split::Train, &["pick_block".into(), "open_drawer".into()], 0..2).expect("jobs"),
+        record: RecordSettings { width: 64, height: 64, ..Default::default() },
+        video_frames: 10,
+        video_fps: 4.0,
+        implausible_rate: 0.5,
+        queries: 16,
+        object_share: 0.5,
+    }
+}
+
+#[test]
+fn datagen_writes_a_consistent_paired_dataset() {
+    let suite = common::suite();
+    let dir = tempfile::tempdir().expect("tmp");
+    let m = sim_workers::datagen::run(&suite, &config(&suite), dir.path(), 2, &|_| {}).expect("datagen");
+    assert_eq!(m.pairs.len(), 4);
+    assert_eq!(Manifest::read(dir.path()).expect("manifest"), m);
+    for rec in &m.pairs {
+        let (episode, pair) = read_checked(dir.path(), rec).expect("pair");
+        assert!(rec.success && episode.result.success, "{}: the expert demo failed", rec.episode);
+        assert!(
+            pair.frames[0] == episode.first_frame,
+            "{}: the video does not start from the episode's first frame",
+            rec.pair
+        );
+        assert_eq!(pair.frames.len(), 10);
+        assert_eq!((pair.tau_g.tracks.frames, pair.tau_g.tracks.points), (10, 16));
+        assert_eq!((pair.tau_r.tracks.frames, pair.tau_r.tracks.points), (episode.frames.len(), 16));
+        assert_eq!(pair.info.plausibility, rec.plausibility);
+        assert_eq!(pair.info.prompt, format!("A person {}, static camera", rec.instruction));
+        assert_eq!(pair.episode.file, rec.episode);
+        assert!(pair.tau_g.queries.iter().all(|q| q[0] >= 0.0 && q[0] < 64.0 && q[1] >= 0.0 && q[1] < 64.0));
+    }
+}
+
+#[test]
+fn datagen_is_reproducible_and_catches_tampering() {
+    let suite = common::suite();
+    let (a, b) = (tempfile::tempdir().expect("a"), tempfile::tempdir().expect("b"));
+    let cfg = config(&suite);
+    let m = sim_workers::datagen::run(&suite, &cfg, a.path(), 2, &|_| {}).expect("a");
+    sim_workers::datagen::run(&suite, &cfg, b.path(), 1, &|_| {}).expect("b");
+    for rec in &m.pairs {
+        for (sub, f) in [("episodes", &rec.episode), ("pairs", &rec.pair)] {
+            let (x, y) = (
+                std::fs::read(a.path().join(sub).join(f)).expect("x"),
+                std::fs::read(b.path().join(sub).join(f)).expect("y"),
+            );
+            assert!(x == y, "{sub}/{f} differs between two runs");
+        }
+    }
+    assert_eq!(
+        std::fs::read(a.path().join("manifest.json")).expect("m"),
+        std::fs::read(b.path().join("manifest.json")).expect("m")
+    );
+
+    let rec = &m.pairs[0];
+    let ep = a.path().join("episodes").join(&rec.episode);
+    let mut bytes = std::fs::read(&ep).expect("episode");
+    let last = bytes.len() - 20;
+    bytes[last] ^= 0xff;
+    std::fs::write(&ep, &bytes).expect("write");
+    let err = read_checked(a.path(), rec).expect_err("tampered").to_string();
+    assert!(err.contains(&rec.episode) && err.contains("BLAKE3"), "{err}");
+    std::fs::remove_file(a.path().join("pairs").join(&rec.pair)).expect("rm");
+    let err = Manifest::read(a.path()).expect_err("missing").to_string();
+    assert!(err.contains(&rec.pair) && err.contains("missing"), "{err}");
+}
