@@ -1,10 +1,15 @@
 //! The contract between gen2act's parts: the end-effector action space and its RT-1 style
-//! tokenizer, shared by the simulator (which records binned actions), the trainer (which
-//! predicts bins) and the evaluation (which decodes them). Later: job and pipeline specs,
-//! lease messages, key expressions and artifact ids.
+//! tokenizer (shared by the simulator, the trainer and the evaluation); pipeline and stage
+//! specs; task, lease, heartbeat and report messages with their versioned wire encoding;
+//! key expressions; artifact ids and task keys.
 //!
-//! This crate has no heavy dependencies and performs no I/O.
+//! This crate has no heavy dependencies and performs no I/O beyond reading a spec file.
 
 pub mod action;
+pub mod ids;
+pub mod msg;
+pub mod spec;
 
 pub use action::{Action, ActionDim, ActionError, ActionSpace};
+pub use ids::{ArtifactId, TaskId, TaskKey};
+pub use spec::{Capability, PipelineSpec, SpecError, StageSpec};

@@ -1,0 +1,269 @@
+//! Pipeline specifications: a TOML file of stages that form a DAG through their inputs.
+//!
+//! ```toml
+//! name = "tabletop"
+//! priority = 2
+//!
+//! [[stages]]
+//! name = "collect"
+//! kind = "collect"
+//! shards = 8
+//! requires = ["sim", "render"]
+//! [stages.params]
+//! episodes = 4
+//! ```
+//!
+//! A parsed [`PipelineSpec`] is always valid: unique stage names, known inputs, no cycle,
+//! at least one shard.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+/// Worker capabilities a stage may require.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Capability {
+    /// Runs the MuJoCo simulator.
+    Sim,
+    /// Renders images.
+    Render,
+    /// Trains policies.
+    Train,
+    /// Serves policy inference.
+    Policy,
+    /// Has a GPU.
+    Gpu,
+    /// Runs the test executors (sleep, echo, fail-n, hang, crash, big-output).
+    Test,
+}
+
+/// One stage: an executor kind, its parameters, how many shards, what it needs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageSpec {
+    /// Unique within the pipeline.
+    pub name: String,
+    /// Executor kind (for example `collect`, `generate`, `train`, `eval`, `sleep`).
+    pub kind: String,
+    /// Stages whose outputs this stage consumes.
+    #[serde(default)]
+    pub inputs: Vec<String>,
+    /// Number of tasks the stage expands into.
+    #[serde(default = "one")]
+    pub shards: u32,
+    /// Capabilities a worker needs to run it.
+    #[serde(default)]
+    pub requires: Vec<Capability>,
+    /// Attempts after the first before the task fails.
+    #[serde(default = "three")]
+    pub retries: u32,
+    /// A task without a heartbeat for this long loses its lease, milliseconds.
+    #[serde(default = "heartbeat_default")]
+    pub heartbeat_timeout_ms: u64,
+    /// Executor parameters, passed through.
+    #[serde(default)]
+    pub params: toml::Table,
+}
+
+fn one() -> u32 {
+    1
+}
+fn three() -> u32 {
+    3
+}
+fn heartbeat_default() -> u64 {
+    10_000
+}
+fn priority_default() -> u32 {
+    1
+}
+
+/// A pipeline: a name, a priority, and stages.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineSpec {
+    /// Pipeline name (its identity across resubmissions).
+    pub name: String,
+    /// Share of the fleet relative to other pipelines (stride scheduling weight).
+    #[serde(default = "priority_default")]
+    pub priority: u32,
+    /// The stages, in any order.
+    pub stages: Vec<StageSpec>,
+}
+
+/// A spec that cannot be used, with where the problem is.
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[error("{origin}{at}: {message}")]
+pub struct SpecError {
+    /// The file (or what the text came from).
+    pub origin: String,
+    /// `:line:column` where known, else empty.
+    pub at: String,
+    /// What is wrong and how to fix it.
+    pub message: String,
+}
+
+impl PipelineSpec {
+    /// Reads and checks a spec file.
+    pub fn load(path: &Path) -> Result<Self, SpecError> {
+        let origin = path.display().to_string();
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| SpecError { origin: origin.clone(), at: String::new(), message: format!("cannot read it: {e}") })?;
+        Self::parse(&text, &origin)
+    }
+
+    /// Parses and checks spec text; `origin` names it in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Self, SpecError> {
+        let spec: PipelineSpec = toml::from_str(text).map_err(|e| {
+            let at = e.span().map(|s| line_col(text, s.start)).map(|(l, c)| format!(":{l}:{c}")).unwrap_or_default();
+            SpecError { origin: origin.to_string(), at, message: e.message().trim().to_string() }
+        })?;
+        spec.check().map_err(|message| SpecError { origin: origin.to_string(), at: String::new(), message })?;
+        Ok(spec)
+    }
+
+    fn check(&self) -> Result<(), String> {
+        if self.name.is_empty() || !self.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+            return Err(format!("pipeline name `{}` must be non-empty letters, digits, `-` or `_`", self.name));
+        }
+        if self.priority == 0 {
+            return Err("priority must be at least 1".into());
+        }
+        if self.stages.is_empty() {
+            return Err("the pipeline has no stages; add a [[stages]] table".into());
+        }
+        let mut names = BTreeSet::new();
+        for s in &self.stages {
+            if s.name.is_empty() || s.name.contains('/') || s.name.contains('@') {
+                return Err(format!("stage name `{}` must be non-empty, without `/` or `@`", s.name));
+            }
+            if !names.insert(s.name.as_str()) {
+                return Err(format!("stage `{}` is defined twice", s.name));
+            }
+            if s.kind.is_empty() {
+                return Err(format!("stage `{}` has an empty kind", s.name));
+            }
+            if s.shards == 0 || s.shards > 100_000 {
+                return Err(format!("stage `{}` has {} shards; use 1 to 100000", s.name, s.shards));
+            }
+            if s.heartbeat_timeout_ms < 100 {
+                return Err(format!("stage `{}` has heartbeat_timeout_ms {}; use at least 100", s.name, s.heartbeat_timeout_ms));
+            }
+        }
+        for s in &self.stages {
+            if let Some(i) = s.inputs.iter().find(|i| !names.contains(i.as_str())) {
+                return Err(format!("stage `{}` takes input `{i}`, which is not a stage of this pipeline", s.name));
+            }
+        }
+        self.topological_order().map(|_| ())
+    }
+
+    /// Stage names so that every stage comes after its inputs; an error names a cycle.
+    pub fn topological_order(&self) -> Result<Vec<String>, String> {
+        let deps: BTreeMap<&str, Vec<&str>> =
+            self.stages.iter().map(|s| (s.name.as_str(), s.inputs.iter().map(String::as_str).collect())).collect();
+        let mut order = Vec::new();
+        let mut state: BTreeMap<&str, u8> = BTreeMap::new();
+        fn visit<'a>(
+            n: &'a str,
+            deps: &BTreeMap<&'a str, Vec<&'a str>>,
+            state: &mut BTreeMap<&'a str, u8>,
+            order: &mut Vec<String>,
+        ) -> Result<(), String> {
+            match state.get(n) {
+                Some(2) => return Ok(()),
+                Some(1) => return Err(format!("stage `{n}` depends on itself through its inputs; remove the cycle")),
+                _ => {}
+            }
+            state.insert(n, 1);
+            for d in deps.get(n).into_iter().flatten() {
+                visit(d, deps, state, order)?;
+            }
+            state.insert(n, 2);
+            order.push(n.to_string());
+            Ok(())
+        }
+        for s in &self.stages {
+            visit(&s.name, &deps, &mut state, &mut order)?;
+        }
+        Ok(order)
+    }
+
+    /// The stage named `name`.
+    pub fn stage(&self, name: &str) -> Option<&StageSpec> {
+        self.stages.iter().find(|s| s.name == name)
+    }
+
+    /// A canonical JSON text of the spec (for hashing and equality of revisions).
+    pub fn canonical_json(&self) -> String {
+        serde_json::to_string(self).unwrap_or_default()
+    }
+}
+
+impl StageSpec {
+    /// A canonical JSON text of what decides this stage's outputs (name-independent
+    /// scheduling fields excluded).
+    pub fn effect_json(&self) -> String {
+        serde_json::json!({"kind": self.kind, "params": self.params, "shards": self.shards}).to_string()
+    }
+}
+
+fn line_col(text: &str, offset: usize) -> (usize, usize) {
+    let before = &text[..offset.min(text.len())];
+    let line = before.matches('\n').count() + 1;
+    let col = before.rfind('\n').map(|i| before.len() - i).unwrap_or(before.len() + 1);
+    (line, col)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const OK: &str = r#"
+name = "demo"
+priority = 2
+
+[[stages]]
+name = "collect"
+kind = "echo"
+shards = 3
+requires = ["test"]
+
+[[stages]]
+name = "train"
+kind = "echo"
+inputs = ["collect"]
+[stages.params]
+steps = 10
+"#;
+
+    #[test]
+    fn a_valid_spec_parses_in_dependency_order() {
+        let s = PipelineSpec::parse(OK, "demo.toml").expect("spec");
+        assert_eq!(s.topological_order().expect("dag"), vec!["collect", "train"]);
+        assert_eq!(s.stage("collect").expect("stage").shards, 3);
+        assert_eq!(s.stage("train").expect("stage").retries, 3);
+    }
+
+    #[test]
+    fn unknown_fields_name_file_line_and_column() {
+        let e = PipelineSpec::parse(&OK.replace("shards = 3", "shardz = 3"), "demo.toml").expect_err("typo");
+        assert_eq!(e.origin, "demo.toml");
+        assert!(e.at.starts_with(":8:"), "{e}");
+        assert!(e.message.contains("shardz"), "{e}");
+    }
+
+    #[test]
+    fn bad_graphs_are_refused() {
+        let cyc = OK.replace("kind = \"echo\"\nshards = 3", "kind = \"echo\"\nshards = 3\ninputs = [\"train\"]");
+        assert!(PipelineSpec::parse(&cyc, "x").expect_err("cycle").message.contains("itself"));
+        let missing = OK.replace("inputs = [\"collect\"]", "inputs = [\"colect\"]");
+        assert!(PipelineSpec::parse(&missing, "x").expect_err("missing").message.contains("colect"));
+        let dup = OK.replace("name = \"train\"", "name = \"collect\"");
+        assert!(PipelineSpec::parse(&dup, "x").expect_err("dup").message.contains("twice"));
+        let zero = OK.replace("shards = 3", "shards = 0");
+        assert!(PipelineSpec::parse(&zero, "x").expect_err("zero").message.contains("shards"));
+    }
+}
