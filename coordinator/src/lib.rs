@@ -1,6 +1,10 @@
 //! The gen2act coordinator: the scheduler of pipelines, stages and tasks as a pure state
-//! machine, its sled persistence, its Zenoh service and its HTTP side (metrics, dashboard).
+//! machine (`sm`), and, to come, its sled persistence, its Zenoh service and its HTTP side
+//! (metrics, dashboard).
 //!
-//! It never links MuJoCo or burn. Its work arrives with the issue "Coordinator, worker
-//! daemons, artifact store and the job CLI over Zenoh"; for now the crate holds its place
-//! in the workspace and its dependency on `protocol` only.
+//! It never links MuJoCo or burn. The state machine performs no I/O and reads no clock:
+//! time is an input, so every interleaving can be tested.
+
+pub mod sm;
+
+pub use sm::{Changes, Config, Event, Reply, Scheduler, State, TaskRec, TaskState};

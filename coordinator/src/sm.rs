@@ -1,0 +1,648 @@
+//! The scheduler as a pure state machine: events in, a reply and the set of changed
+//! records out. No I/O and no clock: time arrives with every event.
+//!
+//! Promises (each has a test): every lease is (task, attempt) and only the current attempt's
+//! heartbeats and reports are accepted (fencing); attempts only grow; a lost worker or an
+//! expired lease requeues its task with exponential backoff and full jitter until the
+//! stage's retry limit, then the task fails with its last error; a stage starts when its
+//! inputs are complete, and a failed stage fails its dependents; a task whose key (spec,
+//! inputs, executor version) was completed before is served from the cache; pipelines share
+//! the fleet by stride scheduling on their priorities; cancel, retry-failed and resubmission
+//! are idempotent.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use protocol::msg::{Ack, Heartbeat, Lease, LeaseReply, Outcome, Report};
+use protocol::{ArtifactId, Capability, PipelineSpec, TaskId, TaskKey};
+use serde::{Deserialize, Serialize};
+
+/// Scheduler settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Config {
+    /// Executor code version: part of every task key.
+    pub code_version: String,
+    /// First retry delay bound, milliseconds.
+    pub backoff_base_ms: u64,
+    /// Largest retry delay bound, milliseconds.
+    pub backoff_cap_ms: u64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config { code_version: env!("CARGO_PKG_VERSION").to_string(), backoff_base_ms: 200, backoff_cap_ms: 30_000 }
+    }
+}
+
+/// Where a task is.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum TaskState {
+    /// Waiting for its input stages.
+    Blocked,
+    /// Runnable from `not_before_ms` on.
+    Ready {
+        /// Backoff end.
+        not_before_ms: u64,
+    },
+    /// Held by a worker.
+    Leased {
+        /// The worker.
+        worker: String,
+        /// Lease end unless renewed by a heartbeat.
+        deadline_ms: u64,
+    },
+    /// Done.
+    Completed {
+        /// Its artifacts.
+        outputs: Vec<ArtifactId>,
+        /// Whether they came from the cache.
+        cached: bool,
+    },
+    /// Failed for good (until retry-failed).
+    Failed {
+        /// The last error.
+        error: String,
+    },
+    /// Cancelled.
+    Cancelled,
+}
+
+impl TaskState {
+    /// Completed, failed or cancelled.
+    pub fn is_terminal(&self) -> bool {
+        matches!(self, TaskState::Completed { .. } | TaskState::Failed { .. } | TaskState::Cancelled)
+    }
+
+    /// A short name for tables and metrics.
+    pub fn name(&self) -> &'static str {
+        match self {
+            TaskState::Blocked => "blocked",
+            TaskState::Ready { .. } => "ready",
+            TaskState::Leased { .. } => "leased",
+            TaskState::Completed { .. } => "completed",
+            TaskState::Failed { .. } => "failed",
+            TaskState::Cancelled => "cancelled",
+        }
+    }
+}
+
+/// One task.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskRec {
+    /// Identity.
+    pub id: TaskId,
+    /// State.
+    pub state: TaskState,
+    /// Attempts granted so far (the current lease's fencing token).
+    pub attempt: u32,
+    /// Retries spent (reset by retry-failed).
+    pub retries_used: u32,
+    /// The last error of any attempt.
+    pub last_error: Option<String>,
+    /// Cache key, known once the inputs are.
+    pub key: Option<TaskKey>,
+    /// Input artifacts.
+    pub inputs: Vec<ArtifactId>,
+    /// Last reported progress (not persisted across restarts).
+    #[serde(skip)]
+    pub progress: f64,
+}
+
+/// One pipeline.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PipelineRec {
+    /// The current spec.
+    pub spec: PipelineSpec,
+    /// Its revision.
+    pub revision: u32,
+    /// Stride-scheduling pass.
+    pub pass: f64,
+    /// Stage names in dependency order.
+    pub order: Vec<String>,
+}
+
+/// Everything the scheduler persists.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct State {
+    /// Pipelines by name.
+    pub pipelines: BTreeMap<String, PipelineRec>,
+    /// Tasks by id.
+    #[serde(with = "as_pairs")]
+    pub tasks: BTreeMap<TaskId, TaskRec>,
+    /// Outputs of completed task keys.
+    #[serde(with = "as_pairs")]
+    pub cache: BTreeMap<TaskKey, Vec<ArtifactId>>,
+    /// Random state for backoff jitter.
+    pub rng: u64,
+}
+
+/// Maps with structured keys as lists of pairs (JSON keys must be strings).
+mod as_pairs {
+    use std::collections::BTreeMap;
+
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<K: Serialize, V: Serialize, S: Serializer>(m: &BTreeMap<K, V>, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_seq(m.iter())
+    }
+
+    pub fn deserialize<'de, K: Deserialize<'de> + Ord, V: Deserialize<'de>, D: Deserializer<'de>>(
+        d: D,
+    ) -> Result<BTreeMap<K, V>, D::Error> {
+        Ok(Vec::<(K, V)>::deserialize(d)?.into_iter().collect())
+    }
+}
+
+/// A live worker (re-learned after a restart, never persisted).
+#[derive(Debug, Clone, PartialEq)]
+pub struct WorkerRec {
+    /// What it can run.
+    pub capabilities: BTreeSet<Capability>,
+    /// Concurrent tasks.
+    pub slots: u32,
+}
+
+/// Inputs of the state machine.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Event {
+    /// Submit or resubmit a pipeline.
+    Submit(PipelineSpec),
+    /// A worker's liveliness token appeared.
+    WorkerJoined {
+        /// Its id.
+        worker: String,
+        /// Its capabilities.
+        capabilities: Vec<Capability>,
+        /// Its slots.
+        slots: u32,
+    },
+    /// A worker's liveliness token disappeared.
+    WorkerLost {
+        /// Its id.
+        worker: String,
+    },
+    /// A worker asks for work.
+    LeaseRequest(protocol::msg::LeaseRequest),
+    /// Progress of a lease.
+    Heartbeat(Heartbeat),
+    /// The end of an attempt.
+    Report(Report),
+    /// Time passes: expire leases.
+    Tick,
+    /// Cancel a pipeline.
+    Cancel(String),
+    /// Requeue a pipeline's failed tasks.
+    RetryFailed(String),
+}
+
+/// The answer to an event.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Reply {
+    /// A pipeline was accepted.
+    Submitted {
+        /// Its name.
+        pipeline: String,
+        /// Its revision.
+        revision: u32,
+        /// Whether this was the same spec again (nothing changed).
+        unchanged: bool,
+        /// Tasks served from the cache.
+        cached: usize,
+    },
+    /// The answer to a lease request.
+    Lease(LeaseReply),
+    /// The answer to a heartbeat or report.
+    Ack(Ack),
+    /// Done; this many tasks changed.
+    Done(usize),
+    /// Refused (an unknown pipeline, say).
+    Refused(String),
+}
+
+/// What an event changed, for the store to persist before the reply is sent.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Changes {
+    /// Changed tasks.
+    pub tasks: BTreeSet<TaskId>,
+    /// Changed pipelines.
+    pub pipelines: BTreeSet<String>,
+    /// New cache entries.
+    pub cache: BTreeSet<TaskKey>,
+    /// Leases that expired or were lost (for metrics).
+    pub requeued: usize,
+    /// Stale heartbeats or reports refused (for metrics).
+    pub stale: usize,
+}
+
+impl Changes {
+    /// Whether anything must be persisted.
+    pub fn is_empty(&self) -> bool {
+        self.tasks.is_empty() && self.pipelines.is_empty() && self.cache.is_empty()
+    }
+}
+
+/// The scheduler.
+#[derive(Debug, Clone)]
+pub struct Scheduler {
+    state: State,
+    workers: BTreeMap<String, WorkerRec>,
+    leases: BTreeMap<String, BTreeSet<TaskId>>,
+    config: Config,
+}
+
+fn splitmix(x: &mut u64) -> u64 {
+    *x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *x;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+impl Scheduler {
+    /// An empty scheduler.
+    pub fn new(config: Config) -> Self {
+        Scheduler { state: State { rng: 0x5eed, ..State::default() }, workers: BTreeMap::new(), leases: BTreeMap::new(), config }
+    }
+
+    /// Restarts from a persisted state at `now_ms`: no worker is known yet, and every live
+    /// lease gets a fresh deadline so that a worker that reconnects can keep it.
+    pub fn restore(config: Config, mut state: State, now_ms: u64) -> Self {
+        let mut leases: BTreeMap<String, BTreeSet<TaskId>> = BTreeMap::new();
+        let timeouts: BTreeMap<TaskId, u64> = state.tasks.keys().map(|id| (id.clone(), timeout_of(&state, id))).collect();
+        for t in state.tasks.values_mut() {
+            if let TaskState::Leased { worker, deadline_ms } = &mut t.state {
+                *deadline_ms = now_ms + timeouts.get(&t.id).copied().unwrap_or(10_000);
+                leases.entry(worker.clone()).or_default().insert(t.id.clone());
+            }
+        }
+        Scheduler { state, workers: BTreeMap::new(), leases, config }
+    }
+
+    /// The persisted state.
+    pub fn state(&self) -> &State {
+        &self.state
+    }
+
+    /// Live workers.
+    pub fn workers(&self) -> &BTreeMap<String, WorkerRec> {
+        &self.workers
+    }
+
+    /// Tasks a worker holds.
+    pub fn leases_of(&self, worker: &str) -> usize {
+        self.leases.get(worker).map(BTreeSet::len).unwrap_or(0)
+    }
+
+    /// Handles one event at time `now_ms`.
+    pub fn handle(&mut self, now_ms: u64, event: Event) -> (Reply, Changes) {
+        let mut ch = Changes::default();
+        let reply = match event {
+            Event::Submit(spec) => self.submit(spec, &mut ch),
+            Event::WorkerJoined { worker, capabilities, slots } => {
+                self.workers.insert(worker, WorkerRec { capabilities: capabilities.into_iter().collect(), slots });
+                Reply::Done(0)
+            }
+            Event::WorkerLost { worker } => {
+                self.workers.remove(&worker);
+                let held: Vec<TaskId> = self.leases.remove(&worker).unwrap_or_default().into_iter().collect();
+                for id in &held {
+                    self.fail_attempt(id, format!("worker {worker} was lost"), now_ms, &mut ch);
+                    ch.requeued += 1;
+                }
+                Reply::Done(held.len())
+            }
+            Event::LeaseRequest(req) => Reply::Lease(self.lease(req, now_ms, &mut ch)),
+            Event::Heartbeat(hb) => Reply::Ack(self.heartbeat(hb, now_ms, &mut ch)),
+            Event::Report(r) => Reply::Ack(self.report(r, now_ms, &mut ch)),
+            Event::Tick => {
+                let expired: Vec<(TaskId, String)> = self
+                    .state
+                    .tasks
+                    .values()
+                    .filter_map(|t| match &t.state {
+                        TaskState::Leased { worker, deadline_ms } if *deadline_ms <= now_ms => Some((t.id.clone(), worker.clone())),
+                        _ => None,
+                    })
+                    .collect();
+                for (id, worker) in &expired {
+                    if let Some(l) = self.leases.get_mut(worker) {
+                        l.remove(id);
+                    }
+                    let ms = timeout_of(&self.state, id);
+                    self.fail_attempt(id, format!("lease expired: no heartbeat from {worker} for {ms} ms"), now_ms, &mut ch);
+                    ch.requeued += 1;
+                }
+                Reply::Done(expired.len())
+            }
+            Event::Cancel(p) => self.cancel(&p, &mut ch),
+            Event::RetryFailed(p) => self.retry_failed(&p, &mut ch),
+        };
+        (reply, ch)
+    }
+
+    fn submit(&mut self, spec: PipelineSpec, ch: &mut Changes) -> Reply {
+        let name = spec.name.clone();
+        let order = match spec.topological_order() {
+            Ok(o) => o,
+            Err(e) => return Reply::Refused(e),
+        };
+        let revision = match self.state.pipelines.get(&name) {
+            Some(p) if p.spec == spec => {
+                return Reply::Submitted { pipeline: name, revision: p.revision, unchanged: true, cached: 0 };
+            }
+            Some(p) => p.revision + 1,
+            None => 1,
+        };
+        // A new revision replaces the old one: its unfinished tasks stop.
+        self.cancel_tasks(|id| id.pipeline == name, ch);
+        let pass = self.state.pipelines.values().map(|p| p.pass).fold(f64::INFINITY, f64::min);
+        let pass = if pass.is_finite() { pass } else { 0.0 };
+        for stage in &spec.stages {
+            for shard in 0..stage.shards {
+                let id = TaskId { pipeline: name.clone(), revision, stage: stage.name.clone(), shard };
+                ch.tasks.insert(id.clone());
+                self.state.tasks.insert(
+                    id.clone(),
+                    TaskRec {
+                        id,
+                        state: TaskState::Blocked,
+                        attempt: 0,
+                        retries_used: 0,
+                        last_error: None,
+                        key: None,
+                        inputs: Vec::new(),
+                        progress: 0.0,
+                    },
+                );
+            }
+        }
+        self.state.pipelines.insert(name.clone(), PipelineRec { spec, revision, pass, order });
+        ch.pipelines.insert(name.clone());
+        let before: usize = self.count_cached(&name);
+        self.advance(&name, ch);
+        let cached = self.count_cached(&name) - before;
+        Reply::Submitted { pipeline: name, revision, unchanged: false, cached }
+    }
+
+    fn count_cached(&self, pipeline: &str) -> usize {
+        let Some(rev) = self.state.pipelines.get(pipeline).map(|p| p.revision) else { return 0 };
+        self.state
+            .tasks
+            .values()
+            .filter(|t| t.id.pipeline == pipeline && t.id.revision == rev && matches!(t.state, TaskState::Completed { cached: true, .. }))
+            .count()
+    }
+
+    /// Tasks of the current revision of `pipeline`, stage `stage`.
+    fn stage_tasks(&self, pipeline: &str, revision: u32, stage: &str) -> Vec<&TaskRec> {
+        self.state.tasks.values().filter(|t| t.id.pipeline == pipeline && t.id.revision == revision && t.id.stage == stage).collect()
+    }
+
+    /// Unblocks stages whose inputs completed, fails those whose inputs failed, serves
+    /// cached tasks; repeats until nothing changes.
+    fn advance(&mut self, pipeline: &str, ch: &mut Changes) {
+        let Some(p) = self.state.pipelines.get(pipeline).cloned() else { return };
+        loop {
+            let mut changed = false;
+            for stage_name in &p.order {
+                let Some(stage) = p.spec.stage(stage_name) else { continue };
+                let blocked: Vec<TaskId> = self
+                    .stage_tasks(pipeline, p.revision, stage_name)
+                    .into_iter()
+                    .filter(|t| t.state == TaskState::Blocked)
+                    .map(|t| t.id.clone())
+                    .collect();
+                if blocked.is_empty() {
+                    continue;
+                }
+                let mut inputs = Vec::new();
+                let mut verdict: Option<TaskState> = None;
+                let mut complete = true;
+                for input in &stage.inputs {
+                    for t in self.stage_tasks(pipeline, p.revision, input) {
+                        match &t.state {
+                            TaskState::Completed { outputs, .. } => inputs.extend(outputs.iter().cloned()),
+                            TaskState::Failed { .. } => {
+                                verdict = Some(TaskState::Failed { error: format!("input stage `{input}` failed") });
+                            }
+                            TaskState::Cancelled => verdict = verdict.or(Some(TaskState::Cancelled)),
+                            _ => complete = false,
+                        }
+                    }
+                }
+                for id in blocked {
+                    let key = TaskKey::new(&stage.effect_json(), id.shard, stage.shards, &inputs, &format!("{}/{}", self.config.code_version, stage.kind));
+                    let cached = self.state.cache.get(&key).cloned();
+                    let Some(t) = self.state.tasks.get_mut(&id) else { continue };
+                    if let Some(v) = &verdict {
+                        if let TaskState::Failed { error } = v {
+                            t.last_error = Some(error.clone());
+                        }
+                        t.state = v.clone();
+                    } else if complete {
+                        t.inputs = inputs.clone();
+                        t.key = Some(key);
+                        t.state = match cached {
+                            Some(outputs) => TaskState::Completed { outputs, cached: true },
+                            None => TaskState::Ready { not_before_ms: 0 },
+                        };
+                    } else {
+                        continue;
+                    }
+                    ch.tasks.insert(id);
+                    changed = true;
+                }
+            }
+            if !changed {
+                return;
+            }
+        }
+    }
+
+    fn lease(&mut self, req: protocol::msg::LeaseRequest, now_ms: u64, ch: &mut Changes) -> LeaseReply {
+        let worker = self
+            .workers
+            .entry(req.worker.clone())
+            .or_insert_with(|| WorkerRec { capabilities: BTreeSet::new(), slots: 0 });
+        worker.capabilities = req.capabilities.iter().copied().collect();
+        worker.slots = req.slots.max(worker.slots);
+        let caps = worker.capabilities.clone();
+        if req.slots == 0 {
+            return LeaseReply::NoWork;
+        }
+        // The runnable task of each pipeline, in stage order then shard order.
+        let mut best: Option<(f64, String, TaskId)> = None;
+        for (name, p) in &self.state.pipelines {
+            let candidate = p.order.iter().find_map(|stage_name| {
+                let stage = p.spec.stage(stage_name)?;
+                if !stage.requires.iter().all(|c| caps.contains(c)) {
+                    return None;
+                }
+                self.state
+                    .tasks
+                    .values()
+                    .filter(|t| t.id.pipeline == *name && t.id.revision == p.revision && t.id.stage == *stage_name)
+                    .find(|t| matches!(t.state, TaskState::Ready { not_before_ms } if not_before_ms <= now_ms))
+                    .map(|t| t.id.clone())
+            });
+            if let Some(id) = candidate
+                && best.as_ref().is_none_or(|b| p.pass < b.0)
+            {
+                best = Some((p.pass, name.clone(), id));
+            }
+        }
+        let Some((_, pname, id)) = best else { return LeaseReply::NoWork };
+        let Some(p) = self.state.pipelines.get_mut(&pname) else { return LeaseReply::NoWork };
+        p.pass += 1.0 / f64::from(p.spec.priority.max(1));
+        let Some(stage) = p.spec.stage(&id.stage).cloned() else { return LeaseReply::NoWork };
+        ch.pipelines.insert(pname);
+        let Some(t) = self.state.tasks.get_mut(&id) else { return LeaseReply::NoWork };
+        t.attempt += 1;
+        t.progress = 0.0;
+        t.state = TaskState::Leased { worker: req.worker.clone(), deadline_ms: now_ms + stage.heartbeat_timeout_ms };
+        ch.tasks.insert(id.clone());
+        self.leases.entry(req.worker).or_default().insert(id.clone());
+        LeaseReply::Granted(Lease {
+            task: id,
+            attempt: t.attempt,
+            shards: stage.shards,
+            heartbeat_ms: (stage.heartbeat_timeout_ms / 3).max(50),
+            inputs: t.inputs.clone(),
+            stage,
+        })
+    }
+
+    /// Checks that `worker` holds the current attempt of `task`.
+    fn holds(&self, worker: &str, task: &TaskId, attempt: u32) -> Result<(), String> {
+        let Some(t) = self.state.tasks.get(task) else { return Err(format!("unknown task {task}")) };
+        match &t.state {
+            TaskState::Leased { worker: w, .. } if w == worker && t.attempt == attempt => Ok(()),
+            TaskState::Leased { .. } if t.attempt != attempt => {
+                Err(format!("stale attempt {attempt} of {task}: the current attempt is {}", t.attempt))
+            }
+            TaskState::Leased { worker: w, .. } => Err(format!("{task} is leased to {w}, not {worker}")),
+            s => Err(format!("{task} is {} (attempt {}), not leased by attempt {attempt}", s.name(), t.attempt)),
+        }
+    }
+
+    fn heartbeat(&mut self, hb: Heartbeat, now_ms: u64, ch: &mut Changes) -> Ack {
+        if let Err(e) = self.holds(&hb.worker, &hb.task, hb.attempt) {
+            ch.stale += 1;
+            return Ack::Refused(e);
+        }
+        let timeout = timeout_of(&self.state, &hb.task);
+        if let Some(t) = self.state.tasks.get_mut(&hb.task)
+            && let TaskState::Leased { deadline_ms, .. } = &mut t.state
+        {
+            *deadline_ms = now_ms + timeout;
+            t.progress = hb.progress.clamp(0.0, 1.0);
+        }
+        Ack::Ok
+    }
+
+    fn report(&mut self, r: Report, now_ms: u64, ch: &mut Changes) -> Ack {
+        if let Err(e) = self.holds(&r.worker, &r.task, r.attempt) {
+            ch.stale += 1;
+            return Ack::Refused(e);
+        }
+        if let Some(l) = self.leases.get_mut(&r.worker) {
+            l.remove(&r.task);
+        }
+        match r.outcome {
+            Outcome::Completed(outputs) => {
+                if let Some(t) = self.state.tasks.get_mut(&r.task) {
+                    if let Some(key) = &t.key {
+                        self.state.cache.insert(key.clone(), outputs.clone());
+                        ch.cache.insert(key.clone());
+                    }
+                    t.progress = 1.0;
+                    t.state = TaskState::Completed { outputs, cached: false };
+                    ch.tasks.insert(r.task.clone());
+                }
+                self.advance(&r.task.pipeline, ch);
+            }
+            Outcome::Failed(error) => self.fail_attempt(&r.task, error, now_ms, ch),
+        }
+        Ack::Ok
+    }
+
+    /// An attempt ended badly: retry with backoff, or fail the task and its dependents.
+    fn fail_attempt(&mut self, id: &TaskId, error: String, now_ms: u64, ch: &mut Changes) {
+        let retries = self.state.pipelines.get(&id.pipeline).and_then(|p| p.spec.stage(&id.stage)).map(|s| s.retries).unwrap_or(0);
+        let (base, cap) = (self.config.backoff_base_ms, self.config.backoff_cap_ms);
+        let jitter = splitmix(&mut self.state.rng);
+        let Some(t) = self.state.tasks.get_mut(id) else { return };
+        if !matches!(t.state, TaskState::Leased { .. }) {
+            return;
+        }
+        t.last_error = Some(error.clone());
+        ch.tasks.insert(id.clone());
+        if t.retries_used < retries {
+            t.retries_used += 1;
+            // Full jitter: uniform in [0, min(cap, base * 2^(attempt - 1))].
+            let bound = base.saturating_mul(1u64 << (t.attempt.saturating_sub(1)).min(20)).min(cap);
+            let delay = jitter % (bound + 1);
+            t.state = TaskState::Ready { not_before_ms: now_ms + delay };
+        } else {
+            t.state = TaskState::Failed { error };
+            let p = id.pipeline.clone();
+            self.advance(&p, ch);
+        }
+    }
+
+    fn cancel_tasks(&mut self, which: impl Fn(&TaskId) -> bool, ch: &mut Changes) -> usize {
+        let mut n = 0;
+        for t in self.state.tasks.values_mut().filter(|t| which(&t.id) && !t.state.is_terminal()) {
+            if let TaskState::Leased { worker, .. } = &t.state
+                && let Some(l) = self.leases.get_mut(worker)
+            {
+                l.remove(&t.id);
+            }
+            t.state = TaskState::Cancelled;
+            ch.tasks.insert(t.id.clone());
+            n += 1;
+        }
+        n
+    }
+
+    fn cancel(&mut self, pipeline: &str, ch: &mut Changes) -> Reply {
+        if !self.state.pipelines.contains_key(pipeline) {
+            return Reply::Refused(format!("no pipeline named `{pipeline}`"));
+        }
+        Reply::Done(self.cancel_tasks(|id| id.pipeline == pipeline, ch))
+    }
+
+    fn retry_failed(&mut self, pipeline: &str, ch: &mut Changes) -> Reply {
+        let Some(rev) = self.state.pipelines.get(pipeline).map(|p| p.revision) else {
+            return Reply::Refused(format!("no pipeline named `{pipeline}`"));
+        };
+        let mut n = 0;
+        for t in self.state.tasks.values_mut().filter(|t| t.id.pipeline == pipeline && t.id.revision == rev) {
+            if matches!(t.state, TaskState::Failed { .. }) {
+                t.retries_used = 0;
+                t.state = TaskState::Blocked;
+                ch.tasks.insert(t.id.clone());
+                n += 1;
+            }
+        }
+        self.advance(pipeline, ch);
+        Reply::Done(n)
+    }
+
+    /// Why runnable tasks of `pipeline` wait: capability sets no live worker has.
+    pub fn waiting_reasons(&self, pipeline: &str) -> Vec<String> {
+        let Some(p) = self.state.pipelines.get(pipeline) else { return Vec::new() };
+        let mut out = BTreeSet::new();
+        for stage in &p.spec.stages {
+            let ready = self.stage_tasks(pipeline, p.revision, &stage.name).iter().any(|t| matches!(t.state, TaskState::Ready { .. }));
+            let served = self.workers.values().any(|w| stage.requires.iter().all(|c| w.capabilities.contains(c)));
+            if ready && !served {
+                out.insert(format!("stage `{}` needs a worker with {:?}; no live worker has them", stage.name, stage.requires));
+            }
+        }
+        out.into_iter().collect()
+    }
+}
+
+fn timeout_of(state: &State, id: &TaskId) -> u64 {
+    state.pipelines.get(&id.pipeline).and_then(|p| p.spec.stage(&id.stage)).map(|s| s.heartbeat_timeout_ms).unwrap_or(10_000)
+}

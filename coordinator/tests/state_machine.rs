@@ -1,0 +1,309 @@
+//! The scheduler's promises under scripted and random interleavings.
+
+use coordinator::{Config, Event, Reply, Scheduler, State, TaskState};
+use proptest::prelude::*;
+use protocol::msg::{Ack, Heartbeat, LeaseReply, LeaseRequest, Outcome, Report};
+use protocol::{ArtifactId, Capability, PipelineSpec, TaskId};
+
+fn spec(name: &str, shards: u32, retries: u32) -> PipelineSpec {
+    PipelineSpec::parse(
+        &format!(
+            r#"
+name = "{name}"
+[[stages]]
+name = "a"
+kind = "echo"
+shards = {shards}
+retries = {retries}
+heartbeat_timeout_ms = 1000
+requires = ["test"]
+[[stages]]
+name = "b"
+kind = "echo"
+inputs = ["a"]
+retries = {retries}
+heartbeat_timeout_ms = 1000
+"#
+        ),
+        "test",
+    )
+    .expect("spec")
+}
+
+fn req(worker: &str) -> Event {
+    Event::LeaseRequest(LeaseRequest { worker: worker.into(), capabilities: vec![Capability::Test], slots: 4 })
+}
+
+fn grant(s: &mut Scheduler, now: u64, worker: &str) -> Option<protocol::msg::Lease> {
+    match s.handle(now, req(worker)).0 {
+        Reply::Lease(LeaseReply::Granted(l)) => Some(l),
+        _ => None,
+    }
+}
+
+fn report(worker: &str, task: &TaskId, attempt: u32, outcome: Outcome) -> Event {
+    Event::Report(Report { worker: worker.into(), task: task.clone(), attempt, outcome })
+}
+
+fn done(task: &TaskId) -> Outcome {
+    Outcome::Completed(vec![ArtifactId::of(task.to_string().as_bytes())])
+}
+
+/// Runs everything to the end with one healthy worker.
+fn drain(s: &mut Scheduler, mut now: u64) -> u64 {
+    s.handle(now, Event::WorkerJoined { worker: "finisher".into(), capabilities: vec![Capability::Test], slots: 4 });
+    for _ in 0..10_000 {
+        now += 50;
+        s.handle(now, Event::Tick);
+        match grant(s, now, "finisher") {
+            Some(l) => {
+                let (r, _) = s.handle(now, report("finisher", &l.task, l.attempt, done(&l.task)));
+                assert_eq!(r, Reply::Ack(Ack::Ok));
+            }
+            None => {
+                let pending = s.state().tasks.values().any(|t| !t.state.is_terminal());
+                if !pending {
+                    return now;
+                }
+                now += 1000;
+            }
+        }
+    }
+    panic!("the pipeline never finished: {:#?}", s.state().tasks.values().filter(|t| !t.state.is_terminal()).collect::<Vec<_>>());
+}
+
+#[test]
+fn a_stage_starts_when_its_inputs_complete_and_gets_their_outputs() {
+    let mut s = Scheduler::new(Config::default());
+    s.handle(0, Event::Submit(spec("p", 2, 0)));
+    let l1 = grant(&mut s, 1, "w").expect("a/0");
+    let l2 = grant(&mut s, 1, "w").expect("a/1");
+    assert!(grant(&mut s, 1, "w").is_none(), "b must wait for a");
+    s.handle(2, report("w", &l1.task, l1.attempt, done(&l1.task)));
+    s.handle(2, report("w", &l2.task, l2.attempt, done(&l2.task)));
+    let b = grant(&mut s, 3, "w").expect("b");
+    assert_eq!(b.task.stage, "b");
+    assert_eq!(b.inputs.len(), 2);
+}
+
+#[test]
+fn stale_and_foreign_reports_are_refused_and_change_nothing() {
+    let mut s = Scheduler::new(Config::default());
+    s.handle(0, Event::Submit(spec("p", 1, 3)));
+    let l = grant(&mut s, 0, "w1").expect("lease");
+    // The lease expires; the task is leased again to another worker.
+    s.handle(5_000, Event::Tick);
+    let l2 = loop {
+        if let Some(l2) = grant(&mut s, 60_000, "w2") {
+            break l2;
+        }
+    };
+    assert_eq!(l2.attempt, l.attempt + 1);
+    let before = s.state().clone();
+    let (r, ch) = s.handle(60_001, report("w1", &l.task, l.attempt, done(&l.task)));
+    assert!(matches!(r, Reply::Ack(Ack::Refused(ref m)) if m.contains("stale attempt")), "{r:?}");
+    assert_eq!(ch.stale, 1);
+    let (r, _) = s.handle(60_001, report("w3", &l2.task, l2.attempt, done(&l2.task)));
+    assert!(matches!(r, Reply::Ack(Ack::Refused(_))));
+    let hb = Heartbeat { worker: "w1".into(), task: l.task.clone(), attempt: l.attempt, progress: 0.5, message: String::new() };
+    assert!(matches!(s.handle(60_001, Event::Heartbeat(hb)).0, Reply::Ack(Ack::Refused(_))));
+    assert_eq!(s.state(), &before);
+    assert_eq!(s.handle(60_002, report("w2", &l2.task, l2.attempt, done(&l2.task))).0, Reply::Ack(Ack::Ok));
+    // A duplicate of an accepted completion is refused: no effect recorded twice.
+    assert!(matches!(s.handle(60_003, report("w2", &l2.task, l2.attempt, done(&l2.task))).0, Reply::Ack(Ack::Refused(_))));
+}
+
+#[test]
+fn a_lost_worker_requeues_with_backoff_until_the_retry_limit_then_fails_dependents() {
+    let mut s = Scheduler::new(Config { backoff_base_ms: 100, backoff_cap_ms: 1000, ..Config::default() });
+    s.handle(0, Event::Submit(spec("p", 1, 2)));
+    let mut now = 0;
+    let mut attempts = Vec::new();
+    loop {
+        now += 2000;
+        let Some(l) = grant(&mut s, now, "w") else { break };
+        attempts.push(l.attempt);
+        s.handle(now, Event::WorkerLost { worker: "w".into() });
+    }
+    assert_eq!(attempts, vec![1, 2, 3], "one try plus two retries");
+    let a = s.state().tasks.values().find(|t| t.id.stage == "a").expect("a");
+    assert!(matches!(&a.state, TaskState::Failed { error } if error.contains("worker w was lost")), "{:?}", a.state);
+    let b = s.state().tasks.values().find(|t| t.id.stage == "b").expect("b");
+    assert!(matches!(&b.state, TaskState::Failed { error } if error.contains("input stage `a` failed")), "{:?}", b.state);
+    // retry-failed brings them back, and is idempotent once they run.
+    assert_eq!(s.handle(now, Event::RetryFailed("p".into())).0, Reply::Done(2));
+    drain(&mut s, now);
+    assert!(s.state().tasks.values().all(|t| matches!(t.state, TaskState::Completed { .. })));
+    assert_eq!(s.handle(now, Event::RetryFailed("p".into())).0, Reply::Done(0));
+}
+
+#[test]
+fn resubmission_is_idempotent_and_served_from_the_cache() {
+    let mut s = Scheduler::new(Config::default());
+    s.handle(0, Event::Submit(spec("p", 3, 0)));
+    let now = drain(&mut s, 0);
+    let (r, ch) = s.handle(now, Event::Submit(spec("p", 3, 0)));
+    assert!(matches!(r, Reply::Submitted { unchanged: true, .. }));
+    assert!(ch.is_empty());
+    // A changed stage b: stage a (3 tasks) comes from the cache, b reruns.
+    let mut changed = spec("p", 3, 0);
+    changed.stages[1].params.insert("steps".into(), toml::Value::Integer(5));
+    let (r, _) = s.handle(now, Event::Submit(changed));
+    assert!(matches!(r, Reply::Submitted { revision: 2, cached: 3, .. }), "{r:?}");
+    let l = grant(&mut s, now + 1, "w").expect("b reruns");
+    assert_eq!(l.task.stage, "b");
+    assert!(grant(&mut s, now + 1, "w").is_none());
+}
+
+#[test]
+fn cancel_is_idempotent_and_unknown_pipelines_are_refused() {
+    let mut s = Scheduler::new(Config::default());
+    s.handle(0, Event::Submit(spec("p", 2, 0)));
+    let l = grant(&mut s, 0, "w").expect("lease");
+    assert_eq!(s.handle(1, Event::Cancel("p".into())).0, Reply::Done(3));
+    assert_eq!(s.handle(2, Event::Cancel("p".into())).0, Reply::Done(0));
+    assert!(matches!(s.handle(2, report("w", &l.task, l.attempt, done(&l.task))).0, Reply::Ack(Ack::Refused(_))));
+    assert!(matches!(s.handle(2, Event::Cancel("q".into())).0, Reply::Refused(_)));
+    assert!(grant(&mut s, 3, "w").is_none());
+}
+
+#[test]
+fn pipelines_share_the_fleet_by_priority_and_capabilities_gate_tasks() {
+    let mut s = Scheduler::new(Config::default());
+    let mut hi = spec("hi", 30, 0);
+    hi.priority = 3;
+    s.handle(0, Event::Submit(hi));
+    s.handle(0, Event::Submit(spec("lo", 30, 0)));
+    let mut counts = std::collections::BTreeMap::new();
+    for _ in 0..20 {
+        let l = grant(&mut s, 1, "w").expect("lease");
+        *counts.entry(l.task.pipeline.clone()).or_insert(0) += 1;
+        s.handle(1, report("w", &l.task, l.attempt, done(&l.task)));
+    }
+    assert_eq!((counts["hi"], counts["lo"]), (15, 5), "{counts:?}");
+    // A worker without the `test` capability gets nothing, and the status says why.
+    let r = s.handle(2, Event::LeaseRequest(LeaseRequest { worker: "gpu".into(), capabilities: vec![Capability::Gpu], slots: 1 })).0;
+    assert_eq!(r, Reply::Lease(LeaseReply::NoWork));
+    let mut t = Scheduler::new(Config::default());
+    t.handle(0, Event::Submit(spec("p", 1, 0)));
+    t.handle(0, Event::WorkerJoined { worker: "gpu".into(), capabilities: vec![Capability::Gpu], slots: 1 });
+    assert!(t.waiting_reasons("p").iter().any(|r| r.contains("no live worker")), "{:?}", t.waiting_reasons("p"));
+}
+
+#[derive(Debug, Clone)]
+enum Op {
+    Join(u8),
+    Lose(u8),
+    Lease(u8),
+    Complete(usize),
+    Fail(usize),
+    Heartbeat(usize),
+    Stale(usize),
+    Tick(u16),
+    Restart,
+    Resubmit(u8),
+}
+
+fn op() -> impl Strategy<Value = Op> {
+    prop_oneof![
+        2 => (0u8..3).prop_map(Op::Join),
+        2 => (0u8..3).prop_map(Op::Lose),
+        4 => (0u8..3).prop_map(Op::Lease),
+        4 => any::<usize>().prop_map(Op::Complete),
+        2 => any::<usize>().prop_map(Op::Fail),
+        2 => any::<usize>().prop_map(Op::Heartbeat),
+        2 => any::<usize>().prop_map(Op::Stale),
+        2 => (0u16..3000).prop_map(Op::Tick),
+        1 => Just(Op::Restart),
+        1 => (0u8..2).prop_map(Op::Resubmit),
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 96, .. ProptestConfig::default() })]
+
+    /// Under any interleaving: attempts only grow, no task has two live leases, stale
+    /// reports change nothing, a completed task never changes, and every task ends exactly
+    /// once as completed, failed or cancelled.
+    #[test]
+    fn every_task_ends_exactly_once(ops in proptest::collection::vec(op(), 1..120)) {
+        let config = Config { backoff_base_ms: 10, backoff_cap_ms: 200, ..Config::default() };
+        let mut s = Scheduler::new(config.clone());
+        s.handle(0, Event::Submit(spec("p", 3, 2)));
+        let mut now = 0u64;
+        // Every lease ever granted: (worker, task, attempt).
+        let mut granted: Vec<(String, TaskId, u32)> = Vec::new();
+        let mut attempts: std::collections::BTreeMap<TaskId, u32> = Default::default();
+        let mut completed: std::collections::BTreeMap<TaskId, TaskState> = Default::default();
+        for op in ops {
+            now += 7;
+            let w = |i: u8| format!("w{i}");
+            match op {
+                Op::Join(i) => { s.handle(now, Event::WorkerJoined { worker: w(i), capabilities: vec![Capability::Test], slots: 2 }); }
+                Op::Lose(i) => { s.handle(now, Event::WorkerLost { worker: w(i) }); }
+                Op::Lease(i) => {
+                    if let Some(l) = grant(&mut s, now, &w(i)) {
+                        let live = s.state().tasks.values().filter(|t| t.id == l.task && matches!(t.state, TaskState::Leased { .. })).count();
+                        prop_assert_eq!(live, 1);
+                        // A new lease is a new attempt: the fencing token of every earlier
+                        // lease of this task is now stale.
+                        let newest = granted.iter().filter(|g| g.1 == l.task).map(|g| g.2).max();
+                        prop_assert!(newest.is_none_or(|a| l.attempt > a), "lease of {} reused attempt {}", l.task, l.attempt);
+                        granted.push((w(i), l.task, l.attempt));
+                    }
+                }
+                Op::Complete(_) | Op::Fail(_) | Op::Heartbeat(_) | Op::Stale(_) if granted.is_empty() => {}
+                Op::Complete(k) => {
+                    let (wk, t, a) = granted[k % granted.len()].clone();
+                    s.handle(now, report(&wk, &t, a, done(&t)));
+                }
+                Op::Fail(k) => {
+                    let (wk, t, a) = granted[k % granted.len()].clone();
+                    s.handle(now, report(&wk, &t, a, Outcome::Failed("boom".into())));
+                }
+                Op::Heartbeat(k) => {
+                    let (wk, t, a) = granted[k % granted.len()].clone();
+                    s.handle(now, Event::Heartbeat(Heartbeat { worker: wk, task: t, attempt: a, progress: 0.5, message: String::new() }));
+                }
+                Op::Stale(k) => {
+                    let (wk, t, a) = granted[k % granted.len()].clone();
+                    let current = s.state().tasks.get(&t).map(|r| (r.attempt, matches!(&r.state, TaskState::Leased { worker, .. } if *worker == wk)));
+                    if current.is_some_and(|(cur, held)| cur != a || !held) {
+                        let before = s.state().clone();
+                        let (r, _) = s.handle(now, report(&wk, &t, a, done(&t)));
+                        prop_assert!(matches!(r, Reply::Ack(Ack::Refused(_))));
+                        prop_assert_eq!(s.state(), &before);
+                    }
+                }
+                Op::Tick(dt) => { now += u64::from(dt); s.handle(now, Event::Tick); }
+                Op::Restart => {
+                    let bytes = serde_json::to_vec(s.state()).expect("serialize");
+                    let state: State = serde_json::from_slice(&bytes).expect("deserialize");
+                    s = Scheduler::restore(config.clone(), state, now);
+                }
+                Op::Resubmit(v) => {
+                    let mut sp = spec("p", 3, 2);
+                    if v == 1 { sp.stages[1].params.insert("v".into(), toml::Value::Integer(i64::from(v))); }
+                    s.handle(now, Event::Submit(sp));
+                }
+            }
+            for t in s.state().tasks.values() {
+                let prev = attempts.insert(t.id.clone(), t.attempt).unwrap_or(0);
+                prop_assert!(t.attempt >= prev, "attempts of {} went from {} to {}", t.id, prev, t.attempt);
+                if let Some(c) = completed.get(&t.id) {
+                    prop_assert_eq!(&t.state, c, "completed task {} changed", t.id);
+                } else if matches!(t.state, TaskState::Completed { .. }) {
+                    completed.insert(t.id.clone(), t.state.clone());
+                }
+            }
+        }
+        drain(&mut s, now);
+        let rev = s.state().pipelines["p"].revision;
+        for t in s.state().tasks.values() {
+            prop_assert!(t.state.is_terminal(), "{} ended {:?}", t.id, t.state);
+            if t.id.revision == rev {
+                prop_assert!(matches!(t.state, TaskState::Completed { .. } | TaskState::Failed { .. }), "{} {:?}", t.id, t.state);
+            }
+        }
+    }
+}
