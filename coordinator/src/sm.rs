@@ -102,9 +102,6 @@ pub struct TaskRec {
     pub key: Option<TaskKey>,
     /// Input artifacts.
     pub inputs: Vec<ArtifactId>,
-    /// Last reported progress (not persisted across restarts).
-    #[serde(skip)]
-    pub progress: f64,
 }
 
 /// One pipeline.
@@ -246,6 +243,8 @@ pub struct Scheduler {
     state: State,
     workers: BTreeMap<String, WorkerRec>,
     leases: BTreeMap<String, BTreeSet<TaskId>>,
+    /// Last reported progress of leased tasks; ephemeral, like the workers.
+    progress: BTreeMap<TaskId, f64>,
     config: Config,
 }
 
@@ -260,21 +259,28 @@ fn splitmix(x: &mut u64) -> u64 {
 impl Scheduler {
     /// An empty scheduler.
     pub fn new(config: Config) -> Self {
-        Scheduler { state: State { rng: 0x5eed, ..State::default() }, workers: BTreeMap::new(), leases: BTreeMap::new(), config }
+        Scheduler {
+            state: State { rng: 0x5eed, ..State::default() },
+            workers: BTreeMap::new(),
+            leases: BTreeMap::new(),
+            progress: BTreeMap::new(),
+            config,
+        }
     }
 
     /// Restarts from a persisted state at `now_ms`: no worker is known yet, and every live
     /// lease gets a fresh deadline so that a worker that reconnects can keep it.
     pub fn restore(config: Config, mut state: State, now_ms: u64) -> Self {
         let mut leases: BTreeMap<String, BTreeSet<TaskId>> = BTreeMap::new();
-        let timeouts: BTreeMap<TaskId, u64> = state.tasks.keys().map(|id| (id.clone(), timeout_of(&state, id))).collect();
+        let timeouts: BTreeMap<TaskId, u64> =
+            state.tasks.keys().map(|id| (id.clone(), timeout_of(&state, id))).collect();
         for t in state.tasks.values_mut() {
             if let TaskState::Leased { worker, deadline_ms } = &mut t.state {
                 *deadline_ms = now_ms + timeouts.get(&t.id).copied().unwrap_or(10_000);
                 leases.entry(worker.clone()).or_default().insert(t.id.clone());
             }
         }
-        Scheduler { state, workers: BTreeMap::new(), leases, config }
+        Scheduler { state, workers: BTreeMap::new(), leases, progress: BTreeMap::new(), config }
     }
 
     /// The persisted state.
@@ -285,6 +291,11 @@ impl Scheduler {
     /// Live workers.
     pub fn workers(&self) -> &BTreeMap<String, WorkerRec> {
         &self.workers
+    }
+
+    /// Last reported progress of a leased task.
+    pub fn progress(&self, task: &TaskId) -> Option<f64> {
+        self.progress.get(task).copied()
     }
 
     /// Tasks a worker holds.
@@ -319,7 +330,9 @@ impl Scheduler {
                     .tasks
                     .values()
                     .filter_map(|t| match &t.state {
-                        TaskState::Leased { worker, deadline_ms } if *deadline_ms <= now_ms => Some((t.id.clone(), worker.clone())),
+                        TaskState::Leased { worker, deadline_ms } if *deadline_ms <= now_ms => {
+                            Some((t.id.clone(), worker.clone()))
+                        }
                         _ => None,
                     })
                     .collect();
@@ -328,7 +341,12 @@ impl Scheduler {
                         l.remove(id);
                     }
                     let ms = timeout_of(&self.state, id);
-                    self.fail_attempt(id, format!("lease expired: no heartbeat from {worker} for {ms} ms"), now_ms, &mut ch);
+                    self.fail_attempt(
+                        id,
+                        format!("lease expired: no heartbeat from {worker} for {ms} ms"),
+                        now_ms,
+                        &mut ch,
+                    );
                     ch.requeued += 1;
                 }
                 Reply::Done(expired.len())
@@ -370,7 +388,6 @@ impl Scheduler {
                         last_error: None,
                         key: None,
                         inputs: Vec::new(),
-                        progress: 0.0,
                     },
                 );
             }
@@ -388,13 +405,21 @@ impl Scheduler {
         self.state
             .tasks
             .values()
-            .filter(|t| t.id.pipeline == pipeline && t.id.revision == rev && matches!(t.state, TaskState::Completed { cached: true, .. }))
+            .filter(|t| {
+                t.id.pipeline == pipeline
+                    && t.id.revision == rev
+                    && matches!(t.state, TaskState::Completed { cached: true, .. })
+            })
             .count()
     }
 
     /// Tasks of the current revision of `pipeline`, stage `stage`.
     fn stage_tasks(&self, pipeline: &str, revision: u32, stage: &str) -> Vec<&TaskRec> {
-        self.state.tasks.values().filter(|t| t.id.pipeline == pipeline && t.id.revision == revision && t.id.stage == stage).collect()
+        self.state
+            .tasks
+            .values()
+            .filter(|t| t.id.pipeline == pipeline && t.id.revision == revision && t.id.stage == stage)
+            .collect()
     }
 
     /// Unblocks stages whose inputs completed, fails those whose inputs failed, serves
@@ -430,7 +455,13 @@ impl Scheduler {
                     }
                 }
                 for id in blocked {
-                    let key = TaskKey::new(&stage.effect_json(), id.shard, stage.shards, &inputs, &format!("{}/{}", self.config.code_version, stage.kind));
+                    let key = TaskKey::new(
+                        &stage.effect_json(),
+                        id.shard,
+                        stage.shards,
+                        &inputs,
+                        &format!("{}/{}", self.config.code_version, stage.kind),
+                    );
                     let cached = self.state.cache.get(&key).cloned();
                     let Some(t) = self.state.tasks.get_mut(&id) else { continue };
                     if let Some(v) = &verdict {
@@ -497,18 +528,18 @@ impl Scheduler {
         ch.pipelines.insert(pname);
         let Some(t) = self.state.tasks.get_mut(&id) else { return LeaseReply::NoWork };
         t.attempt += 1;
-        t.progress = 0.0;
+        self.progress.insert(id.clone(), 0.0);
         t.state = TaskState::Leased { worker: req.worker.clone(), deadline_ms: now_ms + stage.heartbeat_timeout_ms };
         ch.tasks.insert(id.clone());
         self.leases.entry(req.worker).or_default().insert(id.clone());
-        LeaseReply::Granted(Lease {
+        LeaseReply::Granted(Box::new(Lease {
             task: id,
             attempt: t.attempt,
             shards: stage.shards,
             heartbeat_ms: (stage.heartbeat_timeout_ms / 3).max(50),
             inputs: t.inputs.clone(),
             stage,
-        })
+        }))
     }
 
     /// Checks that `worker` holds the current attempt of `task`.
@@ -534,7 +565,7 @@ impl Scheduler {
             && let TaskState::Leased { deadline_ms, .. } = &mut t.state
         {
             *deadline_ms = now_ms + timeout;
-            t.progress = hb.progress.clamp(0.0, 1.0);
+            self.progress.insert(hb.task.clone(), hb.progress.clamp(0.0, 1.0));
         }
         Ack::Ok
     }
@@ -554,7 +585,7 @@ impl Scheduler {
                         self.state.cache.insert(key.clone(), outputs.clone());
                         ch.cache.insert(key.clone());
                     }
-                    t.progress = 1.0;
+                    self.progress.remove(&r.task);
                     t.state = TaskState::Completed { outputs, cached: false };
                     ch.tasks.insert(r.task.clone());
                 }
@@ -567,7 +598,13 @@ impl Scheduler {
 
     /// An attempt ended badly: retry with backoff, or fail the task and its dependents.
     fn fail_attempt(&mut self, id: &TaskId, error: String, now_ms: u64, ch: &mut Changes) {
-        let retries = self.state.pipelines.get(&id.pipeline).and_then(|p| p.spec.stage(&id.stage)).map(|s| s.retries).unwrap_or(0);
+        let retries = self
+            .state
+            .pipelines
+            .get(&id.pipeline)
+            .and_then(|p| p.spec.stage(&id.stage))
+            .map(|s| s.retries)
+            .unwrap_or(0);
         let (base, cap) = (self.config.backoff_base_ms, self.config.backoff_cap_ms);
         let jitter = splitmix(&mut self.state.rng);
         let Some(t) = self.state.tasks.get_mut(id) else { return };
@@ -633,10 +670,16 @@ impl Scheduler {
         let Some(p) = self.state.pipelines.get(pipeline) else { return Vec::new() };
         let mut out = BTreeSet::new();
         for stage in &p.spec.stages {
-            let ready = self.stage_tasks(pipeline, p.revision, &stage.name).iter().any(|t| matches!(t.state, TaskState::Ready { .. }));
+            let ready = self
+                .stage_tasks(pipeline, p.revision, &stage.name)
+                .iter()
+                .any(|t| matches!(t.state, TaskState::Ready { .. }));
             let served = self.workers.values().any(|w| stage.requires.iter().all(|c| w.capabilities.contains(c)));
             if ready && !served {
-                out.insert(format!("stage `{}` needs a worker with {:?}; no live worker has them", stage.name, stage.requires));
+                out.insert(format!(
+                    "stage `{}` needs a worker with {:?}; no live worker has them",
+                    stage.name, stage.requires
+                ));
             }
         }
         out.into_iter().collect()
@@ -644,5 +687,10 @@ impl Scheduler {
 }
 
 fn timeout_of(state: &State, id: &TaskId) -> u64 {
-    state.pipelines.get(&id.pipeline).and_then(|p| p.spec.stage(&id.stage)).map(|s| s.heartbeat_timeout_ms).unwrap_or(10_000)
+    state
+        .pipelines
+        .get(&id.pipeline)
+        .and_then(|p| p.spec.stage(&id.stage))
+        .map(|s| s.heartbeat_timeout_ms)
+        .unwrap_or(10_000)
 }

@@ -36,7 +36,7 @@ fn req(worker: &str) -> Event {
 
 fn grant(s: &mut Scheduler, now: u64, worker: &str) -> Option<protocol::msg::Lease> {
     match s.handle(now, req(worker)).0 {
-        Reply::Lease(LeaseReply::Granted(l)) => Some(l),
+        Reply::Lease(LeaseReply::Granted(l)) => Some(*l),
         _ => None,
     }
 }
@@ -69,7 +69,10 @@ fn drain(s: &mut Scheduler, mut now: u64) -> u64 {
             }
         }
     }
-    panic!("the pipeline never finished: {:#?}", s.state().tasks.values().filter(|t| !t.state.is_terminal()).collect::<Vec<_>>());
+    panic!(
+        "the pipeline never finished: {:#?}",
+        s.state().tasks.values().filter(|t| !t.state.is_terminal()).collect::<Vec<_>>()
+    );
 }
 
 #[test]
@@ -105,12 +108,21 @@ fn stale_and_foreign_reports_are_refused_and_change_nothing() {
     assert_eq!(ch.stale, 1);
     let (r, _) = s.handle(60_001, report("w3", &l2.task, l2.attempt, done(&l2.task)));
     assert!(matches!(r, Reply::Ack(Ack::Refused(_))));
-    let hb = Heartbeat { worker: "w1".into(), task: l.task.clone(), attempt: l.attempt, progress: 0.5, message: String::new() };
+    let hb = Heartbeat {
+        worker: "w1".into(),
+        task: l.task.clone(),
+        attempt: l.attempt,
+        progress: 0.5,
+        message: String::new(),
+    };
     assert!(matches!(s.handle(60_001, Event::Heartbeat(hb)).0, Reply::Ack(Ack::Refused(_))));
     assert_eq!(s.state(), &before);
     assert_eq!(s.handle(60_002, report("w2", &l2.task, l2.attempt, done(&l2.task))).0, Reply::Ack(Ack::Ok));
     // A duplicate of an accepted completion is refused: no effect recorded twice.
-    assert!(matches!(s.handle(60_003, report("w2", &l2.task, l2.attempt, done(&l2.task))).0, Reply::Ack(Ack::Refused(_))));
+    assert!(matches!(
+        s.handle(60_003, report("w2", &l2.task, l2.attempt, done(&l2.task))).0,
+        Reply::Ack(Ack::Refused(_))
+    ));
 }
 
 #[test]
@@ -129,7 +141,11 @@ fn a_lost_worker_requeues_with_backoff_until_the_retry_limit_then_fails_dependen
     let a = s.state().tasks.values().find(|t| t.id.stage == "a").expect("a");
     assert!(matches!(&a.state, TaskState::Failed { error } if error.contains("worker w was lost")), "{:?}", a.state);
     let b = s.state().tasks.values().find(|t| t.id.stage == "b").expect("b");
-    assert!(matches!(&b.state, TaskState::Failed { error } if error.contains("input stage `a` failed")), "{:?}", b.state);
+    assert!(
+        matches!(&b.state, TaskState::Failed { error } if error.contains("input stage `a` failed")),
+        "{:?}",
+        b.state
+    );
     // retry-failed brings them back, and is idempotent once they run.
     assert_eq!(s.handle(now, Event::RetryFailed("p".into())).0, Reply::Done(2));
     drain(&mut s, now);
@@ -182,7 +198,12 @@ fn pipelines_share_the_fleet_by_priority_and_capabilities_gate_tasks() {
     }
     assert_eq!((counts["hi"], counts["lo"]), (15, 5), "{counts:?}");
     // A worker without the `test` capability gets nothing, and the status says why.
-    let r = s.handle(2, Event::LeaseRequest(LeaseRequest { worker: "gpu".into(), capabilities: vec![Capability::Gpu], slots: 1 })).0;
+    let r = s
+        .handle(
+            2,
+            Event::LeaseRequest(LeaseRequest { worker: "gpu".into(), capabilities: vec![Capability::Gpu], slots: 1 }),
+        )
+        .0;
     assert_eq!(r, Reply::Lease(LeaseReply::NoWork));
     let mut t = Scheduler::new(Config::default());
     t.handle(0, Event::Submit(spec("p", 1, 0)));

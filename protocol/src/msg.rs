@@ -49,7 +49,9 @@ pub enum WireError {
     #[error("malformed message: {0}")]
     Malformed(String),
     /// A message from another version of gen2act.
-    #[error("message has wire version {got}, this build speaks {WIRE_VERSION}; run the same gen2act version on every host")]
+    #[error(
+        "message has wire version {got}, this build speaks {WIRE_VERSION}; run the same gen2act version on every host"
+    )]
     Version {
         /// The version found.
         got: u32,
@@ -113,7 +115,7 @@ pub struct Lease {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum LeaseReply {
     /// Run this.
-    Granted(Lease),
+    Granted(Box<Lease>),
     /// Nothing to do now; ask again later.
     NoWork,
 }

@@ -109,8 +109,11 @@ impl PipelineSpec {
     /// Reads and checks a spec file.
     pub fn load(path: &Path) -> Result<Self, SpecError> {
         let origin = path.display().to_string();
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| SpecError { origin: origin.clone(), at: String::new(), message: format!("cannot read it: {e}") })?;
+        let text = std::fs::read_to_string(path).map_err(|e| SpecError {
+            origin: origin.clone(),
+            at: String::new(),
+            message: format!("cannot read it: {e}"),
+        })?;
         Self::parse(&text, &origin)
     }
 
@@ -149,7 +152,10 @@ impl PipelineSpec {
                 return Err(format!("stage `{}` has {} shards; use 1 to 100000", s.name, s.shards));
             }
             if s.heartbeat_timeout_ms < 100 {
-                return Err(format!("stage `{}` has heartbeat_timeout_ms {}; use at least 100", s.name, s.heartbeat_timeout_ms));
+                return Err(format!(
+                    "stage `{}` has heartbeat_timeout_ms {}; use at least 100",
+                    s.name, s.heartbeat_timeout_ms
+                ));
             }
         }
         for s in &self.stages {

@@ -1,0 +1,183 @@
+//! Persistence of the scheduler's state behind a small trait, with the sled backend.
+//!
+//! Every state transition is committed in one transaction and flushed before the
+//! coordinator acknowledges it, so a coordinator killed at any moment restarts from its
+//! store with every acknowledged transition (a trial here found sled 0.34.7 lost no
+//! acknowledged write under kill -9 with transactions plus `flush`, and lost most without
+//! the flush).
+
+use std::path::{Path, PathBuf};
+
+use protocol::{TaskId, TaskKey};
+use sled::Transactional;
+
+use crate::sm::{Changes, PipelineRec, State, TaskRec};
+
+/// Store format version.
+pub const STORE_VERSION: u32 = 1;
+
+/// Errors of a store.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// The backend failed.
+    #[error("store at {}: {message}", path.display())]
+    Backend {
+        /// The store's folder.
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
+    /// A record that does not decode (another version, or damage).
+    #[error("store at {}: record {key} does not decode ({message}); it was written by another gen2act version or damaged", path.display())]
+    Corrupt {
+        /// The store's folder.
+        path: PathBuf,
+        /// The record.
+        key: String,
+        /// The decoder's message.
+        message: String,
+    },
+}
+
+/// Where the scheduler's state lives.
+pub trait Store {
+    /// The persisted state, `None` for a new store.
+    fn load(&self) -> Result<Option<State>, StoreError>;
+    /// Durably writes the records `changes` names, as they are in `state`, atomically.
+    fn commit(&mut self, state: &State, changes: &Changes) -> Result<(), StoreError>;
+}
+
+/// An in-memory store, for tests.
+#[derive(Debug, Default, Clone)]
+pub struct MemStore {
+    state: Option<State>,
+    /// Commits so far.
+    pub commits: usize,
+}
+
+impl Store for MemStore {
+    fn load(&self) -> Result<Option<State>, StoreError> {
+        Ok(self.state.clone())
+    }
+
+    fn commit(&mut self, state: &State, changes: &Changes) -> Result<(), StoreError> {
+        if !changes.is_empty() || self.state.is_none() {
+            self.state = Some(state.clone());
+            self.commits += 1;
+        }
+        Ok(())
+    }
+}
+
+/// The sled store: trees `tasks`, `pipelines`, `cache` and `meta`, JSON records.
+#[derive(Debug)]
+pub struct SledStore {
+    path: PathBuf,
+    db: sled::Db,
+    tasks: sled::Tree,
+    pipelines: sled::Tree,
+    cache: sled::Tree,
+    meta: sled::Tree,
+}
+
+fn task_key(id: &TaskId) -> Vec<u8> {
+    enc(id)
+}
+
+fn enc<T: serde::Serialize>(v: &T) -> Vec<u8> {
+    // The record types serialise infallibly (no maps with non-string keys).
+    serde_json::to_vec(v).unwrap_or_default()
+}
+
+impl SledStore {
+    /// Opens (or creates) the store in `path`.
+    pub fn open(path: &Path) -> Result<Self, StoreError> {
+        let err = |e: sled::Error| StoreError::Backend { path: path.to_path_buf(), message: e.to_string() };
+        let db = sled::Config::new().path(path).open().map_err(err)?;
+        let tree = |n: &str| db.open_tree(n).map_err(err);
+        let store = SledStore {
+            path: path.to_path_buf(),
+            tasks: tree("tasks")?,
+            pipelines: tree("pipelines")?,
+            cache: tree("cache")?,
+            meta: tree("meta")?,
+            db,
+        };
+        match store.meta.get("version").map_err(err)? {
+            None => {
+                store.meta.insert("version", serde_json::to_vec(&STORE_VERSION).unwrap_or_default()).map_err(err)?;
+                store.db.flush().map_err(err)?;
+            }
+            Some(v) if v.as_ref() == serde_json::to_vec(&STORE_VERSION).unwrap_or_default().as_slice() => {}
+            Some(v) => {
+                return Err(StoreError::Corrupt {
+                    path: path.to_path_buf(),
+                    key: "meta/version".into(),
+                    message: format!("version {} is not {STORE_VERSION}", String::from_utf8_lossy(&v)),
+                });
+            }
+        }
+        Ok(store)
+    }
+
+    fn backend(&self, message: impl ToString) -> StoreError {
+        StoreError::Backend { path: self.path.clone(), message: message.to_string() }
+    }
+
+    fn decode<T: serde::de::DeserializeOwned>(&self, tree: &str, key: &[u8], value: &[u8]) -> Result<T, StoreError> {
+        serde_json::from_slice(value).map_err(|e| StoreError::Corrupt {
+            path: self.path.clone(),
+            key: format!("{tree}/{}", String::from_utf8_lossy(key)),
+            message: e.to_string(),
+        })
+    }
+}
+
+impl Store for SledStore {
+    fn load(&self) -> Result<Option<State>, StoreError> {
+        let Some(rng) = self.meta.get("rng").map_err(|e| self.backend(e))? else { return Ok(None) };
+        let mut state = State { rng: self.decode("meta", b"rng", &rng)?, ..State::default() };
+        for kv in self.pipelines.iter() {
+            let (k, v) = kv.map_err(|e| self.backend(e))?;
+            let p: PipelineRec = self.decode("pipelines", &k, &v)?;
+            state.pipelines.insert(p.spec.name.clone(), p);
+        }
+        for kv in self.tasks.iter() {
+            let (k, v) = kv.map_err(|e| self.backend(e))?;
+            let t: TaskRec = self.decode("tasks", &k, &v)?;
+            state.tasks.insert(t.id.clone(), t);
+        }
+        for kv in self.cache.iter() {
+            let (k, v) = kv.map_err(|e| self.backend(e))?;
+            let key: TaskKey = self.decode("cache", &k, &k)?;
+            state.cache.insert(key, self.decode("cache", &k, &v)?);
+        }
+        Ok(Some(state))
+    }
+
+    fn commit(&mut self, state: &State, changes: &Changes) -> Result<(), StoreError> {
+        let tasks: Vec<(Vec<u8>, Option<Vec<u8>>)> =
+            changes.tasks.iter().map(|id| (task_key(id), state.tasks.get(id).map(enc))).collect();
+        let pipelines: Vec<(Vec<u8>, Option<Vec<u8>>)> =
+            changes.pipelines.iter().map(|n| (n.as_bytes().to_vec(), state.pipelines.get(n).map(enc))).collect();
+        let cache: Vec<(Vec<u8>, Option<Vec<u8>>)> =
+            changes.cache.iter().map(|k| (enc(k), state.cache.get(k).map(enc))).collect();
+        let rng = enc(&state.rng);
+        (&self.tasks, &self.pipelines, &self.cache, &self.meta)
+            .transaction(|(t, p, c, m)| {
+                for (tree, rows) in [(t, &tasks), (p, &pipelines), (c, &cache)] {
+                    for (k, v) in rows.iter() {
+                        match v {
+                            Some(v) => tree.insert(k.as_slice(), v.as_slice())?,
+                            None => tree.remove(k.as_slice())?,
+                        };
+                    }
+                }
+                m.insert("rng", rng.as_slice())?;
+                Ok::<(), sled::transaction::ConflictableTransactionError<()>>(())
+            })
+            .map_err(|e| self.backend(format!("transaction failed: {e:?}")))?;
+        self.db.flush().map_err(|e| self.backend(e))?;
+        Ok(())
+    }
+}
