@@ -108,7 +108,7 @@ mod tests {
         assert_eq!(k, TaskKey::new("{}", 0, 2, &[y.clone(), x.clone()], "v1"));
         assert_ne!(k, TaskKey::new("{\"a\":1}", 0, 2, &[x.clone(), y.clone()], "v1"));
         assert_ne!(k, TaskKey::new("{}", 1, 2, &[x.clone(), y.clone()], "v1"));
-        assert_ne!(k, TaskKey::new("{}", 0, 2, &[x.clone()], "v1"));
+        assert_ne!(k, TaskKey::new("{}", 0, 2, std::slice::from_ref(&x), "v1"));
         assert_ne!(k, TaskKey::new("{}", 0, 2, &[x, y], "v2"));
     }
 }
