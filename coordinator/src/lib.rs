@@ -1,10 +1,12 @@
 //! The gen2act coordinator: the scheduler of pipelines, stages and tasks as a pure state
-//! machine (`sm`), its persistence behind a store trait with the sled backend (`store`), and,
-//! to come, its Zenoh service and its HTTP side (metrics, dashboard).
+//! machine (`sm`), its persistence behind a store trait with the sled backend (`store`), the
+//! content-addressed artifact store beside it (`blobs`), and, to come, its Zenoh service and
+//! its HTTP side (metrics, dashboard).
 //!
 //! It never links MuJoCo or burn. The state machine performs no I/O and reads no clock:
 //! time is an input, so every interleaving can be tested.
 
+pub mod blobs;
 pub mod sm;
 pub mod store;
 
