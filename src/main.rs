@@ -25,6 +25,18 @@ enum Command {
         #[command(subcommand)]
         command: cmd::bench::BenchCommand,
     },
+    /// Run the coordinator (scheduler, store, Zenoh router) until killed.
+    Coordinator(cmd::cluster::CoordinatorArgs),
+    /// Run a worker daemon until killed.
+    Worker(cmd::cluster::WorkerArgs),
+    /// Submit (or resubmit) a pipeline file.
+    Submit(cmd::cluster::SubmitArgs),
+    /// Pipelines, tasks and workers.
+    Status(cmd::cluster::StatusArgs),
+    /// Cancel a pipeline's unfinished tasks.
+    Cancel(cmd::cluster::PipelineCallArgs),
+    /// Requeue a pipeline's failed tasks.
+    RetryFailed(cmd::cluster::PipelineCallArgs),
     /// Record demonstrations, generate human videos, track points: a paired dataset.
     Datagen(cmd::datagen::DatagenArgs),
     /// The main job on this machine: record demonstrations of every task and write previews.
@@ -37,6 +49,12 @@ fn main() {
         Command::Sim { command } => cmd::sim::run(command),
         Command::Bench { command } => cmd::bench::run(command),
         Command::Datagen(args) => cmd::datagen::run(args),
+        Command::Coordinator(a) => cmd::cluster::coordinator(a),
+        Command::Worker(a) => cmd::cluster::worker(a),
+        Command::Submit(a) => cmd::cluster::submit(a),
+        Command::Status(a) => cmd::cluster::status(a),
+        Command::Cancel(a) => cmd::cluster::cancel(a),
+        Command::RetryFailed(a) => cmd::cluster::retry_failed(a),
         Command::Demo(args) => cmd::demo::run(args),
     };
     if let Err(e) = result {

@@ -7,6 +7,7 @@
 //! time is an input, so every interleaving can be tested.
 
 pub mod blobs;
+pub mod service;
 pub mod sm;
 pub mod store;
 

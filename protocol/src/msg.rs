@@ -36,9 +36,13 @@ pub mod keys {
     pub fn workers(cluster: &str) -> String {
         format!("g2a/{cluster}/workers/*")
     }
-    /// Queryable: artifact chunks.
-    pub fn artifact(cluster: &str, id: &str) -> String {
-        format!("g2a/{cluster}/artifacts/{id}")
+    /// Queryable: artifact uploads.
+    pub fn blob_put(cluster: &str) -> String {
+        format!("g2a/{cluster}/coord/blob/put")
+    }
+    /// Queryable: artifact downloads.
+    pub fn blob_get(cluster: &str) -> String {
+        format!("g2a/{cluster}/coord/blob/get")
     }
 }
 
@@ -216,4 +220,71 @@ mod tests {
         assert_eq!(keys::lease("c1"), "g2a/c1/coord/lease");
         assert_eq!(keys::worker("c1", "w"), "g2a/c1/workers/w");
     }
+}
+
+/// The coordinator's answer to a client call.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum ControlReply {
+    /// Done, with a human-readable line.
+    Ok(String),
+    /// Refused (a wrong token, an unknown pipeline, a bad spec).
+    Refused(String),
+    /// The status asked for.
+    Status(StatusView),
+}
+
+/// One task as `g2a status` shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskView {
+    /// The task.
+    pub task: TaskId,
+    /// State name.
+    pub state: String,
+    /// Attempts so far.
+    pub attempt: u32,
+    /// Worker holding it, if leased.
+    pub worker: Option<String>,
+    /// Last error, if any.
+    pub error: Option<String>,
+    /// Whether its outputs came from the cache.
+    pub cached: bool,
+}
+
+/// One pipeline as `g2a status` shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PipelineView {
+    /// Name.
+    pub name: String,
+    /// Revision.
+    pub revision: u32,
+    /// Task counts by state name.
+    pub counts: std::collections::BTreeMap<String, usize>,
+    /// Why runnable tasks wait, if they do.
+    pub waiting: Vec<String>,
+    /// Its tasks (current revision).
+    pub tasks: Vec<TaskView>,
+}
+
+/// The cluster's status.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StatusView {
+    /// Pipelines, sorted by name.
+    pub pipelines: Vec<PipelineView>,
+    /// Live workers, sorted.
+    pub workers: Vec<String>,
+}
+
+/// Encodes a blob upload: a JSON header line, then the raw bytes.
+pub fn encode_blob(id: &ArtifactId, bytes: &[u8]) -> Vec<u8> {
+    let mut out = encode(id);
+    out.push(b'\n');
+    out.extend_from_slice(bytes);
+    out
+}
+
+/// Decodes a blob upload.
+pub fn decode_blob(payload: &[u8]) -> Result<(ArtifactId, &[u8]), WireError> {
+    let nl = payload.iter().position(|&b| b == b'\n').ok_or_else(|| WireError::Malformed("no blob header".into()))?;
+    let id: ArtifactId = decode(&payload[..nl])?;
+    Ok((id, &payload[nl + 1..]))
 }

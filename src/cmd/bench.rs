@@ -11,6 +11,25 @@ pub enum BenchCommand {
     Expert(ExpertBenchArgs),
     /// Generated human videos per second and tracked points per second.
     Datagen(SimBenchArgs),
+    /// No-op task throughput, lease round trips, artifact transfer rates.
+    Scheduler(SchedulerBenchArgs),
+}
+
+/// `g2a bench scheduler`.
+#[derive(Debug, Args)]
+pub struct SchedulerBenchArgs {
+    /// No-op tasks per run.
+    #[arg(long, default_value_t = 2000)]
+    tasks: u32,
+    /// Worker counts, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,4,16")]
+    workers: Vec<usize>,
+    /// Size of the transferred blob, MiB.
+    #[arg(long, default_value_t = 256)]
+    blob_mib: usize,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
 }
 
 /// `g2a bench expert`.
@@ -72,6 +91,27 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             Ok(())
         }
         BenchCommand::Expert(a) => expert(a),
+        BenchCommand::Scheduler(a) => {
+            eprintln!("benchmarking the scheduler on an in-process loopback cluster...");
+            let (rows, up, down) = super::bench_scheduler::run(a.tasks, &a.workers, a.blob_mib)?;
+            if a.json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(
+                        &serde_json::json!({"runs": rows, "blob_mib": a.blob_mib, "upload_mb_per_sec": up, "download_mb_per_sec": down})
+                    )?
+                );
+            } else {
+                for r in &rows {
+                    println!(
+                        "{:>2} workers: {:>7.0} no-op tasks/s ({} tasks); lease round trip p50 {:.0} us, p99 {:.0} us",
+                        r.workers, r.tasks_per_sec, r.tasks, r.lease_rtt_p50_us, r.lease_rtt_p99_us
+                    );
+                }
+                println!("artifact of {} MiB: upload {up:.0} MB/s, download {down:.0} MB/s", a.blob_mib);
+            }
+            Ok(())
+        }
         BenchCommand::Datagen(a) => {
             let suite = a.suite.load()?;
             eprintln!("benchmarking generation and tracking ({} repeats)...", a.repeats);

@@ -1,0 +1,149 @@
+//! `g2a bench scheduler`: no-op task throughput and lease round trips with 1, 4 and 16
+//! workers, and artifact transfer rates, on an in-process cluster over loopback Zenoh.
+
+use std::time::{Duration, Instant};
+
+use protocol::msg::{self, Control, ControlReply, LeaseRequest, keys};
+use zenoh::Wait;
+
+use super::cluster::{ClusterArgs, client_call};
+
+fn quantile(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(((v.len().saturating_sub(1)) as f64 * q).round() as usize).copied().unwrap_or(f64::NAN)
+}
+
+/// Figures of one worker count.
+#[derive(Debug, serde::Serialize)]
+pub struct Row {
+    /// Workers.
+    pub workers: usize,
+    /// No-op tasks.
+    pub tasks: u32,
+    /// Completed tasks per second.
+    pub tasks_per_sec: f64,
+    /// Lease round trip (NoWork) during the run, median, microseconds.
+    pub lease_rtt_p50_us: f64,
+    /// 99th percentile.
+    pub lease_rtt_p99_us: f64,
+}
+
+/// Runs the benchmark.
+pub fn run(tasks: u32, worker_counts: &[usize], blob_mib: usize) -> anyhow::Result<(Vec<Row>, f64, f64)> {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let store = tempfile::tempdir()?;
+    let cluster = format!("bench-{}", std::process::id());
+    let token = "bench-token".to_string();
+    let service = coordinator::service::Service::start(coordinator::service::ServiceConfig {
+        cluster: cluster.clone(),
+        listen: vec![endpoint.clone()],
+        connect: Vec::new(),
+        store: store.path().to_path_buf(),
+        token: token.clone(),
+        zenoh_config: None,
+        tick_ms: 100,
+        scheduler: coordinator::Config::default(),
+    })?;
+    let args =
+        ClusterArgs { cluster: cluster.clone(), connect: vec![endpoint.clone()], zenoh_config: None, timeout: 10 };
+    let zc = coordinator::service::zenoh_config(None, "client", &[], &args.connect)?;
+    let probe = zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    let mut rows = Vec::new();
+    for (run, &n) in worker_counts.iter().enumerate() {
+        let workers: Vec<worker::Worker> = (0..n)
+            .map(|i| {
+                worker::Worker::start(
+                    worker::WorkerConfig {
+                        cluster: cluster.clone(),
+                        id: format!("bench-{run}-{i}"),
+                        connect: vec![endpoint.clone()],
+                        capabilities: vec![protocol::Capability::Test],
+                        slots: 1,
+                        poll_ms: 5,
+                        link_lease_ms: 1000,
+                        zenoh_config: None,
+                    },
+                    worker::executors::test_executors(),
+                )
+                .map_err(|e| anyhow::anyhow!("{e}"))
+            })
+            .collect::<anyhow::Result<_>>()?;
+        let name = format!("noop{run}");
+        // The run number in the params keeps runs from being served from each other's cache.
+        let spec = protocol::PipelineSpec::parse(
+            &format!(
+                "name = \"{name}\"\n[[stages]]\nname = \"a\"\nkind = \"echo\"\nshards = {tasks}\nrequires = [\"test\"]\n[stages.params]\nrun = {run}\n"
+            ),
+            "bench",
+        )?;
+        let start = Instant::now();
+        match client_call(&args, &Control::Submit { token: token.clone(), spec })? {
+            ControlReply::Ok(_) => {}
+            other => anyhow::bail!("submit refused: {other:?}"),
+        }
+        // Probe lease round trips while the workers run (the probe can run nothing).
+        let mut rtts = Vec::new();
+        let req = msg::encode(&LeaseRequest { worker: "probe".into(), capabilities: vec![], slots: 1 });
+        loop {
+            for _ in 0..20 {
+                let t = Instant::now();
+                let replies =
+                    probe.get(keys::lease(&cluster)).payload(req.clone()).timeout(Duration::from_secs(5)).wait();
+                if let Ok(r) = replies
+                    && r.recv().is_ok()
+                {
+                    rtts.push(t.elapsed().as_secs_f64() * 1e6);
+                }
+            }
+            let ControlReply::Status(s) = client_call(&args, &Control::Status { pipeline: Some(name.clone()) })? else {
+                anyhow::bail!("no status")
+            };
+            let done = s.pipelines.first().and_then(|p| p.counts.get("completed")).copied().unwrap_or(0);
+            if done as u32 >= tasks {
+                break;
+            }
+            anyhow::ensure!(start.elapsed() < Duration::from_secs(600), "the benchmark pipeline did not finish");
+        }
+        let secs = start.elapsed().as_secs_f64();
+        rows.push(Row {
+            workers: n,
+            tasks,
+            tasks_per_sec: f64::from(tasks) / secs,
+            lease_rtt_p50_us: quantile(&mut rtts, 0.5),
+            lease_rtt_p99_us: quantile(&mut rtts, 0.99),
+        });
+        for w in workers {
+            w.close();
+        }
+    }
+    // Artifact transfer: one blob up, and back down.
+    let blob: Vec<u8> = (0..blob_mib << 20).map(|i| (i as u32).wrapping_mul(2_654_435_761) as u8).collect();
+    let id = protocol::ArtifactId::of(&blob);
+    let t = Instant::now();
+    let r = probe
+        .get(keys::blob_put(&cluster))
+        .payload(msg::encode_blob(&id, &blob))
+        .timeout(Duration::from_secs(120))
+        .wait();
+    let ok = r
+        .ok()
+        .and_then(|r| r.recv().ok())
+        .and_then(|reply| reply.result().ok().map(|s| s.payload().to_bytes().into_owned()));
+    anyhow::ensure!(ok.is_some_and(|p| msg::decode::<msg::Ack>(&p) == Ok(msg::Ack::Ok)), "blob upload failed");
+    let up = blob.len() as f64 / 1e6 / t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let r = probe.get(keys::blob_get(&cluster)).payload(msg::encode(&id)).timeout(Duration::from_secs(120)).wait();
+    let back = r
+        .ok()
+        .and_then(|r| r.recv().ok())
+        .and_then(|reply| reply.result().ok().map(|s| s.payload().to_bytes().into_owned()));
+    anyhow::ensure!(
+        back.as_ref().is_some_and(|b| protocol::ArtifactId::of(b) == id),
+        "blob download failed or corrupted"
+    );
+    let down = blob.len() as f64 / 1e6 / t.elapsed().as_secs_f64();
+    let _ = probe.close().wait();
+    service.close();
+    Ok((rows, up, down))
+}
