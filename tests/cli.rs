@@ -140,3 +140,17 @@ fn datagen_writes_a_manifest_and_refuses_bad_shares() {
     let o = g2a(&["datagen", "--implausible", "1.5", "--out", out.to_str().expect("utf8")]);
     assert!(!o.status.success() && stderr(&o).contains("--implausible"));
 }
+
+#[test]
+fn shipped_pipeline_examples_parse() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).expect("examples") {
+        let p = e.expect("entry").path();
+        if p.extension().is_some_and(|x| x == "toml") {
+            protocol::PipelineSpec::load(&p).unwrap_or_else(|e| panic!("{e}"));
+            n += 1;
+        }
+    }
+    assert!(n >= 1);
+}
