@@ -6,8 +6,6 @@
 //! tracks), `manifest.json` (written last, atomically: a folder with a manifest is whole).
 
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use serde::{Deserialize, Serialize};
 
@@ -219,52 +217,17 @@ pub fn run(
             source: e,
         })?;
     }
-    let next = AtomicUsize::new(0);
-    let results: Mutex<Vec<PairRecord>> = Mutex::new(Vec::new());
-    let failure: Mutex<Option<SimError>> = Mutex::new(None);
     let gen_config = SimHumanConfig {
         implausible_rate: cfg.implausible_rate,
         width: cfg.record.width,
         height: cfg.record.height,
         ..Default::default()
     };
-    std::thread::scope(|s| {
-        for n in 0..threads.clamp(1, cfg.jobs.len().max(1)) {
-            let (next, results, failure, gen_config) = (&next, &results, &failure, gen_config.clone());
-            let spawned = std::thread::Builder::new().name(format!("g2a-datagen-{n}")).spawn_scoped(s, move || {
-                let mut renderer = None;
-                let mut generator = SimHumanGenerator::new(suite.clone(), gen_config);
-                while let Some(job) = cfg.jobs.get(next.fetch_add(1, Ordering::SeqCst)) {
-                    if failure.lock().map(|f| f.is_some()).unwrap_or(true) {
-                        return;
-                    }
-                    match one(suite, job, cfg, out, &mut renderer, &mut generator) {
-                        Ok(rec) => {
-                            progress(&rec);
-                            if let Ok(mut r) = results.lock() {
-                                r.push(rec);
-                            }
-                        }
-                        Err(e) => {
-                            if let Ok(mut f) = failure.lock() {
-                                f.get_or_insert(e);
-                            }
-                            return;
-                        }
-                    }
-                }
-            });
-            if let Err(e) = spawned
-                && let Ok(mut f) = failure.lock()
-            {
-                f.get_or_insert(SimError::Render(format!("could not start a datagen thread: {e}")));
-            }
-        }
-    });
-    if let Some(e) = failure.into_inner().ok().flatten() {
-        return Err(e);
-    }
-    let mut pairs = results.into_inner().unwrap_or_default();
+    let init = || (None, SimHumanGenerator::new(suite.clone(), gen_config.clone()));
+    let work = |(renderer, generator): &mut (Option<crate::render::Renderer>, SimHumanGenerator), job: &EpisodeJob| {
+        one(suite, job, cfg, out, renderer, generator)
+    };
+    let mut pairs = crate::pool::run_jobs(&cfg.jobs, threads, "g2a-datagen", &init, &work, progress)?;
     pairs.sort_by(|a, b| (&a.split, &a.task, a.seed, &a.operator).cmp(&(&b.split, &b.task, b.seed, &b.operator)));
     let probe = SimHumanGenerator::new(suite.clone(), SimHumanConfig::default());
     let manifest = Manifest {

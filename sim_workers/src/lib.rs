@@ -15,6 +15,7 @@ pub mod human;
 pub mod lk;
 pub mod operator;
 pub mod pair;
+mod pool;
 pub mod preview;
 pub mod record;
 pub mod render;

@@ -2,8 +2,6 @@
 //! thread, threads named `g2a-sim-N`).
 
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use crate::env::{EndReason, Env};
@@ -201,53 +199,12 @@ pub fn record_many(
         path: out_dir.to_path_buf(),
         source: e,
     })?;
-    let next = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<Recorded>>> = Mutex::new(vec![None; jobs.len()]);
-    let failure: Mutex<Option<SimError>> = Mutex::new(None);
-    let threads = threads.clamp(1, jobs.len().max(1));
-    std::thread::scope(|s| {
-        for n in 0..threads {
-            let (next, results, failure) = (&next, &results, &failure);
-            let spawned = std::thread::Builder::new().name(format!("g2a-sim-{n}")).spawn_scoped(s, move || {
-                let mut renderer = None;
-                loop {
-                    if failure.lock().map(|f| f.is_some()).unwrap_or(true) {
-                        return;
-                    }
-                    let i = next.fetch_add(1, Ordering::SeqCst);
-                    let Some(job) = jobs.get(i) else { return };
-                    let outcome = (|| {
-                        let mut op = job.operator.build(job.seed);
-                        let (episode, timing) = run_episode(suite, job, op.as_mut(), &mut renderer, settings)?;
-                        let path = out_dir.join(job.file_name());
-                        episode.write(&path)?;
-                        Ok::<_, SimError>(Recorded { job: job.clone(), path, result: episode.result, timing })
-                    })();
-                    match outcome {
-                        Ok(rec) => {
-                            progress(&rec);
-                            if let Ok(mut r) = results.lock() {
-                                r[i] = Some(rec);
-                            }
-                        }
-                        Err(e) => {
-                            if let Ok(mut f) = failure.lock() {
-                                f.get_or_insert(e);
-                            }
-                            return;
-                        }
-                    }
-                }
-            });
-            if let Err(e) = spawned
-                && let Ok(mut f) = failure.lock()
-            {
-                f.get_or_insert(SimError::Render(format!("could not start a simulation thread: {e}")));
-            }
-        }
-    });
-    if let Some(e) = failure.into_inner().ok().flatten() {
-        return Err(e);
-    }
-    Ok(results.into_inner().unwrap_or_default().into_iter().flatten().collect())
+    let work = |renderer: &mut Option<Renderer>, job: &EpisodeJob| {
+        let mut op = job.operator.build(job.seed);
+        let (episode, timing) = run_episode(suite, job, op.as_mut(), renderer, settings)?;
+        let path = out_dir.join(job.file_name());
+        episode.write(&path)?;
+        Ok(Recorded { job: job.clone(), path, result: episode.result, timing })
+    };
+    crate::pool::run_jobs(jobs, threads, "g2a-sim", &|| None, &work, progress)
 }
