@@ -152,78 +152,106 @@ pub(crate) fn json<T: Serialize>(v: &T) -> Vec<u8> {
     serde_json::to_vec(v).unwrap_or_default()
 }
 
+/// An MCAP file being written: JSON channels with JSON schemas, zstd chunks, sequence
+/// numbers. Shared by episodes and pair files.
+pub(crate) struct McapOut {
+    w: mcap::Writer<Cursor<Vec<u8>>>,
+    image_schema: u16,
+    seq: u32,
+    path: PathBuf,
+}
+
+impl McapOut {
+    /// Starts a file in memory; `path` names it in errors.
+    pub(crate) fn new(library: &str, path: &Path) -> Result<Self, SimError> {
+        let err = mcap_err(path);
+        let opts = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .profile("")
+            .library(library)
+            .compression_threads(0);
+        let mut w = opts.create(Cursor::new(Vec::new())).map_err(&err)?;
+        let image_schema =
+            w.add_schema("foxglove.CompressedImage", "jsonschema", IMAGE_SCHEMA.as_bytes()).map_err(&err)?;
+        Ok(McapOut { w, image_schema, seq: 0, path: path.to_path_buf() })
+    }
+
+    /// A channel of `foxglove.CompressedImage` messages.
+    pub(crate) fn image_channel(&mut self, topic: &str) -> Result<u16, SimError> {
+        self.w.add_channel(self.image_schema, topic, "json", &BTreeMap::new()).map_err(mcap_err(&self.path))
+    }
+
+    /// A channel of JSON messages whose schema is titled `title`.
+    pub(crate) fn json_channel(&mut self, topic: &str, title: &str) -> Result<u16, SimError> {
+        let err = mcap_err(&self.path);
+        let s = self.w.add_schema(title, "jsonschema", schema_for(title).as_bytes()).map_err(&err)?;
+        self.w.add_channel(s, topic, "json", &BTreeMap::new()).map_err(&err)
+    }
+
+    /// Writes one message at `t_ns`.
+    pub(crate) fn put(&mut self, channel_id: u16, t_ns: u64, data: &[u8]) -> Result<(), SimError> {
+        self.seq += 1;
+        let header =
+            mcap::records::MessageHeader { channel_id, sequence: self.seq, log_time: t_ns, publish_time: t_ns };
+        self.w.write_to_known_channel(&header, data).map_err(mcap_err(&self.path))
+    }
+
+    /// Writes a metadata record.
+    pub(crate) fn metadata(&mut self, name: &str, metadata: BTreeMap<String, String>) -> Result<(), SimError> {
+        self.w.write_metadata(&mcap::records::Metadata { name: name.into(), metadata }).map_err(mcap_err(&self.path))
+    }
+
+    /// Finishes the file and returns its bytes.
+    pub(crate) fn finish(mut self) -> Result<Vec<u8>, SimError> {
+        self.w.finish().map_err(mcap_err(&self.path))?;
+        Ok(self.w.into_inner().into_inner())
+    }
+}
+
 impl Episode {
     /// The MCAP bytes of this episode.
     pub fn to_mcap(&self, path_for_errors: &Path) -> Result<Vec<u8>, SimError> {
-        let err = mcap_err(path_for_errors);
-        let mut buf = Cursor::new(Vec::new());
-        {
-            let opts = mcap::WriteOptions::new()
-                .compression(Some(mcap::Compression::Zstd))
-                .profile("")
-                .library(LIBRARY)
-                .compression_threads(0);
-            let mut w = opts.create(&mut buf).map_err(&err)?;
-            let img_schema =
-                w.add_schema("foxglove.CompressedImage", "jsonschema", IMAGE_SCHEMA.as_bytes()).map_err(&err)?;
-            let none = BTreeMap::new();
-            let ch = |w: &mut mcap::Writer<_>, topic: &str, title: &str| -> Result<u16, SimError> {
-                let s = w.add_schema(title, "jsonschema", schema_for(title).as_bytes()).map_err(&err)?;
-                w.add_channel(s, topic, "json", &none).map_err(&err)
-            };
-            let first = w.add_channel(img_schema, "/camera/first_frame", "json", &none).map_err(&err)?;
-            let front = w.add_channel(img_schema, "/camera/front", "json", &none).map_err(&err)?;
-            let info = ch(&mut w, "/episode/info", "gen2act.EpisodeInfo")?;
-            let state = ch(&mut w, "/robot/state", "gen2act.RobotState")?;
-            let poses = ch(&mut w, "/scene/poses", "gen2act.BodyPoses")?;
-            let action = ch(&mut w, "/action", "gen2act.Action")?;
-            let result = ch(&mut w, "/episode/result", "gen2act.EpisodeResult")?;
-            let mut seq = 0u32;
-            let mut put = |w: &mut mcap::Writer<_>, channel_id: u16, t: u64, data: &[u8]| -> Result<(), SimError> {
-                seq += 1;
-                w.write_to_known_channel(
-                    &mcap::records::MessageHeader { channel_id, sequence: seq, log_time: t, publish_time: t },
-                    data,
-                )
-                .map_err(&err)
-            };
-            let hz = self.info.control_hz;
-            let image = |f: &Frame, t: u64| image_message(f, t, "front");
-            put(&mut w, info, 0, &json(&self.info))?;
-            put(&mut w, first, 0, &image(&self.first_frame, 0))?;
-            for (t, f) in self.frames.iter().enumerate() {
-                let at = ns(t, hz);
-                put(&mut w, front, at, &image(f, at))?;
-                if let Some(s) = self.states.get(t) {
-                    put(&mut w, state, at, &json(s))?;
-                }
-                if let Some(p) = self.poses.get(t) {
-                    put(&mut w, poses, at, &json(p))?;
-                }
-                if let Some(a) = self.actions.get(t) {
-                    put(&mut w, action, at, &json(a))?;
-                }
+        let mut out = McapOut::new(LIBRARY, path_for_errors)?;
+        let first = out.image_channel("/camera/first_frame")?;
+        let front = out.image_channel("/camera/front")?;
+        let info = out.json_channel("/episode/info", "gen2act.EpisodeInfo")?;
+        let state = out.json_channel("/robot/state", "gen2act.RobotState")?;
+        let poses = out.json_channel("/scene/poses", "gen2act.BodyPoses")?;
+        let action = out.json_channel("/action", "gen2act.Action")?;
+        let result = out.json_channel("/episode/result", "gen2act.EpisodeResult")?;
+        let hz = self.info.control_hz;
+        out.put(info, 0, &json(&self.info))?;
+        out.put(first, 0, &image_message(&self.first_frame, 0, "front"))?;
+        for (t, f) in self.frames.iter().enumerate() {
+            let at = ns(t, hz);
+            out.put(front, at, &image_message(f, at, "front"))?;
+            if let Some(s) = self.states.get(t) {
+                out.put(state, at, &json(s))?;
             }
-            put(&mut w, result, ns(self.frames.len().saturating_sub(1), hz), &json(&self.result))?;
-            let scene = &self.info.scene;
-            let meta: BTreeMap<String, String> = [
-                ("task", scene.task.clone()),
-                ("split", scene.split.to_string()),
-                ("seed", scene.seed.to_string()),
-                ("instruction", scene.instruction.clone()),
-                ("operator", self.info.operator.clone()),
-                ("success", self.result.success.to_string()),
-                ("steps", self.result.steps.to_string()),
-                ("format_version", FORMAT_VERSION.to_string()),
-            ]
-            .into_iter()
-            .map(|(k, v)| (k.to_string(), v))
-            .collect();
-            w.write_metadata(&mcap::records::Metadata { name: "gen2act.episode".into(), metadata: meta })
-                .map_err(&err)?;
-            w.finish().map_err(&err)?;
+            if let Some(p) = self.poses.get(t) {
+                out.put(poses, at, &json(p))?;
+            }
+            if let Some(a) = self.actions.get(t) {
+                out.put(action, at, &json(a))?;
+            }
         }
-        Ok(buf.into_inner())
+        out.put(result, ns(self.frames.len().saturating_sub(1), hz), &json(&self.result))?;
+        let scene = &self.info.scene;
+        let meta: BTreeMap<String, String> = [
+            ("task", scene.task.clone()),
+            ("split", scene.split.to_string()),
+            ("seed", scene.seed.to_string()),
+            ("instruction", scene.instruction.clone()),
+            ("operator", self.info.operator.clone()),
+            ("success", self.result.success.to_string()),
+            ("steps", self.result.steps.to_string()),
+            ("format_version", FORMAT_VERSION.to_string()),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        out.metadata("gen2act.episode", meta)?;
+        out.finish()
     }
 
     /// Writes the episode to `path` atomically.

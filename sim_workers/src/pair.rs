@@ -2,13 +2,11 @@
 //! its point tracks tau_g, the robot video's tracks tau_r, and the link to the episode's
 //! MCAP (by file name and BLAKE3 hash). One MCAP file per pair, written atomically.
 
-use std::collections::BTreeMap;
-use std::io::Cursor;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::episode::{IMAGE_SCHEMA, decode_image, image_message, json, mcap_err, ns, schema_for};
+use crate::episode::{McapOut, decode_image, image_message, json, ns};
 use crate::error::SimError;
 use crate::human::Plausibility;
 use crate::preview::write_atomic;
@@ -75,45 +73,21 @@ pub struct Pair {
 impl Pair {
     /// Writes the pair to `path` atomically.
     pub fn write(&self, path: &Path) -> Result<(), SimError> {
-        let err = mcap_err(path);
-        let mut buf = Cursor::new(Vec::new());
-        {
-            let opts = mcap::WriteOptions::new()
-                .compression(Some(mcap::Compression::Zstd))
-                .profile("")
-                .library("gen2act-pair");
-            let mut w = opts.create(&mut buf).map_err(&err)?;
-            let none = BTreeMap::new();
-            let img = w.add_schema("foxglove.CompressedImage", "jsonschema", IMAGE_SCHEMA.as_bytes()).map_err(&err)?;
-            let video = w.add_channel(img, "/human/video", "json", &none).map_err(&err)?;
-            let mut ch = |topic: &str, title: &str| -> Result<u16, SimError> {
-                let s = w.add_schema(title, "jsonschema", schema_for(title).as_bytes()).map_err(&err)?;
-                w.add_channel(s, topic, "json", &none).map_err(&err)
-            };
-            let info = ch("/human/generation", "gen2act.GenerationInfo")?;
-            let link = ch("/pair/episode", "gen2act.EpisodeLink")?;
-            let tg = ch("/tracks/tau_g", "gen2act.QueryTracks")?;
-            let trr = ch("/tracks/tau_r", "gen2act.QueryTracks")?;
-            let mut seq = 0u32;
-            let mut put = |w: &mut mcap::Writer<_>, channel_id: u16, t: u64, data: &[u8]| -> Result<(), SimError> {
-                seq += 1;
-                w.write_to_known_channel(
-                    &mcap::records::MessageHeader { channel_id, sequence: seq, log_time: t, publish_time: t },
-                    data,
-                )
-                .map_err(&err)
-            };
-            put(&mut w, info, 0, &json(&self.info))?;
-            put(&mut w, link, 0, &json(&self.episode))?;
-            for (k, f) in self.frames.iter().enumerate() {
-                let t = ns(k, self.info.fps);
-                put(&mut w, video, t, &image_message(f, t, "human"))?;
-            }
-            put(&mut w, tg, 0, &json(&self.tau_g))?;
-            put(&mut w, trr, 0, &json(&self.tau_r))?;
-            w.finish().map_err(&err)?;
+        let mut out = McapOut::new("gen2act-pair", path)?;
+        let video = out.image_channel("/human/video")?;
+        let info = out.json_channel("/human/generation", "gen2act.GenerationInfo")?;
+        let link = out.json_channel("/pair/episode", "gen2act.EpisodeLink")?;
+        let tau_g = out.json_channel("/tracks/tau_g", "gen2act.QueryTracks")?;
+        let tau_r = out.json_channel("/tracks/tau_r", "gen2act.QueryTracks")?;
+        out.put(info, 0, &json(&self.info))?;
+        out.put(link, 0, &json(&self.episode))?;
+        for (k, f) in self.frames.iter().enumerate() {
+            let t = ns(k, self.info.fps);
+            out.put(video, t, &image_message(f, t, "human"))?;
         }
-        write_atomic(path, &buf.into_inner())
+        out.put(tau_g, 0, &json(&self.tau_g))?;
+        out.put(tau_r, 0, &json(&self.tau_r))?;
+        write_atomic(path, &out.finish()?)
     }
 
     /// Reads a pair written by [`Pair::write`].
