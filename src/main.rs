@@ -37,6 +37,13 @@ enum Command {
     Cancel(cmd::cluster::PipelineCallArgs),
     /// Requeue a pipeline's failed tasks.
     RetryFailed(cmd::cluster::PipelineCallArgs),
+    /// Live workers and their leases.
+    Workers(cmd::cluster::WorkersArgs),
+    /// Stored artifacts: list, download, garbage-collect.
+    Artifacts {
+        #[command(subcommand)]
+        command: cmd::cluster::ArtifactsCommand,
+    },
     /// Record demonstrations, generate human videos, track points: a paired dataset.
     Datagen(cmd::datagen::DatagenArgs),
     /// The main job on this machine: record demonstrations of every task and write previews.
@@ -55,6 +62,8 @@ fn main() {
         Command::Status(a) => cmd::cluster::status(a),
         Command::Cancel(a) => cmd::cluster::cancel(a),
         Command::RetryFailed(a) => cmd::cluster::retry_failed(a),
+        Command::Workers(a) => cmd::cluster::workers(a),
+        Command::Artifacts { command } => cmd::cluster::artifacts(command),
         Command::Demo(args) => cmd::demo::run(args),
     };
     if let Err(e) = result {

@@ -247,6 +247,28 @@ fn resubmission_is_served_from_the_cache_and_tokens_are_checked() {
     assert!(e.contains("wrong cluster token") && !e.contains("wrong-token"), "{e}");
     let o = c.g2a(&["cancel", "nope", "--token", TOKEN]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("nope"));
+
+    // Artifacts: 5 outputs of `a`, and one `b` output per revision.
+    let o = c.g2a(&["artifacts", "ls", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let list: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    let list = list.as_array().expect("list");
+    assert_eq!(list.len(), 7, "{list:?}");
+    let id = list[0]["id"].as_str().expect("id").to_string();
+    let out = c.store.path().join("got.bin");
+    let o = c.g2a(&["artifacts", "get", &id, "--out", out.to_str().expect("utf8")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(protocol::ArtifactId::of(&std::fs::read(&out).expect("read")).to_string(), id);
+    // Everything is still referenced (both revisions' tasks are kept), so gc keeps it all.
+    let o = c.g2a(&["artifacts", "gc", "--token", TOKEN]);
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("removed 0 artifacts"),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    let o = c.g2a(&["workers", "--json"]);
+    let workers: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    assert!(workers.as_array().expect("workers").iter().any(|w| w["worker"] == "w"), "{workers}");
 }
 
 #[test]

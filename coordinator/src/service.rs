@@ -165,6 +165,7 @@ impl Service {
         // Request/reply endpoints: each decodes, applies, replies.
         type Handler = Box<dyn Fn(&Arc<Mutex<Core>>, &[u8]) -> Vec<u8> + Send>;
         let token = cfg.token.clone();
+        let control_blobs = blobs.clone();
         let handlers: Vec<(String, Handler)> = vec![
             (
                 keys::lease(c),
@@ -184,7 +185,7 @@ impl Service {
                 Box::new(|core, p| ack_call(core, msg::decode::<msg::Heartbeat>(p).map(Event::Heartbeat))),
             ),
             (keys::report(c), Box::new(|core, p| ack_call(core, msg::decode::<msg::Report>(p).map(Event::Report)))),
-            (keys::control(c), Box::new(move |core, p| msg::encode(&control(core, &token, p)))),
+            (keys::control(c), Box::new(move |core, p| msg::encode(&control(core, &control_blobs, &token, p)))),
         ];
         for (key, handler) in handlers {
             let q = session.declare_queryable(&key).wait().map_err(zerr)?;
@@ -321,7 +322,7 @@ fn ack_call(core: &Arc<Mutex<Core>>, event: Result<Event, msg::WireError>) -> Ve
     }
 }
 
-fn control(core: &Arc<Mutex<Core>>, token: &str, payload: &[u8]) -> ControlReply {
+fn control(core: &Arc<Mutex<Core>>, blobs: &BlobStore, token: &str, payload: &[u8]) -> ControlReply {
     let call = match msg::decode::<Control>(payload) {
         Ok(c) => c,
         Err(e) => return ControlReply::Refused(e.to_string()),
@@ -340,6 +341,34 @@ fn control(core: &Arc<Mutex<Core>>, token: &str, payload: &[u8]) -> ControlReply
             return match core.lock() {
                 Ok(c) => ControlReply::Status(c.status(pipeline.as_deref())),
                 Err(_) => ControlReply::Refused("coordinator state is poisoned".into()),
+            };
+        }
+        Control::Workers => {
+            return match core.lock() {
+                Ok(c) => {
+                    ControlReply::Workers(c.sched.workers().keys().map(|w| (w.clone(), c.sched.leases_of(w))).collect())
+                }
+                Err(_) => ControlReply::Refused("coordinator state is poisoned".into()),
+            };
+        }
+        Control::Artifacts => {
+            return match blobs.list() {
+                Ok(list) => ControlReply::Artifacts(list),
+                Err(e) => ControlReply::Refused(e.to_string()),
+            };
+        }
+        Control::ArtifactGc { token: t } => {
+            if let Err(r) = checked(&t) {
+                return r;
+            }
+            // Hold the state lock so no task completes between reading references and removing.
+            let Ok(c) = core.lock() else { return ControlReply::Refused("coordinator state is poisoned".into()) };
+            return match blobs.gc(&crate::blobs::referenced(c.sched.state())) {
+                Ok(r) => ControlReply::Ok(format!(
+                    "removed {} artifacts ({} bytes), kept {}",
+                    r.removed, r.bytes_freed, r.kept
+                )),
+                Err(e) => ControlReply::Refused(e.to_string()),
             };
         }
         Control::Submit { token: t, spec } => checked(&t).map(|()| Event::Submit(spec)),

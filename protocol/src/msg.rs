@@ -199,6 +199,15 @@ pub enum Control {
         /// One pipeline, or all.
         pipeline: Option<String>,
     },
+    /// The live workers and their leases.
+    Workers,
+    /// The stored artifacts.
+    Artifacts,
+    /// Remove the artifacts nothing references.
+    ArtifactGc {
+        /// Cluster token.
+        token: String,
+    },
 }
 
 #[cfg(test)]
@@ -231,6 +240,10 @@ pub enum ControlReply {
     Refused(String),
     /// The status asked for.
     Status(StatusView),
+    /// Live workers: (id, leases held), sorted.
+    Workers(Vec<(String, usize)>),
+    /// Stored artifacts: (id, size in bytes), sorted.
+    Artifacts(Vec<(ArtifactId, u64)>),
 }
 
 /// One task as `g2a status` shows it.

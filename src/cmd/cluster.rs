@@ -202,7 +202,7 @@ fn expect_ok(r: ControlReply) -> anyhow::Result<()> {
             Ok(())
         }
         ControlReply::Refused(m) => bail!("refused: {m}"),
-        ControlReply::Status(_) => bail!("unexpected status reply"),
+        other => bail!("unexpected reply {other:?}"),
     }
 }
 
@@ -265,4 +265,109 @@ pub fn status(a: StatusArgs) -> anyhow::Result<()> {
     println!("{t}");
     println!("workers: {}", if s.workers.is_empty() { "none".to_string() } else { s.workers.join(", ") });
     Ok(())
+}
+
+/// `g2a workers`.
+#[derive(Debug, Args)]
+pub struct WorkersArgs {
+    #[command(flatten)]
+    cluster: ClusterArgs,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// `g2a workers`.
+pub fn workers(a: WorkersArgs) -> anyhow::Result<()> {
+    let ControlReply::Workers(list) = client_call(&a.cluster, &Control::Workers)? else { bail!("unexpected reply") };
+    if a.json {
+        let rows: Vec<_> = list.iter().map(|(w, n)| serde_json::json!({"worker": w, "leases": n})).collect();
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    let mut t = Table::new();
+    t.load_preset(UTF8_FULL_CONDENSED).set_header(["worker", "leases"]);
+    for (w, n) in &list {
+        t.add_row([w.clone(), n.to_string()]);
+    }
+    println!("{t}");
+    Ok(())
+}
+
+/// `g2a artifacts ...`.
+#[derive(Debug, clap::Subcommand)]
+pub enum ArtifactsCommand {
+    /// List stored artifacts.
+    Ls {
+        #[command(flatten)]
+        cluster: ClusterArgs,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Download one artifact (checked against its id).
+    Get {
+        /// Artifact id (64 hex digits).
+        id: String,
+        /// Output file.
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        cluster: ClusterArgs,
+    },
+    /// Remove the artifacts nothing references.
+    Gc {
+        #[command(flatten)]
+        cluster: ClusterArgs,
+        /// Cluster token.
+        #[arg(long, env = "G2A_TOKEN", hide_env_values = true)]
+        token: String,
+    },
+}
+
+/// Runs `g2a artifacts ...`.
+pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
+    match cmd {
+        ArtifactsCommand::Ls { cluster, json } => {
+            let ControlReply::Artifacts(list) = client_call(&cluster, &Control::Artifacts)? else {
+                bail!("unexpected reply")
+            };
+            if json {
+                let rows: Vec<_> = list.iter().map(|(id, n)| serde_json::json!({"id": id, "size_bytes": n})).collect();
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                for (id, n) in &list {
+                    println!("{id}  {n:>12} bytes");
+                }
+                println!("{} artifacts", list.len());
+            }
+            Ok(())
+        }
+        ArtifactsCommand::Get { id, out, cluster } => {
+            let id = protocol::ArtifactId::try_from(id).map_err(|e| anyhow::anyhow!(e))?;
+            let zc =
+                coordinator::service::zenoh_config(cluster.zenoh_config.as_ref(), "client", &[], &cluster.connect)?;
+            let session = zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+            let replies = session
+                .get(keys::blob_get(&cluster.cluster))
+                .payload(msg::encode(&id))
+                .timeout(Duration::from_secs(cluster.timeout.max(30)))
+                .wait()
+                .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+            let bytes = replies
+                .recv_timeout(Duration::from_secs(cluster.timeout.max(30)))
+                .ok()
+                .flatten()
+                .and_then(|r| r.result().ok().map(|s| s.payload().to_bytes().into_owned()));
+            let _ = session.close().wait();
+            let Some(bytes) = bytes else { bail!("no coordinator answered at {}", cluster.connect.join(", ")) };
+            if protocol::ArtifactId::of(&bytes) != id {
+                bail!("artifact {id} is not available: {}", String::from_utf8_lossy(&bytes[..bytes.len().min(200)]));
+            }
+            sim_workers::preview::write_atomic(&out, &bytes)?;
+            println!("wrote {} ({} bytes)", out.display(), bytes.len());
+            Ok(())
+        }
+        ArtifactsCommand::Gc { cluster, token } => expect_ok(client_call(&cluster, &Control::ArtifactGc { token })?),
+    }
 }
