@@ -144,13 +144,7 @@ fn expert(a: ExpertBenchArgs) -> anyhow::Result<()> {
     let suite = a.suite.load()?;
     let op = if a.teleop { sim_workers::OperatorKind::Teleop } else { sim_workers::OperatorKind::Expert };
     let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-    let bar = indicatif::ProgressBar::new(a.seeds * suite.tasks.len() as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} {msg} [{bar:30}] {pos}/{len} episodes (eta {eta})")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
-    bar.set_message(op.as_str());
+    let bar = super::progress_bar(a.seeds * suite.tasks.len() as u64, op.as_str(), "episodes");
     let start = std::time::Instant::now();
     let rows = sim_workers::bench::operator_success(&suite, 0..a.seeds, op, threads, &|| bar.inc(1))?;
     bar.finish_and_clear();

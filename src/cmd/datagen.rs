@@ -5,7 +5,6 @@ use std::path::PathBuf;
 
 use clap::Args;
 use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
-use indicatif::{ProgressBar, ProgressStyle};
 use sim_workers::datagen::{DatagenConfig, jobs_for};
 use sim_workers::{RecordSettings, RenderQuality, Split};
 
@@ -79,12 +78,7 @@ pub fn run(a: DatagenArgs) -> anyhow::Result<()> {
         object_share: a.object_share,
     };
     let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-    let bar = ProgressBar::new(cfg.jobs.len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{spinner} datagen [{bar:30}] {pos}/{len} pairs ({per_sec}, eta {eta})")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
+    let bar = super::progress_bar(cfg.jobs.len() as u64, "datagen", "pairs");
     let start = std::time::Instant::now();
     let manifest = sim_workers::datagen::run(&suite, &cfg, &a.out, threads, &|_| bar.inc(1))?;
     bar.finish_and_clear();

@@ -60,7 +60,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         queries: 128,
         object_share: 0.5,
     };
-    let bar = indicatif::ProgressBar::new(cfg.jobs.len() as u64);
+    let bar = super::progress_bar(cfg.jobs.len() as u64, "datagen", "pairs");
     let manifest = sim_workers::datagen::run(&suite, &cfg, &dataset, threads, &|_| bar.inc(1))?;
     bar.finish_and_clear();
     let mut shown = std::collections::BTreeSet::new();

@@ -6,3 +6,13 @@ pub mod cluster;
 pub mod datagen;
 pub mod demo;
 pub mod sim;
+
+/// A progress bar for `len` items: `what` names the work, `unit` the items.
+pub fn progress_bar(len: u64, what: &str, unit: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len);
+    let template = format!("{{spinner}} {what} [{{bar:30}}] {{pos}}/{{len}} {unit} ({{per_sec}}, eta {{eta}}) {{msg}}");
+    if let Ok(style) = indicatif::ProgressStyle::with_template(&template) {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar
+}

@@ -5,7 +5,6 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use clap::{Args, Subcommand, ValueEnum};
 use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
-use indicatif::{ProgressBar, ProgressStyle};
 use sim_workers::{EpisodeJob, OperatorKind, RecordSettings, RenderQuality, Split, Suite};
 
 /// Subcommands of `g2a sim`.
@@ -368,14 +367,7 @@ pub fn record_jobs(
     settings: RecordSettings,
     threads: usize,
 ) -> anyhow::Result<Vec<sim_workers::Recorded>> {
-    let bar = ProgressBar::new(jobs.len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} recording [{bar:30}] {pos}/{len} episodes ({per_sec}, eta {eta}) {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> "),
-    );
+    let bar = super::progress_bar(jobs.len() as u64, "recording", "episodes");
     let done = std::sync::atomic::AtomicU64::new(0);
     let ok = std::sync::atomic::AtomicU64::new(0);
     let recorded = sim_workers::record_many(suite, jobs, out, settings, threads, &|r| {
