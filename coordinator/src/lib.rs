@@ -12,4 +12,4 @@ pub mod sm;
 pub mod store;
 
 pub use sm::{Changes, Config, Event, Reply, Scheduler, State, TaskRec, TaskState};
-pub use store::{MemStore, SledStore, Store, StoreError};
+pub use store::{SledStore, Store, StoreError};

@@ -120,6 +120,7 @@ impl Core {
                             _ => t.last_error.clone(),
                         },
                         cached: matches!(t.state, TaskState::Completed { cached: true, .. }),
+                        progress: self.sched.progress(&t.id),
                     })
                     .collect();
                 let mut counts = std::collections::BTreeMap::new();

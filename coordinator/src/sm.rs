@@ -295,7 +295,10 @@ impl Scheduler {
 
     /// Last reported progress of a leased task.
     pub fn progress(&self, task: &TaskId) -> Option<f64> {
-        self.progress.get(task).copied()
+        match self.state.tasks.get(task).map(|t| &t.state) {
+            Some(TaskState::Leased { .. }) => self.progress.get(task).copied(),
+            _ => None,
+        }
     }
 
     /// Tasks a worker holds.

@@ -47,28 +47,6 @@ pub trait Store {
     fn commit(&mut self, state: &State, changes: &Changes) -> Result<(), StoreError>;
 }
 
-/// An in-memory store, for tests.
-#[derive(Debug, Default, Clone)]
-pub struct MemStore {
-    state: Option<State>,
-    /// Commits so far.
-    pub commits: usize,
-}
-
-impl Store for MemStore {
-    fn load(&self) -> Result<Option<State>, StoreError> {
-        Ok(self.state.clone())
-    }
-
-    fn commit(&mut self, state: &State, changes: &Changes) -> Result<(), StoreError> {
-        if !changes.is_empty() || self.state.is_none() {
-            self.state = Some(state.clone());
-            self.commits += 1;
-        }
-        Ok(())
-    }
-}
-
 /// The sled store: trees `tasks`, `pipelines`, `cache` and `meta`, JSON records.
 #[derive(Debug)]
 pub struct SledStore {

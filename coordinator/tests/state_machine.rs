@@ -82,7 +82,17 @@ fn a_stage_starts_when_its_inputs_complete_and_gets_their_outputs() {
     let l1 = grant(&mut s, 1, "w").expect("a/0");
     let l2 = grant(&mut s, 1, "w").expect("a/1");
     assert!(grant(&mut s, 1, "w").is_none(), "b must wait for a");
+    let hb = Heartbeat {
+        worker: "w".into(),
+        task: l1.task.clone(),
+        attempt: l1.attempt,
+        progress: 0.5,
+        message: String::new(),
+    };
+    assert_eq!(s.handle(1, Event::Heartbeat(hb)).0, Reply::Ack(Ack::Ok));
+    assert_eq!(s.progress(&l1.task), Some(0.5));
     s.handle(2, report("w", &l1.task, l1.attempt, done(&l1.task)));
+    assert_eq!(s.progress(&l1.task), None, "progress is shown only while leased");
     s.handle(2, report("w", &l2.task, l2.attempt, done(&l2.task)));
     let b = grant(&mut s, 3, "w").expect("b");
     assert_eq!(b.task.stage, "b");

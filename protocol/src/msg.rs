@@ -261,6 +261,8 @@ pub struct TaskView {
     pub error: Option<String>,
     /// Whether its outputs came from the cache.
     pub cached: bool,
+    /// Progress last reported by the worker holding it (0 to 1), if leased.
+    pub progress: Option<f64>,
 }
 
 /// One pipeline as `g2a status` shows it.

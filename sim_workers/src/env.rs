@@ -576,9 +576,4 @@ impl Env {
     pub fn target_body(&self) -> Option<usize> {
         self.spec.target.and_then(|i| self.ids.objects.get(i).copied())
     }
-
-    /// Resting pose of the target object after unstowing, if the task has one.
-    pub fn target_rest(&self) -> Option<[f64; 3]> {
-        self.rest
-    }
 }

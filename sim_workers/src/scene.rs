@@ -679,8 +679,7 @@ fn push_lane(task: &Task) -> Option<[f64; 2]> {
     if task.family != Family::Push {
         return None;
     }
-    let dir = if task.instruction.contains("right") { 1.0 } else { -1.0 };
-    Some([dir * 0.14, 0.0])
+    Some([push_direction(&task.instruction) * 0.14, 0.0])
 }
 
 /// The push direction of a push task (+1 right, -1 left).

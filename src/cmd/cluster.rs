@@ -140,7 +140,8 @@ pub fn coordinator(a: CoordinatorArgs) -> anyhow::Result<()> {
 }
 
 fn wait_for_signal() {
-    // Plain polling of stdin closure is not a signal; sleep until the process is killed.
+    // The daemons run until the process is stopped; every transition is already durable,
+    // so there is nothing to flush on the way out.
     loop {
         std::thread::sleep(Duration::from_secs(3600));
     }
