@@ -33,6 +33,10 @@ enum Command {
     Submit(cmd::cluster::SubmitArgs),
     /// Pipelines, tasks and workers.
     Status(cmd::cluster::StatusArgs),
+    /// Live progress of pipelines until they finish.
+    Watch(cmd::observe::WatchArgs),
+    /// A task's history: attempts, workers, errors, log lines.
+    Logs(cmd::observe::LogsArgs),
     /// Cancel a pipeline's unfinished tasks.
     Cancel(cmd::cluster::PipelineCallArgs),
     /// Requeue a pipeline's failed tasks.
@@ -60,6 +64,8 @@ fn main() {
         Command::Worker(a) => cmd::cluster::worker(a),
         Command::Submit(a) => cmd::cluster::submit(a),
         Command::Status(a) => cmd::cluster::status(a),
+        Command::Watch(a) => cmd::observe::watch(a),
+        Command::Logs(a) => cmd::observe::logs(a),
         Command::Cancel(a) => cmd::cluster::cancel(a),
         Command::RetryFailed(a) => cmd::cluster::retry_failed(a),
         Command::Workers(a) => cmd::cluster::workers(a),

@@ -1,148 +1,12 @@
 //! End-to-end tests of the scheduler over Zenoh: real coordinator and worker processes on
 //! loopback, free ports, multicast scouting off.
 
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-const TOKEN: &str = "test-token-123";
+mod common;
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
-}
-
-struct Cluster {
-    endpoint: String,
-    cluster: String,
-    store: tempfile::TempDir,
-    coordinator: Option<Child>,
-    workers: Vec<Child>,
-}
-
-impl Cluster {
-    fn new(name: &str) -> Self {
-        let mut c = Cluster {
-            endpoint: format!("tcp/127.0.0.1:{}", free_port()),
-            cluster: format!("{name}-{}", std::process::id()),
-            store: tempfile::tempdir().expect("store"),
-            coordinator: None,
-            workers: Vec::new(),
-        };
-        c.start_coordinator();
-        c
-    }
-
-    fn start_coordinator(&mut self) {
-        let child = Command::new(env!("CARGO_BIN_EXE_g2a"))
-            .args(["coordinator", "--cluster", &self.cluster, "--listen", &self.endpoint, "--token", TOKEN, "--store"])
-            .arg(self.store.path())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("coordinator");
-        self.coordinator = Some(child);
-        // Ready when it answers a status call.
-        let t = Instant::now();
-        while self.status().is_none() {
-            assert!(t.elapsed() < Duration::from_secs(20), "the coordinator did not come up");
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    }
-
-    fn kill_coordinator(&mut self) {
-        if let Some(mut c) = self.coordinator.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-
-    fn add_worker(&mut self, id: &str, caps: &str) -> usize {
-        let child = Command::new(env!("CARGO_BIN_EXE_g2a"))
-            .args([
-                "worker",
-                "--cluster",
-                &self.cluster,
-                "--connect",
-                &self.endpoint,
-                "--id",
-                id,
-                "--caps",
-                caps,
-                "--slots",
-                "2",
-            ])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("worker");
-        self.workers.push(child);
-        self.workers.len() - 1
-    }
-
-    fn g2a(&self, args: &[&str]) -> std::process::Output {
-        Command::new(env!("CARGO_BIN_EXE_g2a"))
-            .args(args)
-            .args(["--cluster", &self.cluster, "--connect", &self.endpoint, "--timeout", "3"])
-            .output()
-            .expect("g2a")
-    }
-
-    fn submit(&self, spec: &str) -> String {
-        let f = self.store.path().join(format!("spec-{}.toml", fnv(spec)));
-        std::fs::write(&f, spec).expect("spec");
-        let o = self.g2a(&["submit", f.to_str().expect("utf8"), "--token", TOKEN]);
-        assert!(o.status.success(), "submit failed: {}", String::from_utf8_lossy(&o.stderr));
-        String::from_utf8_lossy(&o.stdout).into_owned()
-    }
-
-    fn status(&self) -> Option<serde_json::Value> {
-        let o = self.g2a(&["status", "--json"]);
-        o.status.success().then(|| serde_json::from_slice(&o.stdout).ok()).flatten()
-    }
-
-    fn counts(&self, pipeline: &str) -> std::collections::BTreeMap<String, u64> {
-        let s = self.status().unwrap_or_default();
-        s["pipelines"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .filter(|p| p["name"] == pipeline)
-            .flat_map(|p| p["counts"].as_object().cloned().unwrap_or_default())
-            .map(|(k, v)| (k, v.as_u64().unwrap_or(0)))
-            .collect()
-    }
-
-    fn wait_done(&self, pipeline: &str, total: u64, limit: Duration) -> std::collections::BTreeMap<String, u64> {
-        let t = Instant::now();
-        loop {
-            let c = self.counts(pipeline);
-            let done = c.get("completed").copied().unwrap_or(0) + c.get("failed").copied().unwrap_or(0);
-            if done == total {
-                return c;
-            }
-            assert!(t.elapsed() < limit, "pipeline {pipeline} stuck at {c:?}");
-            std::thread::sleep(Duration::from_millis(200));
-        }
-    }
-}
-
-impl Drop for Cluster {
-    fn drop(&mut self) {
-        for w in &mut self.workers {
-            let _ = w.kill();
-            let _ = w.wait();
-        }
-        self.kill_coordinator();
-    }
-}
-
-fn fnv(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01B3))
-}
-
-fn signal(child: &Child, sig: &str) {
-    let ok = Command::new("kill").args([sig, &child.id().to_string()]).status().expect("kill").success();
-    assert!(ok, "kill {sig} failed");
-}
+use common::{Cluster, TOKEN, free_port, http_get, signal};
 
 const BIG: &str = r#"
 name = "big"
@@ -268,7 +132,7 @@ fn resubmission_is_served_from_the_cache_and_tokens_are_checked() {
     );
     let o = c.g2a(&["workers", "--json"]);
     let workers: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
-    assert!(workers.as_array().expect("workers").iter().any(|w| w["worker"] == "w"), "{workers}");
+    assert!(workers.as_array().expect("workers").iter().any(|w| w["info"]["worker"] == "w"), "{workers}");
 }
 
 #[test]
@@ -283,4 +147,119 @@ fn commands_fail_clearly_without_a_coordinator() {
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("no coordinator of cluster `nobody`") && e.contains(&port.to_string()), "{e}");
     assert!(t.elapsed() < Duration::from_secs(15));
+}
+
+#[test]
+fn a_long_task_resumes_from_its_checkpoint_after_its_worker_is_killed() {
+    let mut c = Cluster::new("ckpt");
+    c.add_worker("first", "test");
+    c.submit(
+        "name = \"train\"\n[[stages]]\nname = \"run\"\nkind = \"count\"\nrequires = [\"test\"]\nretries = 2\n[stages.params]\nsteps = 60\nms = 50\nevery = 5\n",
+    );
+    // Wait until the first worker has checkpointed at least once, then kill it.
+    let t = Instant::now();
+    loop {
+        let o = c.g2a(&["logs", "train@1/run/0", "--json"]);
+        if o.status.success() {
+            let log: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+            let checkpointed = log["events"]
+                .as_array()
+                .is_some_and(|e| e.iter().any(|e| e["text"].as_str().is_some_and(|t| t.starts_with("checkpoint "))));
+            if checkpointed {
+                break;
+            }
+        }
+        assert!(t.elapsed() < Duration::from_secs(30), "the task never checkpointed");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let mut first = c.workers.remove(0);
+    let _ = first.kill();
+    let _ = first.wait();
+    c.add_worker("second", "test");
+    let counts = c.wait_done("train", 1, Duration::from_secs(60));
+    assert_eq!(counts.get("completed").copied(), Some(1), "{counts:?}");
+    let o = c.g2a(&["logs", "train@1/run/0", "--json"]);
+    let log: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    let texts: Vec<String> =
+        log["events"].as_array().expect("events").iter().map(|e| e["text"].as_str().unwrap_or("").to_string()).collect();
+    assert!(texts.iter().any(|t| t.contains("worker first was lost")), "{texts:?}");
+    assert!(texts.iter().any(|t| t.starts_with("leased by second, resuming from checkpoint")), "{texts:?}");
+    // The output records where the second attempt started: not from scratch.
+    let s = c.status().expect("status");
+    let task = &s["pipelines"][0]["tasks"][0];
+    assert_eq!(task["attempt"], 2, "{task}");
+    let o = c.g2a(&["artifacts", "ls", "--json"]);
+    let list: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    let out = list
+        .as_array()
+        .expect("list")
+        .iter()
+        .find(|a| a["producer"].is_object())
+        .and_then(|a| a["id"].as_str())
+        .expect("the output has a producer")
+        .to_string();
+    let file = c.store.path().join("count.txt");
+    let o = c.g2a(&["artifacts", "get", &out, "--out", file.to_str().expect("utf8")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(&file).expect("read");
+    let from: u64 = text
+        .lines()
+        .find_map(|l| l.strip_prefix("resumed_from="))
+        .and_then(|v| v.parse().ok())
+        .expect("resumed_from");
+    assert!(from >= 5 && from % 5 == 0, "resumed from step {from}: {text}");
+    let o = c.g2a(&["artifacts", "lineage", &out, "--json"]);
+    let l: serde_json::Value = serde_json::from_slice(&o.stdout).expect("lineage json");
+    assert_eq!((l["kind"].as_str(), l["attempt"].as_u64()), (Some("count"), Some(2)), "{l}");
+}
+
+#[test]
+fn logs_workers_and_metrics_describe_the_cluster() {
+    let mut c = Cluster::new("obs");
+    c.add_worker("w", "test");
+    c.submit(
+        "name = \"flaky\"\n[[stages]]\nname = \"a\"\nkind = \"fail_n\"\nshards = 2\nrequires = [\"test\"]\n[stages.params]\nn = 1\n[[stages]]\nname = \"b\"\nkind = \"echo\"\ninputs = [\"a\"]\nrequires = [\"test\"]\n",
+    );
+    c.wait_done("flaky", 3, Duration::from_secs(30));
+    let o = c.g2a(&["logs", "flaky@1/a/0"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout);
+    for needle in ["leased by w", "fails on purpose", "retry in", "completed: 1 artifacts"] {
+        assert!(text.contains(needle), "`{needle}` missing from:\n{text}");
+    }
+    let o = c.g2a(&["logs", "flaky@1/zzz/0"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("no task flaky@1/zzz/0"));
+    let o = c.g2a(&["logs", "not-a-task"]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("pipeline@revision/stage/shard"));
+
+    // The worker announced what it is, including where its metrics are.
+    let o = c.g2a(&["workers", "--json"]);
+    let workers: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    let w = &workers[0]["info"];
+    assert_eq!((w["worker"].as_str(), w["slots"].as_u64()), (Some("w"), Some(2)), "{workers}");
+    assert!(w["kinds"].as_array().expect("kinds").iter().any(|k| k == "fail_n"), "{workers}");
+    let worker_metrics = w["metrics_addr"].as_str().expect("metrics address").to_string();
+
+    let coord = format!("127.0.0.1:{}", c.http_port);
+    let (status, body) = http_get(&coord, "/metrics");
+    assert!(status.contains("200"), "{status}");
+    for name in [
+        "g2a_tasks{",
+        "g2a_task_duration_seconds_bucket",
+        "g2a_task_retries_total",
+        "g2a_workers_alive",
+        "g2a_store_commit_seconds_bucket",
+        "g2a_artifact_bytes_in_total",
+    ] {
+        assert!(body.contains(name), "{name} missing from /metrics");
+    }
+    assert!(body.contains("g2a_tasks{cluster=\"obs-") && body.contains("state=\"completed\""), "{body}");
+    assert!(body.lines().any(|l| l.starts_with("g2a_task_retries_total") && l.ends_with(" 2")), "two retries");
+    let (_, sd) = http_get(&coord, "/sd");
+    let sd: serde_json::Value = serde_json::from_str(&sd).expect("sd json");
+    assert_eq!(sd[0]["targets"][0].as_str(), Some(worker_metrics.as_str()), "{sd}");
+    let (status, body) = http_get(&worker_metrics, "/metrics");
+    assert!(status.contains("200"), "{status}");
+    assert!(body.contains("g2a_worker_tasks_total{kind=\"fail_n\",outcome=\"failed\"} 2"), "{body}");
+    assert!(body.contains("g2a_worker_cache_misses_total"), "{body}");
 }

@@ -1,19 +1,28 @@
 //! The coordinator's Zenoh service: one session (router mode by default, so a small cluster
 //! needs no separate `zenohd`), queryables for leases, heartbeats, reports, client calls and
-//! artifacts, and a liveliness subscriber that learns which workers are alive.
+//! chunked artifact transfers, a liveliness subscriber that learns which workers are alive
+//! (and asks each what it is), and the HTTP side (`/metrics`, Prometheus service discovery
+//! of the workers, the status as JSON).
 //!
-//! Every call runs the state machine and commits its changes to the store (flushed) before
-//! the reply is sent. The service uses Zenoh's blocking API on named threads: the state
-//! machine and the store are quick and synchronous, and nothing blocks an async executor.
+//! Every call runs the state machine and writes its changes to the store under one lock,
+//! then flushes outside it before the reply is sent: calls served at the same moment by
+//! different threads share one disk sync (group commit), and none is acknowledged before
+//! its own change is durable. The service uses Zenoh's blocking API on named threads; only
+//! the HTTP side runs an async executor, and it never touches the disk.
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use protocol::msg::{self, Ack, Control, ControlReply, PipelineView, StatusView, TaskView, keys};
+use protocol::msg::{
+    self, Ack, ArtifactView, BlobChunk, BlobGet, BlobPut, BlobPutReply, Control, ControlReply, PipelineView,
+    StatusView, TaskLog, TaskView, WorkerInfo, WorkerView, keys,
+};
+use protocol::TaskId;
 use zenoh::Wait;
 
-use crate::blobs::BlobStore;
+use crate::blobs::{BlobStore, ChunkProgress};
+use crate::metrics::Metrics;
 use crate::sm::{Config, Event, Reply, Scheduler, TaskState};
 use crate::store::{SledStore, Store};
 
@@ -34,6 +43,8 @@ pub struct ServiceConfig {
     pub zenoh_config: Option<PathBuf>,
     /// How often leases are checked for expiry.
     pub tick_ms: u64,
+    /// Where the HTTP side listens (`/metrics`, `/sd`, `/api/status`); `None` for nowhere.
+    pub http: Option<String>,
     /// Scheduler settings.
     pub scheduler: Config,
 }
@@ -50,6 +61,9 @@ pub enum ServiceError {
     /// The blob store failed.
     #[error(transparent)]
     Blobs(#[from] crate::blobs::BlobError),
+    /// The HTTP side failed to start.
+    #[error(transparent)]
+    Http(#[from] telemetry::HttpError),
 }
 
 fn zerr(e: impl std::fmt::Display) -> ServiceError {
@@ -86,18 +100,43 @@ struct Core {
     store: SledStore,
 }
 
-impl Core {
-    /// Runs one event and persists what it changed before anyone sees the reply.
-    fn apply(&mut self, event: Event) -> Result<Reply, ServiceError> {
-        let (reply, changes) = self.sched.handle(now_ms(), event);
-        if !changes.is_empty() {
-            self.store.commit(self.sched.state(), &changes)?;
+/// What every handler shares.
+struct Shared {
+    core: Mutex<Core>,
+    /// A handle on the same database, flushed outside the lock.
+    flusher: SledStore,
+    blobs: BlobStore,
+    metrics: Metrics,
+    token: String,
+    cluster: String,
+}
+
+impl Shared {
+    /// Runs one event; returns its reply once its changes are durable.
+    fn apply(&self, event: Event) -> Result<Reply, ServiceError> {
+        let started = Instant::now();
+        let (reply, dirty) = {
+            let mut core = self.core.lock().map_err(|_| ServiceError::Zenoh("coordinator state is poisoned".into()))?;
+            let (reply, changes) = core.sched.handle(now_ms(), event);
+            self.metrics.observe(&changes);
+            let dirty = !changes.is_empty();
+            if dirty {
+                let Core { sched, store } = &mut *core;
+                store.write(sched.state(), &changes)?;
+            }
+            (reply, dirty)
+        };
+        if dirty {
+            self.flusher.flush()?;
+            self.metrics.store_commit_seconds.observe(started.elapsed().as_secs_f64());
         }
         Ok(reply)
     }
 
-    fn status(&self, only: Option<&str>) -> StatusView {
-        let st = self.sched.state();
+    fn status(&self, only: Option<&str>) -> Option<StatusView> {
+        let core = self.core.lock().ok()?;
+        let sched = &core.sched;
+        let st = sched.state();
         let pipelines = st
             .pipelines
             .iter()
@@ -120,24 +159,187 @@ impl Core {
                             _ => t.last_error.clone(),
                         },
                         cached: matches!(t.state, TaskState::Completed { cached: true, .. }),
-                        progress: self.sched.progress(&t.id),
+                        progress: sched.progress(&t.id),
                     })
                     .collect();
                 let mut counts = std::collections::BTreeMap::new();
                 for t in &tasks {
                     *counts.entry(t.state.clone()).or_insert(0) += 1;
                 }
-                PipelineView {
-                    name: name.clone(),
-                    revision: p.revision,
-                    counts,
-                    waiting: self.sched.waiting_reasons(name),
-                    tasks,
-                }
+                PipelineView { name: name.clone(), revision: p.revision, counts, waiting: sched.waiting_reasons(name), tasks }
             })
             .collect();
-        StatusView { pipelines, workers: self.sched.workers().keys().cloned().collect() }
+        Some(StatusView { pipelines, workers: sched.workers().keys().cloned().collect() })
     }
+
+    fn workers(&self) -> Option<Vec<WorkerView>> {
+        let core = self.core.lock().ok()?;
+        let sched = &core.sched;
+        Some(
+            sched
+                .workers()
+                .iter()
+                .map(|(id, w)| WorkerView {
+                    info: w.info.clone().unwrap_or_else(|| WorkerInfo {
+                        worker: id.clone(),
+                        capabilities: w.capabilities.iter().copied().collect(),
+                        slots: w.slots,
+                        gpus: 0,
+                        metrics_addr: None,
+                        version: String::new(),
+                        kinds: Vec::new(),
+                    }),
+                    leases: sched.leases_of(id),
+                })
+                .collect(),
+        )
+    }
+
+    fn logs(&self, task: &TaskId) -> ControlReply {
+        let Ok(core) = self.core.lock() else { return poisoned() };
+        let Some(t) = core.sched.state().tasks.get(task) else {
+            return ControlReply::Refused(format!("no task {task}; `g2a status PIPELINE --json` lists the tasks"));
+        };
+        match core.store.events(task) {
+            Ok(events) => ControlReply::Logs(TaskLog {
+                task: task.clone(),
+                state: t.state.name().to_string(),
+                attempt: t.attempt,
+                live: core.sched.live(task).map(|(p, m)| format!("{:.0}% {m}", p * 100.0)),
+                events,
+            }),
+            Err(e) => ControlReply::Refused(e.to_string()),
+        }
+    }
+
+    fn artifacts(&self) -> ControlReply {
+        let list = match self.blobs.list() {
+            Ok(l) => l,
+            Err(e) => return ControlReply::Refused(e.to_string()),
+        };
+        let Ok(core) = self.core.lock() else { return poisoned() };
+        let mut out = Vec::with_capacity(list.len());
+        for (id, size_bytes) in list {
+            let producer = core.store.lineage(&id).ok().flatten().map(|l| l.task);
+            out.push(ArtifactView { id, size_bytes, producer });
+        }
+        ControlReply::Artifacts(out)
+    }
+
+    fn control(&self, payload: &[u8]) -> ControlReply {
+        let call = match msg::decode::<Control>(payload) {
+            Ok(c) => c,
+            Err(e) => return ControlReply::Refused(e.to_string()),
+        };
+        let checked = |t: &str| {
+            if t == self.token {
+                Ok(())
+            } else {
+                // Logged without the value.
+                eprintln!("coordinator: refused a mutating call with a wrong cluster token");
+                self.metrics.auth_refused.inc();
+                Err(ControlReply::Refused(
+                    "wrong cluster token; pass the cluster's token with --token or G2A_TOKEN".into(),
+                ))
+            }
+        };
+        let event = match call {
+            Control::Status { pipeline } => return self.status(pipeline.as_deref()).map_or_else(poisoned, ControlReply::Status),
+            Control::Workers => return self.workers().map_or_else(poisoned, ControlReply::Workers),
+            Control::Artifacts => return self.artifacts(),
+            Control::Logs { task } => return self.logs(&task),
+            Control::Lineage { id } => {
+                let Ok(core) = self.core.lock() else { return poisoned() };
+                return match core.store.lineage(&id) {
+                    Ok(Some(l)) => ControlReply::Lineage(l),
+                    Ok(None) => ControlReply::Refused(format!(
+                        "no lineage for artifact {id}: no completed task registered it (uploads by hand have none)"
+                    )),
+                    Err(e) => ControlReply::Refused(e.to_string()),
+                };
+            }
+            Control::ArtifactGc { token: t } => {
+                if let Err(r) = checked(&t) {
+                    return r;
+                }
+                // Hold the state lock so no task completes between reading references and removing.
+                let Ok(c) = self.core.lock() else { return poisoned() };
+                return match self.blobs.gc(&crate::blobs::referenced(c.sched.state()), Duration::from_secs(600)) {
+                    Ok(r) => ControlReply::Ok(format!(
+                        "removed {} artifacts ({} bytes), kept {} (blobs younger than 10 minutes are always kept)",
+                        r.removed, r.bytes_freed, r.kept
+                    )),
+                    Err(e) => ControlReply::Refused(e.to_string()),
+                };
+            }
+            Control::Submit { token: t, spec } => checked(&t).map(|()| Event::Submit(spec)),
+            Control::Cancel { token: t, pipeline } => checked(&t).map(|()| Event::Cancel(pipeline)),
+            Control::RetryFailed { token: t, pipeline } => checked(&t).map(|()| Event::RetryFailed(pipeline)),
+        };
+        let event = match event {
+            Ok(e) => e,
+            Err(r) => return r,
+        };
+        match self.apply(event) {
+            Ok(Reply::Submitted { pipeline, revision, unchanged, cached }) => ControlReply::Ok(if unchanged {
+                format!("pipeline {pipeline} revision {revision} unchanged")
+            } else {
+                format!("pipeline {pipeline} revision {revision} submitted ({cached} tasks from the cache)")
+            }),
+            Ok(Reply::Done(n)) => ControlReply::Ok(format!("{n} tasks changed")),
+            Ok(Reply::Refused(m)) => ControlReply::Refused(m),
+            Ok(other) => ControlReply::Refused(format!("unexpected reply {other:?}")),
+            Err(e) => ControlReply::Refused(format!("not durable, not applied: {e}")),
+        }
+    }
+
+    fn blob_put(&self, payload: &[u8]) -> BlobPutReply {
+        let (put, bytes) = match msg::decode_with_bytes::<BlobPut>(payload) {
+            Ok(x) => x,
+            Err(e) => return BlobPutReply::Refused(e.to_string()),
+        };
+        self.metrics.artifact_bytes_in.inc_by(bytes.len() as u64);
+        match self.blobs.put_chunk(&put.upload, &put.id, put.offset, put.total, bytes) {
+            Ok(ChunkProgress::Need(n)) => BlobPutReply::Need(n),
+            Ok(ChunkProgress::Stored) => BlobPutReply::Stored,
+            Err(e) => BlobPutReply::Refused(e.to_string()),
+        }
+    }
+
+    fn blob_get(&self, payload: &[u8]) -> Vec<u8> {
+        let get = match msg::decode::<BlobGet>(payload) {
+            Ok(g) => g,
+            Err(e) => return msg::encode_with_bytes(&BlobChunk::Error(e.to_string()), &[]),
+        };
+        match self.blobs.read_chunk(&get.id, get.offset, get.len.min(msg::CHUNK_BYTES)) {
+            Ok((total, bytes)) => {
+                self.metrics.artifact_bytes_out.inc_by(bytes.len() as u64);
+                msg::encode_with_bytes(&BlobChunk::Data { offset: get.offset.min(total), total }, &bytes)
+            }
+            Err(e) => msg::encode_with_bytes(&BlobChunk::Error(e.to_string()), &[]),
+        }
+    }
+
+    /// Prometheus HTTP service discovery: one target group per worker that serves metrics.
+    fn service_discovery(&self) -> serde_json::Value {
+        let groups: Vec<serde_json::Value> = self
+            .workers()
+            .unwrap_or_default()
+            .into_iter()
+            .filter_map(|w| {
+                let addr = w.info.metrics_addr?;
+                Some(serde_json::json!({
+                    "targets": [addr],
+                    "labels": {"worker": w.info.worker, "cluster": self.cluster, "job": "g2a-worker"},
+                }))
+            })
+            .collect();
+        serde_json::Value::Array(groups)
+    }
+}
+
+fn poisoned() -> ControlReply {
+    ControlReply::Refused("coordinator state is poisoned".into())
 }
 
 /// A running coordinator; dropping it stops nothing, call [`Service::close`].
@@ -145,7 +347,11 @@ pub struct Service {
     session: zenoh::Session,
     threads: Vec<std::thread::JoinHandle<()>>,
     stop: Arc<std::sync::atomic::AtomicBool>,
+    http: Option<telemetry::HttpServer>,
 }
+
+/// Serving threads per queryable: enough for calls from many workers to share a flush.
+const THREADS_PER_ENDPOINT: usize = 4;
 
 impl Service {
     /// Opens the store, restarts the scheduler from it, and starts serving.
@@ -156,22 +362,30 @@ impl Service {
             Some(state) => Scheduler::restore(cfg.scheduler.clone(), state, now_ms()),
             None => Scheduler::new(cfg.scheduler.clone()),
         };
-        let core = Arc::new(Mutex::new(Core { sched, store }));
+        let shared = Arc::new(Shared {
+            flusher: store.clone(),
+            core: Mutex::new(Core { sched, store }),
+            blobs,
+            metrics: Metrics::new(&cfg.cluster),
+            token: cfg.token.clone(),
+            cluster: cfg.cluster.clone(),
+        });
         let zc = zenoh_config(cfg.zenoh_config.as_ref(), "router", &cfg.listen, &cfg.connect)?;
         let session = zenoh::open(zc).wait().map_err(zerr)?;
         let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let mut threads = Vec::new();
         let c = &cfg.cluster;
+        let spawn = |name: String, f: Box<dyn FnOnce() + Send>| {
+            std::thread::Builder::new().name(name).spawn(f).map_err(|e| ServiceError::Zenoh(e.to_string()))
+        };
 
         // Request/reply endpoints: each decodes, applies, replies.
-        type Handler = Box<dyn Fn(&Arc<Mutex<Core>>, &[u8]) -> Vec<u8> + Send>;
-        let token = cfg.token.clone();
-        let control_blobs = blobs.clone();
+        type Handler = Arc<dyn Fn(&Shared, &[u8]) -> Vec<u8> + Send + Sync>;
         let handlers: Vec<(String, Handler)> = vec![
             (
                 keys::lease(c),
-                Box::new(|core, p| match msg::decode::<msg::LeaseRequest>(p) {
-                    Ok(r) => reply_of(core, Event::LeaseRequest(r), |r| match r {
+                Arc::new(|s, p| match msg::decode::<msg::LeaseRequest>(p) {
+                    Ok(r) => reply_of(s, Event::LeaseRequest(r), |r| match r {
                         Reply::Lease(l) => msg::encode(&l),
                         _ => msg::encode(&msg::LeaseReply::NoWork),
                     }),
@@ -181,119 +395,116 @@ impl Service {
                     }
                 }),
             ),
-            (
-                keys::heartbeat(c),
-                Box::new(|core, p| ack_call(core, msg::decode::<msg::Heartbeat>(p).map(Event::Heartbeat))),
-            ),
-            (keys::report(c), Box::new(|core, p| ack_call(core, msg::decode::<msg::Report>(p).map(Event::Report)))),
-            (keys::control(c), Box::new(move |core, p| msg::encode(&control(core, &control_blobs, &token, p)))),
+            (keys::heartbeat(c), Arc::new(|s, p| ack_call(s, msg::decode::<msg::Heartbeat>(p).map(Event::Heartbeat)))),
+            (keys::report(c), Arc::new(|s, p| ack_call(s, msg::decode::<msg::Report>(p).map(Event::Report)))),
+            (keys::control(c), Arc::new(|s, p| msg::encode(&s.control(p)))),
+            (keys::blob_put(c), Arc::new(|s, p| msg::encode(&s.blob_put(p)))),
+            (keys::blob_get(c), Arc::new(|s, p| s.blob_get(p))),
         ];
         for (key, handler) in handlers {
-            let q = session.declare_queryable(&key).wait().map_err(zerr)?;
-            let core = core.clone();
-            let stop = stop.clone();
-            let name = format!("g2a-coord-{}", key.rsplit('/').next().unwrap_or("q"));
-            threads.push(
-                std::thread::Builder::new()
-                    .name(name)
-                    .spawn(move || {
+            let q = Arc::new(session.declare_queryable(&key).wait().map_err(zerr)?);
+            let short = key.trim_start_matches(&format!("g2a/{c}/coord/")).replace('/', "-");
+            for i in 0..THREADS_PER_ENDPOINT {
+                let (q, shared, stop, handler) = (q.clone(), shared.clone(), stop.clone(), handler.clone());
+                threads.push(spawn(
+                    format!("g2a-coord-{short}-{i}"),
+                    Box::new(move || {
                         while !stop.load(std::sync::atomic::Ordering::Relaxed) {
                             let Ok(query) = q.recv() else { return };
                             let payload = query.payload().map(|z| z.to_bytes().into_owned()).unwrap_or_default();
-                            let out = handler(&core, &payload);
+                            let out = handler(&shared, &payload);
                             let _ = query.reply(query.key_expr().clone(), out).wait();
                         }
-                    })
-                    .map_err(|e| ServiceError::Zenoh(e.to_string()))?,
-            );
+                    }),
+                )?);
+            }
         }
 
-        // Artifacts: uploads are checked against their id; downloads by id.
-        let put_q = session.declare_queryable(keys::blob_put(c)).wait().map_err(zerr)?;
-        let get_q = session.declare_queryable(keys::blob_get(c)).wait().map_err(zerr)?;
-        for (q, is_put) in [(put_q, true), (get_q, false)] {
-            let blobs = blobs.clone();
-            threads.push(
-                std::thread::Builder::new()
-                    .name(if is_put { "g2a-coord-blob-put" } else { "g2a-coord-blob-get" }.into())
-                    .spawn(move || {
-                        while let Ok(query) = q.recv() {
-                            let payload = query.payload().map(|z| z.to_bytes().into_owned()).unwrap_or_default();
-                            let out = if is_put {
-                                match msg::decode_blob(&payload) {
-                                    Ok((id, bytes)) => match blobs.put_reader(bytes, Some(&id)) {
-                                        Ok(_) => msg::encode(&Ack::Ok),
-                                        Err(e) => msg::encode(&Ack::Refused(e.to_string())),
-                                    },
-                                    Err(e) => msg::encode(&Ack::Refused(e.to_string())),
-                                }
-                            } else {
-                                match msg::decode::<protocol::ArtifactId>(&payload).map(|id| blobs.get(&id)) {
-                                    Ok(Ok(bytes)) => bytes,
-                                    Ok(Err(e)) => format!("error: {e}").into_bytes(),
-                                    Err(e) => format!("error: {e}").into_bytes(),
-                                }
-                            };
-                            let _ = query.reply(query.key_expr().clone(), out).wait();
-                        }
-                    })
-                    .map_err(|e| ServiceError::Zenoh(e.to_string()))?,
-            );
-        }
-
-        // Liveliness: a token appears when a worker joins and vanishes when it dies.
+        // Liveliness: a token appears when a worker joins and vanishes when it dies; a
+        // joined worker is then asked what it is, off the liveliness thread.
         let sub = session.liveliness().declare_subscriber(keys::workers(c)).history(true).wait().map_err(zerr)?;
         let prefix = format!("g2a/{c}/workers/");
+        let (ask_tx, ask_rx) = std::sync::mpsc::sync_channel::<String>(1024);
         {
-            let core = core.clone();
-            threads.push(
-                std::thread::Builder::new()
-                    .name("g2a-coord-liveliness".into())
-                    .spawn(move || {
-                        while let Ok(sample) = sub.recv() {
-                            let worker = sample.key_expr().as_str().trim_start_matches(&prefix).to_string();
-                            let event = match sample.kind() {
-                                zenoh::sample::SampleKind::Put => {
-                                    Event::WorkerJoined { worker, capabilities: Vec::new(), slots: 0 }
-                                }
-                                zenoh::sample::SampleKind::Delete => Event::WorkerLost { worker },
-                            };
-                            if let Ok(mut core) = core.lock()
-                                && let Err(e) = core.apply(event)
-                            {
-                                eprintln!("coordinator: store commit failed: {e}");
+            let shared = shared.clone();
+            threads.push(spawn(
+                "g2a-coord-liveliness".into(),
+                Box::new(move || {
+                    while let Ok(sample) = sub.recv() {
+                        let worker = sample.key_expr().as_str().trim_start_matches(&prefix).to_string();
+                        let event = match sample.kind() {
+                            zenoh::sample::SampleKind::Put => {
+                                let _ = ask_tx.try_send(worker.clone());
+                                Event::WorkerJoined { worker, capabilities: Vec::new(), slots: 0 }
                             }
+                            zenoh::sample::SampleKind::Delete => Event::WorkerLost { worker },
+                        };
+                        if let Err(e) = shared.apply(event) {
+                            eprintln!("coordinator: store commit failed: {e}");
                         }
-                    })
-                    .map_err(|e| ServiceError::Zenoh(e.to_string()))?,
-            );
+                    }
+                }),
+            )?);
         }
         {
-            let core = core.clone();
-            let stop = stop.clone();
+            let (shared, session, cluster) = (shared.clone(), session.clone(), cfg.cluster.clone());
+            threads.push(spawn(
+                "g2a-coord-worker-info".into(),
+                Box::new(move || {
+                    while let Ok(worker) = ask_rx.recv() {
+                        let info = session
+                            .get(keys::worker_info(&cluster, &worker))
+                            .timeout(Duration::from_secs(3))
+                            .wait()
+                            .ok()
+                            .and_then(|r| r.recv().ok())
+                            .and_then(|r| r.result().ok().map(|s| s.payload().to_bytes().into_owned()))
+                            .and_then(|p| msg::decode::<WorkerInfo>(&p).ok());
+                        match info {
+                            Some(info) => {
+                                let _ = shared.apply(Event::WorkerInfo(info));
+                            }
+                            None => eprintln!(
+                                "coordinator: worker {worker} did not say what it is; it is known from its lease requests only"
+                            ),
+                        }
+                    }
+                }),
+            )?);
+        }
+        {
+            let (shared, stop) = (shared.clone(), stop.clone());
             let tick = Duration::from_millis(cfg.tick_ms.max(10));
-            threads.push(
-                std::thread::Builder::new()
-                    .name("g2a-coord-tick".into())
-                    .spawn(move || {
-                        while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                            std::thread::sleep(tick);
-                            if let Ok(mut core) = core.lock()
-                                && let Err(e) = core.apply(Event::Tick)
-                            {
-                                eprintln!("coordinator: store commit failed: {e}");
-                            }
+            threads.push(spawn(
+                "g2a-coord-tick".into(),
+                Box::new(move || {
+                    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                        std::thread::sleep(tick);
+                        if let Err(e) = shared.apply(Event::Tick) {
+                            eprintln!("coordinator: store commit failed: {e}");
                         }
-                    })
-                    .map_err(|e| ServiceError::Zenoh(e.to_string()))?,
-            );
+                    }
+                }),
+            )?);
         }
-        Ok(Service { session, threads, stop })
+        let http = match &cfg.http {
+            Some(addr) => Some(telemetry::HttpServer::start(addr, "g2a-coord-http", http_routes(shared.clone()))?),
+            None => None,
+        };
+        Ok(Service { session, threads, stop, http })
+    }
+
+    /// Where the HTTP side listens, if it does.
+    pub fn http_addr(&self) -> Option<std::net::SocketAddr> {
+        self.http.as_ref().map(telemetry::HttpServer::addr)
     }
 
     /// Stops serving.
     pub fn close(self) {
         self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(h) = self.http {
+            h.close();
+        }
         let _ = self.session.close().wait();
         for t in self.threads {
             let _ = t.join();
@@ -301,9 +512,40 @@ impl Service {
     }
 }
 
-fn reply_of(core: &Arc<Mutex<Core>>, event: Event, f: impl Fn(Reply) -> Vec<u8>) -> Vec<u8> {
-    let Ok(mut core) = core.lock() else { return Vec::new() };
-    match core.apply(event) {
+fn http_routes(shared: Arc<Shared>) -> axum::Router {
+    use axum::routing::get;
+    let (m, sd, st) = (shared.clone(), shared.clone(), shared);
+    axum::Router::new()
+        .route(
+            "/metrics",
+            get(move || {
+                let m = m.clone();
+                async move {
+                    if let Ok(core) = m.core.lock() {
+                        m.metrics.refresh(&core.sched);
+                    }
+                    ([("content-type", "text/plain; version=0.0.4")], telemetry::metrics_text(&m.metrics.registry))
+                }
+            }),
+        )
+        .route(
+            "/sd",
+            get(move || {
+                let sd = sd.clone();
+                async move { axum::Json(sd.service_discovery()) }
+            }),
+        )
+        .route(
+            "/api/status",
+            get(move || {
+                let st = st.clone();
+                async move { axum::Json(st.status(None)) }
+            }),
+        )
+}
+
+fn reply_of(shared: &Shared, event: Event, f: impl Fn(Reply) -> Vec<u8>) -> Vec<u8> {
+    match shared.apply(event) {
         Ok(r) => f(r),
         // The change is not durable, so it must not be acknowledged.
         Err(e) => {
@@ -313,83 +555,12 @@ fn reply_of(core: &Arc<Mutex<Core>>, event: Event, f: impl Fn(Reply) -> Vec<u8>)
     }
 }
 
-fn ack_call(core: &Arc<Mutex<Core>>, event: Result<Event, msg::WireError>) -> Vec<u8> {
+fn ack_call(shared: &Shared, event: Result<Event, msg::WireError>) -> Vec<u8> {
     match event {
-        Ok(e) => reply_of(core, e, |r| match r {
+        Ok(e) => reply_of(shared, e, |r| match r {
             Reply::Ack(a) => msg::encode(&a),
             other => msg::encode(&Ack::Refused(format!("unexpected reply {other:?}"))),
         }),
         Err(e) => msg::encode(&Ack::Refused(e.to_string())),
-    }
-}
-
-fn control(core: &Arc<Mutex<Core>>, blobs: &BlobStore, token: &str, payload: &[u8]) -> ControlReply {
-    let call = match msg::decode::<Control>(payload) {
-        Ok(c) => c,
-        Err(e) => return ControlReply::Refused(e.to_string()),
-    };
-    let checked = |t: &str| {
-        if t == token {
-            Ok(())
-        } else {
-            // Logged without the value.
-            eprintln!("coordinator: refused a mutating call with a wrong cluster token");
-            Err(ControlReply::Refused("wrong cluster token; pass the cluster's token with --token or G2A_TOKEN".into()))
-        }
-    };
-    let event = match call {
-        Control::Status { pipeline } => {
-            return match core.lock() {
-                Ok(c) => ControlReply::Status(c.status(pipeline.as_deref())),
-                Err(_) => ControlReply::Refused("coordinator state is poisoned".into()),
-            };
-        }
-        Control::Workers => {
-            return match core.lock() {
-                Ok(c) => {
-                    ControlReply::Workers(c.sched.workers().keys().map(|w| (w.clone(), c.sched.leases_of(w))).collect())
-                }
-                Err(_) => ControlReply::Refused("coordinator state is poisoned".into()),
-            };
-        }
-        Control::Artifacts => {
-            return match blobs.list() {
-                Ok(list) => ControlReply::Artifacts(list),
-                Err(e) => ControlReply::Refused(e.to_string()),
-            };
-        }
-        Control::ArtifactGc { token: t } => {
-            if let Err(r) = checked(&t) {
-                return r;
-            }
-            // Hold the state lock so no task completes between reading references and removing.
-            let Ok(c) = core.lock() else { return ControlReply::Refused("coordinator state is poisoned".into()) };
-            return match blobs.gc(&crate::blobs::referenced(c.sched.state())) {
-                Ok(r) => ControlReply::Ok(format!(
-                    "removed {} artifacts ({} bytes), kept {}",
-                    r.removed, r.bytes_freed, r.kept
-                )),
-                Err(e) => ControlReply::Refused(e.to_string()),
-            };
-        }
-        Control::Submit { token: t, spec } => checked(&t).map(|()| Event::Submit(spec)),
-        Control::Cancel { token: t, pipeline } => checked(&t).map(|()| Event::Cancel(pipeline)),
-        Control::RetryFailed { token: t, pipeline } => checked(&t).map(|()| Event::RetryFailed(pipeline)),
-    };
-    let event = match event {
-        Ok(e) => e,
-        Err(r) => return r,
-    };
-    let Ok(mut core) = core.lock() else { return ControlReply::Refused("coordinator state is poisoned".into()) };
-    match core.apply(event) {
-        Ok(Reply::Submitted { pipeline, revision, unchanged, cached }) => ControlReply::Ok(if unchanged {
-            format!("pipeline {pipeline} revision {revision} unchanged")
-        } else {
-            format!("pipeline {pipeline} revision {revision} submitted ({cached} tasks from the cache)")
-        }),
-        Ok(Reply::Done(n)) => ControlReply::Ok(format!("{n} tasks changed")),
-        Ok(Reply::Refused(m)) => ControlReply::Refused(m),
-        Ok(other) => ControlReply::Refused(format!("unexpected reply {other:?}")),
-        Err(e) => ControlReply::Refused(format!("not durable, not applied: {e}")),
     }
 }

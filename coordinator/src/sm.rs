@@ -12,7 +12,7 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use protocol::msg::{Ack, Heartbeat, Lease, LeaseReply, Outcome, Report};
+use protocol::msg::{Ack, Heartbeat, Lease, LeaseReply, Lineage, LogEvent, Outcome, Report, WorkerInfo};
 use protocol::{ArtifactId, Capability, PipelineSpec, TaskId, TaskKey};
 use serde::{Deserialize, Serialize};
 
@@ -49,6 +49,9 @@ pub enum TaskState {
         worker: String,
         /// Lease end unless renewed by a heartbeat.
         deadline_ms: u64,
+        /// When the lease was granted.
+        #[serde(default)]
+        since_ms: u64,
     },
     /// Done.
     Completed {
@@ -102,6 +105,9 @@ pub struct TaskRec {
     pub key: Option<TaskKey>,
     /// Input artifacts.
     pub inputs: Vec<ArtifactId>,
+    /// The last checkpoint an attempt uploaded; the next attempt resumes from it.
+    #[serde(default)]
+    pub checkpoint: Option<ArtifactId>,
 }
 
 /// One pipeline.
@@ -156,6 +162,8 @@ pub struct WorkerRec {
     pub capabilities: BTreeSet<Capability>,
     /// Concurrent tasks.
     pub slots: u32,
+    /// What it announced about itself, once it answered.
+    pub info: Option<WorkerInfo>,
 }
 
 /// Inputs of the state machine.
@@ -172,6 +180,8 @@ pub enum Event {
         /// Its slots.
         slots: u32,
     },
+    /// A joined worker's announcement (capabilities, slots, metrics address...).
+    WorkerInfo(WorkerInfo),
     /// A worker's liveliness token disappeared.
     WorkerLost {
         /// Its id.
@@ -228,12 +238,28 @@ pub struct Changes {
     pub requeued: usize,
     /// Stale heartbeats or reports refused (for metrics).
     pub stale: usize,
+    /// Attempts that failed and were requeued for a retry (for metrics).
+    pub retried: usize,
+    /// Attempts that ended, as (executor kind, outcome, seconds under lease) (for metrics).
+    pub finished: Vec<(String, &'static str, f64)>,
+    /// History entries to append to the tasks' logs.
+    pub events: Vec<(TaskId, LogEvent)>,
+    /// Artifacts registered by completions, with where they came from.
+    pub lineage: Vec<Lineage>,
 }
 
 impl Changes {
     /// Whether anything must be persisted.
     pub fn is_empty(&self) -> bool {
-        self.tasks.is_empty() && self.pipelines.is_empty() && self.cache.is_empty()
+        self.tasks.is_empty()
+            && self.pipelines.is_empty()
+            && self.cache.is_empty()
+            && self.events.is_empty()
+            && self.lineage.is_empty()
+    }
+
+    fn log(&mut self, task: &TaskId, at_ms: u64, attempt: u32, worker: Option<&str>, text: String) {
+        self.events.push((task.clone(), LogEvent { at_ms, attempt, worker: worker.map(str::to_string), text }));
     }
 }
 
@@ -243,8 +269,8 @@ pub struct Scheduler {
     state: State,
     workers: BTreeMap<String, WorkerRec>,
     leases: BTreeMap<String, BTreeSet<TaskId>>,
-    /// Last reported progress of leased tasks; ephemeral, like the workers.
-    progress: BTreeMap<TaskId, f64>,
+    /// Last reported progress and status line of leased tasks; ephemeral, like the workers.
+    progress: BTreeMap<TaskId, (f64, String)>,
     config: Config,
 }
 
@@ -275,7 +301,7 @@ impl Scheduler {
         let timeouts: BTreeMap<TaskId, u64> =
             state.tasks.keys().map(|id| (id.clone(), timeout_of(&state, id))).collect();
         for t in state.tasks.values_mut() {
-            if let TaskState::Leased { worker, deadline_ms } = &mut t.state {
+            if let TaskState::Leased { worker, deadline_ms, .. } = &mut t.state {
                 *deadline_ms = now_ms + timeouts.get(&t.id).copied().unwrap_or(10_000);
                 leases.entry(worker.clone()).or_default().insert(t.id.clone());
             }
@@ -295,8 +321,13 @@ impl Scheduler {
 
     /// Last reported progress of a leased task.
     pub fn progress(&self, task: &TaskId) -> Option<f64> {
+        self.live(task).map(|(p, _)| p)
+    }
+
+    /// Last reported progress and status line of a leased task.
+    pub fn live(&self, task: &TaskId) -> Option<(f64, &str)> {
         match self.state.tasks.get(task).map(|t| &t.state) {
-            Some(TaskState::Leased { .. }) => self.progress.get(task).copied(),
+            Some(TaskState::Leased { .. }) => self.progress.get(task).map(|(p, m)| (*p, m.as_str())),
             _ => None,
         }
     }
@@ -310,11 +341,22 @@ impl Scheduler {
     pub fn handle(&mut self, now_ms: u64, event: Event) -> (Reply, Changes) {
         let mut ch = Changes::default();
         let reply = match event {
-            Event::Submit(spec) => self.submit(spec, &mut ch),
+            Event::Submit(spec) => self.submit(spec, now_ms, &mut ch),
             Event::WorkerJoined { worker, capabilities, slots } => {
-                self.workers.insert(worker, WorkerRec { capabilities: capabilities.into_iter().collect(), slots });
+                let info = self.workers.get(&worker).and_then(|w| w.info.clone());
+                self.workers.insert(worker, WorkerRec { capabilities: capabilities.into_iter().collect(), slots, info });
                 Reply::Done(0)
             }
+            Event::WorkerInfo(info) => match self.workers.get_mut(&info.worker) {
+                // Only a worker whose token is alive: a late answer must not revive a lost one.
+                Some(w) => {
+                    w.capabilities = info.capabilities.iter().copied().collect();
+                    w.slots = info.slots;
+                    w.info = Some(info);
+                    Reply::Done(0)
+                }
+                None => Reply::Refused(format!("worker {} is not alive", info.worker)),
+            },
             Event::WorkerLost { worker } => {
                 self.workers.remove(&worker);
                 let held: Vec<TaskId> = self.leases.remove(&worker).unwrap_or_default().into_iter().collect();
@@ -328,13 +370,14 @@ impl Scheduler {
             Event::Heartbeat(hb) => Reply::Ack(self.heartbeat(hb, now_ms, &mut ch)),
             Event::Report(r) => Reply::Ack(self.report(r, now_ms, &mut ch)),
             Event::Tick => {
+                // Only leased tasks can expire, and every one is in some worker's lease set.
                 let expired: Vec<(TaskId, String)> = self
-                    .state
-                    .tasks
+                    .leases
                     .values()
-                    .filter_map(|t| match &t.state {
-                        TaskState::Leased { worker, deadline_ms } if *deadline_ms <= now_ms => {
-                            Some((t.id.clone(), worker.clone()))
+                    .flatten()
+                    .filter_map(|id| match self.state.tasks.get(id).map(|t| &t.state) {
+                        Some(TaskState::Leased { worker, deadline_ms, .. }) if *deadline_ms <= now_ms => {
+                            Some((id.clone(), worker.clone()))
                         }
                         _ => None,
                     })
@@ -354,13 +397,13 @@ impl Scheduler {
                 }
                 Reply::Done(expired.len())
             }
-            Event::Cancel(p) => self.cancel(&p, &mut ch),
-            Event::RetryFailed(p) => self.retry_failed(&p, &mut ch),
+            Event::Cancel(p) => self.cancel(&p, now_ms, &mut ch),
+            Event::RetryFailed(p) => self.retry_failed(&p, now_ms, &mut ch),
         };
         (reply, ch)
     }
 
-    fn submit(&mut self, spec: PipelineSpec, ch: &mut Changes) -> Reply {
+    fn submit(&mut self, spec: PipelineSpec, now_ms: u64, ch: &mut Changes) -> Reply {
         let name = spec.name.clone();
         let order = match spec.topological_order() {
             Ok(o) => o,
@@ -374,7 +417,7 @@ impl Scheduler {
             None => 1,
         };
         // A new revision replaces the old one: its unfinished tasks stop.
-        self.cancel_tasks(|id| id.pipeline == name, ch);
+        self.cancel_tasks(|id| id.pipeline == name, now_ms, ch);
         let pass = self.state.pipelines.values().map(|p| p.pass).fold(f64::INFINITY, f64::min);
         let pass = if pass.is_finite() { pass } else { 0.0 };
         for stage in &spec.stages {
@@ -391,6 +434,7 @@ impl Scheduler {
                         last_error: None,
                         key: None,
                         inputs: Vec::new(),
+                        checkpoint: None,
                     },
                 );
             }
@@ -398,7 +442,7 @@ impl Scheduler {
         self.state.pipelines.insert(name.clone(), PipelineRec { spec, revision, pass, order });
         ch.pipelines.insert(name.clone());
         let before: usize = self.count_cached(&name);
-        self.advance(&name, ch);
+        self.advance(&name, now_ms, ch);
         let cached = self.count_cached(&name) - before;
         Reply::Submitted { pipeline: name, revision, unchanged: false, cached }
     }
@@ -416,18 +460,21 @@ impl Scheduler {
             .count()
     }
 
-    /// Tasks of the current revision of `pipeline`, stage `stage`.
+    /// Tasks of revision `revision` of `pipeline`, stage `stage`, in shard order: a range of
+    /// the task map (ids sort by pipeline, revision, stage, shard), not a scan.
+    fn stage_iter<'a>(&'a self, pipeline: &str, revision: u32, stage: &str) -> impl Iterator<Item = &'a TaskRec> + 'a {
+        let id = |shard| TaskId { pipeline: pipeline.to_string(), revision, stage: stage.to_string(), shard };
+        self.state.tasks.range(id(0)..=id(u32::MAX)).map(|(_, t)| t)
+    }
+
+    /// Tasks of revision `revision` of `pipeline`, stage `stage`.
     fn stage_tasks(&self, pipeline: &str, revision: u32, stage: &str) -> Vec<&TaskRec> {
-        self.state
-            .tasks
-            .values()
-            .filter(|t| t.id.pipeline == pipeline && t.id.revision == revision && t.id.stage == stage)
-            .collect()
+        self.stage_iter(pipeline, revision, stage).collect()
     }
 
     /// Unblocks stages whose inputs completed, fails those whose inputs failed, serves
     /// cached tasks; repeats until nothing changes.
-    fn advance(&mut self, pipeline: &str, ch: &mut Changes) {
+    fn advance(&mut self, pipeline: &str, now_ms: u64, ch: &mut Changes) {
         let Some(p) = self.state.pipelines.get(pipeline).cloned() else { return };
         loop {
             let mut changed = false;
@@ -470,6 +517,7 @@ impl Scheduler {
                     if let Some(v) = &verdict {
                         if let TaskState::Failed { error } = v {
                             t.last_error = Some(error.clone());
+                            ch.log(&id, now_ms, t.attempt, None, format!("not run: {error}"));
                         }
                         t.state = v.clone();
                     } else if complete {
@@ -479,6 +527,9 @@ impl Scheduler {
                             Some(outputs) => TaskState::Completed { outputs, cached: true },
                             None => TaskState::Ready { not_before_ms: 0 },
                         };
+                        if t.state.is_terminal() {
+                            ch.log(&id, now_ms, t.attempt, None, "served from the cache (same key completed before)".into());
+                        }
                     } else {
                         continue;
                     }
@@ -496,7 +547,7 @@ impl Scheduler {
         let worker = self
             .workers
             .entry(req.worker.clone())
-            .or_insert_with(|| WorkerRec { capabilities: BTreeSet::new(), slots: 0 });
+            .or_insert_with(|| WorkerRec { capabilities: BTreeSet::new(), slots: 0, info: None });
         worker.capabilities = req.capabilities.iter().copied().collect();
         worker.slots = req.slots.max(worker.slots);
         let caps = worker.capabilities.clone();
@@ -511,10 +562,7 @@ impl Scheduler {
                 if !stage.requires.iter().all(|c| caps.contains(c)) {
                     return None;
                 }
-                self.state
-                    .tasks
-                    .values()
-                    .filter(|t| t.id.pipeline == *name && t.id.revision == p.revision && t.id.stage == *stage_name)
+                self.stage_iter(name, p.revision, stage_name)
                     .find(|t| matches!(t.state, TaskState::Ready { not_before_ms } if not_before_ms <= now_ms))
                     .map(|t| t.id.clone())
             });
@@ -529,11 +577,18 @@ impl Scheduler {
         p.pass += 1.0 / f64::from(p.spec.priority.max(1));
         let Some(stage) = p.spec.stage(&id.stage).cloned() else { return LeaseReply::NoWork };
         ch.pipelines.insert(pname);
+        let input_groups = self.input_groups(&id, &stage);
         let Some(t) = self.state.tasks.get_mut(&id) else { return LeaseReply::NoWork };
         t.attempt += 1;
-        self.progress.insert(id.clone(), 0.0);
-        t.state = TaskState::Leased { worker: req.worker.clone(), deadline_ms: now_ms + stage.heartbeat_timeout_ms };
+        self.progress.insert(id.clone(), (0.0, String::new()));
+        t.state = TaskState::Leased {
+            worker: req.worker.clone(),
+            deadline_ms: now_ms + stage.heartbeat_timeout_ms,
+            since_ms: now_ms,
+        };
         ch.tasks.insert(id.clone());
+        let resume = t.checkpoint.as_ref().map(|c| format!(", resuming from checkpoint {c}")).unwrap_or_default();
+        ch.log(&id, now_ms, t.attempt, Some(&req.worker), format!("leased by {}{resume}", req.worker));
         self.leases.entry(req.worker).or_default().insert(id.clone());
         LeaseReply::Granted(Box::new(Lease {
             task: id,
@@ -541,8 +596,30 @@ impl Scheduler {
             shards: stage.shards,
             heartbeat_ms: (stage.heartbeat_timeout_ms / 3).max(50),
             inputs: t.inputs.clone(),
+            checkpoint: t.checkpoint.clone(),
+            input_groups,
             stage,
         }))
+    }
+
+    /// The outputs of the input stages' tasks, in the order `advance` concatenated them.
+    fn input_groups(&self, id: &TaskId, stage: &protocol::StageSpec) -> Vec<protocol::msg::InputGroup> {
+        let Some(p) = self.state.pipelines.get(&id.pipeline) else { return Vec::new() };
+        let mut out = Vec::new();
+        for input in &stage.inputs {
+            let kind = p.spec.stage(input).map(|s| s.kind.clone()).unwrap_or_default();
+            for t in self.stage_iter(&id.pipeline, id.revision, input) {
+                if let TaskState::Completed { outputs, .. } = &t.state {
+                    out.push(protocol::msg::InputGroup {
+                        stage: input.clone(),
+                        kind: kind.clone(),
+                        shard: t.id.shard,
+                        outputs: outputs.clone(),
+                    });
+                }
+            }
+        }
+        out
     }
 
     /// Checks that `worker` holds the current attempt of `task`.
@@ -567,8 +644,17 @@ impl Scheduler {
         if let Some(t) = self.state.tasks.get_mut(&hb.task)
             && let TaskState::Leased { deadline_ms, .. } = &mut t.state
         {
+            // Deadlines are not persisted on renewal: a restart gives every lease a fresh one.
             *deadline_ms = now_ms + timeout;
-            self.progress.insert(hb.task.clone(), hb.progress.clamp(0.0, 1.0));
+            let progress = if hb.progress.is_finite() { hb.progress.clamp(0.0, 1.0) } else { 0.0 };
+            self.progress.insert(hb.task.clone(), (progress, hb.message));
+            if let Some(c) = hb.checkpoint
+                && t.checkpoint.as_ref() != Some(&c)
+            {
+                ch.log(&hb.task, now_ms, hb.attempt, Some(&hb.worker), format!("checkpoint {c}"));
+                t.checkpoint = Some(c);
+                ch.tasks.insert(hb.task.clone());
+            }
         }
         Ack::Ok
     }
@@ -581,6 +667,20 @@ impl Scheduler {
         if let Some(l) = self.leases.get_mut(&r.worker) {
             l.remove(&r.task);
         }
+        let kind = self
+            .state
+            .pipelines
+            .get(&r.task.pipeline)
+            .and_then(|p| p.spec.stage(&r.task.stage))
+            .map(|s| s.kind.clone())
+            .unwrap_or_default();
+        if let Some(TaskState::Leased { since_ms, .. }) = self.state.tasks.get(&r.task).map(|t| &t.state) {
+            let outcome = if matches!(r.outcome, Outcome::Completed(_)) { "completed" } else { "failed" };
+            ch.finished.push((kind.clone(), outcome, now_ms.saturating_sub(*since_ms) as f64 / 1000.0));
+        }
+        for line in r.log {
+            ch.log(&r.task, now_ms, r.attempt, Some(&r.worker), line);
+        }
         match r.outcome {
             Outcome::Completed(outputs) => {
                 if let Some(t) = self.state.tasks.get_mut(&r.task) {
@@ -589,10 +689,21 @@ impl Scheduler {
                         ch.cache.insert(key.clone());
                     }
                     self.progress.remove(&r.task);
+                    for id in &outputs {
+                        ch.lineage.push(Lineage {
+                            id: id.clone(),
+                            task: r.task.clone(),
+                            kind: kind.clone(),
+                            attempt: r.attempt,
+                            inputs: t.inputs.clone(),
+                            at_ms: now_ms,
+                        });
+                    }
+                    ch.log(&r.task, now_ms, r.attempt, Some(&r.worker), format!("completed: {} artifacts", outputs.len()));
                     t.state = TaskState::Completed { outputs, cached: false };
                     ch.tasks.insert(r.task.clone());
                 }
-                self.advance(&r.task.pipeline, ch);
+                self.advance(&r.task.pipeline, now_ms, ch);
             }
             Outcome::Failed(error) => self.fail_attempt(&r.task, error, now_ms, ch),
         }
@@ -611,9 +722,9 @@ impl Scheduler {
         let (base, cap) = (self.config.backoff_base_ms, self.config.backoff_cap_ms);
         let jitter = splitmix(&mut self.state.rng);
         let Some(t) = self.state.tasks.get_mut(id) else { return };
-        if !matches!(t.state, TaskState::Leased { .. }) {
-            return;
-        }
+        let TaskState::Leased { worker, .. } = &t.state else { return };
+        let worker = worker.clone();
+        self.progress.remove(id);
         t.last_error = Some(error.clone());
         ch.tasks.insert(id.clone());
         if t.retries_used < retries {
@@ -622,14 +733,18 @@ impl Scheduler {
             let bound = base.saturating_mul(1u64 << (t.attempt.saturating_sub(1)).min(20)).min(cap);
             let delay = jitter % (bound + 1);
             t.state = TaskState::Ready { not_before_ms: now_ms + delay };
+            ch.retried += 1;
+            let left = retries - t.retries_used;
+            ch.log(id, now_ms, t.attempt, Some(&worker), format!("attempt failed: {error}; retry in {delay} ms ({left} retries left)"));
         } else {
+            ch.log(id, now_ms, t.attempt, Some(&worker), format!("failed for good after {} attempts: {error}", t.attempt));
             t.state = TaskState::Failed { error };
             let p = id.pipeline.clone();
-            self.advance(&p, ch);
+            self.advance(&p, now_ms, ch);
         }
     }
 
-    fn cancel_tasks(&mut self, which: impl Fn(&TaskId) -> bool, ch: &mut Changes) -> usize {
+    fn cancel_tasks(&mut self, which: impl Fn(&TaskId) -> bool, now_ms: u64, ch: &mut Changes) -> usize {
         let mut n = 0;
         for t in self.state.tasks.values_mut().filter(|t| which(&t.id) && !t.state.is_terminal()) {
             if let TaskState::Leased { worker, .. } = &t.state
@@ -637,21 +752,23 @@ impl Scheduler {
             {
                 l.remove(&t.id);
             }
+            self.progress.remove(&t.id);
             t.state = TaskState::Cancelled;
             ch.tasks.insert(t.id.clone());
+            ch.log(&t.id, now_ms, t.attempt, None, "cancelled".into());
             n += 1;
         }
         n
     }
 
-    fn cancel(&mut self, pipeline: &str, ch: &mut Changes) -> Reply {
+    fn cancel(&mut self, pipeline: &str, now_ms: u64, ch: &mut Changes) -> Reply {
         if !self.state.pipelines.contains_key(pipeline) {
             return Reply::Refused(format!("no pipeline named `{pipeline}`"));
         }
-        Reply::Done(self.cancel_tasks(|id| id.pipeline == pipeline, ch))
+        Reply::Done(self.cancel_tasks(|id| id.pipeline == pipeline, now_ms, ch))
     }
 
-    fn retry_failed(&mut self, pipeline: &str, ch: &mut Changes) -> Reply {
+    fn retry_failed(&mut self, pipeline: &str, now_ms: u64, ch: &mut Changes) -> Reply {
         let Some(rev) = self.state.pipelines.get(pipeline).map(|p| p.revision) else {
             return Reply::Refused(format!("no pipeline named `{pipeline}`"));
         };
@@ -661,10 +778,11 @@ impl Scheduler {
                 t.retries_used = 0;
                 t.state = TaskState::Blocked;
                 ch.tasks.insert(t.id.clone());
+                ch.log(&t.id, now_ms, t.attempt, None, "requeued by retry-failed".into());
                 n += 1;
             }
         }
-        self.advance(pipeline, ch);
+        self.advance(pipeline, now_ms, ch);
         Reply::Done(n)
     }
 

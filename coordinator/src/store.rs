@@ -8,7 +8,8 @@
 
 use std::path::{Path, PathBuf};
 
-use protocol::{TaskId, TaskKey};
+use protocol::msg::{Lineage, LogEvent};
+use protocol::{ArtifactId, TaskId, TaskKey};
 use sled::Transactional;
 
 use crate::sm::{Changes, PipelineRec, State, TaskRec};
@@ -43,19 +44,42 @@ pub enum StoreError {
 pub trait Store {
     /// The persisted state, `None` for a new store.
     fn load(&self) -> Result<Option<State>, StoreError>;
-    /// Durably writes the records `changes` names, as they are in `state`, atomically.
-    fn commit(&mut self, state: &State, changes: &Changes) -> Result<(), StoreError>;
+    /// Writes the records `changes` names, as they are in `state`, and appends its log
+    /// events and lineage, atomically; durable only after [`Store::flush`].
+    fn write(&mut self, state: &State, changes: &Changes) -> Result<(), StoreError>;
+    /// Makes every write so far durable. Calls from many threads may share one disk sync
+    /// (group commit): each caller returns once its own writes are on disk.
+    fn flush(&self) -> Result<(), StoreError>;
+    /// Durably writes `changes`: [`Store::write`] then [`Store::flush`].
+    fn commit(&mut self, state: &State, changes: &Changes) -> Result<(), StoreError> {
+        self.write(state, changes)?;
+        self.flush()
+    }
+    /// A task's history, oldest first.
+    fn events(&self, task: &TaskId) -> Result<Vec<LogEvent>, StoreError>;
+    /// Where an artifact came from, if a completion registered it.
+    fn lineage(&self, id: &ArtifactId) -> Result<Option<Lineage>, StoreError>;
 }
 
-/// The sled store: trees `tasks`, `pipelines`, `cache` and `meta`, JSON records.
-#[derive(Debug)]
+/// The sled store: trees `tasks`, `pipelines`, `cache`, `events`, `lineage` and `meta`,
+/// JSON records. Cloning shares the database (sled handles are reference counted).
+#[derive(Debug, Clone)]
 pub struct SledStore {
     path: PathBuf,
     db: sled::Db,
     tasks: sled::Tree,
     pipelines: sled::Tree,
     cache: sled::Tree,
+    events: sled::Tree,
+    lineage: sled::Tree,
     meta: sled::Tree,
+}
+
+/// Events of a task sort together: the task's key, a newline, then a big-endian sequence.
+fn event_prefix(id: &TaskId) -> Vec<u8> {
+    let mut k = task_key(id);
+    k.push(b'\n');
+    k
 }
 
 fn task_key(id: &TaskId) -> Vec<u8> {
@@ -78,6 +102,8 @@ impl SledStore {
             tasks: tree("tasks")?,
             pipelines: tree("pipelines")?,
             cache: tree("cache")?,
+            events: tree("events")?,
+            lineage: tree("lineage")?,
             meta: tree("meta")?,
             db,
         };
@@ -133,17 +159,25 @@ impl Store for SledStore {
         Ok(Some(state))
     }
 
-    fn commit(&mut self, state: &State, changes: &Changes) -> Result<(), StoreError> {
+    fn write(&mut self, state: &State, changes: &Changes) -> Result<(), StoreError> {
         let tasks: Vec<(Vec<u8>, Option<Vec<u8>>)> =
             changes.tasks.iter().map(|id| (task_key(id), state.tasks.get(id).map(enc))).collect();
         let pipelines: Vec<(Vec<u8>, Option<Vec<u8>>)> =
             changes.pipelines.iter().map(|n| (n.as_bytes().to_vec(), state.pipelines.get(n).map(enc))).collect();
         let cache: Vec<(Vec<u8>, Option<Vec<u8>>)> =
             changes.cache.iter().map(|k| (enc(k), state.cache.get(k).map(enc))).collect();
+        let mut events = Vec::with_capacity(changes.events.len());
+        for (id, e) in &changes.events {
+            let mut k = event_prefix(id);
+            k.extend_from_slice(&self.db.generate_id().map_err(|e| self.backend(e))?.to_be_bytes());
+            events.push((k, Some(enc(e))));
+        }
+        let lineage: Vec<(Vec<u8>, Option<Vec<u8>>)> =
+            changes.lineage.iter().map(|l| (l.id.as_str().as_bytes().to_vec(), Some(enc(l)))).collect();
         let rng = enc(&state.rng);
-        (&self.tasks, &self.pipelines, &self.cache, &self.meta)
-            .transaction(|(t, p, c, m)| {
-                for (tree, rows) in [(t, &tasks), (p, &pipelines), (c, &cache)] {
+        (&self.tasks, &self.pipelines, &self.cache, &self.events, &self.lineage, &self.meta)
+            .transaction(|(t, p, c, e, l, m)| {
+                for (tree, rows) in [(t, &tasks), (p, &pipelines), (c, &cache), (e, &events), (l, &lineage)] {
                     for (k, v) in rows.iter() {
                         match v {
                             Some(v) => tree.insert(k.as_slice(), v.as_slice())?,
@@ -155,7 +189,27 @@ impl Store for SledStore {
                 Ok::<(), sled::transaction::ConflictableTransactionError<()>>(())
             })
             .map_err(|e| self.backend(format!("transaction failed: {e:?}")))?;
+        Ok(())
+    }
+
+    fn flush(&self) -> Result<(), StoreError> {
         self.db.flush().map_err(|e| self.backend(e))?;
         Ok(())
+    }
+
+    fn events(&self, task: &TaskId) -> Result<Vec<LogEvent>, StoreError> {
+        let mut out = Vec::new();
+        for kv in self.events.scan_prefix(event_prefix(task)) {
+            let (k, v) = kv.map_err(|e| self.backend(e))?;
+            out.push(self.decode("events", &k, &v)?);
+        }
+        Ok(out)
+    }
+
+    fn lineage(&self, id: &ArtifactId) -> Result<Option<Lineage>, StoreError> {
+        match self.lineage.get(id.as_str()).map_err(|e| self.backend(e))? {
+            Some(v) => Ok(Some(self.decode("lineage", id.as_str().as_bytes(), &v)?)),
+            None => Ok(None),
+        }
     }
 }

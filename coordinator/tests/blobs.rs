@@ -48,7 +48,7 @@ fn leftovers_of_a_crash_are_cleared_and_gc_keeps_only_what_is_referenced() {
     let store = BlobStore::open(dir.path()).expect("reopen");
     assert_eq!(std::fs::read_dir(dir.path().join("tmp")).expect("tmp").count(), 0);
     let keep: BTreeSet<ArtifactId> = [ArtifactId::of(b"keep")].into_iter().collect();
-    let report = store.gc(&keep).expect("gc");
+    let report = store.gc(&keep, std::time::Duration::ZERO).expect("gc");
     assert_eq!((report.removed, report.kept, report.bytes_freed), (1, 1, 4));
     assert!(store.contains(&ArtifactId::of(b"keep")) && !store.contains(&ArtifactId::of(b"drop")));
 }

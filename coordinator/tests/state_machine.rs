@@ -42,7 +42,7 @@ fn grant(s: &mut Scheduler, now: u64, worker: &str) -> Option<protocol::msg::Lea
 }
 
 fn report(worker: &str, task: &TaskId, attempt: u32, outcome: Outcome) -> Event {
-    Event::Report(Report { worker: worker.into(), task: task.clone(), attempt, outcome })
+    Event::Report(Report { worker: worker.into(), task: task.clone(), attempt, outcome, log: Vec::new() })
 }
 
 fn done(task: &TaskId) -> Outcome {
@@ -88,6 +88,7 @@ fn a_stage_starts_when_its_inputs_complete_and_gets_their_outputs() {
         attempt: l1.attempt,
         progress: 0.5,
         message: String::new(),
+        checkpoint: None,
     };
     assert_eq!(s.handle(1, Event::Heartbeat(hb)).0, Reply::Ack(Ack::Ok));
     assert_eq!(s.progress(&l1.task), Some(0.5));
@@ -124,6 +125,7 @@ fn stale_and_foreign_reports_are_refused_and_change_nothing() {
         attempt: l.attempt,
         progress: 0.5,
         message: String::new(),
+        checkpoint: None,
     };
     assert!(matches!(s.handle(60_001, Event::Heartbeat(hb)).0, Reply::Ack(Ack::Refused(_))));
     assert_eq!(s.state(), &before);
@@ -294,7 +296,7 @@ proptest! {
                 }
                 Op::Heartbeat(k) => {
                     let (wk, t, a) = granted[k % granted.len()].clone();
-                    s.handle(now, Event::Heartbeat(Heartbeat { worker: wk, task: t, attempt: a, progress: 0.5, message: String::new() }));
+                    s.handle(now, Event::Heartbeat(Heartbeat { worker: wk, task: t, attempt: a, progress: 0.5, message: String::new(), checkpoint: None }));
                 }
                 Op::Stale(k) => {
                     let (wk, t, a) = granted[k % granted.len()].clone();
@@ -337,4 +339,87 @@ proptest! {
             }
         }
     }
+}
+
+#[test]
+fn a_checkpoint_survives_the_loss_of_its_worker_and_reaches_the_next_attempt() {
+    let mut s = Scheduler::new(Config::default());
+    s.handle(0, Event::Submit(spec("p", 1, 3)));
+    s.handle(0, Event::WorkerJoined { worker: "w1".into(), capabilities: vec![Capability::Test], slots: 1 });
+    let l1 = grant(&mut s, 0, "w1").expect("lease");
+    assert_eq!(l1.checkpoint, None);
+    let ckpt = ArtifactId::of(b"step 5");
+    let hb = Heartbeat {
+        worker: "w1".into(),
+        task: l1.task.clone(),
+        attempt: l1.attempt,
+        progress: 0.5,
+        message: "step 5/10".into(),
+        checkpoint: Some(ckpt.clone()),
+    };
+    let (r, ch) = s.handle(10, Event::Heartbeat(hb.clone()));
+    assert_eq!(r, Reply::Ack(Ack::Ok));
+    assert!(ch.tasks.contains(&l1.task), "a new checkpoint must be persisted");
+    assert!(ch.events.iter().any(|(_, e)| e.text.contains("checkpoint")));
+    // The same checkpoint again changes nothing durable.
+    assert!(s.handle(11, Event::Heartbeat(hb)).1.is_empty());
+    assert_eq!(s.live(&l1.task), Some((0.5, "step 5/10")));
+    s.handle(20, Event::WorkerLost { worker: "w1".into() });
+    let l2 = (0..1000).find_map(|i| grant(&mut s, 40_000 + i, "w2")).expect("requeued");
+    assert_eq!(l2.attempt, l1.attempt + 1);
+    assert_eq!(l2.checkpoint, Some(ckpt.clone()), "the next attempt resumes from the checkpoint");
+    assert!(coordinator::blobs::referenced(s.state()).contains(&ckpt), "gc must keep checkpoints");
+}
+
+#[test]
+fn completions_register_lineage_and_every_transition_is_logged() {
+    let mut s = Scheduler::new(Config::default());
+    s.handle(0, Event::Submit(spec("p", 1, 1)));
+    let a = grant(&mut s, 0, "w").expect("a");
+    let (_, ch) = s.handle(
+        1,
+        Event::Report(Report {
+            worker: "w".into(),
+            task: a.task.clone(),
+            attempt: a.attempt,
+            outcome: Outcome::Failed("boom".into()),
+            log: vec!["loading".into(), "error: boom".into()],
+        }),
+    );
+    assert_eq!(ch.retried, 1);
+    let texts: Vec<&str> = ch.events.iter().map(|(_, e)| e.text.as_str()).collect();
+    assert!(texts.contains(&"loading") && texts.contains(&"error: boom"), "{texts:?}");
+    assert!(texts.iter().any(|t| t.starts_with("attempt failed: boom")), "{texts:?}");
+    let a2 = (0..1000).find_map(|i| grant(&mut s, 100 + i, "w")).expect("retry");
+    let out = ArtifactId::of(b"a-out");
+    let (_, ch) = s.handle(2000, report("w", &a2.task, a2.attempt, Outcome::Completed(vec![out.clone()])));
+    assert_eq!(ch.lineage.len(), 1);
+    let l = &ch.lineage[0];
+    assert_eq!((&l.id, &l.task, l.kind.as_str(), l.attempt), (&out, &a2.task, "echo", a2.attempt));
+    assert_eq!(ch.finished.len(), 1, "the attempt's duration is measured");
+    let b = grant(&mut s, 2001, "w").expect("b");
+    assert_eq!(b.input_groups.len(), 1);
+    assert_eq!((b.input_groups[0].stage.as_str(), b.input_groups[0].shard), ("a", 0));
+    assert_eq!(b.input_groups[0].outputs, vec![out]);
+}
+
+#[test]
+fn a_late_worker_announcement_does_not_revive_a_lost_worker() {
+    let mut s = Scheduler::new(Config::default());
+    let info = protocol::msg::WorkerInfo {
+        worker: "w".into(),
+        capabilities: vec![Capability::Sim, Capability::Render],
+        slots: 3,
+        gpus: 1,
+        metrics_addr: Some("127.0.0.1:1".into()),
+        version: "x".into(),
+        kinds: vec!["collect".into()],
+    };
+    s.handle(0, Event::WorkerJoined { worker: "w".into(), capabilities: vec![], slots: 0 });
+    s.handle(1, Event::WorkerInfo(info.clone()));
+    let w = s.workers().get("w").expect("joined");
+    assert_eq!((w.slots, w.capabilities.len()), (3, 2));
+    s.handle(2, Event::WorkerLost { worker: "w".into() });
+    assert!(matches!(s.handle(3, Event::WorkerInfo(info)).0, Reply::Refused(_)));
+    assert!(s.workers().is_empty());
 }

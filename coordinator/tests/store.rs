@@ -35,6 +35,7 @@ fn work(store: &mut SledStore, s: &mut Scheduler, n: usize, out: &mut dyn Write)
                 task: l.task.clone(),
                 attempt: l.attempt,
                 outcome: Outcome::Completed(outputs),
+                log: Vec::new(),
             }),
         );
         store.commit(s.state(), &ch).expect("commit");
@@ -130,4 +131,48 @@ fn kill_9_loses_no_acknowledged_transition() {
         );
         assert!(matches!(r, Reply::Lease(LeaseReply::Granted(_))));
     }
+}
+
+#[test]
+fn task_logs_and_lineage_are_durable() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let spec = protocol::PipelineSpec::parse(
+        "name = \"p\"\n[[stages]]\nname = \"a\"\nkind = \"echo\"\nrequires = [\"test\"]\n",
+        "t",
+    )
+    .expect("spec");
+    let task;
+    let out = ArtifactId::of(b"out");
+    {
+        let mut store = SledStore::open(dir.path()).expect("open");
+        let mut s = Scheduler::new(Config::default());
+        let (_, ch) = s.handle(0, Event::Submit(spec));
+        store.commit(s.state(), &ch).expect("commit");
+        let (r, ch) = s.handle(
+            1,
+            Event::LeaseRequest(LeaseRequest { worker: "w".into(), capabilities: vec![Capability::Test], slots: 1 }),
+        );
+        store.commit(s.state(), &ch).expect("commit");
+        let Reply::Lease(LeaseReply::Granted(l)) = r else { panic!("no lease") };
+        task = l.task.clone();
+        let (_, ch) = s.handle(
+            2,
+            Event::Report(Report {
+                worker: "w".into(),
+                task: l.task.clone(),
+                attempt: l.attempt,
+                outcome: Outcome::Completed(vec![out.clone()]),
+                log: vec!["hello from the executor".into()],
+            }),
+        );
+        store.commit(s.state(), &ch).expect("commit");
+    }
+    let store = SledStore::open(dir.path()).expect("reopen");
+    let events = store.events(&task).expect("events");
+    let texts: Vec<&str> = events.iter().map(|e| e.text.as_str()).collect();
+    assert_eq!(texts, vec!["leased by w", "hello from the executor", "completed: 1 artifacts"]);
+    assert!(events.windows(2).all(|w| w[0].at_ms <= w[1].at_ms));
+    let l = store.lineage(&out).expect("lineage").expect("registered");
+    assert_eq!(l.task, task);
+    assert_eq!(store.lineage(&ArtifactId::of(b"other")).expect("lookup"), None);
 }

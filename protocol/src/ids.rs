@@ -63,6 +63,26 @@ impl fmt::Display for TaskId {
     }
 }
 
+impl std::str::FromStr for TaskId {
+    type Err = String;
+
+    /// Parses `pipeline@revision/stage/shard`, the form `g2a status` prints.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("task id `{s}` is not of the form pipeline@revision/stage/shard (as `g2a status` prints)");
+        let (pipeline, rest) = s.split_once('@').ok_or_else(bad)?;
+        let mut parts = rest.splitn(3, '/');
+        let (Some(rev), Some(stage), Some(shard)) = (parts.next(), parts.next(), parts.next()) else {
+            return Err(bad());
+        };
+        Ok(TaskId {
+            pipeline: pipeline.to_string(),
+            revision: rev.parse().map_err(|_| bad())?,
+            stage: stage.to_string(),
+            shard: shard.parse().map_err(|_| bad())?,
+        })
+    }
+}
+
 /// The cache identity of a task: hash of its stage spec, shard, input artifacts and the
 /// executor's version. Equal keys mean equal effects.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -99,6 +119,14 @@ mod tests {
         assert!(ArtifactId::try_from(a.to_string()).is_ok());
         assert!(ArtifactId::try_from("ABC".to_string()).is_err());
         assert!(ArtifactId::try_from("g".repeat(64)).is_err());
+    }
+
+    #[test]
+    fn task_ids_round_trip_through_their_display_form() {
+        let id = TaskId { pipeline: "p-1".into(), revision: 3, stage: "gen".into(), shard: 7 };
+        assert_eq!(id.to_string().parse::<TaskId>(), Ok(id));
+        assert!("p/1/x".parse::<TaskId>().is_err());
+        assert!("p@x/s/1".parse::<TaskId>().is_err());
     }
 
     #[test]

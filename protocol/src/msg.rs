@@ -44,7 +44,19 @@ pub mod keys {
     pub fn blob_get(cluster: &str) -> String {
         format!("g2a/{cluster}/coord/blob/get")
     }
+    /// Queryable of a worker: what it is ([`super::WorkerInfo`]), asked when its token appears.
+    pub fn worker_info(cluster: &str, worker: &str) -> String {
+        format!("g2a/{cluster}/worker-info/{worker}")
+    }
+    /// Queryable of an external video generator (see [`super::GenerateRequest`]).
+    pub fn generator(cluster: &str, generator: &str) -> String {
+        format!("g2a/{cluster}/generators/{generator}")
+    }
 }
+
+/// Largest artifact chunk on the wire: a few MiB keeps every Zenoh message far below its
+/// limits and lets a transfer resume from the last good chunk.
+pub const CHUNK_BYTES: u64 = 4 << 20;
 
 /// Errors of the wire encoding.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -113,6 +125,26 @@ pub struct Lease {
     pub inputs: Vec<ArtifactId>,
     /// Heartbeat at least this often, milliseconds.
     pub heartbeat_ms: u64,
+    /// The last checkpoint an earlier attempt left, to resume from.
+    #[serde(default)]
+    pub checkpoint: Option<ArtifactId>,
+    /// The inputs by the task that made them, in stage then shard order (`inputs` is their
+    /// concatenation).
+    #[serde(default)]
+    pub input_groups: Vec<InputGroup>,
+}
+
+/// The outputs of one task of an input stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InputGroup {
+    /// The input stage.
+    pub stage: String,
+    /// Its executor kind.
+    pub kind: String,
+    /// The shard.
+    pub shard: u32,
+    /// Its outputs, in the order it reported them.
+    pub outputs: Vec<ArtifactId>,
 }
 
 /// The coordinator's answer to a lease request.
@@ -137,6 +169,9 @@ pub struct Heartbeat {
     pub progress: f64,
     /// A free-form status line (step, losses, samples/s...).
     pub message: String,
+    /// A checkpoint (already uploaded) that a later attempt may resume from.
+    #[serde(default)]
+    pub checkpoint: Option<ArtifactId>,
 }
 
 /// The end of an attempt.
@@ -159,6 +194,133 @@ pub struct Report {
     pub attempt: u32,
     /// What happened.
     pub outcome: Outcome,
+    /// The attempt's last log lines (its progress messages and error), oldest first.
+    #[serde(default)]
+    pub log: Vec<String>,
+}
+
+/// What a worker is, as it answers on [`keys::worker_info`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorkerInfo {
+    /// The worker's id.
+    pub worker: String,
+    /// What it can run.
+    pub capabilities: Vec<Capability>,
+    /// Concurrent tasks.
+    pub slots: u32,
+    /// GPUs it has.
+    pub gpus: u32,
+    /// Where its Prometheus `/metrics` is served (`host:port`), if anywhere.
+    pub metrics_addr: Option<String>,
+    /// Its gen2act version.
+    pub version: String,
+    /// The executor kinds it runs, sorted.
+    pub kinds: Vec<String>,
+}
+
+/// Asks the coordinator for one chunk of an artifact.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BlobGet {
+    /// The artifact.
+    pub id: ArtifactId,
+    /// First byte.
+    pub offset: u64,
+    /// At most this many bytes.
+    pub len: u64,
+}
+
+/// The header of a chunk reply; the chunk's bytes follow it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum BlobChunk {
+    /// Bytes from `offset` of an artifact of `total` bytes.
+    Data {
+        /// First byte of this chunk.
+        offset: u64,
+        /// The artifact's size.
+        total: u64,
+    },
+    /// The artifact cannot be served.
+    Error(String),
+}
+
+/// The header of one uploaded chunk; the chunk's bytes follow it. The coordinator keeps
+/// the chunks of a partial upload, checks the whole against `id` when the last arrives,
+/// and only then stores it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BlobPut {
+    /// Names this upload among concurrent uploads of the same artifact.
+    pub upload: String,
+    /// The artifact (its content hash).
+    pub id: ArtifactId,
+    /// First byte of this chunk.
+    pub offset: u64,
+    /// The artifact's size.
+    pub total: u64,
+}
+
+/// The coordinator's answer to an uploaded chunk.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum BlobPutReply {
+    /// Send the chunk that starts at this byte next.
+    Need(u64),
+    /// The artifact is whole, checked and stored.
+    Stored,
+    /// Refused: the whole did not hash to the id, or a chunk does not fit.
+    Refused(String),
+}
+
+/// An external video generator's request: a [`GenerateRequest`] line, then the first
+/// frame as PNG bytes, as the payload of a Zenoh query on [`keys::generator`].
+///
+/// The generator answers with several replies (the caller queries without consolidation):
+/// first a [`GenerateReply::Accepted`] (or [`GenerateReply::Refused`]) line, then one reply
+/// per frame, a [`GenerateReply::Frame`] line followed by that frame's PNG bytes, in any
+/// order. Frames are `width` x `height` RGB; frame 0 is the first frame as generated. See
+/// the README's "External video generator" and `examples/video_server.rs`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GenerateRequest {
+    /// The caller's request id (echoed back in every reply).
+    pub request: String,
+    /// The prompt, "A person {task}, static camera".
+    pub prompt: String,
+    /// Seed of the generation.
+    pub seed: u64,
+    /// Frames wanted, the first frame included.
+    pub frames: u32,
+    /// Frame width, pixels.
+    pub width: u32,
+    /// Frame height, pixels.
+    pub height: u32,
+    /// Frame rate of the video, frames per second.
+    pub fps: f64,
+}
+
+/// One reply of an external video generator.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum GenerateReply {
+    /// The request is served: `frames` frame replies follow.
+    Accepted {
+        /// The request id.
+        request: String,
+        /// The generator's id and version (recorded with the video, part of its cache key).
+        generator: String,
+        /// Frames that follow.
+        frames: u32,
+    },
+    /// One frame; its PNG bytes follow the line.
+    Frame {
+        /// The request id.
+        request: String,
+        /// The frame's index, from 0.
+        index: u32,
+    },
+    /// The request cannot be served, and why.
+    Refused {
+        /// The request id.
+        request: String,
+        /// Why.
+        reason: String,
+    },
 }
 
 /// The coordinator's answer to a heartbeat or report.
@@ -208,6 +370,16 @@ pub enum Control {
         /// Cluster token.
         token: String,
     },
+    /// A task's history: attempts, workers, errors, the attempts' log lines.
+    Logs {
+        /// The task.
+        task: TaskId,
+    },
+    /// Which task (and inputs) made an artifact.
+    Lineage {
+        /// The artifact.
+        id: ArtifactId,
+    },
 }
 
 #[cfg(test)]
@@ -240,10 +412,79 @@ pub enum ControlReply {
     Refused(String),
     /// The status asked for.
     Status(StatusView),
-    /// Live workers: (id, leases held), sorted.
-    Workers(Vec<(String, usize)>),
-    /// Stored artifacts: (id, size in bytes), sorted.
-    Artifacts(Vec<(ArtifactId, u64)>),
+    /// Live workers, sorted by id.
+    Workers(Vec<WorkerView>),
+    /// Stored artifacts, sorted by id.
+    Artifacts(Vec<ArtifactView>),
+    /// A task's history.
+    Logs(TaskLog),
+    /// An artifact's lineage.
+    Lineage(Lineage),
+}
+
+/// A live worker as `g2a workers` shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorkerView {
+    /// What it announced when it joined (capabilities, slots, metrics address...).
+    pub info: WorkerInfo,
+    /// Tasks it holds now.
+    pub leases: usize,
+}
+
+/// One stored artifact.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ArtifactView {
+    /// Its id.
+    pub id: ArtifactId,
+    /// Its size.
+    pub size_bytes: u64,
+    /// The task that made it, when known.
+    pub producer: Option<TaskId>,
+}
+
+/// Where an artifact came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Lineage {
+    /// The artifact.
+    pub id: ArtifactId,
+    /// The task that made it.
+    pub task: TaskId,
+    /// The stage's executor kind.
+    pub kind: String,
+    /// The attempt that made it.
+    pub attempt: u32,
+    /// The task's input artifacts.
+    pub inputs: Vec<ArtifactId>,
+    /// When it was registered, milliseconds since the Unix epoch.
+    pub at_ms: u64,
+}
+
+/// One entry of a task's history.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LogEvent {
+    /// When, milliseconds since the Unix epoch.
+    pub at_ms: u64,
+    /// The attempt it concerns.
+    pub attempt: u32,
+    /// The worker, where one was involved.
+    pub worker: Option<String>,
+    /// What happened, or a log line of the attempt.
+    pub text: String,
+}
+
+/// A task's history as `g2a logs` shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskLog {
+    /// The task.
+    pub task: TaskId,
+    /// Its state now.
+    pub state: String,
+    /// Its current attempt.
+    pub attempt: u32,
+    /// The last status line of the running attempt, if one runs.
+    pub live: Option<String>,
+    /// The history, oldest first.
+    pub events: Vec<LogEvent>,
 }
 
 /// One task as `g2a status` shows it.
@@ -289,17 +530,22 @@ pub struct StatusView {
     pub workers: Vec<String>,
 }
 
-/// Encodes a blob upload: a JSON header line, then the raw bytes.
-pub fn encode_blob(id: &ArtifactId, bytes: &[u8]) -> Vec<u8> {
-    let mut out = encode(id);
+/// True for a pipeline whose every task is completed, failed or cancelled.
+pub fn pipeline_finished(p: &PipelineView) -> bool {
+    p.counts.keys().all(|s| matches!(s.as_str(), "completed" | "failed" | "cancelled"))
+}
+
+/// Encodes a message followed by raw bytes: a JSON header line, then the bytes.
+pub fn encode_with_bytes<T: Serialize>(header: &T, bytes: &[u8]) -> Vec<u8> {
+    let mut out = encode(header);
     out.push(b'\n');
     out.extend_from_slice(bytes);
     out
 }
 
-/// Decodes a blob upload.
-pub fn decode_blob(payload: &[u8]) -> Result<(ArtifactId, &[u8]), WireError> {
-    let nl = payload.iter().position(|&b| b == b'\n').ok_or_else(|| WireError::Malformed("no blob header".into()))?;
-    let id: ArtifactId = decode(&payload[..nl])?;
-    Ok((id, &payload[nl + 1..]))
+/// Decodes a header line and the raw bytes after it.
+pub fn decode_with_bytes<T: DeserializeOwned>(payload: &[u8]) -> Result<(T, &[u8]), WireError> {
+    let nl = payload.iter().position(|&b| b == b'\n').ok_or_else(|| WireError::Malformed("no header line".into()))?;
+    let header: T = decode(&payload[..nl])?;
+    Ok((header, &payload[nl + 1..]))
 }

@@ -43,6 +43,39 @@ pub struct DatagenConfig {
     pub object_share: f64,
 }
 
+impl DatagenConfig {
+    /// The settings of one pair's generation and tracking.
+    pub fn pair_settings(&self) -> PairSettings {
+        PairSettings {
+            video_frames: self.video_frames,
+            video_fps: self.video_fps,
+            queries: self.queries,
+            object_share: self.object_share,
+        }
+    }
+}
+
+/// How one pair is generated and tracked.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PairSettings {
+    /// Frames of the generated video.
+    pub video_frames: u32,
+    /// Its rate.
+    pub video_fps: f64,
+    /// Query points per track set.
+    pub queries: usize,
+    /// Share of the queries placed on the manipulated object.
+    pub object_share: f64,
+}
+
+/// Who generates the human video of a pair.
+pub enum HumanSource<'a> {
+    /// The built-in simulator: exact tracks on its video.
+    Sim(&'a mut SimHumanGenerator),
+    /// Any other generator (an external video model): Lucas-Kanade tracks on its video.
+    Model(&'a mut dyn VideoGenerator),
+}
+
 /// One line of the manifest.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PairRecord {
@@ -125,13 +158,153 @@ fn hex(bytes: &[u8]) -> String {
     blake3::hash(bytes).to_hex().to_string()
 }
 
-/// Query points and exact tracks of one video's truth.
-fn tracks_of(truth: &SimTruth, cfg: &DatagenConfig, rng: &mut SimRng) -> Result<QueryTracks, SimError> {
+/// Random query points of the first frame of `truth`, a share of them on the manipulated
+/// objects (from the segmentation).
+fn queries_of(truth: &SimTruth, cfg: &PairSettings, rng: &mut SimRng) -> Result<Vec<[f32; 2]>, SimError> {
     let first = truth.depth_seg.first().ok_or_else(|| track_err(TrackError::NoFrames))?;
-    let queries =
-        sample_queries(first, truth.width, truth.height, &truth.target_geoms(), cfg.object_share, cfg.queries, rng);
+    Ok(sample_queries(first, truth.width, truth.height, &truth.target_geoms(), cfg.object_share, cfg.queries, rng))
+}
+
+/// Query points and exact tracks of one video's truth.
+fn tracks_of(truth: &SimTruth, cfg: &PairSettings, rng: &mut SimRng) -> Result<QueryTracks, SimError> {
+    let queries = queries_of(truth, cfg, rng)?;
     let tracks = exact_tracks(truth, &queries).map_err(track_err)?;
     Ok(QueryTracks { queries, tracks })
+}
+
+/// Replays a recorded episode's actions in its scene to recover the simulator state behind
+/// every frame (for exact robot tracks), and checks that the replay reproduced the
+/// recording: MuJoCo is deterministic, so any difference means another build or a damaged
+/// episode.
+pub fn replay_truth(
+    suite: &Suite,
+    episode: &Episode,
+    renderer: &mut Option<crate::render::Renderer>,
+) -> Result<SimTruth, SimError> {
+    let spec = &episode.info.scene;
+    let operator = serde_json::from_value::<crate::operator::OperatorKind>(serde_json::Value::String(
+        episode.info.operator.clone(),
+    ))
+    .unwrap_or(crate::operator::OperatorKind::Expert);
+    let job = EpisodeJob { task: spec.task.clone(), split: spec.split, seed: spec.seed, operator };
+    let settings = RecordSettings {
+        width: episode.info.width,
+        height: episode.info.height,
+        quality: crate::render::RenderQuality::default(),
+    };
+    let mut op = crate::operator::Replay::new(&episode.actions);
+    let (replayed, _, truth) = run_episode_with_truth(suite, &job, &mut op, renderer, settings, true)?;
+    let bad = |message: String| SimError::Episode { path: PathBuf::from(job.file_name()), message };
+    if replayed.info.scene != *spec {
+        return Err(bad("its scene is not the one its task, split and seed give with this suite".into()));
+    }
+    if replayed.poses.len() != episode.poses.len() {
+        return Err(bad(format!(
+            "replaying its {} actions gave {} frames, not {}",
+            episode.actions.len(),
+            replayed.poses.len(),
+            episode.poses.len()
+        )));
+    }
+    for (t, (a, b)) in replayed.poses.iter().zip(&episode.poses).enumerate() {
+        for (pa, pb) in a.iter().zip(b) {
+            let d = (0..3).map(|k| (pa.pos[k] - pb.pos[k]).abs()).fold(0.0, f64::max);
+            if d > 1e-6 {
+                return Err(bad(format!(
+                    "replay diverged at frame {t}: body {} is {d:.2e} m from its recorded pose",
+                    pa.name
+                )));
+            }
+        }
+    }
+    truth.ok_or_else(|| SimError::Render("the replay kept no simulator truth".into()))
+}
+
+/// Generates the pair of a recorded robot episode: the human video from its first frame
+/// (prompt "A person {task}, static camera"), tau_g on that video and tau_r on the robot
+/// video (`robot_truth`, from recording or [`replay_truth`]), the paper's random query
+/// points of each first frame. `link` names the episode the pair belongs to.
+pub fn make_pair(
+    episode: &Episode,
+    robot_truth: &SimTruth,
+    link: EpisodeLink,
+    human: HumanSource,
+    cfg: &PairSettings,
+) -> Result<Pair, SimError> {
+    let spec = &episode.info.scene;
+    let request = GenerationRequest {
+        first_frame: episode.first_frame.clone(),
+        prompt: prompt_for(&spec.instruction),
+        seed: crate::rng::fnv1a(format!("gen/{}/{}", spec.task, spec.seed).as_bytes()),
+        frames: cfg.video_frames,
+        fps: cfg.video_fps,
+        scene: Some(spec.clone()),
+    };
+    let mut rng = SimRng::new(spec.seed, &format!("queries/{}", spec.task));
+    let (video, tau_g, key) = match human {
+        HumanSource::Sim(generator) => {
+            let (video, truth) = generator.generate_with_truth(&request, true)?;
+            let truth = truth.ok_or_else(|| SimError::Render("no generation truth".into()))?;
+            let key = cache_key(generator.id(), generator.version(), &request);
+            (video, tracks_of(&truth, cfg, &mut rng)?, key)
+        }
+        HumanSource::Model(generator) => {
+            let video = generator.generate(&request)?;
+            if video.frames.len() != cfg.video_frames as usize {
+                return Err(SimError::Render(format!(
+                    "generator {} returned {} frames, {} were asked for",
+                    generator.id(),
+                    video.frames.len(),
+                    cfg.video_frames
+                )));
+            }
+            // A video model's first frame shows the robot-free scene of the robot's first
+            // frame, so the object mask of the robot's first frame places the queries.
+            let queries = queries_of(robot_truth, cfg, &mut rng)?;
+            let tracks = crate::tracks::Tracker::track(&crate::lk::LucasKanade::default(), &video.frames, &queries)
+                .map_err(track_err)?;
+            let key = cache_key(generator.id(), generator.version(), &request);
+            (video, QueryTracks { queries, tracks }, key)
+        }
+    };
+    let tau_r = tracks_of(robot_truth, cfg, &mut rng)?;
+    Ok(Pair {
+        info: GenerationInfo {
+            format_version: PAIR_FORMAT_VERSION,
+            generator: video.generator.clone(),
+            generator_version: video.generator_version,
+            prompt: video.prompt.clone(),
+            seed: video.seed,
+            fps: video.fps,
+            cache_key: key,
+            plausibility: video.plausibility,
+        },
+        episode: link,
+        frames: video.frames,
+        tau_g,
+        tau_r,
+    })
+}
+
+impl PairRecord {
+    /// The manifest line of a pair of `episode`, stored as `episode_file` and `pair_file`.
+    pub fn new(suite: &Suite, episode: &Episode, pair: &Pair, episode_file: String, pair_file: String) -> Self {
+        let spec = &episode.info.scene;
+        PairRecord {
+            episode: episode_file,
+            pair: pair_file,
+            task: spec.task.clone(),
+            split: spec.split.to_string(),
+            family: spec.family.as_str().to_string(),
+            object: suite.task(&spec.task).map(|t| t.object.clone()).unwrap_or_default(),
+            seed: spec.seed,
+            instruction: spec.instruction.clone(),
+            operator: episode.info.operator.clone(),
+            success: episode.result.success,
+            steps: episode.result.steps,
+            plausibility: pair.info.plausibility,
+        }
+    }
 }
 
 /// Generates one pair: records the episode, generates and tracks.
@@ -146,58 +319,16 @@ fn one(
     let mut op = job.operator.build(job.seed);
     let (episode, _, robot_truth) = run_episode_with_truth(suite, job, op.as_mut(), renderer, cfg.record, true)?;
     let robot_truth = robot_truth.ok_or_else(|| SimError::Render("no robot truth".into()))?;
-    let spec = episode.info.scene.clone();
     let episode_file = job.file_name();
     let episode_path = out.join("episodes").join(&episode_file);
     let bytes = episode.to_mcap(&episode_path)?;
     write_atomic(&episode_path, &bytes)?;
 
-    let request = GenerationRequest {
-        first_frame: episode.first_frame.clone(),
-        prompt: prompt_for(&spec.instruction),
-        seed: crate::rng::fnv1a(format!("gen/{}/{}", job.task, job.seed).as_bytes()),
-        frames: cfg.video_frames,
-        fps: cfg.video_fps,
-        scene: Some(spec.clone()),
-    };
-    let (video, human_truth) = generator.generate_with_truth(&request, true)?;
-    let human_truth = human_truth.ok_or_else(|| SimError::Render("no generation truth".into()))?;
-
-    let mut rng = SimRng::new(job.seed, &format!("queries/{}", job.task));
-    let tau_g = tracks_of(&human_truth, cfg, &mut rng)?;
-    let tau_r = tracks_of(&robot_truth, cfg, &mut rng)?;
+    let link = EpisodeLink { file: episode_file.clone(), blake3: hex(&bytes) };
+    let pair = make_pair(&episode, &robot_truth, link, HumanSource::Sim(generator), &cfg.pair_settings())?;
     let pair_file = episode_file.replace(".mcap", ".pair.mcap");
-    let pair = Pair {
-        info: GenerationInfo {
-            format_version: PAIR_FORMAT_VERSION,
-            generator: video.generator.clone(),
-            generator_version: video.generator_version,
-            prompt: video.prompt.clone(),
-            seed: video.seed,
-            fps: video.fps,
-            cache_key: cache_key(generator.id(), generator.version(), &request),
-            plausibility: video.plausibility,
-        },
-        episode: EpisodeLink { file: episode_file.clone(), blake3: hex(&bytes) },
-        frames: video.frames,
-        tau_g,
-        tau_r,
-    };
     pair.write(&out.join("pairs").join(&pair_file))?;
-    Ok(PairRecord {
-        episode: episode_file,
-        pair: pair_file,
-        task: spec.task.clone(),
-        split: spec.split.to_string(),
-        family: spec.family.as_str().to_string(),
-        object: suite.task(&spec.task).map(|t| t.object.clone()).unwrap_or_default(),
-        seed: spec.seed,
-        instruction: spec.instruction.clone(),
-        operator: job.operator.as_str().to_string(),
-        success: episode.result.success,
-        steps: episode.result.steps,
-        plausibility: video.plausibility,
-    })
+    Ok(PairRecord::new(suite, &episode, &pair, episode_file, pair_file))
 }
 
 /// Runs dataset generation into `out` on `threads` threads (each with its own renderer

@@ -99,6 +99,14 @@ pub enum SimError {
         #[source]
         source: std::io::Error,
     },
+    /// A video generator failed or broke its contract.
+    #[error("video generator {generator}: {message}")]
+    Generator {
+        /// The generator.
+        generator: String,
+        /// What went wrong.
+        message: String,
+    },
     /// An episode file is not a valid gen2act MCAP recording.
     #[error("{} is not a valid episode recording: {message}", path.display())]
     Episode {

@@ -29,7 +29,7 @@ pub use episode::Episode;
 pub use error::SimError;
 pub use human::{GeneratedVideo, GenerationRequest, Plausibility, SimHumanConfig, SimHumanGenerator, VideoGenerator};
 pub use lk::LucasKanade;
-pub use operator::{Expert, Operator, OperatorKind, Teleop};
+pub use operator::{Expert, Operator, OperatorKind, Replay, Teleop};
 pub use record::{EpisodeJob, RecordSettings, Recorded, record_many, run_episode};
 pub use render::{DepthSeg, Frame, RenderQuality, Renderer, ViewTweaks};
 pub use scene::SceneSpec;

@@ -15,6 +15,33 @@ pub trait Operator {
     fn act(&mut self, env: &Env) -> Action;
 }
 
+/// Replays the actions of a recorded episode, then asks to terminate.
+pub struct Replay {
+    actions: Vec<crate::episode::RecordedAction>,
+    next: usize,
+}
+
+impl Replay {
+    /// A replay of `actions`.
+    pub fn new(actions: &[crate::episode::RecordedAction]) -> Self {
+        Replay { actions: actions.to_vec(), next: 0 }
+    }
+}
+
+impl Operator for Replay {
+    fn act(&mut self, _: &Env) -> Action {
+        let a = self.actions.get(self.next);
+        self.next += 1;
+        match a {
+            Some(a) => Action { delta: a.delta.clone(), gripper_closed: a.gripper_closed, terminate: a.terminate },
+            None => {
+                let dims = self.actions.first().map(|a| a.delta.len()).unwrap_or(0);
+                Action { delta: vec![0.0; dims], gripper_closed: false, terminate: true }
+            }
+        }
+    }
+}
+
 /// Which demonstrator records an episode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -4,6 +4,7 @@
 use std::time::{Duration, Instant};
 
 use protocol::msg::{self, Control, ControlReply, LeaseRequest, keys};
+
 use zenoh::Wait;
 
 use super::cluster::{ClusterArgs, client_call};
@@ -43,8 +44,10 @@ pub fn run(tasks: u32, worker_counts: &[usize], blob_mib: usize) -> anyhow::Resu
         token: token.clone(),
         zenoh_config: None,
         tick_ms: 100,
+        http: None,
         scheduler: coordinator::Config::default(),
     })?;
+    let data = tempfile::tempdir()?;
     let args =
         ClusterArgs { cluster: cluster.clone(), connect: vec![endpoint.clone()], zenoh_config: None, timeout: 10 };
     let zc = coordinator::service::zenoh_config(None, "client", &[], &args.connect)?;
@@ -60,9 +63,12 @@ pub fn run(tasks: u32, worker_counts: &[usize], blob_mib: usize) -> anyhow::Resu
                         connect: vec![endpoint.clone()],
                         capabilities: vec![protocol::Capability::Test],
                         slots: 1,
+                        gpus: 0,
                         poll_ms: 5,
                         link_lease_ms: 1000,
                         zenoh_config: None,
+                        data_dir: data.path().join(format!("w{run}-{i}")),
+                        metrics_http: None,
                     },
                     worker::executors::test_executors(),
                 )
@@ -117,32 +123,19 @@ pub fn run(tasks: u32, worker_counts: &[usize], blob_mib: usize) -> anyhow::Resu
             w.close();
         }
     }
-    // Artifact transfer: one blob up, and back down.
+    // Artifact transfer: one blob up, and back down, in chunks, as workers move them.
     let blob: Vec<u8> = (0..blob_mib << 20).map(|i| (i as u32).wrapping_mul(2_654_435_761) as u8).collect();
-    let id = protocol::ArtifactId::of(&blob);
+    let file = data.path().join("blob.bin");
+    std::fs::write(&file, &blob)?;
+    drop(blob);
     let t = Instant::now();
-    let r = probe
-        .get(keys::blob_put(&cluster))
-        .payload(msg::encode_blob(&id, &blob))
-        .timeout(Duration::from_secs(120))
-        .wait();
-    let ok = r
-        .ok()
-        .and_then(|r| r.recv().ok())
-        .and_then(|reply| reply.result().ok().map(|s| s.payload().to_bytes().into_owned()));
-    anyhow::ensure!(ok.is_some_and(|p| msg::decode::<msg::Ack>(&p) == Ok(msg::Ack::Ok)), "blob upload failed");
-    let up = blob.len() as f64 / 1e6 / t.elapsed().as_secs_f64();
+    let (id, _) = worker::transfer::upload(&probe, &cluster, &file, "bench").map_err(|e| anyhow::anyhow!(e))?;
+    let up = (blob_mib << 20) as f64 / 1e6 / t.elapsed().as_secs_f64();
+    let cache = blobstore::BlobStore::open(&data.path().join("cache"))?;
     let t = Instant::now();
-    let r = probe.get(keys::blob_get(&cluster)).payload(msg::encode(&id)).timeout(Duration::from_secs(120)).wait();
-    let back = r
-        .ok()
-        .and_then(|r| r.recv().ok())
-        .and_then(|reply| reply.result().ok().map(|s| s.payload().to_bytes().into_owned()));
-    anyhow::ensure!(
-        back.as_ref().is_some_and(|b| protocol::ArtifactId::of(b) == id),
-        "blob download failed or corrupted"
-    );
-    let down = blob.len() as f64 / 1e6 / t.elapsed().as_secs_f64();
+    let got = worker::transfer::download(&probe, &cluster, &id, &cache).map_err(|e| anyhow::anyhow!(e))?;
+    let down = (blob_mib << 20) as f64 / 1e6 / t.elapsed().as_secs_f64();
+    anyhow::ensure!(got.bytes == (blob_mib << 20) as u64 && !got.hit, "blob download moved {} bytes", got.bytes);
     let _ = probe.close().wait();
     service.close();
     Ok((rows, up, down))

@@ -1,5 +1,6 @@
 //! The cluster commands: `g2a coordinator`, `g2a worker`, `g2a submit`, `g2a status`,
-//! `g2a cancel`, `g2a retry-failed`.
+//! `g2a watch`, `g2a logs`, `g2a cancel`, `g2a retry-failed`, `g2a workers`,
+//! `g2a artifacts`.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -46,6 +47,10 @@ pub struct CoordinatorArgs {
     /// A Zenoh configuration file.
     #[arg(long, env = "G2A_ZENOH_CONFIG")]
     zenoh_config: Option<PathBuf>,
+    /// HTTP address of `/metrics`, `/sd` and `/api/status` (`off` for none). Loopback
+    /// unless told otherwise.
+    #[arg(long, default_value = "127.0.0.1:9464")]
+    http: String,
 }
 
 /// `g2a worker`.
@@ -65,6 +70,16 @@ pub struct WorkerArgs {
     /// Zenoh link lease, milliseconds (how fast a stopped worker is noticed).
     #[arg(long, default_value_t = 1000)]
     link_lease_ms: u64,
+    /// GPUs this worker offers.
+    #[arg(long, default_value_t = 0)]
+    gpus: u32,
+    /// Folder of the download cache and working folders (default: out/worker/<id>).
+    #[arg(long)]
+    data_dir: Option<PathBuf>,
+    /// HTTP address of this worker's `/metrics` (`off` for none; port 0 picks a free one;
+    /// the coordinator learns it and lists it for Prometheus service discovery).
+    #[arg(long, default_value = "127.0.0.1:0")]
+    metrics: String,
 }
 
 /// `g2a submit`.
@@ -125,6 +140,7 @@ pub fn coordinator(a: CoordinatorArgs) -> anyhow::Result<()> {
         token: a.token,
         zenoh_config: a.zenoh_config,
         tick_ms: 100,
+        http: (a.http != "off").then(|| a.http.clone()),
         scheduler: coordinator::Config::default(),
     })
     .with_context(|| format!("starting the coordinator with store {}", a.store.display()))?;
@@ -134,6 +150,9 @@ pub fn coordinator(a: CoordinatorArgs) -> anyhow::Result<()> {
         a.listen.join(", "),
         a.store.display()
     );
+    if let Some(addr) = service.http_addr() {
+        println!("http: http://{addr}/ (metrics at /metrics, worker discovery at /sd)");
+    }
     wait_for_signal();
     service.close();
     Ok(())
@@ -153,25 +172,40 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
     let id = a.id.unwrap_or_else(|| {
         format!("{}-{}", std::env::var("HOSTNAME").unwrap_or_else(|_| "worker".into()), std::process::id())
     });
-    let w = worker::Worker::start(
+    let data_dir = a.data_dir.unwrap_or_else(|| PathBuf::from("out/worker").join(&id));
+    let metrics = worker::WorkerMetrics::new();
+    let w = worker::Worker::start_with_metrics(
         worker::WorkerConfig {
             cluster: a.cluster.cluster.clone(),
             id: id.clone(),
             connect: a.cluster.connect.clone(),
-            capabilities: caps,
+            capabilities: caps.clone(),
             slots: a.slots,
+            gpus: a.gpus,
             poll_ms: 50,
             link_lease_ms: a.link_lease_ms,
             zenoh_config: a.cluster.zenoh_config.clone(),
+            data_dir,
+            metrics_http: (a.metrics != "off").then(|| a.metrics.clone()),
         },
-        worker::executors::test_executors(),
+        super::executors::for_capabilities(&caps, &metrics)?,
+        metrics,
     )?;
     println!("worker {id} joined cluster `{}` via {}", a.cluster.cluster, a.cluster.connect.join(", "));
+    if let Some(addr) = w.metrics_addr() {
+        println!("metrics: http://{addr}/metrics");
+    }
     wait_for_signal();
     w.close();
     Ok(())
 }
 
+fn open_client(c: &ClusterArgs) -> anyhow::Result<zenoh::Session> {
+    let zc = coordinator::service::zenoh_config(c.zenoh_config.as_ref(), "client", &[], &c.connect)?;
+    zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))
+}
+
+/// One call to the coordinator, failing with a clear message when none answers in time.
 pub fn client_call(c: &ClusterArgs, call: &Control) -> anyhow::Result<ControlReply> {
     let unreachable = || {
         format!(
@@ -282,14 +316,33 @@ pub struct WorkersArgs {
 pub fn workers(a: WorkersArgs) -> anyhow::Result<()> {
     let ControlReply::Workers(list) = client_call(&a.cluster, &Control::Workers)? else { bail!("unexpected reply") };
     if a.json {
-        let rows: Vec<_> = list.iter().map(|(w, n)| serde_json::json!({"worker": w, "leases": n})).collect();
-        println!("{}", serde_json::to_string_pretty(&rows)?);
+        println!("{}", serde_json::to_string_pretty(&list)?);
         return Ok(());
     }
     let mut t = Table::new();
-    t.load_preset(UTF8_FULL_CONDENSED).set_header(["worker", "leases"]);
-    for (w, n) in &list {
-        t.add_row([w.clone(), n.to_string()]);
+    t.load_preset(UTF8_FULL_CONDENSED).set_header([
+        "worker",
+        "capabilities",
+        "slots",
+        "leases",
+        "gpus",
+        "kinds",
+        "metrics",
+        "version",
+    ]);
+    for w in &list {
+        let caps: Vec<String> =
+            w.info.capabilities.iter().map(|c| serde_json::to_value(c).map(|v| v.to_string()).unwrap_or_default()).collect();
+        t.add_row([
+            w.info.worker.clone(),
+            caps.join(",").replace('"', ""),
+            w.info.slots.to_string(),
+            w.leases.to_string(),
+            w.info.gpus.to_string(),
+            w.info.kinds.join(","),
+            w.info.metrics_addr.clone().unwrap_or_else(|| "-".into()),
+            w.info.version.clone(),
+        ]);
     }
     println!("{t}");
     Ok(())
@@ -316,6 +369,16 @@ pub enum ArtifactsCommand {
         #[command(flatten)]
         cluster: ClusterArgs,
     },
+    /// Which task (and inputs) made an artifact.
+    Lineage {
+        /// Artifact id (64 hex digits).
+        id: String,
+        #[command(flatten)]
+        cluster: ClusterArgs,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Remove the artifacts nothing references.
     Gc {
         #[command(flatten)]
@@ -334,39 +397,55 @@ pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
                 bail!("unexpected reply")
             };
             if json {
-                let rows: Vec<_> = list.iter().map(|(id, n)| serde_json::json!({"id": id, "size_bytes": n})).collect();
-                println!("{}", serde_json::to_string_pretty(&rows)?);
+                println!("{}", serde_json::to_string_pretty(&list)?);
             } else {
-                for (id, n) in &list {
-                    println!("{id}  {n:>12} bytes");
+                let mut t = Table::new();
+                t.load_preset(UTF8_FULL_CONDENSED).set_header(["artifact", "bytes", "made by"]);
+                for a in &list {
+                    t.add_row([
+                        a.id.to_string(),
+                        a.size_bytes.to_string(),
+                        a.producer.as_ref().map(ToString::to_string).unwrap_or_else(|| "-".into()),
+                    ]);
                 }
+                println!("{t}");
                 println!("{} artifacts", list.len());
+            }
+            Ok(())
+        }
+        ArtifactsCommand::Lineage { id, cluster, json } => {
+            let id = protocol::ArtifactId::try_from(id).map_err(|e| anyhow::anyhow!(e))?;
+            let l = match client_call(&cluster, &Control::Lineage { id })? {
+                ControlReply::Lineage(l) => l,
+                ControlReply::Refused(m) => bail!("{m}"),
+                other => bail!("unexpected reply {other:?}"),
+            };
+            if json {
+                println!("{}", serde_json::to_string_pretty(&l)?);
+            } else {
+                println!("artifact {}\nmade by  {} (kind {}, attempt {})", l.id, l.task, l.kind, l.attempt);
+                for i in &l.inputs {
+                    println!("input    {i}");
+                }
             }
             Ok(())
         }
         ArtifactsCommand::Get { id, out, cluster } => {
             let id = protocol::ArtifactId::try_from(id).map_err(|e| anyhow::anyhow!(e))?;
-            let zc =
-                coordinator::service::zenoh_config(cluster.zenoh_config.as_ref(), "client", &[], &cluster.connect)?;
-            let session = zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-            let replies = session
-                .get(keys::blob_get(&cluster.cluster))
-                .payload(msg::encode(&id))
-                .timeout(Duration::from_secs(cluster.timeout.max(30)))
-                .wait()
-                .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-            let bytes = replies
-                .recv_timeout(Duration::from_secs(cluster.timeout.max(30)))
-                .ok()
-                .flatten()
-                .and_then(|r| r.result().ok().map(|s| s.payload().to_bytes().into_owned()));
+            let session = open_client(&cluster)?;
+            let tmp = tempfile::tempdir()?;
+            let cache = blobstore::BlobStore::open(tmp.path())?;
+            let got = worker::transfer::download(&session, &cluster.cluster, &id, &cache);
             let _ = session.close().wait();
-            let Some(bytes) = bytes else { bail!("no coordinator answered at {}", cluster.connect.join(", ")) };
-            if protocol::ArtifactId::of(&bytes) != id {
-                bail!("artifact {id} is not available: {}", String::from_utf8_lossy(&bytes[..bytes.len().min(200)]));
+            let got = got.map_err(|e| anyhow::anyhow!(e).context(format!("at {}", cluster.connect.join(", "))))?;
+            if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
             }
-            sim_workers::preview::write_atomic(&out, &bytes)?;
-            println!("wrote {} ({} bytes)", out.display(), bytes.len());
+            // The cache and the destination may be on different file systems: copy, then rename.
+            let part = out.with_extension("part");
+            std::fs::copy(&got.path, &part).with_context(|| format!("writing {}", part.display()))?;
+            std::fs::rename(&part, &out).with_context(|| format!("writing {}", out.display()))?;
+            println!("wrote {} ({} bytes)", out.display(), got.bytes);
             Ok(())
         }
         ArtifactsCommand::Gc { cluster, token } => expect_ok(client_call(&cluster, &Control::ArtifactGc { token })?),

@@ -5,6 +5,8 @@ pub mod bench_scheduler;
 pub mod cluster;
 pub mod datagen;
 pub mod demo;
+pub mod executors;
+pub mod observe;
 pub mod sim;
 
 /// A progress bar for `len` items: `what` names the work, `unit` the items.

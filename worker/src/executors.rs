@@ -1,14 +1,9 @@
 //! Test executors, misbehaving on purpose: they prove the scheduler's promises.
 
+use std::path::PathBuf;
 use std::time::Duration;
 
-use protocol::msg::Lease;
-
-use crate::Executor;
-
-fn param_u64(lease: &Lease, name: &str, default: u64) -> u64 {
-    lease.stage.params.get(name).and_then(|v| v.as_integer()).and_then(|v| u64::try_from(v).ok()).unwrap_or(default)
-}
+use crate::{Executor, TaskContext};
 
 /// Sleeps `ms` (reporting progress), then echoes its task id and inputs.
 pub struct Sleep;
@@ -16,14 +11,14 @@ impl Executor for Sleep {
     fn kind(&self) -> &str {
         "sleep"
     }
-    fn run(&self, lease: &Lease, inputs: &[Vec<u8>], progress: &dyn Fn(f64, &str)) -> Result<Vec<Vec<u8>>, String> {
-        let ms = param_u64(lease, "ms", 100);
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+        let ms = ctx.param_u64("ms", 100)?;
         let steps = (ms / 20).max(1);
         for i in 0..steps {
             std::thread::sleep(Duration::from_millis(ms / steps));
-            progress((i + 1) as f64 / steps as f64, "sleeping");
+            ctx.progress((i + 1) as f64 / steps as f64, &format!("slept {} of {ms} ms", (i + 1) * (ms / steps)));
         }
-        Echo.run(lease, inputs, progress)
+        Echo.run(ctx)
     }
 }
 
@@ -33,13 +28,13 @@ impl Executor for Echo {
     fn kind(&self) -> &str {
         "echo"
     }
-    fn run(&self, lease: &Lease, inputs: &[Vec<u8>], _: &dyn Fn(f64, &str)) -> Result<Vec<Vec<u8>>, String> {
-        let mut out = format!("{}\n", lease.task).into_bytes();
-        for i in inputs {
-            out.extend_from_slice(protocol::ArtifactId::of(i).as_str().as_bytes());
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+        let mut out = format!("{}\n", ctx.lease.task).into_bytes();
+        for i in 0..ctx.lease.inputs.len() {
+            out.extend_from_slice(protocol::ArtifactId::of(&ctx.read_input(i)?).as_str().as_bytes());
             out.push(b'\n');
         }
-        Ok(vec![out])
+        Ok(vec![ctx.output("echo.txt", &out)?])
     }
 }
 
@@ -49,12 +44,12 @@ impl Executor for FailN {
     fn kind(&self) -> &str {
         "fail_n"
     }
-    fn run(&self, lease: &Lease, inputs: &[Vec<u8>], progress: &dyn Fn(f64, &str)) -> Result<Vec<Vec<u8>>, String> {
-        let n = param_u64(lease, "n", 1);
-        if u64::from(lease.attempt) <= n {
-            return Err(format!("fail_n: attempt {} of the first {n} fails on purpose", lease.attempt));
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+        let n = ctx.param_u64("n", 1)?;
+        if u64::from(ctx.lease.attempt) <= n {
+            return Err(format!("fail_n: attempt {} of the first {n} fails on purpose", ctx.lease.attempt));
         }
-        Echo.run(lease, inputs, progress)
+        Echo.run(ctx)
     }
 }
 
@@ -64,9 +59,9 @@ impl Executor for Hang {
     fn kind(&self) -> &str {
         "hang"
     }
-    fn run(&self, lease: &Lease, inputs: &[Vec<u8>], progress: &dyn Fn(f64, &str)) -> Result<Vec<Vec<u8>>, String> {
-        std::thread::sleep(Duration::from_secs(param_u64(lease, "secs", 3600)));
-        Echo.run(lease, inputs, progress)
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+        std::thread::sleep(Duration::from_secs(ctx.param_u64("secs", 3600)?));
+        Echo.run(ctx)
     }
 }
 
@@ -76,11 +71,11 @@ impl Executor for Crash {
     fn kind(&self) -> &str {
         "crash"
     }
-    fn run(&self, lease: &Lease, inputs: &[Vec<u8>], progress: &dyn Fn(f64, &str)) -> Result<Vec<Vec<u8>>, String> {
-        if u64::from(lease.attempt) <= param_u64(lease, "n", u64::MAX) {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+        if u64::from(ctx.lease.attempt) <= ctx.param_u64("n", u64::MAX)? {
             std::process::abort();
         }
-        Echo.run(lease, inputs, progress)
+        Echo.run(ctx)
     }
 }
 
@@ -90,12 +85,45 @@ impl Executor for BigOutput {
     fn kind(&self) -> &str {
         "big_output"
     }
-    fn run(&self, lease: &Lease, _: &[Vec<u8>], progress: &dyn Fn(f64, &str)) -> Result<Vec<Vec<u8>>, String> {
-        let n = param_u64(lease, "bytes", 1 << 20) as usize;
-        let seed = protocol::ArtifactId::of(lease.task.to_string().as_bytes());
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+        let n = ctx.param_u64("bytes", 1 << 20)? as usize;
+        let seed = protocol::ArtifactId::of(ctx.lease.task.to_string().as_bytes());
         let s = seed.as_str().as_bytes();
-        progress(0.5, "generating");
-        Ok(vec![(0..n).map(|i| s[i % s.len()] ^ (i as u8)).collect()])
+        ctx.progress(0.5, "generating");
+        let bytes: Vec<u8> = (0..n).map(|i| s[i % s.len()] ^ (i as u8)).collect();
+        Ok(vec![ctx.output("big.bin", &bytes)?])
+    }
+}
+
+/// Counts to `steps`, `ms` per step, checkpointing every `every` steps, resuming from the
+/// last checkpoint of an earlier attempt: the stand-in for a training run. Its output says
+/// where it resumed, so a test can see that a lost worker's work was not redone.
+pub struct Count;
+impl Executor for Count {
+    fn kind(&self) -> &str {
+        "count"
+    }
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+        let steps = ctx.param_u64("steps", 20)?;
+        let ms = ctx.param_u64("ms", 50)?;
+        let every = ctx.param_u64("every", 5)?.max(1);
+        let start = match &ctx.resume {
+            Some(p) => {
+                let text = std::fs::read_to_string(p).map_err(|e| format!("reading checkpoint {}: {e}", p.display()))?;
+                text.trim().parse::<u64>().map_err(|_| format!("checkpoint {} is not a step number", p.display()))?
+            }
+            None => 0,
+        };
+        for step in start..steps {
+            std::thread::sleep(Duration::from_millis(ms));
+            let done = step + 1;
+            ctx.progress(done as f64 / steps as f64, &format!("step {done}/{steps}"));
+            if done % every == 0 && done < steps {
+                let file = ctx.output("checkpoint.txt", done.to_string().as_bytes())?;
+                ctx.checkpoint(&file)?;
+            }
+        }
+        Ok(vec![ctx.output("count.txt", format!("{}\nresumed_from={start}\nsteps={steps}\n", ctx.lease.task).as_bytes())?])
     }
 }
 
@@ -108,5 +136,6 @@ pub fn test_executors() -> Vec<std::sync::Arc<dyn Executor>> {
         std::sync::Arc::new(Hang),
         std::sync::Arc::new(Crash),
         std::sync::Arc::new(BigOutput),
+        std::sync::Arc::new(Count),
     ]
 }

@@ -1,30 +1,109 @@
-//! The gen2act worker daemon: joins the cluster with a Zenoh liveliness token and its
-//! capabilities, pulls leases (it never receives a task it did not ask for), runs each in an
-//! executor, heartbeats while the executor makes progress, uploads outputs (checked on
-//! arrival) and reports the outcome with its fencing attempt.
+//! The gen2act worker daemon: joins the cluster with a Zenoh liveliness token and answers
+//! what it is (capabilities, slots, GPUs, metrics address) when the coordinator asks; pulls
+//! leases (it never receives a task it did not ask for); fetches each task's inputs into a
+//! content-addressed cache (chunked, checked on arrival, reused across tasks); runs the task
+//! in an executor with a fresh working folder; heartbeats while the executor makes progress;
+//! uploads checkpoints and outputs in chunks; reports the outcome, its log lines and its
+//! fencing attempt. Serves Prometheus `/metrics`.
 //!
 //! Executors are a trait. This crate ships the test executors (sleep, echo, fail-n, hang,
-//! crash, big-output), misbehaving on purpose like the nodes of dora-rs's fault-tolerance
-//! tests; the simulator, dataset and training executors wrap `sim_workers` and `trainer`.
+//! crash, big-output, checkpointed count), misbehaving on purpose like the nodes of
+//! dora-rs's fault-tolerance tests; the simulator, dataset and training executors wrap
+//! `sim_workers` and `trainer`.
 
-use std::path::PathBuf;
-use std::sync::Arc;
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use protocol::msg::{self, Ack, Heartbeat, Lease, LeaseReply, LeaseRequest, Outcome, Report, keys};
+use blobstore::BlobStore;
+use protocol::msg::{self, Ack, Heartbeat, Lease, LeaseReply, LeaseRequest, Outcome, Report, WorkerInfo, keys};
 use protocol::{ArtifactId, Capability};
 use zenoh::Wait;
 
 pub mod executors;
+pub mod generator;
+mod metrics;
+pub mod sim;
+pub mod transfer;
+
+pub use metrics::WorkerMetrics;
+
+/// What an executor gets for one attempt.
+pub struct TaskContext<'a> {
+    /// The lease: task, attempt, stage spec, shards, inputs.
+    pub lease: &'a Lease,
+    /// A fresh folder for this attempt; removed after the outputs are uploaded.
+    pub workdir: PathBuf,
+    /// The checkpoint an earlier attempt left (verified), to resume from.
+    pub resume: Option<PathBuf>,
+    progress: &'a (dyn Fn(f64, &str) + Sync),
+    checkpoint: &'a (dyn Fn(&Path) -> Result<(), String> + Sync),
+    fetch: &'a (dyn Fn(&ArtifactId) -> Result<PathBuf, String> + Sync),
+    /// Extra state shared by the worker's executors (a Zenoh session for external services).
+    pub session: &'a zenoh::Session,
+    /// The cluster name.
+    pub cluster: &'a str,
+}
+
+impl TaskContext<'_> {
+    /// Reports progress (0 to 1) and a status line; call it at least every few heartbeat
+    /// periods, or the lease is given up as hung.
+    pub fn progress(&self, done: f64, message: &str) {
+        (self.progress)(done, message)
+    }
+
+    /// Uploads `file` as this task's checkpoint; a later attempt of the task (after this
+    /// worker is lost, say) gets it as [`TaskContext::resume`]. Returns once the coordinator
+    /// has recorded it; an error means the lease is gone or the upload failed.
+    pub fn checkpoint(&self, file: &Path) -> Result<(), String> {
+        (self.checkpoint)(file)
+    }
+
+    /// Writes an output file into the working folder and returns its path.
+    pub fn output(&self, name: &str, bytes: &[u8]) -> Result<PathBuf, String> {
+        let p = self.workdir.join(name);
+        std::fs::write(&p, bytes).map_err(|e| format!("writing output {}: {e}", p.display()))?;
+        Ok(p)
+    }
+
+    /// The verified file of artifact `id` (usually one of the lease's inputs), from the
+    /// worker's cache or downloaded into it: executors fetch only what they use.
+    pub fn fetch(&self, id: &ArtifactId) -> Result<PathBuf, String> {
+        (self.fetch)(id)
+    }
+
+    /// Input `i` of the lease, fetched.
+    pub fn input(&self, i: usize) -> Result<PathBuf, String> {
+        let id = self.lease.inputs.get(i).ok_or_else(|| format!("the task has no input {i}"))?;
+        self.fetch(id)
+    }
+
+    /// Reads input `i` into memory.
+    pub fn read_input(&self, i: usize) -> Result<Vec<u8>, String> {
+        let p = self.input(i)?;
+        std::fs::read(&p).map_err(|e| format!("reading input {}: {e}", p.display()))
+    }
+
+    /// A stage parameter as an unsigned integer, or `default` when absent.
+    pub fn param_u64(&self, name: &str, default: u64) -> Result<u64, String> {
+        match self.lease.stage.params.get(name) {
+            None => Ok(default),
+            Some(v) => v.as_integer().and_then(|v| u64::try_from(v).ok()).ok_or_else(|| {
+                format!("stage `{}`: parameter `{name}` must be a non-negative integer", self.lease.stage.name)
+            }),
+        }
+    }
+}
 
 /// Something that runs one kind of task.
 pub trait Executor: Send + Sync {
     /// The stage kind it runs.
     fn kind(&self) -> &str;
-    /// Runs one attempt: the lease, its input artifacts' bytes, and a progress callback
-    /// (call it at least every few heartbeat periods, or the lease is given up as hung).
-    fn run(&self, lease: &Lease, inputs: &[Vec<u8>], progress: &dyn Fn(f64, &str)) -> Result<Vec<Vec<u8>>, String>;
+    /// Runs one attempt; returns the output files (usually in the working folder), in a
+    /// deterministic order.
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String>;
 }
 
 /// How to run a worker.
@@ -40,12 +119,18 @@ pub struct WorkerConfig {
     pub capabilities: Vec<Capability>,
     /// Concurrent tasks.
     pub slots: u32,
+    /// GPUs it has.
+    pub gpus: u32,
     /// Wait between lease requests when there is no work, milliseconds.
     pub poll_ms: u64,
     /// The Zenoh link lease, milliseconds: how fast a hung (stopped) worker is noticed.
     pub link_lease_ms: u64,
     /// A Zenoh configuration file to start from (TLS, authentication).
     pub zenoh_config: Option<PathBuf>,
+    /// Folder of the download cache and the working folders.
+    pub data_dir: PathBuf,
+    /// Where to serve Prometheus `/metrics` (`host:port`, port 0 for any); `None` for nowhere.
+    pub metrics_http: Option<String>,
 }
 
 /// Errors of the worker.
@@ -54,6 +139,12 @@ pub enum WorkerError {
     /// Zenoh refused a configuration or failed.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// The cache or working folder cannot be used.
+    #[error(transparent)]
+    Cache(#[from] blobstore::BlobError),
+    /// The metrics endpoint could not start.
+    #[error(transparent)]
+    Http(#[from] telemetry::HttpError),
 }
 
 fn zerr(e: impl std::fmt::Display) -> WorkerError {
@@ -66,9 +157,12 @@ pub struct Worker {
     _token: zenoh::liveliness::LivelinessToken,
     threads: Vec<std::thread::JoinHandle<()>>,
     stop: Arc<AtomicBool>,
+    http: Option<telemetry::HttpServer>,
 }
 
 const CALL_TIMEOUT: Duration = Duration::from_secs(5);
+/// Log lines kept per attempt and sent with its report.
+const LOG_LINES: usize = 200;
 
 /// One request/reply call: the first reply's payload, or `None` when nobody answered.
 fn call(session: &zenoh::Session, key: &str, payload: Vec<u8>) -> Option<Vec<u8>> {
@@ -81,9 +175,28 @@ fn call(session: &zenoh::Session, key: &str, payload: Vec<u8>) -> Option<Vec<u8>
     None
 }
 
+/// What the slot threads share.
+struct Ctx {
+    session: zenoh::Session,
+    cfg: WorkerConfig,
+    executors: Vec<Arc<dyn Executor>>,
+    cache: BlobStore,
+    metrics: WorkerMetrics,
+}
+
 impl Worker {
-    /// Connects, declares the liveliness token and starts one thread per slot.
+    /// Connects, starts the metrics endpoint, declares the liveliness token, answers the
+    /// coordinator's info queries, and starts one thread per slot.
     pub fn start(cfg: WorkerConfig, executors: Vec<Arc<dyn Executor>>) -> Result<Self, WorkerError> {
+        Self::start_with_metrics(cfg, executors, WorkerMetrics::new())
+    }
+
+    /// Like [`Worker::start`], with a metrics registry the executors also report into.
+    pub fn start_with_metrics(
+        cfg: WorkerConfig,
+        executors: Vec<Arc<dyn Executor>>,
+        metrics: WorkerMetrics,
+    ) -> Result<Self, WorkerError> {
         let mut zc = match &cfg.zenoh_config {
             Some(p) => zenoh::Config::from_file(p).map_err(|e| WorkerError::Zenoh(format!("{}: {e}", p.display())))?,
             None => zenoh::Config::default(),
@@ -95,122 +208,236 @@ impl Worker {
         zc.insert_json5("transport/link/tx/lease", &cfg.link_lease_ms.to_string()).map_err(zerr)?;
         zc.insert_json5("transport/link/tx/keep_alive", "4").map_err(zerr)?;
         zc.insert_json5("connect/timeout_ms", "-1").map_err(zerr)?;
+        let cache = BlobStore::open(&cfg.data_dir.join("cache"))?;
+        let http = match &cfg.metrics_http {
+            Some(addr) => Some(telemetry::HttpServer::start(
+                addr,
+                "g2a-worker-http",
+                telemetry::metrics_router(metrics.registry.clone()),
+            )?),
+            None => None,
+        };
+        metrics.slots.set(i64::from(cfg.slots.max(1)));
         let session = zenoh::open(zc).wait().map_err(zerr)?;
-        let token = session.liveliness().declare_token(keys::worker(&cfg.cluster, &cfg.id)).wait().map_err(zerr)?;
+        let mut kinds: Vec<String> = executors.iter().map(|e| e.kind().to_string()).collect();
+        kinds.sort();
+        let info = WorkerInfo {
+            worker: cfg.id.clone(),
+            capabilities: cfg.capabilities.clone(),
+            slots: cfg.slots.max(1),
+            gpus: cfg.gpus,
+            metrics_addr: http.as_ref().map(|h| h.addr().to_string()),
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            kinds,
+        };
+        // The info queryable exists before the token, so the coordinator's question, asked
+        // when the token appears, always finds it.
+        let info_q = session.declare_queryable(keys::worker_info(&cfg.cluster, &cfg.id)).wait().map_err(zerr)?;
         let stop = Arc::new(AtomicBool::new(false));
-        let executors = Arc::new(executors);
-        let mut threads = Vec::new();
+        let mut threads = vec![
+            std::thread::Builder::new()
+                .name("g2a-worker-info".into())
+                .spawn(move || {
+                    while let Ok(q) = info_q.recv() {
+                        let _ = q.reply(q.key_expr().clone(), msg::encode(&info)).wait();
+                    }
+                })
+                .map_err(zerr)?,
+        ];
+        let token = session.liveliness().declare_token(keys::worker(&cfg.cluster, &cfg.id)).wait().map_err(zerr)?;
+        let ctx = Arc::new(Ctx { session: session.clone(), cfg: cfg.clone(), executors, cache, metrics });
         for slot in 0..cfg.slots.max(1) {
-            let (session, cfg, stop, executors) = (session.clone(), cfg.clone(), stop.clone(), executors.clone());
+            let (ctx, stop) = (ctx.clone(), stop.clone());
             threads.push(
                 std::thread::Builder::new()
                     .name(format!("g2a-worker-slot-{slot}"))
-                    .spawn(move || slot_loop(&session, &cfg, &stop, &executors))
-                    .map_err(|e| WorkerError::Zenoh(e.to_string()))?,
+                    .spawn(move || slot_loop(&ctx, slot, &stop))
+                    .map_err(zerr)?,
             );
         }
-        Ok(Worker { session, _token: token, threads, stop })
+        Ok(Worker { session, _token: token, threads, stop, http })
+    }
+
+    /// Where `/metrics` is served, if it is.
+    pub fn metrics_addr(&self) -> Option<std::net::SocketAddr> {
+        self.http.as_ref().map(telemetry::HttpServer::addr)
     }
 
     /// Stops after the running tasks.
     pub fn close(self) {
         self.stop.store(true, Ordering::Relaxed);
+        let _ = self.session.close().wait();
         for t in self.threads {
             let _ = t.join();
         }
-        let _ = self.session.close().wait();
+        if let Some(h) = self.http {
+            h.close();
+        }
     }
 }
 
-fn slot_loop(session: &zenoh::Session, cfg: &WorkerConfig, stop: &AtomicBool, executors: &[Arc<dyn Executor>]) {
+fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
+    let cfg = &ctx.cfg;
     let request = LeaseRequest { worker: cfg.id.clone(), capabilities: cfg.capabilities.clone(), slots: 1 };
     while !stop.load(Ordering::Relaxed) {
-        let lease = call(session, &keys::lease(&cfg.cluster), msg::encode(&request))
+        let lease = call(&ctx.session, &keys::lease(&cfg.cluster), msg::encode(&request))
             .and_then(|p| msg::decode::<LeaseReply>(&p).ok());
         match lease {
-            Some(LeaseReply::Granted(l)) => run_lease(session, cfg, *l, executors),
+            Some(LeaseReply::Granted(l)) => {
+                ctx.metrics.busy.inc();
+                run_lease(ctx, slot, *l);
+                ctx.metrics.busy.dec();
+            }
             _ => std::thread::sleep(Duration::from_millis(cfg.poll_ms)),
         }
     }
 }
 
-fn run_lease(session: &zenoh::Session, cfg: &WorkerConfig, lease: Lease, executors: &[Arc<dyn Executor>]) {
-    let c = &cfg.cluster;
-    let started = Instant::now();
-    let last_progress = Arc::new(AtomicU64::new(0));
-    let progress_bits = Arc::new(AtomicU64::new(0f64.to_bits()));
+/// The attempt's state shared with its heartbeat thread.
+struct Attempt {
+    started: Instant,
+    last_progress_ms: AtomicU64,
+    progress_bits: AtomicU64,
+    message: Mutex<String>,
+    log: Mutex<VecDeque<String>>,
+    fenced: AtomicBool,
+}
+
+impl Attempt {
+    fn note(&self, line: String) {
+        if let Ok(mut log) = self.log.lock() {
+            if log.back() == Some(&line) {
+                return;
+            }
+            if log.len() == LOG_LINES {
+                log.pop_front();
+            }
+            log.push_back(line);
+        }
+    }
+
+    fn heartbeat(&self, cfg: &WorkerConfig, lease: &Lease, checkpoint: Option<ArtifactId>) -> Heartbeat {
+        Heartbeat {
+            worker: cfg.id.clone(),
+            task: lease.task.clone(),
+            attempt: lease.attempt,
+            progress: f64::from_bits(self.progress_bits.load(Ordering::Relaxed)),
+            message: self.message.lock().map(|m| m.clone()).unwrap_or_default(),
+            checkpoint,
+        }
+    }
+}
+
+fn run_lease(ctx: &Ctx, slot: u32, lease: Lease) {
+    let (session, cfg) = (&ctx.session, &ctx.cfg);
+    let c = cfg.cluster.as_str();
+    let att = Arc::new(Attempt {
+        started: Instant::now(),
+        last_progress_ms: AtomicU64::new(0),
+        progress_bits: AtomicU64::new(0f64.to_bits()),
+        message: Mutex::new(String::new()),
+        log: Mutex::new(VecDeque::new()),
+        fenced: AtomicBool::new(false),
+    });
     let (done_tx, done_rx) = std::sync::mpsc::channel::<()>();
-    let fenced = Arc::new(AtomicBool::new(false));
     // Heartbeats while the executor makes progress; a refusal means the lease is gone.
     let hb = {
-        let (session, lease, cfg) = (session.clone(), lease.clone(), cfg.clone());
-        let (last_progress, progress_bits, fenced) = (last_progress.clone(), progress_bits.clone(), fenced.clone());
+        let (session, lease, cfg, att) = (session.clone(), lease.clone(), cfg.clone(), att.clone());
         std::thread::Builder::new().name("g2a-worker-heartbeat".into()).spawn(move || {
             let period = Duration::from_millis(lease.heartbeat_ms);
             let stall_ms = lease.heartbeat_ms.saturating_mul(6);
             // Wakes every period, and at once when the attempt ends.
             while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) = done_rx.recv_timeout(period) {
                 let since =
-                    (started.elapsed().as_millis() as u64).saturating_sub(last_progress.load(Ordering::Relaxed));
+                    (att.started.elapsed().as_millis() as u64).saturating_sub(att.last_progress_ms.load(Ordering::Relaxed));
                 if since > stall_ms {
                     continue;
                 }
-                let h = Heartbeat {
-                    worker: cfg.id.clone(),
-                    task: lease.task.clone(),
-                    attempt: lease.attempt,
-                    progress: f64::from_bits(progress_bits.load(Ordering::Relaxed)),
-                    message: String::new(),
-                };
+                let h = att.heartbeat(&cfg, &lease, None);
                 if let Some(Ok(Ack::Refused(_))) =
                     call(&session, &keys::heartbeat(&cfg.cluster), msg::encode(&h)).map(|p| msg::decode::<Ack>(&p))
                 {
-                    fenced.store(true, Ordering::Relaxed);
+                    att.fenced.store(true, Ordering::Relaxed);
                     return;
                 }
             }
         })
     };
+    let workdir = cfg.data_dir.join("work").join(format!("slot{slot}-{}", lease.task.to_string().replace('/', "_")));
     let outcome = (|| -> Result<Vec<ArtifactId>, String> {
-        let exec = executors
+        let exec = ctx
+            .executors
             .iter()
             .find(|e| e.kind() == lease.stage.kind)
             .ok_or_else(|| format!("worker {} has no executor for kind `{}`", cfg.id, lease.stage.kind))?;
-        let mut inputs = Vec::new();
-        for id in &lease.inputs {
-            let bytes = call(session, &keys::blob_get(c), msg::encode(id))
-                .ok_or_else(|| format!("input {id} could not be fetched"))?;
-            if ArtifactId::of(&bytes) != *id {
-                return Err(format!(
-                    "input {id} arrived corrupted: {}",
-                    String::from_utf8_lossy(&bytes[..bytes.len().min(120)])
-                ));
+        let fetch = |id: &ArtifactId| -> Result<PathBuf, String> {
+            let got = transfer::download(session, c, id, &ctx.cache)?;
+            ctx.metrics.observe_download(got.hit, got.bytes);
+            Ok(got.path)
+        };
+        let resume = lease.checkpoint.as_ref().map(fetch).transpose()?;
+        let _ = std::fs::remove_dir_all(&workdir);
+        std::fs::create_dir_all(&workdir).map_err(|e| format!("creating the working folder {}: {e}", workdir.display()))?;
+        let progress = |p: f64, m: &str| {
+            att.last_progress_ms.store(att.started.elapsed().as_millis() as u64, Ordering::Relaxed);
+            att.progress_bits.store(p.to_bits(), Ordering::Relaxed);
+            if let Ok(mut msg) = att.message.lock()
+                && *msg != m
+            {
+                m.clone_into(&mut msg);
+                att.note(m.to_string());
             }
-            inputs.push(bytes);
-        }
-        let progress = |p: f64, _: &str| {
-            last_progress.store(started.elapsed().as_millis() as u64, Ordering::Relaxed);
-            progress_bits.store(p.to_bits(), Ordering::Relaxed);
+        };
+        let tag = format!("{}-{}-{}", cfg.id, lease.task.shard, lease.attempt);
+        let checkpoint = |file: &Path| -> Result<(), String> {
+            let (id, bytes) = transfer::upload(session, c, file, &tag)?;
+            ctx.metrics.artifact_bytes_out.inc_by(bytes);
+            let h = att.heartbeat(cfg, &lease, Some(id.clone()));
+            match call(session, &keys::heartbeat(c), msg::encode(&h)).map(|p| msg::decode::<Ack>(&p)) {
+                Some(Ok(Ack::Ok)) => {
+                    att.note(format!("checkpoint {id}"));
+                    Ok(())
+                }
+                Some(Ok(Ack::Refused(e))) => {
+                    att.fenced.store(true, Ordering::Relaxed);
+                    Err(format!("checkpoint refused, the lease is gone: {e}"))
+                }
+                _ => Err("checkpoint not acknowledged: no coordinator answered".into()),
+            }
+        };
+        let task_ctx = TaskContext {
+            lease: &lease,
+            workdir: workdir.clone(),
+            resume,
+            progress: &progress,
+            checkpoint: &checkpoint,
+            fetch: &fetch,
+            session,
+            cluster: c,
         };
         progress(0.0, "started");
-        let outputs = exec.run(&lease, &inputs, &progress)?;
+        let outputs = exec.run(&task_ctx)?;
         let mut ids = Vec::new();
-        for bytes in outputs {
-            let id = ArtifactId::of(&bytes);
-            match call(session, &keys::blob_put(c), msg::encode_blob(&id, &bytes)).map(|p| msg::decode::<Ack>(&p)) {
-                Some(Ok(Ack::Ok)) => ids.push(id),
-                other => return Err(format!("upload of output {id} failed: {other:?}")),
-            }
+        for file in outputs {
+            let (id, bytes) = transfer::upload(session, c, &file, &tag)?;
+            ctx.metrics.artifact_bytes_out.inc_by(bytes);
+            ids.push(id);
         }
         Ok(ids)
     })();
+    let _ = std::fs::remove_dir_all(&workdir);
     drop(done_tx);
     if let Ok(h) = hb {
         let _ = h.join();
     }
-    if fenced.load(Ordering::Relaxed) {
+    let secs = att.started.elapsed().as_secs_f64();
+    ctx.metrics.observe_task(&lease.stage.kind, outcome.is_ok(), secs);
+    if att.fenced.load(Ordering::Relaxed) {
         // Another attempt owns the task now; our result would be refused anyway.
         return;
+    }
+    if let Err(e) = &outcome {
+        att.note(format!("error: {e}"));
     }
     let report = Report {
         worker: cfg.id.clone(),
@@ -220,6 +447,7 @@ fn run_lease(session: &zenoh::Session, cfg: &WorkerConfig, lease: Lease, executo
             Ok(ids) => Outcome::Completed(ids),
             Err(e) => Outcome::Failed(e),
         },
+        log: att.log.lock().map(|l| l.iter().cloned().collect()).unwrap_or_default(),
     };
     // A lost reply is retried: the coordinator refuses a duplicate, so at most one counts.
     for _ in 0..20 {

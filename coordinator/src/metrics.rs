@@ -1,0 +1,151 @@
+//! The coordinator's Prometheus metrics. Counters and histograms are fed by the changes
+//! of every event; the gauges of task states and workers are computed from the scheduler's
+//! state when `/metrics` is scraped.
+
+use std::collections::BTreeMap;
+
+use telemetry::prometheus::{
+    Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry,
+};
+
+use crate::sm::{Changes, Scheduler, TaskState};
+
+/// Every metric the coordinator exports.
+pub struct Metrics {
+    /// The registry `/metrics` serves.
+    pub registry: Registry,
+    tasks: IntGaugeVec,
+    queue_depth: IntGaugeVec,
+    pipelines: IntGauge,
+    workers_alive: IntGauge,
+    worker_slots: IntGauge,
+    worker_slots_used: IntGauge,
+    task_seconds: HistogramVec,
+    tasks_finished: IntCounterVec,
+    lease_expiries: IntCounter,
+    retries: IntCounter,
+    stale: IntCounter,
+    /// Artifact bytes received from workers and clients.
+    pub artifact_bytes_in: IntCounter,
+    /// Artifact bytes sent to workers and clients.
+    pub artifact_bytes_out: IntCounter,
+    /// Seconds each store commit (write and flush) took.
+    pub store_commit_seconds: Histogram,
+    /// Mutating calls refused for a wrong cluster token.
+    pub auth_refused: IntCounter,
+}
+
+fn must<T>(r: Result<T, telemetry::prometheus::Error>) -> T {
+    // Only a name clash or a malformed name fails, which is a bug in this file.
+    r.unwrap_or_else(|e| panic!("coordinator metric definition: {e}"))
+}
+
+impl Metrics {
+    /// Registers every metric, labelled with the cluster.
+    pub fn new(cluster: &str) -> Self {
+        let registry = Registry::new_custom(None, Some([("cluster".to_string(), cluster.to_string())].into()))
+            .unwrap_or_default();
+        let gauge_vec = |name: &str, help: &str, labels: &[&str]| {
+            let g = must(IntGaugeVec::new(Opts::new(name, help), labels));
+            must(registry.register(Box::new(g.clone())));
+            g
+        };
+        let gauge = |name: &str, help: &str| {
+            let g = must(IntGauge::new(name, help));
+            must(registry.register(Box::new(g.clone())));
+            g
+        };
+        let counter = |name: &str, help: &str| {
+            let c = must(IntCounter::new(name, help));
+            must(registry.register(Box::new(c.clone())));
+            c
+        };
+        let task_seconds = must(HistogramVec::new(
+            HistogramOpts::new("g2a_task_duration_seconds", "Seconds from lease to report, per attempt")
+                .buckets(telemetry::TASK_SECONDS_BUCKETS.to_vec()),
+            &["kind", "outcome"],
+        ));
+        must(registry.register(Box::new(task_seconds.clone())));
+        let tasks_finished = must(IntCounterVec::new(
+            Opts::new("g2a_task_attempts_total", "Attempts that ended, by executor kind and outcome"),
+            &["kind", "outcome"],
+        ));
+        must(registry.register(Box::new(tasks_finished.clone())));
+        let store_commit_seconds = must(Histogram::with_opts(
+            HistogramOpts::new("g2a_store_commit_seconds", "Seconds to write and flush one state transition")
+                .buckets(telemetry::FAST_SECONDS_BUCKETS.to_vec()),
+        ));
+        must(registry.register(Box::new(store_commit_seconds.clone())));
+        Metrics {
+            tasks: gauge_vec("g2a_tasks", "Tasks of current pipeline revisions by state and kind", &["state", "kind"]),
+            queue_depth: gauge_vec("g2a_queue_depth", "Runnable tasks waiting for a worker, by kind", &["kind"]),
+            pipelines: gauge("g2a_pipelines", "Pipelines known to the coordinator"),
+            workers_alive: gauge("g2a_workers_alive", "Workers whose liveliness token is present"),
+            worker_slots: gauge("g2a_worker_slots", "Task slots the live workers announced"),
+            worker_slots_used: gauge("g2a_worker_slots_used", "Leases held by live workers"),
+            lease_expiries: counter(
+                "g2a_lease_expiries_total",
+                "Leases that expired or whose worker was lost, requeued or failed",
+            ),
+            retries: counter("g2a_task_retries_total", "Failed attempts requeued for a retry"),
+            stale: counter("g2a_stale_reports_refused_total", "Heartbeats and reports refused by fencing"),
+            artifact_bytes_in: counter("g2a_artifact_bytes_in_total", "Artifact bytes received"),
+            artifact_bytes_out: counter("g2a_artifact_bytes_out_total", "Artifact bytes sent"),
+            auth_refused: counter("g2a_auth_refused_total", "Mutating calls refused for a wrong cluster token"),
+            task_seconds,
+            tasks_finished,
+            store_commit_seconds,
+            registry,
+        }
+    }
+
+    /// Counts what one event changed.
+    pub fn observe(&self, ch: &Changes) {
+        self.lease_expiries.inc_by(ch.requeued as u64);
+        self.retries.inc_by(ch.retried as u64);
+        self.stale.inc_by(ch.stale as u64);
+        for (kind, outcome, secs) in &ch.finished {
+            self.task_seconds.with_label_values(&[kind.as_str(), outcome]).observe(*secs);
+            self.tasks_finished.with_label_values(&[kind.as_str(), outcome]).inc();
+        }
+    }
+
+    /// Sets the gauges from the scheduler's state (called at scrape time).
+    pub fn refresh(&self, sched: &Scheduler) {
+        let st = sched.state();
+        let mut by: BTreeMap<(&'static str, String), i64> = BTreeMap::new();
+        let mut queue: BTreeMap<String, i64> = BTreeMap::new();
+        for p in st.pipelines.values() {
+            for stage in &p.spec.stages {
+                for s in ["blocked", "ready", "leased", "completed", "failed", "cancelled"] {
+                    by.entry((s, stage.kind.clone())).or_insert(0);
+                }
+                queue.entry(stage.kind.clone()).or_insert(0);
+            }
+        }
+        for t in st.tasks.values() {
+            let Some(p) = st.pipelines.get(&t.id.pipeline) else { continue };
+            if p.revision != t.id.revision {
+                continue;
+            }
+            let Some(stage) = p.spec.stage(&t.id.stage) else { continue };
+            *by.entry((t.state.name(), stage.kind.clone())).or_insert(0) += 1;
+            if matches!(t.state, TaskState::Ready { .. }) {
+                *queue.entry(stage.kind.clone()).or_insert(0) += 1;
+            }
+        }
+        self.tasks.reset();
+        for ((state, kind), n) in by {
+            self.tasks.with_label_values(&[state, kind.as_str()]).set(n);
+        }
+        self.queue_depth.reset();
+        for (kind, n) in queue {
+            self.queue_depth.with_label_values(&[kind.as_str()]).set(n);
+        }
+        self.pipelines.set(st.pipelines.len() as i64);
+        let workers = sched.workers();
+        self.workers_alive.set(workers.len() as i64);
+        self.worker_slots.set(workers.values().map(|w| i64::from(w.slots)).sum());
+        self.worker_slots_used.set(workers.keys().map(|w| sched.leases_of(w) as i64).sum());
+    }
+}

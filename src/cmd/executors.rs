@@ -1,0 +1,24 @@
+//! Which executors a `g2a worker` runs, from its capabilities.
+
+use std::sync::Arc;
+
+use protocol::Capability;
+use worker::sim::{Collect, Dataset, Generate, SimMetrics};
+use worker::{Executor, WorkerMetrics};
+
+/// The executors for a worker with `caps`: the test executors with `test`; with `sim`,
+/// the simulator's `collect` and `generate`; `dataset` (cheap bookkeeping) everywhere.
+pub fn for_capabilities(caps: &[Capability], metrics: &WorkerMetrics) -> anyhow::Result<Vec<Arc<dyn Executor>>> {
+    let mut out: Vec<Arc<dyn Executor>> = Vec::new();
+    if caps.contains(&Capability::Test) {
+        out.extend(worker::executors::test_executors());
+    }
+    let suite = sim_workers::Suite::builtin()?;
+    if caps.contains(&Capability::Sim) {
+        let m = SimMetrics::new(metrics);
+        out.push(Arc::new(Collect::new(suite.clone(), m.clone())));
+        out.push(Arc::new(Generate::new(suite.clone(), m)));
+    }
+    out.push(Arc::new(Dataset::new(suite)));
+    Ok(out)
+}

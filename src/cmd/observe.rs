@@ -1,0 +1,145 @@
+//! `g2a watch` (live progress of pipelines) and `g2a logs TASK` (a task's history).
+
+use std::time::Duration;
+
+use anyhow::bail;
+use clap::Args;
+use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use protocol::TaskId;
+use protocol::msg::{Control, ControlReply, PipelineView, pipeline_finished};
+
+use super::cluster::{ClusterArgs, client_call};
+
+/// `g2a watch`.
+#[derive(Debug, Args)]
+pub struct WatchArgs {
+    /// One pipeline (default: every pipeline).
+    pipeline: Option<String>,
+    #[command(flatten)]
+    cluster: ClusterArgs,
+    /// Refresh period, milliseconds.
+    #[arg(long, default_value_t = 500)]
+    interval_ms: u64,
+    /// Keep watching after every pipeline has finished.
+    #[arg(long)]
+    follow: bool,
+}
+
+fn line(p: &PipelineView) -> String {
+    let n = |k: &str| p.counts.get(k).copied().unwrap_or(0);
+    let mut s = format!(
+        "rev {} · {} leased · {} ready · {} blocked · {} failed · {} cancelled",
+        p.revision,
+        n("leased"),
+        n("ready"),
+        n("blocked"),
+        n("failed"),
+        n("cancelled")
+    );
+    if !p.waiting.is_empty() {
+        s.push_str(" · waiting: ");
+        s.push_str(&p.waiting.join("; "));
+    }
+    s
+}
+
+/// Shows a progress bar per pipeline until they finish; fails if any task failed.
+pub fn watch(a: WatchArgs) -> anyhow::Result<()> {
+    let multi = MultiProgress::new();
+    let style = ProgressStyle::with_template("{prefix:>16} [{bar:32}] {pos}/{len} {msg}")
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> ");
+    let mut bars: std::collections::BTreeMap<String, ProgressBar> = std::collections::BTreeMap::new();
+    loop {
+        let ControlReply::Status(s) = client_call(&a.cluster, &Control::Status { pipeline: a.pipeline.clone() })? else {
+            bail!("unexpected reply to a status call")
+        };
+        if let Some(p) = &a.pipeline
+            && s.pipelines.is_empty()
+        {
+            bail!("no pipeline named `{p}`");
+        }
+        for p in &s.pipelines {
+            let bar = bars.entry(p.name.clone()).or_insert_with(|| {
+                let b = multi.add(ProgressBar::new(0));
+                b.set_style(style.clone());
+                b.set_prefix(p.name.clone());
+                b
+            });
+            // Leased tasks count by their reported progress, so long tasks move the bar too.
+            let done: f64 = p
+                .tasks
+                .iter()
+                .map(|t| match t.state.as_str() {
+                    "completed" | "failed" | "cancelled" => 1.0,
+                    "leased" => t.progress.unwrap_or(0.0),
+                    _ => 0.0,
+                })
+                .sum();
+            bar.set_length(p.tasks.len() as u64);
+            bar.set_position(done.floor() as u64);
+            bar.set_message(line(p));
+        }
+        let finished = !s.pipelines.is_empty() && s.pipelines.iter().all(pipeline_finished);
+        if finished && !a.follow {
+            for b in bars.values() {
+                b.finish();
+            }
+            let failed: Vec<String> = s
+                .pipelines
+                .iter()
+                .filter(|p| p.counts.get("failed").copied().unwrap_or(0) > 0)
+                .map(|p| format!("{} ({} failed tasks)", p.name, p.counts.get("failed").copied().unwrap_or(0)))
+                .collect();
+            if !failed.is_empty() {
+                bail!("finished with failures: {}; `g2a logs TASK` shows why", failed.join(", "));
+            }
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(a.interval_ms.max(50)));
+    }
+}
+
+/// `g2a logs`.
+#[derive(Debug, Args)]
+pub struct LogsArgs {
+    /// The task, as `g2a status --json` names it: pipeline@revision/stage/shard.
+    task: String,
+    #[command(flatten)]
+    cluster: ClusterArgs,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Prints a task's history: attempts, workers, errors and the attempts' log lines.
+pub fn logs(a: LogsArgs) -> anyhow::Result<()> {
+    let task: TaskId = a.task.parse().map_err(|e: String| anyhow::anyhow!(e))?;
+    let log = match client_call(&a.cluster, &Control::Logs { task })? {
+        ControlReply::Logs(l) => l,
+        ControlReply::Refused(m) => bail!("{m}"),
+        other => bail!("unexpected reply {other:?}"),
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&log)?);
+        return Ok(());
+    }
+    let t0 = log.events.first().map(|e| e.at_ms).unwrap_or(0);
+    let mut t = Table::new();
+    t.load_preset(UTF8_FULL_CONDENSED).set_header(["+s", "attempt", "worker", "event"]);
+    for e in &log.events {
+        t.add_row([
+            format!("{:.3}", e.at_ms.saturating_sub(t0) as f64 / 1000.0),
+            e.attempt.to_string(),
+            e.worker.clone().unwrap_or_else(|| "-".into()),
+            e.text.clone(),
+        ]);
+    }
+    println!("{} — {} (attempt {})", log.task, log.state, log.attempt);
+    println!("{t}");
+    if let Some(live) = &log.live {
+        println!("now: {live}");
+    }
+    Ok(())
+}

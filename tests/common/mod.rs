@@ -1,0 +1,164 @@
+//! The test cluster: a real coordinator and worker processes on loopback, free ports,
+//! multicast scouting off; shared by the end-to-end tests.
+#![allow(dead_code)]
+
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+pub const TOKEN: &str = "test-token-123";
+
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
+}
+
+pub struct Cluster {
+    pub endpoint: String,
+    pub http_port: u16,
+    pub cluster: String,
+    pub store: tempfile::TempDir,
+    pub coordinator: Option<Child>,
+    pub workers: Vec<Child>,
+}
+
+impl Cluster {
+    pub fn new(name: &str) -> Self {
+        let mut c = Cluster {
+            endpoint: format!("tcp/127.0.0.1:{}", free_port()),
+            http_port: free_port(),
+            cluster: format!("{name}-{}", std::process::id()),
+            store: tempfile::tempdir().expect("store"),
+            coordinator: None,
+            workers: Vec::new(),
+        };
+        c.start_coordinator();
+        c
+    }
+
+    pub fn start_coordinator(&mut self) {
+        let child = Command::new(env!("CARGO_BIN_EXE_g2a"))
+            .args(["coordinator", "--cluster", &self.cluster, "--listen", &self.endpoint, "--token", TOKEN])
+            .args(["--http", &format!("127.0.0.1:{}", self.http_port), "--store"])
+            .arg(self.store.path())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("coordinator");
+        self.coordinator = Some(child);
+        // Ready when it answers a status call.
+        let t = Instant::now();
+        while self.status().is_none() {
+            assert!(t.elapsed() < Duration::from_secs(20), "the coordinator did not come up");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    pub fn kill_coordinator(&mut self) {
+        if let Some(mut c) = self.coordinator.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+
+    pub fn add_worker(&mut self, id: &str, caps: &str) -> usize {
+        let child = Command::new(env!("CARGO_BIN_EXE_g2a"))
+            .args([
+                "worker",
+                "--cluster",
+                &self.cluster,
+                "--connect",
+                &self.endpoint,
+                "--id",
+                id,
+                "--caps",
+                caps,
+                "--slots",
+                "2",
+            ])
+            .arg("--data-dir")
+            .arg(self.store.path().join(format!("worker-{id}")))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("worker");
+        self.workers.push(child);
+        self.workers.len() - 1
+    }
+
+    pub fn g2a(&self, args: &[&str]) -> std::process::Output {
+        Command::new(env!("CARGO_BIN_EXE_g2a"))
+            .args(args)
+            .args(["--cluster", &self.cluster, "--connect", &self.endpoint, "--timeout", "3"])
+            .output()
+            .expect("g2a")
+    }
+
+    pub fn submit(&self, spec: &str) -> String {
+        let f = self.store.path().join(format!("spec-{}.toml", fnv(spec)));
+        std::fs::write(&f, spec).expect("spec");
+        let o = self.g2a(&["submit", f.to_str().expect("utf8"), "--token", TOKEN]);
+        assert!(o.status.success(), "submit failed: {}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    }
+
+    pub fn status(&self) -> Option<serde_json::Value> {
+        let o = self.g2a(&["status", "--json"]);
+        o.status.success().then(|| serde_json::from_slice(&o.stdout).ok()).flatten()
+    }
+
+    pub fn counts(&self, pipeline: &str) -> std::collections::BTreeMap<String, u64> {
+        let s = self.status().unwrap_or_default();
+        s["pipelines"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter(|p| p["name"] == pipeline)
+            .flat_map(|p| p["counts"].as_object().cloned().unwrap_or_default())
+            .map(|(k, v)| (k, v.as_u64().unwrap_or(0)))
+            .collect()
+    }
+
+    pub fn wait_done(&self, pipeline: &str, total: u64, limit: Duration) -> std::collections::BTreeMap<String, u64> {
+        let t = Instant::now();
+        loop {
+            let c = self.counts(pipeline);
+            let done = c.get("completed").copied().unwrap_or(0) + c.get("failed").copied().unwrap_or(0);
+            if done == total {
+                return c;
+            }
+            assert!(t.elapsed() < limit, "pipeline {pipeline} stuck at {c:?}");
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+}
+
+impl Drop for Cluster {
+    fn drop(&mut self) {
+        for w in &mut self.workers {
+            let _ = w.kill();
+            let _ = w.wait();
+        }
+        self.kill_coordinator();
+    }
+}
+
+pub fn fnv(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01B3))
+}
+
+/// A plain HTTP/1.0 GET on loopback: status line and body.
+pub fn http_get(addr: &str, path: &str) -> (String, String) {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(5))).expect("timeout");
+    write!(s, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").expect("write");
+    let mut out = String::new();
+    s.read_to_string(&mut out).expect("read");
+    let (head, body) = out.split_once("\r\n\r\n").unwrap_or((&out, ""));
+    (head.lines().next().unwrap_or("").to_string(), body.to_string())
+}
+
+pub fn signal(child: &Child, sig: &str) {
+    let ok = Command::new("kill").args([sig, &child.id().to_string()]).status().expect("kill").success();
+    assert!(ok, "kill {sig} failed");
+}
+

@@ -1,0 +1,328 @@
+//! The simulator's task kinds, wrapping `sim_workers`:
+//!
+//! - `collect`: a shard of robot demonstrations (scripted expert or teleop operator),
+//!   one MCAP episode per output.
+//! - `generate`: for a shard of the input episodes, the generated human video (built-in
+//!   simulator generator, or an external model over Zenoh), tau_g and tau_r, as a pair
+//!   file per episode, then the shard's manifest (its last output).
+//! - `dataset`: the dataset manifest, merged from the `generate` shards' manifests: every
+//!   pair with its split, task, level and plausibility label, by artifact id.
+//!
+//! Each worker thread keeps its renderer warm between tasks.
+
+use std::cell::RefCell;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use protocol::ArtifactId;
+use sim_workers::datagen::{HumanSource, MANIFEST_VERSION, Manifest, PairRecord, PairSettings, jobs_for, make_pair, replay_truth};
+use sim_workers::pair::EpisodeLink;
+use sim_workers::{
+    Episode, OperatorKind, RecordSettings, RenderQuality, Renderer, SimHumanConfig, SimHumanGenerator, Split, Suite,
+    VideoGenerator, run_episode,
+};
+use telemetry::prometheus::{Histogram, HistogramOpts, IntCounter};
+
+use crate::{Executor, TaskContext, WorkerMetrics};
+
+thread_local! {
+    /// One renderer per slot thread, reused across episodes and tasks.
+    static RENDERER: RefCell<Option<Renderer>> = const { RefCell::new(None) };
+}
+
+fn must<T>(r: Result<T, telemetry::prometheus::Error>) -> T {
+    // Only a name clash or a malformed name fails, which is a bug in this file.
+    r.unwrap_or_else(|e| panic!("simulator metric definition: {e}"))
+}
+
+/// The simulator's metrics, in the worker's registry.
+#[derive(Clone)]
+pub struct SimMetrics {
+    physics_steps: IntCounter,
+    control_steps: IntCounter,
+    episodes: IntCounter,
+    render_seconds: Histogram,
+    pairs: IntCounter,
+}
+
+impl SimMetrics {
+    /// Registers them.
+    pub fn new(m: &WorkerMetrics) -> Self {
+        let counter = |name: &str, help: &str| {
+            let c = must(IntCounter::new(name, help));
+            must(m.registry.register(Box::new(c.clone())));
+            c
+        };
+        let render_seconds = must(Histogram::with_opts(
+            HistogramOpts::new("g2a_sim_render_seconds", "Seconds of rendering per episode frame")
+                .buckets(telemetry::FAST_SECONDS_BUCKETS.to_vec()),
+        ));
+        must(m.registry.register(Box::new(render_seconds.clone())));
+        SimMetrics {
+            physics_steps: counter("g2a_sim_physics_steps_total", "MuJoCo physics steps simulated"),
+            control_steps: counter("g2a_sim_control_steps_total", "Policy-rate (3 Hz) control steps simulated"),
+            episodes: counter("g2a_sim_episodes_total", "Episodes recorded"),
+            pairs: counter("g2a_sim_pairs_total", "Human-video pairs generated"),
+            render_seconds,
+        }
+    }
+}
+
+fn param_str<'a>(ctx: &'a TaskContext, name: &str, default: &'a str) -> Result<&'a str, String> {
+    match ctx.lease.stage.params.get(name) {
+        None => Ok(default),
+        Some(v) => v.as_str().ok_or_else(|| format!("stage `{}`: parameter `{name}` must be a string", ctx.lease.stage.name)),
+    }
+}
+
+fn param_f64(ctx: &TaskContext, name: &str, default: f64) -> Result<f64, String> {
+    match ctx.lease.stage.params.get(name) {
+        None => Ok(default),
+        Some(v) => v
+            .as_float()
+            .or_else(|| v.as_integer().map(|i| i as f64))
+            .ok_or_else(|| format!("stage `{}`: parameter `{name}` must be a number", ctx.lease.stage.name)),
+    }
+}
+
+fn param_strings(ctx: &TaskContext, name: &str) -> Result<Vec<String>, String> {
+    match ctx.lease.stage.params.get(name) {
+        None => Ok(Vec::new()),
+        Some(v) => v
+            .as_array()
+            .and_then(|a| a.iter().map(|x| x.as_str().map(str::to_string)).collect::<Option<Vec<_>>>())
+            .ok_or_else(|| format!("stage `{}`: parameter `{name}` must be a list of strings", ctx.lease.stage.name)),
+    }
+}
+
+/// Items `i` of `n` with `i % shards == shard`: disjoint shards that cover everything.
+fn shard_of<T: Clone>(items: &[T], ctx: &TaskContext) -> Vec<T> {
+    let (shard, shards) = (ctx.lease.task.shard as usize, ctx.lease.shards.max(1) as usize);
+    items.iter().enumerate().filter(|(i, _)| i % shards == shard).map(|(_, x)| x.clone()).collect()
+}
+
+/// `collect`: records a shard of demonstrations.
+pub struct Collect {
+    suite: Suite,
+    metrics: SimMetrics,
+}
+
+impl Collect {
+    /// With the task suite.
+    pub fn new(suite: Suite, metrics: SimMetrics) -> Self {
+        Collect { suite, metrics }
+    }
+}
+
+impl Executor for Collect {
+    fn kind(&self) -> &str {
+        "collect"
+    }
+
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+        let split = Split::parse(param_str(ctx, "split", "train")?).map_err(|e| e.to_string())?;
+        let tasks = param_strings(ctx, "tasks")?;
+        let episodes = ctx.param_u64("episodes", 4)?;
+        let start = ctx.param_u64("seed_start", 0)?;
+        let size = u32::try_from(ctx.param_u64("size", 128)?).map_err(|_| "parameter `size` is too large".to_string())?;
+        let mut jobs = jobs_for(&self.suite, split, &tasks, start..start + episodes).map_err(|e| e.to_string())?;
+        if let Some(op) = ctx.lease.stage.params.get("operator") {
+            let op: OperatorKind = op
+                .clone()
+                .try_into::<OperatorKind>()
+                .map_err(|_| "parameter `operator` must be \"expert\" or \"teleop\"".to_string())?;
+            jobs.iter_mut().for_each(|j| j.operator = op);
+        }
+        let mine = shard_of(&jobs, ctx);
+        let settings = RecordSettings { width: size, height: size, quality: RenderQuality::default() };
+        let mut out = Vec::with_capacity(mine.len());
+        for (k, job) in mine.iter().enumerate() {
+            let mut op = job.operator.build(job.seed);
+            let (episode, timing) = RENDERER
+                .with(|r| run_episode(&self.suite, job, op.as_mut(), &mut r.borrow_mut(), settings))
+                .map_err(|e| format!("episode {}: {e}", job.file_name()))?;
+            let path = ctx.workdir.join(job.file_name());
+            episode.write(&path).map_err(|e| e.to_string())?;
+            self.metrics.episodes.inc();
+            self.metrics.physics_steps.inc_by(u64::from(episode.result.physics_steps));
+            self.metrics.control_steps.inc_by(u64::from(episode.result.steps));
+            let frames = episode.frames.len().max(1) as f64;
+            self.metrics.render_seconds.observe(timing.render_secs / frames);
+            ctx.progress(
+                (k + 1) as f64 / mine.len() as f64,
+                &format!("{} episode {}/{}: {:?}", job.task, k + 1, mine.len(), episode.result.reason),
+            );
+            out.push(path);
+        }
+        Ok(out)
+    }
+}
+
+/// The manifest of one `generate` shard: its pairs, by artifact id.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ShardManifest {
+    /// Format version.
+    pub version: u32,
+    /// The kind of file this is (`gen2act.shard-manifest`).
+    pub format: String,
+    /// The generator of the shard's videos.
+    pub generator: String,
+    /// Its pairs; `episode` and `pair` are artifact ids.
+    pub pairs: Vec<PairRecord>,
+}
+
+const SHARD_FORMAT: &str = "gen2act.shard-manifest";
+
+/// `generate`: human videos and tracks for a shard of the input episodes.
+pub struct Generate {
+    suite: Suite,
+    metrics: SimMetrics,
+}
+
+impl Generate {
+    /// With the task suite.
+    pub fn new(suite: Suite, metrics: SimMetrics) -> Self {
+        Generate { suite, metrics }
+    }
+}
+
+impl Executor for Generate {
+    fn kind(&self) -> &str {
+        "generate"
+    }
+
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+        let settings = PairSettings {
+            video_frames: u32::try_from(ctx.param_u64("frames", 32)?).map_err(|_| "`frames` is too large".to_string())?,
+            video_fps: param_f64(ctx, "fps", 8.0)?,
+            queries: ctx.param_u64("queries", 128)? as usize,
+            object_share: param_f64(ctx, "object_share", 0.5)?,
+        };
+        let implausible = param_f64(ctx, "implausible", 0.0)?;
+        if !(0.0..=1.0).contains(&implausible) || !(0.0..=1.0).contains(&settings.object_share) {
+            return Err("parameters `implausible` and `object_share` are shares between 0 and 1".into());
+        }
+        if settings.queries == 0 || settings.queries > 4096 {
+            return Err("parameter `queries` must be between 1 and 4096".into());
+        }
+        let generator = param_str(ctx, "generator", "sim")?;
+        let timeout = Duration::from_secs(ctx.param_u64("generator_timeout_secs", 120)?);
+        let episodes: Vec<(usize, ArtifactId)> = ctx.lease.inputs.iter().cloned().enumerate().collect();
+        let mine = shard_of(&episodes, ctx);
+        let mut out = Vec::with_capacity(mine.len() + 1);
+        let mut records = Vec::with_capacity(mine.len());
+        let mut sim_gen = None;
+        let mut model_gen = None;
+        let mut generator_id = String::new();
+        for (k, (index, id)) in mine.iter().enumerate() {
+            let path = ctx.fetch(id)?;
+            let episode = Episode::read(&path).map_err(|e| format!("input {index} ({id}): {e}"))?;
+            let truth = RENDERER
+                .with(|r| replay_truth(&self.suite, &episode, &mut r.borrow_mut()))
+                .map_err(|e| format!("input {index} ({id}): {e}"))?;
+            let link = EpisodeLink { file: id.to_string(), blake3: id.to_string() };
+            let human = match generator {
+                "sim" => HumanSource::Sim(sim_gen.get_or_insert_with(|| {
+                    SimHumanGenerator::new(
+                        self.suite.clone(),
+                        SimHumanConfig {
+                            implausible_rate: implausible,
+                            width: episode.info.width,
+                            height: episode.info.height,
+                            ..Default::default()
+                        },
+                    )
+                })),
+                other => match other.strip_prefix("zenoh:") {
+                    Some(name) if !name.is_empty() => HumanSource::Model(model_gen.get_or_insert_with(|| {
+                        crate::generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout)
+                    }) as &mut dyn VideoGenerator),
+                    _ => {
+                        return Err(format!(
+                            "parameter `generator` is `{other}`; use \"sim\" or \"zenoh:NAME\" (an external generator)"
+                        ));
+                    }
+                },
+            };
+            let pair = make_pair(&episode, &truth, link, human, &settings)
+                .map_err(|e| format!("input {index} ({id}): {e}"))?;
+            generator_id = format!("{}@{}", pair.info.generator, pair.info.generator_version);
+            let spec = &episode.info.scene;
+            let name = format!("{}_{}_{}_{:06}.pair.mcap", spec.task, spec.split, episode.info.operator, spec.seed);
+            let pair_path = ctx.workdir.join(&name);
+            pair.write(&pair_path).map_err(|e| e.to_string())?;
+            let pair_id = crate::transfer::hash_file(&pair_path)?;
+            records.push(PairRecord::new(&self.suite, &episode, &pair, id.to_string(), pair_id.to_string()));
+            out.push(pair_path);
+            self.metrics.pairs.inc();
+            ctx.progress((k + 1) as f64 / mine.len() as f64, &format!("pair {}/{}: {name}", k + 1, mine.len()));
+        }
+        let manifest = ShardManifest { version: MANIFEST_VERSION, format: SHARD_FORMAT.into(), generator: generator_id, pairs: records };
+        let text = serde_json::to_vec_pretty(&manifest).map_err(|e| e.to_string())?;
+        out.push(ctx.output("shard-manifest.json", &text)?);
+        Ok(out)
+    }
+}
+
+/// `dataset`: the dataset manifest of the `generate` stages it takes as inputs.
+pub struct Dataset {
+    suite: Suite,
+}
+
+impl Dataset {
+    /// With the task suite.
+    pub fn new(suite: Suite) -> Self {
+        Dataset { suite }
+    }
+}
+
+impl Executor for Dataset {
+    fn kind(&self) -> &str {
+        "dataset"
+    }
+
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+        let mut pairs = Vec::new();
+        let mut generators = std::collections::BTreeSet::new();
+        let groups: Vec<_> = ctx.lease.input_groups.iter().filter(|g| g.kind == "generate").collect();
+        if groups.is_empty() {
+            return Err(format!(
+                "stage `{}` has no `generate` stage among its inputs; list one in `inputs`",
+                ctx.lease.stage.name
+            ));
+        }
+        for g in groups {
+            let Some(last) = g.outputs.last() else {
+                return Err(format!("generate shard {}/{} produced nothing", g.stage, g.shard));
+            };
+            let path = ctx.fetch(last)?;
+            let text = std::fs::read(&path).map_err(|e| format!("reading {}: {e}", path.display()))?;
+            let m: ShardManifest = serde_json::from_slice(&text)
+                .map_err(|e| format!("the last output of {}/{} is not a shard manifest: {e}", g.stage, g.shard))?;
+            if m.format != SHARD_FORMAT || m.version != MANIFEST_VERSION {
+                return Err(format!("{}/{}: shard manifest format {} v{} is not {SHARD_FORMAT} v{MANIFEST_VERSION}", g.stage, g.shard, m.format, m.version));
+            }
+            for p in &m.pairs {
+                if !g.outputs.iter().any(|o| o.as_str() == p.pair) {
+                    return Err(format!("{}/{}: its manifest lists pair {} that the shard did not output", g.stage, g.shard, p.pair));
+                }
+            }
+            if !m.generator.is_empty() {
+                generators.insert(m.generator);
+            }
+            pairs.extend(m.pairs);
+        }
+        pairs.sort_by(|a, b| (&a.split, &a.task, a.seed, &a.operator).cmp(&(&b.split, &b.task, b.seed, &b.operator)));
+        let manifest = Manifest {
+            version: MANIFEST_VERSION,
+            suite: self.suite.name.clone(),
+            suite_version: self.suite.version,
+            generator: generators.into_iter().collect::<Vec<_>>().join(","),
+            generator_version: 1,
+            pairs,
+        };
+        ctx.progress(1.0, &format!("{} pairs", manifest.pairs.len()));
+        let text = serde_json::to_vec_pretty(&manifest).map_err(|e| e.to_string())?;
+        Ok(vec![ctx.output("manifest.json", &text)?])
+    }
+}

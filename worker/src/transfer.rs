@@ -1,0 +1,123 @@
+//! Chunked artifact transfers with the coordinator: downloads land in a content-addressed
+//! cache (checked against their id before they are usable, so a cached file is always
+//! whole), uploads stream a file in chunks that the coordinator checks as a whole.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use blobstore::{BlobStore, ChunkProgress};
+use protocol::ArtifactId;
+use protocol::msg::{self, BlobChunk, BlobGet, BlobPut, BlobPutReply, CHUNK_BYTES, keys};
+use zenoh::Wait;
+
+/// How long one chunk may take.
+const CHUNK_TIMEOUT: Duration = Duration::from_secs(30);
+/// Tries per chunk before a transfer gives up.
+const CHUNK_TRIES: u32 = 5;
+
+fn call(session: &zenoh::Session, key: &str, payload: Vec<u8>) -> Option<Vec<u8>> {
+    let replies = session.get(key).payload(payload).timeout(CHUNK_TIMEOUT).wait().ok()?;
+    while let Ok(reply) = replies.recv() {
+        if let Ok(sample) = reply.result() {
+            return Some(sample.payload().to_bytes().into_owned());
+        }
+    }
+    None
+}
+
+/// What a download did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Fetched {
+    /// The verified file in the cache.
+    pub path: PathBuf,
+    /// Bytes moved over the network.
+    pub bytes: u64,
+    /// Whether the cache already had it.
+    pub hit: bool,
+}
+
+/// Returns the cached file of `id`, downloading it in chunks first when the cache lacks it.
+pub fn download(session: &zenoh::Session, cluster: &str, id: &ArtifactId, cache: &BlobStore) -> Result<Fetched, String> {
+    if cache.contains(id) {
+        return Ok(Fetched { path: cache.path_of(id), bytes: 0, hit: true });
+    }
+    let tag = format!("dl{}", std::process::id());
+    let mut offset = 0u64;
+    let mut moved = 0u64;
+    let mut tries = 0;
+    loop {
+        let req = BlobGet { id: id.clone(), offset, len: CHUNK_BYTES };
+        let Some(reply) = call(session, &keys::blob_get(cluster), msg::encode(&req)) else {
+            tries += 1;
+            if tries >= CHUNK_TRIES {
+                return Err(format!("artifact {id}: no coordinator answered for the chunk at byte {offset}"));
+            }
+            continue;
+        };
+        let (header, bytes) = msg::decode_with_bytes::<BlobChunk>(&reply).map_err(|e| format!("artifact {id}: {e}"))?;
+        let total = match header {
+            BlobChunk::Data { offset: at, total } if at == offset => total,
+            BlobChunk::Data { offset: at, .. } => {
+                return Err(format!("artifact {id}: asked for byte {offset}, the coordinator sent byte {at}"));
+            }
+            BlobChunk::Error(e) => return Err(format!("artifact {id}: {e}")),
+        };
+        moved += bytes.len() as u64;
+        match cache.put_chunk(&tag, id, offset, total, bytes) {
+            Ok(ChunkProgress::Stored) => return Ok(Fetched { path: cache.path_of(id), bytes: moved, hit: false }),
+            Ok(ChunkProgress::Need(n)) if n == offset && bytes.is_empty() => {
+                return Err(format!("artifact {id}: the coordinator sent an empty chunk at byte {offset} of {total}"));
+            }
+            // Usually the next chunk; after an interrupted download, where its partial file ends.
+            Ok(ChunkProgress::Need(n)) => offset = n,
+            // A mismatch removed the partial file: the next try starts over.
+            Err(e) => return Err(format!("download of {e}")),
+        }
+    }
+}
+
+/// Hashes a file without reading it into memory.
+pub fn hash_file(path: &Path) -> Result<ArtifactId, String> {
+    let mut f = std::fs::File::open(path).map_err(|e| format!("opening {}: {e}", path.display()))?;
+    let mut h = blake3::Hasher::new();
+    h.update_reader(&mut f).map_err(|e| format!("reading {}: {e}", path.display()))?;
+    ArtifactId::try_from(h.finalize().to_hex().to_string())
+}
+
+/// Uploads a file in chunks; returns its id once the coordinator has stored it.
+pub fn upload(session: &zenoh::Session, cluster: &str, path: &Path, tag: &str) -> Result<(ArtifactId, u64), String> {
+    let id = hash_file(path)?;
+    let mut f = std::fs::File::open(path).map_err(|e| format!("opening {}: {e}", path.display()))?;
+    let total = f.metadata().map_err(|e| format!("reading {}: {e}", path.display()))?.len();
+    let mut offset = 0u64;
+    let mut moved = 0u64;
+    let mut tries = 0;
+    let mut buf = vec![0u8; CHUNK_BYTES as usize];
+    loop {
+        use std::io::Seek;
+        f.seek(std::io::SeekFrom::Start(offset)).map_err(|e| format!("seeking in {}: {e}", path.display()))?;
+        let want = (total - offset).min(CHUNK_BYTES) as usize;
+        f.read_exact(&mut buf[..want]).map_err(|e| format!("reading {}: {e}", path.display()))?;
+        let put = BlobPut { upload: tag.to_string(), id: id.clone(), offset, total };
+        let reply = call(session, &keys::blob_put(cluster), msg::encode_with_bytes(&put, &buf[..want]))
+            .and_then(|p| msg::decode::<BlobPutReply>(&p).ok());
+        match reply {
+            Some(BlobPutReply::Stored) => return Ok((id, moved + want as u64)),
+            Some(BlobPutReply::Need(n)) if n <= total => {
+                moved += want as u64;
+                offset = n;
+            }
+            Some(BlobPutReply::Need(n)) => {
+                return Err(format!("upload of {id}: the coordinator asked for byte {n} of {total}"));
+            }
+            Some(BlobPutReply::Refused(e)) => return Err(format!("upload of {id} refused: {e}")),
+            None => {
+                tries += 1;
+                if tries >= CHUNK_TRIES {
+                    return Err(format!("upload of {id}: no coordinator answered for the chunk at byte {offset}"));
+                }
+            }
+        }
+    }
+}
