@@ -28,7 +28,7 @@ kind = "collect"
 requires = ["sim", "render"]
 [stages.params]
 split = "teleop"
-tasks = ["pick_mug"]
+tasks = ["pick_can"]
 episodes = 1
 size = 64
 [[stages]]
@@ -66,8 +66,13 @@ fn produced_by(list: &[serde_json::Value], task: &str) -> Vec<String> {
         .filter(|a| a["producer"].is_object())
         .filter(|a| {
             let p = &a["producer"];
-            format!("{}@{}/{}/{}", p["pipeline"].as_str().unwrap_or(""), p["revision"], p["stage"].as_str().unwrap_or(""), p["shard"])
-                == task
+            format!(
+                "{}@{}/{}/{}",
+                p["pipeline"].as_str().unwrap_or(""),
+                p["revision"],
+                p["stage"].as_str().unwrap_or(""),
+                p["shard"]
+            ) == task
         })
         .filter_map(|a| a["id"].as_str().map(str::to_string))
         .collect()
@@ -100,7 +105,9 @@ fn collect_generate_and_dataset_stages_make_a_paired_dataset_on_the_cluster() {
     assert_eq!(pair.tau_g.queries.len(), 16);
     assert_eq!(pair.info.plausibility, m.pairs[0].plausibility);
     // Resubmitting with another dataset-stage parameter reuses every collect and generate task.
-    let changed = PAIRS.replace("GENERATOR", "").replace("inputs = [\"generate\"]", "inputs = [\"generate\"]\n[stages.params]\nnote = 1");
+    let changed = PAIRS
+        .replace("GENERATOR", "")
+        .replace("inputs = [\"generate\"]", "inputs = [\"generate\"]\n[stages.params]\nnote = 1");
     let out = c.submit(&changed);
     assert!(out.contains("(5 tasks from the cache)"), "{out}");
 }
@@ -123,14 +130,17 @@ fn an_external_generator_serves_the_generate_stage_and_its_failures_fail_the_tas
     let spec = PAIRS
         .replace("GENERATOR", "generator = \"zenoh:standin\"")
         .replace("tasks = [\"open_drawer\", \"push_block\"]", "tasks = [\"push_block\"]")
-        .replace("shards = 2\nrequires = [\"sim\", \"render\"]\n[stages.params]\nsplit = \"train\"", "requires = [\"sim\", \"render\"]\n[stages.params]\nsplit = \"train\"");
+        .replace(
+            "shards = 2\nrequires = [\"sim\", \"render\"]\n[stages.params]\nsplit = \"train\"",
+            "requires = [\"sim\", \"render\"]\n[stages.params]\nsplit = \"train\"",
+        );
     c.submit(&spec);
     let counts = c.wait_done("pairs", 5, Duration::from_secs(600));
     assert_eq!(counts.get("completed").copied(), Some(5), "{counts:?}");
     let list = artifacts(&c);
     let manifests = produced_by(&list, "pairs@1/dataset/0");
-    let m: Manifest = serde_json::from_slice(&std::fs::read(get(&c, &manifests[0], "m.json")).expect("read"))
-        .expect("manifest");
+    let m: Manifest =
+        serde_json::from_slice(&std::fs::read(get(&c, &manifests[0], "m.json")).expect("read")).expect("manifest");
     assert_eq!(m.pairs.len(), 2);
     assert!(m.generator.contains("standin@1"), "{}", m.generator);
     assert!(m.pairs.iter().all(|p| p.plausibility == sim_workers::Plausibility::Plausible));

@@ -180,8 +180,12 @@ fn a_long_task_resumes_from_its_checkpoint_after_its_worker_is_killed() {
     assert_eq!(counts.get("completed").copied(), Some(1), "{counts:?}");
     let o = c.g2a(&["logs", "train@1/run/0", "--json"]);
     let log: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
-    let texts: Vec<String> =
-        log["events"].as_array().expect("events").iter().map(|e| e["text"].as_str().unwrap_or("").to_string()).collect();
+    let texts: Vec<String> = log["events"]
+        .as_array()
+        .expect("events")
+        .iter()
+        .map(|e| e["text"].as_str().unwrap_or("").to_string())
+        .collect();
     assert!(texts.iter().any(|t| t.contains("worker first was lost")), "{texts:?}");
     assert!(texts.iter().any(|t| t.starts_with("leased by second, resuming from checkpoint")), "{texts:?}");
     // The output records where the second attempt started: not from scratch.
@@ -202,12 +206,9 @@ fn a_long_task_resumes_from_its_checkpoint_after_its_worker_is_killed() {
     let o = c.g2a(&["artifacts", "get", &out, "--out", file.to_str().expect("utf8")]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let text = std::fs::read_to_string(&file).expect("read");
-    let from: u64 = text
-        .lines()
-        .find_map(|l| l.strip_prefix("resumed_from="))
-        .and_then(|v| v.parse().ok())
-        .expect("resumed_from");
-    assert!(from >= 5 && from % 5 == 0, "resumed from step {from}: {text}");
+    let from: u64 =
+        text.lines().find_map(|l| l.strip_prefix("resumed_from=")).and_then(|v| v.parse().ok()).expect("resumed_from");
+    assert!(from >= 5 && from.is_multiple_of(5), "resumed from step {from}: {text}");
     let o = c.g2a(&["artifacts", "lineage", &out, "--json"]);
     let l: serde_json::Value = serde_json::from_slice(&o.stdout).expect("lineage json");
     assert_eq!((l["kind"].as_str(), l["attempt"].as_u64()), (Some("count"), Some(2)), "{l}");
@@ -253,7 +254,7 @@ fn logs_workers_and_metrics_describe_the_cluster() {
     ] {
         assert!(body.contains(name), "{name} missing from /metrics");
     }
-    assert!(body.contains("g2a_tasks{cluster=\"obs-") && body.contains("state=\"completed\""), "{body}");
+    assert!(body.contains("g2a_tasks{kind=\"fail_n\",state=\"completed\",cluster=\"obs-"), "{body}");
     assert!(body.lines().any(|l| l.starts_with("g2a_task_retries_total") && l.ends_with(" 2")), "two retries");
     let (_, sd) = http_get(&coord, "/sd");
     let sd: serde_json::Value = serde_json::from_str(&sd).expect("sd json");

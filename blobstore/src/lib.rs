@@ -278,8 +278,11 @@ impl BlobStore {
         f.seek(SeekFrom::Start(0)).map_err(io("seeking in", &tmp))?;
         let mut hasher = blake3::Hasher::new();
         hasher.update_reader(&mut f).map_err(io("hashing", &tmp))?;
-        let got = ArtifactId::try_from(hasher.finalize().to_hex().to_string())
-            .map_err(|e| BlobError::Io { what: "hashing", path: tmp.clone(), source: std::io::Error::other(e) })?;
+        let got = ArtifactId::try_from(hasher.finalize().to_hex().to_string()).map_err(|e| BlobError::Io {
+            what: "hashing",
+            path: tmp.clone(),
+            source: std::io::Error::other(e),
+        })?;
         if got != *id {
             drop(f);
             let _ = std::fs::remove_file(&tmp);

@@ -43,8 +43,8 @@ fn must<T>(r: Result<T, telemetry::prometheus::Error>) -> T {
 impl Metrics {
     /// Registers every metric, labelled with the cluster.
     pub fn new(cluster: &str) -> Self {
-        let registry = Registry::new_custom(None, Some([("cluster".to_string(), cluster.to_string())].into()))
-            .unwrap_or_default();
+        let registry =
+            Registry::new_custom(None, Some([("cluster".to_string(), cluster.to_string())].into())).unwrap_or_default();
         let gauge_vec = |name: &str, help: &str, labels: &[&str]| {
             let g = must(IntGaugeVec::new(Opts::new(name, help), labels));
             must(registry.register(Box::new(g.clone())));

@@ -14,11 +14,11 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use protocol::TaskId;
 use protocol::msg::{
     self, Ack, ArtifactView, BlobChunk, BlobGet, BlobPut, BlobPutReply, Control, ControlReply, PipelineView,
     StatusView, TaskLog, TaskView, WorkerInfo, WorkerView, keys,
 };
-use protocol::TaskId;
 use zenoh::Wait;
 
 use crate::blobs::{BlobStore, ChunkProgress};
@@ -166,7 +166,13 @@ impl Shared {
                 for t in &tasks {
                     *counts.entry(t.state.clone()).or_insert(0) += 1;
                 }
-                PipelineView { name: name.clone(), revision: p.revision, counts, waiting: sched.waiting_reasons(name), tasks }
+                PipelineView {
+                    name: name.clone(),
+                    revision: p.revision,
+                    counts,
+                    waiting: sched.waiting_reasons(name),
+                    tasks,
+                }
             })
             .collect();
         Some(StatusView { pipelines, workers: sched.workers().keys().cloned().collect() })
@@ -231,20 +237,23 @@ impl Shared {
             Ok(c) => c,
             Err(e) => return ControlReply::Refused(e.to_string()),
         };
-        let checked = |t: &str| {
+        // The refusal of a mutating call with a wrong token, `None` when the token is right.
+        let refused = |t: &str| {
             if t == self.token {
-                Ok(())
+                None
             } else {
                 // Logged without the value.
                 eprintln!("coordinator: refused a mutating call with a wrong cluster token");
                 self.metrics.auth_refused.inc();
-                Err(ControlReply::Refused(
+                Some(ControlReply::Refused(
                     "wrong cluster token; pass the cluster's token with --token or G2A_TOKEN".into(),
                 ))
             }
         };
-        let event = match call {
-            Control::Status { pipeline } => return self.status(pipeline.as_deref()).map_or_else(poisoned, ControlReply::Status),
+        let (token, event) = match call {
+            Control::Status { pipeline } => {
+                return self.status(pipeline.as_deref()).map_or_else(poisoned, ControlReply::Status);
+            }
             Control::Workers => return self.workers().map_or_else(poisoned, ControlReply::Workers),
             Control::Artifacts => return self.artifacts(),
             Control::Logs { task } => return self.logs(&task),
@@ -259,7 +268,7 @@ impl Shared {
                 };
             }
             Control::ArtifactGc { token: t } => {
-                if let Err(r) = checked(&t) {
+                if let Some(r) = refused(&t) {
                     return r;
                 }
                 // Hold the state lock so no task completes between reading references and removing.
@@ -272,14 +281,13 @@ impl Shared {
                     Err(e) => ControlReply::Refused(e.to_string()),
                 };
             }
-            Control::Submit { token: t, spec } => checked(&t).map(|()| Event::Submit(spec)),
-            Control::Cancel { token: t, pipeline } => checked(&t).map(|()| Event::Cancel(pipeline)),
-            Control::RetryFailed { token: t, pipeline } => checked(&t).map(|()| Event::RetryFailed(pipeline)),
+            Control::Submit { token, spec } => (token, Event::Submit(spec)),
+            Control::Cancel { token, pipeline } => (token, Event::Cancel(pipeline)),
+            Control::RetryFailed { token, pipeline } => (token, Event::RetryFailed(pipeline)),
         };
-        let event = match event {
-            Ok(e) => e,
-            Err(r) => return r,
-        };
+        if let Some(r) = refused(&token) {
+            return r;
+        }
         match self.apply(event) {
             Ok(Reply::Submitted { pipeline, revision, unchanged, cached }) => ControlReply::Ok(if unchanged {
                 format!("pipeline {pipeline} revision {revision} unchanged")

@@ -344,7 +344,8 @@ impl Scheduler {
             Event::Submit(spec) => self.submit(spec, now_ms, &mut ch),
             Event::WorkerJoined { worker, capabilities, slots } => {
                 let info = self.workers.get(&worker).and_then(|w| w.info.clone());
-                self.workers.insert(worker, WorkerRec { capabilities: capabilities.into_iter().collect(), slots, info });
+                self.workers
+                    .insert(worker, WorkerRec { capabilities: capabilities.into_iter().collect(), slots, info });
                 Reply::Done(0)
             }
             Event::WorkerInfo(info) => match self.workers.get_mut(&info.worker) {
@@ -528,7 +529,13 @@ impl Scheduler {
                             None => TaskState::Ready { not_before_ms: 0 },
                         };
                         if t.state.is_terminal() {
-                            ch.log(&id, now_ms, t.attempt, None, "served from the cache (same key completed before)".into());
+                            ch.log(
+                                &id,
+                                now_ms,
+                                t.attempt,
+                                None,
+                                "served from the cache (same key completed before)".into(),
+                            );
                         }
                     } else {
                         continue;
@@ -544,10 +551,11 @@ impl Scheduler {
     }
 
     fn lease(&mut self, req: protocol::msg::LeaseRequest, now_ms: u64, ch: &mut Changes) -> LeaseReply {
-        let worker = self
-            .workers
-            .entry(req.worker.clone())
-            .or_insert_with(|| WorkerRec { capabilities: BTreeSet::new(), slots: 0, info: None });
+        let worker = self.workers.entry(req.worker.clone()).or_insert_with(|| WorkerRec {
+            capabilities: BTreeSet::new(),
+            slots: 0,
+            info: None,
+        });
         worker.capabilities = req.capabilities.iter().copied().collect();
         worker.slots = req.slots.max(worker.slots);
         let caps = worker.capabilities.clone();
@@ -699,7 +707,13 @@ impl Scheduler {
                             at_ms: now_ms,
                         });
                     }
-                    ch.log(&r.task, now_ms, r.attempt, Some(&r.worker), format!("completed: {} artifacts", outputs.len()));
+                    ch.log(
+                        &r.task,
+                        now_ms,
+                        r.attempt,
+                        Some(&r.worker),
+                        format!("completed: {} artifacts", outputs.len()),
+                    );
                     t.state = TaskState::Completed { outputs, cached: false };
                     ch.tasks.insert(r.task.clone());
                 }
@@ -735,9 +749,21 @@ impl Scheduler {
             t.state = TaskState::Ready { not_before_ms: now_ms + delay };
             ch.retried += 1;
             let left = retries - t.retries_used;
-            ch.log(id, now_ms, t.attempt, Some(&worker), format!("attempt failed: {error}; retry in {delay} ms ({left} retries left)"));
+            ch.log(
+                id,
+                now_ms,
+                t.attempt,
+                Some(&worker),
+                format!("attempt failed: {error}; retry in {delay} ms ({left} retries left)"),
+            );
         } else {
-            ch.log(id, now_ms, t.attempt, Some(&worker), format!("failed for good after {} attempts: {error}", t.attempt));
+            ch.log(
+                id,
+                now_ms,
+                t.attempt,
+                Some(&worker),
+                format!("failed for good after {} attempts: {error}", t.attempt),
+            );
             t.state = TaskState::Failed { error };
             let p = id.pipeline.clone();
             self.advance(&p, now_ms, ch);

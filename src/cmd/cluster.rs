@@ -331,8 +331,12 @@ pub fn workers(a: WorkersArgs) -> anyhow::Result<()> {
         "version",
     ]);
     for w in &list {
-        let caps: Vec<String> =
-            w.info.capabilities.iter().map(|c| serde_json::to_value(c).map(|v| v.to_string()).unwrap_or_default()).collect();
+        let caps: Vec<String> = w
+            .info
+            .capabilities
+            .iter()
+            .map(|c| serde_json::to_value(c).map(|v| v.to_string()).unwrap_or_default())
+            .collect();
         t.add_row([
             w.info.worker.clone(),
             caps.join(",").replace('"', ""),

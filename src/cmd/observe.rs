@@ -52,7 +52,8 @@ pub fn watch(a: WatchArgs) -> anyhow::Result<()> {
         .progress_chars("=> ");
     let mut bars: std::collections::BTreeMap<String, ProgressBar> = std::collections::BTreeMap::new();
     loop {
-        let ControlReply::Status(s) = client_call(&a.cluster, &Control::Status { pipeline: a.pipeline.clone() })? else {
+        let ControlReply::Status(s) = client_call(&a.cluster, &Control::Status { pipeline: a.pipeline.clone() })?
+        else {
             bail!("unexpected reply to a status call")
         };
         if let Some(p) = &a.pipeline

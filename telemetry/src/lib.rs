@@ -36,8 +36,7 @@ pub const TASK_SECONDS_BUCKETS: &[f64] =
     &[0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0, 10000.0];
 
 /// Duration buckets (seconds) for quick operations: 50 us to 3 s.
-pub const FAST_SECONDS_BUCKETS: &[f64] =
-    &[0.00005, 0.0001, 0.0003, 0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0];
+pub const FAST_SECONDS_BUCKETS: &[f64] = &[0.00005, 0.0001, 0.0003, 0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0];
 
 /// The Prometheus text exposition of a registry.
 pub fn metrics_text(registry: &Registry) -> String {

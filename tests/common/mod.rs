@@ -161,4 +161,3 @@ pub fn signal(child: &Child, sig: &str) {
     let ok = Command::new("kill").args([sig, &child.id().to_string()]).status().expect("kill").success();
     assert!(ok, "kill {sig} failed");
 }
-

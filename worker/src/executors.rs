@@ -109,7 +109,8 @@ impl Executor for Count {
         let every = ctx.param_u64("every", 5)?.max(1);
         let start = match &ctx.resume {
             Some(p) => {
-                let text = std::fs::read_to_string(p).map_err(|e| format!("reading checkpoint {}: {e}", p.display()))?;
+                let text =
+                    std::fs::read_to_string(p).map_err(|e| format!("reading checkpoint {}: {e}", p.display()))?;
                 text.trim().parse::<u64>().map_err(|_| format!("checkpoint {} is not a step number", p.display()))?
             }
             None => 0,
@@ -123,7 +124,9 @@ impl Executor for Count {
                 ctx.checkpoint(&file)?;
             }
         }
-        Ok(vec![ctx.output("count.txt", format!("{}\nresumed_from={start}\nsteps={steps}\n", ctx.lease.task).as_bytes())?])
+        Ok(vec![
+            ctx.output("count.txt", format!("{}\nresumed_from={start}\nsteps={steps}\n", ctx.lease.task).as_bytes())?,
+        ])
     }
 }
 

@@ -93,7 +93,8 @@ impl VideoGenerator for ZenohGenerator {
                     if index >= req.frames {
                         return Err(self.err(format!("sent frame {index}, only {} were asked for", req.frames)));
                     }
-                    let frame = decode_png(bytes).map_err(|e| self.err(format!("frame {index} does not decode: {e}")))?;
+                    let frame =
+                        decode_png(bytes).map_err(|e| self.err(format!("frame {index} does not decode: {e}")))?;
                     if (frame.width, frame.height) != (req.width, req.height) {
                         return Err(self.err(format!(
                             "frame {index} is {}x{}, {}x{} was asked for",
@@ -145,7 +146,13 @@ pub type GenerateFn = dyn Fn(&GenerateRequest, &Frame) -> Result<Vec<Frame>, Str
 /// Serves generator `name` on `cluster` with `generate` until the session closes: the
 /// serving side of the contract, for reference servers and tests. `generator` is the id
 /// and version it announces.
-pub fn serve(session: &zenoh::Session, cluster: &str, name: &str, generator: &str, generate: &GenerateFn) -> Result<(), String> {
+pub fn serve(
+    session: &zenoh::Session,
+    cluster: &str,
+    name: &str,
+    generator: &str,
+    generate: &GenerateFn,
+) -> Result<(), String> {
     let q = session.declare_queryable(keys::generator(cluster, name)).wait().map_err(|e| e.to_string())?;
     while let Ok(query) = q.recv() {
         let payload = query.payload().map(|z| z.to_bytes().into_owned()).unwrap_or_default();
@@ -155,7 +162,10 @@ pub fn serve(session: &zenoh::Session, cluster: &str, name: &str, generator: &st
         let (req, png) = match msg::decode_with_bytes::<GenerateRequest>(&payload) {
             Ok(x) => x,
             Err(e) => {
-                reply(&GenerateReply::Refused { request: String::new(), reason: format!("malformed request: {e}") }, &[]);
+                reply(
+                    &GenerateReply::Refused { request: String::new(), reason: format!("malformed request: {e}") },
+                    &[],
+                );
                 continue;
             }
         };
@@ -170,7 +180,14 @@ pub fn serve(session: &zenoh::Session, cluster: &str, name: &str, generator: &st
         match generate(&req, &first) {
             Ok(frames) => {
                 let n = u32::try_from(frames.len()).unwrap_or(u32::MAX);
-                reply(&GenerateReply::Accepted { request: req.request.clone(), generator: generator.to_string(), frames: n }, &[]);
+                reply(
+                    &GenerateReply::Accepted {
+                        request: req.request.clone(),
+                        generator: generator.to_string(),
+                        frames: n,
+                    },
+                    &[],
+                );
                 for (index, f) in frames.iter().enumerate() {
                     let index = u32::try_from(index).unwrap_or(u32::MAX);
                     reply(&GenerateReply::Frame { request: req.request.clone(), index }, &png_bytes(f));
@@ -196,7 +213,7 @@ pub fn drifting_first_frame(req: &GenerateRequest, first: &Frame) -> Result<Vec<
         ));
     }
     let (w, h) = (first.width as usize, first.height as usize);
-    let dir: i64 = if req.seed % 2 == 0 { 1 } else { -1 };
+    let dir: i64 = if req.seed.is_multiple_of(2) { 1 } else { -1 };
     Ok((0..req.frames)
         .map(|t| {
             let shift = dir * i64::from(t) / 2;

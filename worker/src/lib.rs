@@ -348,8 +348,8 @@ fn run_lease(ctx: &Ctx, slot: u32, lease: Lease) {
             let stall_ms = lease.heartbeat_ms.saturating_mul(6);
             // Wakes every period, and at once when the attempt ends.
             while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) = done_rx.recv_timeout(period) {
-                let since =
-                    (att.started.elapsed().as_millis() as u64).saturating_sub(att.last_progress_ms.load(Ordering::Relaxed));
+                let since = (att.started.elapsed().as_millis() as u64)
+                    .saturating_sub(att.last_progress_ms.load(Ordering::Relaxed));
                 if since > stall_ms {
                     continue;
                 }
@@ -377,7 +377,8 @@ fn run_lease(ctx: &Ctx, slot: u32, lease: Lease) {
         };
         let resume = lease.checkpoint.as_ref().map(fetch).transpose()?;
         let _ = std::fs::remove_dir_all(&workdir);
-        std::fs::create_dir_all(&workdir).map_err(|e| format!("creating the working folder {}: {e}", workdir.display()))?;
+        std::fs::create_dir_all(&workdir)
+            .map_err(|e| format!("creating the working folder {}: {e}", workdir.display()))?;
         let progress = |p: f64, m: &str| {
             att.last_progress_ms.store(att.started.elapsed().as_millis() as u64, Ordering::Relaxed);
             att.progress_bits.store(p.to_bits(), Ordering::Relaxed);

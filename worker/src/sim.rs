@@ -15,7 +15,9 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use protocol::ArtifactId;
-use sim_workers::datagen::{HumanSource, MANIFEST_VERSION, Manifest, PairRecord, PairSettings, jobs_for, make_pair, replay_truth};
+use sim_workers::datagen::{
+    HumanSource, MANIFEST_VERSION, Manifest, PairRecord, PairSettings, jobs_for, make_pair, replay_truth,
+};
 use sim_workers::pair::EpisodeLink;
 use sim_workers::{
     Episode, OperatorKind, RecordSettings, RenderQuality, Renderer, SimHumanConfig, SimHumanGenerator, Split, Suite,
@@ -71,7 +73,9 @@ impl SimMetrics {
 fn param_str<'a>(ctx: &'a TaskContext, name: &str, default: &'a str) -> Result<&'a str, String> {
     match ctx.lease.stage.params.get(name) {
         None => Ok(default),
-        Some(v) => v.as_str().ok_or_else(|| format!("stage `{}`: parameter `{name}` must be a string", ctx.lease.stage.name)),
+        Some(v) => {
+            v.as_str().ok_or_else(|| format!("stage `{}`: parameter `{name}` must be a string", ctx.lease.stage.name))
+        }
     }
 }
 
@@ -124,7 +128,8 @@ impl Executor for Collect {
         let tasks = param_strings(ctx, "tasks")?;
         let episodes = ctx.param_u64("episodes", 4)?;
         let start = ctx.param_u64("seed_start", 0)?;
-        let size = u32::try_from(ctx.param_u64("size", 128)?).map_err(|_| "parameter `size` is too large".to_string())?;
+        let size =
+            u32::try_from(ctx.param_u64("size", 128)?).map_err(|_| "parameter `size` is too large".to_string())?;
         let mut jobs = jobs_for(&self.suite, split, &tasks, start..start + episodes).map_err(|e| e.to_string())?;
         if let Some(op) = ctx.lease.stage.params.get("operator") {
             let op: OperatorKind = op
@@ -144,7 +149,7 @@ impl Executor for Collect {
             let path = ctx.workdir.join(job.file_name());
             episode.write(&path).map_err(|e| e.to_string())?;
             self.metrics.episodes.inc();
-            self.metrics.physics_steps.inc_by(u64::from(episode.result.physics_steps));
+            self.metrics.physics_steps.inc_by(episode.result.physics_steps);
             self.metrics.control_steps.inc_by(u64::from(episode.result.steps));
             let frames = episode.frames.len().max(1) as f64;
             self.metrics.render_seconds.observe(timing.render_secs / frames);
@@ -193,7 +198,8 @@ impl Executor for Generate {
 
     fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
         let settings = PairSettings {
-            video_frames: u32::try_from(ctx.param_u64("frames", 32)?).map_err(|_| "`frames` is too large".to_string())?,
+            video_frames: u32::try_from(ctx.param_u64("frames", 32)?)
+                .map_err(|_| "`frames` is too large".to_string())?,
             video_fps: param_f64(ctx, "fps", 8.0)?,
             queries: ctx.param_u64("queries", 128)? as usize,
             object_share: param_f64(ctx, "object_share", 0.5)?,
@@ -236,7 +242,8 @@ impl Executor for Generate {
                 other => match other.strip_prefix("zenoh:") {
                     Some(name) if !name.is_empty() => HumanSource::Model(model_gen.get_or_insert_with(|| {
                         crate::generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout)
-                    }) as &mut dyn VideoGenerator),
+                    })
+                        as &mut dyn VideoGenerator),
                     _ => {
                         return Err(format!(
                             "parameter `generator` is `{other}`; use \"sim\" or \"zenoh:NAME\" (an external generator)"
@@ -257,7 +264,12 @@ impl Executor for Generate {
             self.metrics.pairs.inc();
             ctx.progress((k + 1) as f64 / mine.len() as f64, &format!("pair {}/{}: {name}", k + 1, mine.len()));
         }
-        let manifest = ShardManifest { version: MANIFEST_VERSION, format: SHARD_FORMAT.into(), generator: generator_id, pairs: records };
+        let manifest = ShardManifest {
+            version: MANIFEST_VERSION,
+            format: SHARD_FORMAT.into(),
+            generator: generator_id,
+            pairs: records,
+        };
         let text = serde_json::to_vec_pretty(&manifest).map_err(|e| e.to_string())?;
         out.push(ctx.output("shard-manifest.json", &text)?);
         Ok(out)
@@ -300,11 +312,17 @@ impl Executor for Dataset {
             let m: ShardManifest = serde_json::from_slice(&text)
                 .map_err(|e| format!("the last output of {}/{} is not a shard manifest: {e}", g.stage, g.shard))?;
             if m.format != SHARD_FORMAT || m.version != MANIFEST_VERSION {
-                return Err(format!("{}/{}: shard manifest format {} v{} is not {SHARD_FORMAT} v{MANIFEST_VERSION}", g.stage, g.shard, m.format, m.version));
+                return Err(format!(
+                    "{}/{}: shard manifest format {} v{} is not {SHARD_FORMAT} v{MANIFEST_VERSION}",
+                    g.stage, g.shard, m.format, m.version
+                ));
             }
             for p in &m.pairs {
                 if !g.outputs.iter().any(|o| o.as_str() == p.pair) {
-                    return Err(format!("{}/{}: its manifest lists pair {} that the shard did not output", g.stage, g.shard, p.pair));
+                    return Err(format!(
+                        "{}/{}: its manifest lists pair {} that the shard did not output",
+                        g.stage, g.shard, p.pair
+                    ));
                 }
             }
             if !m.generator.is_empty() {

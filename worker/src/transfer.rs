@@ -38,7 +38,12 @@ pub struct Fetched {
 }
 
 /// Returns the cached file of `id`, downloading it in chunks first when the cache lacks it.
-pub fn download(session: &zenoh::Session, cluster: &str, id: &ArtifactId, cache: &BlobStore) -> Result<Fetched, String> {
+pub fn download(
+    session: &zenoh::Session,
+    cluster: &str,
+    id: &ArtifactId,
+    cache: &BlobStore,
+) -> Result<Fetched, String> {
     if cache.contains(id) {
         return Ok(Fetched { path: cache.path_of(id), bytes: 0, hit: true });
     }
