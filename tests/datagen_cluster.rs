@@ -154,6 +154,8 @@ fn an_external_generator_serves_the_generate_stage_and_its_failures_fail_the_tas
     c.submit(&bad);
     let counts = c.wait_done("pairs", 5, Duration::from_secs(120));
     assert_eq!(counts.get("failed").copied(), Some(3), "two generate shards and the dataset: {counts:?}");
+    let o = c.g2a(&["watch", "pairs"]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("finished with failures: pairs (3 failed tasks)"));
     let o = c.g2a(&["logs", "pairs@2/generate/0"]);
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(text.contains("zenoh/absent") && text.contains("is the generator server running"), "{text}");

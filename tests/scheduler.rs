@@ -222,6 +222,10 @@ fn logs_workers_and_metrics_describe_the_cluster() {
         "name = \"flaky\"\n[[stages]]\nname = \"a\"\nkind = \"fail_n\"\nshards = 2\nrequires = [\"test\"]\n[stages.params]\nn = 1\n[[stages]]\nname = \"b\"\nkind = \"echo\"\ninputs = [\"a\"]\nrequires = [\"test\"]\n",
     );
     c.wait_done("flaky", 3, Duration::from_secs(30));
+    let o = c.g2a(&["watch", "flaky", "--interval-ms", "100"]);
+    assert!(o.status.success(), "watch of a finished pipeline returns: {}", String::from_utf8_lossy(&o.stderr));
+    let o = c.g2a(&["watch", "nope"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("no pipeline named `nope`"));
     let o = c.g2a(&["logs", "flaky@1/a/0"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let text = String::from_utf8_lossy(&o.stdout);

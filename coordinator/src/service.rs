@@ -45,6 +45,9 @@ pub struct ServiceConfig {
     pub tick_ms: u64,
     /// Where the HTTP side listens (`/metrics`, `/sd`, `/api/status`); `None` for nowhere.
     pub http: Option<String>,
+    /// Flush outside the scheduler lock so concurrent calls share disk syncs (the default);
+    /// `false` flushes each call under the lock, one at a time (for comparison).
+    pub group_commit: bool,
     /// Scheduler settings.
     pub scheduler: Config,
 }
@@ -109,6 +112,7 @@ struct Shared {
     metrics: Metrics,
     token: String,
     cluster: String,
+    group_commit: bool,
 }
 
 impl Shared {
@@ -123,10 +127,14 @@ impl Shared {
             if dirty {
                 let Core { sched, store } = &mut *core;
                 store.write(sched.state(), &changes)?;
+                if !self.group_commit {
+                    store.flush()?;
+                    self.metrics.store_commit_seconds.observe(started.elapsed().as_secs_f64());
+                }
             }
             (reply, dirty)
         };
-        if dirty {
+        if dirty && self.group_commit {
             self.flusher.flush()?;
             self.metrics.store_commit_seconds.observe(started.elapsed().as_secs_f64());
         }
@@ -377,6 +385,7 @@ impl Service {
             metrics: Metrics::new(&cfg.cluster),
             token: cfg.token.clone(),
             cluster: cfg.cluster.clone(),
+            group_commit: cfg.group_commit,
         });
         let zc = zenoh_config(cfg.zenoh_config.as_ref(), "router", &cfg.listen, &cfg.connect)?;
         let session = zenoh::open(zc).wait().map_err(zerr)?;

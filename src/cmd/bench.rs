@@ -93,19 +93,31 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Expert(a) => expert(a),
         BenchCommand::Scheduler(a) => {
             eprintln!("benchmarking the scheduler on an in-process loopback cluster...");
-            let (rows, up, down) = super::bench_scheduler::run(a.tasks, &a.workers, a.blob_mib)?;
+            let probe_dir = tempfile::tempdir()?;
+            let fsync_before = super::bench_scheduler::fsync_p50_us(probe_dir.path())?;
+            let (mut rows, up, down) = super::bench_scheduler::run(a.tasks, &a.workers, a.blob_mib, true)?;
+            // The same runs flushing every call under the lock, for the ratio.
+            rows.extend(super::bench_scheduler::run(a.tasks, &a.workers, 0, false)?.0);
+            let fsync_after = super::bench_scheduler::fsync_p50_us(probe_dir.path())?;
             if a.json {
                 println!(
                     "{}",
-                    serde_json::to_string_pretty(
-                        &serde_json::json!({"runs": rows, "blob_mib": a.blob_mib, "upload_mb_per_sec": up, "download_mb_per_sec": down})
-                    )?
+                    serde_json::to_string_pretty(&serde_json::json!({
+                        "runs": rows, "blob_mib": a.blob_mib, "upload_mb_per_sec": up, "download_mb_per_sec": down,
+                        "fsync_p50_us_before": fsync_before, "fsync_p50_us_after": fsync_after,
+                    }))?
                 );
             } else {
+                println!("disk: 4 KiB write + fdatasync p50 {fsync_before:.0} us before, {fsync_after:.0} us after");
                 for r in &rows {
                     println!(
-                        "{:>2} workers: {:>7.0} no-op tasks/s ({} tasks); lease round trip p50 {:.0} us, p99 {:.0} us",
-                        r.workers, r.tasks_per_sec, r.tasks, r.lease_rtt_p50_us, r.lease_rtt_p99_us
+                        "{:>2} workers, {}: {:>7.0} no-op tasks/s ({} tasks); lease round trip p50 {:.0} us, p99 {:.0} us",
+                        r.workers,
+                        if r.group_commit { "group commit " } else { "flush per call" },
+                        r.tasks_per_sec,
+                        r.tasks,
+                        r.lease_rtt_p50_us,
+                        r.lease_rtt_p99_us
                     );
                 }
                 println!("artifact of {} MiB: upload {up:.0} MB/s, download {down:.0} MB/s", a.blob_mib);

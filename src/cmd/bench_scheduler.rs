@@ -17,6 +17,8 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
 /// Figures of one worker count.
 #[derive(Debug, serde::Serialize)]
 pub struct Row {
+    /// Whether the coordinator flushed with group commit.
+    pub group_commit: bool,
     /// Workers.
     pub workers: usize,
     /// No-op tasks.
@@ -30,7 +32,28 @@ pub struct Row {
 }
 
 /// Runs the benchmark.
-pub fn run(tasks: u32, worker_counts: &[usize], blob_mib: usize) -> anyhow::Result<(Vec<Row>, f64, f64)> {
+/// Median latency of a 4 KiB write plus `fdatasync` in `dir`, microseconds: what one
+/// durable commit costs on this disk at the moment of the run.
+pub fn fsync_p50_us(dir: &std::path::Path) -> anyhow::Result<f64> {
+    use std::io::Write;
+    let mut f = std::fs::File::create(dir.join("fsync-probe"))?;
+    let mut v = Vec::new();
+    for _ in 0..50 {
+        let t = Instant::now();
+        f.write_all(&[7u8; 4096])?;
+        f.sync_data()?;
+        v.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    Ok(quantile(&mut v, 0.5))
+}
+
+/// Runs the benchmark: every worker count, then a `blob_mib` transfer (none for 0).
+pub fn run(
+    tasks: u32,
+    worker_counts: &[usize],
+    blob_mib: usize,
+    group_commit: bool,
+) -> anyhow::Result<(Vec<Row>, f64, f64)> {
     let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let store = tempfile::tempdir()?;
@@ -45,6 +68,7 @@ pub fn run(tasks: u32, worker_counts: &[usize], blob_mib: usize) -> anyhow::Resu
         zenoh_config: None,
         tick_ms: 100,
         http: None,
+        group_commit,
         scheduler: coordinator::Config::default(),
     })?;
     let data = tempfile::tempdir()?;
@@ -75,7 +99,7 @@ pub fn run(tasks: u32, worker_counts: &[usize], blob_mib: usize) -> anyhow::Resu
                 .map_err(|e| anyhow::anyhow!("{e}"))
             })
             .collect::<anyhow::Result<_>>()?;
-        let name = format!("noop{run}");
+        let name = format!("noop{run}{}", if group_commit { "g" } else { "s" });
         // The run number in the params keeps runs from being served from each other's cache.
         let spec = protocol::PipelineSpec::parse(
             &format!(
@@ -113,6 +137,7 @@ pub fn run(tasks: u32, worker_counts: &[usize], blob_mib: usize) -> anyhow::Resu
         }
         let secs = start.elapsed().as_secs_f64();
         rows.push(Row {
+            group_commit,
             workers: n,
             tasks,
             tasks_per_sec: f64::from(tasks) / secs,
@@ -122,6 +147,11 @@ pub fn run(tasks: u32, worker_counts: &[usize], blob_mib: usize) -> anyhow::Resu
         for w in workers {
             w.close();
         }
+    }
+    if blob_mib == 0 {
+        let _ = probe.close().wait();
+        service.close();
+        return Ok((rows, f64::NAN, f64::NAN));
     }
     // Artifact transfer: one blob up, and back down, in chunks, as workers move them.
     let blob: Vec<u8> = (0..blob_mib << 20).map(|i| (i as u32).wrapping_mul(2_654_435_761) as u8).collect();

@@ -141,6 +141,7 @@ pub fn coordinator(a: CoordinatorArgs) -> anyhow::Result<()> {
         zenoh_config: a.zenoh_config,
         tick_ms: 100,
         http: (a.http != "off").then(|| a.http.clone()),
+        group_commit: true,
         scheduler: coordinator::Config::default(),
     })
     .with_context(|| format!("starting the coordinator with store {}", a.store.display()))?;

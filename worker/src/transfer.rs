@@ -98,7 +98,7 @@ pub fn upload(session: &zenoh::Session, cluster: &str, path: &Path, tag: &str) -
     let mut offset = 0u64;
     let mut moved = 0u64;
     let mut tries = 0;
-    let mut buf = vec![0u8; CHUNK_BYTES as usize];
+    let mut buf = vec![0u8; total.min(CHUNK_BYTES) as usize];
     loop {
         use std::io::Seek;
         f.seek(std::io::SeekFrom::Start(offset)).map_err(|e| format!("seeking in {}: {e}", path.display()))?;
