@@ -389,7 +389,9 @@ fn run_lease(ctx: &Ctx, slot: u32, lease: Lease) {
                 att.note(m.to_string());
             }
         };
-        let tag = format!("{}-{}-{}", cfg.id, lease.task.shard, lease.attempt);
+        // Names this attempt's uploads: two attempts uploading equal bytes never share a partial file.
+        static UPLOADS: AtomicU64 = AtomicU64::new(0);
+        let tag = format!("{}-{}-{}", cfg.id, lease.attempt, UPLOADS.fetch_add(1, Ordering::Relaxed));
         let checkpoint = |file: &Path| -> Result<(), String> {
             let (id, bytes) = transfer::upload(session, c, file, &tag)?;
             ctx.metrics.artifact_bytes_out.inc_by(bytes);

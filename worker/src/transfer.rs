@@ -47,7 +47,9 @@ pub fn download(
     if cache.contains(id) {
         return Ok(Fetched { path: cache.path_of(id), bytes: 0, hit: true });
     }
-    let tag = format!("dl{}", std::process::id());
+    // One partial file per download: two slots fetching the same input must not share it.
+    static DOWNLOADS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let tag = format!("dl{}-{}", std::process::id(), DOWNLOADS.fetch_add(1, std::sync::atomic::Ordering::Relaxed));
     let mut offset = 0u64;
     let mut moved = 0u64;
     let mut tries = 0;
