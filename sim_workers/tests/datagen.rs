@@ -76,3 +76,33 @@ fn datagen_is_reproducible_and_catches_tampering() {
     let err = Manifest::read(a.path()).expect_err("missing").to_string();
     assert!(err.contains(&rec.pair) && err.contains("missing"), "{err}");
 }
+
+#[test]
+fn a_recorded_episode_replays_to_the_same_tracks_and_a_tampered_one_is_refused() {
+    use sim_workers::datagen::{HumanSource, PairSettings, make_pair, replay_truth};
+    use sim_workers::{SimHumanConfig, SimHumanGenerator};
+    let suite = common::suite();
+    let job = jobs_for(&suite, Split::Train, &["push_block".into()], 3..4).expect("jobs").remove(0);
+    let settings = RecordSettings { width: 64, height: 64, ..Default::default() };
+    let mut renderer = None;
+    let mut op = job.operator.build(job.seed);
+    let (episode, _, truth) =
+        sim_workers::record::run_episode_with_truth(&suite, &job, op.as_mut(), &mut renderer, settings, true)
+            .expect("record");
+    let truth = truth.expect("truth");
+    // What a `generate` task does with an episode recorded elsewhere: replay it.
+    let replayed = replay_truth(&suite, &episode, &mut renderer).expect("replay");
+    let cfg = PairSettings { video_frames: 6, video_fps: 4.0, queries: 12, object_share: 0.5 };
+    let link = || sim_workers::pair::EpisodeLink { file: "e".into(), blake3: "h".into() };
+    let mut g = SimHumanGenerator::new(suite.clone(), SimHumanConfig { width: 64, height: 64, ..Default::default() });
+    let a = make_pair(&episode, &truth, link(), HumanSource::Sim(&mut g), &cfg).expect("pair from the recording");
+    let b = make_pair(&episode, &replayed, link(), HumanSource::Sim(&mut g), &cfg).expect("pair from the replay");
+    assert_eq!(a.tau_r, b.tau_r, "replayed robot tracks equal the recorded ones");
+    assert_eq!(a.tau_g, b.tau_g);
+    let mut tampered = episode.clone();
+    if let Some(act) = tampered.actions.get_mut(1) {
+        act.delta[0] += 0.03;
+    }
+    let e = replay_truth(&suite, &tampered, &mut renderer).expect_err("diverges").to_string();
+    assert!(e.contains("replay diverged"), "{e}");
+}
