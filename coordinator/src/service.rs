@@ -103,6 +103,48 @@ struct Core {
     store: SledStore,
 }
 
+/// Group commit: writes are numbered under the scheduler lock; a caller waits until a flush
+/// that began after its write has finished. The first waiter flushes for everyone who wrote
+/// before it started (one disk sync for many calls); the others sleep until it is done.
+#[derive(Default)]
+struct GroupCommit {
+    /// (last write number, last durable write number, a flush is running)
+    state: Mutex<(u64, u64, bool)>,
+    done: std::sync::Condvar,
+}
+
+impl GroupCommit {
+    fn written(&self) -> u64 {
+        let mut g = self.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        g.0 += 1;
+        g.0
+    }
+
+    fn wait_durable(&self, seq: u64, store: &SledStore) -> Result<(), ServiceError> {
+        let mut g = self.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        loop {
+            if g.1 >= seq {
+                return Ok(());
+            }
+            if !g.2 {
+                g.2 = true;
+                let target = g.0;
+                drop(g);
+                let flushed = store.flush();
+                g = self.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                g.2 = false;
+                if flushed.is_ok() {
+                    g.1 = g.1.max(target);
+                }
+                self.done.notify_all();
+                flushed?;
+                continue;
+            }
+            g = self.done.wait(g).unwrap_or_else(std::sync::PoisonError::into_inner);
+        }
+    }
+}
+
 /// What every handler shares.
 struct Shared {
     core: Mutex<Core>,
@@ -113,29 +155,32 @@ struct Shared {
     token: String,
     cluster: String,
     group_commit: bool,
+    commits: GroupCommit,
 }
 
 impl Shared {
     /// Runs one event; returns its reply once its changes are durable.
     fn apply(&self, event: Event) -> Result<Reply, ServiceError> {
         let started = Instant::now();
-        let (reply, dirty) = {
+        let (reply, seq) = {
             let mut core = self.core.lock().map_err(|_| ServiceError::Zenoh("coordinator state is poisoned".into()))?;
             let (reply, changes) = core.sched.handle(now_ms(), event);
             self.metrics.observe(&changes);
-            let dirty = !changes.is_empty();
-            if dirty {
+            let mut seq = None;
+            if !changes.is_empty() {
                 let Core { sched, store } = &mut *core;
                 store.write(sched.state(), &changes)?;
-                if !self.group_commit {
+                if self.group_commit {
+                    seq = Some(self.commits.written());
+                } else {
                     store.flush()?;
                     self.metrics.store_commit_seconds.observe(started.elapsed().as_secs_f64());
                 }
             }
-            (reply, dirty)
+            (reply, seq)
         };
-        if dirty && self.group_commit {
-            self.flusher.flush()?;
+        if let Some(seq) = seq {
+            self.commits.wait_durable(seq, &self.flusher)?;
             self.metrics.store_commit_seconds.observe(started.elapsed().as_secs_f64());
         }
         Ok(reply)
@@ -386,6 +431,7 @@ impl Service {
             token: cfg.token.clone(),
             cluster: cfg.cluster.clone(),
             group_commit: cfg.group_commit,
+            commits: GroupCommit::default(),
         });
         let zc = zenoh_config(cfg.zenoh_config.as_ref(), "router", &cfg.listen, &cfg.connect)?;
         let session = zenoh::open(zc).wait().map_err(zerr)?;
