@@ -112,7 +112,7 @@ pub fn run(
             ControlReply::Ok(_) => {}
             other => anyhow::bail!("submit refused: {other:?}"),
         }
-        // Probe lease round trips while the workers run (the probe can run nothing).
+        // Probe lease round trips while the workers run (the probe can run nothing), every 5 ms.
         let mut rtts = Vec::new();
         let req = msg::encode(&LeaseRequest { worker: "probe".into(), capabilities: vec![], slots: 1 });
         loop {
@@ -125,6 +125,9 @@ pub fn run(
                 {
                     rtts.push(t.elapsed().as_secs_f64() * 1e6);
                 }
+                // Paced, so that the probe samples the round trip without loading the
+                // coordinator the way a 17th worker in a tight loop would.
+                std::thread::sleep(Duration::from_millis(5));
             }
             let ControlReply::Status(s) = client_call(&args, &Control::Status { pipeline: Some(name.clone()) })? else {
                 anyhow::bail!("no status")
