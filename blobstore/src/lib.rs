@@ -158,11 +158,7 @@ impl BlobStore {
                 return Err(e);
             }
         };
-        let dest = self.path_of(&id);
-        if let Some(dir) = dest.parent() {
-            std::fs::create_dir_all(dir).map_err(io("creating", dir))?;
-        }
-        std::fs::rename(&tmp, &dest).map_err(io("renaming into place", &dest))?;
+        self.install(&tmp, &id)?;
         Ok((id, size))
     }
 
@@ -251,10 +247,14 @@ impl BlobStore {
         total: u64,
         bytes: &[u8],
     ) -> Result<ChunkProgress, BlobError> {
-        let tag: String = upload.chars().filter(|c| c.is_ascii_alphanumeric() || *c == '-' || *c == '_').collect();
-        let tmp = self.root.join("tmp").join(format!("{id}-{tag}.part"));
+        use std::os::unix::fs::FileExt;
+        let tmp = self.partial_path(upload, id);
         if self.contains(id) {
             let _ = std::fs::remove_file(&tmp);
+            // Re-uploading counts as new: gc's minimum age protects it until its report lands.
+            if let Ok(f) = std::fs::File::options().write(true).open(self.path_of(id)) {
+                let _ = f.set_modified(SystemTime::now());
+            }
             return Ok(ChunkProgress::Stored);
         }
         let len = bytes.len() as u64;
@@ -263,17 +263,21 @@ impl BlobStore {
         }
         let mut f = std::fs::OpenOptions::new()
             .create(true)
-            .append(true)
+            .truncate(false)
+            .write(true)
             .read(true)
             .open(&tmp)
             .map_err(io("opening the partial upload", &tmp))?;
         let have = f.metadata().map_err(io("reading metadata of", &tmp))?.len();
-        if offset != have {
+        if offset > have {
             return Ok(ChunkProgress::Need(have));
         }
-        f.write_all(bytes).map_err(io("writing", &tmp))?;
-        if have + len < total {
-            return Ok(ChunkProgress::Need(have + len));
+        // Written at its offset, not appended: a chunk sent twice at the same moment (a retry
+        // racing the original) writes the same bytes to the same place.
+        f.write_all_at(bytes, offset).map_err(io("writing", &tmp))?;
+        let have = have.max(offset + len);
+        if have < total {
+            return Ok(ChunkProgress::Need(have));
         }
         f.seek(SeekFrom::Start(0)).map_err(io("seeking in", &tmp))?;
         let mut hasher = blake3::Hasher::new();
@@ -290,11 +294,38 @@ impl BlobStore {
         }
         f.sync_all().map_err(io("syncing", &tmp))?;
         drop(f);
-        let dest = self.path_of(id);
-        if let Some(dir) = dest.parent() {
-            std::fs::create_dir_all(dir).map_err(io("creating", dir))?;
+        match self.install(&tmp, id) {
+            Ok(()) => Ok(ChunkProgress::Stored),
+            // The racing twin of this call installed it first.
+            Err(_) if self.contains(id) => Ok(ChunkProgress::Stored),
+            Err(e) => Err(e),
         }
-        std::fs::rename(&tmp, &dest).map_err(io("renaming into place", &dest))?;
-        Ok(ChunkProgress::Stored)
+    }
+
+    fn partial_path(&self, upload: &str, id: &ArtifactId) -> PathBuf {
+        let tag: String = upload.chars().filter(|c| c.is_ascii_alphanumeric() || *c == '-' || *c == '_').collect();
+        self.root.join("tmp").join(format!("{id}-{tag}.part"))
+    }
+
+    /// Removes what an abandoned upload `upload` of `id` left.
+    pub fn discard_partial(&self, upload: &str, id: &ArtifactId) {
+        let _ = std::fs::remove_file(self.partial_path(upload, id));
+    }
+
+    /// Renames a synced temporary file into place and syncs the folders, so that the name
+    /// survives a power loss before anything durable refers to it.
+    fn install(&self, tmp: &Path, id: &ArtifactId) -> Result<(), BlobError> {
+        let dest = self.path_of(id);
+        let dir = dest.parent().map(Path::to_path_buf).unwrap_or_else(|| self.root.join("blobs"));
+        let fresh = !dir.is_dir();
+        std::fs::create_dir_all(&dir).map_err(io("creating", &dir))?;
+        std::fs::rename(tmp, &dest).map_err(io("renaming into place", &dest))?;
+        let sync_dir =
+            |d: &Path| std::fs::File::open(d).and_then(|f| f.sync_all()).map_err(io("syncing the folder", d));
+        sync_dir(&dir)?;
+        if fresh {
+            sync_dir(&self.root.join("blobs"))?;
+        }
+        Ok(())
     }
 }

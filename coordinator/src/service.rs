@@ -114,6 +114,11 @@ struct GroupCommit {
 }
 
 impl GroupCommit {
+    /// The number of the last write (durable or not).
+    fn last(&self) -> u64 {
+        self.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner).0
+    }
+
     fn written(&self) -> u64 {
         let mut g = self.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         g.0 += 1;
@@ -166,7 +171,9 @@ impl Shared {
             let mut core = self.core.lock().map_err(|_| ServiceError::Zenoh("coordinator state is poisoned".into()))?;
             let (reply, changes) = core.sched.handle(now_ms(), event);
             self.metrics.observe(&changes);
-            let mut seq = None;
+            // A reply that changes nothing was still judged on state that may not be durable
+            // yet (a lease just expired, say): it waits for the writes before it.
+            let mut seq = (self.group_commit && changes.is_empty()).then(|| self.commits.last()).filter(|s| *s > 0);
             if !changes.is_empty() {
                 let Core { sched, store } = &mut *core;
                 store.write(sched.state(), &changes)?;
@@ -354,6 +361,19 @@ impl Shared {
         }
     }
 
+    /// A completion whose outputs are not all stored is a failed attempt: registering it
+    /// would point the cache and every downstream task at missing bytes.
+    fn checked_report(&self, mut r: msg::Report) -> Event {
+        if let msg::Outcome::Completed(outputs) = &r.outcome
+            && let Some(missing) = outputs.iter().find(|id| !self.blobs.contains(id))
+        {
+            r.outcome = msg::Outcome::Failed(format!(
+                "output {missing} is not in the artifact store; outputs must be uploaded before the report"
+            ));
+        }
+        Event::Report(r)
+    }
+
     fn blob_put(&self, payload: &[u8]) -> BlobPutReply {
         let (put, bytes) = match msg::decode_with_bytes::<BlobPut>(payload) {
             Ok(x) => x,
@@ -391,7 +411,7 @@ impl Shared {
                 let addr = w.info.metrics_addr?;
                 Some(serde_json::json!({
                     "targets": [addr],
-                    "labels": {"worker": w.info.worker, "cluster": self.cluster, "job": "g2a-worker"},
+                    "labels": {"worker": w.info.worker, "cluster": self.cluster},
                 }))
             })
             .collect();
@@ -459,7 +479,7 @@ impl Service {
                 }),
             ),
             (keys::heartbeat(c), Arc::new(|s, p| ack_call(s, msg::decode::<msg::Heartbeat>(p).map(Event::Heartbeat)))),
-            (keys::report(c), Arc::new(|s, p| ack_call(s, msg::decode::<msg::Report>(p).map(Event::Report)))),
+            (keys::report(c), Arc::new(|s, p| ack_call(s, msg::decode::<msg::Report>(p).map(|r| s.checked_report(r))))),
             (keys::control(c), Arc::new(|s, p| msg::encode(&s.control(p)))),
             (keys::blob_put(c), Arc::new(|s, p| msg::encode(&s.blob_put(p)))),
             (keys::blob_get(c), Arc::new(|s, p| s.blob_get(p))),

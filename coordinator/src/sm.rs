@@ -301,8 +301,12 @@ impl Scheduler {
         let timeouts: BTreeMap<TaskId, u64> =
             state.tasks.keys().map(|id| (id.clone(), timeout_of(&state, id))).collect();
         for t in state.tasks.values_mut() {
-            if let TaskState::Leased { worker, deadline_ms, .. } = &mut t.state {
+            if let TaskState::Leased { worker, deadline_ms, since_ms } = &mut t.state {
                 *deadline_ms = now_ms + timeouts.get(&t.id).copied().unwrap_or(10_000);
+                if *since_ms == 0 {
+                    // A lease from a store written before leases recorded their start.
+                    *since_ms = now_ms;
+                }
                 leases.entry(worker.clone()).or_default().insert(t.id.clone());
             }
         }

@@ -87,6 +87,13 @@ impl VideoGenerator for ZenohGenerator {
                     if n != req.frames {
                         return Err(self.err(format!("will send {n} frames, {} were asked for", req.frames)));
                     }
+                    // Two servers under one name would interleave their frames.
+                    if accepted.is_some() {
+                        return Err(self.err(format!(
+                            "more than one server answered at {}; give each generator server its own name",
+                            self.key
+                        )));
+                    }
                     accepted = Some((generator, n));
                 }
                 GenerateReply::Frame { request, index } if request == id => {

@@ -419,7 +419,16 @@ fn run_lease(ctx: &Ctx, slot: u32, lease: Lease) {
             cluster: c,
         };
         progress(0.0, "started");
-        let outputs = exec.run(&task_ctx)?;
+        // A panicking executor fails its attempt; it must not take the slot thread with it.
+        let outputs =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| exec.run(&task_ctx))).map_err(|p| {
+                let what = p
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+                    .unwrap_or_default();
+                format!("executor `{}` panicked: {what}", lease.stage.kind)
+            })??;
         let mut ids = Vec::new();
         for file in outputs {
             let (id, bytes) = transfer::upload(session, c, &file, &tag)?;

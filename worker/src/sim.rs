@@ -130,7 +130,9 @@ impl Executor for Collect {
         let start = ctx.param_u64("seed_start", 0)?;
         let size =
             u32::try_from(ctx.param_u64("size", 128)?).map_err(|_| "parameter `size` is too large".to_string())?;
-        let mut jobs = jobs_for(&self.suite, split, &tasks, start..start + episodes).map_err(|e| e.to_string())?;
+        let end =
+            start.checked_add(episodes).ok_or_else(|| "parameters `seed_start` + `episodes` overflow".to_string())?;
+        let mut jobs = jobs_for(&self.suite, split, &tasks, start..end).map_err(|e| e.to_string())?;
         if let Some(op) = ctx.lease.stage.params.get("operator") {
             let op: OperatorKind = op
                 .clone()

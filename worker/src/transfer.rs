@@ -50,6 +50,20 @@ pub fn download(
     // One partial file per download: two slots fetching the same input must not share it.
     static DOWNLOADS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let tag = format!("dl{}-{}", std::process::id(), DOWNLOADS.fetch_add(1, std::sync::atomic::Ordering::Relaxed));
+    let got = download_as(session, cluster, id, cache, &tag);
+    if got.is_err() {
+        cache.discard_partial(&tag, id);
+    }
+    got
+}
+
+fn download_as(
+    session: &zenoh::Session,
+    cluster: &str,
+    id: &ArtifactId,
+    cache: &BlobStore,
+    tag: &str,
+) -> Result<Fetched, String> {
     let mut offset = 0u64;
     let mut moved = 0u64;
     let mut tries = 0;
@@ -71,7 +85,7 @@ pub fn download(
             BlobChunk::Error(e) => return Err(format!("artifact {id}: {e}")),
         };
         moved += bytes.len() as u64;
-        match cache.put_chunk(&tag, id, offset, total, bytes) {
+        match cache.put_chunk(tag, id, offset, total, bytes) {
             Ok(ChunkProgress::Stored) => return Ok(Fetched { path: cache.path_of(id), bytes: moved, hit: false }),
             Ok(ChunkProgress::Need(n)) if n == offset && bytes.is_empty() => {
                 return Err(format!("artifact {id}: the coordinator sent an empty chunk at byte {offset} of {total}"));
