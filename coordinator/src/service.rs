@@ -331,9 +331,15 @@ impl Shared {
                 if let Some(r) = refused(&t) {
                     return r;
                 }
-                // Hold the state lock so no task completes between reading references and removing.
-                let Ok(c) = self.core.lock() else { return poisoned() };
-                return match self.blobs.gc(&crate::blobs::referenced(c.sched.state()), Duration::from_secs(600)) {
+                // References are read under the lock, blobs removed outside it (heartbeats must not
+                // queue behind a folder walk). A blob that becomes referenced meanwhile is either
+                // already referenced (cache hits, inputs) or was just uploaded, which refreshes its
+                // time, and gc keeps everything younger than 10 minutes.
+                let keep = match self.core.lock() {
+                    Ok(c) => crate::blobs::referenced(c.sched.state()),
+                    Err(_) => return poisoned(),
+                };
+                return match self.blobs.gc(&keep, Duration::from_secs(600)) {
                     Ok(r) => ControlReply::Ok(format!(
                         "removed {} artifacts ({} bytes), kept {} (blobs younger than 10 minutes are always kept)",
                         r.removed, r.bytes_freed, r.kept
