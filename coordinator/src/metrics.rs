@@ -35,47 +35,38 @@ pub struct Metrics {
     pub auth_refused: IntCounter,
 }
 
-fn must<T>(r: Result<T, telemetry::prometheus::Error>) -> T {
-    // Only a name clash or a malformed name fails, which is a bug in this file.
-    r.unwrap_or_else(|e| panic!("coordinator metric definition: {e}"))
-}
-
 impl Metrics {
     /// Registers every metric, labelled with the cluster.
     pub fn new(cluster: &str) -> Self {
         let registry =
             Registry::new_custom(None, Some([("cluster".to_string(), cluster.to_string())].into())).unwrap_or_default();
         let gauge_vec = |name: &str, help: &str, labels: &[&str]| {
-            let g = must(IntGaugeVec::new(Opts::new(name, help), labels));
-            must(registry.register(Box::new(g.clone())));
-            g
+            telemetry::register(&registry, IntGaugeVec::new(Opts::new(name, help), labels))
         };
-        let gauge = |name: &str, help: &str| {
-            let g = must(IntGauge::new(name, help));
-            must(registry.register(Box::new(g.clone())));
-            g
-        };
-        let counter = |name: &str, help: &str| {
-            let c = must(IntCounter::new(name, help));
-            must(registry.register(Box::new(c.clone())));
-            c
-        };
-        let task_seconds = must(HistogramVec::new(
-            HistogramOpts::new("g2a_task_duration_seconds", "Seconds from lease to report, per attempt")
-                .buckets(telemetry::TASK_SECONDS_BUCKETS.to_vec()),
-            &["kind", "outcome"],
-        ));
-        must(registry.register(Box::new(task_seconds.clone())));
-        let tasks_finished = must(IntCounterVec::new(
-            Opts::new("g2a_task_attempts_total", "Attempts that ended, by executor kind and outcome"),
-            &["kind", "outcome"],
-        ));
-        must(registry.register(Box::new(tasks_finished.clone())));
-        let store_commit_seconds = must(Histogram::with_opts(
-            HistogramOpts::new("g2a_store_commit_seconds", "Seconds to write and flush one state transition")
-                .buckets(telemetry::FAST_SECONDS_BUCKETS.to_vec()),
-        ));
-        must(registry.register(Box::new(store_commit_seconds.clone())));
+        let gauge = |name: &str, help: &str| telemetry::gauge(&registry, name, help);
+        let counter = |name: &str, help: &str| telemetry::counter(&registry, name, help);
+        let task_seconds = telemetry::register(
+            &registry,
+            HistogramVec::new(
+                HistogramOpts::new("g2a_task_duration_seconds", "Seconds from lease to report, per attempt")
+                    .buckets(telemetry::TASK_SECONDS_BUCKETS.to_vec()),
+                &["kind", "outcome"],
+            ),
+        );
+        let tasks_finished = telemetry::register(
+            &registry,
+            IntCounterVec::new(
+                Opts::new("g2a_task_attempts_total", "Attempts that ended, by executor kind and outcome"),
+                &["kind", "outcome"],
+            ),
+        );
+        let store_commit_seconds = telemetry::register(
+            &registry,
+            Histogram::with_opts(
+                HistogramOpts::new("g2a_store_commit_seconds", "Seconds to write and flush one state transition")
+                    .buckets(telemetry::FAST_SECONDS_BUCKETS.to_vec()),
+            ),
+        );
         Metrics {
             tasks: gauge_vec("g2a_tasks", "Tasks of current pipeline revisions by state and kind", &["state", "kind"]),
             queue_depth: gauge_vec("g2a_queue_depth", "Runnable tasks waiting for a worker, by kind", &["kind"]),

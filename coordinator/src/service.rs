@@ -613,7 +613,7 @@ fn http_routes(shared: Arc<Shared>) -> axum::Router {
                     if let Ok(core) = m.core.lock() {
                         m.metrics.refresh(&core.sched);
                     }
-                    ([("content-type", "text/plain; version=0.0.4")], telemetry::metrics_text(&m.metrics.registry))
+                    telemetry::metrics_response(&m.metrics.registry)
                 }
             }),
         )

@@ -9,7 +9,8 @@
 use std::net::SocketAddr;
 
 pub use prometheus;
-use prometheus::{Encoder, Registry, TextEncoder};
+use prometheus::core::Collector;
+use prometheus::{Encoder, IntCounter, IntGauge, Registry, TextEncoder};
 
 /// Errors of the HTTP side.
 #[derive(Debug, thiserror::Error)]
@@ -47,13 +48,36 @@ pub fn metrics_text(registry: &Registry) -> String {
     String::from_utf8(buf).unwrap_or_default()
 }
 
+/// Registers a metric just defined and returns it. Metric definitions are code: a bad name
+/// or a name registered twice is a bug, and panics at start-up with the name.
+pub fn register<M: Collector + Clone + 'static>(registry: &Registry, metric: prometheus::Result<M>) -> M {
+    let m = metric.unwrap_or_else(|e| panic!("metric definition: {e}"));
+    registry.register(Box::new(m.clone())).unwrap_or_else(|e| panic!("metric registration: {e}"));
+    m
+}
+
+/// Registers a counter.
+pub fn counter(registry: &Registry, name: &str, help: &str) -> IntCounter {
+    register(registry, IntCounter::new(name, help))
+}
+
+/// Registers a gauge.
+pub fn gauge(registry: &Registry, name: &str, help: &str) -> IntGauge {
+    register(registry, IntGauge::new(name, help))
+}
+
+/// The `/metrics` response: the text exposition with its content type.
+pub fn metrics_response(registry: &Registry) -> ([(&'static str, &'static str); 1], String) {
+    ([("content-type", "text/plain; version=0.0.4")], metrics_text(registry))
+}
+
 /// A router serving `GET /metrics` from `registry`.
 pub fn metrics_router(registry: Registry) -> axum::Router {
     axum::Router::new().route(
         "/metrics",
         axum::routing::get(move || {
             let registry = registry.clone();
-            async move { ([("content-type", "text/plain; version=0.0.4")], metrics_text(&registry)) }
+            async move { metrics_response(&registry) }
         }),
     )
 }

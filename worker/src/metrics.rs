@@ -20,36 +20,27 @@ pub struct WorkerMetrics {
     cache_misses: IntCounter,
 }
 
-fn must<T>(r: Result<T, telemetry::prometheus::Error>) -> T {
-    // Only a name clash or a malformed name fails, which is a bug in this file.
-    r.unwrap_or_else(|e| panic!("worker metric definition: {e}"))
-}
-
 impl WorkerMetrics {
     /// Registers the worker's metrics in a new registry.
     pub fn new() -> Self {
         let registry = Registry::new();
-        let gauge = |name: &str, help: &str| {
-            let g = must(IntGauge::new(name, help));
-            must(registry.register(Box::new(g.clone())));
-            g
-        };
-        let counter = |name: &str, help: &str| {
-            let c = must(IntCounter::new(name, help));
-            must(registry.register(Box::new(c.clone())));
-            c
-        };
-        let tasks = must(IntCounterVec::new(
-            Opts::new("g2a_worker_tasks_total", "Attempts this worker ran, by kind and outcome"),
-            &["kind", "outcome"],
-        ));
-        must(registry.register(Box::new(tasks.clone())));
-        let task_seconds = must(HistogramVec::new(
-            HistogramOpts::new("g2a_worker_task_duration_seconds", "Seconds per attempt on this worker")
-                .buckets(telemetry::TASK_SECONDS_BUCKETS.to_vec()),
-            &["kind"],
-        ));
-        must(registry.register(Box::new(task_seconds.clone())));
+        let gauge = |name: &str, help: &str| telemetry::gauge(&registry, name, help);
+        let counter = |name: &str, help: &str| telemetry::counter(&registry, name, help);
+        let tasks = telemetry::register(
+            &registry,
+            IntCounterVec::new(
+                Opts::new("g2a_worker_tasks_total", "Attempts this worker ran, by kind and outcome"),
+                &["kind", "outcome"],
+            ),
+        );
+        let task_seconds = telemetry::register(
+            &registry,
+            HistogramVec::new(
+                HistogramOpts::new("g2a_worker_task_duration_seconds", "Seconds per attempt on this worker")
+                    .buckets(telemetry::TASK_SECONDS_BUCKETS.to_vec()),
+                &["kind"],
+            ),
+        );
         WorkerMetrics {
             slots: gauge("g2a_worker_slots", "Task slots of this worker"),
             busy: gauge("g2a_worker_slots_busy", "Slots running a task"),
