@@ -86,13 +86,48 @@ impl TaskContext<'_> {
         std::fs::read(&p).map_err(|e| format!("reading input {}: {e}", p.display()))
     }
 
+    /// A stage parameter as a string, or `default` when absent.
+    pub fn param_str<'b>(&'b self, name: &str, default: &'b str) -> Result<&'b str, String> {
+        match self.lease.stage.params.get(name) {
+            None => Ok(default),
+            Some(v) => v.as_str().ok_or_else(|| self.bad_param(name, "a string")),
+        }
+    }
+
+    /// A stage parameter as a number (an integer is accepted), or `default` when absent.
+    pub fn param_f64(&self, name: &str, default: f64) -> Result<f64, String> {
+        match self.lease.stage.params.get(name) {
+            None => Ok(default),
+            Some(v) => v
+                .as_float()
+                .or_else(|| v.as_integer().map(|i| i as f64))
+                .ok_or_else(|| self.bad_param(name, "a number")),
+        }
+    }
+
+    /// A stage parameter as a list of strings, empty when absent.
+    pub fn param_strings(&self, name: &str) -> Result<Vec<String>, String> {
+        match self.lease.stage.params.get(name) {
+            None => Ok(Vec::new()),
+            Some(v) => v
+                .as_array()
+                .and_then(|a| a.iter().map(|x| x.as_str().map(str::to_string)).collect::<Option<Vec<_>>>())
+                .ok_or_else(|| self.bad_param(name, "a list of strings")),
+        }
+    }
+
+    fn bad_param(&self, name: &str, what: &str) -> String {
+        format!("stage `{}`: parameter `{name}` must be {what}", self.lease.stage.name)
+    }
+
     /// A stage parameter as an unsigned integer, or `default` when absent.
     pub fn param_u64(&self, name: &str, default: u64) -> Result<u64, String> {
         match self.lease.stage.params.get(name) {
             None => Ok(default),
-            Some(v) => v.as_integer().and_then(|v| u64::try_from(v).ok()).ok_or_else(|| {
-                format!("stage `{}`: parameter `{name}` must be a non-negative integer", self.lease.stage.name)
-            }),
+            Some(v) => v
+                .as_integer()
+                .and_then(|v| u64::try_from(v).ok())
+                .ok_or_else(|| self.bad_param(name, "a non-negative integer")),
         }
     }
 }
@@ -166,7 +201,12 @@ const LOG_LINES: usize = 200;
 
 /// One request/reply call: the first reply's payload, or `None` when nobody answered.
 fn call(session: &zenoh::Session, key: &str, payload: Vec<u8>) -> Option<Vec<u8>> {
-    let replies = session.get(key).payload(payload).timeout(CALL_TIMEOUT).wait().ok()?;
+    call_within(session, key, payload, CALL_TIMEOUT)
+}
+
+/// [`call`] with its own timeout.
+pub(crate) fn call_within(session: &zenoh::Session, key: &str, payload: Vec<u8>, timeout: Duration) -> Option<Vec<u8>> {
+    let replies = session.get(key).payload(payload).timeout(timeout).wait().ok()?;
     while let Ok(reply) = replies.recv() {
         if let Ok(sample) = reply.result() {
             return Some(sample.payload().to_bytes().into_owned());

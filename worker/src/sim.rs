@@ -70,35 +70,6 @@ impl SimMetrics {
     }
 }
 
-fn param_str<'a>(ctx: &'a TaskContext, name: &str, default: &'a str) -> Result<&'a str, String> {
-    match ctx.lease.stage.params.get(name) {
-        None => Ok(default),
-        Some(v) => {
-            v.as_str().ok_or_else(|| format!("stage `{}`: parameter `{name}` must be a string", ctx.lease.stage.name))
-        }
-    }
-}
-
-fn param_f64(ctx: &TaskContext, name: &str, default: f64) -> Result<f64, String> {
-    match ctx.lease.stage.params.get(name) {
-        None => Ok(default),
-        Some(v) => v
-            .as_float()
-            .or_else(|| v.as_integer().map(|i| i as f64))
-            .ok_or_else(|| format!("stage `{}`: parameter `{name}` must be a number", ctx.lease.stage.name)),
-    }
-}
-
-fn param_strings(ctx: &TaskContext, name: &str) -> Result<Vec<String>, String> {
-    match ctx.lease.stage.params.get(name) {
-        None => Ok(Vec::new()),
-        Some(v) => v
-            .as_array()
-            .and_then(|a| a.iter().map(|x| x.as_str().map(str::to_string)).collect::<Option<Vec<_>>>())
-            .ok_or_else(|| format!("stage `{}`: parameter `{name}` must be a list of strings", ctx.lease.stage.name)),
-    }
-}
-
 /// Items `i` of `n` with `i % shards == shard`: disjoint shards that cover everything.
 fn shard_of<T: Clone>(items: &[T], ctx: &TaskContext) -> Vec<T> {
     let (shard, shards) = (ctx.lease.task.shard as usize, ctx.lease.shards.max(1) as usize);
@@ -124,8 +95,8 @@ impl Executor for Collect {
     }
 
     fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
-        let split = Split::parse(param_str(ctx, "split", "train")?).map_err(|e| e.to_string())?;
-        let tasks = param_strings(ctx, "tasks")?;
+        let split = Split::parse(ctx.param_str("split", "train")?).map_err(|e| e.to_string())?;
+        let tasks = ctx.param_strings("tasks")?;
         let episodes = ctx.param_u64("episodes", 4)?;
         let start = ctx.param_u64("seed_start", 0)?;
         let size =
@@ -202,18 +173,18 @@ impl Executor for Generate {
         let settings = PairSettings {
             video_frames: u32::try_from(ctx.param_u64("frames", 32)?)
                 .map_err(|_| "`frames` is too large".to_string())?,
-            video_fps: param_f64(ctx, "fps", 8.0)?,
+            video_fps: ctx.param_f64("fps", 8.0)?,
             queries: ctx.param_u64("queries", 128)? as usize,
-            object_share: param_f64(ctx, "object_share", 0.5)?,
+            object_share: ctx.param_f64("object_share", 0.5)?,
         };
-        let implausible = param_f64(ctx, "implausible", 0.0)?;
+        let implausible = ctx.param_f64("implausible", 0.0)?;
         if !(0.0..=1.0).contains(&implausible) || !(0.0..=1.0).contains(&settings.object_share) {
             return Err("parameters `implausible` and `object_share` are shares between 0 and 1".into());
         }
         if settings.queries == 0 || settings.queries > 4096 {
             return Err("parameter `queries` must be between 1 and 4096".into());
         }
-        let generator = param_str(ctx, "generator", "sim")?;
+        let generator = ctx.param_str("generator", "sim")?;
         let timeout = Duration::from_secs(ctx.param_u64("generator_timeout_secs", 120)?);
         let episodes: Vec<(usize, ArtifactId)> = ctx.lease.inputs.iter().cloned().enumerate().collect();
         let mine = shard_of(&episodes, ctx);

@@ -9,7 +9,6 @@ use std::time::Duration;
 use blobstore::{BlobStore, ChunkProgress};
 use protocol::ArtifactId;
 use protocol::msg::{self, BlobChunk, BlobGet, BlobPut, BlobPutReply, CHUNK_BYTES, keys};
-use zenoh::Wait;
 
 /// How long one chunk may take.
 const CHUNK_TIMEOUT: Duration = Duration::from_secs(30);
@@ -17,13 +16,7 @@ const CHUNK_TIMEOUT: Duration = Duration::from_secs(30);
 const CHUNK_TRIES: u32 = 5;
 
 fn call(session: &zenoh::Session, key: &str, payload: Vec<u8>) -> Option<Vec<u8>> {
-    let replies = session.get(key).payload(payload).timeout(CHUNK_TIMEOUT).wait().ok()?;
-    while let Ok(reply) = replies.recv() {
-        if let Ok(sample) = reply.result() {
-            return Some(sample.payload().to_bytes().into_owned());
-        }
-    }
-    None
+    crate::call_within(session, key, payload, CHUNK_TIMEOUT)
 }
 
 /// What a download did.
