@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One-time (idempotent) setup of what cargo cannot fetch: the MuJoCo shared library from
-# the official PyPI wheel, and the Mesa EGL libraries for headless rendering.
+# the official PyPI wheel, the Mesa EGL libraries for headless rendering, and Prometheus
+# for the dashboards test.
 # Nothing is downloaded from anywhere but PyPI and Debian's package archive.
 set -euo pipefail
 
@@ -59,6 +60,21 @@ else
       || fail "apt-get could not install $pkgs"
   else
     fail "headless rendering needs Mesa's EGL; run: sudo apt-get install $pkgs"
+  fi
+fi
+
+# --- Prometheus (the dashboards test runs a real one) ----------------------------------
+if command -v prometheus >/dev/null; then
+  say "Prometheus present ($(prometheus --version 2>&1 | head -n 1))"
+else
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    say "installing prometheus from Debian (the server binary only; no service is started)"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends prometheus >/dev/null \
+      || fail "apt-get could not install prometheus"
+    # Debian's package may start a service; the tests run their own on a free port.
+    (command -v systemctl >/dev/null && systemctl stop prometheus 2>/dev/null) || true
+  else
+    fail "the dashboards test needs Prometheus; run: sudo apt-get install prometheus"
   fi
 fi
 

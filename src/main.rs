@@ -50,6 +50,12 @@ enum Command {
     },
     /// Record demonstrations, generate human videos, track points: a paired dataset.
     Datagen(cmd::datagen::DatagenArgs),
+    /// The one-command pipeline: an embedded local cluster runs FILE, then the report.
+    Run(cmd::run::RunArgs),
+    /// The paper's tables from a pipeline's evaluation.
+    Report(cmd::report::ReportArgs),
+    /// Train a policy (Gen2Act or a baseline) locally on `g2a datagen` datasets.
+    Train(cmd::train::TrainArgs),
     /// The main job on this machine: record demonstrations of every task and write previews.
     Demo(cmd::demo::DemoArgs),
 }
@@ -71,6 +77,9 @@ fn main() {
         Command::Workers(a) => cmd::cluster::workers(a),
         Command::Artifacts { command } => cmd::cluster::artifacts(command),
         Command::Demo(args) => cmd::demo::run(args),
+        Command::Train(args) => cmd::train::run(args),
+        Command::Run(args) => cmd::run::run(args),
+        Command::Report(args) => cmd::report::run(args),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -8,6 +8,7 @@
 pub mod action;
 pub mod ids;
 pub mod msg;
+pub mod rng;
 pub mod spec;
 
 pub use action::{Action, ActionDim, ActionError, ActionSpace};

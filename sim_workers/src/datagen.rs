@@ -51,6 +51,7 @@ impl DatagenConfig {
             video_fps: self.video_fps,
             queries: self.queries,
             object_share: self.object_share,
+            seed_salt: 0,
         }
     }
 }
@@ -66,6 +67,10 @@ pub struct PairSettings {
     pub queries: usize,
     /// Share of the queries placed on the manipulated object.
     pub object_share: f64,
+    /// Mixed into the generation seed: 0 for the videos paired with the robot's data; another
+    /// value draws other videos of the same scenes (the "real" human videos of the
+    /// Vid2Robot-style baseline).
+    pub seed_salt: u64,
 }
 
 /// Who generates the human video of a pair.
@@ -235,7 +240,7 @@ pub fn make_pair(
     let request = GenerationRequest {
         first_frame: episode.first_frame.clone(),
         prompt: prompt_for(&spec.instruction),
-        seed: crate::rng::fnv1a(format!("gen/{}/{}", spec.task, spec.seed).as_bytes()),
+        seed: crate::rng::fnv1a(format!("gen/{}/{}", spec.task, spec.seed).as_bytes()) ^ cfg.seed_salt,
         frames: cfg.video_frames,
         fps: cfg.video_fps,
         scene: Some(spec.clone()),

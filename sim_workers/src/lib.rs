@@ -19,7 +19,10 @@ mod pool;
 pub mod preview;
 pub mod record;
 pub mod render;
-pub mod rng;
+pub mod rng {
+    //! The deterministic generator, shared with the trainer through `protocol`.
+    pub use protocol::rng::*;
+}
 pub mod scene;
 pub mod suite;
 pub mod tracks;

@@ -92,7 +92,7 @@ fn a_recorded_episode_replays_to_the_same_tracks_and_a_tampered_one_is_refused()
     let truth = truth.expect("truth");
     // What a `generate` task does with an episode recorded elsewhere: replay it.
     let replayed = replay_truth(&suite, &episode, &mut renderer).expect("replay");
-    let cfg = PairSettings { video_frames: 6, video_fps: 4.0, queries: 12, object_share: 0.5 };
+    let cfg = PairSettings { video_frames: 6, video_fps: 4.0, queries: 12, object_share: 0.5, seed_salt: 0 };
     let link = || sim_workers::pair::EpisodeLink { file: "e".into(), blake3: "h".into() };
     let mut g = SimHumanGenerator::new(suite.clone(), SimHumanConfig { width: 64, height: 64, ..Default::default() });
     let a = make_pair(&episode, &truth, link(), HumanSource::Sim(&mut g), &cfg).expect("pair from the recording");

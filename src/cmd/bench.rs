@@ -13,6 +13,25 @@ pub enum BenchCommand {
     Datagen(SimBenchArgs),
     /// No-op task throughput, lease round trips, artifact transfer rates.
     Scheduler(SchedulerBenchArgs),
+    /// Training samples/s, inference actions/s, GFLOP/s against the matmul rate.
+    Train(TrainBenchArgs),
+}
+
+/// `g2a bench train`.
+#[derive(Debug, Args)]
+pub struct TrainBenchArgs {
+    /// A built-in configuration (tiny, paper) or a TOML file.
+    #[arg(long, default_value = "tiny")]
+    config: String,
+    /// Training steps timed.
+    #[arg(long, default_value_t = 20)]
+    steps: u64,
+    /// Inference calls timed per batch size.
+    #[arg(long, default_value_t = 20)]
+    repeats: usize,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
 }
 
 /// `g2a bench scheduler`.
@@ -91,6 +110,35 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             Ok(())
         }
         BenchCommand::Expert(a) => expert(a),
+        BenchCommand::Train(a) => {
+            let cfg = trainer::TrainerConfig::named_or_file(&a.config)?;
+            eprintln!("benchmarking training and inference of `{}` on synthetic demos...", cfg.name);
+            let dir = tempfile::tempdir()?;
+            let b = trainer::bench::run(&cfg, a.steps, a.repeats, dir.path())?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&b)?);
+            } else {
+                println!("config {} (batch {}, {} inference parameters)", b.config, b.batch, b.inference_params);
+                println!("train step (median)          {:>9.3} s", b.step_seconds);
+                println!("train samples/s              {:>9.1}", b.train_samples_per_s);
+                println!("waiting for batches          {:>8.1}%", 100.0 * b.data_wait_share);
+                println!(
+                    "train GFLOP/s                {:>9.2}  ({:.3} GFLOP forward per sample)",
+                    b.train_gflops, b.forward_gflop_per_sample
+                );
+                println!("actions/s batch 1            {:>9.1}", b.act_per_s_batch1);
+                println!("actions/s batch 32           {:>9.1}", b.act_per_s_batch32);
+                println!("inference GFLOP/s batch 32   {:>9.2}", b.act_gflops_batch32);
+                println!("video conditioning           {:>9.3} s per episode", b.condition_seconds);
+                println!("matmul 512^3 GFLOP/s         {:>9.2}", b.matmul_peak_gflops);
+                println!(
+                    "share of matmul rate         train {:.0}%, inference {:.0}%",
+                    100.0 * b.train_gflops / b.matmul_peak_gflops,
+                    100.0 * b.act_gflops_batch32 / b.matmul_peak_gflops
+                );
+            }
+            Ok(())
+        }
         BenchCommand::Scheduler(a) => {
             eprintln!("benchmarking the scheduler on an in-process loopback cluster...");
             let probe_dir = tempfile::tempdir()?;

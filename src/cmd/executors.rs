@@ -4,10 +4,11 @@ use std::sync::Arc;
 
 use protocol::Capability;
 use worker::sim::{Collect, Dataset, Generate, SimMetrics};
+use worker::train::{Train, TrainMetrics};
 use worker::{Executor, WorkerMetrics};
 
 /// The executors for a worker with `caps`: the test executors with `test`; with `sim`,
-/// the simulator's `collect` and `generate`; `dataset` (cheap bookkeeping) everywhere.
+/// the simulator's `collect`, `generate` and `eval`; with `train`, `train`; `dataset` (cheap bookkeeping) everywhere.
 pub fn for_capabilities(caps: &[Capability], metrics: &WorkerMetrics) -> anyhow::Result<Vec<Arc<dyn Executor>>> {
     let mut out: Vec<Arc<dyn Executor>> = Vec::new();
     if caps.contains(&Capability::Test) {
@@ -18,6 +19,10 @@ pub fn for_capabilities(caps: &[Capability], metrics: &WorkerMetrics) -> anyhow:
         let m = SimMetrics::new(metrics);
         out.push(Arc::new(Collect::new(suite.clone(), m.clone())));
         out.push(Arc::new(Generate::new(suite.clone(), m)));
+        out.push(Arc::new(worker::eval::Eval::new(suite.clone())));
+    }
+    if caps.contains(&Capability::Train) {
+        out.push(Arc::new(Train::new(suite.clone(), TrainMetrics::new(metrics))));
     }
     out.push(Arc::new(Dataset::new(suite)));
     Ok(out)

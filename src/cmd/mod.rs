@@ -7,7 +7,10 @@ pub mod datagen;
 pub mod demo;
 pub mod executors;
 pub mod observe;
+pub mod report;
+pub mod run;
 pub mod sim;
+pub mod train;
 
 /// A progress bar for `len` items: `what` names the work, `unit` the items.
 pub fn progress_bar(len: u64, what: &str, unit: &str) -> indicatif::ProgressBar {

@@ -46,17 +46,29 @@ fn line(p: &PipelineView) -> String {
 
 /// Shows a progress bar per pipeline until they finish; fails if any task failed.
 pub fn watch(a: WatchArgs) -> anyhow::Result<()> {
+    watch_pipelines(&a.cluster, a.pipeline.as_deref(), a.interval_ms, a.follow)
+}
+
+/// Live progress bars of `pipeline` (or every pipeline) until they finish (or forever with
+/// `follow`); an error when any finished with failed tasks.
+pub fn watch_pipelines(
+    cluster: &ClusterArgs,
+    pipeline: Option<&str>,
+    interval_ms: u64,
+    follow: bool,
+) -> anyhow::Result<()> {
     let multi = MultiProgress::new();
     let style = ProgressStyle::with_template("{prefix:>16} [{bar:32}] {pos}/{len} {msg}")
         .unwrap_or_else(|_| ProgressStyle::default_bar())
         .progress_chars("=> ");
     let mut bars: std::collections::BTreeMap<String, ProgressBar> = std::collections::BTreeMap::new();
     loop {
-        let ControlReply::Status(s) = client_call(&a.cluster, &Control::Status { pipeline: a.pipeline.clone() })?
+        let ControlReply::Status(s) =
+            client_call(cluster, &Control::Status { pipeline: pipeline.map(str::to_string) })?
         else {
             bail!("unexpected reply to a status call")
         };
-        if let Some(p) = &a.pipeline
+        if let Some(p) = pipeline
             && s.pipelines.is_empty()
         {
             bail!("no pipeline named `{p}`");
@@ -83,7 +95,7 @@ pub fn watch(a: WatchArgs) -> anyhow::Result<()> {
             bar.set_message(line(p));
         }
         let finished = !s.pipelines.is_empty() && s.pipelines.iter().all(pipeline_finished);
-        if finished && !a.follow {
+        if finished && !follow {
             for b in bars.values() {
                 b.finish();
             }
@@ -98,7 +110,7 @@ pub fn watch(a: WatchArgs) -> anyhow::Result<()> {
             }
             return Ok(());
         }
-        std::thread::sleep(Duration::from_millis(a.interval_ms.max(50)));
+        std::thread::sleep(Duration::from_millis(interval_ms.max(50)));
     }
 }
 

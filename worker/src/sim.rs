@@ -29,7 +29,7 @@ use crate::{Executor, TaskContext, WorkerMetrics};
 
 thread_local! {
     /// One renderer per slot thread, reused across episodes and tasks.
-    static RENDERER: RefCell<Option<Renderer>> = const { RefCell::new(None) };
+    pub(crate) static RENDERER: RefCell<Option<Renderer>> = const { RefCell::new(None) };
 }
 
 fn must<T>(r: Result<T, telemetry::prometheus::Error>) -> T {
@@ -176,6 +176,7 @@ impl Executor for Generate {
             video_fps: ctx.param_f64("fps", 8.0)?,
             queries: ctx.param_u64("queries", 128)? as usize,
             object_share: ctx.param_f64("object_share", 0.5)?,
+            seed_salt: ctx.param_u64("seed_salt", 0)?,
         };
         let implausible = ctx.param_f64("implausible", 0.0)?;
         if !(0.0..=1.0).contains(&implausible) || !(0.0..=1.0).contains(&settings.object_share) {

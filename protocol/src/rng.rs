@@ -1,4 +1,5 @@
-//! A small deterministic random number generator (xoshiro256**, seeded by SplitMix64).
+//! A small deterministic random number generator (xoshiro256**, seeded by SplitMix64),
+//! shared by the simulator (scenes, operator noise) and the trainer (sampling, augmentation).
 //!
 //! Scenes must be identical bit for bit for the same (task, level, seed) on any worker and
 //! with any dependency versions, so the generator is written here rather than taken from a

@@ -1,0 +1,253 @@
+//! The dashboards against a live cluster: a real Prometheus (Debian's `prometheus`, installed
+//! by `scripts/setup.sh`) runs the shipped `dashboards/prometheus.yml` against a coordinator
+//! and two workers on loopback, finds the workers through the coordinator's service
+//! discovery, and scrapes them; every Grafana dashboard imports as shipped (unique panel
+//! ids, the datasource and cluster variables, a grid that fits) and queries only metric
+//! names the code exports, in PromQL that Prometheus accepts.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+mod common;
+
+use common::{Cluster, free_port, http_get};
+
+const PIPELINE: &str = r#"
+name = "metrics"
+[[stages]]
+name = "robot"
+kind = "collect"
+requires = ["sim", "render"]
+[stages.params]
+split = "train"
+tasks = ["push_block"]
+episodes = 1
+size = 64
+[[stages]]
+name = "generate"
+kind = "generate"
+inputs = ["robot"]
+requires = ["sim", "render"]
+[stages.params]
+frames = 8
+queries = 16
+[[stages]]
+name = "dataset"
+kind = "dataset"
+inputs = ["generate"]
+[[stages]]
+name = "policy"
+kind = "train"
+inputs = ["dataset"]
+requires = ["train"]
+[stages.params]
+steps = 4
+batch = 2
+checkpoint_every = 2
+[[stages]]
+name = "noop"
+kind = "sleep"
+shards = 4
+requires = ["test"]
+[stages.params]
+ms = 10
+"#;
+
+struct Prometheus(Child);
+
+impl Drop for Prometheus {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn json(addr: &str, path: &str) -> serde_json::Value {
+    let (status, body) = http_get(addr, path);
+    assert!(status.contains("200"), "GET {path}: {status}\n{body}");
+    serde_json::from_str(&body).unwrap_or_else(|e| panic!("GET {path}: {e}\n{body}"))
+}
+
+/// Metric names in Prometheus text (from `# TYPE` lines).
+fn exported(text: &str, into: &mut BTreeSet<String>) {
+    for line in text.lines() {
+        if let Some(rest) = line.strip_prefix("# TYPE ")
+            && let Some(name) = rest.split_whitespace().next()
+        {
+            into.insert(name.to_string());
+        }
+    }
+}
+
+fn metric_names(expr: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let b = expr.as_bytes();
+    let mut i = 0;
+    while let Some(p) = expr[i..].find("g2a_") {
+        let start = i + p;
+        let mut end = start;
+        while end < b.len() && (b[end].is_ascii_lowercase() || b[end] == b'_' || b[end].is_ascii_digit()) {
+            end += 1;
+        }
+        let mut name = &expr[start..end];
+        for suffix in ["_bucket", "_sum", "_count"] {
+            if let Some(s) = name.strip_suffix(suffix) {
+                name = s;
+            }
+        }
+        out.push(name.to_string());
+        i = end;
+    }
+    out
+}
+
+fn encode(q: &str) -> String {
+    q.bytes()
+        .map(|b| match b {
+            b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'-' | b'_' | b'.' | b'~' => (b as char).to_string(),
+            _ => format!("%{b:02X}"),
+        })
+        .collect()
+}
+
+#[test]
+fn prometheus_scrapes_the_cluster_and_every_dashboard_query_is_served() {
+    let mut c = Cluster::new("dash");
+    c.add_worker("sim", "sim,render,train");
+    c.add_worker("tester", "test");
+    c.submit(PIPELINE);
+    let counts = c.wait_done("metrics", 8, Duration::from_secs(300));
+    assert_eq!(counts.get("completed").copied(), Some(8), "{counts:?}");
+    let coord = format!("127.0.0.1:{}", c.http_port);
+
+    // Every metric name the coordinator and the workers export.
+    let mut names = BTreeSet::new();
+    exported(&http_get(&coord, "/metrics").1, &mut names);
+    let sd = json(&coord, "/sd");
+    let groups = sd.as_array().expect("sd list");
+    assert_eq!(groups.len(), 2, "both workers are discoverable: {sd}");
+    for g in groups {
+        assert_eq!(g["labels"]["cluster"].as_str(), Some(c.cluster.as_str()), "{g}");
+        for t in g["targets"].as_array().expect("targets") {
+            exported(&http_get(t.as_str().expect("addr"), "/metrics").1, &mut names);
+        }
+    }
+
+    // A real Prometheus with the shipped scrape configuration.
+    let tsdb = tempfile::tempdir().expect("tsdb");
+    let shipped = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("dashboards/prometheus.yml"))
+        .expect("dashboards/prometheus.yml");
+    let config = shipped
+        .replace("127.0.0.1:9464", &coord)
+        .replace("cluster: g2a", &format!("cluster: {}", c.cluster))
+        .replace("5s", "1s");
+    let config_path = tsdb.path().join("prometheus.yml");
+    std::fs::write(&config_path, config).expect("config");
+    let port = free_port();
+    let prom_addr = format!("127.0.0.1:{port}");
+    let child = Command::new("prometheus")
+        .arg(format!("--config.file={}", config_path.display()))
+        .arg(format!("--storage.tsdb.path={}", tsdb.path().join("data").display()))
+        .arg(format!("--web.listen-address={prom_addr}"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("the `prometheus` binary (Debian's prometheus package; scripts/setup.sh installs it)");
+    let _prom = Prometheus(child);
+
+    // The coordinator and both discovered workers become healthy targets.
+    let t = Instant::now();
+    while std::net::TcpStream::connect(&prom_addr).is_err() {
+        assert!(t.elapsed() < Duration::from_secs(30), "prometheus did not start listening on {prom_addr}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    loop {
+        let up = json(&prom_addr, "/api/v1/targets");
+        let healthy = up["data"]["activeTargets"]
+            .as_array()
+            .map(|ts| ts.iter().filter(|t| t["health"] == "up").count())
+            .unwrap_or(0);
+        if healthy == 3 {
+            break;
+        }
+        assert!(t.elapsed() < Duration::from_secs(60), "targets not up: {up}");
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    // Series exist: the live worker count, and a worker's slots labelled by worker and cluster.
+    let t = Instant::now();
+    loop {
+        let v = json(&prom_addr, &format!("/api/v1/query?query={}", encode("g2a_workers_alive")));
+        let alive = v["data"]["result"][0]["value"][1].as_str().map(str::to_string);
+        let slots =
+            json(&prom_addr, &format!("/api/v1/query?query={}", encode("g2a_worker_slots{job=\"g2a-worker\"}")));
+        let labelled = slots["data"]["result"]
+            .as_array()
+            .map(|r| {
+                r.iter().filter(|s| s["metric"]["worker"].is_string() && s["metric"]["cluster"].is_string()).count()
+            })
+            .unwrap_or(0);
+        if alive.as_deref() == Some("2") && labelled == 2 {
+            break;
+        }
+        assert!(t.elapsed() < Duration::from_secs(30), "series missing: alive {alive:?}, {slots}");
+        std::thread::sleep(Duration::from_millis(500));
+    }
+
+    // Every dashboard: imports as shipped, and every query is served.
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("dashboards/grafana");
+    let mut boards = 0;
+    for entry in std::fs::read_dir(&dir).expect("dashboards/grafana") {
+        let path = entry.expect("entry").path();
+        let board: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).expect("read")).expect("dashboard JSON");
+        boards += 1;
+        let vars: Vec<&str> = board["templating"]["list"]
+            .as_array()
+            .expect("variables")
+            .iter()
+            .filter_map(|v| v["name"].as_str())
+            .collect();
+        assert!(vars.contains(&"datasource") && vars.contains(&"cluster"), "{}: {vars:?}", path.display());
+        let panels = board["panels"].as_array().expect("panels");
+        let ids: BTreeSet<u64> = panels.iter().filter_map(|p| p["id"].as_u64()).collect();
+        assert_eq!(ids.len(), panels.len(), "{}: panel ids are unique", path.display());
+        let mut cells = BTreeSet::new();
+        for p in panels {
+            let g = &p["gridPos"];
+            let (x, y, w, h) = (g["x"].as_u64(), g["y"].as_u64(), g["w"].as_u64(), g["h"].as_u64());
+            let (x, y, w, h) = (x.expect("x"), y.expect("y"), w.expect("w"), h.expect("h"));
+            assert!(x + w <= 24, "{}: panel {} is off the grid", path.display(), p["title"]);
+            for cx in x..x + w {
+                for cy in y..y + h {
+                    assert!(cells.insert((cx, cy)), "{}: panel {} overlaps another", path.display(), p["title"]);
+                }
+            }
+            assert_eq!(p["datasource"]["uid"], "${datasource}", "{}: {}", path.display(), p["title"]);
+            let mut exprs: Vec<String> = p["targets"]
+                .as_array()
+                .expect("targets")
+                .iter()
+                .map(|t| t["expr"].as_str().expect("expr").to_string())
+                .collect();
+            exprs.extend(
+                board["annotations"]["list"]
+                    .as_array()
+                    .into_iter()
+                    .flatten()
+                    .filter_map(|a| a["expr"].as_str().map(String::from)),
+            );
+            for expr in exprs {
+                assert!(expr.contains("$cluster"), "{}: `{expr}` ignores the cluster variable", path.display());
+                for name in metric_names(&expr) {
+                    assert!(names.contains(&name), "{}: `{expr}` uses {name}, which nothing exports", path.display());
+                }
+                let q = expr.replace("$cluster", ".*");
+                let v = json(&prom_addr, &format!("/api/v1/query?query={}", encode(&q)));
+                assert_eq!(v["status"], "success", "{}: Prometheus refused `{q}`: {v}", path.display());
+            }
+        }
+    }
+    assert!(boards >= 3, "the scheduler, workers and training dashboards");
+}

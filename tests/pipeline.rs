@@ -1,0 +1,51 @@
+//! The one-command pipeline: `g2a run examples/tabletop.toml --quick` starts an embedded
+//! cluster, runs data generation, training of Gen2Act and every baseline, the evaluation on
+//! the four levels, and writes the report, within five minutes.
+
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+#[test]
+fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
+    let out = tempfile::tempdir().expect("out");
+    let started = Instant::now();
+    let o = Command::new(env!("CARGO_BIN_EXE_g2a"))
+        .args(["run", concat!(env!("CARGO_MANIFEST_DIR"), "/examples/tabletop.toml"), "--quick", "--json", "--out"])
+        .arg(out.path())
+        .output()
+        .expect("g2a run");
+    let took = started.elapsed();
+    assert!(o.status.success(), "g2a run failed:\n{}", String::from_utf8_lossy(&o.stderr));
+    assert!(took < Duration::from_secs(300), "the quick pipeline took {took:?}");
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).expect("report JSON on stdout");
+    let rows = report["table1"].as_array().expect("table1");
+    let variants: Vec<&str> = rows.iter().filter_map(|r| r["variant"].as_str()).collect();
+    assert_eq!(
+        variants,
+        ["rt1", "rt1-gc", "vid2robot", "gen2act-notrack", "gen2act", "gen2act"],
+        "the paper's row order"
+    );
+    for r in rows {
+        let levels = r["levels"].as_array().expect("levels");
+        assert_eq!(levels.len(), 4);
+        // Matched comparisons: every policy ran the same episodes (2 MG, 2 G, 1 OTG, 1 MTG).
+        let n: Vec<u64> = levels.iter().filter_map(|c| c["episodes"].as_u64()).collect();
+        assert_eq!(n, [2, 2, 1, 1], "{r}");
+        for c in levels {
+            let (lo, hi, rate) =
+                (c["low"].as_f64().expect("low"), c["high"].as_f64().expect("high"), c["rate"].as_f64().expect("rate"));
+            assert!(lo <= rate && rate <= hi, "{c}");
+        }
+    }
+    let t3 = report["table3"].as_array().expect("table3");
+    let cotrained: Vec<bool> = t3.iter().filter_map(|r| r["cotrained"].as_bool()).collect();
+    assert_eq!(cotrained, [false, true], "co-training off and on");
+    assert_eq!(report["failures"].as_array().expect("failures").len(), 4);
+    assert_eq!(report["episodes"], 36);
+    let md = std::fs::read_to_string(out.path().join("report.md")).expect("report.md");
+    assert!(md.contains("Table 1") && md.contains("Wilson") && md.contains("Provenance"), "{md}");
+    for p in report["policies"].as_array().expect("policies") {
+        assert_eq!(p["checkpoint"].as_str().map(str::len), Some(64), "{p}");
+        assert!(md.contains(&p["checkpoint"].as_str().expect("id")[..12]), "the report names checkpoint {p}");
+    }
+}

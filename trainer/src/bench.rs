@@ -1,0 +1,198 @@
+//! The trainer's benchmark: training samples/s, inference actions/s at batch 1 and 32, and
+//! the achieved GFLOP/s against the backend's own matrix-multiply rate measured in the same
+//! run. Figures are medians over repeats; FLOPs are counted analytically (matrix multiplies
+//! only: 2 per multiply-add; a training step counts as 3 forward passes).
+
+use std::time::Instant;
+
+use burn::tensor::{Distribution, Tensor};
+use serde::Serialize;
+
+use crate::config::{Conditioning, ModelConfig, TrainerConfig, Variant};
+use crate::error::TrainError;
+use crate::policy::Policy;
+use crate::train::{Observer, StepReport, TrainRun, inference_device, train};
+
+/// What the benchmark measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainBench {
+    /// Configuration name.
+    pub config: String,
+    /// Samples per optimizer step.
+    pub batch: usize,
+    /// Steps timed.
+    pub steps: u64,
+    /// Median seconds per training step.
+    pub step_seconds: f64,
+    /// Training samples per second (batch / median step time).
+    pub train_samples_per_s: f64,
+    /// Forward GFLOP per training sample.
+    pub forward_gflop_per_sample: f64,
+    /// Achieved training GFLOP/s.
+    pub train_gflops: f64,
+    /// Actions per second at batch 1 (one environment), conditioning cached.
+    pub act_per_s_batch1: f64,
+    /// Actions per second at batch 32 (32 environments at once).
+    pub act_per_s_batch32: f64,
+    /// Achieved inference GFLOP/s at batch 32.
+    pub act_gflops_batch32: f64,
+    /// Seconds to encode one video's conditioning (once per episode).
+    pub condition_seconds: f64,
+    /// The backend's f32 matrix-multiply rate on 512 x 512 matrices, GFLOP/s.
+    pub matmul_peak_gflops: f64,
+    /// Parameters at inference.
+    pub inference_params: usize,
+    /// Share of the training run spent waiting for batches.
+    pub data_wait_share: f64,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+fn linear(tokens: usize, fan_in: usize, fan_out: usize) -> f64 {
+    2.0 * (tokens * fan_in * fan_out) as f64
+}
+
+/// FLOPs of pre-norm transformer layers over `s` tokens of width `d`.
+fn transformer(s: usize, d: usize, ratio: usize, layers: usize) -> f64 {
+    layers as f64 * (linear(s, d, 3 * d) + linear(s, d, d) + 2.0 * linear(s, d, d * ratio) + 4.0 * (s * s * d) as f64)
+}
+
+fn resampler(m: &ModelConfig, frames: usize) -> f64 {
+    let (d, n) = (m.width, m.latents);
+    let s = frames * (m.image / m.patch).pow(2) + n;
+    m.resampler_layers as f64
+        * (linear(n, d, d)
+            + 2.0 * linear(s, d, d)
+            + linear(n, d, d)
+            + 4.0 * (n * s * d) as f64
+            + 2.0 * linear(n, d, d * m.mlp_ratio))
+}
+
+/// Forward FLOPs of one sample (policy, and the track heads when `tracks`).
+pub fn forward_flops(m: &ModelConfig, conditioning: Conditioning, tracks: bool) -> f64 {
+    let p = (m.image / m.patch).pow(2);
+    let d = m.width;
+    let vit_frame = linear(p, 3 * m.patch * m.patch, d) + transformer(p, d, m.mlp_ratio, m.vit_layers);
+    let (cond_frames, cond_tokens) = match conditioning {
+        Conditioning::Video => (m.video_frames, m.latents),
+        Conditioning::Goal => (1, m.latents),
+        Conditioning::Language => (0, m.text_tokens),
+    };
+    let mut f = (cond_frames + m.history) as f64 * vit_frame + resampler(m, m.history);
+    f += match conditioning {
+        Conditioning::Language => transformer(m.text_tokens, d, m.mlp_ratio, 1),
+        _ => resampler(m, cond_frames),
+    };
+    let s = cond_tokens + m.latents + m.chunk;
+    f += transformer(s, d, m.mlp_ratio, m.policy_layers) + linear(m.chunk, d, 256 * 8);
+    if tracks {
+        let sg = m.track_points + p + m.latents;
+        f += 2.0 * transformer(sg, d, m.mlp_ratio, m.track_layers);
+    }
+    f
+}
+
+/// The backend's matrix-multiply rate: median of `repeats` 512 x 512 x 512 products.
+pub fn matmul_gflops(repeats: usize) -> Result<f64, TrainError> {
+    let device = inference_device()?;
+    let n = 512;
+    let a = Tensor::<2>::random([n, n], Distribution::Default, &device);
+    let b = Tensor::<2>::random([n, n], Distribution::Default, &device);
+    let _ = a.clone().matmul(b.clone()).into_data();
+    let times: Vec<f64> = (0..repeats)
+        .map(|_| {
+            let t = Instant::now();
+            let _ = a.clone().matmul(b.clone()).into_data();
+            t.elapsed().as_secs_f64()
+        })
+        .collect();
+    Ok(2.0 * (n * n * n) as f64 / median(times) / 1e9)
+}
+
+struct StepTimes {
+    last: Instant,
+    times: Vec<f64>,
+}
+
+impl Observer for StepTimes {
+    fn step(&mut self, _: &StepReport) -> bool {
+        self.times.push(self.last.elapsed().as_secs_f64());
+        self.last = Instant::now();
+        true
+    }
+    fn checkpoint(&mut self, _: &std::path::Path, _: u64) -> Result<(), String> {
+        self.last = Instant::now();
+        Ok(())
+    }
+}
+
+/// Runs the benchmark for `config` (variant `gen2act`) on synthetic demos: `steps` training
+/// steps, then `repeats` inference calls at each batch size.
+pub fn run(
+    config: &TrainerConfig,
+    steps: u64,
+    repeats: usize,
+    dir: &std::path::Path,
+) -> Result<TrainBench, TrainError> {
+    let mut cfg = config.clone();
+    cfg.train.steps = steps + 2;
+    cfg.train.checkpoint_every = cfg.train.steps;
+    cfg.train.warmup = 1;
+    let m = cfg.model.clone();
+    let set = crate::synthetic::demos(16, m.image, 24, 11);
+    let peak = matmul_gflops(repeats.max(5))?;
+    let mut obs = StepTimes { last: Instant::now(), times: Vec::new() };
+    let summary = train(
+        &TrainRun { config: &cfg, variant: "gen2act", mixture: &[], set: &set, out_dir: dir, resume: None },
+        &mut obs,
+    )?;
+    // The first two steps warm caches and the prefetch queue.
+    let step_seconds = median(obs.times.iter().skip(2).copied().collect());
+    let policy = Policy::load(&summary.checkpoint)?;
+    let d = &set.demos[0];
+    let t = Instant::now();
+    let cond = policy.condition(&d.video, &d.instruction)?;
+    let condition_seconds = t.elapsed().as_secs_f64();
+    let hist = &d.frames[..m.history];
+    let time_batch = |b: usize| -> Result<f64, TrainError> {
+        let envs: Vec<(&[crate::Image], &crate::EnvCondition)> = (0..b).map(|_| (hist, &cond)).collect();
+        policy.act(&envs)?;
+        let mut times = Vec::with_capacity(repeats);
+        for _ in 0..repeats {
+            let t = Instant::now();
+            policy.act(&envs)?;
+            times.push(t.elapsed().as_secs_f64());
+        }
+        Ok(b as f64 / median(times))
+    };
+    let act1 = time_batch(1)?;
+    let act32 = time_batch(32)?;
+    let variant = Variant::named("gen2act")?;
+    let fwd = forward_flops(&m, variant.conditioning, variant.track_loss);
+    // Inference with a cached conditioning runs the history encoder and the policy only.
+    let act_flops = forward_flops(&m, variant.conditioning, false)
+        - m.video_frames as f64
+            * (linear((m.image / m.patch).pow(2), 3 * m.patch * m.patch, m.width)
+                + transformer((m.image / m.patch).pow(2), m.width, m.mlp_ratio, m.vit_layers))
+        - resampler(&m, m.video_frames);
+    let samples = cfg.train.batch as f64 / step_seconds;
+    Ok(TrainBench {
+        config: cfg.name.clone(),
+        batch: cfg.train.batch,
+        steps,
+        step_seconds,
+        train_samples_per_s: samples,
+        forward_gflop_per_sample: fwd / 1e9,
+        train_gflops: 3.0 * fwd * samples / 1e9,
+        act_per_s_batch1: act1,
+        act_per_s_batch32: act32,
+        act_gflops_batch32: act_flops * act32 / 1e9,
+        condition_seconds,
+        matmul_peak_gflops: peak,
+        inference_params: policy.num_params(),
+        data_wait_share: summary.data_wait_share,
+    })
+}

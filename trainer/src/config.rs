@@ -1,0 +1,265 @@
+//! Sizes and training settings as data: the named configurations (`tiny`, `paper`) are TOML
+//! files compiled into the binary, and any other file of the same shape can be loaded.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::TrainError;
+
+/// Model sizes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Images are resized to `image x image`.
+    pub image: usize,
+    /// ViT patch size; divides `image`.
+    pub patch: usize,
+    /// Token width everywhere.
+    pub width: usize,
+    /// ViT transformer layers.
+    pub vit_layers: usize,
+    /// ViT attention heads.
+    pub vit_heads: usize,
+    /// Feed-forward width as a multiple of `width`.
+    pub mlp_ratio: usize,
+    /// N: latent tokens out of each Perceiver-Resampler.
+    pub latents: usize,
+    /// Resampler layers (the paper uses 2).
+    pub resampler_layers: usize,
+    /// Resampler cross-attention heads.
+    pub resampler_heads: usize,
+    /// Policy transformer layers.
+    pub policy_layers: usize,
+    /// Policy transformer heads.
+    pub policy_heads: usize,
+    /// Track-prediction transformer layers (the paper: 6).
+    pub track_layers: usize,
+    /// Track-prediction transformer heads (the paper: 8).
+    pub track_heads: usize,
+    /// k: robot frames of history.
+    pub history: usize,
+    /// Frames sampled from the generated video, first and last included.
+    pub video_frames: usize,
+    /// h: actions predicted per step (an action chunk).
+    pub chunk: usize,
+    /// Query points per sample in the track loss.
+    pub track_points: usize,
+    /// Words of the instruction the language baseline reads.
+    pub text_tokens: usize,
+}
+
+/// Optimisation settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Optimizer steps.
+    pub steps: u64,
+    /// Samples per step.
+    pub batch: usize,
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Linear warmup steps before the cosine decay.
+    pub warmup: u64,
+    /// AdamW weight decay.
+    pub weight_decay: f64,
+    /// Gradient clipping: each parameter tensor's gradient is scaled to at most this L2 norm
+    /// (burn's `GradientClipping::Norm`).
+    pub clip_norm: f64,
+    /// Weight of the track loss against the behaviour-cloning loss.
+    pub track_weight: f64,
+    /// A checkpoint every this many steps, and one at the end.
+    pub checkpoint_every: u64,
+    /// Seed of initialisation, sampling and augmentation.
+    pub seed: u64,
+    /// Random translation, pixels, per image stream.
+    pub augment_shift: usize,
+    /// Brightness jitter, as a share.
+    pub brightness: f64,
+    /// Batches built ahead of the optimizer.
+    pub prefetch: usize,
+}
+
+/// A whole configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainerConfig {
+    /// Its name, recorded in checkpoints.
+    pub name: String,
+    /// Sizes.
+    pub model: ModelConfig,
+    /// Optimisation.
+    pub train: TrainConfig,
+}
+
+const TINY: &str = include_str!("../configs/tiny.toml");
+const PAPER: &str = include_str!("../configs/paper.toml");
+
+/// The names of the configurations compiled in.
+pub const BUILTIN: &[&str] = &["tiny", "paper"];
+
+impl TrainerConfig {
+    /// A built-in configuration by name, or a TOML file by path.
+    pub fn named_or_file(name_or_path: &str) -> Result<Self, TrainError> {
+        match name_or_path {
+            "tiny" => Self::parse(TINY, "built-in configuration `tiny`"),
+            "paper" => Self::parse(PAPER, "built-in configuration `paper`"),
+            path => {
+                let text = std::fs::read_to_string(path).map_err(|e| TrainError::Config {
+                    origin: path.to_string(),
+                    message: format!("{e}; name a built-in configuration ({}) or a TOML file", BUILTIN.join(", ")),
+                })?;
+                Self::parse(&text, path)
+            }
+        }
+    }
+
+    /// Parses and checks a configuration; `origin` names it in errors (toml's messages carry
+    /// the line and column).
+    pub fn parse(text: &str, origin: &str) -> Result<Self, TrainError> {
+        let cfg: TrainerConfig =
+            toml::from_str(text).map_err(|e| TrainError::Config { origin: origin.into(), message: e.to_string() })?;
+        cfg.validate().map_err(|message| TrainError::Config { origin: origin.into(), message })?;
+        Ok(cfg)
+    }
+
+    /// Checks the sizes fit together.
+    pub fn validate(&self) -> Result<(), String> {
+        let m = &self.model;
+        let t = &self.train;
+        if m.patch == 0 || m.image == 0 || !m.image.is_multiple_of(m.patch) {
+            return Err(format!("model.image ({}) must be a positive multiple of model.patch ({})", m.image, m.patch));
+        }
+        for (name, width, heads) in [
+            ("vit_heads", m.width, m.vit_heads),
+            ("resampler_heads", m.width, m.resampler_heads),
+            ("policy_heads", m.width, m.policy_heads),
+            ("track_heads", m.width, m.track_heads),
+        ] {
+            if heads == 0 || width % heads != 0 {
+                return Err(format!("model.{name} ({heads}) must divide model.width ({width})"));
+            }
+        }
+        let positive = [
+            ("model.latents", m.latents),
+            ("model.history", m.history),
+            ("model.chunk", m.chunk),
+            ("model.track_points", m.track_points),
+            ("model.text_tokens", m.text_tokens),
+            ("model.mlp_ratio", m.mlp_ratio),
+            ("model.resampler_layers", m.resampler_layers),
+            ("model.policy_layers", m.policy_layers),
+            ("model.track_layers", m.track_layers),
+            ("train.batch", t.batch),
+            ("train.prefetch", t.prefetch),
+        ];
+        if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
+            return Err(format!("{name} must be at least 1"));
+        }
+        if m.video_frames < 2 {
+            return Err("model.video_frames must be at least 2 (the first and the last frame)".into());
+        }
+        if t.steps == 0 || t.checkpoint_every == 0 {
+            return Err("train.steps and train.checkpoint_every must be at least 1".into());
+        }
+        if !(t.lr.is_finite() && t.lr > 0.0 && t.clip_norm.is_finite() && t.clip_norm > 0.0) {
+            return Err("train.lr and train.clip_norm must be positive".into());
+        }
+        let non_negative = |v: f64| v.is_finite() && v >= 0.0;
+        if !(0.0..1.0).contains(&t.brightness) || !non_negative(t.track_weight) || !non_negative(t.weight_decay) {
+            return Err("train.brightness must be in [0, 1); track_weight and weight_decay non-negative".into());
+        }
+        if t.augment_shift * 4 >= m.image {
+            return Err(format!("train.augment_shift ({}) is too large for {}-pixel images", t.augment_shift, m.image));
+        }
+        Ok(())
+    }
+
+    /// A stable hash of the sizes (not of the training settings): two checkpoints with the same
+    /// hash hold weights of the same shapes.
+    pub fn model_hash(&self) -> String {
+        let text = serde_json::to_string(&self.model).unwrap_or_default();
+        format!("{:016x}", protocol::rng::fnv1a(text.as_bytes()))
+    }
+}
+
+/// What the policy is conditioned on: the rows of the paper's Table 1 are these with the
+/// track loss on or off, trained on the same data and steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Conditioning {
+    /// The generated (or real) human video: Gen2Act and the Vid2Robot-style baseline.
+    Video,
+    /// The goal image, the last frame of the generated video: RT1-GC.
+    Goal,
+    /// The language instruction, through a small learned word encoder: RT1.
+    Language,
+}
+
+/// A named policy variant.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Variant {
+    /// Conditioning.
+    pub conditioning: Conditioning,
+    /// Whether the track-prediction heads and their loss are trained.
+    pub track_loss: bool,
+}
+
+/// The variant names a stage can ask for.
+pub const VARIANTS: &[&str] = &["gen2act", "gen2act-notrack", "rt1", "rt1-gc", "vid2robot"];
+
+impl Variant {
+    /// The variant called `name`. `vid2robot` is a video-conditioned policy without the
+    /// track loss; what makes it the Vid2Robot-style baseline is its data (human videos that
+    /// were not generated from the robot's first frame), which the pipeline chooses.
+    pub fn named(name: &str) -> Result<Self, TrainError> {
+        let (conditioning, track_loss) = match name {
+            "gen2act" => (Conditioning::Video, true),
+            "gen2act-notrack" | "vid2robot" => (Conditioning::Video, false),
+            "rt1" => (Conditioning::Language, false),
+            "rt1-gc" => (Conditioning::Goal, false),
+            other => {
+                return Err(TrainError::Config {
+                    origin: "policy variant".into(),
+                    message: format!("`{other}` is not a policy variant; use one of {}", VARIANTS.join(", ")),
+                });
+            }
+        };
+        Ok(Variant { conditioning, track_loss })
+    }
+}
+
+/// One dataset of a co-training mixture: the demos whose source (operator) is `source`, drawn
+/// with probability proportional to `weight`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MixtureComponent {
+    /// The demos' source label (`expert`, `teleop`, ...).
+    pub source: String,
+    /// Relative weight, positive.
+    pub weight: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn builtins_parse_and_differ_in_shape() {
+        let tiny = TrainerConfig::named_or_file("tiny").expect("tiny");
+        let paper = TrainerConfig::named_or_file("paper").expect("paper");
+        assert_eq!(paper.model.image, 224);
+        assert_eq!(paper.model.latents, 64);
+        assert_eq!((paper.model.track_layers, paper.model.track_heads), (6, 8));
+        assert_ne!(tiny.model_hash(), paper.model_hash());
+    }
+
+    #[test]
+    fn errors_name_the_field_and_position() {
+        let text = TINY.replace("width = 64", "widht = 64");
+        let e = TrainerConfig::parse(&text, "x.toml").expect_err("unknown field").to_string();
+        assert!(e.contains("x.toml") && e.contains("widht") && e.contains("line"), "{e}");
+        let text = TINY.replace("patch = 16", "patch = 15");
+        let e = TrainerConfig::parse(&text, "x.toml").expect_err("bad patch").to_string();
+        assert!(e.contains("model.patch"), "{e}");
+        assert!(Variant::named("rt2").expect_err("unknown").to_string().contains("gen2act"));
+    }
+}

@@ -1,0 +1,505 @@
+//! Training data in memory, and the batches built from it.
+//!
+//! A [`Demo`] is one robot demonstration with its human video and both track sets, its
+//! images already at the model's size. The caller (the worker, or the local CLI) decodes the
+//! MCAP artifacts into demos; this module samples (demo, step) pairs from a co-training
+//! [`Mixture`], augments them, and lays them out as flat arrays, in parallel (rayon) and
+//! ahead of the optimizer. Every random choice is a function of (seed, step, sample index),
+//! so a batch is the same whether it is built first, after a resume, or on another machine.
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{Conditioning, MixtureComponent, ModelConfig, TrainConfig};
+use crate::error::TrainError;
+use protocol::rng::SimRng as Rng;
+
+/// An RGB image, rows top to bottom.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Image {
+    /// Width, pixels.
+    pub width: usize,
+    /// Height, pixels.
+    pub height: usize,
+    /// `width * height * 3` bytes.
+    pub rgb: Vec<u8>,
+}
+
+impl Image {
+    /// Resizes an RGB buffer to `size x size` by area averaging (box filter), the way a
+    /// camera's sensor would bin pixels. Upscaling samples the nearest pixel.
+    pub fn resized(width: usize, height: usize, rgb: &[u8], size: usize) -> Result<Image, TrainError> {
+        if rgb.len() != width * height * 3 || width == 0 || height == 0 {
+            return Err(TrainError::Data(format!("an image of {width}x{height} has {} bytes", rgb.len())));
+        }
+        let mut out = vec![0u8; size * size * 3];
+        for oy in 0..size {
+            let (y0, y1) = span(oy, size, height);
+            for ox in 0..size {
+                let (x0, x1) = span(ox, size, width);
+                let mut acc = [0u32; 3];
+                for y in y0..y1 {
+                    for x in x0..x1 {
+                        let i = (y * width + x) * 3;
+                        for c in 0..3 {
+                            acc[c] += u32::from(rgb[i + c]);
+                        }
+                    }
+                }
+                let n = ((y1 - y0) * (x1 - x0)) as u32;
+                for c in 0..3 {
+                    out[(oy * size + ox) * 3 + c] = ((acc[c] + n / 2) / n) as u8;
+                }
+            }
+        }
+        Ok(Image { width: size, height: size, rgb: out })
+    }
+}
+
+fn span(o: usize, out: usize, input: usize) -> (usize, usize) {
+    let a = o * input / out;
+    let b = ((o + 1) * input).div_ceil(out).max(a + 1);
+    (a, b.min(input))
+}
+
+/// Point tracks: positions normalised to [0, 1] by the image size, with visibility.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrackSet {
+    /// Frames.
+    pub frames: usize,
+    /// Points.
+    pub points: usize,
+    /// `frames * points` positions, row-major by frame.
+    pub xy: Vec<[f32; 2]>,
+    /// Same layout.
+    pub visible: Vec<bool>,
+}
+
+impl TrackSet {
+    fn at(&self, t: usize, n: usize) -> ([f32; 2], bool) {
+        let t = t.min(self.frames.saturating_sub(1));
+        let i = t * self.points + n;
+        (self.xy[i], self.visible[i])
+    }
+}
+
+/// One robot demonstration with its human video and tracks.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Demo {
+    /// Which mixture component it belongs to (its operator: `expert`, `teleop`).
+    pub source: String,
+    /// The language instruction.
+    pub instruction: String,
+    /// Observation frames: one before each action and one after the last.
+    pub frames: Vec<Image>,
+    /// Action tokens, one row per step, in the action space's dimension order.
+    pub actions: Vec<Vec<u32>>,
+    /// Gripper command per step.
+    pub gripper: Vec<bool>,
+    /// Terminate flag per step.
+    pub terminate: Vec<bool>,
+    /// The human video.
+    pub video: Vec<Image>,
+    /// Tracks on the human video, from query points of its first frame.
+    pub tau_g: TrackSet,
+    /// Tracks on the robot video (`frames` long).
+    pub tau_r: TrackSet,
+}
+
+/// The training data: demos, the action space they are tokenized in, and the word
+/// vocabulary of the language baseline.
+#[derive(Debug, Clone)]
+pub struct TrainSet {
+    /// Demos.
+    pub demos: Vec<Demo>,
+    /// The action space of the tokens.
+    pub action_space: protocol::ActionSpace,
+    /// Words the language encoder knows (others read as unknown).
+    pub vocabulary: Vec<String>,
+    /// What the data is, for the checkpoint's record (a manifest id or path).
+    pub identity: String,
+}
+
+/// Index 0 pads, 1 is an unknown word; the vocabulary's words follow.
+pub(crate) const PAD: i64 = 0;
+pub(crate) const UNK: i64 = 1;
+
+/// The words of an instruction, lower case, punctuation dropped.
+pub fn words(text: &str) -> impl Iterator<Item = String> + '_ {
+    text.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty()).map(str::to_lowercase)
+}
+
+/// Word ids of `text`, padded or cut to `len`.
+pub fn encode_words(vocabulary: &[String], text: &str, len: usize) -> Vec<i64> {
+    let mut ids: Vec<i64> =
+        words(text).map(|w| vocabulary.iter().position(|v| *v == w).map_or(UNK, |i| i as i64 + 2)).take(len).collect();
+    ids.resize(len, PAD);
+    ids
+}
+
+/// The mixture resolved against the demos: for each component, its weight and demo indices.
+#[derive(Debug, Clone)]
+pub struct Mixture {
+    parts: Vec<(f64, Vec<usize>)>,
+}
+
+impl Mixture {
+    /// Resolves `components` (all demos uniformly when empty). An empty component, a
+    /// non-positive weight or no demos at all is an error.
+    pub fn new(demos: &[Demo], components: &[MixtureComponent]) -> Result<Self, TrainError> {
+        if demos.is_empty() {
+            return Err(TrainError::Data("the dataset has no demos; check the manifest and its stage".into()));
+        }
+        if components.is_empty() {
+            return Ok(Mixture { parts: vec![(1.0, (0..demos.len()).collect())] });
+        }
+        let mut parts = Vec::new();
+        for c in components {
+            if !(c.weight.is_finite() && c.weight > 0.0) {
+                return Err(TrainError::Data(format!(
+                    "mixture component `{}` has weight {}; weights must be positive",
+                    c.source, c.weight
+                )));
+            }
+            let idx: Vec<usize> = (0..demos.len()).filter(|&i| demos[i].source == c.source).collect();
+            if idx.is_empty() {
+                let mut have: Vec<&str> = demos.iter().map(|d| d.source.as_str()).collect();
+                have.sort_unstable();
+                have.dedup();
+                return Err(TrainError::Data(format!(
+                    "mixture component `{}` matches no demo; the dataset's sources are {}",
+                    c.source,
+                    have.join(", ")
+                )));
+            }
+            parts.push((c.weight, idx));
+        }
+        Ok(Mixture { parts })
+    }
+
+    fn draw(&self, rng: &mut Rng) -> usize {
+        let total: f64 = self.parts.iter().map(|p| p.0).sum();
+        let mut u = rng.unit() * total;
+        for (w, idx) in &self.parts {
+            if u < *w {
+                return idx[rng.index(idx.len())];
+            }
+            u -= w;
+        }
+        let last = &self.parts[self.parts.len() - 1].1;
+        last[rng.index(last.len())]
+    }
+}
+
+/// A batch laid out for the model: images as `[B, frames, 3, H, W]` floats in [-0.5, 0.5].
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Batch {
+    /// Samples.
+    pub size: usize,
+    /// `[B, k, 3, H, W]`: the last k robot frames, oldest first.
+    pub history: Vec<f32>,
+    /// Conditioning images: `[B, T, 3, H, W]` (video: T = video_frames; goal: T = 1); empty
+    /// for language.
+    pub cond_images: Vec<f32>,
+    /// Frames per sample in `cond_images`.
+    pub cond_frames: usize,
+    /// `[B, text_tokens]` word ids (language conditioning only).
+    pub text: Vec<i64>,
+    /// `[B, h, D]` action tokens.
+    pub actions: Vec<i64>,
+    /// `[B, h]` gripper (1 = closed).
+    pub gripper: Vec<i64>,
+    /// `[B, h]` terminate.
+    pub terminate: Vec<i64>,
+    /// `[B, h]` 1 where the chunk step is inside the episode.
+    pub step_mask: Vec<f32>,
+    /// `[B, Q, 2]` query points on the first generated frame.
+    pub g_points: Vec<f32>,
+    /// `[B, Q, T, 2]` their tracks at the sampled video frames.
+    pub g_tracks: Vec<f32>,
+    /// `[B, Q, T]` visibility.
+    pub g_visible: Vec<f32>,
+    /// `[B, Q, 2]` query points at the oldest history frame.
+    pub r_points: Vec<f32>,
+    /// `[B, Q, k + h, 2]` their tracks from the oldest history frame on.
+    pub r_tracks: Vec<f32>,
+    /// `[B, Q, k + h]` visibility.
+    pub r_visible: Vec<f32>,
+}
+
+/// Indices of `count` frames spread evenly over `len`, the first and the last included.
+pub fn sample_indices(len: usize, count: usize) -> Vec<usize> {
+    if len == 0 {
+        return vec![0; count];
+    }
+    (0..count).map(|j| if count == 1 { len - 1 } else { (j * (len - 1) + (count - 1) / 2) / (count - 1) }).collect()
+}
+
+/// Indices of the `k` frames of history ending at `t` (the first frame repeats before the
+/// episode starts).
+pub fn history_indices(t: usize, k: usize) -> Vec<usize> {
+    (0..k).map(|j| (t + j + 1).saturating_sub(k)).collect()
+}
+
+/// How one image stream is augmented: a translation and a brightness factor.
+#[derive(Debug, Clone, Copy)]
+struct Aug {
+    dx: i64,
+    dy: i64,
+    gain: f32,
+}
+
+impl Aug {
+    fn draw(rng: &mut Rng, shift: usize, brightness: f64) -> Self {
+        let s = shift as i64;
+        let pick = |rng: &mut Rng| if s == 0 { 0 } else { rng.index((2 * s + 1) as usize) as i64 - s };
+        let dx = pick(rng);
+        let dy = pick(rng);
+        let gain = (1.0 + brightness * (2.0 * rng.unit() - 1.0)) as f32;
+        Aug { dx, dy, gain }
+    }
+
+    const NONE: Aug = Aug { dx: 0, dy: 0, gain: 1.0 };
+
+    /// Writes `img` translated by (dx, dy) (edges repeat) into `out` as CHW floats.
+    fn write(&self, img: &Image, out: &mut Vec<f32>) {
+        let (w, h) = (img.width as i64, img.height as i64);
+        for c in 0..3 {
+            for y in 0..h {
+                let sy = (y - self.dy).clamp(0, h - 1);
+                for x in 0..w {
+                    let sx = (x - self.dx).clamp(0, w - 1);
+                    let v = f32::from(img.rgb[((sy * w + sx) * 3 + c) as usize]) / 255.0;
+                    out.push((v * self.gain).min(1.0) - 0.5);
+                }
+            }
+        }
+    }
+
+    fn point(&self, p: [f32; 2], size: usize) -> [f32; 2] {
+        [p[0] + self.dx as f32 / size as f32, p[1] + self.dy as f32 / size as f32]
+    }
+}
+
+/// Checks that every demo fits the model: images at its size, actions in the space, tracks
+/// that cover their videos.
+pub fn check(set: &TrainSet, model: &ModelConfig) -> Result<(), TrainError> {
+    let dims = set.action_space.dims.len();
+    for (i, d) in set.demos.iter().enumerate() {
+        let bad = |m: String| TrainError::Data(format!("demo {i} ({}): {m}", d.instruction));
+        if d.actions.is_empty() || d.frames.len() != d.actions.len() + 1 {
+            return Err(bad(format!("{} frames for {} actions", d.frames.len(), d.actions.len())));
+        }
+        if d.gripper.len() != d.actions.len() || d.terminate.len() != d.actions.len() {
+            return Err(bad("gripper and terminate flags do not match the actions".into()));
+        }
+        if d.video.is_empty() {
+            return Err(bad("no human video".into()));
+        }
+        for img in d.frames.iter().chain(&d.video) {
+            if img.width != model.image || img.height != model.image || img.rgb.len() != model.image * model.image * 3 {
+                return Err(bad(format!(
+                    "an image is {}x{}, the model reads {}x{}",
+                    img.width, img.height, model.image, model.image
+                )));
+            }
+        }
+        for a in &d.actions {
+            if a.len() != dims || a.iter().any(|&t| t >= set.action_space.bins) {
+                return Err(bad(format!("an action {a:?} is not {dims} tokens below {}", set.action_space.bins)));
+            }
+        }
+        for (name, tr, frames) in [("tau_g", &d.tau_g, d.video.len()), ("tau_r", &d.tau_r, d.frames.len())] {
+            if tr.frames != frames
+                || tr.points == 0
+                || tr.xy.len() != tr.frames * tr.points
+                || tr.visible.len() != tr.xy.len()
+            {
+                return Err(bad(format!(
+                    "{name} has {} frames x {} points for a {frames}-frame video",
+                    tr.frames, tr.points
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Builds the batch of `step`: `batch` samples drawn from the mixture, in parallel.
+pub fn build_batch(
+    set: &TrainSet,
+    mixture: &Mixture,
+    model: &ModelConfig,
+    train: &TrainConfig,
+    conditioning: Conditioning,
+    step: u64,
+) -> Batch {
+    use rayon::prelude::*;
+    let parts: Vec<Batch> = (0..train.batch)
+        .into_par_iter()
+        .map(|i| {
+            let mut rng = sample_rng(train.seed, step, i as u64);
+            let d = &set.demos[mixture.draw(&mut rng)];
+            let t = rng.index(d.actions.len());
+            sample(set, d, t, model, train, conditioning, &mut rng, true)
+        })
+        .collect();
+    concat(parts)
+}
+
+/// One sample at step `t` of demo `d`; with `augment` off it is the plain observation (as at
+/// inference).
+#[allow(clippy::too_many_arguments)]
+fn sample(
+    set: &TrainSet,
+    d: &Demo,
+    t: usize,
+    m: &ModelConfig,
+    train: &TrainConfig,
+    conditioning: Conditioning,
+    rng: &mut Rng,
+    augment: bool,
+) -> Batch {
+    let (robot_aug, video_aug) = if augment {
+        (Aug::draw(rng, train.augment_shift, train.brightness), Aug::draw(rng, train.augment_shift, train.brightness))
+    } else {
+        (Aug::NONE, Aug::NONE)
+    };
+    let hist = history_indices(t, m.history);
+    let mut history = Vec::with_capacity(m.history * 3 * m.image * m.image);
+    for &j in &hist {
+        robot_aug.write(&d.frames[j], &mut history);
+    }
+    let vid_idx = sample_indices(d.video.len(), m.video_frames);
+    let (mut cond_images, cond_frames, mut text) = (Vec::new(), 0, Vec::new());
+    let cond_frames = match conditioning {
+        Conditioning::Video => {
+            for &j in &vid_idx {
+                video_aug.write(&d.video[j], &mut cond_images);
+            }
+            m.video_frames
+        }
+        Conditioning::Goal => {
+            video_aug.write(&d.video[d.video.len() - 1], &mut cond_images);
+            1
+        }
+        Conditioning::Language => {
+            text = encode_words(&set.vocabulary, &d.instruction, m.text_tokens);
+            cond_frames
+        }
+    };
+    let (mut actions, mut gripper, mut terminate, mut step_mask) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let last = d.actions.len() - 1;
+    for c in 0..m.chunk {
+        let s = (t + c).min(last);
+        actions.extend(d.actions[s].iter().map(|&a| i64::from(a)));
+        gripper.push(i64::from(d.gripper[s]));
+        terminate.push(i64::from(d.terminate[s]));
+        step_mask.push(if t + c <= last { 1.0 } else { 0.0 });
+    }
+    // The track targets: a random subset of the query points (with repeats when there are few).
+    let q = m.track_points;
+    let pick_g: Vec<usize> = (0..q).map(|_| rng.index(d.tau_g.points)).collect();
+    let pick_r: Vec<usize> = (0..q).map(|_| rng.index(d.tau_r.points)).collect();
+    let (mut g_points, mut g_tracks, mut g_visible) = (Vec::new(), Vec::new(), Vec::new());
+    for &n in &pick_g {
+        let (p, _) = d.tau_g.at(0, n);
+        g_points.extend(video_aug.point(p, m.image));
+        for &j in &vid_idx {
+            let (p, v) = d.tau_g.at(j, n);
+            g_tracks.extend(video_aug.point(p, m.image));
+            g_visible.push(if v { 1.0 } else { 0.0 });
+        }
+    }
+    let r_len = m.history + m.chunk;
+    let (mut r_points, mut r_tracks, mut r_visible) = (Vec::new(), Vec::new(), Vec::new());
+    let start = hist[0];
+    for &n in &pick_r {
+        let (p, _) = d.tau_r.at(start, n);
+        r_points.extend(robot_aug.point(p, m.image));
+        for j in 0..r_len {
+            let f = start + j;
+            let (p, v) = d.tau_r.at(f, n);
+            r_tracks.extend(robot_aug.point(p, m.image));
+            r_visible.push(if v && f < d.tau_r.frames { 1.0 } else { 0.0 });
+        }
+    }
+    Batch {
+        size: 1,
+        history,
+        cond_images,
+        cond_frames,
+        text,
+        actions,
+        gripper,
+        terminate,
+        step_mask,
+        g_points,
+        g_tracks,
+        g_visible,
+        r_points,
+        r_tracks,
+        r_visible,
+    }
+}
+
+fn concat(parts: Vec<Batch>) -> Batch {
+    let mut out = Batch::default();
+    for b in parts {
+        out.size += b.size;
+        out.cond_frames = b.cond_frames;
+        out.history.extend(b.history);
+        out.cond_images.extend(b.cond_images);
+        out.text.extend(b.text);
+        out.actions.extend(b.actions);
+        out.gripper.extend(b.gripper);
+        out.terminate.extend(b.terminate);
+        out.step_mask.extend(b.step_mask);
+        out.g_points.extend(b.g_points);
+        out.g_tracks.extend(b.g_tracks);
+        out.g_visible.extend(b.g_visible);
+        out.r_points.extend(b.r_points);
+        out.r_tracks.extend(b.r_tracks);
+        out.r_visible.extend(b.r_visible);
+    }
+    out
+}
+
+/// The generator of sample `i` of step `step`: independent of the order samples are built in.
+fn sample_rng(seed: u64, step: u64, i: u64) -> Rng {
+    Rng::new(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ i.wrapping_mul(0xD1B5_4A32_D192_ED03), "train-sample")
+}
+
+/// Writes images as CHW floats in [-0.5, 0.5], as the model reads them (no augmentation).
+pub fn images_to_floats(images: &[&Image], out: &mut Vec<f32>) {
+    for img in images {
+        Aug::NONE.write(img, out);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn video_samples_keep_first_and_last() {
+        let idx = sample_indices(40, 16);
+        assert_eq!((idx[0], idx[15]), (0, 39));
+        assert!(idx.windows(2).all(|w| w[0] <= w[1]));
+        assert_eq!(sample_indices(5, 16).len(), 16);
+        assert_eq!(history_indices(2, 4), vec![0, 0, 1, 2]);
+        assert_eq!(history_indices(10, 3), vec![8, 9, 10]);
+    }
+
+    #[test]
+    fn resize_averages_areas() {
+        let rgb: Vec<u8> = (0..4 * 4).flat_map(|i| [if i % 2 == 0 { 0 } else { 200 }, 10, 20]).collect();
+        let img = Image::resized(4, 4, &rgb, 2).expect("resize");
+        assert_eq!(&img.rgb[..3], &[100, 10, 20]);
+    }
+
+    #[test]
+    fn words_map_to_ids_with_unknowns_and_padding() {
+        let vocab: Vec<String> = ["open", "the", "drawer"].iter().map(|s| s.to_string()).collect();
+        assert_eq!(encode_words(&vocab, "Open the red drawer.", 6), vec![2, 3, UNK, 4, PAD, PAD]);
+    }
+}

@@ -1,0 +1,55 @@
+//! The trainer's errors: each names the thing at fault and what to do about it.
+
+use std::path::PathBuf;
+
+/// Errors from configuring, loading data, training and loading checkpoints.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A configuration that does not parse or whose sizes do not fit together.
+    #[error("{origin}: {message}")]
+    Config {
+        /// File or name of the configuration.
+        origin: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// Training data that cannot be used.
+    #[error("training data: {0}")]
+    Data(String),
+    /// A checkpoint that cannot be read or does not fit.
+    #[error("checkpoint {path}: {message}")]
+    Checkpoint {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// The loss became NaN or infinite; the last good checkpoint is kept.
+    #[error(
+        "the loss is not finite at step {step} (bc {bc}, track {track}); training stopped, the last good checkpoint is {}",
+        last_checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none (no checkpoint was written yet)".into())
+    )]
+    NotFinite {
+        /// The step.
+        step: u64,
+        /// Behaviour-cloning loss.
+        bc: f32,
+        /// Track loss.
+        track: f32,
+        /// The last checkpoint written before it.
+        last_checkpoint: Option<PathBuf>,
+    },
+    /// A file that could not be read or written.
+    #[error("{what} {path}: {source}")]
+    Io {
+        /// What was being done.
+        what: String,
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// The caller asked training to stop (its lease was lost, say).
+    #[error("training stopped at step {0} on request")]
+    Stopped(u64),
+}

@@ -1,0 +1,393 @@
+//! The networks: the ViT encoder chi, the Perceiver-Resamplers Phi_g and Phi_r, the small
+//! word encoder of the language baseline, the policy transformer with its action heads, and
+//! the training-only track-prediction transformers psi_g and psi_r.
+//!
+//! Shapes (B batch, T conditioning frames, k history frames, P patches, N latents, d width,
+//! h chunk, D action dimensions, Q query points):
+//!
+//! - chi: `[B, 3, H, W]` -> `[B, P, d]` (patch embedding, position embedding, pre-norm
+//!   transformer blocks, final norm).
+//! - Phi: `[B, T, P, d]` -> `[B, N, d]`: learned latents read the frames' tokens (plus a
+//!   per-frame time embedding) through gated cross-attention (keys and values are the tokens
+//!   and the latents themselves, as in Flamingo's resampler), then a gated feed-forward; the
+//!   gates are `tanh` of learned scalars.
+//! - policy: `[z_c, z_r, h readout tokens]` -> per readout token, `D x 256` action logits,
+//!   gripper and terminate logits.
+//! - psi: `[query embeddings, frame tokens, z]` -> per query point, its positions over the
+//!   predicted frames (as offsets from the query position).
+
+use burn::module::{Module, Param};
+use burn::nn::attention::{MhaInput, MultiHeadAttention, MultiHeadAttentionConfig};
+use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig, TransformerEncoderInput};
+use burn::nn::{Embedding, EmbeddingConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::tensor::activation::gelu;
+use burn::tensor::{Device, Int, Tensor};
+
+use crate::config::{Conditioning, ModelConfig};
+
+fn normal<const D: usize>(shape: [usize; D], device: &Device) -> Param<Tensor<D>> {
+    Initializer::Normal { mean: 0.0, std: 0.02 }.init(shape, device)
+}
+
+fn constant(value: f64, device: &Device) -> Param<Tensor<1>> {
+    Initializer::Constant { value }.init([1], device)
+}
+
+fn blocks(width: usize, heads: usize, layers: usize, ratio: usize, device: &Device) -> TransformerEncoder {
+    TransformerEncoderConfig::new(width, width * ratio, heads, layers)
+        .with_dropout(0.0)
+        .with_norm_first(true)
+        .init(device)
+}
+
+/// The ViT frame encoder chi.
+#[derive(Module, Debug)]
+pub struct Vit {
+    patch_embed: Linear,
+    pos: Param<Tensor<2>>,
+    blocks: TransformerEncoder,
+    norm: LayerNorm,
+    patch: usize,
+}
+
+impl Vit {
+    fn new(m: &ModelConfig, device: &Device) -> Self {
+        let p = m.patch;
+        let n = (m.image / p) * (m.image / p);
+        Vit {
+            patch_embed: LinearConfig::new(3 * p * p, m.width).init(device),
+            pos: normal([n, m.width], device),
+            blocks: blocks(m.width, m.vit_heads, m.vit_layers, m.mlp_ratio, device),
+            norm: LayerNormConfig::new(m.width).init(device),
+            patch: p,
+        }
+    }
+
+    /// `[B, 3, H, W]` -> `[B, P, d]`.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<3> {
+        let [b, c, h, w] = x.dims();
+        let p = self.patch;
+        let (gh, gw) = (h / p, w / p);
+        let x: Tensor<3> = x.reshape([b, c, gh, p, gw, p]).permute([0, 2, 4, 1, 3, 5]).reshape([b, gh * gw, c * p * p]);
+        let x = self.patch_embed.forward(x) + self.pos.val().unsqueeze::<3>();
+        self.norm.forward(self.blocks.forward(TransformerEncoderInput::new(x)))
+    }
+}
+
+/// One layer of a Perceiver-Resampler.
+#[derive(Module, Debug)]
+pub struct ResamplerLayer {
+    norm_x: LayerNorm,
+    norm_l: LayerNorm,
+    attn: MultiHeadAttention,
+    attn_gate: Param<Tensor<1>>,
+    norm_ff: LayerNorm,
+    ff_in: Linear,
+    ff_out: Linear,
+    ff_gate: Param<Tensor<1>>,
+}
+
+impl ResamplerLayer {
+    fn new(m: &ModelConfig, device: &Device) -> Self {
+        let d = m.width;
+        ResamplerLayer {
+            norm_x: LayerNormConfig::new(d).init(device),
+            norm_l: LayerNormConfig::new(d).init(device),
+            attn: MultiHeadAttentionConfig::new(d, m.resampler_heads).with_dropout(0.0).init(device),
+            // tanh(0.5) ~ 0.46: open enough that a small model learns from the first step.
+            attn_gate: constant(0.5, device),
+            norm_ff: LayerNormConfig::new(d).init(device),
+            ff_in: LinearConfig::new(d, d * m.mlp_ratio).init(device),
+            ff_out: LinearConfig::new(d * m.mlp_ratio, d).init(device),
+            ff_gate: constant(0.5, device),
+        }
+    }
+
+    fn forward(&self, x: Tensor<3>, latents: Tensor<3>) -> Tensor<3> {
+        let ln = self.norm_l.forward(latents.clone());
+        let kv = Tensor::cat(vec![self.norm_x.forward(x), ln.clone()], 1);
+        let a = self.attn.forward(MhaInput::new(ln, kv.clone(), kv)).context;
+        let latents = latents + a * self.attn_gate.val().tanh().unsqueeze::<3>();
+        let f = self.ff_out.forward(gelu(self.ff_in.forward(self.norm_ff.forward(latents.clone()))));
+        latents + f * self.ff_gate.val().tanh().unsqueeze::<3>()
+    }
+}
+
+/// A Perceiver-Resampler: frames' tokens in, N latent tokens out.
+#[derive(Module, Debug)]
+pub struct Resampler {
+    latents: Param<Tensor<2>>,
+    time: Param<Tensor<2>>,
+    layers: Vec<ResamplerLayer>,
+    norm: LayerNorm,
+}
+
+impl Resampler {
+    fn new(m: &ModelConfig, max_frames: usize, device: &Device) -> Self {
+        Resampler {
+            latents: normal([m.latents, m.width], device),
+            time: normal([max_frames, m.width], device),
+            layers: (0..m.resampler_layers).map(|_| ResamplerLayer::new(m, device)).collect(),
+            norm: LayerNormConfig::new(m.width).init(device),
+        }
+    }
+
+    /// `[B, T, P, d]` -> `[B, N, d]`.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<3> {
+        let [b, t, p, d] = x.dims();
+        let time: Tensor<4> = self.time.val().narrow(0, 0, t).reshape([1, t, 1, d]);
+        let x: Tensor<3> = (x + time).reshape([b, t * p, d]);
+        let mut l = self.latents.val().unsqueeze::<3>().repeat_dim(0, b);
+        for layer in &self.layers {
+            l = layer.forward(x.clone(), l);
+        }
+        self.norm.forward(l)
+    }
+}
+
+/// The language baseline's encoder: word embeddings, positions, one transformer layer.
+#[derive(Module, Debug)]
+pub struct TextEncoder {
+    embed: Embedding,
+    pos: Param<Tensor<2>>,
+    blocks: TransformerEncoder,
+    norm: LayerNorm,
+}
+
+impl TextEncoder {
+    fn new(m: &ModelConfig, vocabulary: usize, device: &Device) -> Self {
+        TextEncoder {
+            embed: EmbeddingConfig::new(vocabulary + 2, m.width).init(device),
+            pos: normal([m.text_tokens, m.width], device),
+            blocks: blocks(m.width, m.policy_heads, 1, m.mlp_ratio, device),
+            norm: LayerNormConfig::new(m.width).init(device),
+        }
+    }
+
+    /// `[B, L]` word ids -> `[B, L, d]`.
+    pub fn forward(&self, ids: Tensor<2, Int>) -> Tensor<3> {
+        let x = self.embed.forward(ids) + self.pos.val().unsqueeze::<3>();
+        self.norm.forward(self.blocks.forward(TransformerEncoderInput::new(x)))
+    }
+}
+
+/// Logits of one forward pass.
+#[derive(Debug, Clone)]
+pub struct Logits {
+    /// `[B, h, D, bins]`.
+    pub action: Tensor<4>,
+    /// `[B, h, 2]`: open, closed.
+    pub gripper: Tensor<3>,
+    /// `[B, h, 2]`: continue, terminate.
+    pub terminate: Tensor<3>,
+}
+
+/// The policy transformer over `[z_c, z_r]` and its heads.
+#[derive(Module, Debug)]
+pub struct PolicyHead {
+    kinds: Param<Tensor<2>>,
+    readout: Param<Tensor<2>>,
+    blocks: TransformerEncoder,
+    norm: LayerNorm,
+    action: Linear,
+    gripper: Linear,
+    terminate: Linear,
+    dims: usize,
+    bins: usize,
+}
+
+impl PolicyHead {
+    fn new(m: &ModelConfig, dims: usize, bins: usize, device: &Device) -> Self {
+        PolicyHead {
+            kinds: normal([3, m.width], device),
+            readout: normal([m.chunk, m.width], device),
+            blocks: blocks(m.width, m.policy_heads, m.policy_layers, m.mlp_ratio, device),
+            norm: LayerNormConfig::new(m.width).init(device),
+            action: LinearConfig::new(m.width, dims * bins).init(device),
+            gripper: LinearConfig::new(m.width, 2).init(device),
+            terminate: LinearConfig::new(m.width, 2).init(device),
+            dims,
+            bins,
+        }
+    }
+
+    /// Conditioning tokens `[B, Nc, d]` and robot tokens `[B, N, d]` -> logits.
+    pub fn forward(&self, z_c: Tensor<3>, z_r: Tensor<3>) -> Logits {
+        let [b, _, _] = z_r.dims();
+        let [h, _] = self.readout.dims();
+        let k = self.kinds.val();
+        let zc = z_c + k.clone().narrow(0, 0, 1).unsqueeze::<3>();
+        let zr = z_r + k.clone().narrow(0, 1, 1).unsqueeze::<3>();
+        let ro = (self.readout.val() + k.narrow(0, 2, 1)).unsqueeze::<3>().repeat_dim(0, b);
+        let seq = Tensor::cat(vec![zc, zr, ro], 1);
+        let s = seq.dims()[1];
+        let out = self.norm.forward(self.blocks.forward(TransformerEncoderInput::new(seq)).narrow(1, s - h, h));
+        Logits {
+            action: self.action.forward(out.clone()).reshape([b, h, self.dims, self.bins]),
+            gripper: self.gripper.forward(out.clone()),
+            terminate: self.terminate.forward(out),
+        }
+    }
+}
+
+/// Encoded conditioning of a batch: its tokens for the policy, and (for video) the first
+/// frame's tokens for psi_g.
+#[derive(Debug, Clone)]
+pub struct Condition {
+    /// `[B, Nc, d]`.
+    pub z: Tensor<3>,
+    /// `[B, P, d]` tokens of the first conditioning frame (video only).
+    pub first: Option<Tensor<3>>,
+}
+
+/// The policy pi(I_{t-k:t}, c): everything that runs at inference.
+#[derive(Module, Debug)]
+pub struct PolicyNet {
+    chi: Vit,
+    phi_g: Option<Resampler>,
+    phi_r: Resampler,
+    text: Option<TextEncoder>,
+    head: PolicyHead,
+}
+
+/// Where the conditioning comes from.
+#[derive(Debug, Clone)]
+pub enum CondTensor {
+    /// `[B, T, 3, H, W]` images (a video, or T = 1 for a goal image).
+    Images(Tensor<5>),
+    /// `[B, L]` word ids.
+    Words(Tensor<2, Int>),
+}
+
+impl PolicyNet {
+    /// A freshly initialised policy for `conditioning` over `dims` action dimensions of
+    /// `bins` bins; `vocabulary` words for the language encoder.
+    pub fn new(
+        m: &ModelConfig,
+        conditioning: Conditioning,
+        dims: usize,
+        bins: usize,
+        vocabulary: usize,
+        device: &Device,
+    ) -> Self {
+        let (phi_g, text) = match conditioning {
+            Conditioning::Video => (Some(Resampler::new(m, m.video_frames, device)), None),
+            Conditioning::Goal => (Some(Resampler::new(m, 1, device)), None),
+            Conditioning::Language => (None, Some(TextEncoder::new(m, vocabulary, device))),
+        };
+        PolicyNet {
+            chi: Vit::new(m, device),
+            phi_g,
+            phi_r: Resampler::new(m, m.history, device),
+            text,
+            head: PolicyHead::new(m, dims, bins, device),
+        }
+    }
+
+    /// chi over every frame: `[B, T, 3, H, W]` -> `[B, T, P, d]`.
+    pub fn encode_frames(&self, x: Tensor<5>) -> Tensor<4> {
+        let [b, t, c, h, w] = x.dims();
+        let tokens = self.chi.forward(x.reshape([b * t, c, h, w]));
+        let [_, p, d] = tokens.dims();
+        tokens.reshape([b, t, p, d])
+    }
+
+    /// Encodes the conditioning.
+    pub fn condition(&self, c: CondTensor) -> Condition {
+        match (c, &self.phi_g, &self.text) {
+            (CondTensor::Images(x), Some(phi), _) => {
+                let tokens = self.encode_frames(x);
+                let [b, _, p, d] = tokens.dims();
+                let first = tokens.clone().narrow(1, 0, 1).reshape([b, p, d]);
+                Condition { z: phi.forward(tokens), first: Some(first) }
+            }
+            (CondTensor::Words(ids), _, Some(text)) => Condition { z: text.forward(ids), first: None },
+            // The checkpoint's conditioning decides which input is built; a mismatch is a bug
+            // of the caller, which `Policy` rules out.
+            _ => panic!("conditioning input does not match the policy's conditioning"),
+        }
+    }
+
+    /// Encodes the robot history `[B, k, 3, H, W]`: z_r, and the oldest frame's tokens.
+    pub fn history(&self, x: Tensor<5>) -> (Tensor<3>, Tensor<3>) {
+        let tokens = self.encode_frames(x);
+        let [b, _, p, d] = tokens.dims();
+        let oldest = tokens.clone().narrow(1, 0, 1).reshape([b, p, d]);
+        (self.phi_r.forward(tokens), oldest)
+    }
+
+    /// The action logits for a conditioning and a robot history.
+    pub fn act(&self, cond: &Condition, z_r: Tensor<3>) -> Logits {
+        self.head.forward(cond.z.clone(), z_r)
+    }
+}
+
+/// A track-prediction transformer psi.
+#[derive(Module, Debug)]
+pub struct TrackHead {
+    embed: Linear,
+    kinds: Param<Tensor<2>>,
+    blocks: TransformerEncoder,
+    norm: LayerNorm,
+    out: Linear,
+    frames: usize,
+}
+
+impl TrackHead {
+    fn new(m: &ModelConfig, frames: usize, device: &Device) -> Self {
+        TrackHead {
+            embed: LinearConfig::new(2, m.width).init(device),
+            kinds: normal([3, m.width], device),
+            blocks: blocks(m.width, m.track_heads, m.track_layers, m.mlp_ratio, device),
+            norm: LayerNormConfig::new(m.width).init(device),
+            out: LinearConfig::new(m.width, frames * 2).init(device),
+            frames,
+        }
+    }
+
+    /// Query points `[B, Q, 2]`, frame tokens `[B, P, d]`, latents `[B, N, d]` -> tracks
+    /// `[B, Q, frames, 2]`.
+    pub fn forward(&self, points: Tensor<3>, tokens: Tensor<3>, z: Tensor<3>) -> Tensor<4> {
+        let [b, q, _] = points.dims();
+        let k = self.kinds.val();
+        let seq = Tensor::cat(
+            vec![
+                self.embed.forward(points.clone() - 0.5) + k.clone().narrow(0, 0, 1).unsqueeze::<3>(),
+                tokens + k.clone().narrow(0, 1, 1).unsqueeze::<3>(),
+                z + k.narrow(0, 2, 1).unsqueeze::<3>(),
+            ],
+            1,
+        );
+        let out = self.norm.forward(self.blocks.forward(TransformerEncoderInput::new(seq)).narrow(1, 0, q));
+        let delta: Tensor<4> = self.out.forward(out).reshape([b, q, self.frames, 2]);
+        points.unsqueeze_dim::<4>(2) + delta
+    }
+}
+
+/// psi_g and psi_r: trained with the policy, dropped at inference.
+#[derive(Module, Debug)]
+pub struct TrackHeads {
+    /// Predicts tau_g over the sampled video frames.
+    pub psi_g: TrackHead,
+    /// Predicts tau_r over the history and the chunk.
+    pub psi_r: TrackHead,
+}
+
+impl TrackHeads {
+    /// Freshly initialised heads.
+    pub fn new(m: &ModelConfig, device: &Device) -> Self {
+        TrackHeads {
+            psi_g: TrackHead::new(m, m.video_frames, device),
+            psi_r: TrackHead::new(m, m.history + m.chunk, device),
+        }
+    }
+}
+
+/// What the optimizer updates: the policy and, with the track loss, the track heads.
+#[derive(Module, Debug)]
+pub struct Trainee {
+    /// The policy.
+    pub net: PolicyNet,
+    /// The track heads (absent without the track loss).
+    pub tracks: Option<TrackHeads>,
+}

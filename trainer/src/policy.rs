@@ -1,0 +1,172 @@
+//! Inference: a checkpoint's policy on the inference backend (no autodiff, no track heads),
+//! acting on one environment or on many at once.
+
+use std::path::Path;
+
+use burn::module::Module;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use protocol::Action;
+
+use crate::checkpoint::{Checkpoint, CheckpointMeta};
+use crate::config::Conditioning;
+use crate::data::{Image, encode_words, history_indices, images_to_floats, sample_indices};
+use crate::error::TrainError;
+use crate::model::{CondTensor, Condition, PolicyNet};
+use crate::train::{inference_device, load_module};
+
+/// A loaded policy.
+#[derive(Debug)]
+pub struct Policy {
+    net: PolicyNet,
+    meta: CheckpointMeta,
+    device: Device,
+}
+
+/// The encoded conditioning of one environment (a video, goal image or instruction), computed
+/// once per episode.
+#[derive(Debug, Clone)]
+pub struct EnvCondition(Condition);
+
+impl Policy {
+    /// Loads the policy of a checkpoint onto the CPU inference backend.
+    pub fn load(path: &Path) -> Result<Self, TrainError> {
+        Self::load_on(path, inference_device()?)
+    }
+
+    /// Loads it onto `device`.
+    pub fn load_on(path: &Path, device: Device) -> Result<Self, TrainError> {
+        let ck = Checkpoint::read(path, false)?;
+        let meta = ck.meta;
+        let m = &meta.config.model;
+        let net = PolicyNet::new(
+            m,
+            meta.variant.conditioning,
+            meta.action_space.dims.len(),
+            meta.action_space.bins as usize,
+            meta.vocabulary.len(),
+            &device,
+        );
+        let net = load_module(net, &ck.policy, path, "policy weights")?;
+        Ok(Policy { net, meta, device })
+    }
+
+    /// Wraps a network (moved off autodiff) with its metadata.
+    pub fn from_net(net: &PolicyNet, meta: CheckpointMeta) -> Result<Self, TrainError> {
+        let device = inference_device()?;
+        Ok(Policy { net: net.valid().to_device(&device), meta, device })
+    }
+
+    /// What it was trained as.
+    pub fn meta(&self) -> &CheckpointMeta {
+        &self.meta
+    }
+
+    /// Parameters of the inference network.
+    pub fn num_params(&self) -> usize {
+        self.net.num_params()
+    }
+
+    fn check_images(&self, images: &[Image], what: &str) -> Result<(), TrainError> {
+        let s = self.meta.config.model.image;
+        if images.is_empty() {
+            return Err(TrainError::Data(format!("{what}: no frames")));
+        }
+        if let Some(bad) = images.iter().find(|i| i.width != s || i.height != s || i.rgb.len() != s * s * 3) {
+            return Err(TrainError::Data(format!(
+                "{what}: a frame is {}x{}; the policy reads {s}x{s} (resize with Image::resized)",
+                bad.width, bad.height
+            )));
+        }
+        Ok(())
+    }
+
+    /// Encodes one environment's conditioning: the video (Gen2Act, Vid2Robot), its last frame
+    /// (RT1-GC), or the instruction (RT1); the others are ignored.
+    pub fn condition(&self, video: &[Image], instruction: &str) -> Result<EnvCondition, TrainError> {
+        let m = &self.meta.config.model;
+        let s = m.image;
+        let input = match self.meta.variant.conditioning {
+            Conditioning::Video => {
+                self.check_images(video, "the conditioning video")?;
+                let picked: Vec<&Image> =
+                    sample_indices(video.len(), m.video_frames).iter().map(|&i| &video[i]).collect();
+                let mut v = Vec::new();
+                images_to_floats(&picked, &mut v);
+                CondTensor::Images(Tensor::from_data(TensorData::new(v, [1, m.video_frames, 3, s, s]), &self.device))
+            }
+            Conditioning::Goal => {
+                self.check_images(video, "the conditioning video")?;
+                let mut v = Vec::new();
+                images_to_floats(&[&video[video.len() - 1]], &mut v);
+                CondTensor::Images(Tensor::from_data(TensorData::new(v, [1, 1, 3, s, s]), &self.device))
+            }
+            Conditioning::Language => {
+                let ids = encode_words(&self.meta.vocabulary, instruction, m.text_tokens);
+                CondTensor::Words(Tensor::<2, Int>::from_data(TensorData::new(ids, [1, m.text_tokens]), &self.device))
+            }
+        };
+        Ok(EnvCondition(self.net.condition(input)))
+    }
+
+    /// One action chunk (h actions) per environment: `envs[i]` is environment i's robot
+    /// frames so far (the last k are used; fewer repeat the first) and its conditioning.
+    pub fn act(&self, envs: &[(&[Image], &EnvCondition)]) -> Result<Vec<Vec<Action>>, TrainError> {
+        if envs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let b = envs.len();
+        let logits = self.forward(envs)?;
+        let space = &self.meta.action_space;
+        let [_, h, dims, _] = logits.action.dims();
+        let tokens = logits.action.argmax(3).into_data();
+        let gripper = logits.gripper.argmax(2).into_data();
+        let terminate = logits.terminate.argmax(2).into_data();
+        let as_ints = |d: TensorData| -> Result<Vec<i64>, TrainError> {
+            d.convert::<i64>()
+                .try_into_vec::<i64>()
+                .map_err(|e| TrainError::Data(format!("reading the action tokens: {e:?}")))
+        };
+        let (tokens, gripper, terminate) = (as_ints(tokens)?, as_ints(gripper)?, as_ints(terminate)?);
+        let mut out = Vec::with_capacity(b);
+        for e in 0..b {
+            let mut chunk = Vec::with_capacity(h);
+            for c in 0..h {
+                let row: Vec<u32> = (0..dims).map(|d| tokens[(e * h + c) * dims + d] as u32).collect();
+                let delta = space.decode(&row).map_err(|e| TrainError::Data(format!("decoding an action: {e}")))?;
+                chunk.push(Action {
+                    delta,
+                    gripper_closed: gripper[e * h + c] == 1,
+                    terminate: terminate[e * h + c] == 1,
+                });
+            }
+            out.push(chunk);
+        }
+        Ok(out)
+    }
+
+    fn forward(&self, envs: &[(&[Image], &EnvCondition)]) -> Result<crate::model::Logits, TrainError> {
+        let m = &self.meta.config.model;
+        let s = m.image;
+        let mut hist = Vec::with_capacity(envs.len() * m.history * 3 * s * s);
+        for (frames, _) in envs {
+            self.check_images(frames, "the robot history")?;
+            let idx = history_indices(frames.len() - 1, m.history);
+            let picked: Vec<&Image> = idx.iter().map(|&i| &frames[i]).collect();
+            images_to_floats(&picked, &mut hist);
+        }
+        let history: Tensor<5> =
+            Tensor::from_data(TensorData::new(hist, [envs.len(), m.history, 3, s, s]), &self.device);
+        let z = Tensor::cat(envs.iter().map(|(_, c)| c.0.z.clone()).collect(), 0);
+        let (z_r, _) = self.net.history(history);
+        Ok(self.net.act(&Condition { z, first: None }, z_r))
+    }
+
+    /// The action logits `[B, h, D, bins]`, flattened (tests compare them across loads).
+    pub fn logits(&self, envs: &[(&[Image], &EnvCondition)]) -> Result<Vec<f32>, TrainError> {
+        if envs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let l = self.forward(envs)?;
+        l.action.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| TrainError::Data(format!("{e:?}")))
+    }
+}

@@ -1,0 +1,447 @@
+//! Behaviour cloning with the track-prediction auxiliary loss, co-trained over a mixture.
+//!
+//! AdamW with linear warmup and cosine decay, per-tensor gradient clipping, seeded
+//! initialisation; batches are built by a producer thread (rayon inside) `prefetch` steps
+//! ahead of the optimizer. A checkpoint every `checkpoint_every` steps and at the end holds
+//! the optimizer state, so a resumed run continues with the same batches, learning rates and
+//! moments as an uninterrupted one.
+
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::sync_channel;
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer, grad_clipping::GradientClippingConfig};
+use burn::store::ModuleRecord;
+use burn::tensor::activation::log_softmax;
+use burn::tensor::{Bytes, Device, Int, Tensor, TensorData};
+
+use crate::checkpoint::{CHECKPOINT_VERSION, Checkpoint, CheckpointMeta, LossPoint};
+use crate::config::{Conditioning, MixtureComponent, ModelConfig, TrainerConfig, Variant};
+use crate::data::{Batch, Mixture, TrainSet, build_batch, check};
+use crate::error::TrainError;
+use crate::model::{CondTensor, Logits, PolicyNet, TrackHeads, Trainee};
+
+/// The backend named by `G2A_DEVICE`: `flex` (burn's CPU backend, the default), or `cuda` /
+/// `wgpu` in a build with the trainer's feature of that name.
+pub fn backend() -> Result<Device, TrainError> {
+    let name = std::env::var("G2A_DEVICE").unwrap_or_else(|_| "flex".into());
+    match name.as_str() {
+        "flex" | "cpu" => Ok(Device::flex()),
+        #[cfg(feature = "cuda")]
+        "cuda" => Ok(Device::cuda(0)),
+        #[cfg(feature = "wgpu")]
+        "wgpu" => Ok(Device::wgpu(Default::default())),
+        other => {
+            let mut have = vec!["flex"];
+            if cfg!(feature = "cuda") {
+                have.push("cuda");
+            }
+            if cfg!(feature = "wgpu") {
+                have.push("wgpu");
+            }
+            Err(TrainError::Config {
+                origin: "G2A_DEVICE".into(),
+                message: format!(
+                    "`{other}` is not a backend of this build; use one of {} (GPU backends need the trainer's `cuda` or `wgpu` feature)",
+                    have.join(", ")
+                ),
+            })
+        }
+    }
+}
+
+/// The training device: [`backend`] with autodiff.
+pub fn train_device() -> Result<Device, TrainError> {
+    Ok(backend()?.autodiff())
+}
+
+/// The inference device: [`backend`] without autodiff.
+pub fn inference_device() -> Result<Device, TrainError> {
+    backend()
+}
+
+/// What to train.
+#[derive(Debug, Clone)]
+pub struct TrainRun<'a> {
+    /// Sizes and settings.
+    pub config: &'a TrainerConfig,
+    /// The variant's name (see [`crate::config::VARIANTS`]).
+    pub variant: &'a str,
+    /// The co-training mixture (empty: every demo alike).
+    pub mixture: &'a [MixtureComponent],
+    /// The data.
+    pub set: &'a TrainSet,
+    /// Where checkpoints go.
+    pub out_dir: &'a Path,
+    /// A checkpoint to continue from.
+    pub resume: Option<&'a Path>,
+}
+
+/// One optimizer step, as reported to the observer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepReport {
+    /// Steps done.
+    pub step: u64,
+    /// Steps planned.
+    pub steps: u64,
+    /// Behaviour-cloning loss of the step.
+    pub bc: f32,
+    /// Track loss of the step (0 without it).
+    pub track: f32,
+    /// Learning rate.
+    pub lr: f64,
+    /// Samples per second over the run so far.
+    pub samples_per_s: f64,
+}
+
+/// Receives progress; returning `false` from `step` stops the run.
+pub trait Observer {
+    /// After every step.
+    fn step(&mut self, report: &StepReport) -> bool;
+    /// After a checkpoint is written (upload it, record it); an error stops the run.
+    fn checkpoint(&mut self, path: &Path, step: u64) -> Result<(), String>;
+}
+
+/// An observer that does nothing.
+pub struct Quiet;
+
+impl Observer for Quiet {
+    fn step(&mut self, _: &StepReport) -> bool {
+        true
+    }
+    fn checkpoint(&mut self, _: &Path, _: u64) -> Result<(), String> {
+        Ok(())
+    }
+}
+
+/// The outcome of a run.
+#[derive(Debug, Clone)]
+pub struct TrainSummary {
+    /// The final checkpoint.
+    pub checkpoint: PathBuf,
+    /// Every checkpoint written by this run, in order.
+    pub checkpoints: Vec<PathBuf>,
+    /// Steps done (the configured total).
+    pub steps: u64,
+    /// The step this run started from (0, or the resumed checkpoint's).
+    pub resumed_from: u64,
+    /// Mean samples per second of this run.
+    pub samples_per_s: f64,
+    /// Share of the run the optimizer spent waiting for a batch (0: the data was always ready).
+    pub data_wait_share: f64,
+    /// The loss curve, resumed part included.
+    pub history: Vec<LossPoint>,
+}
+
+/// The learning rate of step `step` (1-based): linear warmup, then cosine decay to zero.
+pub fn learning_rate(cfg: &TrainerConfig, step: u64) -> f64 {
+    let t = &cfg.train;
+    if step <= t.warmup {
+        return t.lr * step as f64 / t.warmup.max(1) as f64;
+    }
+    let span = t.steps.saturating_sub(t.warmup).max(1) as f64;
+    let progress = ((step - t.warmup) as f64 / span).min(1.0);
+    t.lr * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+}
+
+/// The tensors of a batch on `device`.
+pub struct BatchTensors {
+    /// `[B, k, 3, H, W]`.
+    pub history: Tensor<5>,
+    /// The conditioning input.
+    pub cond: CondTensor,
+    /// `[B, h, D]`.
+    pub actions: Tensor<3, Int>,
+    /// `[B, h]`.
+    pub gripper: Tensor<2, Int>,
+    /// `[B, h]`.
+    pub terminate: Tensor<2, Int>,
+    /// `[B, h]`.
+    pub step_mask: Tensor<2>,
+    /// Track targets: points, tracks, visibility, for g and r.
+    pub g: (Tensor<3>, Tensor<4>, Tensor<3>),
+    /// Same for the robot video.
+    pub r: (Tensor<3>, Tensor<4>, Tensor<3>),
+}
+
+fn floats<const D: usize>(v: &[f32], shape: [usize; D], device: &Device) -> Tensor<D> {
+    Tensor::from_data(TensorData::new(v.to_vec(), shape), device)
+}
+
+fn ints<const D: usize>(v: &[i64], shape: [usize; D], device: &Device) -> Tensor<D, Int> {
+    Tensor::from_data(TensorData::new(v.to_vec(), shape), device)
+}
+
+impl BatchTensors {
+    /// Lays `b` out as tensors.
+    pub fn new(b: &Batch, m: &ModelConfig, conditioning: Conditioning, dims: usize, device: &Device) -> Self {
+        let (n, s, h, q) = (b.size, m.image, m.chunk, m.track_points);
+        let cond = match conditioning {
+            Conditioning::Language => CondTensor::Words(ints(&b.text, [n, m.text_tokens], device)),
+            _ => CondTensor::Images(floats(&b.cond_images, [n, b.cond_frames, 3, s, s], device)),
+        };
+        let (tg, tr) = (m.video_frames, m.history + m.chunk);
+        BatchTensors {
+            history: floats(&b.history, [n, m.history, 3, s, s], device),
+            cond,
+            actions: ints(&b.actions, [n, h, dims], device),
+            gripper: ints(&b.gripper, [n, h], device),
+            terminate: ints(&b.terminate, [n, h], device),
+            step_mask: floats(&b.step_mask, [n, h], device),
+            g: (
+                floats(&b.g_points, [n, q, 2], device),
+                floats(&b.g_tracks, [n, q, tg, 2], device),
+                floats(&b.g_visible, [n, q, tg], device),
+            ),
+            r: (
+                floats(&b.r_points, [n, q, 2], device),
+                floats(&b.r_tracks, [n, q, tr, 2], device),
+                floats(&b.r_visible, [n, q, tr], device),
+            ),
+        }
+    }
+}
+
+/// Mean cross-entropy of `logits [M, C]` against `targets [M]`, weighted by `weights [M]`
+/// (a weight of 0 masks the row out).
+pub fn masked_cross_entropy(logits: Tensor<2>, targets: Tensor<1, Int>, weights: Tensor<1>) -> Tensor<1> {
+    let [m, _] = logits.dims();
+    let picked: Tensor<1> = log_softmax(logits, 1).gather(1, targets.reshape([m, 1])).reshape([m]);
+    (picked * weights.clone()).sum().neg() / weights.sum().clamp_min(1.0)
+}
+
+/// Mean squared distance between predicted and target tracks over the visible points, in
+/// patch units (a point one patch off costs 1).
+pub fn masked_track_loss(pred: Tensor<4>, target: Tensor<4>, visible: Tensor<3>, patches: f32) -> Tensor<1> {
+    let [b, q, t, _] = pred.dims();
+    let d2: Tensor<3> = (pred - target).mul_scalar(patches).powf_scalar(2.0).sum_dim(3).reshape([b, q, t]);
+    (d2 * visible.clone()).sum() / visible.sum().clamp_min(1.0)
+}
+
+/// The behaviour-cloning loss of `logits` against the batch: action dimensions' mean
+/// cross-entropy plus the gripper's and terminate's, over the chunk steps inside the episode.
+pub fn bc_loss(logits: &Logits, b: &BatchTensors) -> Tensor<1> {
+    let [n, h, dims, bins] = logits.action.dims();
+    let mask = b.step_mask.clone();
+    let action_w: Tensor<1> = mask.clone().unsqueeze_dim::<3>(2).repeat_dim(2, dims).reshape([n * h * dims]);
+    let step_w: Tensor<1> = mask.reshape([n * h]);
+    let actions = masked_cross_entropy(
+        logits.action.clone().reshape([n * h * dims, bins]),
+        b.actions.clone().reshape([n * h * dims]),
+        action_w,
+    );
+    let gripper = masked_cross_entropy(
+        logits.gripper.clone().reshape([n * h, 2]),
+        b.gripper.clone().reshape([n * h]),
+        step_w.clone(),
+    );
+    let terminate = masked_cross_entropy(
+        logits.terminate.clone().reshape([n * h, 2]),
+        b.terminate.clone().reshape([n * h]),
+        step_w,
+    );
+    actions + gripper + terminate
+}
+
+/// Losses of one forward pass.
+pub struct Losses {
+    /// bc + track_weight * track.
+    pub total: Tensor<1>,
+    /// Behaviour cloning.
+    pub bc: Tensor<1>,
+    /// Track prediction (absent without track heads).
+    pub track: Option<Tensor<1>>,
+}
+
+/// The forward pass of training.
+pub fn forward_losses(t: &Trainee, b: &BatchTensors, m: &ModelConfig, track_weight: f64) -> Losses {
+    let cond = t.net.condition(b.cond.clone());
+    let (z_r, oldest) = t.net.history(b.history.clone());
+    let logits = t.net.act(&cond, z_r.clone());
+    let bc = bc_loss(&logits, b);
+    let patches = (m.image / m.patch) as f32;
+    let track = match (&t.tracks, &cond.first) {
+        (Some(heads), Some(first)) => {
+            let pg = heads.psi_g.forward(b.g.0.clone(), first.clone(), cond.z.clone());
+            let pr = heads.psi_r.forward(b.r.0.clone(), oldest, z_r);
+            Some(
+                masked_track_loss(pg, b.g.1.clone(), b.g.2.clone(), patches)
+                    + masked_track_loss(pr, b.r.1.clone(), b.r.2.clone(), patches),
+            )
+        }
+        _ => None,
+    };
+    let total = match &track {
+        Some(tr) => bc.clone() + tr.clone().mul_scalar(track_weight),
+        None => bc.clone(),
+    };
+    Losses { total, bc, track }
+}
+
+/// A freshly initialised trainee for a run, seeded.
+pub fn init_trainee(config: &TrainerConfig, variant: Variant, set: &TrainSet, device: &Device) -> Trainee {
+    device.seed(config.train.seed);
+    let m = &config.model;
+    let net = PolicyNet::new(
+        m,
+        variant.conditioning,
+        set.action_space.dims.len(),
+        set.action_space.bins as usize,
+        set.vocabulary.len(),
+        device,
+    );
+    let tracks =
+        (variant.track_loss && variant.conditioning == Conditioning::Video).then(|| TrackHeads::new(m, device));
+    Trainee { net, tracks }
+}
+
+fn record_bytes<M: Module>(m: &M, path: &Path) -> Result<Vec<u8>, TrainError> {
+    let bytes = m
+        .clone()
+        .into_record()
+        .into_bytes()
+        .map_err(|e| TrainError::Checkpoint { path: path.into(), message: format!("encoding weights: {e:?}") })?;
+    Ok(bytes.to_vec())
+}
+
+pub(crate) fn load_module<M: Module>(m: M, bytes: &[u8], path: &Path, what: &str) -> Result<M, TrainError> {
+    let bad = |e: String| TrainError::Checkpoint { path: path.into(), message: format!("its {what} do not load: {e}") };
+    let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes.to_vec())).map_err(|e| bad(format!("{e:?}")))?;
+    m.try_load_record(record).map_err(|e| bad(format!("{e:?}")))
+}
+
+fn optimizer(config: &TrainerConfig) -> ModuleOptimizer {
+    AdamWConfig::new()
+        .with_weight_decay(config.train.weight_decay as f32)
+        .with_grad_clipping(Some(GradientClippingConfig::Norm(config.train.clip_norm as f32)))
+        .init()
+}
+
+/// Trains a policy. Progress and checkpoints go to `observer`.
+pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSummary, TrainError> {
+    let cfg = run.config;
+    cfg.validate().map_err(|message| TrainError::Config { origin: cfg.name.clone(), message })?;
+    let variant = Variant::named(run.variant)?;
+    run.set.action_space.validate().map_err(|e| TrainError::Data(format!("the action space: {e}")))?;
+    check(run.set, &cfg.model)?;
+    let mixture = Mixture::new(&run.set.demos, run.mixture)?;
+    std::fs::create_dir_all(run.out_dir).map_err(|source| TrainError::Io {
+        what: "creating the checkpoint folder".into(),
+        path: run.out_dir.into(),
+        source,
+    })?;
+    let device = train_device()?;
+    let mut trainee = init_trainee(cfg, variant, run.set, &device);
+    let mut optim = optimizer(cfg);
+    let mut start = 0u64;
+    let mut history = Vec::new();
+    if let Some(path) = run.resume {
+        let ck = Checkpoint::read(path, true)?;
+        ck.check_resumable(path, cfg, run.variant)?;
+        trainee.net = load_module(trainee.net, &ck.policy, path, "policy weights")?;
+        if let Some(tr) = trainee.tracks.take() {
+            trainee.tracks = Some(load_module(tr, &ck.tracks, path, "track-head weights")?);
+        }
+        optim = optim.from_bytes(Bytes::from_bytes_vec(ck.optimizer.clone())).map_err(|e| TrainError::Checkpoint {
+            path: path.into(),
+            message: format!("its optimizer state: {e:?}"),
+        })?;
+        start = ck.meta.step;
+        history = ck.meta.history;
+    }
+    let steps = cfg.train.steps;
+    let dims = run.set.action_space.dims.len();
+    let conditioning = variant.conditioning;
+    let mut checkpoints: Vec<PathBuf> = Vec::new();
+    let began = Instant::now();
+    let mut done_here = 0u64;
+    let mut data_wait = 0.0f64;
+    let mut last_checkpoint: Option<PathBuf> = run.resume.map(Path::to_path_buf);
+    let meta_for = |step: u64, history: &[LossPoint]| CheckpointMeta {
+        format_version: CHECKPOINT_VERSION,
+        trainer_version: env!("CARGO_PKG_VERSION").into(),
+        config: cfg.clone(),
+        model_hash: cfg.model_hash(),
+        variant_name: run.variant.into(),
+        variant,
+        mixture: run.mixture.to_vec(),
+        step,
+        steps,
+        action_space: run.set.action_space.clone(),
+        vocabulary: run.set.vocabulary.clone(),
+        data: run.set.identity.clone(),
+        history: history.to_vec(),
+    };
+    let result: Result<(), TrainError> = std::thread::scope(|scope| {
+        let (tx, rx) = sync_channel::<(u64, Batch)>(cfg.train.prefetch);
+        let (set, m, t) = (run.set, &cfg.model, &cfg.train);
+        let mixture = &mixture;
+        scope.spawn(move || {
+            for step in start + 1..=steps {
+                if tx.send((step, build_batch(set, mixture, m, t, conditioning, step))).is_err() {
+                    break;
+                }
+            }
+        });
+        loop {
+            let wait = Instant::now();
+            let Ok((step, batch)) = rx.recv() else { break };
+            data_wait += wait.elapsed().as_secs_f64();
+            let bt = BatchTensors::new(&batch, m, conditioning, dims, &device);
+            let losses = forward_losses(&trainee, &bt, m, t.track_weight);
+            let bc: f32 = losses.bc.clone().into_scalar();
+            let track: f32 = losses.track.as_ref().map_or(0.0, |x| x.clone().into_scalar());
+            if !bc.is_finite() || !track.is_finite() {
+                return Err(TrainError::NotFinite { step, bc, track, last_checkpoint: last_checkpoint.clone() });
+            }
+            let grads = GradientsParams::from_grads(losses.total.backward(), &trainee);
+            let lr = learning_rate(cfg, step);
+            trainee = optim.step(lr, trainee, grads);
+            done_here += 1;
+            history.push(LossPoint { step, bc, track, lr });
+            let samples_per_s = (done_here as f64 * t.batch as f64) / began.elapsed().as_secs_f64().max(1e-9);
+            if !observer.step(&StepReport { step, steps, bc, track, lr, samples_per_s }) {
+                return Err(TrainError::Stopped(step));
+            }
+            if step % t.checkpoint_every == 0 || step == steps {
+                let path = run.out_dir.join(format!("checkpoint-{step:08}.g2ackpt"));
+                let ck = Checkpoint {
+                    meta: meta_for(step, &history),
+                    policy: record_bytes(&trainee.net, &path)?,
+                    tracks: match &trainee.tracks {
+                        Some(tr) => record_bytes(tr, &path)?,
+                        None => Vec::new(),
+                    },
+                    optimizer: optim
+                        .into_bytes()
+                        .map_err(|e| TrainError::Checkpoint {
+                            path: path.clone(),
+                            message: format!("encoding the optimizer state: {e:?}"),
+                        })?
+                        .to_vec(),
+                };
+                ck.write(&path)?;
+                observer
+                    .checkpoint(&path, step)
+                    .map_err(|e| TrainError::Checkpoint { path: path.clone(), message: e })?;
+                last_checkpoint = Some(path.clone());
+                checkpoints.push(path);
+            }
+        }
+        Ok(())
+    });
+    result?;
+    let elapsed = began.elapsed().as_secs_f64().max(1e-9);
+    let checkpoint = last_checkpoint
+        .ok_or_else(|| TrainError::Data(format!("nothing to train: the run is already at step {start} of {steps}")))?;
+    Ok(TrainSummary {
+        checkpoint,
+        checkpoints,
+        steps,
+        resumed_from: start,
+        samples_per_s: done_here as f64 * cfg.train.batch as f64 / elapsed,
+        data_wait_share: data_wait / elapsed,
+        history,
+    })
+}

@@ -1,0 +1,274 @@
+//! The trainer's promises: module shapes and masks, track heads absent at inference, the loss
+//! falls, checkpoints reload with identical outputs, a resumed run equals an uninterrupted
+//! one, and bad input is named.
+
+use std::path::Path;
+
+use burn::module::Module;
+use burn::tensor::{Int, Tensor, TensorData};
+use trainer::config::{MixtureComponent, TrainerConfig, Variant};
+use trainer::data::{Mixture, build_batch};
+use trainer::model::{CondTensor, TrackHeads, Trainee};
+use trainer::train::{BatchTensors, init_trainee, masked_cross_entropy, masked_track_loss, train_device};
+use trainer::{Checkpoint, Policy, Quiet, TrainError, TrainRun, synthetic, train};
+
+fn small() -> TrainerConfig {
+    let mut c = TrainerConfig::named_or_file("tiny").expect("tiny");
+    c.model.image = 32;
+    c.model.patch = 8;
+    c.model.width = 32;
+    c.model.latents = 8;
+    c.model.video_frames = 6;
+    c.model.history = 3;
+    c.model.chunk = 2;
+    c.model.track_points = 4;
+    c.model.vit_layers = 1;
+    c.model.policy_layers = 1;
+    c.model.track_layers = 1;
+    c.train.batch = 4;
+    c.train.steps = 12;
+    c.train.warmup = 2;
+    c.train.checkpoint_every = 6;
+    c.train.augment_shift = 2;
+    c.train.prefetch = 2;
+    c.train.lr = 1e-3;
+    c
+}
+
+fn run<'a>(c: &'a TrainerConfig, variant: &'a str, set: &'a trainer::TrainSet, out: &'a Path) -> TrainRun<'a> {
+    TrainRun { config: c, variant, mixture: &[], set, out_dir: out, resume: None }
+}
+
+#[test]
+fn every_module_has_the_documented_shapes() {
+    let c = small();
+    let m = &c.model;
+    let set = synthetic::demos(4, m.image, 8, 1);
+    let device = train_device().expect("device");
+    let t = init_trainee(&c, Variant::named("gen2act").expect("variant"), &set, &device);
+    let mixture = Mixture::new(&set.demos, &[]).expect("mixture");
+    let batch = build_batch(&set, &mixture, m, &c.train, trainer::Conditioning::Video, 1);
+    let bt = BatchTensors::new(&batch, m, trainer::Conditioning::Video, 2, &device);
+    let frames = t.net.encode_frames(bt.history.clone());
+    let patches = (m.image / m.patch) * (m.image / m.patch);
+    assert_eq!(frames.dims(), [4, m.history, patches, m.width]);
+    let cond = t.net.condition(bt.cond.clone());
+    assert_eq!(cond.z.dims(), [4, m.latents, m.width]);
+    assert_eq!(cond.first.as_ref().expect("video has a first frame").dims(), [4, patches, m.width]);
+    let (z_r, oldest) = t.net.history(bt.history.clone());
+    assert_eq!(z_r.dims(), [4, m.latents, m.width]);
+    assert_eq!(oldest.dims(), [4, patches, m.width]);
+    let logits = t.net.act(&cond, z_r.clone());
+    assert_eq!(logits.action.dims(), [4, m.chunk, 2, 256]);
+    assert_eq!(logits.gripper.dims(), [4, m.chunk, 2]);
+    assert_eq!(logits.terminate.dims(), [4, m.chunk, 2]);
+    let heads = t.tracks.as_ref().expect("gen2act trains track heads");
+    let pg = heads.psi_g.forward(bt.g.0.clone(), cond.first.clone().expect("first"), cond.z.clone());
+    assert_eq!(pg.dims(), [4, m.track_points, m.video_frames, 2]);
+    let pr = heads.psi_r.forward(bt.r.0.clone(), oldest, z_r);
+    assert_eq!(pr.dims(), [4, m.track_points, m.history + m.chunk, 2]);
+
+    // The language and goal baselines.
+    let lang = init_trainee(&c, Variant::named("rt1").expect("rt1"), &set, &device);
+    assert!(lang.tracks.is_none());
+    let ids = Tensor::<2, Int>::from_data(TensorData::new(vec![2i64; 4 * m.text_tokens], [4, m.text_tokens]), &device);
+    assert_eq!(lang.net.condition(CondTensor::Words(ids)).z.dims(), [4, m.text_tokens, m.width]);
+    let goal = init_trainee(&c, Variant::named("rt1-gc").expect("rt1-gc"), &set, &device);
+    let gb = build_batch(&set, &mixture, m, &c.train, trainer::Conditioning::Goal, 1);
+    let gt = BatchTensors::new(&gb, m, trainer::Conditioning::Goal, 2, &device);
+    assert_eq!(goal.net.condition(gt.cond).z.dims(), [4, m.latents, m.width]);
+}
+
+#[test]
+fn masks_exclude_what_they_mask() {
+    let device = train_device().expect("device");
+    let logits = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 2.0, 1.0, -1.0, 3.0, 0.5], [3, 2]), &device);
+    let targets = Tensor::<1, Int>::from_data(TensorData::new(vec![1i64, 0, 1], [3]), &device);
+    let w_all = Tensor::<1>::from_data(TensorData::new(vec![1.0f32, 1.0, 0.0], [3]), &device);
+    let other_target = Tensor::<1, Int>::from_data(TensorData::new(vec![1i64, 0, 0], [3]), &device);
+    let a: f32 = masked_cross_entropy(logits.clone(), targets, w_all.clone()).into_scalar();
+    let b: f32 = masked_cross_entropy(logits, other_target, w_all).into_scalar();
+    assert_eq!(a, b, "a masked row's target must not matter");
+    assert!(a > 0.0);
+
+    let pred = Tensor::<4>::zeros([1, 2, 1, 2], &device);
+    let t1 = Tensor::<4>::from_data(TensorData::new(vec![0.1f32, 0.0, 5.0, 5.0], [1, 2, 1, 2]), &device);
+    let t2 = Tensor::<4>::from_data(TensorData::new(vec![0.1f32, 0.0, -9.0, 1.0], [1, 2, 1, 2]), &device);
+    let vis = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 0.0], [1, 2, 1]), &device);
+    let l1: f32 = masked_track_loss(pred.clone(), t1, vis.clone(), 4.0).into_scalar();
+    let l2: f32 = masked_track_loss(pred, t2, vis, 4.0).into_scalar();
+    assert_eq!(l1, l2, "an invisible point must not matter");
+    assert!((l1 - 0.16).abs() < 1e-5, "0.1 image units at 4 patches is 0.4 patches: {l1}");
+}
+
+#[test]
+fn track_heads_are_absent_at_inference_and_change_nothing() {
+    let c = small();
+    let set = synthetic::demos(4, c.model.image, 8, 2);
+    let dir = tempfile::tempdir().expect("tmp");
+    let s = train(&run(&c, "gen2act", &set, dir.path()), &mut Quiet).expect("train");
+    let full = Checkpoint::read(&s.checkpoint, true).expect("read");
+    assert!(!full.tracks.is_empty(), "the checkpoint keeps the track heads for resuming");
+    let policy = Policy::load(&s.checkpoint).expect("load");
+    // The inference network has exactly the policy's parameters: no track heads.
+    let device = train_device().expect("device");
+    let fresh = init_trainee(&c, Variant::named("gen2act").expect("variant"), &set, &device);
+    let heads = TrackHeads::new(&c.model, &device).num_params();
+    assert_eq!(policy.num_params(), fresh.net.num_params());
+    assert_eq!(fresh.num_params(), fresh.net.num_params() + heads);
+    // Removing the heads from a trainee does not change the policy's output.
+    let d = &set.demos[0];
+    let with = Trainee { net: fresh.net.clone(), tracks: fresh.tracks.clone() };
+    let without = Trainee { net: fresh.net.clone(), tracks: None };
+    let mixture = Mixture::new(&set.demos, &[]).expect("mixture");
+    let b = build_batch(&set, &mixture, &c.model, &c.train, trainer::Conditioning::Video, 3);
+    let bt = BatchTensors::new(&b, &c.model, trainer::Conditioning::Video, 2, &device);
+    let a = with.net.act(&with.net.condition(bt.cond.clone()), with.net.history(bt.history.clone()).0);
+    let z = without.net.act(&without.net.condition(bt.cond.clone()), without.net.history(bt.history.clone()).0);
+    assert_eq!(a.action.into_data(), z.action.into_data());
+    let cond = policy.condition(&d.video, &d.instruction).expect("condition");
+    let acts = policy.act(&[(&d.frames[..3], &cond)]).expect("act");
+    assert_eq!(acts.len(), 1);
+    assert_eq!(acts[0].len(), c.model.chunk);
+}
+
+#[test]
+fn the_loss_falls_on_a_small_fixed_dataset() {
+    let mut c = small();
+    c.train.steps = 240;
+    c.train.checkpoint_every = 240;
+    c.train.warmup = 10;
+    let set = synthetic::demos(8, c.model.image, 8, 3);
+    let dir = tempfile::tempdir().expect("tmp");
+    let s = train(&run(&c, "gen2act", &set, dir.path()), &mut Quiet).expect("train");
+    let mean = |xs: &[trainer::LossPoint]| xs.iter().map(|p| f64::from(p.bc)).sum::<f64>() / xs.len() as f64;
+    let (first, last) = (mean(&s.history[..20]), mean(&s.history[220..]));
+    eprintln!("bc loss: first 20 steps {first:.3}, last 20 steps {last:.3}");
+    assert!(last < 0.85 * first, "bc loss went from {first:.3} to {last:.3}");
+    let track_first = s.history[..20].iter().map(|p| f64::from(p.track)).sum::<f64>();
+    let track_last = s.history[220..].iter().map(|p| f64::from(p.track)).sum::<f64>();
+    assert!(track_last < track_first, "track loss went from {track_first:.3} to {track_last:.3}");
+}
+
+#[test]
+fn a_checkpoint_reloads_with_identical_outputs() {
+    let c = small();
+    let set = synthetic::demos(4, c.model.image, 8, 4);
+    let dir = tempfile::tempdir().expect("tmp");
+    let s = train(&run(&c, "gen2act", &set, dir.path()), &mut Quiet).expect("train");
+    let a = Policy::load(&s.checkpoint).expect("load");
+    let b = Policy::load(&s.checkpoint).expect("load again");
+    let d = &set.demos[1];
+    let (ca, cb) = (a.condition(&d.video, "").expect("c"), b.condition(&d.video, "").expect("c"));
+    let la = a.logits(&[(&d.frames[..5], &ca), (&d.frames[..2], &ca)]).expect("logits");
+    let lb = b.logits(&[(&d.frames[..5], &cb), (&d.frames[..2], &cb)]).expect("logits");
+    assert_eq!(la, lb);
+    // Batched and one-at-a-time inference agree.
+    let one = a.logits(&[(&d.frames[..2], &ca)]).expect("one");
+    let half = la.len() / 2;
+    for (x, y) in one.iter().zip(&la[half..]) {
+        assert!((x - y).abs() < 1e-4, "batched {y} vs single {x}");
+    }
+    let ck = Checkpoint::read(&s.checkpoint, false).expect("read");
+    assert_eq!(ck.meta.step, c.train.steps);
+}
+
+#[test]
+fn a_resumed_run_ends_with_the_same_weights() {
+    let c = small();
+    let set = synthetic::demos(6, c.model.image, 8, 5);
+    let whole = tempfile::tempdir().expect("tmp");
+    let s = train(&run(&c, "gen2act", &set, whole.path()), &mut Quiet).expect("uninterrupted");
+    assert_eq!(s.checkpoints.len(), 2);
+    // The worker is lost after the first checkpoint: a new run continues from it.
+    let cut = tempfile::tempdir().expect("tmp");
+    let resumed_dir = tempfile::tempdir().expect("tmp");
+    let mid = cut.path().join("mid.g2ackpt");
+    std::fs::copy(&s.checkpoints[0], &mid).expect("copy");
+    let r = train(&TrainRun { resume: Some(&mid), ..run(&c, "gen2act", &set, resumed_dir.path()) }, &mut Quiet)
+        .expect("resumed");
+    assert_eq!(r.resumed_from, 6);
+    let a = Checkpoint::read(&s.checkpoint, true).expect("a");
+    let b = Checkpoint::read(&r.checkpoint, true).expect("b");
+    assert_eq!(a.meta.history, b.meta.history, "same batches, losses and learning rates");
+    let pa = Policy::load(&s.checkpoint).expect("pa");
+    let pb = Policy::load(&r.checkpoint).expect("pb");
+    let d = &set.demos[2];
+    let la = pa.logits(&[(&d.frames[..4], &pa.condition(&d.video, "").expect("c"))]).expect("la");
+    let lb = pb.logits(&[(&d.frames[..4], &pb.condition(&d.video, "").expect("c"))]).expect("lb");
+    let worst = la.iter().zip(&lb).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    assert!(worst < 1e-5, "resumed weights differ: logits up to {worst} apart");
+}
+
+#[test]
+fn bad_input_is_named() {
+    let c = small();
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut set = synthetic::demos(4, c.model.image, 8, 6);
+    // An empty mixture component.
+    let mix = [MixtureComponent { source: "kinesthetic".into(), weight: 1.0 }];
+    let e = train(&TrainRun { mixture: &mix, ..run(&c, "gen2act", &set, dir.path()) }, &mut Quiet)
+        .expect_err("no such source")
+        .to_string();
+    assert!(e.contains("kinesthetic") && e.contains("expert"), "{e}");
+    // A checkpoint of another configuration.
+    let s = train(&run(&c, "rt1", &set, dir.path()), &mut Quiet).expect("train rt1");
+    let mut other = c.clone();
+    other.model.width = 64;
+    other.name = "wider".into();
+    let e = train(&TrainRun { resume: Some(&s.checkpoint), ..run(&other, "rt1", &set, dir.path()) }, &mut Quiet)
+        .expect_err("other config")
+        .to_string();
+    assert!(e.contains("wider") && e.contains("configuration"), "{e}");
+    // Not a checkpoint at all.
+    let junk = dir.path().join("junk.g2ackpt");
+    std::fs::write(&junk, b"hello").expect("write");
+    assert!(Policy::load(&junk).expect_err("junk").to_string().contains("not a gen2act checkpoint"));
+    // Wrongly sized images.
+    set.demos[0].frames[0] = trainer::Image { width: 8, height: 8, rgb: vec![0; 192] };
+    let e = train(&run(&c, "gen2act", &set, dir.path()), &mut Quiet).expect_err("bad image").to_string();
+    assert!(e.contains("8x8"), "{e}");
+    // No demos.
+    set.demos.clear();
+    assert!(matches!(train(&run(&c, "gen2act", &set, dir.path()), &mut Quiet), Err(TrainError::Data(_))));
+}
+
+#[test]
+fn a_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint() {
+    let mut c = small();
+    c.train.lr = 1e30;
+    c.train.clip_norm = 1e30;
+    c.train.warmup = 1;
+    c.train.steps = 40;
+    c.train.checkpoint_every = 1;
+    let set = synthetic::demos(4, c.model.image, 8, 7);
+    let dir = tempfile::tempdir().expect("tmp");
+    match train(&run(&c, "gen2act", &set, dir.path()), &mut Quiet) {
+        Err(TrainError::NotFinite { step, last_checkpoint: Some(p), .. }) => {
+            assert!(step > 1);
+            let ck = Checkpoint::read(&p, true).expect("the last good checkpoint reads");
+            assert_eq!(ck.meta.step, step - 1);
+        }
+        other => panic!("expected a non-finite loss, got {other:?}"),
+    }
+}
+
+#[test]
+fn the_same_seed_trains_the_same_policy() {
+    let c = small();
+    let set = synthetic::demos(4, c.model.image, 8, 8);
+    let (a, b) = (tempfile::tempdir().expect("tmp"), tempfile::tempdir().expect("tmp"));
+    let sa = train(&run(&c, "gen2act", &set, a.path()), &mut Quiet).expect("a");
+    let sb = train(&run(&c, "gen2act", &set, b.path()), &mut Quiet).expect("b");
+    assert_eq!(sa.history, sb.history);
+    let (pa, pb) = (Policy::load(&sa.checkpoint).expect("pa"), Policy::load(&sb.checkpoint).expect("pb"));
+    let d = &set.demos[0];
+    let la = pa.logits(&[(&d.frames[..2], &pa.condition(&d.video, "").expect("c"))]).expect("la");
+    let lb = pb.logits(&[(&d.frames[..2], &pb.condition(&d.video, "").expect("c"))]).expect("lb");
+    assert_eq!(la, lb);
+    // Another seed, another policy.
+    let mut other = c.clone();
+    other.train.seed = 99;
+    let so = train(&run(&other, "gen2act", &set, b.path()), &mut Quiet).expect("other");
+    assert_ne!(so.history, sa.history);
+}

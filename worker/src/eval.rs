@@ -1,0 +1,322 @@
+//! The `eval` task kind: closed-loop rollouts of trained policies in the simulator, by
+//! generalization level, with matched comparisons.
+//!
+//! A stage lists `train` stages as inputs (their first output is the policy checkpoint). Its
+//! episodes are every (level, task, seed) of its `levels`, `tasks` and seeds
+//! `seed_start..seed_start + episodes`, sharded over its tasks (`i mod shards`: disjoint
+//! seed sets). For each episode the worker builds the scene from the seed, renders the first
+//! frame with the arm stowed, generates the human video once (the built-in generator, or
+//! `generator = "zenoh:NAME"`), and runs every policy on that same scene and video (common
+//! random numbers: differences between policies are paired) at the control rate until it
+//! terminates, succeeds or reaches the step limit. Policies are loaded once per task and the
+//! renderer stays warm. Output: `eval.json` (one record per policy and episode).
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use sim_workers::datagen::jobs_for;
+use sim_workers::human::prompt_for;
+use sim_workers::{
+    EndReason, Env, GenerationRequest, Level, Plausibility, SceneSpec, SimHumanConfig, SimHumanGenerator, Split, Suite,
+    VideoGenerator,
+};
+use trainer::{Image, Policy};
+
+use crate::sim::RENDERER;
+use crate::{Executor, TaskContext};
+
+/// Eval output format version.
+pub const EVAL_VERSION: u32 = 1;
+
+/// One policy's episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// The policy: its `train` stage's name.
+    pub policy: String,
+    /// Its variant (`gen2act`, `rt1`, ...).
+    pub variant: String,
+    /// Task.
+    pub task: String,
+    /// Level (MG, G, OTG, MTG).
+    pub level: String,
+    /// Scene seed.
+    pub seed: u64,
+    /// Whether the success check passed.
+    pub success: bool,
+    /// Control steps taken.
+    pub steps: u32,
+    /// Why it ended.
+    pub reason: EndReason,
+    /// Plausibility label of the episode's generated video.
+    pub plausibility: Plausibility,
+    /// Seconds of wall time of the rollout.
+    pub wall_s: f64,
+}
+
+/// What a policy was, for the report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyInfo {
+    /// Its `train` stage.
+    pub policy: String,
+    /// Variant.
+    pub variant: String,
+    /// Checkpoint artifact id.
+    pub checkpoint: String,
+    /// Configuration name.
+    pub config: String,
+    /// The dataset it was trained on.
+    pub dataset: String,
+    /// Its co-training mixture.
+    pub mixture: Vec<trainer::MixtureComponent>,
+    /// Training steps.
+    pub steps: u64,
+}
+
+/// The output of one eval task.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalShard {
+    /// Format version.
+    pub version: u32,
+    /// `gen2act.eval`.
+    pub format: String,
+    /// The generator of the human videos, with its version.
+    pub generator: String,
+    /// The policies compared.
+    pub policies: Vec<PolicyInfo>,
+    /// One record per policy and episode.
+    pub episodes: Vec<EpisodeRecord>,
+}
+
+/// The `eval` format name.
+pub const EVAL_FORMAT: &str = "gen2act.eval";
+
+fn resized(f: &sim_workers::Frame, size: usize) -> Result<Image, String> {
+    Image::resized(f.width as usize, f.height as usize, &f.rgb, size).map_err(|e| e.to_string())
+}
+
+/// Runs `policy` in a fresh environment of `spec`, conditioned on `video` (frames at the
+/// policy's size), until the episode ends.
+pub fn rollout(
+    suite: &Suite,
+    spec: &SceneSpec,
+    policy: &Policy,
+    video: &[Image],
+    size: u32,
+) -> Result<(bool, u32, EndReason), String> {
+    let image = policy.meta().config.model.image;
+    let k = policy.meta().config.model.history;
+    let mut env = Env::new(suite, spec.clone()).map_err(|e| e.to_string())?;
+    env.unstow().map_err(|e| e.to_string())?;
+    let cond = policy.condition(video, &spec.instruction).map_err(|e| e.to_string())?;
+    let mut history: Vec<Image> = Vec::with_capacity(k + 1);
+    with_renderer(&mut env, size, |r, env| {
+        loop {
+            let frame = r.render(env.data_mut()).map_err(|e| e.to_string())?;
+            history.push(resized(&frame, image)?);
+            if history.len() > k {
+                history.remove(0);
+            }
+            let chunk = policy.act(&[(&history[..], &cond)]).map_err(|e| e.to_string())?;
+            for action in chunk.into_iter().flatten() {
+                let outcome = env.step(&action).map_err(|e| e.to_string())?;
+                if let Some(reason) = outcome.done {
+                    return Ok((outcome.success || reason == EndReason::Success, env.steps(), reason));
+                }
+            }
+        }
+    })
+}
+
+/// The first frame of a scene, arm stowed, at `size`.
+fn first_frame(suite: &Suite, spec: &SceneSpec, size: u32) -> Result<sim_workers::Frame, String> {
+    let mut env = Env::new(suite, spec.clone()).map_err(|e| e.to_string())?;
+    with_renderer(&mut env, size, |r, env| r.render(env.data_mut()).map_err(|e| e.to_string()))
+}
+
+/// Runs `f` with this slot thread's renderer, at `size` and prepared for `env`'s model.
+fn with_renderer<T>(
+    env: &mut Env,
+    size: u32,
+    f: impl FnOnce(&mut sim_workers::Renderer, &mut Env) -> Result<T, String>,
+) -> Result<T, String> {
+    RENDERER.with(|cell| {
+        let mut slot = cell.borrow_mut();
+        let r = match slot.as_mut() {
+            Some(r) if r.width() == size && r.height() == size => {
+                r.prepare(env.model()).map_err(|e| e.to_string())?;
+                r
+            }
+            _ => slot.insert(
+                sim_workers::Renderer::new(env.model(), "front", size, size, sim_workers::RenderQuality::default())
+                    .map_err(|e| e.to_string())?,
+            ),
+        };
+        f(r, env)
+    })
+}
+
+/// `eval`: rollouts of the input policies on a shard of episodes.
+pub struct Eval {
+    suite: Suite,
+}
+
+impl Eval {
+    /// With the task suite.
+    pub fn new(suite: Suite) -> Self {
+        Eval { suite }
+    }
+}
+
+impl Executor for Eval {
+    fn kind(&self) -> &str {
+        "eval"
+    }
+
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+        let levels = if ctx.lease.stage.params.contains_key("levels") {
+            ctx.param_strings("levels")?
+        } else {
+            Level::ALL.iter().map(|l| l.as_str().to_string()).collect()
+        };
+        let tasks = ctx.param_strings("tasks").unwrap_or_default();
+        let episodes = ctx.param_u64("episodes", 4)?;
+        let start = ctx.param_u64("seed_start", 1000)?;
+        let size =
+            u32::try_from(ctx.param_u64("size", 128)?).map_err(|_| "parameter `size` is too large".to_string())?;
+        let frames = u32::try_from(ctx.param_u64("frames", 32)?).map_err(|_| "`frames` is too large".to_string())?;
+        let fps = ctx.param_f64("fps", 8.0)?;
+        let implausible = ctx.param_f64("implausible", 0.0)?;
+        if !(0.0..=1.0).contains(&implausible) {
+            return Err("parameter `implausible` is a share between 0 and 1".into());
+        }
+        let end = start.checked_add(episodes).ok_or("`seed_start` + `episodes` overflow")?;
+        let mut all = Vec::new();
+        for l in &levels {
+            let split = Split::parse(l).map_err(|e| e.to_string())?;
+            if !matches!(split, Split::Eval(_)) {
+                return Err(format!("`levels` lists `{l}`; evaluation levels are MG, G, OTG and MTG"));
+            }
+            // Tasks a level does not have are skipped when `tasks` names them for another level.
+            let names: Vec<String> = if tasks.is_empty() {
+                Vec::new()
+            } else {
+                tasks.iter().filter(|t| self.suite.check_membership(t, split).is_ok()).cloned().collect()
+            };
+            if !tasks.is_empty() && names.is_empty() {
+                continue;
+            }
+            all.extend(jobs_for(&self.suite, split, &names, start..end).map_err(|e| e.to_string())?);
+        }
+        if all.is_empty() {
+            return Err(format!("no episodes: none of the tasks {tasks:?} belongs to the levels {levels:?}"));
+        }
+        let (shard, shards) = (ctx.lease.task.shard as usize, ctx.lease.shards.max(1) as usize);
+        let mine: Vec<_> = all.into_iter().enumerate().filter(|(i, _)| i % shards == shard).map(|(_, j)| j).collect();
+
+        // The policies: the first output of every `train` input task.
+        let mut policies = Vec::new();
+        for g in ctx.lease.input_groups.iter().filter(|g| g.kind == "train") {
+            let id = g.outputs.first().ok_or_else(|| format!("train task {}/{} produced nothing", g.stage, g.shard))?;
+            let path = ctx.fetch(id)?;
+            let p = Policy::load(&path).map_err(|e| format!("the policy of stage `{}`: {e}", g.stage))?;
+            let m = p.meta().clone();
+            policies.push((
+                PolicyInfo {
+                    policy: g.stage.clone(),
+                    variant: m.variant_name.clone(),
+                    checkpoint: id.to_string(),
+                    config: m.config.name.clone(),
+                    dataset: m.data.clone(),
+                    mixture: m.mixture.clone(),
+                    steps: m.step,
+                },
+                p,
+            ));
+        }
+        if policies.is_empty() {
+            return Err(format!("stage `{}` has no `train` stage among its inputs", ctx.lease.stage.name));
+        }
+        let generator = ctx.param_str("generator", "sim")?;
+        let timeout = Duration::from_secs(ctx.param_u64("generator_timeout_secs", 120)?);
+        let mut sim_gen = SimHumanGenerator::new(
+            self.suite.clone(),
+            SimHumanConfig { implausible_rate: implausible, width: size, height: size, ..Default::default() },
+        );
+        let mut model_gen = match generator {
+            "sim" => None,
+            other => match other.strip_prefix("zenoh:") {
+                Some(name) if !name.is_empty() => {
+                    Some(crate::generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout))
+                }
+                _ => return Err(format!("parameter `generator` is `{other}`; use \"sim\" or \"zenoh:NAME\"")),
+            },
+        };
+        let mut records = Vec::new();
+        let mut generator_id = String::new();
+        let total = mine.len() * policies.len();
+        for (e, job) in mine.iter().enumerate() {
+            let spec = SceneSpec::sample(&self.suite, &job.task, job.split, job.seed).map_err(|e| e.to_string())?;
+            let first = first_frame(&self.suite, &spec, size)?;
+            let request = GenerationRequest {
+                first_frame: first,
+                prompt: prompt_for(&spec.instruction),
+                seed: protocol::rng::fnv1a(format!("gen/{}/{}", spec.task, spec.seed).as_bytes()),
+                frames,
+                fps,
+                scene: Some(spec.clone()),
+            };
+            let video = match model_gen.as_mut() {
+                Some(g) => g.generate(&request),
+                None => sim_gen.generate(&request),
+            }
+            .map_err(|e| format!("generating the human video of {} seed {}: {e}", job.task, job.seed))?;
+            generator_id = format!("{}@{}", video.generator, video.generator_version);
+            let mut by_size: Vec<(usize, Vec<Image>)> = Vec::new();
+            for (k, (info, policy)) in policies.iter().enumerate() {
+                let s = policy.meta().config.model.image;
+                if !by_size.iter().any(|(z, _)| *z == s) {
+                    let v = video.frames.iter().map(|f| resized(f, s)).collect::<Result<Vec<_>, _>>()?;
+                    by_size.push((s, v));
+                }
+                let v = &by_size.iter().find(|(z, _)| *z == s).map(|(_, v)| v).ok_or("no resized video")?;
+                let t = Instant::now();
+                let (success, steps, reason) = rollout(&self.suite, &spec, policy, v, size)
+                    .map_err(|err| format!("{} on {} seed {}: {err}", info.policy, job.task, job.seed))?;
+                records.push(EpisodeRecord {
+                    policy: info.policy.clone(),
+                    variant: info.variant.clone(),
+                    task: job.task.clone(),
+                    level: job.split.to_string(),
+                    seed: job.seed,
+                    success,
+                    steps,
+                    reason,
+                    plausibility: video.plausibility,
+                    wall_s: t.elapsed().as_secs_f64(),
+                });
+                let done = e * policies.len() + k + 1;
+                ctx.progress(
+                    done as f64 / total as f64,
+                    &format!(
+                        "{done}/{total}: {} {} {} seed {}: {}",
+                        info.policy,
+                        job.split,
+                        job.task,
+                        job.seed,
+                        if success { "success" } else { "failure" }
+                    ),
+                );
+            }
+        }
+        let shard = EvalShard {
+            version: EVAL_VERSION,
+            format: EVAL_FORMAT.into(),
+            generator: generator_id,
+            policies: policies.into_iter().map(|(i, _)| i).collect(),
+            episodes: records,
+        };
+        let text = serde_json::to_vec_pretty(&shard).map_err(|e| e.to_string())?;
+        Ok(vec![ctx.output("eval.json", &text)?])
+    }
+}

@@ -1,0 +1,322 @@
+//! The evaluation report: the paper's tables from the `eval` tasks' records.
+//!
+//! - Table 1 form: rows are policies (RT1, RT1-GC, the real-human-video baseline, Gen2Act
+//!   without tracks, Gen2Act, then any other), columns MG, G, OTG, MTG and their average;
+//!   each cell is successes/episodes with a 95% Wilson interval.
+//! - Table 3 form: the Gen2Act policies with co-training (a teleop component in their
+//!   mixture) and without.
+//! - Failure analysis: per level, the Gen2Act policies' failures with plausible and with
+//!   implausible generated videos.
+//! - Provenance: for every policy its checkpoint, configuration, steps, dataset and mixture,
+//!   and the video generator.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+use serde::{Deserialize, Serialize};
+
+use crate::eval::{EvalShard, PolicyInfo};
+
+/// Levels in the paper's column order.
+pub const LEVELS: [&str; 4] = ["MG", "G", "OTG", "MTG"];
+
+/// The 95% Wilson score interval of `successes` out of `n`.
+pub fn wilson(successes: u64, n: u64) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let z = 1.959_963_984_540_054_f64;
+    let (n, p) = (n as f64, successes as f64 / n as f64);
+    let denom = 1.0 + z * z / n;
+    let centre = (p + z * z / (2.0 * n)) / denom;
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
+/// Successes of some episodes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Cell {
+    /// Successes.
+    pub successes: u64,
+    /// Episodes.
+    pub episodes: u64,
+    /// Success rate.
+    pub rate: f64,
+    /// 95% Wilson interval, low end.
+    pub low: f64,
+    /// High end.
+    pub high: f64,
+}
+
+impl Cell {
+    fn new(successes: u64, episodes: u64) -> Self {
+        let (low, high) = wilson(successes, episodes);
+        let rate = if episodes == 0 { 0.0 } else { successes as f64 / episodes as f64 };
+        Cell { successes, episodes, rate, low, high }
+    }
+
+    fn text(&self) -> String {
+        if self.episodes == 0 {
+            return "-".into();
+        }
+        format!(
+            "{}/{} ({:.0}% [{:.0}, {:.0}])",
+            self.successes,
+            self.episodes,
+            100.0 * self.rate,
+            100.0 * self.low,
+            100.0 * self.high
+        )
+    }
+}
+
+/// One row of Table 1.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Row {
+    /// The policy's stage.
+    pub policy: String,
+    /// Its variant.
+    pub variant: String,
+    /// Whether its mixture has a teleop component.
+    pub cotrained: bool,
+    /// Cells by level, in [`LEVELS`] order.
+    pub levels: Vec<Cell>,
+    /// Mean of the level success rates (levels with episodes), and the pooled counts.
+    pub average: Cell,
+}
+
+/// Failures of one level by the plausibility of the generated video.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FailureRow {
+    /// Level.
+    pub level: String,
+    /// Episodes (of the Gen2Act policies).
+    pub episodes: u64,
+    /// Failures.
+    pub failures: u64,
+    /// Failures whose generated video was plausible.
+    pub failures_plausible: u64,
+    /// Failures whose generated video was implausible.
+    pub failures_implausible: u64,
+    /// Successes despite an implausible video.
+    pub successes_implausible: u64,
+}
+
+/// The whole report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// The pipeline it reports on.
+    pub pipeline: String,
+    /// The generators of the human videos.
+    pub generators: Vec<String>,
+    /// The policies and where they came from.
+    pub policies: Vec<PolicyInfo>,
+    /// Table 1.
+    pub table1: Vec<Row>,
+    /// Table 3: Gen2Act policies with co-training on and off.
+    pub table3: Vec<Row>,
+    /// Failure analysis.
+    pub failures: Vec<FailureRow>,
+    /// Episodes counted.
+    pub episodes: usize,
+}
+
+const ORDER: [&str; 5] = ["rt1", "rt1-gc", "vid2robot", "gen2act-notrack", "gen2act"];
+
+fn cotrained(p: &PolicyInfo) -> bool {
+    p.mixture.iter().any(|m| m.source == "teleop")
+}
+
+impl Report {
+    /// Aggregates eval shards. Records of a policy that no shard describes are refused.
+    pub fn from_shards(pipeline: &str, shards: &[EvalShard]) -> Result<Self, String> {
+        let mut policies: Vec<PolicyInfo> = Vec::new();
+        let mut generators: Vec<String> = Vec::new();
+        for s in shards {
+            for p in &s.policies {
+                match policies.iter().find(|q| q.policy == p.policy) {
+                    Some(q) if q != p => {
+                        return Err(format!(
+                            "policy `{}` has two checkpoints ({} and {}); report one revision of the pipeline",
+                            p.policy, q.checkpoint, p.checkpoint
+                        ));
+                    }
+                    Some(_) => {}
+                    None => policies.push(p.clone()),
+                }
+            }
+            if !generators.contains(&s.generator) {
+                generators.push(s.generator.clone());
+            }
+        }
+        policies.sort_by_key(|p| {
+            (ORDER.iter().position(|v| *v == p.variant).unwrap_or(ORDER.len()), cotrained(p), p.policy.clone())
+        });
+        // (policy, level) -> (successes, episodes)
+        let mut counts: BTreeMap<(String, String), (u64, u64)> = BTreeMap::new();
+        let mut episodes = 0;
+        for s in shards {
+            for e in &s.episodes {
+                if !policies.iter().any(|p| p.policy == e.policy) {
+                    return Err(format!("an episode of `{}` has no policy record", e.policy));
+                }
+                let c = counts.entry((e.policy.clone(), e.level.clone())).or_default();
+                c.0 += u64::from(e.success);
+                c.1 += 1;
+                episodes += 1;
+            }
+        }
+        let row = |p: &PolicyInfo| {
+            let levels: Vec<Cell> = LEVELS
+                .iter()
+                .map(|l| {
+                    let (s, n) = counts.get(&(p.policy.clone(), l.to_string())).copied().unwrap_or((0, 0));
+                    Cell::new(s, n)
+                })
+                .collect();
+            let with: Vec<&Cell> = levels.iter().filter(|c| c.episodes > 0).collect();
+            let (s, n) = with.iter().fold((0, 0), |(s, n), c| (s + c.successes, n + c.episodes));
+            let mut average = Cell::new(s, n);
+            if !with.is_empty() {
+                average.rate = with.iter().map(|c| c.rate).sum::<f64>() / with.len() as f64;
+            }
+            Row { policy: p.policy.clone(), variant: p.variant.clone(), cotrained: cotrained(p), levels, average }
+        };
+        let table1: Vec<Row> = policies.iter().map(row).collect();
+        let table3: Vec<Row> = table1.iter().filter(|r| r.variant == "gen2act").cloned().collect();
+        let gen2act: Vec<&str> =
+            policies.iter().filter(|p| p.variant == "gen2act").map(|p| p.policy.as_str()).collect();
+        let failures = LEVELS
+            .iter()
+            .map(|l| {
+                let mut f = FailureRow {
+                    level: l.to_string(),
+                    episodes: 0,
+                    failures: 0,
+                    failures_plausible: 0,
+                    failures_implausible: 0,
+                    successes_implausible: 0,
+                };
+                for e in shards
+                    .iter()
+                    .flat_map(|s| &s.episodes)
+                    .filter(|e| e.level == *l && gen2act.contains(&e.policy.as_str()))
+                {
+                    f.episodes += 1;
+                    let plausible = e.plausibility.is_plausible();
+                    match (e.success, plausible) {
+                        (false, true) => {
+                            f.failures += 1;
+                            f.failures_plausible += 1;
+                        }
+                        (false, false) => {
+                            f.failures += 1;
+                            f.failures_implausible += 1;
+                        }
+                        (true, false) => f.successes_implausible += 1,
+                        (true, true) => {}
+                    }
+                }
+                f
+            })
+            .collect();
+        Ok(Report { pipeline: pipeline.into(), generators, policies, table1, table3, failures, episodes })
+    }
+
+    /// The report as Markdown.
+    pub fn markdown(&self) -> String {
+        let mut s = String::new();
+        let _ = writeln!(s, "# Evaluation of `{}`\n", self.pipeline);
+        let _ = writeln!(
+            s,
+            "{} episodes; cells are successes/episodes (rate [95% Wilson interval]); Avg is the mean of the level rates.\n",
+            self.episodes
+        );
+        let header = |s: &mut String, first: &str| {
+            let _ = writeln!(s, "| {first} | MG | G | OTG | MTG | Avg |");
+            let _ = writeln!(s, "|---|---|---|---|---|---|");
+        };
+        let line = |s: &mut String, r: &Row, label: String| {
+            let cells: Vec<String> = r.levels.iter().map(Cell::text).collect();
+            let _ = writeln!(
+                s,
+                "| {label} | {} | {:.0}% ({}/{}) |",
+                cells.join(" | "),
+                100.0 * r.average.rate,
+                r.average.successes,
+                r.average.episodes
+            );
+        };
+        let _ = writeln!(s, "## Table 1: success by generalization level\n");
+        header(&mut s, "policy");
+        for r in &self.table1 {
+            line(&mut s, r, format!("{} (`{}`)", label(&r.variant), r.policy));
+        }
+        if !self.table3.is_empty() {
+            let _ = writeln!(s, "\n## Table 3: co-training with teleop demos\n");
+            header(&mut s, "Gen2Act");
+            for r in &self.table3 {
+                line(&mut s, r, format!("co-training {} (`{}`)", if r.cotrained { "on" } else { "off" }, r.policy));
+            }
+        }
+        let _ = writeln!(s, "\n## Failure analysis (Gen2Act policies)\n");
+        let _ = writeln!(
+            s,
+            "| level | episodes | failures | with a plausible video | with an implausible video | successes with an implausible video |"
+        );
+        let _ = writeln!(s, "|---|---|---|---|---|---|");
+        for f in &self.failures {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {} |",
+                f.level, f.episodes, f.failures, f.failures_plausible, f.failures_implausible, f.successes_implausible
+            );
+        }
+        let _ = writeln!(s, "\n## Provenance\n");
+        let _ = writeln!(s, "Human videos: {}.\n", self.generators.join(", "));
+        let _ = writeln!(s, "| policy | variant | checkpoint | config | steps | dataset | mixture |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+        for p in &self.policies {
+            let mix: Vec<String> = p.mixture.iter().map(|m| format!("{}={}", m.source, m.weight)).collect();
+            let _ = writeln!(
+                s,
+                "| `{}` | {} | `{}` | {} | {} | `{}` | {} |",
+                p.policy,
+                p.variant,
+                &p.checkpoint[..12.min(p.checkpoint.len())],
+                p.config,
+                p.steps,
+                &p.dataset[..12.min(p.dataset.len())],
+                if mix.is_empty() { "all demos alike".to_string() } else { mix.join(", ") }
+            );
+        }
+        s
+    }
+}
+
+/// The paper's name of a variant.
+pub fn label(variant: &str) -> &str {
+    match variant {
+        "rt1" => "RT1",
+        "rt1-gc" => "RT1-GC",
+        "vid2robot" => "Video policy on real human videos",
+        "gen2act-notrack" => "Gen2Act without tracks",
+        "gen2act" => "Gen2Act",
+        other => other,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_matches_known_values() {
+        // 8 of 10: the textbook interval is [0.490, 0.943].
+        let (lo, hi) = wilson(8, 10);
+        assert!((lo - 0.4902).abs() < 1e-3 && (hi - 0.9433).abs() < 1e-3, "{lo} {hi}");
+        let (lo, hi) = wilson(0, 5);
+        assert!(lo == 0.0 && (hi - 0.4345).abs() < 1e-3, "{hi}");
+        assert_eq!(wilson(0, 0), (0.0, 1.0));
+    }
+}

@@ -1,0 +1,332 @@
+//! The `train` task kind, and the bridge from dataset artifacts to the trainer's demos.
+//!
+//! A `train` stage takes a `dataset` stage as input. It reads the dataset manifest, fetches
+//! each pair and its robot episode by artifact id (lazily, in parallel), decodes them into
+//! [`trainer::Demo`]s at the configuration's image size, and trains. It checkpoints through
+//! the lease every `checkpoint_every` steps; an attempt that starts with a checkpoint (its
+//! worker was lost) continues from it. Outputs: the final checkpoint `policy.g2ackpt` and
+//! `train.json` (the loss curve and what was trained on).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use protocol::ArtifactId;
+use rayon::prelude::*;
+use serde::Serialize;
+use sim_workers::datagen::{MANIFEST_VERSION, Manifest, PairRecord};
+use sim_workers::pair::Pair;
+use sim_workers::{Episode, Suite};
+use telemetry::prometheus::{GaugeVec, Histogram, HistogramOpts, Opts};
+use trainer::{Demo, Image, MixtureComponent, Observer, StepReport, TrackSet, TrainRun, TrainSet, TrainerConfig};
+
+use crate::{Executor, TaskContext, WorkerMetrics};
+
+/// Splits a `train` stage reads from its dataset unless it names others: the robot demos
+/// of the seen tasks and the teleop set.
+pub const DEFAULT_SPLITS: &[&str] = &["train", "teleop"];
+
+fn tracks(t: &sim_workers::Tracks, width: u32, height: u32) -> TrackSet {
+    let (w, h) = (width.max(1) as f32, height.max(1) as f32);
+    TrackSet {
+        frames: t.frames,
+        points: t.points,
+        xy: t.xy.iter().map(|p| [p[0] / w, p[1] / h]).collect(),
+        visible: t.visible.clone(),
+    }
+}
+
+fn resize(f: &sim_workers::Frame, size: usize) -> Result<Image, String> {
+    Image::resized(f.width as usize, f.height as usize, &f.rgb, size).map_err(|e| e.to_string())
+}
+
+/// One demo from a recorded episode and its pair, images at `size`.
+pub fn demo_of(episode: &Episode, pair: &Pair, size: usize) -> Result<Demo, String> {
+    let frames = episode.frames.iter().map(|f| resize(f, size)).collect::<Result<Vec<_>, _>>()?;
+    let video = pair.frames.iter().map(|f| resize(f, size)).collect::<Result<Vec<_>, _>>()?;
+    let (vw, vh) = pair.frames.first().map_or((1, 1), |f| (f.width, f.height));
+    Ok(Demo {
+        source: episode.info.operator.clone(),
+        instruction: episode.info.scene.instruction.clone(),
+        frames,
+        actions: episode.token_array(),
+        gripper: episode.actions.iter().map(|a| a.gripper_closed).collect(),
+        terminate: episode.actions.iter().map(|a| a.terminate).collect(),
+        video,
+        tau_g: tracks(&pair.tau_g.tracks, vw, vh),
+        tau_r: tracks(&pair.tau_r.tracks, episode.info.width, episode.info.height),
+    })
+}
+
+/// The words of the suite's instructions, colours and object types (and of the demos'
+/// instructions): the language baseline's vocabulary.
+pub fn vocabulary(suite: &Suite, demos: &[Demo]) -> Vec<String> {
+    let mut words: Vec<String> = suite
+        .tasks
+        .iter()
+        .flat_map(|t| trainer::data::words(&t.instruction.replace("{object}", " ")).collect::<Vec<_>>())
+        .chain(
+            suite.colors.keys().chain(suite.objects.keys()).flat_map(|w| trainer::data::words(w).collect::<Vec<_>>()),
+        )
+        .chain(demos.iter().flat_map(|d| trainer::data::words(&d.instruction).collect::<Vec<_>>()))
+        .collect();
+    words.sort();
+    words.dedup();
+    words
+}
+
+/// Where a manifest line's episode and pair files are (a local dataset folder, or the
+/// artifacts fetched into the worker's cache).
+pub type PairFiles<'a> = dyn Fn(&PairRecord) -> Result<(PathBuf, PathBuf), String> + Sync + 'a;
+
+/// Decodes the manifest's pairs of `splits` into a training set; `files` gives the episode
+/// and pair file of a record.
+pub fn load_set(
+    suite: &Suite,
+    manifest: &Manifest,
+    splits: &[String],
+    size: usize,
+    identity: String,
+    files: &PairFiles<'_>,
+) -> Result<TrainSet, String> {
+    if manifest.version != MANIFEST_VERSION {
+        return Err(format!("dataset manifest version {} is not {MANIFEST_VERSION}", manifest.version));
+    }
+    let records: Vec<&PairRecord> = manifest.pairs.iter().filter(|p| splits.contains(&p.split)).collect();
+    if records.is_empty() {
+        let mut have: Vec<&str> = manifest.pairs.iter().map(|p| p.split.as_str()).collect();
+        have.sort_unstable();
+        have.dedup();
+        return Err(format!(
+            "the dataset has no pairs of splits {}; it has {}",
+            splits.join(", "),
+            if have.is_empty() { "none".to_string() } else { have.join(", ") }
+        ));
+    }
+    let loaded: Vec<(Demo, protocol::ActionSpace)> = records
+        .par_iter()
+        .map(|rec| {
+            let (ep, pr) = files(rec)?;
+            let episode = Episode::read(&ep).map_err(|e| format!("episode of {} seed {}: {e}", rec.task, rec.seed))?;
+            let pair = Pair::read(&pr).map_err(|e| format!("pair of {} seed {}: {e}", rec.task, rec.seed))?;
+            Ok((demo_of(&episode, &pair, size)?, episode.info.action_space.clone()))
+        })
+        .collect::<Result<_, String>>()?;
+    let space = loaded[0].1.clone();
+    if loaded.iter().any(|(_, s)| *s != space) {
+        return Err("the dataset's episodes use different action spaces; record them with one suite".into());
+    }
+    let demos: Vec<Demo> = loaded.into_iter().map(|(d, _)| d).collect();
+    let vocabulary = vocabulary(suite, &demos);
+    Ok(TrainSet { demos, action_space: space, vocabulary, identity })
+}
+
+/// The training settings of a stage: a named configuration (or a file), with any of
+/// `steps`, `batch`, `checkpoint_every`, `seed`, `lr` overridden by stage parameters.
+pub fn stage_config(ctx: &TaskContext) -> Result<TrainerConfig, String> {
+    let mut cfg = TrainerConfig::named_or_file(ctx.param_str("config", "tiny")?).map_err(|e| e.to_string())?;
+    let p = &ctx.lease.stage.params;
+    if p.contains_key("steps") {
+        cfg.train.steps = ctx.param_u64("steps", cfg.train.steps)?;
+    }
+    if p.contains_key("batch") {
+        cfg.train.batch = ctx.param_u64("batch", cfg.train.batch as u64)? as usize;
+    }
+    if p.contains_key("checkpoint_every") {
+        cfg.train.checkpoint_every = ctx.param_u64("checkpoint_every", cfg.train.checkpoint_every)?;
+    }
+    if p.contains_key("seed") {
+        cfg.train.seed = ctx.param_u64("seed", cfg.train.seed)?;
+    }
+    if p.contains_key("lr") {
+        cfg.train.lr = ctx.param_f64("lr", cfg.train.lr)?;
+    }
+    cfg.validate().map_err(|e| format!("stage `{}`: {e}", ctx.lease.stage.name))?;
+    Ok(cfg)
+}
+
+/// The stage's `mixture` parameter: `[{ source = "expert", weight = 1.0 }, ...]`.
+pub fn stage_mixture(ctx: &TaskContext) -> Result<Vec<MixtureComponent>, String> {
+    match ctx.lease.stage.params.get("mixture") {
+        None => Ok(Vec::new()),
+        Some(v) => v.clone().try_into().map_err(|e| {
+            format!(
+                "stage `{}`: `mixture` must be a list of {{ source = \"...\", weight = ... }}: {e}",
+                ctx.lease.stage.name
+            )
+        }),
+    }
+}
+
+/// The trainer's metrics in the worker's registry, labelled by task.
+#[derive(Clone)]
+pub struct TrainMetrics {
+    step: GaugeVec,
+    loss: GaugeVec,
+    samples: GaugeVec,
+    checkpoint_seconds: Histogram,
+}
+
+impl TrainMetrics {
+    /// Registers them.
+    pub fn new(m: &WorkerMetrics) -> Self {
+        let r = &m.registry;
+        TrainMetrics {
+            step: telemetry::register(
+                r,
+                GaugeVec::new(Opts::new("g2a_train_step", "Optimizer steps done by a training task"), &["task"]),
+            ),
+            loss: telemetry::register(
+                r,
+                GaugeVec::new(
+                    Opts::new("g2a_train_loss", "Latest training loss of a task, by kind (bc, track)"),
+                    &["task", "kind"],
+                ),
+            ),
+            samples: telemetry::register(
+                r,
+                GaugeVec::new(Opts::new("g2a_train_samples_per_second", "Training samples per second"), &["task"]),
+            ),
+            checkpoint_seconds: telemetry::register(
+                r,
+                Histogram::with_opts(
+                    HistogramOpts::new("g2a_train_checkpoint_seconds", "Seconds to write and upload a checkpoint")
+                        .buckets(telemetry::TASK_SECONDS_BUCKETS.to_vec()),
+                ),
+            ),
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct TrainRecord<'a> {
+    format: &'static str,
+    config: &'a TrainerConfig,
+    variant: &'a str,
+    mixture: &'a [MixtureComponent],
+    dataset: &'a str,
+    demos: usize,
+    splits: &'a [String],
+    history: &'a [trainer::LossPoint],
+}
+
+struct TaskObserver<'a> {
+    ctx: &'a TaskContext<'a>,
+    metrics: &'a TrainMetrics,
+    task: String,
+    last_progress: Instant,
+}
+
+impl Observer for TaskObserver<'_> {
+    fn step(&mut self, r: &StepReport) -> bool {
+        self.metrics.step.with_label_values(&[&self.task]).set(r.step as f64);
+        self.metrics.loss.with_label_values(&[&self.task, "bc"]).set(f64::from(r.bc));
+        self.metrics.loss.with_label_values(&[&self.task, "track"]).set(f64::from(r.track));
+        self.metrics.samples.with_label_values(&[&self.task]).set(r.samples_per_s);
+        if self.last_progress.elapsed().as_millis() >= 500 || r.step == r.steps {
+            self.last_progress = Instant::now();
+            self.ctx.progress(
+                r.step as f64 / r.steps as f64,
+                &format!(
+                    "step {}/{} bc {:.4} track {:.4} lr {:.2e} {:.1} samples/s",
+                    r.step, r.steps, r.bc, r.track, r.lr, r.samples_per_s
+                ),
+            );
+        }
+        true
+    }
+
+    fn checkpoint(&mut self, path: &Path, _step: u64) -> Result<(), String> {
+        let began = Instant::now();
+        let r = self.ctx.checkpoint(path);
+        self.metrics.checkpoint_seconds.observe(began.elapsed().as_secs_f64());
+        r
+    }
+}
+
+/// `train`: trains one policy variant on a dataset stage's pairs.
+pub struct Train {
+    suite: Suite,
+    metrics: TrainMetrics,
+}
+
+impl Train {
+    /// With the task suite.
+    pub fn new(suite: Suite, metrics: TrainMetrics) -> Self {
+        Train { suite, metrics }
+    }
+}
+
+impl Executor for Train {
+    fn kind(&self) -> &str {
+        "train"
+    }
+
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+        let cfg = stage_config(ctx)?;
+        let variant = ctx.param_str("variant", "gen2act")?.to_string();
+        trainer::Variant::named(&variant).map_err(|e| e.to_string())?;
+        let mixture = stage_mixture(ctx)?;
+        let splits = if ctx.lease.stage.params.contains_key("splits") {
+            ctx.param_strings("splits")?
+        } else {
+            DEFAULT_SPLITS.iter().map(|s| s.to_string()).collect()
+        };
+        let group = ctx
+            .lease
+            .input_groups
+            .iter()
+            .find(|g| g.kind == "dataset")
+            .ok_or_else(|| format!("stage `{}` needs a `dataset` stage among its inputs", ctx.lease.stage.name))?;
+        let manifest_id = group
+            .outputs
+            .last()
+            .ok_or_else(|| format!("dataset task {}/{} produced nothing", group.stage, group.shard))?;
+        let manifest_path = ctx.fetch(manifest_id)?;
+        let manifest: Manifest = serde_json::from_slice(
+            &std::fs::read(&manifest_path).map_err(|e| format!("reading {}: {e}", manifest_path.display()))?,
+        )
+        .map_err(|e| format!("the output of {}/{} is not a dataset manifest: {e}", group.stage, group.shard))?;
+        ctx.progress(0.0, &format!("fetching and decoding {} pairs", manifest.pairs.len()));
+        let id = |s: &str, what: &str| -> Result<ArtifactId, String> {
+            ArtifactId::try_from(s.to_string()).map_err(|e| format!("the manifest's {what}: {e}"))
+        };
+        let files = |rec: &PairRecord| -> Result<(PathBuf, PathBuf), String> {
+            Ok((ctx.fetch(&id(&rec.episode, "episode")?)?, ctx.fetch(&id(&rec.pair, "pair")?)?))
+        };
+        let set = load_set(&self.suite, &manifest, &splits, cfg.model.image, manifest_id.to_string(), &files)?;
+        if let Some(r) = &ctx.resume {
+            let step = trainer::Checkpoint::read(r, false).map(|c| c.meta.step).unwrap_or(0);
+            ctx.progress(0.0, &format!("resuming from the checkpoint of step {step}"));
+        }
+        let out_dir = ctx.workdir.join("checkpoints");
+        let run = TrainRun {
+            config: &cfg,
+            variant: &variant,
+            mixture: &mixture,
+            set: &set,
+            out_dir: &out_dir,
+            resume: ctx.resume.as_deref(),
+        };
+        let mut obs = TaskObserver {
+            ctx,
+            metrics: &self.metrics,
+            task: ctx.lease.task.to_string(),
+            last_progress: Instant::now(),
+        };
+        let summary = trainer::train(&run, &mut obs).map_err(|e| e.to_string())?;
+        let policy = ctx.workdir.join("policy.g2ackpt");
+        std::fs::copy(&summary.checkpoint, &policy).map_err(|e| format!("copying the final checkpoint: {e}"))?;
+        let record = TrainRecord {
+            format: "gen2act.train",
+            config: &cfg,
+            variant: &variant,
+            mixture: &mixture,
+            dataset: &set.identity,
+            demos: set.demos.len(),
+            splits: &splits,
+            history: &summary.history,
+        };
+        let text = serde_json::to_vec_pretty(&record).map_err(|e| e.to_string())?;
+        Ok(vec![policy, ctx.output("train.json", &text)?])
+    }
+}
