@@ -4,7 +4,7 @@ CARGO_TARGET_DIR ?= $(HOME)/.cache/gen2act/target
 export CARGO_TARGET_DIR
 CARGO ?= cargo
 
-.PHONY: setup build demo test lint bench
+.PHONY: setup build run demo test lint bench
 
 setup:
 	@scripts/setup.sh
@@ -12,7 +12,11 @@ setup:
 build: setup
 	$(CARGO) build --release --bin g2a
 
-## The main job: record demonstrations of every task and write previews (out/demo).
+## The main job: the whole pipeline on a local cluster, then the report (out/run).
+run: build
+	$(CARGO_TARGET_DIR)/release/g2a run examples/tabletop.toml --out out/run
+
+## The simulator's showcase: record demonstrations of every task and write previews (out/demo).
 demo: build
 	$(CARGO_TARGET_DIR)/release/g2a demo --out out/demo
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One-time (idempotent) setup of what cargo cannot fetch: the MuJoCo shared library from
-# the official PyPI wheel, the Mesa EGL libraries for headless rendering, and Prometheus
-# for the dashboards test.
+# the official PyPI wheel, the Mesa EGL libraries for headless rendering, and Prometheus and
+# Chromium for the dashboards tests.
 # Nothing is downloaded from anywhere but PyPI and Debian's package archive.
 set -euo pipefail
 
@@ -63,19 +63,21 @@ else
   fi
 fi
 
-# --- Prometheus (the dashboards test runs a real one) ----------------------------------
-if command -v prometheus >/dev/null; then
-  say "Prometheus present ($(prometheus --version 2>&1 | head -n 1))"
-else
-  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
-    say "installing prometheus from Debian (the server binary only; no service is started)"
-    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends prometheus >/dev/null \
-      || fail "apt-get could not install prometheus"
-    # Debian's package may start a service; the tests run their own on a free port.
-    (command -v systemctl >/dev/null && systemctl stop prometheus 2>/dev/null) || true
+# --- Prometheus and Chromium (the dashboards tests run a real server and a real browser) --
+# Debian's packages; no service is left running (the tests start their own on free ports).
+need_tool() { # command package why
+  if command -v "$1" >/dev/null; then
+    say "$1 present"
+  elif [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    say "installing $2 from Debian ($3)"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "$2" >/dev/null \
+      || fail "apt-get could not install $2"
+    (command -v systemctl >/dev/null && systemctl stop "$2" 2>/dev/null) || true
   else
-    fail "the dashboards test needs Prometheus; run: sudo apt-get install prometheus"
+    fail "$3 needs $1; run: sudo apt-get install $2"
   fi
-fi
+}
+need_tool prometheus prometheus "the Prometheus test in tests/dashboards.rs"
+need_tool chromium chromium "the browser test of the web dashboard in tests/web_dashboard.rs"
 
 say "done"

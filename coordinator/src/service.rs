@@ -601,10 +601,81 @@ impl Service {
     }
 }
 
+/// The web dashboard's files, compiled in: it loads nothing from anywhere else.
+const DASHBOARD_HTML: &str = include_str!("../../dashboards/web/index.html");
+const DASHBOARD_JS: &str = include_str!("../../dashboards/web/app.js");
+const DASHBOARD_CSS: &str = include_str!("../../dashboards/web/style.css");
+
+/// The largest artifact `/api/json/{id}` serves (records and manifests, not episodes).
+const JSON_LIMIT: u64 = 16 << 20;
+
+impl Shared {
+    /// Pipelines with their specs (the stage DAG) for the dashboard.
+    fn pipelines_json(&self) -> serde_json::Value {
+        let Ok(core) = self.core.lock() else { return serde_json::Value::Null };
+        let list: Vec<serde_json::Value> = core
+            .sched
+            .state()
+            .pipelines
+            .iter()
+            .map(
+                |(name, p)| serde_json::json!({"name": name, "revision": p.revision, "order": p.order, "spec": p.spec}),
+            )
+            .collect();
+        serde_json::Value::Array(list)
+    }
+
+    /// Artifacts made by tasks of `kind`, with their producing task.
+    fn outputs_json(&self, kind: &str) -> serde_json::Value {
+        let Ok(list) = self.blobs.list() else { return serde_json::Value::Null };
+        let Ok(core) = self.core.lock() else { return serde_json::Value::Null };
+        let out: Vec<serde_json::Value> = list
+            .into_iter()
+            .filter_map(|(id, size)| {
+                let l = core.store.lineage(&id).ok().flatten()?;
+                (l.kind == kind)
+                    .then(|| serde_json::json!({"id": id, "task": l.task, "size_bytes": size, "at_ms": l.at_ms}))
+            })
+            .collect();
+        serde_json::Value::Array(out)
+    }
+
+    /// A small JSON artifact's bytes (refused for other artifacts).
+    fn json_artifact(&self, id: &str) -> Result<Vec<u8>, (axum::http::StatusCode, String)> {
+        use axum::http::StatusCode;
+        let id = protocol::ArtifactId::try_from(id.to_string()).map_err(|e| (StatusCode::BAD_REQUEST, e))?;
+        let path = self.blobs.path_of(&id);
+        let size = std::fs::metadata(&path).map_err(|_| (StatusCode::NOT_FOUND, format!("no artifact {id}")))?.len();
+        if size > JSON_LIMIT {
+            return Err((
+                StatusCode::PAYLOAD_TOO_LARGE,
+                format!("artifact {id} is {size} bytes; this endpoint serves JSON records"),
+            ));
+        }
+        let bytes = std::fs::read(&path).map_err(|e| (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+        if serde_json::from_slice::<serde::de::IgnoredAny>(&bytes).is_err() {
+            return Err((StatusCode::UNSUPPORTED_MEDIA_TYPE, format!("artifact {id} is not JSON")));
+        }
+        Ok(bytes)
+    }
+}
+
+fn asset(
+    content_type: &'static str,
+    body: &'static str,
+) -> ([(axum::http::header::HeaderName, &'static str); 2], &'static str) {
+    ([(axum::http::header::CONTENT_TYPE, content_type), (axum::http::header::CACHE_CONTROL, "no-cache")], body)
+}
+
 fn http_routes(shared: Arc<Shared>) -> axum::Router {
+    use axum::extract::{Path, Query};
     use axum::routing::get;
-    let (m, sd, st) = (shared.clone(), shared.clone(), shared);
+    let (m, sd, st, wk, pl, out, js) =
+        (shared.clone(), shared.clone(), shared.clone(), shared.clone(), shared.clone(), shared.clone(), shared);
     axum::Router::new()
+        .route("/", get(|| async { asset("text/html; charset=utf-8", DASHBOARD_HTML) }))
+        .route("/assets/app.js", get(|| async { asset("text/javascript; charset=utf-8", DASHBOARD_JS) }))
+        .route("/assets/style.css", get(|| async { asset("text/css; charset=utf-8", DASHBOARD_CSS) }))
         .route(
             "/metrics",
             get(move || {
@@ -629,6 +700,36 @@ fn http_routes(shared: Arc<Shared>) -> axum::Router {
             get(move || {
                 let st = st.clone();
                 async move { axum::Json(st.status(None)) }
+            }),
+        )
+        .route(
+            "/api/workers",
+            get(move || {
+                let wk = wk.clone();
+                async move { axum::Json(wk.workers()) }
+            }),
+        )
+        .route(
+            "/api/pipelines",
+            get(move || {
+                let pl = pl.clone();
+                async move { axum::Json(pl.pipelines_json()) }
+            }),
+        )
+        .route(
+            "/api/outputs",
+            get(move |Query(q): Query<std::collections::BTreeMap<String, String>>| {
+                let out = out.clone();
+                async move { axum::Json(out.outputs_json(q.get("kind").map_or("", String::as_str))) }
+            }),
+        )
+        .route(
+            "/api/json/{id}",
+            get(move |Path(id): Path<String>| {
+                let js = js.clone();
+                async move {
+                    js.json_artifact(&id).map(|b| ([(axum::http::header::CONTENT_TYPE, "application/json")], b))
+                }
             }),
         )
 }

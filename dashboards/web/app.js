@@ -1,0 +1,219 @@
+// The coordinator's read-only dashboard: polls its JSON API once a second and redraws.
+// Plain JavaScript, no framework, nothing loaded from outside the coordinator.
+"use strict";
+
+const LEVELS = ["MG", "G", "OTG", "MTG"];
+const ORDER = ["rt1", "rt1-gc", "vid2robot", "gen2act-notrack", "gen2act"];
+const cache = new Map(); // artifact id -> parsed JSON (artifacts never change)
+
+const el = (tag, attrs = {}, ...kids) => {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) {
+    if (k === "class") e.className = v; else e.setAttribute(k, v);
+  }
+  for (const k of kids) e.append(k instanceof Node ? k : document.createTextNode(String(k)));
+  return e;
+};
+const svgEl = (tag, attrs = {}) => {
+  const e = document.createElementNS("http://www.w3.org/2000/svg", tag);
+  for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
+  return e;
+};
+const taskName = (t) => `${t.pipeline}@${t.revision}/${t.stage}/${t.shard}`;
+
+async function get(path) {
+  const r = await fetch(path, { cache: "no-store" });
+  if (!r.ok) throw new Error(`${path}: ${r.status}`);
+  return r.json();
+}
+
+async function artifact(id) {
+  if (cache.has(id)) return cache.get(id);
+  const r = await fetch(`/api/json/${id}`);
+  const v = r.ok ? await r.json() : null; // not JSON (a checkpoint): remembered as null
+  cache.set(id, v);
+  return v;
+}
+
+function wilson(s, n) {
+  if (n === 0) return [0, 1];
+  const z = 1.959963984540054, p = s / n, d = 1 + (z * z) / n;
+  const c = (p + (z * z) / (2 * n)) / d;
+  const h = (z * Math.sqrt((p * (1 - p)) / n + (z * z) / (4 * n * n))) / d;
+  return [Math.max(0, c - h), Math.min(1, c + h)];
+}
+
+function bar(fraction) {
+  const b = el("span", { class: "bar" }, el("span"));
+  b.firstChild.style.width = `${Math.round(100 * Math.max(0, Math.min(1, fraction)))}%`;
+  return b;
+}
+
+function dag(p, tasks) {
+  const stages = p.spec.stages;
+  const depth = {};
+  for (const name of p.order) {
+    const s = stages.find((x) => x.name === name);
+    depth[name] = s && s.inputs.length ? 1 + Math.max(...s.inputs.map((i) => depth[i] ?? 0)) : 0;
+  }
+  const cols = {};
+  for (const s of stages) (cols[depth[s.name]] ??= []).push(s);
+  const W = 170, H = 46, GX = 40, GY = 14;
+  const ncol = Object.keys(cols).length;
+  const nrow = Math.max(...Object.values(cols).map((c) => c.length));
+  const svg = svgEl("svg", { width: ncol * (W + GX), height: nrow * (H + GY) + 10, class: "dag" });
+  const pos = {};
+  for (const [c, list] of Object.entries(cols)) {
+    list.forEach((s, r) => (pos[s.name] = [c * (W + GX) + 5, r * (H + GY) + 5]));
+  }
+  for (const s of stages) {
+    for (const i of s.inputs) {
+      const [x1, y1] = pos[i], [x2, y2] = pos[s.name];
+      svg.append(svgEl("line", { x1: x1 + W, y1: y1 + H / 2, x2, y2: y2 + H / 2, stroke: "#9aa3b2" }));
+    }
+  }
+  for (const s of stages) {
+    const mine = tasks.filter((t) => t.task.stage === s.name);
+    const done = mine.filter((t) => t.state === "completed").length;
+    const failed = mine.filter((t) => t.state === "failed").length;
+    const [x, y] = pos[s.name];
+    const fill = failed ? "#f9d7d4" : done === mine.length && mine.length ? "#d8f2e2" : "#eef3fb";
+    svg.append(svgEl("rect", { x, y, width: W, height: H, rx: 5, fill, stroke: "#7d8797" }));
+    const t1 = svgEl("text", { x: x + 8, y: y + 18, "font-size": 12, "font-weight": 600 });
+    t1.textContent = `${s.name} (${s.kind})`;
+    const t2 = svgEl("text", { x: x + 8, y: y + 35, "font-size": 11, fill: "#455" });
+    t2.textContent = `${done}/${mine.length} done${failed ? `, ${failed} failed` : ""}`;
+    svg.append(t1, t2);
+  }
+  return svg;
+}
+
+function renderPipelines(status, pipelines) {
+  const box = document.getElementById("pipelines");
+  if (!status.pipelines.length) return;
+  box.replaceChildren();
+  for (const p of status.pipelines) {
+    const spec = pipelines.find((x) => x.name === p.name);
+    const counts = Object.entries(p.counts).map(([k, v]) => `${v} ${k}`).join(", ");
+    box.append(el("h3", {}, `${p.name} (revision ${p.revision}): ${counts}`));
+    if (p.waiting.length) box.append(el("p", { class: "muted" }, `waiting: ${p.waiting.join("; ")}`));
+    if (spec) box.append(dag(spec, p.tasks));
+  }
+}
+
+function renderTasks(status) {
+  const body = document.querySelector("#tasks tbody");
+  body.replaceChildren();
+  for (const p of status.pipelines) {
+    for (const t of p.tasks) {
+      const progress = t.state === "completed" ? 1 : t.progress ?? 0;
+      body.append(
+        el("tr", { "data-state": t.state },
+          el("td", {}, taskName(t.task)),
+          el("td", {}, el("span", { class: `state ${t.state}` }, t.state + (t.cached ? " (cache)" : ""))),
+          el("td", {}, t.attempt),
+          el("td", {}, t.worker ?? ""),
+          el("td", {}, bar(progress)),
+          el("td", { class: "error" }, t.error ?? "")));
+    }
+  }
+}
+
+function renderWorkers(workers) {
+  const body = document.querySelector("#workers tbody");
+  body.replaceChildren();
+  for (const w of workers ?? []) {
+    const i = w.info;
+    body.append(el("tr", {},
+      el("td", {}, i.worker), el("td", {}, i.capabilities.join(", ")), el("td", {}, i.slots),
+      el("td", {}, `${w.leases} of ${i.slots}`), el("td", {}, i.kinds.join(", ")),
+      el("td", {}, i.version), el("td", {}, i.metrics_addr ?? "")));
+  }
+}
+
+function curve(name, history) {
+  const W = 360, H = 160, P = 30;
+  const svg = svgEl("svg", { width: W, height: H });
+  const steps = history.map((h) => h.step);
+  const maxStep = Math.max(...steps, 1);
+  const maxLoss = Math.max(...history.map((h) => Math.max(h.bc, h.track)), 1e-6);
+  const line = (key, dash) => {
+    const pts = history.map((h) => `${P + ((W - P - 5) * h.step) / maxStep},${H - P - ((H - P - 10) * h[key]) / maxLoss}`);
+    svg.append(svgEl("polyline", { points: pts.join(" "), fill: "none", stroke: "#2f6fd6", "stroke-dasharray": dash }));
+  };
+  svg.append(svgEl("rect", { x: P, y: 5, width: W - P - 5, height: H - P - 5, fill: "#fafbfc", stroke: "#dde1e8" }));
+  line("bc", "");
+  if (history.some((h) => h.track > 0)) line("track", "4 3");
+  const label = svgEl("text", { x: P, y: H - 8, "font-size": 11 });
+  const last = history[history.length - 1];
+  label.textContent = `${name}: ${last.step} steps, bc ${last.bc.toFixed(3)}, track ${last.track.toFixed(3)}`;
+  svg.append(label);
+  return el("div", { class: "curve" }, svg);
+}
+
+async function renderCurves() {
+  const outs = await get("/api/outputs?kind=train");
+  const box = document.getElementById("curves");
+  const runs = [];
+  for (const o of outs) {
+    const v = await artifact(o.id);
+    if (v && v.format === "gen2act.train" && v.history.length) runs.push([taskName(o.task), v]);
+  }
+  if (!runs.length) return;
+  runs.sort((a, b) => a[0].localeCompare(b[0]));
+  box.replaceChildren(...runs.map(([name, v]) => curve(`${name} (${v.variant})`, v.history)));
+}
+
+async function renderSuccess() {
+  const outs = await get("/api/outputs?kind=eval");
+  const shards = [];
+  for (const o of outs) {
+    const v = await artifact(o.id);
+    if (v && v.format === "gen2act.eval") shards.push(v);
+  }
+  if (!shards.length) return;
+  const policies = new Map();
+  for (const s of shards) for (const p of s.policies) policies.set(p.policy, p);
+  const rows = [...policies.values()].sort((a, b) => {
+    const ra = ORDER.indexOf(a.variant), rb = ORDER.indexOf(b.variant);
+    return (ra < 0 ? 99 : ra) - (rb < 0 ? 99 : rb) || a.policy.localeCompare(b.policy);
+  });
+  const table = el("table", { id: "success-table" },
+    el("thead", {}, el("tr", {}, el("th", {}, "policy"), ...LEVELS.map((l) => el("th", {}, l)), el("th", {}, "episodes"))));
+  const body = el("tbody");
+  for (const p of rows) {
+    const cells = LEVELS.map((l) => {
+      const eps = shards.flatMap((s) => s.episodes).filter((e) => e.policy === p.policy && e.level === l);
+      if (!eps.length) return el("td", {}, "-");
+      const s = eps.filter((e) => e.success).length;
+      const [lo, hi] = wilson(s, eps.length);
+      return el("td", {}, `${s}/${eps.length} (${Math.round((100 * s) / eps.length)}% [${Math.round(100 * lo)}, ${Math.round(100 * hi)}])`);
+    });
+    const n = shards.flatMap((s) => s.episodes).filter((e) => e.policy === p.policy).length;
+    body.append(el("tr", { "data-policy": p.policy }, el("td", {}, `${p.policy} (${p.variant})`), ...cells, el("td", {}, n)));
+  }
+  table.append(body);
+  document.getElementById("success").replaceChildren(table,
+    el("p", { class: "muted" }, `${shards.length} eval shard(s); generator ${[...new Set(shards.map((s) => s.generator))].join(", ")}`));
+}
+
+async function tick() {
+  const live = document.getElementById("live");
+  try {
+    const [status, pipelines, workers] = await Promise.all([get("/api/status"), get("/api/pipelines"), get("/api/workers")]);
+    renderPipelines(status, pipelines);
+    renderTasks(status);
+    renderWorkers(workers);
+    await renderCurves();
+    await renderSuccess();
+    live.textContent = "live";
+    live.className = "live ok";
+    document.getElementById("updated").textContent = `updated ${new Date().toLocaleTimeString()}`;
+  } catch (e) {
+    live.textContent = `coordinator unreachable (${e.message})`;
+    live.className = "live down";
+  }
+}
+
+tick();
+setInterval(tick, 1000);

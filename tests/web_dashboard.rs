@@ -1,0 +1,132 @@
+//! The coordinator's web dashboard in a real browser: headless Chromium (Debian's
+//! `chromium`, installed by `scripts/setup.sh`) loads the page from a live coordinator running
+//! a small pipeline (a dataset, a training run, an evaluation), sees tasks waiting and then
+//! completed, the training curve drawn and the success table filled, and saves a screenshot.
+//! The page loads nothing from outside the coordinator.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+mod common;
+
+use common::{Cluster, http_get};
+
+const PIPELINE: &str = r#"
+name = "web"
+[[stages]]
+name = "robot"
+kind = "collect"
+requires = ["sim", "render"]
+[stages.params]
+split = "train"
+tasks = ["push_block"]
+episodes = 2
+size = 64
+[[stages]]
+name = "generate"
+kind = "generate"
+inputs = ["robot"]
+requires = ["sim", "render"]
+[stages.params]
+frames = 8
+queries = 16
+[[stages]]
+name = "dataset"
+kind = "dataset"
+inputs = ["generate"]
+[[stages]]
+name = "gen2act"
+kind = "train"
+inputs = ["dataset"]
+requires = ["train"]
+[stages.params]
+steps = 6
+batch = 2
+checkpoint_every = 3
+[[stages]]
+name = "eval"
+kind = "eval"
+inputs = ["gen2act"]
+requires = ["sim", "render"]
+[stages.params]
+levels = ["MG"]
+tasks = ["push_block"]
+episodes = 1
+size = 64
+frames = 8
+"#;
+
+/// The page's DOM after its scripts ran for `budget_ms` of virtual time.
+fn dump_dom(url: &str, profile: &Path, extra: &[&str]) -> String {
+    let o = Command::new("chromium")
+        .args(["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"])
+        .args(["--disable-component-update", "--no-first-run", "--virtual-time-budget=4000"])
+        .arg(format!("--user-data-dir={}", profile.display()))
+        .args(extra)
+        .arg(url)
+        .output()
+        .expect("the `chromium` binary (Debian's chromium package; scripts/setup.sh installs it)");
+    assert!(o.status.success(), "chromium failed: {}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+#[test]
+fn the_dashboard_shows_tasks_complete_curves_and_the_success_table_in_a_browser() {
+    let mut c = Cluster::new("web");
+    c.add_worker("sim", "sim,render,train");
+    let base = format!("http://127.0.0.1:{}/", c.http_port);
+    let profile = tempfile::tempdir().expect("profile");
+
+    // The page and its assets come from the coordinator, and nothing else is referenced.
+    let (status, html) = http_get(&format!("127.0.0.1:{}", c.http_port), "/");
+    assert!(status.contains("200"), "{status}");
+    let loads_external = |text: &str| {
+        ["src=\"http", "href=\"http", "src=\"//", "href=\"//", "url(http", "fetch(\"http", "import \"http", "@import"]
+            .iter()
+            .any(|p| text.contains(p))
+    };
+    assert!(!loads_external(&html), "the page must not load external resources");
+    for asset in ["/assets/app.js", "/assets/style.css"] {
+        let (status, body) = http_get(&format!("127.0.0.1:{}", c.http_port), asset);
+        assert!(status.contains("200") && !body.is_empty(), "{asset}: {status}");
+        assert!(!loads_external(&body), "{asset} loads an external resource");
+    }
+
+    let t = Instant::now();
+    while !http_get(&format!("127.0.0.1:{}", c.http_port), "/api/workers").1.contains("\"sim\"") {
+        assert!(t.elapsed() < Duration::from_secs(30), "the worker did not join");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    c.submit(PIPELINE);
+    // Early on, the browser sees the pipeline with tasks that are not completed yet.
+    let early = dump_dom(&base, profile.path(), &["--dump-dom"]);
+    assert!(early.contains("web (revision 1)"), "the pipeline is listed:\n{early}");
+    let pending = ["data-state=\"ready\"", "data-state=\"leased\"", "data-state=\"blocked\""];
+    assert!(pending.iter().any(|s| early.contains(s)), "tasks waiting or running early on:\n{early}");
+    assert!(early.contains("sim, render, train"), "the worker and its capabilities:\n{early}");
+
+    let counts = c.wait_done("web", 5, Duration::from_secs(300));
+    assert_eq!(counts.get("completed").copied(), Some(5), "{counts:?}");
+    // Then every task completed, the training curve drawn and the success table filled.
+    let t = Instant::now();
+    let late = loop {
+        let dom = dump_dom(&base, profile.path(), &["--dump-dom"]);
+        if dom.contains("success-table") && dom.contains("polyline") {
+            break dom;
+        }
+        assert!(t.elapsed() < Duration::from_secs(60), "the page did not fill in:\n{dom}");
+        std::thread::sleep(Duration::from_millis(500));
+    };
+    assert_eq!(late.matches("data-state=\"completed\"").count(), 5, "{late}");
+    assert!(!late.contains("data-state=\"leased\""), "{late}");
+    assert!(late.contains("data-policy=\"gen2act\"") && (late.contains("0/1") || late.contains("1/1")), "{late}");
+    assert!(late.contains("class=\"live ok\""), "the page reached the coordinator:\n{late}");
+
+    // A screenshot of the filled page (docs/dashboard.png is one of these).
+    let shot = Path::new(env!("CARGO_TARGET_TMPDIR")).join("dashboard.png");
+    let _ = std::fs::remove_file(&shot);
+    dump_dom(&base, profile.path(), &[&format!("--screenshot={}", shot.display()), "--window-size=1280,1700"]);
+    let png = std::fs::read(&shot).expect("the screenshot was written");
+    assert!(png.starts_with(b"\x89PNG") && png.len() > 20_000, "a real screenshot ({} bytes)", png.len());
+}
