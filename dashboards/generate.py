@@ -246,6 +246,7 @@ def workers():
         unit="Bps",
     )
     b.panel("Attempt duration on workers", quantiles("g2a_worker_task_duration_seconds", "kind"), unit="s")
+    b.panel("Policy inference latency (one action chunk)", quantiles("g2a_policy_inference_seconds", "worker"), unit="s")
     return b
 
 
@@ -265,6 +266,44 @@ def training():
     )
     b.panel("Optimizer steps", [(f"max by (task) (g2a_train_step{{{C}}})", "{{task}}")])
     b.panel("Checkpoint write + upload time", quantiles("g2a_train_checkpoint_seconds", "worker"), unit="s", w=24)
+    return b
+
+
+def evaluation():
+    b = Board("g2a-evaluation", "gen2act / Evaluation", "Success per policy and level with 95% Wilson bounds, and episode rate.")
+    s = f'sum by (policy, level) (g2a_eval_episodes_total{{{C}, outcome="success"}})'
+    n = f"sum by (policy, level) (g2a_eval_episodes_total{{{C}}})"
+    z2 = "3.8415"
+    p = f"({s} / {n})"
+    centre = f"(({p} + {z2} / (2 * {n})) / (1 + {z2} / {n}))"
+    half = f"(1.96 * sqrt({p} * (1 - {p}) / {n} + {z2} / (4 * {n} * {n})) / (1 + {z2} / {n}))"
+    b.panel(
+        "Success rate per policy and level",
+        [(p, "{{policy}} {{level}}")],
+        kind="bargauge",
+        w=12,
+        h=10,
+        unit="percentunit",
+    )
+    b.panel(
+        "Success rate with 95% Wilson interval",
+        [
+            (p, "{{policy}} {{level}} rate"),
+            (f"clamp_min({centre} - {half}, 0)", "{{policy}} {{level}} low"),
+            (f"clamp_max({centre} + {half}, 1)", "{{policy}} {{level}} high"),
+        ],
+        kind="table",
+        w=12,
+        h=10,
+        unit="percentunit",
+    )
+    b.panel(
+        "Episodes per hour",
+        [(f"3600 * sum by (policy) (rate(g2a_eval_episodes_total{{{C}}}[10m]))", "{{policy}}")],
+        w=12,
+    )
+    b.panel("Episodes so far", [(n, "{{policy}} {{level}}")], kind="table", w=12)
+    b.panel("Policy inference latency", quantiles("g2a_policy_inference_seconds", ""), unit="s", w=24)
     return b
 
 
@@ -294,7 +333,7 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     docs = ROOT / "docs"
     docs.mkdir(exist_ok=True)
-    for name, make in (("scheduler", scheduler), ("workers", workers), ("training", training)):
+    for name, make in (("scheduler", scheduler), ("workers", workers), ("training", training), ("evaluation", evaluation)):
         board = make().json()
         (out / f"{name}.json").write_text(json.dumps(board, indent=2) + "\n")
         (docs / f"grafana-{name}.svg").write_text(svg(board))

@@ -3,7 +3,8 @@
 //! and two workers on loopback, finds the workers through the coordinator's service
 //! discovery, and scrapes them; every Grafana dashboard imports as shipped (unique panel
 //! ids, the datasource and cluster variables, a grid that fits) and queries only metric
-//! names the code exports, in PromQL that Prometheus accepts.
+//! names the code exports, in PromQL that Prometheus accepts (and that returns data for the
+//! evaluation's Wilson bounds).
 
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -46,6 +47,17 @@ requires = ["train"]
 steps = 4
 batch = 2
 checkpoint_every = 2
+[[stages]]
+name = "eval"
+kind = "eval"
+inputs = ["policy"]
+requires = ["sim", "render"]
+[stages.params]
+levels = ["MG"]
+tasks = ["push_block"]
+episodes = 1
+size = 64
+frames = 8
 [[stages]]
 name = "noop"
 kind = "sleep"
@@ -118,8 +130,8 @@ fn prometheus_scrapes_the_cluster_and_every_dashboard_query_is_served() {
     c.add_worker("sim", "sim,render,train");
     c.add_worker("tester", "test");
     c.submit(PIPELINE);
-    let counts = c.wait_done("metrics", 8, Duration::from_secs(300));
-    assert_eq!(counts.get("completed").copied(), Some(8), "{counts:?}");
+    let counts = c.wait_done("metrics", 9, Duration::from_secs(300));
+    assert_eq!(counts.get("completed").copied(), Some(9), "{counts:?}");
     let coord = format!("127.0.0.1:{}", c.http_port);
 
     // Every metric name the coordinator and the workers export.
@@ -249,5 +261,5 @@ fn prometheus_scrapes_the_cluster_and_every_dashboard_query_is_served() {
             }
         }
     }
-    assert!(boards >= 3, "the scheduler, workers and training dashboards");
+    assert!(boards >= 4, "the scheduler, workers, training and evaluation dashboards");
 }

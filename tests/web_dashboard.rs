@@ -57,6 +57,17 @@ size = 64
 frames = 8
 "#;
 
+/// A plain HTTP/1.0 GET returning the raw response bytes.
+fn get_bytes(addr: &str, path: &str) -> Vec<u8> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(5))).expect("timeout");
+    write!(s, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").expect("write");
+    let mut out = Vec::new();
+    s.read_to_end(&mut out).expect("read");
+    out
+}
+
 /// The page's DOM after its scripts ran for `budget_ms` of virtual time.
 fn dump_dom(url: &str, profile: &Path, extra: &[&str]) -> String {
     let o = Command::new("chromium")
@@ -122,6 +133,15 @@ fn the_dashboard_shows_tasks_complete_curves_and_the_success_table_in_a_browser(
     assert!(!late.contains("data-state=\"leased\""), "{late}");
     assert!(late.contains("data-policy=\"gen2act\"") && (late.contains("0/1") || late.contains("1/1")), "{late}");
     assert!(late.contains("class=\"live ok\""), "the page reached the coordinator:\n{late}");
+    // The episode preview: the generated video beside the rollout, an animated PNG served by
+    // the coordinator.
+    let at = late.find("/api/image/").expect("an episode preview on the page");
+    let id: String = late[at + "/api/image/".len()..].chars().take_while(char::is_ascii_hexdigit).collect();
+    assert_eq!(id.len(), 64, "{late}");
+    let image = get_bytes(&format!("127.0.0.1:{}", c.http_port), &format!("/api/image/{id}"));
+    let body = image.windows(4).position(|w| w == b"\r\n\r\n").map(|i| &image[i + 4..]).unwrap_or(&[]);
+    assert!(image.starts_with(b"HTTP/1.1 200") || image.starts_with(b"HTTP/1.0 200"), "the preview is served");
+    assert!(body.starts_with(b"\x89PNG") && body.windows(4).any(|w| w == b"acTL"), "an animated PNG");
 
     // A screenshot of the filled page (docs/dashboard.png is one of these).
     let shot = Path::new(env!("CARGO_TARGET_TMPDIR")).join("dashboard.png");

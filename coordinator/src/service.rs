@@ -640,8 +640,8 @@ impl Shared {
         serde_json::Value::Array(out)
     }
 
-    /// A small JSON artifact's bytes (refused for other artifacts).
-    fn json_artifact(&self, id: &str) -> Result<Vec<u8>, (axum::http::StatusCode, String)> {
+    /// A stored artifact's bytes, refused past [`JSON_LIMIT`].
+    fn small_artifact(&self, id: &str) -> Result<(protocol::ArtifactId, Vec<u8>), (axum::http::StatusCode, String)> {
         use axum::http::StatusCode;
         let id = protocol::ArtifactId::try_from(id.to_string()).map_err(|e| (StatusCode::BAD_REQUEST, e))?;
         let path = self.blobs.path_of(&id);
@@ -649,12 +649,27 @@ impl Shared {
         if size > JSON_LIMIT {
             return Err((
                 StatusCode::PAYLOAD_TOO_LARGE,
-                format!("artifact {id} is {size} bytes; this endpoint serves JSON records"),
+                format!("artifact {id} is {size} bytes; this endpoint serves records and previews"),
             ));
         }
         let bytes = std::fs::read(&path).map_err(|e| (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+        Ok((id, bytes))
+    }
+
+    /// A small JSON artifact's bytes (refused for other artifacts).
+    fn json_artifact(&self, id: &str) -> Result<Vec<u8>, (axum::http::StatusCode, String)> {
+        let (id, bytes) = self.small_artifact(id)?;
         if serde_json::from_slice::<serde::de::IgnoredAny>(&bytes).is_err() {
-            return Err((StatusCode::UNSUPPORTED_MEDIA_TYPE, format!("artifact {id} is not JSON")));
+            return Err((axum::http::StatusCode::UNSUPPORTED_MEDIA_TYPE, format!("artifact {id} is not JSON")));
+        }
+        Ok(bytes)
+    }
+
+    /// A PNG artifact's bytes (episode previews).
+    fn png_artifact(&self, id: &str) -> Result<Vec<u8>, (axum::http::StatusCode, String)> {
+        let (id, bytes) = self.small_artifact(id)?;
+        if !bytes.starts_with(b"\x89PNG") {
+            return Err((axum::http::StatusCode::UNSUPPORTED_MEDIA_TYPE, format!("artifact {id} is not a PNG image")));
         }
         Ok(bytes)
     }
@@ -670,8 +685,16 @@ fn asset(
 fn http_routes(shared: Arc<Shared>) -> axum::Router {
     use axum::extract::{Path, Query};
     use axum::routing::get;
-    let (m, sd, st, wk, pl, out, js) =
-        (shared.clone(), shared.clone(), shared.clone(), shared.clone(), shared.clone(), shared.clone(), shared);
+    let (m, sd, st, wk, pl, out, js) = (
+        shared.clone(),
+        shared.clone(),
+        shared.clone(),
+        shared.clone(),
+        shared.clone(),
+        shared.clone(),
+        shared.clone(),
+    );
+    let img = shared;
     axum::Router::new()
         .route("/", get(|| async { asset("text/html; charset=utf-8", DASHBOARD_HTML) }))
         .route("/assets/app.js", get(|| async { asset("text/javascript; charset=utf-8", DASHBOARD_JS) }))
@@ -730,6 +753,13 @@ fn http_routes(shared: Arc<Shared>) -> axum::Router {
                 async move {
                     js.json_artifact(&id).map(|b| ([(axum::http::header::CONTENT_TYPE, "application/json")], b))
                 }
+            }),
+        )
+        .route(
+            "/api/image/{id}",
+            get(move |Path(id): Path<String>| {
+                let img = img.clone();
+                async move { img.png_artifact(&id).map(|b| ([(axum::http::header::CONTENT_TYPE, "image/png")], b)) }
             }),
         )
 }

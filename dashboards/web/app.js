@@ -193,6 +193,18 @@ async function renderSuccess() {
     body.append(el("tr", { "data-policy": p.policy }, el("td", {}, `${p.policy} (${p.variant})`), ...cells, el("td", {}, n)));
   }
   table.append(body);
+  const previews = shards.flatMap((s) => s.episodes).filter((e) => e.preview);
+  if (previews.length) {
+    const box = document.getElementById("episodes");
+    const have = new Set([...box.querySelectorAll("img")].map((i) => i.dataset.id));
+    if (!have.size) box.replaceChildren();
+    for (const e of previews) {
+      if (have.has(e.preview)) continue;
+      box.append(el("figure", { class: "episode" },
+        el("img", { src: `/api/image/${e.preview}`, "data-id": e.preview, alt: `${e.policy} ${e.level} ${e.task}` }),
+        el("figcaption", {}, `${e.policy} · ${e.level} · ${e.task} seed ${e.seed}: ${e.success ? "success" : `failure (${e.reason})`}, ${e.steps} steps, video ${e.plausibility}`)));
+    }
+  }
   document.getElementById("success").replaceChildren(table,
     el("p", { class: "muted" }, `${shards.length} eval shard(s); generator ${[...new Set(shards.map((s) => s.generator))].join(", ")}`));
 }

@@ -19,7 +19,7 @@ pub fn for_capabilities(caps: &[Capability], metrics: &WorkerMetrics) -> anyhow:
         let m = SimMetrics::new(metrics);
         out.push(Arc::new(Collect::new(suite.clone(), m.clone())));
         out.push(Arc::new(Generate::new(suite.clone(), m)));
-        out.push(Arc::new(worker::eval::Eval::new(suite.clone())));
+        out.push(Arc::new(worker::eval::Eval::new(suite.clone(), worker::eval::EvalMetrics::new(metrics))));
     }
     if caps.contains(&Capability::Train) {
         out.push(Arc::new(Train::new(suite.clone(), TrainMetrics::new(metrics))));

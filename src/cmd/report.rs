@@ -55,7 +55,11 @@ pub fn eval_shards(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Vec<
         let got = worker::transfer::download(&session, &cluster.cluster, &a.id, &cache)
             .map_err(|e| anyhow::anyhow!(e))
             .with_context(|| format!("downloading eval output {}", a.id))?;
-        let shard: EvalShard = serde_json::from_slice(&std::fs::read(&got.path)?)
+        let bytes = std::fs::read(&got.path)?;
+        if !bytes.starts_with(b"{") {
+            continue; // an episode preview
+        }
+        let shard: EvalShard = serde_json::from_slice(&bytes)
             .with_context(|| format!("eval output {} of {task} is not an eval record", a.id))?;
         if shard.format != EVAL_FORMAT || shard.version != EVAL_VERSION {
             bail!("{task}: eval format {} v{} is not {EVAL_FORMAT} v{EVAL_VERSION}", shard.format, shard.version);

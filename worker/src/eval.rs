@@ -9,7 +9,9 @@
 //! `generator = "zenoh:NAME"`), and runs every policy on that same scene and video (common
 //! random numbers: differences between policies are paired) at the control rate until it
 //! terminates, succeeds or reaches the step limit. Policies are loaded once per task and the
-//! renderer stays warm. Output: `eval.json` (one record per policy and episode).
+//! renderer stays warm. Outputs: for the first `previews` episodes (default 1) of each
+//! policy, an animated PNG of the generated video beside the rollout; last, `eval.json` (one
+//! record per policy and episode, naming its preview by artifact id).
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -21,6 +23,7 @@ use sim_workers::{
     EndReason, Env, GenerationRequest, Level, Plausibility, SceneSpec, SimHumanConfig, SimHumanGenerator, Split, Suite,
     VideoGenerator,
 };
+use telemetry::prometheus::{Histogram, HistogramOpts, IntCounterVec, Opts};
 use trainer::{Image, Policy};
 
 use crate::sim::RENDERER;
@@ -52,6 +55,10 @@ pub struct EpisodeRecord {
     pub plausibility: Plausibility,
     /// Seconds of wall time of the rollout.
     pub wall_s: f64,
+    /// Artifact id of the episode's animated preview (the generated human video beside the
+    /// robot rollout), for the first `previews` episodes of a shard.
+    #[serde(default)]
+    pub preview: Option<String>,
 }
 
 /// What a policy was, for the report.
@@ -103,6 +110,8 @@ pub fn rollout(
     policy: &Policy,
     video: &[Image],
     size: u32,
+    mut frames: Option<&mut Vec<sim_workers::Frame>>,
+    inference: Option<&Histogram>,
 ) -> Result<(bool, u32, EndReason), String> {
     let image = policy.meta().config.model.image;
     let k = policy.meta().config.model.history;
@@ -114,10 +123,17 @@ pub fn rollout(
         loop {
             let frame = r.render(env.data_mut()).map_err(|e| e.to_string())?;
             history.push(resized(&frame, image)?);
+            if let Some(keep) = frames.as_mut() {
+                keep.push(frame);
+            }
             if history.len() > k {
                 history.remove(0);
             }
+            let t = Instant::now();
             let chunk = policy.act(&[(&history[..], &cond)]).map_err(|e| e.to_string())?;
+            if let Some(h) = inference {
+                h.observe(t.elapsed().as_secs_f64());
+            }
             for action in chunk.into_iter().flatten() {
                 let outcome = env.step(&action).map_err(|e| e.to_string())?;
                 if let Some(reason) = outcome.done {
@@ -156,15 +172,62 @@ fn with_renderer<T>(
     })
 }
 
+/// The evaluation's metrics in the worker's registry.
+#[derive(Clone)]
+pub struct EvalMetrics {
+    episodes: IntCounterVec,
+    inference_seconds: Histogram,
+}
+
+impl EvalMetrics {
+    /// Registers them.
+    pub fn new(m: &crate::WorkerMetrics) -> Self {
+        EvalMetrics {
+            episodes: telemetry::register(
+                &m.registry,
+                IntCounterVec::new(
+                    Opts::new("g2a_eval_episodes_total", "Evaluation episodes by policy, variant, level and outcome"),
+                    &["policy", "variant", "level", "outcome"],
+                ),
+            ),
+            inference_seconds: telemetry::register(
+                &m.registry,
+                Histogram::with_opts(
+                    HistogramOpts::new("g2a_policy_inference_seconds", "Seconds of one policy call (one action chunk)")
+                        .buckets(telemetry::FAST_SECONDS_BUCKETS.to_vec()),
+                ),
+            ),
+        }
+    }
+}
+
+/// The generated video beside the robot rollout, as an animated PNG: the video's frames are
+/// spread over the rollout's length.
+fn preview(video: &[sim_workers::Frame], robot: &[sim_workers::Frame], path: &std::path::Path) -> Result<(), String> {
+    if video.is_empty() || robot.is_empty() {
+        return Err("nothing to preview".into());
+    }
+    let n = robot.len().max(video.len());
+    let frames: Vec<sim_workers::Frame> = (0..n)
+        .map(|i| {
+            let v = &video[i * video.len() / n];
+            let r = &robot[i * robot.len() / n];
+            sim_workers::preview::hstack(&[v, r])
+        })
+        .collect();
+    sim_workers::preview::write_apng(path, &frames, 4).map_err(|e| e.to_string())
+}
+
 /// `eval`: rollouts of the input policies on a shard of episodes.
 pub struct Eval {
     suite: Suite,
+    metrics: EvalMetrics,
 }
 
 impl Eval {
     /// With the task suite.
-    pub fn new(suite: Suite) -> Self {
-        Eval { suite }
+    pub fn new(suite: Suite, metrics: EvalMetrics) -> Self {
+        Eval { suite, metrics }
     }
 }
 
@@ -187,6 +250,7 @@ impl Executor for Eval {
         let frames = u32::try_from(ctx.param_u64("frames", 32)?).map_err(|_| "`frames` is too large".to_string())?;
         let fps = ctx.param_f64("fps", 8.0)?;
         let implausible = ctx.param_f64("implausible", 0.0)?;
+        let previews = ctx.param_u64("previews", 1)? as usize;
         if !(0.0..=1.0).contains(&implausible) {
             return Err("parameter `implausible` is a share between 0 and 1".into());
         }
@@ -221,6 +285,12 @@ impl Executor for Eval {
             let path = ctx.fetch(id)?;
             let p = Policy::load(&path).map_err(|e| format!("the policy of stage `{}`: {e}", g.stage))?;
             let m = p.meta().clone();
+            if m.action_space != self.suite.action {
+                return Err(format!(
+                    "the policy of stage `{}` predicts another action space than suite `{}`'s; train it on this suite's data",
+                    g.stage, self.suite.name
+                ));
+            }
             policies.push((
                 PolicyInfo {
                     policy: g.stage.clone(),
@@ -253,6 +323,7 @@ impl Executor for Eval {
             },
         };
         let mut records = Vec::new();
+        let mut outputs = Vec::new();
         let mut generator_id = String::new();
         let total = mine.len() * policies.len();
         for (e, job) in mine.iter().enumerate() {
@@ -281,8 +352,31 @@ impl Executor for Eval {
                 }
                 let v = &by_size.iter().find(|(z, _)| *z == s).map(|(_, v)| v).ok_or("no resized video")?;
                 let t = Instant::now();
-                let (success, steps, reason) = rollout(&self.suite, &spec, policy, v, size)
-                    .map_err(|err| format!("{} on {} seed {}: {err}", info.policy, job.task, job.seed))?;
+                let mut robot_frames = Vec::new();
+                let keep = (e < previews).then_some(&mut robot_frames);
+                let (success, steps, reason) =
+                    rollout(&self.suite, &spec, policy, v, size, keep, Some(&self.metrics.inference_seconds))
+                        .map_err(|err| format!("{} on {} seed {}: {err}", info.policy, job.task, job.seed))?;
+                let wall_s = t.elapsed().as_secs_f64();
+                let preview_id = if robot_frames.is_empty() {
+                    None
+                } else {
+                    let name = format!("preview-{}-{}-{}-{:06}.png", info.policy, job.split, job.task, job.seed);
+                    let path = ctx.workdir.join(&name);
+                    preview(&video.frames, &robot_frames, &path)?;
+                    let id = crate::transfer::hash_file(&path)?;
+                    outputs.push(path);
+                    Some(id.to_string())
+                };
+                self.metrics
+                    .episodes
+                    .with_label_values(&[
+                        info.policy.as_str(),
+                        info.variant.as_str(),
+                        job.split.to_string().as_str(),
+                        if success { "success" } else { "failure" },
+                    ])
+                    .inc();
                 records.push(EpisodeRecord {
                     policy: info.policy.clone(),
                     variant: info.variant.clone(),
@@ -293,7 +387,8 @@ impl Executor for Eval {
                     steps,
                     reason,
                     plausibility: video.plausibility,
-                    wall_s: t.elapsed().as_secs_f64(),
+                    wall_s,
+                    preview: preview_id,
                 });
                 let done = e * policies.len() + k + 1;
                 ctx.progress(
@@ -317,6 +412,8 @@ impl Executor for Eval {
             episodes: records,
         };
         let text = serde_json::to_vec_pretty(&shard).map_err(|e| e.to_string())?;
-        Ok(vec![ctx.output("eval.json", &text)?])
+        // The records last: the report and the dashboard find them as the last output.
+        outputs.push(ctx.output("eval.json", &text)?);
+        Ok(outputs)
     }
 }
