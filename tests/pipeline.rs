@@ -42,7 +42,16 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     assert_eq!(cotrained, [false, true], "co-training off and on");
     assert_eq!(report["failures"].as_array().expect("failures").len(), 4);
     assert_eq!(report["episodes"], 36);
+    // The evaluation's cost: episodes per hour per core and where the rollouts' time went.
+    let t = &report["timing"];
+    assert!(t["episodes_per_hour_per_core"].as_f64().expect("rate") > 0.0, "{t}");
+    let shares: f64 = ["physics", "render", "inference", "other"].iter().filter_map(|k| t[k].as_f64()).sum();
+    assert!((shares - 1.0).abs() < 1e-6, "the shares add up: {t}");
+    assert!(t["physics"].as_f64().expect("physics") > 0.0 && t["inference"].as_f64().expect("inference") > 0.0, "{t}");
+    let outside = t["outside_rollouts"].as_f64().expect("the eval tasks' wall time is known");
+    assert!((0.0..1.0).contains(&outside), "{t}");
     let md = std::fs::read_to_string(out.path().join("report.md")).expect("report.md");
+    assert!(md.contains("episodes per hour per core"), "{md}");
     assert!(md.contains("Table 1") && md.contains("Wilson") && md.contains("Provenance"), "{md}");
     for p in report["policies"].as_array().expect("policies") {
         assert_eq!(p["checkpoint"].as_str().map(str::len), Some(64), "{p}");

@@ -27,8 +27,9 @@ pub struct ReportArgs {
     json: bool,
 }
 
-/// The eval shards of the current revision of `pipeline`.
-pub fn eval_shards(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Vec<EvalShard>> {
+/// The eval shards of the current revision of `pipeline`, with the wall time of the attempt
+/// that made each (from its lease to its completion, in the task's log).
+pub fn eval_shards(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Vec<(EvalShard, Option<f64>)>> {
     let ControlReply::Status(st) = client_call(cluster, &Control::Status { pipeline: Some(pipeline.into()) })? else {
         bail!("unexpected reply to a status call")
     };
@@ -64,7 +65,16 @@ pub fn eval_shards(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Vec<
         if shard.format != EVAL_FORMAT || shard.version != EVAL_VERSION {
             bail!("{task}: eval format {} v{} is not {EVAL_FORMAT} v{EVAL_VERSION}", shard.format, shard.version);
         }
-        shards.push(shard);
+        let task_wall = match client_call(cluster, &Control::Logs { task: task.clone() })? {
+            ControlReply::Logs(log) => {
+                let mine: Vec<_> = log.events.iter().filter(|e| e.attempt == log.attempt).collect();
+                let leased = mine.iter().find(|e| e.text.starts_with("leased")).map(|e| e.at_ms);
+                let done = mine.iter().rev().find(|e| e.text.starts_with("completed")).map(|e| e.at_ms);
+                leased.zip(done).map(|(a, b)| b.saturating_sub(a) as f64 / 1000.0)
+            }
+            _ => None,
+        };
+        shards.push((shard, task_wall));
     }
     let _ = session.close().wait();
     if shards.is_empty() {
@@ -74,6 +84,20 @@ pub fn eval_shards(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Vec<
         );
     }
     Ok(shards)
+}
+
+/// The report of `shards`, with the share of the eval tasks' time spent outside rollouts.
+pub fn report_of(pipeline: &str, shards: &[(EvalShard, Option<f64>)]) -> anyhow::Result<Report> {
+    let records: Vec<EvalShard> = shards.iter().map(|(s, _)| s.clone()).collect();
+    let mut report = Report::from_shards(pipeline, &records).map_err(|e| anyhow::anyhow!(e))?;
+    let walls: Option<Vec<f64>> = shards.iter().map(|(_, w)| *w).collect();
+    if let Some(walls) = walls {
+        let total: f64 = walls.iter().sum();
+        if total > 0.0 {
+            report.timing.outside_rollouts = Some((1.0 - report.timing.wall_s / total).clamp(0.0, 1.0));
+        }
+    }
+    Ok(report)
 }
 
 /// Writes report.md and report.json into `dir`.
@@ -87,7 +111,7 @@ pub fn write(report: &Report, dir: &Path) -> anyhow::Result<()> {
 /// Runs `g2a report`.
 pub fn run(a: ReportArgs) -> anyhow::Result<()> {
     let shards = eval_shards(&a.cluster, &a.pipeline)?;
-    let report = Report::from_shards(&a.pipeline, &shards).map_err(|e| anyhow::anyhow!(e))?;
+    let report = report_of(&a.pipeline, &shards)?;
     if let Some(dir) = &a.out {
         write(&report, dir)?;
     }

@@ -152,7 +152,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     let watched = super::observe::watch_pipelines(&args, Some(&name), 500, false);
     let report = watched.and_then(|()| {
         let shards = super::report::eval_shards(&args, &name)?;
-        let r = worker::report::Report::from_shards(&name, &shards).map_err(|e| anyhow::anyhow!(e))?;
+        let r = super::report::report_of(&name, &shards)?;
         super::report::write(&r, &a.out)?;
         Ok(r)
     });

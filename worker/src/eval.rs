@@ -55,6 +55,15 @@ pub struct EpisodeRecord {
     pub plausibility: Plausibility,
     /// Seconds of wall time of the rollout.
     pub wall_s: f64,
+    /// Of which: physics and control (unstowing included).
+    #[serde(default)]
+    pub physics_s: f64,
+    /// Rendering the observations.
+    #[serde(default)]
+    pub render_s: f64,
+    /// Policy inference.
+    #[serde(default)]
+    pub inference_s: f64,
     /// Artifact id of the episode's animated preview (the generated human video beside the
     /// robot rollout), for the first `previews` episodes of a shard.
     #[serde(default)]
@@ -102,8 +111,20 @@ fn resized(f: &sim_workers::Frame, size: usize) -> Result<Image, String> {
     Image::resized(f.width as usize, f.height as usize, &f.rgb, size).map_err(|e| e.to_string())
 }
 
+/// Where a rollout's time went.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RolloutTiming {
+    /// Physics and control, unstowing included.
+    pub physics_s: f64,
+    /// Rendering.
+    pub render_s: f64,
+    /// Policy inference (conditioning included).
+    pub inference_s: f64,
+}
+
 /// Runs `policy` in a fresh environment of `spec`, conditioned on `video` (frames at the
 /// policy's size), until the episode ends.
+#[allow(clippy::too_many_arguments)]
 pub fn rollout(
     suite: &Suite,
     spec: &SceneSpec,
@@ -112,17 +133,24 @@ pub fn rollout(
     size: u32,
     mut frames: Option<&mut Vec<sim_workers::Frame>>,
     inference: Option<&Histogram>,
+    timing: &mut RolloutTiming,
 ) -> Result<(bool, u32, EndReason), String> {
     let image = policy.meta().config.model.image;
     let k = policy.meta().config.model.history;
+    let t = Instant::now();
     let mut env = Env::new(suite, spec.clone()).map_err(|e| e.to_string())?;
     env.unstow().map_err(|e| e.to_string())?;
+    timing.physics_s += t.elapsed().as_secs_f64();
+    let t = Instant::now();
     let cond = policy.condition(video, &spec.instruction).map_err(|e| e.to_string())?;
+    timing.inference_s += t.elapsed().as_secs_f64();
     let mut history: Vec<Image> = Vec::with_capacity(k + 1);
     with_renderer(&mut env, size, |r, env| {
         loop {
+            let t = Instant::now();
             let frame = r.render(env.data_mut()).map_err(|e| e.to_string())?;
             history.push(resized(&frame, image)?);
+            timing.render_s += t.elapsed().as_secs_f64();
             if let Some(keep) = frames.as_mut() {
                 keep.push(frame);
             }
@@ -131,11 +159,15 @@ pub fn rollout(
             }
             let t = Instant::now();
             let chunk = policy.act(&[(&history[..], &cond)]).map_err(|e| e.to_string())?;
+            let secs = t.elapsed().as_secs_f64();
+            timing.inference_s += secs;
             if let Some(h) = inference {
-                h.observe(t.elapsed().as_secs_f64());
+                h.observe(secs);
             }
             for action in chunk.into_iter().flatten() {
+                let t = Instant::now();
                 let outcome = env.step(&action).map_err(|e| e.to_string())?;
+                timing.physics_s += t.elapsed().as_secs_f64();
                 if let Some(reason) = outcome.done {
                     return Ok((outcome.success || reason == EndReason::Success, env.steps(), reason));
                 }
@@ -354,9 +386,18 @@ impl Executor for Eval {
                 let t = Instant::now();
                 let mut robot_frames = Vec::new();
                 let keep = (e < previews).then_some(&mut robot_frames);
-                let (success, steps, reason) =
-                    rollout(&self.suite, &spec, policy, v, size, keep, Some(&self.metrics.inference_seconds))
-                        .map_err(|err| format!("{} on {} seed {}: {err}", info.policy, job.task, job.seed))?;
+                let mut timing = RolloutTiming::default();
+                let (success, steps, reason) = rollout(
+                    &self.suite,
+                    &spec,
+                    policy,
+                    v,
+                    size,
+                    keep,
+                    Some(&self.metrics.inference_seconds),
+                    &mut timing,
+                )
+                .map_err(|err| format!("{} on {} seed {}: {err}", info.policy, job.task, job.seed))?;
                 let wall_s = t.elapsed().as_secs_f64();
                 let preview_id = if robot_frames.is_empty() {
                     None
@@ -388,6 +429,9 @@ impl Executor for Eval {
                     reason,
                     plausibility: video.plausibility,
                     wall_s,
+                    physics_s: timing.physics_s,
+                    render_s: timing.render_s,
+                    inference_s: timing.inference_s,
                     preview: preview_id,
                 });
                 let done = e * policies.len() + k + 1;

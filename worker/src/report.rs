@@ -119,6 +119,28 @@ pub struct Report {
     pub failures: Vec<FailureRow>,
     /// Episodes counted.
     pub episodes: usize,
+    /// Where the rollouts' time went.
+    pub timing: Timing,
+}
+
+/// The evaluation's cost, summed over its episodes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Timing {
+    /// Seconds of rollout wall time.
+    pub wall_s: f64,
+    /// Episodes per hour per core: one rollout runs on one core.
+    pub episodes_per_hour_per_core: f64,
+    /// Share of the rollouts' time in physics and control.
+    pub physics: f64,
+    /// In rendering.
+    pub render: f64,
+    /// In policy inference.
+    pub inference: f64,
+    /// The rest (resizing, bookkeeping inside the rollout).
+    pub other: f64,
+    /// Wall time of the eval tasks outside the rollouts (video generation, loading policies,
+    /// reporting), as a share of the tasks' total, when known.
+    pub outside_rollouts: Option<f64>,
 }
 
 const ORDER: [&str; 5] = ["rt1", "rt1-gc", "vid2robot", "gen2act-notrack", "gen2act"];
@@ -220,7 +242,22 @@ impl Report {
                 f
             })
             .collect();
-        Ok(Report { pipeline: pipeline.into(), generators, policies, table1, table3, failures, episodes })
+        let all: Vec<&crate::eval::EpisodeRecord> = shards.iter().flat_map(|s| &s.episodes).collect();
+        let wall: f64 = all.iter().map(|e| e.wall_s).sum();
+        let share = |f: fn(&crate::eval::EpisodeRecord) -> f64| {
+            if wall > 0.0 { all.iter().map(|e| f(e)).sum::<f64>() / wall } else { 0.0 }
+        };
+        let (physics, render, inference) = (share(|e| e.physics_s), share(|e| e.render_s), share(|e| e.inference_s));
+        let timing = Timing {
+            wall_s: wall,
+            episodes_per_hour_per_core: if wall > 0.0 { all.len() as f64 * 3600.0 / wall } else { 0.0 },
+            physics,
+            render,
+            inference,
+            other: (1.0 - physics - render - inference).max(0.0),
+            outside_rollouts: None,
+        };
+        Ok(Report { pipeline: pipeline.into(), generators, policies, table1, table3, failures, episodes, timing })
     }
 
     /// The report as Markdown.
@@ -272,6 +309,19 @@ impl Report {
                 f.level, f.episodes, f.failures, f.failures_plausible, f.failures_implausible, f.successes_implausible
             );
         }
+        let t = &self.timing;
+        let _ = writeln!(s, "\n## Cost of the evaluation\n");
+        let _ = writeln!(
+            s,
+            "{:.0} episodes per hour per core ({:.0} s of rollouts): physics and control {:.0}%, rendering {:.0}%, policy inference {:.0}%, other {:.0}%{}.",
+            t.episodes_per_hour_per_core,
+            t.wall_s,
+            100.0 * t.physics,
+            100.0 * t.render,
+            100.0 * t.inference,
+            100.0 * t.other,
+            t.outside_rollouts.map(|o| format!("; outside the rollouts (video generation, policy loading, scheduling) {:.0}% of the eval tasks' time", 100.0 * o)).unwrap_or_default()
+        );
         let _ = writeln!(s, "\n## Provenance\n");
         let _ = writeln!(s, "Human videos: {}.\n", self.generators.join(", "));
         let _ = writeln!(s, "| policy | variant | checkpoint | config | steps | dataset | mixture |");
