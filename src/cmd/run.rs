@@ -1,8 +1,8 @@
 //! `g2a run FILE`: the one-command pipeline. Starts a local cluster on loopback (the
-//! coordinator in this process with a fresh store under `--out`, N worker daemons as child
-//! processes, restarted if they die), submits the
-//! pipeline, shows live progress, writes the report, prints the tables and stops the
-//! cluster. `--quick` merges every stage's `params.quick` table over its parameters: the
+//! coordinator in this process with its store in `--out`, N worker daemons as child
+//! processes, restarted if they die), submits the pipeline, shows live progress, writes the
+//! report, prints the tables and stops the cluster. The store persists, so a rerun takes
+//! the tasks whose key is unchanged from its cache (`--fresh` starts empty). `--quick` merges every stage's `params.quick` table over its parameters: the
 //! same file with smaller numbers.
 
 use std::path::PathBuf;
@@ -39,6 +39,11 @@ pub struct RunArgs {
     /// Print the report as JSON.
     #[arg(long)]
     json: bool,
+    /// Start from an empty store. Without it, a store left in `--out` by an earlier run is
+    /// reused, so tasks whose key is unchanged (the same data, the same training) come from
+    /// its cache and only what changed runs again.
+    #[arg(long)]
+    fresh: bool,
 }
 
 /// How to start the embedded cluster's worker daemons.
@@ -92,7 +97,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     let mut spec = PipelineSpec::load(&a.file)?;
     resolve_quick(&mut spec, a.quick)?;
     let store = a.out.join("store");
-    if store.exists() {
+    if a.fresh && store.exists() {
         std::fs::remove_dir_all(&store).with_context(|| format!("clearing {}", store.display()))?;
     }
     let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
