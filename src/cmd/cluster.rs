@@ -245,7 +245,17 @@ fn expect_ok(r: ControlReply) -> anyhow::Result<()> {
 /// `g2a submit`.
 pub fn submit(a: SubmitArgs) -> anyhow::Result<()> {
     let spec = PipelineSpec::load(&a.file)?;
+    check_stages(&spec, &a.file)?;
     expect_ok(client_call(&a.cluster, &Control::Submit { token: a.token, spec })?)
+}
+
+/// Refuses a pipeline whose stage parameters are wrong where that is known before it runs.
+pub fn check_stages(spec: &PipelineSpec, file: &std::path::Path) -> anyhow::Result<()> {
+    let problems = worker::check::check_pipeline(spec, &sim_workers::Suite::builtin()?);
+    if !problems.is_empty() {
+        bail!("{}: the pipeline was not submitted:\n  {}", file.display(), problems.join("\n  "));
+    }
+    Ok(())
 }
 
 /// `g2a cancel`.

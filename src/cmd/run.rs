@@ -96,6 +96,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.workers >= 1, "--workers must be at least 1");
     let mut spec = PipelineSpec::load(&a.file)?;
     resolve_quick(&mut spec, a.quick)?;
+    super::cluster::check_stages(&spec, &a.file)?;
     let store = a.out.join("store");
     if a.fresh && store.exists() {
         std::fs::remove_dir_all(&store).with_context(|| format!("clearing {}", store.display()))?;

@@ -22,6 +22,7 @@ use protocol::msg::{self, Ack, Heartbeat, Lease, LeaseReply, LeaseRequest, Outco
 use protocol::{ArtifactId, Capability};
 use zenoh::Wait;
 
+pub mod check;
 pub mod eval;
 pub mod executors;
 pub mod generator;

@@ -1,0 +1,149 @@
+//! Checks of a pipeline's stage parameters that can be made before it runs: the kinds this
+//! crate executes know their parameters, so `g2a submit` and `g2a run` refuse a pipeline
+//! whose evaluation names a level or task the suite does not have, whose training names an
+//! unknown variant or configuration, or whose stages lack the inputs they need, instead of
+//! failing its tasks later. Each error names the stage and the parameter.
+
+use protocol::PipelineSpec;
+use sim_workers::{Split, Suite};
+
+fn strings(stage: &protocol::StageSpec, key: &str) -> Result<Vec<String>, String> {
+    match stage.params.get(key) {
+        None => Ok(Vec::new()),
+        Some(toml::Value::Array(items)) => items
+            .iter()
+            .map(|v| {
+                v.as_str()
+                    .map(str::to_string)
+                    .ok_or_else(|| format!("stage `{}`: `{key}` must list strings", stage.name))
+            })
+            .collect(),
+        Some(_) => Err(format!("stage `{}`: `{key}` must be a list of strings", stage.name)),
+    }
+}
+
+/// Every problem found, one line each (empty: nothing found).
+pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
+    let mut problems = Vec::new();
+    let kind_of = |name: &str| spec.stages.iter().find(|s| s.name == name).map(|s| s.kind.as_str());
+    for stage in &spec.stages {
+        let name = &stage.name;
+        let has_input = |kind: &str| stage.inputs.iter().any(|i| kind_of(i) == Some(kind));
+        let result: Result<(), String> = match stage.kind.as_str() {
+            "collect" => (|| {
+                let split = stage.params.get("split").and_then(|v| v.as_str()).unwrap_or("train");
+                let split = Split::parse(split).map_err(|e| format!("stage `{name}`: `split`: {e}"))?;
+                for t in strings(stage, "tasks")? {
+                    suite.check_membership(&t, split).map_err(|e| format!("stage `{name}`: `tasks`: {e}"))?;
+                }
+                Ok(())
+            })(),
+            "generate" | "eval" => (|| {
+                let generator = stage.params.get("generator").and_then(|v| v.as_str()).unwrap_or("sim");
+                if generator != "sim" && generator.strip_prefix("zenoh:").is_none_or(str::is_empty) {
+                    return Err(format!(
+                        "stage `{name}`: `generator` is `{generator}`; use \"sim\" or \"zenoh:NAME\" (an external generator)"
+                    ));
+                }
+                if stage.kind == "eval" {
+                    if !has_input("train") {
+                        return Err(format!("stage `{name}` (eval) has no `train` stage among its inputs"));
+                    }
+                    let mut levels = strings(stage, "levels")?;
+                    if levels.is_empty() {
+                        levels = sim_workers::Level::ALL.iter().map(|l| l.as_str().to_string()).collect();
+                    }
+                    let mut splits = Vec::new();
+                    for l in &levels {
+                        match Split::parse(l) {
+                            Ok(s @ Split::Eval(_)) => splits.push(s),
+                            _ => {
+                                return Err(format!(
+                                    "stage `{name}`: `levels` lists `{l}`; levels are MG, G, OTG and MTG"
+                                ));
+                            }
+                        }
+                    }
+                    for t in strings(stage, "tasks")? {
+                        if suite.task(&t).is_none() {
+                            return Err(format!("stage `{name}`: `tasks` lists `{t}`, which the suite does not have"));
+                        }
+                        if !splits.iter().any(|s| suite.check_membership(&t, *s).is_ok()) {
+                            return Err(format!("stage `{name}`: task `{t}` is in none of the levels {levels:?}"));
+                        }
+                    }
+                }
+                Ok(())
+            })(),
+            "train" => (|| {
+                if !has_input("dataset") {
+                    return Err(format!("stage `{name}` (train) has no `dataset` stage among its inputs"));
+                }
+                let variant = stage.params.get("variant").and_then(|v| v.as_str()).unwrap_or("gen2act");
+                trainer::Variant::named(variant).map_err(|e| format!("stage `{name}`: {e}"))?;
+                let config = stage.params.get("config").and_then(|v| v.as_str()).unwrap_or("tiny");
+                trainer::TrainerConfig::named_or_file(config).map_err(|e| format!("stage `{name}`: `config`: {e}"))?;
+                if let Some(m) = stage.params.get("mixture") {
+                    let _: Vec<trainer::MixtureComponent> = m.clone().try_into().map_err(|e| {
+                        format!("stage `{name}`: `mixture` must be a list of {{ source = \"...\", weight = ... }}: {e}")
+                    })?;
+                }
+                Ok(())
+            })(),
+            "dataset" if !has_input("generate") => {
+                Err(format!("stage `{name}` (dataset) has no `generate` stage among its inputs"))
+            }
+            _ => Ok(()),
+        };
+        if let Err(e) = result {
+            problems.push(e);
+        }
+    }
+    problems
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(text: &str) -> PipelineSpec {
+        PipelineSpec::parse(text, "test.toml").expect("spec")
+    }
+
+    #[test]
+    fn the_shipped_pipelines_pass_and_bad_parameters_are_named() {
+        let suite = Suite::builtin().expect("suite");
+        for file in ["tabletop.toml", "pairs.toml", "train.toml", "one_task.toml"] {
+            let text =
+                std::fs::read_to_string(format!("{}/../examples/{file}", env!("CARGO_MANIFEST_DIR"))).expect(file);
+            let problems = check_pipeline(&spec(&text), &suite);
+            assert!(problems.is_empty(), "{file}: {problems:?}");
+        }
+        let bad = spec(
+            r#"
+name = "bad"
+[[stages]]
+name = "robot"
+kind = "collect"
+[stages.params]
+tasks = ["open_door"]
+[[stages]]
+name = "policy"
+kind = "train"
+inputs = ["robot"]
+[stages.params]
+variant = "rt2"
+[[stages]]
+name = "eval"
+kind = "eval"
+inputs = ["policy"]
+[stages.params]
+levels = ["XG"]
+"#,
+        );
+        let problems = check_pipeline(&bad, &suite).join("\n");
+        assert!(problems.contains("stage `robot`: `tasks`"), "{problems}");
+        assert!(problems.contains("stage `policy` (train) has no `dataset` stage"), "{problems}");
+        assert!(problems.contains("stage `eval`: `levels` lists `XG`"), "{problems}");
+    }
+}
