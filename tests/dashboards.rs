@@ -15,49 +15,8 @@ mod common;
 
 use common::{Cluster, free_port, http_get};
 
-const PIPELINE: &str = r#"
-name = "metrics"
-[[stages]]
-name = "robot"
-kind = "collect"
-requires = ["sim", "render"]
-[stages.params]
-split = "train"
-tasks = ["push_block"]
-episodes = 1
-size = 64
-[[stages]]
-name = "generate"
-kind = "generate"
-inputs = ["robot"]
-requires = ["sim", "render"]
-[stages.params]
-frames = 8
-queries = 16
-[[stages]]
-name = "dataset"
-kind = "dataset"
-inputs = ["generate"]
-[[stages]]
-name = "policy"
-kind = "train"
-inputs = ["dataset"]
-requires = ["train"]
-[stages.params]
-steps = 4
-batch = 2
-checkpoint_every = 2
-[[stages]]
-name = "eval"
-kind = "eval"
-inputs = ["policy"]
-requires = ["sim", "render"]
-[stages.params]
-levels = ["MG"]
-tasks = ["push_block"]
-episodes = 1
-size = 64
-frames = 8
+/// The small pipeline plus 4 no-op tasks on a test worker.
+const NOOP_STAGE: &str = r#"
 [[stages]]
 name = "noop"
 kind = "sleep"
@@ -129,7 +88,7 @@ fn prometheus_scrapes_the_cluster_and_every_dashboard_query_is_served() {
     let mut c = Cluster::new("dash");
     c.add_worker("sim", "sim,render,train");
     c.add_worker("tester", "test");
-    c.submit(PIPELINE);
+    c.submit(&(common::small_pipeline("metrics") + NOOP_STAGE));
     let counts = c.wait_done("metrics", 9, Duration::from_secs(300));
     assert_eq!(counts.get("completed").copied(), Some(9), "{counts:?}");
     let coord = format!("127.0.0.1:{}", c.http_port);

@@ -12,51 +12,6 @@ mod common;
 
 use common::{Cluster, http_get};
 
-const PIPELINE: &str = r#"
-name = "web"
-[[stages]]
-name = "robot"
-kind = "collect"
-requires = ["sim", "render"]
-[stages.params]
-split = "train"
-tasks = ["push_block"]
-episodes = 2
-size = 64
-[[stages]]
-name = "generate"
-kind = "generate"
-inputs = ["robot"]
-requires = ["sim", "render"]
-[stages.params]
-frames = 8
-queries = 16
-[[stages]]
-name = "dataset"
-kind = "dataset"
-inputs = ["generate"]
-[[stages]]
-name = "gen2act"
-kind = "train"
-inputs = ["dataset"]
-requires = ["train"]
-[stages.params]
-steps = 6
-batch = 2
-checkpoint_every = 3
-[[stages]]
-name = "eval"
-kind = "eval"
-inputs = ["gen2act"]
-requires = ["sim", "render"]
-[stages.params]
-levels = ["MG"]
-tasks = ["push_block"]
-episodes = 1
-size = 64
-frames = 8
-"#;
-
 /// A plain HTTP/1.0 GET returning the raw response bytes.
 fn get_bytes(addr: &str, path: &str) -> Vec<u8> {
     use std::io::{Read, Write};
@@ -109,7 +64,7 @@ fn the_dashboard_shows_tasks_complete_curves_and_the_success_table_in_a_browser(
         assert!(t.elapsed() < Duration::from_secs(30), "the worker did not join");
         std::thread::sleep(Duration::from_millis(200));
     }
-    c.submit(PIPELINE);
+    c.submit(&common::small_pipeline("web"));
     // Early on, the browser sees the pipeline with tasks that are not completed yet.
     let early = dump_dom(&base, profile.path(), &["--dump-dom"]);
     assert!(early.contains("web (revision 1)"), "the pipeline is listed:\n{early}");

@@ -7,6 +7,58 @@ use std::time::{Duration, Instant};
 
 pub const TOKEN: &str = "test-token-123";
 
+/// A small pipeline through every kind the fleet runs: 2 robot demos of `push_block`, their
+/// human videos and tracks, the dataset, a 6-step `gen2act` training run, and a one-episode
+/// evaluation on MG (5 tasks). `name` is the pipeline's name.
+pub fn small_pipeline(name: &str) -> String {
+    SMALL_PIPELINE.replace("NAME", name)
+}
+
+const SMALL_PIPELINE: &str = r#"
+name = "NAME"
+[[stages]]
+name = "robot"
+kind = "collect"
+requires = ["sim", "render"]
+[stages.params]
+split = "train"
+tasks = ["push_block"]
+episodes = 2
+size = 64
+[[stages]]
+name = "generate"
+kind = "generate"
+inputs = ["robot"]
+requires = ["sim", "render"]
+[stages.params]
+frames = 8
+queries = 16
+[[stages]]
+name = "dataset"
+kind = "dataset"
+inputs = ["generate"]
+[[stages]]
+name = "gen2act"
+kind = "train"
+inputs = ["dataset"]
+requires = ["train"]
+[stages.params]
+steps = 6
+batch = 2
+checkpoint_every = 3
+[[stages]]
+name = "eval"
+kind = "eval"
+inputs = ["gen2act"]
+requires = ["sim", "render"]
+[stages.params]
+levels = ["MG"]
+tasks = ["push_block"]
+episodes = 1
+size = 64
+frames = 8
+"#;
+
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
 }

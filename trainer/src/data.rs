@@ -370,7 +370,7 @@ fn sample(
         robot_aug.write(&d.frames[j], &mut history);
     }
     let vid_idx = sample_indices(d.video.len(), m.video_frames);
-    let (mut cond_images, cond_frames, mut text) = (Vec::new(), 0, Vec::new());
+    let (mut cond_images, mut text) = (Vec::new(), Vec::new());
     let cond_frames = match conditioning {
         Conditioning::Video => {
             for &j in &vid_idx {
@@ -384,7 +384,7 @@ fn sample(
         }
         Conditioning::Language => {
             text = encode_words(&set.vocabulary, &d.instruction, m.text_tokens);
-            cond_frames
+            0
         }
     };
     let (mut actions, mut gripper, mut terminate, mut step_mask) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());

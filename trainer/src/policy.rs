@@ -50,12 +50,6 @@ impl Policy {
         Ok(Policy { net, meta, device })
     }
 
-    /// Wraps a network (moved off autodiff) with its metadata.
-    pub fn from_net(net: &PolicyNet, meta: CheckpointMeta) -> Result<Self, TrainError> {
-        let device = inference_device()?;
-        Ok(Policy { net: net.valid().to_device(&device), meta, device })
-    }
-
     /// What it was trained as.
     pub fn meta(&self) -> &CheckpointMeta {
         &self.meta

@@ -27,6 +27,7 @@ use telemetry::prometheus::{Histogram, HistogramOpts, IntCounterVec, Opts};
 use trainer::{Image, Policy};
 
 use crate::sim::RENDERER;
+use crate::train::resize;
 use crate::{Executor, TaskContext};
 
 /// Eval output format version.
@@ -107,10 +108,6 @@ pub struct EvalShard {
 /// The `eval` format name.
 pub const EVAL_FORMAT: &str = "gen2act.eval";
 
-fn resized(f: &sim_workers::Frame, size: usize) -> Result<Image, String> {
-    Image::resized(f.width as usize, f.height as usize, &f.rgb, size).map_err(|e| e.to_string())
-}
-
 /// Where a rollout's time went.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct RolloutTiming {
@@ -149,7 +146,7 @@ pub fn rollout(
         loop {
             let t = Instant::now();
             let frame = r.render(env.data_mut()).map_err(|e| e.to_string())?;
-            history.push(resized(&frame, image)?);
+            history.push(resize(&frame, image)?);
             timing.render_s += t.elapsed().as_secs_f64();
             if let Some(keep) = frames.as_mut() {
                 keep.push(frame);
@@ -379,7 +376,7 @@ impl Executor for Eval {
             for (k, (info, policy)) in policies.iter().enumerate() {
                 let s = policy.meta().config.model.image;
                 if !by_size.iter().any(|(z, _)| *z == s) {
-                    let v = video.frames.iter().map(|f| resized(f, s)).collect::<Result<Vec<_>, _>>()?;
+                    let v = video.frames.iter().map(|f| resize(f, s)).collect::<Result<Vec<_>, _>>()?;
                     by_size.push((s, v));
                 }
                 let v = &by_size.iter().find(|(z, _)| *z == s).map(|(_, v)| v).ok_or("no resized video")?;

@@ -35,7 +35,8 @@ fn tracks(t: &sim_workers::Tracks, width: u32, height: u32) -> TrackSet {
     }
 }
 
-fn resize(f: &sim_workers::Frame, size: usize) -> Result<Image, String> {
+/// A simulator frame resized to the policy's `size x size`.
+pub(crate) fn resize(f: &sim_workers::Frame, size: usize) -> Result<Image, String> {
     Image::resized(f.width as usize, f.height as usize, &f.rgb, size).map_err(|e| e.to_string())
 }
 
