@@ -134,6 +134,11 @@ fn prometheus_scrapes_the_cluster_and_every_dashboard_query_is_served() {
         assert!(t.elapsed() < Duration::from_secs(30), "prometheus did not start listening on {prom_addr}");
         std::thread::sleep(Duration::from_millis(200));
     }
+    // It listens before its storage is open and answers 503 until then: wait for `/-/ready`.
+    while !http_get(&prom_addr, "/-/ready").0.contains("200") {
+        assert!(t.elapsed() < Duration::from_secs(30), "prometheus on {prom_addr} did not become ready");
+        std::thread::sleep(Duration::from_millis(200));
+    }
     loop {
         let up = json(&prom_addr, "/api/v1/targets");
         let healthy = up["data"]["activeTargets"]
