@@ -50,7 +50,30 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     assert!(t["physics"].as_f64().expect("physics") > 0.0 && t["inference"].as_f64().expect("inference") > 0.0, "{t}");
     let outside = t["outside_rollouts"].as_f64().expect("the eval tasks' wall time is known");
     assert!((0.0..1.0).contains(&outside), "{t}");
+    // Table 2: each chain's success up to each step, for every policy of the chain stage.
+    let t2 = report["table2"].as_array().expect("table2");
+    assert_eq!(t2.len(), 2 * 4, "2 activities x 4 policies: {t2:?}");
+    for r in t2 {
+        let (steps, cells) = (r["steps"].as_array().expect("steps"), r["up_to"].as_array().expect("up_to"));
+        assert_eq!(steps.len(), cells.len(), "{r}");
+        let done: Vec<u64> = cells.iter().filter_map(|c| c["successes"].as_u64()).collect();
+        assert!(done.windows(2).all(|w| w[0] >= w[1]), "success up to a step never grows: {r}");
+        assert!(cells.iter().all(|c| c["episodes"] == 1), "{r}");
+    }
+    // Previews: written beside the report and linked from it.
+    let previews = report["previews"].as_array().expect("previews");
+    assert!(
+        previews.len() >= 6 + 4,
+        "one eval preview per policy and shard, one chain preview per policy: {previews:?}"
+    );
     let md = std::fs::read_to_string(out.path().join("report.md")).expect("report.md");
+    for p in previews {
+        let file = p["file"].as_str().expect("file");
+        let bytes = std::fs::read(out.path().join(file)).expect("the preview is beside the report");
+        assert!(bytes.starts_with(b"\x89PNG"), "{file}");
+        assert!(md.contains(&format!("]({file})")), "report.md links {file}");
+    }
+    assert!(md.contains("Table 2"), "{md}");
     assert!(md.contains("episodes per hour per core"), "{md}");
     assert!(md.contains("Table 1") && md.contains("Wilson") && md.contains("Provenance"), "{md}");
     for p in report["policies"].as_array().expect("policies") {

@@ -217,9 +217,39 @@ impl Env {
             ctrl[5] = FINGER_OPEN;
             ctrl[6] = FINGER_OPEN;
         }
-        data.forward();
         let n_cells = ids.spill_mocap.len();
-        let wiped = (0..n_cells).map(|i| spec.spill_cells().get(i).is_none()).collect();
+        let mut wiped: Vec<bool> = (0..n_cells).map(|i| spec.spill_cells().get(i).is_none()).collect();
+        if let Some(state) = &spec.state {
+            if state.objects.len() != ids.object_qpos.len() || state.wiped.len() > n_cells {
+                return Err(SimError::Model {
+                    what: format!("task {} seed {}", spec.task, spec.seed),
+                    message: format!(
+                        "its start state has {} objects and {} spill cells; the scene has {} and {n_cells}",
+                        state.objects.len(),
+                        state.wiped.len(),
+                        ids.object_qpos.len()
+                    ),
+                });
+            }
+            let qpos = data.qpos_mut();
+            for ((pos, quat), &q) in state.objects.iter().zip(&ids.object_qpos) {
+                qpos[q..q + 3].copy_from_slice(pos);
+                qpos[q + 3..q + 7].copy_from_slice(quat);
+            }
+            qpos[ids.drawer_q] = state.drawer;
+            qpos[ids.door_q] = state.door;
+            qpos[ids.button_q] = -state.button;
+            let cells = spec.spill_cells();
+            for (i, &w) in state.wiped.iter().enumerate() {
+                if w && !wiped[i] {
+                    wiped[i] = true;
+                    if let Some(c) = cells.get(i) {
+                        data.mocap_pos_mut()[ids.spill_mocap[i]] = [c[0], c[1], -0.2];
+                    }
+                }
+            }
+        }
+        data.forward();
         Ok(Env {
             spec,
             data,
@@ -306,6 +336,83 @@ impl Env {
         self.target_yaw = yaw;
         self.rest = self.spec.target.map(|i| self.data.xpos()[self.ids.objects[i]]);
         Ok(())
+    }
+
+    /// Ends a chain step: opens the gripper, lifts the hand, brings the arm back to the
+    /// ready pose and then to its stowed pose (the reverse of [`Env::unstow`]), and lets
+    /// the objects settle. Afterwards the camera sees the table as the next step's first
+    /// frame shows it. Deterministic.
+    pub fn retract(&mut self) -> Result<(), SimError> {
+        let dt = self.data.model().opt().timestep;
+        let phase = |secs: f64| (secs / dt).round() as u32;
+        let nv = self.data.model().nv() as usize;
+        self.gripper_closed = false;
+        self.data.ctrl_mut()[5] = FINGER_OPEN;
+        self.data.ctrl_mut()[6] = FINGER_OPEN;
+        // Release, then lift straight up.
+        let (start, yaw) = self.ee_pose();
+        let top = [start[0], start[1], (start[2] + 0.1).max(READY_EE[2]).min(WORKSPACE[2][1])];
+        let (release, lift) = (phase(0.25), phase(0.5));
+        for i in 0..release + lift {
+            if i % IK_EVERY == 0 {
+                let s = if i < release {
+                    0.0
+                } else {
+                    f64::from(i - release + IK_EVERY).min(f64::from(lift)) / f64::from(lift)
+                };
+                let goal = [start[0], start[1], start[2] + s * (top[2] - start[2])];
+                self.ik_update(&goal, yaw, nv);
+            }
+            self.physics_step();
+        }
+        // Joint space: to the ready pose, swing away, fold.
+        let ready = self.solve_ready()?;
+        let mut from = [0.0; 5];
+        for (k, &adr) in self.ids.arm_qpos.iter().enumerate() {
+            from[k] = self.data.qpos()[adr];
+        }
+        let (back, swing, fold, hold) = (phase(0.5), phase(0.6), phase(0.45), phase(0.3));
+        let smooth = |t: f64| t * t * (3.0 - 2.0 * t);
+        let mut q = from;
+        for i in 0..back + swing + fold + hold {
+            if i < back {
+                let s = smooth(f64::from(i + 1) / f64::from(back));
+                for k in 0..5 {
+                    q[k] = from[k] + s * (ready[k] - from[k]);
+                }
+            } else if i < back + swing {
+                let s = smooth(f64::from(i + 1 - back) / f64::from(swing));
+                q[0] = ready[0] + s * (STOW_POSE[0] - ready[0]);
+            } else if i < back + swing + fold {
+                let s = smooth(f64::from(i + 1 - back - swing) / f64::from(fold));
+                for k in 1..5 {
+                    q[k] = ready[k] + s * (STOW_POSE[k] - ready[k]);
+                }
+            }
+            self.data.ctrl_mut()[..5].copy_from_slice(&q);
+            self.physics_step();
+            if i % IK_EVERY == 0 {
+                self.track_progress();
+            }
+        }
+        Ok(())
+    }
+
+    /// Where the objects and fixtures are now: what the next step of a chain starts from.
+    pub fn scene_state(&self) -> scene::SceneState {
+        let (drawer, door, button) = self.fixture_state();
+        scene::SceneState {
+            objects: (0..self.ids.objects.len())
+                .map(|i| {
+                    let q = &self.data.qpos()[self.ids.object_qpos[i]..self.ids.object_qpos[i] + 7];
+                    ([q[0], q[1], q[2]], [q[3], q[4], q[5], q[6]])
+                })
+                .collect(),
+            drawer,
+            door,
+            button,
+            wiped: self.wiped.clone(),
+        }
     }
 
     /// Joint angles that put the grip centre at [`READY_EE`], pointing down, yaw 0; found by

@@ -35,6 +35,6 @@ pub use lk::LucasKanade;
 pub use operator::{Expert, Operator, OperatorKind, Replay, Teleop};
 pub use record::{EpisodeJob, RecordSettings, Recorded, record_many, run_episode};
 pub use render::{DepthSeg, Frame, RenderQuality, Renderer, ViewTweaks};
-pub use scene::SceneSpec;
-pub use suite::{Family, Level, Split, Suite, Task};
+pub use scene::{SceneSpec, SceneState};
+pub use suite::{Activity, Family, Level, Split, Suite, Task};
 pub use tracks::{TrackError, Tracker, Tracks};

@@ -137,6 +137,26 @@ pub struct SceneSpec {
     pub table_rgb: [[f64; 3]; 2],
     /// Physics step, seconds.
     pub timestep: f64,
+    /// Where the scene starts when it continues an earlier episode (a chain's later step);
+    /// `None` for a scene as drawn.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state: Option<SceneState>,
+}
+
+/// The state of the things on the table at some moment: what a chain's next step starts
+/// from (see [`SceneSpec::continued`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SceneState {
+    /// Position and orientation (w, x, y, z) of every free object, in `objects` order.
+    pub objects: Vec<([f64; 3], [f64; 4])>,
+    /// The drawer's opening, metres.
+    pub drawer: f64,
+    /// The door's angle, radians.
+    pub door: f64,
+    /// The button's depression, metres.
+    pub button: f64,
+    /// Which spill cells are wiped already.
+    pub wiped: Vec<bool>,
 }
 
 fn shape_key(s: Shape) -> &'static str {
@@ -195,9 +215,32 @@ impl SceneSpec {
     /// Draws the scene of `task` in `split` for `seed`. A draw whose objects do not fit is
     /// drawn again from the same seed's stream, so the result stays a function of the seed.
     pub fn sample(suite: &Suite, task_name: &str, split: Split, seed: u64) -> Result<Self, SimError> {
+        Self::sample_with(suite, task_name, &[], split, seed)
+    }
+
+    /// Draws the scene of a chain of tasks (a long-horizon activity): the scene of its first
+    /// step, with the objects (and the spill) of every later step on the table too. The
+    /// fixtures start as the first step needs them; later steps start from where the
+    /// earlier ones left things ([`SceneSpec::continued`]).
+    pub fn sample_chain(suite: &Suite, steps: &[String], split: Split, seed: u64) -> Result<Self, SimError> {
+        let Some((first, rest)) = steps.split_first() else {
+            return Err(SimError::Suite {
+                origin: suite.name.clone(),
+                message: "a chain needs at least one step".into(),
+            });
+        };
+        let mut also = Vec::with_capacity(rest.len());
+        for name in rest {
+            suite.check_membership(name, split)?;
+            also.push(suite.task_or_err(name)?);
+        }
+        Self::sample_with(suite, first, &also, split, seed)
+    }
+
+    fn sample_with(suite: &Suite, task_name: &str, also: &[&Task], split: Split, seed: u64) -> Result<Self, SimError> {
         let mut last = None;
         for attempt in 0..MAX_ATTEMPTS {
-            match Self::sample_attempt(suite, task_name, split, seed, attempt) {
+            match Self::sample_attempt(suite, task_name, also, split, seed, attempt) {
                 Err(e @ SimError::NoRoom { .. }) => last = Some(e),
                 other => return other,
             }
@@ -205,13 +248,22 @@ impl SceneSpec {
         Err(last.unwrap_or(SimError::BadSeeds(seed.to_string())))
     }
 
-    fn sample_attempt(suite: &Suite, task_name: &str, split: Split, seed: u64, attempt: u32) -> Result<Self, SimError> {
+    fn sample_attempt(
+        suite: &Suite,
+        task_name: &str,
+        also: &[&Task],
+        split: Split,
+        seed: u64,
+        attempt: u32,
+    ) -> Result<Self, SimError> {
         suite.check_membership(task_name, split)?;
         let task = suite.task_or_err(task_name)?;
         let draw = suite.draw(split);
         // Suite parsing guarantees the scene distribution exists.
         let dist = &suite.scenes[&draw.scene];
-        let mut rng = SimRng::new(seed, &format!("scene/{}/{}/{}/{attempt}", suite.name, task.name, split));
+        // A chain's scene has a stream of its own; a single task's stream is unchanged.
+        let chain: String = also.iter().map(|t| format!("+{}", t.name)).collect();
+        let mut rng = SimRng::new(seed, &format!("scene/{}/{}{chain}/{}/{attempt}", suite.name, task.name, split));
 
         let j = dist.fixture_jitter;
         let jit = |rng: &mut SimRng| rng.uniform(-j, j);
@@ -320,7 +372,28 @@ impl SceneSpec {
             None => None,
         };
 
-        let spill = if task.family == Family::Wipe {
+        // A chain's later steps: their objects on the table as well (pushes with a free lane).
+        for later in also {
+            if suite.object_type(later).is_none() {
+                continue;
+            }
+            let Some(idx) = objects.iter().position(|o| o.type_name == later.object) else {
+                return Err(place_err("object of a later step"));
+            };
+            if objects[idx].on_table {
+                continue;
+            }
+            pick_instance(&mut rng, &mut objects[idx], draw.instances);
+            let r = objects[idx].footprint();
+            let c =
+                place(&mut rng, &mut discs, r, push_lane(later)).ok_or_else(|| place_err("object of a later step"))?;
+            let o = &mut objects[idx];
+            o.on_table = true;
+            o.pos = [c[0], c[1], o.half_height()];
+            o.yaw = rng.uniform(-0.6, 0.6);
+        }
+
+        let spill = if task.family == Family::Wipe || also.iter().any(|t| t.family == Family::Wipe) {
             Some(place(&mut rng, &mut discs, 0.085, None).ok_or_else(|| place_err("spill"))?)
         } else {
             None
@@ -380,7 +453,50 @@ impl SceneSpec {
             light_pos,
             table_rgb,
             timestep: suite.physics_timestep,
+            state: None,
         })
+    }
+
+    /// The scene of the next step of a chain: the same table, now with `task_name` as its
+    /// task, starting from `state` (where the previous step left things). The task's object
+    /// must be on the table.
+    pub fn continued(&self, suite: &Suite, task_name: &str, state: SceneState) -> Result<SceneSpec, SimError> {
+        let task = suite.task_or_err(task_name)?;
+        if state.objects.len() != self.objects.len() {
+            return Err(SimError::Suite {
+                origin: suite.name.clone(),
+                message: format!(
+                    "a scene state of {} objects cannot continue a scene of {}",
+                    state.objects.len(),
+                    self.objects.len()
+                ),
+            });
+        }
+        let target = match suite.object_type(task) {
+            Some(_) => Some(
+                self.objects.iter().position(|o| o.type_name == task.object && o.on_table).ok_or_else(|| {
+                    SimError::Suite {
+                        origin: suite.name.clone(),
+                        message: format!(
+                            "chain step `{}` needs a {} on the table, and scene {} seed {} has none; draw the chain's scene with SceneSpec::sample_chain",
+                            task.name, task.object, self.task, self.seed
+                        ),
+                    }
+                })?,
+            ),
+            None => None,
+        };
+        let phrase = match target {
+            Some(i) => format!("{} {}", self.objects[i].color, self.objects[i].type_name),
+            None => task.object.clone(),
+        };
+        let mut next = self.clone();
+        next.task = task.name.clone();
+        next.instruction = task.instruction.replace("{object}", &phrase);
+        next.family = task.family;
+        next.target = target;
+        next.state = Some(state);
+        Ok(next)
     }
 
     /// The manipulated free object, if any.

@@ -337,6 +337,19 @@ pub struct Draw {
     pub scene: String,
 }
 
+/// A long-horizon activity of the built-in planner: a sequence of the suite's tasks done on
+/// one table, each step starting where the previous one left things.
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Activity {
+    /// What is asked, in words (the planner's input).
+    pub description: String,
+    /// The level whose scenes and instances the activity is drawn from.
+    pub level: Level,
+    /// Task names, in order.
+    pub steps: Vec<String>,
+}
+
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct SuiteFile {
@@ -351,6 +364,8 @@ struct SuiteFile {
     tasks: Vec<Task>,
     splits: BTreeMap<String, Draw>,
     levels: BTreeMap<String, Draw>,
+    #[serde(default)]
+    activities: BTreeMap<String, Activity>,
 }
 
 /// A checked task suite.
@@ -382,6 +397,8 @@ pub struct Suite {
     pub teleop: Draw,
     /// The four levels.
     pub levels: BTreeMap<Level, Draw>,
+    /// Long-horizon activities by name (the built-in planner's table).
+    pub activities: BTreeMap<String, Activity>,
 }
 
 impl Suite {
@@ -527,8 +544,19 @@ impl Suite {
             train,
             teleop,
             levels,
+            activities: file.activities,
         };
         suite.check_levels().map_err(bad)?;
+        for (name, a) in &suite.activities {
+            if a.steps.is_empty() {
+                return Err(bad(format!("activity `{name}` has no steps")));
+            }
+            for step in &a.steps {
+                suite
+                    .check_membership(step, Split::Eval(a.level))
+                    .map_err(|e| bad(format!("activity `{name}`: {e}")))?;
+            }
+        }
         Ok(suite)
     }
 

@@ -8,7 +8,7 @@ use worker::train::{Train, TrainMetrics};
 use worker::{Executor, WorkerMetrics};
 
 /// The executors for a worker with `caps`: the test executors with `test`; with `sim`,
-/// the simulator's `collect`, `generate` and `eval`; with `train`, `train`; `dataset` (cheap bookkeeping) everywhere.
+/// the simulator's `collect`, `generate`, `eval` and `chain`; with `train`, `train`; `dataset` (cheap bookkeeping) everywhere.
 pub fn for_capabilities(caps: &[Capability], metrics: &WorkerMetrics) -> anyhow::Result<Vec<Arc<dyn Executor>>> {
     let mut out: Vec<Arc<dyn Executor>> = Vec::new();
     if caps.contains(&Capability::Test) {
@@ -19,7 +19,9 @@ pub fn for_capabilities(caps: &[Capability], metrics: &WorkerMetrics) -> anyhow:
         let m = SimMetrics::new(metrics);
         out.push(Arc::new(Collect::new(suite.clone(), m.clone())));
         out.push(Arc::new(Generate::new(suite.clone(), m)));
-        out.push(Arc::new(worker::eval::Eval::new(suite.clone(), worker::eval::EvalMetrics::new(metrics))));
+        let em = worker::eval::EvalMetrics::new(metrics);
+        out.push(Arc::new(worker::eval::Eval::new(suite.clone(), em.clone())));
+        out.push(Arc::new(worker::chain::Chain::new(suite.clone(), em)));
     }
     if caps.contains(&Capability::Train) {
         out.push(Arc::new(Train::new(suite.clone(), TrainMetrics::new(metrics))));

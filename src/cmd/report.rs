@@ -1,11 +1,13 @@
-//! `g2a report PIPELINE`: the paper's tables from a pipeline's `eval` tasks, as Markdown and
-//! JSON.
+//! `g2a report PIPELINE`: the paper's tables from a pipeline's `eval` and `chain` tasks, as
+//! Markdown and JSON, with the episode previews it links.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, bail};
 use clap::Args;
 use protocol::msg::{Control, ControlReply};
+use worker::chain::{CHAIN_FORMAT, CHAIN_VERSION, ChainShard};
 use worker::eval::{EVAL_FORMAT, EVAL_VERSION, EvalShard};
 use worker::report::Report;
 use zenoh::Wait as _;
@@ -27,9 +29,20 @@ pub struct ReportArgs {
     json: bool,
 }
 
-/// The eval shards of the current revision of `pipeline`, with the wall time of the attempt
-/// that made each (from its lease to its completion, in the task's log).
-pub fn eval_shards(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Vec<(EvalShard, Option<f64>)>> {
+/// What a pipeline's evaluation produced: the eval shards with the wall time of the attempt
+/// that made each (from its lease to its completion, in the task's log), the chain shards,
+/// and the previews by artifact id.
+pub struct Collected {
+    /// `eval` outputs.
+    pub evals: Vec<(EvalShard, Option<f64>)>,
+    /// `chain` outputs.
+    pub chains: Vec<ChainShard>,
+    /// Animated previews (PNG bytes) by artifact id.
+    pub previews: BTreeMap<String, Vec<u8>>,
+}
+
+/// Everything the `eval` and `chain` tasks of the current revision of `pipeline` produced.
+pub fn collect(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Collected> {
     let ControlReply::Status(st) = client_call(cluster, &Control::Status { pipeline: Some(pipeline.into()) })? else {
         bail!("unexpected reply to a status call")
     };
@@ -41,7 +54,7 @@ pub fn eval_shards(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Vec<
     let session = zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     let tmp = tempfile::tempdir()?;
     let cache = blobstore::BlobStore::open(tmp.path())?;
-    let mut shards = Vec::new();
+    let mut out = Collected { evals: Vec::new(), chains: Vec::new(), previews: BTreeMap::new() };
     for a in list {
         let Some(task) = &a.producer else { continue };
         if task.pipeline != pipeline || task.revision != p.revision {
@@ -50,15 +63,29 @@ pub fn eval_shards(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Vec<
         let ControlReply::Lineage(l) = client_call(cluster, &Control::Lineage { id: a.id.clone() })? else {
             continue;
         };
-        if l.kind != "eval" {
+        if l.kind != "eval" && l.kind != "chain" {
             continue;
         }
         let got = worker::transfer::download(&session, &cluster.cluster, &a.id, &cache)
             .map_err(|e| anyhow::anyhow!(e))
-            .with_context(|| format!("downloading eval output {}", a.id))?;
+            .with_context(|| format!("downloading {} output {}", l.kind, a.id))?;
         let bytes = std::fs::read(&got.path)?;
         if !bytes.starts_with(b"{") {
-            continue; // an episode preview
+            out.previews.insert(a.id.to_string(), bytes);
+            continue;
+        }
+        if l.kind == "chain" {
+            let shard: ChainShard = serde_json::from_slice(&bytes)
+                .with_context(|| format!("chain output {} of {task} is not a chain record", a.id))?;
+            if shard.format != CHAIN_FORMAT || shard.version != CHAIN_VERSION {
+                bail!(
+                    "{task}: chain format {} v{} is not {CHAIN_FORMAT} v{CHAIN_VERSION}",
+                    shard.format,
+                    shard.version
+                );
+            }
+            out.chains.push(shard);
+            continue;
         }
         let shard: EvalShard = serde_json::from_slice(&bytes)
             .with_context(|| format!("eval output {} of {task} is not an eval record", a.id))?;
@@ -74,23 +101,24 @@ pub fn eval_shards(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Vec<
             }
             _ => None,
         };
-        shards.push((shard, task_wall));
+        out.evals.push((shard, task_wall));
     }
     let _ = session.close().wait();
-    if shards.is_empty() {
+    if out.evals.is_empty() && out.chains.is_empty() {
         bail!(
-            "pipeline `{pipeline}` (revision {}) has no completed `eval` task yet; `g2a status {pipeline}` shows where it is",
+            "pipeline `{pipeline}` (revision {}) has no completed `eval` or `chain` task yet; `g2a status {pipeline}` shows where it is",
             p.revision
         );
     }
-    Ok(shards)
+    Ok(out)
 }
 
-/// The report of `shards`, with the share of the eval tasks' time spent outside rollouts.
-pub fn report_of(pipeline: &str, shards: &[(EvalShard, Option<f64>)]) -> anyhow::Result<Report> {
-    let records: Vec<EvalShard> = shards.iter().map(|(s, _)| s.clone()).collect();
-    let mut report = Report::from_shards(pipeline, &records).map_err(|e| anyhow::anyhow!(e))?;
-    let walls: Option<Vec<f64>> = shards.iter().map(|(_, w)| *w).collect();
+/// The report of what was collected, with the share of the eval tasks' time spent outside
+/// rollouts.
+pub fn report_of(pipeline: &str, got: &Collected) -> anyhow::Result<Report> {
+    let records: Vec<EvalShard> = got.evals.iter().map(|(s, _)| s.clone()).collect();
+    let mut report = Report::from_shards(pipeline, &records, &got.chains).map_err(|e| anyhow::anyhow!(e))?;
+    let walls: Option<Vec<f64>> = got.evals.iter().map(|(_, w)| *w).collect();
     if let Some(walls) = walls {
         let total: f64 = walls.iter().sum();
         if total > 0.0 {
@@ -100,9 +128,15 @@ pub fn report_of(pipeline: &str, shards: &[(EvalShard, Option<f64>)]) -> anyhow:
     Ok(report)
 }
 
-/// Writes report.md and report.json into `dir`.
-pub fn write(report: &Report, dir: &Path) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+/// Writes report.md, report.json and the previews the report links (`previews/`) into `dir`.
+pub fn write(report: &Report, previews: &BTreeMap<String, Vec<u8>>, dir: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir.join("previews")).with_context(|| format!("creating {}", dir.display()))?;
+    for p in &report.previews {
+        let bytes = previews
+            .get(&p.artifact)
+            .with_context(|| format!("the preview {} of {} on {} was not downloaded", p.artifact, p.policy, p.what))?;
+        std::fs::write(dir.join(&p.file), bytes)?;
+    }
     std::fs::write(dir.join("report.md"), report.markdown())?;
     std::fs::write(dir.join("report.json"), serde_json::to_vec_pretty(report)?)?;
     Ok(())
@@ -110,10 +144,10 @@ pub fn write(report: &Report, dir: &Path) -> anyhow::Result<()> {
 
 /// Runs `g2a report`.
 pub fn run(a: ReportArgs) -> anyhow::Result<()> {
-    let shards = eval_shards(&a.cluster, &a.pipeline)?;
-    let report = report_of(&a.pipeline, &shards)?;
+    let got = collect(&a.cluster, &a.pipeline)?;
+    let report = report_of(&a.pipeline, &got)?;
     if let Some(dir) = &a.out {
-        write(&report, dir)?;
+        write(&report, &got.previews, dir)?;
     }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);

@@ -157,9 +157,9 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     }
     let watched = super::observe::watch_pipelines(&args, Some(&name), 500, false);
     let report = watched.and_then(|()| {
-        let shards = super::report::eval_shards(&args, &name)?;
-        let r = super::report::report_of(&name, &shards)?;
-        super::report::write(&r, &a.out)?;
+        let got = super::report::collect(&args, &name)?;
+        let r = super::report::report_of(&name, &got)?;
+        super::report::write(&r, &got.previews, &a.out)?;
         Ok(r)
     });
     stop.store(true, Ordering::Relaxed);

@@ -1,7 +1,8 @@
 //! Checks of a pipeline's stage parameters that can be made before it runs: the kinds this
 //! crate executes know their parameters, so `g2a submit` and `g2a run` refuse a pipeline
 //! whose evaluation names a level or task the suite does not have, whose training names an
-//! unknown variant or configuration, or whose stages lack the inputs they need, instead of
+//! unknown variant or configuration, whose chains name activities the planner cannot plan,
+//! or whose stages lack the inputs they need, instead of
 //! failing its tasks later. Each error names the stage and the parameter.
 
 use protocol::PipelineSpec;
@@ -35,6 +36,24 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                 let split = Split::parse(split).map_err(|e| format!("stage `{name}`: `split`: {e}"))?;
                 for t in strings(stage, "tasks")? {
                     suite.check_membership(&t, split).map_err(|e| format!("stage `{name}`: `tasks`: {e}"))?;
+                }
+                Ok(())
+            })(),
+            "chain" => (|| {
+                if !has_input("train") {
+                    return Err(format!("stage `{name}` (chain) has no `train` stage among its inputs"));
+                }
+                let generator = stage.params.get("generator").and_then(|v| v.as_str()).unwrap_or("sim");
+                if generator != "sim" && generator.strip_prefix("zenoh:").is_none_or(str::is_empty) {
+                    return Err(format!("stage `{name}`: `generator` is `{generator}`; use \"sim\" or \"zenoh:NAME\""));
+                }
+                let requests = crate::chain::activity_requests(&stage.params, suite)
+                    .map_err(|e| format!("stage `{name}`: {e}"))?;
+                let planner = crate::planner::Planner::from_param(stage.params.get("planner"))
+                    .map_err(|e| format!("stage `{name}`: {e}"))?;
+                // The built-in plans can be checked now; a chat planner's only when it answers.
+                if planner == crate::planner::Planner::Builtin {
+                    planner.plan_all(suite, &requests).map_err(|e| format!("stage `{name}`: {e}"))?;
                 }
                 Ok(())
             })(),
@@ -139,11 +158,25 @@ kind = "eval"
 inputs = ["policy"]
 [stages.params]
 levels = ["XG"]
+[[stages]]
+name = "chains"
+kind = "chain"
+inputs = ["policy"]
+[stages.params]
+activities = ["tidy_block", "juggle"]
+[[stages]]
+name = "chat"
+kind = "chain"
+inputs = ["policy"]
+[stages.params]
+planner = { url = "127.0.0.1:8000", model = "m" }
 "#,
         );
         let problems = check_pipeline(&bad, &suite).join("\n");
         assert!(problems.contains("stage `robot`: `tasks`"), "{problems}");
         assert!(problems.contains("stage `policy` (train) has no `dataset` stage"), "{problems}");
         assert!(problems.contains("stage `eval`: `levels` lists `XG`"), "{problems}");
+        assert!(problems.contains("stage `chains`: activity `juggle` is not in suite"), "{problems}");
+        assert!(problems.contains("stage `chat`: `planner.url`"), "{problems}");
     }
 }

@@ -16,7 +16,9 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+use protocol::Action;
 use serde::{Deserialize, Serialize};
+use sim_workers::GeneratedVideo;
 use sim_workers::datagen::jobs_for;
 use sim_workers::human::prompt_for;
 use sim_workers::{
@@ -119,30 +121,66 @@ pub struct RolloutTiming {
     pub inference_s: f64,
 }
 
-/// Runs `policy` in a fresh environment of `spec`, conditioned on `video` (frames at the
-/// policy's size), until the episode ends.
+/// What chooses a rollout's actions: the policy, conditioned on one episode's generated
+/// video (or instruction), wherever it runs.
+pub trait Actor {
+    /// The action chunk for the last `history` frames (oldest first, at the policy's size).
+    fn act(&mut self, history: &[Image]) -> Result<Vec<Action>, String>;
+}
+
+/// A policy in this process, conditioned on one episode.
+pub struct LocalActor<'a> {
+    policy: &'a Policy,
+    cond: trainer::EnvCondition,
+}
+
+impl<'a> LocalActor<'a> {
+    /// Conditions `policy` on `video` (frames at the policy's size) and `instruction`.
+    pub fn new(policy: &'a Policy, video: &[Image], instruction: &str) -> Result<Self, String> {
+        Ok(LocalActor { policy, cond: policy.condition(video, instruction).map_err(|e| e.to_string())? })
+    }
+}
+
+impl Actor for LocalActor<'_> {
+    fn act(&mut self, history: &[Image]) -> Result<Vec<Action>, String> {
+        let mut chunks = self.policy.act(&[(history, &self.cond)]).map_err(|e| e.to_string())?;
+        chunks.pop().ok_or_else(|| "the policy returned no action chunk".to_string())
+    }
+}
+
+/// How a rollout ended.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RolloutEnd {
+    /// Whether the success check passed.
+    pub success: bool,
+    /// Control steps taken.
+    pub steps: u32,
+    /// Why it ended.
+    pub reason: EndReason,
+}
+
+/// Runs `actor` in a fresh environment of `spec` until the episode ends, observing at
+/// `size` and feeding the last frames to the actor at the policy's `(image size, history
+/// length)`. Returns how it ended and the environment as it ended (a chain continues from
+/// it). `actions`, when given, receives every action taken.
 #[allow(clippy::too_many_arguments)]
 pub fn rollout(
     suite: &Suite,
     spec: &SceneSpec,
-    policy: &Policy,
-    video: &[Image],
+    actor: &mut dyn Actor,
+    (image, history_len): (usize, usize),
     size: u32,
     mut frames: Option<&mut Vec<sim_workers::Frame>>,
+    mut actions: Option<&mut Vec<Action>>,
     inference: Option<&Histogram>,
     timing: &mut RolloutTiming,
-) -> Result<(bool, u32, EndReason), String> {
-    let image = policy.meta().config.model.image;
-    let k = policy.meta().config.model.history;
+) -> Result<(RolloutEnd, Env), String> {
     let t = Instant::now();
     let mut env = Env::new(suite, spec.clone()).map_err(|e| e.to_string())?;
     env.unstow().map_err(|e| e.to_string())?;
     timing.physics_s += t.elapsed().as_secs_f64();
-    let t = Instant::now();
-    let cond = policy.condition(video, &spec.instruction).map_err(|e| e.to_string())?;
-    timing.inference_s += t.elapsed().as_secs_f64();
-    let mut history: Vec<Image> = Vec::with_capacity(k + 1);
-    with_renderer(&mut env, size, |r, env| {
+    let mut history: Vec<Image> = Vec::with_capacity(history_len + 1);
+    let end = with_renderer(&mut env, size, |r, env| {
         loop {
             let t = Instant::now();
             let frame = r.render(env.data_mut()).map_err(|e| e.to_string())?;
@@ -151,26 +189,169 @@ pub fn rollout(
             if let Some(keep) = frames.as_mut() {
                 keep.push(frame);
             }
-            if history.len() > k {
+            if history.len() > history_len {
                 history.remove(0);
             }
             let t = Instant::now();
-            let chunk = policy.act(&[(&history[..], &cond)]).map_err(|e| e.to_string())?;
+            let chunk = actor.act(&history)?;
             let secs = t.elapsed().as_secs_f64();
             timing.inference_s += secs;
             if let Some(h) = inference {
                 h.observe(secs);
             }
-            for action in chunk.into_iter().flatten() {
+            if chunk.is_empty() {
+                return Err("the policy returned an empty action chunk".into());
+            }
+            for action in chunk {
                 let t = Instant::now();
                 let outcome = env.step(&action).map_err(|e| e.to_string())?;
                 timing.physics_s += t.elapsed().as_secs_f64();
+                if let Some(keep) = actions.as_mut() {
+                    keep.push(action);
+                }
                 if let Some(reason) = outcome.done {
-                    return Ok((outcome.success || reason == EndReason::Success, env.steps(), reason));
+                    let success = outcome.success || reason == EndReason::Success;
+                    return Ok(RolloutEnd { success, steps: env.steps(), reason });
                 }
             }
         }
-    })
+    })?;
+    Ok((end, env))
+}
+
+/// Conditions a local actor and counts the time as inference.
+pub fn local_actor<'a>(
+    policy: &'a Policy,
+    video: &[Image],
+    instruction: &str,
+    timing: &mut RolloutTiming,
+) -> Result<LocalActor<'a>, String> {
+    let t = Instant::now();
+    let actor = LocalActor::new(policy, video, instruction)?;
+    timing.inference_s += t.elapsed().as_secs_f64();
+    Ok(actor)
+}
+
+/// The policies of a stage: the first output of every `train` input task, checked against
+/// the suite's action space.
+pub fn load_policies(ctx: &TaskContext, suite: &Suite) -> Result<Vec<(PolicyInfo, Policy)>, String> {
+    let mut policies = Vec::new();
+    for g in ctx.lease.input_groups.iter().filter(|g| g.kind == "train") {
+        let id = g.outputs.first().ok_or_else(|| format!("train task {}/{} produced nothing", g.stage, g.shard))?;
+        let path = ctx.fetch(id)?;
+        let p = Policy::load(&path).map_err(|e| format!("the policy of stage `{}`: {e}", g.stage))?;
+        let m = p.meta().clone();
+        if m.action_space != suite.action {
+            return Err(format!(
+                "the policy of stage `{}` predicts another action space than suite `{}`'s; train it on this suite's data",
+                g.stage, suite.name
+            ));
+        }
+        policies.push((
+            PolicyInfo {
+                policy: g.stage.clone(),
+                variant: m.variant_name.clone(),
+                checkpoint: id.to_string(),
+                config: m.config.name.clone(),
+                dataset: m.data.clone(),
+                mixture: m.mixture.clone(),
+                steps: m.step,
+            },
+            p,
+        ));
+    }
+    if policies.is_empty() {
+        return Err(format!("stage `{}` has no `train` stage among its inputs", ctx.lease.stage.name));
+    }
+    Ok(policies)
+}
+
+/// Where a stage's human videos come from: the built-in generator, or a video model served
+/// over Zenoh (`generator = "zenoh:NAME"`).
+pub struct Videos {
+    sim: SimHumanGenerator,
+    model: Option<crate::generator::ZenohGenerator>,
+    /// The last generator's identity and version, for the report.
+    pub generator_id: String,
+    frames: u32,
+    fps: f64,
+    size: u32,
+}
+
+impl Videos {
+    /// From the stage's `generator`, `generator_timeout_secs`, `implausible`, `frames` and
+    /// `fps` parameters, at `size` pixels.
+    pub fn from_params(ctx: &TaskContext, suite: &Suite, size: u32) -> Result<Self, String> {
+        let frames = u32::try_from(ctx.param_u64("frames", 32)?).map_err(|_| "`frames` is too large".to_string())?;
+        let fps = ctx.param_f64("fps", 8.0)?;
+        let implausible = ctx.param_f64("implausible", 0.0)?;
+        if !(0.0..=1.0).contains(&implausible) {
+            return Err("parameter `implausible` is a share between 0 and 1".into());
+        }
+        let timeout = Duration::from_secs(ctx.param_u64("generator_timeout_secs", 120)?);
+        let model = match ctx.param_str("generator", "sim")? {
+            "sim" => None,
+            other => match other.strip_prefix("zenoh:") {
+                Some(name) if !name.is_empty() => {
+                    Some(crate::generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout))
+                }
+                _ => return Err(format!("parameter `generator` is `{other}`; use \"sim\" or \"zenoh:NAME\"")),
+            },
+        };
+        let sim = SimHumanGenerator::new(
+            suite.clone(),
+            SimHumanConfig { implausible_rate: implausible, width: size, height: size, ..Default::default() },
+        );
+        Ok(Videos { sim, model, generator_id: String::new(), frames, fps, size })
+    }
+
+    /// The human video for `spec` (its first frame rendered here, arm stowed), generated
+    /// with `seed`.
+    pub fn generate(&mut self, suite: &Suite, spec: &SceneSpec, seed: u64) -> Result<GeneratedVideo, String> {
+        let request = GenerationRequest {
+            first_frame: first_frame(suite, spec, self.size)?,
+            prompt: prompt_for(&spec.instruction),
+            seed,
+            frames: self.frames,
+            fps: self.fps,
+            scene: Some(spec.clone()),
+        };
+        let video = match self.model.as_mut() {
+            Some(g) => g.generate(&request),
+            None => self.sim.generate(&request),
+        }
+        .map_err(|e| format!("generating the human video of {} seed {}: {e}", spec.task, spec.seed))?;
+        self.generator_id = format!("{}@{}", video.generator, video.generator_version);
+        Ok(video)
+    }
+}
+
+/// A video's frames at each image size the policies take.
+pub struct Resized(Vec<(usize, Vec<Image>)>);
+
+impl Resized {
+    /// Resizes `video` for every policy's input size.
+    pub fn new(video: &GeneratedVideo, policies: &[(PolicyInfo, Policy)]) -> Result<Self, String> {
+        let mut by_size: Vec<(usize, Vec<Image>)> = Vec::new();
+        for (_, p) in policies {
+            let s = p.meta().config.model.image;
+            if !by_size.iter().any(|(z, _)| *z == s) {
+                by_size.push((s, video.frames.iter().map(|f| resize(f, s)).collect::<Result<Vec<_>, _>>()?));
+            }
+        }
+        Ok(Resized(by_size))
+    }
+
+    /// The frames for `policy`.
+    pub fn for_policy(&self, policy: &Policy) -> Result<&[Image], String> {
+        let s = policy.meta().config.model.image;
+        self.0.iter().find(|(z, _)| *z == s).map(|(_, v)| v.as_slice()).ok_or_else(|| "no resized video".into())
+    }
+}
+
+/// A policy's input size and history length.
+pub fn inputs_of(policy: &Policy) -> (usize, usize) {
+    (policy.meta().config.model.image, policy.meta().config.model.history)
 }
 
 /// The first frame of a scene, arm stowed, at `size`.
@@ -180,7 +361,7 @@ fn first_frame(suite: &Suite, spec: &SceneSpec, size: u32) -> Result<sim_workers
 }
 
 /// Runs `f` with this slot thread's renderer, at `size` and prepared for `env`'s model.
-fn with_renderer<T>(
+pub(crate) fn with_renderer<T>(
     env: &mut Env,
     size: u32,
     f: impl FnOnce(&mut sim_workers::Renderer, &mut Env) -> Result<T, String>,
@@ -205,7 +386,7 @@ fn with_renderer<T>(
 #[derive(Clone)]
 pub struct EvalMetrics {
     episodes: IntCounterVec,
-    inference_seconds: Histogram,
+    pub(crate) inference_seconds: Histogram,
 }
 
 impl EvalMetrics {
@@ -230,20 +411,28 @@ impl EvalMetrics {
     }
 }
 
-/// The generated video beside the robot rollout, as an animated PNG: the video's frames are
+/// The generated video beside the robot rollout, frame by frame: the video's frames are
 /// spread over the rollout's length.
-fn preview(video: &[sim_workers::Frame], robot: &[sim_workers::Frame], path: &std::path::Path) -> Result<(), String> {
+pub fn side_by_side(video: &[sim_workers::Frame], robot: &[sim_workers::Frame]) -> Vec<sim_workers::Frame> {
     if video.is_empty() || robot.is_empty() {
-        return Err("nothing to preview".into());
+        return Vec::new();
     }
     let n = robot.len().max(video.len());
-    let frames: Vec<sim_workers::Frame> = (0..n)
+    (0..n)
         .map(|i| {
             let v = &video[i * video.len() / n];
             let r = &robot[i * robot.len() / n];
             sim_workers::preview::hstack(&[v, r])
         })
-        .collect();
+        .collect()
+}
+
+/// [`side_by_side`] as an animated PNG.
+fn preview(video: &[sim_workers::Frame], robot: &[sim_workers::Frame], path: &std::path::Path) -> Result<(), String> {
+    let frames = side_by_side(video, robot);
+    if frames.is_empty() {
+        return Err("nothing to preview".into());
+    }
     sim_workers::preview::write_apng(path, &frames, 4).map_err(|e| e.to_string())
 }
 
@@ -276,13 +465,7 @@ impl Executor for Eval {
         let start = ctx.param_u64("seed_start", 1000)?;
         let size =
             u32::try_from(ctx.param_u64("size", 128)?).map_err(|_| "parameter `size` is too large".to_string())?;
-        let frames = u32::try_from(ctx.param_u64("frames", 32)?).map_err(|_| "`frames` is too large".to_string())?;
-        let fps = ctx.param_f64("fps", 8.0)?;
-        let implausible = ctx.param_f64("implausible", 0.0)?;
         let previews = ctx.param_u64("previews", 1)? as usize;
-        if !(0.0..=1.0).contains(&implausible) {
-            return Err("parameter `implausible` is a share between 0 and 1".into());
-        }
         let end = start.checked_add(episodes).ok_or("`seed_start` + `episodes` overflow")?;
         let mut all = Vec::new();
         for l in &levels {
@@ -307,94 +490,38 @@ impl Executor for Eval {
         let (shard, shards) = (ctx.lease.task.shard as usize, ctx.lease.shards.max(1) as usize);
         let mine: Vec<_> = all.into_iter().enumerate().filter(|(i, _)| i % shards == shard).map(|(_, j)| j).collect();
 
-        // The policies: the first output of every `train` input task.
-        let mut policies = Vec::new();
-        for g in ctx.lease.input_groups.iter().filter(|g| g.kind == "train") {
-            let id = g.outputs.first().ok_or_else(|| format!("train task {}/{} produced nothing", g.stage, g.shard))?;
-            let path = ctx.fetch(id)?;
-            let p = Policy::load(&path).map_err(|e| format!("the policy of stage `{}`: {e}", g.stage))?;
-            let m = p.meta().clone();
-            if m.action_space != self.suite.action {
-                return Err(format!(
-                    "the policy of stage `{}` predicts another action space than suite `{}`'s; train it on this suite's data",
-                    g.stage, self.suite.name
-                ));
-            }
-            policies.push((
-                PolicyInfo {
-                    policy: g.stage.clone(),
-                    variant: m.variant_name.clone(),
-                    checkpoint: id.to_string(),
-                    config: m.config.name.clone(),
-                    dataset: m.data.clone(),
-                    mixture: m.mixture.clone(),
-                    steps: m.step,
-                },
-                p,
-            ));
-        }
-        if policies.is_empty() {
-            return Err(format!("stage `{}` has no `train` stage among its inputs", ctx.lease.stage.name));
-        }
-        let generator = ctx.param_str("generator", "sim")?;
-        let timeout = Duration::from_secs(ctx.param_u64("generator_timeout_secs", 120)?);
-        let mut sim_gen = SimHumanGenerator::new(
-            self.suite.clone(),
-            SimHumanConfig { implausible_rate: implausible, width: size, height: size, ..Default::default() },
-        );
-        let mut model_gen = match generator {
-            "sim" => None,
-            other => match other.strip_prefix("zenoh:") {
-                Some(name) if !name.is_empty() => {
-                    Some(crate::generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout))
-                }
-                _ => return Err(format!("parameter `generator` is `{other}`; use \"sim\" or \"zenoh:NAME\"")),
-            },
-        };
+        let policies = load_policies(ctx, &self.suite)?;
+        let mut videos = Videos::from_params(ctx, &self.suite, size)?;
         let mut records = Vec::new();
         let mut outputs = Vec::new();
-        let mut generator_id = String::new();
         let total = mine.len() * policies.len();
         for (e, job) in mine.iter().enumerate() {
             let spec = SceneSpec::sample(&self.suite, &job.task, job.split, job.seed).map_err(|e| e.to_string())?;
-            let first = first_frame(&self.suite, &spec, size)?;
-            let request = GenerationRequest {
-                first_frame: first,
-                prompt: prompt_for(&spec.instruction),
-                seed: protocol::rng::fnv1a(format!("gen/{}/{}", spec.task, spec.seed).as_bytes()),
-                frames,
-                fps,
-                scene: Some(spec.clone()),
-            };
-            let video = match model_gen.as_mut() {
-                Some(g) => g.generate(&request),
-                None => sim_gen.generate(&request),
-            }
-            .map_err(|e| format!("generating the human video of {} seed {}: {e}", job.task, job.seed))?;
-            generator_id = format!("{}@{}", video.generator, video.generator_version);
-            let mut by_size: Vec<(usize, Vec<Image>)> = Vec::new();
+            let video = videos.generate(
+                &self.suite,
+                &spec,
+                protocol::rng::fnv1a(format!("gen/{}/{}", spec.task, spec.seed).as_bytes()),
+            )?;
+            let resized = Resized::new(&video, &policies)?;
             for (k, (info, policy)) in policies.iter().enumerate() {
-                let s = policy.meta().config.model.image;
-                if !by_size.iter().any(|(z, _)| *z == s) {
-                    let v = video.frames.iter().map(|f| resize(f, s)).collect::<Result<Vec<_>, _>>()?;
-                    by_size.push((s, v));
-                }
-                let v = &by_size.iter().find(|(z, _)| *z == s).map(|(_, v)| v).ok_or("no resized video")?;
                 let t = Instant::now();
                 let mut robot_frames = Vec::new();
                 let keep = (e < previews).then_some(&mut robot_frames);
                 let mut timing = RolloutTiming::default();
-                let (success, steps, reason) = rollout(
+                let mut actor = local_actor(policy, resized.for_policy(policy)?, &spec.instruction, &mut timing)?;
+                let (end, _) = rollout(
                     &self.suite,
                     &spec,
-                    policy,
-                    v,
+                    &mut actor,
+                    inputs_of(policy),
                     size,
                     keep,
+                    None,
                     Some(&self.metrics.inference_seconds),
                     &mut timing,
                 )
                 .map_err(|err| format!("{} on {} seed {}: {err}", info.policy, job.task, job.seed))?;
+                let RolloutEnd { success, steps, reason } = end;
                 let wall_s = t.elapsed().as_secs_f64();
                 let preview_id = if robot_frames.is_empty() {
                     None
@@ -448,7 +575,7 @@ impl Executor for Eval {
         let shard = EvalShard {
             version: EVAL_VERSION,
             format: EVAL_FORMAT.into(),
-            generator: generator_id,
+            generator: videos.generator_id,
             policies: policies.into_iter().map(|(i, _)| i).collect(),
             episodes: records,
         };

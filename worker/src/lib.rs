@@ -22,11 +22,13 @@ use protocol::msg::{self, Ack, Heartbeat, Lease, LeaseReply, LeaseRequest, Outco
 use protocol::{ArtifactId, Capability};
 use zenoh::Wait;
 
+pub mod chain;
 pub mod check;
 pub mod eval;
 pub mod executors;
 pub mod generator;
 mod metrics;
+pub mod planner;
 pub mod report;
 pub mod sim;
 pub mod train;

@@ -7,6 +7,9 @@
 //!   mixture) and without.
 //! - Failure analysis: per level, the Gen2Act policies' failures with plausible and with
 //!   implausible generated videos.
+//! - Table 2 form, for `chain` stages: per activity and policy, the share of episodes that
+//!   got through each step (success up to that stage).
+//! - Episode previews: links to the animated previews the eval and chain tasks made.
 //! - Provenance: for every policy its checkpoint, configuration, steps, dataset and mixture,
 //!   and the video generator.
 
@@ -15,6 +18,7 @@ use std::fmt::Write as _;
 
 use serde::{Deserialize, Serialize};
 
+use crate::chain::ChainShard;
 use crate::eval::{EvalShard, PolicyInfo};
 
 /// Levels in the paper's column order.
@@ -121,6 +125,51 @@ pub struct Report {
     pub episodes: usize,
     /// Where the rollouts' time went.
     pub timing: Timing,
+    /// Table 2: long-horizon chains.
+    #[serde(default)]
+    pub table2: Vec<ChainRow>,
+    /// Where the chains' plans came from.
+    #[serde(default)]
+    pub planners: Vec<String>,
+    /// The episodes with an animated preview.
+    #[serde(default)]
+    pub previews: Vec<Preview>,
+}
+
+/// One policy on one activity: how many episodes got through each step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ChainRow {
+    /// The activity.
+    pub activity: String,
+    /// Its level.
+    pub level: String,
+    /// Its steps (task names).
+    pub steps: Vec<String>,
+    /// The policy's stage.
+    pub policy: String,
+    /// Its variant.
+    pub variant: String,
+    /// Success up to and including each step.
+    pub up_to: Vec<Cell>,
+}
+
+/// An episode's animated preview (the generated video beside the rollout).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Preview {
+    /// The policy.
+    pub policy: String,
+    /// Task (eval) or activity (chain).
+    pub what: String,
+    /// Level.
+    pub level: String,
+    /// Seed.
+    pub seed: u64,
+    /// Whether the episode (every step of a chain) succeeded.
+    pub success: bool,
+    /// The preview's artifact id.
+    pub artifact: String,
+    /// Its file name beside the report, once written there.
+    pub file: String,
 }
 
 /// The evaluation's cost, summed over its episodes.
@@ -150,12 +199,17 @@ fn cotrained(p: &PolicyInfo) -> bool {
 }
 
 impl Report {
-    /// Aggregates eval shards. Records of a policy that no shard describes are refused.
-    pub fn from_shards(pipeline: &str, shards: &[EvalShard]) -> Result<Self, String> {
+    /// Aggregates eval and chain shards. Records of a policy that no shard describes are
+    /// refused.
+    pub fn from_shards(pipeline: &str, shards: &[EvalShard], chains: &[ChainShard]) -> Result<Self, String> {
         let mut policies: Vec<PolicyInfo> = Vec::new();
         let mut generators: Vec<String> = Vec::new();
-        for s in shards {
-            for p in &s.policies {
+        let described = shards
+            .iter()
+            .map(|s| (&s.policies, &s.generator))
+            .chain(chains.iter().map(|c| (&c.policies, &c.generator)));
+        for (shard_policies, generator) in described {
+            for p in shard_policies {
                 match policies.iter().find(|q| q.policy == p.policy) {
                     Some(q) if q != p => {
                         return Err(format!(
@@ -167,8 +221,8 @@ impl Report {
                     None => policies.push(p.clone()),
                 }
             }
-            if !generators.contains(&s.generator) {
-                generators.push(s.generator.clone());
+            if !generators.contains(generator) {
+                generators.push(generator.clone());
             }
         }
         policies.sort_by_key(|p| {
@@ -257,7 +311,47 @@ impl Report {
             other: (1.0 - physics - render - inference).max(0.0),
             outside_rollouts: None,
         };
-        Ok(Report { pipeline: pipeline.into(), generators, policies, table1, table3, failures, episodes, timing })
+        let (table2, planners) = chain_rows(&policies, chains)?;
+        let mut previews: Vec<Preview> = Vec::new();
+        for e in shards.iter().flat_map(|s| &s.episodes) {
+            if let Some(id) = &e.preview {
+                previews.push(Preview {
+                    policy: e.policy.clone(),
+                    what: e.task.clone(),
+                    level: e.level.clone(),
+                    seed: e.seed,
+                    success: e.success,
+                    artifact: id.clone(),
+                    file: format!("previews/{}-{}-{}-{}.png", e.policy, e.level, e.task, e.seed),
+                });
+            }
+        }
+        for e in chains.iter().flat_map(|c| &c.episodes) {
+            if let Some(id) = &e.preview {
+                previews.push(Preview {
+                    policy: e.policy.clone(),
+                    what: e.activity.clone(),
+                    level: e.level.clone(),
+                    seed: e.seed,
+                    success: e.completed as usize == e.steps.len() && e.steps.iter().all(|s| s.success),
+                    artifact: id.clone(),
+                    file: format!("previews/chain-{}-{}-{}.png", e.policy, e.activity, e.seed),
+                });
+            }
+        }
+        Ok(Report {
+            pipeline: pipeline.into(),
+            generators,
+            policies,
+            table1,
+            table3,
+            failures,
+            episodes,
+            timing,
+            table2,
+            planners,
+            previews,
+        })
     }
 
     /// The report as Markdown.
@@ -296,6 +390,23 @@ impl Report {
                 line(&mut s, r, format!("co-training {} (`{}`)", if r.cotrained { "on" } else { "off" }, r.policy));
             }
         }
+        if !self.table2.is_empty() {
+            let _ = writeln!(s, "\n## Table 2: long-horizon chains (success up to each step)\n");
+            let _ = writeln!(s, "Plans: {}.", self.planners.join(", "));
+            let mut last = None;
+            for r in &self.table2 {
+                if last != Some((&r.activity, r.steps.len())) {
+                    let steps: Vec<String> =
+                        r.steps.iter().enumerate().map(|(i, t)| format!("{}: {t}", i + 1)).collect();
+                    let _ = writeln!(s, "\n`{}` ({})\n", r.activity, r.level);
+                    let _ = writeln!(s, "| policy | {} |", steps.join(" | "));
+                    let _ = writeln!(s, "|---|{}", "---|".repeat(r.steps.len()));
+                    last = Some((&r.activity, r.steps.len()));
+                }
+                let cells: Vec<String> = r.up_to.iter().map(Cell::text).collect();
+                let _ = writeln!(s, "| {} (`{}`) | {} |", label(&r.variant), r.policy, cells.join(" | "));
+            }
+        }
         let _ = writeln!(s, "\n## Failure analysis (Gen2Act policies)\n");
         let _ = writeln!(
             s,
@@ -322,6 +433,22 @@ impl Report {
             100.0 * t.other,
             t.outside_rollouts.map(|o| format!("; outside the rollouts (video generation, policy loading, scheduling) {:.0}% of the eval tasks' time", 100.0 * o)).unwrap_or_default()
         );
+        if !self.previews.is_empty() {
+            let _ = writeln!(s, "\n## Episode previews\n");
+            let _ = writeln!(s, "The generated human video (left) beside the robot's rollout (right), animated PNG.\n");
+            for p in &self.previews {
+                let _ = writeln!(
+                    s,
+                    "- [`{}` on {} ({}, seed {}): {}]({})",
+                    p.policy,
+                    p.what,
+                    p.level,
+                    p.seed,
+                    if p.success { "success" } else { "failure" },
+                    p.file
+                );
+            }
+        }
         let _ = writeln!(s, "\n## Provenance\n");
         let _ = writeln!(s, "Human videos: {}.\n", self.generators.join(", "));
         let _ = writeln!(s, "| policy | variant | checkpoint | config | steps | dataset | mixture |");
@@ -342,6 +469,56 @@ impl Report {
         }
         s
     }
+}
+
+/// Table 2's rows: for every activity (in the order the chain shards planned them) and
+/// policy (in Table 1's order), success up to each step.
+fn chain_rows(policies: &[PolicyInfo], chains: &[ChainShard]) -> Result<(Vec<ChainRow>, Vec<String>), String> {
+    let mut activities: Vec<&crate::planner::PlannedActivity> = Vec::new();
+    let mut planners: Vec<String> = Vec::new();
+    for c in chains {
+        for a in &c.activities {
+            match activities.iter().find(|b| b.name == a.name) {
+                Some(b) if b.steps != a.steps => {
+                    return Err(format!(
+                        "activity `{}` was planned as {:?} in one chain task and {:?} in another; a report compares one plan",
+                        a.name, b.steps, a.steps
+                    ));
+                }
+                Some(_) => {}
+                None => activities.push(a),
+            }
+        }
+        if !planners.contains(&c.planner) {
+            planners.push(c.planner.clone());
+        }
+    }
+    let mut rows = Vec::new();
+    for a in activities {
+        for p in policies {
+            let runs: Vec<&crate::chain::ChainRecord> = chains
+                .iter()
+                .flat_map(|c| &c.episodes)
+                .filter(|e| e.activity == a.name && e.policy == p.policy)
+                .collect();
+            if runs.is_empty() {
+                continue;
+            }
+            let n = runs.len() as u64;
+            let up_to = (0..a.steps.len())
+                .map(|i| Cell::new(runs.iter().filter(|e| e.completed as usize > i).count() as u64, n))
+                .collect();
+            rows.push(ChainRow {
+                activity: a.name.clone(),
+                level: a.level.to_string(),
+                steps: a.steps.clone(),
+                policy: p.policy.clone(),
+                variant: p.variant.clone(),
+                up_to,
+            });
+        }
+    }
+    Ok((rows, planners))
 }
 
 /// The paper's name of a variant.
