@@ -52,6 +52,81 @@ pub mod keys {
     pub fn generator(cluster: &str, generator: &str) -> String {
         format!("g2a/{cluster}/generators/{generator}")
     }
+    /// Queryable of a policy server (see [`super::PolicyCall`]).
+    pub fn policy_server(cluster: &str, name: &str) -> String {
+        format!("g2a/{cluster}/policy/{name}")
+    }
+}
+
+/// A call to a policy server: rollouts on sim workers ask a policy served elsewhere (one
+/// accelerator host for many CPU hosts) for their actions. Sent with [`encode_with_bytes`];
+/// the bytes are `frames` RGB images of `size` x `size`, back to back.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "call", rename_all = "snake_case")]
+pub enum PolicyCall {
+    /// Starts an episode: the server loads `checkpoint` (fetching it from the cluster's
+    /// artifacts if it must) and conditions it on the episode's generated video (the bytes,
+    /// at the policy's image size) or instruction.
+    Begin {
+        /// The caller's episode id, unique across callers.
+        episode: String,
+        /// The policy checkpoint's artifact id.
+        checkpoint: ArtifactId,
+        /// The language instruction.
+        instruction: String,
+        /// Video frames in the bytes.
+        frames: u32,
+        /// Their side, pixels.
+        size: u32,
+    },
+    /// The next action chunk from the episode's last robot frames (the bytes).
+    Act {
+        /// The episode.
+        episode: String,
+        /// Frames in the bytes.
+        frames: u32,
+        /// Their side, pixels.
+        size: u32,
+    },
+    /// The episode is over; the server forgets it.
+    End {
+        /// The episode.
+        episode: String,
+    },
+}
+
+/// A policy server's answer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "answer", rename_all = "snake_case")]
+pub enum PolicyAnswer {
+    /// The episode is conditioned; `Act` calls may follow.
+    Ready {
+        /// The episode.
+        episode: String,
+        /// The policy's variant.
+        variant: String,
+    },
+    /// An action chunk.
+    Actions {
+        /// The episode.
+        episode: String,
+        /// The chunk, in order.
+        actions: Vec<crate::Action>,
+        /// How many episodes the server computed in the same batch.
+        batch: u32,
+    },
+    /// The episode is forgotten.
+    Ended {
+        /// The episode.
+        episode: String,
+    },
+    /// The call cannot be served.
+    Refused {
+        /// The episode.
+        episode: String,
+        /// Why, and what to do.
+        reason: String,
+    },
 }
 
 /// Largest artifact chunk on the wire: a few MiB keeps every Zenoh message far below its

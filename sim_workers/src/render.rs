@@ -146,6 +146,15 @@ pub struct Renderer {
     _not_send: PhantomData<*const ()>,
 }
 
+impl Drop for Renderer {
+    fn drop(&mut self) {
+        // MuJoCo frees its GL objects (by name) in whichever context is current; with two
+        // renderers on one thread that would be the other one's, deleting its textures and
+        // buffers. Make ours current first; the fields drop after this.
+        let _ = self.make_current();
+    }
+}
+
 impl std::fmt::Debug for Renderer {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Renderer").field("width", &self.width).field("height", &self.height).finish_non_exhaustive()

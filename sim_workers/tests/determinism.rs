@@ -73,3 +73,49 @@ fn same_seed_same_episode_bytes() {
     assert!(a == b, "two recordings of one seed differ ({} vs {} bytes)", a.len(), b.len());
     assert!(a != c);
 }
+
+/// A renderer that drew other scenes before draws a scene exactly as a fresh one does, and
+/// a scene's rollout with the same actions is the same bit for bit: a worker's history never
+/// leaks into an episode (the matched comparisons and the placement test rely on it).
+#[test]
+fn a_reused_renderer_and_a_replayed_rollout_match_fresh_ones() {
+    let suite = common::suite();
+    let a = common::env(&suite, "pick_can", Split::Eval(sim_workers::Level::MG), 3);
+    let mut b = common::env(&suite, "push_block", Split::Eval(sim_workers::Level::G), 1000);
+    let mut used = common::renderer(&a, 64);
+    let mut a = a;
+    let _ = used.render(a.data_mut()).expect("render a");
+    let _ = used.render_depth_seg(a.data_mut()).expect("depth and segmentation of a");
+    let _ = used.render(a.data_mut()).expect("render a again");
+    // Another renderer on the same thread (the human-video generator has its own), dropped
+    // while the first one's context is current: it must free its own GL objects only.
+    let mut other = common::renderer(&a, 64);
+    let _ = other.render(a.data_mut()).expect("render a with another renderer");
+    let _ = used.render(a.data_mut()).expect("render a with the first one");
+    drop(other);
+    used.prepare(b.model()).expect("prepare");
+    let after = used.render(b.data_mut()).expect("b after a");
+    let mut fresh = common::renderer(&b, 64);
+    let first = fresh.render(b.data_mut()).expect("b fresh");
+    assert!(after.rgb == first.rgb, "a renderer that drew another scene draws this one differently");
+    let run = |r: &mut sim_workers::Renderer| {
+        let mut env = common::env(&suite, "push_block", Split::Eval(sim_workers::Level::G), 1000);
+        r.prepare(env.model()).expect("prepare");
+        env.unstow().expect("unstow");
+        let mut frames = Vec::new();
+        for k in 0..6 {
+            let a = protocol::Action {
+                delta: vec![0.01 * k as f64, -0.01, -0.02, 0.0],
+                gripper_closed: k > 3,
+                terminate: false,
+            };
+            env.step(&a).expect("step");
+            frames.push(r.render(env.data_mut()).expect("frame").rgb);
+        }
+        (frames, env.data().qpos().to_vec())
+    };
+    let (fa, qa) = run(&mut used);
+    let (fb, qb) = run(&mut fresh);
+    assert!(qa == qb, "the same actions moved the scene differently");
+    assert!(fa == fb, "the same rollout rendered differently");
+}

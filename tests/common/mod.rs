@@ -112,6 +112,10 @@ impl Cluster {
     }
 
     pub fn add_worker(&mut self, id: &str, caps: &str) -> usize {
+        self.add_worker_with(id, caps, 2)
+    }
+
+    pub fn add_worker_with(&mut self, id: &str, caps: &str, slots: u32) -> usize {
         let child = Command::new(env!("CARGO_BIN_EXE_g2a"))
             .args([
                 "worker",
@@ -124,7 +128,7 @@ impl Cluster {
                 "--caps",
                 caps,
                 "--slots",
-                "2",
+                &slots.to_string(),
             ])
             .arg("--data-dir")
             .arg(self.store.path().join(format!("worker-{id}")))

@@ -272,3 +272,37 @@ fn the_same_seed_trains_the_same_policy() {
     let so = train(&run(&other, "gen2act", &set, b.path()), &mut Quiet).expect("other");
     assert_ne!(so.history, sa.history);
 }
+
+#[test]
+fn inference_is_bit_for_bit_repeatable_under_concurrent_load() {
+    let c = TrainerConfig::named_or_file("tiny").expect("tiny");
+    let mut c = c;
+    c.train.steps = 2;
+    c.train.checkpoint_every = 2;
+    c.train.batch = 2;
+    let set = synthetic::demos(2, c.model.image, 10, 5);
+    let dir = tempfile::tempdir().expect("tmp");
+    let s = train(&run(&c, "gen2act", &set, dir.path()), &mut Quiet).expect("train");
+    let p = Policy::load(&s.checkpoint).expect("load");
+    let d = &set.demos[0];
+    let cond = p.condition(&d.video, &d.instruction).expect("condition");
+    let reference = p.logits(&[(&d.frames[..8], &cond)]).expect("logits");
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    let busy = std::thread::spawn(move || {
+        let mut x = 0u64;
+        while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+            x = x.wrapping_add((0..200_000u64).map(|i| i.wrapping_mul(i)).sum::<u64>());
+        }
+        x
+    });
+    let mut differing = 0;
+    for _ in 0..20 {
+        let cond = p.condition(&d.video, &d.instruction).expect("condition");
+        let l = p.logits(&[(&d.frames[..8], &cond)]).expect("logits");
+        differing += usize::from(l != reference);
+    }
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let _ = busy.join();
+    assert_eq!(differing, 0, "{differing} of 20 repeated calls gave other logits");
+}

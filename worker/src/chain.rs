@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use sim_workers::{EndReason, Plausibility, SceneSpec, Split, Suite};
 
 use crate::eval::{
-    EvalMetrics, PolicyInfo, Resized, RolloutTiming, Videos, inputs_of, load_policies, local_actor, rollout,
+    EvalMetrics, Placement, PolicyInfo, Resized, RolloutTiming, Videos, inputs_of, load_policies, rollout,
     with_renderer,
 };
 use crate::planner::{ActivityRequest, PlannedActivity, Planner};
@@ -144,6 +144,7 @@ impl Executor for Chain {
         let mine: Vec<(usize, u64)> =
             all.into_iter().enumerate().filter(|(i, _)| i % shards == shard).map(|(_, j)| j).collect();
         let policies = load_policies(ctx, &self.suite)?;
+        let placement = Placement::from_params(ctx)?;
         let mut videos = Videos::from_params(ctx, &self.suite, size)?;
         let mut records = Vec::new();
         let mut outputs = Vec::new();
@@ -173,12 +174,12 @@ impl Executor for Chain {
                     let video_ref = video.as_ref().unwrap_or(&first_video);
                     let frames = resized.as_ref().unwrap_or(&first_resized).for_policy(policy)?;
                     let mut timing = RolloutTiming::default();
-                    let mut actor = local_actor(policy, frames, &spec.instruction, &mut timing)?;
+                    let mut actor = placement.actor(info, policy, frames, &spec.instruction, &mut timing)?;
                     let mut robot = Vec::new();
                     let (outcome, mut env) = rollout(
                         &self.suite,
                         &spec,
-                        &mut actor,
+                        actor.as_mut(),
                         inputs_of(policy),
                         size,
                         keep_preview.then_some(&mut robot),

@@ -23,6 +23,24 @@ fn strings(stage: &protocol::StageSpec, key: &str) -> Result<Vec<String>, String
     }
 }
 
+/// The `generator` and `placement` parameters, where a stage has them.
+fn check_sources(stage: &protocol::StageSpec) -> Result<(), String> {
+    let name = &stage.name;
+    let generator = stage.params.get("generator").and_then(|v| v.as_str()).unwrap_or("sim");
+    if generator != "sim" && generator.strip_prefix("zenoh:").is_none_or(str::is_empty) {
+        return Err(format!(
+            "stage `{name}`: `generator` is `{generator}`; use \"sim\" or \"zenoh:NAME\" (an external generator)"
+        ));
+    }
+    let placement = stage.params.get("placement").and_then(|v| v.as_str()).unwrap_or("in-process");
+    if placement != "in-process" && placement.strip_prefix("server:").is_none_or(str::is_empty) {
+        return Err(format!(
+            "stage `{name}`: `placement` is `{placement}`; use \"in-process\" or \"server:NAME\" (a worker with the `policy` capability)"
+        ));
+    }
+    Ok(())
+}
+
 /// Every problem found, one line each (empty: nothing found).
 pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
     let mut problems = Vec::new();
@@ -43,10 +61,7 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                 if !has_input("train") {
                     return Err(format!("stage `{name}` (chain) has no `train` stage among its inputs"));
                 }
-                let generator = stage.params.get("generator").and_then(|v| v.as_str()).unwrap_or("sim");
-                if generator != "sim" && generator.strip_prefix("zenoh:").is_none_or(str::is_empty) {
-                    return Err(format!("stage `{name}`: `generator` is `{generator}`; use \"sim\" or \"zenoh:NAME\""));
-                }
+                check_sources(stage)?;
                 let requests = crate::chain::activity_requests(&stage.params, suite)
                     .map_err(|e| format!("stage `{name}`: {e}"))?;
                 let planner = crate::planner::Planner::from_param(stage.params.get("planner"))
@@ -58,12 +73,7 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                 Ok(())
             })(),
             "generate" | "eval" => (|| {
-                let generator = stage.params.get("generator").and_then(|v| v.as_str()).unwrap_or("sim");
-                if generator != "sim" && generator.strip_prefix("zenoh:").is_none_or(str::is_empty) {
-                    return Err(format!(
-                        "stage `{name}`: `generator` is `{generator}`; use \"sim\" or \"zenoh:NAME\" (an external generator)"
-                    ));
-                }
+                check_sources(stage)?;
                 if stage.kind == "eval" {
                     if !has_input("train") {
                         return Err(format!("stage `{name}` (eval) has no `train` stage among its inputs"));
@@ -170,6 +180,12 @@ kind = "chain"
 inputs = ["policy"]
 [stages.params]
 planner = { url = "127.0.0.1:8000", model = "m" }
+[[stages]]
+name = "served"
+kind = "eval"
+inputs = ["policy"]
+[stages.params]
+placement = "gpu1"
 "#,
         );
         let problems = check_pipeline(&bad, &suite).join("\n");
@@ -178,5 +194,6 @@ planner = { url = "127.0.0.1:8000", model = "m" }
         assert!(problems.contains("stage `eval`: `levels` lists `XG`"), "{problems}");
         assert!(problems.contains("stage `chains`: activity `juggle` is not in suite"), "{problems}");
         assert!(problems.contains("stage `chat`: `planner.url`"), "{problems}");
+        assert!(problems.contains("stage `served`: `placement` is `gpu1`"), "{problems}");
     }
 }

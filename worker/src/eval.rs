@@ -71,6 +71,29 @@ pub struct EpisodeRecord {
     /// robot rollout), for the first `previews` episodes of a shard.
     #[serde(default)]
     pub preview: Option<String>,
+    /// BLAKE3 of the actions taken (their JSON): equal digests, equal rollouts.
+    #[serde(default)]
+    pub actions_digest: String,
+    /// BLAKE3 of the generated video's frames (RGB, in order): every policy compared on a
+    /// seed sees the same video.
+    #[serde(default)]
+    pub video_digest: String,
+}
+
+/// The digest of a video's frames (see [`EpisodeRecord::video_digest`]).
+pub fn frames_digest(frames: &[sim_workers::Frame]) -> String {
+    let mut h = blake3::Hasher::new();
+    for f in frames {
+        h.update(&f.width.to_le_bytes());
+        h.update(&f.height.to_le_bytes());
+        h.update(&f.rgb);
+    }
+    h.finalize().to_hex().to_string()
+}
+
+/// The digest of an action sequence (see [`EpisodeRecord::actions_digest`]).
+pub fn actions_digest(actions: &[Action]) -> String {
+    protocol::ArtifactId::of(&serde_json::to_vec(actions).unwrap_or_default()).to_string()
 }
 
 /// What a policy was, for the report.
@@ -219,17 +242,59 @@ pub fn rollout(
     Ok((end, env))
 }
 
-/// Conditions a local actor and counts the time as inference.
-pub fn local_actor<'a>(
-    policy: &'a Policy,
-    video: &[Image],
-    instruction: &str,
-    timing: &mut RolloutTiming,
-) -> Result<LocalActor<'a>, String> {
-    let t = Instant::now();
-    let actor = LocalActor::new(policy, video, instruction)?;
-    timing.inference_s += t.elapsed().as_secs_f64();
-    Ok(actor)
+/// Where a stage's policies run: in the sim worker's process (the default), or on a
+/// policy server (`placement = "server:NAME"`, NAME a worker with the `policy` capability).
+pub enum Placement {
+    /// In this process.
+    InProcess,
+    /// On a policy server.
+    Server(crate::policy_server::PolicyClient),
+}
+
+impl Placement {
+    /// From the stage's `placement` and `policy_timeout_secs` parameters.
+    pub fn from_params(ctx: &TaskContext) -> Result<Self, String> {
+        match ctx.param_str("placement", "in-process")? {
+            "in-process" => Ok(Placement::InProcess),
+            other => match other.strip_prefix("server:") {
+                Some(name) if !name.is_empty() => {
+                    let timeout = match ctx.param_u64("policy_timeout_secs", 0)? {
+                        0 => crate::policy_server::DEFAULT_TIMEOUT,
+                        s => Duration::from_secs(s),
+                    };
+                    Ok(Placement::Server(crate::policy_server::PolicyClient::new(
+                        ctx.session.clone(),
+                        ctx.cluster,
+                        name,
+                        timeout,
+                    )))
+                }
+                _ => Err(format!("parameter `placement` is `{other}`; use \"in-process\" or \"server:NAME\"")),
+            },
+        }
+    }
+
+    /// An actor for one episode of `policy` (checkpoint `info.checkpoint`) conditioned on
+    /// `video` and `instruction`; the conditioning counts as inference time.
+    pub fn actor<'a>(
+        &'a self,
+        info: &PolicyInfo,
+        policy: &'a Policy,
+        video: &[Image],
+        instruction: &str,
+        timing: &mut RolloutTiming,
+    ) -> Result<Box<dyn Actor + 'a>, String> {
+        let t = Instant::now();
+        let actor: Box<dyn Actor + 'a> = match self {
+            Placement::InProcess => Box::new(LocalActor::new(policy, video, instruction)?),
+            Placement::Server(client) => {
+                let id = protocol::ArtifactId::try_from(info.checkpoint.clone())?;
+                Box::new(client.begin(&id, video, instruction)?)
+            }
+        };
+        timing.inference_s += t.elapsed().as_secs_f64();
+        Ok(actor)
+    }
 }
 
 /// The policies of a stage: the first output of every `train` input task, checked against
@@ -491,6 +556,7 @@ impl Executor for Eval {
         let mine: Vec<_> = all.into_iter().enumerate().filter(|(i, _)| i % shards == shard).map(|(_, j)| j).collect();
 
         let policies = load_policies(ctx, &self.suite)?;
+        let placement = Placement::from_params(ctx)?;
         let mut videos = Videos::from_params(ctx, &self.suite, size)?;
         let mut records = Vec::new();
         let mut outputs = Vec::new();
@@ -503,20 +569,23 @@ impl Executor for Eval {
                 protocol::rng::fnv1a(format!("gen/{}/{}", spec.task, spec.seed).as_bytes()),
             )?;
             let resized = Resized::new(&video, &policies)?;
+            let video_digest = frames_digest(&video.frames);
             for (k, (info, policy)) in policies.iter().enumerate() {
                 let t = Instant::now();
                 let mut robot_frames = Vec::new();
                 let keep = (e < previews).then_some(&mut robot_frames);
                 let mut timing = RolloutTiming::default();
-                let mut actor = local_actor(policy, resized.for_policy(policy)?, &spec.instruction, &mut timing)?;
+                let mut actor =
+                    placement.actor(info, policy, resized.for_policy(policy)?, &spec.instruction, &mut timing)?;
+                let mut taken = Vec::new();
                 let (end, _) = rollout(
                     &self.suite,
                     &spec,
-                    &mut actor,
+                    actor.as_mut(),
                     inputs_of(policy),
                     size,
                     keep,
-                    None,
+                    Some(&mut taken),
                     Some(&self.metrics.inference_seconds),
                     &mut timing,
                 )
@@ -557,6 +626,8 @@ impl Executor for Eval {
                     render_s: timing.render_s,
                     inference_s: timing.inference_s,
                     preview: preview_id,
+                    actions_digest: actions_digest(&taken),
+                    video_digest: video_digest.clone(),
                 });
                 let done = e * policies.len() + k + 1;
                 ctx.progress(

@@ -29,6 +29,7 @@ pub mod executors;
 pub mod generator;
 mod metrics;
 pub mod planner;
+pub mod policy_server;
 pub mod report;
 pub mod sim;
 pub mod train;
@@ -199,6 +200,7 @@ pub struct Worker {
     threads: Vec<std::thread::JoinHandle<()>>,
     stop: Arc<AtomicBool>,
     http: Option<telemetry::HttpServer>,
+    policy_server: Option<policy_server::PolicyServer>,
 }
 
 const CALL_TIMEOUT: Duration = Duration::from_secs(5);
@@ -290,6 +292,22 @@ impl Worker {
                 })
                 .map_err(zerr)?,
         ];
+        // A `policy` worker serves every checkpoint of the cluster under its id.
+        let policy_server = if cfg.capabilities.contains(&Capability::Policy) {
+            Some(
+                policy_server::PolicyServer::start(
+                    session.clone(),
+                    &cfg.cluster,
+                    &cfg.id,
+                    cache.clone(),
+                    policy_server::ServeSettings::default(),
+                    &metrics.registry,
+                )
+                .map_err(WorkerError::Zenoh)?,
+            )
+        } else {
+            None
+        };
         let token = session.liveliness().declare_token(keys::worker(&cfg.cluster, &cfg.id)).wait().map_err(zerr)?;
         let ctx = Arc::new(Ctx { session: session.clone(), cfg: cfg.clone(), executors, cache, metrics });
         for slot in 0..cfg.slots.max(1) {
@@ -301,7 +319,7 @@ impl Worker {
                     .map_err(zerr)?,
             );
         }
-        Ok(Worker { session, _token: token, threads, stop, http })
+        Ok(Worker { session, _token: token, threads, stop, http, policy_server })
     }
 
     /// Where `/metrics` is served, if it is.
@@ -312,6 +330,9 @@ impl Worker {
     /// Stops after the running tasks.
     pub fn close(self) {
         self.stop.store(true, Ordering::Relaxed);
+        if let Some(p) = self.policy_server {
+            p.close();
+        }
         let _ = self.session.close().wait();
         for t in self.threads {
             let _ = t.join();

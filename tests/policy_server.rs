@@ -1,0 +1,155 @@
+//! Policy placement: the same evaluation with the policy in the sim worker's process and on
+//! a policy-server worker (capability `policy`) serving two sim workers over Zenoh gives the
+//! same actions on every seed; a chain runs through the server too, and a stage that names a
+//! server nobody runs fails with the reason.
+
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+mod common;
+
+use common::{Cluster, http_get};
+
+const PIPELINE: &str = r#"
+name = "placement"
+[[stages]]
+name = "robot"
+kind = "collect"
+requires = ["sim", "render"]
+[stages.params]
+split = "train"
+tasks = ["push_block"]
+episodes = 2
+size = 64
+[[stages]]
+name = "generate"
+kind = "generate"
+inputs = ["robot"]
+requires = ["sim", "render"]
+[stages.params]
+frames = 8
+queries = 16
+[[stages]]
+name = "dataset"
+kind = "dataset"
+inputs = ["generate"]
+[[stages]]
+name = "gen2act"
+kind = "train"
+inputs = ["dataset"]
+requires = ["train"]
+[stages.params]
+steps = 6
+batch = 2
+[[stages]]
+name = "eval-local"
+kind = "eval"
+inputs = ["gen2act"]
+requires = ["sim", "render"]
+[stages.params]
+levels = ["MG"]
+tasks = ["push_block", "pick_block"]
+episodes = 1
+size = 64
+frames = 8
+# After the local run: two shards at once, one on each sim worker, both served by gpu1.
+[[stages]]
+name = "eval-server"
+kind = "eval"
+inputs = ["gen2act", "eval-local"]
+shards = 2
+requires = ["sim", "render"]
+[stages.params]
+levels = ["MG"]
+tasks = ["push_block", "pick_block"]
+episodes = 1
+size = 64
+frames = 8
+placement = "server:gpu1"
+[[stages]]
+name = "chain-server"
+kind = "chain"
+inputs = ["gen2act", "eval-server"]
+requires = ["sim", "render"]
+[stages.params]
+activities = ["clear_table"]
+episodes = 1
+size = 64
+frames = 8
+placement = "server:gpu1"
+[[stages]]
+name = "eval-nobody"
+kind = "eval"
+inputs = ["gen2act", "chain-server"]
+requires = ["sim", "render"]
+retries = 0
+[stages.params]
+levels = ["MG"]
+tasks = ["push_block"]
+episodes = 1
+size = 64
+frames = 8
+placement = "server:nobody"
+policy_timeout_secs = 2
+"#;
+
+/// Every eval record of `stage`, by (task, seed).
+fn records(addr: &str, stage: &str) -> BTreeMap<(String, u64), serde_json::Value> {
+    let (_, list) = http_get(addr, "/api/outputs?kind=eval");
+    let list: Vec<serde_json::Value> = serde_json::from_str(&list).expect("outputs");
+    let mut out = BTreeMap::new();
+    for o in list.iter().filter(|o| o["task"]["stage"] == stage) {
+        let (status, body) = http_get(addr, &format!("/api/json/{}", o["id"].as_str().expect("id")));
+        if !status.contains("200") {
+            continue; // a preview
+        }
+        let shard: serde_json::Value = serde_json::from_str(&body).expect("eval.json");
+        for e in shard["episodes"].as_array().expect("episodes") {
+            let key = (e["task"].as_str().expect("task").to_string(), e["seed"].as_u64().expect("seed"));
+            out.insert(key, e.clone());
+        }
+    }
+    out
+}
+
+#[test]
+fn server_placement_gives_the_same_actions_as_in_process_placement() {
+    let mut c = Cluster::new("placement");
+    c.add_worker_with("sim1", "sim,render,train", 1);
+    c.add_worker_with("sim2", "sim,render", 1);
+    c.add_worker_with("gpu1", "policy", 1);
+    c.submit(PIPELINE);
+    // 4 data and training tasks, 1 + 2 evals, 1 chain, and the eval that finds no server.
+    let counts = c.wait_done("placement", 9, Duration::from_secs(300));
+    assert_eq!(counts.get("failed").copied(), Some(1), "{counts:?}");
+    let addr = format!("127.0.0.1:{}", c.http_port);
+    let local = records(&addr, "eval-local");
+    let served = records(&addr, "eval-server");
+    assert_eq!(local.len(), 2, "{local:?}");
+    assert_eq!(local.keys().collect::<Vec<_>>(), served.keys().collect::<Vec<_>>());
+    for (key, a) in &local {
+        let b = &served[key];
+        for field in ["video_digest", "actions_digest", "steps", "reason", "success"] {
+            assert_eq!(a[field], b[field], "{key:?}: {field} differs between placements:\n{a}\n{b}");
+        }
+        assert_eq!(a["actions_digest"].as_str().map(str::len), Some(64));
+    }
+    // The server did the work, in batches.
+    let o = c.g2a(&["workers", "--json"]);
+    let workers: Vec<serde_json::Value> = serde_json::from_slice(&o.stdout).expect("workers");
+    let gpu = workers.iter().find(|w| w["info"]["worker"] == "gpu1").expect("gpu1");
+    let metrics_addr = gpu["info"]["metrics_addr"].as_str().expect("metrics address");
+    let (_, text) = http_get(metrics_addr, "/metrics");
+    let batches: f64 = text
+        .lines()
+        .find_map(|l| l.strip_prefix("g2a_policy_server_batch_size_count"))
+        .and_then(|v| v.split_whitespace().last()?.parse().ok())
+        .expect("the batch histogram");
+    assert!(batches >= 10.0, "the server answered {batches} batches");
+    // The chain ran on the server, and the stage pointing at nobody says why it failed.
+    let o = c.g2a(&["status", "placement", "--json"]);
+    let status = String::from_utf8_lossy(&o.stdout);
+    assert!(status.contains("policy server `nobody` did not answer"), "{status}");
+    let (_, chains) = http_get(&addr, "/api/outputs?kind=chain");
+    assert!(chains.contains("chain-server"), "{chains}");
+}
