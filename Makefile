@@ -37,3 +37,4 @@ lint: setup
 bench: build
 	$(CARGO_TARGET_DIR)/release/g2a bench sim
 	$(CARGO_TARGET_DIR)/release/g2a bench expert --seeds 100
+	$(CARGO_TARGET_DIR)/release/g2a bench eval --episodes 3

@@ -10,53 +10,20 @@ mod common;
 
 use common::{Cluster, http_get};
 
-const PIPELINE: &str = r#"
-name = "placement"
-[[stages]]
-name = "robot"
-kind = "collect"
-requires = ["sim", "render"]
-[stages.params]
-split = "train"
-tasks = ["push_block"]
-episodes = 2
-size = 64
-[[stages]]
-name = "generate"
-kind = "generate"
-inputs = ["robot"]
-requires = ["sim", "render"]
-[stages.params]
-frames = 8
-queries = 16
-[[stages]]
-name = "dataset"
-kind = "dataset"
-inputs = ["generate"]
-[[stages]]
-name = "gen2act"
-kind = "train"
-inputs = ["dataset"]
-requires = ["train"]
-[stages.params]
-steps = 6
-batch = 2
-[[stages]]
-name = "eval-local"
-kind = "eval"
-inputs = ["gen2act"]
-requires = ["sim", "render"]
-[stages.params]
-levels = ["MG"]
-tasks = ["push_block", "pick_block"]
-episodes = 1
-size = 64
-frames = 8
+/// The common small pipeline (its `eval` stage in process, here on two tasks), then the
+/// same evaluation through the server, a chain through it, and one pointing at nobody.
+fn pipeline() -> String {
+    let base = common::small_pipeline("placement")
+        .replace("tasks = [\"push_block\"]\nepisodes = 1", "tasks = [\"push_block\", \"pick_block\"]\nepisodes = 1");
+    base + SERVED
+}
+
+const SERVED: &str = r#"
 # After the local run: two shards at once, one on each sim worker, both served by gpu1.
 [[stages]]
 name = "eval-server"
 kind = "eval"
-inputs = ["gen2act", "eval-local"]
+inputs = ["gen2act", "eval"]
 shards = 2
 requires = ["sim", "render"]
 [stages.params]
@@ -118,12 +85,12 @@ fn server_placement_gives_the_same_actions_as_in_process_placement() {
     c.add_worker_with("sim1", "sim,render,train", 1);
     c.add_worker_with("sim2", "sim,render", 1);
     c.add_worker_with("gpu1", "policy", 1);
-    c.submit(PIPELINE);
+    c.submit(&pipeline());
     // 4 data and training tasks, 1 + 2 evals, 1 chain, and the eval that finds no server.
     let counts = c.wait_done("placement", 9, Duration::from_secs(300));
     assert_eq!(counts.get("failed").copied(), Some(1), "{counts:?}");
     let addr = format!("127.0.0.1:{}", c.http_port);
-    let local = records(&addr, "eval-local");
+    let local = records(&addr, "eval");
     let served = records(&addr, "eval-server");
     assert_eq!(local.len(), 2, "{local:?}");
     assert_eq!(local.keys().collect::<Vec<_>>(), served.keys().collect::<Vec<_>>());

@@ -15,6 +15,8 @@ pub enum BenchCommand {
     Scheduler(SchedulerBenchArgs),
     /// Training samples/s, inference actions/s, GFLOP/s against the matmul rate.
     Train(TrainBenchArgs),
+    /// Evaluation episodes per hour per core and where an eval task's time goes.
+    Eval(super::bench_eval::EvalBenchArgs),
 }
 
 /// `g2a bench train`.
@@ -110,6 +112,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             Ok(())
         }
         BenchCommand::Expert(a) => expert(a),
+        BenchCommand::Eval(a) => super::bench_eval::run(a),
         BenchCommand::Train(a) => {
             let cfg = trainer::TrainerConfig::named_or_file(&a.config)?;
             eprintln!("benchmarking training and inference of `{}` on synthetic demos...", cfg.name);

@@ -1,6 +1,7 @@
 //! One module per top-level subcommand.
 
 pub mod bench;
+pub mod bench_eval;
 pub mod bench_scheduler;
 pub mod cluster;
 pub mod datagen;

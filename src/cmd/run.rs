@@ -91,86 +91,117 @@ pub fn resolve_quick(spec: &mut PipelineSpec, quick: bool) -> anyhow::Result<()>
     Ok(())
 }
 
-/// Runs `g2a run`.
-pub fn run(a: RunArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(a.workers >= 1, "--workers must be at least 1");
-    let mut spec = PipelineSpec::load(&a.file)?;
-    resolve_quick(&mut spec, a.quick)?;
-    super::cluster::check_stages(&spec, &a.file)?;
-    let store = a.out.join("store");
-    if a.fresh && store.exists() {
-        std::fs::remove_dir_all(&store).with_context(|| format!("clearing {}", store.display()))?;
-    }
-    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let cluster = format!("run-{}", std::process::id());
-    let token =
-        format!("{:016x}", protocol::rng::fnv1a(format!("{cluster}/{:?}", std::time::SystemTime::now()).as_bytes()));
-    let service = coordinator::service::Service::start(coordinator::service::ServiceConfig {
-        cluster: cluster.clone(),
-        listen: vec![endpoint.clone()],
-        connect: Vec::new(),
-        store: store.clone(),
-        token: token.clone(),
-        zenoh_config: None,
-        tick_ms: 100,
-        http: (a.http != "off").then(|| a.http.clone()),
-        group_commit: true,
-        scheduler: coordinator::Config::default(),
-    })
-    .with_context(|| format!("starting the embedded coordinator with store {}", store.display()))?;
-    if let Some(addr) = service.http_addr() {
-        eprintln!("embedded cluster `{cluster}` on {endpoint}; metrics at http://{addr}/metrics");
-    }
-    // Worker daemons as child processes of this binary, as on a real cluster; one that dies
-    // (a driver crash, say) is started again, and the scheduler retries its task.
-    let exe = std::env::current_exe().context("locating the g2a binary to start workers")?;
-    std::fs::create_dir_all(&a.out)?;
-    let local = LocalWorkers { exe, cluster: cluster.clone(), endpoint: endpoint.clone(), out: a.out.clone() };
-    let children: Vec<Child> = (0..a.workers).map(|i| local.spawn(i)).collect::<anyhow::Result<_>>()?;
-    let children = Arc::new(Mutex::new(children));
-    let stop = Arc::new(AtomicBool::new(false));
-    let supervisor = {
-        let (children, stop) = (children.clone(), stop.clone());
-        std::thread::spawn(move || {
-            while !stop.load(Ordering::Relaxed) {
-                std::thread::sleep(Duration::from_millis(500));
-                let Ok(mut kids) = children.lock() else { return };
-                for (i, child) in kids.iter_mut().enumerate() {
-                    if let Ok(Some(status)) = child.try_wait() {
-                        eprintln!("worker local-{i} exited ({status}); starting it again");
-                        match local.spawn(i) {
-                            Ok(c) => *child = c,
-                            Err(e) => eprintln!("could not restart worker local-{i}: {e:#}"),
+/// A local cluster on loopback: the coordinator in this process with its store in
+/// `out/store`, worker daemons as child processes of this binary (as on a real cluster),
+/// restarted when one dies (a driver crash, say; the scheduler retries its task).
+pub struct LocalCluster {
+    service: coordinator::service::Service,
+    children: Arc<Mutex<Vec<Child>>>,
+    stop: Arc<AtomicBool>,
+    supervisor: std::thread::JoinHandle<()>,
+    /// How clients reach it.
+    pub args: ClusterArgs,
+    /// Its token.
+    pub token: String,
+}
+
+impl LocalCluster {
+    /// Starts the coordinator and `workers` daemons; `fresh` empties the store first.
+    pub fn start(workers: usize, out: &std::path::Path, http: &str, fresh: bool) -> anyhow::Result<Self> {
+        anyhow::ensure!(workers >= 1, "--workers must be at least 1");
+        let store = out.join("store");
+        if fresh && store.exists() {
+            std::fs::remove_dir_all(&store).with_context(|| format!("clearing {}", store.display()))?;
+        }
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let cluster = format!("run-{}", std::process::id());
+        let token = format!(
+            "{:016x}",
+            protocol::rng::fnv1a(format!("{cluster}/{:?}", std::time::SystemTime::now()).as_bytes())
+        );
+        let service = coordinator::service::Service::start(coordinator::service::ServiceConfig {
+            cluster: cluster.clone(),
+            listen: vec![endpoint.clone()],
+            connect: Vec::new(),
+            store: store.clone(),
+            token: token.clone(),
+            zenoh_config: None,
+            tick_ms: 100,
+            http: (http != "off").then(|| http.to_string()),
+            group_commit: true,
+            scheduler: coordinator::Config::default(),
+        })
+        .with_context(|| format!("starting the embedded coordinator with store {}", store.display()))?;
+        if let Some(addr) = service.http_addr() {
+            eprintln!("embedded cluster `{cluster}` on {endpoint}; metrics at http://{addr}/metrics");
+        }
+        let exe = std::env::current_exe().context("locating the g2a binary to start workers")?;
+        std::fs::create_dir_all(out)?;
+        let local = LocalWorkers { exe, cluster: cluster.clone(), endpoint: endpoint.clone(), out: out.to_path_buf() };
+        let children: Vec<Child> = (0..workers).map(|i| local.spawn(i)).collect::<anyhow::Result<_>>()?;
+        let children = Arc::new(Mutex::new(children));
+        let stop = Arc::new(AtomicBool::new(false));
+        let supervisor = {
+            let (children, stop) = (children.clone(), stop.clone());
+            std::thread::spawn(move || {
+                while !stop.load(Ordering::Relaxed) {
+                    std::thread::sleep(Duration::from_millis(500));
+                    let Ok(mut kids) = children.lock() else { return };
+                    for (i, child) in kids.iter_mut().enumerate() {
+                        if let Ok(Some(status)) = child.try_wait() {
+                            eprintln!("worker local-{i} exited ({status}); starting it again");
+                            match local.spawn(i) {
+                                Ok(c) => *child = c,
+                                Err(e) => eprintln!("could not restart worker local-{i}: {e:#}"),
+                            }
                         }
                     }
                 }
-            }
-        })
-    };
-    let args =
-        ClusterArgs { cluster: cluster.clone(), connect: vec![endpoint.clone()], zenoh_config: None, timeout: 10 };
-    let name = spec.name.clone();
-    match super::cluster::client_call(&args, &Control::Submit { token, spec })? {
-        ControlReply::Ok(msg) => eprintln!("{msg}"),
-        other => bail!("the embedded coordinator refused the pipeline: {other:?}"),
+            })
+        };
+        let args = ClusterArgs { cluster, connect: vec![endpoint], zenoh_config: None, timeout: 10 };
+        Ok(LocalCluster { service, children, stop, supervisor, args, token })
     }
-    let watched = super::observe::watch_pipelines(&args, Some(&name), 500, false);
-    let report = watched.and_then(|()| {
-        let got = super::report::collect(&args, &name)?;
+
+    /// Submits `spec` and follows it (progress bars) until it finishes.
+    pub fn run_pipeline(&self, spec: PipelineSpec) -> anyhow::Result<()> {
+        let name = spec.name.clone();
+        match super::cluster::client_call(&self.args, &Control::Submit { token: self.token.clone(), spec })? {
+            ControlReply::Ok(msg) => eprintln!("{msg}"),
+            other => bail!("the embedded coordinator refused the pipeline: {other:?}"),
+        }
+        super::observe::watch_pipelines(&self.args, Some(&name), 500, false)
+    }
+
+    /// Stops the workers and the coordinator.
+    pub fn stop(self) {
+        self.stop.store(true, Ordering::Relaxed);
+        let _ = self.supervisor.join();
+        if let Ok(mut kids) = self.children.lock() {
+            for c in kids.iter_mut() {
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+        }
+        self.service.close();
+    }
+}
+
+/// Runs `g2a run`.
+pub fn run(a: RunArgs) -> anyhow::Result<()> {
+    let mut spec = PipelineSpec::load(&a.file)?;
+    resolve_quick(&mut spec, a.quick)?;
+    super::cluster::check_stages(&spec, &a.file)?;
+    let cluster = LocalCluster::start(a.workers, &a.out, &a.http, a.fresh)?;
+    let name = spec.name.clone();
+    let report = cluster.run_pipeline(spec).and_then(|()| {
+        let got = super::report::collect(&cluster.args, &name)?;
         let r = super::report::report_of(&name, &got)?;
         super::report::write(&r, &got.previews, &a.out)?;
         Ok(r)
     });
-    stop.store(true, Ordering::Relaxed);
-    let _ = supervisor.join();
-    if let Ok(mut kids) = children.lock() {
-        for c in kids.iter_mut() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-    service.close();
+    cluster.stop();
     let report = report?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);

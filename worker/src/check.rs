@@ -142,7 +142,7 @@ mod tests {
     #[test]
     fn the_shipped_pipelines_pass_and_bad_parameters_are_named() {
         let suite = Suite::builtin().expect("suite");
-        for file in ["tabletop.toml", "pairs.toml", "train.toml", "one_task.toml"] {
+        for file in ["tabletop.toml", "pairs.toml", "train.toml", "one_task.toml", "bench_eval.toml"] {
             let text =
                 std::fs::read_to_string(format!("{}/../examples/{file}", env!("CARGO_MANIFEST_DIR"))).expect(file);
             let problems = check_pipeline(&spec(&text), &suite);

@@ -128,6 +128,20 @@ pub struct EvalShard {
     pub policies: Vec<PolicyInfo>,
     /// One record per policy and episode.
     pub episodes: Vec<EpisodeRecord>,
+    /// Where the task's own time went, seconds.
+    #[serde(default)]
+    pub task_timing: TaskTiming,
+}
+
+/// Where an eval task's time went, seconds (the rollouts' own split is in the records).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct TaskTiming {
+    /// The executor's whole run.
+    pub run_s: f64,
+    /// Fetching and loading the policies.
+    pub loading_s: f64,
+    /// Generating the human videos (first frames included).
+    pub generation_s: f64,
 }
 
 /// The `eval` format name.
@@ -555,19 +569,23 @@ impl Executor for Eval {
         let (shard, shards) = (ctx.lease.task.shard as usize, ctx.lease.shards.max(1) as usize);
         let mine: Vec<_> = all.into_iter().enumerate().filter(|(i, _)| i % shards == shard).map(|(_, j)| j).collect();
 
+        let started = Instant::now();
         let policies = load_policies(ctx, &self.suite)?;
+        let mut task_timing = TaskTiming { loading_s: started.elapsed().as_secs_f64(), ..TaskTiming::default() };
         let placement = Placement::from_params(ctx)?;
         let mut videos = Videos::from_params(ctx, &self.suite, size)?;
         let mut records = Vec::new();
         let mut outputs = Vec::new();
         let total = mine.len() * policies.len();
         for (e, job) in mine.iter().enumerate() {
+            let t = Instant::now();
             let spec = SceneSpec::sample(&self.suite, &job.task, job.split, job.seed).map_err(|e| e.to_string())?;
             let video = videos.generate(
                 &self.suite,
                 &spec,
                 protocol::rng::fnv1a(format!("gen/{}/{}", spec.task, spec.seed).as_bytes()),
             )?;
+            task_timing.generation_s += t.elapsed().as_secs_f64();
             let resized = Resized::new(&video, &policies)?;
             let video_digest = frames_digest(&video.frames);
             for (k, (info, policy)) in policies.iter().enumerate() {
@@ -649,6 +667,7 @@ impl Executor for Eval {
             generator: videos.generator_id,
             policies: policies.into_iter().map(|(i, _)| i).collect(),
             episodes: records,
+            task_timing: TaskTiming { run_s: started.elapsed().as_secs_f64(), ..task_timing },
         };
         let text = serde_json::to_vec_pretty(&shard).map_err(|e| e.to_string())?;
         // The records last: the report and the dashboard find them as the last output.

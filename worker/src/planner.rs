@@ -149,7 +149,9 @@ fn known(suite: &Suite) -> String {
 }
 
 /// Name, description, level and (if known) steps of a request.
-fn resolve(suite: &Suite, request: &ActivityRequest) -> Result<(String, String, Level, Option<Vec<String>>), String> {
+type Resolved = (String, String, Level, Option<Vec<String>>);
+
+fn resolve(suite: &Suite, request: &ActivityRequest) -> Result<Resolved, String> {
     match request {
         ActivityRequest::Named(name) => {
             let a = suite.activities.get(name).ok_or_else(|| {

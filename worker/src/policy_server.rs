@@ -112,6 +112,9 @@ impl PolicyServer {
     }
 }
 
+/// An `Act` call waiting for its batch: the query, the episode, the robot frames.
+type WaitingAct = (zenoh::query::Query, String, Vec<Image>);
+
 struct Episode {
     checkpoint: ArtifactId,
     cond: EnvCondition,
@@ -154,8 +157,8 @@ impl Served {
     }
 
     fn serve(&mut self, waiting: Vec<zenoh::query::Query>, batch_sizes: &Histogram) {
-        // (query, episode, frames) of the `Act` calls, computed together below.
-        let mut acts: Vec<(zenoh::query::Query, String, Vec<Image>)> = Vec::new();
+        // The `Act` calls, computed together below.
+        let mut acts: Vec<WaitingAct> = Vec::new();
         for query in waiting {
             let payload = query.payload().map(|z| z.to_bytes().into_owned()).unwrap_or_default();
             let (call, bytes) = match msg::decode_with_bytes::<PolicyCall>(&payload) {
@@ -190,7 +193,7 @@ impl Served {
             }
         }
         // One batched call per checkpoint.
-        let mut by_checkpoint: Vec<(ArtifactId, Vec<(zenoh::query::Query, String, Vec<Image>)>)> = Vec::new();
+        let mut by_checkpoint: Vec<(ArtifactId, Vec<WaitingAct>)> = Vec::new();
         for act in acts {
             let id = self.episodes[&act.1].checkpoint.clone();
             match by_checkpoint.iter_mut().find(|(c, _)| *c == id) {

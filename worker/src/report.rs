@@ -546,4 +546,62 @@ mod tests {
         assert!(lo == 0.0 && (hi - 0.4345).abs() < 1e-3, "{hi}");
         assert_eq!(wilson(0, 0), (0.0, 1.0));
     }
+
+    fn step(task: &str, success: bool) -> crate::chain::StepRecord {
+        crate::chain::StepRecord {
+            task: task.into(),
+            success,
+            steps: 5,
+            reason: if success { sim_workers::EndReason::Success } else { sim_workers::EndReason::StepLimit },
+            plausibility: sim_workers::Plausibility::Plausible,
+            wall_s: 1.0,
+        }
+    }
+
+    #[test]
+    fn table2_counts_success_up_to_each_step() {
+        let info = PolicyInfo {
+            policy: "g".into(),
+            variant: "gen2act".into(),
+            checkpoint: "c".repeat(64),
+            config: "tiny".into(),
+            dataset: "d".repeat(64),
+            mixture: Vec::new(),
+            steps: 1,
+        };
+        let plan = crate::planner::PlannedActivity {
+            name: "tidy".into(),
+            description: "x".into(),
+            level: sim_workers::Level::MG,
+            steps: vec!["a".into(), "b".into(), "c".into()],
+        };
+        let run = |seed, steps: Vec<crate::chain::StepRecord>| crate::chain::ChainRecord {
+            policy: "g".into(),
+            variant: "gen2act".into(),
+            activity: "tidy".into(),
+            level: "MG".into(),
+            seed,
+            completed: steps.iter().take_while(|s| s.success).count() as u32,
+            steps,
+            preview: None,
+        };
+        let shard = ChainShard {
+            version: crate::chain::CHAIN_VERSION,
+            format: crate::chain::CHAIN_FORMAT.into(),
+            generator: "sim@1".into(),
+            planner: "builtin".into(),
+            activities: vec![plan],
+            policies: vec![info],
+            episodes: vec![
+                run(1, vec![step("a", true), step("b", true), step("c", true)]),
+                run(2, vec![step("a", true), step("b", false)]),
+                run(3, vec![step("a", false)]),
+                run(4, vec![step("a", true), step("b", true), step("c", false)]),
+            ],
+        };
+        let r = Report::from_shards("p", &[], &[shard]).expect("report");
+        let counts: Vec<(u64, u64)> = r.table2[0].up_to.iter().map(|c| (c.successes, c.episodes)).collect();
+        assert_eq!(counts, [(3, 4), (2, 4), (1, 4)]);
+        assert!(r.markdown().contains("| policy | 1: a | 2: b | 3: c |"), "{}", r.markdown());
+    }
 }
