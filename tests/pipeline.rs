@@ -37,6 +37,10 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
             assert!(lo <= rate && rate <= hi, "{c}");
         }
     }
+    // Matched seeds: every policy saw the same generated video (and first frame) on each of
+    // the 6 (level, task, seed) episodes.
+    assert_eq!(report["matched"]["episodes"], 6, "{}", report["matched"]);
+    assert_eq!(report["matched"]["mismatched"].as_array().map(Vec::len), Some(0), "{}", report["matched"]);
     let t3 = report["table3"].as_array().expect("table3");
     let cotrained: Vec<bool> = t3.iter().filter_map(|r| r["cotrained"].as_bool()).collect();
     assert_eq!(cotrained, [false, true], "co-training off and on");

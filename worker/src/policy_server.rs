@@ -278,16 +278,20 @@ impl PolicyClient {
     }
 
     fn call(&self, call: &PolicyCall, images: &[Image]) -> Result<PolicyAnswer, String> {
+        self.call_within(call, images, self.timeout)
+    }
+
+    fn call_within(&self, call: &PolicyCall, images: &[Image], timeout: Duration) -> Result<PolicyAnswer, String> {
         let mut bytes = Vec::with_capacity(images.iter().map(|i| i.rgb.len()).sum());
         for i in images {
             bytes.extend_from_slice(&i.rgb);
         }
-        let answer = crate::call_within(&self.session, &self.key, msg::encode_with_bytes(call, &bytes), self.timeout)
+        let answer = crate::call_within(&self.session, &self.key, msg::encode_with_bytes(call, &bytes), timeout)
             .ok_or_else(|| {
                 format!(
                     "policy server `{}` did not answer within {:.0} s at {}; start a worker with the `policy` capability and id `{}`, or use placement = \"in-process\"",
                     self.name,
-                    self.timeout.as_secs_f64(),
+                    timeout.as_secs_f64(),
                     self.key,
                     self.name
                 )
@@ -352,14 +356,20 @@ impl Actor for RemoteActor<'_> {
 
 impl Drop for RemoteActor<'_> {
     fn drop(&mut self) {
-        // Best effort: a server that misses it forgets the episode when it needs the room.
-        let _ = self.client.call(&PolicyCall::End { episode: self.episode.clone() }, &[]);
+        // Best effort, and quick (a rollout that failed because the server is gone must not
+        // wait the whole timeout again): a server that misses it forgets the episode when it
+        // needs the room.
+        let end = PolicyCall::End { episode: self.episode.clone() };
+        let _ = self.client.call_within(&end, &[], END_TIMEOUT.min(self.client.timeout));
     }
 }
 
 /// When the server stops answering mid-episode, the rollout fails with its error; this is
 /// the timeout a stage gets unless it sets `policy_timeout_secs`.
 pub const DEFAULT_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// How long an episode's `End` waits for its answer.
+const END_TIMEOUT: Duration = Duration::from_secs(2);
 
 #[cfg(test)]
 mod tests {

@@ -134,6 +134,20 @@ pub struct Report {
     /// The episodes with an animated preview.
     #[serde(default)]
     pub previews: Vec<Preview>,
+    /// The matched comparisons, checked: every policy on a (level, task, seed) saw the same
+    /// generated video (hence the same first frame).
+    #[serde(default)]
+    pub matched: Matched,
+}
+
+/// How many (level, task, seed) episodes every policy saw with the same generated video,
+/// and the ones where they did not.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Matched {
+    /// Episodes whose policies all saw one video.
+    pub episodes: u64,
+    /// `level/task/seed` of the others.
+    pub mismatched: Vec<String>,
 }
 
 /// One policy on one activity: how many episodes got through each step.
@@ -312,6 +326,21 @@ impl Report {
             outside_rollouts: None,
         };
         let (table2, planners) = chain_rows(&policies, chains)?;
+        let mut videos: BTreeMap<String, Vec<&str>> = BTreeMap::new();
+        for e in shards.iter().flat_map(|s| &s.episodes) {
+            let seen = videos.entry(format!("{}/{}/{}", e.level, e.task, e.seed)).or_default();
+            if !seen.contains(&e.video_digest.as_str()) {
+                seen.push(&e.video_digest);
+            }
+        }
+        let mut matched = Matched::default();
+        for (episode, digests) in videos {
+            if digests.len() == 1 && !digests[0].is_empty() {
+                matched.episodes += 1;
+            } else {
+                matched.mismatched.push(episode);
+            }
+        }
         let mut previews: Vec<Preview> = Vec::new();
         for e in shards.iter().flat_map(|s| &s.episodes) {
             if let Some(id) = &e.preview {
@@ -351,6 +380,7 @@ impl Report {
             table2,
             planners,
             previews,
+            matched,
         })
     }
 
@@ -362,6 +392,17 @@ impl Report {
             s,
             "{} episodes; cells are successes/episodes (rate [95% Wilson interval]); Avg is the mean of the level rates.\n",
             self.episodes
+        );
+        let _ = writeln!(
+            s,
+            "Matched comparisons: on {} of {} (level, task, seed) episodes every policy saw the same generated video{}.\n",
+            self.matched.episodes,
+            self.matched.episodes + self.matched.mismatched.len() as u64,
+            if self.matched.mismatched.is_empty() {
+                String::new()
+            } else {
+                format!(" (not on {})", self.matched.mismatched.join(", "))
+            }
         );
         let header = |s: &mut String, first: &str| {
             let _ = writeln!(s, "| {first} | MG | G | OTG | MTG | Avg |");
