@@ -79,5 +79,6 @@ need_tool() { # command package why
 }
 need_tool prometheus prometheus "the Prometheus test in tests/dashboards.rs"
 need_tool chromium chromium "the browser test of the web dashboard in tests/web_dashboard.rs"
+need_tool openssl openssl "the certificates of the TLS test in tests/tls.rs"
 
 say "done"
