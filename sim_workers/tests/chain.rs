@@ -5,8 +5,8 @@ mod common;
 
 use sim_workers::{EndReason, Env, Expert, Operator, SceneSpec, Split};
 
-/// Runs the expert through one step from `spec`; returns how it ended, the environment
-/// after retracting the arm, and the frames before and after.
+/// Runs the expert through one step from `spec`; returns how it ended and the environment
+/// after retracting the arm (creating the shared 64 px renderer on first use).
 fn expert_step(suite: &sim_workers::Suite, spec: SceneSpec, r: &mut Option<sim_workers::Renderer>) -> (EndReason, Env) {
     let mut env = Env::new(suite, spec).expect("env");
     env.unstow().expect("unstow");

@@ -90,8 +90,8 @@ pub struct ChainShard {
 }
 
 /// A stage's activities parameter: a list of names or inline tables.
-pub fn activity_requests(ctx_params: &toml::Table, suite: &Suite) -> Result<Vec<ActivityRequest>, String> {
-    match ctx_params.get("activities") {
+pub fn activity_requests(params: &toml::Table, suite: &Suite) -> Result<Vec<ActivityRequest>, String> {
+    match params.get("activities") {
         None => Ok(suite.activities.keys().cloned().map(ActivityRequest::Named).collect()),
         Some(v) => {
             let list: Vec<ActivityRequest> = v.clone().try_into().map_err(|e| {

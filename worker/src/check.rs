@@ -23,21 +23,38 @@ fn strings(stage: &protocol::StageSpec, key: &str) -> Result<Vec<String>, String
     }
 }
 
+/// The external generator a `generator` parameter names: `None` for the built-in `"sim"`.
+pub fn generator_name(value: &str) -> Result<Option<&str>, String> {
+    match value {
+        "sim" => Ok(None),
+        other => match other.strip_prefix("zenoh:") {
+            Some(name) if !name.is_empty() => Ok(Some(name)),
+            _ => Err(format!("`generator` is `{other}`; use \"sim\" or \"zenoh:NAME\" (an external generator)")),
+        },
+    }
+}
+
+/// The policy server a `placement` parameter names: `None` for `"in-process"`.
+pub fn placement_server(value: &str) -> Result<Option<&str>, String> {
+    match value {
+        "in-process" => Ok(None),
+        other => match other.strip_prefix("server:") {
+            Some(name) if !name.is_empty() => Ok(Some(name)),
+            _ => Err(format!(
+                "`placement` is `{other}`; use \"in-process\" or \"server:NAME\" (a worker with the `policy` capability)"
+            )),
+        },
+    }
+}
+
 /// The `generator` and `placement` parameters, where a stage has them.
 fn check_sources(stage: &protocol::StageSpec) -> Result<(), String> {
-    let name = &stage.name;
-    let generator = stage.params.get("generator").and_then(|v| v.as_str()).unwrap_or("sim");
-    if generator != "sim" && generator.strip_prefix("zenoh:").is_none_or(str::is_empty) {
-        return Err(format!(
-            "stage `{name}`: `generator` is `{generator}`; use \"sim\" or \"zenoh:NAME\" (an external generator)"
-        ));
-    }
-    let placement = stage.params.get("placement").and_then(|v| v.as_str()).unwrap_or("in-process");
-    if placement != "in-process" && placement.strip_prefix("server:").is_none_or(str::is_empty) {
-        return Err(format!(
-            "stage `{name}`: `placement` is `{placement}`; use \"in-process\" or \"server:NAME\" (a worker with the `policy` capability)"
-        ));
-    }
+    let text = |key: &str, default: &'static str| {
+        stage.params.get(key).and_then(|v| v.as_str()).unwrap_or(default).to_string()
+    };
+    let with_stage = |e: String| format!("stage `{}`: {e}", stage.name);
+    generator_name(&text("generator", "sim")).map_err(with_stage)?;
+    placement_server(&text("placement", "in-process")).map_err(with_stage)?;
     Ok(())
 }
 

@@ -268,24 +268,16 @@ pub enum Placement {
 impl Placement {
     /// From the stage's `placement` and `policy_timeout_secs` parameters.
     pub fn from_params(ctx: &TaskContext) -> Result<Self, String> {
-        match ctx.param_str("placement", "in-process")? {
-            "in-process" => Ok(Placement::InProcess),
-            other => match other.strip_prefix("server:") {
-                Some(name) if !name.is_empty() => {
-                    let timeout = match ctx.param_u64("policy_timeout_secs", 0)? {
-                        0 => crate::policy_server::DEFAULT_TIMEOUT,
-                        s => Duration::from_secs(s),
-                    };
-                    Ok(Placement::Server(crate::policy_server::PolicyClient::new(
-                        ctx.session.clone(),
-                        ctx.cluster,
-                        name,
-                        timeout,
-                    )))
-                }
-                _ => Err(format!("parameter `placement` is `{other}`; use \"in-process\" or \"server:NAME\"")),
-            },
-        }
+        let Some(name) = crate::check::placement_server(ctx.param_str("placement", "in-process")?)
+            .map_err(|e| format!("parameter {e}"))?
+        else {
+            return Ok(Placement::InProcess);
+        };
+        let timeout = match ctx.param_u64("policy_timeout_secs", 0)? {
+            0 => crate::policy_server::DEFAULT_TIMEOUT,
+            s => Duration::from_secs(s),
+        };
+        Ok(Placement::Server(crate::policy_server::PolicyClient::new(ctx.session.clone(), ctx.cluster, name, timeout)))
     }
 
     /// An actor for one episode of `policy` (checkpoint `info.checkpoint`) conditioned on
@@ -368,15 +360,9 @@ impl Videos {
             return Err("parameter `implausible` is a share between 0 and 1".into());
         }
         let timeout = Duration::from_secs(ctx.param_u64("generator_timeout_secs", 120)?);
-        let model = match ctx.param_str("generator", "sim")? {
-            "sim" => None,
-            other => match other.strip_prefix("zenoh:") {
-                Some(name) if !name.is_empty() => {
-                    Some(crate::generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout))
-                }
-                _ => return Err(format!("parameter `generator` is `{other}`; use \"sim\" or \"zenoh:NAME\"")),
-            },
-        };
+        let model = crate::check::generator_name(ctx.param_str("generator", "sim")?)
+            .map_err(|e| format!("parameter {e}"))?
+            .map(|name| crate::generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout));
         let sim = SimHumanGenerator::new(
             suite.clone(),
             SimHumanConfig { implausible_rate: implausible, width: size, height: size, ..Default::default() },

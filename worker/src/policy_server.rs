@@ -178,12 +178,7 @@ impl Served {
                     reply(&query, &answer);
                 }
                 PolicyCall::Act { episode, frames, size } => match images(bytes, frames, size) {
-                    Ok(history) if self.episodes.contains_key(&episode) => acts.push((query, episode, history)),
-                    Ok(_) => {
-                        let reason =
-                            format!("episode `{episode}` is unknown here (never begun, or forgotten); begin it again");
-                        reply(&query, &PolicyAnswer::Refused { episode, reason });
-                    }
+                    Ok(history) => acts.push((query, episode, history)),
                     Err(reason) => reply(&query, &PolicyAnswer::Refused { episode, reason }),
                 },
                 PolicyCall::End { episode } => {
@@ -195,7 +190,13 @@ impl Served {
         // One batched call per checkpoint.
         let mut by_checkpoint: Vec<(ArtifactId, Vec<WaitingAct>)> = Vec::new();
         for act in acts {
-            let id = self.episodes[&act.1].checkpoint.clone();
+            // Looked up now, after the batch's `End` and `Begin` calls (which forget episodes).
+            let Some(id) = self.episodes.get(&act.1).map(|e| e.checkpoint.clone()) else {
+                let (query, episode, _) = act;
+                let reason = format!("episode `{episode}` is unknown here (never begun, or forgotten); begin it again");
+                reply(&query, &PolicyAnswer::Refused { episode, reason });
+                continue;
+            };
             match by_checkpoint.iter_mut().find(|(c, _)| *c == id) {
                 Some((_, group)) => group.push(act),
                 None => by_checkpoint.push((id, vec![act])),

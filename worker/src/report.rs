@@ -362,7 +362,7 @@ impl Report {
                     what: e.activity.clone(),
                     level: e.level.clone(),
                     seed: e.seed,
-                    success: e.completed as usize == e.steps.len() && e.steps.iter().all(|s| s.success),
+                    success: e.completed as usize == e.steps.len(),
                     artifact: id.clone(),
                     file: format!("previews/chain-{}-{}-{}.png", e.policy, e.activity, e.seed),
                 });

@@ -185,7 +185,8 @@ impl Executor for Generate {
         if settings.queries == 0 || settings.queries > 4096 {
             return Err("parameter `queries` must be between 1 and 4096".into());
         }
-        let generator = ctx.param_str("generator", "sim")?;
+        let generator =
+            crate::check::generator_name(ctx.param_str("generator", "sim")?).map_err(|e| format!("parameter {e}"))?;
         let timeout = Duration::from_secs(ctx.param_u64("generator_timeout_secs", 120)?);
         let episodes: Vec<(usize, ArtifactId)> = ctx.lease.inputs.iter().cloned().enumerate().collect();
         let mine = shard_of(&episodes, ctx);
@@ -202,7 +203,7 @@ impl Executor for Generate {
                 .map_err(|e| format!("input {index} ({id}): {e}"))?;
             let link = EpisodeLink { file: id.to_string(), blake3: id.to_string() };
             let human = match generator {
-                "sim" => HumanSource::Sim(sim_gen.get_or_insert_with(|| {
+                None => HumanSource::Sim(sim_gen.get_or_insert_with(|| {
                     SimHumanGenerator::new(
                         self.suite.clone(),
                         SimHumanConfig {
@@ -213,17 +214,9 @@ impl Executor for Generate {
                         },
                     )
                 })),
-                other => match other.strip_prefix("zenoh:") {
-                    Some(name) if !name.is_empty() => HumanSource::Model(model_gen.get_or_insert_with(|| {
-                        crate::generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout)
-                    })
-                        as &mut dyn VideoGenerator),
-                    _ => {
-                        return Err(format!(
-                            "parameter `generator` is `{other}`; use \"sim\" or \"zenoh:NAME\" (an external generator)"
-                        ));
-                    }
-                },
+                Some(name) => HumanSource::Model(model_gen.get_or_insert_with(|| {
+                    crate::generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout)
+                }) as &mut dyn VideoGenerator),
             };
             let pair = make_pair(&episode, &truth, link, human, &settings)
                 .map_err(|e| format!("input {index} ({id}): {e}"))?;
