@@ -58,12 +58,21 @@ fn a_200_task_pipeline_survives_a_killed_worker_and_a_killed_coordinator() {
     let s = c.status().expect("status");
     let tasks = s["pipelines"][0]["tasks"].as_array().expect("tasks").clone();
     assert_eq!(tasks.len(), 201);
-    let blobs = c.store.path().join("blobs").join("blobs");
-    let n: usize = std::fs::read_dir(&blobs)
-        .expect("blobs")
-        .map(|d| std::fs::read_dir(d.expect("d").path()).expect("r").count())
-        .sum();
-    assert_eq!(n, 201, "one blob per task (task ids differ, so outputs do)");
+    // The outputs are small, so they came inside the reports and live in the database: the
+    // kill -9 of the coordinator lost none that a completion named.
+    let o = c.g2a(&["artifacts", "ls", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let list: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    let ids: std::collections::BTreeSet<String> =
+        list.as_array().expect("list").iter().map(|a| a["id"].as_str().expect("id").to_string()).collect();
+    assert_eq!(list.as_array().expect("list").len(), 201, "each artifact listed once");
+    // The reduce task downloaded all 200 work outputs before it completed.
+    assert_eq!(ids.len(), 201, "one artifact per task (task ids differ, so outputs do)");
+    let some = ids.iter().next().expect("an artifact");
+    let out = c.store.path().join("one.bin");
+    let o = c.g2a(&["artifacts", "get", some, "--out", out.to_str().expect("utf8")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(&protocol::ArtifactId::of(&std::fs::read(&out).expect("read")).to_string(), some);
 }
 
 #[test]

@@ -116,15 +116,20 @@ impl BlobStore {
         self.put_reader(bytes, None).map(|(id, _)| id)
     }
 
+    /// A fresh name in `tmp/`.
+    fn tmp_path(&self) -> PathBuf {
+        static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.root.join("tmp").join(format!("{}-{n}", std::process::id()))
+    }
+
     /// Streams bytes into the store, refusing them when `expected` is given and differs.
     pub fn put_reader(
         &self,
         mut reader: impl Read,
         expected: Option<&ArtifactId>,
     ) -> Result<(ArtifactId, u64), BlobError> {
-        static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-        let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let tmp = self.root.join("tmp").join(format!("{}-{n}", std::process::id()));
+        let tmp = self.tmp_path();
         let mut file = std::fs::File::create(&tmp).map_err(io("creating", &tmp))?;
         let mut hasher = blake3::Hasher::new();
         let mut buf = vec![0u8; 1 << 20];

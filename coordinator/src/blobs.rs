@@ -1,7 +1,10 @@
 //! The coordinator's artifact store: the content-addressed [`blobstore`] folder beside the
-//! database, and what in the scheduler's state keeps a blob alive.
+//! database for uploaded artifacts, a sled tree for the small outputs that ride in reports,
+//! and what in the scheduler's state keeps an artifact alive.
 
 use std::collections::BTreeSet;
+use std::path::PathBuf;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 pub use blobstore::{BlobError, BlobStore, ChunkProgress, GcReport};
 use protocol::ArtifactId;
@@ -19,4 +22,154 @@ pub fn referenced(state: &State) -> BTreeSet<ArtifactId> {
         }
     }
     out
+}
+
+/// The sled tree of small artifacts.
+pub const SMALL_TREE: &str = "small_artifacts";
+
+/// Artifacts: uploaded ones are files of a [`BlobStore`]; outputs small enough to ride in
+/// their report live in a sled tree of the scheduler's database, written before the report
+/// is judged and made durable by the same group commit as the report that names them, so
+/// they cost no file and no disk sync of their own. Readers see one store.
+///
+/// A small artifact's value is the time it was stored (milliseconds since the epoch, 8
+/// bytes big-endian, for garbage collection's minimum age) then its bytes.
+#[derive(Debug, Clone)]
+pub struct Artifacts {
+    files: BlobStore,
+    small: sled::Tree,
+    db_path: PathBuf,
+}
+
+fn now_ms() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
+}
+
+impl Artifacts {
+    /// Both parts: `small` is a tree of the database at `db_path` (named in errors).
+    pub fn new(files: BlobStore, small: sled::Tree, db_path: PathBuf) -> Self {
+        Artifacts { files, small, db_path }
+    }
+
+    /// The uploaded artifacts' files.
+    pub fn files(&self) -> &BlobStore {
+        &self.files
+    }
+
+    fn db_error(&self, what: &'static str, e: sled::Error) -> BlobError {
+        BlobError::Io { what, path: self.db_path.clone(), source: std::io::Error::other(e.to_string()) }
+    }
+
+    fn small_bytes(&self, id: &ArtifactId) -> Result<Option<sled::IVec>, BlobError> {
+        self.small.get(id.as_str()).map_err(|e| self.db_error("reading a small artifact", e))
+    }
+
+    /// Whether `id` is stored (durable once the write that follows it is).
+    pub fn contains(&self, id: &ArtifactId) -> bool {
+        self.small.contains_key(id.as_str()).unwrap_or(false) || self.files.contains(id)
+    }
+
+    /// Stores a small artifact whose bytes must hash to `expected`. Durable with the next
+    /// flush of the database: the caller's commit, which must follow before it is
+    /// acknowledged.
+    pub fn put_small(&self, bytes: &[u8], expected: &ArtifactId) -> Result<(), BlobError> {
+        let got = ArtifactId::of(bytes);
+        if got != *expected {
+            return Err(BlobError::HashMismatch { expected: expected.clone(), got });
+        }
+        if self.contains(expected) {
+            return Ok(());
+        }
+        let mut value = Vec::with_capacity(8 + bytes.len());
+        value.extend_from_slice(&now_ms().to_be_bytes());
+        value.extend_from_slice(bytes);
+        self.small.insert(expected.as_str(), value).map_err(|e| self.db_error("storing a small artifact", e))?;
+        Ok(())
+    }
+
+    /// Takes one chunk of an upload (see [`BlobStore::put_chunk`]); an artifact already
+    /// stored, in either part, is answered as stored.
+    pub fn put_chunk(
+        &self,
+        upload: &str,
+        id: &ArtifactId,
+        offset: u64,
+        total: u64,
+        bytes: &[u8],
+    ) -> Result<ChunkProgress, BlobError> {
+        if self.small.contains_key(id.as_str()).unwrap_or(false) {
+            return Ok(ChunkProgress::Stored);
+        }
+        self.files.put_chunk(upload, id, offset, total, bytes)
+    }
+
+    /// One chunk of an artifact and its size (see [`BlobStore::read_chunk`]).
+    pub fn read_chunk(&self, id: &ArtifactId, offset: u64, len: u64) -> Result<(u64, Vec<u8>), BlobError> {
+        match self.small_bytes(id)? {
+            Some(v) => {
+                let bytes = &v[8.min(v.len())..];
+                let start = (offset as usize).min(bytes.len());
+                let end = start.saturating_add(len as usize).min(bytes.len());
+                Ok((bytes.len() as u64, bytes[start..end].to_vec()))
+            }
+            None => self.files.read_chunk(id, offset, len),
+        }
+    }
+
+    /// An artifact's size in bytes, `None` when it is not stored.
+    pub fn size(&self, id: &ArtifactId) -> Result<Option<u64>, BlobError> {
+        if let Some(v) = self.small_bytes(id)? {
+            return Ok(Some(v.len().saturating_sub(8) as u64));
+        }
+        Ok(std::fs::metadata(self.files.path_of(id)).ok().filter(|m| m.is_file()).map(|m| m.len()))
+    }
+
+    /// An artifact's bytes, checked against its id.
+    pub fn get(&self, id: &ArtifactId) -> Result<Vec<u8>, BlobError> {
+        match self.small_bytes(id)? {
+            Some(v) => {
+                let bytes = v[8.min(v.len())..].to_vec();
+                let got = ArtifactId::of(&bytes);
+                if got != *id {
+                    return Err(BlobError::HashMismatch { expected: id.clone(), got });
+                }
+                Ok(bytes)
+            }
+            None => self.files.get(id),
+        }
+    }
+
+    /// Every artifact with its size, sorted by id.
+    pub fn list(&self) -> Result<Vec<(ArtifactId, u64)>, BlobError> {
+        let mut out = self.files.list()?;
+        for kv in self.small.iter() {
+            let (k, v) = kv.map_err(|e| self.db_error("listing small artifacts", e))?;
+            if let Ok(id) = ArtifactId::try_from(String::from_utf8_lossy(&k).into_owned()) {
+                out.push((id, v.len().saturating_sub(8) as u64));
+            }
+        }
+        out.sort();
+        Ok(out)
+    }
+
+    /// Removes every artifact not in `keep` and older than `min_age`, in both parts.
+    pub fn gc(&self, keep: &BTreeSet<ArtifactId>, min_age: Duration) -> Result<GcReport, BlobError> {
+        let mut report = self.files.gc(keep, min_age)?;
+        let oldest_kept = now_ms().saturating_sub(min_age.as_millis() as u64);
+        for kv in self.small.iter() {
+            let (k, v) = kv.map_err(|e| self.db_error("listing small artifacts", e))?;
+            let at = v.get(..8).and_then(|b| <[u8; 8]>::try_from(b).ok()).map_or(0, u64::from_be_bytes);
+            let kept =
+                ArtifactId::try_from(String::from_utf8_lossy(&k).into_owned()).is_ok_and(|id| keep.contains(&id));
+            if kept || at > oldest_kept {
+                report.kept += 1;
+                continue;
+            }
+            self.small.remove(&k).map_err(|e| self.db_error("removing a small artifact", e))?;
+            report.removed += 1;
+            report.bytes_freed += v.len().saturating_sub(8) as u64;
+        }
+        self.small.flush().map_err(|e| self.db_error("flushing", e))?;
+        Ok(report)
+    }
 }

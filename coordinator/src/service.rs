@@ -21,7 +21,7 @@ use protocol::msg::{
 };
 use zenoh::Wait;
 
-use crate::blobs::{BlobStore, ChunkProgress};
+use crate::blobs::{Artifacts, BlobStore, ChunkProgress};
 use crate::metrics::Metrics;
 use crate::sm::{Config, Event, Reply, Scheduler, TaskState};
 use crate::store::{SledStore, Store};
@@ -155,7 +155,7 @@ struct Shared {
     core: Mutex<Core>,
     /// A handle on the same database, flushed outside the lock.
     flusher: SledStore,
-    blobs: BlobStore,
+    blobs: Artifacts,
     metrics: Metrics,
     token: String,
     cluster: String,
@@ -166,15 +166,30 @@ struct Shared {
 impl Shared {
     /// Runs one event; returns its reply once its changes are durable.
     fn apply(&self, event: Event) -> Result<Reply, ServiceError> {
+        let mut replies = self.apply_all(vec![event])?;
+        replies.pop().ok_or_else(|| ServiceError::Zenoh("the scheduler gave no reply".into()))
+    }
+
+    /// Runs events in order under one hold of the lock; returns their replies once all their
+    /// changes are durable (one wait for the group commit, however many events).
+    fn apply_all(&self, events: Vec<Event>) -> Result<Vec<Reply>, ServiceError> {
         let started = Instant::now();
-        let (reply, seq) = {
+        let (replies, seq) = {
             let mut core = self.core.lock().map_err(|_| ServiceError::Zenoh("coordinator state is poisoned".into()))?;
-            let (reply, changes) = core.sched.handle(now_ms(), event);
-            self.metrics.observe(&changes);
-            // A reply that changes nothing was still judged on state that may not be durable
-            // yet (a lease just expired, say): it waits for the writes before it.
-            let mut seq = (self.group_commit && changes.is_empty()).then(|| self.commits.last()).filter(|s| *s > 0);
-            if !changes.is_empty() {
+            let mut replies = Vec::with_capacity(events.len());
+            let mut seq: Option<u64> = None;
+            for event in events {
+                let (reply, changes) = core.sched.handle(now_ms(), event);
+                self.metrics.observe(&changes);
+                replies.push(reply);
+                if changes.is_empty() {
+                    // A reply that changes nothing was still judged on state that may not be
+                    // durable yet (a lease just expired, say): it waits for the writes before it.
+                    if self.group_commit {
+                        seq = seq.max(Some(self.commits.last()).filter(|s| *s > 0));
+                    }
+                    continue;
+                }
                 let Core { sched, store } = &mut *core;
                 store.write(sched.state(), &changes)?;
                 if self.group_commit {
@@ -184,13 +199,13 @@ impl Shared {
                     self.metrics.store_commit_seconds.observe(started.elapsed().as_secs_f64());
                 }
             }
-            (reply, seq)
+            (replies, seq)
         };
         if let Some(seq) = seq {
             self.commits.wait_durable(seq, &self.flusher)?;
             self.metrics.store_commit_seconds.observe(started.elapsed().as_secs_f64());
         }
-        Ok(reply)
+        Ok(replies)
     }
 
     fn status(&self, only: Option<&str>) -> Option<StatusView> {
@@ -367,6 +382,63 @@ impl Shared {
         }
     }
 
+    /// A report call: stores its inline outputs, judges the report, and answers the next
+    /// lease request it carries, all in one commit.
+    fn report_call(&self, payload: &[u8]) -> Vec<u8> {
+        let (call, bytes) = match msg::decode_with_bytes::<msg::ReportCall>(payload) {
+            Ok(x) => x,
+            Err(e) => return msg::encode(&msg::ReportReply { ack: Ack::Refused(e.to_string()), next: None }),
+        };
+        let mut report = call.report;
+        if let Err(e) = self.store_inline(&call.inline, bytes)
+            && matches!(report.outcome, msg::Outcome::Completed(_))
+        {
+            report.outcome = msg::Outcome::Failed(e);
+        }
+        let mut events = vec![self.checked_report(report)];
+        let asked = call.next.is_some();
+        events.extend(call.next.map(Event::LeaseRequest));
+        match self.apply_all(events) {
+            Ok(replies) => {
+                let mut replies = replies.into_iter();
+                let ack = match replies.next() {
+                    Some(Reply::Ack(a)) => a,
+                    other => Ack::Refused(format!("unexpected reply {other:?}")),
+                };
+                let next = asked.then(|| match replies.next() {
+                    Some(Reply::Lease(l)) => l,
+                    _ => msg::LeaseReply::NoWork,
+                });
+                msg::encode(&msg::ReportReply { ack, next })
+            }
+            // Not durable, so not acknowledged: the worker asks again.
+            Err(e) => {
+                eprintln!("coordinator: store commit failed: {e}");
+                Vec::new()
+            }
+        }
+    }
+
+    /// Stores the outputs whose bytes came with a report, each checked against its id.
+    fn store_inline(&self, inline: &[msg::InlineOutput], bytes: &[u8]) -> Result<(), String> {
+        let mut at = 0usize;
+        for o in inline {
+            let end = usize::try_from(o.len).ok().and_then(|n| at.checked_add(n)).filter(|e| *e <= bytes.len());
+            let Some(end) = end else {
+                return Err(format!(
+                    "inline output {} of {} bytes runs past the {} bytes the report carried",
+                    o.id,
+                    o.len,
+                    bytes.len()
+                ));
+            };
+            self.blobs.put_small(&bytes[at..end], &o.id).map_err(|e| format!("storing inline output {}: {e}", o.id))?;
+            self.metrics.artifact_bytes_in.inc_by(o.len);
+            at = end;
+        }
+        Ok(())
+    }
+
     /// A completion whose outputs are not all stored is a failed attempt: registering it
     /// would point the cache and every downstream task at missing bytes.
     fn checked_report(&self, mut r: msg::Report) -> Event {
@@ -444,7 +516,11 @@ impl Service {
     /// Opens the store, restarts the scheduler from it, and starts serving.
     pub fn start(cfg: ServiceConfig) -> Result<Self, ServiceError> {
         let store = SledStore::open(&cfg.store.join("db"))?;
-        let blobs = BlobStore::open(&cfg.store.join("blobs"))?;
+        let blobs = Artifacts::new(
+            BlobStore::open(&cfg.store.join("blobs"))?,
+            store.tree(crate::blobs::SMALL_TREE)?,
+            store.path().to_path_buf(),
+        );
         let sched = match store.load()? {
             Some(state) => Scheduler::restore(cfg.scheduler.clone(), state, now_ms()),
             None => Scheduler::new(cfg.scheduler.clone()),
@@ -485,7 +561,7 @@ impl Service {
                 }),
             ),
             (keys::heartbeat(c), Arc::new(|s, p| ack_call(s, msg::decode::<msg::Heartbeat>(p).map(Event::Heartbeat)))),
-            (keys::report(c), Arc::new(|s, p| ack_call(s, msg::decode::<msg::Report>(p).map(|r| s.checked_report(r))))),
+            (keys::report(c), Arc::new(|s, p| s.report_call(p))),
             (keys::control(c), Arc::new(|s, p| msg::encode(&s.control(p)))),
             (keys::blob_put(c), Arc::new(|s, p| msg::encode(&s.blob_put(p)))),
             (keys::blob_get(c), Arc::new(|s, p| s.blob_get(p))),
@@ -644,15 +720,18 @@ impl Shared {
     fn small_artifact(&self, id: &str) -> Result<(protocol::ArtifactId, Vec<u8>), (axum::http::StatusCode, String)> {
         use axum::http::StatusCode;
         let id = protocol::ArtifactId::try_from(id.to_string()).map_err(|e| (StatusCode::BAD_REQUEST, e))?;
-        let path = self.blobs.path_of(&id);
-        let size = std::fs::metadata(&path).map_err(|_| (StatusCode::NOT_FOUND, format!("no artifact {id}")))?.len();
+        let size = self
+            .blobs
+            .size(&id)
+            .map_err(|e| (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+            .ok_or_else(|| (StatusCode::NOT_FOUND, format!("no artifact {id}")))?;
         if size > JSON_LIMIT {
             return Err((
                 StatusCode::PAYLOAD_TOO_LARGE,
                 format!("artifact {id} is {size} bytes; this endpoint serves records and previews"),
             ));
         }
-        let bytes = std::fs::read(&path).map_err(|e| (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+        let bytes = self.blobs.get(&id).map_err(|e| (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
         Ok((id, bytes))
     }
 

@@ -486,8 +486,7 @@ impl Scheduler {
             for stage_name in &p.order {
                 let Some(stage) = p.spec.stage(stage_name) else { continue };
                 let blocked: Vec<TaskId> = self
-                    .stage_tasks(pipeline, p.revision, stage_name)
-                    .into_iter()
+                    .stage_iter(pipeline, p.revision, stage_name)
                     .filter(|t| t.state == TaskState::Blocked)
                     .map(|t| t.id.clone())
                     .collect();
@@ -498,7 +497,7 @@ impl Scheduler {
                 let mut verdict: Option<TaskState> = None;
                 let mut complete = true;
                 for input in &stage.inputs {
-                    for t in self.stage_tasks(pipeline, p.revision, input) {
+                    for t in self.stage_iter(pipeline, p.revision, input) {
                         match &t.state {
                             TaskState::Completed { outputs, .. } => inputs.extend(outputs.iter().cloned()),
                             TaskState::Failed { .. } => {
@@ -721,7 +720,14 @@ impl Scheduler {
                     t.state = TaskState::Completed { outputs, cached: false };
                     ch.tasks.insert(r.task.clone());
                 }
-                self.advance(&r.task.pipeline, now_ms, ch);
+                // Only a stage that takes this one as input can be unblocked by it (tasks of
+                // stages without inputs are unblocked by the submission itself).
+                let feeds = self.state.pipelines.get(&r.task.pipeline).is_some_and(|p| {
+                    p.revision == r.task.revision && p.spec.stages.iter().any(|s| s.inputs.contains(&r.task.stage))
+                });
+                if feeds {
+                    self.advance(&r.task.pipeline, now_ms, ch);
+                }
             }
             Outcome::Failed(error) => self.fail_attempt(&r.task, error, now_ms, ch),
         }

@@ -124,6 +124,16 @@ impl SledStore {
         Ok(store)
     }
 
+    /// Another tree of the same database, flushed with it (the small artifacts live in one).
+    pub fn tree(&self, name: &str) -> Result<sled::Tree, StoreError> {
+        self.db.open_tree(name).map_err(|e| self.backend(e))
+    }
+
+    /// The database's folder.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
     fn backend(&self, message: impl ToString) -> StoreError {
         StoreError::Backend { path: self.path.clone(), message: message.to_string() }
     }

@@ -52,3 +52,53 @@ fn leftovers_of_a_crash_are_cleared_and_gc_keeps_only_what_is_referenced() {
     assert_eq!((report.removed, report.kept, report.bytes_freed), (1, 1, 4));
     assert!(store.contains(&ArtifactId::of(b"keep")) && !store.contains(&ArtifactId::of(b"drop")));
 }
+
+#[test]
+fn small_artifacts_live_in_the_database_and_read_like_files() {
+    use coordinator::blobs::{Artifacts, ChunkProgress, SMALL_TREE};
+    let dir = tempfile::tempdir().expect("tmp");
+    let db_path = dir.path().join("db");
+    let artifacts = |db: &sled::Db| {
+        Artifacts::new(
+            BlobStore::open(&dir.path().join("blobs")).expect("open"),
+            db.open_tree(SMALL_TREE).expect("tree"),
+            db_path.clone(),
+        )
+    };
+    let small = b"a small output".to_vec();
+    let id = ArtifactId::of(&small);
+    {
+        let db = sled::open(&db_path).expect("db");
+        let a = artifacts(&db);
+        // Bytes that do not hash to the announced id are refused and leave nothing.
+        let err = a.put_small(b"other bytes", &id).expect_err("mismatch");
+        assert!(matches!(err, BlobError::HashMismatch { .. }), "{err}");
+        assert!(!a.contains(&id));
+        a.put_small(&small, &id).expect("put");
+        assert!(a.contains(&id));
+        // An upload of the same bytes is answered at once.
+        assert_eq!(a.put_chunk("u", &id, 0, small.len() as u64, &small).expect("chunk"), ChunkProgress::Stored);
+        let file = a.files().put(b"an uploaded file").expect("file");
+        assert_eq!(a.get(&id).expect("get"), small);
+        assert_eq!(a.read_chunk(&id, 2, 5).expect("chunk"), (small.len() as u64, small[2..7].to_vec()));
+        assert_eq!(a.read_chunk(&id, 100, 5).expect("past the end"), (small.len() as u64, Vec::new()));
+        assert_eq!(a.size(&id).expect("size"), Some(small.len() as u64));
+        let mut want = vec![(id.clone(), small.len() as u64), (file.clone(), 16)];
+        want.sort();
+        assert_eq!(a.list().expect("list"), want);
+        // Young artifacts are kept even when nothing refers to them; old unreferenced ones go.
+        let keep = BTreeSet::new();
+        assert_eq!(a.gc(&keep, std::time::Duration::from_secs(600)).expect("gc").removed, 0);
+        db.flush().expect("flush");
+    }
+    // Durable with the database's flush: a reopened store still has it.
+    let db = sled::open(&db_path).expect("reopen");
+    let a = artifacts(&db);
+    assert_eq!(a.get(&id).expect("after reopen"), small);
+    let r = a.gc(&BTreeSet::from([id.clone()]), std::time::Duration::ZERO).expect("gc");
+    assert_eq!((r.removed, r.kept), (1, 1), "the unreferenced file goes, the kept small artifact stays");
+    let r = a.gc(&BTreeSet::new(), std::time::Duration::ZERO).expect("gc");
+    assert_eq!(r.removed, 1);
+    assert!(!a.contains(&id) && a.list().expect("list").is_empty());
+    assert!(matches!(a.get(&id), Err(BlobError::Missing(_))));
+}

@@ -8,7 +8,7 @@ use crate::ids::{ArtifactId, TaskId};
 use crate::spec::{Capability, PipelineSpec, StageSpec};
 
 /// Version of the wire encoding; a message of another version is refused.
-pub const WIRE_VERSION: u32 = 1;
+pub const WIRE_VERSION: u32 = 2;
 
 /// Key expressions, all under `g2a/<cluster>/`.
 pub mod keys {
@@ -20,7 +20,8 @@ pub mod keys {
     pub fn heartbeat(cluster: &str) -> String {
         format!("g2a/{cluster}/coord/heartbeat")
     }
-    /// Queryable: completions and failures.
+    /// Queryable: completions and failures ([`super::ReportCall`], framed with the bytes of
+    /// its inline outputs; answered with a [`super::ReportReply`]).
     pub fn report(cluster: &str) -> String {
         format!("g2a/{cluster}/coord/report")
     }
@@ -274,6 +275,46 @@ pub struct Report {
     pub log: Vec<String>,
 }
 
+/// Outputs up to this size travel inside their task's report instead of being uploaded
+/// first: one round trip less for the small outputs most tasks end with.
+pub const INLINE_OUTPUT_BYTES: u64 = 64 << 10;
+/// At most this many bytes of outputs ride in one report; the rest are uploaded.
+pub const INLINE_REPORT_BYTES: u64 = 256 << 10;
+
+/// An output whose bytes follow the report's header (see [`encode_with_bytes`]), in order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InlineOutput {
+    /// Its id (the hash of its bytes; the coordinator checks it).
+    pub id: ArtifactId,
+    /// Its length in bytes.
+    pub len: u64,
+}
+
+/// What a worker sends on [`keys::report`]: the report, the bytes of its small outputs
+/// (stored before the report is judged, so a completion never names a missing output), and
+/// optionally the next lease request, answered in the same round trip and the same commit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReportCall {
+    /// The attempt's outcome.
+    pub report: Report,
+    /// Outputs whose bytes follow the header, in order.
+    #[serde(default)]
+    pub inline: Vec<InlineOutput>,
+    /// Asks for the next task at once.
+    #[serde(default)]
+    pub next: Option<LeaseRequest>,
+}
+
+/// The coordinator's answer to a [`ReportCall`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReportReply {
+    /// Whether the report was accepted.
+    pub ack: Ack,
+    /// The answer to `next`, when it was asked.
+    #[serde(default)]
+    pub next: Option<LeaseReply>,
+}
+
 /// What a worker is, as it answers on [`keys::worker_info`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct WorkerInfo {
@@ -466,7 +507,7 @@ mod tests {
         let req = LeaseRequest { worker: "w1".into(), capabilities: vec![Capability::Sim], slots: 2 };
         let bytes = encode(&req);
         assert_eq!(decode::<LeaseRequest>(&bytes), Ok(req));
-        let other = String::from_utf8(bytes).expect("utf8").replace("\"v\":1", "\"v\":7");
+        let other = String::from_utf8(bytes).expect("utf8").replace(&format!("\"v\":{WIRE_VERSION}"), "\"v\":7");
         assert_eq!(decode::<LeaseRequest>(other.as_bytes()), Err(WireError::Version { got: 7 }));
         assert!(matches!(decode::<LeaseRequest>(b"nope"), Err(WireError::Malformed(_))));
     }

@@ -13,7 +13,6 @@
 //! stops at the first failed step. Output: `chain.json`, one record per policy and episode
 //! with every step's outcome, and animated previews of the first `previews` episodes.
 
-use std::path::PathBuf;
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
@@ -24,7 +23,7 @@ use crate::eval::{
     with_renderer,
 };
 use crate::planner::{ActivityRequest, PlannedActivity, Planner};
-use crate::{Executor, TaskContext};
+use crate::{Executor, Output, TaskContext};
 
 /// Chain output format version.
 pub const CHAIN_VERSION: u32 = 1;
@@ -125,7 +124,7 @@ impl Executor for Chain {
         "chain"
     }
 
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
         let params = &ctx.lease.stage.params;
         let requests = activity_requests(params, &self.suite)?;
         let planner = Planner::from_param(params.get("planner"))?;
@@ -223,7 +222,7 @@ impl Executor for Chain {
                     let path = ctx.workdir.join(&name);
                     sim_workers::preview::write_apng(&path, &preview_frames, 4).map_err(|e| e.to_string())?;
                     let id = crate::transfer::hash_file(&path)?;
-                    outputs.push(path);
+                    outputs.push(path.into());
                     Some(id.to_string())
                 };
                 let done = e * policies.len() + k + 1;

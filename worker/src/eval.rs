@@ -13,7 +13,6 @@
 //! policy, an animated PNG of the generated video beside the rollout; last, `eval.json` (one
 //! record per policy and episode, naming its preview by artifact id).
 
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use protocol::Action;
@@ -30,7 +29,7 @@ use trainer::{Image, Policy};
 
 use crate::sim::RENDERER;
 use crate::train::resize;
-use crate::{Executor, TaskContext};
+use crate::{Executor, Output, TaskContext};
 
 /// Eval output format version.
 pub const EVAL_VERSION: u32 = 1;
@@ -519,7 +518,7 @@ impl Executor for Eval {
         "eval"
     }
 
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
         let levels = if ctx.lease.stage.params.contains_key("levels") {
             ctx.param_strings("levels")?
         } else {
@@ -603,7 +602,7 @@ impl Executor for Eval {
                     let path = ctx.workdir.join(&name);
                     preview(&video.frames, &robot_frames, &path)?;
                     let id = crate::transfer::hash_file(&path)?;
-                    outputs.push(path);
+                    outputs.push(path.into());
                     Some(id.to_string())
                 };
                 self.metrics

@@ -1,9 +1,8 @@
 //! Test executors, misbehaving on purpose: they prove the scheduler's promises.
 
-use std::path::PathBuf;
 use std::time::Duration;
 
-use crate::{Executor, TaskContext};
+use crate::{Executor, Output, TaskContext};
 
 /// Sleeps `ms` (reporting progress), then echoes its task id and inputs.
 pub struct Sleep;
@@ -11,7 +10,7 @@ impl Executor for Sleep {
     fn kind(&self) -> &str {
         "sleep"
     }
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
         let ms = ctx.param_u64("ms", 100)?;
         let steps = (ms / 20).max(1);
         for i in 0..steps {
@@ -28,7 +27,7 @@ impl Executor for Echo {
     fn kind(&self) -> &str {
         "echo"
     }
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
         let mut out = format!("{}\n", ctx.lease.task).into_bytes();
         for i in 0..ctx.lease.inputs.len() {
             out.extend_from_slice(protocol::ArtifactId::of(&ctx.read_input(i)?).as_str().as_bytes());
@@ -44,7 +43,7 @@ impl Executor for FailN {
     fn kind(&self) -> &str {
         "fail_n"
     }
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
         let n = ctx.param_u64("n", 1)?;
         if u64::from(ctx.lease.attempt) <= n {
             return Err(format!("fail_n: attempt {} of the first {n} fails on purpose", ctx.lease.attempt));
@@ -59,7 +58,7 @@ impl Executor for Hang {
     fn kind(&self) -> &str {
         "hang"
     }
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
         std::thread::sleep(Duration::from_secs(ctx.param_u64("secs", 3600)?));
         Echo.run(ctx)
     }
@@ -71,7 +70,7 @@ impl Executor for Crash {
     fn kind(&self) -> &str {
         "crash"
     }
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
         if u64::from(ctx.lease.attempt) <= ctx.param_u64("n", u64::MAX)? {
             std::process::abort();
         }
@@ -85,7 +84,7 @@ impl Executor for BigOutput {
     fn kind(&self) -> &str {
         "big_output"
     }
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
         let n = ctx.param_u64("bytes", 1 << 20)? as usize;
         let seed = protocol::ArtifactId::of(ctx.lease.task.to_string().as_bytes());
         let s = seed.as_str().as_bytes();
@@ -103,7 +102,7 @@ impl Executor for Count {
     fn kind(&self) -> &str {
         "count"
     }
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
         let steps = ctx.param_u64("steps", 20)?;
         let ms = ctx.param_u64("ms", 50)?;
         let every = ctx.param_u64("every", 5)?.max(1);
@@ -120,7 +119,9 @@ impl Executor for Count {
             let done = step + 1;
             ctx.progress(done as f64 / steps as f64, &format!("step {done}/{steps}"));
             if done % every == 0 && done < steps {
-                let file = ctx.output("checkpoint.txt", done.to_string().as_bytes())?;
+                let file = ctx.workdir.join("checkpoint.txt");
+                std::fs::write(&file, done.to_string())
+                    .map_err(|e| format!("writing checkpoint {}: {e}", file.display()))?;
                 ctx.checkpoint(&file)?;
             }
         }

@@ -3,8 +3,9 @@
 //! leases (it never receives a task it did not ask for); fetches each task's inputs into a
 //! content-addressed cache (chunked, checked on arrival, reused across tasks); runs the task
 //! in an executor with a fresh working folder; heartbeats while the executor makes progress;
-//! uploads checkpoints and outputs in chunks; reports the outcome, its log lines and its
-//! fencing attempt. Serves Prometheus `/metrics`.
+//! uploads checkpoints and large outputs in chunks; reports the outcome, its log lines, its
+//! fencing attempt and the bytes of its small outputs, and asks for the next lease in the
+//! same call (one round trip per task). Serves Prometheus `/metrics`.
 //!
 //! Executors are a trait. This crate ships the test executors (sleep, echo, fail-n, hang,
 //! crash, big-output, checkpointed count), misbehaving on purpose like the nodes of
@@ -18,7 +19,10 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use blobstore::BlobStore;
-use protocol::msg::{self, Ack, Heartbeat, Lease, LeaseReply, LeaseRequest, Outcome, Report, WorkerInfo, keys};
+use protocol::msg::{
+    self, Ack, Heartbeat, InlineOutput, Lease, LeaseReply, LeaseRequest, Outcome, Report, ReportCall, ReportReply,
+    WorkerInfo, keys,
+};
 use protocol::{ArtifactId, Capability};
 use zenoh::Wait;
 
@@ -68,11 +72,16 @@ impl TaskContext<'_> {
         (self.checkpoint)(file)
     }
 
-    /// Writes an output file into the working folder and returns its path.
-    pub fn output(&self, name: &str, bytes: &[u8]) -> Result<PathBuf, String> {
+    /// An output made of `bytes`: kept in memory when it is small enough to ride in the
+    /// report (no file made and removed per attempt), else written into the working folder
+    /// as `name`.
+    pub fn output(&self, name: &str, bytes: &[u8]) -> Result<Output, String> {
+        if bytes.len() as u64 <= msg::INLINE_OUTPUT_BYTES {
+            return Ok(Output::Bytes(bytes.to_vec()));
+        }
         let p = self.workdir.join(name);
         std::fs::write(&p, bytes).map_err(|e| format!("writing output {}: {e}", p.display()))?;
-        Ok(p)
+        Ok(Output::File(p))
     }
 
     /// The verified file of artifact `id` (usually one of the lease's inputs), from the
@@ -139,13 +148,28 @@ impl TaskContext<'_> {
     }
 }
 
+/// One output of an attempt.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Output {
+    /// A file, usually in the working folder.
+    File(PathBuf),
+    /// Bytes in memory (see [`TaskContext::output`]).
+    Bytes(Vec<u8>),
+}
+
+impl From<PathBuf> for Output {
+    fn from(p: PathBuf) -> Self {
+        Output::File(p)
+    }
+}
+
 /// Something that runs one kind of task.
 pub trait Executor: Send + Sync {
     /// The stage kind it runs.
     fn kind(&self) -> &str;
     /// Runs one attempt; returns the output files (usually in the working folder), in a
     /// deterministic order.
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String>;
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String>;
 }
 
 /// How to run a worker.
@@ -346,17 +370,72 @@ impl Worker {
 fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
     let cfg = &ctx.cfg;
     let request = LeaseRequest { worker: cfg.id.clone(), capabilities: cfg.capabilities.clone(), slots: 1 };
+    // One heartbeat thread per slot, for the slot's attempts one after the other.
+    let (beats, beat_rx) = std::sync::mpsc::channel::<Beat>();
+    let beater = {
+        let (session, cfg) = (ctx.session.clone(), cfg.clone());
+        std::thread::Builder::new()
+            .name(format!("g2a-worker-heartbeat-{slot}"))
+            .spawn(move || heartbeat_loop(&session, &cfg, &beat_rx))
+    };
+    if let Err(e) = &beater {
+        eprintln!("worker {}: slot {slot} cannot start its heartbeat thread: {e}", cfg.id);
+        return;
+    }
+    // The answer to the lease request that rode on the last report, if any.
+    let mut next: Option<LeaseReply> = None;
     while !stop.load(Ordering::Relaxed) {
-        let lease = call(&ctx.session, &keys::lease(&cfg.cluster), msg::encode(&request))
-            .and_then(|p| msg::decode::<LeaseReply>(&p).ok());
+        let lease = next.take().or_else(|| {
+            call(&ctx.session, &keys::lease(&cfg.cluster), msg::encode(&request))
+                .and_then(|p| msg::decode::<LeaseReply>(&p).ok())
+        });
         match lease {
             Some(LeaseReply::Granted(l)) => {
                 ctx.metrics.busy.inc();
-                run_lease(ctx, slot, *l);
+                let ask = (!stop.load(Ordering::Relaxed)).then(|| request.clone());
+                next = run_lease(ctx, slot, &beats, *l, ask);
                 ctx.metrics.busy.dec();
             }
             _ => std::thread::sleep(Duration::from_millis(cfg.poll_ms)),
         }
+    }
+    drop(beats);
+    if let Ok(h) = beater {
+        let _ = h.join();
+    }
+}
+
+/// An attempt handed to its slot's heartbeat thread.
+struct Beat {
+    lease: Lease,
+    att: Arc<Attempt>,
+    /// Closes when the attempt ends.
+    done: std::sync::mpsc::Receiver<()>,
+    /// Told when the thread has stopped beating for this attempt.
+    finished: std::sync::mpsc::Sender<()>,
+}
+
+/// Heartbeats while each attempt makes progress; a refusal means the lease is gone.
+fn heartbeat_loop(session: &zenoh::Session, cfg: &WorkerConfig, beats: &std::sync::mpsc::Receiver<Beat>) {
+    while let Ok(Beat { lease, att, done, finished }) = beats.recv() {
+        let period = Duration::from_millis(lease.heartbeat_ms);
+        let stall_ms = lease.heartbeat_ms.saturating_mul(6);
+        // Wakes every period, and at once when the attempt ends.
+        while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) = done.recv_timeout(period) {
+            let since =
+                (att.started.elapsed().as_millis() as u64).saturating_sub(att.last_progress_ms.load(Ordering::Relaxed));
+            if since > stall_ms {
+                continue;
+            }
+            let h = att.heartbeat(cfg, &lease, None);
+            if let Some(Ok(Ack::Refused(_))) =
+                call(session, &keys::heartbeat(&cfg.cluster), msg::encode(&h)).map(|p| msg::decode::<Ack>(&p))
+            {
+                att.fenced.store(true, Ordering::Relaxed);
+                break;
+            }
+        }
+        let _ = finished.send(());
     }
 }
 
@@ -395,7 +474,15 @@ impl Attempt {
     }
 }
 
-fn run_lease(ctx: &Ctx, slot: u32, lease: Lease) {
+/// Runs one attempt and reports it; `next`, when given, rides on the report, and the
+/// coordinator's answer to it is returned.
+fn run_lease(
+    ctx: &Ctx,
+    slot: u32,
+    beats: &std::sync::mpsc::Sender<Beat>,
+    lease: Lease,
+    next: Option<LeaseRequest>,
+) -> Option<LeaseReply> {
     let (session, cfg) = (&ctx.session, &ctx.cfg);
     let c = cfg.cluster.as_str();
     let att = Arc::new(Attempt {
@@ -406,32 +493,16 @@ fn run_lease(ctx: &Ctx, slot: u32, lease: Lease) {
         log: Mutex::new(VecDeque::new()),
         fenced: AtomicBool::new(false),
     });
+    // The slot's heartbeat thread beats for this attempt until `done_tx` drops.
     let (done_tx, done_rx) = std::sync::mpsc::channel::<()>();
-    // Heartbeats while the executor makes progress; a refusal means the lease is gone.
-    let hb = {
-        let (session, lease, cfg, att) = (session.clone(), lease.clone(), cfg.clone(), att.clone());
-        std::thread::Builder::new().name("g2a-worker-heartbeat".into()).spawn(move || {
-            let period = Duration::from_millis(lease.heartbeat_ms);
-            let stall_ms = lease.heartbeat_ms.saturating_mul(6);
-            // Wakes every period, and at once when the attempt ends.
-            while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) = done_rx.recv_timeout(period) {
-                let since = (att.started.elapsed().as_millis() as u64)
-                    .saturating_sub(att.last_progress_ms.load(Ordering::Relaxed));
-                if since > stall_ms {
-                    continue;
-                }
-                let h = att.heartbeat(&cfg, &lease, None);
-                if let Some(Ok(Ack::Refused(_))) =
-                    call(&session, &keys::heartbeat(&cfg.cluster), msg::encode(&h)).map(|p| msg::decode::<Ack>(&p))
-                {
-                    att.fenced.store(true, Ordering::Relaxed);
-                    return;
-                }
-            }
-        })
-    };
-    let workdir = cfg.data_dir.join("work").join(format!("slot{slot}-{}", lease.task.to_string().replace('/', "_")));
-    let outcome = (|| -> Result<Vec<ArtifactId>, String> {
+    let (finished_tx, finished_rx) = std::sync::mpsc::channel::<()>();
+    let beating =
+        beats.send(Beat { lease: lease.clone(), att: att.clone(), done: done_rx, finished: finished_tx }).is_ok();
+    // The slot's folder, emptied before and after each attempt: creating and removing a
+    // folder per attempt cost more than the rest of a no-op task (ext4 searches its block
+    // groups for every new directory).
+    let workdir = cfg.data_dir.join("work").join(format!("slot{slot}"));
+    let outcome = (|| -> Result<(Vec<ArtifactId>, Inline), String> {
         let exec = ctx
             .executors
             .iter()
@@ -443,9 +514,7 @@ fn run_lease(ctx: &Ctx, slot: u32, lease: Lease) {
             Ok(got.path)
         };
         let resume = lease.checkpoint.as_ref().map(fetch).transpose()?;
-        let _ = std::fs::remove_dir_all(&workdir);
-        std::fs::create_dir_all(&workdir)
-            .map_err(|e| format!("creating the working folder {}: {e}", workdir.display()))?;
+        empty_folder(&workdir).map_err(|e| format!("preparing the working folder {}: {e}", workdir.display()))?;
         let progress = |p: f64, m: &str| {
             att.last_progress_ms.store(att.started.elapsed().as_millis() as u64, Ordering::Relaxed);
             att.progress_bits.store(p.to_bits(), Ordering::Relaxed);
@@ -496,43 +565,136 @@ fn run_lease(ctx: &Ctx, slot: u32, lease: Lease) {
                     .unwrap_or_default();
                 format!("executor `{}` panicked: {what}", lease.stage.kind)
             })??;
+        // Small outputs ride in the report; the others are uploaded first.
         let mut ids = Vec::new();
-        for file in outputs {
+        let mut inline = Inline::default();
+        for output in outputs {
+            let file = match output {
+                Output::Bytes(b) => {
+                    ids.push(inline.take_bytes(b, session, c, &workdir, &tag)?);
+                    continue;
+                }
+                Output::File(f) => f,
+            };
+            if let Some(id) = inline.take(&file)? {
+                ids.push(id);
+                continue;
+            }
             let (id, bytes) = transfer::upload(session, c, &file, &tag)?;
             ctx.metrics.artifact_bytes_out.inc_by(bytes);
             ids.push(id);
         }
-        Ok(ids)
+        ctx.metrics.artifact_bytes_out.inc_by(inline.bytes.len() as u64);
+        Ok((ids, inline))
     })();
-    let _ = std::fs::remove_dir_all(&workdir);
+    if let Err(e) = empty_folder(&workdir) {
+        att.note(format!("emptying the working folder {}: {e}", workdir.display()));
+    }
     drop(done_tx);
-    if let Ok(h) = hb {
-        let _ = h.join();
+    if beating {
+        let _ = finished_rx.recv();
     }
     let secs = att.started.elapsed().as_secs_f64();
     ctx.metrics.observe_task(&lease.stage.kind, outcome.is_ok(), secs);
     if att.fenced.load(Ordering::Relaxed) {
         // Another attempt owns the task now; our result would be refused anyway.
-        return;
+        return None;
     }
     if let Err(e) = &outcome {
         att.note(format!("error: {e}"));
     }
+    let (outcome, inline) = match outcome {
+        Ok((ids, inline)) => (Outcome::Completed(ids), inline),
+        Err(e) => (Outcome::Failed(e), Inline::default()),
+    };
     let report = Report {
         worker: cfg.id.clone(),
         task: lease.task.clone(),
         attempt: lease.attempt,
-        outcome: match outcome {
-            Ok(ids) => Outcome::Completed(ids),
-            Err(e) => Outcome::Failed(e),
-        },
+        outcome,
         log: att.log.lock().map(|l| l.iter().cloned().collect()).unwrap_or_default(),
     };
+    let payload = msg::encode_with_bytes(&ReportCall { report, inline: inline.outputs, next }, &inline.bytes);
     // A lost reply is retried: the coordinator refuses a duplicate, so at most one counts.
     for _ in 0..20 {
-        if call(session, &keys::report(c), msg::encode(&report)).is_some() {
-            return;
+        if let Some(reply) =
+            call(session, &keys::report(c), payload.clone()).and_then(|p| msg::decode::<ReportReply>(&p).ok())
+        {
+            if let Ack::Refused(e) = &reply.ack {
+                eprintln!("worker {}: the report of {} attempt {} was refused: {e}", cfg.id, lease.task, lease.attempt);
+            }
+            return reply.next;
         }
         std::thread::sleep(Duration::from_millis(250));
+    }
+    None
+}
+
+/// Makes `dir` an existing, empty folder, keeping the folder itself.
+fn empty_folder(dir: &Path) -> std::io::Result<()> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return std::fs::create_dir_all(dir),
+        Err(e) => return Err(e),
+    };
+    for entry in entries {
+        let entry = entry?;
+        if entry.file_type()?.is_dir() {
+            std::fs::remove_dir_all(entry.path())?;
+        } else {
+            std::fs::remove_file(entry.path())?;
+        }
+    }
+    Ok(())
+}
+
+/// The outputs that travel inside a report, and their bytes, concatenated.
+#[derive(Default)]
+struct Inline {
+    outputs: Vec<InlineOutput>,
+    bytes: Vec<u8>,
+}
+
+impl Inline {
+    /// Takes `file` into the report when it is small and the report has room; returns its
+    /// id then, `None` when it must be uploaded.
+    fn take(&mut self, file: &Path) -> Result<Option<ArtifactId>, String> {
+        let room = msg::INLINE_REPORT_BYTES.saturating_sub(self.bytes.len() as u64).min(msg::INLINE_OUTPUT_BYTES);
+        let len = std::fs::metadata(file).map_err(|e| format!("reading output {}: {e}", file.display()))?.len();
+        if len > room {
+            return Ok(None);
+        }
+        let bytes = std::fs::read(file).map_err(|e| format!("reading output {}: {e}", file.display()))?;
+        if bytes.len() as u64 > room {
+            return Ok(None);
+        }
+        Ok(Some(self.push(&bytes)))
+    }
+
+    /// Takes an output in memory into the report, or uploads it (through a file in the
+    /// working folder) when the report has no room left.
+    fn take_bytes(
+        &mut self,
+        bytes: Vec<u8>,
+        session: &zenoh::Session,
+        cluster: &str,
+        workdir: &Path,
+        tag: &str,
+    ) -> Result<ArtifactId, String> {
+        let room = msg::INLINE_REPORT_BYTES.saturating_sub(self.bytes.len() as u64).min(msg::INLINE_OUTPUT_BYTES);
+        if bytes.len() as u64 <= room {
+            return Ok(self.push(&bytes));
+        }
+        static SPILLED: AtomicU64 = AtomicU64::new(0);
+        let file = workdir.join(format!("output-{}", SPILLED.fetch_add(1, Ordering::Relaxed)));
+        std::fs::write(&file, &bytes).map_err(|e| format!("writing output {}: {e}", file.display()))?;
+        transfer::upload(session, cluster, &file, tag).map(|(id, _)| id)
+    }
+
+    fn push(&mut self, bytes: &[u8]) -> ArtifactId {
+        let id = ArtifactId::of(bytes);
+        self.outputs.push(InlineOutput { id: id.clone(), len: bytes.len() as u64 });
+        self.bytes.extend_from_slice(bytes);
+        id
     }
 }

@@ -11,7 +11,6 @@
 //! Each worker thread keeps its renderer warm between tasks.
 
 use std::cell::RefCell;
-use std::path::PathBuf;
 use std::time::Duration;
 
 use protocol::ArtifactId;
@@ -25,7 +24,7 @@ use sim_workers::{
 };
 use telemetry::prometheus::{Histogram, HistogramOpts, IntCounter};
 
-use crate::{Executor, TaskContext, WorkerMetrics};
+use crate::{Executor, Output, TaskContext, WorkerMetrics};
 
 thread_local! {
     /// One renderer per slot thread, reused across episodes and tasks.
@@ -94,7 +93,7 @@ impl Executor for Collect {
         "collect"
     }
 
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
         let split = Split::parse(ctx.param_str("split", "train")?).map_err(|e| e.to_string())?;
         let tasks = ctx.param_strings("tasks")?;
         let episodes = ctx.param_u64("episodes", 4)?;
@@ -130,7 +129,7 @@ impl Executor for Collect {
                 (k + 1) as f64 / mine.len() as f64,
                 &format!("{} episode {}/{}: {:?}", job.task, k + 1, mine.len(), episode.result.reason),
             );
-            out.push(path);
+            out.push(path.into());
         }
         Ok(out)
     }
@@ -169,7 +168,7 @@ impl Executor for Generate {
         "generate"
     }
 
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
         let settings = PairSettings {
             video_frames: u32::try_from(ctx.param_u64("frames", 32)?)
                 .map_err(|_| "`frames` is too large".to_string())?,
@@ -227,7 +226,7 @@ impl Executor for Generate {
             pair.write(&pair_path).map_err(|e| e.to_string())?;
             let pair_id = crate::transfer::hash_file(&pair_path)?;
             records.push(PairRecord::new(&self.suite, &episode, &pair, id.to_string(), pair_id.to_string()));
-            out.push(pair_path);
+            out.push(pair_path.into());
             self.metrics.pairs.inc();
             ctx.progress((k + 1) as f64 / mine.len() as f64, &format!("pair {}/{}: {name}", k + 1, mine.len()));
         }
@@ -260,7 +259,7 @@ impl Executor for Dataset {
         "dataset"
     }
 
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
         let mut pairs = Vec::new();
         let mut generators = std::collections::BTreeSet::new();
         let groups: Vec<_> = ctx.lease.input_groups.iter().filter(|g| g.kind == "generate").collect();

@@ -19,7 +19,7 @@ use sim_workers::{Episode, Suite};
 use telemetry::prometheus::{GaugeVec, Histogram, HistogramOpts, Opts};
 use trainer::{Demo, Image, MixtureComponent, Observer, StepReport, TrackSet, TrainRun, TrainSet, TrainerConfig};
 
-use crate::{Executor, TaskContext, WorkerMetrics};
+use crate::{Executor, Output, TaskContext, WorkerMetrics};
 
 /// Splits a `train` stage reads from its dataset unless it names others: the robot demos
 /// of the seen tasks and the teleop set.
@@ -262,7 +262,7 @@ impl Executor for Train {
         "train"
     }
 
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<PathBuf>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
         let cfg = stage_config(ctx)?;
         let variant = ctx.param_str("variant", "gen2act")?.to_string();
         trainer::Variant::named(&variant).map_err(|e| e.to_string())?;
@@ -328,6 +328,6 @@ impl Executor for Train {
             history: &summary.history,
         };
         let text = serde_json::to_vec_pretty(&record).map_err(|e| e.to_string())?;
-        Ok(vec![policy, ctx.output("train.json", &text)?])
+        Ok(vec![Output::File(policy), ctx.output("train.json", &text)?])
     }
 }
