@@ -110,6 +110,10 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                             }
                         }
                     }
+                    if let Some(v) = stage.params.get("terminate") {
+                        crate::eval::keeps_terminate(v.as_str().unwrap_or("(not a string)"))
+                            .map_err(|e| format!("stage `{name}`: {e}"))?;
+                    }
                     for t in strings(stage, "tasks")? {
                         if suite.task(&t).is_none() {
                             return Err(format!("stage `{name}`: `tasks` lists `{t}`, which the suite does not have"));
@@ -203,6 +207,12 @@ kind = "eval"
 inputs = ["policy"]
 [stages.params]
 placement = "gpu1"
+[[stages]]
+name = "diagnostic"
+kind = "eval"
+inputs = ["policy"]
+[stages.params]
+terminate = "never"
 "#,
         );
         let problems = check_pipeline(&bad, &suite).join("\n");
@@ -212,5 +222,6 @@ placement = "gpu1"
         assert!(problems.contains("stage `chains`: activity `juggle` is not in suite"), "{problems}");
         assert!(problems.contains("stage `chat`: `planner.url`"), "{problems}");
         assert!(problems.contains("stage `served`: `placement` is `gpu1`"), "{problems}");
+        assert!(problems.contains("stage `diagnostic`: parameter `terminate` is `never`"), "{problems}");
     }
 }

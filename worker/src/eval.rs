@@ -184,6 +184,32 @@ impl Actor for LocalActor<'_> {
     }
 }
 
+/// An actor whose terminate predictions are dropped: the episode ends only at success or
+/// the step limit. A diagnostic (the eval parameter `terminate = "ignore"`), not the
+/// paper's protocol: it separates "the policy stops too early" from "the policy does the
+/// wrong thing".
+pub struct IgnoreTerminate<'a>(pub Box<dyn Actor + 'a>);
+
+impl Actor for IgnoreTerminate<'_> {
+    fn act(&mut self, history: &[Image]) -> Result<Vec<Action>, String> {
+        let mut chunk = self.0.act(history)?;
+        for a in &mut chunk {
+            a.terminate = false;
+        }
+        Ok(chunk)
+    }
+}
+
+/// Whether the eval parameter `terminate` keeps the policy's terminate predictions
+/// (`"policy"`, the default) or drops them (`"ignore"`).
+pub fn keeps_terminate(value: &str) -> Result<bool, String> {
+    match value {
+        "policy" => Ok(true),
+        "ignore" => Ok(false),
+        other => Err(format!("parameter `terminate` is `{other}`; use \"policy\" (the default) or \"ignore\"")),
+    }
+}
+
 /// How a rollout ended.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RolloutEnd {
@@ -530,6 +556,7 @@ impl Executor for Eval {
         let size =
             u32::try_from(ctx.param_u64("size", 128)?).map_err(|_| "parameter `size` is too large".to_string())?;
         let previews = ctx.param_u64("previews", 1)? as usize;
+        let use_terminate = keeps_terminate(ctx.param_str("terminate", "policy")?)?;
         let end = start.checked_add(episodes).ok_or("`seed_start` + `episodes` overflow")?;
         let mut all = Vec::new();
         for l in &levels {
@@ -580,6 +607,9 @@ impl Executor for Eval {
                 let mut timing = RolloutTiming::default();
                 let mut actor =
                     placement.actor(info, policy, resized.for_policy(policy)?, &spec.instruction, &mut timing)?;
+                if !use_terminate {
+                    actor = Box::new(IgnoreTerminate(actor));
+                }
                 let mut taken = Vec::new();
                 let (end, _) = rollout(
                     &self.suite,

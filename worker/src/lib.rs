@@ -45,7 +45,8 @@ pub use metrics::WorkerMetrics;
 pub struct TaskContext<'a> {
     /// The lease: task, attempt, stage spec, shards, inputs.
     pub lease: &'a Lease,
-    /// A fresh folder for this attempt; removed after the outputs are uploaded.
+    /// The slot's working folder, empty when the attempt starts; emptied again once the
+    /// outputs are uploaded.
     pub workdir: PathBuf,
     /// The checkpoint an earlier attempt left (verified), to resume from.
     pub resume: Option<PathBuf>,
@@ -498,9 +499,9 @@ fn run_lease(
     let (finished_tx, finished_rx) = std::sync::mpsc::channel::<()>();
     let beating =
         beats.send(Beat { lease: lease.clone(), att: att.clone(), done: done_rx, finished: finished_tx }).is_ok();
-    // The slot's folder, emptied before and after each attempt: creating and removing a
-    // folder per attempt cost more than the rest of a no-op task (ext4 searches its block
-    // groups for every new directory).
+    // The slot's folder, emptied before and after each attempt: a folder made and removed
+    // per attempt cost more than the rest of a no-op task (ext4 looks past every recently
+    // deleted inode, one by one, each time it allocates a new one).
     let workdir = cfg.data_dir.join("work").join(format!("slot{slot}"));
     let outcome = (|| -> Result<(Vec<ArtifactId>, Inline), String> {
         let exec = ctx

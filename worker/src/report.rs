@@ -89,6 +89,20 @@ pub struct Row {
     pub average: Cell,
 }
 
+/// Successes on one task of one level, per policy: where Table 1's cells come from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskRow {
+    /// Level.
+    pub level: String,
+    /// Task.
+    pub task: String,
+    /// One cell per policy, in the order of [`Report::policies`].
+    pub cells: Vec<Cell>,
+    /// How the episodes ended (`success`, `terminated`, `step_limit`...) with their counts,
+    /// per policy in the same order.
+    pub ends: Vec<BTreeMap<String, u64>>,
+}
+
 /// Failures of one level by the plausibility of the generated video.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FailureRow {
@@ -117,6 +131,9 @@ pub struct Report {
     pub policies: Vec<PolicyInfo>,
     /// Table 1.
     pub table1: Vec<Row>,
+    /// Table 1 by task, in level then task order.
+    #[serde(default)]
+    pub by_task: Vec<TaskRow>,
     /// Table 3: Gen2Act policies with co-training on and off.
     pub table3: Vec<Row>,
     /// Failure analysis.
@@ -273,6 +290,7 @@ impl Report {
             Row { policy: p.policy.clone(), variant: p.variant.clone(), cotrained: cotrained(p), levels, average }
         };
         let table1: Vec<Row> = policies.iter().map(row).collect();
+        let by_task = task_rows(&policies, shards);
         let table3: Vec<Row> = table1.iter().filter(|r| r.variant == "gen2act").cloned().collect();
         let gen2act: Vec<&str> =
             policies.iter().filter(|p| p.variant == "gen2act").map(|p| p.policy.as_str()).collect();
@@ -373,6 +391,7 @@ impl Report {
             generators,
             policies,
             table1,
+            by_task,
             table3,
             failures,
             episodes,
@@ -423,6 +442,16 @@ impl Report {
         header(&mut s, "policy");
         for r in &self.table1 {
             line(&mut s, r, format!("{} (`{}`)", label(&r.variant), r.policy));
+        }
+        if !self.by_task.is_empty() {
+            let _ = writeln!(s, "\n## Success by task\n");
+            let names: Vec<String> = self.policies.iter().map(|p| format!("`{}`", p.policy)).collect();
+            let _ = writeln!(s, "| level | task | {} |", names.join(" | "));
+            let _ = writeln!(s, "|---|---|{}", "---|".repeat(names.len()));
+            for r in &self.by_task {
+                let cells: Vec<String> = r.cells.iter().map(Cell::text).collect();
+                let _ = writeln!(s, "| {} | {} | {} |", r.level, r.task, cells.join(" | "));
+            }
         }
         if !self.table3.is_empty() {
             let _ = writeln!(s, "\n## Table 3: co-training with teleop demos\n");
@@ -514,6 +543,30 @@ impl Report {
 
 /// Table 2's rows: for every activity (in the order the chain shards planned them) and
 /// policy (in Table 1's order), success up to each step.
+/// Table 1 broken down by task: one row per (level, task) that has episodes.
+fn task_rows(policies: &[PolicyInfo], shards: &[EvalShard]) -> Vec<TaskRow> {
+    let mut rows: BTreeMap<(usize, String), TaskRow> = BTreeMap::new();
+    for e in shards.iter().flat_map(|s| &s.episodes) {
+        let Some(k) = policies.iter().position(|p| p.policy == e.policy) else { continue };
+        let level = LEVELS.iter().position(|l| *l == e.level).unwrap_or(LEVELS.len());
+        let row = rows.entry((level, e.task.clone())).or_insert_with(|| TaskRow {
+            level: e.level.clone(),
+            task: e.task.clone(),
+            cells: vec![Cell::default(); policies.len()],
+            ends: vec![BTreeMap::new(); policies.len()],
+        });
+        let c = &row.cells[k];
+        row.cells[k] = Cell::new(c.successes + u64::from(e.success), c.episodes + 1);
+        let end = match e.reason {
+            sim_workers::EndReason::Success => "success",
+            sim_workers::EndReason::Terminated => "terminated",
+            sim_workers::EndReason::StepLimit => "step_limit",
+        };
+        *row.ends[k].entry(end.to_string()).or_default() += 1;
+    }
+    rows.into_values().collect()
+}
+
 fn chain_rows(policies: &[PolicyInfo], chains: &[ChainShard]) -> Result<(Vec<ChainRow>, Vec<String>), String> {
     let mut activities: Vec<&crate::planner::PlannedActivity> = Vec::new();
     let mut planners: Vec<String> = Vec::new();
@@ -644,5 +697,70 @@ mod tests {
         let counts: Vec<(u64, u64)> = r.table2[0].up_to.iter().map(|c| (c.successes, c.episodes)).collect();
         assert_eq!(counts, [(3, 4), (2, 4), (1, 4)]);
         assert!(r.markdown().contains("| policy | 1: a | 2: b | 3: c |"), "{}", r.markdown());
+    }
+
+    #[test]
+    fn success_by_task_adds_up_to_table1() {
+        let info = |policy: &str, variant: &str| PolicyInfo {
+            policy: policy.into(),
+            variant: variant.into(),
+            checkpoint: "c".repeat(64),
+            config: "tiny".into(),
+            dataset: "d".repeat(64),
+            mixture: Vec::new(),
+            steps: 1,
+        };
+        let episode = |policy: &str, level: &str, task: &str, seed, reason| crate::eval::EpisodeRecord {
+            policy: policy.into(),
+            variant: if policy == "g" { "gen2act" } else { "rt1" }.into(),
+            task: task.into(),
+            level: level.into(),
+            seed,
+            success: reason == sim_workers::EndReason::Success,
+            steps: 9,
+            reason,
+            plausibility: sim_workers::Plausibility::Plausible,
+            wall_s: 1.0,
+            physics_s: 0.5,
+            render_s: 0.2,
+            inference_s: 0.2,
+            preview: None,
+            actions_digest: String::new(),
+            video_digest: format!("v{seed}"),
+        };
+        use sim_workers::EndReason::{StepLimit, Success, Terminated};
+        let shard = EvalShard {
+            version: crate::eval::EVAL_VERSION,
+            format: "gen2act.eval".into(),
+            generator: "sim@1".into(),
+            policies: vec![info("g", "gen2act"), info("r", "rt1")],
+            episodes: vec![
+                episode("g", "G", "push", 1, Success),
+                episode("r", "G", "push", 1, Terminated),
+                episode("g", "G", "pick", 2, StepLimit),
+                episode("r", "G", "pick", 2, Success),
+                episode("g", "MG", "push", 3, Terminated),
+                episode("r", "MG", "push", 3, Success),
+            ],
+            task_timing: Default::default(),
+        };
+        let r = Report::from_shards("p", &[shard], &[]).expect("report");
+        let rows: Vec<(&str, &str)> = r.by_task.iter().map(|t| (t.level.as_str(), t.task.as_str())).collect();
+        assert_eq!(rows, [("MG", "push"), ("G", "pick"), ("G", "push")], "level order, then task");
+        let order: Vec<&str> = r.policies.iter().map(|p| p.policy.as_str()).collect();
+        for (k, policy) in order.iter().enumerate() {
+            let row = r.table1.iter().find(|t| t.policy == *policy).expect("row");
+            for (l, level) in LEVELS.iter().enumerate() {
+                let (s, n) = r
+                    .by_task
+                    .iter()
+                    .filter(|t| t.level == *level)
+                    .fold((0, 0), |(s, n), t| (s + t.cells[k].successes, n + t.cells[k].episodes));
+                assert_eq!((s, n), (row.levels[l].successes, row.levels[l].episodes), "{policy} {level}");
+            }
+        }
+        let g = order.iter().position(|p| *p == "g").expect("g");
+        assert_eq!(r.by_task[0].ends[g].get("terminated"), Some(&1));
+        assert!(r.markdown().contains("## Success by task"), "{}", r.markdown());
     }
 }
