@@ -41,6 +41,14 @@ pub struct Artifacts {
     db_path: PathBuf,
 }
 
+/// A small artifact's value: the time it was stored, and its bytes.
+fn split_value(v: &[u8]) -> (u64, &[u8]) {
+    match v.split_first_chunk::<8>() {
+        Some((at, bytes)) => (u64::from_be_bytes(*at), bytes),
+        None => (0, &[]),
+    }
+}
+
 fn now_ms() -> u64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
 }
@@ -107,7 +115,7 @@ impl Artifacts {
     pub fn read_chunk(&self, id: &ArtifactId, offset: u64, len: u64) -> Result<(u64, Vec<u8>), BlobError> {
         match self.small_bytes(id)? {
             Some(v) => {
-                let bytes = &v[8.min(v.len())..];
+                let (_, bytes) = split_value(&v);
                 let start = (offset as usize).min(bytes.len());
                 let end = start.saturating_add(len as usize).min(bytes.len());
                 Ok((bytes.len() as u64, bytes[start..end].to_vec()))
@@ -119,7 +127,7 @@ impl Artifacts {
     /// An artifact's size in bytes, `None` when it is not stored.
     pub fn size(&self, id: &ArtifactId) -> Result<Option<u64>, BlobError> {
         if let Some(v) = self.small_bytes(id)? {
-            return Ok(Some(v.len().saturating_sub(8) as u64));
+            return Ok(Some(split_value(&v).1.len() as u64));
         }
         Ok(std::fs::metadata(self.files.path_of(id)).ok().filter(|m| m.is_file()).map(|m| m.len()))
     }
@@ -128,12 +136,12 @@ impl Artifacts {
     pub fn get(&self, id: &ArtifactId) -> Result<Vec<u8>, BlobError> {
         match self.small_bytes(id)? {
             Some(v) => {
-                let bytes = v[8.min(v.len())..].to_vec();
-                let got = ArtifactId::of(&bytes);
+                let (_, bytes) = split_value(&v);
+                let got = ArtifactId::of(bytes);
                 if got != *id {
                     return Err(BlobError::HashMismatch { expected: id.clone(), got });
                 }
-                Ok(bytes)
+                Ok(bytes.to_vec())
             }
             None => self.files.get(id),
         }
@@ -145,7 +153,7 @@ impl Artifacts {
         for kv in self.small.iter() {
             let (k, v) = kv.map_err(|e| self.db_error("listing small artifacts", e))?;
             if let Ok(id) = ArtifactId::try_from(String::from_utf8_lossy(&k).into_owned()) {
-                out.push((id, v.len().saturating_sub(8) as u64));
+                out.push((id, split_value(&v).1.len() as u64));
             }
         }
         out.sort();
@@ -158,7 +166,7 @@ impl Artifacts {
         let oldest_kept = now_ms().saturating_sub(min_age.as_millis() as u64);
         for kv in self.small.iter() {
             let (k, v) = kv.map_err(|e| self.db_error("listing small artifacts", e))?;
-            let at = v.get(..8).and_then(|b| <[u8; 8]>::try_from(b).ok()).map_or(0, u64::from_be_bytes);
+            let (at, bytes) = split_value(&v);
             let kept =
                 ArtifactId::try_from(String::from_utf8_lossy(&k).into_owned()).is_ok_and(|id| keep.contains(&id));
             if kept || at > oldest_kept {
@@ -167,7 +175,7 @@ impl Artifacts {
             }
             self.small.remove(&k).map_err(|e| self.db_error("removing a small artifact", e))?;
             report.removed += 1;
-            report.bytes_freed += v.len().saturating_sub(8) as u64;
+            report.bytes_freed += bytes.len() as u64;
         }
         self.small.flush().map_err(|e| self.db_error("flushing", e))?;
         Ok(report)

@@ -37,6 +37,17 @@ pub enum EndReason {
     StepLimit,
 }
 
+impl EndReason {
+    /// Its name, as records spell it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EndReason::Success => "success",
+            EndReason::Terminated => "terminated",
+            EndReason::StepLimit => "step_limit",
+        }
+    }
+}
+
 /// What one control step did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct StepOutcome {

@@ -47,6 +47,16 @@ pub fn placement_server(value: &str) -> Result<Option<&str>, String> {
     }
 }
 
+/// Whether the eval parameter `terminate` keeps the policy's terminate predictions
+/// (`"policy"`, the default) or drops them (`"ignore"`).
+pub fn keeps_terminate(value: &str) -> Result<bool, String> {
+    match value {
+        "policy" => Ok(true),
+        "ignore" => Ok(false),
+        other => Err(format!("parameter `terminate` is `{other}`; use \"policy\" (the default) or \"ignore\"")),
+    }
+}
+
 /// The `generator` and `placement` parameters, where a stage has them.
 fn check_sources(stage: &protocol::StageSpec) -> Result<(), String> {
     let text = |key: &str, default: &'static str| {
@@ -111,7 +121,7 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                         }
                     }
                     if let Some(v) = stage.params.get("terminate") {
-                        crate::eval::keeps_terminate(v.as_str().unwrap_or("(not a string)"))
+                        keeps_terminate(v.as_str().unwrap_or("(not a string)"))
                             .map_err(|e| format!("stage `{name}`: {e}"))?;
                     }
                     for t in strings(stage, "tasks")? {

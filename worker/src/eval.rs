@@ -185,7 +185,7 @@ impl Actor for LocalActor<'_> {
 }
 
 /// An actor whose terminate predictions are dropped: the episode ends only at success or
-/// the step limit. A diagnostic (the eval parameter `terminate = "ignore"`), not the
+/// the step limit. A diagnostic (the eval parameter `terminate = "ignore"`, see [`crate::check::keeps_terminate`]), not the
 /// paper's protocol: it separates "the policy stops too early" from "the policy does the
 /// wrong thing".
 pub struct IgnoreTerminate<'a>(pub Box<dyn Actor + 'a>);
@@ -197,16 +197,6 @@ impl Actor for IgnoreTerminate<'_> {
             a.terminate = false;
         }
         Ok(chunk)
-    }
-}
-
-/// Whether the eval parameter `terminate` keeps the policy's terminate predictions
-/// (`"policy"`, the default) or drops them (`"ignore"`).
-pub fn keeps_terminate(value: &str) -> Result<bool, String> {
-    match value {
-        "policy" => Ok(true),
-        "ignore" => Ok(false),
-        other => Err(format!("parameter `terminate` is `{other}`; use \"policy\" (the default) or \"ignore\"")),
     }
 }
 
@@ -556,7 +546,7 @@ impl Executor for Eval {
         let size =
             u32::try_from(ctx.param_u64("size", 128)?).map_err(|_| "parameter `size` is too large".to_string())?;
         let previews = ctx.param_u64("previews", 1)? as usize;
-        let use_terminate = keeps_terminate(ctx.param_str("terminate", "policy")?)?;
+        let use_terminate = crate::check::keeps_terminate(ctx.param_str("terminate", "policy")?)?;
         let end = start.checked_add(episodes).ok_or("`seed_start` + `episodes` overflow")?;
         let mut all = Vec::new();
         for l in &levels {

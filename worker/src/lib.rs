@@ -566,21 +566,29 @@ fn run_lease(
                     .unwrap_or_default();
                 format!("executor `{}` panicked: {what}", lease.stage.kind)
             })??;
-        // Small outputs ride in the report; the others are uploaded first.
+        // Small outputs ride in the report; the others (and bytes the report has no room
+        // left for, written to the working folder first) are uploaded.
         let mut ids = Vec::new();
         let mut inline = Inline::default();
-        for output in outputs {
+        for (i, output) in outputs.into_iter().enumerate() {
             let file = match output {
                 Output::Bytes(b) => {
-                    ids.push(inline.take_bytes(b, session, c, &workdir, &tag)?);
-                    continue;
+                    if let Some(id) = inline.try_push(&b) {
+                        ids.push(id);
+                        continue;
+                    }
+                    let file = workdir.join(format!("spilled-output-{i}"));
+                    std::fs::write(&file, &b).map_err(|e| format!("writing output {}: {e}", file.display()))?;
+                    file
                 }
-                Output::File(f) => f,
+                Output::File(f) => {
+                    if let Some(id) = inline.take(&f)? {
+                        ids.push(id);
+                        continue;
+                    }
+                    f
+                }
             };
-            if let Some(id) = inline.take(&file)? {
-                ids.push(id);
-                continue;
-            }
             let (id, bytes) = transfer::upload(session, c, &file, &tag)?;
             ctx.metrics.artifact_bytes_out.inc_by(bytes);
             ids.push(id);
@@ -657,39 +665,25 @@ struct Inline {
 }
 
 impl Inline {
+    /// The most bytes the next inline output may have.
+    fn room(&self) -> u64 {
+        msg::INLINE_REPORT_BYTES.saturating_sub(self.bytes.len() as u64).min(msg::INLINE_OUTPUT_BYTES)
+    }
+
     /// Takes `file` into the report when it is small and the report has room; returns its
     /// id then, `None` when it must be uploaded.
     fn take(&mut self, file: &Path) -> Result<Option<ArtifactId>, String> {
-        let room = msg::INLINE_REPORT_BYTES.saturating_sub(self.bytes.len() as u64).min(msg::INLINE_OUTPUT_BYTES);
         let len = std::fs::metadata(file).map_err(|e| format!("reading output {}: {e}", file.display()))?.len();
-        if len > room {
+        if len > self.room() {
             return Ok(None);
         }
         let bytes = std::fs::read(file).map_err(|e| format!("reading output {}: {e}", file.display()))?;
-        if bytes.len() as u64 > room {
-            return Ok(None);
-        }
-        Ok(Some(self.push(&bytes)))
+        Ok(self.try_push(&bytes))
     }
 
-    /// Takes an output in memory into the report, or uploads it (through a file in the
-    /// working folder) when the report has no room left.
-    fn take_bytes(
-        &mut self,
-        bytes: Vec<u8>,
-        session: &zenoh::Session,
-        cluster: &str,
-        workdir: &Path,
-        tag: &str,
-    ) -> Result<ArtifactId, String> {
-        let room = msg::INLINE_REPORT_BYTES.saturating_sub(self.bytes.len() as u64).min(msg::INLINE_OUTPUT_BYTES);
-        if bytes.len() as u64 <= room {
-            return Ok(self.push(&bytes));
-        }
-        static SPILLED: AtomicU64 = AtomicU64::new(0);
-        let file = workdir.join(format!("output-{}", SPILLED.fetch_add(1, Ordering::Relaxed)));
-        std::fs::write(&file, &bytes).map_err(|e| format!("writing output {}: {e}", file.display()))?;
-        transfer::upload(session, cluster, &file, tag).map(|(id, _)| id)
+    /// Takes bytes into the report when it has room; returns their id then.
+    fn try_push(&mut self, bytes: &[u8]) -> Option<ArtifactId> {
+        (bytes.len() as u64 <= self.room()).then(|| self.push(bytes))
     }
 
     fn push(&mut self, bytes: &[u8]) -> ArtifactId {
@@ -697,5 +691,26 @@ impl Inline {
         self.outputs.push(InlineOutput { id: id.clone(), len: bytes.len() as u64 });
         self.bytes.extend_from_slice(bytes);
         id
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_report_carries_small_outputs_up_to_its_budget() {
+        let mut inline = Inline::default();
+        let per = msg::INLINE_OUTPUT_BYTES as usize;
+        assert_eq!(inline.try_push(&vec![1u8; per + 1]), None, "over the per-output bound");
+        let fits = (msg::INLINE_REPORT_BYTES / msg::INLINE_OUTPUT_BYTES) as u8;
+        for k in 0..fits {
+            let bytes = vec![k; per];
+            assert_eq!(inline.try_push(&bytes), Some(ArtifactId::of(&bytes)));
+        }
+        assert_eq!(inline.try_push(&[9u8]), None, "the report is full");
+        assert_eq!(inline.bytes.len() as u64, msg::INLINE_REPORT_BYTES);
+        let lens: Vec<u64> = inline.outputs.iter().map(|o| o.len).collect();
+        assert_eq!(lens, vec![msg::INLINE_OUTPUT_BYTES; usize::from(fits)]);
     }
 }

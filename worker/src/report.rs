@@ -259,25 +259,23 @@ impl Report {
         policies.sort_by_key(|p| {
             (ORDER.iter().position(|v| *v == p.variant).unwrap_or(ORDER.len()), cotrained(p), p.policy.clone())
         });
-        // (policy, level) -> (successes, episodes)
-        let mut counts: BTreeMap<(String, String), (u64, u64)> = BTreeMap::new();
         let mut episodes = 0;
-        for s in shards {
-            for e in &s.episodes {
-                if !policies.iter().any(|p| p.policy == e.policy) {
-                    return Err(format!("an episode of `{}` has no policy record", e.policy));
-                }
-                let c = counts.entry((e.policy.clone(), e.level.clone())).or_default();
-                c.0 += u64::from(e.success);
-                c.1 += 1;
-                episodes += 1;
+        for e in shards.iter().flat_map(|s| &s.episodes) {
+            if !policies.iter().any(|p| p.policy == e.policy) {
+                return Err(format!("an episode of `{}` has no policy record", e.policy));
             }
+            episodes += 1;
         }
-        let row = |p: &PolicyInfo| {
+        let by_task = task_rows(&policies, shards);
+        // Table 1's cells are the sums of the level's task rows.
+        let row = |(k, p): (usize, &PolicyInfo)| {
             let levels: Vec<Cell> = LEVELS
                 .iter()
                 .map(|l| {
-                    let (s, n) = counts.get(&(p.policy.clone(), l.to_string())).copied().unwrap_or((0, 0));
+                    let (s, n) = by_task
+                        .iter()
+                        .filter(|t| t.level == *l)
+                        .fold((0, 0), |(s, n), t| (s + t.cells[k].successes, n + t.cells[k].episodes));
                     Cell::new(s, n)
                 })
                 .collect();
@@ -289,8 +287,7 @@ impl Report {
             }
             Row { policy: p.policy.clone(), variant: p.variant.clone(), cotrained: cotrained(p), levels, average }
         };
-        let table1: Vec<Row> = policies.iter().map(row).collect();
-        let by_task = task_rows(&policies, shards);
+        let table1: Vec<Row> = policies.iter().enumerate().map(row).collect();
         let table3: Vec<Row> = table1.iter().filter(|r| r.variant == "gen2act").cloned().collect();
         let gen2act: Vec<&str> =
             policies.iter().filter(|p| p.variant == "gen2act").map(|p| p.policy.as_str()).collect();
@@ -557,12 +554,7 @@ fn task_rows(policies: &[PolicyInfo], shards: &[EvalShard]) -> Vec<TaskRow> {
         });
         let c = &row.cells[k];
         row.cells[k] = Cell::new(c.successes + u64::from(e.success), c.episodes + 1);
-        let end = match e.reason {
-            sim_workers::EndReason::Success => "success",
-            sim_workers::EndReason::Terminated => "terminated",
-            sim_workers::EndReason::StepLimit => "step_limit",
-        };
-        *row.ends[k].entry(end.to_string()).or_default() += 1;
+        *row.ends[k].entry(e.reason.as_str().to_string()).or_default() += 1;
     }
     rows.into_values().collect()
 }
@@ -762,5 +754,8 @@ mod tests {
         let g = order.iter().position(|p| *p == "g").expect("g");
         assert_eq!(r.by_task[0].ends[g].get("terminated"), Some(&1));
         assert!(r.markdown().contains("## Success by task"), "{}", r.markdown());
+        for reason in [Success, Terminated, StepLimit] {
+            assert_eq!(serde_json::to_value(reason).expect("json"), reason.as_str(), "records spell it the same");
+        }
     }
 }
