@@ -66,6 +66,11 @@ pub struct TrainConfig {
     pub clip_norm: f64,
     /// Weight of the track loss against the behaviour-cloning loss.
     pub track_weight: f64,
+    /// Standard deviation, in bins, of the Gaussian soft targets of the action dimensions'
+    /// cross-entropy: a prediction one bin off the demonstrated one then costs little, one
+    /// far off a lot. 0 (the default) is the one-hot target of RT-1's loss.
+    #[serde(default)]
+    pub label_sigma: f64,
     /// A checkpoint every this many steps, and one at the end.
     pub checkpoint_every: u64,
     /// Seed of initialisation, sampling and augmentation.
@@ -164,8 +169,14 @@ impl TrainerConfig {
             return Err("train.lr and train.clip_norm must be positive".into());
         }
         let non_negative = |v: f64| v.is_finite() && v >= 0.0;
-        if !(0.0..1.0).contains(&t.brightness) || !non_negative(t.track_weight) || !non_negative(t.weight_decay) {
-            return Err("train.brightness must be in [0, 1); track_weight and weight_decay non-negative".into());
+        if !(0.0..1.0).contains(&t.brightness)
+            || !non_negative(t.track_weight)
+            || !non_negative(t.weight_decay)
+            || !non_negative(t.label_sigma)
+        {
+            return Err(
+                "train.brightness must be in [0, 1); track_weight, weight_decay and label_sigma non-negative".into()
+            );
         }
         if t.augment_shift * 4 >= m.image {
             return Err(format!("train.augment_shift ({}) is too large for {}-pixel images", t.augment_shift, m.image));

@@ -13,11 +13,11 @@ use std::time::Instant;
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer, grad_clipping::GradientClippingConfig};
 use burn::store::ModuleRecord;
-use burn::tensor::activation::log_softmax;
+use burn::tensor::activation::{log_softmax, softmax};
 use burn::tensor::{Bytes, Device, Int, Tensor, TensorData};
 
 use crate::checkpoint::{CHECKPOINT_VERSION, Checkpoint, CheckpointMeta, LossPoint};
-use crate::config::{Conditioning, MixtureComponent, ModelConfig, TrainerConfig, Variant};
+use crate::config::{Conditioning, MixtureComponent, ModelConfig, TrainConfig, TrainerConfig, Variant};
 use crate::data::{Batch, Mixture, TrainSet, build_batch, check};
 use crate::error::TrainError;
 use crate::model::{CondTensor, Logits, PolicyNet, TrackHeads, Trainee};
@@ -211,6 +211,28 @@ pub fn masked_cross_entropy(logits: Tensor<2>, targets: Tensor<1, Int>, weights:
     (picked * weights.clone()).sum().neg() / weights.sum().clamp_min(1.0)
 }
 
+/// Gaussian soft targets over `bins` classes, one row per target: row i is proportional to
+/// exp(-(c - targets[i])^2 / (2 sigma^2)) over the bin indices c, cut at the range's ends and
+/// renormalised. `sigma` is in bins and must be positive.
+pub fn gaussian_targets(targets: Tensor<1, Int>, bins: usize, sigma: f64) -> Tensor<2> {
+    let [m] = targets.dims();
+    let device = targets.device();
+    let centres: Tensor<2> = Tensor::<1, Int>::arange(0..bins as i64, &device).float().reshape([1, bins]);
+    let offset = centres.expand([m, bins]) - targets.float().reshape([m, 1]).expand([m, bins]);
+    softmax(offset.powi_scalar(2).mul_scalar(-0.5 / (sigma * sigma)), 1)
+}
+
+/// Mean KL divergence from the target distributions `q [M, C]` (rows summing to 1) to
+/// softmax(`logits [M, C]`), weighted by `weights [M]`: the cross-entropy less the targets'
+/// own entropy, so it is 0 when the prediction matches the targets, and equal to
+/// [`masked_cross_entropy`] for one-hot targets.
+pub fn masked_soft_cross_entropy(logits: Tensor<2>, q: Tensor<2>, weights: Tensor<1>) -> Tensor<1> {
+    let [m, _] = logits.dims();
+    let gap = q.clone().clamp_min(1e-12).log() - log_softmax(logits, 1);
+    let kl: Tensor<1> = (q * gap).sum_dim(1).reshape([m]);
+    (kl * weights.clone()).sum() / weights.sum().clamp_min(1.0)
+}
+
 /// Mean squared distance between predicted and target tracks over the visible points, in
 /// patch units (a point one patch off costs 1).
 pub fn masked_track_loss(pred: Tensor<4>, target: Tensor<4>, visible: Tensor<3>, patches: f32) -> Tensor<1> {
@@ -220,17 +242,21 @@ pub fn masked_track_loss(pred: Tensor<4>, target: Tensor<4>, visible: Tensor<3>,
 }
 
 /// The behaviour-cloning loss of `logits` against the batch: action dimensions' mean
-/// cross-entropy plus the gripper's and terminate's, over the chunk steps inside the episode.
-pub fn bc_loss(logits: &Logits, b: &BatchTensors) -> Tensor<1> {
+/// cross-entropy (against Gaussian soft targets `label_sigma` bins wide when that is
+/// positive, as a KL divergence) plus the gripper's and terminate's, over the chunk steps
+/// inside the episode.
+pub fn bc_loss(logits: &Logits, b: &BatchTensors, label_sigma: f64) -> Tensor<1> {
     let [n, h, dims, bins] = logits.action.dims();
     let mask = b.step_mask.clone();
     let action_w: Tensor<1> = mask.clone().unsqueeze_dim::<3>(2).repeat_dim(2, dims).reshape([n * h * dims]);
     let step_w: Tensor<1> = mask.reshape([n * h]);
-    let actions = masked_cross_entropy(
-        logits.action.clone().reshape([n * h * dims, bins]),
-        b.actions.clone().reshape([n * h * dims]),
-        action_w,
-    );
+    let action_logits = logits.action.clone().reshape([n * h * dims, bins]);
+    let action_targets = b.actions.clone().reshape([n * h * dims]);
+    let actions = if label_sigma > 0.0 {
+        masked_soft_cross_entropy(action_logits, gaussian_targets(action_targets, bins, label_sigma), action_w)
+    } else {
+        masked_cross_entropy(action_logits, action_targets, action_w)
+    };
     let gripper = masked_cross_entropy(
         logits.gripper.clone().reshape([n * h, 2]),
         b.gripper.clone().reshape([n * h]),
@@ -255,11 +281,11 @@ pub struct Losses {
 }
 
 /// The forward pass of training.
-pub fn forward_losses(t: &Trainee, b: &BatchTensors, m: &ModelConfig, track_weight: f64) -> Losses {
+pub fn forward_losses(t: &Trainee, b: &BatchTensors, m: &ModelConfig, train: &TrainConfig) -> Losses {
     let cond = t.net.condition(b.cond.clone());
     let (z_r, oldest) = t.net.history(b.history.clone());
     let logits = t.net.act(&cond, z_r.clone());
-    let bc = bc_loss(&logits, b);
+    let bc = bc_loss(&logits, b, train.label_sigma);
     let patches = (m.image / m.patch) as f32;
     let track = match (&t.tracks, &cond.first) {
         (Some(heads), Some(first)) => {
@@ -273,7 +299,7 @@ pub fn forward_losses(t: &Trainee, b: &BatchTensors, m: &ModelConfig, track_weig
         _ => None,
     };
     let total = match &track {
-        Some(tr) => bc.clone() + tr.clone().mul_scalar(track_weight),
+        Some(tr) => bc.clone() + tr.clone().mul_scalar(train.track_weight),
         None => bc.clone(),
     };
     Losses { total, bc, track }
@@ -389,7 +415,7 @@ pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSum
             let Ok((step, batch)) = rx.recv() else { break };
             data_wait += wait.elapsed().as_secs_f64();
             let bt = BatchTensors::new(&batch, m, conditioning, dims, &device);
-            let losses = forward_losses(&trainee, &bt, m, t.track_weight);
+            let losses = forward_losses(&trainee, &bt, m, t);
             let bc: f32 = losses.bc.clone().into_scalar();
             let track: f32 = losses.track.as_ref().map_or(0.0, |x| x.clone().into_scalar());
             if !bc.is_finite() || !track.is_finite() {

@@ -9,7 +9,10 @@ use burn::tensor::{Int, Tensor, TensorData};
 use trainer::config::{MixtureComponent, TrainerConfig, Variant};
 use trainer::data::{Mixture, build_batch};
 use trainer::model::{CondTensor, TrackHeads, Trainee};
-use trainer::train::{BatchTensors, init_trainee, masked_cross_entropy, masked_track_loss, train_device};
+use trainer::train::{
+    BatchTensors, gaussian_targets, init_trainee, masked_cross_entropy, masked_soft_cross_entropy, masked_track_loss,
+    train_device,
+};
 use trainer::{Checkpoint, Policy, Quiet, TrainError, TrainRun, synthetic, train};
 
 fn small() -> TrainerConfig {
@@ -133,6 +136,56 @@ fn track_heads_are_absent_at_inference_and_change_nothing() {
 }
 
 #[test]
+fn soft_action_targets_are_gaussian_and_their_loss_is_ordinal() {
+    let device = train_device().expect("device");
+    let bins = 32;
+    let targets = |v: Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(v.clone(), [v.len()]), &device);
+    let q = gaussian_targets(targets(vec![10, 0]), bins, 2.0);
+    let rows: Vec<f32> = q.into_data().try_into_vec::<f32>().expect("floats");
+    for (r, centre) in [(0, 10usize), (1, 0)] {
+        let row = &rows[r * bins..(r + 1) * bins];
+        let sum: f32 = row.iter().sum();
+        assert!((sum - 1.0).abs() < 1e-5, "row {r} sums to {sum}");
+        let peak = (0..bins).max_by(|&a, &b| row[a].total_cmp(&row[b])).expect("a peak");
+        assert_eq!(peak, centre, "row {r} peaks at its target");
+    }
+    let row = &rows[..bins];
+    assert!((row[8] - row[12]).abs() < 1e-6, "symmetric about the target");
+    // exp(-1/(2*4)) between the target and one bin off, before normalisation.
+    assert!((row[11] / row[10] - (-0.125f32).exp()).abs() < 1e-5, "{} / {}", row[11], row[10]);
+
+    // Logits peaked at bin b: the soft loss grows with the distance of b from the target,
+    // while the hard loss cannot tell a near miss from a far one.
+    let w = Tensor::<1>::from_data(TensorData::new(vec![1.0f32], [1]), &device);
+    let peaked = |b: usize| {
+        let mut l = vec![0.0f32; bins];
+        l[b] = 8.0;
+        Tensor::<2>::from_data(TensorData::new(l, [1, bins]), &device)
+    };
+    let soft_at = |b: usize| -> f32 {
+        masked_soft_cross_entropy(peaked(b), gaussian_targets(targets(vec![10]), bins, 2.0), w.clone()).into_scalar()
+    };
+    let hard_at = |b: usize| -> f32 { masked_cross_entropy(peaked(b), targets(vec![10]), w.clone()).into_scalar() };
+    let (at, near, far) = (soft_at(10), soft_at(11), soft_at(25));
+    assert!(at < near && near < far, "at {at}, one off {near}, far {far}");
+    assert!((hard_at(11) - hard_at(25)).abs() < 1e-5);
+
+    // It is a KL divergence: 0 when the prediction is the targets, the hard loss for one-hot
+    // targets, and a masked row does not count.
+    let q1 = gaussian_targets(targets(vec![10]), bins, 2.0);
+    let zero: f32 = masked_soft_cross_entropy(q1.clone().log(), q1, w.clone()).into_scalar();
+    assert!(zero.abs() < 1e-5, "{zero}");
+    let logits = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 2.0, 1.0, -1.0, 3.0, 0.5], [3, 2]), &device);
+    let onehot = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 1.0, 1.0, 0.0, 0.0, 1.0], [3, 2]), &device);
+    let other = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 1.0, 1.0, 0.0, 1.0, 0.0], [3, 2]), &device);
+    let w3 = Tensor::<1>::from_data(TensorData::new(vec![1.0f32, 1.0, 0.0], [3]), &device);
+    let soft: f32 = masked_soft_cross_entropy(logits.clone(), onehot, w3.clone()).into_scalar();
+    let masked: f32 = masked_soft_cross_entropy(logits.clone(), other, w3.clone()).into_scalar();
+    let hard: f32 = masked_cross_entropy(logits, targets(vec![1, 0, 1]), w3).into_scalar();
+    assert!((soft - hard).abs() < 1e-5 && (soft - masked).abs() < 1e-6, "{soft} {hard} {masked}");
+}
+
+#[test]
 fn the_loss_falls_on_a_small_fixed_dataset() {
     let mut c = small();
     c.train.steps = 240;
@@ -148,6 +201,13 @@ fn the_loss_falls_on_a_small_fixed_dataset() {
     let track_first = s.history[..20].iter().map(|p| f64::from(p.track)).sum::<f64>();
     let track_last = s.history[220..].iter().map(|p| f64::from(p.track)).sum::<f64>();
     assert!(track_last < track_first, "track loss went from {track_first:.3} to {track_last:.3}");
+
+    c.train.label_sigma = 2.0;
+    let dir = tempfile::tempdir().expect("tmp");
+    let s = train(&run(&c, "gen2act", &set, dir.path()), &mut Quiet).expect("train with soft targets");
+    let (first, last) = (mean(&s.history[..20]), mean(&s.history[220..]));
+    eprintln!("bc loss with soft targets (sigma 2 bins): first 20 steps {first:.3}, last 20 steps {last:.3}");
+    assert!(last < 0.85 * first, "bc loss with soft targets went from {first:.3} to {last:.3}");
 }
 
 #[test]

@@ -34,6 +34,11 @@ pub fn generator_name(value: &str) -> Result<Option<&str>, String> {
     }
 }
 
+/// The external generator a task's `generator` parameter names (`None` for the built-in one).
+pub fn task_generator<'c>(ctx: &'c crate::TaskContext<'_>) -> Result<Option<&'c str>, String> {
+    generator_name(ctx.param_str("generator", "sim")?).map_err(|e| format!("parameter {e}"))
+}
+
 /// The policy server a `placement` parameter names: `None` for `"in-process"`.
 pub fn placement_server(value: &str) -> Result<Option<&str>, String> {
     match value {

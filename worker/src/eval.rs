@@ -112,6 +112,9 @@ pub struct PolicyInfo {
     pub mixture: Vec<trainer::MixtureComponent>,
     /// Training steps.
     pub steps: u64,
+    /// The width, in bins, of its action dimensions' soft targets (0: one-hot).
+    #[serde(default)]
+    pub label_sigma: f64,
 }
 
 /// The output of one eval task.
@@ -342,6 +345,7 @@ pub fn load_policies(ctx: &TaskContext, suite: &Suite) -> Result<Vec<(PolicyInfo
                 dataset: m.data.clone(),
                 mixture: m.mixture.clone(),
                 steps: m.step,
+                label_sigma: m.config.train.label_sigma,
             },
             p,
         ));
@@ -375,8 +379,7 @@ impl Videos {
             return Err("parameter `implausible` is a share between 0 and 1".into());
         }
         let timeout = Duration::from_secs(ctx.param_u64("generator_timeout_secs", 120)?);
-        let model = crate::check::generator_name(ctx.param_str("generator", "sim")?)
-            .map_err(|e| format!("parameter {e}"))?
+        let model = crate::check::task_generator(ctx)?
             .map(|name| crate::generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout));
         let sim = SimHumanGenerator::new(
             suite.clone(),

@@ -518,18 +518,19 @@ impl Report {
         }
         let _ = writeln!(s, "\n## Provenance\n");
         let _ = writeln!(s, "Human videos: {}.\n", self.generators.join(", "));
-        let _ = writeln!(s, "| policy | variant | checkpoint | config | steps | dataset | mixture |");
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+        let _ = writeln!(s, "| policy | variant | checkpoint | config | steps | action targets | dataset | mixture |");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
         for p in &self.policies {
             let mix: Vec<String> = p.mixture.iter().map(|m| format!("{}={}", m.source, m.weight)).collect();
             let _ = writeln!(
                 s,
-                "| `{}` | {} | `{}` | {} | {} | `{}` | {} |",
+                "| `{}` | {} | `{}` | {} | {} | {} | `{}` | {} |",
                 p.policy,
                 p.variant,
                 &p.checkpoint[..12.min(p.checkpoint.len())],
                 p.config,
                 p.steps,
+                if p.label_sigma > 0.0 { format!("Gaussian, sigma {} bins", p.label_sigma) } else { "one-hot".into() },
                 &p.dataset[..12.min(p.dataset.len())],
                 if mix.is_empty() { "all demos alike".to_string() } else { mix.join(", ") }
             );
@@ -654,6 +655,7 @@ mod tests {
             dataset: "d".repeat(64),
             mixture: Vec::new(),
             steps: 1,
+            label_sigma: 0.0,
         };
         let plan = crate::planner::PlannedActivity {
             name: "tidy".into(),
@@ -701,6 +703,7 @@ mod tests {
             dataset: "d".repeat(64),
             mixture: Vec::new(),
             steps: 1,
+            label_sigma: 0.0,
         };
         let episode = |policy: &str, level: &str, task: &str, seed, reason| crate::eval::EpisodeRecord {
             policy: policy.into(),
@@ -725,7 +728,7 @@ mod tests {
             version: crate::eval::EVAL_VERSION,
             format: "gen2act.eval".into(),
             generator: "sim@1".into(),
-            policies: vec![info("g", "gen2act"), info("r", "rt1")],
+            policies: vec![info("g", "gen2act"), PolicyInfo { label_sigma: 4.0, ..info("r", "rt1") }],
             episodes: vec![
                 episode("g", "G", "push", 1, Success),
                 episode("r", "G", "push", 1, Terminated),
@@ -753,7 +756,11 @@ mod tests {
         }
         let g = order.iter().position(|p| *p == "g").expect("g");
         assert_eq!(r.by_task[0].ends[g].get("terminated"), Some(&1));
-        assert!(r.markdown().contains("## Success by task"), "{}", r.markdown());
+        let md = r.markdown();
+        assert!(md.contains("## Success by task"), "{md}");
+        let provenance = |policy: &str| md.lines().find(|l| l.starts_with(&format!("| `{policy}` |"))).unwrap_or("");
+        assert!(provenance("g").contains("| one-hot |"), "{md}");
+        assert!(provenance("r").contains("| Gaussian, sigma 4 bins |"), "{md}");
         for reason in [Success, Terminated, StepLimit] {
             assert_eq!(serde_json::to_value(reason).expect("json"), reason.as_str(), "records spell it the same");
         }

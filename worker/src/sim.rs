@@ -184,8 +184,7 @@ impl Executor for Generate {
         if settings.queries == 0 || settings.queries > 4096 {
             return Err("parameter `queries` must be between 1 and 4096".into());
         }
-        let generator =
-            crate::check::generator_name(ctx.param_str("generator", "sim")?).map_err(|e| format!("parameter {e}"))?;
+        let generator = crate::check::task_generator(ctx)?;
         let timeout = Duration::from_secs(ctx.param_u64("generator_timeout_secs", 120)?);
         let episodes: Vec<(usize, ArtifactId)> = ctx.lease.inputs.iter().cloned().enumerate().collect();
         let mine = shard_of(&episodes, ctx);

@@ -122,7 +122,7 @@ pub fn load_set(
 }
 
 /// The training settings of a stage: a named configuration (or a file), with any of
-/// `steps`, `batch`, `checkpoint_every`, `seed`, `lr` overridden by stage parameters.
+/// `steps`, `batch`, `checkpoint_every`, `seed`, `lr`, `label_sigma` overridden by stage parameters.
 pub fn stage_config(ctx: &TaskContext) -> Result<TrainerConfig, String> {
     let mut cfg = TrainerConfig::named_or_file(ctx.param_str("config", "tiny")?).map_err(|e| e.to_string())?;
     let p = &ctx.lease.stage.params;
@@ -140,6 +140,9 @@ pub fn stage_config(ctx: &TaskContext) -> Result<TrainerConfig, String> {
     }
     if p.contains_key("lr") {
         cfg.train.lr = ctx.param_f64("lr", cfg.train.lr)?;
+    }
+    if p.contains_key("label_sigma") {
+        cfg.train.label_sigma = ctx.param_f64("label_sigma", cfg.train.label_sigma)?;
     }
     cfg.validate().map_err(|e| format!("stage `{}`: {e}", ctx.lease.stage.name))?;
     Ok(cfg)
