@@ -139,7 +139,10 @@ fn track_heads_are_absent_at_inference_and_change_nothing() {
 fn soft_action_targets_are_gaussian_and_their_loss_is_ordinal() {
     let device = train_device().expect("device");
     let bins = 32;
-    let targets = |v: Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(v.clone(), [v.len()]), &device);
+    let targets = |v: Vec<i64>| {
+        let n = v.len();
+        Tensor::<1, Int>::from_data(TensorData::new(v, [n]), &device)
+    };
     let q = gaussian_targets(targets(vec![10, 0]), bins, 2.0);
     let rows: Vec<f32> = q.into_data().try_into_vec::<f32>().expect("floats");
     for (r, centre) in [(0, 10usize), (1, 0)] {

@@ -125,25 +125,14 @@ pub fn load_set(
 /// `steps`, `batch`, `checkpoint_every`, `seed`, `lr`, `label_sigma` overridden by stage parameters.
 pub fn stage_config(ctx: &TaskContext) -> Result<TrainerConfig, String> {
     let mut cfg = TrainerConfig::named_or_file(ctx.param_str("config", "tiny")?).map_err(|e| e.to_string())?;
-    let p = &ctx.lease.stage.params;
-    if p.contains_key("steps") {
-        cfg.train.steps = ctx.param_u64("steps", cfg.train.steps)?;
-    }
-    if p.contains_key("batch") {
-        cfg.train.batch = ctx.param_u64("batch", cfg.train.batch as u64)? as usize;
-    }
-    if p.contains_key("checkpoint_every") {
-        cfg.train.checkpoint_every = ctx.param_u64("checkpoint_every", cfg.train.checkpoint_every)?;
-    }
-    if p.contains_key("seed") {
-        cfg.train.seed = ctx.param_u64("seed", cfg.train.seed)?;
-    }
-    if p.contains_key("lr") {
-        cfg.train.lr = ctx.param_f64("lr", cfg.train.lr)?;
-    }
-    if p.contains_key("label_sigma") {
-        cfg.train.label_sigma = ctx.param_f64("label_sigma", cfg.train.label_sigma)?;
-    }
+    // Each getter returns the configuration's value when the stage does not set the parameter.
+    let t = &mut cfg.train;
+    t.steps = ctx.param_u64("steps", t.steps)?;
+    t.batch = ctx.param_u64("batch", t.batch as u64)? as usize;
+    t.checkpoint_every = ctx.param_u64("checkpoint_every", t.checkpoint_every)?;
+    t.seed = ctx.param_u64("seed", t.seed)?;
+    t.lr = ctx.param_f64("lr", t.lr)?;
+    t.label_sigma = ctx.param_f64("label_sigma", t.label_sigma)?;
     cfg.validate().map_err(|e| format!("stage `{}`: {e}", ctx.lease.stage.name))?;
     Ok(cfg)
 }
