@@ -80,8 +80,20 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     assert!(md.contains("Table 2"), "{md}");
     assert!(md.contains("episodes per hour per core"), "{md}");
     assert!(md.contains("Table 1") && md.contains("Wilson") && md.contains("Provenance"), "{md}");
+    // Paired comparisons: each of the two Gen2Act recipes (co-training on and off) against
+    // the four other policies, and the two against each other once, on the 6 matched episodes.
+    let paired = report["paired"].as_array().expect("paired");
+    assert_eq!(paired.len(), 5 + 4, "{paired:?}");
+    for r in paired {
+        assert_eq!(r["all"]["pairs"], 6, "{r}");
+        let p = r["all"]["p"].as_f64().expect("p");
+        assert!(p > 0.0 && p <= 1.0, "{r}");
+    }
+    assert!(md.contains("## Paired comparisons") && md.contains("McNemar"), "{md}");
     for p in report["policies"].as_array().expect("policies") {
         assert_eq!(p["checkpoint"].as_str().map(str::len), Some(64), "{p}");
+        assert_eq!(p["recipe"].as_str().map(str::len), Some(64), "every policy records its recipe: {p}");
+        assert_eq!(p["seed"], 0, "{p}");
         assert!(md.contains(&p["checkpoint"].as_str().expect("id")[..12]), "the report names checkpoint {p}");
     }
 }

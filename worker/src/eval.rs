@@ -115,6 +115,29 @@ pub struct PolicyInfo {
     /// The width, in bins, of its action dimensions' soft targets (0: one-hot).
     #[serde(default)]
     pub label_sigma: f64,
+    /// Its training seed (`None` in records made before seeds were recorded).
+    #[serde(default)]
+    pub seed: Option<u64>,
+    /// BLAKE3 of everything that trained it except the seed: variant, the whole
+    /// configuration, dataset, mixture and steps done (see [`recipe_of`]). Policies with one
+    /// recipe are runs of one experiment, which the report pools and pairs run by run. Empty
+    /// in records made before recipes were recorded: such a policy is a recipe of its own.
+    #[serde(default)]
+    pub recipe: String,
+}
+
+/// The recipe digest of a checkpoint (see [`PolicyInfo::recipe`]).
+pub fn recipe_of(meta: &trainer::CheckpointMeta) -> String {
+    let mut config = meta.config.clone();
+    config.train.seed = 0;
+    let what = serde_json::json!({
+        "variant": meta.variant,
+        "config": config,
+        "data": meta.data,
+        "mixture": meta.mixture,
+        "step": meta.step,
+    });
+    protocol::ArtifactId::of(what.to_string().as_bytes()).to_string()
 }
 
 /// The output of one eval task.
@@ -346,6 +369,8 @@ pub fn load_policies(ctx: &TaskContext, suite: &Suite) -> Result<Vec<(PolicyInfo
                 mixture: m.mixture.clone(),
                 steps: m.step,
                 label_sigma: m.config.train.label_sigma,
+                seed: Some(m.config.train.seed),
+                recipe: recipe_of(&m),
             },
             p,
         ));

@@ -9,6 +9,9 @@
 //!   implausible generated videos.
 //! - Table 2 form, for `chain` stages: per activity and policy, the share of episodes that
 //!   got through each step (success up to that stage).
+//! - Table 1 pooled over training runs (policies trained alike but for their seed), and
+//!   paired comparisons of Gen2Act against every other policy on the episodes both ran,
+//!   with McNemar's exact test (`paired`).
 //! - Episode previews: links to the animated previews the eval and chain tasks made.
 //! - Provenance: for every policy its checkpoint, configuration, steps, dataset and mixture,
 //!   and the video generator.
@@ -20,6 +23,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::chain::ChainShard;
 use crate::eval::{EvalShard, PolicyInfo};
+
+mod paired;
+
+pub use paired::{PairedCell, PairedRow, PooledRow, Recipe, mcnemar_exact};
 
 /// Levels in the paper's column order.
 pub const LEVELS: [&str; 4] = ["MG", "G", "OTG", "MTG"];
@@ -57,6 +64,17 @@ impl Cell {
         let (low, high) = wilson(successes, episodes);
         let rate = if episodes == 0 { 0.0 } else { successes as f64 / episodes as f64 };
         Cell { successes, episodes, rate, low, high }
+    }
+
+    /// The mean of the rates of `levels` that have episodes, with their pooled counts.
+    fn average(levels: &[Cell]) -> Self {
+        let with: Vec<&Cell> = levels.iter().filter(|c| c.episodes > 0).collect();
+        let (s, n) = with.iter().fold((0, 0), |(s, n), c| (s + c.successes, n + c.episodes));
+        let mut average = Cell::new(s, n);
+        if !with.is_empty() {
+            average.rate = with.iter().map(|c| c.rate).sum::<f64>() / with.len() as f64;
+        }
+        average
     }
 
     fn text(&self) -> String {
@@ -155,6 +173,12 @@ pub struct Report {
     /// generated video (hence the same first frame).
     #[serde(default)]
     pub matched: Matched,
+    /// Table 1 pooled over the runs of each recipe that has more than one.
+    #[serde(default)]
+    pub pooled: Vec<PooledRow>,
+    /// Gen2Act against every other recipe on the episodes both ran.
+    #[serde(default)]
+    pub paired: Vec<PairedRow>,
 }
 
 /// How many (level, task, seed) episodes every policy saw with the same generated video,
@@ -279,15 +303,13 @@ impl Report {
                     Cell::new(s, n)
                 })
                 .collect();
-            let with: Vec<&Cell> = levels.iter().filter(|c| c.episodes > 0).collect();
-            let (s, n) = with.iter().fold((0, 0), |(s, n), c| (s + c.successes, n + c.episodes));
-            let mut average = Cell::new(s, n);
-            if !with.is_empty() {
-                average.rate = with.iter().map(|c| c.rate).sum::<f64>() / with.len() as f64;
-            }
+            let average = Cell::average(&levels);
             Row { policy: p.policy.clone(), variant: p.variant.clone(), cotrained: cotrained(p), levels, average }
         };
         let table1: Vec<Row> = policies.iter().enumerate().map(row).collect();
+        let recipes = paired::recipes(&policies);
+        let pooled = paired::pooled(&recipes, &table1);
+        let paired = paired::comparisons(&recipes, shards.iter().flat_map(|s| &s.episodes));
         let table3: Vec<Row> = table1.iter().filter(|r| r.variant == "gen2act").cloned().collect();
         let gen2act: Vec<&str> =
             policies.iter().filter(|p| p.variant == "gen2act").map(|p| p.policy.as_str()).collect();
@@ -397,6 +419,8 @@ impl Report {
             planners,
             previews,
             matched,
+            pooled,
+            paired,
         })
     }
 
@@ -439,6 +463,52 @@ impl Report {
         header(&mut s, "policy");
         for r in &self.table1 {
             line(&mut s, r, format!("{} (`{}`)", label(&r.variant), r.policy));
+        }
+        if !self.pooled.is_empty() {
+            let _ = writeln!(s, "\n## Table 1 pooled over training runs\n");
+            let _ = writeln!(
+                s,
+                "Policies trained alike but for their seed, their episodes summed (the interval counts episodes, not runs); each run's own average follows the pooled one.\n"
+            );
+            header(&mut s, "recipe (runs)");
+            for r in &self.pooled {
+                let cells: Vec<String> = r.levels.iter().map(Cell::text).collect();
+                let runs: Vec<String> = r.run_averages.iter().map(|a| format!("{:.0}%", 100.0 * a)).collect();
+                let _ = writeln!(
+                    s,
+                    "| {} (`{}`) | {} | {:.0}% ({}/{}; runs {}) |",
+                    label(&r.recipe.variant),
+                    r.recipe.runs.join("`, `"),
+                    cells.join(" | "),
+                    100.0 * r.average.rate,
+                    r.average.successes,
+                    r.average.episodes,
+                    runs.join(", ")
+                );
+            }
+        }
+        if !self.paired.is_empty() {
+            let _ = writeln!(s, "\n## Paired comparisons\n");
+            let _ = writeln!(
+                s,
+                "Over the episodes both policies ran (same scene, same generated video): the difference in success rate in points, the pairs only the first / only the second succeeded on, and McNemar's exact two-sided p. Recipes with several runs are paired run by run in seed order.\n"
+            );
+            let _ = writeln!(s, "| first | second | runs | MG | G | OTG | MTG | all |");
+            let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
+            for r in &self.paired {
+                let cells: Vec<String> = r.levels.iter().map(PairedCell::text).collect();
+                let _ = writeln!(
+                    s,
+                    "| {} (`{}`) | {} (`{}`) | {} | {} | {} |",
+                    label(&r.first.variant),
+                    r.first.name,
+                    label(&r.second.variant),
+                    r.second.name,
+                    r.runs,
+                    cells.join(" | "),
+                    r.all.text()
+                );
+            }
         }
         if !self.by_task.is_empty() {
             let _ = writeln!(s, "\n## Success by task\n");
@@ -518,18 +588,22 @@ impl Report {
         }
         let _ = writeln!(s, "\n## Provenance\n");
         let _ = writeln!(s, "Human videos: {}.\n", self.generators.join(", "));
-        let _ = writeln!(s, "| policy | variant | checkpoint | config | steps | action targets | dataset | mixture |");
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(
+            s,
+            "| policy | variant | checkpoint | config | steps | seed | action targets | dataset | mixture |"
+        );
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
         for p in &self.policies {
             let mix: Vec<String> = p.mixture.iter().map(|m| format!("{}={}", m.source, m.weight)).collect();
             let _ = writeln!(
                 s,
-                "| `{}` | {} | `{}` | {} | {} | {} | `{}` | {} |",
+                "| `{}` | {} | `{}` | {} | {} | {} | {} | `{}` | {} |",
                 p.policy,
                 p.variant,
                 &p.checkpoint[..12.min(p.checkpoint.len())],
                 p.config,
                 p.steps,
+                p.seed.map_or("-".to_string(), |s| s.to_string()),
                 if p.label_sigma > 0.0 { format!("Gaussian, sigma {} bins", p.label_sigma) } else { "one-hot".into() },
                 &p.dataset[..12.min(p.dataset.len())],
                 if mix.is_empty() { "all demos alike".to_string() } else { mix.join(", ") }
@@ -656,6 +730,8 @@ mod tests {
             mixture: Vec::new(),
             steps: 1,
             label_sigma: 0.0,
+            seed: None,
+            recipe: String::new(),
         };
         let plan = crate::planner::PlannedActivity {
             name: "tidy".into(),
@@ -704,6 +780,8 @@ mod tests {
             mixture: Vec::new(),
             steps: 1,
             label_sigma: 0.0,
+            seed: None,
+            recipe: String::new(),
         };
         let episode = |policy: &str, level: &str, task: &str, seed, reason| crate::eval::EpisodeRecord {
             policy: policy.into(),

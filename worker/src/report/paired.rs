@@ -1,0 +1,363 @@
+//! Runs of one recipe, and paired comparisons between recipes.
+//!
+//! - A recipe is a set of policies trained alike except for their seed
+//!   ([`PolicyInfo::recipe`]): runs of one experiment. Table 1 pooled over runs sums each
+//!   recipe's cells over its runs and keeps every run's own average beside the pooled one,
+//!   so that the spread between training runs stays visible.
+//! - A paired comparison counts, over the (level, task, seed) episodes that two policies
+//!   both ran (the same scene and the same generated video, by the eval stage's matched
+//!   seeds), the pairs only the first succeeded on and the pairs only the second did, and
+//!   tests them with McNemar's exact test. Two recipes are compared run by run: their runs,
+//!   in training-seed order, are paired first with first, second with second; the runs one
+//!   recipe has beyond the other's are left out, so that no episode counts twice.
+
+use std::collections::{BTreeMap, HashMap};
+
+use serde::{Deserialize, Serialize};
+
+use super::{Cell, LEVELS, Row};
+use crate::eval::{EpisodeRecord, PolicyInfo};
+
+/// McNemar's exact test: the two-sided p-value of `b` pairs won by one side and `c` by
+/// the other, under the hypothesis that a discordant pair goes either way with probability
+/// 1/2 (twice the smaller binomial tail, at most 1).
+pub fn mcnemar_exact(b: u64, c: u64) -> f64 {
+    let n = b + c;
+    if n == 0 {
+        return 1.0;
+    }
+    // P(X <= min(b, c)) for X ~ Binomial(n, 1/2), term by term in logarithms so that large
+    // counts do not underflow 2^-n.
+    let ln_half_n = n as f64 * 0.5_f64.ln();
+    let (mut ln_choose, mut tail) = (0.0_f64, 0.0_f64);
+    for i in 0..=b.min(c) {
+        if i > 0 {
+            ln_choose += ((n - i + 1) as f64).ln() - (i as f64).ln();
+        }
+        tail += (ln_choose + ln_half_n).exp();
+    }
+    (2.0 * tail).min(1.0)
+}
+
+/// The runs of one recipe.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Recipe {
+    /// Its name: the policy of its first run.
+    pub name: String,
+    /// Its variant.
+    pub variant: String,
+    /// Its runs' policies, in training-seed order (then by name).
+    pub runs: Vec<String>,
+}
+
+/// The policies grouped by recipe, in the order of their first policy in `policies`.
+pub fn recipes(policies: &[PolicyInfo]) -> Vec<Recipe> {
+    let mut groups: Vec<(&str, Vec<&PolicyInfo>)> = Vec::new();
+    for p in policies {
+        // A record without a recipe is a recipe of its own.
+        let key = if p.recipe.is_empty() { p.policy.as_str() } else { p.recipe.as_str() };
+        match groups.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, runs)) => runs.push(p),
+            None => groups.push((key, vec![p])),
+        }
+    }
+    groups
+        .into_iter()
+        .map(|(_, mut runs)| {
+            runs.sort_by(|a, b| (a.seed, &a.policy).cmp(&(b.seed, &b.policy)));
+            Recipe {
+                name: runs[0].policy.clone(),
+                variant: runs[0].variant.clone(),
+                runs: runs.iter().map(|p| p.policy.clone()).collect(),
+            }
+        })
+        .collect()
+}
+
+/// Table 1 pooled over a recipe's runs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PooledRow {
+    /// The recipe.
+    pub recipe: Recipe,
+    /// Cells by level, in [`LEVELS`] order: the sums of the runs' cells.
+    pub levels: Vec<Cell>,
+    /// Mean of the pooled level rates (levels with episodes), and the pooled counts.
+    pub average: Cell,
+    /// Each run's own average (Table 1's), in the recipe's run order.
+    pub run_averages: Vec<f64>,
+}
+
+/// Pooled rows for the recipes with more than one run; `table1` has a row per policy.
+pub fn pooled(recipes: &[Recipe], table1: &[Row]) -> Vec<PooledRow> {
+    recipes
+        .iter()
+        .filter(|r| r.runs.len() > 1)
+        .map(|r| {
+            let rows: Vec<&Row> = r.runs.iter().filter_map(|p| table1.iter().find(|t| t.policy == *p)).collect();
+            let levels: Vec<Cell> = (0..LEVELS.len())
+                .map(|l| {
+                    let (s, n) =
+                        rows.iter().fold((0, 0), |(s, n), t| (s + t.levels[l].successes, n + t.levels[l].episodes));
+                    Cell::new(s, n)
+                })
+                .collect();
+            PooledRow {
+                recipe: r.clone(),
+                average: Cell::average(&levels),
+                levels,
+                run_averages: rows.iter().map(|t| t.average.rate).collect(),
+            }
+        })
+        .collect()
+}
+
+/// Paired episodes of two policies (or of two recipes' runs).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct PairedCell {
+    /// Episodes both ran.
+    pub pairs: u64,
+    /// Pairs both succeeded on.
+    pub both: u64,
+    /// Pairs only the first succeeded on.
+    pub first_only: u64,
+    /// Pairs only the second succeeded on.
+    pub second_only: u64,
+    /// The first's success rate minus the second's, over the pairs.
+    pub difference: f64,
+    /// McNemar's exact two-sided p-value of `first_only` against `second_only`.
+    pub p: f64,
+}
+
+impl PairedCell {
+    fn add(&mut self, first: bool, second: bool) {
+        self.pairs += 1;
+        match (first, second) {
+            (true, true) => self.both += 1,
+            (true, false) => self.first_only += 1,
+            (false, true) => self.second_only += 1,
+            (false, false) => {}
+        }
+    }
+
+    fn finish(&mut self) {
+        if self.pairs > 0 {
+            self.difference = (self.first_only as f64 - self.second_only as f64) / self.pairs as f64;
+        }
+        self.p = mcnemar_exact(self.first_only, self.second_only);
+    }
+
+    /// `+21 (30:10, p 0.002)`: the difference in points, the discordant pairs, the p-value.
+    pub fn text(&self) -> String {
+        if self.pairs == 0 {
+            return "-".into();
+        }
+        let p = if self.p < 0.001 { "< 0.001".to_string() } else { format!("{:.3}", self.p) };
+        let points = (100.0 * self.difference).round();
+        let points = if points == 0.0 { "0".to_string() } else { format!("{points:+.0}") };
+        format!("{points} ({}:{}, p {p})", self.first_only, self.second_only)
+    }
+}
+
+/// One recipe against another.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairedRow {
+    /// The first recipe.
+    pub first: Recipe,
+    /// The second.
+    pub second: Recipe,
+    /// Runs paired (the fewer of the two recipes' runs).
+    pub runs: usize,
+    /// By level, in [`LEVELS`] order.
+    pub levels: Vec<PairedCell>,
+    /// All levels together.
+    pub all: PairedCell,
+}
+
+/// Every Gen2Act recipe against every other recipe (two Gen2Act recipes once, in `recipes`
+/// order), on the episodes of `episodes`.
+pub fn comparisons<'a>(recipes: &[Recipe], episodes: impl Iterator<Item = &'a EpisodeRecord>) -> Vec<PairedRow> {
+    let mut outcome: HashMap<(&str, &str, &str, u64), bool> = HashMap::new();
+    let mut by_policy: BTreeMap<&str, Vec<&EpisodeRecord>> = BTreeMap::new();
+    for e in episodes {
+        outcome.insert((&e.policy, &e.level, &e.task, e.seed), e.success);
+        by_policy.entry(&e.policy).or_default().push(e);
+    }
+    let mut rows = Vec::new();
+    for (i, first) in recipes.iter().enumerate().filter(|(_, r)| r.variant == "gen2act") {
+        for (j, second) in recipes.iter().enumerate() {
+            if i == j || (second.variant == "gen2act" && j < i) {
+                continue;
+            }
+            let runs = first.runs.len().min(second.runs.len());
+            let mut levels = vec![PairedCell::default(); LEVELS.len()];
+            let mut all = PairedCell::default();
+            for (a, b) in first.runs.iter().zip(&second.runs) {
+                for e in by_policy.get(a.as_str()).into_iter().flatten() {
+                    let Some(&other) = outcome.get(&(b.as_str(), e.level.as_str(), e.task.as_str(), e.seed)) else {
+                        continue;
+                    };
+                    if let Some(l) = LEVELS.iter().position(|l| *l == e.level) {
+                        levels[l].add(e.success, other);
+                    }
+                    all.add(e.success, other);
+                }
+            }
+            levels.iter_mut().for_each(PairedCell::finish);
+            all.finish();
+            if all.pairs > 0 {
+                rows.push(PairedRow { first: first.clone(), second: second.clone(), runs, levels, all });
+            }
+        }
+    }
+    rows
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mcnemar_exact_matches_the_binomial_tail() {
+        // 0 against 10: 2 * 2^-10.
+        assert!((mcnemar_exact(0, 10) - 2.0 / 1024.0).abs() < 1e-12);
+        // 2 against 8: 2 * (1 + 10 + 45) / 1024.
+        assert!((mcnemar_exact(2, 8) - 0.109_375).abs() < 1e-12);
+        assert!((mcnemar_exact(8, 2) - 0.109_375).abs() < 1e-12, "symmetric");
+        assert_eq!(mcnemar_exact(5, 5), 1.0);
+        assert_eq!(mcnemar_exact(0, 0), 1.0);
+        // Large counts neither underflow nor overflow: 400 against 600 is about 6.3
+        // standard deviations out (normal approximation 2.6e-10).
+        let p = mcnemar_exact(400, 600);
+        assert!(p > 1e-11 && p < 1e-9, "{p}");
+        assert!((mcnemar_exact(1000, 1000) - 1.0).abs() < 1e-12);
+    }
+
+    fn info(policy: &str, variant: &str, recipe: &str, seed: u64) -> PolicyInfo {
+        PolicyInfo {
+            policy: policy.into(),
+            variant: variant.into(),
+            checkpoint: "c".repeat(64),
+            config: "tiny".into(),
+            dataset: "d".repeat(64),
+            mixture: Vec::new(),
+            steps: 1,
+            label_sigma: 0.0,
+            seed: Some(seed),
+            recipe: recipe.into(),
+        }
+    }
+
+    #[test]
+    fn recipes_group_runs_in_seed_order_and_old_records_stand_alone() {
+        let policies = [
+            info("g-b", "gen2act", "G", 2),
+            info("r", "rt1", "R", 0),
+            info("g-a", "gen2act", "G", 1),
+            info("old1", "rt1", "", 0),
+            info("old2", "rt1", "", 0),
+        ];
+        let r = recipes(&policies);
+        let got: Vec<(&str, Vec<&str>)> =
+            r.iter().map(|r| (r.name.as_str(), r.runs.iter().map(String::as_str).collect())).collect();
+        assert_eq!(
+            got,
+            [("g-a", vec!["g-a", "g-b"]), ("r", vec!["r"]), ("old1", vec!["old1"]), ("old2", vec!["old2"])]
+        );
+    }
+
+    fn episode(policy: &str, level: &str, seed: u64, success: bool) -> EpisodeRecord {
+        EpisodeRecord {
+            policy: policy.into(),
+            variant: String::new(),
+            task: "push".into(),
+            level: level.into(),
+            seed,
+            success,
+            steps: 9,
+            reason: if success { sim_workers::EndReason::Success } else { sim_workers::EndReason::StepLimit },
+            plausibility: sim_workers::Plausibility::Plausible,
+            wall_s: 1.0,
+            physics_s: 0.0,
+            render_s: 0.0,
+            inference_s: 0.0,
+            preview: None,
+            actions_digest: String::new(),
+            video_digest: String::new(),
+        }
+    }
+
+    #[test]
+    fn comparisons_pair_matched_episodes_run_by_run() {
+        // Gen2Act has two runs, RT1 one: only Gen2Act's first run (seed order) is paired.
+        let recipes =
+            recipes(&[info("g1", "gen2act", "G", 1), info("g0", "gen2act", "G", 0), info("r", "rt1", "R", 0)]);
+        let outcomes = [
+            // (g0, r) on G, seeds 1..=4: both, g0 only, g0 only, neither.
+            ("g0", "G", 1, true),
+            ("r", "G", 1, true),
+            ("g0", "G", 2, true),
+            ("r", "G", 2, false),
+            ("g0", "G", 3, true),
+            ("r", "G", 3, false),
+            ("g0", "G", 4, false),
+            ("r", "G", 4, false),
+            // On OTG: r only.
+            ("g0", "OTG", 5, false),
+            ("r", "OTG", 5, true),
+            // Unpaired: r never ran seed 6; g1 is the second run.
+            ("g0", "G", 6, true),
+            ("g1", "G", 1, true),
+            ("g1", "G", 2, true),
+        ];
+        let episodes: Vec<EpisodeRecord> = outcomes.iter().map(|&(p, l, s, ok)| episode(p, l, s, ok)).collect();
+        let rows = comparisons(&recipes, episodes.iter());
+        assert_eq!(rows.len(), 1, "one Gen2Act recipe, one other");
+        let row = &rows[0];
+        assert_eq!((row.first.name.as_str(), row.second.name.as_str(), row.runs), ("g0", "r", 1));
+        let g = row.levels[1];
+        assert_eq!((g.pairs, g.both, g.first_only, g.second_only), (4, 1, 2, 0));
+        assert!((g.difference - 0.5).abs() < 1e-12);
+        assert!((g.p - 0.5).abs() < 1e-12, "2 against 0: 2 * 1/4");
+        let otg = row.levels[2];
+        assert_eq!((otg.pairs, otg.second_only), (1, 1));
+        assert_eq!(row.levels[0].pairs + row.levels[3].pairs, 0);
+        assert_eq!(row.levels[0].text(), "-");
+        let all = row.all;
+        assert_eq!((all.pairs, all.both, all.first_only, all.second_only), (5, 1, 2, 1));
+        assert_eq!(all.text(), "+20 (2:1, p 1.000)");
+        let even = PairedCell {
+            pairs: 300,
+            first_only: 3,
+            second_only: 4,
+            difference: -1.0 / 300.0,
+            p: 1.0,
+            ..Default::default()
+        };
+        assert_eq!(even.text(), "0 (3:4, p 1.000)", "no negative zero");
+    }
+
+    #[test]
+    fn pooled_rows_sum_the_runs_and_keep_each_runs_average() {
+        let recipes =
+            recipes(&[info("g0", "gen2act", "G", 0), info("g1", "gen2act", "G", 1), info("r", "rt1", "R", 0)]);
+        let row = |policy: &str, g: (u64, u64), otg: (u64, u64)| {
+            let levels = vec![Cell::default(), Cell::new(g.0, g.1), Cell::new(otg.0, otg.1), Cell::default()];
+            Row {
+                policy: policy.into(),
+                variant: "gen2act".into(),
+                cotrained: false,
+                average: Cell::average(&levels),
+                levels,
+            }
+        };
+        let table1 = [row("g0", (3, 10), (5, 10)), row("g1", (1, 10), (9, 10)), row("r", (0, 10), (0, 10))];
+        let pooled = pooled(&recipes, &table1);
+        assert_eq!(pooled.len(), 1, "only recipes with several runs");
+        let p = &pooled[0];
+        assert_eq!((p.levels[1].successes, p.levels[1].episodes), (4, 20));
+        assert_eq!((p.levels[2].successes, p.levels[2].episodes), (14, 20));
+        assert!((p.average.rate - 0.45).abs() < 1e-12, "mean of 20% and 70%");
+        assert_eq!(p.run_averages.len(), 2);
+        assert!((p.run_averages[0] - 0.4).abs() < 1e-12 && (p.run_averages[1] - 0.5).abs() < 1e-12);
+    }
+}
