@@ -111,6 +111,12 @@ fn resubmission_is_served_from_the_cache_and_tokens_are_checked() {
     let out = c.submit(&changed);
     assert!(out.contains("(5 tasks from the cache)"), "{out}");
     c.wait_done("p", 6, Duration::from_secs(30));
+    // The status names every task's outputs, those of the tasks served from the cache too
+    // (`g2a report` reads the current revision's eval outputs from it).
+    let s = c.status().expect("status");
+    let tasks = s["pipelines"][0]["tasks"].as_array().expect("tasks");
+    assert_eq!(tasks.iter().filter(|t| t["cached"] == true).count(), 5, "{s}");
+    assert!(tasks.iter().all(|t| t["outputs"].as_array().is_some_and(|o| o.len() == 1)), "{s}");
     // A wrong token is refused, and changes nothing.
     let f = c.store.path().join("again.toml");
     std::fs::write(&f, spec).expect("write");

@@ -234,6 +234,10 @@ impl Shared {
                             _ => t.last_error.clone(),
                         },
                         cached: matches!(t.state, TaskState::Completed { cached: true, .. }),
+                        outputs: match &t.state {
+                            TaskState::Completed { outputs, .. } => outputs.clone(),
+                            _ => Vec::new(),
+                        },
                         progress: sched.progress(&t.id),
                     })
                     .collect();

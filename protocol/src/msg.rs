@@ -618,6 +618,10 @@ pub struct TaskView {
     pub error: Option<String>,
     /// Whether its outputs came from the cache.
     pub cached: bool,
+    /// Its outputs once completed; for a task served from the cache, the cache entry's
+    /// (artifacts that an earlier revision's task produced).
+    #[serde(default)]
+    pub outputs: Vec<ArtifactId>,
     /// Progress last reported by the worker holding it (0 to 1), if leased.
     pub progress: Option<f64>,
 }

@@ -41,42 +41,39 @@ pub struct Collected {
     pub previews: BTreeMap<String, Vec<u8>>,
 }
 
-/// Everything the `eval` and `chain` tasks of the current revision of `pipeline` produced.
+/// Everything the `eval` and `chain` tasks of the current revision of `pipeline` produced,
+/// those served from the cache (made by an earlier revision's task) included.
 pub fn collect(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Collected> {
     let ControlReply::Status(st) = client_call(cluster, &Control::Status { pipeline: Some(pipeline.into()) })? else {
         bail!("unexpected reply to a status call")
     };
     let Some(p) = st.pipelines.first() else { bail!("no pipeline named `{pipeline}`") };
-    let ControlReply::Artifacts(list) = client_call(cluster, &Control::Artifacts)? else {
-        bail!("unexpected reply to an artifacts call")
-    };
     let zc = coordinator::service::zenoh_config(cluster.zenoh_config.as_ref(), "client", &[], &cluster.connect)?;
     let session = zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     let tmp = tempfile::tempdir()?;
     let cache = blobstore::BlobStore::open(tmp.path())?;
     let mut out = Collected { evals: Vec::new(), chains: Vec::new(), previews: BTreeMap::new() };
-    for a in list {
-        let Some(task) = &a.producer else { continue };
-        if task.pipeline != pipeline || task.revision != p.revision {
-            continue;
-        }
-        let ControlReply::Lineage(l) = client_call(cluster, &Control::Lineage { id: a.id.clone() })? else {
+    let outputs = p.tasks.iter().filter(|t| t.state == "completed").flat_map(|t| &t.outputs);
+    for id in outputs {
+        let ControlReply::Lineage(l) = client_call(cluster, &Control::Lineage { id: id.clone() })? else {
             continue;
         };
         if l.kind != "eval" && l.kind != "chain" {
             continue;
         }
-        let got = worker::transfer::download(&session, &cluster.cluster, &a.id, &cache)
+        // The task that made it: this revision's, or the earlier one a cached task reuses.
+        let task = &l.task;
+        let got = worker::transfer::download(&session, &cluster.cluster, id, &cache)
             .map_err(|e| anyhow::anyhow!(e))
-            .with_context(|| format!("downloading {} output {}", l.kind, a.id))?;
+            .with_context(|| format!("downloading {} output {id}", l.kind))?;
         let bytes = std::fs::read(&got.path)?;
         if !bytes.starts_with(b"{") {
-            out.previews.insert(a.id.to_string(), bytes);
+            out.previews.insert(id.to_string(), bytes);
             continue;
         }
         if l.kind == "chain" {
             let shard: ChainShard = serde_json::from_slice(&bytes)
-                .with_context(|| format!("chain output {} of {task} is not a chain record", a.id))?;
+                .with_context(|| format!("chain output {id} of {task} is not a chain record"))?;
             if shard.format != CHAIN_FORMAT || shard.version != CHAIN_VERSION {
                 bail!(
                     "{task}: chain format {} v{} is not {CHAIN_FORMAT} v{CHAIN_VERSION}",
@@ -88,7 +85,7 @@ pub fn collect(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Collecte
             continue;
         }
         let shard: EvalShard = serde_json::from_slice(&bytes)
-            .with_context(|| format!("eval output {} of {task} is not an eval record", a.id))?;
+            .with_context(|| format!("eval output {id} of {task} is not an eval record"))?;
         if shard.format != EVAL_FORMAT || shard.version != EVAL_VERSION {
             bail!("{task}: eval format {} v{} is not {EVAL_FORMAT} v{EVAL_VERSION}", shard.format, shard.version);
         }
