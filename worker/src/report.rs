@@ -694,8 +694,54 @@ pub fn label(variant: &str) -> &str {
     }
 }
 
+/// Records for the report's tests (here and in `paired`).
+#[cfg(test)]
+mod fixtures {
+    use crate::eval::{EpisodeRecord, PolicyInfo};
+
+    /// A policy of `variant` trained once, with no seed or recipe recorded.
+    pub fn policy(policy: &str, variant: &str) -> PolicyInfo {
+        PolicyInfo {
+            policy: policy.into(),
+            variant: variant.into(),
+            checkpoint: "c".repeat(64),
+            config: "tiny".into(),
+            dataset: "d".repeat(64),
+            mixture: Vec::new(),
+            steps: 1,
+            label_sigma: 0.0,
+            seed: None,
+            recipe: String::new(),
+        }
+    }
+
+    /// An episode of `policy` on `task` at `level` and `seed` that ended by `reason`, on the
+    /// seed's generated video.
+    pub fn episode(policy: &str, level: &str, task: &str, seed: u64, reason: sim_workers::EndReason) -> EpisodeRecord {
+        EpisodeRecord {
+            policy: policy.into(),
+            variant: if policy == "g" { "gen2act" } else { "rt1" }.into(),
+            task: task.into(),
+            level: level.into(),
+            seed,
+            success: reason == sim_workers::EndReason::Success,
+            steps: 9,
+            reason,
+            plausibility: sim_workers::Plausibility::Plausible,
+            wall_s: 1.0,
+            physics_s: 0.5,
+            render_s: 0.2,
+            inference_s: 0.2,
+            preview: None,
+            actions_digest: String::new(),
+            video_digest: format!("v{seed}"),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    use super::fixtures::{episode, policy};
     use super::*;
 
     #[test]
@@ -721,18 +767,7 @@ mod tests {
 
     #[test]
     fn table2_counts_success_up_to_each_step() {
-        let info = PolicyInfo {
-            policy: "g".into(),
-            variant: "gen2act".into(),
-            checkpoint: "c".repeat(64),
-            config: "tiny".into(),
-            dataset: "d".repeat(64),
-            mixture: Vec::new(),
-            steps: 1,
-            label_sigma: 0.0,
-            seed: None,
-            recipe: String::new(),
-        };
+        let info = policy("g", "gen2act");
         let plan = crate::planner::PlannedActivity {
             name: "tidy".into(),
             description: "x".into(),
@@ -771,42 +806,12 @@ mod tests {
 
     #[test]
     fn success_by_task_adds_up_to_table1() {
-        let info = |policy: &str, variant: &str| PolicyInfo {
-            policy: policy.into(),
-            variant: variant.into(),
-            checkpoint: "c".repeat(64),
-            config: "tiny".into(),
-            dataset: "d".repeat(64),
-            mixture: Vec::new(),
-            steps: 1,
-            label_sigma: 0.0,
-            seed: None,
-            recipe: String::new(),
-        };
-        let episode = |policy: &str, level: &str, task: &str, seed, reason| crate::eval::EpisodeRecord {
-            policy: policy.into(),
-            variant: if policy == "g" { "gen2act" } else { "rt1" }.into(),
-            task: task.into(),
-            level: level.into(),
-            seed,
-            success: reason == sim_workers::EndReason::Success,
-            steps: 9,
-            reason,
-            plausibility: sim_workers::Plausibility::Plausible,
-            wall_s: 1.0,
-            physics_s: 0.5,
-            render_s: 0.2,
-            inference_s: 0.2,
-            preview: None,
-            actions_digest: String::new(),
-            video_digest: format!("v{seed}"),
-        };
         use sim_workers::EndReason::{StepLimit, Success, Terminated};
         let shard = EvalShard {
             version: crate::eval::EVAL_VERSION,
             format: "gen2act.eval".into(),
             generator: "sim@1".into(),
-            policies: vec![info("g", "gen2act"), PolicyInfo { label_sigma: 4.0, ..info("r", "rt1") }],
+            policies: vec![policy("g", "gen2act"), PolicyInfo { label_sigma: 4.0, ..policy("r", "rt1") }],
             episodes: vec![
                 episode("g", "G", "push", 1, Success),
                 episode("r", "G", "push", 1, Terminated),

@@ -233,18 +233,7 @@ mod tests {
     }
 
     fn info(policy: &str, variant: &str, recipe: &str, seed: u64) -> PolicyInfo {
-        PolicyInfo {
-            policy: policy.into(),
-            variant: variant.into(),
-            checkpoint: "c".repeat(64),
-            config: "tiny".into(),
-            dataset: "d".repeat(64),
-            mixture: Vec::new(),
-            steps: 1,
-            label_sigma: 0.0,
-            seed: Some(seed),
-            recipe: recipe.into(),
-        }
+        PolicyInfo { seed: Some(seed), recipe: recipe.into(), ..super::super::fixtures::policy(policy, variant) }
     }
 
     #[test]
@@ -266,24 +255,8 @@ mod tests {
     }
 
     fn episode(policy: &str, level: &str, seed: u64, success: bool) -> EpisodeRecord {
-        EpisodeRecord {
-            policy: policy.into(),
-            variant: String::new(),
-            task: "push".into(),
-            level: level.into(),
-            seed,
-            success,
-            steps: 9,
-            reason: if success { sim_workers::EndReason::Success } else { sim_workers::EndReason::StepLimit },
-            plausibility: sim_workers::Plausibility::Plausible,
-            wall_s: 1.0,
-            physics_s: 0.0,
-            render_s: 0.0,
-            inference_s: 0.0,
-            preview: None,
-            actions_digest: String::new(),
-            video_digest: String::new(),
-        }
+        use sim_workers::EndReason::{StepLimit, Success};
+        super::super::fixtures::episode(policy, level, "push", seed, if success { Success } else { StepLimit })
     }
 
     #[test]
