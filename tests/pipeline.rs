@@ -88,7 +88,11 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
         assert_eq!(r["all"]["pairs"], 6, "{r}");
         let p = r["all"]["p"].as_f64().expect("p");
         assert!(p > 0.0 && p <= 1.0, "{r}");
+        let holm = r["all"]["holm"].as_f64().expect("holm");
+        assert!(holm >= p && holm <= 1.0, "Holm's adjustment never lowers a p-value: {r}");
     }
+    // Every row's all-levels cell has pairs, so the family has at least those tests.
+    assert!(report["paired_tests"].as_u64().expect("paired_tests") >= 9, "{report}");
     assert!(md.contains("## Paired comparisons") && md.contains("McNemar"), "{md}");
     for p in report["policies"].as_array().expect("policies") {
         assert_eq!(p["checkpoint"].as_str().map(str::len), Some(64), "{p}");

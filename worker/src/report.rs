@@ -26,7 +26,7 @@ use crate::eval::{EvalShard, PolicyInfo};
 
 mod paired;
 
-pub use paired::{PairedCell, PairedRow, PooledRow, Recipe, mcnemar_exact};
+pub use paired::{PairedCell, PairedRow, PooledRow, Recipe, holm, mcnemar_exact};
 
 /// Levels in the paper's column order.
 pub const LEVELS: [&str; 4] = ["MG", "G", "OTG", "MTG"];
@@ -179,6 +179,10 @@ pub struct Report {
     /// Gen2Act against every other recipe on the episodes both ran.
     #[serde(default)]
     pub paired: Vec<PairedRow>,
+    /// The cells of `paired` that were tested (had pairs): the family Holm's correction
+    /// adjusts over.
+    #[serde(default)]
+    pub paired_tests: usize,
 }
 
 /// How many (level, task, seed) episodes every policy saw with the same generated video,
@@ -309,7 +313,8 @@ impl Report {
         let table1: Vec<Row> = policies.iter().enumerate().map(row).collect();
         let recipes = paired::recipes(&policies);
         let pooled = paired::pooled(&recipes, &table1);
-        let paired = paired::comparisons(&recipes, shards.iter().flat_map(|s| &s.episodes));
+        let mut paired = paired::comparisons(&recipes, shards.iter().flat_map(|s| &s.episodes));
+        let paired_tests = paired::holm(&mut paired);
         let table3: Vec<Row> = table1.iter().filter(|r| r.variant == "gen2act").cloned().collect();
         let gen2act: Vec<&str> =
             policies.iter().filter(|p| p.variant == "gen2act").map(|p| p.policy.as_str()).collect();
@@ -421,6 +426,7 @@ impl Report {
             matched,
             pooled,
             paired,
+            paired_tests,
         })
     }
 
@@ -468,11 +474,21 @@ impl Report {
             let _ = writeln!(s, "\n## Table 1 pooled over training runs\n");
             let _ = writeln!(
                 s,
-                "Policies trained alike but for their seed, their episodes summed (the interval counts episodes, not runs); each run's own average follows the pooled one.\n"
+                "Policies trained alike but for their seed, their episodes summed (the interval counts episodes, not runs); after each cell, the lowest and highest of the runs' own rates; each run's own average follows the pooled one.\n"
             );
             header(&mut s, "recipe (runs)");
             for r in &self.pooled {
-                let cells: Vec<String> = r.levels.iter().map(Cell::text).collect();
+                let cells: Vec<String> = r
+                    .levels
+                    .iter()
+                    .zip(r.run_ranges.iter().chain(std::iter::repeat(&None)))
+                    .map(|(c, range)| match range {
+                        Some([lo, hi]) if c.episodes > 0 => {
+                            format!("{} runs {:.0}-{:.0}", c.text(), 100.0 * lo, 100.0 * hi)
+                        }
+                        _ => c.text(),
+                    })
+                    .collect();
                 let runs: Vec<String> = r.run_averages.iter().map(|a| format!("{:.0}%", 100.0 * a)).collect();
                 let _ = writeln!(
                     s,
@@ -491,7 +507,8 @@ impl Report {
             let _ = writeln!(s, "\n## Paired comparisons\n");
             let _ = writeln!(
                 s,
-                "Over the episodes both policies ran (same scene, same generated video): the difference in success rate in points, the pairs only the first / only the second succeeded on, and McNemar's exact two-sided p. Recipes with several runs are paired run by run in seed order.\n"
+                "Over the episodes both policies ran (same scene, same generated video): the difference in success rate in points, the pairs only the first / only the second succeeded on, and McNemar's exact two-sided p. Recipes with several runs are paired run by run in seed order. `*`: still below 0.05 after Holm's correction over the table's {tests} tests (the JSON's `holm`); a p below 0.05 without it can be chance among so many.\n",
+                tests = self.paired_tests
             );
             let _ = writeln!(s, "| first | second | runs | MG | G | OTG | MTG | all |");
             let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");

@@ -10,6 +10,9 @@
 //!   tests them with McNemar's exact test. Two recipes are compared run by run: their runs,
 //!   in training-seed order, are paired first with first, second with second; the runs one
 //!   recipe has beyond the other's are left out, so that no episode counts twice.
+//! - A table of many comparisons has some small p-values by chance: every cell also carries
+//!   its p-value adjusted by Holm's step-down method over all the table's tested cells
+//!   ([`holm`]), which bounds the chance of any false claim among them at the level read.
 
 use std::collections::{BTreeMap, HashMap};
 
@@ -85,6 +88,10 @@ pub struct PooledRow {
     pub average: Cell,
     /// Each run's own average (Table 1's), in the recipe's run order.
     pub run_averages: Vec<f64>,
+    /// By level, the lowest and the highest of the runs' own rates (None where no run has
+    /// episodes): the spread between training runs, which the pooled interval does not count.
+    #[serde(default)]
+    pub run_ranges: Vec<Option<[f64; 2]>>,
 }
 
 /// Pooled rows for the recipes with more than one run; `table1` has a row per policy.
@@ -101,18 +108,25 @@ pub fn pooled(recipes: &[Recipe], table1: &[Row]) -> Vec<PooledRow> {
                     Cell::new(s, n)
                 })
                 .collect();
+            let run_ranges = (0..LEVELS.len())
+                .map(|l| {
+                    let rates = rows.iter().filter(|t| t.levels[l].episodes > 0).map(|t| t.levels[l].rate);
+                    rates.fold(None, |r: Option<[f64; 2]>, x| Some(r.map_or([x, x], |[lo, hi]| [lo.min(x), hi.max(x)])))
+                })
+                .collect();
             PooledRow {
                 recipe: r.clone(),
                 average: Cell::average(&levels),
                 levels,
                 run_averages: rows.iter().map(|t| t.average.rate).collect(),
+                run_ranges,
             }
         })
         .collect()
 }
 
 /// Paired episodes of two policies (or of two recipes' runs).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct PairedCell {
     /// Episodes both ran.
     pub pairs: u64,
@@ -126,6 +140,20 @@ pub struct PairedCell {
     pub difference: f64,
     /// McNemar's exact two-sided p-value of `first_only` against `second_only`.
     pub p: f64,
+    /// `p` adjusted by Holm's method over every tested cell of the table ([`holm`]).
+    #[serde(default = "one")]
+    pub holm: f64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+impl Default for PairedCell {
+    /// No pairs: no difference, and p-values of 1.
+    fn default() -> Self {
+        Self { pairs: 0, both: 0, first_only: 0, second_only: 0, difference: 0.0, p: 1.0, holm: 1.0 }
+    }
 }
 
 impl PairedCell {
@@ -144,9 +172,11 @@ impl PairedCell {
             self.difference = (self.first_only as f64 - self.second_only as f64) / self.pairs as f64;
         }
         self.p = mcnemar_exact(self.first_only, self.second_only);
+        self.holm = self.p;
     }
 
-    /// `+21 (30:10, p 0.002)`: the difference in points, the discordant pairs, the p-value.
+    /// `+21 (30:10, p 0.002)`: the difference in points, the discordant pairs, the p-value,
+    /// and `*` after it where the Holm-adjusted p-value is below 0.05.
     pub fn text(&self) -> String {
         if self.pairs == 0 {
             return "-".into();
@@ -154,8 +184,29 @@ impl PairedCell {
         let p = if self.p < 0.001 { "< 0.001".to_string() } else { format!("{:.3}", self.p) };
         let points = (100.0 * self.difference).round();
         let points = if points == 0.0 { "0".to_string() } else { format!("{points:+.0}") };
-        format!("{points} ({}:{}, p {p})", self.first_only, self.second_only)
+        let mark = if self.holm < 0.05 { "*" } else { "" };
+        format!("{points} ({}:{}, p {p}{mark})", self.first_only, self.second_only)
     }
+}
+
+/// Holm's step-down adjustment over every cell of `rows` that has pairs (the level cells
+/// and the all-levels cell of each row: the table's tests): with the m p-values in
+/// ascending order, the k-th (from 0) becomes `min(1, (m - k) p)`, raised to the largest
+/// adjusted value before it. Returns m.
+pub fn holm(rows: &mut [PairedRow]) -> usize {
+    let mut cells: Vec<&mut PairedCell> = rows
+        .iter_mut()
+        .flat_map(|r| r.levels.iter_mut().chain(std::iter::once(&mut r.all)))
+        .filter(|c| c.pairs > 0)
+        .collect();
+    cells.sort_by(|a, b| a.p.total_cmp(&b.p));
+    let m = cells.len();
+    let mut floor = 0.0_f64;
+    for (k, c) in cells.into_iter().enumerate() {
+        floor = floor.max(((m - k) as f64 * c.p).min(1.0));
+        c.holm = floor;
+    }
+    m
 }
 
 /// One recipe against another.
@@ -307,6 +358,48 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(even.text(), "0 (3:4, p 1.000)", "no negative zero");
+        let strong = PairedCell { pairs: 100, first_only: 20, difference: 0.2, p: 0.0001, holm: 0.004, ..even };
+        assert_eq!(strong.text(), "+20 (20:4, p < 0.001*)", "significant after Holm's correction");
+    }
+
+    #[test]
+    fn holm_adjusts_every_tested_cell_step_down() {
+        let cell = |p: f64, pairs: u64| PairedCell { pairs, p, holm: p, ..Default::default() };
+        let recipe = Recipe { name: "g".into(), variant: "gen2act".into(), runs: vec!["g".into()] };
+        let mut rows = vec![
+            PairedRow {
+                first: recipe.clone(),
+                second: recipe.clone(),
+                runs: 1,
+                levels: vec![cell(0.01, 5), cell(0.04, 5), cell(1.0, 0), cell(1.0, 0)],
+                all: cell(0.03, 10),
+            },
+            PairedRow {
+                first: recipe.clone(),
+                second: recipe,
+                runs: 1,
+                levels: vec![cell(0.005, 5), cell(1.0, 0), cell(1.0, 0), cell(0.5, 5)],
+                all: cell(0.2, 10),
+            },
+        ];
+        // Six tested cells (the ones with pairs), in order 0.005, 0.01, 0.03, 0.04, 0.2, 0.5:
+        // 6 * 0.005 = 0.03; 5 * 0.01 = 0.05; 4 * 0.03 = 0.12; 3 * 0.04 = 0.12; 2 * 0.2 = 0.4;
+        // 1 * 0.5 = 0.5.
+        assert_eq!(holm(&mut rows), 6);
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        assert!(close(rows[1].levels[0].holm, 0.03));
+        assert!(close(rows[0].levels[0].holm, 0.05));
+        assert!(close(rows[0].all.holm, 0.12));
+        assert!(close(rows[0].levels[1].holm, 0.12), "raised to the adjusted value before it");
+        assert!(close(rows[1].all.holm, 0.4));
+        assert!(close(rows[1].levels[3].holm, 0.5));
+        assert!(close(rows[0].levels[2].holm, 1.0), "untested cells are left alone");
+        // Never below the raw p-value, and a lone test is not adjusted.
+        let mut one = vec![rows[0].clone()];
+        one[0].levels = vec![cell(0.02, 3), cell(1.0, 0), cell(1.0, 0), cell(1.0, 0)];
+        one[0].all = cell(0.02, 0);
+        assert_eq!(holm(&mut one), 1);
+        assert!(close(one[0].levels[0].holm, 0.02));
     }
 
     #[test]
@@ -332,5 +425,6 @@ mod tests {
         assert!((p.average.rate - 0.45).abs() < 1e-12, "mean of 20% and 70%");
         assert_eq!(p.run_averages.len(), 2);
         assert!((p.run_averages[0] - 0.4).abs() < 1e-12 && (p.run_averages[1] - 0.5).abs() < 1e-12);
+        assert_eq!(p.run_ranges, vec![None, Some([0.1, 0.3]), Some([0.5, 0.9]), None]);
     }
 }
