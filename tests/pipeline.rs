@@ -91,8 +91,13 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
         let holm = r["all"]["holm"].as_f64().expect("holm");
         assert!(holm >= p && holm <= 1.0, "Holm's adjustment never lowers a p-value: {r}");
     }
-    // Every row's all-levels cell has pairs, so the family has at least those tests.
-    assert!(report["paired_tests"].as_u64().expect("paired_tests") >= 9, "{report}");
+    // Holm's family: the cells with discordant pairs.
+    let tested = paired
+        .iter()
+        .flat_map(|r| r["levels"].as_array().expect("levels").iter().chain([&r["all"]]))
+        .filter(|c| c["first_only"].as_u64().unwrap_or(0) + c["second_only"].as_u64().unwrap_or(0) > 0)
+        .count();
+    assert_eq!(report["paired_tests"].as_u64(), Some(tested as u64), "{report}");
     assert!(md.contains("## Paired comparisons") && md.contains("McNemar"), "{md}");
     for p in report["policies"].as_array().expect("policies") {
         assert_eq!(p["checkpoint"].as_str().map(str::len), Some(64), "{p}");

@@ -27,6 +27,22 @@ pub struct ReportArgs {
     /// Print JSON instead of Markdown.
     #[arg(long)]
     json: bool,
+    /// Only this paired comparison, FIRST:SECOND by policy name (repeatable); Holm's
+    /// correction then counts only the chosen comparisons. Default: every Gen2Act policy
+    /// against every other.
+    #[arg(long, value_name = "FIRST:SECOND")]
+    compare: Vec<String>,
+}
+
+/// `--compare` values as (first, second) policy names.
+pub fn parse_compare(values: &[String]) -> anyhow::Result<Vec<(String, String)>> {
+    values
+        .iter()
+        .map(|v| match v.split_once(':') {
+            Some((a, b)) if !a.is_empty() && !b.is_empty() && !b.contains(':') => Ok((a.to_string(), b.to_string())),
+            _ => bail!("`--compare {v}`: expected two policy names as FIRST:SECOND, for example `gen2act:rt1`"),
+        })
+        .collect()
 }
 
 /// What a pipeline's evaluation produced: the eval shards with the wall time of the attempt
@@ -141,8 +157,10 @@ pub fn write(report: &Report, previews: &BTreeMap<String, Vec<u8>>, dir: &Path) 
 
 /// Runs `g2a report`.
 pub fn run(a: ReportArgs) -> anyhow::Result<()> {
+    let compare = parse_compare(&a.compare)?;
     let got = collect(&a.cluster, &a.pipeline)?;
-    let report = report_of(&a.pipeline, &got)?;
+    let mut report = report_of(&a.pipeline, &got)?;
+    report.compare(&compare).map_err(|e| anyhow::anyhow!(e))?;
     if let Some(dir) = &a.out {
         write(&report, &got.previews, dir)?;
     }

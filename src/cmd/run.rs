@@ -44,6 +44,10 @@ pub struct RunArgs {
     /// its cache and only what changed runs again.
     #[arg(long)]
     fresh: bool,
+    /// Only this paired comparison in the report, FIRST:SECOND by policy name (repeatable;
+    /// as `g2a report --compare`).
+    #[arg(long, value_name = "FIRST:SECOND")]
+    compare: Vec<String>,
 }
 
 /// How to start the embedded cluster's worker daemons.
@@ -193,12 +197,16 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     let mut spec = PipelineSpec::load(&a.file)?;
     resolve_quick(&mut spec, a.quick)?;
     super::cluster::check_stages(&spec, &a.file)?;
+    let compare = super::report::parse_compare(&a.compare)?;
     let cluster = LocalCluster::start(a.workers, &a.out, &a.http, a.fresh)?;
     let name = spec.name.clone();
     let report = cluster.run_pipeline(spec).and_then(|()| {
         let got = super::report::collect(&cluster.args, &name)?;
-        let r = super::report::report_of(&name, &got)?;
+        let mut r = super::report::report_of(&name, &got)?;
+        // A comparison the report cannot make still leaves the whole report written.
+        let narrowed = r.compare(&compare);
         super::report::write(&r, &got.previews, &a.out)?;
+        narrowed.map_err(|e| anyhow::anyhow!("{e}; {} has every comparison", a.out.join("report.md").display()))?;
         Ok(r)
     });
     cluster.stop();

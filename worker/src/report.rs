@@ -179,10 +179,14 @@ pub struct Report {
     /// Gen2Act against every other recipe on the episodes both ran.
     #[serde(default)]
     pub paired: Vec<PairedRow>,
-    /// The cells of `paired` that were tested (had pairs): the family Holm's correction
-    /// adjusts over.
+    /// The cells of `paired` that were tested (had discordant pairs): the family Holm's
+    /// correction adjusts over.
     #[serde(default)]
     pub paired_tests: usize,
+    /// The comparisons `paired` was narrowed to ([`Report::compare`]), as (first, second)
+    /// policy names; empty for every Gen2Act recipe against every other.
+    #[serde(default)]
+    pub compared: Vec<(String, String)>,
 }
 
 /// How many (level, task, seed) episodes every policy saw with the same generated video,
@@ -427,7 +431,43 @@ impl Report {
             pooled,
             paired,
             paired_tests,
+            compared: Vec::new(),
         })
+    }
+
+    /// Narrows the paired comparisons to `pairs` (policy names, any run of a recipe, either
+    /// order) and adjusts their p-values by Holm's method over these alone: the comparisons
+    /// chosen before looking are the family, not every pair the report could make. A pair
+    /// the report has no comparison of is refused with the ones it has.
+    pub fn compare(&mut self, pairs: &[(String, String)]) -> Result<(), String> {
+        if pairs.is_empty() {
+            return Ok(());
+        }
+        let has = |r: &paired::Recipe, name: &str| r.runs.iter().any(|p| p == name);
+        let mut kept = Vec::new();
+        for (a, b) in pairs {
+            let row = self
+                .paired
+                .iter()
+                .find(|r| (has(&r.first, a) && has(&r.second, b)) || (has(&r.first, b) && has(&r.second, a)));
+            match row {
+                Some(r) if !kept.contains(r) => kept.push(r.clone()),
+                Some(_) => {}
+                None => {
+                    let known: Vec<String> =
+                        self.paired.iter().map(|r| format!("{}:{}", r.first.name, r.second.name)).collect();
+                    return Err(format!(
+                        "no paired comparison of `{a}` and `{b}` in the report of `{}`: a comparison pairs a Gen2Act policy with another policy of its evaluation; the report has {}",
+                        self.pipeline,
+                        if known.is_empty() { "none".to_string() } else { known.join(", ") }
+                    ));
+                }
+            }
+        }
+        self.paired = kept;
+        self.paired_tests = paired::holm(&mut self.paired);
+        self.compared = pairs.to_vec();
+        Ok(())
     }
 
     /// The report as Markdown.
@@ -484,7 +524,12 @@ impl Report {
                     .zip(r.run_ranges.iter().chain(std::iter::repeat(&None)))
                     .map(|(c, range)| match range {
                         Some([lo, hi]) if c.episodes > 0 => {
-                            format!("{} runs {:.0}-{:.0}", c.text(), 100.0 * lo, 100.0 * hi)
+                            let (lo, hi) = (format!("{:.0}", 100.0 * lo), format!("{:.0}", 100.0 * hi));
+                            if lo == hi {
+                                format!("{} runs {lo}", c.text())
+                            } else {
+                                format!("{} runs {lo}-{hi}", c.text())
+                            }
                         }
                         _ => c.text(),
                     })
@@ -507,8 +552,13 @@ impl Report {
             let _ = writeln!(s, "\n## Paired comparisons\n");
             let _ = writeln!(
                 s,
-                "Over the episodes both policies ran (same scene, same generated video): the difference in success rate in points, the pairs only the first / only the second succeeded on, and McNemar's exact two-sided p. Recipes with several runs are paired run by run in seed order. `*`: still below 0.05 after Holm's correction over the table's {tests} tests (the JSON's `holm`); a p below 0.05 without it can be chance among so many.\n",
-                tests = self.paired_tests
+                "Over the episodes both policies ran (same scene, same generated video): the difference in success rate in points, the pairs only the first / only the second succeeded on, and McNemar's exact two-sided p. Recipes with several runs are paired run by run in seed order. `*`: still below 0.05 after Holm's correction over the table's {tests} tests (its cells with discordant pairs; the JSON's `holm`){chosen}; a p below 0.05 without it can be chance among so many.\n",
+                tests = self.paired_tests,
+                chosen = if self.compared.is_empty() {
+                    String::new()
+                } else {
+                    ", the comparisons chosen with `--compare`".to_string()
+                }
             );
             let _ = writeln!(s, "| first | second | runs | MG | G | OTG | MTG | all |");
             let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
@@ -819,6 +869,49 @@ mod tests {
         let counts: Vec<(u64, u64)> = r.table2[0].up_to.iter().map(|c| (c.successes, c.episodes)).collect();
         assert_eq!(counts, [(3, 4), (2, 4), (1, 4)]);
         assert!(r.markdown().contains("| policy | 1: a | 2: b | 3: c |"), "{}", r.markdown());
+    }
+
+    #[test]
+    fn compare_narrows_the_paired_table_and_its_family() {
+        use sim_workers::EndReason::{StepLimit, Success};
+        let info =
+            |name: &str, variant: &str| PolicyInfo { seed: Some(0), recipe: name.into(), ..policy(name, variant) };
+        let mut episodes = Vec::new();
+        // g wins 12 of 12 against r, and against c 6 to 6; the two others tie with each other.
+        for seed in 0..12 {
+            episodes.push(episode("g", "G", "push", seed, Success));
+            episodes.push(episode("r", "G", "push", seed, StepLimit));
+            episodes.push(episode("c", "G", "push", seed, if seed < 6 { StepLimit } else { Success }));
+        }
+        for seed in 0..6 {
+            episodes.push(episode("g", "OTG", "push", 100 + seed, StepLimit));
+            episodes.push(episode("c", "OTG", "push", 100 + seed, Success));
+        }
+        let shard = EvalShard {
+            version: crate::eval::EVAL_VERSION,
+            format: "gen2act.eval".into(),
+            generator: "sim@1".into(),
+            policies: vec![info("g", "gen2act"), info("r", "rt1"), info("c", "rt1-gc")],
+            episodes,
+            task_timing: Default::default(),
+        };
+        let all = Report::from_shards("p", &[shard], &[]).expect("report");
+        assert_eq!(all.paired.len(), 2);
+        // Tested: g:r at G and overall; g:c at G, OTG and overall (its MG and MTG cells have
+        // no episodes).
+        assert_eq!(all.paired_tests, 5);
+        let mut one = all.clone();
+        one.compare(&[("r".into(), "g".into())]).expect("either order");
+        assert_eq!(one.paired.len(), 1);
+        assert_eq!(one.paired[0].second.name, "r");
+        assert_eq!(one.paired_tests, 2, "the family is the chosen comparison's cells");
+        let g = one.paired[0].levels[1];
+        assert_eq!((g.first_only, g.second_only), (12, 0));
+        assert!((g.holm - 2.0 * g.p).abs() < 1e-15, "two tests: the smaller p doubled");
+        assert!(g.holm < all.paired[0].levels[1].holm, "a smaller family adjusts less");
+        assert!(one.markdown().contains("chosen with `--compare`"), "{}", one.markdown());
+        let err = all.clone().compare(&[("g".into(), "nobody".into())]).expect_err("unknown policy");
+        assert!(err.contains("`nobody`") && err.contains("g:r, g:c"), "{err}");
     }
 
     #[test]

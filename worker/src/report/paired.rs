@@ -189,15 +189,16 @@ impl PairedCell {
     }
 }
 
-/// Holm's step-down adjustment over every cell of `rows` that has pairs (the level cells
-/// and the all-levels cell of each row: the table's tests): with the m p-values in
-/// ascending order, the k-th (from 0) becomes `min(1, (m - k) p)`, raised to the largest
-/// adjusted value before it. Returns m.
+/// Holm's step-down adjustment over the table's tests: every cell of `rows` (the level
+/// cells and the all-levels cell of each row) with discordant pairs. A cell without any
+/// cannot show a difference (its p is 1 whatever the truth), so it is not counted. With the
+/// m p-values in ascending order, the k-th (from 0) becomes `min(1, (m - k) p)`, raised to
+/// the largest adjusted value before it. Returns m.
 pub fn holm(rows: &mut [PairedRow]) -> usize {
     let mut cells: Vec<&mut PairedCell> = rows
         .iter_mut()
         .flat_map(|r| r.levels.iter_mut().chain(std::iter::once(&mut r.all)))
-        .filter(|c| c.pairs > 0)
+        .filter(|c| c.first_only + c.second_only > 0)
         .collect();
     cells.sort_by(|a, b| a.p.total_cmp(&b.p));
     let m = cells.len();
@@ -364,7 +365,14 @@ mod tests {
 
     #[test]
     fn holm_adjusts_every_tested_cell_step_down() {
-        let cell = |p: f64, pairs: u64| PairedCell { pairs, p, holm: p, ..Default::default() };
+        // `discordant` pairs, all won by the first.
+        let cell = |p: f64, discordant: u64| PairedCell {
+            pairs: discordant + 5,
+            first_only: discordant,
+            p,
+            holm: p,
+            ..Default::default()
+        };
         let recipe = Recipe { name: "g".into(), variant: "gen2act".into(), runs: vec!["g".into()] };
         let mut rows = vec![
             PairedRow {
@@ -382,7 +390,7 @@ mod tests {
                 all: cell(0.2, 10),
             },
         ];
-        // Six tested cells (the ones with pairs), in order 0.005, 0.01, 0.03, 0.04, 0.2, 0.5:
+        // Six tested cells (the ones with discordant pairs), in order 0.005, 0.01, 0.03, 0.04, 0.2, 0.5:
         // 6 * 0.005 = 0.03; 5 * 0.01 = 0.05; 4 * 0.03 = 0.12; 3 * 0.04 = 0.12; 2 * 0.2 = 0.4;
         // 1 * 0.5 = 0.5.
         assert_eq!(holm(&mut rows), 6);
@@ -393,7 +401,7 @@ mod tests {
         assert!(close(rows[0].levels[1].holm, 0.12), "raised to the adjusted value before it");
         assert!(close(rows[1].all.holm, 0.4));
         assert!(close(rows[1].levels[3].holm, 0.5));
-        assert!(close(rows[0].levels[2].holm, 1.0), "untested cells are left alone");
+        assert!(close(rows[0].levels[2].holm, 1.0), "cells without discordant pairs are left alone");
         // Never below the raw p-value, and a lone test is not adjusted.
         let mut one = vec![rows[0].clone()];
         one[0].levels = vec![cell(0.02, 3), cell(1.0, 0), cell(1.0, 0), cell(1.0, 0)];
