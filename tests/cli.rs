@@ -59,11 +59,14 @@ fn bad_input_exits_non_zero_with_a_named_error_and_writes_nothing() {
     let dir = tempfile::tempdir().expect("tmp");
     let out = dir.path().join("none");
     let o_str = out.to_str().expect("utf8");
-    let cases: [(&[&str], &str); 4] = [
+    let cases: [(&[&str], &str); 6] = [
         (&["sim", "record", "--task", "juggle", "--out", o_str], "juggle"),
         (&["sim", "record", "--task", "pick_block", "--level", "XG", "--out", o_str], "XG"),
         (&["sim", "record", "--task", "pick_block", "--seeds", "9..3", "--out", o_str], "9..3"),
         (&["sim", "record", "--task", "wipe_spill", "--level", "train", "--out", o_str], "wipe_spill"),
+        // A malformed comparison is refused before the cluster starts (or is asked).
+        (&["run", "examples/noop.toml", "--compare", "gen2act", "--out", o_str], "FIRST:SECOND"),
+        (&["report", "p", "--compare", "gen2act:", "--out", o_str], "`--compare gen2act:`"),
     ];
     for (args, needle) in cases {
         let o = g2a(args);
