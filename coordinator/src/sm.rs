@@ -10,7 +10,7 @@
 //! the fleet by stride scheduling on their priorities; cancel, retry-failed and resubmission
 //! are idempotent.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 
 use protocol::msg::{Ack, Heartbeat, Lease, LeaseReply, Lineage, LogEvent, Outcome, Report, WorkerInfo};
 use protocol::{ArtifactId, Capability, PipelineSpec, TaskId, TaskKey};
@@ -271,6 +271,11 @@ pub struct Scheduler {
     leases: BTreeMap<String, BTreeSet<TaskId>>,
     /// Last reported progress and status line of leased tasks; ephemeral, like the workers.
     progress: BTreeMap<TaskId, (f64, String)>,
+    /// Where the lease scan of a stage (pipeline, revision, stage) starts: every task of a
+    /// lower shard is terminal, so none of them can be leased. Without it a lease walks past
+    /// all of a stage's finished tasks. Ephemeral (a missing entry is shard 0); retry-failed,
+    /// the one way a terminal task becomes runnable again, drops its pipeline's entries.
+    scan_from: HashMap<(String, u32, String), u32>,
     config: Config,
 }
 
@@ -290,6 +295,7 @@ impl Scheduler {
             workers: BTreeMap::new(),
             leases: BTreeMap::new(),
             progress: BTreeMap::new(),
+            scan_from: HashMap::new(),
             config,
         }
     }
@@ -310,7 +316,14 @@ impl Scheduler {
                 leases.entry(worker.clone()).or_default().insert(t.id.clone());
             }
         }
-        Scheduler { state, workers: BTreeMap::new(), leases, progress: BTreeMap::new(), config }
+        Scheduler {
+            state,
+            workers: BTreeMap::new(),
+            leases,
+            progress: BTreeMap::new(),
+            scan_from: HashMap::new(),
+            config,
+        }
     }
 
     /// The persisted state.
@@ -468,8 +481,19 @@ impl Scheduler {
     /// Tasks of revision `revision` of `pipeline`, stage `stage`, in shard order: a range of
     /// the task map (ids sort by pipeline, revision, stage, shard), not a scan.
     fn stage_iter<'a>(&'a self, pipeline: &str, revision: u32, stage: &str) -> impl Iterator<Item = &'a TaskRec> + 'a {
+        self.stage_range(pipeline, revision, stage, 0)
+    }
+
+    /// Tasks of a stage from shard `from` on, in shard order.
+    fn stage_range<'a>(
+        &'a self,
+        pipeline: &str,
+        revision: u32,
+        stage: &str,
+        from: u32,
+    ) -> impl Iterator<Item = &'a TaskRec> + 'a {
         let id = |shard| TaskId { pipeline: pipeline.to_string(), revision, stage: stage.to_string(), shard };
-        self.state.tasks.range(id(0)..=id(u32::MAX)).map(|(_, t)| t)
+        self.state.tasks.range(id(from)..=id(u32::MAX)).map(|(_, t)| t)
     }
 
     /// Tasks of revision `revision` of `pipeline`, stage `stage`.
@@ -565,17 +589,38 @@ impl Scheduler {
         if req.slots == 0 {
             return LeaseReply::NoWork;
         }
-        // The runnable task of each pipeline, in stage order then shard order.
+        // The runnable task of each pipeline, in stage order then shard order; each stage's
+        // scan starts past its leading terminal tasks, and moves that start on.
         let mut best: Option<(f64, String, TaskId)> = None;
+        let mut moved: Vec<((String, u32, String), u32)> = Vec::new();
         for (name, p) in &self.state.pipelines {
             let candidate = p.order.iter().find_map(|stage_name| {
                 let stage = p.spec.stage(stage_name)?;
                 if !stage.requires.iter().all(|c| caps.contains(c)) {
                     return None;
                 }
-                self.stage_iter(name, p.revision, stage_name)
-                    .find(|t| matches!(t.state, TaskState::Ready { not_before_ms } if not_before_ms <= now_ms))
-                    .map(|t| t.id.clone())
+                let at = (name.clone(), p.revision, stage_name.clone());
+                let from = self.scan_from.get(&at).copied().unwrap_or(0);
+                let (mut next, mut leading) = (from, true);
+                let found = self.stage_range(name, p.revision, stage_name, from).find(|t| {
+                    if leading && t.state.is_terminal() {
+                        next = t.id.shard.saturating_add(1);
+                    } else {
+                        leading = false;
+                    }
+                    matches!(t.state, TaskState::Ready { not_before_ms } if not_before_ms <= now_ms)
+                });
+                debug_assert_eq!(
+                    found.map(|t| &t.id),
+                    self.stage_iter(name, p.revision, stage_name)
+                        .find(|t| matches!(t.state, TaskState::Ready { not_before_ms } if not_before_ms <= now_ms))
+                        .map(|t| &t.id),
+                    "the scan's start skips only terminal tasks"
+                );
+                if next != from {
+                    moved.push((at, next));
+                }
+                found.map(|t| t.id.clone())
             });
             if let Some(id) = candidate
                 && best.as_ref().is_none_or(|b| p.pass < b.0)
@@ -583,6 +628,7 @@ impl Scheduler {
                 best = Some((p.pass, name.clone(), id));
             }
         }
+        self.scan_from.extend(moved);
         let Some((_, pname, id)) = best else { return LeaseReply::NoWork };
         let Some(p) = self.state.pipelines.get_mut(&pname) else { return LeaseReply::NoWork };
         p.pass += 1.0 / f64::from(p.spec.priority.max(1));
@@ -809,6 +855,7 @@ impl Scheduler {
             return Reply::Refused(format!("no pipeline named `{pipeline}`"));
         };
         let mut n = 0;
+        self.scan_from.retain(|(p, _, _), _| p != pipeline);
         for t in self.state.tasks.values_mut().filter(|t| t.id.pipeline == pipeline && t.id.revision == rev) {
             if matches!(t.state, TaskState::Failed { .. }) {
                 t.retries_used = 0;

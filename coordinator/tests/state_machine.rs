@@ -235,6 +235,7 @@ enum Op {
     Tick(u16),
     Restart,
     Resubmit(u8),
+    RetryFailed,
 }
 
 fn op() -> impl Strategy<Value = Op> {
@@ -249,6 +250,7 @@ fn op() -> impl Strategy<Value = Op> {
         2 => (0u16..3000).prop_map(Op::Tick),
         1 => Just(Op::Restart),
         1 => (0u8..2).prop_map(Op::Resubmit),
+        1 => Just(Op::RetryFailed),
     ]
 }
 
@@ -319,6 +321,9 @@ proptest! {
                     if v == 1 { sp.stages[1].params.insert("v".into(), toml::Value::Integer(i64::from(v))); }
                     s.handle(now, Event::Submit(sp));
                 }
+                // Failed tasks run again: the lease scan must find them below the shards it
+                // has already passed (the scheduler checks its scan against a full one).
+                Op::RetryFailed => { s.handle(now, Event::RetryFailed("p".into())); }
             }
             for t in s.state().tasks.values() {
                 let prev = attempts.insert(t.id.clone(), t.attempt).unwrap_or(0);
