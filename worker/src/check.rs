@@ -125,6 +125,13 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                             }
                         }
                     }
+                    for l in strings(stage, "preview_levels")? {
+                        if !levels.contains(&l) {
+                            return Err(format!(
+                                "stage `{name}`: `preview_levels` lists `{l}`, which is not among its levels {levels:?}"
+                            ));
+                        }
+                    }
                     if let Some(v) = stage.params.get("terminate") {
                         keeps_terminate(v.as_str().unwrap_or("(not a string)"))
                             .map_err(|e| format!("stage `{name}`: {e}"))?;
@@ -228,6 +235,13 @@ kind = "eval"
 inputs = ["policy"]
 [stages.params]
 terminate = "never"
+[[stages]]
+name = "shown"
+kind = "eval"
+inputs = ["policy"]
+[stages.params]
+levels = ["G"]
+preview_levels = ["MTG"]
 "#,
         );
         let problems = check_pipeline(&bad, &suite).join("\n");
@@ -238,5 +252,6 @@ terminate = "never"
         assert!(problems.contains("stage `chat`: `planner.url`"), "{problems}");
         assert!(problems.contains("stage `served`: `placement` is `gpu1`"), "{problems}");
         assert!(problems.contains("stage `diagnostic`: parameter `terminate` is `never`"), "{problems}");
+        assert!(problems.contains("stage `shown`: `preview_levels` lists `MTG`"), "{problems}");
     }
 }

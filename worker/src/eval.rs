@@ -9,7 +9,8 @@
 //! `generator = "zenoh:NAME"`), and runs every policy on that same scene and video (common
 //! random numbers: differences between policies are paired) at the control rate until it
 //! terminates, succeeds or reaches the step limit. Policies are loaded once per task and the
-//! renderer stays warm. Outputs: for the first `previews` episodes (default 1) of each
+//! renderer stays warm. Outputs: for the first `previews` episodes (default 1; of the
+//! levels `preview_levels` names, when it does) of each
 //! policy, an animated PNG of the generated video beside the rollout; last, `eval.json` (one
 //! record per policy and episode, naming its preview by artifact id).
 
@@ -536,6 +537,20 @@ pub fn side_by_side(video: &[sim_workers::Frame], robot: &[sim_workers::Frame]) 
 }
 
 /// [`side_by_side`] as an animated PNG.
+/// Which of a shard's episodes get a preview: its first `previews`, counting only episodes
+/// of `levels` when it names any (the stage's `preview_levels`).
+fn preview_slots(jobs: &[sim_workers::EpisodeJob], previews: usize, levels: &[String]) -> Vec<bool> {
+    let mut left = previews;
+    jobs.iter()
+        .map(|j| {
+            let eligible = levels.is_empty() || levels.iter().any(|l| *l == j.split.to_string());
+            let keep = eligible && left > 0;
+            left -= usize::from(keep);
+            keep
+        })
+        .collect()
+}
+
 fn preview(video: &[sim_workers::Frame], robot: &[sim_workers::Frame], path: &std::path::Path) -> Result<(), String> {
     let frames = side_by_side(video, robot);
     if frames.is_empty() {
@@ -574,6 +589,7 @@ impl Executor for Eval {
         let size =
             u32::try_from(ctx.param_u64("size", 128)?).map_err(|_| "parameter `size` is too large".to_string())?;
         let previews = ctx.param_u64("previews", 1)? as usize;
+        let preview_levels = ctx.param_strings("preview_levels").unwrap_or_default();
         let use_terminate = crate::check::keeps_terminate(ctx.param_str("terminate", "policy")?)?;
         let end = start.checked_add(episodes).ok_or("`seed_start` + `episodes` overflow")?;
         let mut all = Vec::new();
@@ -607,6 +623,7 @@ impl Executor for Eval {
         let mut records = Vec::new();
         let mut outputs = Vec::new();
         let total = mine.len() * policies.len();
+        let previewed = preview_slots(&mine, previews, &preview_levels);
         for (e, job) in mine.iter().enumerate() {
             let t = Instant::now();
             let spec = SceneSpec::sample(&self.suite, &job.task, job.split, job.seed).map_err(|e| e.to_string())?;
@@ -621,7 +638,7 @@ impl Executor for Eval {
             for (k, (info, policy)) in policies.iter().enumerate() {
                 let t = Instant::now();
                 let mut robot_frames = Vec::new();
-                let keep = (e < previews).then_some(&mut robot_frames);
+                let keep = previewed[e].then_some(&mut robot_frames);
                 let mut timing = RolloutTiming::default();
                 let mut actor =
                     placement.actor(info, policy, resized.for_policy(policy)?, &spec.instruction, &mut timing)?;
@@ -706,5 +723,24 @@ impl Executor for Eval {
         // The records last: the report and the dashboard find them as the last output.
         outputs.push(ctx.output("eval.json", &text)?);
         Ok(outputs)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use sim_workers::EpisodeJob;
+    use sim_workers::OperatorKind;
+    use sim_workers::Split;
+
+    #[test]
+    fn previews_are_the_first_episodes_of_the_chosen_levels() {
+        let level = |l: &str| Split::parse(l).expect("level");
+        let job =
+            |l: &str, seed| EpisodeJob { task: "t".into(), split: level(l), seed, operator: OperatorKind::Expert };
+        let jobs = [job("MG", 1), job("MTG", 1), job("G", 1), job("MTG", 2), job("MTG", 3)];
+        assert_eq!(super::preview_slots(&jobs, 2, &[]), [true, true, false, false, false], "the shard's first");
+        let mtg = ["MTG".to_string()];
+        assert_eq!(super::preview_slots(&jobs, 2, &mtg), [false, true, false, true, false]);
+        assert_eq!(super::preview_slots(&jobs, 0, &mtg), [false; 5], "previews = 0: none");
     }
 }
