@@ -9,10 +9,10 @@
 //! `generator = "zenoh:NAME"`), and runs every policy on that same scene and video (common
 //! random numbers: differences between policies are paired) at the control rate until it
 //! terminates, succeeds or reaches the step limit. Policies are loaded once per task and the
-//! renderer stays warm. Outputs: for the first `previews` episodes (default 1; of the
-//! levels `preview_levels` names, when it does) of each
-//! policy, an animated PNG of the generated video beside the rollout; last, `eval.json` (one
-//! record per policy and episode, naming its preview by artifact id).
+//! renderer stays warm. Outputs: for the first `previews` episodes (default 1; only those
+//! of the levels `preview_levels` names, when it does) of each policy, an animated PNG of
+//! the generated video beside the rollout; last, `eval.json` (one record per policy and
+//! episode, naming its preview by artifact id).
 
 use std::time::{Duration, Instant};
 
@@ -536,7 +536,6 @@ pub fn side_by_side(video: &[sim_workers::Frame], robot: &[sim_workers::Frame]) 
         .collect()
 }
 
-/// [`side_by_side`] as an animated PNG.
 /// Which of a shard's episodes get a preview: its first `previews`, counting only episodes
 /// of `levels` when it names any (the stage's `preview_levels`).
 fn preview_slots(jobs: &[sim_workers::EpisodeJob], previews: usize, levels: &[String]) -> Vec<bool> {
@@ -551,6 +550,7 @@ fn preview_slots(jobs: &[sim_workers::EpisodeJob], previews: usize, levels: &[St
         .collect()
 }
 
+/// [`side_by_side`] as an animated PNG.
 fn preview(video: &[sim_workers::Frame], robot: &[sim_workers::Frame], path: &std::path::Path) -> Result<(), String> {
     let frames = side_by_side(video, robot);
     if frames.is_empty() {
