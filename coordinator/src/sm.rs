@@ -19,7 +19,8 @@ use serde::{Deserialize, Serialize};
 /// Scheduler settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Config {
-    /// Executor code version: part of every task key.
+    /// Executor code version: part of every task key, with the stage's kind and that kind's
+    /// output version ([`protocol::spec::executor_version`]).
     pub code_version: String,
     /// First retry delay bound, milliseconds.
     pub backoff_base_ms: u64,
@@ -121,6 +122,11 @@ pub struct PipelineRec {
     pub pass: f64,
     /// Stage names in dependency order.
     pub order: Vec<String>,
+    /// The executor part of the task keys ([`protocol::spec::executor_version`]) of each
+    /// stage, in `spec.stages` order, when the revision was submitted. Empty in records
+    /// from before it was kept: those used `code_version/kind`.
+    #[serde(default)]
+    pub executors: Vec<String>,
 }
 
 /// Everything the scheduler persists.
@@ -427,8 +433,13 @@ impl Scheduler {
             Ok(o) => o,
             Err(e) => return Reply::Refused(e),
         };
+        let executors: Vec<String> =
+            spec.stages.iter().map(|s| protocol::spec::executor_version(&self.config.code_version, &s.kind)).collect();
+        // The same spec with an executor whose outputs changed (a kind's version bumped,
+        // another code version) is a new revision: that kind's tasks rerun, the rest come
+        // from the cache.
         let revision = match self.state.pipelines.get(&name) {
-            Some(p) if p.spec == spec => {
+            Some(p) if p.spec == spec && self.executors_of(p) == executors => {
                 return Reply::Submitted { pipeline: name, revision: p.revision, unchanged: true, cached: 0 };
             }
             Some(p) => p.revision + 1,
@@ -457,12 +468,20 @@ impl Scheduler {
                 );
             }
         }
-        self.state.pipelines.insert(name.clone(), PipelineRec { spec, revision, pass, order });
+        self.state.pipelines.insert(name.clone(), PipelineRec { spec, revision, pass, order, executors });
         ch.pipelines.insert(name.clone());
         let before: usize = self.count_cached(&name);
         self.advance(&name, now_ms, ch);
         let cached = self.count_cached(&name) - before;
         Reply::Submitted { pipeline: name, revision, unchanged: false, cached }
+    }
+
+    /// The executors a revision was submitted with (see [`PipelineRec::executors`]).
+    fn executors_of(&self, p: &PipelineRec) -> Vec<String> {
+        if !p.executors.is_empty() {
+            return p.executors.clone();
+        }
+        p.spec.stages.iter().map(|s| format!("{}/{}", self.config.code_version, s.kind)).collect()
     }
 
     fn count_cached(&self, pipeline: &str) -> usize {
@@ -538,7 +557,7 @@ impl Scheduler {
                         id.shard,
                         stage.shards,
                         &inputs,
-                        &format!("{}/{}", self.config.code_version, stage.kind),
+                        &protocol::spec::executor_version(&self.config.code_version, &stage.kind),
                     );
                     let cached = self.state.cache.get(&key).cloned();
                     let Some(t) = self.state.tasks.get_mut(&id) else { continue };

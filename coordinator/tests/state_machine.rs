@@ -184,6 +184,56 @@ fn resubmission_is_idempotent_and_served_from_the_cache() {
 }
 
 #[test]
+fn the_same_spec_with_a_changed_executor_is_a_new_revision_that_reruns_that_kind() {
+    // A record from before revisions kept their executors, of a spec with an `eval` stage
+    // (a kind past version 1) after an `echo` stage (version 1).
+    let text = r#"
+name = "p"
+[[stages]]
+name = "a"
+kind = "echo"
+shards = 2
+requires = ["test"]
+[[stages]]
+name = "e"
+kind = "eval"
+inputs = ["a"]
+requires = ["test"]
+"#;
+    let p = PipelineSpec::parse(text, "test").expect("spec");
+    let mut s = Scheduler::new(Config::default());
+    s.handle(0, Event::Submit(p.clone()));
+    let now = drain(&mut s, 0);
+    let (r, _) = s.handle(now, Event::Submit(p.clone()));
+    assert!(matches!(r, Reply::Submitted { unchanged: true, revision: 1, .. }), "{r:?}");
+    let mut old = s.state().clone();
+    for rec in old.pipelines.values_mut() {
+        rec.executors.clear();
+    }
+    // What an eval task's key was before `eval` had a version.
+    let legacy = format!("{}/eval", Config::default().code_version);
+    assert_ne!(protocol::spec::executor_version(&Config::default().code_version, "eval"), legacy);
+    for t in old.tasks.values_mut().filter(|t| t.id.stage == "e") {
+        let key = t.key.replace(protocol::TaskKey::new("old eval", 0, 1, &[], &legacy)).expect("keyed");
+        let outputs = old.cache.remove(&key).expect("cached under the current key");
+        old.cache.insert(t.key.clone().expect("keyed"), outputs);
+    }
+    let mut s = Scheduler::restore(Config::default(), old, now);
+    let (r, _) = s.handle(now, Event::Submit(p.clone()));
+    assert!(matches!(r, Reply::Submitted { unchanged: false, revision: 2, cached: 2, .. }), "echo cached: {r:?}");
+    let l = grant(&mut s, now + 1, "w").expect("the eval task reruns");
+    assert_eq!(l.task.stage, "e");
+    drain(&mut s, now + 1);
+    let (r, _) = s.handle(now + 2, Event::Submit(p.clone()));
+    assert!(matches!(r, Reply::Submitted { unchanged: true, revision: 2, .. }), "{r:?}");
+    // Another code version reruns every stage.
+    let mut s =
+        Scheduler::restore(Config { code_version: "9.9.9".into(), ..Config::default() }, s.state().clone(), now);
+    let (r, _) = s.handle(now + 3, Event::Submit(p));
+    assert!(matches!(r, Reply::Submitted { revision: 3, cached: 0, .. }), "{r:?}");
+}
+
+#[test]
 fn cancel_is_idempotent_and_unknown_pipelines_are_refused() {
     let mut s = Scheduler::new(Config::default());
     s.handle(0, Event::Submit(spec("p", 2, 0)));

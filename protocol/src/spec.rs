@@ -216,6 +216,29 @@ impl StageSpec {
     }
 }
 
+/// The executor kinds whose outputs changed for the same stage spec and inputs, with their
+/// output versions: part of every task key ([`executor_version`]), so that a bump reruns
+/// that kind's tasks and keeps every other kind's cached results. A kind not listed is at
+/// version 1. Bump a kind here when its outputs gain or change a field.
+pub const KIND_VERSIONS: &[(&str, u32)] = &[
+    // 2: episode records carry the grip centre's closest approach to the task's start point.
+    ("eval", 2),
+];
+
+/// The output version of an executor kind (see [`KIND_VERSIONS`]).
+pub fn kind_version(kind: &str) -> u32 {
+    KIND_VERSIONS.iter().find(|(k, _)| *k == kind).map_or(1, |(_, v)| *v)
+}
+
+/// The executor part of a task key: the code version, the kind and, past version 1, the
+/// kind's version (a kind at version 1 keeps the key it had before kinds had versions).
+pub fn executor_version(code_version: &str, kind: &str) -> String {
+    match kind_version(kind) {
+        1 => format!("{code_version}/{kind}"),
+        v => format!("{code_version}/{kind}/v{v}"),
+    }
+}
+
 fn line_col(text: &str, offset: usize) -> (usize, usize) {
     let before = &text[..offset.min(text.len())];
     let line = before.matches('\n').count() + 1;
@@ -226,6 +249,16 @@ fn line_col(text: &str, offset: usize) -> (usize, usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_kind_version_changes_that_kinds_key_part_alone() {
+        assert_eq!(executor_version("0.1.0", "train"), "0.1.0/train", "version 1 keeps the old key");
+        assert_eq!(kind_version("no-such-kind"), 1);
+        for (kind, v) in KIND_VERSIONS {
+            assert!(*v > 1, "list `{kind}` only once it is past version 1");
+            assert_eq!(executor_version("0.1.0", kind), format!("0.1.0/{kind}/v{v}"));
+        }
+    }
 
     const OK: &str = r#"
 name = "demo"
