@@ -99,6 +99,26 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
         .count();
     assert_eq!(report["paired_tests"].as_u64(), Some(tested as u64), "{report}");
     assert!(md.contains("## Paired comparisons") && md.contains("McNemar"), "{md}");
+    // Reaching: every episode measured its closest approach to the task's start point, so
+    // each recipe's reach cells count Table 1's episodes, and the reaching comparisons pair
+    // the same episodes as the success ones.
+    let reach = report["reach"].as_array().expect("reach");
+    assert_eq!(reach.len(), rows.len(), "one recipe per policy here: {reach:?}");
+    for (r, t1) in reach.iter().zip(rows) {
+        let n: Vec<u64> =
+            r["levels"].as_array().expect("levels").iter().filter_map(|c| c["reached"]["episodes"].as_u64()).collect();
+        let m: Vec<u64> =
+            t1["levels"].as_array().expect("levels").iter().filter_map(|c| c["episodes"].as_u64()).collect();
+        assert_eq!(n, m, "{r}");
+        for c in r["levels"].as_array().expect("levels") {
+            let median = c["median_cm"].as_f64().expect("a median where there are episodes");
+            assert!(median >= 0.0 && median < 100.0, "{c}");
+        }
+    }
+    let paired_reach = report["paired_reach"].as_array().expect("paired_reach");
+    assert_eq!(paired_reach.len(), paired.len(), "{paired_reach:?}");
+    assert!(paired_reach.iter().all(|r| r["all"]["pairs"] == 6), "{paired_reach:?}");
+    assert!(md.contains("## Reaching the task's start point"), "{md}");
     for p in report["policies"].as_array().expect("policies") {
         assert_eq!(p["checkpoint"].as_str().map(str::len), Some(64), "{p}");
         assert_eq!(p["recipe"].as_str().map(str::len), Some(64), "every policy records its recipe: {p}");

@@ -192,6 +192,10 @@ pub struct Env {
     pressed: bool,
     wiped: Vec<bool>,
     physics_steps: u64,
+    /// [`crate::operator::start_point`] as unstowing left the scene.
+    start_point: Option<[f64; 3]>,
+    /// Closest the grip centre has come to `start_point` since unstowing, metres.
+    closest: f64,
 }
 
 impl std::fmt::Debug for Env {
@@ -276,6 +280,8 @@ impl Env {
             pressed: false,
             wiped,
             physics_steps: 0,
+            start_point: None,
+            closest: f64::INFINITY,
         })
     }
 
@@ -346,7 +352,18 @@ impl Env {
         self.target_pos = pos;
         self.target_yaw = yaw;
         self.rest = self.spec.target.map(|i| self.data.xpos()[self.ids.objects[i]]);
+        self.start_point = crate::operator::start_point(self);
+        self.closest = f64::INFINITY;
+        self.track_progress();
         Ok(())
+    }
+
+    /// The closest the grip centre has come, since [`Env::unstow`], to the point where the
+    /// expert's (and the human hand's) motion starts ([`crate::operator::start_point`]),
+    /// metres; measured with the task's checks, several times a control step. None before
+    /// unstowing or when the task has no such point.
+    pub fn closest_approach(&self) -> Option<f64> {
+        self.start_point.map(|_| self.closest).filter(|d| d.is_finite())
     }
 
     /// Ends a chain step: opens the gripper, lifts the hand, brings the arm back to the
@@ -580,8 +597,14 @@ impl Env {
         self.data.ctrl_mut()[..5].copy_from_slice(&ctrl);
     }
 
-    /// Latches the button press and marks wiped spill cells.
+    /// Notes the grip centre's closest approach, latches the button press and marks wiped
+    /// spill cells.
     pub(crate) fn track_progress(&mut self) {
+        if let Some(p) = self.start_point {
+            let (ee, _) = self.ee_pose();
+            let d = ((ee[0] - p[0]).powi(2) + (ee[1] - p[1]).powi(2) + (ee[2] - p[2]).powi(2)).sqrt();
+            self.closest = self.closest.min(d);
+        }
         if -self.data.qpos()[self.ids.button_q] >= 0.008 {
             self.pressed = true;
         }

@@ -260,6 +260,16 @@ pub fn plan(env: &Env) -> Vec<Waypoint> {
     w
 }
 
+/// Where the task's motion starts: the second waypoint of [`plan`], the point every plan
+/// comes down to from above before its first contact (at the grasp for picks and wipes,
+/// behind the object for a push, at the handle for a pull, in front of the panel or door
+/// to close it, just above the button). The simulated human hand goes there too, so how
+/// close a rollout's gripper comes to it says whether the robot went where the video went,
+/// success or not. None when the plan is empty (the task's object is missing).
+pub fn start_point(env: &Env) -> Option<[f64; 3]> {
+    plan(env).get(1).map(|w| w.pos)
+}
+
 /// The scripted expert: follows its plan through the end-effector action space.
 #[derive(Debug, Default)]
 pub struct Expert {

@@ -5,13 +5,27 @@ mod common;
 use sim_workers::{EndReason, Env, Operator, OperatorKind, SceneSpec, Split};
 
 fn run(suite: &sim_workers::Suite, task: &str, split: Split, seed: u64, kind: OperatorKind) -> (EndReason, u32) {
+    let (reason, steps, _) = run_measured(suite, task, split, seed, kind);
+    (reason, steps)
+}
+
+/// How the episode ended, its steps, and the grip centre's closest approach to the task's
+/// start point.
+fn run_measured(
+    suite: &sim_workers::Suite,
+    task: &str,
+    split: Split,
+    seed: u64,
+    kind: OperatorKind,
+) -> (EndReason, u32, Option<f64>) {
     let mut env = Env::new(suite, SceneSpec::sample(suite, task, split, seed).expect("scene")).expect("env");
+    assert_eq!(env.closest_approach(), None, "no approach is measured before unstowing");
     env.unstow().expect("unstow");
     let mut op: Box<dyn Operator> = kind.build(seed);
     loop {
         let a = op.act(&env);
         if let Some(r) = env.step(&a).expect("step").done {
-            return (r, env.steps());
+            return (r, env.steps(), env.closest_approach());
         }
     }
 }
@@ -23,9 +37,14 @@ fn expert_solves_every_task_on_a_few_seeds() {
     for task in &suite.tasks {
         let split = common::split_of(&suite, &task.name);
         for seed in 100..103 {
-            let (reason, steps) = run(&suite, &task.name, split, seed, OperatorKind::Expert);
+            let (reason, steps, closest) = run_measured(&suite, &task.name, split, seed, OperatorKind::Expert);
             if reason != EndReason::Success {
                 failures.push(format!("{} seed {seed}: {reason:?} after {steps} steps", task.name));
+            }
+            // The expert passes through its own start point (within its waypoint tolerance).
+            match closest {
+                Some(d) if d <= 0.015 => {}
+                other => failures.push(format!("{} seed {seed}: closest approach {other:?} m", task.name)),
             }
         }
     }
@@ -68,9 +87,13 @@ fn an_idle_policy_hits_the_step_limit() {
     let mut env = common::env(&suite, "press_button", Split::Eval(sim_workers::Level::MTG), 3);
     env.unstow().expect("unstow");
     let idle = protocol::Action { delta: vec![0.0; 4], gripper_closed: false, terminate: false };
+    let before = env.closest_approach().expect("the button is a start point");
     let mut last = None;
     for _ in 0..env.max_steps() {
         last = env.step(&idle).expect("step").done;
     }
     assert_eq!(last, Some(EndReason::StepLimit));
+    // An arm that holds its ready pose gets no closer than it started, and that is far.
+    let after = env.closest_approach().expect("measured");
+    assert!((after - before).abs() < 0.005 && after > 0.05, "idle approach {before} -> {after} m");
 }

@@ -102,8 +102,16 @@ pub fn collect(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Collecte
         }
         let shard: EvalShard = serde_json::from_slice(&bytes)
             .with_context(|| format!("eval output {id} of {task} is not an eval record"))?;
-        if shard.format != EVAL_FORMAT || shard.version != EVAL_VERSION {
-            bail!("{task}: eval format {} v{} is not {EVAL_FORMAT} v{EVAL_VERSION}", shard.format, shard.version);
+        if shard.format != EVAL_FORMAT {
+            bail!("{task}: eval format {} is not {EVAL_FORMAT}", shard.format);
+        }
+        // Older records read as this version's with the fields they lack left empty; a newer
+        // one has fields this build would drop.
+        if !(1..=EVAL_VERSION).contains(&shard.version) {
+            bail!(
+                "{task}: eval records v{} are newer than this g2a reads (v1 to v{EVAL_VERSION}); report with the g2a that wrote them",
+                shard.version
+            );
         }
         let task_wall = match client_call(cluster, &Control::Logs { task: task.clone() })? {
             ControlReply::Logs(log) => {

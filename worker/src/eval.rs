@@ -32,8 +32,10 @@ use crate::sim::RENDERER;
 use crate::train::resize;
 use crate::{Executor, Output, TaskContext};
 
-/// Eval output format version.
-pub const EVAL_VERSION: u32 = 1;
+/// Eval output format version: the `eval` kind's version in the task keys
+/// ([`protocol::spec::KIND_VERSIONS`]), so that a change here reruns evaluations. 2: the
+/// records carry `closest_cm`.
+pub const EVAL_VERSION: u32 = 2;
 
 /// One policy's episode.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -78,6 +80,12 @@ pub struct EpisodeRecord {
     /// seed sees the same video.
     #[serde(default)]
     pub video_digest: String,
+    /// The closest the grip centre came to the point where the task's motion starts (where
+    /// the expert and the generated video's hand go first: `sim_workers::operator::start_point`),
+    /// centimetres; None for tasks without one and in records from before version 2.
+    /// Partial progress where success is rare: did the robot go where the video went?
+    #[serde(default)]
+    pub closest_cm: Option<f64>,
 }
 
 /// The digest of a video's frames (see [`EpisodeRecord::video_digest`]).
@@ -236,6 +244,9 @@ pub struct RolloutEnd {
     pub steps: u32,
     /// Why it ended.
     pub reason: EndReason,
+    /// The grip centre's closest approach to the task's start point, metres
+    /// ([`Env::closest_approach`]).
+    pub closest_m: Option<f64>,
 }
 
 /// Runs `actor` in a fresh environment of `spec` until the episode ends, observing at
@@ -290,7 +301,7 @@ pub fn rollout(
                 }
                 if let Some(reason) = outcome.done {
                     let success = outcome.success || reason == EndReason::Success;
-                    return Ok(RolloutEnd { success, steps: env.steps(), reason });
+                    return Ok(RolloutEnd { success, steps: env.steps(), reason, closest_m: env.closest_approach() });
                 }
             }
         }
@@ -658,7 +669,7 @@ impl Executor for Eval {
                     &mut timing,
                 )
                 .map_err(|err| format!("{} on {} seed {}: {err}", info.policy, job.task, job.seed))?;
-                let RolloutEnd { success, steps, reason } = end;
+                let RolloutEnd { success, steps, reason, closest_m } = end;
                 let wall_s = t.elapsed().as_secs_f64();
                 let preview_id = if robot_frames.is_empty() {
                     None
@@ -696,6 +707,7 @@ impl Executor for Eval {
                     preview: preview_id,
                     actions_digest: actions_digest(&taken),
                     video_digest: video_digest.clone(),
+                    closest_cm: closest_m.map(|m| m * 100.0),
                 });
                 let done = e * policies.len() + k + 1;
                 ctx.progress(
@@ -731,6 +743,11 @@ mod tests {
     use sim_workers::EpisodeJob;
     use sim_workers::OperatorKind;
     use sim_workers::Split;
+
+    #[test]
+    fn the_record_version_is_the_kinds_task_key_version() {
+        assert_eq!(protocol::spec::kind_version("eval"), super::EVAL_VERSION);
+    }
 
     #[test]
     fn previews_are_the_first_episodes_of_the_chosen_levels() {

@@ -12,6 +12,9 @@
 //! - Table 1 pooled over training runs (policies trained alike but for their seed), and
 //!   paired comparisons of Gen2Act against every other policy on the episodes both ran,
 //!   with McNemar's exact test (`paired`).
+//! - Reaching (`reach`): per recipe and level, the episodes whose gripper came within
+//!   [`REACH_CM`] of the point where the task's motion starts, and the median closest
+//!   approach; and the paired comparisons again with reaching as the outcome.
 //! - Episode previews: links to the animated previews the eval and chain tasks made.
 //! - Provenance: for every policy its checkpoint, configuration, steps, dataset and mixture,
 //!   and the video generator.
@@ -25,8 +28,10 @@ use crate::chain::ChainShard;
 use crate::eval::{EvalShard, PolicyInfo};
 
 mod paired;
+mod reach;
 
 pub use paired::{PairedCell, PairedRow, PooledRow, Recipe, holm, mcnemar_exact};
+pub use reach::{REACH_CM, ReachCell, ReachRow, ReachTaskRow};
 
 /// Levels in the paper's column order.
 pub const LEVELS: [&str; 4] = ["MG", "G", "OTG", "MTG"];
@@ -187,6 +192,20 @@ pub struct Report {
     /// policy names; empty for every Gen2Act recipe against every other.
     #[serde(default)]
     pub compared: Vec<(String, String)>,
+    /// Reaching the task's start point, per recipe (every recipe, its runs pooled).
+    #[serde(default)]
+    pub reach: Vec<ReachRow>,
+    /// `reach` by task, in level then task order.
+    #[serde(default)]
+    pub reach_by_task: Vec<ReachTaskRow>,
+    /// The comparisons of `paired` with reaching as the outcome, on the episodes that
+    /// measured it.
+    #[serde(default)]
+    pub paired_reach: Vec<PairedRow>,
+    /// The cells of `paired_reach` that were tested: a family of its own for Holm's method
+    /// (a secondary measure is not spent from the success comparisons' family).
+    #[serde(default)]
+    pub paired_reach_tests: usize,
 }
 
 /// How many (level, task, seed) episodes every policy saw with the same generated video,
@@ -317,8 +336,13 @@ impl Report {
         let table1: Vec<Row> = policies.iter().enumerate().map(row).collect();
         let recipes = paired::recipes(&policies);
         let pooled = paired::pooled(&recipes, &table1);
-        let mut paired = paired::comparisons(&recipes, shards.iter().flat_map(|s| &s.episodes));
+        let all_episodes = || shards.iter().flat_map(|s| &s.episodes);
+        let mut paired = paired::comparisons(&recipes, all_episodes(), |e| Some(e.success));
         let paired_tests = paired::holm(&mut paired);
+        let reach = reach::rows(&recipes, all_episodes());
+        let reach_by_task = reach::by_task(&recipes, all_episodes());
+        let mut paired_reach = paired::comparisons(&recipes, all_episodes(), reach::reached);
+        let paired_reach_tests = paired::holm(&mut paired_reach);
         let table3: Vec<Row> = table1.iter().filter(|r| r.variant == "gen2act").cloned().collect();
         let gen2act: Vec<&str> =
             policies.iter().filter(|p| p.variant == "gen2act").map(|p| p.policy.as_str()).collect();
@@ -432,6 +456,10 @@ impl Report {
             paired,
             paired_tests,
             compared: Vec::new(),
+            reach,
+            reach_by_task,
+            paired_reach,
+            paired_reach_tests,
         })
     }
 
@@ -444,28 +472,33 @@ impl Report {
             return Ok(());
         }
         let has = |r: &paired::Recipe, name: &str| r.runs.iter().any(|p| p == name);
-        let mut kept = Vec::new();
+        let pairs_with = |rows: &[PairedRow], a: &str, b: &str| -> Option<PairedRow> {
+            rows.iter()
+                .find(|r| (has(&r.first, a) && has(&r.second, b)) || (has(&r.first, b) && has(&r.second, a)))
+                .cloned()
+        };
+        let (mut kept, mut kept_reach) = (Vec::new(), Vec::new());
         for (a, b) in pairs {
-            let row = self
-                .paired
-                .iter()
-                .find(|r| (has(&r.first, a) && has(&r.second, b)) || (has(&r.first, b) && has(&r.second, a)));
-            match row {
-                Some(r) if !kept.contains(r) => kept.push(r.clone()),
-                Some(_) => {}
-                None => {
-                    let known: Vec<String> =
-                        self.paired.iter().map(|r| format!("{}:{}", r.first.name, r.second.name)).collect();
-                    return Err(format!(
-                        "no paired comparison of `{a}` and `{b}` in the report of `{}`: a comparison pairs a Gen2Act policy with another policy of its evaluation; the report has {}",
-                        self.pipeline,
-                        if known.is_empty() { "none".to_string() } else { known.join(", ") }
-                    ));
-                }
+            let Some(row) = pairs_with(&self.paired, a, b) else {
+                let known: Vec<String> =
+                    self.paired.iter().map(|r| format!("{}:{}", r.first.name, r.second.name)).collect();
+                return Err(format!(
+                    "no paired comparison of `{a}` and `{b}` in the report of `{}`: a comparison pairs a Gen2Act policy with another policy of its evaluation; the report has {}",
+                    self.pipeline,
+                    if known.is_empty() { "none".to_string() } else { known.join(", ") }
+                ));
+            };
+            if !kept.contains(&row) {
+                kept.push(row);
+            }
+            if let Some(row) = pairs_with(&self.paired_reach, a, b).filter(|r| !kept_reach.contains(r)) {
+                kept_reach.push(row);
             }
         }
         self.paired = kept;
         self.paired_tests = paired::holm(&mut self.paired);
+        self.paired_reach = kept_reach;
+        self.paired_reach_tests = paired::holm(&mut self.paired_reach);
         self.compared = pairs.to_vec();
         Ok(())
     }
@@ -560,22 +593,48 @@ impl Report {
                     ", the comparisons chosen with `--compare`".to_string()
                 }
             );
-            let _ = writeln!(s, "| first | second | runs | MG | G | OTG | MTG | all |");
-            let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
-            for r in &self.paired {
-                let cells: Vec<String> = r.levels.iter().map(PairedCell::text).collect();
+            paired_table(&mut s, &self.paired);
+        }
+        if !self.reach.is_empty() {
+            let _ = writeln!(s, "\n## Reaching the task's start point\n");
+            let _ = writeln!(
+                s,
+                "Episodes whose grip centre came within {REACH_CM} cm of where the task's motion starts (where the expert and the generated video's hand go first: the grasp, the handle, the button...), of the episodes that measured it, and the median closest approach; each recipe's runs pooled. Reaching is needed for success, not enough for it: where success is rare it says whether the policy went where the video went.\n"
+            );
+            let _ = writeln!(s, "| recipe (runs) | MG | G | OTG | MTG | all |");
+            let _ = writeln!(s, "|---|---|---|---|---|---|");
+            for r in &self.reach {
+                let cells: Vec<String> = r.levels.iter().map(ReachCell::text).collect();
+                let measured: Vec<&Cell> = r.levels.iter().map(|c| &c.reached).collect();
+                let (k, n) = measured.iter().fold((0, 0), |(k, n), c| (k + c.successes, n + c.episodes));
                 let _ = writeln!(
                     s,
-                    "| {} (`{}`) | {} (`{}`) | {} | {} | {} |",
-                    label(&r.first.variant),
-                    r.first.name,
-                    label(&r.second.variant),
-                    r.second.name,
-                    r.runs,
+                    "| {} (`{}`) | {} | {} |",
+                    label(&r.recipe.variant),
+                    r.recipe.runs.join("`, `"),
                     cells.join(" | "),
-                    r.all.text()
+                    if n == 0 { "-".to_string() } else { format!("{k}/{n}") }
                 );
             }
+        }
+        if !self.reach_by_task.is_empty() {
+            let _ = writeln!(s, "\n### Reaching by task\n");
+            let names: Vec<String> = self.reach.iter().map(|r| format!("`{}`", r.recipe.name)).collect();
+            let _ = writeln!(s, "| level | task | {} |", names.join(" | "));
+            let _ = writeln!(s, "|---|---|{}", "---|".repeat(names.len()));
+            for r in &self.reach_by_task {
+                let cells: Vec<String> = r.cells.iter().map(ReachCell::text).collect();
+                let _ = writeln!(s, "| {} | {} | {} |", r.level, r.task, cells.join(" | "));
+            }
+        }
+        if !self.paired_reach.is_empty() {
+            let _ = writeln!(s, "\n## Paired comparisons of reaching\n");
+            let _ = writeln!(
+                s,
+                "As the paired comparisons above, with reaching the start point as the outcome; `*`: below 0.05 after Holm's correction over this table's {} tests, a family of its own.\n",
+                self.paired_reach_tests
+            );
+            paired_table(&mut s, &self.paired_reach);
         }
         if !self.by_task.is_empty() {
             let _ = writeln!(s, "\n## Success by task\n");
@@ -680,8 +739,26 @@ impl Report {
     }
 }
 
-/// Table 2's rows: for every activity (in the order the chain shards planned them) and
-/// policy (in Table 1's order), success up to each step.
+/// The rows of a paired-comparison table, under its header.
+fn paired_table(s: &mut String, rows: &[PairedRow]) {
+    let _ = writeln!(s, "| first | second | runs | MG | G | OTG | MTG | all |");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
+    for r in rows {
+        let cells: Vec<String> = r.levels.iter().map(PairedCell::text).collect();
+        let _ = writeln!(
+            s,
+            "| {} (`{}`) | {} (`{}`) | {} | {} | {} |",
+            label(&r.first.variant),
+            r.first.name,
+            label(&r.second.variant),
+            r.second.name,
+            r.runs,
+            cells.join(" | "),
+            r.all.text()
+        );
+    }
+}
+
 /// Table 1 broken down by task: one row per (level, task) that has episodes.
 fn task_rows(policies: &[PolicyInfo], shards: &[EvalShard]) -> Vec<TaskRow> {
     let mut rows: BTreeMap<(usize, String), TaskRow> = BTreeMap::new();
@@ -701,6 +778,8 @@ fn task_rows(policies: &[PolicyInfo], shards: &[EvalShard]) -> Vec<TaskRow> {
     rows.into_values().collect()
 }
 
+/// Table 2's rows: for every activity (in the order the chain shards planned them) and
+/// policy (in Table 1's order), success up to each step.
 fn chain_rows(policies: &[PolicyInfo], chains: &[ChainShard]) -> Result<(Vec<ChainRow>, Vec<String>), String> {
     let mut activities: Vec<&crate::planner::PlannedActivity> = Vec::new();
     let mut planners: Vec<String> = Vec::new();
@@ -802,6 +881,7 @@ mod fixtures {
             preview: None,
             actions_digest: String::new(),
             video_digest: format!("v{seed}"),
+            closest_cm: None,
         }
     }
 }
@@ -878,10 +958,16 @@ mod tests {
             |name: &str, variant: &str| PolicyInfo { seed: Some(0), recipe: name.into(), ..policy(name, variant) };
         let mut episodes = Vec::new();
         // g wins 12 of 12 against r, and against c 6 to 6; the two others tie with each other.
+        // Reaching: measured at G alone; g reaches on every seed, r on none, c on the odd ones.
+        let near = |mut e: crate::eval::EpisodeRecord, cm: f64| {
+            e.closest_cm = Some(cm);
+            e
+        };
         for seed in 0..12 {
-            episodes.push(episode("g", "G", "push", seed, Success));
-            episodes.push(episode("r", "G", "push", seed, StepLimit));
-            episodes.push(episode("c", "G", "push", seed, if seed < 6 { StepLimit } else { Success }));
+            episodes.push(near(episode("g", "G", "push", seed, Success), 1.0));
+            episodes.push(near(episode("r", "G", "push", seed, StepLimit), 20.0));
+            let c = episode("c", "G", "push", seed, if seed < 6 { StepLimit } else { Success });
+            episodes.push(near(c, if seed % 2 == 1 { 2.0 } else { 9.0 }));
         }
         for seed in 0..6 {
             episodes.push(episode("g", "OTG", "push", 100 + seed, StepLimit));
@@ -910,6 +996,14 @@ mod tests {
         assert!((g.holm - 2.0 * g.p).abs() < 1e-15, "two tests: the smaller p doubled");
         assert!(g.holm < all.paired[0].levels[1].holm, "a smaller family adjusts less");
         assert!(one.markdown().contains("chosen with `--compare`"), "{}", one.markdown());
+        // The reaching comparisons are narrowed alike, with a family of their own.
+        assert_eq!((all.paired_reach.len(), all.paired_reach_tests), (2, 4), "G and overall, twice");
+        assert_eq!(one.paired_reach.len(), 1);
+        assert_eq!(one.paired_reach[0].second.name, "r");
+        let reach = one.paired_reach[0].levels[1];
+        assert_eq!((reach.first_only, reach.second_only, one.paired_reach_tests), (12, 0, 2));
+        let c = &all.reach.iter().find(|r| r.recipe.name == "c").expect("c's row").levels[1];
+        assert_eq!((c.reached.successes, c.reached.episodes, c.median_cm), (6, 12, Some(5.5)));
         let err = all.clone().compare(&[("g".into(), "nobody".into())]).expect_err("unknown policy");
         assert!(err.contains("`nobody`") && err.contains("g:r, g:c"), "{err}");
     }

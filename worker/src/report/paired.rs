@@ -226,13 +226,19 @@ pub struct PairedRow {
 }
 
 /// Every Gen2Act recipe against every other recipe (two Gen2Act recipes once, in `recipes`
-/// order), on the episodes of `episodes`.
-pub fn comparisons<'a>(recipes: &[Recipe], episodes: impl Iterator<Item = &'a EpisodeRecord>) -> Vec<PairedRow> {
-    let mut outcome: HashMap<(&str, &str, &str, u64), bool> = HashMap::new();
-    let mut by_policy: BTreeMap<&str, Vec<&EpisodeRecord>> = BTreeMap::new();
+/// order), on the episodes of `episodes`, by `outcome` (success, say); an episode whose
+/// outcome is None is not paired.
+pub fn comparisons<'a>(
+    recipes: &[Recipe],
+    episodes: impl Iterator<Item = &'a EpisodeRecord>,
+    outcome: fn(&EpisodeRecord) -> Option<bool>,
+) -> Vec<PairedRow> {
+    let mut outcomes: HashMap<(&str, &str, &str, u64), bool> = HashMap::new();
+    let mut by_policy: BTreeMap<&str, Vec<(&EpisodeRecord, bool)>> = BTreeMap::new();
     for e in episodes {
-        outcome.insert((&e.policy, &e.level, &e.task, e.seed), e.success);
-        by_policy.entry(&e.policy).or_default().push(e);
+        let Some(o) = outcome(e) else { continue };
+        outcomes.insert((&e.policy, &e.level, &e.task, e.seed), o);
+        by_policy.entry(&e.policy).or_default().push((e, o));
     }
     let mut rows = Vec::new();
     for (i, first) in recipes.iter().enumerate().filter(|(_, r)| r.variant == "gen2act") {
@@ -244,14 +250,14 @@ pub fn comparisons<'a>(recipes: &[Recipe], episodes: impl Iterator<Item = &'a Ep
             let mut levels = vec![PairedCell::default(); LEVELS.len()];
             let mut all = PairedCell::default();
             for (a, b) in first.runs.iter().zip(&second.runs) {
-                for e in by_policy.get(a.as_str()).into_iter().flatten() {
-                    let Some(&other) = outcome.get(&(b.as_str(), e.level.as_str(), e.task.as_str(), e.seed)) else {
+                for &(e, mine) in by_policy.get(a.as_str()).into_iter().flatten() {
+                    let Some(&other) = outcomes.get(&(b.as_str(), e.level.as_str(), e.task.as_str(), e.seed)) else {
                         continue;
                     };
                     if let Some(l) = LEVELS.iter().position(|l| *l == e.level) {
-                        levels[l].add(e.success, other);
+                        levels[l].add(mine, other);
                     }
-                    all.add(e.success, other);
+                    all.add(mine, other);
                 }
             }
             levels.iter_mut().for_each(PairedCell::finish);
@@ -335,7 +341,7 @@ mod tests {
             ("g1", "G", 2, true),
         ];
         let episodes: Vec<EpisodeRecord> = outcomes.iter().map(|&(p, l, s, ok)| episode(p, l, s, ok)).collect();
-        let rows = comparisons(&recipes, episodes.iter());
+        let rows = comparisons(&recipes, episodes.iter(), |e| Some(e.success));
         assert_eq!(rows.len(), 1, "one Gen2Act recipe, one other");
         let row = &rows[0];
         assert_eq!((row.first.name.as_str(), row.second.name.as_str(), row.runs), ("g0", "r", 1));
