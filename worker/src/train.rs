@@ -122,7 +122,8 @@ pub fn load_set(
 }
 
 /// The training settings of a stage: a named configuration (or a file), with any of
-/// `steps`, `batch`, `checkpoint_every`, `seed`, `lr`, `label_sigma` overridden by stage parameters.
+/// `steps`, `batch`, `checkpoint_every`, `seed`, `lr`, `label_sigma`, `track_weight` overridden by
+/// stage parameters.
 pub fn stage_config(ctx: &TaskContext) -> Result<TrainerConfig, String> {
     let mut cfg = TrainerConfig::named_or_file(ctx.param_str("config", "tiny")?).map_err(|e| e.to_string())?;
     // Each getter returns the configuration's value when the stage does not set the parameter.
@@ -133,6 +134,7 @@ pub fn stage_config(ctx: &TaskContext) -> Result<TrainerConfig, String> {
     t.seed = ctx.param_u64("seed", t.seed)?;
     t.lr = ctx.param_f64("lr", t.lr)?;
     t.label_sigma = ctx.param_f64("label_sigma", t.label_sigma)?;
+    t.track_weight = ctx.param_f64("track_weight", t.track_weight)?;
     cfg.validate().map_err(|e| format!("stage `{}`: {e}", ctx.lease.stage.name))?;
     Ok(cfg)
 }
