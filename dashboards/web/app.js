@@ -202,7 +202,7 @@ async function renderSuccess() {
       if (have.has(e.preview)) continue;
       box.append(el("figure", { class: "episode" },
         el("img", { src: `/api/image/${e.preview}`, "data-id": e.preview, alt: `${e.policy} ${e.level} ${e.task}` }),
-        el("figcaption", {}, `${e.policy} · ${e.level} · ${e.task} seed ${e.seed}: ${e.success ? "success" : `failure (${e.reason})`}, ${e.steps} steps, video ${e.plausibility}`)));
+        el("figcaption", {}, `${e.policy} · ${e.level} · ${e.task} seed ${e.seed}: ${e.success ? "success" : `failure (${e.reason})`}, ${e.steps} steps, video ${e.plausibility}${e.closest_cm == null ? "" : `, closest approach ${e.closest_cm.toFixed(1)} cm`}`)));
     }
   }
   document.getElementById("success").replaceChildren(table,

@@ -185,7 +185,17 @@ mod tests {
     #[test]
     fn the_shipped_pipelines_pass_and_bad_parameters_are_named() {
         let suite = Suite::builtin().expect("suite");
-        for file in ["tabletop.toml", "pairs.toml", "train.toml", "one_task.toml", "bench_eval.toml"] {
+        let files = [
+            "tabletop.toml",
+            "pairs.toml",
+            "train.toml",
+            "one_task.toml",
+            "bench_eval.toml",
+            "two_tasks.toml",
+            "unseen_objects.toml",
+            "unseen_motions.toml",
+        ];
+        for file in files {
             let text =
                 std::fs::read_to_string(format!("{}/../examples/{file}", env!("CARGO_MANIFEST_DIR"))).expect(file);
             let problems = check_pipeline(&spec(&text), &suite);
