@@ -112,7 +112,7 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
         assert_eq!(n, m, "{r}");
         for c in r["levels"].as_array().expect("levels") {
             let median = c["median_cm"].as_f64().expect("a median where there are episodes");
-            assert!(median >= 0.0 && median < 100.0, "{c}");
+            assert!((0.0..100.0).contains(&median), "{c}");
         }
     }
     let paired_reach = report["paired_reach"].as_array().expect("paired_reach");
