@@ -599,7 +599,7 @@ impl Report {
             let _ = writeln!(s, "\n## Reaching the task's start point\n");
             let _ = writeln!(
                 s,
-                "Episodes whose grip centre came within {REACH_CM} cm of where the task's motion starts (where the expert and the generated video's hand go first: the grasp, the handle, the button...), of the episodes that measured it, and the median closest approach; each recipe's runs pooled. Reaching is needed for success, not enough for it: where success is rare it says whether the policy went where the video went.\n"
+                "Episodes whose grip centre came within {REACH_CM} cm of where the task's motion starts (where the expert and the generated video's hand go first: the grasp, the handle, the button...), of the episodes that measured it, and the median closest approach; each recipe's runs pooled. Reaching is not success, and some tasks succeed without it (a drawer pushed shut from elsewhere on its panel); where success is rare it says whether the policy went where the video went.\n"
             );
             let _ = writeln!(s, "| recipe (runs) | MG | G | OTG | MTG | all |");
             let _ = writeln!(s, "|---|---|---|---|---|---|");

@@ -5,7 +5,8 @@
 //! policy that went to the right fixture and fumbled from one that went elsewhere. The start
 //! point is where the expert and the generated video's hand go first, so an episode that
 //! came within [`REACH_CM`] of it went where the video went. It is a secondary measure:
-//! reaching is needed for success, not enough for it.
+//! reaching is not enough for success, and a task that can be done from elsewhere (a drawer
+//! pushed shut away from the expert's start point) succeeds without it.
 
 use std::collections::BTreeMap;
 
