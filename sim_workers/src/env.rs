@@ -602,8 +602,7 @@ impl Env {
     pub(crate) fn track_progress(&mut self) {
         if let Some(p) = self.start_point {
             let (ee, _) = self.ee_pose();
-            let d = ((ee[0] - p[0]).powi(2) + (ee[1] - p[1]).powi(2) + (ee[2] - p[2]).powi(2)).sqrt();
-            self.closest = self.closest.min(d);
+            self.closest = self.closest.min(crate::operator::dist(&ee, &p));
         }
         if -self.data.qpos()[self.ids.button_q] >= 0.008 {
             self.pressed = true;

@@ -605,8 +605,8 @@ impl Report {
             let _ = writeln!(s, "|---|---|---|---|---|---|");
             for r in &self.reach {
                 let cells: Vec<String> = r.levels.iter().map(ReachCell::text).collect();
-                let measured: Vec<&Cell> = r.levels.iter().map(|c| &c.reached).collect();
-                let (k, n) = measured.iter().fold((0, 0), |(k, n), c| (k + c.successes, n + c.episodes));
+                let (k, n) =
+                    r.levels.iter().fold((0, 0), |(k, n), c| (k + c.reached.successes, n + c.reached.episodes));
                 let _ = writeln!(
                     s,
                     "| {} (`{}`) | {} | {} |",
