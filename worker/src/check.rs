@@ -185,21 +185,19 @@ mod tests {
     #[test]
     fn the_shipped_pipelines_pass_and_bad_parameters_are_named() {
         let suite = Suite::builtin().expect("suite");
-        let files = [
-            "tabletop.toml",
-            "pairs.toml",
-            "train.toml",
-            "one_task.toml",
-            "bench_eval.toml",
-            "two_tasks.toml",
-            "unseen_objects.toml",
-            "unseen_motions.toml",
-        ];
-        for file in files {
-            let text =
-                std::fs::read_to_string(format!("{}/../examples/{file}", env!("CARGO_MANIFEST_DIR"))).expect(file);
+        // Every pipeline the project ships, so that a new example is checked without being listed.
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
+        let mut files: Vec<std::path::PathBuf> = std::fs::read_dir(&dir)
+            .expect("examples")
+            .map(|e| e.expect("entry").path())
+            .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+            .collect();
+        files.sort();
+        assert!(files.iter().any(|p| p.ends_with("tabletop.toml")), "the examples are in {}", dir.display());
+        for file in &files {
+            let text = std::fs::read_to_string(file).expect("example");
             let problems = check_pipeline(&spec(&text), &suite);
-            assert!(problems.is_empty(), "{file}: {problems:?}");
+            assert!(problems.is_empty(), "{}: {problems:?}", file.display());
         }
         let bad = spec(
             r#"
