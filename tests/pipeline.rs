@@ -63,6 +63,15 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
         let done: Vec<u64> = cells.iter().filter_map(|c| c["successes"].as_u64()).collect();
         assert!(done.windows(2).all(|w| w[0] >= w[1]), "success up to a step never grows: {r}");
         assert!(cells.iter().all(|c| c["episodes"] == 1), "{r}");
+        // Each step attempted measured how close the arm came to its start point: the first
+        // always, a later one where the steps before it succeeded.
+        let reached = r["reached"].as_array().expect("reached");
+        assert_eq!(reached.len(), steps.len(), "{r}");
+        for (i, c) in reached.iter().enumerate() {
+            let attempted = i == 0 || done[i - 1] == 1;
+            assert_eq!(c["reached"]["episodes"], u64::from(attempted), "step {i}: {r}");
+            assert_eq!(c["median_cm"].is_f64(), attempted, "step {i}: {r}");
+        }
     }
     // Previews: written beside the report and linked from it.
     let previews = report["previews"].as_array().expect("previews");
@@ -125,4 +134,36 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
         assert_eq!(p["seed"], 0, "{p}");
         assert!(md.contains(&p["checkpoint"].as_str().expect("id")[..12]), "the report names checkpoint {p}");
     }
+    // The cluster has stopped: its artifacts can be read from the store it leaves behind.
+    let store = out.path().join("store");
+    let id = report["policies"][0]["checkpoint"].as_str().expect("checkpoint");
+    let file = out.path().join("checkpoint.bin");
+    let cat = |args: &[&str]| Command::new(env!("CARGO_BIN_EXE_g2a")).args(args).output().expect("g2a artifacts cat");
+    let o = cat(&[
+        "artifacts",
+        "cat",
+        id,
+        "--store",
+        store.to_str().expect("utf-8"),
+        "--out",
+        file.to_str().expect("utf-8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let bytes = std::fs::read(&file).expect("the artifact's file");
+    assert_eq!(protocol::ArtifactId::of(&bytes).as_str(), id, "the bytes are the artifact's");
+    let o = cat(&["artifacts", "cat", id, "--store", store.to_str().expect("utf-8")]);
+    assert!(o.status.success() && o.stdout == bytes, "standard output gets the same bytes");
+    let o = cat(&["artifacts", "ls", "--store", store.to_str().expect("utf-8"), "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let listed: serde_json::Value = serde_json::from_slice(&o.stdout).expect("ls JSON");
+    let entry = listed.as_array().expect("list").iter().find(|a| a["id"] == id).expect("the checkpoint is listed");
+    assert_eq!(entry["size_bytes"].as_u64(), Some(bytes.len() as u64), "{entry}");
+    assert_eq!(entry["producer"]["pipeline"], "tabletop", "the task that made it: {entry}");
+    let missing = "0".repeat(64);
+    let o = cat(&["artifacts", "cat", &missing, "--store", store.to_str().expect("utf-8")]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("is not in the store"), "{o:?}");
+    let o = cat(&["artifacts", "cat", id, "--store", out.path().to_str().expect("utf-8")]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("is not a coordinator store"), "{err}");
+    assert!(!out.path().join("db").exists(), "a folder that is not a store is left as it was");
 }

@@ -298,17 +298,9 @@ impl Shared {
     }
 
     fn artifacts(&self) -> ControlReply {
-        let list = match self.blobs.list() {
-            Ok(l) => l,
-            Err(e) => return ControlReply::Refused(e.to_string()),
-        };
         let Ok(core) = self.core.lock() else { return poisoned() };
-        let mut out = Vec::with_capacity(list.len());
-        for (id, size_bytes) in list {
-            let producer = core.store.lineage(&id).ok().flatten().map(|l| l.task);
-            out.push(ArtifactView { id, size_bytes, producer });
-        }
-        ControlReply::Artifacts(out)
+        artifact_views(&self.blobs, &core.store)
+            .map_or_else(|e| ControlReply::Refused(e.to_string()), ControlReply::Artifacts)
     }
 
     fn control(&self, payload: &[u8]) -> ControlReply {
@@ -505,6 +497,32 @@ fn poisoned() -> ControlReply {
     ControlReply::Refused("coordinator state is poisoned".into())
 }
 
+/// Opens a coordinator's store folder (`db`, the sled database; `blobs`, the uploaded
+/// artifacts): what [`Service::start`] serves, and what tools read while no coordinator runs.
+/// sled locks the database, so this fails while a coordinator has it open.
+pub fn open_store(dir: &std::path::Path) -> Result<(SledStore, Artifacts), ServiceError> {
+    let store = SledStore::open(&dir.join("db"))?;
+    let blobs = Artifacts::new(
+        BlobStore::open(&dir.join("blobs"))?,
+        store.tree(crate::blobs::SMALL_TREE)?,
+        store.path().to_path_buf(),
+    );
+    Ok((store, blobs))
+}
+
+/// Every stored artifact, sorted by id, with its size and the task that made it (none for
+/// uploads by hand): `g2a artifacts ls`, from the cluster or from a store folder.
+pub fn artifact_views(blobs: &Artifacts, store: &SledStore) -> Result<Vec<ArtifactView>, crate::blobs::BlobError> {
+    Ok(blobs
+        .list()?
+        .into_iter()
+        .map(|(id, size_bytes)| {
+            let producer = store.lineage(&id).ok().flatten().map(|l| l.task);
+            ArtifactView { id, size_bytes, producer }
+        })
+        .collect())
+}
+
 /// A running coordinator; dropping it stops nothing, call [`Service::close`].
 pub struct Service {
     session: zenoh::Session,
@@ -519,12 +537,7 @@ const THREADS_PER_ENDPOINT: usize = 4;
 impl Service {
     /// Opens the store, restarts the scheduler from it, and starts serving.
     pub fn start(cfg: ServiceConfig) -> Result<Self, ServiceError> {
-        let store = SledStore::open(&cfg.store.join("db"))?;
-        let blobs = Artifacts::new(
-            BlobStore::open(&cfg.store.join("blobs"))?,
-            store.tree(crate::blobs::SMALL_TREE)?,
-            store.path().to_path_buf(),
-        );
+        let (store, blobs) = open_store(&cfg.store)?;
         let sched = match store.load()? {
             Some(state) => Scheduler::restore(cfg.scheduler.clone(), state, now_ms()),
             None => Scheduler::new(cfg.scheduler.clone()),

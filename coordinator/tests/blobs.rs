@@ -67,6 +67,7 @@ fn small_artifacts_live_in_the_database_and_read_like_files() {
     };
     let small = b"a small output".to_vec();
     let id = ArtifactId::of(&small);
+    let file;
     {
         let db = sled::open(&db_path).expect("db");
         let a = artifacts(&db);
@@ -78,7 +79,7 @@ fn small_artifacts_live_in_the_database_and_read_like_files() {
         assert!(a.contains(&id));
         // An upload of the same bytes is answered at once.
         assert_eq!(a.put_chunk("u", &id, 0, small.len() as u64, &small).expect("chunk"), ChunkProgress::Stored);
-        let file = a.files().put(b"an uploaded file").expect("file");
+        file = a.files().put(b"an uploaded file").expect("file");
         assert_eq!(a.get(&id).expect("get"), small);
         assert_eq!(a.read_chunk(&id, 2, 5).expect("chunk"), (small.len() as u64, small[2..7].to_vec()));
         assert_eq!(a.read_chunk(&id, 100, 5).expect("past the end"), (small.len() as u64, Vec::new()));
@@ -91,10 +92,14 @@ fn small_artifacts_live_in_the_database_and_read_like_files() {
         assert_eq!(a.gc(&keep, std::time::Duration::from_secs(600)).expect("gc").removed, 0);
         db.flush().expect("flush");
     }
-    // Durable with the database's flush: a reopened store still has it.
-    let db = sled::open(&db_path).expect("reopen");
-    let a = artifacts(&db);
+    // Durable with the database's flush: a reopened store still has it, both parts, as the
+    // coordinator (and `g2a artifacts cat`) open the folder.
+    let (_store, a) = coordinator::service::open_store(dir.path()).expect("reopen");
     assert_eq!(a.get(&id).expect("after reopen"), small);
+    assert_eq!(a.get(&file).expect("the uploaded file"), b"an uploaded file");
+    // sled locks the database: a second opener (a tool beside a running coordinator) is
+    // refused, not given a second view of it.
+    assert!(coordinator::service::open_store(dir.path()).is_err(), "the database is locked while open");
     let r = a.gc(&BTreeSet::from([id.clone()]), std::time::Duration::ZERO).expect("gc");
     assert_eq!((r.removed, r.kept), (1, 1), "the unreferenced file goes, the kept small artifact stays");
     let r = a.gc(&BTreeSet::new(), std::time::Duration::ZERO).expect("gc");

@@ -223,6 +223,8 @@ impl StageSpec {
 pub const KIND_VERSIONS: &[(&str, u32)] = &[
     // 2: episode records carry the grip centre's closest approach to the task's start point.
     ("eval", 2),
+    // 2: chain step records carry the same closest approach, step by step.
+    ("chain", 2),
 ];
 
 /// The output version of an executor kind (see [`KIND_VERSIONS`]).

@@ -370,6 +370,10 @@ pub enum ArtifactsCommand {
     Ls {
         #[command(flatten)]
         cluster: ClusterArgs,
+        /// Read this store folder, which no coordinator is serving, instead of asking the
+        /// cluster (the coordinator's `--store`, or DIR/store after `g2a run --out DIR`).
+        #[arg(long)]
+        store: Option<PathBuf>,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -383,6 +387,19 @@ pub enum ArtifactsCommand {
         out: PathBuf,
         #[command(flatten)]
         cluster: ClusterArgs,
+    },
+    /// Write one artifact's bytes (checked against its id) from a store folder that no
+    /// coordinator is serving: the coordinator's `--store`, or DIR/store after `g2a run --out
+    /// DIR`. Reads the small outputs kept in the database as well as the blob files.
+    Cat {
+        /// Artifact id (64 hex digits).
+        id: String,
+        /// The store folder (holds `db` and `blobs`).
+        #[arg(long)]
+        store: PathBuf,
+        /// Output file; standard output when absent.
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Which task (and inputs) made an artifact.
     Lineage {
@@ -404,12 +421,63 @@ pub enum ArtifactsCommand {
     },
 }
 
+/// Writes `out` whole or not at all: `write` fills a `.part` file beside it, renamed over
+/// `out` once complete, so a failed or interrupted write never leaves a truncated file
+/// under the name asked for.
+fn write_whole(
+    out: &std::path::Path,
+    write: impl FnOnce(&std::path::Path) -> std::io::Result<()>,
+) -> anyhow::Result<()> {
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let part = out.with_extension("part");
+    write(&part).with_context(|| format!("writing {}", part.display()))?;
+    std::fs::rename(&part, out).with_context(|| format!("writing {}", out.display()))
+}
+
+/// A store folder that no coordinator is serving, opened to read.
+fn open_offline(store: &std::path::Path) -> anyhow::Result<(coordinator::SledStore, coordinator::blobs::Artifacts)> {
+    // Opening creates a database where there is none: refuse a folder that is not a store.
+    if !store.join("db").is_dir() {
+        bail!(
+            "{} is not a coordinator store (it has no `db` folder): pass the coordinator's `--store`, \
+             or DIR/store after `g2a run --out DIR`",
+            store.display()
+        );
+    }
+    coordinator::service::open_store(store).with_context(|| {
+        format!(
+            "opening the store {} (a coordinator serving it holds its lock: stop it, or ask the \
+             running cluster: `g2a artifacts ls` or `get` without --store)",
+            store.display()
+        )
+    })
+}
+
+/// One artifact's bytes from a store folder no coordinator is serving, checked against `id`.
+fn read_offline(store: &std::path::Path, id: &protocol::ArtifactId) -> anyhow::Result<Vec<u8>> {
+    let (_db, artifacts) = open_offline(store)?;
+    if !artifacts.contains(id) {
+        bail!("artifact {id} is not in the store {} (`g2a artifacts ls --store` lists them)", store.display());
+    }
+    Ok(artifacts.get(id)?)
+}
+
 /// Runs `g2a artifacts ...`.
 pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
     match cmd {
-        ArtifactsCommand::Ls { cluster, json } => {
-            let ControlReply::Artifacts(list) = client_call(&cluster, &Control::Artifacts)? else {
-                bail!("unexpected reply")
+        ArtifactsCommand::Ls { cluster, store, json } => {
+            let list = match store {
+                Some(dir) => {
+                    let (db, artifacts) = open_offline(&dir)?;
+                    coordinator::service::artifact_views(&artifacts, &db)?
+                }
+                None => match client_call(&cluster, &Control::Artifacts)? {
+                    ControlReply::Artifacts(list) => list,
+                    ControlReply::Refused(m) => bail!("{m}"),
+                    other => bail!("unexpected reply {other:?}"),
+                },
             };
             if json {
                 println!("{}", serde_json::to_string_pretty(&list)?);
@@ -453,14 +521,25 @@ pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
             let got = worker::transfer::download(&session, &cluster.cluster, &id, &cache);
             let _ = session.close().wait();
             let got = got.map_err(|e| anyhow::anyhow!(e).context(format!("at {}", cluster.connect.join(", "))))?;
-            if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-                std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-            }
             // The cache and the destination may be on different file systems: copy, then rename.
-            let part = out.with_extension("part");
-            std::fs::copy(&got.path, &part).with_context(|| format!("writing {}", part.display()))?;
-            std::fs::rename(&part, &out).with_context(|| format!("writing {}", out.display()))?;
+            write_whole(&out, |part| std::fs::copy(&got.path, part).map(drop))?;
             println!("wrote {} ({} bytes)", out.display(), got.bytes);
+            Ok(())
+        }
+        ArtifactsCommand::Cat { id, store, out } => {
+            let id = protocol::ArtifactId::try_from(id).map_err(|e| anyhow::anyhow!(e))?;
+            let bytes = read_offline(&store, &id)?;
+            match out {
+                Some(out) => {
+                    write_whole(&out, |part| std::fs::write(part, &bytes))?;
+                    eprintln!("wrote {} ({} bytes)", out.display(), bytes.len());
+                }
+                None => {
+                    use std::io::Write;
+                    let mut stdout = std::io::stdout().lock();
+                    stdout.write_all(&bytes).and_then(|()| stdout.flush()).context("writing to standard output")?;
+                }
+            }
             Ok(())
         }
         ArtifactsCommand::Gc { cluster, token } => expect_ok(client_call(&cluster, &Control::ArtifactGc { token })?),

@@ -90,9 +90,10 @@ pub fn collect(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Collecte
         if l.kind == "chain" {
             let shard: ChainShard = serde_json::from_slice(&bytes)
                 .with_context(|| format!("chain output {id} of {task} is not a chain record"))?;
-            if shard.format != CHAIN_FORMAT || shard.version != CHAIN_VERSION {
+            // As eval records: older versions read with the fields they lack left empty.
+            if shard.format != CHAIN_FORMAT || !(1..=CHAIN_VERSION).contains(&shard.version) {
                 bail!(
-                    "{task}: chain format {} v{} is not {CHAIN_FORMAT} v{CHAIN_VERSION}",
+                    "{task}: chain format {} v{} is not {CHAIN_FORMAT} v1 to v{CHAIN_VERSION} (a newer version: report with the g2a that wrote it)",
                     shard.format,
                     shard.version
                 );

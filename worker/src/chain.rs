@@ -25,8 +25,9 @@ use crate::eval::{
 use crate::planner::{ActivityRequest, PlannedActivity, Planner};
 use crate::{Executor, Output, TaskContext};
 
-/// Chain output format version.
-pub const CHAIN_VERSION: u32 = 1;
+/// Chain output format version: 2, step records carry `closest_cm` (see
+/// [`protocol::spec::KIND_VERSIONS`], which this must equal).
+pub const CHAIN_VERSION: u32 = 2;
 /// The `chain` format name.
 pub const CHAIN_FORMAT: &str = "gen2act.chain";
 
@@ -45,6 +46,10 @@ pub struct StepRecord {
     pub plausibility: Plausibility,
     /// Seconds of wall time (video generation included).
     pub wall_s: f64,
+    /// The closest the grip centre came to where the step's motion starts, cm (as an eval
+    /// episode's [`crate::eval::EpisodeRecord::closest_cm`]); None in records before version 2.
+    #[serde(default)]
+    pub closest_cm: Option<f64>,
 }
 
 /// One policy's run through one activity.
@@ -199,6 +204,7 @@ impl Executor for Chain {
                         reason: outcome.reason,
                         plausibility: video_ref.plausibility,
                         wall_s: t.elapsed().as_secs_f64(),
+                        closest_cm: outcome.closest_m.map(|m| m * 100.0),
                     });
                     let Some(next) = activity.steps.get(i + 1).filter(|_| outcome.success) else { break };
                     // The next step starts where this one left things, once the arm is out of
@@ -266,4 +272,12 @@ impl Executor for Chain {
 /// The generation seed of step `step` of an activity's episode `seed`.
 fn video_seed(activity: &str, step: usize, seed: u64) -> u64 {
     protocol::rng::fnv1a(format!("chain-gen/{activity}/{step}/{seed}").as_bytes())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_record_version_is_the_kinds_task_key_version() {
+        assert_eq!(protocol::spec::kind_version("chain"), super::CHAIN_VERSION);
+    }
 }

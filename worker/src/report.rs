@@ -233,6 +233,10 @@ pub struct ChainRow {
     pub variant: String,
     /// Success up to and including each step.
     pub up_to: Vec<Cell>,
+    /// Reaching each step's start point, of the episodes that attempted the step; empty
+    /// cells (no median) where the records predate the measure.
+    #[serde(default)]
+    pub reached: Vec<ReachCell>,
 }
 
 /// An episode's animated preview (the generated video beside the rollout).
@@ -656,18 +660,13 @@ impl Report {
         if !self.table2.is_empty() {
             let _ = writeln!(s, "\n## Table 2: long-horizon chains (success up to each step)\n");
             let _ = writeln!(s, "Plans: {}.", self.planners.join(", "));
-            let mut last = None;
-            for r in &self.table2 {
-                if last != Some((&r.activity, r.steps.len())) {
-                    let steps: Vec<String> =
-                        r.steps.iter().enumerate().map(|(i, t)| format!("{}: {t}", i + 1)).collect();
-                    let _ = writeln!(s, "\n`{}` ({})\n", r.activity, r.level);
-                    let _ = writeln!(s, "| policy | {} |", steps.join(" | "));
-                    let _ = writeln!(s, "|---|{}", "---|".repeat(r.steps.len()));
-                    last = Some((&r.activity, r.steps.len()));
-                }
-                let cells: Vec<String> = r.up_to.iter().map(Cell::text).collect();
-                let _ = writeln!(s, "| {} (`{}`) | {} |", label(&r.variant), r.policy, cells.join(" | "));
+            chain_tables(&mut s, &self.table2, |r| r.up_to.iter().map(Cell::text).collect());
+            if self.table2.iter().flat_map(|r| &r.reached).any(|c| c.median_cm.is_some()) {
+                let _ = writeln!(
+                    s,
+                    "\n### Chains: reaching each step's start point\n\nOf the episodes that attempted a step (every step before it succeeded), those whose grip centre came within {REACH_CM} cm of where the step's motion starts, and the median closest approach."
+                );
+                chain_tables(&mut s, &self.table2, |r| r.reached.iter().map(ReachCell::text).collect());
             }
         }
         let _ = writeln!(s, "\n## Failure analysis (Gen2Act policies)\n");
@@ -778,6 +777,22 @@ fn task_rows(policies: &[PolicyInfo], shards: &[EvalShard]) -> Vec<TaskRow> {
     rows.into_values().collect()
 }
 
+/// Table 2's layout, one table per activity (a row per policy, a column per step), with
+/// `cells` for each row's steps.
+fn chain_tables(s: &mut String, rows: &[ChainRow], cells: impl Fn(&ChainRow) -> Vec<String>) {
+    let mut last = None;
+    for r in rows {
+        if last != Some((&r.activity, r.steps.len())) {
+            let steps: Vec<String> = r.steps.iter().enumerate().map(|(i, t)| format!("{}: {t}", i + 1)).collect();
+            let _ = writeln!(s, "\n`{}` ({})\n", r.activity, r.level);
+            let _ = writeln!(s, "| policy | {} |", steps.join(" | "));
+            let _ = writeln!(s, "|---|{}", "---|".repeat(r.steps.len()));
+            last = Some((&r.activity, r.steps.len()));
+        }
+        let _ = writeln!(s, "| {} (`{}`) | {} |", label(&r.variant), r.policy, cells(r).join(" | "));
+    }
+}
+
 /// Table 2's rows: for every activity (in the order the chain shards planned them) and
 /// policy (in Table 1's order), success up to each step.
 fn chain_rows(policies: &[PolicyInfo], chains: &[ChainShard]) -> Result<(Vec<ChainRow>, Vec<String>), String> {
@@ -822,6 +837,7 @@ fn chain_rows(policies: &[PolicyInfo], chains: &[ChainShard]) -> Result<(Vec<Cha
                 policy: p.policy.clone(),
                 variant: p.variant.clone(),
                 up_to,
+                reached: reach::chain_steps(&runs, a.steps.len()),
             });
         }
     }
@@ -909,6 +925,8 @@ mod tests {
             reason: if success { sim_workers::EndReason::Success } else { sim_workers::EndReason::StepLimit },
             plausibility: sim_workers::Plausibility::Plausible,
             wall_s: 1.0,
+            // Here every success reached its start point and no failure did.
+            closest_cm: Some(if success { 1.0 } else { 10.0 }),
         }
     }
 
@@ -945,10 +963,31 @@ mod tests {
                 run(4, vec![step("a", true), step("b", true), step("c", false)]),
             ],
         };
-        let r = Report::from_shards("p", &[], &[shard]).expect("report");
+        let r = Report::from_shards("p", &[], std::slice::from_ref(&shard)).expect("report");
         let counts: Vec<(u64, u64)> = r.table2[0].up_to.iter().map(|c| (c.successes, c.episodes)).collect();
         assert_eq!(counts, [(3, 4), (2, 4), (1, 4)]);
         assert!(r.markdown().contains("| policy | 1: a | 2: b | 3: c |"), "{}", r.markdown());
+        // Reaching counts the episodes that attempted each step: all 4 tried a, the 3 that
+        // did a tried b, the 2 that did b tried c.
+        let reached: Vec<(u64, u64)> =
+            r.table2[0].reached.iter().map(|c| (c.reached.successes, c.reached.episodes)).collect();
+        assert_eq!(reached, [(3, 4), (2, 3), (1, 2)]);
+        assert_eq!(r.table2[0].reached[2].median_cm, Some(5.5), "the median of 1 and 10 cm");
+        assert!(r.markdown().contains("### Chains: reaching each step's start point"), "{}", r.markdown());
+        // Records from before the measure read with no reaching, and the section is left out.
+        let mut old = shard;
+        old.episodes.iter_mut().flat_map(|e| &mut e.steps).for_each(|s| s.closest_cm = None);
+        let md = Report::from_shards("p", &[], &[old]).expect("report").markdown();
+        assert!(md.contains("Table 2") && !md.contains("### Chains: reaching"), "{md}");
+        let legacy: super::ChainRow =
+            serde_json::from_value(serde_json::json!({ "activity": "tidy", "level": "MG", "steps": ["a"],
+                "policy": "g", "variant": "gen2act", "up_to": [] }))
+            .expect("a row without reaching");
+        assert!(legacy.reached.is_empty());
+        let step: crate::chain::StepRecord = serde_json::from_value(serde_json::json!({ "task": "a",
+            "success": true, "steps": 5, "reason": "success", "plausibility": "plausible", "wall_s": 1.0 }))
+        .expect("a version-1 step record");
+        assert_eq!(step.closest_cm, None);
     }
 
     #[test]

@@ -26,6 +26,12 @@ pub fn reached(e: &EpisodeRecord) -> Option<bool> {
     e.closest_cm.map(|d| d <= REACH_CM)
 }
 
+/// Reaching for each step of a chain: `i`'s cell counts the chain episodes that attempted
+/// step `i` (every earlier step succeeded) and measured their approach.
+pub fn chain_steps(runs: &[&crate::chain::ChainRecord], steps: usize) -> Vec<ReachCell> {
+    (0..steps).map(|i| ReachCell::new(runs.iter().filter_map(|r| r.steps.get(i)?.closest_cm).collect())).collect()
+}
+
 /// A recipe's episodes of one level that measured their approach.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct ReachCell {
