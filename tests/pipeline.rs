@@ -159,6 +159,11 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     let entry = listed.as_array().expect("list").iter().find(|a| a["id"] == id).expect("the checkpoint is listed");
     assert_eq!(entry["size_bytes"].as_u64(), Some(bytes.len() as u64), "{entry}");
     assert_eq!(entry["producer"]["pipeline"], "tabletop", "the task that made it: {entry}");
+    let o = cat(&["artifacts", "lineage", id, "--store", store.to_str().expect("utf-8"), "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let lineage: serde_json::Value = serde_json::from_slice(&o.stdout).expect("lineage JSON");
+    assert_eq!(lineage["task"], entry["producer"], "{lineage}");
+    assert!(!lineage["inputs"].as_array().expect("inputs").is_empty(), "a checkpoint has its dataset: {lineage}");
     let missing = "0".repeat(64);
     let o = cat(&["artifacts", "cat", &missing, "--store", store.to_str().expect("utf-8")]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("is not in the store"), "{o:?}");

@@ -8,6 +8,7 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use clap::Args;
 use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
+use coordinator::Store as _;
 use protocol::msg::{self, Control, ControlReply, keys};
 use protocol::{Capability, PipelineSpec};
 use zenoh::Wait;
@@ -407,6 +408,9 @@ pub enum ArtifactsCommand {
         id: String,
         #[command(flatten)]
         cluster: ClusterArgs,
+        /// Read this store folder, which no coordinator is serving, instead of asking the cluster.
+        #[arg(long)]
+        store: Option<PathBuf>,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -496,12 +500,17 @@ pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        ArtifactsCommand::Lineage { id, cluster, json } => {
+        ArtifactsCommand::Lineage { id, cluster, store, json } => {
             let id = protocol::ArtifactId::try_from(id).map_err(|e| anyhow::anyhow!(e))?;
-            let l = match client_call(&cluster, &Control::Lineage { id })? {
-                ControlReply::Lineage(l) => l,
-                ControlReply::Refused(m) => bail!("{m}"),
-                other => bail!("unexpected reply {other:?}"),
+            let l = match store {
+                Some(dir) => open_offline(&dir)?.0.lineage(&id)?.with_context(|| {
+                    format!("no lineage for artifact {id} in {}: no completed task registered it", dir.display())
+                })?,
+                None => match client_call(&cluster, &Control::Lineage { id })? {
+                    ControlReply::Lineage(l) => l,
+                    ControlReply::Refused(m) => bail!("{m}"),
+                    other => bail!("unexpected reply {other:?}"),
+                },
             };
             if json {
                 println!("{}", serde_json::to_string_pretty(&l)?);
