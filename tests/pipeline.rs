@@ -73,6 +73,11 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
             assert_eq!(c["median_cm"].is_f64(), attempted, "step {i}: {r}");
         }
     }
+    // Whole chains paired: Gen2Act against each of the chain stage's three other policies, on
+    // its 2 activities x 1 seed.
+    let paired_chains = report["paired_chains"].as_array().expect("paired_chains");
+    assert_eq!(paired_chains.len(), 3, "{paired_chains:?}");
+    assert!(paired_chains.iter().all(|r| r["all"]["pairs"] == 2), "{paired_chains:?}");
     // Previews: written beside the report and linked from it.
     let previews = report["previews"].as_array().expect("previews");
     assert!(

@@ -168,6 +168,9 @@ pub struct Report {
     /// Table 2: long-horizon chains.
     #[serde(default)]
     pub table2: Vec<ChainRow>,
+    /// Table 2 by recipe, runs pooled (episodes summed); empty where every recipe has one run.
+    #[serde(default)]
+    pub table2_pooled: Vec<ChainRow>,
     /// Where the chains' plans came from.
     #[serde(default)]
     pub planners: Vec<String>,
@@ -206,6 +209,13 @@ pub struct Report {
     /// (a secondary measure is not spent from the success comparisons' family).
     #[serde(default)]
     pub paired_reach_tests: usize,
+    /// The paired comparisons of Table 2: whole chains completed, over the same activities
+    /// and seeds, by the activity's level; Holm's family of its own.
+    #[serde(default)]
+    pub paired_chains: Vec<PairedRow>,
+    /// Tests in `paired_chains`' Holm family.
+    #[serde(default)]
+    pub paired_chains_tests: usize,
 }
 
 /// How many (level, task, seed) episodes every policy saw with the same generated video,
@@ -237,6 +247,9 @@ pub struct ChainRow {
     /// cells (no median) where the records predate the measure.
     #[serde(default)]
     pub reached: Vec<ReachCell>,
+    /// In a pooled row, the recipe's runs (`policy` is the first); empty in a policy's row.
+    #[serde(default)]
+    pub runs: Vec<String>,
 }
 
 /// An episode's animated preview (the generated video beside the rollout).
@@ -347,6 +360,10 @@ impl Report {
         let reach_by_task = reach::by_task(&recipes, all_episodes());
         let mut paired_reach = paired::comparisons(&recipes, all_episodes(), reach::reached);
         let paired_reach_tests = paired::holm(&mut paired_reach);
+        let mut paired_chains = paired::comparisons(&recipes, chains.iter().flat_map(|c| &c.episodes), |e| {
+            Some(e.completed as usize == e.steps.len())
+        });
+        let paired_chains_tests = paired::holm(&mut paired_chains);
         let table3: Vec<Row> = table1.iter().filter(|r| r.variant == "gen2act").cloned().collect();
         let gen2act: Vec<&str> =
             policies.iter().filter(|p| p.variant == "gen2act").map(|p| p.policy.as_str()).collect();
@@ -400,6 +417,7 @@ impl Report {
             outside_rollouts: None,
         };
         let (table2, planners) = chain_rows(&policies, chains)?;
+        let table2_pooled = chain_pooled(&paired::recipes(&policies), chains, &table2);
         let mut videos: BTreeMap<String, Vec<&str>> = BTreeMap::new();
         for e in shards.iter().flat_map(|s| &s.episodes) {
             let seen = videos.entry(format!("{}/{}/{}", e.level, e.task, e.seed)).or_default();
@@ -453,6 +471,7 @@ impl Report {
             episodes,
             timing,
             table2,
+            table2_pooled,
             planners,
             previews,
             matched,
@@ -464,6 +483,8 @@ impl Report {
             reach_by_task,
             paired_reach,
             paired_reach_tests,
+            paired_chains,
+            paired_chains_tests,
         })
     }
 
@@ -481,28 +502,44 @@ impl Report {
                 .find(|r| (has(&r.first, a) && has(&r.second, b)) || (has(&r.first, b) && has(&r.second, a)))
                 .cloned()
         };
-        let (mut kept, mut kept_reach) = (Vec::new(), Vec::new());
+        let (mut kept, mut kept_reach, mut kept_chains) = (Vec::new(), Vec::new(), Vec::new());
         for (a, b) in pairs {
-            let Some(row) = pairs_with(&self.paired, a, b) else {
-                let known: Vec<String> =
-                    self.paired.iter().map(|r| format!("{}:{}", r.first.name, r.second.name)).collect();
+            let row = pairs_with(&self.paired, a, b);
+            let chain_row = pairs_with(&self.paired_chains, a, b);
+            if row.is_none() && chain_row.is_none() {
+                let known: Vec<String> = self
+                    .paired
+                    .iter()
+                    .chain(&self.paired_chains)
+                    .map(|r| format!("{}:{}", r.first.name, r.second.name))
+                    .fold(Vec::new(), |mut v, k| {
+                        if !v.contains(&k) {
+                            v.push(k);
+                        }
+                        v
+                    });
                 return Err(format!(
                     "no paired comparison of `{a}` and `{b}` in the report of `{}`: a comparison pairs a Gen2Act policy with another policy of its evaluation; the report has {}",
                     self.pipeline,
                     if known.is_empty() { "none".to_string() } else { known.join(", ") }
                 ));
-            };
-            if !kept.contains(&row) {
+            }
+            if let Some(row) = row.filter(|r| !kept.contains(r)) {
                 kept.push(row);
             }
             if let Some(row) = pairs_with(&self.paired_reach, a, b).filter(|r| !kept_reach.contains(r)) {
                 kept_reach.push(row);
+            }
+            if let Some(row) = chain_row.filter(|r| !kept_chains.contains(r)) {
+                kept_chains.push(row);
             }
         }
         self.paired = kept;
         self.paired_tests = paired::holm(&mut self.paired);
         self.paired_reach = kept_reach;
         self.paired_reach_tests = paired::holm(&mut self.paired_reach);
+        self.paired_chains = kept_chains;
+        self.paired_chains_tests = paired::holm(&mut self.paired_chains);
         self.compared = pairs.to_vec();
         Ok(())
     }
@@ -661,12 +698,30 @@ impl Report {
             let _ = writeln!(s, "\n## Table 2: long-horizon chains (success up to each step)\n");
             let _ = writeln!(s, "Plans: {}.", self.planners.join(", "));
             chain_tables(&mut s, &self.table2, |r| r.up_to.iter().map(Cell::text).collect());
-            if self.table2.iter().flat_map(|r| &r.reached).any(|c| c.median_cm.is_some()) {
+            if !self.table2_pooled.is_empty() {
                 let _ = writeln!(
                     s,
-                    "\n### Chains: reaching each step's start point\n\nOf the episodes that attempted a step (every step before it succeeded), those whose grip centre came within {REACH_CM} cm of where the step's motion starts, and the median closest approach."
+                    "\n### Table 2 pooled over training runs\n\nPolicies trained alike but for their seed, their chain episodes summed (a recipe of one run as above)."
                 );
-                chain_tables(&mut s, &self.table2, |r| r.reached.iter().map(ReachCell::text).collect());
+                chain_tables(&mut s, &self.table2_pooled, |r| r.up_to.iter().map(Cell::text).collect());
+            }
+            if !self.paired_chains.is_empty() {
+                let _ = writeln!(
+                    s,
+                    "\n### Paired comparisons of whole chains\n\nOver the chain episodes both policies ran (the same activity and seed: the same table and the same first video), the outcome being the whole chain done, by the activity's level; as the paired comparisons above, with `*` below 0.05 after Holm's correction over this table's {} tests, a family of its own.\n",
+                    self.paired_chains_tests
+                );
+                paired_table(&mut s, &self.paired_chains);
+            }
+            // By recipe where some recipe has several runs, by policy otherwise.
+            let reach_rows = if self.table2_pooled.is_empty() { &self.table2 } else { &self.table2_pooled };
+            if reach_rows.iter().flat_map(|r| &r.reached).any(|c| c.median_cm.is_some()) {
+                let _ = writeln!(
+                    s,
+                    "\n### Chains: reaching each step's start point\n\nOf the episodes that attempted a step (every step before it succeeded), those whose grip centre came within {REACH_CM} cm of where the step's motion starts, and the median closest approach{}.",
+                    if self.table2_pooled.is_empty() { "" } else { "; the recipes of the pooled table" }
+                );
+                chain_tables(&mut s, reach_rows, |r| r.reached.iter().map(ReachCell::text).collect());
             }
         }
         let _ = writeln!(s, "\n## Failure analysis (Gen2Act policies)\n");
@@ -789,7 +844,9 @@ fn chain_tables(s: &mut String, rows: &[ChainRow], cells: impl Fn(&ChainRow) -> 
             let _ = writeln!(s, "|---|{}", "---|".repeat(r.steps.len()));
             last = Some((&r.activity, r.steps.len()));
         }
-        let _ = writeln!(s, "| {} (`{}`) | {} |", label(&r.variant), r.policy, cells(r).join(" | "));
+        let names = if r.runs.is_empty() { std::slice::from_ref(&r.policy) } else { r.runs.as_slice() };
+        let names: Vec<String> = names.iter().map(|n| format!("`{n}`")).collect();
+        let _ = writeln!(s, "| {} ({}) | {} |", label(&r.variant), names.join(", "), cells(r).join(" | "));
     }
 }
 
@@ -826,22 +883,72 @@ fn chain_rows(policies: &[PolicyInfo], chains: &[ChainShard]) -> Result<(Vec<Cha
             if runs.is_empty() {
                 continue;
             }
-            let n = runs.len() as u64;
-            let up_to = (0..a.steps.len())
-                .map(|i| Cell::new(runs.iter().filter(|e| e.completed as usize > i).count() as u64, n))
-                .collect();
-            rows.push(ChainRow {
-                activity: a.name.clone(),
-                level: a.level.to_string(),
-                steps: a.steps.clone(),
-                policy: p.policy.clone(),
-                variant: p.variant.clone(),
-                up_to,
-                reached: reach::chain_steps(&runs, a.steps.len()),
-            });
+            rows.push(chain_row(a.name.clone(), a.level.to_string(), &a.steps, p, &runs));
         }
     }
     Ok((rows, planners))
+}
+
+/// One row of Table 2 over `runs`, the chain episodes of one activity.
+fn chain_row(
+    activity: String,
+    level: String,
+    steps: &[String],
+    p: &PolicyInfo,
+    runs: &[&crate::chain::ChainRecord],
+) -> ChainRow {
+    let n = runs.len() as u64;
+    let up_to = (0..steps.len())
+        .map(|i| Cell::new(runs.iter().filter(|e| e.completed as usize > i).count() as u64, n))
+        .collect();
+    ChainRow {
+        activity,
+        level,
+        steps: steps.to_vec(),
+        policy: p.policy.clone(),
+        variant: p.variant.clone(),
+        up_to,
+        reached: reach::chain_steps(runs, steps.len()),
+        runs: Vec::new(),
+    }
+}
+
+/// Table 2 by recipe: for each activity (in Table 2's order), a row per recipe over its runs'
+/// episodes together (a recipe of one run: that policy's row). Empty where no recipe has
+/// more than one run.
+fn chain_pooled(recipes: &[paired::Recipe], chains: &[ChainShard], table2: &[ChainRow]) -> Vec<ChainRow> {
+    let mut out = Vec::new();
+    let mut activities: Vec<&ChainRow> = Vec::new();
+    for r in table2 {
+        if !activities.iter().any(|a| a.activity == r.activity) {
+            activities.push(r);
+        }
+    }
+    let info = |name: &str| chains.iter().flat_map(|c| &c.policies).find(|p| p.policy == name);
+    for a in activities {
+        for recipe in recipes {
+            let runs: Vec<&String> = recipe
+                .runs
+                .iter()
+                .filter(|p| table2.iter().any(|r| r.activity == a.activity && r.policy == **p))
+                .collect();
+            let Some(first) = runs.first().and_then(|p| info(p)) else { continue };
+            let episodes: Vec<&crate::chain::ChainRecord> = chains
+                .iter()
+                .flat_map(|c| &c.episodes)
+                .filter(|e| e.activity == a.activity && runs.contains(&&e.policy))
+                .collect();
+            let mut row = chain_row(a.activity.clone(), a.level.clone(), &a.steps, first, &episodes);
+            if runs.len() > 1 {
+                row.runs = runs.into_iter().cloned().collect();
+            }
+            out.push(row);
+        }
+    }
+    if out.iter().all(|r| r.runs.is_empty()) {
+        out.clear();
+    }
+    out
 }
 
 /// The paper's name of a variant.
@@ -988,6 +1095,78 @@ mod tests {
             "success": true, "steps": 5, "reason": "success", "plausibility": "plausible", "wall_s": 1.0 }))
         .expect("a version-1 step record");
         assert_eq!(step.closest_cm, None);
+    }
+
+    #[test]
+    fn table2_pools_a_recipes_runs_and_keeps_a_single_run_as_it_is() {
+        let run_of =
+            |name: &str, seed| PolicyInfo { seed: Some(seed), recipe: "g-recipe".into(), ..policy(name, "gen2act") };
+        let plan = crate::planner::PlannedActivity {
+            name: "tidy".into(),
+            description: "x".into(),
+            level: sim_workers::Level::OTG,
+            steps: vec!["a".into(), "b".into()],
+        };
+        let record = |p: &str, seed, steps: Vec<crate::chain::StepRecord>| crate::chain::ChainRecord {
+            policy: p.into(),
+            variant: if p == "r" { "rt1" } else { "gen2act" }.into(),
+            activity: "tidy".into(),
+            level: "OTG".into(),
+            seed,
+            completed: steps.iter().take_while(|s| s.success).count() as u32,
+            steps,
+            preview: None,
+        };
+        let shard = ChainShard {
+            version: crate::chain::CHAIN_VERSION,
+            format: crate::chain::CHAIN_FORMAT.into(),
+            generator: "sim@1".into(),
+            planner: "builtin".into(),
+            activities: vec![plan],
+            policies: vec![run_of("g", 0), run_of("g-seed1", 1), policy("r", "rt1")],
+            episodes: vec![
+                record("g", 1, vec![step("a", true), step("b", true)]),
+                record("g", 2, vec![step("a", false)]),
+                record("g-seed1", 1, vec![step("a", true), step("b", false)]),
+                record("g-seed1", 2, vec![step("a", true), step("b", true)]),
+                record("r", 1, vec![step("a", false)]),
+                record("r", 2, vec![step("a", true), step("b", false)]),
+            ],
+        };
+        let r = Report::from_shards("p", &[], &[shard]).expect("report");
+        assert_eq!(r.table2.len(), 3, "a row per policy");
+        let counts = |t: &ChainRow| -> Vec<(u64, u64)> { t.up_to.iter().map(|c| (c.successes, c.episodes)).collect() };
+        let pooled = &r.table2_pooled;
+        assert_eq!(pooled.len(), 2, "{pooled:?}");
+        assert_eq!(
+            (pooled[0].policy.as_str(), pooled[0].runs.len()),
+            ("r", 0),
+            "RT1 first (Table 1's order), as it is"
+        );
+        assert_eq!(counts(&pooled[0]), [(1, 2), (0, 2)]);
+        assert_eq!(
+            (pooled[1].policy.as_str(), pooled[1].runs.as_slice()),
+            ("g", ["g".to_string(), "g-seed1".into()].as_slice())
+        );
+        assert_eq!(counts(&pooled[1]), [(3, 4), (2, 4)], "the two runs of g summed");
+        // Step b was attempted by the three episodes that did a; two of them reached it.
+        let b = &r.table2_pooled[1].reached[1];
+        assert_eq!((b.reached.successes, b.reached.episodes), (2, 3));
+        let md = r.markdown();
+        assert!(md.contains("### Table 2 pooled over training runs") && md.contains("(`g`, `g-seed1`)"), "{md}");
+        // Whole chains paired, g's first run against r's only run (seeds 1 and 2): g did the
+        // whole chain on seed 1 where r did not, neither on seed 2.
+        assert_eq!(r.paired_chains.len(), 1, "{:?}", r.paired_chains);
+        let c = &r.paired_chains[0];
+        assert_eq!((c.first.name.as_str(), c.second.name.as_str(), c.runs), ("g", "r", 1));
+        assert_eq!((c.all.pairs, c.all.first_only, c.all.second_only), (2, 1, 0), "{c:?}");
+        assert_eq!(r.paired_chains_tests, 2, "OTG and overall");
+        assert!(md.contains("### Paired comparisons of whole chains"), "{md}");
+        // `--compare` finds a pair that only chains compare, and narrows that family too.
+        let mut narrowed = r.clone();
+        narrowed.compare(&[("g-seed1".into(), "r".into())]).expect("a chain-only pair");
+        assert_eq!((narrowed.paired_chains.len(), narrowed.paired.len()), (1, 0));
+        assert!(narrowed.compare(&[("g".into(), "nobody".into())]).is_err());
     }
 
     #[test]

@@ -225,20 +225,43 @@ pub struct PairedRow {
     pub all: PairedCell,
 }
 
+/// An episode's policy, level, task (or activity) and seed.
+pub type EpisodeKey<'a> = (&'a str, &'a str, &'a str, u64);
+
+/// An episode that another policy's can be paired with: the same level, the same task (or
+/// activity) and the same seed make the same scene and first generated video.
+pub trait Pairable {
+    /// Its policy, level, task (or activity) and seed.
+    fn key(&self) -> EpisodeKey<'_>;
+}
+
+impl Pairable for EpisodeRecord {
+    fn key(&self) -> EpisodeKey<'_> {
+        (&self.policy, &self.level, &self.task, self.seed)
+    }
+}
+
+impl Pairable for crate::chain::ChainRecord {
+    fn key(&self) -> EpisodeKey<'_> {
+        (&self.policy, &self.level, &self.activity, self.seed)
+    }
+}
+
 /// Every Gen2Act recipe against every other recipe (two Gen2Act recipes once, in `recipes`
 /// order), on the episodes of `episodes`, by `outcome` (success, say); an episode whose
 /// outcome is None is not paired.
-pub fn comparisons<'a>(
+pub fn comparisons<'a, E: Pairable + 'a>(
     recipes: &[Recipe],
-    episodes: impl Iterator<Item = &'a EpisodeRecord>,
-    outcome: fn(&EpisodeRecord) -> Option<bool>,
+    episodes: impl Iterator<Item = &'a E>,
+    outcome: fn(&E) -> Option<bool>,
 ) -> Vec<PairedRow> {
-    let mut outcomes: HashMap<(&str, &str, &str, u64), bool> = HashMap::new();
-    let mut by_policy: BTreeMap<&str, Vec<(&EpisodeRecord, bool)>> = BTreeMap::new();
+    let mut outcomes: HashMap<EpisodeKey<'_>, bool> = HashMap::new();
+    let mut by_policy: BTreeMap<&str, Vec<(EpisodeKey<'_>, bool)>> = BTreeMap::new();
     for e in episodes {
         let Some(o) = outcome(e) else { continue };
-        outcomes.insert((&e.policy, &e.level, &e.task, e.seed), o);
-        by_policy.entry(&e.policy).or_default().push((e, o));
+        let key = e.key();
+        outcomes.insert(key, o);
+        by_policy.entry(key.0).or_default().push((key, o));
     }
     let mut rows = Vec::new();
     for (i, first) in recipes.iter().enumerate().filter(|(_, r)| r.variant == "gen2act") {
@@ -250,11 +273,11 @@ pub fn comparisons<'a>(
             let mut levels = vec![PairedCell::default(); LEVELS.len()];
             let mut all = PairedCell::default();
             for (a, b) in first.runs.iter().zip(&second.runs) {
-                for &(e, mine) in by_policy.get(a.as_str()).into_iter().flatten() {
-                    let Some(&other) = outcomes.get(&(b.as_str(), e.level.as_str(), e.task.as_str(), e.seed)) else {
+                for &((_, level, task, seed), mine) in by_policy.get(a.as_str()).into_iter().flatten() {
+                    let Some(&other) = outcomes.get(&(b.as_str(), level, task, seed)) else {
                         continue;
                     };
-                    if let Some(l) = LEVELS.iter().position(|l| *l == e.level) {
+                    if let Some(l) = LEVELS.iter().position(|l| *l == level) {
                         levels[l].add(mine, other);
                     }
                     all.add(mine, other);
