@@ -1037,39 +1037,64 @@ mod tests {
         }
     }
 
-    #[test]
-    fn table2_counts_success_up_to_each_step() {
-        let info = policy("g", "gen2act");
-        let plan = crate::planner::PlannedActivity {
-            name: "tidy".into(),
-            description: "x".into(),
-            level: sim_workers::Level::MG,
-            steps: vec!["a".into(), "b".into(), "c".into()],
-        };
-        let run = |seed, steps: Vec<crate::chain::StepRecord>| crate::chain::ChainRecord {
-            policy: "g".into(),
-            variant: "gen2act".into(),
+    /// A chain episode of `policy` on activity `tidy` at `level`.
+    fn chain_record(
+        policy: &str,
+        variant: &str,
+        level: &str,
+        seed: u64,
+        steps: Vec<crate::chain::StepRecord>,
+    ) -> crate::chain::ChainRecord {
+        crate::chain::ChainRecord {
+            policy: policy.into(),
+            variant: variant.into(),
             activity: "tidy".into(),
-            level: "MG".into(),
+            level: level.into(),
             seed,
             completed: steps.iter().take_while(|s| s.success).count() as u32,
             steps,
             preview: None,
+        }
+    }
+
+    /// A chain shard of activity `tidy` planned as `steps` at `level`.
+    fn chain_shard(
+        level: sim_workers::Level,
+        steps: &[&str],
+        policies: Vec<PolicyInfo>,
+        episodes: Vec<crate::chain::ChainRecord>,
+    ) -> ChainShard {
+        let plan = crate::planner::PlannedActivity {
+            name: "tidy".into(),
+            description: "x".into(),
+            level,
+            steps: steps.iter().map(|s| s.to_string()).collect(),
         };
-        let shard = ChainShard {
+        ChainShard {
             version: crate::chain::CHAIN_VERSION,
             format: crate::chain::CHAIN_FORMAT.into(),
             generator: "sim@1".into(),
             planner: "builtin".into(),
             activities: vec![plan],
-            policies: vec![info],
-            episodes: vec![
+            policies,
+            episodes,
+        }
+    }
+
+    #[test]
+    fn table2_counts_success_up_to_each_step() {
+        let run = |seed, steps| chain_record("g", "gen2act", "MG", seed, steps);
+        let shard = chain_shard(
+            sim_workers::Level::MG,
+            &["a", "b", "c"],
+            vec![policy("g", "gen2act")],
+            vec![
                 run(1, vec![step("a", true), step("b", true), step("c", true)]),
                 run(2, vec![step("a", true), step("b", false)]),
                 run(3, vec![step("a", false)]),
                 run(4, vec![step("a", true), step("b", true), step("c", false)]),
             ],
-        };
+        );
         let r = Report::from_shards("p", &[], std::slice::from_ref(&shard)).expect("report");
         let counts: Vec<(u64, u64)> = r.table2[0].up_to.iter().map(|c| (c.successes, c.episodes)).collect();
         assert_eq!(counts, [(3, 4), (2, 4), (1, 4)]);
@@ -1101,30 +1126,13 @@ mod tests {
     fn table2_pools_a_recipes_runs_and_keeps_a_single_run_as_it_is() {
         let run_of =
             |name: &str, seed| PolicyInfo { seed: Some(seed), recipe: "g-recipe".into(), ..policy(name, "gen2act") };
-        let plan = crate::planner::PlannedActivity {
-            name: "tidy".into(),
-            description: "x".into(),
-            level: sim_workers::Level::OTG,
-            steps: vec!["a".into(), "b".into()],
-        };
-        let record = |p: &str, seed, steps: Vec<crate::chain::StepRecord>| crate::chain::ChainRecord {
-            policy: p.into(),
-            variant: if p == "r" { "rt1" } else { "gen2act" }.into(),
-            activity: "tidy".into(),
-            level: "OTG".into(),
-            seed,
-            completed: steps.iter().take_while(|s| s.success).count() as u32,
-            steps,
-            preview: None,
-        };
-        let shard = ChainShard {
-            version: crate::chain::CHAIN_VERSION,
-            format: crate::chain::CHAIN_FORMAT.into(),
-            generator: "sim@1".into(),
-            planner: "builtin".into(),
-            activities: vec![plan],
-            policies: vec![run_of("g", 0), run_of("g-seed1", 1), policy("r", "rt1")],
-            episodes: vec![
+        let record =
+            |p: &str, seed, steps| chain_record(p, if p == "r" { "rt1" } else { "gen2act" }, "OTG", seed, steps);
+        let shard = chain_shard(
+            sim_workers::Level::OTG,
+            &["a", "b"],
+            vec![run_of("g", 0), run_of("g-seed1", 1), policy("r", "rt1")],
+            vec![
                 record("g", 1, vec![step("a", true), step("b", true)]),
                 record("g", 2, vec![step("a", false)]),
                 record("g-seed1", 1, vec![step("a", true), step("b", false)]),
@@ -1132,7 +1140,7 @@ mod tests {
                 record("r", 1, vec![step("a", false)]),
                 record("r", 2, vec![step("a", true), step("b", false)]),
             ],
-        };
+        );
         let r = Report::from_shards("p", &[], &[shard]).expect("report");
         assert_eq!(r.table2.len(), 3, "a row per policy");
         let counts = |t: &ChainRow| -> Vec<(u64, u64)> { t.up_to.iter().map(|c| (c.successes, c.episodes)).collect() };
