@@ -169,6 +169,11 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     let lineage: serde_json::Value = serde_json::from_slice(&o.stdout).expect("lineage JSON");
     assert_eq!(lineage["task"], entry["producer"], "{lineage}");
     assert!(!lineage["inputs"].as_array().expect("inputs").is_empty(), "a checkpoint has its dataset: {lineage}");
+    // The whole report again, from the store alone: the same as the one the run printed.
+    let o = cat(&["report", "tabletop", "--store", store.to_str().expect("utf-8"), "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let offline: serde_json::Value = serde_json::from_slice(&o.stdout).expect("report JSON");
+    assert_eq!(offline, report, "`g2a report --store` reads what the cluster served");
     let missing = "0".repeat(64);
     let o = cat(&["artifacts", "cat", &missing, "--store", store.to_str().expect("utf-8")]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("is not in the store"), "{o:?}");

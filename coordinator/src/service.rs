@@ -103,6 +103,85 @@ struct Core {
     store: SledStore,
 }
 
+impl Core {
+    /// The pipelines (or the one named) with their current revision's tasks.
+    fn status(&self, only: Option<&str>) -> StatusView {
+        let sched = &self.sched;
+        let st = sched.state();
+        let pipelines = st
+            .pipelines
+            .iter()
+            .filter(|(n, _)| only.is_none_or(|o| o == n.as_str()))
+            .map(|(name, p)| {
+                let tasks: Vec<TaskView> = st
+                    .tasks
+                    .values()
+                    .filter(|t| t.id.pipeline == *name && t.id.revision == p.revision)
+                    .map(|t| TaskView {
+                        task: t.id.clone(),
+                        state: t.state.name().to_string(),
+                        attempt: t.attempt,
+                        worker: match &t.state {
+                            TaskState::Leased { worker, .. } => Some(worker.clone()),
+                            _ => None,
+                        },
+                        error: match &t.state {
+                            TaskState::Failed { error } => Some(error.clone()),
+                            _ => t.last_error.clone(),
+                        },
+                        cached: matches!(t.state, TaskState::Completed { cached: true, .. }),
+                        outputs: match &t.state {
+                            TaskState::Completed { outputs, .. } => outputs.clone(),
+                            _ => Vec::new(),
+                        },
+                        progress: sched.progress(&t.id),
+                    })
+                    .collect();
+                let mut counts = std::collections::BTreeMap::new();
+                for t in &tasks {
+                    *counts.entry(t.state.clone()).or_insert(0) += 1;
+                }
+                PipelineView {
+                    name: name.clone(),
+                    revision: p.revision,
+                    counts,
+                    waiting: sched.waiting_reasons(name),
+                    tasks,
+                }
+            })
+            .collect();
+        StatusView { pipelines, workers: sched.workers().keys().cloned().collect() }
+    }
+
+    /// A task's attempts and log lines.
+    fn logs(&self, task: &TaskId) -> ControlReply {
+        let Some(t) = self.sched.state().tasks.get(task) else {
+            return ControlReply::Refused(format!("no task {task}; `g2a status PIPELINE --json` lists the tasks"));
+        };
+        match self.store.events(task) {
+            Ok(events) => ControlReply::Logs(TaskLog {
+                task: task.clone(),
+                state: t.state.name().to_string(),
+                attempt: t.attempt,
+                live: self.sched.live(task).map(|(p, m)| format!("{:.0}% {m}", p * 100.0)),
+                events,
+            }),
+            Err(e) => ControlReply::Refused(e.to_string()),
+        }
+    }
+
+    /// Which task made an artifact.
+    fn lineage(&self, id: &protocol::ArtifactId) -> ControlReply {
+        match self.store.lineage(id) {
+            Ok(Some(l)) => ControlReply::Lineage(l),
+            Ok(None) => ControlReply::Refused(format!(
+                "no lineage for artifact {id}: no completed task registered it (uploads by hand have none)"
+            )),
+            Err(e) => ControlReply::Refused(e.to_string()),
+        }
+    }
+}
+
 /// Group commit: writes are numbered under the scheduler lock; a caller waits until a flush
 /// that began after its write has finished. The first waiter flushes for everyone who wrote
 /// before it started (one disk sync for many calls); the others sleep until it is done.
@@ -209,52 +288,7 @@ impl Shared {
     }
 
     fn status(&self, only: Option<&str>) -> Option<StatusView> {
-        let core = self.core.lock().ok()?;
-        let sched = &core.sched;
-        let st = sched.state();
-        let pipelines = st
-            .pipelines
-            .iter()
-            .filter(|(n, _)| only.is_none_or(|o| o == n.as_str()))
-            .map(|(name, p)| {
-                let tasks: Vec<TaskView> = st
-                    .tasks
-                    .values()
-                    .filter(|t| t.id.pipeline == *name && t.id.revision == p.revision)
-                    .map(|t| TaskView {
-                        task: t.id.clone(),
-                        state: t.state.name().to_string(),
-                        attempt: t.attempt,
-                        worker: match &t.state {
-                            TaskState::Leased { worker, .. } => Some(worker.clone()),
-                            _ => None,
-                        },
-                        error: match &t.state {
-                            TaskState::Failed { error } => Some(error.clone()),
-                            _ => t.last_error.clone(),
-                        },
-                        cached: matches!(t.state, TaskState::Completed { cached: true, .. }),
-                        outputs: match &t.state {
-                            TaskState::Completed { outputs, .. } => outputs.clone(),
-                            _ => Vec::new(),
-                        },
-                        progress: sched.progress(&t.id),
-                    })
-                    .collect();
-                let mut counts = std::collections::BTreeMap::new();
-                for t in &tasks {
-                    *counts.entry(t.state.clone()).or_insert(0) += 1;
-                }
-                PipelineView {
-                    name: name.clone(),
-                    revision: p.revision,
-                    counts,
-                    waiting: sched.waiting_reasons(name),
-                    tasks,
-                }
-            })
-            .collect();
-        Some(StatusView { pipelines, workers: sched.workers().keys().cloned().collect() })
+        Some(self.core.lock().ok()?.status(only))
     }
 
     fn workers(&self) -> Option<Vec<WorkerView>> {
@@ -281,20 +315,7 @@ impl Shared {
     }
 
     fn logs(&self, task: &TaskId) -> ControlReply {
-        let Ok(core) = self.core.lock() else { return poisoned() };
-        let Some(t) = core.sched.state().tasks.get(task) else {
-            return ControlReply::Refused(format!("no task {task}; `g2a status PIPELINE --json` lists the tasks"));
-        };
-        match core.store.events(task) {
-            Ok(events) => ControlReply::Logs(TaskLog {
-                task: task.clone(),
-                state: t.state.name().to_string(),
-                attempt: t.attempt,
-                live: core.sched.live(task).map(|(p, m)| format!("{:.0}% {m}", p * 100.0)),
-                events,
-            }),
-            Err(e) => ControlReply::Refused(e.to_string()),
-        }
+        self.core.lock().map_or_else(|_| poisoned(), |core| core.logs(task))
     }
 
     fn artifacts(&self) -> ControlReply {
@@ -329,14 +350,7 @@ impl Shared {
             Control::Artifacts => return self.artifacts(),
             Control::Logs { task } => return self.logs(&task),
             Control::Lineage { id } => {
-                let Ok(core) = self.core.lock() else { return poisoned() };
-                return match core.store.lineage(&id) {
-                    Ok(Some(l)) => ControlReply::Lineage(l),
-                    Ok(None) => ControlReply::Refused(format!(
-                        "no lineage for artifact {id}: no completed task registered it (uploads by hand have none)"
-                    )),
-                    Err(e) => ControlReply::Refused(e.to_string()),
-                };
+                return self.core.lock().map_or_else(|_| poisoned(), |core| core.lineage(&id));
             }
             Control::ArtifactGc { token: t } => {
                 if let Some(r) = refused(&t) {
@@ -508,6 +522,50 @@ pub fn open_store(dir: &std::path::Path) -> Result<(SledStore, Artifacts), Servi
         store.path().to_path_buf(),
     );
     Ok((store, blobs))
+}
+
+/// A store folder that no coordinator is serving, answering the calls that change nothing
+/// (status, logs, lineage, the artifact list) as its coordinator would, from the state it
+/// left: what `g2a report --store` and `g2a artifacts ... --store` read a stopped cluster
+/// with. Nothing is written back.
+pub struct StoreReader {
+    core: Core,
+    blobs: Artifacts,
+}
+
+impl StoreReader {
+    /// Opens `dir` (see [`open_store`]; refused while a coordinator holds it) and restores
+    /// the scheduler's state from it.
+    pub fn open(dir: &std::path::Path) -> Result<Self, ServiceError> {
+        let (store, blobs) = open_store(dir)?;
+        let sched = match store.load()? {
+            Some(state) => Scheduler::restore(crate::Config::default(), state, now_ms()),
+            None => Scheduler::new(crate::Config::default()),
+        };
+        Ok(StoreReader { core: Core { sched, store }, blobs })
+    }
+
+    /// The store's artifacts.
+    pub fn artifacts(&self) -> &Artifacts {
+        &self.blobs
+    }
+
+    /// The answer to a call that reads; a call that would change the cluster (or asks about
+    /// live workers) is refused, naming the running coordinator it needs.
+    pub fn call(&self, call: &Control) -> ControlReply {
+        match call {
+            Control::Status { pipeline } => ControlReply::Status(self.core.status(pipeline.as_deref())),
+            Control::Logs { task } => self.core.logs(task),
+            Control::Lineage { id } => self.core.lineage(id),
+            Control::Artifacts => artifact_views(&self.blobs, &self.core.store)
+                .map_or_else(|e| ControlReply::Refused(e.to_string()), ControlReply::Artifacts),
+            // Not the call itself in the message: some carry the cluster token.
+            _ => ControlReply::Refused(
+                "this call needs a running coordinator; a store folder answers status, logs, lineage and the artifact list"
+                    .into(),
+            ),
+        }
+    }
 }
 
 /// Every stored artifact, sorted by id, with its size and the task that made it (none for

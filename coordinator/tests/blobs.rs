@@ -107,3 +107,39 @@ fn small_artifacts_live_in_the_database_and_read_like_files() {
     assert!(!a.contains(&id) && a.list().expect("list").is_empty());
     assert!(matches!(a.get(&id), Err(BlobError::Missing(_))));
 }
+
+#[test]
+fn a_store_reader_answers_reads_and_refuses_changes() {
+    use coordinator::service::{StoreReader, open_store};
+    use protocol::msg::{Control, ControlReply};
+    let dir = tempfile::tempdir().expect("tmp");
+    // A store whose coordinator stored one small output and stopped.
+    let id = ArtifactId::of(b"records");
+    {
+        let (store, a) = open_store(dir.path()).expect("create");
+        a.put_small(b"records", &id).expect("put");
+        coordinator::Store::flush(&store).expect("flush");
+    }
+    let r = StoreReader::open(dir.path()).expect("open");
+    match r.call(&Control::Status { pipeline: None }) {
+        ControlReply::Status(s) => assert!(s.pipelines.is_empty(), "{s:?}"),
+        other => panic!("status: {other:?}"),
+    }
+    match r.call(&Control::Artifacts) {
+        ControlReply::Artifacts(list) => {
+            assert_eq!(list.len(), 1);
+            assert_eq!((&list[0].id, list[0].size_bytes, &list[0].producer), (&id, 7, &None));
+        }
+        other => panic!("artifacts: {other:?}"),
+    }
+    assert_eq!(r.artifacts().get(&id).expect("bytes"), b"records");
+    assert!(matches!(r.call(&Control::Lineage { id: id.clone() }), ControlReply::Refused(_)), "no task made it");
+    // A call that changes the cluster is refused, without repeating the token it carries.
+    let cancel = Control::Cancel { token: "s3cret".into(), pipeline: "p".into() };
+    match r.call(&cancel) {
+        ControlReply::Refused(m) => assert!(m.contains("running coordinator") && !m.contains("s3cret"), "{m}"),
+        other => panic!("cancel: {other:?}"),
+    }
+    // The reader holds the store's lock while it is open.
+    assert!(open_store(dir.path()).is_err());
+}

@@ -89,7 +89,9 @@ pub fn run(a: EvalBenchArgs) -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
     eprintln!("benchmarking evaluation: {} workers, {} MG episodes at {}px...", a.workers, 8 * a.episodes, a.size);
     let cluster = LocalCluster::start(a.workers, dir.path(), "off", true)?;
-    let got = cluster.run_pipeline(spec).and_then(|()| super::report::collect(&cluster.args, "bench-eval"));
+    let got = cluster
+        .run_pipeline(spec)
+        .and_then(|()| super::report::collect(&super::report::Source::Cluster(&cluster.args), "bench-eval"));
     cluster.stop();
     let got = got?;
     let records: Vec<&worker::eval::EpisodeRecord> = got.evals.iter().flat_map(|(s, _)| &s.episodes).collect();

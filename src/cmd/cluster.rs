@@ -8,7 +8,6 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use clap::Args;
 use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
-use coordinator::Store as _;
 use protocol::msg::{self, Control, ControlReply, keys};
 use protocol::{Capability, PipelineSpec};
 use zenoh::Wait;
@@ -441,7 +440,7 @@ fn write_whole(
 }
 
 /// A store folder that no coordinator is serving, opened to read.
-fn open_offline(store: &std::path::Path) -> anyhow::Result<(coordinator::SledStore, coordinator::blobs::Artifacts)> {
+pub fn store_reader(store: &std::path::Path) -> anyhow::Result<coordinator::service::StoreReader> {
     // Opening creates a database where there is none: refuse a folder that is not a store.
     if !store.join("db").is_dir() {
         bail!(
@@ -450,18 +449,27 @@ fn open_offline(store: &std::path::Path) -> anyhow::Result<(coordinator::SledSto
             store.display()
         );
     }
-    coordinator::service::open_store(store).with_context(|| {
+    coordinator::service::StoreReader::open(store).with_context(|| {
         format!(
             "opening the store {} (a coordinator serving it holds its lock: stop it, or ask the \
-             running cluster: `g2a artifacts ls` or `get` without --store)",
+             running cluster: the same command without --store)",
             store.display()
         )
     })
 }
 
+/// A read-only call answered by the store folder `store` when given, else by the cluster.
+fn read_call(cluster: &ClusterArgs, store: Option<&std::path::Path>, call: &Control) -> anyhow::Result<ControlReply> {
+    match store {
+        Some(dir) => Ok(store_reader(dir)?.call(call)),
+        None => client_call(cluster, call),
+    }
+}
+
 /// One artifact's bytes from a store folder no coordinator is serving, checked against `id`.
 fn read_offline(store: &std::path::Path, id: &protocol::ArtifactId) -> anyhow::Result<Vec<u8>> {
-    let (_db, artifacts) = open_offline(store)?;
+    let reader = store_reader(store)?;
+    let artifacts = reader.artifacts();
     if !artifacts.contains(id) {
         bail!("artifact {id} is not in the store {} (`g2a artifacts ls --store` lists them)", store.display());
     }
@@ -472,16 +480,10 @@ fn read_offline(store: &std::path::Path, id: &protocol::ArtifactId) -> anyhow::R
 pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
     match cmd {
         ArtifactsCommand::Ls { cluster, store, json } => {
-            let list = match store {
-                Some(dir) => {
-                    let (db, artifacts) = open_offline(&dir)?;
-                    coordinator::service::artifact_views(&artifacts, &db)?
-                }
-                None => match client_call(&cluster, &Control::Artifacts)? {
-                    ControlReply::Artifacts(list) => list,
-                    ControlReply::Refused(m) => bail!("{m}"),
-                    other => bail!("unexpected reply {other:?}"),
-                },
+            let list = match read_call(&cluster, store.as_deref(), &Control::Artifacts)? {
+                ControlReply::Artifacts(list) => list,
+                ControlReply::Refused(m) => bail!("{m}"),
+                other => bail!("unexpected reply {other:?}"),
             };
             if json {
                 println!("{}", serde_json::to_string_pretty(&list)?);
@@ -502,15 +504,10 @@ pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
         }
         ArtifactsCommand::Lineage { id, cluster, store, json } => {
             let id = protocol::ArtifactId::try_from(id).map_err(|e| anyhow::anyhow!(e))?;
-            let l = match store {
-                Some(dir) => open_offline(&dir)?.0.lineage(&id)?.with_context(|| {
-                    format!("no lineage for artifact {id} in {}: no completed task registered it", dir.display())
-                })?,
-                None => match client_call(&cluster, &Control::Lineage { id })? {
-                    ControlReply::Lineage(l) => l,
-                    ControlReply::Refused(m) => bail!("{m}"),
-                    other => bail!("unexpected reply {other:?}"),
-                },
+            let l = match read_call(&cluster, store.as_deref(), &Control::Lineage { id })? {
+                ControlReply::Lineage(l) => l,
+                ControlReply::Refused(m) => bail!("{m}"),
+                other => bail!("unexpected reply {other:?}"),
             };
             if json {
                 println!("{}", serde_json::to_string_pretty(&l)?);
@@ -543,11 +540,7 @@ pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
                     write_whole(&out, |part| std::fs::write(part, &bytes))?;
                     eprintln!("wrote {} ({} bytes)", out.display(), bytes.len());
                 }
-                None => {
-                    use std::io::Write;
-                    let mut stdout = std::io::stdout().lock();
-                    stdout.write_all(&bytes).and_then(|()| stdout.flush()).context("writing to standard output")?;
-                }
+                None => super::write_stdout(&bytes)?,
             }
             Ok(())
         }

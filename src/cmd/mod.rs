@@ -22,3 +22,14 @@ pub fn progress_bar(len: u64, what: &str, unit: &str) -> indicatif::ProgressBar 
     }
     bar
 }
+
+/// Writes `bytes` to standard output. A reader that stops early (`| head`) is not an error:
+/// what it did not read is not wanted.
+pub fn write_stdout(bytes: &[u8]) -> anyhow::Result<()> {
+    use std::io::Write as _;
+    let mut out = std::io::stdout().lock();
+    match out.write_all(bytes).and_then(|()| out.flush()) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => anyhow::Context::context(r, "writing to standard output"),
+    }
+}

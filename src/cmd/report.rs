@@ -21,6 +21,10 @@ pub struct ReportArgs {
     pipeline: String,
     #[command(flatten)]
     cluster: ClusterArgs,
+    /// Read this store folder, which no coordinator is serving, instead of asking the cluster
+    /// (the coordinator's `--store`, or DIR/store after `g2a run --out DIR`).
+    #[arg(long)]
+    store: Option<PathBuf>,
     /// Also write report.md and report.json into this folder.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -57,21 +61,75 @@ pub struct Collected {
     pub previews: BTreeMap<String, Vec<u8>>,
 }
 
+/// Where a report reads a pipeline's records from.
+pub enum Source<'a> {
+    /// A running cluster: calls to its coordinator, artifacts downloaded over Zenoh.
+    Cluster(&'a ClusterArgs),
+    /// A store folder no coordinator is serving.
+    Store(&'a coordinator::service::StoreReader),
+}
+
+/// A source, opened: the Zenoh session and download cache of a cluster.
+enum Open<'a> {
+    Cluster { args: &'a ClusterArgs, session: zenoh::Session, cache: blobstore::BlobStore, _dir: tempfile::TempDir },
+    Store(&'a coordinator::service::StoreReader),
+}
+
+impl Open<'_> {
+    fn call(&self, call: &Control) -> anyhow::Result<ControlReply> {
+        match self {
+            Open::Cluster { args, .. } => client_call(args, call),
+            Open::Store(reader) => Ok(reader.call(call)),
+        }
+    }
+
+    fn bytes(&self, id: &protocol::ArtifactId) -> anyhow::Result<Vec<u8>> {
+        match self {
+            Open::Cluster { args, session, cache, .. } => {
+                let got =
+                    worker::transfer::download(session, &args.cluster, id, cache).map_err(|e| anyhow::anyhow!(e))?;
+                Ok(std::fs::read(&got.path)?)
+            }
+            Open::Store(reader) => Ok(reader.artifacts().get(id)?),
+        }
+    }
+
+    fn close(self) {
+        if let Open::Cluster { session, .. } = self {
+            let _ = session.close().wait();
+        }
+    }
+}
+
 /// Everything the `eval` and `chain` tasks of the current revision of `pipeline` produced,
 /// those served from the cache (made by an earlier revision's task) included.
-pub fn collect(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Collected> {
-    let ControlReply::Status(st) = client_call(cluster, &Control::Status { pipeline: Some(pipeline.into()) })? else {
-        bail!("unexpected reply to a status call")
+pub fn collect(source: &Source<'_>, pipeline: &str) -> anyhow::Result<Collected> {
+    let open = match source {
+        Source::Cluster(args) => {
+            let zc = coordinator::service::zenoh_config(args.zenoh_config.as_ref(), "client", &[], &args.connect)?;
+            let session = zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+            let dir = tempfile::tempdir()?;
+            let cache = blobstore::BlobStore::open(dir.path())?;
+            Open::Cluster { args, session, cache, _dir: dir }
+        }
+        Source::Store(reader) => Open::Store(reader),
+    };
+    let got = collect_from(&open, pipeline);
+    open.close();
+    got
+}
+
+fn collect_from(source: &Open<'_>, pipeline: &str) -> anyhow::Result<Collected> {
+    let st = match source.call(&Control::Status { pipeline: Some(pipeline.into()) })? {
+        ControlReply::Status(st) => st,
+        ControlReply::Refused(m) => bail!("{m}"),
+        _ => bail!("unexpected reply to a status call"),
     };
     let Some(p) = st.pipelines.first() else { bail!("no pipeline named `{pipeline}`") };
-    let zc = coordinator::service::zenoh_config(cluster.zenoh_config.as_ref(), "client", &[], &cluster.connect)?;
-    let session = zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-    let tmp = tempfile::tempdir()?;
-    let cache = blobstore::BlobStore::open(tmp.path())?;
     let mut out = Collected { evals: Vec::new(), chains: Vec::new(), previews: BTreeMap::new() };
     let outputs = p.tasks.iter().filter(|t| t.state == "completed").flat_map(|t| &t.outputs);
     for id in outputs {
-        let ControlReply::Lineage(l) = client_call(cluster, &Control::Lineage { id: id.clone() })? else {
+        let ControlReply::Lineage(l) = source.call(&Control::Lineage { id: id.clone() })? else {
             continue;
         };
         if l.kind != "eval" && l.kind != "chain" {
@@ -79,10 +137,7 @@ pub fn collect(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Collecte
         }
         // The task that made it: this revision's, or the earlier one a cached task reuses.
         let task = &l.task;
-        let got = worker::transfer::download(&session, &cluster.cluster, id, &cache)
-            .map_err(|e| anyhow::anyhow!(e))
-            .with_context(|| format!("downloading {} output {id}", l.kind))?;
-        let bytes = std::fs::read(&got.path)?;
+        let bytes = source.bytes(id).with_context(|| format!("reading {} output {id}", l.kind))?;
         if !bytes.starts_with(b"{") {
             out.previews.insert(id.to_string(), bytes);
             continue;
@@ -114,7 +169,7 @@ pub fn collect(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Collecte
                 shard.version
             );
         }
-        let task_wall = match client_call(cluster, &Control::Logs { task: task.clone() })? {
+        let task_wall = match source.call(&Control::Logs { task: task.clone() })? {
             ControlReply::Logs(log) => {
                 let mine: Vec<_> = log.events.iter().filter(|e| e.attempt == log.attempt).collect();
                 let leased = mine.iter().find(|e| e.text.starts_with("leased")).map(|e| e.at_ms);
@@ -125,7 +180,6 @@ pub fn collect(cluster: &ClusterArgs, pipeline: &str) -> anyhow::Result<Collecte
         };
         out.evals.push((shard, task_wall));
     }
-    let _ = session.close().wait();
     if out.evals.is_empty() && out.chains.is_empty() {
         bail!(
             "pipeline `{pipeline}` (revision {}) has no completed `eval` or `chain` task yet; `g2a status {pipeline}` shows where it is",
@@ -167,16 +221,21 @@ pub fn write(report: &Report, previews: &BTreeMap<String, Vec<u8>>, dir: &Path) 
 /// Runs `g2a report`.
 pub fn run(a: ReportArgs) -> anyhow::Result<()> {
     let compare = parse_compare(&a.compare)?;
-    let got = collect(&a.cluster, &a.pipeline)?;
+    let reader = a.store.as_deref().map(super::cluster::store_reader).transpose()?;
+    let source = match &reader {
+        Some(r) => Source::Store(r),
+        None => Source::Cluster(&a.cluster),
+    };
+    let got = collect(&source, &a.pipeline)?;
     let mut report = report_of(&a.pipeline, &got)?;
     report.compare(&compare).map_err(|e| anyhow::anyhow!(e))?;
     if let Some(dir) = &a.out {
         write(&report, &got.previews, dir)?;
     }
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        super::write_stdout(format!("{}\n", serde_json::to_string_pretty(&report)?).as_bytes())?;
     } else {
-        print!("{}", report.markdown());
+        super::write_stdout(report.markdown().as_bytes())?;
     }
     Ok(())
 }
