@@ -319,8 +319,9 @@ impl Shared {
     }
 
     fn artifacts(&self) -> ControlReply {
-        let Ok(core) = self.core.lock() else { return poisoned() };
-        artifact_views(&self.blobs, &core.store)
+        // Outside the scheduler lock: the folder walk must not hold up leases and heartbeats,
+        // and lineage reads need only a handle on the database (sled is safe to share).
+        artifact_views(&self.blobs, &self.flusher)
             .map_or_else(|e| ControlReply::Refused(e.to_string()), ControlReply::Artifacts)
     }
 
@@ -527,7 +528,9 @@ pub fn open_store(dir: &std::path::Path) -> Result<(SledStore, Artifacts), Servi
 /// A store folder that no coordinator is serving, answering the calls that change nothing
 /// (status, logs, lineage, the artifact list) as its coordinator would, from the state it
 /// left: what `g2a report --store` and `g2a artifacts ... --store` read a stopped cluster
-/// with. Nothing is written back.
+/// with. The scheduler's state is never written back; opening does what opening a store
+/// always does (the version record of a new database, clearing `blobs/tmp` of uploads that
+/// no coordinator can still be making, since the reader holds the database's lock).
 pub struct StoreReader {
     core: Core,
     blobs: Artifacts,

@@ -449,12 +449,15 @@ pub fn store_reader(store: &std::path::Path) -> anyhow::Result<coordinator::serv
             store.display()
         );
     }
-    coordinator::service::StoreReader::open(store).with_context(|| {
-        format!(
-            "opening the store {} (a coordinator serving it holds its lock: stop it, or ask the \
-             running cluster: the same command without --store)",
-            store.display()
-        )
+    coordinator::service::StoreReader::open(store).map_err(|e| {
+        // sled's own lock error names the file; say what holds it and what to do instead.
+        let hint = if e.to_string().contains("could not acquire lock") {
+            " (a coordinator, or another reader, holds its lock: stop it, or ask the running cluster \
+             with the same command without --store)"
+        } else {
+            ""
+        };
+        anyhow::anyhow!(e).context(format!("opening the store {}{hint}", store.display()))
     })
 }
 

@@ -417,7 +417,7 @@ impl Report {
             outside_rollouts: None,
         };
         let (table2, planners) = chain_rows(&policies, chains)?;
-        let table2_pooled = chain_pooled(&paired::recipes(&policies), chains, &table2);
+        let table2_pooled = chain_pooled(&paired::recipes(&policies), &policies, chains, &table2);
         let mut videos: BTreeMap<String, Vec<&str>> = BTreeMap::new();
         for e in shards.iter().flat_map(|s| &s.episodes) {
             let seen = videos.entry(format!("{}/{}/{}", e.level, e.task, e.seed)).or_default();
@@ -708,7 +708,7 @@ impl Report {
             if !self.paired_chains.is_empty() {
                 let _ = writeln!(
                     s,
-                    "\n### Paired comparisons of whole chains\n\nOver the chain episodes both policies ran (the same activity and seed: the same table and the same first video), the outcome being the whole chain done, by the activity's level; as the paired comparisons above, with `*` below 0.05 after Holm's correction over this table's {} tests, a family of its own.\n",
+                    "\n### Paired comparisons of whole chains\n\nOver the chain episodes both policies ran (the same activity and seed: the same table and the same first video), the outcome being the whole chain done, by the activity's level: the difference in points, the pairs only the first / only the second completed, McNemar's exact two-sided p, runs paired in seed order; `*`: below 0.05 after Holm's correction over this table's {} tests (the comparisons chosen with `--compare`, where given), a family of its own.\n",
                     self.paired_chains_tests
                 );
                 paired_table(&mut s, &self.paired_chains);
@@ -916,7 +916,12 @@ fn chain_row(
 /// Table 2 by recipe: for each activity (in Table 2's order), a row per recipe over its runs'
 /// episodes together (a recipe of one run: that policy's row). Empty where no recipe has
 /// more than one run.
-fn chain_pooled(recipes: &[paired::Recipe], chains: &[ChainShard], table2: &[ChainRow]) -> Vec<ChainRow> {
+fn chain_pooled(
+    recipes: &[paired::Recipe],
+    policies: &[PolicyInfo],
+    chains: &[ChainShard],
+    table2: &[ChainRow],
+) -> Vec<ChainRow> {
     let mut out = Vec::new();
     let mut activities: Vec<&ChainRow> = Vec::new();
     for r in table2 {
@@ -924,7 +929,7 @@ fn chain_pooled(recipes: &[paired::Recipe], chains: &[ChainShard], table2: &[Cha
             activities.push(r);
         }
     }
-    let info = |name: &str| chains.iter().flat_map(|c| &c.policies).find(|p| p.policy == name);
+    let info = |name: &str| policies.iter().find(|p| p.policy == name);
     for a in activities {
         for recipe in recipes {
             let runs: Vec<&String> = recipe
