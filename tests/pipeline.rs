@@ -174,6 +174,25 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let offline: serde_json::Value = serde_json::from_slice(&o.stdout).expect("report JSON");
     assert_eq!(offline, report, "`g2a report --store` reads what the cluster served");
+    // Status and a task's log, from the store alone.
+    let o = cat(&["status", "tabletop", "--store", store.to_str().expect("utf-8"), "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let status: serde_json::Value = serde_json::from_slice(&o.stdout).expect("status JSON");
+    let tasks = status["pipelines"][0]["tasks"].as_array().expect("tasks");
+    assert!(!tasks.is_empty() && tasks.iter().all(|t| t["state"] == "completed"), "{status}");
+    let t = &tasks[0]["task"];
+    let task = format!(
+        "{}@{}/{}/{}",
+        t["pipeline"].as_str().expect("pipeline"),
+        t["revision"],
+        t["stage"].as_str().expect("stage"),
+        t["shard"]
+    );
+    let o = cat(&["logs", &task, "--store", store.to_str().expect("utf-8"), "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let log: serde_json::Value = serde_json::from_slice(&o.stdout).expect("log JSON");
+    let events = log["events"].as_array().expect("events");
+    assert!(events.iter().any(|e| e["text"].as_str().is_some_and(|t| t.starts_with("completed"))), "{log}");
     let missing = "0".repeat(64);
     let o = cat(&["artifacts", "cat", &missing, "--store", store.to_str().expect("utf-8")]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("is not in the store"), "{o:?}");

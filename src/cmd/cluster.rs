@@ -101,6 +101,9 @@ pub struct StatusArgs {
     pipeline: Option<String>,
     #[command(flatten)]
     cluster: ClusterArgs,
+    /// Read this store folder, which no coordinator is serving, instead of asking the cluster.
+    #[arg(long)]
+    store: Option<PathBuf>,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -270,8 +273,10 @@ pub fn retry_failed(a: PipelineCallArgs) -> anyhow::Result<()> {
 
 /// `g2a status`.
 pub fn status(a: StatusArgs) -> anyhow::Result<()> {
-    let ControlReply::Status(s) = client_call(&a.cluster, &Control::Status { pipeline: a.pipeline.clone() })? else {
-        bail!("unexpected reply to a status call")
+    let s = match read_call(&a.cluster, a.store.as_deref(), &Control::Status { pipeline: a.pipeline.clone() })? {
+        ControlReply::Status(s) => s,
+        ControlReply::Refused(m) => bail!("{m}"),
+        _ => bail!("unexpected reply to a status call"),
     };
     if a.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
@@ -462,7 +467,11 @@ pub fn store_reader(store: &std::path::Path) -> anyhow::Result<coordinator::serv
 }
 
 /// A read-only call answered by the store folder `store` when given, else by the cluster.
-fn read_call(cluster: &ClusterArgs, store: Option<&std::path::Path>, call: &Control) -> anyhow::Result<ControlReply> {
+pub fn read_call(
+    cluster: &ClusterArgs,
+    store: Option<&std::path::Path>,
+    call: &Control,
+) -> anyhow::Result<ControlReply> {
     match store {
         Some(dir) => Ok(store_reader(dir)?.call(call)),
         None => client_call(cluster, call),

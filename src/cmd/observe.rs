@@ -121,6 +121,9 @@ pub struct LogsArgs {
     task: String,
     #[command(flatten)]
     cluster: ClusterArgs,
+    /// Read this store folder, which no coordinator is serving, instead of asking the cluster.
+    #[arg(long)]
+    store: Option<std::path::PathBuf>,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -129,7 +132,7 @@ pub struct LogsArgs {
 /// Prints a task's history: attempts, workers, errors and the attempts' log lines.
 pub fn logs(a: LogsArgs) -> anyhow::Result<()> {
     let task: TaskId = a.task.parse().map_err(|e: String| anyhow::anyhow!(e))?;
-    let log = match client_call(&a.cluster, &Control::Logs { task })? {
+    let log = match super::cluster::read_call(&a.cluster, a.store.as_deref(), &Control::Logs { task })? {
         ControlReply::Logs(l) => l,
         ControlReply::Refused(m) => bail!("{m}"),
         other => bail!("unexpected reply {other:?}"),
