@@ -188,6 +188,12 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
         t["stage"].as_str().expect("stage"),
         t["shard"]
     );
+    let o = cat(&["status", "tabletop", "--store", store.to_str().expect("utf-8")]);
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success() && table.contains(&task),
+        "one pipeline's table lists its tasks as `logs` names them:\n{table}"
+    );
     let o = cat(&["logs", &task, "--store", store.to_str().expect("utf-8"), "--json"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let log: serde_json::Value = serde_json::from_slice(&o.stdout).expect("log JSON");

@@ -314,6 +314,26 @@ pub fn status(a: StatusArgs) -> anyhow::Result<()> {
         ]);
     }
     println!("{t}");
+    // One pipeline named: its tasks too, by the names `g2a logs` takes.
+    if let (Some(_), [p]) = (&a.pipeline, s.pipelines.as_slice()) {
+        let mut t = Table::new();
+        t.load_preset(UTF8_FULL_CONDENSED).set_header(["task", "state", "attempt", "worker", "progress", "error"]);
+        for task in &p.tasks {
+            let state = if task.cached { format!("{} (cache)", task.state) } else { task.state.clone() };
+            let error = task.error.as_deref().unwrap_or("");
+            // The first line of an error, at most 80 characters: `g2a logs` has the rest.
+            let first: String = error.lines().next().unwrap_or("").chars().take(80).collect();
+            t.add_row([
+                task.task.to_string(),
+                state,
+                task.attempt.to_string(),
+                task.worker.clone().unwrap_or_else(|| "-".into()),
+                task.progress.map_or_else(|| "-".into(), |x| format!("{:.0}%", x * 100.0)),
+                first,
+            ]);
+        }
+        println!("{t}");
+    }
     println!("workers: {}", if s.workers.is_empty() { "none".to_string() } else { s.workers.join(", ") });
     Ok(())
 }

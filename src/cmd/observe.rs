@@ -117,7 +117,7 @@ pub fn watch_pipelines(
 /// `g2a logs`.
 #[derive(Debug, Args)]
 pub struct LogsArgs {
-    /// The task, as `g2a status --json` names it: pipeline@revision/stage/shard.
+    /// The task, as `g2a status PIPELINE` lists it: pipeline@revision/stage/shard.
     task: String,
     #[command(flatten)]
     cluster: ClusterArgs,
