@@ -525,6 +525,14 @@ pub fn open_store(dir: &std::path::Path) -> Result<(SledStore, Artifacts), Servi
     Ok((store, blobs))
 }
 
+/// The scheduler restarted from the state `store` holds (a new one for an empty store).
+fn restored(store: &SledStore, cfg: crate::Config) -> Result<Scheduler, ServiceError> {
+    Ok(match store.load()? {
+        Some(state) => Scheduler::restore(cfg, state, now_ms()),
+        None => Scheduler::new(cfg),
+    })
+}
+
 /// A store folder that no coordinator is serving, answering the calls that change nothing
 /// (status, logs, lineage, the artifact list) as its coordinator would, from the state it
 /// left: what `g2a report --store` and `g2a artifacts ... --store` read a stopped cluster
@@ -541,10 +549,7 @@ impl StoreReader {
     /// the scheduler's state from it.
     pub fn open(dir: &std::path::Path) -> Result<Self, ServiceError> {
         let (store, blobs) = open_store(dir)?;
-        let sched = match store.load()? {
-            Some(state) => Scheduler::restore(crate::Config::default(), state, now_ms()),
-            None => Scheduler::new(crate::Config::default()),
-        };
+        let sched = restored(&store, crate::Config::default())?;
         Ok(StoreReader { core: Core { sched, store }, blobs })
     }
 
@@ -599,10 +604,7 @@ impl Service {
     /// Opens the store, restarts the scheduler from it, and starts serving.
     pub fn start(cfg: ServiceConfig) -> Result<Self, ServiceError> {
         let (store, blobs) = open_store(&cfg.store)?;
-        let sched = match store.load()? {
-            Some(state) => Scheduler::restore(cfg.scheduler.clone(), state, now_ms()),
-            None => Scheduler::new(cfg.scheduler.clone()),
-        };
+        let sched = restored(&store, cfg.scheduler.clone())?;
         let shared = Arc::new(Shared {
             flusher: store.clone(),
             core: Mutex::new(Core { sched, store }),

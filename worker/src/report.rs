@@ -417,7 +417,7 @@ impl Report {
             outside_rollouts: None,
         };
         let (table2, planners) = chain_rows(&policies, chains)?;
-        let table2_pooled = chain_pooled(&paired::recipes(&policies), &policies, chains, &table2);
+        let table2_pooled = chain_pooled(&recipes, &policies, chains, &table2);
         let mut videos: BTreeMap<String, Vec<&str>> = BTreeMap::new();
         for e in shards.iter().flat_map(|s| &s.episodes) {
             let seen = videos.entry(format!("{}/{}/{}", e.level, e.task, e.seed)).or_default();
