@@ -91,7 +91,7 @@ pub fn run(a: EvalBenchArgs) -> anyhow::Result<()> {
     let cluster = LocalCluster::start(a.workers, dir.path(), "off", true)?;
     let got = cluster
         .run_pipeline(spec)
-        .and_then(|()| super::report::collect(&super::report::Source::Cluster(&cluster.args), "bench-eval"));
+        .and_then(|()| super::report::collect(super::report::Source::cluster(&cluster.args)?, "bench-eval"));
     cluster.stop();
     let got = got?;
     let records: Vec<&worker::eval::EpisodeRecord> = got.evals.iter().flat_map(|(s, _)| &s.episodes).collect();

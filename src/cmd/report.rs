@@ -63,63 +63,54 @@ pub struct Collected {
 
 /// Where a report reads a pipeline's records from.
 pub enum Source<'a> {
-    /// A running cluster: calls to its coordinator, artifacts downloaded over Zenoh.
-    Cluster(&'a ClusterArgs),
+    /// A running cluster: calls to its coordinator, artifacts downloaded over Zenoh into a
+    /// temporary cache.
+    Cluster { args: &'a ClusterArgs, session: zenoh::Session, cache: blobstore::BlobStore, _dir: tempfile::TempDir },
     /// A store folder no coordinator is serving.
     Store(&'a coordinator::service::StoreReader),
 }
 
-/// A source, opened: the Zenoh session and download cache of a cluster.
-enum Open<'a> {
-    Cluster { args: &'a ClusterArgs, session: zenoh::Session, cache: blobstore::BlobStore, _dir: tempfile::TempDir },
-    Store(&'a coordinator::service::StoreReader),
-}
+impl<'a> Source<'a> {
+    /// A running cluster, with a Zenoh session open to it.
+    pub fn cluster(args: &'a ClusterArgs) -> anyhow::Result<Self> {
+        let zc = coordinator::service::zenoh_config(args.zenoh_config.as_ref(), "client", &[], &args.connect)?;
+        let session = zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        let dir = tempfile::tempdir()?;
+        let cache = blobstore::BlobStore::open(dir.path())?;
+        Ok(Source::Cluster { args, session, cache, _dir: dir })
+    }
 
-impl Open<'_> {
     fn call(&self, call: &Control) -> anyhow::Result<ControlReply> {
         match self {
-            Open::Cluster { args, .. } => client_call(args, call),
-            Open::Store(reader) => Ok(reader.call(call)),
+            Source::Cluster { args, .. } => client_call(args, call),
+            Source::Store(reader) => Ok(reader.call(call)),
         }
     }
 
     fn bytes(&self, id: &protocol::ArtifactId) -> anyhow::Result<Vec<u8>> {
         match self {
-            Open::Cluster { args, session, cache, .. } => {
+            Source::Cluster { args, session, cache, .. } => {
                 let got =
                     worker::transfer::download(session, &args.cluster, id, cache).map_err(|e| anyhow::anyhow!(e))?;
                 Ok(std::fs::read(&got.path)?)
             }
-            Open::Store(reader) => Ok(reader.artifacts().get(id)?),
-        }
-    }
-
-    fn close(self) {
-        if let Open::Cluster { session, .. } = self {
-            let _ = session.close().wait();
+            Source::Store(reader) => Ok(reader.artifacts().get(id)?),
         }
     }
 }
 
 /// Everything the `eval` and `chain` tasks of the current revision of `pipeline` produced,
-/// those served from the cache (made by an earlier revision's task) included.
-pub fn collect(source: &Source<'_>, pipeline: &str) -> anyhow::Result<Collected> {
-    let open = match source {
-        Source::Cluster(args) => {
-            let zc = coordinator::service::zenoh_config(args.zenoh_config.as_ref(), "client", &[], &args.connect)?;
-            let session = zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-            let dir = tempfile::tempdir()?;
-            let cache = blobstore::BlobStore::open(dir.path())?;
-            Open::Cluster { args, session, cache, _dir: dir }
-        }
-        Source::Store(reader) => Open::Store(reader),
-    };
-    let got = collect_from(&open, pipeline);
-    open.close();
+/// those served from the cache (made by an earlier revision's task) included. A cluster's
+/// session is closed when done, whatever the outcome.
+pub fn collect(source: Source<'_>, pipeline: &str) -> anyhow::Result<Collected> {
+    let got = collect_from(&source, pipeline);
+    if let Source::Cluster { session, .. } = source {
+        let _ = session.close().wait();
+    }
     got
 }
 
-fn collect_from(source: &Open<'_>, pipeline: &str) -> anyhow::Result<Collected> {
+fn collect_from(source: &Source<'_>, pipeline: &str) -> anyhow::Result<Collected> {
     let st = match source.call(&Control::Status { pipeline: Some(pipeline.into()) })? {
         ControlReply::Status(st) => st,
         ControlReply::Refused(m) => bail!("{m}"),
@@ -224,9 +215,9 @@ pub fn run(a: ReportArgs) -> anyhow::Result<()> {
     let reader = a.store.as_deref().map(super::cluster::store_reader).transpose()?;
     let source = match &reader {
         Some(r) => Source::Store(r),
-        None => Source::Cluster(&a.cluster),
+        None => Source::cluster(&a.cluster)?,
     };
-    let got = collect(&source, &a.pipeline)?;
+    let got = collect(source, &a.pipeline)?;
     let mut report = report_of(&a.pipeline, &got)?;
     report.compare(&compare).map_err(|e| anyhow::anyhow!(e))?;
     if let Some(dir) = &a.out {

@@ -201,7 +201,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     let cluster = LocalCluster::start(a.workers, &a.out, &a.http, a.fresh)?;
     let name = spec.name.clone();
     let report = cluster.run_pipeline(spec).and_then(|()| {
-        let got = super::report::collect(&super::report::Source::Cluster(&cluster.args), &name)?;
+        let got = super::report::collect(super::report::Source::cluster(&cluster.args)?, &name)?;
         let mut r = super::report::report_of(&name, &got)?;
         // A comparison the report cannot make still leaves the whole report written.
         let narrowed = r.compare(&compare);
