@@ -143,8 +143,8 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     let store = out.path().join("store");
     let id = report["policies"][0]["checkpoint"].as_str().expect("checkpoint");
     let file = out.path().join("checkpoint.bin");
-    let cat = |args: &[&str]| Command::new(env!("CARGO_BIN_EXE_g2a")).args(args).output().expect("g2a artifacts cat");
-    let o = cat(&[
+    let g2a = |args: &[&str]| Command::new(env!("CARGO_BIN_EXE_g2a")).args(args).output().expect("g2a");
+    let o = g2a(&[
         "artifacts",
         "cat",
         id,
@@ -156,26 +156,26 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let bytes = std::fs::read(&file).expect("the artifact's file");
     assert_eq!(protocol::ArtifactId::of(&bytes).as_str(), id, "the bytes are the artifact's");
-    let o = cat(&["artifacts", "cat", id, "--store", store.to_str().expect("utf-8")]);
+    let o = g2a(&["artifacts", "cat", id, "--store", store.to_str().expect("utf-8")]);
     assert!(o.status.success() && o.stdout == bytes, "standard output gets the same bytes");
-    let o = cat(&["artifacts", "ls", "--store", store.to_str().expect("utf-8"), "--json"]);
+    let o = g2a(&["artifacts", "ls", "--store", store.to_str().expect("utf-8"), "--json"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let listed: serde_json::Value = serde_json::from_slice(&o.stdout).expect("ls JSON");
     let entry = listed.as_array().expect("list").iter().find(|a| a["id"] == id).expect("the checkpoint is listed");
     assert_eq!(entry["size_bytes"].as_u64(), Some(bytes.len() as u64), "{entry}");
     assert_eq!(entry["producer"]["pipeline"], "tabletop", "the task that made it: {entry}");
-    let o = cat(&["artifacts", "lineage", id, "--store", store.to_str().expect("utf-8"), "--json"]);
+    let o = g2a(&["artifacts", "lineage", id, "--store", store.to_str().expect("utf-8"), "--json"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let lineage: serde_json::Value = serde_json::from_slice(&o.stdout).expect("lineage JSON");
     assert_eq!(lineage["task"], entry["producer"], "{lineage}");
     assert!(!lineage["inputs"].as_array().expect("inputs").is_empty(), "a checkpoint has its dataset: {lineage}");
     // The whole report again, from the store alone: the same as the one the run printed.
-    let o = cat(&["report", "tabletop", "--store", store.to_str().expect("utf-8"), "--json"]);
+    let o = g2a(&["report", "tabletop", "--store", store.to_str().expect("utf-8"), "--json"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let offline: serde_json::Value = serde_json::from_slice(&o.stdout).expect("report JSON");
     assert_eq!(offline, report, "`g2a report --store` reads what the cluster served");
     // Status and a task's log, from the store alone.
-    let o = cat(&["status", "tabletop", "--store", store.to_str().expect("utf-8"), "--json"]);
+    let o = g2a(&["status", "tabletop", "--store", store.to_str().expect("utf-8"), "--json"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let status: serde_json::Value = serde_json::from_slice(&o.stdout).expect("status JSON");
     let tasks = status["pipelines"][0]["tasks"].as_array().expect("tasks");
@@ -188,21 +188,21 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
         t["stage"].as_str().expect("stage"),
         t["shard"]
     );
-    let o = cat(&["status", "tabletop", "--store", store.to_str().expect("utf-8")]);
+    let o = g2a(&["status", "tabletop", "--store", store.to_str().expect("utf-8")]);
     let table = String::from_utf8_lossy(&o.stdout);
     assert!(
         o.status.success() && table.contains(&task),
         "one pipeline's table lists its tasks as `logs` names them:\n{table}"
     );
-    let o = cat(&["logs", &task, "--store", store.to_str().expect("utf-8"), "--json"]);
+    let o = g2a(&["logs", &task, "--store", store.to_str().expect("utf-8"), "--json"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let log: serde_json::Value = serde_json::from_slice(&o.stdout).expect("log JSON");
     let events = log["events"].as_array().expect("events");
     assert!(events.iter().any(|e| e["text"].as_str().is_some_and(|t| t.starts_with("completed"))), "{log}");
     let missing = "0".repeat(64);
-    let o = cat(&["artifacts", "cat", &missing, "--store", store.to_str().expect("utf-8")]);
+    let o = g2a(&["artifacts", "cat", &missing, "--store", store.to_str().expect("utf-8")]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("is not in the store"), "{o:?}");
-    let o = cat(&["artifacts", "cat", id, "--store", out.path().to_str().expect("utf-8")]);
+    let o = g2a(&["artifacts", "cat", id, "--store", out.path().to_str().expect("utf-8")]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("is not a coordinator store"), "{err}");
     assert!(!out.path().join("db").exists(), "a folder that is not a store is left as it was");
