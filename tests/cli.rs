@@ -21,6 +21,17 @@ fn sim_tasks_lists_the_suite_as_json() {
 }
 
 #[test]
+fn output_into_a_closed_pipe_ends_quietly() {
+    // `g2a ... | head` where the reader has gone: no panic, exit 0, for the tables and the JSON.
+    for args in [&["sim", "tasks"][..], &["sim", "tasks", "--json"]] {
+        let (reader, writer) = std::io::pipe().expect("pipe");
+        drop(reader);
+        let o = Command::new(env!("CARGO_BIN_EXE_g2a")).args(args).stdout(writer).output().expect("run g2a");
+        assert!(o.status.success() && !stderr(&o).contains("panicked"), "{args:?}: {:?} {}", o.status, stderr(&o));
+    }
+}
+
+#[test]
 fn record_then_preview() {
     let dir = tempfile::tempdir().expect("tmp");
     let out = dir.path().join("eps");

@@ -181,12 +181,17 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     let tasks = status["pipelines"][0]["tasks"].as_array().expect("tasks");
     assert!(!tasks.is_empty() && tasks.iter().all(|t| t["state"] == "completed"), "{status}");
     let t = &tasks[0]["task"];
-    let task = format!(
-        "{}@{}/{}/{}",
-        t["pipeline"].as_str().expect("pipeline"),
-        t["revision"],
-        t["stage"].as_str().expect("stage"),
-        t["shard"]
+    let task = tasks[0]["name"].as_str().expect("a task's name").to_string();
+    assert_eq!(
+        task,
+        format!(
+            "{}@{}/{}/{}",
+            t["pipeline"].as_str().expect("pipeline"),
+            t["revision"],
+            t["stage"].as_str().expect("stage"),
+            t["shard"]
+        ),
+        "the JSON names a task as `g2a logs` takes it"
     );
     let o = g2a(&["status", "tabletop", "--store", store.to_str().expect("utf-8")]);
     let table = String::from_utf8_lossy(&o.stdout);

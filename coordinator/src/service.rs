@@ -118,6 +118,7 @@ impl Core {
                     .values()
                     .filter(|t| t.id.pipeline == *name && t.id.revision == p.revision)
                     .map(|t| TaskView {
+                        name: t.id.to_string(),
                         task: t.id.clone(),
                         state: t.state.name().to_string(),
                         attempt: t.attempt,

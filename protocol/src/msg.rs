@@ -606,6 +606,10 @@ pub struct TaskLog {
 /// One task as `g2a status` shows it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TaskView {
+    /// The task's id in the form `g2a logs` takes and the status table prints
+    /// (`pipeline@revision/stage/shard`), for scripts; empty from coordinators that predate it.
+    #[serde(default)]
+    pub name: String,
     /// The task.
     pub task: TaskId,
     /// State name.

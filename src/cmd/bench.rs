@@ -93,21 +93,21 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             eprintln!("benchmarking the simulator ({} repeats, single thread)...", a.repeats);
             let b = sim_workers::bench::run(&suite, a.repeats, 1)?;
             if a.json {
-                println!("{}", serde_json::to_string_pretty(&b)?);
+                outln!("{}", serde_json::to_string_pretty(&b)?)?;
             } else {
-                println!("physics steps/s            {:>10.0}", b.physics_steps_per_sec);
-                println!("control steps/s (no render) {:>9.1}", b.control_steps_per_sec);
-                println!("frames/s 128x128            {:>9.1}", b.frames_per_sec_128);
-                println!("frames/s 224x224            {:>9.1}", b.frames_per_sec_224);
-                println!("frames/s 128x128 shadows+MSAA {:>7.1}", b.frames_per_sec_128_shadows);
-                println!(
+                outln!("physics steps/s            {:>10.0}", b.physics_steps_per_sec)?;
+                outln!("control steps/s (no render) {:>9.1}", b.control_steps_per_sec)?;
+                outln!("frames/s 128x128            {:>9.1}", b.frames_per_sec_128)?;
+                outln!("frames/s 224x224            {:>9.1}", b.frames_per_sec_224)?;
+                outln!("frames/s 128x128 shadows+MSAA {:>7.1}", b.frames_per_sec_128_shadows)?;
+                outln!(
                     "expert episodes/s per core  {:>9.2}  ({:.1} steps each; physics {:.0}%, render {:.0}%)",
                     b.expert_episodes_per_sec,
                     b.mean_episode_steps,
                     b.physics_share * 100.0,
                     b.render_share * 100.0
-                );
-                println!("(medians of {} repeats)", b.repeats);
+                )?;
+                outln!("(medians of {} repeats)", b.repeats)?;
             }
             Ok(())
         }
@@ -119,26 +119,27 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             let dir = tempfile::tempdir()?;
             let b = trainer::bench::run(&cfg, a.steps, a.repeats, dir.path())?;
             if a.json {
-                println!("{}", serde_json::to_string_pretty(&b)?);
+                outln!("{}", serde_json::to_string_pretty(&b)?)?;
             } else {
-                println!("config {} (batch {}, {} inference parameters)", b.config, b.batch, b.inference_params);
-                println!("train step (median)          {:>9.3} s", b.step_seconds);
-                println!("train samples/s              {:>9.1}", b.train_samples_per_s);
-                println!("waiting for batches          {:>8.1}%", 100.0 * b.data_wait_share);
-                println!(
+                outln!("config {} (batch {}, {} inference parameters)", b.config, b.batch, b.inference_params)?;
+                outln!("train step (median)          {:>9.3} s", b.step_seconds)?;
+                outln!("train samples/s              {:>9.1}", b.train_samples_per_s)?;
+                outln!("waiting for batches          {:>8.1}%", 100.0 * b.data_wait_share)?;
+                outln!(
                     "train GFLOP/s                {:>9.2}  ({:.3} GFLOP forward per sample)",
-                    b.train_gflops, b.forward_gflop_per_sample
-                );
-                println!("actions/s batch 1            {:>9.1}", b.act_per_s_batch1);
-                println!("actions/s batch 32           {:>9.1}", b.act_per_s_batch32);
-                println!("inference GFLOP/s batch 32   {:>9.2}", b.act_gflops_batch32);
-                println!("video conditioning           {:>9.3} s per episode", b.condition_seconds);
-                println!("matmul 512^3 GFLOP/s         {:>9.2}", b.matmul_peak_gflops);
-                println!(
+                    b.train_gflops,
+                    b.forward_gflop_per_sample
+                )?;
+                outln!("actions/s batch 1            {:>9.1}", b.act_per_s_batch1)?;
+                outln!("actions/s batch 32           {:>9.1}", b.act_per_s_batch32)?;
+                outln!("inference GFLOP/s batch 32   {:>9.2}", b.act_gflops_batch32)?;
+                outln!("video conditioning           {:>9.3} s per episode", b.condition_seconds)?;
+                outln!("matmul 512^3 GFLOP/s         {:>9.2}", b.matmul_peak_gflops)?;
+                outln!(
                     "share of matmul rate         train {:.0}%, inference {:.0}%",
                     100.0 * b.train_gflops / b.matmul_peak_gflops,
                     100.0 * b.act_gflops_batch32 / b.matmul_peak_gflops
-                );
+                )?;
             }
             Ok(())
         }
@@ -151,17 +152,17 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             rows.extend(super::bench_scheduler::run(a.tasks, &a.workers, 0, false)?.0);
             let fsync_after = super::bench_scheduler::fsync_p50_us(probe_dir.path())?;
             if a.json {
-                println!(
+                outln!(
                     "{}",
                     serde_json::to_string_pretty(&serde_json::json!({
                         "runs": rows, "blob_mib": a.blob_mib, "upload_mb_per_sec": up, "download_mb_per_sec": down,
                         "fsync_p50_us_before": fsync_before, "fsync_p50_us_after": fsync_after,
                     }))?
-                );
+                )?;
             } else {
-                println!("disk: 4 KiB write + fdatasync p50 {fsync_before:.0} us before, {fsync_after:.0} us after");
+                outln!("disk: 4 KiB write + fdatasync p50 {fsync_before:.0} us before, {fsync_after:.0} us after")?;
                 for r in &rows {
-                    println!(
+                    outln!(
                         "{:>2} workers, {}: {:>7.0} no-op tasks/s ({} tasks); lease round trip p50 {:.0} us, p99 {:.0} us",
                         r.workers,
                         if r.group_commit { "group commit " } else { "flush per call" },
@@ -169,9 +170,9 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
                         r.tasks,
                         r.lease_rtt_p50_us,
                         r.lease_rtt_p99_us
-                    );
+                    )?;
                 }
-                println!("artifact of {} MiB: upload {up:.0} MB/s, download {down:.0} MB/s", a.blob_mib);
+                outln!("artifact of {} MiB: upload {up:.0} MB/s, download {down:.0} MB/s", a.blob_mib)?;
             }
             Ok(())
         }
@@ -180,22 +181,23 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             eprintln!("benchmarking generation and tracking ({} repeats)...", a.repeats);
             let b = sim_workers::bench::data(&suite, a.repeats)?;
             if a.json {
-                println!("{}", serde_json::to_string_pretty(&b)?);
+                outln!("{}", serde_json::to_string_pretty(&b)?)?;
             } else {
-                println!(
+                outln!(
                     "generated videos/s per core       {:>8.2}  ({:.0} frames/s; 32 frames, 128x128)",
-                    b.videos_per_sec, b.video_frames_per_sec
-                );
-                println!("  with simulator truth             {:>8.2}", b.videos_with_truth_per_sec);
-                println!("exact track point-frames/s        {:>8.0}", b.exact_point_frames_per_sec);
-                println!("Lucas-Kanade point-frames/s       {:>8.0}", b.lk_point_frames_per_sec);
-                println!(
+                    b.videos_per_sec,
+                    b.video_frames_per_sec
+                )?;
+                outln!("  with simulator truth             {:>8.2}", b.videos_with_truth_per_sec)?;
+                outln!("exact track point-frames/s        {:>8.0}", b.exact_point_frames_per_sec)?;
+                outln!("Lucas-Kanade point-frames/s       {:>8.0}", b.lk_point_frames_per_sec)?;
+                outln!(
                     "LK error vs exact (uniform points) median {:.2} px, p90 {:.2} px, kept {:.0}%",
                     b.lk_median_px,
                     b.lk_p90_px,
                     b.lk_kept * 100.0
-                );
-                println!("(medians of {} repeats)", b.repeats);
+                )?;
+                outln!("(medians of {} repeats)", b.repeats)?;
             }
             Ok(())
         }
@@ -212,7 +214,7 @@ fn expert(a: ExpertBenchArgs) -> anyhow::Result<()> {
     let rows = sim_workers::bench::operator_success(&suite, 0..a.seeds, op, threads, &|| bar.inc(1))?;
     bar.finish_and_clear();
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&rows)?);
+        outln!("{}", serde_json::to_string_pretty(&rows)?)?;
         return Ok(());
     }
     let mut t = Table::new();
@@ -226,12 +228,12 @@ fn expert(a: ExpertBenchArgs) -> anyhow::Result<()> {
             format!("{:.1}", r.mean_steps),
         ]);
     }
-    println!("{t}");
-    println!(
+    outln!("{t}")?;
+    outln!(
         "{} over {} seeds per task in {:.0} s on {threads} threads",
         op.as_str(),
         a.seeds,
         start.elapsed().as_secs_f64()
-    );
+    )?;
     Ok(())
 }

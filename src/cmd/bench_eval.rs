@@ -122,12 +122,12 @@ pub fn run(a: EvalBenchArgs) -> anyhow::Result<()> {
         scheduling: ((task_seconds - run_s) / task_seconds).max(0.0),
     };
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&b)?);
+        outln!("{}", serde_json::to_string_pretty(&b)?)?;
         return Ok(());
     }
-    println!("{} episodes, {} control steps, {:.1} s of eval tasks", b.episodes, b.control_steps, b.task_seconds);
-    println!("episodes/hour/core (rollouts)    {:>8.0}", b.episodes_per_hour_per_core);
-    println!("episodes/hour/core (all in)      {:>8.0}", b.episodes_per_hour_per_core_all_in);
+    outln!("{} episodes, {} control steps, {:.1} s of eval tasks", b.episodes, b.control_steps, b.task_seconds)?;
+    outln!("episodes/hour/core (rollouts)    {:>8.0}", b.episodes_per_hour_per_core)?;
+    outln!("episodes/hour/core (all in)      {:>8.0}", b.episodes_per_hour_per_core_all_in)?;
     for (what, share) in [
         ("physics and control", b.physics),
         ("rendering", b.render),
@@ -137,7 +137,7 @@ pub fn run(a: EvalBenchArgs) -> anyhow::Result<()> {
         ("other in the executor", b.other),
         ("scheduling (lease delivery, upload, report)", b.scheduling),
     ] {
-        println!("  {what:<42} {:>5.1}%  {:>8.3} s", 100.0 * share, share * b.task_seconds);
+        outln!("  {what:<42} {:>5.1}%  {:>8.3} s", 100.0 * share, share * b.task_seconds)?;
     }
     Ok(())
 }

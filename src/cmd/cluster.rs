@@ -148,14 +148,14 @@ pub fn coordinator(a: CoordinatorArgs) -> anyhow::Result<()> {
         scheduler: coordinator::Config::default(),
     })
     .with_context(|| format!("starting the coordinator with store {}", a.store.display()))?;
-    println!(
+    outln!(
         "coordinator of cluster `{}` listening on {} (store {})",
         a.cluster,
         a.listen.join(", "),
         a.store.display()
-    );
+    )?;
     if let Some(addr) = service.http_addr() {
-        println!("http: http://{addr}/ (metrics at /metrics, worker discovery at /sd)");
+        outln!("http: http://{addr}/ (metrics at /metrics, worker discovery at /sd)")?;
     }
     wait_for_signal();
     service.close();
@@ -195,9 +195,9 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
         super::executors::for_capabilities(&caps, &metrics)?,
         metrics,
     )?;
-    println!("worker {id} joined cluster `{}` via {}", a.cluster.cluster, a.cluster.connect.join(", "));
+    outln!("worker {id} joined cluster `{}` via {}", a.cluster.cluster, a.cluster.connect.join(", "))?;
     if let Some(addr) = w.metrics_addr() {
-        println!("metrics: http://{addr}/metrics");
+        outln!("metrics: http://{addr}/metrics")?;
     }
     wait_for_signal();
     w.close();
@@ -237,7 +237,7 @@ pub fn client_call(c: &ClusterArgs, call: &Control) -> anyhow::Result<ControlRep
 fn expect_ok(r: ControlReply) -> anyhow::Result<()> {
     match r {
         ControlReply::Ok(m) => {
-            println!("{m}");
+            outln!("{m}")?;
             Ok(())
         }
         ControlReply::Refused(m) => bail!("refused: {m}"),
@@ -279,7 +279,7 @@ pub fn status(a: StatusArgs) -> anyhow::Result<()> {
         _ => bail!("unexpected reply to a status call"),
     };
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&s)?);
+        outln!("{}", serde_json::to_string_pretty(&s)?)?;
         return Ok(());
     }
     if let Some(p) = &a.pipeline
@@ -313,7 +313,7 @@ pub fn status(a: StatusArgs) -> anyhow::Result<()> {
             p.waiting.join("; "),
         ]);
     }
-    println!("{t}");
+    outln!("{t}")?;
     // One pipeline named: its tasks too, by the names `g2a logs` takes.
     if let (Some(_), [p]) = (&a.pipeline, s.pipelines.as_slice()) {
         let mut t = Table::new();
@@ -332,9 +332,9 @@ pub fn status(a: StatusArgs) -> anyhow::Result<()> {
                 first,
             ]);
         }
-        println!("{t}");
+        outln!("{t}")?;
     }
-    println!("workers: {}", if s.workers.is_empty() { "none".to_string() } else { s.workers.join(", ") });
+    outln!("workers: {}", if s.workers.is_empty() { "none".to_string() } else { s.workers.join(", ") })?;
     Ok(())
 }
 
@@ -352,7 +352,7 @@ pub struct WorkersArgs {
 pub fn workers(a: WorkersArgs) -> anyhow::Result<()> {
     let ControlReply::Workers(list) = client_call(&a.cluster, &Control::Workers)? else { bail!("unexpected reply") };
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&list)?);
+        outln!("{}", serde_json::to_string_pretty(&list)?)?;
         return Ok(());
     }
     let mut t = Table::new();
@@ -384,7 +384,7 @@ pub fn workers(a: WorkersArgs) -> anyhow::Result<()> {
             w.info.version.clone(),
         ]);
     }
-    println!("{t}");
+    outln!("{t}")?;
     Ok(())
 }
 
@@ -518,7 +518,7 @@ pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
                 other => bail!("unexpected reply {other:?}"),
             };
             if json {
-                println!("{}", serde_json::to_string_pretty(&list)?);
+                outln!("{}", serde_json::to_string_pretty(&list)?)?;
             } else {
                 let mut t = Table::new();
                 t.load_preset(UTF8_FULL_CONDENSED).set_header(["artifact", "bytes", "made by"]);
@@ -529,8 +529,8 @@ pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
                         a.producer.as_ref().map(ToString::to_string).unwrap_or_else(|| "-".into()),
                     ]);
                 }
-                println!("{t}");
-                println!("{} artifacts", list.len());
+                outln!("{t}")?;
+                outln!("{} artifacts", list.len())?;
             }
             Ok(())
         }
@@ -542,11 +542,11 @@ pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
                 other => bail!("unexpected reply {other:?}"),
             };
             if json {
-                println!("{}", serde_json::to_string_pretty(&l)?);
+                outln!("{}", serde_json::to_string_pretty(&l)?)?;
             } else {
-                println!("artifact {}\nmade by  {} (kind {}, attempt {})", l.id, l.task, l.kind, l.attempt);
+                outln!("artifact {}\nmade by  {} (kind {}, attempt {})", l.id, l.task, l.kind, l.attempt)?;
                 for i in &l.inputs {
-                    println!("input    {i}");
+                    outln!("input    {i}")?;
                 }
             }
             Ok(())
@@ -561,7 +561,7 @@ pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
             let got = got.map_err(|e| anyhow::anyhow!(e).context(format!("at {}", cluster.connect.join(", "))))?;
             // The cache and the destination may be on different file systems: copy, then rename.
             write_whole(&out, |part| std::fs::copy(&got.path, part).map(drop))?;
-            println!("wrote {} ({} bytes)", out.display(), got.bytes);
+            outln!("wrote {} ({} bytes)", out.display(), got.bytes)?;
             Ok(())
         }
         ArtifactsCommand::Cat { id, store, out } => {

@@ -95,10 +95,10 @@ pub fn run(a: DatagenArgs) -> anyhow::Result<()> {
             .iter()
             .map(|(t, (n, ok, plaus))| serde_json::json!({"task": t, "pairs": n, "demo_successes": ok, "plausible_videos": plaus}))
             .collect();
-        println!(
+        outln!(
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({"out": a.out, "tasks": rows, "wall_secs": secs}))?
-        );
+        )?;
         return Ok(());
     }
     let mut t = Table::new();
@@ -106,7 +106,7 @@ pub fn run(a: DatagenArgs) -> anyhow::Result<()> {
     for (task, (n, ok, plaus)) in &by {
         t.add_row([task.clone(), n.to_string(), format!("{ok}/{n}"), format!("{plaus}/{n}")]);
     }
-    println!("{t}");
-    println!("{} pairs in {secs:.1} s; manifest {}", manifest.pairs.len(), a.out.join("manifest.json").display());
+    outln!("{t}")?;
+    outln!("{} pairs in {secs:.1} s; manifest {}", manifest.pairs.len(), a.out.join("manifest.json").display())?;
     Ok(())
 }

@@ -44,11 +44,11 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
             preview(&r.path, &out)?;
         }
     }
-    println!(
+    outln!(
         "episodes in {}, previews (first frame | rollout, animated PNG) in {}",
         episodes.display(),
         previews.display()
-    );
+    )?;
 
     let dataset = a.out.join("dataset");
     let cfg = sim_workers::datagen::DatagenConfig {
@@ -74,11 +74,11 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         }
     }
     let plausible = manifest.pairs.iter().filter(|p| p.plausibility.is_plausible()).count();
-    println!(
+    outln!(
         "paired dataset: {} pairs ({plausible} with plausible videos) in {}; human-video previews in {}",
         manifest.pairs.len(),
         dataset.display(),
         previews.display()
-    );
+    )?;
     Ok(())
 }

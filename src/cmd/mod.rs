@@ -1,5 +1,16 @@
 //! One module per top-level subcommand.
 
+/// `println!` for the commands' output: returns the write's error instead of panicking, and a
+/// reader that stops early (`| head`) is not an error (see [`write_stdout`]).
+macro_rules! outln {
+    () => {
+        $crate::cmd::write_stdout(b"\n")
+    };
+    ($($arg:tt)*) => {
+        $crate::cmd::write_stdout(format!("{}\n", format_args!($($arg)*)).as_bytes())
+    };
+}
+
 pub mod bench;
 pub mod bench_eval;
 pub mod bench_scheduler;

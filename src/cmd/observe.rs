@@ -138,7 +138,7 @@ pub fn logs(a: LogsArgs) -> anyhow::Result<()> {
         other => bail!("unexpected reply {other:?}"),
     };
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&log)?);
+        outln!("{}", serde_json::to_string_pretty(&log)?)?;
         return Ok(());
     }
     let t0 = log.events.first().map(|e| e.at_ms).unwrap_or(0);
@@ -152,10 +152,10 @@ pub fn logs(a: LogsArgs) -> anyhow::Result<()> {
             e.text.clone(),
         ]);
     }
-    println!("{} — {} (attempt {})", log.task, log.state, log.attempt);
-    println!("{t}");
+    outln!("{} — {} (attempt {})", log.task, log.state, log.attempt)?;
+    outln!("{t}")?;
     if let Some(live) = &log.live {
-        println!("now: {live}");
+        outln!("now: {live}")?;
     }
     Ok(())
 }

@@ -212,9 +212,9 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     cluster.stop();
     let report = report?;
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        outln!("{}", serde_json::to_string_pretty(&report)?)?;
     } else {
-        print!("{}", report.markdown());
+        super::write_stdout(report.markdown().as_bytes())?;
         eprintln!("wrote {} and {}", a.out.join("report.md").display(), a.out.join("report.json").display());
     }
     Ok(())

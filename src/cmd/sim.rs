@@ -202,7 +202,7 @@ pub fn run(cmd: SimCommand) -> anyhow::Result<()> {
         SimCommand::Preview(a) => {
             let out = a.out.unwrap_or_else(|| a.episode.with_extension("png"));
             preview(&a.episode, &out)?;
-            println!("wrote {}", out.display());
+            outln!("wrote {}", out.display())?;
             Ok(())
         }
     }
@@ -241,14 +241,14 @@ fn human(a: HumanArgs) -> anyhow::Result<()> {
         let picks: Vec<&sim_workers::Frame> = video.frames.iter().step_by(4).collect();
         sim_workers::preview::write_png(sheet, &sim_workers::preview::grid(&picks, 4))?;
     }
-    println!("{}: \"{}\" ({:?}), {} frames", a.out.display(), video.prompt, video.plausibility, video.frames.len());
+    outln!("{}: \"{}\" ({:?}), {} frames", a.out.display(), video.prompt, video.plausibility, video.frames.len())?;
     Ok(())
 }
 
 fn scene(a: SceneArgs) -> anyhow::Result<()> {
     if let Some(path) = &a.check {
         let m = sim_workers::env::load_mjcf(path)?;
-        println!(
+        outln!(
             "{}: {} bodies, {} geoms, {} joints, {} actuators, {} cameras, timestep {} s",
             path.display(),
             m.nbody(),
@@ -257,7 +257,7 @@ fn scene(a: SceneArgs) -> anyhow::Result<()> {
             m.nu(),
             m.ncam(),
             m.opt().timestep
-        );
+        )?;
         return Ok(());
     }
     let suite = a.suite.load()?;
@@ -269,7 +269,7 @@ fn scene(a: SceneArgs) -> anyhow::Result<()> {
             sim_workers::preview::write_atomic(p, xml.as_bytes())?;
             eprintln!("wrote {} ({})", p.display(), spec.instruction);
         }
-        None => print!("{xml}"),
+        None => super::write_stdout(xml.as_bytes())?,
     }
     Ok(())
 }
@@ -288,7 +288,7 @@ fn tasks(a: TasksArgs) -> anyhow::Result<()> {
         })
         .collect();
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&rows)?);
+        outln!("{}", serde_json::to_string_pretty(&rows)?)?;
         return Ok(());
     }
     let mut table = Table::new();
@@ -305,17 +305,17 @@ fn tasks(a: TasksArgs) -> anyhow::Result<()> {
             splits.join(" "),
         ]);
     }
-    println!("{table}");
-    println!(
+    outln!("{table}")?;
+    outln!(
         "suite {} v{}: {} tasks, control at {} Hz, {} physics sub-steps per action",
         suite.name,
         suite.version,
         suite.tasks.len(),
         suite.control_hz,
         suite.substeps
-    );
+    )?;
     for l in sim_workers::Level::ALL {
-        println!("  {l:<3}  {}", suite.draw(Split::Eval(l)).description);
+        outln!("  {l:<3}  {}", suite.draw(Split::Eval(l)).description)?;
     }
     Ok(())
 }
@@ -410,7 +410,7 @@ pub fn summarize(recorded: &[sim_workers::Recorded], secs: f64, json: bool) -> a
             .iter()
             .map(|((t, s), (ok, n, steps))| serde_json::json!({"task": t, "split": s, "successes": ok, "episodes": n, "mean_steps": *steps as f64 / f64::from(*n)}))
             .collect();
-        println!("{}", serde_json::to_string_pretty(&serde_json::json!({"tasks": rows, "wall_secs": secs}))?);
+        outln!("{}", serde_json::to_string_pretty(&serde_json::json!({"tasks": rows, "wall_secs": secs}))?)?;
         return Ok(());
     }
     let mut table = Table::new();
@@ -418,8 +418,8 @@ pub fn summarize(recorded: &[sim_workers::Recorded], secs: f64, json: bool) -> a
     for ((t, s), (ok, n, steps)) in &by_task {
         table.add_row([t.clone(), s.clone(), format!("{ok}/{n}"), format!("{:.1}", *steps as f64 / f64::from(*n))]);
     }
-    println!("{table}");
-    println!("{} episodes in {secs:.1} s", recorded.len());
+    outln!("{table}")?;
+    outln!("{} episodes in {secs:.1} s", recorded.len())?;
     Ok(())
 }
 

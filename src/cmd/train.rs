@@ -137,9 +137,9 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             "final_bc": last.map(|p| p.bc),
             "final_track": last.map(|p| p.track),
         });
-        println!("{}", serde_json::to_string_pretty(&v)?);
+        outln!("{}", serde_json::to_string_pretty(&v)?)?;
     } else {
-        println!(
+        outln!(
             "trained {} ({}) on {} demos for {} steps at {:.1} samples/s: final bc {:.4}, track {:.4}\ncheckpoint {}",
             a.variant,
             cfg.name,
@@ -149,7 +149,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             last.map_or(f32::NAN, |p| p.bc),
             last.map_or(f32::NAN, |p| p.track),
             summary.checkpoint.display()
-        );
+        )?;
     }
     Ok(())
 }

@@ -79,6 +79,18 @@ pub struct TrainConfig {
     pub augment_shift: usize,
     /// Brightness jitter, as a share.
     pub brightness: f64,
+    /// Contrast jitter, as a share: each stream's contrast about its mean luminance is scaled
+    /// by a factor in [1 - contrast, 1 + contrast]. 0 (the default) is off; like `saturation`
+    /// and `color`, it is left out of the serialized configuration when off, so checkpoints
+    /// and recipes made before it existed keep their digests.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub contrast: f64,
+    /// Saturation jitter, as a share (the colours' distance from grey scaled as contrast is).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub saturation: f64,
+    /// Colour-cast jitter, as a share: each channel's gain drawn apart in [1 - color, 1 + color].
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub color: f64,
     /// Batches built ahead of the optimizer.
     pub prefetch: usize,
 }
@@ -93,6 +105,10 @@ pub struct TrainerConfig {
     pub model: ModelConfig,
     /// Optimisation.
     pub train: TrainConfig,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 const TINY: &str = include_str!("../configs/tiny.toml");
@@ -169,14 +185,15 @@ impl TrainerConfig {
             return Err("train.lr and train.clip_norm must be positive".into());
         }
         let non_negative = |v: f64| v.is_finite() && v >= 0.0;
-        if !(0.0..1.0).contains(&t.brightness)
-            || !non_negative(t.track_weight)
-            || !non_negative(t.weight_decay)
-            || !non_negative(t.label_sigma)
+        for (name, share) in
+            [("brightness", t.brightness), ("contrast", t.contrast), ("saturation", t.saturation), ("color", t.color)]
         {
-            return Err(
-                "train.brightness must be in [0, 1); track_weight, weight_decay and label_sigma non-negative".into()
-            );
+            if !(0.0..1.0).contains(&share) {
+                return Err(format!("train.{name} ({share}) must be in [0, 1): a share of the image's value"));
+            }
+        }
+        if !non_negative(t.track_weight) || !non_negative(t.weight_decay) || !non_negative(t.label_sigma) {
+            return Err("train.track_weight, train.weight_decay and train.label_sigma must be non-negative".into());
         }
         if t.augment_shift * 4 >= m.image {
             return Err(format!("train.augment_shift ({}) is too large for {}-pixel images", t.augment_shift, m.image));
@@ -272,5 +289,26 @@ mod tests {
         let e = TrainerConfig::parse(&text, "x.toml").expect_err("bad patch").to_string();
         assert!(e.contains("model.patch"), "{e}");
         assert!(Variant::named("rt2").expect_err("unknown").to_string().contains("gen2act"));
+        let text = TINY.replace("brightness = 0.1", "brightness = 0.1\ncontrast = 1.5");
+        let e = TrainerConfig::parse(&text, "x.toml").expect_err("contrast 1.5").to_string();
+        assert!(e.contains("train.contrast (1.5)") && e.contains("[0, 1)"), "{e}");
+    }
+
+    #[test]
+    fn colour_jitter_off_leaves_the_serialized_configuration_as_it_was() {
+        // Checkpoints record the configuration and recipes hash it: a field added off must not
+        // change either for a configuration that does not use it.
+        let tiny = TrainerConfig::named_or_file("tiny").expect("tiny");
+        let json = serde_json::to_string(&tiny.train).expect("json");
+        for field in ["contrast", "saturation", "color"] {
+            assert!(!json.contains(field), "{field} in {json}");
+        }
+        let back: TrainConfig = serde_json::from_str(&json).expect("reads back");
+        assert_eq!(back, tiny.train);
+        let mut on = tiny.train.clone();
+        on.saturation = 0.3;
+        let json = serde_json::to_string(&on).expect("json");
+        assert!(json.contains("\"saturation\":0.3"), "{json}");
+        assert_eq!(serde_json::from_str::<TrainConfig>(&json).expect("reads back"), on);
     }
 }

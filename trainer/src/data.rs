@@ -240,36 +240,101 @@ pub fn history_indices(t: usize, k: usize) -> Vec<usize> {
     (0..k).map(|j| (t + j + 1).saturating_sub(k)).collect()
 }
 
-/// How one image stream is augmented: a translation and a brightness factor.
+/// How one image stream is augmented: a translation, a brightness factor, and the colour
+/// jitter of [`Photometric`] (drawn only where it is on, so that a configuration without it
+/// draws what it always drew).
 #[derive(Debug, Clone, Copy)]
 struct Aug {
     dx: i64,
     dy: i64,
     gain: f32,
+    /// Per-channel gains (a colour cast), multiplying `gain`.
+    channel: [f32; 3],
+    /// Contrast factor about the image's mean luminance.
+    contrast: f32,
+    /// Saturation factor about each pixel's luminance.
+    saturation: f32,
 }
 
+/// The colour-jitter shares of a training configuration (each 0 when off).
+#[derive(Debug, Clone, Copy)]
+struct Photometric {
+    brightness: f64,
+    contrast: f64,
+    saturation: f64,
+    color: f64,
+}
+
+impl Photometric {
+    fn of(t: &TrainConfig) -> Self {
+        Photometric { brightness: t.brightness, contrast: t.contrast, saturation: t.saturation, color: t.color }
+    }
+}
+
+/// Rec. 601 luma weights.
+const LUMA: [f32; 3] = [0.299, 0.587, 0.114];
+
 impl Aug {
-    fn draw(rng: &mut Rng, shift: usize, brightness: f64) -> Self {
+    fn draw(rng: &mut Rng, shift: usize, p: Photometric) -> Self {
         let s = shift as i64;
         let pick = |rng: &mut Rng| if s == 0 { 0 } else { rng.index((2 * s + 1) as usize) as i64 - s };
         let dx = pick(rng);
         let dy = pick(rng);
-        let gain = (1.0 + brightness * (2.0 * rng.unit() - 1.0)) as f32;
-        Aug { dx, dy, gain }
+        let factor = |rng: &mut Rng, share: f64| (1.0 + share * (2.0 * rng.unit() - 1.0)) as f32;
+        let gain = factor(rng, p.brightness);
+        let mut aug = Aug { dx, dy, gain, ..Aug::NONE };
+        if p.color > 0.0 {
+            aug.channel = [factor(rng, p.color), factor(rng, p.color), factor(rng, p.color)];
+        }
+        if p.contrast > 0.0 {
+            aug.contrast = factor(rng, p.contrast);
+        }
+        if p.saturation > 0.0 {
+            aug.saturation = factor(rng, p.saturation);
+        }
+        aug
     }
 
-    const NONE: Aug = Aug { dx: 0, dy: 0, gain: 1.0 };
+    const NONE: Aug = Aug { dx: 0, dy: 0, gain: 1.0, channel: [1.0; 3], contrast: 1.0, saturation: 1.0 };
 
-    /// Writes `img` translated by (dx, dy) (edges repeat) into `out` as CHW floats.
+    /// Writes `img` translated by (dx, dy) (edges repeat), its colours jittered, into `out` as
+    /// CHW floats in [-0.5, 0.5].
     fn write(&self, img: &Image, out: &mut Vec<f32>) {
         let (w, h) = (img.width as i64, img.height as i64);
-        for c in 0..3 {
-            for y in 0..h {
-                let sy = (y - self.dy).clamp(0, h - 1);
-                for x in 0..w {
-                    let sx = (x - self.dx).clamp(0, w - 1);
-                    let v = f32::from(img.rgb[((sy * w + sx) * 3 + c) as usize]) / 255.0;
-                    out.push((v * self.gain).min(1.0) - 0.5);
+        let plane = (w * h) as usize;
+        let gains = self.channel.map(|c| self.gain * c);
+        let base = out.len();
+        out.resize(base + 3 * plane, 0.0);
+        // Contrast pivots on the mean luminance of the image after its gains.
+        let mean = if self.contrast == 1.0 {
+            0.0
+        } else {
+            let sum: f32 = img
+                .rgb
+                .chunks_exact(3)
+                .map(|px| (0..3).map(|c| LUMA[c] * f32::from(px[c]) / 255.0 * gains[c]).sum::<f32>())
+                .sum();
+            sum / plane as f32
+        };
+        for y in 0..h {
+            let sy = (y - self.dy).clamp(0, h - 1);
+            for x in 0..w {
+                let sx = (x - self.dx).clamp(0, w - 1);
+                let src = ((sy * w + sx) * 3) as usize;
+                let mut v = [0.0f32; 3];
+                for c in 0..3 {
+                    v[c] = f32::from(img.rgb[src + c]) / 255.0 * gains[c];
+                }
+                if self.contrast != 1.0 {
+                    v = v.map(|u| (u - mean) * self.contrast + mean);
+                }
+                if self.saturation != 1.0 {
+                    let gray: f32 = (0..3).map(|c| LUMA[c] * v[c]).sum();
+                    v = v.map(|u| gray + (u - gray) * self.saturation);
+                }
+                let at = (y * w + x) as usize;
+                for c in 0..3 {
+                    out[base + c * plane + at] = v[c].clamp(0.0, 1.0) - 0.5;
                 }
             }
         }
@@ -360,7 +425,10 @@ fn sample(
     augment: bool,
 ) -> Batch {
     let (robot_aug, video_aug) = if augment {
-        (Aug::draw(rng, train.augment_shift, train.brightness), Aug::draw(rng, train.augment_shift, train.brightness))
+        {
+            let p = Photometric::of(train);
+            (Aug::draw(rng, train.augment_shift, p), Aug::draw(rng, train.augment_shift, p))
+        }
     } else {
         (Aug::NONE, Aug::NONE)
     };
@@ -479,6 +547,68 @@ pub fn images_to_floats(images: &[&Image], out: &mut Vec<f32>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn gradient_image(size: usize) -> Image {
+        let rgb =
+            (0..size * size).flat_map(|i| [(i * 7 % 256) as u8, (i * 3 % 256) as u8, (255 - i % 256) as u8]).collect();
+        Image { width: size, height: size, rgb }
+    }
+
+    #[test]
+    fn colour_jitter_off_draws_and_writes_what_it_always_did() {
+        let p = Photometric { brightness: 0.1, contrast: 0.0, saturation: 0.0, color: 0.0 };
+        let (mut a, mut b) = (Rng::new(7, "t"), Rng::new(7, "t"));
+        let aug = Aug::draw(&mut a, 3, p);
+        // The draws before colour jitter existed: two shifts and a gain, nothing else.
+        let _ = (b.index(7), b.index(7), b.unit());
+        assert_eq!(a.unit(), b.unit(), "jitter off must not consume the sample's random numbers");
+        assert_eq!((aug.channel, aug.contrast, aug.saturation), ([1.0; 3], 1.0, 1.0));
+        let img = gradient_image(8);
+        let mut out = Vec::new();
+        aug.write(&img, &mut out);
+        // The formula of the brightness-only augmentation, channel-major.
+        let mut expected = Vec::new();
+        for c in 0..3 {
+            for y in 0..8i64 {
+                for x in 0..8i64 {
+                    let (sx, sy) = ((x - aug.dx).clamp(0, 7), (y - aug.dy).clamp(0, 7));
+                    let v = f32::from(img.rgb[((sy * 8 + sx) * 3 + c) as usize]) / 255.0;
+                    expected.push((v * aug.gain).min(1.0) - 0.5);
+                }
+            }
+        }
+        assert_eq!(out, expected);
+    }
+
+    #[test]
+    fn colour_jitter_changes_colours_within_range_and_keeps_grey_grey() {
+        let p = Photometric { brightness: 0.3, contrast: 0.4, saturation: 0.5, color: 0.2 };
+        let img = gradient_image(8);
+        let grey = Image { width: 8, height: 8, rgb: (0..64).flat_map(|i| [i as u8 * 3; 3]).collect() };
+        let mut changed = 0;
+        for seed in 0..20 {
+            let aug = Aug::draw(&mut Rng::new(seed, "t"), 0, p);
+            for (name, f, share) in [("contrast", aug.contrast, 0.4), ("saturation", aug.saturation, 0.5)] {
+                assert!((f - 1.0).abs() <= share + 1e-6, "{name} factor {f}");
+            }
+            assert!(aug.channel.iter().all(|g| (g - 1.0).abs() <= 0.2 + 1e-6), "{:?}", aug.channel);
+            let (mut out, mut plain) = (Vec::new(), Vec::new());
+            aug.write(&img, &mut out);
+            Aug::NONE.write(&img, &mut plain);
+            assert!(out.iter().all(|v| (-0.5..=0.5).contains(v)));
+            if out.iter().zip(&plain).any(|(a, b)| (a - b).abs() > 0.02) {
+                changed += 1;
+            }
+            // Without a colour cast, saturation and contrast leave a grey image grey.
+            let no_cast = Aug { channel: [1.0; 3], ..aug };
+            let mut g = Vec::new();
+            no_cast.write(&grey, &mut g);
+            for i in 0..64 {
+                assert!((g[i] - g[64 + i]).abs() < 1e-5 && (g[i] - g[128 + i]).abs() < 1e-5, "pixel {i}");
+            }
+        }
+        assert!(changed >= 18, "only {changed} of 20 draws changed the image");
+    }
 
     #[test]
     fn video_samples_keep_first_and_last() {

@@ -153,8 +153,7 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                 }
                 let variant = stage.params.get("variant").and_then(|v| v.as_str()).unwrap_or("gen2act");
                 trainer::Variant::named(variant).map_err(|e| format!("stage `{name}`: {e}"))?;
-                let config = stage.params.get("config").and_then(|v| v.as_str()).unwrap_or("tiny");
-                trainer::TrainerConfig::named_or_file(config).map_err(|e| format!("stage `{name}`: `config`: {e}"))?;
+                crate::train::stage_config(crate::Params(stage))?;
                 if let Some(m) = stage.params.get("mixture") {
                     let _: Vec<trainer::MixtureComponent> = m.clone().try_into().map_err(|e| {
                         format!("stage `{name}`: `mixture` must be a list of {{ source = \"...\", weight = ... }}: {e}")
@@ -250,6 +249,22 @@ inputs = ["policy"]
 [stages.params]
 levels = ["G"]
 preview_levels = ["MTG"]
+[[stages]]
+name = "data"
+kind = "dataset"
+inputs = ["robot"]
+[[stages]]
+name = "jittered"
+kind = "train"
+inputs = ["data"]
+[stages.params]
+contrast = 1.5
+[[stages]]
+name = "dim"
+kind = "train"
+inputs = ["data"]
+[stages.params]
+brightness = "high"
 "#,
         );
         let problems = check_pipeline(&bad, &suite).join("\n");
@@ -261,5 +276,7 @@ preview_levels = ["MTG"]
         assert!(problems.contains("stage `served`: `placement` is `gpu1`"), "{problems}");
         assert!(problems.contains("stage `diagnostic`: parameter `terminate` is `never`"), "{problems}");
         assert!(problems.contains("stage `shown`: `preview_levels` lists `MTG`"), "{problems}");
+        assert!(problems.contains("stage `jittered`: train.contrast (1.5) must be in [0, 1)"), "{problems}");
+        assert!(problems.contains("stage `dim`: parameter `brightness` must be a number"), "{problems}");
     }
 }

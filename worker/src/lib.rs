@@ -59,7 +59,7 @@ pub struct TaskContext<'a> {
     pub cluster: &'a str,
 }
 
-impl TaskContext<'_> {
+impl<'a> TaskContext<'a> {
     /// Reports progress (0 to 1) and a status line; call it at least every few heartbeat
     /// periods, or the lease is given up as hung.
     pub fn progress(&self, done: f64, message: &str) {
@@ -103,49 +103,83 @@ impl TaskContext<'_> {
         std::fs::read(&p).map_err(|e| format!("reading input {}: {e}", p.display()))
     }
 
+    /// The stage's parameters.
+    pub fn params(&self) -> Params<'a> {
+        Params(&self.lease.stage)
+    }
+
     /// A stage parameter as a string, or `default` when absent.
     pub fn param_str<'b>(&'b self, name: &str, default: &'b str) -> Result<&'b str, String> {
-        match self.lease.stage.params.get(name) {
-            None => Ok(default),
-            Some(v) => v.as_str().ok_or_else(|| self.bad_param(name, "a string")),
-        }
+        Params(&self.lease.stage).str(name, default)
     }
 
     /// A stage parameter as a number (an integer is accepted), or `default` when absent.
     pub fn param_f64(&self, name: &str, default: f64) -> Result<f64, String> {
-        match self.lease.stage.params.get(name) {
-            None => Ok(default),
-            Some(v) => v
-                .as_float()
-                .or_else(|| v.as_integer().map(|i| i as f64))
-                .ok_or_else(|| self.bad_param(name, "a number")),
-        }
+        self.params().f64(name, default)
     }
 
     /// A stage parameter as a list of strings, empty when absent.
     pub fn param_strings(&self, name: &str) -> Result<Vec<String>, String> {
-        match self.lease.stage.params.get(name) {
-            None => Ok(Vec::new()),
-            Some(v) => v
-                .as_array()
-                .and_then(|a| a.iter().map(|x| x.as_str().map(str::to_string)).collect::<Option<Vec<_>>>())
-                .ok_or_else(|| self.bad_param(name, "a list of strings")),
-        }
-    }
-
-    fn bad_param(&self, name: &str, what: &str) -> String {
-        format!("stage `{}`: parameter `{name}` must be {what}", self.lease.stage.name)
+        self.params().strings(name)
     }
 
     /// A stage parameter as an unsigned integer, or `default` when absent.
     pub fn param_u64(&self, name: &str, default: u64) -> Result<u64, String> {
-        match self.lease.stage.params.get(name) {
+        self.params().u64(name, default)
+    }
+}
+
+/// A stage's parameters, read as the executors read them, with the stage named in every
+/// error: the same reading serves a task and the checks made when a pipeline is submitted.
+#[derive(Clone, Copy)]
+pub struct Params<'a>(pub &'a protocol::StageSpec);
+
+impl<'a> Params<'a> {
+    /// A parameter as a string, or `default` when absent.
+    pub fn str<'b>(&self, name: &str, default: &'b str) -> Result<&'b str, String>
+    where
+        'a: 'b,
+    {
+        match self.0.params.get(name) {
+            None => Ok(default),
+            Some(v) => v.as_str().ok_or_else(|| self.bad(name, "a string")),
+        }
+    }
+
+    /// A parameter as a number (an integer is accepted), or `default` when absent.
+    pub fn f64(&self, name: &str, default: f64) -> Result<f64, String> {
+        match self.0.params.get(name) {
+            None => Ok(default),
+            Some(v) => {
+                v.as_float().or_else(|| v.as_integer().map(|i| i as f64)).ok_or_else(|| self.bad(name, "a number"))
+            }
+        }
+    }
+
+    /// A parameter as a list of strings, empty when absent.
+    pub fn strings(&self, name: &str) -> Result<Vec<String>, String> {
+        match self.0.params.get(name) {
+            None => Ok(Vec::new()),
+            Some(v) => v
+                .as_array()
+                .and_then(|a| a.iter().map(|x| x.as_str().map(str::to_string)).collect::<Option<Vec<_>>>())
+                .ok_or_else(|| self.bad(name, "a list of strings")),
+        }
+    }
+
+    /// A parameter as an unsigned integer, or `default` when absent.
+    pub fn u64(&self, name: &str, default: u64) -> Result<u64, String> {
+        match self.0.params.get(name) {
             None => Ok(default),
             Some(v) => v
                 .as_integer()
                 .and_then(|v| u64::try_from(v).ok())
-                .ok_or_else(|| self.bad_param(name, "a non-negative integer")),
+                .ok_or_else(|| self.bad(name, "a non-negative integer")),
         }
+    }
+
+    fn bad(&self, name: &str, what: &str) -> String {
+        format!("stage `{}`: parameter `{name}` must be {what}", self.0.name)
     }
 }
 

@@ -122,20 +122,29 @@ pub fn load_set(
 }
 
 /// The training settings of a stage: a named configuration (or a file), with any of
-/// `steps`, `batch`, `checkpoint_every`, `seed`, `lr`, `label_sigma`, `track_weight` overridden by
-/// stage parameters.
-pub fn stage_config(ctx: &TaskContext) -> Result<TrainerConfig, String> {
-    let mut cfg = TrainerConfig::named_or_file(ctx.param_str("config", "tiny")?).map_err(|e| e.to_string())?;
+/// `steps`, `batch`, `checkpoint_every`, `seed`, `lr`, `label_sigma`, `track_weight` and the
+/// augmentation's `augment_shift`, `brightness`, `contrast`, `saturation`, `color` overridden by
+/// stage parameters. `g2a submit` checks a pipeline's train stages with it, so a value out of
+/// range is refused before anything runs.
+pub fn stage_config(params: crate::Params) -> Result<TrainerConfig, String> {
+    let stage = &params.0.name;
+    let mut cfg = TrainerConfig::named_or_file(params.str("config", "tiny")?)
+        .map_err(|e| format!("stage `{stage}`: `config`: {e}"))?;
     // Each getter returns the configuration's value when the stage does not set the parameter.
     let t = &mut cfg.train;
-    t.steps = ctx.param_u64("steps", t.steps)?;
-    t.batch = ctx.param_u64("batch", t.batch as u64)? as usize;
-    t.checkpoint_every = ctx.param_u64("checkpoint_every", t.checkpoint_every)?;
-    t.seed = ctx.param_u64("seed", t.seed)?;
-    t.lr = ctx.param_f64("lr", t.lr)?;
-    t.label_sigma = ctx.param_f64("label_sigma", t.label_sigma)?;
-    t.track_weight = ctx.param_f64("track_weight", t.track_weight)?;
-    cfg.validate().map_err(|e| format!("stage `{}`: {e}", ctx.lease.stage.name))?;
+    t.steps = params.u64("steps", t.steps)?;
+    t.batch = params.u64("batch", t.batch as u64)? as usize;
+    t.checkpoint_every = params.u64("checkpoint_every", t.checkpoint_every)?;
+    t.seed = params.u64("seed", t.seed)?;
+    t.lr = params.f64("lr", t.lr)?;
+    t.label_sigma = params.f64("label_sigma", t.label_sigma)?;
+    t.track_weight = params.f64("track_weight", t.track_weight)?;
+    t.augment_shift = params.u64("augment_shift", t.augment_shift as u64)? as usize;
+    t.brightness = params.f64("brightness", t.brightness)?;
+    t.contrast = params.f64("contrast", t.contrast)?;
+    t.saturation = params.f64("saturation", t.saturation)?;
+    t.color = params.f64("color", t.color)?;
+    cfg.validate().map_err(|e| format!("stage `{stage}`: {e}"))?;
     Ok(cfg)
 }
 
@@ -257,7 +266,7 @@ impl Executor for Train {
     }
 
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        let cfg = stage_config(ctx)?;
+        let cfg = stage_config(ctx.params())?;
         let variant = ctx.param_str("variant", "gen2act")?.to_string();
         trainer::Variant::named(&variant).map_err(|e| e.to_string())?;
         let mixture = stage_mixture(ctx)?;
