@@ -148,18 +148,26 @@ pub fn coordinator(a: CoordinatorArgs) -> anyhow::Result<()> {
         scheduler: coordinator::Config::default(),
     })
     .with_context(|| format!("starting the coordinator with store {}", a.store.display()))?;
-    outln!(
+    announce(outln!(
         "coordinator of cluster `{}` listening on {} (store {})",
         a.cluster,
         a.listen.join(", "),
         a.store.display()
-    )?;
+    ));
     if let Some(addr) = service.http_addr() {
-        outln!("http: http://{addr}/ (metrics at /metrics, worker discovery at /sd)")?;
+        announce(outln!("http: http://{addr}/ (metrics at /metrics, worker discovery at /sd)"));
     }
     wait_for_signal();
     service.close();
     Ok(())
+}
+
+/// A daemon's start-up line that could not be written: said on standard error, and the daemon
+/// goes on (its work does not depend on its output being read).
+fn announce(written: anyhow::Result<()>) {
+    if let Err(e) = written {
+        eprintln!("warning: {e:#}");
+    }
 }
 
 fn wait_for_signal() {
@@ -195,9 +203,9 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
         super::executors::for_capabilities(&caps, &metrics)?,
         metrics,
     )?;
-    outln!("worker {id} joined cluster `{}` via {}", a.cluster.cluster, a.cluster.connect.join(", "))?;
+    announce(outln!("worker {id} joined cluster `{}` via {}", a.cluster.cluster, a.cluster.connect.join(", ")));
     if let Some(addr) = w.metrics_addr() {
-        outln!("metrics: http://{addr}/metrics")?;
+        announce(outln!("metrics: http://{addr}/metrics"));
     }
     wait_for_signal();
     w.close();

@@ -79,8 +79,8 @@ pub struct TrainConfig {
     pub augment_shift: usize,
     /// Brightness jitter, as a share.
     pub brightness: f64,
-    /// Contrast jitter, as a share: each stream's contrast about its mean luminance is scaled
-    /// by a factor in [1 - contrast, 1 + contrast]. 0 (the default) is off; like `saturation`
+    /// Contrast jitter, as a share: each stream's contrast is scaled by one factor in
+    /// [1 - contrast, 1 + contrast], about each frame's mean luminance. 0 (the default) is off; like `saturation`
     /// and `color`, it is left out of the serialized configuration when off, so checkpoints
     /// and recipes made before it existed keep their digests.
     #[serde(default, skip_serializing_if = "is_zero")]

@@ -250,7 +250,7 @@ struct Aug {
     gain: f32,
     /// Per-channel gains (a colour cast), multiplying `gain`.
     channel: [f32; 3],
-    /// Contrast factor about the image's mean luminance.
+    /// Contrast factor about each frame's mean luminance.
     contrast: f32,
     /// Saturation factor about each pixel's luminance.
     saturation: f32,
@@ -305,7 +305,7 @@ impl Aug {
         let gains = self.channel.map(|c| self.gain * c);
         let base = out.len();
         out.resize(base + 3 * plane, 0.0);
-        // Contrast pivots on the mean luminance of the image after its gains.
+        // Contrast pivots on the frame's mean luminance after its gains (before translation).
         let mean = if self.contrast == 1.0 {
             0.0
         } else {
@@ -424,11 +424,9 @@ fn sample(
     rng: &mut Rng,
     augment: bool,
 ) -> Batch {
+    let photometric = Photometric::of(train);
     let (robot_aug, video_aug) = if augment {
-        {
-            let p = Photometric::of(train);
-            (Aug::draw(rng, train.augment_shift, p), Aug::draw(rng, train.augment_shift, p))
-        }
+        (Aug::draw(rng, train.augment_shift, photometric), Aug::draw(rng, train.augment_shift, photometric))
     } else {
         (Aug::NONE, Aug::NONE)
     };

@@ -153,6 +153,16 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                 }
                 let variant = stage.params.get("variant").and_then(|v| v.as_str()).unwrap_or("gen2act");
                 trainer::Variant::named(variant).map_err(|e| format!("stage `{name}`: {e}"))?;
+                // A parameter the executor does not read would be ignored: a misspelt
+                // `constrast` would train the plain recipe under the stage's name. (`quick` is
+                // `g2a run --quick`'s table of overrides, resolved before the stage runs.)
+                let known = |k: &str| k == "quick" || crate::train::PARAMS.contains(&k);
+                if let Some(k) = stage.params.keys().find(|k| !known(k)) {
+                    return Err(format!(
+                        "stage `{name}` (train): unknown parameter `{k}`; train stages take {}",
+                        crate::train::PARAMS.join(", ")
+                    ));
+                }
                 crate::train::stage_config(crate::Params(stage))?;
                 if let Some(m) = stage.params.get("mixture") {
                     let _: Vec<trainer::MixtureComponent> = m.clone().try_into().map_err(|e| {
@@ -265,6 +275,12 @@ kind = "train"
 inputs = ["data"]
 [stages.params]
 brightness = "high"
+[[stages]]
+name = "misspelt"
+kind = "train"
+inputs = ["data"]
+[stages.params]
+constrast = 0.4
 "#,
         );
         let problems = check_pipeline(&bad, &suite).join("\n");
@@ -278,5 +294,6 @@ brightness = "high"
         assert!(problems.contains("stage `shown`: `preview_levels` lists `MTG`"), "{problems}");
         assert!(problems.contains("stage `jittered`: train.contrast (1.5) must be in [0, 1)"), "{problems}");
         assert!(problems.contains("stage `dim`: parameter `brightness` must be a number"), "{problems}");
+        assert!(problems.contains("stage `misspelt` (train): unknown parameter `constrast`"), "{problems}");
     }
 }

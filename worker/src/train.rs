@@ -121,6 +121,26 @@ pub fn load_set(
     Ok(TrainSet { demos, action_space: space, vocabulary, identity })
 }
 
+/// Every parameter a train stage reads.
+pub const PARAMS: &[&str] = &[
+    "config",
+    "variant",
+    "splits",
+    "mixture",
+    "steps",
+    "batch",
+    "checkpoint_every",
+    "seed",
+    "lr",
+    "label_sigma",
+    "track_weight",
+    "augment_shift",
+    "brightness",
+    "contrast",
+    "saturation",
+    "color",
+];
+
 /// The training settings of a stage: a named configuration (or a file), with any of
 /// `steps`, `batch`, `checkpoint_every`, `seed`, `lr`, `label_sigma`, `track_weight` and the
 /// augmentation's `augment_shift`, `brightness`, `contrast`, `saturation`, `color` overridden by
