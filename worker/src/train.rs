@@ -152,18 +152,23 @@ pub fn stage_config(params: crate::Params) -> Result<TrainerConfig, String> {
         .map_err(|e| format!("stage `{stage}`: `config`: {e}"))?;
     // Each getter returns the configuration's value when the stage does not set the parameter.
     let t = &mut cfg.train;
-    t.steps = params.u64("steps", t.steps)?;
-    t.batch = params.u64("batch", t.batch as u64)? as usize;
-    t.checkpoint_every = params.u64("checkpoint_every", t.checkpoint_every)?;
-    t.seed = params.u64("seed", t.seed)?;
-    t.lr = params.f64("lr", t.lr)?;
-    t.label_sigma = params.f64("label_sigma", t.label_sigma)?;
-    t.track_weight = params.f64("track_weight", t.track_weight)?;
-    t.augment_shift = params.u64("augment_shift", t.augment_shift as u64)? as usize;
-    t.brightness = params.f64("brightness", t.brightness)?;
-    t.contrast = params.f64("contrast", t.contrast)?;
-    t.saturation = params.f64("saturation", t.saturation)?;
-    t.color = params.f64("color", t.color)?;
+    for (name, v) in [("steps", &mut t.steps), ("checkpoint_every", &mut t.checkpoint_every), ("seed", &mut t.seed)] {
+        *v = params.u64(name, *v)?;
+    }
+    for (name, v) in [("batch", &mut t.batch), ("augment_shift", &mut t.augment_shift)] {
+        *v = params.u64(name, *v as u64)? as usize;
+    }
+    for (name, v) in [
+        ("lr", &mut t.lr),
+        ("label_sigma", &mut t.label_sigma),
+        ("track_weight", &mut t.track_weight),
+        ("brightness", &mut t.brightness),
+        ("contrast", &mut t.contrast),
+        ("saturation", &mut t.saturation),
+        ("color", &mut t.color),
+    ] {
+        *v = params.f64(name, *v)?;
+    }
     cfg.validate().map_err(|e| format!("stage `{stage}`: {e}"))?;
     Ok(cfg)
 }
@@ -352,5 +357,43 @@ impl Executor for Train {
         };
         let text = serde_json::to_vec_pretty(&record).map_err(|e| e.to_string())?;
         Ok(vec![Output::File(policy), ctx.output("train.json", &text)?])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stage_parameters_override_the_named_configuration() {
+        let spec = protocol::PipelineSpec::parse(
+            r#"
+name = "p"
+[[stages]]
+name = "policy"
+kind = "train"
+[stages.params]
+steps = 7
+batch = 3
+seed = 4
+augment_shift = 2
+lr = 1
+contrast = 0.25
+color = 0.1
+"#,
+            "test.toml",
+        )
+        .expect("spec");
+        let cfg = stage_config(crate::Params(&spec.stages[0])).expect("config");
+        let tiny = TrainerConfig::named_or_file("tiny").expect("tiny");
+        let t = &cfg.train;
+        assert_eq!((t.steps, t.batch, t.seed, t.augment_shift), (7, 3, 4, 2));
+        assert_eq!((t.lr, t.contrast, t.color), (1.0, 0.25, 0.1), "an integer is taken for a number");
+        // What the stage does not set is the configuration's.
+        assert_eq!(
+            (t.saturation, t.brightness, t.checkpoint_every),
+            (0.0, tiny.train.brightness, tiny.train.checkpoint_every)
+        );
+        assert_eq!(cfg.model, tiny.model);
     }
 }
