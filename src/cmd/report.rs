@@ -31,9 +31,9 @@ pub struct ReportArgs {
     /// Print JSON instead of Markdown.
     #[arg(long)]
     json: bool,
-    /// Only this paired comparison, FIRST:SECOND by policy name (repeatable); Holm's
-    /// correction then counts only the chosen comparisons. Default: every Gen2Act policy
-    /// against every other.
+    /// Only this paired comparison, FIRST:SECOND by policy name (repeatable): any two
+    /// policies evaluated on the same episodes; Holm's correction then counts only the chosen
+    /// comparisons. Default: every Gen2Act policy against every other.
     #[arg(long, value_name = "FIRST:SECOND")]
     compare: Vec<String>,
 }

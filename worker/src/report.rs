@@ -216,6 +216,11 @@ pub struct Report {
     /// Tests in `paired_chains`' Holm family.
     #[serde(default)]
     pub paired_chains_tests: usize,
+    /// Every recipe against every other, in both orders, for success, reaching and chains:
+    /// what [`Report::compare`] takes a chosen pair from when it is not one of the Gen2Act
+    /// comparisons. Not written out.
+    #[serde(skip)]
+    every: [Vec<PairedRow>; 3],
 }
 
 /// How many (level, task, seed) episodes every policy saw with the same generated video,
@@ -360,10 +365,14 @@ impl Report {
         let reach_by_task = reach::by_task(&recipes, all_episodes());
         let mut paired_reach = paired::comparisons(&recipes, all_episodes(), reach::reached);
         let paired_reach_tests = paired::holm(&mut paired_reach);
-        let mut paired_chains = paired::comparisons(&recipes, chains.iter().flat_map(|c| &c.episodes), |e| {
-            Some(e.completed as usize == e.steps.len())
-        });
+        let chain_done = |e: &crate::chain::ChainRecord| Some(e.completed as usize == e.steps.len());
+        let mut paired_chains = paired::comparisons(&recipes, chains.iter().flat_map(|c| &c.episodes), chain_done);
         let paired_chains_tests = paired::holm(&mut paired_chains);
+        let every = [
+            paired::every_comparison(&recipes, all_episodes(), |e| Some(e.success)),
+            paired::every_comparison(&recipes, all_episodes(), reach::reached),
+            paired::every_comparison(&recipes, chains.iter().flat_map(|c| &c.episodes), chain_done),
+        ];
         let table3: Vec<Row> = table1.iter().filter(|r| r.variant == "gen2act").cloned().collect();
         let gen2act: Vec<&str> =
             policies.iter().filter(|p| p.variant == "gen2act").map(|p| p.policy.as_str()).collect();
@@ -485,6 +494,7 @@ impl Report {
             paired_reach_tests,
             paired_chains,
             paired_chains_tests,
+            every,
         })
     }
 
@@ -502,10 +512,20 @@ impl Report {
                 .find(|r| (has(&r.first, a) && has(&r.second, b)) || (has(&r.first, b) && has(&r.second, a)))
                 .cloned()
         };
+        // Any other two policies evaluated on the same episodes, in the order asked.
+        let ordered = |rows: &[PairedRow], a: &str, b: &str| -> Option<PairedRow> {
+            rows.iter().find(|r| has(&r.first, a) && has(&r.second, b)).cloned()
+        };
         let (mut kept, mut kept_reach, mut kept_chains) = (Vec::new(), Vec::new(), Vec::new());
         for (a, b) in pairs {
-            let row = pairs_with(&self.paired, a, b);
-            let chain_row = pairs_with(&self.paired_chains, a, b);
+            let mut row = pairs_with(&self.paired, a, b);
+            let mut reach_row = pairs_with(&self.paired_reach, a, b);
+            let mut chain_row = pairs_with(&self.paired_chains, a, b);
+            if row.is_none() && chain_row.is_none() {
+                row = ordered(&self.every[0], a, b);
+                reach_row = ordered(&self.every[1], a, b);
+                chain_row = ordered(&self.every[2], a, b);
+            }
             if row.is_none() && chain_row.is_none() {
                 let known: Vec<String> = self
                     .paired
@@ -519,7 +539,7 @@ impl Report {
                         v
                     });
                 return Err(format!(
-                    "no paired comparison of `{a}` and `{b}` in the report of `{}`: a comparison pairs a Gen2Act policy with another policy of its evaluation; the report has {}",
+                    "no paired comparison of `{a}` and `{b}` in the report of `{}`: a comparison pairs two policies evaluated on the same episodes (name them as the report does); the report's Gen2Act comparisons are {}",
                     self.pipeline,
                     if known.is_empty() { "none".to_string() } else { known.join(", ") }
                 ));
@@ -527,7 +547,7 @@ impl Report {
             if let Some(row) = row.filter(|r| !kept.contains(r)) {
                 kept.push(row);
             }
-            if let Some(row) = pairs_with(&self.paired_reach, a, b).filter(|r| !kept_reach.contains(r)) {
+            if let Some(row) = reach_row.filter(|r| !kept_reach.contains(r)) {
                 kept_reach.push(row);
             }
             if let Some(row) = chain_row.filter(|r| !kept_chains.contains(r)) {
@@ -1237,6 +1257,22 @@ mod tests {
         assert_eq!((c.reached.successes, c.reached.episodes, c.median_cm), (6, 12, Some(5.5)));
         let err = all.clone().compare(&[("g".into(), "nobody".into())]).expect_err("unknown policy");
         assert!(err.contains("`nobody`") && err.contains("g:r, g:c"), "{err}");
+        // Two baselines are not among the Gen2Act comparisons, and are compared in the order
+        // asked, on the episodes both ran.
+        let mut baselines = all.clone();
+        baselines.compare(&[("c".into(), "r".into())]).expect("any two policies of one evaluation");
+        assert_eq!(baselines.paired.len(), 1);
+        let row = &baselines.paired[0];
+        assert_eq!((row.first.name.as_str(), row.second.name.as_str()), ("c", "r"));
+        let flipped = {
+            let mut b = all.clone();
+            b.compare(&[("r".into(), "c".into())]).expect("the other order");
+            b.paired[0].clone()
+        };
+        assert_eq!(flipped.all.pairs, row.all.pairs);
+        assert_eq!((flipped.all.first_only, flipped.all.second_only), (row.all.second_only, row.all.first_only));
+        assert!((flipped.all.difference + row.all.difference).abs() < 1e-12);
+        assert_eq!(baselines.paired_reach.len(), 1, "reaching narrowed alike");
     }
 
     #[test]

@@ -255,6 +255,29 @@ pub fn comparisons<'a, E: Pairable + 'a>(
     episodes: impl Iterator<Item = &'a E>,
     outcome: fn(&E) -> Option<bool>,
 ) -> Vec<PairedRow> {
+    comparisons_where(recipes, episodes, outcome, |i, j| {
+        recipes[i].variant == "gen2act" && (recipes[j].variant != "gen2act" || j > i)
+    })
+}
+
+/// Every recipe against every other, in both orders: the comparisons `--compare` may choose
+/// beyond the Gen2Act ones (a baseline co-trained against itself without, say).
+pub fn every_comparison<'a, E: Pairable + 'a>(
+    recipes: &[Recipe],
+    episodes: impl Iterator<Item = &'a E>,
+    outcome: fn(&E) -> Option<bool>,
+) -> Vec<PairedRow> {
+    comparisons_where(recipes, episodes, outcome, |i, j| i != j)
+}
+
+/// The recipes `(first, second)` for which `pair(first, second)` holds (indices into
+/// `recipes`) that share episodes, paired run by run.
+fn comparisons_where<'a, E: Pairable + 'a>(
+    recipes: &[Recipe],
+    episodes: impl Iterator<Item = &'a E>,
+    outcome: fn(&E) -> Option<bool>,
+    pair: impl Fn(usize, usize) -> bool,
+) -> Vec<PairedRow> {
     let mut outcomes: HashMap<EpisodeKey<'_>, bool> = HashMap::new();
     let mut by_policy: BTreeMap<&str, Vec<(EpisodeKey<'_>, bool)>> = BTreeMap::new();
     for e in episodes {
@@ -264,9 +287,9 @@ pub fn comparisons<'a, E: Pairable + 'a>(
         by_policy.entry(key.0).or_default().push((key, o));
     }
     let mut rows = Vec::new();
-    for (i, first) in recipes.iter().enumerate().filter(|(_, r)| r.variant == "gen2act") {
+    for (i, first) in recipes.iter().enumerate() {
         for (j, second) in recipes.iter().enumerate() {
-            if i == j || (second.variant == "gen2act" && j < i) {
+            if !pair(i, j) {
                 continue;
             }
             let runs = first.runs.len().min(second.runs.len());
