@@ -359,20 +359,21 @@ impl Report {
         let recipes = paired::recipes(&policies);
         let pooled = paired::pooled(&recipes, &table1);
         let all_episodes = || shards.iter().flat_map(|s| &s.episodes);
-        let mut paired = paired::comparisons(&recipes, all_episodes(), |e| Some(e.success));
-        let paired_tests = paired::holm(&mut paired);
-        let reach = reach::rows(&recipes, all_episodes());
-        let reach_by_task = reach::by_task(&recipes, all_episodes());
-        let mut paired_reach = paired::comparisons(&recipes, all_episodes(), reach::reached);
-        let paired_reach_tests = paired::holm(&mut paired_reach);
         let chain_done = |e: &crate::chain::ChainRecord| Some(e.completed as usize == e.steps.len());
-        let mut paired_chains = paired::comparisons(&recipes, chains.iter().flat_map(|c| &c.episodes), chain_done);
-        let paired_chains_tests = paired::holm(&mut paired_chains);
+        // Every pair once; the Gen2Act comparisons shown by default are a subset of them.
         let every = [
             paired::every_comparison(&recipes, all_episodes(), |e| Some(e.success)),
             paired::every_comparison(&recipes, all_episodes(), reach::reached),
             paired::every_comparison(&recipes, chains.iter().flat_map(|c| &c.episodes), chain_done),
         ];
+        let mut paired = paired::gen2act_family(&recipes, &every[0]);
+        let paired_tests = paired::holm(&mut paired);
+        let reach = reach::rows(&recipes, all_episodes());
+        let reach_by_task = reach::by_task(&recipes, all_episodes());
+        let mut paired_reach = paired::gen2act_family(&recipes, &every[1]);
+        let paired_reach_tests = paired::holm(&mut paired_reach);
+        let mut paired_chains = paired::gen2act_family(&recipes, &every[2]);
+        let paired_chains_tests = paired::holm(&mut paired_chains);
         let table3: Vec<Row> = table1.iter().filter(|r| r.variant == "gen2act").cloned().collect();
         let gen2act: Vec<&str> =
             policies.iter().filter(|p| p.variant == "gen2act").map(|p| p.policy.as_str()).collect();

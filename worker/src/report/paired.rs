@@ -247,36 +247,25 @@ impl Pairable for crate::chain::ChainRecord {
     }
 }
 
-/// Every Gen2Act recipe against every other recipe (two Gen2Act recipes once, in `recipes`
-/// order), on the episodes of `episodes`, by `outcome` (success, say); an episode whose
-/// outcome is None is not paired.
-pub fn comparisons<'a, E: Pairable + 'a>(
-    recipes: &[Recipe],
-    episodes: impl Iterator<Item = &'a E>,
-    outcome: fn(&E) -> Option<bool>,
-) -> Vec<PairedRow> {
-    comparisons_where(recipes, episodes, outcome, |i, j| {
-        recipes[i].variant == "gen2act" && (recipes[j].variant != "gen2act" || j > i)
-    })
+/// The comparisons a report shows by default, taken from [`every_comparison`]'s rows: every
+/// Gen2Act recipe first, against every recipe of another variant, and two Gen2Act recipes
+/// once (the earlier in `recipes` order first).
+pub fn gen2act_family(recipes: &[Recipe], every: &[PairedRow]) -> Vec<PairedRow> {
+    let at = |r: &Recipe| recipes.iter().position(|x| x.name == r.name);
+    every
+        .iter()
+        .filter(|r| r.first.variant == "gen2act" && (r.second.variant != "gen2act" || at(&r.second) > at(&r.first)))
+        .cloned()
+        .collect()
 }
 
-/// Every recipe against every other, in both orders: the comparisons `--compare` may choose
-/// beyond the Gen2Act ones (a baseline co-trained against itself without, say).
+/// Every recipe against every other that shares episodes with it, in both orders, paired
+/// run by run: the comparisons `--compare` may choose beyond the Gen2Act ones (a baseline
+/// co-trained against itself without, say).
 pub fn every_comparison<'a, E: Pairable + 'a>(
     recipes: &[Recipe],
     episodes: impl Iterator<Item = &'a E>,
     outcome: fn(&E) -> Option<bool>,
-) -> Vec<PairedRow> {
-    comparisons_where(recipes, episodes, outcome, |i, j| i != j)
-}
-
-/// The recipes `(first, second)` for which `pair(first, second)` holds (indices into
-/// `recipes`) that share episodes, paired run by run.
-fn comparisons_where<'a, E: Pairable + 'a>(
-    recipes: &[Recipe],
-    episodes: impl Iterator<Item = &'a E>,
-    outcome: fn(&E) -> Option<bool>,
-    pair: impl Fn(usize, usize) -> bool,
 ) -> Vec<PairedRow> {
     let mut outcomes: HashMap<EpisodeKey<'_>, bool> = HashMap::new();
     let mut by_policy: BTreeMap<&str, Vec<(EpisodeKey<'_>, bool)>> = BTreeMap::new();
@@ -289,7 +278,7 @@ fn comparisons_where<'a, E: Pairable + 'a>(
     let mut rows = Vec::new();
     for (i, first) in recipes.iter().enumerate() {
         for (j, second) in recipes.iter().enumerate() {
-            if !pair(i, j) {
+            if i == j {
                 continue;
             }
             let runs = first.runs.len().min(second.runs.len());
@@ -387,7 +376,7 @@ mod tests {
             ("g1", "G", 2, true),
         ];
         let episodes: Vec<EpisodeRecord> = outcomes.iter().map(|&(p, l, s, ok)| episode(p, l, s, ok)).collect();
-        let rows = comparisons(&recipes, episodes.iter(), |e| Some(e.success));
+        let rows = gen2act_family(&recipes, &every_comparison(&recipes, episodes.iter(), |e| Some(e.success)));
         assert_eq!(rows.len(), 1, "one Gen2Act recipe, one other");
         let row = &rows[0];
         assert_eq!((row.first.name.as_str(), row.second.name.as_str(), row.runs), ("g0", "r", 1));
