@@ -164,11 +164,7 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                     ));
                 }
                 crate::train::stage_config(crate::Params(stage))?;
-                if let Some(m) = stage.params.get("mixture") {
-                    let _: Vec<trainer::MixtureComponent> = m.clone().try_into().map_err(|e| {
-                        format!("stage `{name}`: `mixture` must be a list of {{ source = \"...\", weight = ... }}: {e}")
-                    })?;
-                }
+                crate::train::stage_mixture(crate::Params(stage))?;
                 Ok(())
             })(),
             "dataset" if !has_input("generate") => {

@@ -110,7 +110,7 @@ impl<'a> TaskContext<'a> {
 
     /// A stage parameter as a string, or `default` when absent.
     pub fn param_str<'b>(&'b self, name: &str, default: &'b str) -> Result<&'b str, String> {
-        Params(&self.lease.stage).str(name, default)
+        self.params().str(name, default)
     }
 
     /// A stage parameter as a number (an integer is accepted), or `default` when absent.
