@@ -94,6 +94,39 @@ fn bad_input_exits_non_zero_with_a_named_error_and_writes_nothing() {
 }
 
 #[test]
+fn a_file_that_reuses_another_files_work_is_refused_on_a_store_without_it() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let stage = |from_cache: bool| {
+        format!(
+            "[[stages]]\nname = \"work\"\nkind = \"echo\"\nrequires = [\"test\"]\nfrom_cache = {from_cache}\n[stages.params]\nn = 1\n"
+        )
+    };
+    let first = dir.path().join("first.toml");
+    std::fs::write(&first, format!("name = \"first\"\n{}", stage(false))).expect("write");
+    let reuse = dir.path().join("reuse.toml");
+    let more = "[[stages]]\nname = \"more\"\nkind = \"echo\"\ninputs = [\"work\"]\nrequires = [\"test\"]\n";
+    std::fs::write(&reuse, format!("name = \"reuse\"\n{}{more}", stage(true))).expect("write");
+    let out = dir.path().join("out");
+    let run = |file: &std::path::Path| {
+        g2a(&["run", file.to_str().expect("utf8"), "--workers", "1", "--out", out.to_str().expect("utf8")])
+    };
+    let o = run(&reuse);
+    assert!(!o.status.success(), "the store has none of `first`'s work");
+    let e = stderr(&o);
+    assert!(
+        e.contains("error: the pipeline was not submitted: pipeline `reuse`: stage `work` is marked `from_cache`"),
+        "{e}"
+    );
+    // The work made by the file it reuses, in the same store: served, and only `more` runs.
+    let o = run(&first);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("pipeline `first` finished; it has no `eval` or `chain` stage, so no report"));
+    let o = run(&reuse);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("pipeline reuse revision 1 submitted (1 tasks from the cache)"), "{}", stderr(&o));
+}
+
+#[test]
 fn scene_exports_mjcf_that_loads_and_check_names_a_broken_file() {
     let dir = tempfile::tempdir().expect("tmp");
     let xml = dir.path().join("scene.xml");

@@ -104,10 +104,10 @@ fn collect_generate_and_dataset_stages_make_a_paired_dataset_on_the_cluster() {
     assert_eq!(pair.frames.len(), 8);
     assert_eq!(pair.tau_g.queries.len(), 16);
     assert_eq!(pair.info.plausibility, m.pairs[0].plausibility);
-    // Resubmitting with another dataset-stage parameter reuses every collect and generate task.
-    let changed = PAIRS
-        .replace("GENERATOR", "")
-        .replace("inputs = [\"generate\"]", "inputs = [\"generate\"]\n[stages.params]\nnote = 1");
+    // Resubmitting with another dataset-stage setting (its shards, part of the task key)
+    // reuses every collect and generate task.
+    let changed =
+        PAIRS.replace("GENERATOR", "").replace("inputs = [\"generate\"]", "inputs = [\"generate\"]\nshards = 2");
     let out = c.submit(&changed);
     assert!(out.contains("(5 tasks from the cache)"), "{out}");
 }

@@ -445,6 +445,9 @@ impl Scheduler {
             Some(p) => p.revision + 1,
             None => 1,
         };
+        if let Err(e) = self.check_from_cache(&spec, &order) {
+            return Reply::Refused(e);
+        }
         // A new revision replaces the old one: its unfinished tasks stop.
         self.cancel_tasks(|id| id.pipeline == name, now_ms, ch);
         let pass = self.state.pipelines.values().map(|p| p.pass).fold(f64::INFINITY, f64::min);
@@ -474,6 +477,60 @@ impl Scheduler {
         self.advance(&name, now_ms, ch);
         let cached = self.count_cached(&name) - before;
         Reply::Submitted { pipeline: name, revision, unchanged: false, cached }
+    }
+
+    /// Refuses a spec whose `from_cache` stages would run any task: the tasks the cache
+    /// would serve are worked out stage by stage in `order` as [`Self::advance`] serves them
+    /// (a stage is served when each of its inputs was, with their outputs in shard order).
+    fn check_from_cache(&self, spec: &PipelineSpec, order: &[String]) -> Result<(), String> {
+        if !spec.stages.iter().any(|s| s.from_cache) {
+            return Ok(());
+        }
+        let mut served: BTreeMap<&str, Option<Vec<ArtifactId>>> = BTreeMap::new();
+        let mut missing = Vec::new();
+        for name in order {
+            let Some(stage) = spec.stage(name) else { continue };
+            let inputs: Option<Vec<ArtifactId>> = stage
+                .inputs
+                .iter()
+                .map(|i| served.get(i.as_str()).cloned().flatten())
+                .collect::<Option<Vec<_>>>()
+                .map(|v| v.concat());
+            let executor = protocol::spec::executor_version(&self.config.code_version, &stage.kind);
+            let outputs = inputs.as_ref().and_then(|inputs| {
+                let mut all = Vec::new();
+                for shard in 0..stage.shards {
+                    let key = TaskKey::new(&stage.effect_json(), shard, stage.shards, inputs, &executor);
+                    all.extend(self.state.cache.get(&key)?.iter().cloned());
+                }
+                Some(all)
+            });
+            if stage.from_cache && outputs.is_none() {
+                missing.push(format!("`{name}`"));
+            }
+            served.insert(name.as_str(), outputs);
+        }
+        if missing.is_empty() {
+            return Ok(());
+        }
+        const SHOWN: usize = 6;
+        if missing.len() > SHOWN {
+            let more = missing.len() - SHOWN;
+            missing.truncate(SHOWN);
+            missing.push(format!("and {more} more"));
+        }
+        Err(format!(
+            "pipeline `{}`: stage{} {} {} marked `from_cache`, but {} work is not in this store's cache (or has not \
+             finished, or was made by another version of the executors), so {} would run again: submit it to the \
+             cluster (or `g2a run --out` folder) whose store holds the work this file reuses, or remove `from_cache` \
+             to compute it here",
+            spec.name,
+            if missing.len() == 1 { "" } else { "s" },
+            missing.join(", "),
+            if missing.len() == 1 { "is" } else { "are" },
+            if missing.len() == 1 { "its" } else { "their" },
+            if missing.len() == 1 { "it" } else { "they" },
+        ))
     }
 
     /// The executors a revision was submitted with (see [`PipelineRec::executors`]).

@@ -184,6 +184,49 @@ fn resubmission_is_idempotent_and_served_from_the_cache() {
 }
 
 #[test]
+fn a_from_cache_stage_whose_work_is_not_in_the_store_is_refused_before_anything_changes() {
+    let mut s = Scheduler::new(Config::default());
+    // Another file reuses `p`'s stages a and b and adds c; on an empty store it is refused.
+    let reuse = |params: Option<i64>| {
+        let mut r = spec("reuse", 3, 0);
+        for st in &mut r.stages {
+            st.from_cache = true;
+        }
+        if let Some(v) = params {
+            r.stages[1].params.insert("steps".into(), toml::Value::Integer(v));
+        }
+        let mut c = r.stages[1].clone();
+        (c.name, c.inputs, c.from_cache) = ("c".into(), vec!["b".into()], false);
+        r.stages.push(c);
+        r
+    };
+    let (r, ch) = s.handle(0, Event::Submit(reuse(None)));
+    let Reply::Refused(e) = r else { panic!("{r:?}") };
+    assert!(e.contains("stages `a`, `b` are marked `from_cache`"), "{e}");
+    assert!(e.contains("whose store holds the work this file reuses"), "{e}");
+    assert!(ch.is_empty() && s.state().tasks.is_empty(), "a refused submission changes nothing");
+    // Once `p` has run, its work is served: c alone runs.
+    s.handle(0, Event::Submit(spec("p", 3, 0)));
+    let now = drain(&mut s, 0);
+    let (r, _) = s.handle(now, Event::Submit(reuse(None)));
+    assert!(matches!(r, Reply::Submitted { revision: 1, cached: 4, .. }), "{r:?}");
+    let l = grant(&mut s, now + 1, "w").expect("c runs");
+    assert_eq!(l.task.stage, "c");
+    // A from-cache stage that differs from what ran (b with other parameters) is refused,
+    // and the accepted revision goes on.
+    let (r, ch) = s.handle(now + 2, Event::Submit(reuse(Some(5))));
+    let Reply::Refused(e) = r else { panic!("{r:?}") };
+    assert!(e.contains("stage `b` is marked `from_cache`, but its work"), "{e}");
+    assert!(ch.is_empty());
+    assert_eq!(s.state().pipelines["reuse"].revision, 1);
+    // The flag is not part of a task's key: `p` with it is unchanged work.
+    let mut p = spec("p", 3, 0);
+    p.stages[0].from_cache = true;
+    let (r, _) = s.handle(now + 3, Event::Submit(p));
+    assert!(matches!(r, Reply::Submitted { revision: 2, cached: 4, .. }), "{r:?}");
+}
+
+#[test]
 fn the_same_spec_with_a_changed_executor_is_a_new_revision_that_reruns_that_kind() {
     // A record from before revisions kept their executors, of a spec with an `eval` stage
     // (a kind past version 1) after an `echo` stage (version 1).

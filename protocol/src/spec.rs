@@ -65,6 +65,11 @@ pub struct StageSpec {
     /// Executor parameters, passed through.
     #[serde(default)]
     pub params: toml::Table,
+    /// The stage's work must come from the store's cache: a file that reuses another
+    /// file's stages marks them, and a submission in which any of their tasks would run
+    /// (another store, say) is refused instead of redoing the work. Not part of task keys.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub from_cache: bool,
 }
 
 fn one() -> u32 {

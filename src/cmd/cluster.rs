@@ -92,6 +92,10 @@ pub struct SubmitArgs {
     /// Cluster token.
     #[arg(long, env = "G2A_TOKEN", hide_env_values = true)]
     token: String,
+    /// Use each stage's `params.quick` overrides, as `g2a run --quick` does (without it they
+    /// are dropped, so the tasks are those `g2a run` makes and their work is shared).
+    #[arg(long)]
+    quick: bool,
 }
 
 /// `g2a status`.
@@ -255,7 +259,8 @@ fn expect_ok(r: ControlReply) -> anyhow::Result<()> {
 
 /// `g2a submit`.
 pub fn submit(a: SubmitArgs) -> anyhow::Result<()> {
-    let spec = PipelineSpec::load(&a.file)?;
+    let mut spec = PipelineSpec::load(&a.file)?;
+    super::run::resolve_quick(&mut spec, a.quick)?;
     check_stages(&spec, &a.file)?;
     expect_ok(client_call(&a.cluster, &Control::Submit { token: a.token, spec })?)
 }

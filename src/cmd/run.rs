@@ -173,7 +173,8 @@ impl LocalCluster {
         let name = spec.name.clone();
         match super::cluster::client_call(&self.args, &Control::Submit { token: self.token.clone(), spec })? {
             ControlReply::Ok(msg) => eprintln!("{msg}"),
-            other => bail!("the embedded coordinator refused the pipeline: {other:?}"),
+            ControlReply::Refused(m) => bail!("the pipeline was not submitted: {m}"),
+            other => bail!("the embedded coordinator gave an unexpected reply to the submission: {other:?}"),
         }
         super::observe::watch_pipelines(&self.args, Some(&name), 500, false)
     }
@@ -200,6 +201,20 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     let compare = super::report::parse_compare(&a.compare)?;
     let cluster = LocalCluster::start(a.workers, &a.out, &a.http, a.fresh)?;
     let name = spec.name.clone();
+    // A pipeline that evaluates nothing (data or training only) ends at its last task.
+    if !spec.stages.iter().any(|s| s.kind == "eval" || s.kind == "chain") {
+        let done = cluster.run_pipeline(spec);
+        cluster.stop();
+        done?;
+        if a.json {
+            outln!("{}", serde_json::json!({ "pipeline": name, "report": null }))?;
+        }
+        eprintln!(
+            "pipeline `{name}` finished; it has no `eval` or `chain` stage, so no report (`g2a artifacts ls --store {}` lists its outputs)",
+            a.out.join("store").display()
+        );
+        return Ok(());
+    }
     let report = cluster.run_pipeline(spec).and_then(|()| {
         let got = super::report::collect(super::report::Source::cluster(&cluster.args)?, &name)?;
         let mut r = super::report::report_of(&name, &got)?;

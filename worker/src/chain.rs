@@ -93,9 +93,12 @@ pub struct ChainShard {
     pub episodes: Vec<ChainRecord>,
 }
 
+/// The parameters a `chain` stage reads besides its videos' and its policies' placement.
+pub const PARAMS: &[&str] = &["activities", "planner", "episodes", "seed_start", "size", "previews"];
+
 /// A stage's activities parameter: a list of names or inline tables.
-pub fn activity_requests(params: &toml::Table, suite: &Suite) -> Result<Vec<ActivityRequest>, String> {
-    match params.get("activities") {
+pub fn activity_requests(params: crate::Params, suite: &Suite) -> Result<Vec<ActivityRequest>, String> {
+    match params.value("activities")? {
         None => Ok(suite.activities.keys().cloned().map(ActivityRequest::Named).collect()),
         Some(v) => {
             let list: Vec<ActivityRequest> = v.clone().try_into().map_err(|e| {
@@ -130,9 +133,8 @@ impl Executor for Chain {
     }
 
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        let params = &ctx.lease.stage.params;
-        let requests = activity_requests(params, &self.suite)?;
-        let planner = Planner::from_param(params.get("planner"))?;
+        let requests = activity_requests(ctx.params(), &self.suite)?;
+        let planner = Planner::from_param(ctx.params().value("planner")?)?;
         let activities = planner.plan_all(&self.suite, &requests)?;
         let episodes = ctx.param_u64("episodes", 4)?;
         let start = ctx.param_u64("seed_start", 5000)?;

@@ -9,18 +9,7 @@ use protocol::PipelineSpec;
 use sim_workers::{Split, Suite};
 
 fn strings(stage: &protocol::StageSpec, key: &str) -> Result<Vec<String>, String> {
-    match stage.params.get(key) {
-        None => Ok(Vec::new()),
-        Some(toml::Value::Array(items)) => items
-            .iter()
-            .map(|v| {
-                v.as_str()
-                    .map(str::to_string)
-                    .ok_or_else(|| format!("stage `{}`: `{key}` must list strings", stage.name))
-            })
-            .collect(),
-        Some(_) => Err(format!("stage `{}`: `{key}` must be a list of strings", stage.name)),
-    }
+    crate::Params(stage).strings(key)
 }
 
 /// The external generator a `generator` parameter names: `None` for the built-in `"sim"`.
@@ -62,14 +51,14 @@ pub fn keeps_terminate(value: &str) -> Result<bool, String> {
     }
 }
 
-/// The `generator` and `placement` parameters, where a stage has them.
+/// The `generator` parameter, and `placement` where the stage's policies run.
 fn check_sources(stage: &protocol::StageSpec) -> Result<(), String> {
-    let text = |key: &str, default: &'static str| {
-        stage.params.get(key).and_then(|v| v.as_str()).unwrap_or(default).to_string()
-    };
+    let p = crate::Params(stage);
     let with_stage = |e: String| format!("stage `{}`: {e}", stage.name);
-    generator_name(&text("generator", "sim")).map_err(with_stage)?;
-    placement_server(&text("placement", "in-process")).map_err(with_stage)?;
+    generator_name(p.str("generator", "sim")?).map_err(with_stage)?;
+    if stage.kind != "generate" {
+        placement_server(p.str("placement", "in-process")?).map_err(with_stage)?;
+    }
     Ok(())
 }
 
@@ -79,10 +68,15 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
     let kind_of = |name: &str| spec.stages.iter().find(|s| s.name == name).map(|s| s.kind.as_str());
     for stage in &spec.stages {
         let name = &stage.name;
+        if let Some(e) = crate::unknown_param(stage) {
+            problems.push(e);
+            continue;
+        }
+        let p = crate::Params(stage);
         let has_input = |kind: &str| stage.inputs.iter().any(|i| kind_of(i) == Some(kind));
         let result: Result<(), String> = match stage.kind.as_str() {
             "collect" => (|| {
-                let split = stage.params.get("split").and_then(|v| v.as_str()).unwrap_or("train");
+                let split = p.str("split", "train")?;
                 let split = Split::parse(split).map_err(|e| format!("stage `{name}`: `split`: {e}"))?;
                 for t in strings(stage, "tasks")? {
                     suite.check_membership(&t, split).map_err(|e| format!("stage `{name}`: `tasks`: {e}"))?;
@@ -94,9 +88,8 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                     return Err(format!("stage `{name}` (chain) has no `train` stage among its inputs"));
                 }
                 check_sources(stage)?;
-                let requests = crate::chain::activity_requests(&stage.params, suite)
-                    .map_err(|e| format!("stage `{name}`: {e}"))?;
-                let planner = crate::planner::Planner::from_param(stage.params.get("planner"))
+                let requests = crate::chain::activity_requests(p, suite).map_err(|e| format!("stage `{name}`: {e}"))?;
+                let planner = crate::planner::Planner::from_param(p.value("planner")?)
                     .map_err(|e| format!("stage `{name}`: {e}"))?;
                 // The built-in plans can be checked now; a chat planner's only when it answers.
                 if planner == crate::planner::Planner::Builtin {
@@ -132,7 +125,7 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                             ));
                         }
                     }
-                    if let Some(v) = stage.params.get("terminate") {
+                    if let Some(v) = p.value("terminate")? {
                         keeps_terminate(v.as_str().unwrap_or("(not a string)"))
                             .map_err(|e| format!("stage `{name}`: {e}"))?;
                     }
@@ -151,20 +144,10 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                 if !has_input("dataset") {
                     return Err(format!("stage `{name}` (train) has no `dataset` stage among its inputs"));
                 }
-                let variant = stage.params.get("variant").and_then(|v| v.as_str()).unwrap_or("gen2act");
+                let variant = p.str("variant", "gen2act")?;
                 trainer::Variant::named(variant).map_err(|e| format!("stage `{name}`: {e}"))?;
-                // A parameter the executor does not read would be ignored: a misspelt
-                // `constrast` would train the plain recipe under the stage's name. (`quick` is
-                // `g2a run --quick`'s table of overrides, resolved before the stage runs.)
-                let known = |k: &str| k == "quick" || crate::train::PARAMS.contains(&k);
-                if let Some(k) = stage.params.keys().find(|k| !known(k)) {
-                    return Err(format!(
-                        "stage `{name}` (train): unknown parameter `{k}`; train stages take {}",
-                        crate::train::PARAMS.join(", ")
-                    ));
-                }
-                crate::train::stage_config(crate::Params(stage))?;
-                crate::train::stage_mixture(crate::Params(stage))?;
+                crate::train::stage_config(p)?;
+                crate::train::stage_mixture(p)?;
                 Ok(())
             })(),
             "dataset" if !has_input("generate") => {
@@ -277,10 +260,33 @@ kind = "train"
 inputs = ["data"]
 [stages.params]
 constrast = 0.4
+[[stages]]
+name = "few"
+kind = "eval"
+inputs = ["policy"]
+[stages.params]
+episode = 48
+[[stages]]
+name = "many"
+kind = "collect"
+[stages.params]
+demos = 32
+[[stages]]
+name = "videos"
+kind = "generate"
+inputs = ["robot"]
+[stages.params]
+placement = "in-process"
+[[stages]]
+name = "listed"
+kind = "eval"
+inputs = ["policy"]
+[stages.params]
+tasks = "push_block"
 "#,
         );
         let problems = check_pipeline(&bad, &suite).join("\n");
-        assert!(problems.contains("stage `robot`: `tasks`"), "{problems}");
+        assert!(problems.contains("stage `robot`: `tasks`: "), "{problems}");
         assert!(problems.contains("stage `policy` (train) has no `dataset` stage"), "{problems}");
         assert!(problems.contains("stage `eval`: `levels` lists `XG`"), "{problems}");
         assert!(problems.contains("stage `chains`: activity `juggle` is not in suite"), "{problems}");
@@ -290,6 +296,16 @@ constrast = 0.4
         assert!(problems.contains("stage `shown`: `preview_levels` lists `MTG`"), "{problems}");
         assert!(problems.contains("stage `jittered`: train.contrast (1.5) must be in [0, 1)"), "{problems}");
         assert!(problems.contains("stage `dim`: parameter `brightness` must be a number"), "{problems}");
-        assert!(problems.contains("stage `misspelt` (train): unknown parameter `constrast`"), "{problems}");
+        assert!(
+            problems.contains("stage `misspelt` (train): unknown parameter `constrast` (did you mean `contrast`?)"),
+            "{problems}"
+        );
+        // Every kind refuses a name it does not read, with the nearest one it does.
+        assert!(problems.contains("stage `few` (eval): unknown parameter `episode` (did you mean `episodes`?)"));
+        assert!(problems.contains("stage `many` (collect): unknown parameter `demos`; collect stages take split,"));
+        // A parameter of another kind is not read by this one.
+        assert!(problems.contains("stage `videos` (generate): unknown parameter `placement`"), "{problems}");
+        // A list given as a string is an error, not every task.
+        assert!(problems.contains("stage `listed`: parameter `tasks` must be a list of strings"), "{problems}");
     }
 }

@@ -583,24 +583,34 @@ impl Eval {
     }
 }
 
+/// The parameters an `eval` stage reads besides its videos' and its policies' placement.
+pub const PARAMS: &[&str] =
+    &["levels", "tasks", "episodes", "seed_start", "size", "previews", "preview_levels", "terminate"];
+
+/// The parameters of the human videos a stage generates (`generate`, `eval`, `chain`).
+pub const VIDEO_PARAMS: &[&str] = &["generator", "generator_timeout_secs", "implausible", "frames", "fps"];
+
+/// The parameters of where a stage's policies run (`eval`, `chain`).
+pub const PLACEMENT_PARAMS: &[&str] = &["placement", "policy_timeout_secs"];
+
 impl Executor for Eval {
     fn kind(&self) -> &str {
         "eval"
     }
 
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        let levels = if ctx.lease.stage.params.contains_key("levels") {
+        let levels = if ctx.params().value("levels")?.is_some() {
             ctx.param_strings("levels")?
         } else {
             Level::ALL.iter().map(|l| l.as_str().to_string()).collect()
         };
-        let tasks = ctx.param_strings("tasks").unwrap_or_default();
+        let tasks = ctx.param_strings("tasks")?;
         let episodes = ctx.param_u64("episodes", 4)?;
         let start = ctx.param_u64("seed_start", 1000)?;
         let size =
             u32::try_from(ctx.param_u64("size", 128)?).map_err(|_| "parameter `size` is too large".to_string())?;
         let previews = ctx.param_u64("previews", 1)? as usize;
-        let preview_levels = ctx.param_strings("preview_levels").unwrap_or_default();
+        let preview_levels = ctx.param_strings("preview_levels")?;
         let use_terminate = crate::check::keeps_terminate(ctx.param_str("terminate", "policy")?)?;
         let end = start.checked_add(episodes).ok_or("`seed_start` + `episodes` overflow")?;
         let mut all = Vec::new();

@@ -4,7 +4,7 @@
 //!   without tracks, Gen2Act, then any other), columns MG, G, OTG, MTG and their average;
 //!   each cell is successes/episodes with a 95% Wilson interval.
 //! - Table 3 form: the Gen2Act policies with co-training (a teleop component in their
-//!   mixture) and without.
+//!   mixture) and without, and every other variant evaluated both ways.
 //! - Failure analysis: per level, the Gen2Act policies' failures with plausible and with
 //!   implausible generated videos.
 //! - Table 2 form, for `chain` stages: per activity and policy, the share of episodes that
@@ -157,7 +157,8 @@ pub struct Report {
     /// Table 1 by task, in level then task order.
     #[serde(default)]
     pub by_task: Vec<TaskRow>,
-    /// Table 3: Gen2Act policies with co-training on and off.
+    /// Table 3: Gen2Act policies with co-training on and off, and the policies of every other
+    /// variant that has both (in Table 1's order).
     pub table3: Vec<Row>,
     /// Failure analysis.
     pub failures: Vec<FailureRow>,
@@ -374,7 +375,10 @@ impl Report {
         let paired_reach_tests = paired::holm(&mut paired_reach);
         let mut paired_chains = paired::gen2act_family(&recipes, &every[2]);
         let paired_chains_tests = paired::holm(&mut paired_chains);
-        let table3: Vec<Row> = table1.iter().filter(|r| r.variant == "gen2act").cloned().collect();
+        let both_ways =
+            |v: &str| [false, true].iter().all(|c| table1.iter().any(|r| r.variant == v && r.cotrained == *c));
+        let table3: Vec<Row> =
+            table1.iter().filter(|r| r.variant == "gen2act" || both_ways(&r.variant)).cloned().collect();
         let gen2act: Vec<&str> =
             policies.iter().filter(|p| p.variant == "gen2act").map(|p| p.policy.as_str()).collect();
         let failures = LEVELS
@@ -710,9 +714,10 @@ impl Report {
         }
         if !self.table3.is_empty() {
             let _ = writeln!(s, "\n## Table 3: co-training with teleop demos\n");
-            header(&mut s, "Gen2Act");
+            header(&mut s, "policy");
             for r in &self.table3 {
-                line(&mut s, r, format!("co-training {} (`{}`)", if r.cotrained { "on" } else { "off" }, r.policy));
+                let on = if r.cotrained { "on" } else { "off" };
+                line(&mut s, r, format!("{}, co-training {on} (`{}`)", label(&r.variant), r.policy));
             }
         }
         if !self.table2.is_empty() {
@@ -1274,6 +1279,61 @@ mod tests {
         assert_eq!((flipped.all.first_only, flipped.all.second_only), (row.all.second_only, row.all.first_only));
         assert!((flipped.all.difference + row.all.difference).abs() < 1e-12);
         assert_eq!(baselines.paired_reach.len(), 1, "reaching narrowed alike");
+    }
+
+    #[test]
+    fn table3_lists_every_variant_evaluated_with_and_without_co_training() {
+        use sim_workers::EndReason::{StepLimit, Success};
+        let teleop = |p: PolicyInfo| PolicyInfo {
+            mixture: vec![
+                trainer::MixtureComponent { source: "expert".into(), weight: 1.0 },
+                trainer::MixtureComponent { source: "teleop".into(), weight: 0.5 },
+            ],
+            ..p
+        };
+        let policies = vec![
+            policy("g", "gen2act"),
+            teleop(policy("g-co", "gen2act")),
+            policy("r", "rt1"),
+            teleop(policy("r-co", "rt1")),
+            policy("c", "rt1-gc"),
+        ];
+        let episodes = policies
+            .iter()
+            .map(|p| {
+                let won = p.policy.ends_with("-co");
+                crate::eval::EpisodeRecord {
+                    variant: p.variant.clone(),
+                    ..episode(&p.policy, "MG", "push", 1, if won { Success } else { StepLimit })
+                }
+            })
+            .collect();
+        let shard = EvalShard {
+            version: crate::eval::EVAL_VERSION,
+            format: "gen2act.eval".into(),
+            generator: "sim@1".into(),
+            policies,
+            episodes,
+            task_timing: Default::default(),
+        };
+        let r = Report::from_shards("p", &[shard], &[]).expect("report");
+        let rows: Vec<(&str, bool)> = r.table3.iter().map(|t| (t.policy.as_str(), t.cotrained)).collect();
+        // RT1-GC was trained one way only; Gen2Act is listed whatever it has (the paper's rows).
+        assert_eq!(rows, [("r", false), ("r-co", true), ("g", false), ("g-co", true)]);
+        assert_eq!(r.table3[1].levels[0].successes, 1);
+        let md = r.markdown();
+        assert!(md.contains("| RT1, co-training on (`r-co`) | 1/1"), "{md}");
+        assert!(md.contains("| Gen2Act, co-training off (`g`) | 0/1"), "{md}");
+        let shard = EvalShard {
+            version: crate::eval::EVAL_VERSION,
+            format: "gen2act.eval".into(),
+            generator: "sim@1".into(),
+            policies: vec![policy("g", "gen2act"), policy("r", "rt1")],
+            episodes: Vec::new(),
+            task_timing: Default::default(),
+        };
+        let only_gen2act = Report::from_shards("p", &[shard], &[]).expect("report");
+        assert_eq!(only_gen2act.table3.iter().map(|t| t.policy.as_str()).collect::<Vec<_>>(), ["g"]);
     }
 
     #[test]

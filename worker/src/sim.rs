@@ -88,6 +88,12 @@ impl Collect {
     }
 }
 
+/// Every parameter a `collect` stage reads.
+pub const COLLECT_PARAMS: &[&str] = &["split", "tasks", "episodes", "seed_start", "size", "operator"];
+
+/// The parameters a `generate` stage reads besides the generated videos' ([`crate::eval::VIDEO_PARAMS`]).
+pub const GENERATE_PARAMS: &[&str] = &["queries", "object_share", "seed_salt"];
+
 impl Executor for Collect {
     fn kind(&self) -> &str {
         "collect"
@@ -103,7 +109,7 @@ impl Executor for Collect {
         let end =
             start.checked_add(episodes).ok_or_else(|| "parameters `seed_start` + `episodes` overflow".to_string())?;
         let mut jobs = jobs_for(&self.suite, split, &tasks, start..end).map_err(|e| e.to_string())?;
-        if let Some(op) = ctx.lease.stage.params.get("operator") {
+        if let Some(op) = ctx.params().value("operator")? {
             let op: OperatorKind = op
                 .clone()
                 .try_into::<OperatorKind>()

@@ -175,7 +175,7 @@ pub fn stage_config(params: crate::Params) -> Result<TrainerConfig, String> {
 
 /// The stage's `mixture` parameter: `[{ source = "expert", weight = 1.0 }, ...]`.
 pub fn stage_mixture(params: crate::Params) -> Result<Vec<MixtureComponent>, String> {
-    match params.0.params.get("mixture") {
+    match params.value("mixture")? {
         None => Ok(Vec::new()),
         Some(v) => v.clone().try_into().map_err(|e| {
             format!("stage `{}`: `mixture` must be a list of {{ source = \"...\", weight = ... }}: {e}", params.0.name)
@@ -292,7 +292,7 @@ impl Executor for Train {
         let variant = ctx.param_str("variant", "gen2act")?.to_string();
         trainer::Variant::named(&variant).map_err(|e| e.to_string())?;
         let mixture = stage_mixture(ctx.params())?;
-        let splits = if ctx.lease.stage.params.contains_key("splits") {
+        let splits = if ctx.params().value("splits")?.is_some() {
             ctx.param_strings("splits")?
         } else {
             DEFAULT_SPLITS.iter().map(|s| s.to_string()).collect()
