@@ -1015,6 +1015,18 @@ mod fixtures {
         }
     }
 
+    /// An eval shard of the simulator's generator with these policies and episodes.
+    pub fn eval_shard(policies: Vec<PolicyInfo>, episodes: Vec<EpisodeRecord>) -> crate::eval::EvalShard {
+        crate::eval::EvalShard {
+            version: crate::eval::EVAL_VERSION,
+            format: "gen2act.eval".into(),
+            generator: "sim@1".into(),
+            policies,
+            episodes,
+            task_timing: Default::default(),
+        }
+    }
+
     /// An episode of `policy` on `task` at `level` and `seed` that ended by `reason`, on the
     /// seed's generated video.
     pub fn episode(policy: &str, level: &str, task: &str, seed: u64, reason: sim_workers::EndReason) -> EpisodeRecord {
@@ -1042,7 +1054,7 @@ mod fixtures {
 
 #[cfg(test)]
 mod tests {
-    use super::fixtures::{episode, policy};
+    use super::fixtures::{episode, eval_shard, policy};
     use super::*;
 
     #[test]
@@ -1230,14 +1242,7 @@ mod tests {
             episodes.push(episode("g", "OTG", "push", 100 + seed, StepLimit));
             episodes.push(episode("c", "OTG", "push", 100 + seed, Success));
         }
-        let shard = EvalShard {
-            version: crate::eval::EVAL_VERSION,
-            format: "gen2act.eval".into(),
-            generator: "sim@1".into(),
-            policies: vec![info("g", "gen2act"), info("r", "rt1"), info("c", "rt1-gc")],
-            episodes,
-            task_timing: Default::default(),
-        };
+        let shard = eval_shard(vec![info("g", "gen2act"), info("r", "rt1"), info("c", "rt1-gc")], episodes);
         let all = Report::from_shards("p", &[shard], &[]).expect("report");
         assert_eq!(all.paired.len(), 2);
         // Tested: g:r at G and overall; g:c at G, OTG and overall (its MG and MTG cells have
@@ -1308,14 +1313,7 @@ mod tests {
                 }
             })
             .collect();
-        let shard = EvalShard {
-            version: crate::eval::EVAL_VERSION,
-            format: "gen2act.eval".into(),
-            generator: "sim@1".into(),
-            policies,
-            episodes,
-            task_timing: Default::default(),
-        };
+        let shard = eval_shard(policies, episodes);
         let r = Report::from_shards("p", &[shard], &[]).expect("report");
         let rows: Vec<(&str, bool)> = r.table3.iter().map(|t| (t.policy.as_str(), t.cotrained)).collect();
         // RT1-GC was trained one way only; Gen2Act is listed whatever it has (the paper's rows).
@@ -1324,27 +1322,17 @@ mod tests {
         let md = r.markdown();
         assert!(md.contains("| RT1, co-training on (`r-co`) | 1/1"), "{md}");
         assert!(md.contains("| Gen2Act, co-training off (`g`) | 0/1"), "{md}");
-        let shard = EvalShard {
-            version: crate::eval::EVAL_VERSION,
-            format: "gen2act.eval".into(),
-            generator: "sim@1".into(),
-            policies: vec![policy("g", "gen2act"), policy("r", "rt1")],
-            episodes: Vec::new(),
-            task_timing: Default::default(),
-        };
-        let only_gen2act = Report::from_shards("p", &[shard], &[]).expect("report");
+        let only = eval_shard(vec![policy("g", "gen2act"), policy("r", "rt1")], Vec::new());
+        let only_gen2act = Report::from_shards("p", &[only], &[]).expect("report");
         assert_eq!(only_gen2act.table3.iter().map(|t| t.policy.as_str()).collect::<Vec<_>>(), ["g"]);
     }
 
     #[test]
     fn success_by_task_adds_up_to_table1() {
         use sim_workers::EndReason::{StepLimit, Success, Terminated};
-        let shard = EvalShard {
-            version: crate::eval::EVAL_VERSION,
-            format: "gen2act.eval".into(),
-            generator: "sim@1".into(),
-            policies: vec![policy("g", "gen2act"), PolicyInfo { label_sigma: 4.0, ..policy("r", "rt1") }],
-            episodes: vec![
+        let shard = eval_shard(
+            vec![policy("g", "gen2act"), PolicyInfo { label_sigma: 4.0, ..policy("r", "rt1") }],
+            vec![
                 episode("g", "G", "push", 1, Success),
                 episode("r", "G", "push", 1, Terminated),
                 episode("g", "G", "pick", 2, StepLimit),
@@ -1352,8 +1340,7 @@ mod tests {
                 episode("g", "MG", "push", 3, Terminated),
                 episode("r", "MG", "push", 3, Success),
             ],
-            task_timing: Default::default(),
-        };
+        );
         let r = Report::from_shards("p", &[shard], &[]).expect("report");
         let rows: Vec<(&str, &str)> = r.by_task.iter().map(|t| (t.level.as_str(), t.task.as_str())).collect();
         assert_eq!(rows, [("MG", "push"), ("G", "pick"), ("G", "push")], "level order, then task");
