@@ -496,12 +496,10 @@ impl Scheduler {
                 .map(|i| served.get(i.as_str()).cloned().flatten())
                 .collect::<Option<Vec<_>>>()
                 .map(|v| v.concat());
-            let executor = protocol::spec::executor_version(&self.config.code_version, &stage.kind);
             let outputs = inputs.as_ref().and_then(|inputs| {
                 let mut all = Vec::new();
                 for shard in 0..stage.shards {
-                    let key = TaskKey::new(&stage.effect_json(), shard, stage.shards, inputs, &executor);
-                    all.extend(self.state.cache.get(&key)?.iter().cloned());
+                    all.extend(self.state.cache.get(&self.task_key(stage, shard, inputs))?.iter().cloned());
                 }
                 Some(all)
             });
@@ -531,6 +529,13 @@ impl Scheduler {
             if missing.len() == 1 { "its" } else { "their" },
             if missing.len() == 1 { "it" } else { "they" },
         ))
+    }
+
+    /// The cache key of `stage`'s task `shard` on `inputs` (the input stages' outputs, in
+    /// stage then shard order), with this coordinator's executor version of its kind.
+    fn task_key(&self, stage: &protocol::StageSpec, shard: u32, inputs: &[ArtifactId]) -> TaskKey {
+        let executor = protocol::spec::executor_version(&self.config.code_version, &stage.kind);
+        TaskKey::new(&stage.effect_json(), shard, stage.shards, inputs, &executor)
     }
 
     /// The executors a revision was submitted with (see [`PipelineRec::executors`]).
@@ -609,13 +614,7 @@ impl Scheduler {
                     }
                 }
                 for id in blocked {
-                    let key = TaskKey::new(
-                        &stage.effect_json(),
-                        id.shard,
-                        stage.shards,
-                        &inputs,
-                        &protocol::spec::executor_version(&self.config.code_version, &stage.kind),
-                    );
+                    let key = self.task_key(stage, id.shard, &inputs);
                     let cached = self.state.cache.get(&key).cloned();
                     let Some(t) = self.state.tasks.get_mut(&id) else { continue };
                     if let Some(v) = &verdict {

@@ -8,10 +8,6 @@
 use protocol::PipelineSpec;
 use sim_workers::{Split, Suite};
 
-fn strings(stage: &protocol::StageSpec, key: &str) -> Result<Vec<String>, String> {
-    crate::Params(stage).strings(key)
-}
-
 /// The external generator a `generator` parameter names: `None` for the built-in `"sim"`.
 pub fn generator_name(value: &str) -> Result<Option<&str>, String> {
     match value {
@@ -52,8 +48,8 @@ pub fn keeps_terminate(value: &str) -> Result<bool, String> {
 }
 
 /// The `generator` parameter, and `placement` where the stage's policies run.
-fn check_sources(stage: &protocol::StageSpec) -> Result<(), String> {
-    let p = crate::Params(stage);
+fn check_sources(p: crate::Params) -> Result<(), String> {
+    let stage = p.0;
     let with_stage = |e: String| format!("stage `{}`: {e}", stage.name);
     generator_name(p.str("generator", "sim")?).map_err(with_stage)?;
     if stage.kind != "generate" {
@@ -78,7 +74,7 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
             "collect" => (|| {
                 let split = p.str("split", "train")?;
                 let split = Split::parse(split).map_err(|e| format!("stage `{name}`: `split`: {e}"))?;
-                for t in strings(stage, "tasks")? {
+                for t in p.strings("tasks")? {
                     suite.check_membership(&t, split).map_err(|e| format!("stage `{name}`: `tasks`: {e}"))?;
                 }
                 Ok(())
@@ -87,7 +83,7 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                 if !has_input("train") {
                     return Err(format!("stage `{name}` (chain) has no `train` stage among its inputs"));
                 }
-                check_sources(stage)?;
+                check_sources(p)?;
                 let requests = crate::chain::activity_requests(p, suite).map_err(|e| format!("stage `{name}`: {e}"))?;
                 let planner = crate::planner::Planner::from_param(p.value("planner")?)
                     .map_err(|e| format!("stage `{name}`: {e}"))?;
@@ -98,12 +94,12 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                 Ok(())
             })(),
             "generate" | "eval" => (|| {
-                check_sources(stage)?;
+                check_sources(p)?;
                 if stage.kind == "eval" {
                     if !has_input("train") {
                         return Err(format!("stage `{name}` (eval) has no `train` stage among its inputs"));
                     }
-                    let mut levels = strings(stage, "levels")?;
+                    let mut levels = p.strings("levels")?;
                     if levels.is_empty() {
                         levels = sim_workers::Level::ALL.iter().map(|l| l.as_str().to_string()).collect();
                     }
@@ -118,7 +114,7 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                             }
                         }
                     }
-                    for l in strings(stage, "preview_levels")? {
+                    for l in p.strings("preview_levels")? {
                         if !levels.contains(&l) {
                             return Err(format!(
                                 "stage `{name}`: `preview_levels` lists `{l}`, which is not among its levels {levels:?}"
@@ -129,7 +125,7 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                         keeps_terminate(v.as_str().unwrap_or("(not a string)"))
                             .map_err(|e| format!("stage `{name}`: {e}"))?;
                     }
-                    for t in strings(stage, "tasks")? {
+                    for t in p.strings("tasks")? {
                         if suite.task(&t).is_none() {
                             return Err(format!("stage `{name}`: `tasks` lists `{t}`, which the suite does not have"));
                         }

@@ -130,10 +130,10 @@ impl<'a> TaskContext<'a> {
 }
 
 /// The parameters a stage of each kind this build executes may set: what its executor
-/// reads (and nothing else). `None` for kinds this build does not know (the test
-/// executors', a third party's). [`Params`] refuses to read a name its kind does not list,
-/// so a parameter an executor starts to read and this table lacks fails every test that
-/// runs the executor, and the table stays what the executors read.
+/// reads. `None` for kinds this build does not know (the test executors', a third
+/// party's). [`Params`] refuses to read a name its kind does not list, so an executor that
+/// starts to read a parameter this table lacks fails where that read runs (the tests run
+/// every executor); a listed name no executor reads any more is not caught.
 pub fn kind_params(kind: &str) -> Option<Vec<&'static str>> {
     let lists: &[&[&'static str]] = match kind {
         "collect" => &[sim::COLLECT_PARAMS],
@@ -154,19 +154,16 @@ pub fn kind_params(kind: &str) -> Option<Vec<&'static str>> {
 /// and a worker built before a parameter existed would run the stage without it.
 pub fn unknown_param(stage: &protocol::StageSpec) -> Option<String> {
     let known = kind_params(&stage.kind)?;
+    // (as written in the error, the name) of every parameter, the `quick` table's keys too.
     let quick = match stage.params.get("quick") {
-        Some(toml::Value::Table(t)) => t.keys().map(|k| format!("quick.{k}")).collect(),
+        Some(toml::Value::Table(t)) => t.keys().map(|k| (format!("quick.{k}"), k.as_str())).collect(),
         _ => Vec::new(),
     };
-    let unknown: Vec<String> = stage
-        .params
-        .keys()
-        .filter(|k| k.as_str() != "quick")
-        .cloned()
+    let names = stage.params.keys().filter(|k| k.as_str() != "quick").map(|k| (k.clone(), k.as_str()));
+    let unknown: Vec<String> = names
         .chain(quick)
-        .filter(|k| !known.contains(&k.strip_prefix("quick.").unwrap_or(k)))
-        .map(|k| {
-            let name = k.strip_prefix("quick.").unwrap_or(&k);
+        .filter(|(_, name)| !known.contains(name))
+        .map(|(written, name)| {
             let near = known
                 .iter()
                 .map(|n| (edit_distance(name, n), *n))
@@ -174,7 +171,7 @@ pub fn unknown_param(stage: &protocol::StageSpec) -> Option<String> {
                 .min()
                 .map(|(_, n)| format!(" (did you mean `{n}`?)"))
                 .unwrap_or_default();
-            format!("`{k}`{near}")
+            format!("`{written}`{near}")
         })
         .collect();
     if unknown.is_empty() {
