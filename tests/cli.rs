@@ -117,6 +117,8 @@ fn a_file_that_reuses_another_files_work_is_refused_on_a_store_without_it() {
         e.contains("error: the pipeline was not submitted: pipeline `reuse`: stage `work` is marked `from_cache`"),
         "{e}"
     );
+    // Refused before any worker daemon started: none has a log or a data folder.
+    assert!(!out.join("worker-0.log").exists() && !out.join("worker-0").exists(), "a refused run started workers");
     // The work made by the file it reuses, in the same store: served, and only `more` runs.
     let o = run(&first);
     assert!(o.status.success(), "{}", stderr(&o));

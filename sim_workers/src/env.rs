@@ -190,6 +190,8 @@ pub struct Env {
     steps: u32,
     rest: Option<[f64; 3]>,
     pressed: bool,
+    /// How many points of a trace task's path the grip centre has passed, in order.
+    traced: usize,
     wiped: Vec<bool>,
     physics_steps: u64,
     /// [`crate::operator::start_point`] as unstowing left the scene.
@@ -278,6 +280,7 @@ impl Env {
             steps: 0,
             rest: None,
             pressed: false,
+            traced: 0,
             wiped,
             physics_steps: 0,
             start_point: None,
@@ -354,6 +357,7 @@ impl Env {
         self.rest = self.spec.target.map(|i| self.data.xpos()[self.ids.objects[i]]);
         self.start_point = crate::operator::start_point(self);
         self.closest = f64::INFINITY;
+        self.traced = 0;
         self.track_progress();
         Ok(())
     }
@@ -607,6 +611,12 @@ impl Env {
         if -self.data.qpos()[self.ids.button_q] >= 0.008 {
             self.pressed = true;
         }
+        if let Some(next) = self.spec.path.get(self.traced) {
+            let (ee, _) = self.ee_pose();
+            if crate::operator::dist(&ee, next) <= scene::TRACE_TOLERANCE {
+                self.traced += 1;
+            }
+        }
         if self.spec.spill.is_none() {
             return;
         }
@@ -671,6 +681,7 @@ impl Env {
             Family::HingeClose => door <= 0.15,
             Family::Press => self.pressed,
             Family::Wipe => self.wiped_share() >= 0.8,
+            Family::Trace => !self.spec.path.is_empty() && self.traced == self.spec.path.len(),
         }
     }
 

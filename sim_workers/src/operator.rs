@@ -249,6 +249,15 @@ pub fn plan(env: &Env) -> Vec<Waypoint> {
             let p = at(-0.05, 0.08);
             w.push(wp([p[0], p[1], 0.2], 0.0, true));
         }
+        Family::Trace => {
+            // Come down onto the first point from above, then pass through the rest, the
+            // grip closed (as for a push or a press) and the yaw at rest.
+            let Some(first) = spec.path.first() else { return w };
+            w.push(wp([first[0], first[1], first[2] + 0.06], 0.0, true));
+            for p in &spec.path {
+                w.push(loose(wp(*p, 0.0, true), 0.015));
+            }
+        }
         Family::Press => {
             let [bx, by] = f.button;
             w.push(wp([bx, by, 0.15], 0.0, true));

@@ -137,6 +137,10 @@ pub struct SceneSpec {
     pub table_rgb: [[f64; 3]; 2],
     /// Physics step, seconds.
     pub timestep: f64,
+    /// The points the grip centre must pass through, in order (trace tasks); empty
+    /// otherwise.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub path: Vec<[f64; 3]>,
     /// Where the scene starts when it continues an earlier episode (a chain's later step);
     /// `None` for a scene as drawn.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -197,6 +201,27 @@ struct Disc {
 
 fn clear(discs: &[Disc], c: [f64; 2], r: f64) -> bool {
     discs.iter().all(|d| (d.c[0] - c[0]).hypot(d.c[1] - c[1]) >= d.r + r)
+}
+
+/// How many points a trace task's path has.
+pub const TRACE_POINTS: usize = 3;
+/// How close the grip centre must come to each point of a trace path, metres.
+pub const TRACE_TOLERANCE: f64 = 0.03;
+
+/// Draws a trace task's path: points in the table's free space, above the tallest object
+/// and the button, in front of the drawer and the cabinet (clear of their handles) and
+/// between them up to the button, each at least 8 cm from the one before, so that every
+/// path is a motion of its own.
+fn trace_path(rng: &mut SimRng) -> Vec<[f64; 3]> {
+    let mut path: Vec<[f64; 3]> = Vec::with_capacity(TRACE_POINTS);
+    while path.len() < TRACE_POINTS {
+        let p = [rng.uniform(-0.22, 0.22), rng.uniform(-0.17, 0.18), rng.uniform(0.07, 0.18)];
+        let by_a_fixture = p[0].abs() > 0.1 && p[1] > 0.03;
+        if !by_a_fixture && path.last().is_none_or(|q| crate::operator::dist(&p, q) >= 0.08) {
+            path.push(p);
+        }
+    }
+    path
 }
 
 /// Keeps objects out of the places the drawer and the door sweep when they open.
@@ -422,6 +447,8 @@ impl SceneSpec {
             }
         }
 
+        let path = if task.family == Family::Trace { trace_path(&mut rng) } else { Vec::new() };
+
         let object_phrase = match target {
             Some(i) => format!("{} {}", objects[i].color, objects[i].type_name),
             None => task.object.clone(),
@@ -453,6 +480,7 @@ impl SceneSpec {
             light_pos,
             table_rgb,
             timestep: suite.physics_timestep,
+            path,
             state: None,
         })
     }

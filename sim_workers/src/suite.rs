@@ -40,6 +40,10 @@ pub enum Family {
     Press,
     /// Wipe a spill with a held sponge.
     Wipe,
+    /// Move the gripper through a path of points in free space, touching nothing. The
+    /// path is drawn with the scene and is not in the instruction: only a video of it
+    /// says where to go (play data that teaches following the video's motion).
+    Trace,
 }
 
 impl Family {
@@ -55,6 +59,7 @@ impl Family {
             Family::HingeClose => "hinge_close",
             Family::Press => "press",
             Family::Wipe => "wipe",
+            Family::Trace => "trace",
         }
     }
 
@@ -65,6 +70,7 @@ impl Family {
             Family::SlideOpen | Family::SlideClose => TargetKind::Fixture(Fixture::Drawer),
             Family::HingeOpen | Family::HingeClose => TargetKind::Fixture(Fixture::Door),
             Family::Press => TargetKind::Fixture(Fixture::Button),
+            Family::Trace => TargetKind::Nothing,
         }
     }
 }
@@ -78,6 +84,8 @@ impl fmt::Display for Family {
 enum TargetKind {
     FreeObject,
     Fixture(Fixture),
+    /// The task moves nothing; its `object` is written `none`.
+    Nothing,
 }
 
 /// Articulated fixtures of the tabletop; present in every scene.
@@ -184,6 +192,18 @@ pub enum Split {
 }
 
 impl Split {
+    /// The two data splits, then the four levels.
+    pub fn every() -> [Split; 6] {
+        [
+            Split::Train,
+            Split::Teleop,
+            Split::Eval(Level::MG),
+            Split::Eval(Level::G),
+            Split::Eval(Level::OTG),
+            Split::Eval(Level::MTG),
+        ]
+    }
+
     /// Parses `train`, `teleop`, or a level name (`MG`, `G`, `OTG`, `MTG`, any case).
     pub fn parse(s: &str) -> Result<Self, SimError> {
         match s.to_ascii_lowercase().as_str() {
@@ -329,12 +349,23 @@ pub struct Draw {
     /// A sentence for tables and reports (levels only).
     #[serde(default)]
     pub description: String,
-    /// Task names.
+    /// Task names: what a stage that names no tasks draws.
     pub tasks: Vec<String>,
+    /// Tasks that also belong to the split or level but that a stage gets only by naming
+    /// them (so that adding one changes no existing pipeline's default draw).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub opt_in: Vec<String>,
     /// Which object instances.
     pub instances: InstanceSet,
     /// A key of `[scenes]`.
     pub scene: String,
+}
+
+impl Draw {
+    /// Every task of the draw: the default ones, then the opt-in ones.
+    pub fn all_tasks(&self) -> impl Iterator<Item = &String> {
+        self.tasks.iter().chain(&self.opt_in)
+    }
 }
 
 /// A long-horizon activity of the built-in planner: a sequence of the suite's tasks done on
@@ -483,6 +514,12 @@ impl Suite {
                         t.name, t.object
                     )));
                 }
+                TargetKind::Nothing if t.object != "none" => {
+                    return Err(bad(format!(
+                        "task `{}` of family {} moves nothing; write `object = \"none\"`, not `{}`",
+                        t.name, t.family, t.object
+                    )));
+                }
                 TargetKind::Fixture(f) if Fixture::parse(&t.object) != Some(f) => {
                     return Err(bad(format!(
                         "task `{}` of family {} must name the fixture `{}`, not `{}`",
@@ -502,8 +539,11 @@ impl Suite {
             if d.tasks.is_empty() {
                 return Err(bad(format!("{what} lists no tasks")));
             }
-            if let Some(t) = d.tasks.iter().find(|t| !seen.contains(t.as_str())) {
+            if let Some(t) = d.all_tasks().find(|t| !seen.contains(t.as_str())) {
                 return Err(bad(format!("{what} lists task `{t}`, which `[[tasks]]` does not define")));
+            }
+            if let Some(t) = d.opt_in.iter().find(|t| d.tasks.contains(t)) {
+                return Err(bad(format!("{what} lists task `{t}` both in `tasks` and in `opt_in`; keep one")));
             }
             if !file.scenes.contains_key(&d.scene) {
                 return Err(bad(format!("{what} uses scene `{}`, which `[scenes]` does not define", d.scene)));
@@ -562,16 +602,17 @@ impl Suite {
 
     /// Checks that each level is what its name claims, against the training split.
     fn check_levels(&self) -> Result<(), String> {
-        let train_tasks: BTreeSet<&str> = self.train.tasks.iter().map(String::as_str).collect();
+        // A split's opt-in tasks count as robot data: a pipeline may collect them.
+        let train_tasks: BTreeSet<&str> = self.train.all_tasks().map(String::as_str).collect();
         let train_objects: BTreeSet<&str> =
-            self.train.tasks.iter().filter_map(|t| self.task(t)).map(|t| t.object.as_str()).collect();
+            self.train.all_tasks().filter_map(|t| self.task(t)).map(|t| t.object.as_str()).collect();
         let train_families: BTreeSet<Family> =
-            self.train.tasks.iter().filter_map(|t| self.task(t)).map(|t| t.family).collect();
+            self.train.all_tasks().filter_map(|t| self.task(t)).map(|t| t.family).collect();
         if self.train.instances != InstanceSet::Train {
             return Err("the train split must use `train` instances".into());
         }
         for (level, draw) in &self.levels {
-            for name in &draw.tasks {
+            for name in draw.all_tasks() {
                 let Some(t) = self.task(name) else { continue };
                 let ok = match level {
                     Level::MG | Level::G => train_tasks.contains(name.as_str()),
@@ -598,7 +639,7 @@ impl Suite {
                 return Err("level MG must use a scene distribution other than the train split's".into());
             }
         }
-        for name in &self.teleop.tasks {
+        for name in self.teleop.all_tasks() {
             if let Some(t) = self.task(name)
                 && (!train_objects.contains(t.object.as_str()) || !train_families.contains(&t.family))
             {
@@ -637,22 +678,26 @@ impl Suite {
     pub fn check_membership(&self, task: &str, split: Split) -> Result<(), SimError> {
         self.task_or_err(task)?;
         let draw = self.draw(split);
-        if draw.tasks.iter().any(|t| t == task) {
+        if draw.all_tasks().any(|t| t == task) {
             Ok(())
         } else {
             Err(SimError::TaskNotInLevel {
                 task: task.to_string(),
                 split: split.to_string(),
-                tasks: draw.tasks.join(", "),
+                tasks: draw.all_tasks().map(String::as_str).collect::<Vec<_>>().join(", "),
             })
         }
     }
 
     /// The splits and levels a task belongs to.
     pub fn memberships(&self, task: &str) -> Vec<Split> {
-        let mut all = vec![Split::Train, Split::Teleop];
-        all.extend(Level::ALL.map(Split::Eval));
-        all.into_iter().filter(|s| self.draw(*s).tasks.iter().any(|t| t == task)).collect()
+        Split::every().into_iter().filter(|s| self.draw(*s).all_tasks().any(|t| t == task)).collect()
+    }
+
+    /// Whether some split or level draws `task` when a stage names no tasks (false for a
+    /// task that is only ever opt-in).
+    pub fn drawn_by_default(&self, task: &str) -> bool {
+        Split::every().into_iter().any(|s| self.draw(s).tasks.iter().any(|t| t == task))
     }
 
     /// The object type of a free-object task, `None` for fixture tasks.
@@ -683,6 +728,30 @@ mod tests {
         );
         let err = Suite::parse(&text, "test").expect_err("leak");
         assert!(err.to_string().contains("level OTG: task `pick_block`"), "{err}");
+    }
+
+    #[test]
+    fn an_opt_in_task_belongs_to_its_split_but_is_not_drawn_by_default() {
+        let s = Suite::builtin().expect("suite");
+        assert!(!s.train.tasks.contains(&"trace_path".to_string()));
+        assert_eq!(s.memberships("trace_path"), vec![Split::Train, Split::Eval(Level::MG)]);
+        assert!(s.check_membership("trace_path", Split::Train).is_ok());
+        assert!(!s.drawn_by_default("trace_path") && s.drawn_by_default("open_door"));
+        // Listed twice, or an MTG task of a family the robot data may have through an opt-in
+        // task, is refused.
+        let twice = BUILTIN_SUITE.replacen("opt_in = [\"trace_path\"]", "opt_in = [\"trace_path\", \"push_can\"]", 1);
+        let err = Suite::parse(&twice, "t").expect_err("twice").to_string();
+        assert!(err.contains("`push_can` both in `tasks` and in `opt_in`"), "{err}");
+        let leak = BUILTIN_SUITE.replace(
+            "tasks = [\"open_door\", \"close_door\", \"press_button\", \"wipe_spill\"]",
+            "tasks = [\"open_door\", \"trace_path\"]",
+        );
+        let err = Suite::parse(&leak, "t").expect_err("leak").to_string();
+        assert!(err.contains("level MTG: task `trace_path`"), "{err}");
+        let object =
+            BUILTIN_SUITE.replace("family = \"trace\"\nobject = \"none\"", "family = \"trace\"\nobject = \"block\"");
+        let err = Suite::parse(&object, "t").expect_err("object").to_string();
+        assert!(err.contains("moves nothing; write `object = \"none\"`"), "{err}");
     }
 
     #[test]

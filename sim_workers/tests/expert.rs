@@ -97,3 +97,55 @@ fn an_idle_policy_hits_the_step_limit() {
     let after = env.closest_approach().expect("measured");
     assert!((after - before).abs() < 0.005 && after > 0.05, "idle approach {before} -> {after} m");
 }
+
+/// Moves the grip centre to `p` (closed, yaw at rest) with the end-effector actions, a few
+/// control steps at most; returns whether the episode ended on the way.
+fn go_to(env: &mut Env, p: [f64; 3]) -> Option<EndReason> {
+    for _ in 0..6 {
+        let (ee, _) = env.ee_pose();
+        if (0..3).map(|k| (ee[k] - p[k]).powi(2)).sum::<f64>().sqrt() < 0.01 {
+            return None;
+        }
+        let (t, yaw) = env.target();
+        let a = protocol::Action {
+            delta: vec![p[0] - t[0], p[1] - t[1], p[2] - t[2], -yaw],
+            gripper_closed: true,
+            terminate: false,
+        };
+        if let Some(r) = env.step(&a).expect("step").done {
+            return Some(r);
+        }
+    }
+    None
+}
+
+#[test]
+fn a_trace_is_done_by_passing_its_points_in_order_and_not_otherwise() {
+    let suite = common::suite();
+    for seed in 0..3 {
+        let mut env = common::env(&suite, "trace_path", Split::Train, seed);
+        let path = env.spec().path.clone();
+        assert_eq!(path.len(), sim_workers::scene::TRACE_POINTS, "seed {seed}: a trace task draws its path");
+        env.unstow().expect("unstow");
+        assert!(!env.success());
+        // Backwards: every point is passed, but only the last one visited is the first one due.
+        for p in path.iter().rev() {
+            assert_eq!(go_to(&mut env, *p), None, "seed {seed}: the episode ended early");
+        }
+        assert!(!env.success(), "seed {seed}: a path passed backwards is not the path");
+        // Then on through the rest, in order: done.
+        let mut end = None;
+        for p in &path[1..] {
+            end = end.or(go_to(&mut env, *p));
+        }
+        assert_eq!(end, Some(EndReason::Success), "seed {seed}: the path passed in order");
+    }
+    // The path is part of the scene: the same seed draws it again, another seed another one.
+    let path = |seed| SceneSpec::sample(&suite, "trace_path", Split::Train, seed).expect("scene").path;
+    assert_eq!(path(7), path(7));
+    assert_ne!(path(7), path(8));
+    // Other tasks have none, and their scene text is as it was (no empty `path` field).
+    let push = SceneSpec::sample(&suite, "push_block", Split::Train, 7).expect("scene");
+    assert!(push.path.is_empty());
+    assert!(!serde_json::to_string(&push).expect("json").contains("path"));
+}

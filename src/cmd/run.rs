@@ -97,9 +97,12 @@ pub fn resolve_quick(spec: &mut PipelineSpec, quick: bool) -> anyhow::Result<()>
 
 /// A local cluster on loopback: the coordinator in this process with its store in
 /// `out/store`, worker daemons as child processes of this binary (as on a real cluster),
-/// restarted when one dies (a driver crash, say; the scheduler retries its task).
+/// started once the coordinator has accepted the pipeline and restarted when one dies (a
+/// driver crash, say; the scheduler retries its task).
 pub struct LocalCluster {
     service: coordinator::service::Service,
+    local: Arc<LocalWorkers>,
+    workers: usize,
     children: Arc<Mutex<Vec<Child>>>,
     stop: Arc<AtomicBool>,
     supervisor: std::thread::JoinHandle<()>,
@@ -110,7 +113,8 @@ pub struct LocalCluster {
 }
 
 impl LocalCluster {
-    /// Starts the coordinator and `workers` daemons; `fresh` empties the store first.
+    /// Starts the coordinator; `fresh` empties the store first. Its `workers` daemons start
+    /// with the first pipeline it accepts ([`LocalCluster::run_pipeline`]).
     pub fn start(workers: usize, out: &std::path::Path, http: &str, fresh: bool) -> anyhow::Result<Self> {
         anyhow::ensure!(workers >= 1, "--workers must be at least 1");
         let store = out.join("store");
@@ -141,13 +145,16 @@ impl LocalCluster {
             eprintln!("embedded cluster `{cluster}` on {endpoint}; metrics at http://{addr}/metrics");
         }
         let exe = std::env::current_exe().context("locating the g2a binary to start workers")?;
-        std::fs::create_dir_all(out)?;
-        let local = LocalWorkers { exe, cluster: cluster.clone(), endpoint: endpoint.clone(), out: out.to_path_buf() };
-        let children: Vec<Child> = (0..workers).map(|i| local.spawn(i)).collect::<anyhow::Result<_>>()?;
-        let children = Arc::new(Mutex::new(children));
+        let local = Arc::new(LocalWorkers {
+            exe,
+            cluster: cluster.clone(),
+            endpoint: endpoint.clone(),
+            out: out.to_path_buf(),
+        });
+        let children: Arc<Mutex<Vec<Child>>> = Arc::default();
         let stop = Arc::new(AtomicBool::new(false));
         let supervisor = {
-            let (children, stop) = (children.clone(), stop.clone());
+            let (children, stop, local) = (children.clone(), stop.clone(), local.clone());
             std::thread::spawn(move || {
                 while !stop.load(Ordering::Relaxed) {
                     std::thread::sleep(Duration::from_millis(500));
@@ -165,10 +172,11 @@ impl LocalCluster {
             })
         };
         let args = ClusterArgs { cluster, connect: vec![endpoint], zenoh_config: None, timeout: 10 };
-        Ok(LocalCluster { service, children, stop, supervisor, args, token })
+        Ok(LocalCluster { service, local, workers, children, stop, supervisor, args, token })
     }
 
-    /// Submits `spec` and follows it (progress bars) until it finishes.
+    /// Submits `spec`, starts the worker daemons if they are not running yet, and follows
+    /// the pipeline (progress bars) until it finishes. A refused submission starts nothing.
     pub fn run_pipeline(&self, spec: PipelineSpec) -> anyhow::Result<()> {
         let name = spec.name.clone();
         match super::cluster::client_call(&self.args, &Control::Submit { token: self.token.clone(), spec })? {
@@ -176,7 +184,19 @@ impl LocalCluster {
             ControlReply::Refused(m) => bail!("the pipeline was not submitted: {m}"),
             other => bail!("the embedded coordinator gave an unexpected reply to the submission: {other:?}"),
         }
+        self.start_workers()?;
         super::observe::watch_pipelines(&self.args, Some(&name), 500, false)
+    }
+
+    fn start_workers(&self) -> anyhow::Result<()> {
+        let mut kids = self.children.lock().map_err(|_| anyhow::anyhow!("the worker supervisor panicked"))?;
+        if kids.is_empty() {
+            std::fs::create_dir_all(&self.local.out)?;
+            for i in 0..self.workers {
+                kids.push(self.local.spawn(i)?);
+            }
+        }
+        Ok(())
     }
 
     /// Stops the workers and the coordinator.

@@ -61,9 +61,12 @@ pub fn demo_of(episode: &Episode, pair: &Pair, size: usize) -> Result<Demo, Stri
 /// The words of the suite's instructions, colours and object types (and of the demos'
 /// instructions): the language baseline's vocabulary.
 pub fn vocabulary(suite: &Suite, demos: &[Demo]) -> Vec<String> {
+    // An opt-in task's words come in with its demos: adding one to the suite leaves the
+    // vocabulary (and so the training) of every pipeline that does not collect it as it was.
     let mut words: Vec<String> = suite
         .tasks
         .iter()
+        .filter(|t| suite.drawn_by_default(&t.name))
         .flat_map(|t| trainer::data::words(&t.instruction.replace("{object}", " ")).collect::<Vec<_>>())
         .chain(
             suite.colors.keys().chain(suite.objects.keys()).flat_map(|w| trainer::data::words(w).collect::<Vec<_>>()),
@@ -360,6 +363,21 @@ impl Executor for Train {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_opt_in_task_leaves_the_vocabulary_of_data_without_it_as_it_was() {
+        let suite = Suite::builtin().expect("suite");
+        let start = sim_workers::suite::BUILTIN_SUITE.find("name = \"trace_path\"").expect("the trace task");
+        let block = sim_workers::suite::BUILTIN_SUITE[..start].rfind("[[tasks]]").expect("its table");
+        let end = start + sim_workers::suite::BUILTIN_SUITE[start..].find("\n\n").expect("its end");
+        let without = sim_workers::suite::BUILTIN_SUITE[..block].to_string()
+            + &sim_workers::suite::BUILTIN_SUITE[end..].replace("opt_in = [\"trace_path\"]\n", "");
+        let before = Suite::parse(&without, "without the trace task").expect("suite without it");
+        assert!(before.task("trace_path").is_none());
+        let v = vocabulary(&suite, &[]);
+        assert_eq!(v, vocabulary(&before, &[]));
+        assert!(v.contains(&"cabinet".to_string()) && !v.contains(&"trace".to_string()), "{v:?}");
+    }
 
     #[test]
     fn stage_parameters_override_the_named_configuration() {
