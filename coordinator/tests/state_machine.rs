@@ -227,6 +227,51 @@ fn a_from_cache_stage_whose_work_is_not_in_the_store_is_refused_before_anything_
 }
 
 #[test]
+fn a_from_cache_stage_with_two_inputs_is_served_whatever_the_order_of_its_inputs() {
+    let text = |name: &str, join_inputs: &str, join_from_cache: bool, more: &str| {
+        format!(
+            r#"
+name = "{name}"
+[[stages]]
+name = "a"
+kind = "echo"
+shards = 2
+requires = ["test"]
+from_cache = {join_from_cache}
+[[stages]]
+name = "b"
+kind = "echo"
+inputs = ["a"]
+from_cache = {join_from_cache}
+[[stages]]
+name = "j"
+kind = "echo"
+inputs = {join_inputs}
+from_cache = {join_from_cache}
+[stages.params]
+join = true
+{more}"#
+        )
+    };
+    let parse = |t: String| PipelineSpec::parse(&t, "test").expect("spec");
+    let mut s = Scheduler::new(Config::default());
+    s.handle(0, Event::Submit(parse(text("p", r#"["a", "b"]"#, false, ""))));
+    let now = drain(&mut s, 0);
+    let more = "[[stages]]\nname = \"k\"\nkind = \"echo\"\ninputs = [\"j\"]\n";
+    // The join's inputs in the other order: the same key, so served; k alone runs.
+    let (r, _) = s.handle(now, Event::Submit(parse(text("reuse", r#"["b", "a"]"#, true, more))));
+    assert!(matches!(r, Reply::Submitted { revision: 1, cached: 4, .. }), "{r:?}");
+    let l = grant(&mut s, now + 1, "w").expect("k runs");
+    assert_eq!(l.task.stage, "k");
+    // A join on one input only is other work (the same spec as `b` but for its parameter):
+    // refused, naming it.
+    let (r, ch) = s.handle(now + 2, Event::Submit(parse(text("other", r#"["a"]"#, true, more))));
+    let Reply::Refused(e) = r else { panic!("{r:?}") };
+    assert!(e.contains("stage `j` is marked `from_cache`"), "{e}");
+    assert!(ch.is_empty() && !s.state().pipelines.contains_key("other"));
+}
+
+#[test]
 fn the_same_spec_with_a_changed_executor_is_a_new_revision_that_reruns_that_kind() {
     // A record from before revisions kept their executors, of a spec with an `eval` stage
     // (a kind past version 1) after an `echo` stage (version 1).
