@@ -208,10 +208,11 @@ pub const TRACE_POINTS: usize = 3;
 /// How close the grip centre must come to each point of a trace path, metres.
 pub const TRACE_TOLERANCE: f64 = 0.03;
 
-/// Draws a trace task's path: points in the table's free space, above the tallest object
-/// and the button, in front of the drawer and the cabinet (clear of their handles) and
-/// between them up to the button, each at least 8 cm from the one before, so that every
-/// path is a motion of its own.
+/// Draws a trace task's path: points 7-18 cm above the table (over the button; a distractor
+/// can, up to 9 cm tall, may be in the way, which the expert's 199 of 200 train scenes
+/// include), in front of the drawer and the cabinet (clear of their handles) and between
+/// them up to the button, each at least 8 cm from the one before, so that every path is a
+/// motion of its own.
 fn trace_path(rng: &mut SimRng) -> Vec<[f64; 3]> {
     let mut path: Vec<[f64; 3]> = Vec::with_capacity(TRACE_POINTS);
     while path.len() < TRACE_POINTS {
