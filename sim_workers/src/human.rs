@@ -352,6 +352,8 @@ impl SimHumanGenerator {
         let mut tr = truth.then(|| SimTruth::for_env(&env, self.config.width, self.config.height));
         let mut grip: Option<Grip> = None;
         let mut t = 0.0;
+        // Readied once a video: the scene's textures do not change while it plays.
+        let r = self.renderer_for(&env)?;
         for k in 0..request.frames {
             let frame_t = f64::from(k) / request.fps;
             while t + dt / 2.0 < frame_t {
@@ -382,7 +384,6 @@ impl SimHumanGenerator {
                     .map(|&g| (g, [rgb[0], rgb[1], rgb[2], 1.0], 1.0 + (morph_scale - 1.0) * m))
                     .collect();
             }
-            let r = self.renderer_for(&env)?;
             frames.push(r.render_view(env.data_mut(), &tweaks)?);
             if let Some(tr) = tr.as_mut() {
                 let seen = r.render_depth_seg_view(env.data_mut(), &tweaks)?;

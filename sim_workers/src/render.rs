@@ -9,6 +9,7 @@
 #![allow(unsafe_code)]
 
 use std::marker::PhantomData;
+use std::mem::ManuallyDrop;
 
 use khronos_egl as egl;
 use mujoco_rs::mujoco_c::{mjtCatBit, mjtObj, mjtRndFlag};
@@ -18,6 +19,19 @@ use mujoco_rs::wrappers::mj_model::traits::ModelType;
 use crate::error::SimError;
 
 const EGL_PLATFORM_SURFACELESS_MESA: egl::Enum = 0x31DD;
+
+/// Held by a renderer for each of its GL calls, so that the renderers of a process (one a
+/// thread) take turns in the driver. Mesa 22.3's software driver (Debian 12's `swrast_dri`)
+/// crashes now and then, in the same driver function, when two threads' contexts draw or
+/// upload textures at once: about 1 in 4 runs of `g2a datagen --episodes 128` on two
+/// threads died of a SIGSEGV inside `mjr_render` or `mjr_uploadTexture`.
+static GL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Takes [`GL`]; a thread that panicked holding it left no GL state half made that another
+/// context depends on, so a poisoned lock is taken as it is.
+fn gl_turn() -> std::sync::MutexGuard<'static, ()> {
+    GL.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
 
 /// Rendering quality switches. Both default to off: on a software rasterizer shadows and
 /// multisampling cost 7-20x.
@@ -133,8 +147,9 @@ impl Drop for EglContext {
 
 /// An offscreen renderer for one camera of the tabletop scenes.
 pub struct Renderer {
-    // Field order is drop order: MuJoCo's GL objects go before the context that owns them.
-    ctx: MjrContext,
+    // Dropped by hand, in this order, in [`GL`]'s turn: MuJoCo's GL objects go before the
+    // context that owns them.
+    ctx: ManuallyDrop<MjrContext>,
     scene: MjvScene,
     opt: MjvOption,
     pert: MjvPerturb,
@@ -142,7 +157,7 @@ pub struct Renderer {
     width: u32,
     height: u32,
     quality: RenderQuality,
-    egl: EglContext,
+    egl: ManuallyDrop<EglContext>,
     _not_send: PhantomData<*const ()>,
 }
 
@@ -150,8 +165,15 @@ impl Drop for Renderer {
     fn drop(&mut self) {
         // MuJoCo frees its GL objects (by name) in whichever context is current; with two
         // renderers on one thread that would be the other one's, deleting its textures and
-        // buffers. Make ours current first; the fields drop after this.
+        // buffers. Make ours current first.
+        let _turn = gl_turn();
         let _ = self.make_current();
+        // SAFETY: neither field is used again: `self` is being dropped, and nothing else
+        // drops them.
+        unsafe {
+            ManuallyDrop::drop(&mut self.ctx);
+            ManuallyDrop::drop(&mut self.egl);
+        }
     }
 }
 
@@ -174,6 +196,7 @@ impl Renderer {
         if width == 0 || height == 0 || width > 2048 || height > 2048 {
             return Err(SimError::Render(format!("image size {width}x{height} is outside 1..=2048 pixels")));
         }
+        let _turn = gl_turn();
         let egl = EglContext::new()?;
         let ctx = make_context(model, width, height, quality);
         let cam_id = model
@@ -183,7 +206,7 @@ impl Renderer {
         let opt = MjvOption { sitegroup: [0; 6], ..Default::default() };
         let scene = MjvScene::new(model, 2000);
         Ok(Renderer {
-            ctx,
+            ctx: ManuallyDrop::new(ctx),
             scene,
             opt,
             pert: MjvPerturb::default(),
@@ -191,7 +214,7 @@ impl Renderer {
             width,
             height,
             quality,
-            egl,
+            egl: ManuallyDrop::new(egl),
             _not_send: PhantomData,
         })
     }
@@ -209,13 +232,14 @@ impl Renderer {
     /// Readies the renderer for a new scene: reuses the GL resources when the model has
     /// the same structure (re-uploading its textures), rebuilds them otherwise.
     pub fn prepare(&mut self, model: &MjModel) -> Result<(), SimError> {
+        let _turn = gl_turn();
         self.make_current()?;
         if self.ctx.is_compatible_with_model(model) && self.scene.is_compatible_with_model(model) {
             for t in 0..model.ntex() as usize {
                 self.ctx.upload_texture(model, t).map_err(|e| SimError::Render(e.to_string()))?;
             }
         } else {
-            self.ctx = make_context(model, self.width, self.height, self.quality);
+            *self.ctx = make_context(model, self.width, self.height, self.quality);
             self.scene = MjvScene::new(model, 2000);
         }
         Ok(())
@@ -273,7 +297,7 @@ impl Renderer {
 
     /// Renders the RGB image with per-render tweaks.
     pub fn render_view<M: ModelType>(&mut self, data: &mut MjData<M>, tweaks: &ViewTweaks) -> Result<Frame, SimError> {
-        self.check(data.model())?;
+        let _turn = self.check(data.model())?;
         self.draw(data, false, tweaks);
         let mut rgb = vec![0u8; (self.width * self.height * 3) as usize];
         let vp = self.viewport();
@@ -293,7 +317,7 @@ impl Renderer {
         data: &mut MjData<M>,
         tweaks: &ViewTweaks,
     ) -> Result<DepthSeg, SimError> {
-        self.check(data.model())?;
+        let _turn = self.check(data.model())?;
         let n = (self.width * self.height) as usize;
         let vp = self.viewport();
 
@@ -336,10 +360,13 @@ impl Renderer {
         Ok(DepthSeg { depth_m: depth, geom })
     }
 
-    fn check(&self, model: &MjModel) -> Result<(), SimError> {
+    /// Takes [`GL`]'s turn and makes this renderer's context current for a render of
+    /// `model`, checking that its resources fit it; the turn lasts as long as the guard.
+    fn check(&self, model: &MjModel) -> Result<std::sync::MutexGuard<'static, ()>, SimError> {
+        let turn = gl_turn();
         self.make_current()?;
         if self.ctx.is_compatible_with_model(model) {
-            Ok(())
+            Ok(turn)
         } else {
             Err(SimError::Render("the model changed structure; call Renderer::prepare first".into()))
         }

@@ -102,21 +102,52 @@ fn segmentation_and_depth_agree_with_the_geometry() {
     }
 }
 
+/// What [`render_scenes`] keeps of a scene: the first frame, then the RGB, depth and
+/// segmentation after unstowing.
+type SceneViews = (Vec<u8>, Vec<u8>, Vec<f32>, Vec<i32>);
+
+/// Renders a list of scenes as a datagen or eval thread does, with two renderers on the
+/// thread (the robot camera's and the video generator's): each scene's first frame, then
+/// after unstowing the arm its RGB, depth and segmentation.
+fn render_scenes(suite: &sim_workers::Suite, scenes: &[(&str, u64)]) -> Vec<SceneViews> {
+    let (mut first, mut later): (Option<sim_workers::Renderer>, Option<sim_workers::Renderer>) = (None, None);
+    let mut out = Vec::new();
+    for &(task, seed) in scenes {
+        let mut env = common::env(suite, task, common::split_of(suite, task), seed);
+        let ready = |slot: &mut Option<sim_workers::Renderer>, env: &Env| match slot {
+            Some(r) => r.prepare(env.model()).expect("prepare"),
+            None => *slot = Some(common::renderer(env, 64)),
+        };
+        ready(&mut first, &env);
+        let a = first.as_mut().expect("renderer").render(env.data_mut()).expect("render").rgb;
+        env.unstow().expect("unstow");
+        ready(&mut later, &env);
+        let r = later.as_mut().expect("renderer");
+        let b = r.render(env.data_mut()).expect("render").rgb;
+        let ds = r.render_depth_seg(env.data_mut()).expect("depth");
+        out.push((a, b, ds.depth_m, ds.geom));
+    }
+    out
+}
+
+/// Renderers on two threads at once (a datagen or eval worker's threads) give the frames
+/// one thread gives, and the driver survives it: before renderers took turns in the GL
+/// driver, Mesa's software driver crashed (SIGSEGV) in about 1 in 4 runs of 128 datagen
+/// pairs on two threads.
 #[test]
-fn renderers_work_from_several_threads_at_once() {
+fn renderers_on_two_threads_at_once_give_the_frames_one_thread_gives() {
     let suite = common::suite();
-    let frames: Vec<_> = std::thread::scope(|s| {
-        let hs: Vec<_> = (0..3)
-            .map(|_| {
-                let suite = &suite;
-                s.spawn(move || {
-                    let mut env = common::env(suite, "press_button", Split::Eval(Level::MTG), 9);
-                    let mut r = common::renderer(&env, 64);
-                    r.render(env.data_mut()).expect("render")
-                })
-            })
-            .collect();
-        hs.into_iter().map(|h| h.join().expect("thread")).collect()
+    let tasks = ["open_drawer", "pick_block", "wipe_spill", "press_button"];
+    let scenes: Vec<(&str, u64)> = (0..24u64).map(|i| (tasks[i as usize % tasks.len()], 300 + i)).collect();
+    let alone = render_scenes(&suite, &scenes);
+    let together: Vec<_> = std::thread::scope(|s| {
+        let threads: Vec<_> = (0..2).map(|_| s.spawn(|| render_scenes(&suite, &scenes))).collect();
+        threads.into_iter().map(|t| t.join().expect("a rendering thread panicked")).collect()
     });
-    assert!(frames.windows(2).all(|w| w[0] == w[1]), "the same scene rendered differently on different threads");
+    for (n, frames) in together.iter().enumerate() {
+        for (i, (got, want)) in frames.iter().zip(&alone).enumerate() {
+            assert!(got == want, "thread {n}, scene {i} ({:?}): frames differ from one thread's", scenes[i]);
+        }
+        assert_eq!(frames.len(), alone.len());
+    }
 }
