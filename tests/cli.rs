@@ -188,6 +188,18 @@ fn datagen_writes_a_manifest_and_refuses_bad_shares() {
     assert!(pairs.iter().all(|p| p["plausibility"] != "plausible"), "every video was to be implausible");
     let o = g2a(&["datagen", "--implausible", "1.5", "--out", out.to_str().expect("utf8")]);
     assert!(!o.status.success() && stderr(&o).contains("--implausible"));
+    // A dataset folder without a manifest names the file, and says the io error once.
+    let missing = dir.path().join("none");
+    let o = g2a(&[
+        "train",
+        "--data",
+        missing.to_str().expect("utf8"),
+        "--out",
+        dir.path().join("ck").to_str().expect("utf8"),
+    ]);
+    let err = stderr(&o);
+    assert!(!o.status.success() && err.contains("none/manifest.json"), "{err}");
+    assert_eq!(err.matches("os error 2").count(), 1, "{err}");
 }
 
 #[test]

@@ -134,7 +134,7 @@ impl Manifest {
         let text = std::fs::read_to_string(&path).map_err(|e| SimError::Io {
             what: "reading the dataset manifest".into(),
             path: path.clone(),
-            source: e,
+            cause: e,
         })?;
         let m: Manifest = serde_json::from_str(&text)
             .map_err(|e| SimError::Episode { path: path.clone(), message: e.to_string() })?;
@@ -350,7 +350,7 @@ pub fn run(
         std::fs::create_dir_all(&d).map_err(|e| SimError::Io {
             what: "creating the dataset folder".into(),
             path: d,
-            source: e,
+            cause: e,
         })?;
     }
     let gen_config = SimHumanConfig {
@@ -413,7 +413,7 @@ pub fn read_checked(dir: &Path, rec: &PairRecord) -> Result<(Episode, Pair), Sim
     let bytes = std::fs::read(&path).map_err(|e| SimError::Io {
         what: "reading the episode".into(),
         path: path.clone(),
-        source: e,
+        cause: e,
     })?;
     if hex(&bytes) != pair.episode.blake3 {
         return Err(SimError::Episode {

@@ -265,7 +265,7 @@ impl Episode {
         let bytes = std::fs::read(path).map_err(|e| SimError::Io {
             what: "reading the episode".into(),
             path: path.to_path_buf(),
-            source: e,
+            cause: e,
         })?;
         Self::from_mcap(&bytes, path)
     }

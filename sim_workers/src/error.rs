@@ -89,15 +89,15 @@ pub enum SimError {
     #[error("invalid action: {0}")]
     Action(#[from] protocol::ActionError),
     /// A file could not be read or written.
-    #[error("{what} failed for {}: {source}", path.display())]
+    // The io error is in the message and not a `source` (which error chains print again).
+    #[error("{what} failed for {}: {cause}", path.display())]
     Io {
         /// What was being done.
         what: String,
         /// The file.
         path: PathBuf,
         /// The underlying error.
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// A video generator failed or broke its contract.
     #[error("video generator {generator}: {message}")]

@@ -96,7 +96,7 @@ impl Pair {
         let bytes = std::fs::read(path).map_err(|e| SimError::Io {
             what: "reading the pair".into(),
             path: path.to_path_buf(),
-            source: e,
+            cause: e,
         })?;
         let (mut info, mut episode, mut tau_g, mut tau_r, mut frames) = (None, None, None, None, Vec::new());
         for msg in mcap::MessageStream::new(&bytes).map_err(|e| bad(e.to_string()))? {

@@ -8,12 +8,12 @@ use crate::render::Frame;
 
 fn io_err(what: &str, path: &Path) -> impl FnOnce(std::io::Error) -> SimError {
     let (what, path) = (what.to_string(), path.to_path_buf());
-    move |source| SimError::Io { what, path, source }
+    move |source| SimError::Io { what, path, cause: source }
 }
 
 fn enc_err(path: &Path) -> impl Fn(png::EncodingError) -> SimError {
     let path = path.to_path_buf();
-    move |e| SimError::Io { what: "encoding PNG".into(), path: path.clone(), source: std::io::Error::other(e) }
+    move |e| SimError::Io { what: "encoding PNG".into(), path: path.clone(), cause: std::io::Error::other(e) }
 }
 
 /// Encodes one frame as PNG bytes.

@@ -197,7 +197,7 @@ pub fn record_many(
     std::fs::create_dir_all(out_dir).map_err(|e| SimError::Io {
         what: "creating the output folder".into(),
         path: out_dir.to_path_buf(),
-        source: e,
+        cause: e,
     })?;
     let work = |renderer: &mut Option<Renderer>, job: &EpisodeJob| {
         let mut op = job.operator.build(job.seed);

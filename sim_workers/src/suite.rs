@@ -443,7 +443,7 @@ impl Suite {
         let text = std::fs::read_to_string(path).map_err(|e| SimError::Io {
             what: "reading the task suite".into(),
             path: path.to_path_buf(),
-            source: e,
+            cause: e,
         })?;
         Self::parse(&text, &path.display().to_string())
     }

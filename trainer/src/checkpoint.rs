@@ -82,7 +82,7 @@ impl Checkpoint {
         let io = |what: &str| {
             let what = what.to_string();
             let path = path.to_path_buf();
-            move |source| TrainError::Io { what: what.clone(), path: path.clone(), source }
+            move |source| TrainError::Io { what: what.clone(), path: path.clone(), cause: source }
         };
         let meta = serde_json::to_vec(&self.meta)
             .map_err(|e| TrainError::Checkpoint { path: path.into(), message: e.to_string() })?;
@@ -114,7 +114,7 @@ impl Checkpoint {
         let bytes = std::fs::read(path).map_err(|source| TrainError::Io {
             what: "reading checkpoint".into(),
             path: path.into(),
-            source,
+            cause: source,
         })?;
         let bad = |message: String| TrainError::Checkpoint { path: PathBuf::from(path), message };
         if bytes.len() < 12 || &bytes[..8] != MAGIC {

@@ -40,14 +40,15 @@ pub enum TrainError {
         last_checkpoint: Option<PathBuf>,
     },
     /// A file that could not be read or written.
-    #[error("{what} {path}: {source}")]
+    // The io error is in the message and not a `source` (which error chains print again).
+    #[error("{what} {path}: {cause}")]
     Io {
         /// What was being done.
         what: String,
         /// The file.
         path: PathBuf,
         /// The cause.
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// The caller asked training to stop (its lease was lost, say).
     #[error("training stopped at step {0} on request")]

@@ -355,7 +355,7 @@ pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSum
     std::fs::create_dir_all(run.out_dir).map_err(|source| TrainError::Io {
         what: "creating the checkpoint folder".into(),
         path: run.out_dir.into(),
-        source,
+        cause: source,
     })?;
     let device = train_device()?;
     let mut trainee = init_trainee(cfg, variant, run.set, &device);
