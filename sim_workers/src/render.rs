@@ -23,8 +23,8 @@ const EGL_PLATFORM_SURFACELESS_MESA: egl::Enum = 0x31DD;
 /// Held by a renderer for each of its GL calls, so that the renderers of a process (one a
 /// thread) take turns in the driver. Mesa 22.3's software driver (Debian 12's `swrast_dri`)
 /// crashes now and then, in the same driver function, when two threads' contexts draw or
-/// upload textures at once: about 1 in 4 runs of `g2a datagen --episodes 128` on two
-/// threads died of a SIGSEGV inside `mjr_render` or `mjr_uploadTexture`.
+/// upload textures at once: 5 of 15 runs of `g2a datagen --episodes 128` on two threads
+/// died of a SIGSEGV inside `mjr_render` or `mjr_uploadTexture`.
 static GL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// Takes [`GL`]; a thread that panicked holding it left no GL state half made that another
@@ -165,7 +165,7 @@ impl Drop for Renderer {
     fn drop(&mut self) {
         // MuJoCo frees its GL objects (by name) in whichever context is current; with two
         // renderers on one thread that would be the other one's, deleting its textures and
-        // buffers. Make ours current first.
+        // buffers. Make ours current first (and drop the fields even if that fails).
         let _turn = gl_turn();
         let _ = self.make_current();
         // SAFETY: neither field is used again: `self` is being dropped, and nothing else
@@ -232,8 +232,7 @@ impl Renderer {
     /// Readies the renderer for a new scene: reuses the GL resources when the model has
     /// the same structure (re-uploading its textures), rebuilds them otherwise.
     pub fn prepare(&mut self, model: &MjModel) -> Result<(), SimError> {
-        let _turn = gl_turn();
-        self.make_current()?;
+        let _turn = self.turn()?;
         if self.ctx.is_compatible_with_model(model) && self.scene.is_compatible_with_model(model) {
             for t in 0..model.ntex() as usize {
                 self.ctx.upload_texture(model, t).map_err(|e| SimError::Render(e.to_string()))?;
@@ -243,6 +242,14 @@ impl Renderer {
             self.scene = MjvScene::new(model, 2000);
         }
         Ok(())
+    }
+
+    /// Takes [`GL`]'s turn and makes this renderer's context current; the turn lasts as
+    /// long as the guard.
+    fn turn(&self) -> Result<std::sync::MutexGuard<'static, ()>, SimError> {
+        let turn = gl_turn();
+        self.make_current()?;
+        Ok(turn)
     }
 
     fn make_current(&self) -> Result<(), SimError> {
@@ -360,11 +367,9 @@ impl Renderer {
         Ok(DepthSeg { depth_m: depth, geom })
     }
 
-    /// Takes [`GL`]'s turn and makes this renderer's context current for a render of
-    /// `model`, checking that its resources fit it; the turn lasts as long as the guard.
+    /// [`Renderer::turn`] for a render of `model`, checking that its resources fit it.
     fn check(&self, model: &MjModel) -> Result<std::sync::MutexGuard<'static, ()>, SimError> {
-        let turn = gl_turn();
-        self.make_current()?;
+        let turn = self.turn()?;
         if self.ctx.is_compatible_with_model(model) {
             Ok(turn)
         } else {

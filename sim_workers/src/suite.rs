@@ -193,15 +193,8 @@ pub enum Split {
 
 impl Split {
     /// The two data splits, then the four levels.
-    pub fn every() -> [Split; 6] {
-        [
-            Split::Train,
-            Split::Teleop,
-            Split::Eval(Level::MG),
-            Split::Eval(Level::G),
-            Split::Eval(Level::OTG),
-            Split::Eval(Level::MTG),
-        ]
+    pub fn every() -> impl Iterator<Item = Split> {
+        [Split::Train, Split::Teleop].into_iter().chain(Level::ALL.map(Split::Eval))
     }
 
     /// Parses `train`, `teleop`, or a level name (`MG`, `G`, `OTG`, `MTG`, any case).
@@ -691,13 +684,13 @@ impl Suite {
 
     /// The splits and levels a task belongs to.
     pub fn memberships(&self, task: &str) -> Vec<Split> {
-        Split::every().into_iter().filter(|s| self.draw(*s).all_tasks().any(|t| t == task)).collect()
+        Split::every().filter(|s| self.draw(*s).all_tasks().any(|t| t == task)).collect()
     }
 
     /// Whether some split or level draws `task` when a stage names no tasks (false for a
     /// task that is only ever opt-in).
     pub fn drawn_by_default(&self, task: &str) -> bool {
-        Split::every().into_iter().any(|s| self.draw(s).tasks.iter().any(|t| t == task))
+        Split::every().any(|s| self.draw(s).tasks.iter().any(|t| t == task))
     }
 
     /// The object type of a free-object task, `None` for fixture tasks.
