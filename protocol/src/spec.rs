@@ -227,9 +227,12 @@ impl StageSpec {
 /// version 1. Bump a kind here when its outputs gain or change a field.
 pub const KIND_VERSIONS: &[(&str, u32)] = &[
     // 2: episode records carry the grip centre's closest approach to the task's start point.
-    ("eval", 2),
-    // 2: chain step records carry the same closest approach, step by step.
-    ("chain", 2),
+    // 3: the policy's logits no longer depend on the batch an episode is computed in (the
+    // patch embedding's products, `trainer::model::MAX_DOT`), so a rollout's actions may
+    // differ from version 2's where two bins were within a few ulps.
+    ("eval", 3),
+    // 2: chain step records carry the same closest approach, step by step. 3: as `eval`'s 3.
+    ("chain", 3),
 ];
 
 /// The output version of an executor kind (see [`KIND_VERSIONS`]).

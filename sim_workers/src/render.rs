@@ -304,11 +304,12 @@ impl Renderer {
 
     /// Renders the RGB image with per-render tweaks.
     pub fn render_view<M: ModelType>(&mut self, data: &mut MjData<M>, tweaks: &ViewTweaks) -> Result<Frame, SimError> {
-        let _turn = self.check(data.model())?;
+        let turn = self.check(data.model())?;
         self.draw(data, false, tweaks);
         let mut rgb = vec![0u8; (self.width * self.height * 3) as usize];
         let vp = self.viewport();
         self.ctx.read_pixels(Some(&mut rgb), None, &vp).map_err(|e| SimError::Render(e.to_string()))?;
+        drop(turn);
         flip_rows(&mut rgb, self.width as usize * 3);
         Ok(Frame { width: self.width, height: self.height, rgb })
     }
@@ -324,13 +325,19 @@ impl Renderer {
         data: &mut MjData<M>,
         tweaks: &ViewTweaks,
     ) -> Result<DepthSeg, SimError> {
-        let _turn = self.check(data.model())?;
+        let turn = self.check(data.model())?;
         let n = (self.width * self.height) as usize;
         let vp = self.viewport();
-
         self.draw(data, false, tweaks);
         let mut depth = vec![0f32; n];
         self.ctx.read_pixels(None, Some(&mut depth), &vp).map_err(|e| SimError::Render(e.to_string()))?;
+        self.draw(data, true, tweaks);
+        let mut seg_rgb = vec![0u8; n * 3];
+        self.ctx.read_pixels(Some(&mut seg_rgb), None, &vp).map_err(|e| SimError::Render(e.to_string()))?;
+        // The rest is arithmetic on this renderer's own buffers and scene: another renderer
+        // may use the driver meanwhile.
+        drop(turn);
+
         flip_rows(&mut depth, self.width as usize);
         let model = data.model();
         let extent = model.stat().extent;
@@ -339,10 +346,6 @@ impl Renderer {
         for d in depth.iter_mut() {
             *d = near / (1.0 - *d * (1.0 - near / far));
         }
-
-        self.draw(data, true, tweaks);
-        let mut seg_rgb = vec![0u8; n * 3];
-        self.ctx.read_pixels(Some(&mut seg_rgb), None, &vp).map_err(|e| SimError::Render(e.to_string()))?;
         flip_rows(&mut seg_rgb, self.width as usize * 3);
         let ffi = self.scene.ffi();
         let ngeom = usize::try_from(ffi.ngeom).unwrap_or(0);

@@ -69,10 +69,49 @@ impl Vit {
         let p = self.patch;
         let (gh, gw) = (h / p, w / p);
         let x: Tensor<3> = x.reshape([b, c, gh, p, gw, p]).permute([0, 2, 4, 1, 3, 5]).reshape([b, gh * gw, c * p * p]);
-        let x = self.patch_embed.forward(x) + self.pos.val().unsqueeze::<3>();
+        let x = self.embed(x) + self.pos.val().unsqueeze::<3>();
         self.norm.forward(self.blocks.forward(TransformerEncoderInput::new(x)))
     }
+
+    /// The patch embedding, `[B, P, 3 p p]` -> `[B, P, d]`, as a sum of products over at most
+    /// [`MAX_DOT`] inputs each, in a fixed order: so a frame's tokens are the same bits
+    /// whatever the number of frames encoded with it (see [`MAX_DOT`]).
+    fn embed(&self, x: Tensor<3>) -> Tensor<3> {
+        let w = self.patch_embed.weight.val();
+        let [k, d] = w.dims();
+        let parts = k.div_ceil(MAX_DOT);
+        let step = k.div_ceil(parts);
+        let [b, n, _] = x.dims();
+        let x: Tensor<2> = x.reshape([b * n, k]);
+        let mut y: Option<Tensor<2>> = None;
+        for start in (0..k).step_by(step) {
+            let len = step.min(k - start);
+            let part = x.clone().narrow(1, start, len).matmul(w.clone().narrow(0, start, len));
+            y = Some(match y {
+                Some(sum) => sum + part,
+                None => part,
+            });
+        }
+        let y = y.expect("a patch has pixels");
+        let y = match &self.patch_embed.bias {
+            Some(bias) => y + bias.val().unsqueeze::<2>(),
+            None => y,
+        };
+        y.reshape([b, n, d])
+    }
 }
+
+/// The longest dot product the policy's matrix products take in one piece. The CPU backend's
+/// matrix product (the `gemm` crate) sums a longer one in blocks whose length depends on the
+/// product's shape (512 for one of at most 64 x 64 outputs, a length from the cache sizes
+/// otherwise), and burn folds a batch into one product or not by its size, so a row's
+/// result would depend on the batch it came in by the last bits, and an `argmax` between
+/// two near-equal bins could flip: one episode alone and the same episode in a policy
+/// server's batch would then act differently. Up to 512 it is one block whatever the rows.
+/// The ViT's patch embedding is the one product of the `tiny` configuration past it (3 x 16
+/// x 16 = 768 pixels a patch); the `paper` configuration's 768-wide layers are past it too,
+/// inside burn's transformer blocks, where this split does not reach.
+pub const MAX_DOT: usize = 512;
 
 /// One layer of a Perceiver-Resampler.
 #[derive(Module, Debug)]

@@ -226,12 +226,9 @@ fn a_checkpoint_reloads_with_identical_outputs() {
     let la = a.logits(&[(&d.frames[..5], &ca), (&d.frames[..2], &ca)]).expect("logits");
     let lb = b.logits(&[(&d.frames[..5], &cb), (&d.frames[..2], &cb)]).expect("logits");
     assert_eq!(la, lb);
-    // Batched and one-at-a-time inference agree.
+    // Batched and one-at-a-time inference agree, to the bit.
     let one = a.logits(&[(&d.frames[..2], &ca)]).expect("one");
-    let half = la.len() / 2;
-    for (x, y) in one.iter().zip(&la[half..]) {
-        assert!((x - y).abs() < 1e-4, "batched {y} vs single {x}");
-    }
+    assert_eq!(one, la[la.len() / 2..], "batched and single logits");
     let ck = Checkpoint::read(&s.checkpoint, false).expect("read");
     assert_eq!(ck.meta.step, c.train.steps);
 }
@@ -368,4 +365,39 @@ fn inference_is_bit_for_bit_repeatable_under_concurrent_load() {
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let _ = busy.join();
     assert_eq!(differing, 0, "{differing} of 20 repeated calls gave other logits");
+}
+
+/// The `tiny` configuration's shapes (64x64 frames, 16x16 patches: 768 pixels a patch), on
+/// which one episode alone and the same episode among others got logits a few ulps apart
+/// before the patch embedding's products were kept to [`trainer::model::MAX_DOT`] inputs.
+#[test]
+fn an_episode_gets_the_same_logits_alone_and_in_any_batch() {
+    let mut c = TrainerConfig::named_or_file("tiny").expect("tiny");
+    c.train.steps = 2;
+    c.train.warmup = 1;
+    c.train.checkpoint_every = 2;
+    let set = synthetic::demos(9, c.model.image, 10, 5);
+    let dir = tempfile::tempdir().expect("tmp");
+    let s = train(&run(&c, "gen2act", &set, dir.path()), &mut Quiet).expect("train");
+    let p = Policy::load(&s.checkpoint).expect("load");
+    let conds: Vec<_> = set.demos.iter().map(|d| p.condition(&d.video, "").expect("condition")).collect();
+    // Histories of several lengths, so that rows differ in what they repeat too.
+    let envs: Vec<(&[trainer::Image], &trainer::EnvCondition)> =
+        set.demos.iter().zip(&conds).enumerate().map(|(i, (d, c))| (&d.frames[..2 + i % 7], c)).collect();
+    let alone: Vec<Vec<f32>> = envs.iter().map(|e| p.logits(&[*e]).expect("one")).collect();
+    let n = alone[0].len();
+    for b in 2..=envs.len() {
+        let all = p.logits(&envs[..b]).expect("batch");
+        for (i, one) in alone.iter().enumerate().take(b) {
+            let got = &all[i * n..(i + 1) * n];
+            let differ = got.iter().zip(one).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+            assert_eq!(differ, 0, "episode {i} in a batch of {b}: {differ} of {n} logits differ from its logits alone");
+        }
+    }
+    // In another order too.
+    let reversed: Vec<_> = envs.iter().rev().copied().collect();
+    let all = p.logits(&reversed).expect("reversed");
+    for (j, one) in alone.iter().rev().enumerate() {
+        assert!(all[j * n..(j + 1) * n].iter().zip(one).all(|(x, y)| x.to_bits() == y.to_bits()), "row {j} reversed");
+    }
 }

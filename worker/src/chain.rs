@@ -25,9 +25,10 @@ use crate::eval::{
 use crate::planner::{ActivityRequest, PlannedActivity, Planner};
 use crate::{Executor, Output, TaskContext};
 
-/// Chain output format version: 2, step records carry `closest_cm` (see
-/// [`protocol::spec::KIND_VERSIONS`], which this must equal).
-pub const CHAIN_VERSION: u32 = 2;
+/// Chain output format version: 2, step records carry `closest_cm`; 3, the same fields, the
+/// actions batch-independent as `eval`'s 3 (see [`protocol::spec::KIND_VERSIONS`], which this
+/// must equal).
+pub const CHAIN_VERSION: u32 = 3;
 /// The `chain` format name.
 pub const CHAIN_FORMAT: &str = "gen2act.chain";
 

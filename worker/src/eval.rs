@@ -34,8 +34,9 @@ use crate::{Executor, Output, TaskContext};
 
 /// Eval output format version: the `eval` kind's version in the task keys
 /// ([`protocol::spec::KIND_VERSIONS`]), so that a change here reruns evaluations. 2: the
-/// records carry `closest_cm`.
-pub const EVAL_VERSION: u32 = 2;
+/// records carry `closest_cm`. 3: the same fields; the policy's actions no longer depend on
+/// the batch an episode is computed in.
+pub const EVAL_VERSION: u32 = 3;
 
 /// One policy's episode.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
