@@ -333,17 +333,22 @@ fn the_same_seed_trains_the_same_policy() {
     assert_ne!(so.history, sa.history);
 }
 
-#[test]
-fn inference_is_bit_for_bit_repeatable_under_concurrent_load() {
-    let c = TrainerConfig::named_or_file("tiny").expect("tiny");
-    let mut c = c;
+/// A Gen2Act policy of the `tiny` configuration trained two steps (batch 2) on `n` synthetic
+/// demos of 10 frames, and the demos.
+fn tiny_policy(n: usize) -> (Policy, trainer::TrainSet) {
+    let mut c = TrainerConfig::named_or_file("tiny").expect("tiny");
     c.train.steps = 2;
     c.train.checkpoint_every = 2;
     c.train.batch = 2;
-    let set = synthetic::demos(2, c.model.image, 10, 5);
+    let set = synthetic::demos(n, c.model.image, 10, 5);
     let dir = tempfile::tempdir().expect("tmp");
     let s = train(&run(&c, "gen2act", &set, dir.path()), &mut Quiet).expect("train");
-    let p = Policy::load(&s.checkpoint).expect("load");
+    (Policy::load(&s.checkpoint).expect("load"), set)
+}
+
+#[test]
+fn inference_is_bit_for_bit_repeatable_under_concurrent_load() {
+    let (p, set) = tiny_policy(2);
     let d = &set.demos[0];
     let cond = p.condition(&d.video, &d.instruction).expect("condition");
     let reference = p.logits(&[(&d.frames[..8], &cond)]).expect("logits");
@@ -372,14 +377,7 @@ fn inference_is_bit_for_bit_repeatable_under_concurrent_load() {
 /// before the patch embedding's products were kept to [`trainer::model::MAX_DOT`] inputs.
 #[test]
 fn an_episode_gets_the_same_logits_alone_and_in_any_batch() {
-    let mut c = TrainerConfig::named_or_file("tiny").expect("tiny");
-    c.train.steps = 2;
-    c.train.warmup = 1;
-    c.train.checkpoint_every = 2;
-    let set = synthetic::demos(9, c.model.image, 10, 5);
-    let dir = tempfile::tempdir().expect("tmp");
-    let s = train(&run(&c, "gen2act", &set, dir.path()), &mut Quiet).expect("train");
-    let p = Policy::load(&s.checkpoint).expect("load");
+    let (p, set) = tiny_policy(9);
     let conds: Vec<_> = set.demos.iter().map(|d| p.condition(&d.video, "").expect("condition")).collect();
     // Histories of several lengths, so that rows differ in what they repeat too.
     let envs: Vec<(&[trainer::Image], &trainer::EnvCondition)> =
