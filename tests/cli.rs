@@ -215,3 +215,29 @@ fn shipped_pipeline_examples_parse() {
     }
     assert!(n >= 1);
 }
+
+#[test]
+fn a_taken_http_port_is_named_with_the_fix_and_its_cause_said_once() {
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+    let addr = taken.local_addr().expect("addr").to_string();
+    let store = tempfile::tempdir().expect("store");
+    let zenoh_port = std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port();
+    let listen = format!("tcp/127.0.0.1:{zenoh_port}");
+    let o = g2a(&[
+        "coordinator",
+        "--cluster",
+        "taken",
+        "--listen",
+        &listen,
+        "--token",
+        "test-token-123",
+        "--http",
+        &addr,
+        "--store",
+        store.path().to_str().expect("utf8"),
+    ]);
+    let err = stderr(&o);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains(&format!("cannot listen for HTTP on {addr}")) && err.contains("--http"), "{err}");
+    assert_eq!(err.matches("Address already in use").count(), 1, "{err}");
+}

@@ -8,6 +8,8 @@ use std::time::{Duration, Instant};
 #[test]
 fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     let out = tempfile::tempdir().expect("out");
+    // Another pipeline's report left in the folder is replaced, and the run says so.
+    std::fs::write(out.path().join("report.json"), r#"{"pipeline": "earlier"}"#).expect("an earlier report");
     let started = Instant::now();
     let o = Command::new(env!("CARGO_BIN_EXE_g2a"))
         .args(["run", concat!(env!("CARGO_MANIFEST_DIR"), "/examples/tabletop.toml"), "--quick", "--json", "--out"])
@@ -18,6 +20,17 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     assert!(o.status.success(), "g2a run failed:\n{}", String::from_utf8_lossy(&o.stderr));
     assert!(took < Duration::from_secs(300), "the quick pipeline took {took:?}");
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).expect("report JSON on stdout");
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(stderr.contains("replacing the report of pipeline `earlier`"), "{stderr}");
+    let written: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.path().join("report.json")).expect("report.json")).expect("JSON");
+    assert_eq!(written, report, "report.json is the report printed");
+    let leftovers: Vec<_> = std::fs::read_dir(out.path())
+        .expect("out")
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|n| n.ends_with(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
     let rows = report["table1"].as_array().expect("table1");
     let variants: Vec<&str> = rows.iter().filter_map(|r| r["variant"].as_str()).collect();
     assert_eq!(

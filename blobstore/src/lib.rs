@@ -17,15 +17,15 @@ use protocol::ArtifactId;
 #[derive(Debug, thiserror::Error)]
 pub enum BlobError {
     /// A file operation failed.
-    #[error("{what} failed for {}: {source}", path.display())]
+    // The io error is in the message and not a `source` (which error chains print again).
+    #[error("{what} failed for {}: {cause}", path.display())]
     Io {
         /// What was being done.
         what: &'static str,
         /// The file.
         path: PathBuf,
         /// The cause.
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// Bytes whose hash is not the one announced; nothing was stored.
     #[error(
@@ -82,7 +82,7 @@ pub struct BlobStore {
 
 fn io(what: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> BlobError {
     let path = path.to_path_buf();
-    move |source| BlobError::Io { what, path, source }
+    move |cause| BlobError::Io { what, path, cause }
 }
 
 impl BlobStore {
@@ -150,7 +150,7 @@ impl BlobStore {
         let id = ArtifactId::try_from(hasher.finalize().to_hex().to_string()).map_err(|e| BlobError::Io {
             what: "hashing",
             path: tmp.clone(),
-            source: std::io::Error::other(e),
+            cause: std::io::Error::other(e),
         });
         let outcome = finished.and(id).and_then(|id| match expected {
             Some(e) if *e != id => Err(BlobError::HashMismatch { expected: e.clone(), got: id }),
@@ -229,7 +229,7 @@ impl BlobStore {
         let p = self.path_of(id);
         let mut f = std::fs::File::open(&p).map_err(|e| match e.kind() {
             std::io::ErrorKind::NotFound => BlobError::Missing(id.clone()),
-            _ => BlobError::Io { what: "opening", path: p.clone(), source: e },
+            _ => BlobError::Io { what: "opening", path: p.clone(), cause: e },
         })?;
         let total = f.metadata().map_err(io("reading metadata of", &p))?.len();
         let start = offset.min(total);
@@ -290,7 +290,7 @@ impl BlobStore {
         let got = ArtifactId::try_from(hasher.finalize().to_hex().to_string()).map_err(|e| BlobError::Io {
             what: "hashing",
             path: tmp.clone(),
-            source: std::io::Error::other(e),
+            cause: std::io::Error::other(e),
         })?;
         if got != *id {
             drop(f);

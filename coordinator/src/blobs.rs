@@ -65,7 +65,7 @@ impl Artifacts {
     }
 
     fn db_error(&self, what: &'static str, e: sled::Error) -> BlobError {
-        BlobError::Io { what, path: self.db_path.clone(), source: std::io::Error::other(e.to_string()) }
+        BlobError::Io { what, path: self.db_path.clone(), cause: std::io::Error::other(e.to_string()) }
     }
 
     fn small_bytes(&self, id: &ArtifactId) -> Result<Option<sled::IVec>, BlobError> {

@@ -85,9 +85,10 @@ pub enum SimError {
     /// Rendering failed after the context was created.
     #[error("rendering failed: {0}")]
     Render(String),
-    /// An action that does not fit the suite's action space.
+    /// An action that does not fit the suite's action space (in the message, not a `source`,
+    /// as for `Io`).
     #[error("invalid action: {0}")]
-    Action(#[from] protocol::ActionError),
+    Action(protocol::ActionError),
     /// A file could not be read or written.
     // The io error is in the message and not a `source` (which error chains print again).
     #[error("{what} failed for {}: {cause}", path.display())]
@@ -115,4 +116,10 @@ pub enum SimError {
         /// What is wrong.
         message: String,
     },
+}
+
+impl From<protocol::ActionError> for SimError {
+    fn from(e: protocol::ActionError) -> Self {
+        SimError::Action(e)
+    }
 }

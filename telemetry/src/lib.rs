@@ -19,17 +19,17 @@ pub enum HttpError {
     #[error("HTTP address `{0}` is not host:port (for example 127.0.0.1:9464)")]
     Address(String),
     /// Binding failed (the port is taken, say).
-    #[error("cannot listen for HTTP on {addr}: {source}; pick another port with --http")]
+    // The io errors are in the messages and not a `source` (which error chains print again).
+    #[error("cannot listen for HTTP on {addr}: {cause}; pick another port with --http")]
     Bind {
         /// The address.
         addr: String,
         /// The cause.
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// The runtime or thread could not start.
     #[error("cannot start the HTTP thread: {0}")]
-    Runtime(#[source] std::io::Error),
+    Runtime(std::io::Error),
 }
 
 /// Duration buckets (seconds) for tasks: 10 ms to about 3 hours.
@@ -94,7 +94,7 @@ impl HttpServer {
     pub fn start(addr: &str, name: &str, router: axum::Router) -> Result<Self, HttpError> {
         let sock: SocketAddr = addr.parse().map_err(|_| HttpError::Address(addr.to_string()))?;
         let listener =
-            std::net::TcpListener::bind(sock).map_err(|source| HttpError::Bind { addr: addr.to_string(), source })?;
+            std::net::TcpListener::bind(sock).map_err(|cause| HttpError::Bind { addr: addr.to_string(), cause })?;
         listener.set_nonblocking(true).map_err(HttpError::Runtime)?;
         let bound = listener.local_addr().map_err(HttpError::Runtime)?;
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(HttpError::Runtime)?;

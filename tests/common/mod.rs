@@ -73,35 +73,66 @@ pub struct Cluster {
 }
 
 impl Cluster {
+    /// A cluster whose coordinator answers. A port [`free_port`] found free can be taken by
+    /// another test's process before the coordinator binds it; a coordinator that exits
+    /// saying so is started again on other ports.
     pub fn new(name: &str) -> Self {
-        let mut c = Cluster {
-            endpoint: format!("tcp/127.0.0.1:{}", free_port()),
-            http_port: free_port(),
-            cluster: format!("{name}-{}", std::process::id()),
-            store: tempfile::tempdir().expect("store"),
-            coordinator: None,
-            workers: Vec::new(),
-        };
-        c.start_coordinator();
-        c
+        let mut attempt = 0;
+        loop {
+            attempt += 1;
+            let mut c = Cluster {
+                endpoint: format!("tcp/127.0.0.1:{}", free_port()),
+                http_port: free_port(),
+                cluster: format!("{name}-{}", std::process::id()),
+                store: tempfile::tempdir().expect("store"),
+                coordinator: None,
+                workers: Vec::new(),
+            };
+            match c.try_start_coordinator() {
+                Ok(()) => return c,
+                Err(why) if why.contains("Address already in use") && attempt < 3 => {
+                    eprintln!("attempt {attempt}: {why}; trying other ports");
+                }
+                Err(why) => panic!("the coordinator did not come up: {why}"),
+            }
+        }
     }
 
+    /// Starts the coordinator on this cluster's ports and store (again, after
+    /// [`Cluster::kill_coordinator`]).
     pub fn start_coordinator(&mut self) {
-        let child = Command::new(env!("CARGO_BIN_EXE_g2a"))
+        if let Err(why) = self.try_start_coordinator() {
+            panic!("the coordinator did not come up: {why}");
+        }
+    }
+
+    /// Starts the coordinator and waits until it answers a status call; its standard error
+    /// goes to `coordinator.log` in the store folder and comes back in the error.
+    fn try_start_coordinator(&mut self) -> Result<(), String> {
+        let log_path = self.store.path().join("coordinator.log");
+        let log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path).expect("coordinator.log");
+        let mut child = Command::new(env!("CARGO_BIN_EXE_g2a"))
             .args(["coordinator", "--cluster", &self.cluster, "--listen", &self.endpoint, "--token", TOKEN])
             .args(["--http", &format!("127.0.0.1:{}", self.http_port), "--store"])
             .arg(self.store.path())
             .stdout(Stdio::null())
-            .stderr(Stdio::null())
+            .stderr(log)
             .spawn()
             .expect("coordinator");
-        self.coordinator = Some(child);
-        // Ready when it answers a status call.
+        let log = || std::fs::read_to_string(&log_path).unwrap_or_default();
         let t = Instant::now();
         while self.status().is_none() {
-            assert!(t.elapsed() < Duration::from_secs(20), "the coordinator did not come up");
+            if let Ok(Some(exit)) = child.try_wait() {
+                return Err(format!("it exited ({exit}):\n{}", log()));
+            }
+            if t.elapsed() > Duration::from_secs(20) {
+                self.coordinator = Some(child);
+                return Err(format!("it did not answer within 20 s; its log:\n{}", log()));
+            }
             std::thread::sleep(Duration::from_millis(100));
         }
+        self.coordinator = Some(child);
+        Ok(())
     }
 
     pub fn kill_coordinator(&mut self) {
