@@ -202,7 +202,7 @@ pub fn write(report: &Report, previews: &BTreeMap<String, Vec<u8>>, dir: &Path) 
     std::fs::create_dir_all(dir.join("previews")).with_context(|| format!("creating {}", dir.display()))?;
     if let Some(other) = reported_pipeline(dir).filter(|p| *p != report.pipeline) {
         eprintln!(
-            "replacing the report of pipeline `{other}` in {} with `{}`'s (its results stay in the store: `g2a report {other} --out DIR` writes it again)",
+            "replacing the report of pipeline `{other}` in {} with `{}`'s (its results stay in the store: `g2a report {other} --out DIR`, with `--store` where no coordinator serves it, writes it again)",
             dir.display(),
             report.pipeline
         );
