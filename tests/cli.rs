@@ -241,3 +241,16 @@ fn a_taken_http_port_is_named_with_the_fix_and_its_cause_said_once() {
     assert!(err.contains(&format!("cannot listen for HTTP on {addr}")) && err.contains("--http"), "{err}");
     assert_eq!(err.matches("Address already in use").count(), 1, "{err}");
 }
+
+#[test]
+fn the_python_generator_sketch_speaks_the_current_wire_version() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/diffusers_server.py");
+    let text = std::fs::read_to_string(&path).expect("diffusers_server.py");
+    let v = protocol::msg::WIRE_VERSION;
+    assert!(
+        text.contains(&format!("json.dumps({{\"v\": {v}, \"body\": body}})")),
+        "{} encodes another version",
+        path.display()
+    );
+    assert!(!text.contains("\"v\":1,") && !text.contains("\"v\":2,"), "its docstring names an old version");
+}

@@ -7,8 +7,23 @@ use serde::{Deserialize, Serialize};
 use crate::ids::{ArtifactId, TaskId};
 use crate::spec::{Capability, PipelineSpec, StageSpec};
 
-/// Version of the wire encoding; a message of another version is refused.
-pub const WIRE_VERSION: u32 = 2;
+/// Version of the wire encoding; a message of another version is refused. 3: the envelope
+/// carries the executor kinds' output versions ([`kinds_stamp`]).
+pub const WIRE_VERSION: u32 = 3;
+
+/// The executor kinds' output versions as every message carries them (`chain=3,eval=3`, from
+/// [`crate::spec::KIND_VERSIONS`]). A task key names the output version of its kind, so a
+/// worker of a build whose kinds make other outputs would store them under this build's keys:
+/// a message with another stamp is refused, like one of another wire version. A message
+/// without one (an external video generator's, which runs no kind) is read.
+pub fn kinds_stamp() -> &'static str {
+    static STAMP: std::sync::LazyLock<String> = std::sync::LazyLock::new(|| {
+        let mut kinds: Vec<String> = crate::spec::KIND_VERSIONS.iter().map(|(k, v)| format!("{k}={v}")).collect();
+        kinds.sort();
+        kinds.join(",")
+    });
+    &STAMP
+}
 
 /// Key expressions, all under `g2a/<cluster>/`.
 pub mod keys {
@@ -148,30 +163,48 @@ pub enum WireError {
         /// The version found.
         got: u32,
     },
+    /// A message from a build whose executor kinds make other outputs.
+    #[error(
+        "message from a build whose executor kinds are at {got}, this build's are at {}: their outputs differ under the same task keys; run the same gen2act version on every host",
+        kinds_stamp()
+    )]
+    Kinds {
+        /// The stamp found.
+        got: String,
+    },
 }
 
-#[derive(Serialize, Deserialize)]
-struct Envelope<T> {
+#[derive(Serialize)]
+struct Envelope<'a, T> {
     v: u32,
+    kinds: &'a str,
     body: T,
 }
 
-/// Encodes a message with the wire version.
+/// Encodes a message with the wire version and the kinds' stamp.
 pub fn encode<T: Serialize>(body: &T) -> Vec<u8> {
-    serde_json::to_vec(&Envelope { v: WIRE_VERSION, body }).unwrap_or_default()
+    serde_json::to_vec(&Envelope { v: WIRE_VERSION, kinds: kinds_stamp(), body }).unwrap_or_default()
 }
 
-/// Decodes a message, refusing other versions.
+/// Decodes a message, refusing other wire versions and other kinds' stamps.
 pub fn decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, WireError> {
     #[derive(Deserialize)]
     struct Version {
         v: u32,
+        kinds: Option<String>,
     }
     let v: Version = serde_json::from_slice(bytes).map_err(|e| WireError::Malformed(e.to_string()))?;
     if v.v != WIRE_VERSION {
         return Err(WireError::Version { got: v.v });
     }
-    let env: Envelope<T> = serde_json::from_slice(bytes).map_err(|e| WireError::Malformed(e.to_string()))?;
+    if let Some(kinds) = v.kinds.filter(|k| k != kinds_stamp()) {
+        return Err(WireError::Kinds { got: kinds });
+    }
+    #[derive(Deserialize)]
+    struct Body<T> {
+        body: T,
+    }
+    let env: Body<T> = serde_json::from_slice(bytes).map_err(|e| WireError::Malformed(e.to_string()))?;
     Ok(env.body)
 }
 
@@ -506,9 +539,20 @@ mod tests {
     fn wire_round_trip_and_version_check() {
         let req = LeaseRequest { worker: "w1".into(), capabilities: vec![Capability::Sim], slots: 2 };
         let bytes = encode(&req);
-        assert_eq!(decode::<LeaseRequest>(&bytes), Ok(req));
-        let other = String::from_utf8(bytes).expect("utf8").replace(&format!("\"v\":{WIRE_VERSION}"), "\"v\":7");
+        assert_eq!(decode::<LeaseRequest>(&bytes), Ok(req.clone()));
+        let text = String::from_utf8(bytes).expect("utf8");
+        let other = text.replace(&format!("\"v\":{WIRE_VERSION}"), "\"v\":7");
         assert_eq!(decode::<LeaseRequest>(other.as_bytes()), Err(WireError::Version { got: 7 }));
+        // A build whose kinds make other outputs (an eval kind a version behind, say).
+        assert!(kinds_stamp().contains("eval="), "{}", kinds_stamp());
+        let older = text.replace(kinds_stamp(), "chain=2,eval=2");
+        let err = decode::<LeaseRequest>(older.as_bytes()).expect_err("another kinds stamp");
+        assert_eq!(err, WireError::Kinds { got: "chain=2,eval=2".into() });
+        assert!(err.to_string().contains("chain=2,eval=2") && err.to_string().contains(kinds_stamp()), "{err}");
+        // An external video generator's message has no stamp and is read.
+        let bare =
+            format!("{{\"v\":{WIRE_VERSION},\"body\":{{\"worker\":\"w1\",\"capabilities\":[\"sim\"],\"slots\":2}}}}");
+        assert_eq!(decode::<LeaseRequest>(bare.as_bytes()), Ok(req));
         assert!(matches!(decode::<LeaseRequest>(b"nope"), Err(WireError::Malformed(_))));
     }
 

@@ -509,10 +509,21 @@ fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
     }
     // The answer to the lease request that rode on the last report, if any.
     let mut next: Option<LeaseReply> = None;
+    // A coordinator of another build answers in a form this one refuses; said once a slot.
+    let mut refused_said = false;
     while !stop.load(Ordering::Relaxed) {
         let lease = next.take().or_else(|| {
-            call(&ctx.session, &keys::lease(&cfg.cluster), msg::encode(&request))
-                .and_then(|p| msg::decode::<LeaseReply>(&p).ok())
+            let answer = call(&ctx.session, &keys::lease(&cfg.cluster), msg::encode(&request))?;
+            match msg::decode::<LeaseReply>(&answer) {
+                Ok(reply) => Some(reply),
+                Err(e) => {
+                    if !refused_said {
+                        eprintln!("worker {}: slot {slot} cannot read the coordinator's answer: {e}", cfg.id);
+                        refused_said = true;
+                    }
+                    None
+                }
+            }
         });
         match lease {
             Some(LeaseReply::Granted(l)) => {
