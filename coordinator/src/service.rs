@@ -636,7 +636,13 @@ impl Service {
                         _ => msg::encode(&msg::LeaseReply::NoWork),
                     }),
                     Err(e) => {
-                        eprintln!("coordinator: bad lease request: {e}");
+                        // A worker of another build asks again every poll: said at the 1st,
+                        // 2nd, 4th, 8th ... refusal, so the log says it without filling up.
+                        static REFUSED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+                        let n = REFUSED.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                        if n.is_power_of_two() {
+                            eprintln!("coordinator: bad lease request ({n} so far): {e}");
+                        }
                         msg::encode(&msg::LeaseReply::NoWork)
                     }
                 }),
