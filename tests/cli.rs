@@ -2,6 +2,8 @@
 
 use std::process::Command;
 
+mod common;
+
 fn g2a(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_g2a")).args(args).output().expect("run g2a")
 }
@@ -221,8 +223,7 @@ fn a_taken_http_port_is_named_with_the_fix_and_its_cause_said_once() {
     let taken = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
     let addr = taken.local_addr().expect("addr").to_string();
     let store = tempfile::tempdir().expect("store");
-    let zenoh_port = std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port();
-    let listen = format!("tcp/127.0.0.1:{zenoh_port}");
+    let listen = format!("tcp/127.0.0.1:{}", common::free_port());
     let o = g2a(&[
         "coordinator",
         "--cluster",
@@ -230,7 +231,7 @@ fn a_taken_http_port_is_named_with_the_fix_and_its_cause_said_once() {
         "--listen",
         &listen,
         "--token",
-        "test-token-123",
+        common::TOKEN,
         "--http",
         &addr,
         "--store",

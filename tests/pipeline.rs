@@ -28,7 +28,7 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     let leftovers: Vec<_> = std::fs::read_dir(out.path())
         .expect("out")
         .filter_map(|e| e.ok()?.file_name().into_string().ok())
-        .filter(|n| n.ends_with(".tmp"))
+        .filter(|n| n.ends_with(".part"))
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
     let rows = report["table1"].as_array().expect("table1");

@@ -8,7 +8,7 @@ use crate::render::Frame;
 
 fn io_err(what: &str, path: &Path) -> impl FnOnce(std::io::Error) -> SimError {
     let (what, path) = (what.to_string(), path.to_path_buf());
-    move |source| SimError::Io { what, path, cause: source }
+    move |cause| SimError::Io { what, path, cause }
 }
 
 fn enc_err(path: &Path) -> impl Fn(png::EncodingError) -> SimError {

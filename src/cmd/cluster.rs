@@ -462,21 +462,6 @@ pub enum ArtifactsCommand {
     },
 }
 
-/// Writes `out` whole or not at all: `write` fills a `.part` file beside it, renamed over
-/// `out` once complete, so a failed or interrupted write never leaves a truncated file
-/// under the name asked for.
-fn write_whole(
-    out: &std::path::Path,
-    write: impl FnOnce(&std::path::Path) -> std::io::Result<()>,
-) -> anyhow::Result<()> {
-    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    let part = out.with_extension("part");
-    write(&part).with_context(|| format!("writing {}", part.display()))?;
-    std::fs::rename(&part, out).with_context(|| format!("writing {}", out.display()))
-}
-
 /// A store folder that no coordinator is serving, opened to read.
 pub fn store_reader(store: &std::path::Path) -> anyhow::Result<coordinator::service::StoreReader> {
     // Opening creates a database where there is none: refuse a folder that is not a store.
@@ -573,7 +558,7 @@ pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
             let _ = session.close().wait();
             let got = got.map_err(|e| anyhow::anyhow!(e).context(format!("at {}", cluster.connect.join(", "))))?;
             // The cache and the destination may be on different file systems: copy, then rename.
-            write_whole(&out, |part| std::fs::copy(&got.path, part).map(drop))?;
+            super::write_whole(&out, |part| std::fs::copy(&got.path, part).map(drop))?;
             outln!("wrote {} ({} bytes)", out.display(), got.bytes)?;
             Ok(())
         }
@@ -582,7 +567,7 @@ pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
             let bytes = read_offline(&store, &id)?;
             match out {
                 Some(out) => {
-                    write_whole(&out, |part| std::fs::write(part, &bytes))?;
+                    super::write_whole(&out, |part| std::fs::write(part, &bytes))?;
                     eprintln!("wrote {} ({} bytes)", out.display(), bytes.len());
                 }
                 None => super::write_stdout(&bytes)?,

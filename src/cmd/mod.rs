@@ -44,3 +44,19 @@ pub fn write_stdout(bytes: &[u8]) -> anyhow::Result<()> {
         r => anyhow::Context::context(r, "writing to standard output"),
     }
 }
+
+/// Writes `out` whole or not at all: `write` fills a `.part` file beside it, renamed over
+/// `out` once complete, so a failed or interrupted write never leaves a truncated file
+/// under the name asked for.
+pub fn write_whole(
+    out: &std::path::Path,
+    write: impl FnOnce(&std::path::Path) -> std::io::Result<()>,
+) -> anyhow::Result<()> {
+    use anyhow::Context as _;
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let part = out.with_extension("part");
+    write(&part).with_context(|| format!("writing {}", part.display()))?;
+    std::fs::rename(&part, out).with_context(|| format!("writing {}", out.display()))
+}

@@ -196,7 +196,7 @@ pub fn report_of(pipeline: &str, got: &Collected) -> anyhow::Result<Report> {
 }
 
 /// Writes report.md, report.json and the previews the report links (`previews/`) into `dir`,
-/// each file whole or not at all (written beside, then renamed). Replacing another
+/// each file whole or not at all ([`super::write_whole`]). Replacing another
 /// pipeline's report there is said on standard error, with how to write that one again.
 pub fn write(report: &Report, previews: &BTreeMap<String, Vec<u8>>, dir: &Path) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir.join("previews")).with_context(|| format!("creating {}", dir.display()))?;
@@ -211,10 +211,11 @@ pub fn write(report: &Report, previews: &BTreeMap<String, Vec<u8>>, dir: &Path) 
         let bytes = previews
             .get(&p.artifact)
             .with_context(|| format!("the preview {} of {} on {} was not downloaded", p.artifact, p.policy, p.what))?;
-        write_whole(&dir.join(&p.file), bytes)?;
+        super::write_whole(&dir.join(&p.file), |part| std::fs::write(part, bytes))?;
     }
-    write_whole(&dir.join("report.md"), report.markdown().as_bytes())?;
-    write_whole(&dir.join("report.json"), &serde_json::to_vec_pretty(report)?)
+    let json = serde_json::to_vec_pretty(report)?;
+    super::write_whole(&dir.join("report.md"), |part| std::fs::write(part, report.markdown()))?;
+    super::write_whole(&dir.join("report.json"), |part| std::fs::write(part, &json))
 }
 
 /// The pipeline whose report `dir/report.json` is, if it holds one.
@@ -222,14 +223,6 @@ fn reported_pipeline(dir: &Path) -> Option<String> {
     let text = std::fs::read(dir.join("report.json")).ok()?;
     let v: serde_json::Value = serde_json::from_slice(&text).ok()?;
     v["pipeline"].as_str().map(str::to_string)
-}
-
-/// Writes `path` through a temporary file beside it, so a reader never sees half of it.
-fn write_whole(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.tmp"));
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
 }
 
 /// Runs `g2a report`.

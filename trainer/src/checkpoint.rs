@@ -82,7 +82,7 @@ impl Checkpoint {
         let io = |what: &str| {
             let what = what.to_string();
             let path = path.to_path_buf();
-            move |source| TrainError::Io { what: what.clone(), path: path.clone(), cause: source }
+            move |cause| TrainError::Io { what: what.clone(), path: path.clone(), cause }
         };
         let meta = serde_json::to_vec(&self.meta)
             .map_err(|e| TrainError::Checkpoint { path: path.into(), message: e.to_string() })?;
@@ -111,10 +111,10 @@ impl Checkpoint {
     /// Reads a checkpoint; with `with_training_state` off, the track heads and the optimizer
     /// are skipped (inference).
     pub fn read(path: &Path, with_training_state: bool) -> Result<Self, TrainError> {
-        let bytes = std::fs::read(path).map_err(|source| TrainError::Io {
+        let bytes = std::fs::read(path).map_err(|cause| TrainError::Io {
             what: "reading checkpoint".into(),
             path: path.into(),
-            cause: source,
+            cause,
         })?;
         let bad = |message: String| TrainError::Checkpoint { path: PathBuf::from(path), message };
         if bytes.len() < 12 || &bytes[..8] != MAGIC {

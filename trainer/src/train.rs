@@ -352,10 +352,10 @@ pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSum
     run.set.action_space.validate().map_err(|e| TrainError::Data(format!("the action space: {e}")))?;
     check(run.set, &cfg.model)?;
     let mixture = Mixture::new(&run.set.demos, run.mixture)?;
-    std::fs::create_dir_all(run.out_dir).map_err(|source| TrainError::Io {
+    std::fs::create_dir_all(run.out_dir).map_err(|cause| TrainError::Io {
         what: "creating the checkpoint folder".into(),
         path: run.out_dir.into(),
-        cause: source,
+        cause,
     })?;
     let device = train_device()?;
     let mut trainee = init_trainee(cfg, variant, run.set, &device);
