@@ -98,8 +98,10 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
         "one eval preview per policy and shard, one chain preview per policy: {previews:?}"
     );
     let md = std::fs::read_to_string(out.path().join("report.md")).expect("report.md");
+    let pipeline = report["pipeline"].as_str().expect("pipeline");
     for p in previews {
         let file = p["file"].as_str().expect("file");
+        assert!(file.starts_with(&format!("previews/{pipeline}/")), "a pipeline's previews in its own folder: {file}");
         let bytes = std::fs::read(out.path().join(file)).expect("the preview is beside the report");
         assert!(bytes.starts_with(b"\x89PNG"), "{file}");
         assert!(md.contains(&format!("]({file})")), "report.md links {file}");

@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 mod common;
 
 use common::{Cluster, TOKEN, free_port, http_get, signal};
+use protocol::msg::keys;
 
 const BIG: &str = r#"
 name = "big"
@@ -259,6 +260,42 @@ fn logs_workers_and_metrics_describe_the_cluster() {
     assert_eq!((w["worker"].as_str(), w["slots"].as_u64()), (Some("w"), Some(2)), "{workers}");
     assert!(w["kinds"].as_array().expect("kinds").iter().any(|k| k == "fail_n"), "{workers}");
     let worker_metrics = w["metrics_addr"].as_str().expect("metrics address").to_string();
+    assert!(workers[0].get("problem").is_none(), "{workers}");
+
+    // A worker of another build (wire version 2) is listed with why it gets no work.
+    let mut zc = zenoh::Config::default();
+    zc.insert_json5("mode", "\"client\"").expect("mode");
+    zc.insert_json5("connect/endpoints", &format!("[\"{}\"]", c.endpoint)).expect("connect");
+    zc.insert_json5("scouting/multicast/enabled", "false").expect("scouting");
+    let session = zenoh::Wait::wait(zenoh::open(zc)).expect("open");
+    let old = r#"{"v":2,"body":{"worker":"old","capabilities":["test"],"slots":1,"gpus":0,"metrics_addr":null,"version":"0.0.9","kinds":["echo"]}}"#;
+    let info = zenoh::Wait::wait(session.declare_queryable(keys::worker_info(&c.cluster, "old"))).expect("queryable");
+    std::thread::spawn(move || {
+        while let Ok(q) = info.recv() {
+            let _ = zenoh::Wait::wait(q.reply(q.key_expr().clone(), old));
+        }
+    });
+    let token = zenoh::Wait::wait(session.liveliness().declare_token(keys::worker(&c.cluster, "old"))).expect("token");
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let problem = loop {
+        let o = c.g2a(&["workers", "--json"]);
+        let list: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+        let found = list.as_array().expect("list").iter().find(|w| w["info"]["worker"] == "old").cloned();
+        if let Some(p) = found.as_ref().and_then(|w| w["problem"].as_str()) {
+            break p.to_string();
+        }
+        assert!(Instant::now() < deadline, "the old worker is not listed with its problem: {list}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(
+        problem.contains("wire version 2") && problem.contains("run the same gen2act version on every host"),
+        "{problem}"
+    );
+    let o = c.g2a(&["workers"]);
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(table.contains("problem") && table.contains("wire version 2"), "{table}");
+    drop(token);
+    let _ = zenoh::Wait::wait(session.close());
 
     let coord = format!("127.0.0.1:{}", c.http_port);
     let (status, body) = http_get(&coord, "/metrics");

@@ -310,6 +310,7 @@ impl Shared {
                         kinds: Vec::new(),
                     }),
                     leases: sched.leases_of(id),
+                    problem: w.problem.clone(),
                 })
                 .collect(),
         )
@@ -704,17 +705,21 @@ impl Service {
                 "g2a-coord-worker-info".into(),
                 Box::new(move || {
                     while let Ok(worker) = ask_rx.recv() {
-                        let info = session
+                        let answer = session
                             .get(keys::worker_info(&cluster, &worker))
                             .timeout(Duration::from_secs(3))
                             .wait()
                             .ok()
                             .and_then(|r| r.recv().ok())
-                            .and_then(|r| r.result().ok().map(|s| s.payload().to_bytes().into_owned()))
-                            .and_then(|p| msg::decode::<WorkerInfo>(&p).ok());
-                        match info {
-                            Some(info) => {
+                            .and_then(|r| r.result().ok().map(|s| s.payload().to_bytes().into_owned()));
+                        match answer.map(|p| msg::decode::<WorkerInfo>(&p)) {
+                            Some(Ok(info)) => {
                                 let _ = shared.apply(Event::WorkerInfo(info));
+                            }
+                            Some(Err(e)) => {
+                                let problem = format!("its announcement cannot be read: {e}");
+                                eprintln!("coordinator: worker {worker} gets no work: {problem}");
+                                let _ = shared.apply(Event::WorkerUnreadable { worker, problem });
                             }
                             None => eprintln!(
                                 "coordinator: worker {worker} did not say what it is; it is known from its lease requests only"

@@ -170,6 +170,9 @@ pub struct WorkerRec {
     pub slots: u32,
     /// What it announced about itself, once it answered.
     pub info: Option<WorkerInfo>,
+    /// Why its announcement could not be read (a worker of another gen2act build, say): such
+    /// a worker gets no work, and `g2a workers` says why.
+    pub problem: Option<String>,
 }
 
 /// Inputs of the state machine.
@@ -188,6 +191,13 @@ pub enum Event {
     },
     /// A joined worker's announcement (capabilities, slots, metrics address...).
     WorkerInfo(WorkerInfo),
+    /// A joined worker answered with an announcement this build cannot read.
+    WorkerUnreadable {
+        /// Its id.
+        worker: String,
+        /// What is wrong with it, and the fix.
+        problem: String,
+    },
     /// A worker's liveliness token disappeared.
     WorkerLost {
         /// Its id.
@@ -366,9 +376,12 @@ impl Scheduler {
         let reply = match event {
             Event::Submit(spec) => self.submit(spec, now_ms, &mut ch),
             Event::WorkerJoined { worker, capabilities, slots } => {
-                let info = self.workers.get(&worker).and_then(|w| w.info.clone());
-                self.workers
-                    .insert(worker, WorkerRec { capabilities: capabilities.into_iter().collect(), slots, info });
+                let (info, problem) =
+                    self.workers.get(&worker).map(|w| (w.info.clone(), w.problem.clone())).unwrap_or_default();
+                self.workers.insert(
+                    worker,
+                    WorkerRec { capabilities: capabilities.into_iter().collect(), slots, info, problem },
+                );
                 Reply::Done(0)
             }
             Event::WorkerInfo(info) => match self.workers.get_mut(&info.worker) {
@@ -377,9 +390,17 @@ impl Scheduler {
                     w.capabilities = info.capabilities.iter().copied().collect();
                     w.slots = info.slots;
                     w.info = Some(info);
+                    w.problem = None;
                     Reply::Done(0)
                 }
                 None => Reply::Refused(format!("worker {} is not alive", info.worker)),
+            },
+            Event::WorkerUnreadable { worker, problem } => match self.workers.get_mut(&worker) {
+                Some(w) => {
+                    w.problem = Some(problem);
+                    Reply::Done(0)
+                }
+                None => Reply::Refused(format!("worker {worker} is not alive")),
             },
             Event::WorkerLost { worker } => {
                 self.workers.remove(&worker);
@@ -657,6 +678,7 @@ impl Scheduler {
             capabilities: BTreeSet::new(),
             slots: 0,
             info: None,
+            problem: None,
         });
         worker.capabilities = req.capabilities.iter().copied().collect();
         worker.slots = req.slots.max(worker.slots);

@@ -547,7 +547,7 @@ fn completions_register_lineage_and_every_transition_is_logged() {
 }
 
 #[test]
-fn a_late_worker_announcement_does_not_revive_a_lost_worker() {
+fn a_late_worker_announcement_does_not_revive_a_lost_worker_and_an_unreadable_one_is_kept_as_its_problem() {
     let mut s = Scheduler::new(Config::default());
     let info = protocol::msg::WorkerInfo {
         worker: "w".into(),
@@ -559,10 +559,15 @@ fn a_late_worker_announcement_does_not_revive_a_lost_worker() {
         kinds: vec!["collect".into()],
     };
     s.handle(0, Event::WorkerJoined { worker: "w".into(), capabilities: vec![], slots: 0 });
+    // An announcement of another build is kept as the worker's problem, until it says what it is.
+    s.handle(1, Event::WorkerUnreadable { worker: "w".into(), problem: "wire version 2".into() });
+    assert_eq!(s.workers().get("w").and_then(|w| w.problem.as_deref()), Some("wire version 2"));
     s.handle(1, Event::WorkerInfo(info.clone()));
     let w = s.workers().get("w").expect("joined");
-    assert_eq!((w.slots, w.capabilities.len()), (3, 2));
+    assert_eq!((w.slots, w.capabilities.len(), w.problem.as_deref()), (3, 2, None));
     s.handle(2, Event::WorkerLost { worker: "w".into() });
     assert!(matches!(s.handle(3, Event::WorkerInfo(info)).0, Reply::Refused(_)));
+    let late = Event::WorkerUnreadable { worker: "w".into(), problem: "late".into() };
+    assert!(matches!(s.handle(3, late).0, Reply::Refused(_)));
     assert!(s.workers().is_empty());
 }

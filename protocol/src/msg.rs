@@ -589,6 +589,10 @@ pub struct WorkerView {
     pub info: WorkerInfo,
     /// Tasks it holds now.
     pub leases: usize,
+    /// Why it gets no work, when the coordinator could not read its announcement (a worker of
+    /// another gen2act build, say).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub problem: Option<String>,
 }
 
 /// One stored artifact.

@@ -208,15 +208,22 @@ pub const TRACE_POINTS: usize = 3;
 /// How close the grip centre must come to each point of a trace path, metres.
 pub const TRACE_TOLERANCE: f64 = 0.03;
 
+/// The heights above the table a trace path's points are drawn from, metres.
+pub const TRACE_HEIGHTS: (f64, f64) = (0.07, 0.18);
+
 /// Draws a trace task's path: points 7-18 cm above the table (over the button; a distractor
 /// can, up to 9 cm tall, may be in the way, which the expert's 199 of 200 train scenes
-/// include), in front of the drawer and the cabinet (clear of their handles) and between
-/// them up to the button, each at least 8 cm from the one before, so that every path is a
-/// motion of its own.
-fn trace_path(rng: &mut SimRng) -> Vec<[f64; 3]> {
+/// include), or all at the task's `height`, in front of the drawer and the cabinet (clear of
+/// their handles) and between them up to the button, each at least 8 cm from the one before,
+/// so that every path is a motion of its own. (A fixed height still draws each point's
+/// height, so that `trace_path`'s scenes are what they were before heights could be fixed.)
+fn trace_path(rng: &mut SimRng, height: Option<f64>) -> Vec<[f64; 3]> {
     let mut path: Vec<[f64; 3]> = Vec::with_capacity(TRACE_POINTS);
     while path.len() < TRACE_POINTS {
-        let p = [rng.uniform(-0.22, 0.22), rng.uniform(-0.17, 0.18), rng.uniform(0.07, 0.18)];
+        let mut p = [rng.uniform(-0.22, 0.22), rng.uniform(-0.17, 0.18), rng.uniform(TRACE_HEIGHTS.0, TRACE_HEIGHTS.1)];
+        if let Some(h) = height {
+            p[2] = h;
+        }
         let by_a_fixture = p[0].abs() > 0.1 && p[1] > 0.03;
         if !by_a_fixture && path.last().is_none_or(|q| crate::operator::dist(&p, q) >= 0.08) {
             path.push(p);
@@ -448,7 +455,7 @@ impl SceneSpec {
             }
         }
 
-        let path = if task.family == Family::Trace { trace_path(&mut rng) } else { Vec::new() };
+        let path = if task.family == Family::Trace { trace_path(&mut rng, task.path_height) } else { Vec::new() };
 
         let object_phrase = match target {
             Some(i) => format!("{} {}", objects[i].color, objects[i].type_name),

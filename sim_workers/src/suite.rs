@@ -333,6 +333,11 @@ pub struct Task {
     pub object: String,
     /// Step limit at the control rate.
     pub max_steps: u32,
+    /// A trace task's path at this one height above the table, metres (0.07 to 0.18),
+    /// instead of points at heights of their own: where the hand is in the image then says
+    /// where the point is, which a single view of a path at several heights cannot.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub path_height: Option<f64>,
 }
 
 /// A split or a level: tasks, instance set and scene distribution.
@@ -526,6 +531,23 @@ impl Suite {
             }
             if t.max_steps == 0 || t.max_steps > 1000 {
                 return Err(bad(format!("task `{}` has max_steps {}; use 1 to 1000", t.name, t.max_steps)));
+            }
+            match t.path_height {
+                Some(_) if t.family != Family::Trace => {
+                    return Err(bad(format!(
+                        "task `{}` has a path_height, which only a task of family trace has; remove it",
+                        t.name
+                    )));
+                }
+                Some(h) if !(crate::scene::TRACE_HEIGHTS.0..=crate::scene::TRACE_HEIGHTS.1).contains(&h) => {
+                    return Err(bad(format!(
+                        "task `{}` has path_height {h}; use {} to {} metres",
+                        t.name,
+                        crate::scene::TRACE_HEIGHTS.0,
+                        crate::scene::TRACE_HEIGHTS.1
+                    )));
+                }
+                _ => {}
             }
         }
         let check_draw = |what: &str, d: &Draw| -> Result<(), SimError> {
@@ -732,19 +754,38 @@ mod tests {
         assert!(!s.drawn_by_default("trace_path") && s.drawn_by_default("open_door"));
         // Listed twice, or an MTG task of a family the robot data may have through an opt-in
         // task, is refused.
-        let twice = BUILTIN_SUITE.replacen("opt_in = [\"trace_path\"]", "opt_in = [\"trace_path\", \"push_can\"]", 1);
-        let err = Suite::parse(&twice, "t").expect_err("twice").to_string();
+        let err = refused(
+            "opt_in = [\"trace_path\", \"trace_flat\"]",
+            "opt_in = [\"trace_path\", \"trace_flat\", \"push_can\"]",
+        );
         assert!(err.contains("`push_can` both in `tasks` and in `opt_in`"), "{err}");
-        let leak = BUILTIN_SUITE.replace(
+        let err = refused(
             "tasks = [\"open_door\", \"close_door\", \"press_button\", \"wipe_spill\"]",
             "tasks = [\"open_door\", \"trace_path\"]",
         );
-        let err = Suite::parse(&leak, "t").expect_err("leak").to_string();
         assert!(err.contains("level MTG: task `trace_path`"), "{err}");
-        let object =
-            BUILTIN_SUITE.replace("family = \"trace\"\nobject = \"none\"", "family = \"trace\"\nobject = \"block\"");
-        let err = Suite::parse(&object, "t").expect_err("object").to_string();
+        let err = refused("family = \"trace\"\nobject = \"none\"", "family = \"trace\"\nobject = \"block\"");
         assert!(err.contains("moves nothing; write `object = \"none\"`"), "{err}");
+    }
+
+    /// The error of the built-in suite with the first `from` made `to`.
+    fn refused(from: &str, to: &str) -> String {
+        assert!(BUILTIN_SUITE.contains(from), "{from}");
+        Suite::parse(&BUILTIN_SUITE.replacen(from, to, 1), "t").expect_err(to).to_string()
+    }
+
+    #[test]
+    fn a_path_height_belongs_to_a_trace_task_and_lies_in_the_trace_heights() {
+        let s = Suite::builtin().expect("suite");
+        assert_eq!(s.task("trace_flat").and_then(|t| t.path_height), Some(0.13));
+        assert_eq!(s.task("trace_path").and_then(|t| t.path_height), None);
+        let err = refused("path_height = 0.13", "path_height = 0.5");
+        assert!(err.contains("task `trace_flat` has path_height 0.5; use 0.07 to 0.18 metres"), "{err}");
+        let err = refused(
+            "family = \"press\"\nobject = \"button\"\nmax_steps = 25",
+            "family = \"press\"\nobject = \"button\"\nmax_steps = 25\npath_height = 0.1",
+        );
+        assert!(err.contains("task `press_button` has a path_height, which only a task of family trace has"), "{err}");
     }
 
     #[test]

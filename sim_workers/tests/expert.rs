@@ -144,6 +144,18 @@ fn a_trace_is_done_by_passing_its_points_in_order_and_not_otherwise() {
     let path = |seed| SceneSpec::sample(&suite, "trace_path", Split::Train, seed).expect("scene").path;
     assert_eq!(path(7), path(7));
     assert_ne!(path(7), path(8));
+    // A task with a path height draws its points at that one height, still 8 cm apart;
+    // the free path's heights are of their own.
+    let mut heights = Vec::new();
+    for seed in 0..20 {
+        let flat = SceneSpec::sample(&suite, "trace_flat", Split::Train, seed).expect("scene").path;
+        assert_eq!(flat.len(), sim_workers::scene::TRACE_POINTS);
+        assert!(flat.iter().all(|p| p[2] == 0.13), "seed {seed}: {flat:?}");
+        let apart = |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt() >= 0.08;
+        assert!(flat.windows(2).all(|w| apart(&w[0], &w[1])), "seed {seed}: {flat:?}");
+        heights.extend(path(seed).iter().map(|p| p[2]));
+    }
+    assert!(heights.iter().any(|&z| (z - heights[0]).abs() > 0.02), "{heights:?}");
     // Other tasks have none, and their scene text is as it was (no empty `path` field).
     let push = SceneSpec::sample(&suite, "push_block", Split::Train, 7).expect("scene");
     assert!(push.path.is_empty());

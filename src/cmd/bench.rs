@@ -1,6 +1,7 @@
 //! `g2a bench ...`: benchmarks that print figures.
 
 use clap::{Args, Subcommand};
+use comfy_table::{Table, presets::UTF8_FULL_CONDENSED};
 
 /// Subcommands of `g2a bench`.
 #[derive(Debug, Subcommand)]
@@ -17,6 +18,27 @@ pub enum BenchCommand {
     Train(TrainBenchArgs),
     /// Evaluation episodes per hour per core and where an eval task's time goes.
     Eval(super::bench_eval::EvalBenchArgs),
+    /// How soon each policy variant learns to use what its frames show: loss curves on
+    /// synthetic reaching demos whose target only the video shows at the first step (after
+    /// it, the robot's own motion shows it too).
+    Follow(FollowBenchArgs),
+}
+
+/// `g2a bench follow`.
+#[derive(Debug, Args)]
+pub struct FollowBenchArgs {
+    /// Policy variants, comma-separated, each trained alike on the same demos.
+    #[arg(long, value_delimiter = ',', default_value = "gen2act,gen2act-notrack,rt1-gc,rt1")]
+    variants: Vec<String>,
+    /// Training steps per variant (at least 80).
+    #[arg(long, default_value_t = 6000)]
+    steps: u64,
+    /// Synthetic demos.
+    #[arg(long, default_value_t = 256)]
+    demos: usize,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
 }
 
 /// `g2a bench train`.
@@ -113,6 +135,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         }
         BenchCommand::Expert(a) => expert(a),
         BenchCommand::Eval(a) => super::bench_eval::run(a),
+        BenchCommand::Follow(a) => follow(a),
         BenchCommand::Train(a) => {
             let cfg = trainer::TrainerConfig::named_or_file(&a.config)?;
             eprintln!("benchmarking training and inference of `{}` on synthetic demos...", cfg.name);
@@ -234,6 +257,45 @@ fn expert(a: ExpertBenchArgs) -> anyhow::Result<()> {
         op.as_str(),
         a.seeds,
         start.elapsed().as_secs_f64()
+    )?;
+    Ok(())
+}
+
+/// `g2a bench follow`.
+fn follow(a: FollowBenchArgs) -> anyhow::Result<()> {
+    if a.steps < 80 {
+        anyhow::bail!("--steps {} is too few for a loss curve; use 80 or more", a.steps);
+    }
+    if a.demos < 8 {
+        anyhow::bail!("--demos {} is too few for a batch of 8; use 8 or more", a.demos);
+    }
+    for v in &a.variants {
+        trainer::Variant::named(v)?;
+    }
+    eprintln!(
+        "training {} on {} synthetic demos whose target only the video shows, {} steps each...",
+        a.variants.join(", "),
+        a.demos,
+        a.steps
+    );
+    let dir = tempfile::tempdir()?;
+    let b = trainer::bench::follow(&a.variants, a.steps, a.demos, dir.path())?;
+    if a.json {
+        outln!("{}", serde_json::to_string_pretty(&b)?)?;
+        return Ok(());
+    }
+    let mut t = Table::new();
+    let mut header = vec!["variant".to_string(), "seconds".to_string()];
+    header.extend((1..=8).map(|k| format!("bc @{}", k as u64 * a.steps / 8)));
+    t.load_preset(UTF8_FULL_CONDENSED).set_header(header);
+    for r in &b.runs {
+        let mut row = vec![r.variant.clone(), format!("{:.0}", r.seconds)];
+        row.extend(r.loss.iter().map(|l| format!("{l:.2}")));
+        t.add_row(row);
+    }
+    outln!("{t}")?;
+    outln!(
+        "mean behaviour-cloning loss over the 10% of steps before each mark; rt1 can learn the target only from the robot's own motion, so a variant that also reads where the video's hand goes can end below rt1's"
     )?;
     Ok(())
 }

@@ -369,16 +369,13 @@ pub fn workers(a: WorkersArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     let mut t = Table::new();
-    t.load_preset(UTF8_FULL_CONDENSED).set_header([
-        "worker",
-        "capabilities",
-        "slots",
-        "leases",
-        "gpus",
-        "kinds",
-        "metrics",
-        "version",
-    ]);
+    // A worker whose announcement the coordinator could not read gets a column saying why.
+    let problems = list.iter().any(|w| w.problem.is_some());
+    let mut header = vec!["worker", "capabilities", "slots", "leases", "gpus", "kinds", "metrics", "version"];
+    if problems {
+        header.push("problem");
+    }
+    t.load_preset(UTF8_FULL_CONDENSED).set_header(header);
     for w in &list {
         let caps: Vec<String> = w
             .info
@@ -386,7 +383,7 @@ pub fn workers(a: WorkersArgs) -> anyhow::Result<()> {
             .iter()
             .map(|c| serde_json::to_value(c).map(|v| v.to_string()).unwrap_or_default())
             .collect();
-        t.add_row([
+        let mut row = vec![
             w.info.worker.clone(),
             caps.join(",").replace('"', ""),
             w.info.slots.to_string(),
@@ -395,7 +392,11 @@ pub fn workers(a: WorkersArgs) -> anyhow::Result<()> {
             w.info.kinds.join(","),
             w.info.metrics_addr.clone().unwrap_or_else(|| "-".into()),
             w.info.version.clone(),
-        ]);
+        ];
+        if problems {
+            row.push(w.problem.clone().unwrap_or_else(|| "-".into()));
+        }
+        t.add_row(row);
     }
     outln!("{t}")?;
     Ok(())

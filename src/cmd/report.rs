@@ -195,11 +195,12 @@ pub fn report_of(pipeline: &str, got: &Collected) -> anyhow::Result<Report> {
     Ok(report)
 }
 
-/// Writes report.md, report.json and the previews the report links (`previews/`) into `dir`,
-/// each file whole or not at all ([`super::write_whole`]). Replacing another
-/// pipeline's report there is said on standard error, with how to write that one again.
+/// Writes report.md, report.json and the previews the report links (`previews/PIPELINE/`, so
+/// that another pipeline's previews in the same folder stay) into `dir`, each file whole or
+/// not at all ([`super::write_whole`]). Replacing another pipeline's report there is said on
+/// standard error, with how to write that one again.
 pub fn write(report: &Report, previews: &BTreeMap<String, Vec<u8>>, dir: &Path) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir.join("previews")).with_context(|| format!("creating {}", dir.display()))?;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     if let Some(other) = reported_pipeline(dir).filter(|p| *p != report.pipeline) {
         eprintln!(
             "replacing the report of pipeline `{other}` in {} with `{}`'s (its results stay in the store: `g2a report {other} --out DIR`, with `--store` where no coordinator serves it, writes it again)",
@@ -211,7 +212,11 @@ pub fn write(report: &Report, previews: &BTreeMap<String, Vec<u8>>, dir: &Path) 
         let bytes = previews
             .get(&p.artifact)
             .with_context(|| format!("the preview {} of {} on {} was not downloaded", p.artifact, p.policy, p.what))?;
-        super::write_whole(&dir.join(&p.file), |part| std::fs::write(part, bytes))?;
+        let file = dir.join(&p.file);
+        if let Some(parent) = file.parent() {
+            std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+        }
+        super::write_whole(&file, |part| std::fs::write(part, bytes))?;
     }
     let json = serde_json::to_vec_pretty(report)?;
     super::write_whole(&dir.join("report.md"), |part| std::fs::write(part, report.markdown()))?;

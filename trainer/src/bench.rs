@@ -196,3 +196,78 @@ pub fn run(
         data_wait_share: summary.data_wait_share,
     })
 }
+
+/// One variant's run of the follow benchmark.
+#[derive(Debug, Clone, Serialize)]
+pub struct FollowRun {
+    /// The policy variant.
+    pub variant: String,
+    /// Wall seconds of its training.
+    pub seconds: f64,
+    /// Mean behaviour-cloning loss over the last tenth of steps of each eighth of the run
+    /// (so `loss[7]` is the end of training).
+    pub loss: Vec<f64>,
+}
+
+/// What the follow benchmark measured: each variant's loss curve on the same data.
+#[derive(Debug, Clone, Serialize)]
+pub struct FollowBench {
+    /// Training steps per variant.
+    pub steps: u64,
+    /// Demos in the data.
+    pub demos: usize,
+    /// The model and training configuration used (a small one; see [`follow_config`]).
+    pub config: TrainerConfig,
+    /// One run per variant, in the order asked.
+    pub runs: Vec<FollowRun>,
+}
+
+/// The configuration of the follow benchmark: `tiny`'s shape at 32 x 32 pixels in 8 x 8
+/// patches, one layer a module and 32-wide tokens (a run of 6,000 steps takes minutes on
+/// one core), batch 8 at a learning rate of 1e-3, no translation, so that the video's hand
+/// and the robot's frames stay in register.
+pub fn follow_config(steps: u64) -> Result<TrainerConfig, TrainError> {
+    let mut c = TrainerConfig::named_or_file("tiny")?;
+    c.name = "follow".into();
+    let m = &mut c.model;
+    (m.image, m.patch, m.width, m.latents) = (32, 8, 32, 8);
+    (m.video_frames, m.history, m.chunk, m.track_points) = (6, 3, 1, 1);
+    (m.vit_layers, m.policy_layers, m.track_layers) = (1, 1, 1);
+    let t = &mut c.train;
+    (t.steps, t.checkpoint_every, t.batch, t.warmup, t.lr) = (steps, steps, 8, 20, 1e-3);
+    (t.augment_shift, t.prefetch) = (0, 2);
+    Ok(c)
+}
+
+/// Trains each of `variants` for `steps` on [`crate::synthetic::follow_demos`] (`demos`
+/// reaching demos whose target only the video shows before the first step) and reports
+/// their loss curves. Each step moves the gripper 40% of the way, so from the second step on
+/// two of its positions say where the target is: `rt1`, which never sees the target, can
+/// learn it from the robot's own frames, and a variant that also reads where the video's
+/// hand goes can end below it.
+pub fn follow(variants: &[String], steps: u64, demos: usize, dir: &std::path::Path) -> Result<FollowBench, TrainError> {
+    let config = follow_config(steps)?;
+    let set = crate::synthetic::follow_demos(demos, config.model.image, 8, 7);
+    let mut runs = Vec::with_capacity(variants.len());
+    for (i, variant) in variants.iter().enumerate() {
+        let out = dir.join(format!("{i}-{variant}"));
+        let t = Instant::now();
+        let summary = train(
+            &TrainRun { config: &config, variant, mixture: &[], set: &set, out_dir: &out, resume: None },
+            &mut crate::Quiet,
+        )?;
+        let seconds = t.elapsed().as_secs_f64();
+        let bc: Vec<f64> = summary.history.iter().map(|p| f64::from(p.bc)).collect();
+        let n = bc.len();
+        let window = (n / 10).max(1);
+        let loss = (1..=8)
+            .map(|k| {
+                let end = (k * n / 8).max(1);
+                let start = end.saturating_sub(window);
+                bc[start..end].iter().sum::<f64>() / (end - start) as f64
+            })
+            .collect();
+        runs.push(FollowRun { variant: variant.clone(), seconds, loss });
+    }
+    Ok(FollowBench { steps, demos, config, runs })
+}

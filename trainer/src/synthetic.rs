@@ -33,9 +33,11 @@ fn draw_square(img: &mut Image, centre: [f32; 2], half: f32, rgb: [u8; 3]) {
     }
 }
 
-fn scene(size: usize, at: [f32; 2], target: [f32; 2], colour: [u8; 3]) -> Image {
+fn scene(size: usize, at: [f32; 2], target: Option<[f32; 2]>, colour: [u8; 3]) -> Image {
     let mut img = Image { width: size, height: size, rgb: vec![40; size * size * 3] };
-    draw_square(&mut img, target, 0.06, [60, 200, 60]);
+    if let Some(target) = target {
+        draw_square(&mut img, target, 0.06, [60, 200, 60]);
+    }
     draw_square(&mut img, at, 0.05, colour);
     img
 }
@@ -44,8 +46,21 @@ fn track(points: &[[f32; 2]]) -> TrackSet {
     TrackSet { frames: points.len(), points: 1, xy: points.to_vec(), visible: vec![true; points.len()] }
 }
 
-/// `n` demos at `size x size`, each `steps` long, from `seed`.
+/// `n` demos at `size x size`, each `steps` long, from `seed`: the target is drawn in the
+/// scene and named by the instruction's corner.
 pub fn demos(n: usize, size: usize, steps: usize, seed: u64) -> TrainSet {
+    build(n, size, steps, seed, false)
+}
+
+/// As [`demos`], but only the video shows the target: the scene has no target square and
+/// every instruction is "reach where the hand goes". Before the first step a policy that does
+/// not read where the video's hand goes can only guess among the four corners; after it the
+/// gripper's own motion (40% of the way each step) says where the target is.
+pub fn follow_demos(n: usize, size: usize, steps: usize, seed: u64) -> TrainSet {
+    build(n, size, steps, seed, true)
+}
+
+fn build(n: usize, size: usize, steps: usize, seed: u64, follow: bool) -> TrainSet {
     let space = action_space();
     let mut rng = SimRng::new(seed, "synthetic-demos");
     let corners = [("left", "top"), ("right", "top"), ("left", "bottom"), ("right", "bottom")];
@@ -57,10 +72,11 @@ pub fn demos(n: usize, size: usize, steps: usize, seed: u64) -> TrainSet {
             if corner < 2 { 0.25 } else { 0.75 } + rng.uniform(-0.05, 0.05) as f32,
         ];
         let start = [rng.uniform(0.4, 0.6) as f32, rng.uniform(0.4, 0.6) as f32];
+        let shown = (!follow).then_some(target);
         let mut pos = start;
         let (mut frames, mut actions, mut gripper, mut terminate, mut path) = (vec![], vec![], vec![], vec![], vec![]);
         for t in 0..steps {
-            frames.push(scene(size, pos, target, [200, 80, 80]));
+            frames.push(scene(size, pos, shown, [200, 80, 80]));
             path.push(pos);
             let step = [(target[0] - pos[0]) * 0.4, (target[1] - pos[1]) * 0.4];
             let delta = [f64::from(step[0]), f64::from(step[1])];
@@ -70,21 +86,21 @@ pub fn demos(n: usize, size: usize, steps: usize, seed: u64) -> TrainSet {
             terminate.push(t + 1 == steps);
             pos = [pos[0] + step[0], pos[1] + step[1]];
         }
-        frames.push(scene(size, pos, target, [200, 80, 80]));
+        frames.push(scene(size, pos, shown, [200, 80, 80]));
         path.push(pos);
         // The human video: a skin-coloured square reaching the same target, faster.
         let vsteps = steps.div_ceil(2) + 1;
         let (mut video, mut vpath) = (vec![], vec![]);
         let mut hp = start;
         for _ in 0..vsteps {
-            video.push(scene(size, hp, target, [230, 180, 140]));
+            video.push(scene(size, hp, shown, [230, 180, 140]));
             vpath.push(hp);
             hp = [hp[0] + (target[0] - hp[0]) * 0.6, hp[1] + (target[1] - hp[1]) * 0.6];
         }
         let (h, v) = corners[corner];
         out.push(Demo {
             source: if i % 4 == 3 { "teleop".into() } else { "expert".into() },
-            instruction: format!("reach the {v} {h} corner"),
+            instruction: if follow { "reach where the hand goes".into() } else { format!("reach the {v} {h} corner") },
             frames,
             actions,
             gripper,
@@ -94,7 +110,37 @@ pub fn demos(n: usize, size: usize, steps: usize, seed: u64) -> TrainSet {
             tau_r: track(&path),
         });
     }
-    let vocabulary =
-        ["reach", "the", "corner", "left", "right", "top", "bottom"].iter().map(|s| s.to_string()).collect();
-    TrainSet { demos: out, action_space: space, vocabulary, identity: format!("synthetic:{n}x{steps}@{size}/{seed}") }
+    let words: &[&str] = if follow {
+        &["reach", "where", "the", "hand", "goes"]
+    } else {
+        &["reach", "the", "corner", "left", "right", "top", "bottom"]
+    };
+    let vocabulary = words.iter().map(|s| s.to_string()).collect();
+    let kind = if follow { "synthetic-follow" } else { "synthetic" };
+    TrainSet { demos: out, action_space: space, vocabulary, identity: format!("{kind}:{n}x{steps}@{size}/{seed}") }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn has(img: &Image, rgb: [u8; 3]) -> bool {
+        img.rgb.chunks_exact(3).any(|px| px == rgb)
+    }
+
+    #[test]
+    fn only_the_video_shows_a_follow_demo_target() {
+        let shown = demos(8, 32, 8, 3);
+        let follow = follow_demos(8, 32, 8, 3);
+        for (s, f) in shown.demos.iter().zip(&follow.demos) {
+            // The same motion; the target square is in the first robot and video frames of
+            // one, in no frame of the other, and its instruction names no corner.
+            assert_eq!(s.actions, f.actions);
+            assert!(has(&s.frames[0], [60, 200, 60]) && has(&s.video[0], [60, 200, 60]));
+            assert!(!f.frames.iter().chain(&f.video).any(|i| has(i, [60, 200, 60])));
+            assert_eq!(f.instruction, "reach where the hand goes");
+            assert!(f.video.iter().all(|i| has(i, [230, 180, 140])), "the hand is in every video frame");
+        }
+        assert_ne!(shown.identity, follow.identity);
+    }
 }

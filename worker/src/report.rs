@@ -457,7 +457,7 @@ impl Report {
                     seed: e.seed,
                     success: e.success,
                     artifact: id.clone(),
-                    file: format!("previews/{}-{}-{}-{}.png", e.policy, e.level, e.task, e.seed),
+                    file: format!("previews/{pipeline}/{}-{}-{}-{}.png", e.policy, e.level, e.task, e.seed),
                 });
             }
         }
@@ -470,7 +470,7 @@ impl Report {
                     seed: e.seed,
                     success: e.completed as usize == e.steps.len(),
                     artifact: id.clone(),
-                    file: format!("previews/chain-{}-{}-{}.png", e.policy, e.activity, e.seed),
+                    file: format!("previews/{pipeline}/chain-{}-{}-{}.png", e.policy, e.activity, e.seed),
                 });
             }
         }
