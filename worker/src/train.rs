@@ -367,13 +367,16 @@ mod tests {
     #[test]
     fn an_opt_in_task_leaves_the_vocabulary_of_data_without_it_as_it_was() {
         let suite = Suite::builtin().expect("suite");
-        let start = sim_workers::suite::BUILTIN_SUITE.find("name = \"trace_path\"").expect("the trace task");
-        let block = sim_workers::suite::BUILTIN_SUITE[..start].rfind("[[tasks]]").expect("its table");
-        let end = start + sim_workers::suite::BUILTIN_SUITE[start..].find("\n\n").expect("its end");
-        let without = sim_workers::suite::BUILTIN_SUITE[..block].to_string()
-            + &sim_workers::suite::BUILTIN_SUITE[end..].replace("opt_in = [\"trace_path\"]\n", "");
-        let before = Suite::parse(&without, "without the trace task").expect("suite without it");
-        assert!(before.task("trace_path").is_none());
+        // The built-in suite without its opt-in tasks: their tables and `opt_in` lines gone.
+        let mut without = sim_workers::suite::BUILTIN_SUITE.replace("opt_in = [\"trace_path\", \"trace_flat\"]\n", "");
+        for task in ["trace_path", "trace_flat"] {
+            let start = without.find(&format!("name = \"{task}\"")).expect("the trace task");
+            let block = without[..start].rfind("[[tasks]]").expect("its table");
+            let end = start + without[start..].find("\n\n").expect("its end");
+            without.replace_range(block..end, "");
+        }
+        let before = Suite::parse(&without, "without the trace tasks").expect("suite without them");
+        assert!(before.task("trace_path").is_none() && before.task("trace_flat").is_none());
         let v = vocabulary(&suite, &[]);
         assert_eq!(v, vocabulary(&before, &[]));
         assert!(v.contains(&"cabinet".to_string()) && !v.contains(&"trace".to_string()), "{v:?}");
