@@ -30,7 +30,11 @@ pub struct FollowBenchArgs {
     /// Policy variants, comma-separated, each trained alike on the same demos.
     #[arg(long, value_delimiter = ',', default_value = "gen2act,gen2act-notrack,rt1-gc,rt1")]
     variants: Vec<String>,
-    /// Training steps per variant (at least 80).
+    /// Training seeds, comma-separated: each variant is trained once with each (when a run
+    /// leaves the loss's first plateau depends on its seed).
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    seeds: Vec<u64>,
+    /// Training steps per run (at least 80).
     #[arg(long, default_value_t = 6000)]
     steps: u64,
     /// Synthetic demos.
@@ -266,6 +270,9 @@ fn follow(a: FollowBenchArgs) -> anyhow::Result<()> {
     if a.steps < 80 {
         anyhow::bail!("--steps {} is too few for a loss curve; use 80 or more", a.steps);
     }
+    if a.seeds.is_empty() {
+        anyhow::bail!("--seeds is empty; give one or more training seeds, for example --seeds 0,1,2");
+    }
     if a.demos < 8 {
         anyhow::bail!("--demos {} is too few for a batch of 8; use 8 or more", a.demos);
     }
@@ -273,23 +280,24 @@ fn follow(a: FollowBenchArgs) -> anyhow::Result<()> {
         trainer::Variant::named(v)?;
     }
     eprintln!(
-        "training {} on {} synthetic demos whose target only the video shows, {} steps each...",
+        "training {} with seeds {:?} on {} synthetic demos whose target only the video shows, {} steps each...",
         a.variants.join(", "),
+        a.seeds,
         a.demos,
         a.steps
     );
     let dir = tempfile::tempdir()?;
-    let b = trainer::bench::follow(&a.variants, a.steps, a.demos, dir.path())?;
+    let b = trainer::bench::follow(&a.variants, &a.seeds, a.steps, a.demos, dir.path())?;
     if a.json {
         outln!("{}", serde_json::to_string_pretty(&b)?)?;
         return Ok(());
     }
     let mut t = Table::new();
-    let mut header = vec!["variant".to_string(), "seconds".to_string()];
+    let mut header = vec!["variant".to_string(), "seed".to_string(), "seconds".to_string()];
     header.extend((1..=8).map(|k| format!("bc @{}", k as u64 * a.steps / 8)));
     t.load_preset(UTF8_FULL_CONDENSED).set_header(header);
     for r in &b.runs {
-        let mut row = vec![r.variant.clone(), format!("{:.0}", r.seconds)];
+        let mut row = vec![r.variant.clone(), r.seed.to_string(), format!("{:.0}", r.seconds)];
         row.extend(r.loss.iter().map(|l| format!("{l:.2}")));
         t.add_row(row);
     }

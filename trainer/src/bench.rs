@@ -202,6 +202,8 @@ pub fn run(
 pub struct FollowRun {
     /// The policy variant.
     pub variant: String,
+    /// Its training seed (initialisation and batch order).
+    pub seed: u64,
     /// Wall seconds of its training.
     pub seconds: f64,
     /// Mean behaviour-cloning loss over the last tenth of steps of each eighth of the run
@@ -218,7 +220,7 @@ pub struct FollowBench {
     pub demos: usize,
     /// The model and training configuration used (a small one; see [`follow_config`]).
     pub config: TrainerConfig,
-    /// One run per variant, in the order asked.
+    /// One run per variant and training seed, in the order asked.
     pub runs: Vec<FollowRun>,
 }
 
@@ -239,18 +241,27 @@ pub fn follow_config(steps: u64) -> Result<TrainerConfig, TrainError> {
     Ok(c)
 }
 
-/// Trains each of `variants` for `steps` on [`crate::synthetic::follow_demos`] (`demos`
+/// Trains each of `variants` with each training seed of `seeds` for `steps` on
+/// [`crate::synthetic::follow_demos`] (`demos`
 /// reaching demos whose target only the video shows before the first step) and reports
 /// their loss curves. Each step moves the gripper 40% of the way, so from the second step on
 /// two of its positions say where the target is: `rt1`, which never sees the target, can
 /// learn it from the robot's own frames, and a variant that also reads where the video's
-/// hand goes can end below it.
-pub fn follow(variants: &[String], steps: u64, demos: usize, dir: &std::path::Path) -> Result<FollowBench, TrainError> {
-    let config = follow_config(steps)?;
+/// hand goes can end below it. When a run leaves the loss's first plateau depends on its
+/// seed, so compare variants over several.
+pub fn follow(
+    variants: &[String],
+    seeds: &[u64],
+    steps: u64,
+    demos: usize,
+    dir: &std::path::Path,
+) -> Result<FollowBench, TrainError> {
+    let mut config = follow_config(steps)?;
     let set = crate::synthetic::follow_demos(demos, config.model.image, 8, 7);
-    let mut runs = Vec::with_capacity(variants.len());
-    for (i, variant) in variants.iter().enumerate() {
-        let out = dir.join(format!("{i}-{variant}"));
+    let mut runs = Vec::with_capacity(variants.len() * seeds.len());
+    for (variant, &seed) in variants.iter().flat_map(|v| seeds.iter().map(move |s| (v, s))) {
+        config.train.seed = seed;
+        let out = dir.join(format!("{variant}-{seed}"));
         let t = Instant::now();
         let summary = train(
             &TrainRun { config: &config, variant, mixture: &[], set: &set, out_dir: &out, resume: None },
@@ -267,7 +278,7 @@ pub fn follow(variants: &[String], steps: u64, demos: usize, dir: &std::path::Pa
                 bc[start..end].iter().sum::<f64>() / (end - start) as f64
             })
             .collect();
-        runs.push(FollowRun { variant: variant.clone(), seconds, loss });
+        runs.push(FollowRun { variant: variant.clone(), seed, seconds, loss });
     }
     Ok(FollowBench { steps, demos, config, runs })
 }
