@@ -200,7 +200,6 @@ pub fn report_of(pipeline: &str, got: &Collected) -> anyhow::Result<Report> {
 /// not at all ([`super::write_whole`]). Replacing another pipeline's report there is said on
 /// standard error, with how to write that one again.
 pub fn write(report: &Report, previews: &BTreeMap<String, Vec<u8>>, dir: &Path) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     if let Some(other) = reported_pipeline(dir).filter(|p| *p != report.pipeline) {
         eprintln!(
             "replacing the report of pipeline `{other}` in {} with `{}`'s (its results stay in the store: `g2a report {other} --out DIR`, with `--store` where no coordinator serves it, writes it again)",
@@ -212,11 +211,8 @@ pub fn write(report: &Report, previews: &BTreeMap<String, Vec<u8>>, dir: &Path) 
         let bytes = previews
             .get(&p.artifact)
             .with_context(|| format!("the preview {} of {} on {} was not downloaded", p.artifact, p.policy, p.what))?;
-        let file = dir.join(&p.file);
-        if let Some(parent) = file.parent() {
-            std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
-        }
-        super::write_whole(&file, |part| std::fs::write(part, bytes))?;
+        // write_whole makes the preview's folder (`previews/PIPELINE/`) when it is missing.
+        super::write_whole(&dir.join(&p.file), |part| std::fs::write(part, bytes))?;
     }
     let json = serde_json::to_vec_pretty(report)?;
     super::write_whole(&dir.join("report.md"), |part| std::fs::write(part, report.markdown()))?;
