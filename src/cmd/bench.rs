@@ -40,6 +40,10 @@ pub struct FollowBenchArgs {
     /// Synthetic demos.
     #[arg(long, default_value_t = 256)]
     demos: usize,
+    /// Change one setting of the benchmark's configuration, `section.field=value` (for
+    /// example `train.lr=3e-4` or `model.width=64`); repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    settings: Vec<String>,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -267,43 +271,100 @@ fn expert(a: ExpertBenchArgs) -> anyhow::Result<()> {
 
 /// `g2a bench follow`.
 fn follow(a: FollowBenchArgs) -> anyhow::Result<()> {
-    if a.steps < 80 {
-        anyhow::bail!("--steps {} is too few for a loss curve; use 80 or more", a.steps);
+    let mut config = trainer::bench::follow_config(a.steps)?;
+    for s in &a.settings {
+        config = config.with_setting(s)?;
+    }
+    let steps = config.train.steps;
+    // Only the last checkpoint is read, whatever the settings did to the step count.
+    config.train.checkpoint_every = steps;
+    if steps < 80 {
+        anyhow::bail!("--steps {steps} is too few for a loss curve; use 80 or more");
     }
     if a.seeds.is_empty() {
         anyhow::bail!("--seeds is empty; give one or more training seeds, for example --seeds 0,1,2");
     }
-    if a.demos < 8 {
-        anyhow::bail!("--demos {} is too few for a batch of 8; use 8 or more", a.demos);
+    let batch = config.train.batch;
+    if a.demos < batch {
+        anyhow::bail!("--demos {} is too few for a batch of {batch}; use {batch} or more", a.demos);
     }
     for v in &a.variants {
         trainer::Variant::named(v)?;
     }
     eprintln!(
-        "training {} with seeds {:?} on {} synthetic demos whose target only the video shows, {} steps each...",
+        "training {} with seeds {:?} on {} synthetic demos whose target only the video shows, {steps} steps each{}...",
         a.variants.join(", "),
         a.seeds,
         a.demos,
-        a.steps
+        if a.settings.is_empty() { String::new() } else { format!(" ({})", a.settings.join(", ")) }
     );
     let dir = tempfile::tempdir()?;
-    let b = trainer::bench::follow(&a.variants, &a.seeds, a.steps, a.demos, dir.path())?;
+    let b = trainer::bench::follow(&config, &a.variants, &a.seeds, a.demos, dir.path())?;
+    let pairs: Vec<serde_json::Value> = b
+        .pairs()
+        .into_iter()
+        .map(|p| {
+            let p_value = worker::report::mcnemar_exact(p.only_a as u64, p.only_b as u64);
+            let mut v = serde_json::to_value(&p).expect("a pair serialises");
+            v["mcnemar_p"] = serde_json::json!(p_value);
+            v
+        })
+        .collect();
     if a.json {
-        outln!("{}", serde_json::to_string_pretty(&b)?)?;
+        let mut v = serde_json::to_value(&b)?;
+        v["pairs"] = serde_json::Value::Array(pairs);
+        outln!("{}", serde_json::to_string_pretty(&v)?)?;
         return Ok(());
     }
+    let mark = |k: usize| (k as u64 + 1) * steps / 8;
     let mut t = Table::new();
     let mut header = vec!["variant".to_string(), "seed".to_string(), "seconds".to_string()];
-    header.extend((1..=8).map(|k| format!("bc @{}", k as u64 * a.steps / 8)));
+    header.extend((0..8).map(|k| format!("bc @{}", mark(k))));
+    header.push("left the plateau by".into());
     t.load_preset(UTF8_FULL_CONDENSED).set_header(header);
     for r in &b.runs {
         let mut row = vec![r.variant.clone(), r.seed.to_string(), format!("{:.0}", r.seconds)];
         row.extend(r.loss.iter().map(|l| format!("{l:.2}")));
+        row.push(match (r.left_plateau_at(b.input_free_loss), r.ends_off_plateau(b.input_free_loss)) {
+            (Some(k), true) => format!("step {}", mark(k)),
+            (Some(k), false) => format!("step {}, back on it at the end", mark(k)),
+            (None, _) => "-".into(),
+        });
         t.add_row(row);
     }
     outln!("{t}")?;
     outln!(
-        "mean behaviour-cloning loss over the 10% of steps before each mark; rt1 can learn the target only from the robot's own motion, so a variant that also reads where the video's hand goes can end below rt1's"
+        "bc @N: mean behaviour-cloning loss over the 10% of steps before step N. A policy that ignores its inputs does no better than {:.2} on these demos (the entropy of their actions: the plateau); a run has left it where its loss is {:.0}% below that. rt1 can learn the target only from the robot's own motion, so a variant that also reads where the video's hand goes can end below rt1's",
+        b.input_free_loss,
+        trainer::bench::PLATEAU_DROP * 100.0
+    )?;
+    if pairs.is_empty() {
+        return Ok(());
+    }
+    let mut t = Table::new();
+    t.load_preset(UTF8_FULL_CONDENSED).set_header([
+        "a",
+        "b",
+        "seeds",
+        "off the plateau at the end: only a",
+        "only b",
+        "McNemar exact p",
+        "a ends lower",
+    ]);
+    for (p, v) in b.pairs().iter().zip(&pairs) {
+        t.add_row([
+            p.a.clone(),
+            p.b.clone(),
+            p.seeds.to_string(),
+            p.only_a.to_string(),
+            p.only_b.to_string(),
+            format!("{:.3}", v["mcnemar_p"].as_f64().unwrap_or(f64::NAN)),
+            format!("{} of {}", p.a_lower, p.seeds),
+        ]);
+    }
+    outln!("{t}")?;
+    outln!(
+        "paired by training seed: at one seed, variants of one conditioning (gen2act and gen2act-notrack) start from the same policy weights and see the same batches, so they differ by the track loss alone"
     )?;
     Ok(())
 }

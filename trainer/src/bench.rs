@@ -211,6 +211,101 @@ pub struct FollowRun {
     pub loss: Vec<f64>,
 }
 
+/// How far below the [`input_free_loss`] a run's loss must be to count as off the plateau.
+pub const PLATEAU_DROP: f64 = 0.1;
+
+impl FollowRun {
+    /// The first mark (an index into `loss`) at which the loss is more than
+    /// [`PLATEAU_DROP`] below `plateau`; `None` when the run never left the plateau.
+    pub fn left_plateau_at(&self, plateau: f64) -> Option<usize> {
+        self.loss.iter().position(|&l| l < (1.0 - PLATEAU_DROP) * plateau)
+    }
+
+    /// Whether the run ends more than [`PLATEAU_DROP`] below `plateau`.
+    pub fn ends_off_plateau(&self, plateau: f64) -> bool {
+        self.loss.last().is_some_and(|&l| l < (1.0 - PLATEAU_DROP) * plateau)
+    }
+}
+
+/// The behaviour-cloning loss of a policy that ignores what it is shown, the best such a
+/// policy can do: the entropy (in nats) of each action dimension's bins, averaged over the
+/// dimensions as the loss averages them, plus the gripper's and the terminate flag's, each
+/// step weighted as batches draw it (a demo uniformly, then one of its steps). A loss that
+/// stays here has learnt nothing from its inputs: the plateau of the follow benchmark.
+pub fn input_free_loss(set: &crate::TrainSet) -> f64 {
+    fn entropy(counts: &std::collections::HashMap<u32, f64>) -> f64 {
+        let total: f64 = counts.values().sum();
+        counts.values().filter(|&&c| c > 0.0).map(|&c| -(c / total) * (c / total).ln()).sum()
+    }
+    let dims = set.action_space.dims.len();
+    let mut actions = vec![std::collections::HashMap::<u32, f64>::new(); dims];
+    let (mut gripper, mut terminate) = (std::collections::HashMap::new(), std::collections::HashMap::new());
+    for d in set.demos.iter().filter(|d| !d.actions.is_empty()) {
+        let w = 1.0 / d.actions.len() as f64;
+        for (t, row) in d.actions.iter().enumerate() {
+            for (k, &bin) in row.iter().enumerate().take(dims) {
+                *actions[k].entry(bin).or_default() += w;
+            }
+            *gripper.entry(u32::from(d.gripper[t])).or_default() += w;
+            *terminate.entry(u32::from(d.terminate[t])).or_default() += w;
+        }
+    }
+    let per_dim = actions.iter().map(entropy).sum::<f64>() / dims.max(1) as f64;
+    per_dim + entropy(&gripper) + entropy(&terminate)
+}
+
+/// Two variants compared over the training seeds both were run with: the seeds on which only
+/// `a`'s run ended off the plateau and those on which only `b`'s did (the discordant pairs of
+/// McNemar's test), and how many seeds `a`'s final loss was below `b`'s.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FollowPair {
+    /// The first variant.
+    pub a: String,
+    /// The second variant.
+    pub b: String,
+    /// Seeds both were run with.
+    pub seeds: usize,
+    /// Seeds on which only `a` ended off the plateau.
+    pub only_a: usize,
+    /// Seeds on which only `b` ended off the plateau.
+    pub only_b: usize,
+    /// Seeds on which `a`'s final loss was below `b`'s.
+    pub a_lower: usize,
+}
+
+impl FollowBench {
+    /// Every pair of variants (in the order asked) over their shared seeds.
+    pub fn pairs(&self) -> Vec<FollowPair> {
+        let mut variants: Vec<&str> = Vec::new();
+        for r in &self.runs {
+            if !variants.contains(&r.variant.as_str()) {
+                variants.push(&r.variant);
+            }
+        }
+        let mut out = Vec::new();
+        for (i, a) in variants.iter().enumerate() {
+            for b in &variants[i + 1..] {
+                let mut p =
+                    FollowPair { a: a.to_string(), b: b.to_string(), seeds: 0, only_a: 0, only_b: 0, a_lower: 0 };
+                for ra in self.runs.iter().filter(|r| r.variant == *a) {
+                    let Some(rb) = self.runs.iter().find(|r| r.variant == *b && r.seed == ra.seed) else { continue };
+                    p.seeds += 1;
+                    match (ra.ends_off_plateau(self.input_free_loss), rb.ends_off_plateau(self.input_free_loss)) {
+                        (true, false) => p.only_a += 1,
+                        (false, true) => p.only_b += 1,
+                        _ => {}
+                    }
+                    if ra.loss.last() < rb.loss.last() {
+                        p.a_lower += 1;
+                    }
+                }
+                out.push(p);
+            }
+        }
+        out
+    }
+}
+
 /// What the follow benchmark measured: each variant's loss curve on the same data.
 #[derive(Debug, Clone, Serialize)]
 pub struct FollowBench {
@@ -220,6 +315,8 @@ pub struct FollowBench {
     pub demos: usize,
     /// The model and training configuration used (a small one; see [`follow_config`]).
     pub config: TrainerConfig,
+    /// The loss of a policy that ignores its inputs on these demos ([`input_free_loss`]).
+    pub input_free_loss: f64,
     /// One run per variant and training seed, in the order asked.
     pub runs: Vec<FollowRun>,
 }
@@ -241,22 +338,22 @@ pub fn follow_config(steps: u64) -> Result<TrainerConfig, TrainError> {
     Ok(c)
 }
 
-/// Trains each of `variants` with each training seed of `seeds` for `steps` on
-/// [`crate::synthetic::follow_demos`] (`demos`
-/// reaching demos whose target only the video shows before the first step) and reports
+/// Trains each of `variants` with `config` (usually [`follow_config`]) and each training seed
+/// of `seeds` on [`crate::synthetic::follow_demos`] (`demos` reaching demos whose target only the video shows before the first step) and reports
 /// their loss curves. Each step moves the gripper 40% of the way, so from the second step on
 /// two of its positions say where the target is: `rt1`, which never sees the target, can
 /// learn it from the robot's own frames, and a variant that also reads where the video's
 /// hand goes can end below it. When a run leaves the loss's first plateau depends on its
 /// seed, so compare variants over several.
 pub fn follow(
+    config: &TrainerConfig,
     variants: &[String],
     seeds: &[u64],
-    steps: u64,
     demos: usize,
     dir: &std::path::Path,
 ) -> Result<FollowBench, TrainError> {
-    let mut config = follow_config(steps)?;
+    let mut config = config.clone();
+    let steps = config.train.steps;
     let set = crate::synthetic::follow_demos(demos, config.model.image, 8, 7);
     let mut runs = Vec::with_capacity(variants.len() * seeds.len());
     for (variant, &seed) in variants.iter().flat_map(|v| seeds.iter().map(move |s| (v, s))) {
@@ -280,5 +377,65 @@ pub fn follow(
             .collect();
         runs.push(FollowRun { variant: variant.clone(), seed, seconds, loss });
     }
-    Ok(FollowBench { steps, demos, config, runs })
+    Ok(FollowBench { steps, demos, config, input_free_loss: input_free_loss(&set), runs })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(variant: &str, seed: u64, end: f64) -> FollowRun {
+        let mut loss = vec![5.5; 8];
+        loss[7] = end;
+        FollowRun { variant: variant.into(), seed, seconds: 1.0, loss }
+    }
+
+    #[test]
+    fn the_input_free_loss_is_the_entropy_of_the_targets() {
+        let mut set = crate::synthetic::follow_demos(4, 32, 8, 1);
+        let dims = set.action_space.dims.len();
+        for (i, d) in set.demos.iter_mut().enumerate() {
+            let steps = d.actions.len();
+            assert_eq!(steps, 8);
+            for row in &mut d.actions {
+                row.iter_mut().for_each(|b| *b = 3);
+                row[0] = if i % 2 == 0 { 3 } else { 5 };
+            }
+            d.gripper = vec![false; steps];
+            d.terminate = (0..steps).map(|t| t + 1 == steps).collect();
+        }
+        let h_terminate = -(0.125f64 * 0.125f64.ln() + 0.875 * 0.875f64.ln());
+        let expected = 2f64.ln() / dims as f64 + h_terminate;
+        assert!((input_free_loss(&set) - expected).abs() < 1e-12, "{} against {expected}", input_free_loss(&set));
+    }
+
+    #[test]
+    fn pairs_count_the_seeds_only_one_side_left_the_plateau_on() {
+        let mut back = run("a", 3, 5.5);
+        back.loss[4] = 3.0;
+        assert_eq!((back.left_plateau_at(5.6), back.ends_off_plateau(5.6)), (Some(4), false));
+        assert_eq!(run("a", 0, 5.5).left_plateau_at(5.6), None);
+        let b = FollowBench {
+            steps: 80,
+            demos: 8,
+            config: follow_config(80).expect("config"),
+            input_free_loss: 5.6,
+            runs: vec![
+                run("a", 0, 3.0),
+                run("a", 1, 3.0),
+                run("a", 2, 5.5),
+                back,
+                run("b", 0, 5.5),
+                run("b", 1, 2.0),
+                run("b", 2, 4.0),
+                run("c", 0, 5.5),
+                run("c", 9, 2.0),
+            ],
+        };
+        let p = b.pairs();
+        let ab = FollowPair { a: "a".into(), b: "b".into(), seeds: 3, only_a: 1, only_b: 1, a_lower: 1 };
+        let ac = FollowPair { a: "a".into(), b: "c".into(), seeds: 1, only_a: 1, only_b: 0, a_lower: 1 };
+        let bc = FollowPair { a: "b".into(), b: "c".into(), seeds: 1, only_a: 0, only_b: 0, a_lower: 0 };
+        assert_eq!(p, vec![ab, ac, bc]);
+    }
 }

@@ -142,6 +142,38 @@ impl TrainerConfig {
         Ok(cfg)
     }
 
+    /// The configuration with one setting changed: `section.field=value` (`train.lr=3e-4`,
+    /// `model.width=64`), the value in TOML syntax (a bare word is read as a string), and the
+    /// result checked as a whole configuration is.
+    pub fn with_setting(&self, setting: &str) -> Result<Self, TrainError> {
+        let bad = |message: String| TrainError::Config { origin: format!("the setting `{setting}`"), message };
+        let (key, text) = setting
+            .split_once('=')
+            .ok_or_else(|| bad("write it as section.field=value, for example train.lr=3e-4".into()))?;
+        let (key, text) = (key.trim(), text.trim());
+        let mut root = toml::Table::try_from(self).map_err(|e| bad(e.to_string()))?;
+        let Some((section, field)) = key.split_once('.') else {
+            let has = |s: &str| root.get(s).and_then(toml::Value::as_table).is_some_and(|t| t.contains_key(key));
+            return Err(bad(match ["model", "train"].into_iter().find(|s| has(s)) {
+                Some(s) => format!("`{key}` names no section; write {s}.{key}"),
+                None => format!("`{key}` names no section, and neither model nor train has a field `{key}`"),
+            }));
+        };
+        let value = toml::from_str::<toml::Table>(&format!("v = {text}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(text.into()));
+        let table = root
+            .get_mut(section)
+            .and_then(toml::Value::as_table_mut)
+            .ok_or_else(|| bad(format!("there is no section `{section}`; the sections are model and train")))?;
+        table.insert(field.into(), value);
+        let cfg: TrainerConfig =
+            toml::Value::Table(root).try_into().map_err(|e: toml::de::Error| bad(e.to_string()))?;
+        cfg.validate().map_err(bad)?;
+        Ok(cfg)
+    }
+
     /// Checks the sizes fit together.
     pub fn validate(&self) -> Result<(), String> {
         let m = &self.model;
@@ -269,6 +301,25 @@ pub struct MixtureComponent {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_setting_changes_one_field_and_bad_settings_are_named() {
+        let tiny = TrainerConfig::named_or_file("tiny").expect("tiny");
+        let c = tiny.with_setting("train.lr = 3e-4").expect("lr");
+        assert_eq!(c.train.lr, 3e-4);
+        let mut expected = tiny.clone();
+        expected.train.lr = 3e-4;
+        assert_eq!(c, expected, "nothing else changes");
+        assert_eq!(tiny.with_setting("model.width=64").expect("width").model.width, 64);
+        let err = |s: &str| tiny.with_setting(s).expect_err(s).to_string();
+        assert!(err("train.lr").contains("section.field=value"), "{}", err("train.lr"));
+        assert!(err("lr=1").contains("write train.lr"), "{}", err("lr=1"));
+        assert!(err("speed=1").contains("neither model nor train"), "{}", err("speed=1"));
+        assert!(err("optim.lr=1").contains("sections are model and train"), "{}", err("optim.lr=1"));
+        assert!(err("train.lrr=1").contains("lrr"), "{}", err("train.lrr=1"));
+        assert!(err("train.steps=many").contains("train.steps=many"), "{}", err("train.steps=many"));
+        assert!(err("model.patch=7").contains("model.patch"), "{}", err("model.patch=7"));
+    }
 
     #[test]
     fn builtins_parse_and_differ_in_shape() {

@@ -333,6 +333,39 @@ fn the_same_seed_trains_the_same_policy() {
     assert_ne!(so.history, sa.history);
 }
 
+#[test]
+fn the_track_loss_is_all_that_separates_gen2act_from_gen2act_without_tracks() {
+    // What makes runs of the two at one seed a paired comparison (`g2a bench follow`).
+    let c = small();
+    let set = synthetic::demos(4, c.model.image, 8, 5);
+    let device = train_device().expect("device");
+    let mixture = Mixture::new(&set.demos, &[]).expect("mixture");
+    let b = build_batch(&set, &mixture, &c.model, &c.train, trainer::Conditioning::Video, 3);
+    let bt = BatchTensors::new(&b, &c.model, trainer::Conditioning::Video, 2, &device);
+    // Parameters are drawn when first used, so each trainee acts before the next is made,
+    // as in training, where the policy's forward pass comes before the track heads'.
+    let first_actions = |variant: &str| {
+        let t = init_trainee(&c, Variant::named(variant).expect("variant"), &set, &device);
+        let a = t.net.act(&t.net.condition(bt.cond.clone()), t.net.history(bt.history.clone()).0);
+        (t.tracks.is_some(), a.action.into_data())
+    };
+    let (with, without) = (first_actions("gen2act"), first_actions("gen2act-notrack"));
+    assert_eq!((with.0, without.0), (true, false));
+    assert_eq!(with.1, without.1, "the same initial policy");
+    // Trained with the track loss weighted 0, Gen2Act's behaviour-cloning loss is that of
+    // Gen2Act without tracks at every step; with its weight, it is not.
+    let bc = |c: &TrainerConfig, variant: &str| -> Vec<f32> {
+        let dir = tempfile::tempdir().expect("tmp");
+        let s = train(&run(c, variant, &set, dir.path()), &mut Quiet).expect("train");
+        s.history.iter().map(|p| p.bc).collect()
+    };
+    let mut zero = c.clone();
+    zero.train.track_weight = 0.0;
+    let plain = bc(&c, "gen2act-notrack");
+    assert_eq!(bc(&zero, "gen2act"), plain);
+    assert_ne!(bc(&c, "gen2act"), plain);
+}
+
 /// A Gen2Act policy of the `tiny` configuration trained two steps (batch 2) on `n` synthetic
 /// demos of 10 frames, and the demos.
 fn tiny_policy(n: usize) -> (Policy, trainer::TrainSet) {
