@@ -96,6 +96,52 @@ fn bad_input_exits_non_zero_with_a_named_error_and_writes_nothing() {
 }
 
 #[test]
+fn follow_runs_made_apart_merge_into_one_paired_comparison() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let part = |seed: &str| {
+        let o = g2a(&[
+            "bench",
+            "follow",
+            "--variants",
+            "rt1,rt1-gc",
+            "--seeds",
+            seed,
+            "--steps",
+            "80",
+            "--demos",
+            "16",
+            "--json",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let path = dir.path().join(format!("{seed}.json"));
+        std::fs::write(&path, &o.stdout).expect("write");
+        path.to_str().expect("utf8").to_string()
+    };
+    let (a, b) = (part("0"), part("1"));
+    let o = g2a(&["bench", "follow", "--merge", &format!("{a},{b}"), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    let seeds: Vec<u64> =
+        v["runs"].as_array().expect("runs").iter().map(|r| r["seed"].as_u64().expect("seed")).collect();
+    assert_eq!(seeds, [0, 0, 1, 1]);
+    assert_eq!(v["pairs"][0]["seeds"], 2, "{}", v["pairs"]);
+    let free = v["input_free_loss"].as_f64().expect("input-free loss");
+    assert!(free > 1.0, "{free}");
+    let table = g2a(&["bench", "follow", "--merge", &format!("{a},{b}")]);
+    assert!(String::from_utf8_lossy(&table.stdout).contains("McNemar"), "{}", stderr(&table));
+    let cases: [(&[&str], &str); 3] = [
+        (&["bench", "follow", "--merge", &format!("{a},{a}")], "again"),
+        (&["bench", "follow", "--merge", "/nonexistent.json"], "/nonexistent.json"),
+        (&["bench", "follow", "--set", "train.lrr=1"], "lrr"),
+    ];
+    for (args, needle) in cases {
+        let o = g2a(args);
+        assert!(!o.status.success(), "{args:?} should fail");
+        assert!(stderr(&o).starts_with("error: ") && stderr(&o).contains(needle), "{args:?}: {}", stderr(&o));
+    }
+}
+
+#[test]
 fn a_file_that_reuses_another_files_work_is_refused_on_a_store_without_it() {
     let dir = tempfile::tempdir().expect("tmp");
     let stage = |from_cache: bool| {

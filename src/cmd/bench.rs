@@ -40,6 +40,10 @@ pub struct FollowBenchArgs {
     /// Synthetic demos.
     #[arg(long, default_value_t = 256)]
     demos: usize,
+    /// Train nothing: join the runs of these `--json` outputs (comma-separated; runs of one
+    /// setting made apart, say other seeds on other hosts) and print them as one.
+    #[arg(long, value_delimiter = ',', value_name = "FILE")]
+    merge: Vec<std::path::PathBuf>,
     /// Change one setting of the benchmark's configuration, `section.field=value` (for
     /// example `train.lr=3e-4` or `model.width=64`); repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
@@ -271,6 +275,31 @@ fn expert(a: ExpertBenchArgs) -> anyhow::Result<()> {
 
 /// `g2a bench follow`.
 fn follow(a: FollowBenchArgs) -> anyhow::Result<()> {
+    let b = if a.merge.is_empty() { follow_train(&a)? } else { follow_merge(&a)? };
+    follow_print(&b, a.json)
+}
+
+/// `g2a bench follow --merge`: runs made apart, joined.
+fn follow_merge(a: &FollowBenchArgs) -> anyhow::Result<trainer::bench::FollowBench> {
+    if !a.settings.is_empty() {
+        anyhow::bail!(
+            "--set changes training, and --merge trains nothing; merge the outputs of runs made with the setting"
+        );
+    }
+    let mut parts = Vec::with_capacity(a.merge.len());
+    for path in &a.merge {
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            anyhow::anyhow!("reading {}: {e}; --merge takes files of `g2a bench follow --json`", path.display())
+        })?;
+        let b: trainer::bench::FollowBench = serde_json::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("{} is not a `g2a bench follow --json` output: {e}", path.display()))?;
+        parts.push((path.display().to_string(), b));
+    }
+    trainer::bench::FollowBench::merge(parts).map_err(anyhow::Error::msg)
+}
+
+/// `g2a bench follow`, training.
+fn follow_train(a: &FollowBenchArgs) -> anyhow::Result<trainer::bench::FollowBench> {
     let mut config = trainer::bench::follow_config(a.steps)?;
     for s in &a.settings {
         config = config.with_setting(s)?;
@@ -299,7 +328,12 @@ fn follow(a: FollowBenchArgs) -> anyhow::Result<()> {
         if a.settings.is_empty() { String::new() } else { format!(" ({})", a.settings.join(", ")) }
     );
     let dir = tempfile::tempdir()?;
-    let b = trainer::bench::follow(&config, &a.variants, &a.seeds, a.demos, dir.path())?;
+    Ok(trainer::bench::follow(&config, &a.variants, &a.seeds, a.demos, dir.path())?)
+}
+
+/// The follow benchmark's tables, or its JSON.
+fn follow_print(b: &trainer::bench::FollowBench, json: bool) -> anyhow::Result<()> {
+    let steps = b.steps;
     let pairs: Vec<serde_json::Value> = b
         .pairs()
         .into_iter()
@@ -310,8 +344,8 @@ fn follow(a: FollowBenchArgs) -> anyhow::Result<()> {
             v
         })
         .collect();
-    if a.json {
-        let mut v = serde_json::to_value(&b)?;
+    if json {
+        let mut v = serde_json::to_value(b)?;
         v["pairs"] = serde_json::Value::Array(pairs);
         outln!("{}", serde_json::to_string_pretty(&v)?)?;
         return Ok(());

@@ -6,7 +6,7 @@
 use std::time::Instant;
 
 use burn::tensor::{Distribution, Tensor};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::config::{Conditioning, ModelConfig, TrainerConfig, Variant};
 use crate::error::TrainError;
@@ -198,7 +198,7 @@ pub fn run(
 }
 
 /// One variant's run of the follow benchmark.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct FollowRun {
     /// The policy variant.
     pub variant: String,
@@ -274,6 +274,35 @@ pub struct FollowPair {
 }
 
 impl FollowBench {
+    /// Joins benchmarks run apart (other seeds, other hosts) into one: they must have the
+    /// same steps, demos and configuration but for the training seed, and no variant and
+    /// seed twice. `origins` name the parts in errors.
+    pub fn merge(parts: Vec<(String, FollowBench)>) -> Result<FollowBench, String> {
+        let mut parts = parts.into_iter();
+        let Some((first_origin, mut out)) = parts.next() else { return Err("there is nothing to merge".into()) };
+        let seedless = |c: &TrainerConfig| {
+            let mut c = c.clone();
+            c.train.seed = 0;
+            c
+        };
+        for (origin, b) in parts {
+            if (b.steps, b.demos) != (out.steps, out.demos) || seedless(&b.config) != seedless(&out.config) {
+                return Err(format!(
+                    "{origin} was run with {} steps on {} demos, {first_origin} with {} on {}, or with another configuration; merge runs of one setting",
+                    b.steps, b.demos, out.steps, out.demos
+                ));
+            }
+            for r in b.runs {
+                if out.runs.iter().any(|o| o.variant == r.variant && o.seed == r.seed) {
+                    return Err(format!("{origin} has {} at seed {} again; each run may come once", r.variant, r.seed));
+                }
+                out.runs.push(r);
+            }
+        }
+        out.input_free_loss = input_free_loss(&follow_set(out.demos, &out.config));
+        Ok(out)
+    }
+
     /// Every pair of variants (in the order asked) over their shared seeds.
     pub fn pairs(&self) -> Vec<FollowPair> {
         let mut variants: Vec<&str> = Vec::new();
@@ -307,7 +336,7 @@ impl FollowBench {
 }
 
 /// What the follow benchmark measured: each variant's loss curve on the same data.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct FollowBench {
     /// Training steps per variant.
     pub steps: u64,
@@ -316,6 +345,8 @@ pub struct FollowBench {
     /// The model and training configuration used (a small one; see [`follow_config`]).
     pub config: TrainerConfig,
     /// The loss of a policy that ignores its inputs on these demos ([`input_free_loss`]).
+    /// Computed again from the demos when runs are merged, so that files without it merge.
+    #[serde(default)]
     pub input_free_loss: f64,
     /// One run per variant and training seed, in the order asked.
     pub runs: Vec<FollowRun>,
@@ -338,9 +369,15 @@ pub fn follow_config(steps: u64) -> Result<TrainerConfig, TrainError> {
     Ok(c)
 }
 
+/// The follow benchmark's demos: `demos` of [`crate::synthetic::follow_demos`] at the
+/// configuration's image size, 8 steps each, from one fixed seed.
+fn follow_set(demos: usize, config: &TrainerConfig) -> crate::TrainSet {
+    crate::synthetic::follow_demos(demos, config.model.image, 8, 7)
+}
+
 /// Trains each of `variants` with `config` (usually [`follow_config`]) and each training seed
-/// of `seeds` on [`crate::synthetic::follow_demos`] (`demos` reaching demos whose target only the video shows before the first step) and reports
-/// their loss curves. Each step moves the gripper 40% of the way, so from the second step on
+/// of `seeds` on [`follow_set`] (`demos` reaching demos whose target only the video shows
+/// before the first step) and reports their loss curves. Each step moves the gripper 40% of the way, so from the second step on
 /// two of its positions say where the target is: `rt1`, which never sees the target, can
 /// learn it from the robot's own frames, and a variant that also reads where the video's
 /// hand goes can end below it. When a run leaves the loss's first plateau depends on its
@@ -354,7 +391,7 @@ pub fn follow(
 ) -> Result<FollowBench, TrainError> {
     let mut config = config.clone();
     let steps = config.train.steps;
-    let set = crate::synthetic::follow_demos(demos, config.model.image, 8, 7);
+    let set = follow_set(demos, &config);
     let mut runs = Vec::with_capacity(variants.len() * seeds.len());
     for (variant, &seed) in variants.iter().flat_map(|v| seeds.iter().map(move |s| (v, s))) {
         config.train.seed = seed;
@@ -388,6 +425,30 @@ mod tests {
         let mut loss = vec![5.5; 8];
         loss[7] = end;
         FollowRun { variant: variant.into(), seed, seconds: 1.0, loss }
+    }
+
+    #[test]
+    fn merged_benchmarks_keep_every_run_and_refuse_mismatches() {
+        let part = |runs| FollowBench {
+            steps: 80,
+            demos: 8,
+            config: follow_config(80).expect("config"),
+            input_free_loss: 0.0,
+            runs,
+        };
+        let a = part(vec![run("a", 0, 3.0), run("b", 0, 5.5)]);
+        let b = part(vec![run("a", 1, 3.0)]);
+        let m = FollowBench::merge(vec![("a.json".into(), a.clone()), ("b.json".into(), b.clone())]).expect("merge");
+        assert_eq!(m.runs.len(), 3);
+        let expected = input_free_loss(&follow_set(8, &m.config));
+        assert!(m.input_free_loss > 1.0 && m.input_free_loss == expected, "{}", m.input_free_loss);
+        let again = FollowBench::merge(vec![("a.json".into(), a.clone()), ("a2.json".into(), a.clone())]);
+        assert!(again.expect_err("twice").contains("a2.json has a at seed 0 again"));
+        let mut other = b.clone();
+        other.config.train.lr = 1e-4;
+        let err = FollowBench::merge(vec![("a.json".into(), a), ("c.json".into(), other)]).expect_err("config");
+        assert!(err.contains("c.json") && err.contains("another configuration"), "{err}");
+        assert!(FollowBench::merge(Vec::new()).is_err());
     }
 
     #[test]
