@@ -265,7 +265,11 @@ def training():
         [(f"max by (task, worker) (g2a_train_samples_per_second{{{C}}})", "{{task}} on {{worker}}")],
     )
     b.panel("Optimizer steps", [(f"max by (task) (g2a_train_step{{{C}}})", "{{task}}")])
-    b.panel("Checkpoint write + upload time", quantiles("g2a_train_checkpoint_seconds", "worker"), unit="s", w=24)
+    b.panel(
+        "Gradient norm per run (all gradients together, before clipping)",
+        [(f"max by (task) (g2a_train_grad_norm{{{C}}})", "{{task}}")],
+    )
+    b.panel("Checkpoint write + upload time", quantiles("g2a_train_checkpoint_seconds", "worker"), unit="s")
     return b
 
 

@@ -355,6 +355,10 @@ fn follow_print(b: &trainer::bench::FollowBench, json: bool) -> anyhow::Result<(
     let mut header = vec!["variant".to_string(), "seed".to_string(), "seconds".to_string()];
     header.extend((0..8).map(|k| format!("bc @{}", mark(k))));
     header.push("left the plateau by".into());
+    let norms = b.runs.iter().any(|r| !r.grad_norm.is_empty());
+    if norms {
+        header.push(format!("grad norm @{} / @{}", mark(0), mark(7)));
+    }
     t.load_preset(UTF8_FULL_CONDENSED).set_header(header);
     for r in &b.runs {
         let mut row = vec![r.variant.clone(), r.seed.to_string(), format!("{:.0}", r.seconds)];
@@ -364,6 +368,12 @@ fn follow_print(b: &trainer::bench::FollowBench, json: bool) -> anyhow::Result<(
             (Some(k), false) => format!("step {}, back on it at the end", mark(k)),
             (None, _) => "-".into(),
         });
+        if norms {
+            row.push(match (r.grad_norm.first(), r.grad_norm.last()) {
+                (Some(a), Some(z)) => format!("{a:.2} / {z:.2}"),
+                _ => "-".into(),
+            });
+        }
         t.add_row(row);
     }
     outln!("{t}")?;
@@ -372,6 +382,11 @@ fn follow_print(b: &trainer::bench::FollowBench, json: bool) -> anyhow::Result<(
         b.input_free_loss,
         trainer::bench::PLATEAU_DROP * 100.0
     )?;
+    if norms {
+        outln!(
+            "grad norm @N: the median, over the same steps, of the norm of all gradients together, before clipping"
+        )?;
+    }
     if pairs.is_empty() {
         return Ok(());
     }

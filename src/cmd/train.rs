@@ -68,7 +68,10 @@ struct Bar {
 impl Observer for Bar {
     fn step(&mut self, r: &StepReport) -> bool {
         self.bar.set_position(r.step);
-        self.bar.set_message(format!("bc {:.3} track {:.3} {:.1} samples/s", r.bc, r.track, r.samples_per_s));
+        self.bar.set_message(format!(
+            "bc {:.3} track {:.3} grad norm {:.2} {:.1} samples/s",
+            r.bc, r.track, r.grad_norm, r.samples_per_s
+        ));
         true
     }
     fn checkpoint(&mut self, path: &Path, step: u64) -> Result<(), String> {

@@ -209,6 +209,10 @@ pub struct FollowRun {
     /// Mean behaviour-cloning loss over the last tenth of steps of each eighth of the run
     /// (so `loss[7]` is the end of training).
     pub loss: Vec<f64>,
+    /// The median over the same steps of the norm of all gradients together, before clipping
+    /// (empty in runs made before it was recorded).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub grad_norm: Vec<f64>,
 }
 
 /// How far below the [`input_free_loss`] a run's loss must be to count as off the plateau.
@@ -402,17 +406,27 @@ pub fn follow(
             &mut crate::Quiet,
         )?;
         let seconds = t.elapsed().as_secs_f64();
-        let bc: Vec<f64> = summary.history.iter().map(|p| f64::from(p.bc)).collect();
-        let n = bc.len();
+        let h = &summary.history;
+        let n = h.len();
         let window = (n / 10).max(1);
-        let loss = (1..=8)
+        // The steps of each mark: the last tenth of the run's steps before each eighth's end.
+        let marks: Vec<&[crate::LossPoint]> = (1..=8)
             .map(|k| {
                 let end = (k * n / 8).max(1);
-                let start = end.saturating_sub(window);
-                bc[start..end].iter().sum::<f64>() / (end - start) as f64
+                &h[end.saturating_sub(window)..end]
             })
             .collect();
-        runs.push(FollowRun { variant: variant.clone(), seed, seconds, loss });
+        let loss = marks.iter().map(|w| w.iter().map(|p| f64::from(p.bc)).sum::<f64>() / w.len() as f64).collect();
+        let grad_norm = marks
+            .iter()
+            .map(|w| {
+                let mut g: Vec<f64> = w.iter().filter_map(|p| p.grad_norm).map(f64::from).collect();
+                g.sort_by(f64::total_cmp);
+                g.get(g.len() / 2).copied()
+            })
+            .collect::<Option<Vec<f64>>>()
+            .unwrap_or_default();
+        runs.push(FollowRun { variant: variant.clone(), seed, seconds, loss, grad_norm });
     }
     Ok(FollowBench { steps, demos, config, input_free_loss: input_free_loss(&set), runs })
 }
@@ -424,7 +438,7 @@ mod tests {
     fn run(variant: &str, seed: u64, end: f64) -> FollowRun {
         let mut loss = vec![5.5; 8];
         loss[7] = end;
-        FollowRun { variant: variant.into(), seed, seconds: 1.0, loss }
+        FollowRun { variant: variant.into(), seed, seconds: 1.0, loss, grad_norm: Vec::new() }
     }
 
     #[test]

@@ -30,6 +30,10 @@ pub struct LossPoint {
     pub track: f32,
     /// Learning rate of the step.
     pub lr: f64,
+    /// The L2 norm of all the step's gradients together, before any clipping (absent in
+    /// checkpoints made before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grad_norm: Option<f32>,
 }
 
 /// What a checkpoint holds besides the weights.

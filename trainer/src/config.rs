@@ -61,9 +61,16 @@ pub struct TrainConfig {
     pub warmup: u64,
     /// AdamW weight decay.
     pub weight_decay: f64,
-    /// Gradient clipping: each parameter tensor's gradient is scaled to at most this L2 norm
-    /// (burn's `GradientClipping::Norm`).
+    /// Gradient clipping: the gradient is scaled to at most this L2 norm, each parameter
+    /// tensor's on its own or all of them together as one vector (`clip_scope`); 0 clips
+    /// nothing.
     pub clip_norm: f64,
+    /// What `clip_norm` bounds: `tensor` (the default: each parameter tensor's gradient, burn's
+    /// `GradientClipping::Norm`) or `global` (the norm of all gradients together, PyTorch's
+    /// `clip_grad_norm_`, which keeps the update's direction). Left out of the serialized
+    /// configuration at its default, so configurations made before it keep their digests.
+    #[serde(default, skip_serializing_if = "ClipScope::is_tensor")]
+    pub clip_scope: ClipScope,
     /// Weight of the track loss against the behaviour-cloning loss.
     pub track_weight: f64,
     /// Standard deviation, in bins, of the Gaussian soft targets of the action dimensions'
@@ -105,6 +112,23 @@ pub struct TrainerConfig {
     pub model: ModelConfig,
     /// Optimisation.
     pub train: TrainConfig,
+}
+
+/// What gradient clipping bounds (`TrainConfig::clip_scope`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ClipScope {
+    /// Each parameter tensor's gradient norm on its own.
+    #[default]
+    Tensor,
+    /// The norm of every gradient together.
+    Global,
+}
+
+impl ClipScope {
+    fn is_tensor(&self) -> bool {
+        *self == ClipScope::Tensor
+    }
 }
 
 fn is_zero(v: &f64) -> bool {
@@ -213,10 +237,13 @@ impl TrainerConfig {
         if t.steps == 0 || t.checkpoint_every == 0 {
             return Err("train.steps and train.checkpoint_every must be at least 1".into());
         }
-        if !(t.lr.is_finite() && t.lr > 0.0 && t.clip_norm.is_finite() && t.clip_norm > 0.0) {
-            return Err("train.lr and train.clip_norm must be positive".into());
-        }
         let non_negative = |v: f64| v.is_finite() && v >= 0.0;
+        if !(t.lr.is_finite() && t.lr > 0.0) {
+            return Err("train.lr must be positive".into());
+        }
+        if !non_negative(t.clip_norm) {
+            return Err(format!("train.clip_norm ({}) must be a norm, or 0 for no clipping", t.clip_norm));
+        }
         for (name, share) in
             [("brightness", t.brightness), ("contrast", t.contrast), ("saturation", t.saturation), ("color", t.color)]
         {
@@ -319,6 +346,10 @@ mod tests {
         assert!(err("train.lrr=1").contains("lrr"), "{}", err("train.lrr=1"));
         assert!(err("train.steps=many").contains("train.steps=many"), "{}", err("train.steps=many"));
         assert!(err("model.patch=7").contains("model.patch"), "{}", err("model.patch=7"));
+        assert_eq!(tiny.with_setting("train.clip_norm=0").expect("no clipping").train.clip_norm, 0.0);
+        assert!(err("train.clip_norm=-1").contains("0 for no clipping"), "{}", err("train.clip_norm=-1"));
+        assert_eq!(tiny.with_setting("train.clip_scope=global").expect("global").train.clip_scope, ClipScope::Global);
+        assert!(err("train.clip_scope=layer").contains("layer"), "{}", err("train.clip_scope=layer"));
     }
 
     #[test]
@@ -351,7 +382,7 @@ mod tests {
         // change either for a configuration that does not use it.
         let tiny = TrainerConfig::named_or_file("tiny").expect("tiny");
         let json = serde_json::to_string(&tiny.train).expect("json");
-        for field in ["contrast", "saturation", "color"] {
+        for field in ["contrast", "saturation", "color", "clip_scope"] {
             assert!(!json.contains(field), "{field} in {json}");
         }
         let back: TrainConfig = serde_json::from_str(&json).expect("reads back");

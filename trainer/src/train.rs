@@ -10,14 +10,14 @@ use std::path::{Path, PathBuf};
 use std::sync::mpsc::sync_channel;
 use std::time::Instant;
 
-use burn::module::Module;
+use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer, grad_clipping::GradientClippingConfig};
 use burn::store::ModuleRecord;
 use burn::tensor::activation::{log_softmax, softmax};
 use burn::tensor::{Bytes, Device, Int, Tensor, TensorData};
 
 use crate::checkpoint::{CHECKPOINT_VERSION, Checkpoint, CheckpointMeta, LossPoint};
-use crate::config::{Conditioning, MixtureComponent, ModelConfig, TrainConfig, TrainerConfig, Variant};
+use crate::config::{ClipScope, Conditioning, MixtureComponent, ModelConfig, TrainConfig, TrainerConfig, Variant};
 use crate::data::{Batch, Mixture, TrainSet, build_batch, check};
 use crate::error::TrainError;
 use crate::model::{CondTensor, Logits, PolicyNet, TrackHeads, Trainee};
@@ -91,6 +91,8 @@ pub struct StepReport {
     pub track: f32,
     /// Learning rate.
     pub lr: f64,
+    /// The L2 norm of all the step's gradients together, before any clipping.
+    pub grad_norm: f32,
     /// Samples per second over the run so far.
     pub samples_per_s: f64,
 }
@@ -337,11 +339,70 @@ pub(crate) fn load_module<M: Module>(m: M, bytes: &[u8], path: &Path, what: &str
     m.try_load_record(record).map_err(|e| bad(format!("{e:?}")))
 }
 
+/// AdamW, clipping each tensor's gradient when the configuration says so (a global clip is
+/// applied before the step, by `clip_global`).
 fn optimizer(config: &TrainerConfig) -> ModuleOptimizer {
+    let t = &config.train;
+    let per_tensor = t.clip_norm > 0.0 && t.clip_scope == ClipScope::Tensor;
     AdamWConfig::new()
-        .with_weight_decay(config.train.weight_decay as f32)
-        .with_grad_clipping(Some(GradientClippingConfig::Norm(config.train.clip_norm as f32)))
+        .with_weight_decay(t.weight_decay as f32)
+        .with_grad_clipping(per_tensor.then_some(GradientClippingConfig::Norm(t.clip_norm as f32)))
         .init()
+}
+
+/// The sum of squares of a module's gradients, added up in the module's own order (so the
+/// same gradients give the same bits) as one tensor, read once.
+struct GradSquares<'a> {
+    grads: &'a GradientsParams,
+    sum: Option<Tensor<1>>,
+}
+
+impl ModuleVisitor for GradSquares<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.get::<D>(param.id) {
+            let squares = (g.clone() * g).sum();
+            self.sum = Some(match self.sum.take() {
+                Some(sum) => sum + squares,
+                None => squares,
+            });
+        }
+    }
+}
+
+/// The L2 norm of all of `module`'s gradients together.
+pub(crate) fn grad_norm<M: Module>(module: &M, grads: &GradientsParams) -> f64 {
+    let mut squares = GradSquares { grads, sum: None };
+    module.visit(&mut squares);
+    squares.sum.map_or(0.0, |s| f64::from(s.into_scalar::<f32>()).sqrt())
+}
+
+/// Multiplies each of a module's gradients by one factor.
+struct GradScale<'a> {
+    grads: &'a mut GradientsParams,
+    factor: f32,
+}
+
+impl ModuleVisitor for GradScale<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.remove::<D>(param.id) {
+            self.grads.register::<D>(param.id, g.mul_scalar(self.factor));
+        }
+    }
+}
+
+/// Scales every gradient of `module` by one factor so that their norm taken together, `norm`
+/// (from [`grad_norm`]), is at most `max_norm` (PyTorch's `clip_grad_norm_`).
+pub(crate) fn clip_global<M: Module>(
+    module: &M,
+    mut grads: GradientsParams,
+    norm: f64,
+    max_norm: f64,
+) -> GradientsParams {
+    if norm > max_norm {
+        let mut scale = GradScale { grads: &mut grads, factor: (max_norm / norm) as f32 };
+        module.visit(&mut scale);
+    }
+    grads
 }
 
 /// Trains a policy. Progress and checkpoints go to `observer`.
@@ -421,13 +482,17 @@ pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSum
             if !bc.is_finite() || !track.is_finite() {
                 return Err(TrainError::NotFinite { step, bc, track, last_checkpoint: last_checkpoint.clone() });
             }
-            let grads = GradientsParams::from_grads(losses.total.backward(), &trainee);
+            let mut grads = GradientsParams::from_grads(losses.total.backward(), &trainee);
+            let norm = grad_norm(&trainee, &grads);
+            if t.clip_norm > 0.0 && t.clip_scope == ClipScope::Global {
+                grads = clip_global(&trainee, grads, norm, t.clip_norm);
+            }
             let lr = learning_rate(cfg, step);
             trainee = optim.step(lr, trainee, grads);
             done_here += 1;
-            history.push(LossPoint { step, bc, track, lr });
+            history.push(LossPoint { step, bc, track, lr, grad_norm: Some(norm as f32) });
             let samples_per_s = (done_here as f64 * t.batch as f64) / began.elapsed().as_secs_f64().max(1e-9);
-            if !observer.step(&StepReport { step, steps, bc, track, lr, samples_per_s }) {
+            if !observer.step(&StepReport { step, steps, bc, track, lr, grad_norm: norm as f32, samples_per_s }) {
                 return Err(TrainError::Stopped(step));
             }
             if step % t.checkpoint_every == 0 || step == steps {
@@ -470,4 +535,42 @@ pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSum
         data_wait_share: data_wait / elapsed,
         history,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::{Linear, LinearConfig};
+
+    fn norms(m: &Linear, grads: &GradientsParams) -> (f64, Vec<f32>) {
+        let weight: Vec<f32> =
+            grads.get::<2>(m.weight.id).expect("weight grad").into_data().try_to_vec::<f32>().expect("f32");
+        (grad_norm(m, grads), weight)
+    }
+
+    #[test]
+    fn a_global_clip_bounds_the_norm_of_all_gradients_together_and_keeps_their_direction() {
+        let device = train_device().expect("device");
+        let m: Linear = LinearConfig::new(6, 3).init(&device);
+        let x = Tensor::<2>::from_data(TensorData::new((0..12).map(|i| i as f32 - 4.0).collect(), [2, 6]), &device);
+        let grads = || GradientsParams::from_grads(m.forward(x.clone()).mul_scalar(10.0).sum().backward(), &m);
+        let (before, w) = norms(&m, &grads());
+        assert!(before > 1.0, "the test needs a gradient above the bound: {before}");
+        let bias: Vec<f32> = grads()
+            .get::<1>(m.bias.as_ref().expect("bias").id)
+            .expect("bias grad")
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("f32");
+        let by_hand = w.iter().chain(&bias).map(|&g| f64::from(g) * f64::from(g)).sum::<f64>().sqrt();
+        assert!((before - by_hand).abs() <= 1e-5 * by_hand, "the norm of weight and bias together: {before} {by_hand}");
+        let (after, w_after) = norms(&m, &clip_global(&m, grads(), before, 1.0));
+        assert!((after - 1.0).abs() < 1e-4, "clipped to the bound: {after}");
+        let ratio = (1.0 / before) as f32;
+        for (a, b) in w.iter().zip(&w_after) {
+            assert!((a * ratio - b).abs() <= 1e-5 * a.abs().max(1.0), "one factor for every entry: {a} -> {b}");
+        }
+        // Below the bound nothing changes.
+        assert_eq!(norms(&m, &clip_global(&m, grads(), before, before * 2.0)).1, w);
+    }
 }

@@ -137,6 +137,10 @@ pub const PARAMS: &[&str] = &[
     "lr",
     "label_sigma",
     "track_weight",
+    "clip_norm",
+    "clip_scope",
+    "warmup",
+    "weight_decay",
     "augment_shift",
     "brightness",
     "contrast",
@@ -145,8 +149,8 @@ pub const PARAMS: &[&str] = &[
 ];
 
 /// The training settings of a stage: a named configuration (or a file), with any of
-/// `steps`, `batch`, `checkpoint_every`, `seed`, `lr`, `label_sigma`, `track_weight` and the
-/// augmentation's `augment_shift`, `brightness`, `contrast`, `saturation`, `color` overridden by
+/// `steps`, `batch`, `checkpoint_every`, `seed`, `lr`, `warmup`, `weight_decay`, `clip_norm`,
+/// `clip_scope`, `label_sigma`, `track_weight` and the augmentation's `augment_shift`, `brightness`, `contrast`, `saturation`, `color` overridden by
 /// stage parameters. `g2a submit` checks a pipeline's train stages with it, so a value out of
 /// range is refused before anything runs.
 pub fn stage_config(params: crate::Params) -> Result<TrainerConfig, String> {
@@ -155,7 +159,12 @@ pub fn stage_config(params: crate::Params) -> Result<TrainerConfig, String> {
         .map_err(|e| format!("stage `{stage}`: `config`: {e}"))?;
     // Each getter returns the configuration's value when the stage does not set the parameter.
     let t = &mut cfg.train;
-    for (name, v) in [("steps", &mut t.steps), ("checkpoint_every", &mut t.checkpoint_every), ("seed", &mut t.seed)] {
+    for (name, v) in [
+        ("steps", &mut t.steps),
+        ("checkpoint_every", &mut t.checkpoint_every),
+        ("seed", &mut t.seed),
+        ("warmup", &mut t.warmup),
+    ] {
         *v = params.u64(name, *v)?;
     }
     for (name, v) in [("batch", &mut t.batch), ("augment_shift", &mut t.augment_shift)] {
@@ -163,6 +172,8 @@ pub fn stage_config(params: crate::Params) -> Result<TrainerConfig, String> {
     }
     for (name, v) in [
         ("lr", &mut t.lr),
+        ("weight_decay", &mut t.weight_decay),
+        ("clip_norm", &mut t.clip_norm),
         ("label_sigma", &mut t.label_sigma),
         ("track_weight", &mut t.track_weight),
         ("brightness", &mut t.brightness),
@@ -171,6 +182,11 @@ pub fn stage_config(params: crate::Params) -> Result<TrainerConfig, String> {
         ("color", &mut t.color),
     ] {
         *v = params.f64(name, *v)?;
+    }
+    if let Some(scope) = params.value("clip_scope")? {
+        t.clip_scope = scope.clone().try_into().map_err(|_| {
+            format!("stage `{stage}`: `clip_scope` is `{scope}`; write \"tensor\" (each gradient tensor) or \"global\" (all together)")
+        })?;
     }
     cfg.validate().map_err(|e| format!("stage `{stage}`: {e}"))?;
     Ok(cfg)
@@ -191,6 +207,7 @@ pub fn stage_mixture(params: crate::Params) -> Result<Vec<MixtureComponent>, Str
 pub struct TrainMetrics {
     step: GaugeVec,
     loss: GaugeVec,
+    grad_norm: GaugeVec,
     samples: GaugeVec,
     checkpoint_seconds: Histogram,
 }
@@ -209,6 +226,16 @@ impl TrainMetrics {
                 GaugeVec::new(
                     Opts::new("g2a_train_loss", "Latest training loss of a task, by kind (bc, track)"),
                     &["task", "kind"],
+                ),
+            ),
+            grad_norm: telemetry::register(
+                r,
+                GaugeVec::new(
+                    Opts::new(
+                        "g2a_train_grad_norm",
+                        "L2 norm of all gradients of a task's latest step together, before clipping",
+                    ),
+                    &["task"],
                 ),
             ),
             samples: telemetry::register(
@@ -250,14 +277,15 @@ impl Observer for TaskObserver<'_> {
         self.metrics.step.with_label_values(&[&self.task]).set(r.step as f64);
         self.metrics.loss.with_label_values(&[&self.task, "bc"]).set(f64::from(r.bc));
         self.metrics.loss.with_label_values(&[&self.task, "track"]).set(f64::from(r.track));
+        self.metrics.grad_norm.with_label_values(&[&self.task]).set(f64::from(r.grad_norm));
         self.metrics.samples.with_label_values(&[&self.task]).set(r.samples_per_s);
         if self.last_progress.elapsed().as_millis() >= 500 || r.step == r.steps {
             self.last_progress = Instant::now();
             self.ctx.progress(
                 r.step as f64 / r.steps as f64,
                 &format!(
-                    "step {}/{} bc {:.4} track {:.4} lr {:.2e} {:.1} samples/s",
-                    r.step, r.steps, r.bc, r.track, r.lr, r.samples_per_s
+                    "step {}/{} bc {:.4} track {:.4} lr {:.2e} grad norm {:.3} {:.1} samples/s",
+                    r.step, r.steps, r.bc, r.track, r.lr, r.grad_norm, r.samples_per_s
                 ),
             );
         }
@@ -363,6 +391,7 @@ impl Executor for Train {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use trainer::config::ClipScope;
 
     #[test]
     fn an_opt_in_task_leaves_the_vocabulary_of_data_without_it_as_it_was() {
@@ -398,6 +427,10 @@ augment_shift = 2
 lr = 1
 contrast = 0.25
 color = 0.1
+clip_norm = 0
+clip_scope = "global"
+warmup = 5
+weight_decay = 0.01
 "#,
             "test.toml",
         )
@@ -407,11 +440,19 @@ color = 0.1
         let t = &cfg.train;
         assert_eq!((t.steps, t.batch, t.seed, t.augment_shift), (7, 3, 4, 2));
         assert_eq!((t.lr, t.contrast, t.color), (1.0, 0.25, 0.1), "an integer is taken for a number");
+        assert_eq!((t.clip_norm, t.clip_scope, t.warmup, t.weight_decay), (0.0, ClipScope::Global, 5, 0.01));
         // What the stage does not set is the configuration's.
         assert_eq!(
             (t.saturation, t.brightness, t.checkpoint_every),
             (0.0, tiny.train.brightness, tiny.train.checkpoint_every)
         );
         assert_eq!(cfg.model, tiny.model);
+        let bad = protocol::PipelineSpec::parse(
+            "name = \"p\"\n[[stages]]\nname = \"policy\"\nkind = \"train\"\n[stages.params]\nclip_scope = \"layer\"\n",
+            "test.toml",
+        )
+        .expect("spec");
+        let e = stage_config(crate::Params(&bad.stages[0])).expect_err("an unknown scope");
+        assert!(e.contains("`policy`") && e.contains("\"global\""), "{e}");
     }
 }
