@@ -231,6 +231,10 @@ impl GroupCommit {
 }
 
 /// What every handler shares.
+/// How many times the coordinator asks a live worker for its info before it gives up (the
+/// waits between asks double from 250 ms: about 16 s in all, besides the asks' timeouts).
+const WORKER_INFO_ASKS: u32 = 7;
+
 struct Shared {
     core: Mutex<Core>,
     /// A handle on the same database, flushed outside the lock.
@@ -704,7 +708,35 @@ impl Service {
             threads.push(spawn(
                 "g2a-coord-worker-info".into(),
                 Box::new(move || {
-                    while let Ok(worker) = ask_rx.recv() {
+                    // A worker that gave no answer is asked again, later each time, while its
+                    // token is alive: just after it joins (or on a loaded host) its info
+                    // queryable may not be reachable within the timeout, and without its info
+                    // it has no metrics address (no Prometheus target) in `g2a workers`.
+                    let mut again: Vec<(String, u32, Instant)> = Vec::new();
+                    loop {
+                        let due = again.iter().enumerate().min_by_key(|(_, r)| r.2).map(|(i, r)| (i, r.2));
+                        let (worker, attempt) = match due {
+                            None => match ask_rx.recv() {
+                                Ok(worker) => (worker, 0),
+                                Err(_) => break,
+                            },
+                            Some((i, at)) => match ask_rx.recv_timeout(at.saturating_duration_since(Instant::now())) {
+                                Ok(worker) => (worker, 0),
+                                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                                    let (worker, attempt, _) = again.swap_remove(i);
+                                    (worker, attempt)
+                                }
+                                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+                            },
+                        };
+                        if attempt == 0 {
+                            again.retain(|r| r.0 != worker);
+                        } else {
+                            let alive = shared.core.lock().is_ok_and(|c| c.sched.workers().contains_key(&worker));
+                            if !alive {
+                                continue;
+                            }
+                        }
                         let answer = session
                             .get(keys::worker_info(&cluster, &worker))
                             .timeout(Duration::from_secs(3))
@@ -721,8 +753,12 @@ impl Service {
                                 eprintln!("coordinator: worker {worker} gets no work: {problem}");
                                 let _ = shared.apply(Event::WorkerUnreadable { worker, problem });
                             }
+                            None if attempt + 1 < WORKER_INFO_ASKS => {
+                                let wait = Duration::from_millis(250 << attempt);
+                                again.push((worker, attempt + 1, Instant::now() + wait));
+                            }
                             None => eprintln!(
-                                "coordinator: worker {worker} did not say what it is; it is known from its lease requests only"
+                                "coordinator: worker {worker} did not say what it is ({WORKER_INFO_ASKS} asks); it is known from its lease requests only"
                             ),
                         }
                     }
