@@ -237,13 +237,15 @@ impl FollowRun {
 /// step weighted as batches draw it (a demo uniformly, then one of its steps). A loss that
 /// stays here has learnt nothing from its inputs: the plateau of the follow benchmark.
 pub fn input_free_loss(set: &crate::TrainSet) -> f64 {
-    fn entropy(counts: &std::collections::HashMap<u32, f64>) -> f64 {
+    // Ordered maps: the sums run in bin order, so the same demos give the same bits (a hash
+    // map's order, and so the last bits of its sums, changes from one map to the next).
+    fn entropy(counts: &std::collections::BTreeMap<u32, f64>) -> f64 {
         let total: f64 = counts.values().sum();
         counts.values().filter(|&&c| c > 0.0).map(|&c| -(c / total) * (c / total).ln()).sum()
     }
     let dims = set.action_space.dims.len();
-    let mut actions = vec![std::collections::HashMap::<u32, f64>::new(); dims];
-    let (mut gripper, mut terminate) = (std::collections::HashMap::new(), std::collections::HashMap::new());
+    let mut actions = vec![std::collections::BTreeMap::<u32, f64>::new(); dims];
+    let (mut gripper, mut terminate) = (std::collections::BTreeMap::new(), std::collections::BTreeMap::new());
     for d in set.demos.iter().filter(|d| !d.actions.is_empty()) {
         let w = 1.0 / d.actions.len() as f64;
         for (t, row) in d.actions.iter().enumerate() {
