@@ -230,11 +230,11 @@ impl GroupCommit {
     }
 }
 
-/// What every handler shares.
 /// How many times the coordinator asks a live worker for its info before it gives up (the
 /// waits between asks double from 250 ms: about 16 s in all, besides the asks' timeouts).
 const WORKER_INFO_ASKS: u32 = 7;
 
+/// What every handler shares.
 struct Shared {
     core: Mutex<Core>,
     /// A handle on the same database, flushed outside the lock.

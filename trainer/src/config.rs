@@ -131,6 +131,13 @@ impl ClipScope {
     }
 }
 
+impl TrainConfig {
+    /// How gradients are clipped: `None` when `clip_norm` is 0.
+    pub fn clipping(&self) -> Option<ClipScope> {
+        (self.clip_norm > 0.0).then_some(self.clip_scope)
+    }
+}
+
 fn is_zero(v: &f64) -> bool {
     *v == 0.0
 }

@@ -343,7 +343,7 @@ pub(crate) fn load_module<M: Module>(m: M, bytes: &[u8], path: &Path, what: &str
 /// applied before the step, by `clip_global`).
 fn optimizer(config: &TrainerConfig) -> ModuleOptimizer {
     let t = &config.train;
-    let per_tensor = t.clip_norm > 0.0 && t.clip_scope == ClipScope::Tensor;
+    let per_tensor = t.clipping() == Some(ClipScope::Tensor);
     AdamWConfig::new()
         .with_weight_decay(t.weight_decay as f32)
         .with_grad_clipping(per_tensor.then_some(GradientClippingConfig::Norm(t.clip_norm as f32)))
@@ -484,7 +484,7 @@ pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSum
             }
             let mut grads = GradientsParams::from_grads(losses.total.backward(), &trainee);
             let norm = grad_norm(&trainee, &grads);
-            if t.clip_norm > 0.0 && t.clip_scope == ClipScope::Global {
+            if t.clipping() == Some(ClipScope::Global) {
                 grads = clip_global(&trainee, grads, norm, t.clip_norm);
             }
             let lr = learning_rate(cfg, step);

@@ -150,8 +150,8 @@ pub const PARAMS: &[&str] = &[
 
 /// The training settings of a stage: a named configuration (or a file), with any of
 /// `steps`, `batch`, `checkpoint_every`, `seed`, `lr`, `warmup`, `weight_decay`, `clip_norm`,
-/// `clip_scope`, `label_sigma`, `track_weight` and the augmentation's `augment_shift`, `brightness`, `contrast`, `saturation`, `color` overridden by
-/// stage parameters. `g2a submit` checks a pipeline's train stages with it, so a value out of
+/// `clip_scope`, `label_sigma`, `track_weight` and the augmentation's `augment_shift`,
+/// `brightness`, `contrast`, `saturation`, `color` overridden by stage parameters. `g2a submit` checks a pipeline's train stages with it, so a value out of
 /// range is refused before anything runs.
 pub fn stage_config(params: crate::Params) -> Result<TrainerConfig, String> {
     let stage = &params.0.name;
