@@ -233,6 +233,9 @@ pub const KIND_VERSIONS: &[(&str, u32)] = &[
     ("eval", 3),
     // 2: chain step records carry the same closest approach, step by step. 3: as `eval`'s 3.
     ("chain", 3),
+    // 2: pairs of format 2, whose queries name their frames (and may lie on the human hand,
+    // `hand_share`).
+    ("generate", 2),
 ];
 
 /// The output version of an executor kind (see [`KIND_VERSIONS`]).

@@ -19,7 +19,7 @@ use crate::preview::write_atomic;
 use crate::record::{EpisodeJob, RecordSettings, run_episode_with_truth};
 use crate::rng::SimRng;
 use crate::suite::{Split, Suite};
-use crate::tracks::{SimTruth, TrackError, exact_tracks, sample_queries};
+use crate::tracks::{Query, SimTruth, TrackError, exact_tracks, sample_queries, sample_queries_over_time};
 
 /// Manifest format version.
 pub const MANIFEST_VERSION: u32 = 1;
@@ -41,6 +41,9 @@ pub struct DatagenConfig {
     pub queries: usize,
     /// Share of the queries placed on the manipulated object.
     pub object_share: f64,
+    /// Share of the generated video's queries placed on the human hand, in the frames that
+    /// show it (the rest as without it).
+    pub hand_share: f64,
 }
 
 impl DatagenConfig {
@@ -51,6 +54,7 @@ impl DatagenConfig {
             video_fps: self.video_fps,
             queries: self.queries,
             object_share: self.object_share,
+            hand_share: self.hand_share,
             seed_salt: 0,
         }
     }
@@ -67,6 +71,11 @@ pub struct PairSettings {
     pub queries: usize,
     /// Share of the queries placed on the manipulated object.
     pub object_share: f64,
+    /// Share of the generated video's queries placed on the human hand, each in a frame that
+    /// shows it (the paper queries the first frame only, where the hand is not yet: a video's
+    /// tracks then say nothing of a motion through the air). Needs the simulator's
+    /// segmentation, so only the built-in generator's videos take it.
+    pub hand_share: f64,
     /// Mixed into the generation seed: 0 for the videos paired with the robot's data; another
     /// value draws other videos of the same scenes (the "real" human videos of the
     /// Vid2Robot-style baseline).
@@ -163,16 +172,21 @@ fn hex(bytes: &[u8]) -> String {
     blake3::hash(bytes).to_hex().to_string()
 }
 
-/// Random query points of the first frame of `truth`, a share of them on the manipulated
-/// objects (from the segmentation).
-fn queries_of(truth: &SimTruth, cfg: &PairSettings, rng: &mut SimRng) -> Result<Vec<[f32; 2]>, SimError> {
+/// `n` random query points of the first frame of `truth`, a share of them on the
+/// manipulated objects (from the segmentation).
+fn queries_of(truth: &SimTruth, cfg: &PairSettings, n: usize, rng: &mut SimRng) -> Result<Vec<Query>, SimError> {
     let first = truth.depth_seg.first().ok_or_else(|| track_err(TrackError::NoFrames))?;
-    Ok(sample_queries(first, truth.width, truth.height, &truth.target_geoms(), cfg.object_share, cfg.queries, rng))
+    Ok(sample_queries(first, truth.width, truth.height, &truth.target_geoms(), cfg.object_share, n, rng))
 }
 
-/// Query points and exact tracks of one video's truth.
-fn tracks_of(truth: &SimTruth, cfg: &PairSettings, rng: &mut SimRng) -> Result<QueryTracks, SimError> {
-    let queries = queries_of(truth, cfg, rng)?;
+/// Query points and exact tracks of one video's truth, `hand_share` of the queries on the
+/// human hand where the video shows it (all of them on the first frame when it never does).
+fn tracks_of(truth: &SimTruth, cfg: &PairSettings, hand_share: f64, rng: &mut SimRng) -> Result<QueryTracks, SimError> {
+    let n_hand = ((cfg.queries as f64) * hand_share).round() as usize;
+    let mut queries =
+        if n_hand > 0 { sample_queries_over_time(truth, &truth.hand_geoms(), n_hand, rng) } else { Vec::new() };
+    let rest = queries_of(truth, cfg, cfg.queries - queries.len(), rng)?;
+    queries.extend(rest);
     let tracks = exact_tracks(truth, &queries).map_err(track_err)?;
     Ok(QueryTracks { queries, tracks })
 }
@@ -251,7 +265,7 @@ pub fn make_pair(
             let (video, truth) = generator.generate_with_truth(&request, true)?;
             let truth = truth.ok_or_else(|| SimError::Render("no generation truth".into()))?;
             let key = cache_key(generator.id(), generator.version(), &request);
-            (video, tracks_of(&truth, cfg, &mut rng)?, key)
+            (video, tracks_of(&truth, cfg, cfg.hand_share, &mut rng)?, key)
         }
         HumanSource::Model(generator) => {
             let video = generator.generate(&request)?;
@@ -265,14 +279,21 @@ pub fn make_pair(
             }
             // A video model's first frame shows the robot-free scene of the robot's first
             // frame, so the object mask of the robot's first frame places the queries.
-            let queries = queries_of(robot_truth, cfg, &mut rng)?;
+            if cfg.hand_share > 0.0 {
+                return Err(SimError::Render(format!(
+                    "hand_share {} needs the simulator's segmentation of the hand, which generator {}'s videos do not have; set hand_share to 0 with an external generator",
+                    cfg.hand_share,
+                    generator.id()
+                )));
+            }
+            let queries = queries_of(robot_truth, cfg, cfg.queries, &mut rng)?;
             let tracks = crate::tracks::Tracker::track(&crate::lk::LucasKanade::default(), &video.frames, &queries)
                 .map_err(track_err)?;
             let key = cache_key(generator.id(), generator.version(), &request);
             (video, QueryTracks { queries, tracks }, key)
         }
     };
-    let tau_r = tracks_of(robot_truth, cfg, &mut rng)?;
+    let tau_r = tracks_of(robot_truth, cfg, 0.0, &mut rng)?;
     Ok(Pair {
         info: GenerationInfo {
             format_version: PAIR_FORMAT_VERSION,

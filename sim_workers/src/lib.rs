@@ -37,4 +37,4 @@ pub use record::{EpisodeJob, RecordSettings, Recorded, record_many, run_episode}
 pub use render::{DepthSeg, Frame, RenderQuality, Renderer, ViewTweaks};
 pub use scene::{SceneSpec, SceneState};
 pub use suite::{Activity, Family, Level, Split, Suite, Task};
-pub use tracks::{TrackError, Tracker, Tracks};
+pub use tracks::{Query, TrackError, Tracker, Tracks};

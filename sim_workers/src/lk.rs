@@ -1,12 +1,13 @@
 //! Pyramidal Lucas-Kanade point tracking with a forward-backward check, for any video
-//! (a real video model's included). Points are tracked frame to frame in parallel (rayon);
-//! a point whose backward track misses its start by more than `fb_max_px`, or whose window
-//! has too little texture, is lost and stays invisible.
+//! (a real video model's included). Points are tracked frame to frame in parallel (rayon),
+//! from each query's frame forwards and backwards; a point whose backward track misses its
+//! start by more than `fb_max_px`, or whose window has too little texture, is lost and stays
+//! invisible from there on (in that direction).
 
 use rayon::prelude::*;
 
 use crate::render::Frame;
-use crate::tracks::{TrackError, Tracker, Tracks, check_input};
+use crate::tracks::{Query, TrackError, Tracker, Tracks, check_input};
 
 /// Pyramidal Lucas-Kanade settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -157,34 +158,50 @@ impl LucasKanade {
     }
 }
 
+impl LucasKanade {
+    /// One step of a point from frame `a` to frame `b`: where it goes, and whether it is
+    /// still trusted (the backward track returns to it, and it stays in the image).
+    fn step(&self, a: &[Gray], b: &[Gray], (p, alive): ([f32; 2], bool), w: u32, h: u32) -> ([f32; 2], bool) {
+        if !alive {
+            return (p, false);
+        }
+        let Some(fwd) = self.flow(a, b, p) else { return (p, false) };
+        let Some(back) = self.flow(b, a, fwd) else { return (fwd, false) };
+        let fb = (back[0] - p[0]).hypot(back[1] - p[1]);
+        let inside = fwd[0] >= 0.0 && fwd[1] >= 0.0 && fwd[0] <= (w - 1) as f32 && fwd[1] <= (h - 1) as f32;
+        (fwd, fb <= self.fb_max_px && inside)
+    }
+}
+
 impl Tracker for LucasKanade {
-    fn track(&self, frames: &[Frame], queries: &[[f32; 2]]) -> Result<Tracks, TrackError> {
+    fn track(&self, frames: &[Frame], queries: &[Query]) -> Result<Tracks, TrackError> {
         let (w, h) = check_input(frames, queries)?;
         let pyramids: Vec<Vec<Gray>> = frames.par_iter().map(|f| pyramid(f, self.levels)).collect();
-        let n = queries.len();
-        let mut xy = Vec::with_capacity(frames.len() * n);
-        let mut visible = Vec::with_capacity(frames.len() * n);
-        let mut cur: Vec<([f32; 2], bool)> = queries.iter().map(|q| (*q, true)).collect();
-        xy.extend(cur.iter().map(|c| c.0));
-        visible.extend(cur.iter().map(|c| c.1));
-        let inside = |p: [f32; 2]| p[0] >= 0.0 && p[1] >= 0.0 && p[0] <= (w - 1) as f32 && p[1] <= (h - 1) as f32;
-        for t in 1..frames.len() {
-            let (a, b) = (&pyramids[t - 1], &pyramids[t]);
-            cur = cur
-                .par_iter()
-                .map(|&(p, alive)| {
-                    if !alive {
-                        return (p, false);
-                    }
-                    let Some(fwd) = self.flow(a, b, p) else { return (p, false) };
-                    let Some(back) = self.flow(b, a, fwd) else { return (fwd, false) };
-                    let fb = (back[0] - p[0]).hypot(back[1] - p[1]);
-                    (fwd, fb <= self.fb_max_px && inside(fwd))
-                })
-                .collect();
-            xy.extend(cur.iter().map(|c| c.0));
-            visible.extend(cur.iter().map(|c| c.1));
+        let (t_len, n) = (frames.len(), queries.len());
+        // Each query from its own frame: forwards to the last frame, backwards to the first.
+        let columns: Vec<Vec<([f32; 2], bool)>> = queries
+            .par_iter()
+            .map(|q| {
+                let s = q.t as usize;
+                let mut col = vec![(q.xy, false); t_len];
+                col[s] = (q.xy, true);
+                for t in s + 1..t_len {
+                    col[t] = self.step(&pyramids[t - 1], &pyramids[t], col[t - 1], w, h);
+                }
+                for t in (0..s).rev() {
+                    col[t] = self.step(&pyramids[t + 1], &pyramids[t], col[t + 1], w, h);
+                }
+                col
+            })
+            .collect();
+        let mut xy = Vec::with_capacity(t_len * n);
+        let mut visible = Vec::with_capacity(t_len * n);
+        for t in 0..t_len {
+            for col in &columns {
+                xy.push(col[t].0);
+                visible.push(col[t].1);
+            }
         }
-        Ok(Tracks { frames: frames.len(), points: n, xy, visible })
+        Ok(Tracks { frames: t_len, points: n, xy, visible })
     }
 }

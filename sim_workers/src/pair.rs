@@ -11,10 +11,15 @@ use crate::error::SimError;
 use crate::human::Plausibility;
 use crate::preview::write_atomic;
 use crate::render::Frame;
-use crate::tracks::Tracks;
+use crate::tracks::{Query, Tracks};
 
-/// Pair format version, stored in every file.
-pub const PAIR_FORMAT_VERSION: u32 = 1;
+/// Pair format version, stored in every file. Version 2 gives each query its frame
+/// (`{"t": 3, "xy": [x, y]}`); version 1, whose queries are `[x, y]` of the first frame, is
+/// still read.
+pub const PAIR_FORMAT_VERSION: u32 = 2;
+
+/// The oldest pair format this build reads.
+pub const PAIR_FORMAT_OLDEST: u32 = 1;
 
 /// What was generated, and how.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -49,8 +54,8 @@ pub struct EpisodeLink {
 /// Tracks with the query points they started from.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct QueryTracks {
-    /// Query points of the first frame, pixels.
-    pub queries: Vec<[f32; 2]>,
+    /// Query points, each a pixel of its own frame.
+    pub queries: Vec<Query>,
     /// The tracks.
     pub tracks: Tracks,
 }
@@ -115,9 +120,9 @@ impl Pair {
             }
         }
         let info = info.ok_or_else(|| bad("no /human/generation message".into()))?;
-        if info.format_version != PAIR_FORMAT_VERSION {
+        if !(PAIR_FORMAT_OLDEST..=PAIR_FORMAT_VERSION).contains(&info.format_version) {
             return Err(bad(format!(
-                "pair format version {} is not {PAIR_FORMAT_VERSION}; regenerate it",
+                "pair format version {} is not one this build reads ({PAIR_FORMAT_OLDEST} to {PAIR_FORMAT_VERSION}); regenerate it",
                 info.format_version
             )));
         }

@@ -1,8 +1,10 @@
 //! Point tracks: the [`Tracker`] contract, exact tracks from the simulator's state, and
-//! query-point sampling on a first frame.
+//! query-point sampling (on a first frame, or on the human hand where a video shows it).
 //!
 //! Pixel coordinates put the centre of pixel (column i, row j) at (i, j); tracks are
-//! `T x N x 2` in pixels with a `T x N` visibility mask.
+//! `T x N x 2` in pixels with a `T x N` visibility mask. A query is a pixel of one frame
+//! (TAP-Vid's and CoTracker's `(t, x, y)`): its track covers every frame, before and after
+//! the one it was chosen in.
 
 use serde::{Deserialize, Serialize};
 
@@ -28,6 +30,8 @@ pub struct SimTruth {
     pub geom_body: Vec<usize>,
     /// The body of the task's manipulated object, if it has one.
     pub target_body: Option<usize>,
+    /// The human hand's body (every scene has one; only generated videos show it).
+    pub hand_body: Option<usize>,
     /// Image width.
     pub width: u32,
     /// Image height.
@@ -54,8 +58,8 @@ pub enum TrackError {
         /// The first frame's height.
         h: u32,
     },
-    /// A query point outside the first frame.
-    #[error("query point {index} at ({x}, {y}) lies outside the {w}x{h} first frame")]
+    /// A query point outside its frame's image.
+    #[error("query point {index} at ({x}, {y}) lies outside the {w}x{h} image")]
     QueryOutside {
         /// Which query.
         index: usize,
@@ -67,6 +71,16 @@ pub enum TrackError {
         w: u32,
         /// Image height.
         h: u32,
+    },
+    /// A query in a frame the video does not have.
+    #[error("query point {index} is in frame {frame}, but the video has {frames} frames (0 to {last})", last = frames.saturating_sub(1))]
+    QueryFrame {
+        /// Which query.
+        index: usize,
+        /// Its frame.
+        frame: u32,
+        /// Frames of the video.
+        frames: usize,
     },
     /// Simulator state that does not match the video.
     #[error("the simulator state has {truth} frames but the video {video}")]
@@ -102,14 +116,50 @@ impl Tracks {
     }
 }
 
-/// A point tracker: a video and query points of its first frame in, tracks out.
+/// A query point: a pixel of frame `t`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(from = "QueryRepr")]
+pub struct Query {
+    /// The frame the point is chosen in.
+    pub t: u32,
+    /// Its pixel, `[column, row]`.
+    pub xy: [f32; 2],
+}
+
+impl Query {
+    /// A pixel of the first frame (the paper's queries).
+    pub fn first(xy: [f32; 2]) -> Self {
+        Query { t: 0, xy }
+    }
+}
+
+/// What a stored query reads as: `{t, xy}`, or the `[x, y]` of first-frame queries that
+/// pairs of format 1 hold.
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum QueryRepr {
+    At { t: u32, xy: [f32; 2] },
+    First([f32; 2]),
+}
+
+impl From<QueryRepr> for Query {
+    fn from(r: QueryRepr) -> Self {
+        match r {
+            QueryRepr::At { t, xy } => Query { t, xy },
+            QueryRepr::First(xy) => Query::first(xy),
+        }
+    }
+}
+
+/// A point tracker: a video and query points in, tracks over every frame out.
 pub trait Tracker {
-    /// Tracks `queries` (pixels of the first frame) through `frames`.
-    fn track(&self, frames: &[Frame], queries: &[[f32; 2]]) -> Result<Tracks, TrackError>;
+    /// Tracks `queries` (pixels of their own frames) through `frames`, backwards to the
+    /// first frame and forwards to the last.
+    fn track(&self, frames: &[Frame], queries: &[Query]) -> Result<Tracks, TrackError>;
 }
 
 /// Checks a video and its queries.
-pub fn check_input(frames: &[Frame], queries: &[[f32; 2]]) -> Result<(u32, u32), TrackError> {
+pub fn check_input(frames: &[Frame], queries: &[Query]) -> Result<(u32, u32), TrackError> {
     let Some(first) = frames.first() else { return Err(TrackError::NoFrames) };
     let (w, h) = (first.width, first.height);
     for (index, f) in frames.iter().enumerate() {
@@ -117,10 +167,19 @@ pub fn check_input(frames: &[Frame], queries: &[[f32; 2]]) -> Result<(u32, u32),
             return Err(TrackError::SizeMismatch { index, got_w: f.width, got_h: f.height, w, h });
         }
     }
+    check_queries(queries, frames.len(), w, h)
+}
+
+/// Checks that every query is a pixel of a frame of a `frames`-long `w` x `h` video.
+fn check_queries(queries: &[Query], frames: usize, w: u32, h: u32) -> Result<(u32, u32), TrackError> {
     for (index, q) in queries.iter().enumerate() {
-        let inside = q[0] >= 0.0 && q[1] >= 0.0 && q[0] <= (w - 1) as f32 && q[1] <= (h - 1) as f32;
-        if !inside || !q[0].is_finite() || !q[1].is_finite() {
-            return Err(TrackError::QueryOutside { index, x: q[0], y: q[1], w, h });
+        let [x, y] = q.xy;
+        let inside = x >= 0.0 && y >= 0.0 && x <= (w - 1) as f32 && y <= (h - 1) as f32;
+        if !inside || !x.is_finite() || !y.is_finite() {
+            return Err(TrackError::QueryOutside { index, x, y, w, h });
+        }
+        if q.t as usize >= frames {
+            return Err(TrackError::QueryFrame { index, frame: q.t, frames });
         }
     }
     Ok((w, h))
@@ -156,9 +215,10 @@ pub fn unproject(cam: [f64; 3], r: &[f64; 9], fovy_deg: f64, w: u32, h: u32, px:
 }
 
 /// Exact tracks from the simulator state behind a video: each query's surface point is
-/// attached to the body its pixel shows in the first frame, carried with that body's pose,
-/// projected with each frame's camera, and visible when nothing renders in front of it.
-pub fn exact_tracks(truth: &SimTruth, queries: &[[f32; 2]]) -> Result<Tracks, TrackError> {
+/// attached to the body its pixel shows in the query's frame, carried with that body's
+/// pose, projected with each frame's camera, and visible when nothing renders in front of
+/// it.
+pub fn exact_tracks(truth: &SimTruth, queries: &[Query]) -> Result<Tracks, TrackError> {
     let t_len = truth.depth_seg.len();
     if t_len == 0 {
         return Err(TrackError::NoFrames);
@@ -166,27 +226,24 @@ pub fn exact_tracks(truth: &SimTruth, queries: &[[f32; 2]]) -> Result<Tracks, Tr
     if truth.body_pos.len() != t_len || truth.camera_pos.len() != t_len {
         return Err(TrackError::TruthMismatch { truth: truth.body_pos.len(), video: t_len });
     }
-    let (w, h) = (truth.width, truth.height);
-    let first = &truth.depth_seg[0];
+    let (w, h) = check_queries(queries, t_len, truth.width, truth.height)?;
     let mut anchors = Vec::with_capacity(queries.len());
-    for (index, q) in queries.iter().enumerate() {
-        let (u, v) = (q[0].round(), q[1].round());
-        if !(u >= 0.0 && v >= 0.0 && (u as u32) < w && (v as u32) < h) {
-            return Err(TrackError::QueryOutside { index, x: q[0], y: q[1], w, h });
-        }
-        let i = (v as u32 * w + u as u32) as usize;
-        let depth = f64::from(first.depth_m[i]);
+    for q in queries {
+        let (s, [x, y]) = (q.t as usize, q.xy);
+        let seen = &truth.depth_seg[s];
+        let i = (y.round() as u32 * w + x.round() as u32) as usize;
+        let depth = f64::from(seen.depth_m[i]);
         let world = unproject(
-            truth.camera_pos[0],
-            &truth.camera_xmat[0],
+            truth.camera_pos[s],
+            &truth.camera_xmat[s],
             truth.fovy_deg,
             w,
             h,
-            [f64::from(q[0]), f64::from(q[1])],
+            [f64::from(x), f64::from(y)],
             depth,
         );
-        let body = usize::try_from(first.geom[i]).ok().and_then(|g| truth.geom_body.get(g).copied()).unwrap_or(0);
-        let (bp, bm) = (truth.body_pos[0][body], truth.body_xmat[0][body]);
+        let body = usize::try_from(seen.geom[i]).ok().and_then(|g| truth.geom_body.get(g).copied()).unwrap_or(0);
+        let (bp, bm) = (truth.body_pos[s][body], truth.body_xmat[s][body]);
         let d = [world[0] - bp[0], world[1] - bp[1], world[2] - bp[2]];
         let local = [0, 1, 2].map(|j| d[0] * bm[j] + d[1] * bm[3 + j] + d[2] * bm[6 + j]);
         anchors.push((body, local));
@@ -224,6 +281,7 @@ impl SimTruth {
             depth_seg: Vec::new(),
             geom_body: env.model().geom_bodyid().iter().map(|&b| b as usize).collect(),
             target_body: env.target_body(),
+            hand_body: env.model().name_to_id(mujoco_rs::prelude::MjtObjBase::mjOBJ_BODY, "human_hand"),
             width,
             height,
         }
@@ -243,6 +301,26 @@ impl SimTruth {
         let Some(b) = self.target_body else { return Vec::new() };
         (0..self.geom_body.len()).filter(|&g| self.geom_body[g] == b).collect()
     }
+
+    /// The geoms of the human hand.
+    pub fn hand_geoms(&self) -> Vec<usize> {
+        let Some(b) = self.hand_body else { return Vec::new() };
+        (0..self.geom_body.len()).filter(|&g| self.geom_body[g] == b).collect()
+    }
+}
+
+/// The pixels (row-major indices) of one frame that show the geoms `on`.
+fn pixels_of(seen: &DepthSeg, on: &[usize]) -> Vec<usize> {
+    seen.geom
+        .iter()
+        .enumerate()
+        .filter(|(_, g)| usize::try_from(**g).map(|g| on.contains(&g)).unwrap_or(false))
+        .map(|(i, _)| i)
+        .collect()
+}
+
+fn pixel(i: usize, width: u32) -> [f32; 2] {
+    [(i as u32 % width) as f32, (i as u32 / width) as f32]
 }
 
 /// Samples `n` query points of a first frame: a share `on_share` on the pixels of the
@@ -255,21 +333,39 @@ pub fn sample_queries(
     on_share: f64,
     n: usize,
     rng: &mut SimRng,
-) -> Vec<[f32; 2]> {
-    let mask: Vec<usize> = first
-        .geom
-        .iter()
-        .enumerate()
-        .filter(|(_, g)| usize::try_from(**g).map(|g| on.contains(&g)).unwrap_or(false))
-        .map(|(i, _)| i)
-        .collect();
+) -> Vec<Query> {
+    let mask = pixels_of(first, on);
     let n_on = if mask.is_empty() { 0 } else { ((n as f64) * on_share).round() as usize };
     let mut out = Vec::with_capacity(n);
     for k in 0..n {
         let i = if k < n_on { mask[rng.index(mask.len())] } else { rng.index((width * height) as usize) };
-        out.push([(i as u32 % width) as f32, (i as u32 / width) as f32]);
+        out.push(Query::first(pixel(i, width)));
     }
     out
+}
+
+/// Fewest pixels of the geoms a frame must show to hold queries on them: fewer is a sliver
+/// at the image's edge or behind something, where a point's pixel says little.
+pub const MIN_QUERY_PIXELS: usize = 12;
+
+/// Samples `n` query points on the geoms `on` (the human hand, say) in the frames that
+/// show them: each point's frame drawn uniformly from the frames with at least
+/// [`MIN_QUERY_PIXELS`] of their pixels, its pixel uniformly from those. Empty when no
+/// frame shows them.
+pub fn sample_queries_over_time(truth: &SimTruth, on: &[usize], n: usize, rng: &mut SimRng) -> Vec<Query> {
+    let shown: Vec<(u32, Vec<usize>)> = (0..truth.depth_seg.len())
+        .map(|t| (t as u32, pixels_of(&truth.depth_seg[t], on)))
+        .filter(|(_, px)| px.len() >= MIN_QUERY_PIXELS)
+        .collect();
+    if shown.is_empty() {
+        return Vec::new();
+    }
+    (0..n)
+        .map(|_| {
+            let (t, px) = &shown[rng.index(shown.len())];
+            Query { t: *t, xy: pixel(px[rng.index(px.len())], truth.width) }
+        })
+        .collect()
 }
 
 /// Median and 90th percentile of the pixel error of `tracks` against `reference`, over the

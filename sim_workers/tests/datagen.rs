@@ -15,6 +15,7 @@ fn config(suite: &sim_workers::Suite) -> DatagenConfig {
         implausible_rate: 0.5,
         queries: 16,
         object_share: 0.5,
+        hand_share: 0.0,
     }
 }
 
@@ -39,7 +40,11 @@ fn datagen_writes_a_consistent_paired_dataset() {
         assert_eq!(pair.info.plausibility, rec.plausibility);
         assert_eq!(pair.info.prompt, format!("A person {}, static camera", rec.instruction));
         assert_eq!(pair.episode.file, rec.episode);
-        assert!(pair.tau_g.queries.iter().all(|q| q[0] >= 0.0 && q[0] < 64.0 && q[1] >= 0.0 && q[1] < 64.0));
+        assert!(pair.tau_g.queries.iter().all(|q| q.t == 0
+            && q.xy[0] >= 0.0
+            && q.xy[0] < 64.0
+            && q.xy[1] >= 0.0
+            && q.xy[1] < 64.0));
     }
 }
 
@@ -92,13 +97,30 @@ fn a_recorded_episode_replays_to_the_same_tracks_and_a_tampered_one_is_refused()
     let truth = truth.expect("truth");
     // What a `generate` task does with an episode recorded elsewhere: replay it.
     let replayed = replay_truth(&suite, &episode, &mut renderer).expect("replay");
-    let cfg = PairSettings { video_frames: 6, video_fps: 4.0, queries: 12, object_share: 0.5, seed_salt: 0 };
+    let cfg =
+        PairSettings { video_frames: 6, video_fps: 4.0, queries: 12, object_share: 0.5, hand_share: 0.0, seed_salt: 0 };
     let link = || sim_workers::pair::EpisodeLink { file: "e".into(), blake3: "h".into() };
     let mut g = SimHumanGenerator::new(suite.clone(), SimHumanConfig { width: 64, height: 64, ..Default::default() });
     let a = make_pair(&episode, &truth, link(), HumanSource::Sim(&mut g), &cfg).expect("pair from the recording");
     let b = make_pair(&episode, &replayed, link(), HumanSource::Sim(&mut g), &cfg).expect("pair from the replay");
     assert_eq!(a.tau_r, b.tau_r, "replayed robot tracks equal the recorded ones");
     assert_eq!(a.tau_g, b.tau_g);
+    // Half the generated video's queries on the hand, in frames that show it; the robot's
+    // tracks and the other half as before.
+    let handed = PairSettings { hand_share: 0.5, video_frames: 12, ..cfg };
+    let h = make_pair(&episode, &truth, link(), HumanSource::Sim(&mut g), &handed).expect("pair with hand queries");
+    let later: Vec<_> = h.tau_g.queries.iter().filter(|q| q.t > 0).collect();
+    assert_eq!((h.tau_g.queries.len(), later.len()), (12, 6), "{:?}", h.tau_g.queries);
+    assert!(h.tau_r.queries.iter().all(|q| q.t == 0));
+    for (n, q) in h.tau_g.queries.iter().enumerate() {
+        let (xy, seen) = h.tau_g.tracks.at(q.t as usize, n).expect("point");
+        let off = (xy[0] - q.xy[0]).hypot(xy[1] - q.xy[1]);
+        assert!(seen && off < 0.01, "query {n} ({q:?}) is not where its track is in its frame: {xy:?}");
+    }
+    let dir = tempfile::tempdir().expect("dir");
+    h.write(&dir.path().join("h.pair.mcap")).expect("write");
+    let back = sim_workers::pair::Pair::read(&dir.path().join("h.pair.mcap")).expect("read");
+    assert_eq!(back.tau_g, h.tau_g, "query frames survive the file");
     let mut tampered = episode.clone();
     if let Some(act) = tampered.actions.get_mut(1) {
         act.delta[0] += 0.03;

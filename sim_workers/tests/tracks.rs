@@ -7,7 +7,7 @@ use mujoco_rs::prelude::*;
 use sim_workers::human::prompt_for;
 use sim_workers::rng::SimRng;
 use sim_workers::tracks::SimTruth;
-use sim_workers::tracks::{exact_tracks, sample_queries, track_error};
+use sim_workers::tracks::{Query, exact_tracks, sample_queries, sample_queries_over_time, track_error};
 use sim_workers::{
     Frame, GeneratedVideo, GenerationRequest, Level, LucasKanade, SceneSpec, SimHumanConfig, SimHumanGenerator, Split,
     TrackError, Tracker,
@@ -51,7 +51,7 @@ fn exact_tracks_of_static_points_stay_put() {
         for (n, start) in q.iter().enumerate() {
             let (xy, _) = tr.at(t, n).expect("point");
             assert!(
-                (xy[0] - start[0]).abs() < 0.01 && (xy[1] - start[1]).abs() < 0.01,
+                (xy[0] - start.xy[0]).abs() < 0.01 && (xy[1] - start.xy[1]).abs() < 0.01,
                 "static point {n} moved to {xy:?} at frame {t}"
             );
         }
@@ -148,13 +148,63 @@ fn lucas_kanade_error_against_exact_tracks_is_bounded() {
 #[test]
 fn bad_tracker_input_is_named() {
     let lk = LucasKanade::default();
-    assert_eq!(lk.track(&[], &[[1.0, 1.0]]), Err(TrackError::NoFrames));
+    let q = |x: f32, y: f32| Query::first([x, y]);
+    assert_eq!(lk.track(&[], &[q(1.0, 1.0)]), Err(TrackError::NoFrames));
     let a = Frame { width: 16, height: 16, rgb: vec![0; 16 * 16 * 3] };
     let b = Frame { width: 8, height: 16, rgb: vec![0; 8 * 16 * 3] };
-    let e = lk.track(&[a.clone(), b], &[[1.0, 1.0]]).expect_err("sizes").to_string();
+    let e = lk.track(&[a.clone(), b], &[q(1.0, 1.0)]).expect_err("sizes").to_string();
     assert!(e.contains("frame 1") && e.contains("8x16"), "{e}");
-    let e = lk.track(&[a.clone(), a], &[[3.0, 40.0]]).expect_err("outside").to_string();
+    let e = lk.track(&[a.clone(), a.clone()], &[q(3.0, 40.0)]).expect_err("outside").to_string();
     assert!(e.contains("query point 0") && e.contains("outside"), "{e}");
+    let late = [q(1.0, 1.0), Query { t: 2, xy: [1.0, 1.0] }];
+    let e = lk.track(&[a.clone(), a], &late).expect_err("frame").to_string();
+    assert!(e.contains("query point 1 is in frame 2") && e.contains("2 frames"), "{e}");
+}
+
+#[test]
+fn a_stored_query_without_a_frame_is_a_first_frame_query() {
+    // Pairs of format 1 store `[x, y]`; format 2 `{t, xy}`.
+    let old: Vec<Query> = serde_json::from_str("[[3.0, 4.5]]").expect("format 1");
+    assert_eq!(old, vec![Query::first([3.0, 4.5])]);
+    let new = Query { t: 7, xy: [1.0, 2.0] };
+    let text = serde_json::to_string(&new).expect("json");
+    assert_eq!(serde_json::from_str::<Query>(&text).expect("format 2"), new);
+}
+
+#[test]
+fn queries_on_the_hand_follow_it_before_and_after_their_frame() {
+    // The generated video's first frame has no hand (it enters from out of view), so the
+    // paper's first-frame queries never land on it; these are drawn where it is shown.
+    let (spec, _, truth) = video("trace_flat", Split::Eval(Level::MG), 3);
+    let hand = body_id(&spec, "human_hand");
+    assert_eq!(truth.hand_geoms(), geoms_of(&truth, hand));
+    let shown = |t: usize| {
+        truth.depth_seg[t]
+            .geom
+            .iter()
+            .filter(|&&g| usize::try_from(g).is_ok_and(|g| truth.geom_body[g] == hand))
+            .count()
+    };
+    assert_eq!(shown(0), 0, "the first generated frame shows the hand");
+    let mut rng = SimRng::new(3, "q");
+    let q = sample_queries_over_time(&truth, &truth.hand_geoms(), 24, &mut rng);
+    assert_eq!(q.len(), 24);
+    let tr = exact_tracks(&truth, &q).expect("tracks");
+    let mut travel = 0.0f64;
+    for (n, query) in q.iter().enumerate() {
+        let s = query.t as usize;
+        assert!(s > 0 && shown(s) >= sim_workers::tracks::MIN_QUERY_PIXELS, "query {n} in frame {s}");
+        let px = (query.xy[1] as u32 * SIZE + query.xy[0] as u32) as usize;
+        let g = usize::try_from(truth.depth_seg[s].geom[px]).expect("a geom");
+        assert_eq!(truth.geom_body[g], hand, "query {n} is not on the hand");
+        let (at, vis) = tr.at(s, n).expect("point");
+        assert!(vis && (at[0] - query.xy[0]).abs() < 0.01 && (at[1] - query.xy[1]).abs() < 0.01, "query {n}: {at:?}");
+        assert!(!tr.at(0, n).expect("point").1, "query {n} visible in the first frame, where no hand is");
+        let seen: Vec<[f32; 2]> = (0..tr.frames).filter_map(|t| tr.at(t, n).filter(|p| p.1).map(|p| p.0)).collect();
+        let far = seen.iter().map(|p| f64::from(p[0] - at[0]).hypot(f64::from(p[1] - at[1]))).fold(0.0, f64::max);
+        travel = travel.max(far);
+    }
+    assert!(travel > 10.0, "the hand's points moved at most {travel:.1} px over the video");
 }
 
 #[test]
@@ -196,19 +246,28 @@ fn lucas_kanade_recovers_a_known_motion() {
         })
         .collect();
     cands.sort_by(|a, b| b.0.total_cmp(&a.0));
-    let queries: Vec<[f32; 2]> = cands.iter().step_by(7).take(40).map(|c| c.1).collect();
-    let tracks = LucasKanade::default().track(&frames, &queries).expect("lk");
-    let mut errs = Vec::new();
-    for (t, &(dx, dy)) in motion.iter().enumerate() {
-        for (n, q) in queries.iter().enumerate() {
-            let (xy, vis) = tracks.at(t, n).expect("point");
-            if vis {
-                errs.push(f64::from(xy[0] - q[0] - dx).hypot(f64::from(xy[1] - q[1] - dy)));
+    let points: Vec<[f32; 2]> = cands.iter().step_by(7).take(40).map(|c| c.1).collect();
+    // The same points queried in the first frame (tracked forwards) and where the last frame
+    // shows them (tracked backwards).
+    for s in [0, motion.len() - 1] {
+        let (sx, sy) = motion[s];
+        let queries: Vec<Query> = points.iter().map(|p| Query { t: s as u32, xy: [p[0] + sx, p[1] + sy] }).collect();
+        let tracks = LucasKanade::default().track(&frames, &queries).expect("lk");
+        let mut errs = Vec::new();
+        for (t, &(dx, dy)) in motion.iter().enumerate() {
+            for (n, p) in points.iter().enumerate() {
+                let (xy, vis) = tracks.at(t, n).expect("point");
+                if vis {
+                    errs.push(f64::from(xy[0] - p[0] - dx).hypot(f64::from(xy[1] - p[1] - dy)));
+                }
             }
         }
+        errs.sort_by(f64::total_cmp);
+        let median = errs[errs.len() / 2];
+        assert!(
+            errs.len() > points.len() * motion.len() / 2,
+            "LK lost most points of a plain shift (queries in frame {s})"
+        );
+        assert!(median < 0.25, "median error {median:.3} px on a known shift (queries in frame {s})");
     }
-    errs.sort_by(f64::total_cmp);
-    let median = errs[errs.len() / 2];
-    assert!(errs.len() > queries.len() * motion.len() / 2, "LK lost most points of a plain shift");
-    assert!(median < 0.25, "median error {median:.3} px on a known shift");
 }

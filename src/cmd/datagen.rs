@@ -48,6 +48,10 @@ pub struct DatagenArgs {
     /// Share of query points on the manipulated object.
     #[arg(long, default_value_t = 0.5)]
     object_share: f64,
+    /// Share of the generated videos' query points on the human hand, each in a frame that
+    /// shows it (the rest on the first frame).
+    #[arg(long, default_value_t = 0.0)]
+    hand_share: f64,
     /// Threads; default: all cores.
     #[arg(long)]
     threads: Option<usize>,
@@ -58,8 +62,12 @@ pub struct DatagenArgs {
 
 /// Runs `g2a datagen`.
 pub fn run(a: DatagenArgs) -> anyhow::Result<()> {
-    if !(0.0..=1.0).contains(&a.implausible) || !(0.0..=1.0).contains(&a.object_share) {
-        anyhow::bail!("--implausible and --object-share are shares between 0 and 1");
+    for (flag, share) in
+        [("--implausible", a.implausible), ("--object-share", a.object_share), ("--hand-share", a.hand_share)]
+    {
+        if !(0.0..=1.0).contains(&share) {
+            anyhow::bail!("{flag} is {share}; it is a share between 0 and 1");
+        }
     }
     if a.queries == 0 || a.queries > 4096 {
         anyhow::bail!("--queries must be between 1 and 4096");
@@ -76,6 +84,7 @@ pub fn run(a: DatagenArgs) -> anyhow::Result<()> {
         implausible_rate: a.implausible,
         queries: a.queries,
         object_share: a.object_share,
+        hand_share: a.hand_share,
     };
     let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     let bar = super::progress_bar(cfg.jobs.len() as u64, "datagen", "pairs");

@@ -59,6 +59,7 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
         implausible_rate: 0.2,
         queries: 128,
         object_share: 0.5,
+        hand_share: 0.0,
     };
     let bar = super::progress_bar(cfg.jobs.len() as u64, "datagen", "pairs");
     let manifest = sim_workers::datagen::run(&suite, &cfg, &dataset, threads, &|_| bar.inc(1))?;

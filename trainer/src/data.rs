@@ -72,6 +72,10 @@ pub struct TrackSet {
     pub xy: Vec<[f32; 2]>,
     /// Same layout.
     pub visible: Vec<bool>,
+    /// The frame each point was queried in, where its track passes through the query point; empty
+    /// when every point was queried in the first frame (the paper's queries).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub query_frames: Vec<usize>,
 }
 
 impl TrackSet {
@@ -79,6 +83,11 @@ impl TrackSet {
         let t = t.min(self.frames.saturating_sub(1));
         let i = t * self.points + n;
         (self.xy[i], self.visible[i])
+    }
+
+    /// The frame point `n` was queried in.
+    pub fn query_frame(&self, n: usize) -> usize {
+        self.query_frames.get(n).copied().unwrap_or(0).min(self.frames.saturating_sub(1))
     }
 }
 
@@ -212,8 +221,10 @@ pub struct Batch {
     pub terminate: Vec<i64>,
     /// `[B, h]` 1 where the chunk step is inside the episode.
     pub step_mask: Vec<f32>,
-    /// `[B, Q, 2]` query points on the first generated frame.
+    /// `[B, Q, 2]` query points on the generated video, each in its own frame.
     pub g_points: Vec<f32>,
+    /// `[B, Q]` the frames they are in, 0 the first and 1 the last.
+    pub g_times: Vec<f32>,
     /// `[B, Q, T, 2]` their tracks at the sampled video frames.
     pub g_tracks: Vec<f32>,
     /// `[B, Q, T]` visibility.
@@ -466,10 +477,13 @@ fn sample(
     let q = m.track_points;
     let pick_g: Vec<usize> = (0..q).map(|_| rng.index(d.tau_g.points)).collect();
     let pick_r: Vec<usize> = (0..q).map(|_| rng.index(d.tau_r.points)).collect();
-    let (mut g_points, mut g_tracks, mut g_visible) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut g_points, mut g_times, mut g_tracks, mut g_visible) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let last_frame = d.tau_g.frames.saturating_sub(1).max(1) as f32;
     for &n in &pick_g {
-        let (p, _) = d.tau_g.at(0, n);
+        let s = d.tau_g.query_frame(n);
+        let (p, _) = d.tau_g.at(s, n);
         g_points.extend(video_aug.point(p, m.image));
+        g_times.push(s as f32 / last_frame);
         for &j in &vid_idx {
             let (p, v) = d.tau_g.at(j, n);
             g_tracks.extend(video_aug.point(p, m.image));
@@ -500,6 +514,7 @@ fn sample(
         terminate,
         step_mask,
         g_points,
+        g_times,
         g_tracks,
         g_visible,
         r_points,
@@ -521,6 +536,7 @@ fn concat(parts: Vec<Batch>) -> Batch {
         out.terminate.extend(b.terminate);
         out.step_mask.extend(b.step_mask);
         out.g_points.extend(b.g_points);
+        out.g_times.extend(b.g_times);
         out.g_tracks.extend(b.g_tracks);
         out.g_visible.extend(b.g_visible);
         out.r_points.extend(b.r_points);
@@ -623,6 +639,28 @@ mod tests {
         let rgb: Vec<u8> = (0..4 * 4).flat_map(|i| [if i % 2 == 0 { 0 } else { 200 }, 10, 20]).collect();
         let img = Image::resized(4, 4, &rgb, 2).expect("resize");
         assert_eq!(&img.rgb[..3], &[100, 10, 20]);
+    }
+
+    #[test]
+    fn a_query_in_a_later_frame_is_the_tracks_point_there_with_its_time() {
+        let c = crate::TrainerConfig::named_or_file("tiny").expect("tiny");
+        let mut set = crate::synthetic::demos(1, c.model.image, 6, 3);
+        let first =
+            sample(&set, &set.demos[0], 2, &c.model, &c.train, Conditioning::Video, &mut Rng::new(1, "t"), false);
+        assert!(first.g_times.iter().all(|&t| t == 0.0), "first-frame queries have time 0");
+        // Query the one tracked point in frame 3 of the video instead.
+        let d = &mut set.demos[0];
+        let frames = d.tau_g.frames;
+        d.tau_g.query_frames = vec![3];
+        let (at3, _) = d.tau_g.at(3, 0);
+        let later =
+            sample(&set, &set.demos[0], 2, &c.model, &c.train, Conditioning::Video, &mut Rng::new(1, "t"), false);
+        let q = c.model.track_points;
+        assert_eq!(later.g_times, vec![3.0 / (frames - 1) as f32; q]);
+        assert_eq!(&later.g_points[..2], &at3[..], "the query point is the track's position in its frame");
+        // What is predicted does not change: the same track at the same sampled frames.
+        assert_eq!(later.g_tracks, first.g_tracks);
+        assert_ne!(first.g_points, later.g_points, "the point moves between frames 0 and 3");
     }
 
     #[test]

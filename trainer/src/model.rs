@@ -14,14 +14,16 @@
 //! - policy: `[z_c, z_r, h readout tokens]` -> per readout token, `D x 256` action logits,
 //!   gripper and terminate logits.
 //! - psi: `[query embeddings, frame tokens, z]` -> per query point, its positions over the
-//!   predicted frames (as offsets from the query position).
+//!   predicted frames (as offsets from the query position). psi_g's query embedding adds
+//!   fixed sine features of the frame the point was queried in ([`time_features`]), zero
+//!   for the first frame.
 
 use burn::module::{Module, Param};
 use burn::nn::attention::{MhaInput, MultiHeadAttention, MultiHeadAttentionConfig};
 use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig, TransformerEncoderInput};
 use burn::nn::{Embedding, EmbeddingConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::gelu;
-use burn::tensor::{Device, Int, Tensor};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::config::{Conditioning, ModelConfig};
 
@@ -361,6 +363,21 @@ impl PolicyNet {
     }
 }
 
+/// Frequencies of the query-time features: `sin(pi/2 (k + 1) t)` for `k < TIME_BANDS`,
+/// repeated over the width.
+pub const TIME_BANDS: usize = 16;
+
+/// `[B, Q, 1]` query times (0 the first frame, 1 the last) -> `[B, Q, width]` features
+/// `sin(pi/2 (1 + i mod TIME_BANDS) t)`. Fixed, not learned, and zero at `t = 0`, so a head
+/// whose queries are all on the first frame (the paper's) computes what it computed before
+/// queries had times: the same parameters, drawn the same, and the same sums.
+pub fn time_features(times: Tensor<3>, width: usize) -> Tensor<3> {
+    let [b, q, _] = times.dims();
+    let omega: Vec<f32> = (0..width).map(|i| std::f32::consts::FRAC_PI_2 * (1 + i % TIME_BANDS) as f32).collect();
+    let omega: Tensor<3> = Tensor::from_data(TensorData::new(omega, [1, 1, width]), &times.device());
+    (times.expand([b, q, width]) * omega.expand([b, q, width])).sin()
+}
+
 /// A track-prediction transformer psi.
 #[derive(Module, Debug)]
 pub struct TrackHead {
@@ -384,17 +401,18 @@ impl TrackHead {
         }
     }
 
-    /// Query points `[B, Q, 2]`, frame tokens `[B, P, d]`, latents `[B, N, d]` -> tracks
-    /// `[B, Q, frames, 2]`.
-    pub fn forward(&self, points: Tensor<3>, tokens: Tensor<3>, z: Tensor<3>) -> Tensor<4> {
+    /// Query points `[B, Q, 2]`, their times `[B, Q, 1]` (absent: all on the first frame),
+    /// frame tokens `[B, P, d]`, latents `[B, N, d]` -> tracks `[B, Q, frames, 2]`.
+    pub fn forward(&self, points: Tensor<3>, times: Option<Tensor<3>>, tokens: Tensor<3>, z: Tensor<3>) -> Tensor<4> {
         let [b, q, _] = points.dims();
         let k = self.kinds.val();
+        let mut queries = self.embed.forward(points.clone() - 0.5) + k.clone().narrow(0, 0, 1).unsqueeze::<3>();
+        if let Some(t) = times {
+            let width = queries.dims()[2];
+            queries = queries + time_features(t, width);
+        }
         let seq = Tensor::cat(
-            vec![
-                self.embed.forward(points.clone() - 0.5) + k.clone().narrow(0, 0, 1).unsqueeze::<3>(),
-                tokens + k.clone().narrow(0, 1, 1).unsqueeze::<3>(),
-                z + k.narrow(0, 2, 1).unsqueeze::<3>(),
-            ],
+            vec![queries, tokens + k.clone().narrow(0, 1, 1).unsqueeze::<3>(), z + k.narrow(0, 2, 1).unsqueeze::<3>()],
             1,
         );
         let out = self.norm.forward(self.blocks.forward(TransformerEncoderInput::new(seq)).narrow(1, 0, q));

@@ -43,7 +43,13 @@ fn scene(size: usize, at: [f32; 2], target: Option<[f32; 2]>, colour: [u8; 3]) -
 }
 
 fn track(points: &[[f32; 2]]) -> TrackSet {
-    TrackSet { frames: points.len(), points: 1, xy: points.to_vec(), visible: vec![true; points.len()] }
+    TrackSet {
+        frames: points.len(),
+        points: 1,
+        xy: points.to_vec(),
+        visible: vec![true; points.len()],
+        query_frames: Vec::new(),
+    }
 }
 
 /// `n` demos at `size x size`, each `steps` long, from `seed`: the target is drawn in the

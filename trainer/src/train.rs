@@ -161,6 +161,8 @@ pub struct BatchTensors {
     pub terminate: Tensor<2, Int>,
     /// `[B, h]`.
     pub step_mask: Tensor<2>,
+    /// `[B, Q, 1]` the frames tau_g's query points were chosen in (0 the first, 1 the last).
+    pub g_times: Tensor<3>,
     /// Track targets: points, tracks, visibility, for g and r.
     pub g: (Tensor<3>, Tensor<4>, Tensor<3>),
     /// Same for the robot video.
@@ -191,6 +193,7 @@ impl BatchTensors {
             gripper: ints(&b.gripper, [n, h], device),
             terminate: ints(&b.terminate, [n, h], device),
             step_mask: floats(&b.step_mask, [n, h], device),
+            g_times: floats(&b.g_times, [n, q, 1], device),
             g: (
                 floats(&b.g_points, [n, q, 2], device),
                 floats(&b.g_tracks, [n, q, tg, 2], device),
@@ -291,8 +294,8 @@ pub fn forward_losses(t: &Trainee, b: &BatchTensors, m: &ModelConfig, train: &Tr
     let patches = (m.image / m.patch) as f32;
     let track = match (&t.tracks, &cond.first) {
         (Some(heads), Some(first)) => {
-            let pg = heads.psi_g.forward(b.g.0.clone(), first.clone(), cond.z.clone());
-            let pr = heads.psi_r.forward(b.r.0.clone(), oldest, z_r);
+            let pg = heads.psi_g.forward(b.g.0.clone(), Some(b.g_times.clone()), first.clone(), cond.z.clone());
+            let pr = heads.psi_r.forward(b.r.0.clone(), None, oldest, z_r);
             Some(
                 masked_track_loss(pg, b.g.1.clone(), b.g.2.clone(), patches)
                     + masked_track_loss(pr, b.r.1.clone(), b.r.2.clone(), patches),

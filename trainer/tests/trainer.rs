@@ -66,10 +66,24 @@ fn every_module_has_the_documented_shapes() {
     assert_eq!(logits.gripper.dims(), [4, m.chunk, 2]);
     assert_eq!(logits.terminate.dims(), [4, m.chunk, 2]);
     let heads = t.tracks.as_ref().expect("gen2act trains track heads");
-    let pg = heads.psi_g.forward(bt.g.0.clone(), cond.first.clone().expect("first"), cond.z.clone());
+    let pg = heads.psi_g.forward(
+        bt.g.0.clone(),
+        Some(bt.g_times.clone()),
+        cond.first.clone().expect("first"),
+        cond.z.clone(),
+    );
     assert_eq!(pg.dims(), [4, m.track_points, m.video_frames, 2]);
-    let pr = heads.psi_r.forward(bt.r.0.clone(), oldest, z_r);
+    let pr = heads.psi_r.forward(bt.r.0.clone(), None, oldest.clone(), z_r.clone());
     assert_eq!(pr.dims(), [4, m.track_points, m.history + m.chunk, 2]);
+    // Query times are fixed features that vanish at the first frame: first-frame queries
+    // predict what they predict without times, later ones something else.
+    let first = cond.first.clone().expect("first");
+    let zero = Tensor::<3>::zeros([4, m.track_points, 1], &device);
+    let without = heads.psi_g.forward(bt.g.0.clone(), None, first.clone(), cond.z.clone());
+    let at_zero = heads.psi_g.forward(bt.g.0.clone(), Some(zero.clone()), first.clone(), cond.z.clone());
+    assert_eq!(without.to_data(), at_zero.to_data());
+    let later = heads.psi_g.forward(bt.g.0.clone(), Some(zero.add_scalar(0.5)), first, cond.z.clone());
+    assert_ne!(without.to_data(), later.to_data());
 
     // The language and goal baselines.
     let lang = init_trainee(&c, Variant::named("rt1").expect("rt1"), &set, &device);

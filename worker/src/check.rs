@@ -95,6 +95,9 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
             })(),
             "generate" | "eval" => (|| {
                 check_sources(p)?;
+                if stage.kind == "generate" {
+                    crate::sim::generate_settings(p).map_err(|e| format!("stage `{name}`: {e}"))?;
+                }
                 if stage.kind == "eval" {
                     if !has_input("train") {
                         return Err(format!("stage `{name}` (eval) has no `train` stage among its inputs"));
@@ -279,6 +282,19 @@ kind = "eval"
 inputs = ["policy"]
 [stages.params]
 tasks = "push_block"
+[[stages]]
+name = "handed"
+kind = "generate"
+inputs = ["robot"]
+[stages.params]
+generator = "zenoh:veo"
+hand_share = 0.5
+[[stages]]
+name = "overhanded"
+kind = "generate"
+inputs = ["robot"]
+[stages.params]
+hand_share = 1.5
 "#,
         );
         let problems = check_pipeline(&bad, &suite).join("\n");
@@ -303,5 +319,11 @@ tasks = "push_block"
         assert!(problems.contains("stage `videos` (generate): unknown parameter `placement`"), "{problems}");
         // A list given as a string is an error, not every task.
         assert!(problems.contains("stage `listed`: parameter `tasks` must be a list of strings"), "{problems}");
+        // Queries on the hand need the simulator's segmentation.
+        assert!(
+            problems.contains("stage `handed`: parameter `hand_share` is 0.5, but queries on the hand"),
+            "{problems}"
+        );
+        assert!(problems.contains("stage `overhanded`: parameter `hand_share` is 1.5; it is a share"), "{problems}");
     }
 }

@@ -24,7 +24,7 @@ use sim_workers::{
 };
 use telemetry::prometheus::{Histogram, HistogramOpts, IntCounter};
 
-use crate::{Executor, Output, TaskContext, WorkerMetrics};
+use crate::{Executor, Output, Params, TaskContext, WorkerMetrics};
 
 thread_local! {
     /// One renderer per slot thread, reused across episodes and tasks.
@@ -92,7 +92,39 @@ impl Collect {
 pub const COLLECT_PARAMS: &[&str] = &["split", "tasks", "episodes", "seed_start", "size", "operator"];
 
 /// The parameters a `generate` stage reads besides the generated videos' ([`crate::eval::VIDEO_PARAMS`]).
-pub const GENERATE_PARAMS: &[&str] = &["queries", "object_share", "seed_salt"];
+pub const GENERATE_PARAMS: &[&str] = &["queries", "object_share", "hand_share", "seed_salt"];
+
+/// A `generate` stage's pair settings and the share of implausible videos, checked: the one
+/// reading of them, at submit ([`crate::check`]) and by the executor.
+pub fn generate_settings(p: Params) -> Result<(PairSettings, f64), String> {
+    let settings = PairSettings {
+        video_frames: u32::try_from(p.u64("frames", 32)?).map_err(|_| "`frames` is too large".to_string())?,
+        video_fps: p.f64("fps", 8.0)?,
+        queries: p.u64("queries", 128)? as usize,
+        object_share: p.f64("object_share", 0.5)?,
+        hand_share: p.f64("hand_share", 0.0)?,
+        seed_salt: p.u64("seed_salt", 0)?,
+    };
+    let implausible = p.f64("implausible", 0.0)?;
+    for (name, share) in
+        [("implausible", implausible), ("object_share", settings.object_share), ("hand_share", settings.hand_share)]
+    {
+        if !(0.0..=1.0).contains(&share) {
+            return Err(format!("parameter `{name}` is {share}; it is a share between 0 and 1"));
+        }
+    }
+    if settings.queries == 0 || settings.queries > 4096 {
+        return Err("parameter `queries` must be between 1 and 4096".into());
+    }
+    let external = crate::check::generator_name(p.str("generator", "sim")?).map_err(|e| format!("parameter {e}"))?;
+    if settings.hand_share > 0.0 && external.is_some() {
+        return Err(format!(
+            "parameter `hand_share` is {}, but queries on the hand need the simulator's segmentation, which an external generator's videos do not have; set hand_share to 0 or use generator = \"sim\"",
+            settings.hand_share
+        ));
+    }
+    Ok((settings, implausible))
+}
 
 impl Executor for Collect {
     fn kind(&self) -> &str {
@@ -175,21 +207,7 @@ impl Executor for Generate {
     }
 
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        let settings = PairSettings {
-            video_frames: u32::try_from(ctx.param_u64("frames", 32)?)
-                .map_err(|_| "`frames` is too large".to_string())?,
-            video_fps: ctx.param_f64("fps", 8.0)?,
-            queries: ctx.param_u64("queries", 128)? as usize,
-            object_share: ctx.param_f64("object_share", 0.5)?,
-            seed_salt: ctx.param_u64("seed_salt", 0)?,
-        };
-        let implausible = ctx.param_f64("implausible", 0.0)?;
-        if !(0.0..=1.0).contains(&implausible) || !(0.0..=1.0).contains(&settings.object_share) {
-            return Err("parameters `implausible` and `object_share` are shares between 0 and 1".into());
-        }
-        if settings.queries == 0 || settings.queries > 4096 {
-            return Err("parameter `queries` must be between 1 and 4096".into());
-        }
+        let (settings, implausible) = generate_settings(ctx.params())?;
         let generator = crate::check::task_generator(ctx)?;
         let timeout = Duration::from_secs(ctx.param_u64("generator_timeout_secs", 120)?);
         let episodes: Vec<(usize, ArtifactId)> = ctx.lease.inputs.iter().cloned().enumerate().collect();

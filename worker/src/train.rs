@@ -25,13 +25,17 @@ use crate::{Executor, Output, TaskContext, WorkerMetrics};
 /// of the seen tasks and the teleop set.
 pub const DEFAULT_SPLITS: &[&str] = &["train", "teleop"];
 
-fn tracks(t: &sim_workers::Tracks, width: u32, height: u32) -> TrackSet {
+fn tracks(q: &sim_workers::pair::QueryTracks, width: u32, height: u32) -> TrackSet {
     let (w, h) = (width.max(1) as f32, height.max(1) as f32);
+    let t = &q.tracks;
+    let query_frames =
+        if q.queries.iter().all(|q| q.t == 0) { Vec::new() } else { q.queries.iter().map(|q| q.t as usize).collect() };
     TrackSet {
         frames: t.frames,
         points: t.points,
         xy: t.xy.iter().map(|p| [p[0] / w, p[1] / h]).collect(),
         visible: t.visible.clone(),
+        query_frames,
     }
 }
 
@@ -53,8 +57,8 @@ pub fn demo_of(episode: &Episode, pair: &Pair, size: usize) -> Result<Demo, Stri
         gripper: episode.actions.iter().map(|a| a.gripper_closed).collect(),
         terminate: episode.actions.iter().map(|a| a.terminate).collect(),
         video,
-        tau_g: tracks(&pair.tau_g.tracks, vw, vh),
-        tau_r: tracks(&pair.tau_r.tracks, episode.info.width, episode.info.height),
+        tau_g: tracks(&pair.tau_g, vw, vh),
+        tau_r: tracks(&pair.tau_r, episode.info.width, episode.info.height),
     })
 }
 
