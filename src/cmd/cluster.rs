@@ -96,6 +96,10 @@ pub struct SubmitArgs {
     /// are dropped, so the tasks are those `g2a run` makes and their work is shared).
     #[arg(long)]
     quick: bool,
+    /// Only these stages (comma-separated) and the stages their inputs come from, as
+    /// `g2a run --stages`.
+    #[arg(long, value_delimiter = ',', value_name = "STAGE,...")]
+    stages: Vec<String>,
 }
 
 /// `g2a status`.
@@ -261,6 +265,7 @@ fn expect_ok(r: ControlReply) -> anyhow::Result<()> {
 pub fn submit(a: SubmitArgs) -> anyhow::Result<()> {
     let mut spec = PipelineSpec::load(&a.file)?;
     super::run::resolve_quick(&mut spec, a.quick)?;
+    super::run::select_stages(&mut spec, &a.stages)?;
     check_stages(&spec, &a.file)?;
     expect_ok(client_call(&a.cluster, &Control::Submit { token: a.token, spec })?)
 }
