@@ -161,6 +161,11 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
                 outln!("train samples/s              {:>9.1}", b.train_samples_per_s)?;
                 outln!("waiting for batches          {:>8.1}%", 100.0 * b.data_wait_share)?;
                 outln!(
+                    "gradient norm per step       {:>9.4} s ({:.1}% of a step)",
+                    b.grad_norm_seconds,
+                    100.0 * b.grad_norm_seconds / b.step_seconds
+                )?;
+                outln!(
                     "train GFLOP/s                {:>9.2}  ({:.3} GFLOP forward per sample)",
                     b.train_gflops,
                     b.forward_gflop_per_sample

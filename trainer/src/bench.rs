@@ -44,6 +44,9 @@ pub struct TrainBench {
     pub inference_params: usize,
     /// Share of the training run spent waiting for batches.
     pub data_wait_share: f64,
+    /// Median seconds to take the norm of all gradients together (every step does, for
+    /// its history and the gradient-norm gauge).
+    pub grad_norm_seconds: f64,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -178,6 +181,7 @@ pub fn run(
             * (linear((m.image / m.patch).pow(2), 3 * m.patch * m.patch, m.width)
                 + transformer((m.image / m.patch).pow(2), m.width, m.mlp_ratio, m.vit_layers))
         - resampler(&m, m.video_frames);
+    let grad_norm_seconds = time_grad_norm(&cfg, &set, repeats.max(5))?;
     let samples = cfg.train.batch as f64 / step_seconds;
     Ok(TrainBench {
         config: cfg.name.clone(),
@@ -194,7 +198,29 @@ pub fn run(
         matmul_peak_gflops: peak,
         inference_params: policy.num_params(),
         data_wait_share: summary.data_wait_share,
+        grad_norm_seconds,
     })
+}
+
+/// Median seconds of [`crate::train::grad_norm`] over `repeats` calls on one step's gradients
+/// of a fresh Gen2Act trainee.
+fn time_grad_norm(cfg: &TrainerConfig, set: &crate::TrainSet, repeats: usize) -> Result<f64, TrainError> {
+    use crate::train::{BatchTensors, forward_losses, grad_norm, init_trainee, train_device};
+    let device = train_device()?;
+    let variant = Variant::named("gen2act")?;
+    let trainee = init_trainee(cfg, variant, set, &device);
+    let mixture = crate::data::Mixture::new(&set.demos, &[])?;
+    let batch = crate::data::build_batch(set, &mixture, &cfg.model, &cfg.train, variant.conditioning, 1);
+    let bt = BatchTensors::new(&batch, &cfg.model, variant.conditioning, set.action_space.dims.len(), &device);
+    let losses = forward_losses(&trainee, &bt, &cfg.model, &cfg.train);
+    let grads = burn::optim::GradientsParams::from_grads(losses.total.backward(), &trainee);
+    let mut times = Vec::with_capacity(repeats);
+    for _ in 0..repeats {
+        let t = Instant::now();
+        std::hint::black_box(grad_norm(&trainee, &grads));
+        times.push(t.elapsed().as_secs_f64());
+    }
+    Ok(median(times))
 }
 
 /// One variant's run of the follow benchmark.
