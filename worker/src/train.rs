@@ -150,17 +150,28 @@ pub const PARAMS: &[&str] = &[
     "contrast",
     "saturation",
     "color",
+    "set",
 ];
 
 /// The training settings of a stage: a named configuration (or a file), with any of
 /// `steps`, `batch`, `checkpoint_every`, `seed`, `lr`, `warmup`, `weight_decay`, `clip_norm`,
 /// `clip_scope`, `label_sigma`, `track_weight` and the augmentation's `augment_shift`,
-/// `brightness`, `contrast`, `saturation`, `color` overridden by stage parameters. `g2a submit` checks a pipeline's train stages with it, so a value out of
-/// range is refused before anything runs.
+/// `brightness`, `contrast`, `saturation`, `color` overridden by stage parameters, and any
+/// other setting by `set = ["model.patch=8", ...]` (`section.field=value`, as `g2a bench
+/// follow --set`; the configuration's name then records them, `tiny+model.patch=8`). The
+/// named parameters apply after `set`. `g2a submit` checks a pipeline's train stages with
+/// it, so a value out of range is refused before anything runs.
 pub fn stage_config(params: crate::Params) -> Result<TrainerConfig, String> {
     let stage = &params.0.name;
     let mut cfg = TrainerConfig::named_or_file(params.str("config", "tiny")?)
         .map_err(|e| format!("stage `{stage}`: `config`: {e}"))?;
+    let settings = params.strings("set")?;
+    for setting in &settings {
+        cfg = cfg.with_setting(setting).map_err(|e| format!("stage `{stage}`: `set`: {e}"))?;
+    }
+    if !settings.is_empty() {
+        cfg.name = format!("{}+{}", cfg.name, settings.join("+"));
+    }
     // Each getter returns the configuration's value when the stage does not set the parameter.
     let t = &mut cfg.train;
     for (name, v) in [
@@ -451,6 +462,23 @@ weight_decay = 0.01
             (0.0, tiny.train.brightness, tiny.train.checkpoint_every)
         );
         assert_eq!(cfg.model, tiny.model);
+        // Any other setting by `set`, recorded in the configuration's name; a named
+        // parameter applies after it.
+        let set = protocol::PipelineSpec::parse(
+            "name = \"p\"\n[[stages]]\nname = \"policy\"\nkind = \"train\"\n[stages.params]\nset = [\"model.patch=8\", \"train.lr=0.5\"]\nlr = 0.25\n",
+            "test.toml",
+        )
+        .expect("spec");
+        let cfg = stage_config(crate::Params(&set.stages[0])).expect("config");
+        assert_eq!((cfg.model.patch, cfg.train.lr), (8, 0.25));
+        assert_eq!(cfg.name, "tiny+model.patch=8+train.lr=0.5");
+        let odd = protocol::PipelineSpec::parse(
+            "name = \"p\"\n[[stages]]\nname = \"policy\"\nkind = \"train\"\n[stages.params]\nset = [\"model.patch=7\"]\n",
+            "test.toml",
+        )
+        .expect("spec");
+        let e = stage_config(crate::Params(&odd.stages[0])).expect_err("a patch that does not divide the image");
+        assert!(e.contains("stage `policy`: `set`: ") && e.contains("model.patch=7"), "{e}");
         let bad = protocol::PipelineSpec::parse(
             "name = \"p\"\n[[stages]]\nname = \"policy\"\nkind = \"train\"\n[stages.params]\nclip_scope = \"layer\"\n",
             "test.toml",
