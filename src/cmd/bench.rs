@@ -40,6 +40,10 @@ pub struct FollowBenchArgs {
     /// Synthetic demos.
     #[arg(long, default_value_t = 256)]
     demos: usize,
+    /// Where the demos' targets lie: `corners` (near one of four, a choice among four) or
+    /// `anywhere` (a point to read, as a trace task's).
+    #[arg(long, default_value = "corners", value_parser = parse_targets)]
+    targets: trainer::synthetic::Targets,
     /// Train nothing: join the runs of these `--json` outputs (comma-separated; runs of one
     /// setting made apart, say other seeds on other hosts) and print them as one.
     #[arg(long, value_delimiter = ',', value_name = "FILE")]
@@ -326,14 +330,23 @@ fn follow_train(a: &FollowBenchArgs) -> anyhow::Result<trainer::bench::FollowBen
         trainer::Variant::named(v)?;
     }
     eprintln!(
-        "training {} with seeds {:?} on {} synthetic demos whose target only the video shows, {steps} steps each{}...",
+        "training {} with seeds {:?} on {} synthetic demos whose target ({:?}) only the video shows, {steps} steps each{}...",
         a.variants.join(", "),
         a.seeds,
         a.demos,
+        a.targets,
         if a.settings.is_empty() { String::new() } else { format!(" ({})", a.settings.join(", ")) }
     );
     let dir = tempfile::tempdir()?;
-    Ok(trainer::bench::follow(&config, &a.variants, &a.seeds, a.demos, dir.path())?)
+    Ok(trainer::bench::follow(&config, &a.variants, &a.seeds, a.demos, a.targets, dir.path())?)
+}
+
+fn parse_targets(s: &str) -> Result<trainer::synthetic::Targets, String> {
+    match s {
+        "corners" => Ok(trainer::synthetic::Targets::Corners),
+        "anywhere" => Ok(trainer::synthetic::Targets::Anywhere),
+        other => Err(format!("`{other}` is not a kind of targets; use corners or anywhere")),
+    }
 }
 
 /// The follow benchmark's tables, or its JSON.

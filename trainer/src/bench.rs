@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::{Conditioning, ModelConfig, TrainerConfig, Variant};
 use crate::error::TrainError;
 use crate::policy::Policy;
+use crate::synthetic::Targets;
 use crate::train::{Observer, StepReport, TrainRun, inference_device, train};
 
 /// What the benchmark measured.
@@ -318,10 +319,12 @@ impl FollowBench {
             c
         };
         for (origin, b) in parts {
-            if (b.steps, b.demos) != (out.steps, out.demos) || seedless(&b.config) != seedless(&out.config) {
+            if (b.steps, b.demos, b.targets) != (out.steps, out.demos, out.targets)
+                || seedless(&b.config) != seedless(&out.config)
+            {
                 return Err(format!(
-                    "{origin} was run with {} steps on {} demos, {first_origin} with {} on {}, or with another configuration; merge runs of one setting",
-                    b.steps, b.demos, out.steps, out.demos
+                    "{origin} was run with {} steps on {} demos ({:?} targets), {first_origin} with {} on {} ({:?}), or with another configuration; merge runs of one setting",
+                    b.steps, b.demos, b.targets, out.steps, out.demos, out.targets
                 ));
             }
             for r in b.runs {
@@ -331,7 +334,7 @@ impl FollowBench {
                 out.runs.push(r);
             }
         }
-        out.input_free_loss = input_free_loss(&follow_set(out.demos, &out.config));
+        out.input_free_loss = input_free_loss(&follow_set(out.demos, &out.config, out.targets));
         Ok(out)
     }
 
@@ -374,6 +377,9 @@ pub struct FollowBench {
     pub steps: u64,
     /// Demos in the data.
     pub demos: usize,
+    /// Where their targets lie (files from before the choice existed: the corners).
+    #[serde(default)]
+    pub targets: Targets,
     /// The model and training configuration used (a small one; see [`follow_config`]).
     pub config: TrainerConfig,
     /// The loss of a policy that ignores its inputs on these demos ([`input_free_loss`]).
@@ -401,10 +407,10 @@ pub fn follow_config(steps: u64) -> Result<TrainerConfig, TrainError> {
     Ok(c)
 }
 
-/// The follow benchmark's demos: `demos` of [`crate::synthetic::follow_demos`] at the
-/// configuration's image size, 8 steps each, from one fixed seed.
-fn follow_set(demos: usize, config: &TrainerConfig) -> crate::TrainSet {
-    crate::synthetic::follow_demos(demos, config.model.image, 8, 7)
+/// The follow benchmark's demos: `demos` of [`crate::synthetic::follow_demos_with`] at the
+/// configuration's image size, 8 steps each, from one fixed seed, their targets as `targets`.
+fn follow_set(demos: usize, config: &TrainerConfig, targets: Targets) -> crate::TrainSet {
+    crate::synthetic::follow_demos_with(demos, config.model.image, 8, 7, targets)
 }
 
 /// Trains each of `variants` with `config` (usually [`follow_config`]) and each training seed
@@ -419,11 +425,12 @@ pub fn follow(
     variants: &[String],
     seeds: &[u64],
     demos: usize,
+    targets: Targets,
     dir: &std::path::Path,
 ) -> Result<FollowBench, TrainError> {
     let mut config = config.clone();
     let steps = config.train.steps;
-    let set = follow_set(demos, &config);
+    let set = follow_set(demos, &config, targets);
     let mut runs = Vec::with_capacity(variants.len() * seeds.len());
     for (variant, &seed) in variants.iter().flat_map(|v| seeds.iter().map(move |s| (v, s))) {
         config.train.seed = seed;
@@ -456,7 +463,7 @@ pub fn follow(
             .unwrap_or_default();
         runs.push(FollowRun { variant: variant.clone(), seed, seconds, loss, grad_norm });
     }
-    Ok(FollowBench { steps, demos, config, input_free_loss: input_free_loss(&set), runs })
+    Ok(FollowBench { steps, demos, targets, config, input_free_loss: input_free_loss(&set), runs })
 }
 
 #[cfg(test)]
@@ -474,6 +481,7 @@ mod tests {
         let part = |runs| FollowBench {
             steps: 80,
             demos: 8,
+            targets: Targets::Corners,
             config: follow_config(80).expect("config"),
             input_free_loss: 0.0,
             runs,
@@ -482,7 +490,7 @@ mod tests {
         let b = part(vec![run("a", 1, 3.0)]);
         let m = FollowBench::merge(vec![("a.json".into(), a.clone()), ("b.json".into(), b.clone())]).expect("merge");
         assert_eq!(m.runs.len(), 3);
-        let expected = input_free_loss(&follow_set(8, &m.config));
+        let expected = input_free_loss(&follow_set(8, &m.config, Targets::Corners));
         assert!(m.input_free_loss > 1.0 && m.input_free_loss == expected, "{}", m.input_free_loss);
         let again = FollowBench::merge(vec![("a.json".into(), a.clone()), ("a2.json".into(), a.clone())]);
         assert!(again.expect_err("twice").contains("a2.json has a at seed 0 again"));
@@ -490,6 +498,10 @@ mod tests {
         other.config.train.lr = 1e-4;
         let err = FollowBench::merge(vec![("a.json".into(), a), ("c.json".into(), other)]).expect_err("config");
         assert!(err.contains("c.json") && err.contains("another configuration"), "{err}");
+        let mut spread = b.clone();
+        spread.targets = Targets::Anywhere;
+        let err = FollowBench::merge(vec![("b.json".into(), b), ("d.json".into(), spread)]).expect_err("targets");
+        assert!(err.contains("d.json") && err.contains("Anywhere"), "{err}");
         assert!(FollowBench::merge(Vec::new()).is_err());
     }
 
@@ -521,6 +533,7 @@ mod tests {
         let b = FollowBench {
             steps: 80,
             demos: 8,
+            targets: Targets::Corners,
             config: follow_config(80).expect("config"),
             input_free_loss: 5.6,
             runs: vec![

@@ -5,6 +5,7 @@
 
 use protocol::rng::SimRng;
 use protocol::{ActionDim, ActionSpace};
+use serde::{Deserialize, Serialize};
 
 use crate::data::{Demo, Image, TrackSet, TrainSet};
 
@@ -55,7 +56,19 @@ fn track(points: &[[f32; 2]]) -> TrackSet {
 /// `n` demos at `size x size`, each `steps` long, from `seed`: the target is drawn in the
 /// scene and named by the instruction's corner.
 pub fn demos(n: usize, size: usize, steps: usize, seed: u64) -> TrainSet {
-    build(n, size, steps, seed, false)
+    build(n, size, steps, seed, false, Targets::Corners)
+}
+
+/// Where the demos' targets lie.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Targets {
+    /// Near one of the four corners (within 0.05 of (0.25 or 0.75, 0.25 or 0.75)): a choice
+    /// among four.
+    #[default]
+    Corners,
+    /// Anywhere in [0.15, 0.85] squared: a point to read, as a trace task's are.
+    Anywhere,
 }
 
 /// As [`demos`], but only the video shows the target: the scene has no target square and
@@ -63,20 +76,28 @@ pub fn demos(n: usize, size: usize, steps: usize, seed: u64) -> TrainSet {
 /// not read where the video's hand goes can only guess among the four corners; after it the
 /// gripper's own motion (40% of the way each step) says where the target is.
 pub fn follow_demos(n: usize, size: usize, steps: usize, seed: u64) -> TrainSet {
-    build(n, size, steps, seed, true)
+    build(n, size, steps, seed, true, Targets::Corners)
 }
 
-fn build(n: usize, size: usize, steps: usize, seed: u64, follow: bool) -> TrainSet {
+/// As [`follow_demos`], with the targets drawn as `targets` says.
+pub fn follow_demos_with(n: usize, size: usize, steps: usize, seed: u64, targets: Targets) -> TrainSet {
+    build(n, size, steps, seed, true, targets)
+}
+
+fn build(n: usize, size: usize, steps: usize, seed: u64, follow: bool, targets: Targets) -> TrainSet {
     let space = action_space();
     let mut rng = SimRng::new(seed, "synthetic-demos");
     let corners = [("left", "top"), ("right", "top"), ("left", "bottom"), ("right", "bottom")];
     let mut out = Vec::with_capacity(n);
     for i in 0..n {
         let corner = rng.index(4);
-        let target = [
-            if corner.is_multiple_of(2) { 0.25 } else { 0.75 } + rng.uniform(-0.05, 0.05) as f32,
-            if corner < 2 { 0.25 } else { 0.75 } + rng.uniform(-0.05, 0.05) as f32,
-        ];
+        let target = match targets {
+            Targets::Corners => [
+                if corner.is_multiple_of(2) { 0.25 } else { 0.75 } + rng.uniform(-0.05, 0.05) as f32,
+                if corner < 2 { 0.25 } else { 0.75 } + rng.uniform(-0.05, 0.05) as f32,
+            ],
+            Targets::Anywhere => [rng.uniform(0.15, 0.85) as f32, rng.uniform(0.15, 0.85) as f32],
+        };
         let start = [rng.uniform(0.4, 0.6) as f32, rng.uniform(0.4, 0.6) as f32];
         let shown = (!follow).then_some(target);
         let mut pos = start;
@@ -132,6 +153,18 @@ mod tests {
 
     fn has(img: &Image, rgb: [u8; 3]) -> bool {
         img.rgb.chunks_exact(3).any(|px| px == rgb)
+    }
+
+    #[test]
+    fn anywhere_targets_fill_the_square_and_corner_targets_stay_at_the_corners() {
+        // Where the video's hand ends: the target, nearly (0.6 of the way each frame).
+        let ends = |t: Targets| -> Vec<[f32; 2]> {
+            follow_demos_with(64, 32, 8, 5, t).demos.iter().map(|d| *d.tau_g.xy.last().expect("track")).collect()
+        };
+        let central = |p: &[f32; 2]| (p[0] - 0.5).abs() < 0.15 && (p[1] - 0.5).abs() < 0.15;
+        assert!(!ends(Targets::Corners).iter().any(central), "a corner target near the centre");
+        assert!(ends(Targets::Anywhere).iter().filter(|p| central(p)).count() >= 3);
+        assert_eq!(follow_demos_with(4, 32, 8, 5, Targets::Corners).demos, follow_demos(4, 32, 8, 5).demos);
     }
 
     #[test]
