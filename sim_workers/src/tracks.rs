@@ -298,13 +298,17 @@ impl SimTruth {
 
     /// The geoms of the manipulated object.
     pub fn target_geoms(&self) -> Vec<usize> {
-        let Some(b) = self.target_body else { return Vec::new() };
-        (0..self.geom_body.len()).filter(|&g| self.geom_body[g] == b).collect()
+        self.geoms_of(self.target_body)
     }
 
     /// The geoms of the human hand.
     pub fn hand_geoms(&self) -> Vec<usize> {
-        let Some(b) = self.hand_body else { return Vec::new() };
+        self.geoms_of(self.hand_body)
+    }
+
+    /// The geoms of `body` (none for no body).
+    fn geoms_of(&self, body: Option<usize>) -> Vec<usize> {
+        let Some(b) = body else { return Vec::new() };
         (0..self.geom_body.len()).filter(|&g| self.geom_body[g] == b).collect()
     }
 }

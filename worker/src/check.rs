@@ -47,11 +47,13 @@ pub fn keeps_terminate(value: &str) -> Result<bool, String> {
     }
 }
 
-/// The `generator` parameter, and `placement` where the stage's policies run.
+/// The `generator` parameter, the videos' `frames`, `fps` and `implausible`, and `placement`
+/// where the stage's policies run.
 fn check_sources(p: crate::Params) -> Result<(), String> {
     let stage = p.0;
     let with_stage = |e: String| format!("stage `{}`: {e}", stage.name);
     generator_name(p.str("generator", "sim")?).map_err(with_stage)?;
+    crate::eval::video_shape(p).map_err(with_stage)?;
     if stage.kind != "generate" {
         placement_server(p.str("placement", "in-process")?).map_err(with_stage)?;
     }
@@ -295,6 +297,12 @@ kind = "generate"
 inputs = ["robot"]
 [stages.params]
 hand_share = 1.5
+[[stages]]
+name = "unlikely"
+kind = "eval"
+inputs = ["policy"]
+[stages.params]
+implausible = 2.0
 "#,
         );
         let problems = check_pipeline(&bad, &suite).join("\n");
@@ -325,5 +333,7 @@ hand_share = 1.5
             "{problems}"
         );
         assert!(problems.contains("stage `overhanded`: parameter `hand_share` is 1.5; it is a share"), "{problems}");
+        // The videos' settings of an eval stage are read at submit as its executor reads them.
+        assert!(problems.contains("stage `unlikely`: parameter `implausible` is 2; it is a share"), "{problems}");
     }
 }

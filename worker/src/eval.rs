@@ -410,12 +410,7 @@ impl Videos {
     /// From the stage's `generator`, `generator_timeout_secs`, `implausible`, `frames` and
     /// `fps` parameters, at `size` pixels.
     pub fn from_params(ctx: &TaskContext, suite: &Suite, size: u32) -> Result<Self, String> {
-        let frames = u32::try_from(ctx.param_u64("frames", 32)?).map_err(|_| "`frames` is too large".to_string())?;
-        let fps = ctx.param_f64("fps", 8.0)?;
-        let implausible = ctx.param_f64("implausible", 0.0)?;
-        if !(0.0..=1.0).contains(&implausible) {
-            return Err("parameter `implausible` is a share between 0 and 1".into());
-        }
+        let (frames, fps, implausible) = video_shape(ctx.params())?;
         let timeout = Duration::from_secs(ctx.param_u64("generator_timeout_secs", 120)?);
         let model = crate::check::task_generator(ctx)?
             .map(|name| crate::generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout));
@@ -590,6 +585,19 @@ pub const PARAMS: &[&str] =
 
 /// The parameters of the human videos a stage generates (`generate`, `eval`, `chain`).
 pub const VIDEO_PARAMS: &[&str] = &["generator", "generator_timeout_secs", "implausible", "frames", "fps"];
+
+/// A stage's `frames`, `fps` and `implausible` (the share of implausible videos, checked to be
+/// a share): the one reading of them, for `eval` and `chain` ([`Videos::from_params`]) and
+/// `generate` ([`crate::sim::generate_settings`]).
+pub fn video_shape(p: crate::Params) -> Result<(u32, f64, f64), String> {
+    let frames = u32::try_from(p.u64("frames", 32)?).map_err(|_| "`frames` is too large".to_string())?;
+    let fps = p.f64("fps", 8.0)?;
+    let implausible = p.f64("implausible", 0.0)?;
+    if !(0.0..=1.0).contains(&implausible) {
+        return Err(format!("parameter `implausible` is {implausible}; it is a share between 0 and 1"));
+    }
+    Ok((frames, fps, implausible))
+}
 
 /// The parameters of where a stage's policies run (`eval`, `chain`).
 pub const PLACEMENT_PARAMS: &[&str] = &["placement", "policy_timeout_secs"];

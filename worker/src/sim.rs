@@ -97,18 +97,16 @@ pub const GENERATE_PARAMS: &[&str] = &["queries", "object_share", "hand_share", 
 /// A `generate` stage's pair settings and the share of implausible videos, checked: the one
 /// reading of them, at submit ([`crate::check`]) and by the executor.
 pub fn generate_settings(p: Params) -> Result<(PairSettings, f64), String> {
+    let (video_frames, video_fps, implausible) = crate::eval::video_shape(p)?;
     let settings = PairSettings {
-        video_frames: u32::try_from(p.u64("frames", 32)?).map_err(|_| "`frames` is too large".to_string())?,
-        video_fps: p.f64("fps", 8.0)?,
+        video_frames,
+        video_fps,
         queries: p.u64("queries", 128)? as usize,
         object_share: p.f64("object_share", 0.5)?,
         hand_share: p.f64("hand_share", 0.0)?,
         seed_salt: p.u64("seed_salt", 0)?,
     };
-    let implausible = p.f64("implausible", 0.0)?;
-    for (name, share) in
-        [("implausible", implausible), ("object_share", settings.object_share), ("hand_share", settings.hand_share)]
-    {
+    for (name, share) in [("object_share", settings.object_share), ("hand_share", settings.hand_share)] {
         if !(0.0..=1.0).contains(&share) {
             return Err(format!("parameter `{name}` is {share}; it is a share between 0 and 1"));
         }

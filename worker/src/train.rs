@@ -408,6 +408,13 @@ mod tests {
     use super::*;
     use trainer::config::ClipScope;
 
+    /// A pipeline of one train stage, `policy`, with the parameter lines `params`.
+    fn one_train_stage(params: &str) -> protocol::PipelineSpec {
+        let text =
+            format!("name = \"p\"\n[[stages]]\nname = \"policy\"\nkind = \"train\"\n[stages.params]\n{params}\n");
+        protocol::PipelineSpec::parse(&text, "test.toml").expect("spec")
+    }
+
     #[test]
     fn an_opt_in_task_leaves_the_vocabulary_of_data_without_it_as_it_was() {
         let suite = Suite::builtin().expect("suite");
@@ -464,26 +471,14 @@ weight_decay = 0.01
         assert_eq!(cfg.model, tiny.model);
         // Any other setting by `set`, recorded in the configuration's name; a named
         // parameter applies after it.
-        let set = protocol::PipelineSpec::parse(
-            "name = \"p\"\n[[stages]]\nname = \"policy\"\nkind = \"train\"\n[stages.params]\nset = [\"model.patch=8\", \"train.lr=0.5\"]\nlr = 0.25\n",
-            "test.toml",
-        )
-        .expect("spec");
+        let set = one_train_stage("set = [\"model.patch=8\", \"train.lr=0.5\"]\nlr = 0.25");
         let cfg = stage_config(crate::Params(&set.stages[0])).expect("config");
         assert_eq!((cfg.model.patch, cfg.train.lr), (8, 0.25));
         assert_eq!(cfg.name, "tiny+model.patch=8+train.lr=0.5");
-        let odd = protocol::PipelineSpec::parse(
-            "name = \"p\"\n[[stages]]\nname = \"policy\"\nkind = \"train\"\n[stages.params]\nset = [\"model.patch=7\"]\n",
-            "test.toml",
-        )
-        .expect("spec");
+        let odd = one_train_stage("set = [\"model.patch=7\"]");
         let e = stage_config(crate::Params(&odd.stages[0])).expect_err("a patch that does not divide the image");
         assert!(e.contains("stage `policy`: `set`: ") && e.contains("model.patch=7"), "{e}");
-        let bad = protocol::PipelineSpec::parse(
-            "name = \"p\"\n[[stages]]\nname = \"policy\"\nkind = \"train\"\n[stages.params]\nclip_scope = \"layer\"\n",
-            "test.toml",
-        )
-        .expect("spec");
+        let bad = one_train_stage("clip_scope = \"layer\"");
         let e = stage_config(crate::Params(&bad.stages[0])).expect_err("an unknown scope");
         assert!(e.contains("`policy`") && e.contains("\"global\""), "{e}");
     }
