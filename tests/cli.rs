@@ -95,6 +95,52 @@ fn bad_input_exits_non_zero_with_a_named_error_and_writes_nothing() {
     assert!(stderr(&o).contains("suite.toml"), "{}", stderr(&o));
 }
 
+/// Processes whose command line contains `needle`, by pid.
+fn processes_with(needle: &str) -> Vec<u32> {
+    let Ok(entries) = std::fs::read_dir("/proc") else { return Vec::new() };
+    entries
+        .flatten()
+        .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
+        .filter(|pid| {
+            let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+            String::from_utf8_lossy(&cmd).contains(needle)
+        })
+        .collect()
+}
+
+#[test]
+fn the_worker_daemons_of_a_killed_run_stop_with_it() {
+    use std::time::{Duration, Instant};
+    let dir = tempfile::tempdir().expect("tmp");
+    let file = dir.path().join("nap.toml");
+    let spec = "name = \"nap\"\n[[stages]]\nname = \"nap\"\nkind = \"sleep\"\nrequires = [\"test\"]\n[stages.params]\nms = 120000\n";
+    std::fs::write(&file, spec).expect("write");
+    let out = dir.path().join("out");
+    let mut run = Command::new(env!("CARGO_BIN_EXE_g2a"))
+        .args(["run", file.to_str().expect("utf8"), "--workers", "2", "--out", out.to_str().expect("utf8")])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("g2a run");
+    // The workers' command lines name their data folders, inside this test's folder.
+    let marker = out.join("worker-").to_string_lossy().into_owned();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let joined =
+        |i: usize| std::fs::read_to_string(out.join(format!("worker-{i}.log"))).is_ok_and(|l| l.contains("joined"));
+    while processes_with(&marker).len() < 2 || !(joined(0) && joined(1)) {
+        assert!(Instant::now() < deadline, "g2a run did not start its two worker daemons");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // Both have joined (the nap task goes to one of them). Killed outright (no chance to stop them itself), `g2a run` leaves no worker behind.
+    run.kill().expect("kill -9");
+    run.wait().expect("reaped");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !processes_with(&marker).is_empty() {
+        assert!(Instant::now() < deadline, "worker daemons outlived their run: {:?}", processes_with(&marker));
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 #[test]
 fn follow_runs_made_apart_merge_into_one_paired_comparison() {
     let dir = tempfile::tempdir().expect("tmp");

@@ -202,6 +202,30 @@ impl PipelineSpec {
         Ok(order)
     }
 
+    /// Keeps the stages named in `names` and every stage they take inputs from, directly or
+    /// through others, and drops the rest; no names keeps every stage. An error names a stage
+    /// the pipeline does not have, and the spec is then unchanged.
+    pub fn keep_stages(&mut self, names: &[String]) -> Result<(), String> {
+        if names.is_empty() {
+            return Ok(());
+        }
+        if let Some(n) = names.iter().find(|n| self.stage(n).is_none()) {
+            let have: Vec<&str> = self.stages.iter().map(|s| s.name.as_str()).collect();
+            return Err(format!("pipeline `{}` has no stage `{n}`; its stages are {}", self.name, have.join(", ")));
+        }
+        let mut keep = BTreeSet::new();
+        let mut todo: Vec<&str> = names.iter().map(String::as_str).collect();
+        while let Some(n) = todo.pop() {
+            if keep.insert(n.to_string())
+                && let Some(stage) = self.stage(n)
+            {
+                todo.extend(stage.inputs.iter().map(String::as_str));
+            }
+        }
+        self.stages.retain(|s| keep.contains(&s.name));
+        Ok(())
+    }
+
     /// The stage named `name`.
     pub fn stage(&self, name: &str) -> Option<&StageSpec> {
         self.stages.iter().find(|s| s.name == name)
@@ -317,5 +341,66 @@ steps = 10
         assert!(PipelineSpec::parse(&dup, "x").expect_err("dup").message.contains("twice"));
         let zero = OK.replace("shards = 3", "shards = 0");
         assert!(PipelineSpec::parse(&zero, "x").expect_err("zero").message.contains("shards"));
+    }
+
+    fn selection_spec() -> PipelineSpec {
+        PipelineSpec::parse(
+            r#"
+name = "p"
+[[stages]]
+name = "robot"
+kind = "collect"
+[[stages]]
+name = "videos"
+kind = "generate"
+inputs = ["robot"]
+[[stages]]
+name = "data"
+kind = "dataset"
+inputs = ["videos"]
+[[stages]]
+name = "a"
+kind = "train"
+inputs = ["data"]
+[[stages]]
+name = "b"
+kind = "train"
+inputs = ["data"]
+[[stages]]
+name = "eval-a"
+kind = "eval"
+inputs = ["a"]
+[[stages]]
+name = "eval-b"
+kind = "eval"
+inputs = ["b"]
+"#,
+            "test",
+        )
+        .expect("spec")
+    }
+
+    fn stage_names(s: &PipelineSpec) -> Vec<&str> {
+        s.stages.iter().map(|s| s.name.as_str()).collect()
+    }
+
+    #[test]
+    fn selected_stages_keep_everything_they_read_from_and_nothing_else() {
+        let mut s = selection_spec();
+        s.keep_stages(&[]).expect("all");
+        assert_eq!(stage_names(&s).len(), 7, "no names keep the whole file");
+        let mut s = selection_spec();
+        s.keep_stages(&["eval-b".into()]).expect("one eval");
+        assert_eq!(stage_names(&s), ["robot", "videos", "data", "b", "eval-b"]);
+        let mut s = selection_spec();
+        s.keep_stages(&["a".into(), "videos".into()]).expect("two");
+        assert_eq!(stage_names(&s), ["robot", "videos", "data", "a"]);
+        let mut s = selection_spec();
+        let e = s.keep_stages(&["a".into(), "eval-c".into()]).expect_err("unknown");
+        assert_eq!(stage_names(&s).len(), 7, "a refused selection changes nothing");
+        assert!(
+            e.contains("`eval-c`") && e.contains("its stages are robot, videos, data, a, b, eval-a, eval-b"),
+            "{e}"
+        );
     }
 }

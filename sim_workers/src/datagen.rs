@@ -47,6 +47,13 @@ pub struct DatagenConfig {
 }
 
 impl DatagenConfig {
+    /// Refuses an implausible share or pair settings out of range (see
+    /// [`PairSettings::check`]), naming each setting as `name` gives it.
+    pub fn check(&self, name: &dyn Fn(&str) -> String) -> Result<(), String> {
+        share(name("implausible"), self.implausible_rate)?;
+        self.pair_settings().check(name)
+    }
+
     /// The settings of one pair's generation and tracking.
     pub fn pair_settings(&self) -> PairSettings {
         PairSettings {
@@ -80,6 +87,23 @@ pub struct PairSettings {
     /// value draws other videos of the same scenes (the "real" human videos of the
     /// Vid2Robot-style baseline).
     pub seed_salt: u64,
+}
+
+impl PairSettings {
+    /// Refuses shares outside [0, 1] and query counts outside 1..=4096, naming the setting as
+    /// `name` gives it (a stage parameter, a command-line flag) from its field name.
+    pub fn check(&self, name: &dyn Fn(&str) -> String) -> Result<(), String> {
+        share(name("object_share"), self.object_share)?;
+        share(name("hand_share"), self.hand_share)?;
+        if self.queries == 0 || self.queries > 4096 {
+            return Err(format!("{} is {}; use 1 to 4096", name("queries"), self.queries));
+        }
+        Ok(())
+    }
+}
+
+fn share(name: String, value: f64) -> Result<(), String> {
+    if (0.0..=1.0).contains(&value) { Ok(()) } else { Err(format!("{name} is {value}; it is a share between 0 and 1")) }
 }
 
 /// Who generates the human video of a pair.
@@ -443,4 +467,40 @@ pub fn read_checked(dir: &Path, rec: &PairRecord) -> Result<(Episode, Pair), Sim
         });
     }
     Ok((Episode::from_mcap(&bytes, &path)?, pair))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn settings_out_of_range_are_refused_by_the_name_the_caller_gives_them() {
+        let ok = PairSettings {
+            video_frames: 16,
+            video_fps: 8.0,
+            queries: 32,
+            object_share: 0.5,
+            hand_share: 0.0,
+            seed_salt: 0,
+        };
+        let flag = |f: &str| format!("--{}", f.replace('_', "-"));
+        assert_eq!(ok.check(&flag), Ok(()));
+        let e = PairSettings { hand_share: 1.5, ..ok }.check(&flag).expect_err("hand share");
+        assert_eq!(e, "--hand-share is 1.5; it is a share between 0 and 1");
+        let e = PairSettings { object_share: -0.1, ..ok }.check(&|f| format!("`{f}`")).expect_err("object share");
+        assert!(e.starts_with("`object_share` is -0.1"), "{e}");
+        let e = PairSettings { queries: 0, ..ok }.check(&flag).expect_err("no queries");
+        assert_eq!(e, "--queries is 0; use 1 to 4096");
+        let cfg = DatagenConfig {
+            jobs: Vec::new(),
+            record: RecordSettings::default(),
+            video_frames: 16,
+            video_fps: 8.0,
+            implausible_rate: 2.0,
+            queries: 32,
+            object_share: 0.5,
+            hand_share: 0.0,
+        };
+        assert_eq!(cfg.check(&flag), Err("--implausible is 2; it is a share between 0 and 1".into()));
+    }
 }

@@ -80,6 +80,10 @@ pub struct WorkerArgs {
     /// the coordinator learns it and lists it for Prometheus service discovery).
     #[arg(long, default_value = "127.0.0.1:0")]
     metrics: String,
+    /// Stop when the process that started this one exits, however it ended (`g2a run`
+    /// starts its worker daemons so: killed, it leaves none behind working for nobody).
+    #[arg(long)]
+    exit_with_parent: bool,
 }
 
 /// `g2a submit`.
@@ -188,6 +192,10 @@ fn wait_for_signal() {
 
 /// Runs a worker until interrupted.
 pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
+    if a.exit_with_parent {
+        // First: joining the cluster waits for its coordinator as long as it takes.
+        exit_with_parent()?;
+    }
     let caps = parse_caps(&a.caps)?;
     let id = a.id.unwrap_or_else(|| {
         format!("{}-{}", std::env::var("HOSTNAME").unwrap_or_else(|_| "worker".into()), std::process::id())
@@ -217,6 +225,26 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
     }
     wait_for_signal();
     w.close();
+    Ok(())
+}
+
+/// Ends this process soon after the process that started it is gone (its parent changes
+/// when it is reparented). A task in hand is given up as a stopped worker's is: its lease
+/// runs out and the coordinator gives it to another worker.
+fn exit_with_parent() -> anyhow::Result<()> {
+    let parent = std::os::unix::process::parent_id();
+    std::thread::Builder::new()
+        .name("g2a-parent-watch".into())
+        .spawn(move || {
+            loop {
+                std::thread::sleep(Duration::from_millis(200));
+                if std::os::unix::process::parent_id() != parent {
+                    eprintln!("the process that started this worker (pid {parent}) has exited; stopping");
+                    std::process::exit(1);
+                }
+            }
+        })
+        .context("starting the thread that watches the parent process")?;
     Ok(())
 }
 
@@ -265,7 +293,7 @@ fn expect_ok(r: ControlReply) -> anyhow::Result<()> {
 pub fn submit(a: SubmitArgs) -> anyhow::Result<()> {
     let mut spec = PipelineSpec::load(&a.file)?;
     super::run::resolve_quick(&mut spec, a.quick)?;
-    super::run::select_stages(&mut spec, &a.stages)?;
+    spec.keep_stages(&a.stages).map_err(|e| anyhow::anyhow!("--stages: {e}"))?;
     check_stages(&spec, &a.file)?;
     expect_ok(client_call(&a.cluster, &Control::Submit { token: a.token, spec })?)
 }

@@ -62,16 +62,6 @@ pub struct DatagenArgs {
 
 /// Runs `g2a datagen`.
 pub fn run(a: DatagenArgs) -> anyhow::Result<()> {
-    for (flag, share) in
-        [("--implausible", a.implausible), ("--object-share", a.object_share), ("--hand-share", a.hand_share)]
-    {
-        if !(0.0..=1.0).contains(&share) {
-            anyhow::bail!("{flag} is {share}; it is a share between 0 and 1");
-        }
-    }
-    if a.queries == 0 || a.queries > 4096 {
-        anyhow::bail!("--queries must be between 1 and 4096");
-    }
     let suite = a.suite.load()?;
     let split = Split::parse(&a.split)?;
     let seeds = parse_seeds(a.seeds.as_deref(), a.episodes)?;
@@ -86,6 +76,7 @@ pub fn run(a: DatagenArgs) -> anyhow::Result<()> {
         object_share: a.object_share,
         hand_share: a.hand_share,
     };
+    cfg.check(&|field| format!("--{}", field.replace('_', "-"))).map_err(anyhow::Error::msg)?;
     let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     let bar = super::progress_bar(cfg.jobs.len() as u64, "datagen", "pairs");
     let start = std::time::Instant::now();

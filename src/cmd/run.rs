@@ -56,37 +56,6 @@ pub struct RunArgs {
     stages: Vec<String>,
 }
 
-/// Keeps the stages `names` and every stage they read from, directly or through others,
-/// in the file's order; an empty list keeps every stage. A name the pipeline does not have
-/// is refused, with the names it has.
-pub fn select_stages(spec: &mut PipelineSpec, names: &[String]) -> anyhow::Result<()> {
-    if names.is_empty() {
-        return Ok(());
-    }
-    let mut keep = std::collections::BTreeSet::new();
-    let mut todo: Vec<&str> = Vec::new();
-    for n in names {
-        if !spec.stages.iter().any(|s| &s.name == n) {
-            let have: Vec<&str> = spec.stages.iter().map(|s| s.name.as_str()).collect();
-            bail!(
-                "--stages names `{n}`, which pipeline `{}` does not have; its stages are {}",
-                spec.name,
-                have.join(", ")
-            );
-        }
-        todo.push(n);
-    }
-    while let Some(n) = todo.pop() {
-        if keep.insert(n.to_string())
-            && let Some(stage) = spec.stages.iter().find(|s| s.name == n)
-        {
-            todo.extend(stage.inputs.iter().map(String::as_str));
-        }
-    }
-    spec.stages.retain(|s| keep.contains(&s.name));
-    Ok(())
-}
-
 /// How to start the embedded cluster's worker daemons.
 struct LocalWorkers {
     exe: PathBuf,
@@ -106,7 +75,8 @@ impl LocalWorkers {
             .with_context(|| format!("opening {}", log_path.display()))?;
         Command::new(&self.exe)
             .args(["worker", "--cluster", &self.cluster, "--connect", &self.endpoint, "--id", &format!("local-{i}")])
-            .args(["--caps", "sim,render,train,test", "--slots", "1", "--metrics", "127.0.0.1:0", "--data-dir"])
+            .args(["--caps", "sim,render,train,test", "--slots", "1", "--metrics", "127.0.0.1:0", "--exit-with-parent"])
+            .arg("--data-dir")
             .arg(self.out.join(format!("worker-{i}")))
             .stdout(log.try_clone()?)
             .stderr(log)
@@ -254,7 +224,7 @@ impl LocalCluster {
 pub fn run(a: RunArgs) -> anyhow::Result<()> {
     let mut spec = PipelineSpec::load(&a.file)?;
     resolve_quick(&mut spec, a.quick)?;
-    select_stages(&mut spec, &a.stages)?;
+    spec.keep_stages(&a.stages).map_err(|e| anyhow::anyhow!("--stages: {e}"))?;
     super::cluster::check_stages(&spec, &a.file)?;
     let compare = super::report::parse_compare(&a.compare)?;
     let cluster = LocalCluster::start(a.workers, &a.out, &a.http, a.fresh)?;
@@ -291,68 +261,4 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         eprintln!("wrote {} and {}", a.out.join("report.md").display(), a.out.join("report.json").display());
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn spec() -> PipelineSpec {
-        PipelineSpec::parse(
-            r#"
-name = "p"
-[[stages]]
-name = "robot"
-kind = "collect"
-[[stages]]
-name = "videos"
-kind = "generate"
-inputs = ["robot"]
-[[stages]]
-name = "data"
-kind = "dataset"
-inputs = ["videos"]
-[[stages]]
-name = "a"
-kind = "train"
-inputs = ["data"]
-[[stages]]
-name = "b"
-kind = "train"
-inputs = ["data"]
-[[stages]]
-name = "eval-a"
-kind = "eval"
-inputs = ["a"]
-[[stages]]
-name = "eval-b"
-kind = "eval"
-inputs = ["b"]
-"#,
-            "test",
-        )
-        .expect("spec")
-    }
-
-    fn names(s: &PipelineSpec) -> Vec<&str> {
-        s.stages.iter().map(|s| s.name.as_str()).collect()
-    }
-
-    #[test]
-    fn selected_stages_keep_everything_they_read_from_and_nothing_else() {
-        let mut s = spec();
-        select_stages(&mut s, &[]).expect("all");
-        assert_eq!(names(&s).len(), 7, "no --stages keeps the whole file");
-        let mut s = spec();
-        select_stages(&mut s, &["eval-b".into()]).expect("one eval");
-        assert_eq!(names(&s), ["robot", "videos", "data", "b", "eval-b"]);
-        let mut s = spec();
-        select_stages(&mut s, &["a".into(), "videos".into()]).expect("two");
-        assert_eq!(names(&s), ["robot", "videos", "data", "a"]);
-        let e = select_stages(&mut spec(), &["eval-c".into()]).expect_err("unknown").to_string();
-        assert!(
-            e.contains("`eval-c`") && e.contains("its stages are robot, videos, data, a, b, eval-a, eval-b"),
-            "{e}"
-        );
-    }
 }

@@ -106,14 +106,7 @@ pub fn generate_settings(p: Params) -> Result<(PairSettings, f64), String> {
         hand_share: p.f64("hand_share", 0.0)?,
         seed_salt: p.u64("seed_salt", 0)?,
     };
-    for (name, share) in [("object_share", settings.object_share), ("hand_share", settings.hand_share)] {
-        if !(0.0..=1.0).contains(&share) {
-            return Err(format!("parameter `{name}` is {share}; it is a share between 0 and 1"));
-        }
-    }
-    if settings.queries == 0 || settings.queries > 4096 {
-        return Err("parameter `queries` must be between 1 and 4096".into());
-    }
+    settings.check(&|field| format!("parameter `{field}`"))?;
     let external = crate::check::generator_name(p.str("generator", "sim")?).map_err(|e| format!("parameter {e}"))?;
     if settings.hand_share > 0.0 && external.is_some() {
         return Err(format!(
