@@ -203,8 +203,10 @@ fn clear(discs: &[Disc], c: [f64; 2], r: f64) -> bool {
     discs.iter().all(|d| (d.c[0] - c[0]).hypot(d.c[1] - c[1]) >= d.r + r)
 }
 
-/// How many points a trace task's path has.
+/// How many points a trace task's path has, unless the task says (`path_points`).
 pub const TRACE_POINTS: usize = 3;
+/// The most points a trace task may ask for.
+pub const TRACE_MAX_POINTS: usize = 6;
 /// How close the grip centre must come to each point of a trace path, metres.
 pub const TRACE_TOLERANCE: f64 = 0.03;
 
@@ -217,9 +219,9 @@ pub const TRACE_HEIGHTS: (f64, f64) = (0.07, 0.18);
 /// their handles) and between them up to the button, each at least 8 cm from the one before,
 /// so that every path is a motion of its own. (A fixed height still draws each point's
 /// height, so that `trace_path`'s scenes are what they were before heights could be fixed.)
-fn trace_path(rng: &mut SimRng, height: Option<f64>) -> Vec<[f64; 3]> {
-    let mut path: Vec<[f64; 3]> = Vec::with_capacity(TRACE_POINTS);
-    while path.len() < TRACE_POINTS {
+fn trace_path(rng: &mut SimRng, height: Option<f64>, points: usize) -> Vec<[f64; 3]> {
+    let mut path: Vec<[f64; 3]> = Vec::with_capacity(points);
+    while path.len() < points {
         let mut p = [rng.uniform(-0.22, 0.22), rng.uniform(-0.17, 0.18), rng.uniform(TRACE_HEIGHTS.0, TRACE_HEIGHTS.1)];
         if let Some(h) = height {
             p[2] = h;
@@ -455,7 +457,11 @@ impl SceneSpec {
             }
         }
 
-        let path = if task.family == Family::Trace { trace_path(&mut rng, task.path_height) } else { Vec::new() };
+        let path = if task.family == Family::Trace {
+            trace_path(&mut rng, task.path_height, task.path_points.unwrap_or(TRACE_POINTS))
+        } else {
+            Vec::new()
+        };
 
         let object_phrase = match target {
             Some(i) => format!("{} {}", objects[i].color, objects[i].type_name),

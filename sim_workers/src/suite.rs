@@ -338,6 +338,10 @@ pub struct Task {
     /// where the point is, which a single view of a path at several heights cannot.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub path_height: Option<f64>,
+    /// A trace task's number of points (1 to [`crate::scene::TRACE_MAX_POINTS`]) instead of
+    /// [`crate::scene::TRACE_POINTS`]: one point is a reach to a place only the video shows.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub path_points: Option<usize>,
 }
 
 /// A split or a level: tasks, instance set and scene distribution.
@@ -549,6 +553,22 @@ impl Suite {
                 }
                 _ => {}
             }
+            match t.path_points {
+                Some(_) if t.family != Family::Trace => {
+                    return Err(bad(format!(
+                        "task `{}` has path_points, which only a task of family trace has; remove it",
+                        t.name
+                    )));
+                }
+                Some(n) if !(1..=crate::scene::TRACE_MAX_POINTS).contains(&n) => {
+                    return Err(bad(format!(
+                        "task `{}` has path_points {n}; use 1 to {}",
+                        t.name,
+                        crate::scene::TRACE_MAX_POINTS
+                    )));
+                }
+                _ => {}
+            }
         }
         let check_draw = |what: &str, d: &Draw| -> Result<(), SimError> {
             if d.tasks.is_empty() {
@@ -749,14 +769,14 @@ mod tests {
     fn an_opt_in_task_belongs_to_its_split_but_is_not_drawn_by_default() {
         let s = Suite::builtin().expect("suite");
         assert!(!s.train.tasks.contains(&"trace_path".to_string()));
-        assert_eq!(s.memberships("trace_path"), vec![Split::Train, Split::Eval(Level::MG)]);
+        assert_eq!(s.memberships("trace_path"), vec![Split::Train, Split::Eval(Level::MG), Split::Eval(Level::G)]);
         assert!(s.check_membership("trace_path", Split::Train).is_ok());
         assert!(!s.drawn_by_default("trace_path") && s.drawn_by_default("open_door"));
         // Listed twice, or an MTG task of a family the robot data may have through an opt-in
         // task, is refused.
         let err = refused(
-            "opt_in = [\"trace_path\", \"trace_flat\"]",
-            "opt_in = [\"trace_path\", \"trace_flat\", \"push_can\"]",
+            "opt_in = [\"trace_path\", \"trace_flat\", \"reach_point\"]",
+            "opt_in = [\"trace_path\", \"trace_flat\", \"reach_point\", \"push_can\"]",
         );
         assert!(err.contains("`push_can` both in `tasks` and in `opt_in`"), "{err}");
         let err = refused(
@@ -786,6 +806,20 @@ mod tests {
             "family = \"press\"\nobject = \"button\"\nmax_steps = 25\npath_height = 0.1",
         );
         assert!(err.contains("task `press_button` has a path_height, which only a task of family trace has"), "{err}");
+    }
+
+    #[test]
+    fn path_points_belong_to_a_trace_task_and_are_one_to_the_most() {
+        let s = Suite::builtin().expect("suite");
+        assert_eq!(s.task("reach_point").and_then(|t| t.path_points), Some(1));
+        assert_eq!(s.task("trace_flat").and_then(|t| t.path_points), None);
+        let err = refused("path_points = 1", "path_points = 0");
+        assert!(err.contains("task `reach_point` has path_points 0; use 1 to 6"), "{err}");
+        let err = refused(
+            "family = \"press\"\nobject = \"button\"\nmax_steps = 25",
+            "family = \"press\"\nobject = \"button\"\nmax_steps = 25\npath_points = 2",
+        );
+        assert!(err.contains("task `press_button` has path_points, which only a task of family trace has"), "{err}");
     }
 
     #[test]

@@ -156,6 +156,13 @@ fn a_trace_is_done_by_passing_its_points_in_order_and_not_otherwise() {
         heights.extend(path(seed).iter().map(|p| p[2]));
     }
     assert!(heights.iter().any(|&z| (z - heights[0]).abs() > 0.02), "{heights:?}");
+    // A task with `path_points` draws that many: `reach_point`'s one point, at its height,
+    // somewhere else on each seed.
+    let reach = |seed| SceneSpec::sample(&suite, "reach_point", Split::Train, seed).expect("scene").path;
+    for seed in 0..20 {
+        assert!(matches!(reach(seed).as_slice(), [p] if p[2] == 0.13), "seed {seed}: {:?}", reach(seed));
+    }
+    assert_ne!(reach(3), reach(4));
     // Other tasks have none, and their scene text is as it was (no empty `path` field).
     let push = SceneSpec::sample(&suite, "push_block", Split::Train, 7).expect("scene");
     assert!(push.path.is_empty());
