@@ -82,8 +82,18 @@ pub struct TrainConfig {
     pub checkpoint_every: u64,
     /// Seed of initialisation, sampling and augmentation.
     pub seed: u64,
-    /// Random translation, pixels, per image stream.
+    /// Random translation, pixels: each sample's frames moved by up to this many pixels in x
+    /// and y, all frames of a stream by the same offset.
     pub augment_shift: usize,
+    /// Whose offset `augment_shift` draws: `stream` (the default: the robot's frames and the
+    /// video each their own, so a pixel of the video and the same pixel of the robot's frames
+    /// may be up to twice the shift apart) or `shared` (one offset for both, as a camera moved
+    /// between episodes would give: the video is generated from the robot camera's frame, so
+    /// where the hand goes in it stays where the gripper must go in the robot's frames). The
+    /// photometric jitter stays per stream. Left out of the serialized configuration at its
+    /// default, so configurations made before it keep their digests.
+    #[serde(default, skip_serializing_if = "ShiftScope::is_stream")]
+    pub shift_scope: ShiftScope,
     /// Brightness jitter, as a share.
     pub brightness: f64,
     /// Contrast jitter, as a share: each stream's contrast is scaled by one factor in
@@ -128,6 +138,23 @@ pub enum ClipScope {
 impl ClipScope {
     fn is_tensor(&self) -> bool {
         *self == ClipScope::Tensor
+    }
+}
+
+/// Whose translation `augment_shift` draws (`TrainConfig::shift_scope`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ShiftScope {
+    /// The robot's frames and the conditioning images each their own offset.
+    #[default]
+    Stream,
+    /// One offset for both.
+    Shared,
+}
+
+impl ShiftScope {
+    fn is_stream(&self) -> bool {
+        *self == ShiftScope::Stream
     }
 }
 
@@ -357,6 +384,11 @@ mod tests {
         assert!(err("train.clip_norm=-1").contains("0 for no clipping"), "{}", err("train.clip_norm=-1"));
         assert_eq!(tiny.with_setting("train.clip_scope=global").expect("global").train.clip_scope, ClipScope::Global);
         assert!(err("train.clip_scope=layer").contains("layer"), "{}", err("train.clip_scope=layer"));
+        assert_eq!(
+            tiny.with_setting("train.shift_scope=shared").expect("shared").train.shift_scope,
+            ShiftScope::Shared
+        );
+        assert!(err("train.shift_scope=frame").contains("frame"), "{}", err("train.shift_scope=frame"));
     }
 
     #[test]
@@ -389,7 +421,7 @@ mod tests {
         // change either for a configuration that does not use it.
         let tiny = TrainerConfig::named_or_file("tiny").expect("tiny");
         let json = serde_json::to_string(&tiny.train).expect("json");
-        for field in ["contrast", "saturation", "color", "clip_scope"] {
+        for field in ["contrast", "saturation", "color", "clip_scope", "shift_scope"] {
             assert!(!json.contains(field), "{field} in {json}");
         }
         let back: TrainConfig = serde_json::from_str(&json).expect("reads back");

@@ -9,7 +9,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Conditioning, MixtureComponent, ModelConfig, TrainConfig};
+use crate::config::{Conditioning, MixtureComponent, ModelConfig, ShiftScope, TrainConfig};
 use crate::error::TrainError;
 use protocol::rng::SimRng as Rng;
 
@@ -437,7 +437,13 @@ fn sample(
 ) -> Batch {
     let photometric = Photometric::of(train);
     let (robot_aug, video_aug) = if augment {
-        (Aug::draw(rng, train.augment_shift, photometric), Aug::draw(rng, train.augment_shift, photometric))
+        let robot = Aug::draw(rng, train.augment_shift, photometric);
+        // The video's offset is drawn either way, so that the other draws stay those of before.
+        let mut video = Aug::draw(rng, train.augment_shift, photometric);
+        if train.shift_scope == ShiftScope::Shared {
+            (video.dx, video.dy) = (robot.dx, robot.dy);
+        }
+        (robot, video)
     } else {
         (Aug::NONE, Aug::NONE)
     };
@@ -661,6 +667,33 @@ mod tests {
         // What is predicted does not change: the same track at the same sampled frames.
         assert_eq!(later.g_tracks, first.g_tracks);
         assert_ne!(first.g_points, later.g_points, "the point moves between frames 0 and 3");
+    }
+
+    #[test]
+    fn a_shared_shift_moves_the_video_and_the_robot_frames_alike_and_draws_nothing_else() {
+        let mut c = crate::TrainerConfig::named_or_file("tiny").expect("tiny");
+        c.train.brightness = 0.0;
+        let mut set = crate::synthetic::demos(1, c.model.image, 6, 3);
+        // A video whose frames are the robot's: the same pixels, before augmentation.
+        set.demos[0].video = set.demos[0].frames.clone();
+        let frame = 3 * c.model.image * c.model.image;
+        let draw = |scope: ShiftScope, seed: u64| {
+            let mut train = c.train.clone();
+            train.shift_scope = scope;
+            let d = &set.demos[0];
+            sample(&set, d, 0, &c.model, &train, Conditioning::Video, &mut Rng::new(seed, "t"), true)
+        };
+        let mut apart = 0;
+        for seed in 0..8 {
+            let (own, shared) = (draw(ShiftScope::Stream, seed), draw(ShiftScope::Shared, seed));
+            assert_eq!(shared.cond_images[..frame], shared.history[..frame], "seed {seed}: one offset for both");
+            assert_eq!(own.history, shared.history, "seed {seed}: the robot's frames are drawn as before");
+            assert_eq!((own.r_tracks, own.actions), (shared.r_tracks, shared.actions), "seed {seed}");
+            if own.cond_images[..frame] != own.history[..frame] {
+                apart += 1;
+            }
+        }
+        assert!(apart >= 6, "per stream, the video's offset is its own ({apart} of 8 apart)");
     }
 
     #[test]
