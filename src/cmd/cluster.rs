@@ -202,6 +202,12 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
     });
     let data_dir = a.data_dir.unwrap_or_else(|| PathBuf::from("out/worker").join(&id));
     let metrics = worker::WorkerMetrics::new();
+    // Joining waits, without a word of its own, until a coordinator's endpoint answers.
+    eprintln!(
+        "worker {id}: joining cluster `{}` via {} (waiting until its coordinator answers)",
+        a.cluster.cluster,
+        a.cluster.connect.join(", ")
+    );
     let w = worker::Worker::start_with_metrics(
         worker::WorkerConfig {
             cluster: a.cluster.cluster.clone(),
