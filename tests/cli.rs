@@ -131,7 +131,8 @@ fn the_worker_daemons_of_a_killed_run_stop_with_it() {
         assert!(Instant::now() < deadline, "g2a run did not start its two worker daemons");
         std::thread::sleep(Duration::from_millis(100));
     }
-    // Both have joined (the nap task goes to one of them). Killed outright (no chance to stop them itself), `g2a run` leaves no worker behind.
+    // Both have joined (the nap task goes to one of them). Killed outright, with no chance
+    // to stop them itself, `g2a run` leaves no worker behind.
     run.kill().expect("kill -9");
     run.wait().expect("reaped");
     let deadline = Instant::now() + Duration::from_secs(10);

@@ -536,38 +536,25 @@ impl Suite {
             if t.max_steps == 0 || t.max_steps > 1000 {
                 return Err(bad(format!("task `{}` has max_steps {}; use 1 to 1000", t.name, t.max_steps)));
             }
-            match t.path_height {
-                Some(_) if t.family != Family::Trace => {
+            // The path's settings belong to a trace task alone.
+            for (field, set) in [("a path_height", t.path_height.is_some()), ("path_points", t.path_points.is_some())] {
+                if set && t.family != Family::Trace {
                     return Err(bad(format!(
-                        "task `{}` has a path_height, which only a task of family trace has; remove it",
+                        "task `{}` has {field}, which only a task of family trace has; remove it",
                         t.name
                     )));
                 }
-                Some(h) if !(crate::scene::TRACE_HEIGHTS.0..=crate::scene::TRACE_HEIGHTS.1).contains(&h) => {
-                    return Err(bad(format!(
-                        "task `{}` has path_height {h}; use {} to {} metres",
-                        t.name,
-                        crate::scene::TRACE_HEIGHTS.0,
-                        crate::scene::TRACE_HEIGHTS.1
-                    )));
-                }
-                _ => {}
             }
-            match t.path_points {
-                Some(_) if t.family != Family::Trace => {
-                    return Err(bad(format!(
-                        "task `{}` has path_points, which only a task of family trace has; remove it",
-                        t.name
-                    )));
-                }
-                Some(n) if !(1..=crate::scene::TRACE_MAX_POINTS).contains(&n) => {
-                    return Err(bad(format!(
-                        "task `{}` has path_points {n}; use 1 to {}",
-                        t.name,
-                        crate::scene::TRACE_MAX_POINTS
-                    )));
-                }
-                _ => {}
+            let (low, high) = crate::scene::TRACE_HEIGHTS;
+            if let Some(h) = t.path_height.filter(|h| !(low..=high).contains(h)) {
+                return Err(bad(format!("task `{}` has path_height {h}; use {low} to {high} metres", t.name)));
+            }
+            if let Some(n) = t.path_points.filter(|n| !(1..=crate::scene::TRACE_MAX_POINTS).contains(n)) {
+                return Err(bad(format!(
+                    "task `{}` has path_points {n}; use 1 to {}",
+                    t.name,
+                    crate::scene::TRACE_MAX_POINTS
+                )));
             }
         }
         let check_draw = |what: &str, d: &Draw| -> Result<(), SimError> {

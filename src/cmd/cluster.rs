@@ -297,15 +297,23 @@ fn expect_ok(r: ControlReply) -> anyhow::Result<()> {
 
 /// `g2a submit`.
 pub fn submit(a: SubmitArgs) -> anyhow::Result<()> {
-    let mut spec = PipelineSpec::load(&a.file)?;
-    super::run::resolve_quick(&mut spec, a.quick)?;
-    spec.keep_stages(&a.stages).map_err(|e| anyhow::anyhow!("--stages: {e}"))?;
-    check_stages(&spec, &a.file)?;
+    let spec = load_checked(&a.file, a.quick, &a.stages)?;
     expect_ok(client_call(&a.cluster, &Control::Submit { token: a.token, spec })?)
 }
 
 /// Refuses a pipeline whose stage parameters are wrong where that is known before it runs.
-pub fn check_stages(spec: &PipelineSpec, file: &std::path::Path) -> anyhow::Result<()> {
+/// A pipeline file as `g2a run` and `g2a submit` send it: its `quick` tables applied or
+/// dropped, cut to `stages` and what they read from (none: all), and its stages' parameters
+/// checked.
+pub fn load_checked(file: &std::path::Path, quick: bool, stages: &[String]) -> anyhow::Result<PipelineSpec> {
+    let mut spec = PipelineSpec::load(file)?;
+    super::run::resolve_quick(&mut spec, quick)?;
+    spec.keep_stages(stages).map_err(|e| anyhow::anyhow!("--stages: {e}"))?;
+    check_stages(&spec, file)?;
+    Ok(spec)
+}
+
+fn check_stages(spec: &PipelineSpec, file: &std::path::Path) -> anyhow::Result<()> {
     let problems = worker::check::check_pipeline(spec, &sim_workers::Suite::builtin()?);
     if !problems.is_empty() {
         bail!("{}: the pipeline was not submitted:\n  {}", file.display(), problems.join("\n  "));

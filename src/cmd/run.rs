@@ -222,10 +222,7 @@ impl LocalCluster {
 
 /// Runs `g2a run`.
 pub fn run(a: RunArgs) -> anyhow::Result<()> {
-    let mut spec = PipelineSpec::load(&a.file)?;
-    resolve_quick(&mut spec, a.quick)?;
-    spec.keep_stages(&a.stages).map_err(|e| anyhow::anyhow!("--stages: {e}"))?;
-    super::cluster::check_stages(&spec, &a.file)?;
+    let spec = super::cluster::load_checked(&a.file, a.quick, &a.stages)?;
     let compare = super::report::parse_compare(&a.compare)?;
     let cluster = LocalCluster::start(a.workers, &a.out, &a.http, a.fresh)?;
     let name = spec.name.clone();

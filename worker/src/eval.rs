@@ -593,9 +593,7 @@ pub fn video_shape(p: crate::Params) -> Result<(u32, f64, f64), String> {
     let frames = u32::try_from(p.u64("frames", 32)?).map_err(|_| "`frames` is too large".to_string())?;
     let fps = p.f64("fps", 8.0)?;
     let implausible = p.f64("implausible", 0.0)?;
-    if !(0.0..=1.0).contains(&implausible) {
-        return Err(format!("parameter `implausible` is {implausible}; it is a share between 0 and 1"));
-    }
+    sim_workers::datagen::check_share("parameter `implausible`".into(), implausible)?;
     Ok((frames, fps, implausible))
 }
 
