@@ -756,7 +756,11 @@ mod tests {
     fn an_opt_in_task_belongs_to_its_split_but_is_not_drawn_by_default() {
         let s = Suite::builtin().expect("suite");
         assert!(!s.train.tasks.contains(&"trace_path".to_string()));
-        assert_eq!(s.memberships("trace_path"), vec![Split::Train, Split::Eval(Level::MG), Split::Eval(Level::G)]);
+        assert_eq!(
+            s.memberships("trace_path"),
+            vec![Split::Train, Split::Teleop, Split::Eval(Level::MG), Split::Eval(Level::G)]
+        );
+        assert!(s.check_membership("reach_point", Split::Teleop).is_ok());
         assert!(s.check_membership("trace_path", Split::Train).is_ok());
         assert!(!s.drawn_by_default("trace_path") && s.drawn_by_default("open_door"));
         // Listed twice, or an MTG task of a family the robot data may have through an opt-in

@@ -52,12 +52,13 @@ fn expert_solves_every_task_on_a_few_seeds() {
 }
 
 #[test]
-fn teleop_solves_the_seen_tasks_and_differs_from_the_expert() {
+fn teleop_solves_its_tasks_and_differs_from_the_expert() {
     let suite = common::suite();
     let mut ok = 0;
     let mut total = 0;
     let mut longer = 0;
-    for task in &suite.teleop.tasks {
+    // Its opt-in tasks too (the trace tasks), which a pipeline may co-train with.
+    for task in suite.teleop.all_tasks() {
         for seed in 200..202 {
             let (reason, steps) = run(&suite, task, Split::Teleop, seed, OperatorKind::Teleop);
             let (_, expert_steps) = run(&suite, task, Split::Teleop, seed, OperatorKind::Expert);
