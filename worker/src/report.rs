@@ -182,6 +182,9 @@ pub struct Report {
     /// generated video (hence the same first frame).
     #[serde(default)]
     pub matched: Matched,
+    /// Episode records left out as repeats of one already counted.
+    #[serde(default)]
+    pub repeats: Repeats,
     /// Table 1 pooled over the runs of each recipe that has more than one.
     #[serde(default)]
     pub pooled: Vec<PooledRow>,
@@ -232,6 +235,47 @@ pub struct Matched {
     pub episodes: u64,
     /// `level/task/seed` of the others.
     pub mismatched: Vec<String>,
+}
+
+/// Records of an episode already counted: the same policy on the same (level, task, seed),
+/// run again by another eval stage that shares seeds with the first. The report counts the
+/// first record only, so that no interval and no paired comparison counts an episode twice.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Repeats {
+    /// Records left out.
+    pub episodes: u64,
+    /// `policy level/task/seed` of those that ended otherwise than the counted one, or saw
+    /// another generated video (the evaluation is deterministic, so none should).
+    pub differing: Vec<String>,
+}
+
+/// The shards with every repeated episode record left out (the first one of each policy,
+/// level, task and seed kept, in the shards' order), and what was left out.
+fn without_repeats(shards: &[EvalShard]) -> (Vec<EvalShard>, Repeats) {
+    let mut first: BTreeMap<(&str, &str, &str, u64), (bool, &str)> = BTreeMap::new();
+    let mut repeats = Repeats::default();
+    let mut kept = Vec::with_capacity(shards.len());
+    for shard in shards {
+        let mut episodes = Vec::with_capacity(shard.episodes.len());
+        for e in &shard.episodes {
+            let key = (e.policy.as_str(), e.level.as_str(), e.task.as_str(), e.seed);
+            let outcome = (e.success, e.video_digest.as_str());
+            match first.get(&key) {
+                None => {
+                    first.insert(key, outcome);
+                    episodes.push(e.clone());
+                }
+                Some(counted) => {
+                    repeats.episodes += 1;
+                    if *counted != outcome {
+                        repeats.differing.push(format!("{} {}/{}/{}", e.policy, e.level, e.task, e.seed));
+                    }
+                }
+            }
+        }
+        kept.push(EvalShard { episodes, ..shard.clone() });
+    }
+    (kept, repeats)
 }
 
 /// One policy on one activity: how many episodes got through each step.
@@ -333,6 +377,10 @@ impl Report {
         policies.sort_by_key(|p| {
             (ORDER.iter().position(|v| *v == p.variant).unwrap_or(ORDER.len()), cotrained(p), p.policy.clone())
         });
+        // What the rollouts cost counts every record; everything else each episode once.
+        let every_rollout = shards;
+        let (kept, repeats) = without_repeats(shards);
+        let shards = kept.as_slice();
         let mut episodes = 0;
         for e in shards.iter().flat_map(|s| &s.episodes) {
             if !policies.iter().any(|p| p.policy == e.policy) {
@@ -415,7 +463,7 @@ impl Report {
                 f
             })
             .collect();
-        let all: Vec<&crate::eval::EpisodeRecord> = shards.iter().flat_map(|s| &s.episodes).collect();
+        let all: Vec<&crate::eval::EpisodeRecord> = every_rollout.iter().flat_map(|s| &s.episodes).collect();
         let wall: f64 = all.iter().map(|e| e.wall_s).sum();
         let share = |f: fn(&crate::eval::EpisodeRecord) -> f64| {
             if wall > 0.0 { all.iter().map(|e| f(e)).sum::<f64>() / wall } else { 0.0 }
@@ -489,6 +537,7 @@ impl Report {
             planners,
             previews,
             matched,
+            repeats,
             pooled,
             paired,
             paired_tests,
@@ -589,6 +638,22 @@ impl Report {
                 format!(" (not on {})", self.matched.mismatched.join(", "))
             }
         );
+        if self.repeats.episodes > 0 {
+            let _ = writeln!(
+                s,
+                "Left out: {} episode records that repeat an episode already counted (the same policy, level, task and seed in another eval stage); {}.\n",
+                self.repeats.episodes,
+                if self.repeats.differing.is_empty() {
+                    "each ended as the counted one did".to_string()
+                } else {
+                    format!(
+                        "{} of them ended otherwise or saw another video: {}",
+                        self.repeats.differing.len(),
+                        self.repeats.differing.join(", ")
+                    )
+                }
+            );
+        }
         let header = |s: &mut String, first: &str| {
             let _ = writeln!(s, "| {first} | MG | G | OTG | MTG | Avg |");
             let _ = writeln!(s, "|---|---|---|---|---|---|");
@@ -1284,6 +1349,41 @@ mod tests {
         assert_eq!((flipped.all.first_only, flipped.all.second_only), (row.all.second_only, row.all.first_only));
         assert!((flipped.all.difference + row.all.difference).abs() < 1e-12);
         assert_eq!(baselines.paired_reach.len(), 1, "reaching narrowed alike");
+    }
+
+    #[test]
+    fn an_episode_run_by_two_eval_stages_is_counted_once() {
+        use sim_workers::EndReason::{StepLimit, Success};
+        let won = |seed: u64| if seed.is_multiple_of(2) { Success } else { StepLimit };
+        // The first stage: g and r on seeds 0-3. The second: g on seeds 0-7, its first four
+        // the first stage's episodes again, one of them (seed 3) recorded as ending otherwise.
+        let first = eval_shard(
+            vec![policy("g", "gen2act"), policy("r", "rt1")],
+            (0..4)
+                .flat_map(|seed| {
+                    [episode("g", "G", "push", seed, won(seed)), episode("r", "G", "push", seed, StepLimit)]
+                })
+                .collect(),
+        );
+        let second = eval_shard(
+            vec![policy("g", "gen2act")],
+            (0..8).map(|seed| episode("g", "G", "push", seed, if seed == 3 { Success } else { won(seed) })).collect(),
+        );
+        let r = Report::from_shards("p", &[first, second], &[]).expect("report");
+        assert_eq!(r.episodes, 12, "4 of g's 12 records repeat an episode");
+        assert_eq!(r.repeats, Repeats { episodes: 4, differing: vec!["g G/push/3".into()] });
+        let g = &r.table1.iter().find(|t| t.policy == "g").expect("g's row").levels[1];
+        assert_eq!((g.successes, g.episodes), (4, 8), "the first record of seed 3 counts");
+        let pair = r.paired.iter().find(|p| p.second.name == "r").expect("g against r");
+        assert_eq!((pair.levels[1].pairs, pair.levels[1].first_only), (4, 2), "each episode paired once");
+        assert_eq!(r.timing.wall_s, 16.0, "what the rollouts cost counts every record");
+        let md = r.markdown();
+        assert!(md.contains("Left out: 4 episode records that repeat an episode already counted"), "{md}");
+        assert!(md.contains("1 of them ended otherwise or saw another video: g G/push/3"), "{md}");
+        let alone = eval_shard(vec![policy("r", "rt1")], vec![episode("r", "G", "push", 1, Success)]);
+        let once = Report::from_shards("p", &[alone], &[]).expect("report");
+        assert_eq!(once.repeats, Repeats::default());
+        assert!(!once.markdown().contains("Left out"));
     }
 
     #[test]
