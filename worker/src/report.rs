@@ -252,13 +252,14 @@ pub struct Repeats {
 /// The shards with every repeated episode record left out (the first one of each policy,
 /// level, task and seed kept, in the shards' order), and what was left out.
 fn without_repeats(shards: &[EvalShard]) -> (Vec<EvalShard>, Repeats) {
-    let mut first: BTreeMap<(&str, &str, &str, u64), (bool, &str)> = BTreeMap::new();
+    use paired::Pairable as _;
+    let mut first: BTreeMap<paired::EpisodeKey, (bool, &str)> = BTreeMap::new();
     let mut repeats = Repeats::default();
     let mut kept = Vec::with_capacity(shards.len());
     for shard in shards {
         let mut episodes = Vec::with_capacity(shard.episodes.len());
         for e in &shard.episodes {
-            let key = (e.policy.as_str(), e.level.as_str(), e.task.as_str(), e.seed);
+            let key = e.key();
             let outcome = (e.success, e.video_digest.as_str());
             match first.get(&key) {
                 None => {
