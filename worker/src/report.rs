@@ -238,45 +238,81 @@ pub struct Matched {
 }
 
 /// Records of an episode already counted: the same policy on the same (level, task, seed),
-/// run again by another eval stage that shares seeds with the first. The report counts the
-/// first record only, so that no interval and no paired comparison counts an episode twice.
+/// run again by another eval stage that shares seeds with the first, or the same (level,
+/// activity, seed) run again by another chain stage. The report counts the first record
+/// only, so that no interval and no paired comparison counts an episode twice.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Repeats {
-    /// Records left out.
+    /// Eval episode records left out.
     pub episodes: u64,
-    /// `policy level/task/seed` of those that ended otherwise than the counted one, or saw
-    /// another generated video (the evaluation is deterministic, so none should).
+    /// Chain episode records left out.
+    #[serde(default)]
+    pub chains: u64,
+    /// `policy level/task/seed` (or `level/activity/seed`) of those that ended otherwise than
+    /// the counted one, or saw another generated video (the evaluation is deterministic, so
+    /// none should).
     pub differing: Vec<String>,
 }
 
-/// The shards with every repeated episode record left out (the first one of each policy,
-/// level, task and seed kept, in the shards' order), and what was left out.
-fn without_repeats(shards: &[EvalShard]) -> (Vec<EvalShard>, Repeats) {
-    use paired::Pairable as _;
-    let mut first: BTreeMap<paired::EpisodeKey, (bool, &str)> = BTreeMap::new();
-    let mut repeats = Repeats::default();
-    let mut kept = Vec::with_capacity(shards.len());
-    for shard in shards {
-        let mut episodes = Vec::with_capacity(shard.episodes.len());
-        for e in &shard.episodes {
+/// The first record of every (policy, level, task or activity, seed) in `lists`, in their
+/// order, as lists of the same shape; how many others there were, and the keys of those whose
+/// `outcome` differs from the kept record's, added to `differing`.
+fn first_records<'a, E, O>(
+    lists: impl IntoIterator<Item = &'a [E]>,
+    outcome: impl Fn(&E) -> O,
+    differing: &mut Vec<String>,
+) -> (Vec<Vec<E>>, u64)
+where
+    E: paired::Pairable + Clone + 'a,
+    O: PartialEq,
+{
+    let mut first: BTreeMap<paired::EpisodeKey, O> = BTreeMap::new();
+    let mut left_out = 0;
+    let mut kept = Vec::new();
+    for list in lists {
+        let mut records = Vec::with_capacity(list.len());
+        for e in list {
             let key = e.key();
-            let outcome = (e.success, e.video_digest.as_str());
             match first.get(&key) {
                 None => {
-                    first.insert(key, outcome);
-                    episodes.push(e.clone());
+                    first.insert(key, outcome(e));
+                    records.push(e.clone());
                 }
                 Some(counted) => {
-                    repeats.episodes += 1;
-                    if *counted != outcome {
-                        repeats.differing.push(format!("{} {}/{}/{}", e.policy, e.level, e.task, e.seed));
+                    left_out += 1;
+                    if *counted != outcome(e) {
+                        let (policy, level, what, seed) = key;
+                        differing.push(format!("{policy} {level}/{what}/{seed}"));
                     }
                 }
             }
         }
-        kept.push(EvalShard { episodes, ..shard.clone() });
+        kept.push(records);
     }
-    (kept, repeats)
+    (kept, left_out)
+}
+
+/// The shards with every repeated episode record left out (the first one of each policy,
+/// level, task or activity and seed kept, in the shards' order), and what was left out.
+fn without_repeats(shards: &[EvalShard], chains: &[ChainShard]) -> (Vec<EvalShard>, Vec<ChainShard>, Repeats) {
+    let mut repeats = Repeats::default();
+    let (episodes, left_out) = first_records(
+        shards.iter().map(|s| s.episodes.as_slice()),
+        |e| (e.success, e.video_digest.clone()),
+        &mut repeats.differing,
+    );
+    repeats.episodes = left_out;
+    let kept = shards.iter().zip(episodes).map(|(s, episodes)| EvalShard { episodes, ..s.clone() }).collect();
+    // A chain ends where it ends: how many steps succeeded, and each step's outcome.
+    let (chain_episodes, left_out) = first_records(
+        chains.iter().map(|c| c.episodes.as_slice()),
+        |e| (e.completed, e.steps.iter().map(|s| (s.success, s.steps)).collect::<Vec<_>>()),
+        &mut repeats.differing,
+    );
+    repeats.chains = left_out;
+    let kept_chains =
+        chains.iter().zip(chain_episodes).map(|(c, episodes)| ChainShard { episodes, ..c.clone() }).collect();
+    (kept, kept_chains, repeats)
 }
 
 /// One policy on one activity: how many episodes got through each step.
@@ -380,8 +416,8 @@ impl Report {
         });
         // What the rollouts cost counts every record; everything else each episode once.
         let every_rollout = shards;
-        let (kept, repeats) = without_repeats(shards);
-        let shards = kept.as_slice();
+        let (kept, kept_chains, repeats) = without_repeats(shards, chains);
+        let (shards, chains) = (kept.as_slice(), kept_chains.as_slice());
         let mut episodes = 0;
         for e in shards.iter().flat_map(|s| &s.episodes) {
             if !policies.iter().any(|p| p.policy == e.policy) {
@@ -639,11 +675,24 @@ impl Report {
                 format!(" (not on {})", self.matched.mismatched.join(", "))
             }
         );
-        if self.repeats.episodes > 0 {
+        if self.repeats.episodes > 0 || self.repeats.chains > 0 {
+            let mut what = Vec::new();
+            if self.repeats.episodes > 0 {
+                what.push(format!(
+                    "{} episode records that repeat an episode already counted (the same policy, level, task and seed in another eval stage)",
+                    self.repeats.episodes
+                ));
+            }
+            if self.repeats.chains > 0 {
+                what.push(format!(
+                    "{} chain records that repeat a chain already counted (the same policy, level, activity and seed in another chain stage)",
+                    self.repeats.chains
+                ));
+            }
             let _ = writeln!(
                 s,
-                "Left out: {} episode records that repeat an episode already counted (the same policy, level, task and seed in another eval stage); {}.\n",
-                self.repeats.episodes,
+                "Left out: {}; {}.\n",
+                what.join(" and "),
                 if self.repeats.differing.is_empty() {
                     "each ended as the counted one did".to_string()
                 } else {
@@ -1372,7 +1421,7 @@ mod tests {
         );
         let r = Report::from_shards("p", &[first, second], &[]).expect("report");
         assert_eq!(r.episodes, 12, "4 of g's 12 records repeat an episode");
-        assert_eq!(r.repeats, Repeats { episodes: 4, differing: vec!["g G/push/3".into()] });
+        assert_eq!(r.repeats, Repeats { episodes: 4, chains: 0, differing: vec!["g G/push/3".into()] });
         let g = &r.table1.iter().find(|t| t.policy == "g").expect("g's row").levels[1];
         assert_eq!((g.successes, g.episodes), (4, 8), "the first record of seed 3 counts");
         let pair = r.paired.iter().find(|p| p.second.name == "r").expect("g against r");
@@ -1385,6 +1434,39 @@ mod tests {
         let once = Report::from_shards("p", &[alone], &[]).expect("report");
         assert_eq!(once.repeats, Repeats::default());
         assert!(!once.markdown().contains("Left out"));
+    }
+
+    #[test]
+    fn a_chain_run_by_two_chain_stages_is_counted_once() {
+        let done = || vec![step("a", true), step("b", true)];
+        let run = |p: &str, seed, steps| chain_record(p, if p == "r" { "rt1" } else { "gen2act" }, "MG", seed, steps);
+        let policies = || vec![policy("g", "gen2act"), policy("r", "rt1")];
+        // The first stage: g completes seeds 0-3, r none. The second: seeds 0-5 again for g, its
+        // seed 2 recorded as failing the second step.
+        let first = chain_shard(
+            sim_workers::Level::MG,
+            &["a", "b"],
+            policies(),
+            (0..4).flat_map(|seed| [run("g", seed, done()), run("r", seed, vec![step("a", false)])]).collect(),
+        );
+        let second = chain_shard(
+            sim_workers::Level::MG,
+            &["a", "b"],
+            vec![policy("g", "gen2act")],
+            (0..6)
+                .map(|seed| run("g", seed, if seed == 2 { vec![step("a", true), step("b", false)] } else { done() }))
+                .collect(),
+        );
+        let r = Report::from_shards("p", &[], &[first, second]).expect("report");
+        assert_eq!(r.repeats, Repeats { episodes: 0, chains: 4, differing: vec!["g MG/tidy/2".into()] });
+        let g = r.table2.iter().find(|t| t.policy == "g").expect("g's row");
+        let counts: Vec<(u64, u64)> = g.up_to.iter().map(|c| (c.successes, c.episodes)).collect();
+        assert_eq!(counts, [(6, 6), (6, 6)], "six chains, the first record of seed 2 counted");
+        let pair = r.paired_chains.iter().find(|p| p.second.name == "r").expect("g against r");
+        assert_eq!((pair.all.pairs, pair.all.first_only), (4, 4), "each chain paired once");
+        let md = r.markdown();
+        assert!(md.contains("Left out: 4 chain records that repeat a chain already counted"), "{md}");
+        assert!(md.contains("1 of them ended otherwise or saw another video: g MG/tidy/2"), "{md}");
     }
 
     #[test]
