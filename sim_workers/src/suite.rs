@@ -766,7 +766,7 @@ mod tests {
         // Listed twice, or an MTG task of a family the robot data may have through an opt-in
         // task, is refused.
         let err = refused(
-            "opt_in = [\"trace_path\", \"trace_flat\", \"reach_point\"]",
+            "opt_in = [\"trace_path\", \"trace_flat\", \"reach_point\", \"reach_any_height\"]",
             "opt_in = [\"trace_path\", \"trace_flat\", \"reach_point\", \"push_can\"]",
         );
         assert!(err.contains("`push_can` both in `tasks` and in `opt_in`"), "{err}");

@@ -164,6 +164,17 @@ fn a_trace_is_done_by_passing_its_points_in_order_and_not_otherwise() {
         assert!(matches!(reach(seed).as_slice(), [p] if p[2] == 0.13), "seed {seed}: {:?}", reach(seed));
     }
     assert_ne!(reach(3), reach(4));
+    // `reach_any_height`'s one point has a height of its own on each seed, within the trace
+    // heights.
+    let any: Vec<f64> = (0..20)
+        .map(|seed| match SceneSpec::sample(&suite, "reach_any_height", Split::Train, seed).expect("scene").path[..] {
+            [p] => p[2],
+            ref other => panic!("seed {seed}: {other:?}"),
+        })
+        .collect();
+    let (low, high) = sim_workers::scene::TRACE_HEIGHTS;
+    assert!(any.iter().all(|z| (low..=high).contains(z)), "{any:?}");
+    assert!(any.iter().any(|z| *z < 0.10) && any.iter().any(|z| *z > 0.15), "{any:?}");
     // Other tasks have none, and their scene text is as it was (no empty `path` field).
     let push = SceneSpec::sample(&suite, "push_block", Split::Train, 7).expect("scene");
     assert!(push.path.is_empty());

@@ -420,15 +420,17 @@ mod tests {
         let suite = Suite::builtin().expect("suite");
         // The built-in suite without its opt-in tasks: their tables and `opt_in` lines gone.
         let mut without = sim_workers::suite::BUILTIN_SUITE
-            .replace("opt_in = [\"trace_path\", \"trace_flat\", \"reach_point\"]\n", "");
-        for task in ["trace_path", "trace_flat", "reach_point"] {
+            .replace("opt_in = [\"trace_path\", \"trace_flat\", \"reach_point\", \"reach_any_height\"]\n", "");
+        for task in ["trace_path", "trace_flat", "reach_point", "reach_any_height"] {
             let start = without.find(&format!("name = \"{task}\"")).expect("the trace task");
             let block = without[..start].rfind("[[tasks]]").expect("its table");
             let end = start + without[start..].find("\n\n").expect("its end");
             without.replace_range(block..end, "");
         }
         let before = Suite::parse(&without, "without the trace tasks").expect("suite without them");
-        assert!(["trace_path", "trace_flat", "reach_point"].iter().all(|t| before.task(t).is_none()));
+        assert!(
+            ["trace_path", "trace_flat", "reach_point", "reach_any_height"].iter().all(|t| before.task(t).is_none())
+        );
         let v = vocabulary(&suite, &[]);
         assert_eq!(v, vocabulary(&before, &[]));
         assert!(v.contains(&"cabinet".to_string()) && !v.contains(&"trace".to_string()), "{v:?}");
