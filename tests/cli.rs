@@ -249,6 +249,14 @@ fn scene_exports_mjcf_that_loads_and_check_names_a_broken_file() {
     let o = g2a(&["sim", "scene", "--check", broken.to_str().expect("utf8")]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("broken.xml"), "{}", stderr(&o));
+    // The draw itself, as JSON: a trace task's point and where it is.
+    let o = g2a(&["sim", "scene", "--task", "reach_any_height", "--level", "G", "--seed", "4", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let spec: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    let path = spec["path"].as_array().expect("a path");
+    let height = path[0][2].as_f64().expect("a height");
+    assert!(path.len() == 1 && (0.07..=0.18).contains(&height), "{spec}");
+    assert_eq!(spec["instruction"], "reach a point in the air");
 }
 
 #[test]

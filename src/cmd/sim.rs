@@ -91,8 +91,12 @@ pub struct SceneArgs {
     /// Output MJCF file (default: standard output).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Write the seeded draw itself as JSON (objects, fixtures, a trace task's path, the
+    /// instruction) instead of its MJCF.
+    #[arg(long)]
+    json: bool,
     /// Instead: load this MJCF file with MuJoCo and report what it holds.
-    #[arg(long, value_name = "FILE", conflicts_with = "task")]
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["task", "json"])]
     check: Option<PathBuf>,
 }
 
@@ -263,13 +267,13 @@ fn scene(a: SceneArgs) -> anyhow::Result<()> {
     let suite = a.suite.load()?;
     let task = a.task.as_deref().unwrap_or_default();
     let spec = sim_workers::SceneSpec::sample(&suite, task, Split::parse(&a.level)?, a.seed)?;
-    let xml = spec.to_mjcf();
+    let text = if a.json { serde_json::to_string_pretty(&spec)? + "\n" } else { spec.to_mjcf() };
     match &a.out {
         Some(p) => {
-            sim_workers::preview::write_atomic(p, xml.as_bytes())?;
+            sim_workers::preview::write_atomic(p, text.as_bytes())?;
             eprintln!("wrote {} ({})", p.display(), spec.instruction);
         }
-        None => super::write_stdout(xml.as_bytes())?,
+        None => super::write_stdout(text.as_bytes())?,
     }
     Ok(())
 }
