@@ -254,9 +254,11 @@ pub const KIND_VERSIONS: &[(&str, u32)] = &[
     // 3: the policy's logits no longer depend on the batch an episode is computed in (the
     // patch embedding's products, `trainer::model::MAX_DOT`), so a rollout's actions may
     // differ from version 2's where two bins were within a few ulps.
-    ("eval", 3),
-    // 2: chain step records carry the same closest approach, step by step. 3: as `eval`'s 3.
-    ("chain", 3),
+    // 4: episode records carry where the grip centre was when the episode ended.
+    ("eval", 4),
+    // 2: chain step records carry the same closest approach, step by step. 3 and 4: as
+    // `eval`'s.
+    ("chain", 4),
     // 2: pairs of format 2, whose queries name their frames (and may lie on the human hand,
     // `hand_share`).
     ("generate", 2),

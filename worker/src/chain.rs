@@ -26,9 +26,9 @@ use crate::planner::{ActivityRequest, PlannedActivity, Planner};
 use crate::{Executor, Output, TaskContext};
 
 /// Chain output format version: 2, step records carry `closest_cm`; 3, the same fields, the
-/// actions batch-independent as `eval`'s 3 (see [`protocol::spec::KIND_VERSIONS`], which this
-/// must equal).
-pub const CHAIN_VERSION: u32 = 3;
+/// actions batch-independent as `eval`'s 3; 4, step records carry `end_cm` (see
+/// [`protocol::spec::KIND_VERSIONS`], which this must equal).
+pub const CHAIN_VERSION: u32 = 4;
 /// The `chain` format name.
 pub const CHAIN_FORMAT: &str = "gen2act.chain";
 
@@ -51,6 +51,10 @@ pub struct StepRecord {
     /// episode's [`crate::eval::EpisodeRecord::closest_cm`]); None in records before version 2.
     #[serde(default)]
     pub closest_cm: Option<f64>,
+    /// Where the grip centre was when the step ended, cm (as an eval episode's
+    /// [`crate::eval::EpisodeRecord::end_cm`]); None in records before version 4.
+    #[serde(default)]
+    pub end_cm: Option<[f64; 3]>,
 }
 
 /// One policy's run through one activity.
@@ -208,6 +212,7 @@ impl Executor for Chain {
                         plausibility: video_ref.plausibility,
                         wall_s: t.elapsed().as_secs_f64(),
                         closest_cm: outcome.closest_m.map(|m| m * 100.0),
+                        end_cm: Some(outcome.end_cm()),
                     });
                     let Some(next) = activity.steps.get(i + 1).filter(|_| outcome.success) else { break };
                     // The next step starts where this one left things, once the arm is out of

@@ -35,8 +35,8 @@ use crate::{Executor, Output, TaskContext};
 /// Eval output format version: the `eval` kind's version in the task keys
 /// ([`protocol::spec::KIND_VERSIONS`]), so that a change here reruns evaluations. 2: the
 /// records carry `closest_cm`. 3: the same fields; the policy's actions no longer depend on
-/// the batch an episode is computed in.
-pub const EVAL_VERSION: u32 = 3;
+/// the batch an episode is computed in. 4: the records carry `end_cm`.
+pub const EVAL_VERSION: u32 = 4;
 
 /// One policy's episode.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -87,6 +87,12 @@ pub struct EpisodeRecord {
     /// Partial progress where success is rare: did the robot go where the video went?
     #[serde(default)]
     pub closest_cm: Option<f64>,
+    /// Where the grip centre was when the episode ended, centimetres in the world frame (the
+    /// table top at z = 0): where the policy thought the task was done, which with the task's
+    /// target tells a miss in height from one along the camera's ray. None in records from
+    /// before version 4.
+    #[serde(default)]
+    pub end_cm: Option<[f64; 3]>,
 }
 
 /// The digest of a video's frames (see [`EpisodeRecord::video_digest`]).
@@ -248,6 +254,15 @@ pub struct RolloutEnd {
     /// The grip centre's closest approach to the task's start point, metres
     /// ([`Env::closest_approach`]).
     pub closest_m: Option<f64>,
+    /// The grip centre when the episode ended, metres ([`Env::ee_pose`]).
+    pub end_m: [f64; 3],
+}
+
+impl RolloutEnd {
+    /// [`RolloutEnd::end_m`] in centimetres, as the records carry it.
+    pub fn end_cm(&self) -> [f64; 3] {
+        self.end_m.map(|m| m * 100.0)
+    }
 }
 
 /// Runs `actor` in a fresh environment of `spec` until the episode ends, observing at
@@ -302,7 +317,13 @@ pub fn rollout(
                 }
                 if let Some(reason) = outcome.done {
                     let success = outcome.success || reason == EndReason::Success;
-                    return Ok(RolloutEnd { success, steps: env.steps(), reason, closest_m: env.closest_approach() });
+                    return Ok(RolloutEnd {
+                        success,
+                        steps: env.steps(),
+                        reason,
+                        closest_m: env.closest_approach(),
+                        end_m: env.ee_pose().0,
+                    });
                 }
             }
         }
@@ -686,7 +707,7 @@ impl Executor for Eval {
                     &mut timing,
                 )
                 .map_err(|err| format!("{} on {} seed {}: {err}", info.policy, job.task, job.seed))?;
-                let RolloutEnd { success, steps, reason, closest_m } = end;
+                let RolloutEnd { success, steps, reason, closest_m, .. } = end;
                 let wall_s = t.elapsed().as_secs_f64();
                 let preview_id = if robot_frames.is_empty() {
                     None
@@ -725,6 +746,7 @@ impl Executor for Eval {
                     actions_digest: actions_digest(&taken),
                     video_digest: video_digest.clone(),
                     closest_cm: closest_m.map(|m| m * 100.0),
+                    end_cm: Some(end.end_cm()),
                 });
                 let done = e * policies.len() + k + 1;
                 ctx.progress(
@@ -764,6 +786,44 @@ mod tests {
     #[test]
     fn the_record_version_is_the_kinds_task_key_version() {
         assert_eq!(protocol::spec::kind_version("eval"), super::EVAL_VERSION);
+    }
+
+    /// Moves the grip down `dz` a step for `steps` steps, then terminates.
+    struct Descend {
+        dz: f64,
+        steps: u32,
+        taken: u32,
+    }
+
+    impl super::Actor for Descend {
+        fn act(&mut self, _history: &[trainer::Image]) -> Result<Vec<protocol::Action>, String> {
+            self.taken += 1;
+            Ok(vec![protocol::Action {
+                delta: vec![0.0, 0.0, -self.dz, 0.0],
+                gripper_closed: true,
+                terminate: self.taken >= self.steps,
+            }])
+        }
+    }
+
+    #[test]
+    fn a_rollout_records_where_the_grip_ended() {
+        let suite = sim_workers::Suite::builtin().expect("suite");
+        let split = Split::parse("G").expect("level");
+        let spec = sim_workers::SceneSpec::sample(&suite, "reach_any_height", split, 3).expect("scene");
+        let mut actor = Descend { dz: 0.04, steps: 3, taken: 0 };
+        let mut timing = super::RolloutTiming::default();
+        let (end, env) =
+            super::rollout(&suite, &spec, &mut actor, (16, 1), 32, None, None, None, &mut timing).expect("rollout");
+        assert_eq!((end.reason, end.steps), (sim_workers::EndReason::Terminated, 3), "{end:?}");
+        assert_eq!(end.end_m, env.ee_pose().0, "the position the episode ended in");
+        // Where the actor sent the grip: 12 cm below the ready pose, within what the arm's
+        // tracking leaves after a control step.
+        let ready = sim_workers::env::READY_EE;
+        let wanted = [ready[0], ready[1], ready[2] - 0.12];
+        let off = end.end_m.iter().zip(wanted).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
+        assert!(off < 0.015, "ended at {:?}, {off} m from {wanted:?}", end.end_m);
+        assert_eq!(end.end_cm(), end.end_m.map(|m| m * 100.0));
     }
 
     #[test]

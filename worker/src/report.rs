@@ -1163,6 +1163,7 @@ mod fixtures {
             actions_digest: String::new(),
             video_digest: format!("v{seed}"),
             closest_cm: None,
+            end_cm: None,
         }
     }
 }
@@ -1192,6 +1193,7 @@ mod tests {
             wall_s: 1.0,
             // Here every success reached its start point and no failure did.
             closest_cm: Some(if success { 1.0 } else { 10.0 }),
+            end_cm: None,
         }
     }
 
