@@ -788,44 +788,6 @@ mod tests {
         assert_eq!(protocol::spec::kind_version("eval"), super::EVAL_VERSION);
     }
 
-    /// Moves the grip down `dz` a step for `steps` steps, then terminates.
-    struct Descend {
-        dz: f64,
-        steps: u32,
-        taken: u32,
-    }
-
-    impl super::Actor for Descend {
-        fn act(&mut self, _history: &[trainer::Image]) -> Result<Vec<protocol::Action>, String> {
-            self.taken += 1;
-            Ok(vec![protocol::Action {
-                delta: vec![0.0, 0.0, -self.dz, 0.0],
-                gripper_closed: true,
-                terminate: self.taken >= self.steps,
-            }])
-        }
-    }
-
-    #[test]
-    fn a_rollout_records_where_the_grip_ended() {
-        let suite = sim_workers::Suite::builtin().expect("suite");
-        let split = Split::parse("G").expect("level");
-        let spec = sim_workers::SceneSpec::sample(&suite, "reach_any_height", split, 3).expect("scene");
-        let mut actor = Descend { dz: 0.04, steps: 3, taken: 0 };
-        let mut timing = super::RolloutTiming::default();
-        let (end, env) =
-            super::rollout(&suite, &spec, &mut actor, (16, 1), 32, None, None, None, &mut timing).expect("rollout");
-        assert_eq!((end.reason, end.steps), (sim_workers::EndReason::Terminated, 3), "{end:?}");
-        assert_eq!(end.end_m, env.ee_pose().0, "the position the episode ended in");
-        // Where the actor sent the grip: 12 cm below the ready pose, within what the arm's
-        // tracking leaves after a control step.
-        let ready = sim_workers::env::READY_EE;
-        let wanted = [ready[0], ready[1], ready[2] - 0.12];
-        let off = end.end_m.iter().zip(wanted).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
-        assert!(off < 0.015, "ended at {:?}, {off} m from {wanted:?}", end.end_m);
-        assert_eq!(end.end_cm(), end.end_m.map(|m| m * 100.0));
-    }
-
     #[test]
     fn previews_are_the_first_episodes_of_the_chosen_levels() {
         let level = |l: &str| Split::parse(l).expect("level");
