@@ -211,7 +211,7 @@ impl Executor for Chain {
                         reason: outcome.reason,
                         plausibility: video_ref.plausibility,
                         wall_s: t.elapsed().as_secs_f64(),
-                        closest_cm: outcome.closest_m.map(|m| m * 100.0),
+                        closest_cm: outcome.closest_cm(),
                         end_cm: Some(outcome.end_cm()),
                     });
                     let Some(next) = activity.steps.get(i + 1).filter(|_| outcome.success) else { break };

@@ -259,6 +259,11 @@ pub struct RolloutEnd {
 }
 
 impl RolloutEnd {
+    /// [`RolloutEnd::closest_m`] in centimetres, as the records carry it.
+    pub fn closest_cm(&self) -> Option<f64> {
+        self.closest_m.map(|m| m * 100.0)
+    }
+
     /// [`RolloutEnd::end_m`] in centimetres, as the records carry it.
     pub fn end_cm(&self) -> [f64; 3] {
         self.end_m.map(|m| m * 100.0)
@@ -707,7 +712,7 @@ impl Executor for Eval {
                     &mut timing,
                 )
                 .map_err(|err| format!("{} on {} seed {}: {err}", info.policy, job.task, job.seed))?;
-                let RolloutEnd { success, steps, reason, closest_m, .. } = end;
+                let RolloutEnd { success, steps, reason, .. } = end;
                 let wall_s = t.elapsed().as_secs_f64();
                 let preview_id = if robot_frames.is_empty() {
                     None
@@ -745,7 +750,7 @@ impl Executor for Eval {
                     preview: preview_id,
                     actions_digest: actions_digest(&taken),
                     video_digest: video_digest.clone(),
-                    closest_cm: closest_m.map(|m| m * 100.0),
+                    closest_cm: end.closest_cm(),
                     end_cm: Some(end.end_cm()),
                 });
                 let done = e * policies.len() + k + 1;
