@@ -7,6 +7,7 @@ use std::time::Duration;
 mod common;
 
 use common::Cluster;
+use sim_workers::Episode;
 use sim_workers::datagen::Manifest;
 use sim_workers::pair::Pair;
 
@@ -31,6 +32,7 @@ split = "teleop"
 tasks = ["pick_can"]
 episodes = 1
 size = 64
+shadows = true
 [[stages]]
 name = "generate"
 kind = "generate"
@@ -104,6 +106,13 @@ fn collect_generate_and_dataset_stages_make_a_paired_dataset_on_the_cluster() {
     assert_eq!(pair.frames.len(), 8);
     assert_eq!(pair.tau_g.queries.len(), 16);
     assert_eq!(pair.info.plausibility, m.pairs[0].plausibility);
+    // Each video is rendered as its robot episode was: the same first frame, shadows and all.
+    for (k, p) in m.pairs.iter().enumerate() {
+        let pair = Pair::read(&get(&c, &p.pair, &format!("{k}.pair.mcap"))).expect("pair");
+        let episode = Episode::read(&get(&c, &p.episode, &format!("{k}.mcap"))).expect("episode");
+        assert_eq!(episode.info.quality.shadows, p.split == "teleop", "{p:?}");
+        assert!(pair.frames[0] == episode.first_frame, "{}: the video's first frame is not its episode's", p.task);
+    }
     // Resubmitting with another dataset-stage setting (its shards, part of the task key)
     // reuses every collect and generate task.
     let changed =

@@ -3,7 +3,7 @@
 //! crate's test binaries carry MuJoCo's rpath (`build.rs`).
 
 use protocol::Action;
-use sim_workers::{EndReason, SceneSpec, Split, Suite};
+use sim_workers::{EndReason, RecordSettings, SceneSpec, Split, Suite};
 use worker::eval::{Actor, RolloutTiming, rollout};
 
 /// Moves the grip down `dz` a step for `steps` steps, then terminates.
@@ -31,7 +31,18 @@ fn a_rollout_records_where_the_grip_ended() {
     let spec = SceneSpec::sample(&suite, "reach_any_height", split, 3).expect("scene");
     let mut actor = Descend { dz: 0.04, steps: 3, taken: 0 };
     let mut timing = RolloutTiming::default();
-    let (end, env) = rollout(&suite, &spec, &mut actor, (16, 1), 32, None, None, None, &mut timing).expect("rollout");
+    let (end, env) = rollout(
+        &suite,
+        &spec,
+        &mut actor,
+        (16, 1),
+        RecordSettings { width: 32, height: 32, ..Default::default() },
+        None,
+        None,
+        None,
+        &mut timing,
+    )
+    .expect("rollout");
     assert_eq!((end.reason, end.steps), (EndReason::Terminated, 3), "{end:?}");
     assert_eq!(end.end_m, env.ee_pose().0, "the position the episode ended in");
     // Where the actor sent the grip: 12 cm below the ready pose, within what the arm's

@@ -232,6 +232,7 @@ pub fn replay_truth(
     ))
     .unwrap_or(crate::operator::OperatorKind::Expert);
     let job = EpisodeJob { task: spec.task.clone(), split: spec.split, seed: spec.seed, operator };
+    // Shadows do not change depth or segmentation, so the replay renders without them.
     let settings = RecordSettings {
         width: episode.info.width,
         height: episode.info.height,
@@ -404,6 +405,7 @@ pub fn run(
         implausible_rate: cfg.implausible_rate,
         width: cfg.record.width,
         height: cfg.record.height,
+        quality: cfg.record.quality,
         ..Default::default()
     };
     let init = || (None, SimHumanGenerator::new(suite.clone(), gen_config.clone()));

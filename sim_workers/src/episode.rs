@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::env::{BodyPose, EndReason, RobotState};
 use crate::error::SimError;
 use crate::preview::{decode_png, png_bytes, write_atomic};
-use crate::render::Frame;
+use crate::render::{Frame, RenderQuality};
 use crate::scene::SceneSpec;
 
 /// Recording format version, stored in every file.
@@ -41,6 +41,10 @@ pub struct EpisodeInfo {
     pub width: u32,
     /// Image height, pixels.
     pub height: u32,
+    /// The shadows and multisampling its frames were rendered with (off in files written
+    /// before it was recorded).
+    #[serde(default)]
+    pub quality: RenderQuality,
     /// Vertical field of view of the front camera, degrees.
     pub camera_fovy_deg: f64,
     /// Camera position, metres.

@@ -127,11 +127,19 @@ pub struct SimHumanConfig {
     pub width: u32,
     /// Image height.
     pub height: u32,
+    /// Shadows and multisampling: a video compared with a robot's frames is rendered as they are.
+    pub quality: RenderQuality,
 }
 
 impl Default for SimHumanConfig {
     fn default() -> Self {
-        SimHumanConfig { implausible_rate: 0.0, kinds: Plausibility::IMPLAUSIBLE.to_vec(), width: 128, height: 128 }
+        SimHumanConfig {
+            implausible_rate: 0.0,
+            kinds: Plausibility::IMPLAUSIBLE.to_vec(),
+            width: 128,
+            height: 128,
+            quality: RenderQuality::default(),
+        }
     }
 }
 
@@ -267,6 +275,11 @@ impl SimHumanGenerator {
         SimHumanGenerator { suite, config, renderer: None }
     }
 
+    /// What it was made with.
+    pub fn config(&self) -> &SimHumanConfig {
+        &self.config
+    }
+
     /// Renders the first frame of a scene exactly as the generator (and the recorder) do.
     pub fn first_frame(&mut self, scene: &SceneSpec) -> Result<Frame, SimError> {
         let mut env = Env::new(&self.suite, scene.clone())?;
@@ -279,13 +292,8 @@ impl SimHumanGenerator {
                 r.prepare(env.model())?;
             }
             None => {
-                let r = Renderer::new(
-                    env.model(),
-                    "front",
-                    self.config.width,
-                    self.config.height,
-                    RenderQuality::default(),
-                )?;
+                let r =
+                    Renderer::new(env.model(), "front", self.config.width, self.config.height, self.config.quality)?;
                 self.renderer = Some(r);
             }
         }

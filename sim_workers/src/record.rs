@@ -86,14 +86,13 @@ pub fn run_episode_with_truth(
     let t0 = Instant::now();
     let spec = SceneSpec::sample(suite, &job.task, job.split, job.seed)?;
     let mut env = Env::new(suite, spec)?;
+    // A renderer left by an episode of another size or quality is replaced, not reused.
     let r = match renderer {
-        Some(r) => {
+        Some(r) if r.draws(settings.width, settings.height, settings.quality) => {
             r.prepare(env.model())?;
             r
         }
-        None => {
-            renderer.insert(Renderer::new(env.model(), "front", settings.width, settings.height, settings.quality)?)
-        }
+        _ => renderer.insert(Renderer::new(env.model(), "front", settings.width, settings.height, settings.quality)?),
     };
     timing.setup_secs = t0.elapsed().as_secs_f64();
 
@@ -156,6 +155,7 @@ pub fn run_episode_with_truth(
         control_hz: suite.control_hz,
         width: r.width(),
         height: r.height(),
+        quality: r.quality(),
         camera_fovy_deg: CAMERA_FOVY_DEG,
         camera_pos: env.data().cam_xpos()[cam],
         camera_xmat: env.data().cam_xmat()[cam],

@@ -35,7 +35,7 @@ fn gl_turn() -> std::sync::MutexGuard<'static, ()> {
 
 /// Rendering quality switches. Both default to off: on a software rasterizer shadows and
 /// multisampling cost 7-20x.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub struct RenderQuality {
     /// Shadow mapping from the key light.
     pub shadows: bool,
@@ -227,6 +227,16 @@ impl Renderer {
     /// Image height.
     pub fn height(&self) -> u32 {
         self.height
+    }
+
+    /// Its shadows and multisampling.
+    pub fn quality(&self) -> RenderQuality {
+        self.quality
+    }
+
+    /// Whether it draws `width` x `height` images at `quality`.
+    pub fn draws(&self, width: u32, height: u32, quality: RenderQuality) -> bool {
+        (self.width, self.height, self.quality) == (width, height, quality)
     }
 
     /// Readies the renderer for a new scene: reuses the GL resources when the model has

@@ -7,8 +7,8 @@ use mujoco_rs::prelude::*;
 use sim_workers::human::{cache_key, prompt_for};
 use sim_workers::tracks::SimTruth;
 use sim_workers::{
-    EpisodeJob, GenerationRequest, Level, OperatorKind, Plausibility, RecordSettings, SceneSpec, SimHumanConfig,
-    SimHumanGenerator, Split, Suite, VideoGenerator, run_episode,
+    EpisodeJob, GenerationRequest, Level, OperatorKind, Plausibility, RecordSettings, RenderQuality, SceneSpec,
+    SimHumanConfig, SimHumanGenerator, Split, Suite, VideoGenerator, run_episode,
 };
 
 const SIZE: u32 = 96;
@@ -19,6 +19,7 @@ fn generator(kind: Option<Plausibility>) -> SimHumanGenerator {
         kinds: kind.into_iter().collect(),
         width: SIZE,
         height: SIZE,
+        ..Default::default()
     };
     SimHumanGenerator::new(common::suite(), config)
 }
@@ -80,6 +81,52 @@ fn generated_first_frame_equals_the_robot_episode_first_frame() {
         });
         assert!(later, "{task}: the hand never shows");
     }
+}
+
+#[test]
+fn with_shadows_the_video_is_rendered_as_the_robot_episode_was() {
+    let suite = common::suite();
+    let job =
+        EpisodeJob { task: "reach_any_height".into(), split: Split::Train, seed: 3, operator: OperatorKind::Expert };
+    let shadows = RenderQuality { shadows: true, multisample: false };
+    // A renderer left by an episode of another size and quality is replaced, not reused.
+    let mut renderer = None;
+    let plain = RecordSettings { width: 48, height: 48, ..Default::default() };
+    run_episode(&suite, &job, job.operator.build(job.seed).as_mut(), &mut renderer, plain).expect("episode");
+    let settings = RecordSettings { width: SIZE, height: SIZE, quality: shadows };
+    let (episode, _) =
+        run_episode(&suite, &job, job.operator.build(job.seed).as_mut(), &mut renderer, settings).expect("episode");
+    assert_eq!((episode.info.width, episode.info.quality), (SIZE, shadows));
+    let dir = tempfile::tempdir().expect("tmp");
+    let path = dir.path().join("e.mcap");
+    episode.write(&path).expect("write");
+    assert_eq!(sim_workers::Episode::read(&path).expect("read").info.quality, shadows, "the file keeps its quality");
+
+    let spec = SceneSpec::sample(&suite, &job.task, job.split, job.seed).expect("scene");
+    let make = |quality| {
+        SimHumanGenerator::new(
+            suite.clone(),
+            SimHumanConfig { width: SIZE, height: SIZE, quality, ..Default::default() },
+        )
+    };
+    let (mut lit, mut flat) = (make(shadows), make(RenderQuality::default()));
+    let (req_lit, req_flat) = (request(&mut lit, &spec, 1), request(&mut flat, &spec, 1));
+    assert!(req_lit.first_frame == episode.first_frame, "the shadowed first frame differs from the robot's");
+    assert!(req_flat.first_frame != req_lit.first_frame, "shadows changed nothing");
+    let (v_lit, v_flat) = (lit.generate(&req_lit).expect("video"), flat.generate(&req_flat).expect("video"));
+    // Pixels the shadows darken: once the hand is up, its shadow on the table adds to the scene's own.
+    let darker = |a: &sim_workers::Frame, b: &sim_workers::Frame| {
+        a.rgb
+            .chunks(3)
+            .zip(b.rgb.chunks(3))
+            .filter(|(p, q)| {
+                p.iter().map(|&x| u32::from(x)).sum::<u32>() + 30 < q.iter().map(|&x| u32::from(x)).sum::<u32>()
+            })
+            .count()
+    };
+    let first = darker(&v_lit.frames[0], &v_flat.frames[0]);
+    let last = darker(v_lit.frames.last().expect("frames"), v_flat.frames.last().expect("frames"));
+    assert!(last > first + 20, "the hand casts no shadow: {first} darkened pixels first, {last} last");
 }
 
 #[test]

@@ -63,6 +63,9 @@ pub struct HumanArgs {
     /// Image side, pixels.
     #[arg(long, default_value_t = 128)]
     size: u32,
+    /// Render shadows (as `g2a sim record --shadows` and the stages' `shadows = true` do).
+    #[arg(long)]
+    shadows: bool,
     /// Force a kind of generation (default: plausible).
     #[arg(long, value_enum, default_value = "plausible")]
     kind: KindArg,
@@ -228,6 +231,7 @@ fn human(a: HumanArgs) -> anyhow::Result<()> {
         kinds: kind.into_iter().collect(),
         width: a.size,
         height: a.size,
+        quality: RenderQuality { shadows: a.shadows, multisample: false },
     };
     let mut generator = SimHumanGenerator::new(suite, config);
     let first_frame = generator.first_frame(&spec)?;

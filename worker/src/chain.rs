@@ -99,7 +99,7 @@ pub struct ChainShard {
 }
 
 /// The parameters a `chain` stage reads besides its videos' and its policies' placement.
-pub const PARAMS: &[&str] = &["activities", "planner", "episodes", "seed_start", "size", "previews"];
+pub const PARAMS: &[&str] = &["activities", "planner", "episodes", "seed_start", "previews"];
 
 /// A stage's activities parameter: a list of names or inline tables.
 pub fn activity_requests(params: crate::Params, suite: &Suite) -> Result<Vec<ActivityRequest>, String> {
@@ -143,8 +143,7 @@ impl Executor for Chain {
         let activities = planner.plan_all(&self.suite, &requests)?;
         let episodes = ctx.param_u64("episodes", 4)?;
         let start = ctx.param_u64("seed_start", 5000)?;
-        let size =
-            u32::try_from(ctx.param_u64("size", 128)?).map_err(|_| "parameter `size` is too large".to_string())?;
+        let view = crate::eval::view(ctx.params())?;
         let previews = ctx.param_u64("previews", 1)? as usize;
         let end = start.checked_add(episodes).ok_or("`seed_start` + `episodes` overflow")?;
         let all: Vec<(usize, u64)> = (0..activities.len()).flat_map(|a| (start..end).map(move |s| (a, s))).collect();
@@ -156,7 +155,7 @@ impl Executor for Chain {
             all.into_iter().enumerate().filter(|(i, _)| i % shards == shard).map(|(_, j)| j).collect();
         let policies = load_policies(ctx, &self.suite)?;
         let placement = Placement::from_params(ctx)?;
-        let mut videos = Videos::from_params(ctx, &self.suite, size)?;
+        let mut videos = Videos::from_params(ctx, &self.suite, view)?;
         let mut records = Vec::new();
         let mut outputs = Vec::new();
         let total = mine.len() * policies.len();
@@ -192,7 +191,7 @@ impl Executor for Chain {
                         &spec,
                         actor.as_mut(),
                         inputs_of(policy),
-                        size,
+                        view,
                         keep_preview.then_some(&mut robot),
                         None,
                         Some(&self.metrics.inference_seconds),
@@ -219,7 +218,7 @@ impl Executor for Chain {
                     // the way: its first frame is this step's last.
                     env.retract().map_err(|err| err.to_string())?;
                     if keep_preview {
-                        let last = with_renderer(&mut env, size, |r, env| {
+                        let last = with_renderer(&mut env, view, |r, env| {
                             r.render(env.data_mut()).map_err(|e| e.to_string())
                         })?;
                         preview_frames.push(sim_workers::preview::hstack(&[&last, &last]));

@@ -72,6 +72,12 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
         }
         let p = crate::Params(stage);
         let has_input = |kind: &str| stage.inputs.iter().any(|i| kind_of(i) == Some(kind));
+        if matches!(stage.kind.as_str(), "collect" | "eval" | "chain")
+            && let Err(e) = crate::eval::view(p)
+        {
+            problems.push(e);
+            continue;
+        }
         let result: Result<(), String> = match stage.kind.as_str() {
             "collect" => (|| {
                 let split = p.str("split", "train")?;
@@ -303,6 +309,17 @@ kind = "eval"
 inputs = ["policy"]
 [stages.params]
 implausible = 2.0
+[[stages]]
+name = "lit"
+kind = "collect"
+[stages.params]
+shadows = "yes"
+[[stages]]
+name = "huge"
+kind = "eval"
+inputs = ["policy"]
+[stages.params]
+size = 4096
 "#,
         );
         let problems = check_pipeline(&bad, &suite).join("\n");
@@ -316,6 +333,8 @@ implausible = 2.0
         assert!(problems.contains("stage `shown`: `preview_levels` lists `MTG`"), "{problems}");
         assert!(problems.contains("stage `jittered`: train.contrast (1.5) must be in [0, 1)"), "{problems}");
         assert!(problems.contains("stage `dim`: parameter `brightness` must be a number"), "{problems}");
+        assert!(problems.contains("stage `lit`: parameter `shadows` must be true or false"), "{problems}");
+        assert!(problems.contains("stage `huge`: parameter `size` must be 1 to 2048"), "{problems}");
         assert!(
             problems.contains("stage `misspelt` (train): unknown parameter `constrast` (did you mean `contrast`?)"),
             "{problems}"

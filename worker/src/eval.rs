@@ -22,8 +22,8 @@ use sim_workers::GeneratedVideo;
 use sim_workers::datagen::jobs_for;
 use sim_workers::human::prompt_for;
 use sim_workers::{
-    EndReason, Env, GenerationRequest, Level, Plausibility, SceneSpec, SimHumanConfig, SimHumanGenerator, Split, Suite,
-    VideoGenerator,
+    EndReason, Env, GenerationRequest, Level, Plausibility, RecordSettings, RenderQuality, SceneSpec, SimHumanConfig,
+    SimHumanGenerator, Split, Suite, VideoGenerator,
 };
 use telemetry::prometheus::{Histogram, HistogramOpts, IntCounterVec, Opts};
 use trainer::{Image, Policy};
@@ -270,8 +270,8 @@ impl RolloutEnd {
     }
 }
 
-/// Runs `actor` in a fresh environment of `spec` until the episode ends, observing at
-/// `size` and feeding the last frames to the actor at the policy's `(image size, history
+/// Runs `actor` in a fresh environment of `spec` until the episode ends, observing as
+/// `view` says and feeding the last frames to the actor at the policy's `(image size, history
 /// length)`. Returns how it ended and the environment as it ended (a chain continues from
 /// it). `actions`, when given, receives every action taken.
 #[allow(clippy::too_many_arguments)]
@@ -280,7 +280,7 @@ pub fn rollout(
     spec: &SceneSpec,
     actor: &mut dyn Actor,
     (image, history_len): (usize, usize),
-    size: u32,
+    view: RecordSettings,
     mut frames: Option<&mut Vec<sim_workers::Frame>>,
     mut actions: Option<&mut Vec<Action>>,
     inference: Option<&Histogram>,
@@ -291,7 +291,7 @@ pub fn rollout(
     env.unstow().map_err(|e| e.to_string())?;
     timing.physics_s += t.elapsed().as_secs_f64();
     let mut history: Vec<Image> = Vec::with_capacity(history_len + 1);
-    let end = with_renderer(&mut env, size, |r, env| {
+    let end = with_renderer(&mut env, view, |r, env| {
         loop {
             let t = Instant::now();
             let frame = r.render(env.data_mut()).map_err(|e| e.to_string())?;
@@ -429,29 +429,35 @@ pub struct Videos {
     pub generator_id: String,
     frames: u32,
     fps: f64,
-    size: u32,
+    view: RecordSettings,
 }
 
 impl Videos {
     /// From the stage's `generator`, `generator_timeout_secs`, `implausible`, `frames` and
-    /// `fps` parameters, at `size` pixels.
-    pub fn from_params(ctx: &TaskContext, suite: &Suite, size: u32) -> Result<Self, String> {
+    /// `fps` parameters, rendered as `view` says (the stage's robot frames are).
+    pub fn from_params(ctx: &TaskContext, suite: &Suite, view: RecordSettings) -> Result<Self, String> {
         let (frames, fps, implausible) = video_shape(ctx.params())?;
         let timeout = Duration::from_secs(ctx.param_u64("generator_timeout_secs", 120)?);
         let model = crate::check::task_generator(ctx)?
             .map(|name| crate::generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout));
         let sim = SimHumanGenerator::new(
             suite.clone(),
-            SimHumanConfig { implausible_rate: implausible, width: size, height: size, ..Default::default() },
+            SimHumanConfig {
+                implausible_rate: implausible,
+                width: view.width,
+                height: view.height,
+                quality: view.quality,
+                ..Default::default()
+            },
         );
-        Ok(Videos { sim, model, generator_id: String::new(), frames, fps, size })
+        Ok(Videos { sim, model, generator_id: String::new(), frames, fps, view })
     }
 
     /// The human video for `spec` (its first frame rendered here, arm stowed), generated
     /// with `seed`.
     pub fn generate(&mut self, suite: &Suite, spec: &SceneSpec, seed: u64) -> Result<GeneratedVideo, String> {
         let request = GenerationRequest {
-            first_frame: first_frame(suite, spec, self.size)?,
+            first_frame: first_frame(suite, spec, self.view)?,
             prompt: prompt_for(&spec.instruction),
             seed,
             frames: self.frames,
@@ -496,27 +502,27 @@ pub fn inputs_of(policy: &Policy) -> (usize, usize) {
     (policy.meta().config.model.image, policy.meta().config.model.history)
 }
 
-/// The first frame of a scene, arm stowed, at `size`.
-fn first_frame(suite: &Suite, spec: &SceneSpec, size: u32) -> Result<sim_workers::Frame, String> {
+/// The first frame of a scene, arm stowed, rendered as `view` says.
+fn first_frame(suite: &Suite, spec: &SceneSpec, view: RecordSettings) -> Result<sim_workers::Frame, String> {
     let mut env = Env::new(suite, spec.clone()).map_err(|e| e.to_string())?;
-    with_renderer(&mut env, size, |r, env| r.render(env.data_mut()).map_err(|e| e.to_string()))
+    with_renderer(&mut env, view, |r, env| r.render(env.data_mut()).map_err(|e| e.to_string()))
 }
 
-/// Runs `f` with this slot thread's renderer, at `size` and prepared for `env`'s model.
+/// Runs `f` with this slot thread's renderer, drawing as `view` says and prepared for `env`'s model.
 pub(crate) fn with_renderer<T>(
     env: &mut Env,
-    size: u32,
+    view: RecordSettings,
     f: impl FnOnce(&mut sim_workers::Renderer, &mut Env) -> Result<T, String>,
 ) -> Result<T, String> {
     RENDERER.with(|cell| {
         let mut slot = cell.borrow_mut();
         let r = match slot.as_mut() {
-            Some(r) if r.width() == size && r.height() == size => {
+            Some(r) if r.draws(view.width, view.height, view.quality) => {
                 r.prepare(env.model()).map_err(|e| e.to_string())?;
                 r
             }
             _ => slot.insert(
-                sim_workers::Renderer::new(env.model(), "front", size, size, sim_workers::RenderQuality::default())
+                sim_workers::Renderer::new(env.model(), "front", view.width, view.height, view.quality)
                     .map_err(|e| e.to_string())?,
             ),
         };
@@ -606,8 +612,21 @@ impl Eval {
 }
 
 /// The parameters an `eval` stage reads besides its videos' and its policies' placement.
-pub const PARAMS: &[&str] =
-    &["levels", "tasks", "episodes", "seed_start", "size", "previews", "preview_levels", "terminate"];
+pub const PARAMS: &[&str] = &["levels", "tasks", "episodes", "seed_start", "previews", "preview_levels", "terminate"];
+
+/// The parameters of the images a stage renders (`collect`, `eval`, `chain`; a `generate`
+/// stage renders its videos as its input episodes were).
+pub const VIEW_PARAMS: &[&str] = &["size", "shadows"];
+
+/// A stage's `size` (the images' side, pixels, 128 unless set) and `shadows` (off unless
+/// set; the human video and the robot's frames alike): the one reading of them.
+pub fn view(p: crate::Params) -> Result<RecordSettings, String> {
+    let size = u32::try_from(p.u64("size", 128)?).ok().filter(|s| (1..=2048).contains(s)).ok_or_else(|| {
+        format!("stage `{}`: parameter `size` must be 1 to 2048 (pixels a side of the square images)", p.0.name)
+    })?;
+    let quality = RenderQuality { shadows: p.bool("shadows", false)?, multisample: false };
+    Ok(RecordSettings { width: size, height: size, quality })
+}
 
 /// The parameters of the human videos a stage generates (`generate`, `eval`, `chain`).
 pub const VIDEO_PARAMS: &[&str] = &["generator", "generator_timeout_secs", "implausible", "frames", "fps"];
@@ -640,8 +659,7 @@ impl Executor for Eval {
         let tasks = ctx.param_strings("tasks")?;
         let episodes = ctx.param_u64("episodes", 4)?;
         let start = ctx.param_u64("seed_start", 1000)?;
-        let size =
-            u32::try_from(ctx.param_u64("size", 128)?).map_err(|_| "parameter `size` is too large".to_string())?;
+        let view = view(ctx.params())?;
         let previews = ctx.param_u64("previews", 1)? as usize;
         let preview_levels = ctx.param_strings("preview_levels")?;
         let use_terminate = crate::check::keeps_terminate(ctx.param_str("terminate", "policy")?)?;
@@ -673,7 +691,7 @@ impl Executor for Eval {
         let policies = load_policies(ctx, &self.suite)?;
         let mut task_timing = TaskTiming { loading_s: started.elapsed().as_secs_f64(), ..TaskTiming::default() };
         let placement = Placement::from_params(ctx)?;
-        let mut videos = Videos::from_params(ctx, &self.suite, size)?;
+        let mut videos = Videos::from_params(ctx, &self.suite, view)?;
         let mut records = Vec::new();
         let mut outputs = Vec::new();
         let total = mine.len() * policies.len();
@@ -705,7 +723,7 @@ impl Executor for Eval {
                     &spec,
                     actor.as_mut(),
                     inputs_of(policy),
-                    size,
+                    view,
                     keep,
                     Some(&mut taken),
                     Some(&self.metrics.inference_seconds),

@@ -136,12 +136,12 @@ impl<'a> TaskContext<'a> {
 /// every executor); a listed name no executor reads any more is not caught.
 pub fn kind_params(kind: &str) -> Option<Vec<&'static str>> {
     let lists: &[&[&'static str]] = match kind {
-        "collect" => &[sim::COLLECT_PARAMS],
+        "collect" => &[sim::COLLECT_PARAMS, eval::VIEW_PARAMS],
         "generate" => &[sim::GENERATE_PARAMS, eval::VIDEO_PARAMS],
         "dataset" => &[],
         "train" => &[train::PARAMS],
-        "eval" => &[eval::PARAMS, eval::VIDEO_PARAMS, eval::PLACEMENT_PARAMS],
-        "chain" => &[chain::PARAMS, eval::VIDEO_PARAMS, eval::PLACEMENT_PARAMS],
+        "eval" => &[eval::PARAMS, eval::VIEW_PARAMS, eval::VIDEO_PARAMS, eval::PLACEMENT_PARAMS],
+        "chain" => &[chain::PARAMS, eval::VIEW_PARAMS, eval::VIDEO_PARAMS, eval::PLACEMENT_PARAMS],
         _ => return None,
     };
     Some(lists.iter().flat_map(|l| l.iter().copied()).collect())
@@ -254,6 +254,14 @@ impl<'a> Params<'a> {
                 .as_array()
                 .and_then(|a| a.iter().map(|x| x.as_str().map(str::to_string)).collect::<Option<Vec<_>>>())
                 .ok_or_else(|| self.bad(name, "a list of strings")),
+        }
+    }
+
+    /// A parameter as a boolean, or `default` when absent.
+    pub fn bool(&self, name: &str, default: bool) -> Result<bool, String> {
+        match self.value(name)? {
+            None => Ok(default),
+            Some(v) => v.as_bool().ok_or_else(|| self.bad(name, "true or false")),
         }
     }
 

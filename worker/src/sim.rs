@@ -19,8 +19,7 @@ use sim_workers::datagen::{
 };
 use sim_workers::pair::EpisodeLink;
 use sim_workers::{
-    Episode, OperatorKind, RecordSettings, RenderQuality, Renderer, SimHumanConfig, SimHumanGenerator, Split, Suite,
-    VideoGenerator, run_episode,
+    Episode, OperatorKind, Renderer, SimHumanConfig, SimHumanGenerator, Split, Suite, VideoGenerator, run_episode,
 };
 use telemetry::prometheus::{Histogram, HistogramOpts, IntCounter};
 
@@ -89,7 +88,7 @@ impl Collect {
 }
 
 /// Every parameter a `collect` stage reads.
-pub const COLLECT_PARAMS: &[&str] = &["split", "tasks", "episodes", "seed_start", "size", "operator"];
+pub const COLLECT_PARAMS: &[&str] = &["split", "tasks", "episodes", "seed_start", "operator"];
 
 /// The parameters a `generate` stage reads besides the generated videos' ([`crate::eval::VIDEO_PARAMS`]).
 pub const GENERATE_PARAMS: &[&str] = &["queries", "object_share", "hand_share", "seed_salt"];
@@ -127,8 +126,7 @@ impl Executor for Collect {
         let tasks = ctx.param_strings("tasks")?;
         let episodes = ctx.param_u64("episodes", 4)?;
         let start = ctx.param_u64("seed_start", 0)?;
-        let size =
-            u32::try_from(ctx.param_u64("size", 128)?).map_err(|_| "parameter `size` is too large".to_string())?;
+        let settings = crate::eval::view(ctx.params())?;
         let end =
             start.checked_add(episodes).ok_or_else(|| "parameters `seed_start` + `episodes` overflow".to_string())?;
         let mut jobs = jobs_for(&self.suite, split, &tasks, start..end).map_err(|e| e.to_string())?;
@@ -140,7 +138,6 @@ impl Executor for Collect {
             jobs.iter_mut().for_each(|j| j.operator = op);
         }
         let mine = shard_of(&jobs, ctx);
-        let settings = RecordSettings { width: size, height: size, quality: RenderQuality::default() };
         let mut out = Vec::with_capacity(mine.len());
         for (k, job) in mine.iter().enumerate() {
             let mut op = job.operator.build(job.seed);
@@ -216,17 +213,20 @@ impl Executor for Generate {
                 .map_err(|e| format!("input {index} ({id}): {e}"))?;
             let link = EpisodeLink { file: id.to_string(), blake3: id.to_string() };
             let human = match generator {
-                None => HumanSource::Sim(sim_gen.get_or_insert_with(|| {
-                    SimHumanGenerator::new(
-                        self.suite.clone(),
-                        SimHumanConfig {
-                            implausible_rate: implausible,
-                            width: episode.info.width,
-                            height: episode.info.height,
-                            ..Default::default()
-                        },
+                // The video is rendered as its robot episode was: its size, and its shadows.
+                None => {
+                    let config = SimHumanConfig {
+                        implausible_rate: implausible,
+                        width: episode.info.width,
+                        height: episode.info.height,
+                        quality: episode.info.quality,
+                        ..Default::default()
+                    };
+                    let kept = sim_gen.take().filter(|g: &SimHumanGenerator| *g.config() == config);
+                    HumanSource::Sim(
+                        sim_gen.insert(kept.unwrap_or_else(|| SimHumanGenerator::new(self.suite.clone(), config))),
                     )
-                })),
+                }
                 Some(name) => HumanSource::Model(model_gen.get_or_insert_with(|| {
                     crate::generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout)
                 }) as &mut dyn VideoGenerator),
