@@ -1,7 +1,8 @@
 //! Policy placement: the same evaluation with the policy in the sim worker's process and on
 //! a policy-server worker (capability `policy`) serving two sim workers over Zenoh gives the
-//! same actions on every seed; a chain runs through the server too, and a stage that names a
-//! server nobody runs fails with the reason.
+//! same actions on every seed; a chain runs through the server too, a stage that names a
+//! server nobody runs fails with the reason, and one that reads the actions as the bins'
+//! means (`decode = "mean"`) runs in process under a policy name of its own.
 
 use std::collections::BTreeMap;
 use std::time::Duration;
@@ -45,6 +46,18 @@ size = 64
 frames = 8
 placement = "server:gpu1"
 [[stages]]
+name = "eval-mean"
+kind = "eval"
+inputs = ["gen2act", "eval"]
+requires = ["sim", "render"]
+[stages.params]
+levels = ["MG"]
+tasks = ["push_block", "pick_block"]
+episodes = 1
+size = 64
+frames = 8
+decode = "mean"
+[[stages]]
 name = "eval-nobody"
 kind = "eval"
 inputs = ["gen2act", "chain-server"]
@@ -86,8 +99,8 @@ fn server_placement_gives_the_same_actions_as_in_process_placement() {
     c.add_worker_with("sim2", "sim,render", 1);
     c.add_worker_with("gpu1", "policy", 1);
     c.submit(&pipeline());
-    // 4 data and training tasks, 1 + 2 evals, 1 chain, and the eval that finds no server.
-    let counts = c.wait_done("placement", 9, Duration::from_secs(300));
+    // 4 data and training tasks, 1 + 2 + 1 evals, 1 chain, and the eval that finds no server.
+    let counts = c.wait_done("placement", 10, Duration::from_secs(300));
     assert_eq!(counts.get("failed").copied(), Some(1), "{counts:?}");
     let addr = format!("127.0.0.1:{}", c.http_port);
     let local = records(&addr, "eval");
@@ -100,6 +113,15 @@ fn server_placement_gives_the_same_actions_as_in_process_placement() {
             assert_eq!(a[field], b[field], "{key:?}: {field} differs between placements:\n{a}\n{b}");
         }
         assert_eq!(a["actions_digest"].as_str().map(str::len), Some(64));
+    }
+    // Mean decoding: the same episodes and videos, other actions, under a policy name of its own.
+    let mean = records(&addr, "eval-mean");
+    assert_eq!(mean.keys().collect::<Vec<_>>(), local.keys().collect::<Vec<_>>());
+    for (key, a) in &local {
+        let m = &mean[key];
+        assert_eq!((a["policy"].as_str(), m["policy"].as_str()), (Some("gen2act"), Some("gen2act@mean")), "{m}");
+        assert_eq!(a["video_digest"], m["video_digest"], "{key:?}: the video differs");
+        assert_ne!(a["actions_digest"], m["actions_digest"], "{key:?}: mean decoding took the same actions");
     }
     // The server did the work, in batches.
     let o = c.g2a(&["workers", "--json"]);

@@ -20,5 +20,5 @@ pub use checkpoint::{Checkpoint, CheckpointMeta, LossPoint};
 pub use config::{Conditioning, MixtureComponent, TrainerConfig, VARIANTS, Variant};
 pub use data::{Demo, Image, TrackSet, TrainSet};
 pub use error::TrainError;
-pub use policy::{EnvCondition, Policy};
+pub use policy::{Decode, EnvCondition, Policy};
 pub use train::{Observer, Quiet, StepReport, TrainRun, TrainSummary, train};

@@ -22,6 +22,30 @@ pub struct Policy {
     device: Device,
 }
 
+/// How an action dimension's value is read from its bins' logits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Decode {
+    /// The most likely bin's centre (RT-1's decoding, and the paper's).
+    #[default]
+    Mode,
+    /// The bins' centres weighted by their probabilities (a diagnostic): what the
+    /// distribution says beyond its peak, a height spread over the bins for example.
+    Mean,
+}
+
+impl Decode {
+    /// `"mode"` or `"mean"`.
+    pub fn named(name: &str) -> Result<Self, String> {
+        match name {
+            "mode" => Ok(Decode::Mode),
+            "mean" => Ok(Decode::Mean),
+            other => Err(format!(
+                "`{other}` is not a decoding; use \"mode\" (the most likely bin) or \"mean\" (the bins weighted by their probabilities)"
+            )),
+        }
+    }
+}
+
 /// The encoded conditioning of one environment (a video, goal image or instruction), computed
 /// once per episode.
 #[derive(Debug, Clone)]
@@ -105,13 +129,33 @@ impl Policy {
     /// One action chunk (h actions) per environment: `envs[i]` is environment i's robot
     /// frames so far (the last k are used; fewer repeat the first) and its conditioning.
     pub fn act(&self, envs: &[(&[Image], &EnvCondition)]) -> Result<Vec<Vec<Action>>, TrainError> {
+        self.act_decoded(envs, Decode::Mode)
+    }
+
+    /// [`Policy::act`], the action dimensions read as `decode` says (the gripper and
+    /// terminate flags are always the more likely of their two values).
+    pub fn act_decoded(
+        &self,
+        envs: &[(&[Image], &EnvCondition)],
+        decode: Decode,
+    ) -> Result<Vec<Vec<Action>>, TrainError> {
         if envs.is_empty() {
             return Ok(Vec::new());
         }
         let b = envs.len();
         let logits = self.forward(envs)?;
         let space = &self.meta.action_space;
-        let [_, h, dims, _] = logits.action.dims();
+        let [_, h, dims, bins] = logits.action.dims();
+        let means = match decode {
+            Decode::Mode => None,
+            Decode::Mean => Some(
+                burn::tensor::activation::softmax(logits.action.clone(), 3)
+                    .into_data()
+                    .convert::<f32>()
+                    .try_into_vec::<f32>()
+                    .map_err(|e| TrainError::Data(format!("reading the action probabilities: {e:?}")))?,
+            ),
+        };
         let tokens = logits.action.argmax(3).into_data();
         let gripper = logits.gripper.argmax(2).into_data();
         let terminate = logits.terminate.argmax(2).into_data();
@@ -126,7 +170,14 @@ impl Policy {
             let mut chunk = Vec::with_capacity(h);
             for c in 0..h {
                 let row: Vec<u32> = (0..dims).map(|d| tokens[(e * h + c) * dims + d] as u32).collect();
-                let delta = space.decode(&row).map_err(|e| TrainError::Data(format!("decoding an action: {e}")))?;
+                let mut delta = space.decode(&row).map_err(|e| TrainError::Data(format!("decoding an action: {e}")))?;
+                if let Some(p) = &means {
+                    for (d, (value, dim)) in delta.iter_mut().zip(&space.dims).enumerate() {
+                        let probs = &p[((e * h + c) * dims + d) * bins..][..bins];
+                        let bin: f64 = probs.iter().enumerate().map(|(t, &q)| f64::from(q) * (t as f64 + 0.5)).sum();
+                        *value = dim.low + bin * (dim.high - dim.low) / f64::from(space.bins);
+                    }
+                }
                 chunk.push(Action {
                     delta,
                     gripper_closed: gripper[e * h + c] == 1,

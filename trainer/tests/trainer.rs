@@ -13,7 +13,7 @@ use trainer::train::{
     BatchTensors, gaussian_targets, init_trainee, masked_cross_entropy, masked_soft_cross_entropy, masked_track_loss,
     train_device,
 };
-use trainer::{Checkpoint, Policy, Quiet, TrainError, TrainRun, synthetic, train};
+use trainer::{Checkpoint, Decode, Policy, Quiet, TrainError, TrainRun, synthetic, train};
 
 fn small() -> TrainerConfig {
     let mut c = TrainerConfig::named_or_file("tiny").expect("tiny");
@@ -245,6 +245,44 @@ fn a_checkpoint_reloads_with_identical_outputs() {
     assert_eq!(one, la[la.len() / 2..], "batched and single logits");
     let ck = Checkpoint::read(&s.checkpoint, false).expect("read");
     assert_eq!(ck.meta.step, c.train.steps);
+}
+
+#[test]
+fn mean_decoding_weights_each_bin_by_its_probability() {
+    let c = small();
+    let set = synthetic::demos(4, c.model.image, 8, 4);
+    let dir = tempfile::tempdir().expect("tmp");
+    let s = train(&run(&c, "gen2act", &set, dir.path()), &mut Quiet).expect("train");
+    let p = Policy::load(&s.checkpoint).expect("load");
+    let d = &set.demos[2];
+    let cond = p.condition(&d.video, "").expect("c");
+    let env = [(&d.frames[..3], &cond)];
+    let logits = p.logits(&env).expect("logits");
+    let space = &p.meta().action_space;
+    let (dims, bins) = (space.dims.len(), space.bins as usize);
+    let mode = p.act_decoded(&env, Decode::Mode).expect("mode");
+    assert_eq!(mode, p.act(&env).expect("act"), "act reads the most likely bins");
+    let mean = p.act_decoded(&env, Decode::Mean).expect("mean");
+    for (c, (m, a)) in mean[0].iter().zip(&mode[0]).enumerate() {
+        assert_eq!((m.gripper_closed, m.terminate), (a.gripper_closed, a.terminate), "flags are read alike");
+        for (k, dim) in space.dims.iter().enumerate() {
+            let row = &logits[(c * dims + k) * bins..][..bins];
+            let top = row.iter().copied().fold(f32::MIN, f32::max);
+            let w: Vec<f64> = row.iter().map(|&l| f64::from(l - top).exp()).collect();
+            let total: f64 = w.iter().sum();
+            let width = (dim.high - dim.low) / bins as f64;
+            let expected: f64 =
+                w.iter().enumerate().map(|(t, q)| q / total * (dim.low + (t as f64 + 0.5) * width)).sum();
+            assert!(
+                (m.delta[k] - expected).abs() < 1e-4 * (dim.high - dim.low),
+                "{}: {} against {expected}",
+                dim.name,
+                m.delta[k]
+            );
+            assert!((dim.low..=dim.high).contains(&m.delta[k]));
+        }
+    }
+    assert!(Decode::named("median").expect_err("refused").contains("\"mode\""));
 }
 
 #[test]

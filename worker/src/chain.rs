@@ -184,7 +184,13 @@ impl Executor for Chain {
                     let video_ref = video.as_ref().unwrap_or(&first_video);
                     let frames = resized.as_ref().unwrap_or(&first_resized).for_policy(policy)?;
                     let mut timing = RolloutTiming::default();
-                    let mut actor = placement.actor(info, policy, frames, &spec.instruction, &mut timing)?;
+                    let mut actor = placement.actor(
+                        info,
+                        policy,
+                        (frames, &spec.instruction),
+                        trainer::Decode::Mode,
+                        &mut timing,
+                    )?;
                     let mut robot = Vec::new();
                     let (outcome, mut env) = rollout(
                         &self.suite,

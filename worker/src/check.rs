@@ -132,6 +132,7 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                             ));
                         }
                     }
+                    crate::eval::decoding(p)?;
                     if let Some(v) = p.value("terminate")? {
                         keeps_terminate(v.as_str().unwrap_or("(not a string)"))
                             .map_err(|e| format!("stage `{name}`: {e}"))?;
@@ -320,6 +321,19 @@ kind = "eval"
 inputs = ["policy"]
 [stages.params]
 size = 4096
+[[stages]]
+name = "averaged"
+kind = "eval"
+inputs = ["policy"]
+[stages.params]
+decode = "mean"
+placement = "server:gpu-1"
+[[stages]]
+name = "median"
+kind = "eval"
+inputs = ["policy"]
+[stages.params]
+decode = "median"
 "#,
         );
         let problems = check_pipeline(&bad, &suite).join("\n");
@@ -335,6 +349,8 @@ size = 4096
         assert!(problems.contains("stage `dim`: parameter `brightness` must be a number"), "{problems}");
         assert!(problems.contains("stage `lit`: parameter `shadows` must be true or false"), "{problems}");
         assert!(problems.contains("stage `huge`: parameter `size` must be 1 to 2048"), "{problems}");
+        assert!(problems.contains("stage `averaged`: `decode = \"mean\"`: a policy server answers"), "{problems}");
+        assert!(problems.contains("stage `median`: parameter `decode`: `median` is not a decoding"), "{problems}");
         assert!(
             problems.contains("stage `misspelt` (train): unknown parameter `constrast` (did you mean `contrast`?)"),
             "{problems}"

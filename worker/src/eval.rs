@@ -31,6 +31,7 @@ use trainer::{Image, Policy};
 use crate::sim::RENDERER;
 use crate::train::resize;
 use crate::{Executor, Output, TaskContext};
+use trainer::Decode;
 
 /// Eval output format version: the `eval` kind's version in the task keys
 /// ([`protocol::spec::KIND_VERSIONS`]), so that a change here reruns evaluations. 2: the
@@ -210,18 +211,20 @@ pub trait Actor {
 pub struct LocalActor<'a> {
     policy: &'a Policy,
     cond: trainer::EnvCondition,
+    decode: Decode,
 }
 
 impl<'a> LocalActor<'a> {
     /// Conditions `policy` on `video` (frames at the policy's size) and `instruction`.
     pub fn new(policy: &'a Policy, video: &[Image], instruction: &str) -> Result<Self, String> {
-        Ok(LocalActor { policy, cond: policy.condition(video, instruction).map_err(|e| e.to_string())? })
+        let cond = policy.condition(video, instruction).map_err(|e| e.to_string())?;
+        Ok(LocalActor { policy, cond, decode: Decode::Mode })
     }
 }
 
 impl Actor for LocalActor<'_> {
     fn act(&mut self, history: &[Image]) -> Result<Vec<Action>, String> {
-        let mut chunks = self.policy.act(&[(history, &self.cond)]).map_err(|e| e.to_string())?;
+        let mut chunks = self.policy.act_decoded(&[(history, &self.cond)], self.decode).map_err(|e| e.to_string())?;
         chunks.pop().ok_or_else(|| "the policy returned no action chunk".to_string())
     }
 }
@@ -361,18 +364,22 @@ impl Placement {
     }
 
     /// An actor for one episode of `policy` (checkpoint `info.checkpoint`) conditioned on
-    /// `video` and `instruction`; the conditioning counts as inference time.
+    /// `video` and `instruction`, its actions read as `decode` says (a policy server reads
+    /// the most likely bins only); the conditioning counts as inference time.
     pub fn actor<'a>(
         &'a self,
         info: &PolicyInfo,
         policy: &'a Policy,
-        video: &[Image],
-        instruction: &str,
+        (video, instruction): (&[Image], &str),
+        decode: Decode,
         timing: &mut RolloutTiming,
     ) -> Result<Box<dyn Actor + 'a>, String> {
         let t = Instant::now();
         let actor: Box<dyn Actor + 'a> = match self {
-            Placement::InProcess => Box::new(LocalActor::new(policy, video, instruction)?),
+            Placement::InProcess => Box::new(LocalActor { decode, ..LocalActor::new(policy, video, instruction)? }),
+            Placement::Server(_) if decode != Decode::Mode => {
+                return Err(format!("`decode = \"mean\"` runs in process only; {}", DECODE_ON_A_SERVER));
+            }
             Placement::Server(client) => {
                 let id = protocol::ArtifactId::try_from(info.checkpoint.clone())?;
                 Box::new(client.begin(&id, video, instruction)?)
@@ -612,7 +619,24 @@ impl Eval {
 }
 
 /// The parameters an `eval` stage reads besides its videos' and its policies' placement.
-pub const PARAMS: &[&str] = &["levels", "tasks", "episodes", "seed_start", "previews", "preview_levels", "terminate"];
+pub const PARAMS: &[&str] =
+    &["levels", "tasks", "episodes", "seed_start", "previews", "preview_levels", "terminate", "decode"];
+
+/// Why a stage with `decode = "mean"` cannot name a policy server.
+pub const DECODE_ON_A_SERVER: &str =
+    "a policy server answers with the most likely bins; drop `placement` or `decode` from the stage";
+
+/// An eval stage's `decode`: `"mode"` (the default, the paper's) or `"mean"`, a diagnostic
+/// that reads each action dimension as its bins weighted by their probabilities (in process
+/// only). Its records name the policy `STAGE@mean`, a row of its own in the report.
+pub fn decoding(p: crate::Params) -> Result<Decode, String> {
+    let decode = Decode::named(p.str("decode", "mode")?)
+        .map_err(|e| format!("stage `{}`: parameter `decode`: {e}", p.0.name))?;
+    if decode != Decode::Mode && p.value("placement")?.is_some_and(|v| v.as_str() != Some("in-process")) {
+        return Err(format!("stage `{}`: `decode = \"mean\"`: {DECODE_ON_A_SERVER}", p.0.name));
+    }
+    Ok(decode)
+}
 
 /// The parameters of the images a stage renders (`collect`, `eval`, `chain`; a `generate`
 /// stage renders its videos as its input episodes were).
@@ -663,6 +687,7 @@ impl Executor for Eval {
         let previews = ctx.param_u64("previews", 1)? as usize;
         let preview_levels = ctx.param_strings("preview_levels")?;
         let use_terminate = crate::check::keeps_terminate(ctx.param_str("terminate", "policy")?)?;
+        let decode = decoding(ctx.params())?;
         let end = start.checked_add(episodes).ok_or("`seed_start` + `episodes` overflow")?;
         let mut all = Vec::new();
         for l in &levels {
@@ -688,7 +713,10 @@ impl Executor for Eval {
         let mine: Vec<_> = all.into_iter().enumerate().filter(|(i, _)| i % shards == shard).map(|(_, j)| j).collect();
 
         let started = Instant::now();
-        let policies = load_policies(ctx, &self.suite)?;
+        let mut policies = load_policies(ctx, &self.suite)?;
+        if decode == Decode::Mean {
+            policies.iter_mut().for_each(|(info, _)| info.policy.push_str("@mean"));
+        }
         let mut task_timing = TaskTiming { loading_s: started.elapsed().as_secs_f64(), ..TaskTiming::default() };
         let placement = Placement::from_params(ctx)?;
         let mut videos = Videos::from_params(ctx, &self.suite, view)?;
@@ -712,8 +740,13 @@ impl Executor for Eval {
                 let mut robot_frames = Vec::new();
                 let keep = previewed[e].then_some(&mut robot_frames);
                 let mut timing = RolloutTiming::default();
-                let mut actor =
-                    placement.actor(info, policy, resized.for_policy(policy)?, &spec.instruction, &mut timing)?;
+                let mut actor = placement.actor(
+                    info,
+                    policy,
+                    (resized.for_policy(policy)?, &spec.instruction),
+                    decode,
+                    &mut timing,
+                )?;
                 if !use_terminate {
                     actor = Box::new(IgnoreTerminate(actor));
                 }
