@@ -227,12 +227,19 @@ fn the_loss_falls_on_a_small_fixed_dataset() {
     assert!(last < 0.85 * first, "bc loss with soft targets went from {first:.3} to {last:.3}");
 }
 
-#[test]
-fn a_checkpoint_reloads_with_identical_outputs() {
+/// The small configuration's Gen2Act trained on 4 synthetic demos: the demos, the folder
+/// holding its checkpoints, and the run's summary.
+fn trained_small() -> (TrainerConfig, trainer::TrainSet, tempfile::TempDir, trainer::TrainSummary) {
     let c = small();
     let set = synthetic::demos(4, c.model.image, 8, 4);
     let dir = tempfile::tempdir().expect("tmp");
     let s = train(&run(&c, "gen2act", &set, dir.path()), &mut Quiet).expect("train");
+    (c, set, dir, s)
+}
+
+#[test]
+fn a_checkpoint_reloads_with_identical_outputs() {
+    let (c, set, _dir, s) = trained_small();
     let a = Policy::load(&s.checkpoint).expect("load");
     let b = Policy::load(&s.checkpoint).expect("load again");
     let d = &set.demos[1];
@@ -249,10 +256,7 @@ fn a_checkpoint_reloads_with_identical_outputs() {
 
 #[test]
 fn mean_decoding_weights_each_bin_by_its_probability() {
-    let c = small();
-    let set = synthetic::demos(4, c.model.image, 8, 4);
-    let dir = tempfile::tempdir().expect("tmp");
-    let s = train(&run(&c, "gen2act", &set, dir.path()), &mut Quiet).expect("train");
+    let (_, set, _dir, s) = trained_small();
     let p = Policy::load(&s.checkpoint).expect("load");
     let d = &set.demos[2];
     let cond = p.condition(&d.video, "").expect("c");
