@@ -22,6 +22,9 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).expect("report JSON on stdout");
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(stderr.contains("replacing the report of pipeline `earlier`"), "{stderr}");
+    // Without a terminal, a line per task that starts or ends, and the wall time at the end.
+    assert!(stderr.contains("] tabletop@") && stderr.contains(" leased by local-"), "{stderr}");
+    assert!(stderr.contains(" completed\n") && stderr.contains("finished in "), "{stderr}");
     let written: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.path().join("report.json")).expect("report.json")).expect("JSON");
     assert_eq!(written, report, "report.json is the report printed");

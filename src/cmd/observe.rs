@@ -62,6 +62,11 @@ pub fn watch_pipelines(
         .unwrap_or_else(|_| ProgressStyle::default_bar())
         .progress_chars("=> ");
     let mut bars: std::collections::BTreeMap<String, ProgressBar> = std::collections::BTreeMap::new();
+    // Without a terminal the bars do not draw: a line per task that starts or ends instead,
+    // so that a log of the run says what ran when.
+    let plain = !std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let mut seen: std::collections::BTreeMap<String, String> = std::collections::BTreeMap::new();
+    let started = std::time::Instant::now();
     loop {
         let ControlReply::Status(s) =
             client_call(cluster, &Control::Status { pipeline: pipeline.map(str::to_string) })?
@@ -93,6 +98,14 @@ pub fn watch_pipelines(
             bar.set_length(p.tasks.len() as u64);
             bar.set_position(done.floor() as u64);
             bar.set_message(line(p));
+            if plain {
+                for t in &p.tasks {
+                    if let Some(l) = task_event(t, seen.get(&t.name).map(String::as_str), started.elapsed()) {
+                        eprintln!("{l}");
+                    }
+                    seen.insert(t.name.clone(), t.state.clone());
+                }
+            }
         }
         let finished = !s.pipelines.is_empty() && s.pipelines.iter().all(pipeline_finished);
         if finished && !follow {
@@ -105,6 +118,7 @@ pub fn watch_pipelines(
                 .filter(|p| p.counts.get("failed").copied().unwrap_or(0) > 0)
                 .map(|p| format!("{} ({} failed tasks)", p.name, p.counts.get("failed").copied().unwrap_or(0)))
                 .collect();
+            eprintln!("finished in {} wall", clock(started.elapsed()));
             if !failed.is_empty() {
                 bail!("finished with failures: {}; `g2a logs TASK` shows why", failed.join(", "));
             }
@@ -112,6 +126,27 @@ pub fn watch_pipelines(
         }
         std::thread::sleep(Duration::from_millis(interval_ms.max(50)));
     }
+}
+
+/// `h:mm:ss` of a wall time.
+fn clock(d: Duration) -> String {
+    let s = d.as_secs();
+    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
+
+/// The line a task's new state is worth, `None` when it is not new or not an event (waiting):
+/// `[h:mm:ss since the watch began] TASK leased by WORKER | completed | failed: ERROR | ...`.
+fn task_event(t: &protocol::msg::TaskView, before: Option<&str>, at: Duration) -> Option<String> {
+    if before == Some(t.state.as_str()) || matches!(t.state.as_str(), "ready" | "blocked") {
+        return None;
+    }
+    let what = match t.state.as_str() {
+        "leased" => format!("leased by {}", t.worker.as_deref().unwrap_or("a worker")),
+        "completed" if t.cached => "from the cache".to_string(),
+        "failed" => format!("failed: {}", t.error.as_deref().unwrap_or("no reason given")),
+        other => other.to_string(),
+    };
+    Some(format!("[{}] {} {what}", clock(at), t.name))
 }
 
 /// `g2a logs`.
@@ -158,4 +193,36 @@ pub fn logs(a: LogsArgs) -> anyhow::Result<()> {
         outln!("now: {live}")?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_task_is_logged_once_per_new_state_and_waiting_is_not_an_event() {
+        let mut t = protocol::msg::TaskView {
+            name: "p@2/train/0".into(),
+            task: "p@2/train/0".parse().expect("task id"),
+            state: "blocked".into(),
+            attempt: 0,
+            worker: None,
+            error: None,
+            cached: false,
+            outputs: Vec::new(),
+            progress: None,
+        };
+        let at = Duration::from_secs(3725);
+        assert_eq!(task_event(&t, None, at), None, "waiting is not an event");
+        t.state = "leased".into();
+        t.worker = Some("local-1".into());
+        assert_eq!(task_event(&t, Some("ready"), at).as_deref(), Some("[1:02:05] p@2/train/0 leased by local-1"));
+        assert_eq!(task_event(&t, Some("leased"), at), None, "the same state twice is one line");
+        t.state = "failed".into();
+        t.error = Some("out of memory".into());
+        assert_eq!(task_event(&t, Some("leased"), at).as_deref(), Some("[1:02:05] p@2/train/0 failed: out of memory"));
+        t.state = "completed".into();
+        t.cached = true;
+        assert_eq!(task_event(&t, None, at).as_deref(), Some("[1:02:05] p@2/train/0 from the cache"));
+    }
 }
