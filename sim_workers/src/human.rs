@@ -287,17 +287,8 @@ impl SimHumanGenerator {
     }
 
     fn renderer_for(&mut self, env: &Env) -> Result<&mut Renderer, SimError> {
-        match &mut self.renderer {
-            Some(r) => {
-                r.prepare(env.model())?;
-            }
-            None => {
-                let r =
-                    Renderer::new(env.model(), "front", self.config.width, self.config.height, self.config.quality)?;
-                self.renderer = Some(r);
-            }
-        }
-        self.renderer.as_mut().ok_or_else(|| SimError::Render("no renderer".into()))
+        let c = &self.config;
+        Renderer::front_in(&mut self.renderer, env.model(), c.width, c.height, c.quality)
     }
 
     /// Generates a video and, alongside, the simulator state behind each frame.

@@ -86,14 +86,7 @@ pub fn run_episode_with_truth(
     let t0 = Instant::now();
     let spec = SceneSpec::sample(suite, &job.task, job.split, job.seed)?;
     let mut env = Env::new(suite, spec)?;
-    // A renderer left by an episode of another size or quality is replaced, not reused.
-    let r = match renderer {
-        Some(r) if r.draws(settings.width, settings.height, settings.quality) => {
-            r.prepare(env.model())?;
-            r
-        }
-        _ => renderer.insert(Renderer::new(env.model(), "front", settings.width, settings.height, settings.quality)?),
-    };
+    let r = Renderer::front_in(renderer, env.model(), settings.width, settings.height, settings.quality)?;
     timing.setup_secs = t0.elapsed().as_secs_f64();
 
     let t = Instant::now();

@@ -234,9 +234,23 @@ impl Renderer {
         self.quality
     }
 
-    /// Whether it draws `width` x `height` images at `quality`.
-    pub fn draws(&self, width: u32, height: u32, quality: RenderQuality) -> bool {
-        (self.width, self.height, self.quality) == (width, height, quality)
+    /// The front-camera renderer in `slot`, prepared for `model`: the one there when it draws
+    /// `width` x `height` images at `quality`, otherwise a new one in its place (a renderer
+    /// left by an episode of another size or quality is replaced, not reused).
+    pub fn front_in<'s>(
+        slot: &'s mut Option<Renderer>,
+        model: &MjModel,
+        width: u32,
+        height: u32,
+        quality: RenderQuality,
+    ) -> Result<&'s mut Renderer, SimError> {
+        match slot {
+            Some(r) if (r.width, r.height, r.quality) == (width, height, quality) => {
+                r.prepare(model)?;
+            }
+            _ => *slot = Some(Renderer::new(model, "front", width, height, quality)?),
+        }
+        slot.as_mut().ok_or_else(|| SimError::Render("no renderer".into()))
     }
 
     /// Readies the renderer for a new scene: reuses the GL resources when the model has

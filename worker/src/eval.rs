@@ -523,16 +523,8 @@ pub(crate) fn with_renderer<T>(
 ) -> Result<T, String> {
     RENDERER.with(|cell| {
         let mut slot = cell.borrow_mut();
-        let r = match slot.as_mut() {
-            Some(r) if r.draws(view.width, view.height, view.quality) => {
-                r.prepare(env.model()).map_err(|e| e.to_string())?;
-                r
-            }
-            _ => slot.insert(
-                sim_workers::Renderer::new(env.model(), "front", view.width, view.height, view.quality)
-                    .map_err(|e| e.to_string())?,
-            ),
-        };
+        let r = sim_workers::Renderer::front_in(&mut slot, env.model(), view.width, view.height, view.quality)
+            .map_err(|e| e.to_string())?;
         f(r, env)
     })
 }
@@ -632,7 +624,11 @@ pub const DECODE_ON_A_SERVER: &str =
 pub fn decoding(p: crate::Params) -> Result<Decode, String> {
     let decode = Decode::named(p.str("decode", "mode")?)
         .map_err(|e| format!("stage `{}`: parameter `decode`: {e}", p.0.name))?;
-    if decode != Decode::Mode && p.value("placement")?.is_some_and(|v| v.as_str() != Some("in-process")) {
+    if decode != Decode::Mode
+        && crate::check::placement_server(p.str("placement", "in-process")?)
+            .map_err(|e| format!("stage `{}`: parameter {e}", p.0.name))?
+            .is_some()
+    {
         return Err(format!("stage `{}`: `decode = \"mean\"`: {DECODE_ON_A_SERVER}", p.0.name));
     }
     Ok(decode)
