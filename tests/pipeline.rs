@@ -24,7 +24,7 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     assert!(stderr.contains("replacing the report of pipeline `earlier`"), "{stderr}");
     // Without a terminal, a line per task that starts or ends, and the wall time at the end.
     assert!(stderr.contains("] tabletop@") && stderr.contains(" leased by local-"), "{stderr}");
-    assert!(stderr.contains(" completed\n") && stderr.contains("finished in "), "{stderr}");
+    assert!(stderr.contains(" completed in 0:") && stderr.contains("finished in "), "{stderr}");
     let written: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.path().join("report.json")).expect("report.json")).expect("JSON");
     assert_eq!(written, report, "report.json is the report printed");
@@ -198,6 +198,11 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     let status: serde_json::Value = serde_json::from_slice(&o.stdout).expect("status JSON");
     let tasks = status["pipelines"][0]["tasks"].as_array().expect("tasks");
     assert!(!tasks.is_empty() && tasks.iter().all(|t| t["state"] == "completed"), "{status}");
+    // Each task that ran says when its attempt was leased and when it ended.
+    for t in tasks.iter().filter(|t| t["cached"] == false) {
+        let (start, end) = (t["started_ms"].as_u64(), t["finished_ms"].as_u64());
+        assert!(end.is_some() && start.is_some_and(|s| Some(s) <= end), "a run task's times: {t}");
+    }
     let t = &tasks[0]["task"];
     let task = tasks[0]["name"].as_str().expect("a task's name").to_string();
     assert_eq!(
@@ -214,7 +219,7 @@ fn the_quick_tabletop_pipeline_runs_end_to_end_and_reports_the_tables() {
     let o = g2a(&["status", "tabletop", "--store", store.to_str().expect("utf-8")]);
     let table = String::from_utf8_lossy(&o.stdout);
     assert!(
-        o.status.success() && table.contains(&task),
+        o.status.success() && table.contains(&task) && table.contains(" ran "),
         "one pipeline's table lists its tasks as `logs` names them:\n{table}"
     );
     let o = g2a(&["logs", &task, "--store", store.to_str().expect("utf-8"), "--json"]);

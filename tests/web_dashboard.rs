@@ -85,6 +85,7 @@ fn the_dashboard_shows_tasks_complete_curves_and_the_success_table_in_a_browser(
         std::thread::sleep(Duration::from_millis(500));
     };
     assert_eq!(late.matches("data-state=\"completed\"").count(), 5, "{late}");
+    assert_eq!(late.matches("<td class=\"ran\">0:").count(), 5, "each task's run time (h:mm:ss):\n{late}");
     assert!(!late.contains("data-state=\"leased\""), "{late}");
     assert!(late.contains("data-policy=\"gen2act\"") && (late.contains("0/1") || late.contains("1/1")), "{late}");
     assert!(late.contains("class=\"live ok\""), "the page reached the coordinator:\n{late}");

@@ -136,6 +136,8 @@ impl Core {
                             _ => Vec::new(),
                         },
                         progress: sched.progress(&t.id),
+                        started_ms: t.started_ms,
+                        finished_ms: t.finished_ms,
                     })
                     .collect();
                 let mut counts = std::collections::BTreeMap::new();

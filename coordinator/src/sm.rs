@@ -109,6 +109,25 @@ pub struct TaskRec {
     /// The last checkpoint an attempt uploaded; the next attempt resumes from it.
     #[serde(default)]
     pub checkpoint: Option<ArtifactId>,
+    /// When the attempt that holds it, or last held it, was leased (milliseconds since the
+    /// Unix epoch); none before its first lease, and in records from before it was kept.
+    #[serde(default)]
+    pub started_ms: Option<u64>,
+    /// When it last became completed, failed or cancelled (milliseconds since the Unix
+    /// epoch); none while it is not one of those.
+    #[serde(default)]
+    pub finished_ms: Option<u64>,
+}
+
+impl TaskRec {
+    /// Moves it to `state` at `now_ms`, keeping when its attempt started and when it ended.
+    fn enter(&mut self, state: TaskState, now_ms: u64) {
+        if matches!(state, TaskState::Leased { .. }) {
+            self.started_ms = Some(now_ms);
+        }
+        self.finished_ms = state.is_terminal().then_some(now_ms);
+        self.state = state;
+    }
 }
 
 /// One pipeline.
@@ -488,6 +507,8 @@ impl Scheduler {
                         key: None,
                         inputs: Vec::new(),
                         checkpoint: None,
+                        started_ms: None,
+                        finished_ms: None,
                     },
                 );
             }
@@ -643,14 +664,15 @@ impl Scheduler {
                             t.last_error = Some(error.clone());
                             ch.log(&id, now_ms, t.attempt, None, format!("not run: {error}"));
                         }
-                        t.state = v.clone();
+                        t.enter(v.clone(), now_ms);
                     } else if complete {
                         t.inputs = inputs.clone();
                         t.key = Some(key);
-                        t.state = match cached {
+                        let state = match cached {
                             Some(outputs) => TaskState::Completed { outputs, cached: true },
                             None => TaskState::Ready { not_before_ms: 0 },
                         };
+                        t.enter(state, now_ms);
                         if t.state.is_terminal() {
                             ch.log(
                                 &id,
@@ -735,11 +757,12 @@ impl Scheduler {
         let Some(t) = self.state.tasks.get_mut(&id) else { return LeaseReply::NoWork };
         t.attempt += 1;
         self.progress.insert(id.clone(), (0.0, String::new()));
-        t.state = TaskState::Leased {
+        let leased = TaskState::Leased {
             worker: req.worker.clone(),
             deadline_ms: now_ms + stage.heartbeat_timeout_ms,
             since_ms: now_ms,
         };
+        t.enter(leased, now_ms);
         ch.tasks.insert(id.clone());
         let resume = t.checkpoint.as_ref().map(|c| format!(", resuming from checkpoint {c}")).unwrap_or_default();
         ch.log(&id, now_ms, t.attempt, Some(&req.worker), format!("leased by {}{resume}", req.worker));
@@ -860,7 +883,7 @@ impl Scheduler {
                         Some(&r.worker),
                         format!("completed: {} artifacts", outputs.len()),
                     );
-                    t.state = TaskState::Completed { outputs, cached: false };
+                    t.enter(TaskState::Completed { outputs, cached: false }, now_ms);
                     ch.tasks.insert(r.task.clone());
                 }
                 // Only a stage that takes this one as input can be unblocked by it (tasks of
@@ -899,7 +922,7 @@ impl Scheduler {
             // Full jitter: uniform in [0, min(cap, base * 2^(attempt - 1))].
             let bound = base.saturating_mul(1u64 << (t.attempt.saturating_sub(1)).min(20)).min(cap);
             let delay = jitter % (bound + 1);
-            t.state = TaskState::Ready { not_before_ms: now_ms + delay };
+            t.enter(TaskState::Ready { not_before_ms: now_ms + delay }, now_ms);
             ch.retried += 1;
             let left = retries - t.retries_used;
             ch.log(
@@ -917,7 +940,7 @@ impl Scheduler {
                 Some(&worker),
                 format!("failed for good after {} attempts: {error}", t.attempt),
             );
-            t.state = TaskState::Failed { error };
+            t.enter(TaskState::Failed { error }, now_ms);
             let p = id.pipeline.clone();
             self.advance(&p, now_ms, ch);
         }
@@ -932,7 +955,7 @@ impl Scheduler {
                 l.remove(&t.id);
             }
             self.progress.remove(&t.id);
-            t.state = TaskState::Cancelled;
+            t.enter(TaskState::Cancelled, now_ms);
             ch.tasks.insert(t.id.clone());
             ch.log(&t.id, now_ms, t.attempt, None, "cancelled".into());
             n += 1;
@@ -956,7 +979,7 @@ impl Scheduler {
         for t in self.state.tasks.values_mut().filter(|t| t.id.pipeline == pipeline && t.id.revision == rev) {
             if matches!(t.state, TaskState::Failed { .. }) {
                 t.retries_used = 0;
-                t.state = TaskState::Blocked;
+                t.enter(TaskState::Blocked, now_ms);
                 ch.tasks.insert(t.id.clone());
                 ch.log(&t.id, now_ms, t.attempt, None, "requeued by retry-failed".into());
                 n += 1;

@@ -166,6 +166,40 @@ fn a_lost_worker_requeues_with_backoff_until_the_retry_limit_then_fails_dependen
 }
 
 #[test]
+fn a_task_keeps_when_its_last_attempt_was_leased_and_when_it_ended() {
+    let mut s = Scheduler::new(Config { backoff_base_ms: 100, backoff_cap_ms: 1000, ..Config::default() });
+    s.handle(0, Event::Submit(spec("p", 1, 1)));
+    let times = |s: &Scheduler, stage: &str| {
+        let t = s.state().tasks.values().find(|t| t.id.stage == stage && t.id.revision == 1).expect("task");
+        (t.started_ms, t.finished_ms)
+    };
+    assert_eq!(times(&s, "a"), (None, None), "never leased");
+    let first = grant(&mut s, 1_000, "w").expect("a");
+    assert_eq!(times(&s, "a"), (Some(1_000), None));
+    s.handle(1_500, report("w", &first.task, first.attempt, Outcome::Failed("boom".into())));
+    assert_eq!(times(&s, "a"), (Some(1_000), None), "a retry is not an end");
+    let second = grant(&mut s, 5_000, "w").expect("a again");
+    assert_eq!(times(&s, "a"), (Some(5_000), None), "the start is the attempt that holds it");
+    s.handle(7_250, report("w", &second.task, second.attempt, done(&second.task)));
+    assert_eq!(times(&s, "a"), (Some(5_000), Some(7_250)));
+    let b = grant(&mut s, 8_000, "w").expect("b");
+    s.handle(9_000, report("w", &b.task, b.attempt, done(&b.task)));
+    // A new revision serves `a` from the cache (ended, never leased) and cancels nothing
+    // that ran; a changed `b` that is cancelled before it runs ends without a start.
+    let mut changed = spec("p", 1, 1);
+    changed.stages[1].params.insert("steps".into(), toml::Value::Integer(5));
+    s.handle(10_000, Event::Submit(changed));
+    let rev2 = |s: &Scheduler, stage: &str| {
+        let t = s.state().tasks.values().find(|t| t.id.stage == stage && t.id.revision == 2).expect("task");
+        (t.started_ms, t.finished_ms)
+    };
+    assert_eq!(rev2(&s, "a"), (None, Some(10_000)), "from the cache");
+    assert_eq!(rev2(&s, "b"), (None, None));
+    s.handle(11_000, Event::Cancel("p".into()));
+    assert_eq!(rev2(&s, "b"), (None, Some(11_000)), "cancelled while waiting");
+}
+
+#[test]
 fn resubmission_is_idempotent_and_served_from_the_cache() {
     let mut s = Scheduler::new(Config::default());
     s.handle(0, Event::Submit(spec("p", 3, 0)));
@@ -477,6 +511,9 @@ proptest! {
         let rev = s.state().pipelines["p"].revision;
         for t in s.state().tasks.values() {
             prop_assert!(t.state.is_terminal(), "{} ended {:?}", t.id, t.state);
+            // Every end has its time, and an attempt's start comes before it.
+            prop_assert!(t.finished_ms.is_some_and(|f| f <= now + 10_000_000), "{} has no end time", t.id);
+            prop_assert!(t.started_ms.is_none_or(|st| Some(st) <= t.finished_ms), "{} started after it ended", t.id);
             if t.id.revision == rev {
                 prop_assert!(matches!(t.state, TaskState::Completed { .. } | TaskState::Failed { .. }), "{} {:?}", t.id, t.state);
             }

@@ -101,6 +101,17 @@ function renderPipelines(status, pipelines) {
   }
 }
 
+// How long a task's last attempt ran (h:mm:ss): from its lease to its end, or until now
+// while it is leased; empty for a task that never ran (waiting, or served from the cache).
+function ran(t) {
+  if (t.started_ms == null) return "";
+  const end = t.finished_ms ?? (t.state === "leased" ? Date.now() : null);
+  if (end == null || end < t.started_ms) return "";
+  const s = Math.floor((end - t.started_ms) / 1000);
+  const two = (n) => String(n).padStart(2, "0");
+  return `${Math.floor(s / 3600)}:${two(Math.floor(s / 60) % 60)}:${two(s % 60)}`;
+}
+
 function renderTasks(status) {
   const body = document.querySelector("#tasks tbody");
   body.replaceChildren();
@@ -114,6 +125,7 @@ function renderTasks(status) {
           el("td", {}, t.attempt),
           el("td", {}, t.worker ?? ""),
           el("td", {}, bar(progress)),
+          el("td", { class: "ran" }, ran(t)),
           el("td", { class: "error" }, t.error ?? "")));
     }
   }

@@ -676,6 +676,30 @@ pub struct TaskView {
     pub outputs: Vec<ArtifactId>,
     /// Progress last reported by the worker holding it (0 to 1), if leased.
     pub progress: Option<f64>,
+    /// When the attempt that holds it, or last held it, was leased, milliseconds since the
+    /// Unix epoch by the coordinator's clock; none for a task never leased (one served from
+    /// the cache) and from coordinators that predate it.
+    #[serde(default)]
+    pub started_ms: Option<u64>,
+    /// When it became completed, failed or cancelled, milliseconds since the Unix epoch by
+    /// the coordinator's clock; none while it is not one of those.
+    #[serde(default)]
+    pub finished_ms: Option<u64>,
+}
+
+impl TaskView {
+    /// How long its last attempt ran, milliseconds: from its lease to its end, or to `now_ms`
+    /// while it is leased; none for a task that was never leased, or that ended without its
+    /// attempt (cancelled while waiting, served from the cache).
+    pub fn ran_ms(&self, now_ms: u64) -> Option<u64> {
+        let start = self.started_ms?;
+        let end = match self.finished_ms {
+            Some(end) => end,
+            None if self.state == "leased" => now_ms,
+            None => return None,
+        };
+        (end >= start).then(|| end - start)
+    }
 }
 
 /// One pipeline as `g2a status` shows it.

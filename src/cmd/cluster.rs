@@ -377,7 +377,11 @@ pub fn status(a: StatusArgs) -> anyhow::Result<()> {
     // One pipeline named: its tasks too, by the names `g2a logs` takes.
     if let (Some(_), [p]) = (&a.pipeline, s.pipelines.as_slice()) {
         let mut t = Table::new();
-        t.load_preset(UTF8_FULL_CONDENSED).set_header(["task", "state", "attempt", "worker", "progress", "error"]);
+        t.load_preset(UTF8_FULL_CONDENSED)
+            .set_header(["task", "state", "attempt", "worker", "progress", "ran", "error"]);
+        let now_ms = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX));
         for task in &p.tasks {
             let state = if task.cached { format!("{} (cache)", task.state) } else { task.state.clone() };
             let error = task.error.as_deref().unwrap_or("");
@@ -389,6 +393,8 @@ pub fn status(a: StatusArgs) -> anyhow::Result<()> {
                 task.attempt.to_string(),
                 task.worker.clone().unwrap_or_else(|| "-".into()),
                 task.progress.map_or_else(|| "-".into(), |x| format!("{:.0}%", x * 100.0)),
+                task.ran_ms(now_ms)
+                    .map_or_else(|| "-".into(), |ms| super::observe::clock(std::time::Duration::from_millis(ms))),
                 first,
             ]);
         }

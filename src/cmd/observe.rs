@@ -129,7 +129,7 @@ pub fn watch_pipelines(
 }
 
 /// `h:mm:ss` of a wall time.
-fn clock(d: Duration) -> String {
+pub(crate) fn clock(d: Duration) -> String {
     let s = d.as_secs();
     format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
 }
@@ -143,6 +143,10 @@ fn task_event(t: &protocol::msg::TaskView, before: Option<&str>, at: Duration) -
     let what = match t.state.as_str() {
         "leased" => format!("leased by {}", t.worker.as_deref().unwrap_or("a worker")),
         "completed" if t.cached => "from the cache".to_string(),
+        "completed" => match t.ran_ms(0) {
+            Some(ms) => format!("completed in {}", clock(Duration::from_millis(ms))),
+            None => "completed".to_string(),
+        },
         "failed" => format!("failed: {}", t.error.as_deref().unwrap_or("no reason given")),
         other => other.to_string(),
     };
@@ -211,6 +215,8 @@ mod tests {
             cached: false,
             outputs: Vec::new(),
             progress: None,
+            started_ms: None,
+            finished_ms: None,
         };
         let at = Duration::from_secs(3725);
         assert_eq!(task_event(&t, None, at), None, "waiting is not an event");
@@ -222,7 +228,11 @@ mod tests {
         t.error = Some("out of memory".into());
         assert_eq!(task_event(&t, Some("leased"), at).as_deref(), Some("[1:02:05] p@2/train/0 failed: out of memory"));
         t.state = "completed".into();
+        t.started_ms = Some(1_000);
+        t.finished_ms = Some(1_000 + 754_000);
+        assert_eq!(task_event(&t, Some("leased"), at).as_deref(), Some("[1:02:05] p@2/train/0 completed in 0:12:34"));
         t.cached = true;
+        t.started_ms = None;
         assert_eq!(task_event(&t, None, at).as_deref(), Some("[1:02:05] p@2/train/0 from the cache"));
     }
 }
