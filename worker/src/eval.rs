@@ -618,9 +618,14 @@ pub const PARAMS: &[&str] =
 pub const DECODE_ON_A_SERVER: &str =
     "a policy server answers with the most likely bins; drop `placement` or `decode` from the stage";
 
+/// What the records of a stage with `decode = "mean"` add to each policy's name
+/// (`STAGE@mean`): a row of its own in the report, and a recipe of its own where the report
+/// pools training runs, since the same checkpoint decoded otherwise is another policy.
+pub const MEAN_SUFFIX: &str = "@mean";
+
 /// An eval stage's `decode`: `"mode"` (the default, the paper's) or `"mean"`, a diagnostic
 /// that reads each action dimension as its bins weighted by their probabilities (in process
-/// only). Its records name the policy `STAGE@mean`, a row of its own in the report.
+/// only). Its records name the policy `STAGE@mean` ([`MEAN_SUFFIX`]).
 pub fn decoding(p: crate::Params) -> Result<Decode, String> {
     let decode = Decode::named(p.str("decode", "mode")?)
         .map_err(|e| format!("stage `{}`: parameter `decode`: {e}", p.0.name))?;
@@ -711,7 +716,7 @@ impl Executor for Eval {
         let started = Instant::now();
         let mut policies = load_policies(ctx, &self.suite)?;
         if decode == Decode::Mean {
-            policies.iter_mut().for_each(|(info, _)| info.policy.push_str("@mean"));
+            policies.iter_mut().for_each(|(info, _)| info.policy.push_str(MEAN_SUFFIX));
         }
         let mut task_timing = TaskTiming { loading_s: started.elapsed().as_secs_f64(), ..TaskTiming::default() };
         let placement = Placement::from_params(ctx)?;

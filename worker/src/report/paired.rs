@@ -53,12 +53,21 @@ pub struct Recipe {
     pub runs: Vec<String>,
 }
 
-/// The policies grouped by recipe, in the order of their first policy in `policies`.
+/// The policies grouped by recipe, in the order of their first policy in `policies`. A
+/// recipe's runs are decoded alike: the mean-decoded records of a checkpoint
+/// ([`crate::eval::MEAN_SUFFIX`]) are runs of a recipe of their own, not more runs of the
+/// checkpoint's.
 pub fn recipes(policies: &[PolicyInfo]) -> Vec<Recipe> {
-    let mut groups: Vec<(&str, Vec<&PolicyInfo>)> = Vec::new();
+    let mut groups: Vec<(String, Vec<&PolicyInfo>)> = Vec::new();
     for p in policies {
-        // A record without a recipe is a recipe of its own.
-        let key = if p.recipe.is_empty() { p.policy.as_str() } else { p.recipe.as_str() };
+        let key = if p.recipe.is_empty() {
+            // A record without a recipe is a recipe of its own.
+            p.policy.clone()
+        } else if p.policy.ends_with(crate::eval::MEAN_SUFFIX) {
+            format!("{}{}", p.recipe, crate::eval::MEAN_SUFFIX)
+        } else {
+            p.recipe.clone()
+        };
         match groups.iter_mut().find(|(k, _)| *k == key) {
             Some((_, runs)) => runs.push(p),
             None => groups.push((key, vec![p])),
@@ -330,20 +339,29 @@ mod tests {
     }
 
     #[test]
-    fn recipes_group_runs_in_seed_order_and_old_records_stand_alone() {
+    fn recipes_group_runs_decoded_alike_in_seed_order_and_old_records_stand_alone() {
         let policies = [
             info("g-b", "gen2act", "G", 2),
             info("r", "rt1", "R", 0),
             info("g-a", "gen2act", "G", 1),
             info("old1", "rt1", "", 0),
             info("old2", "rt1", "", 0),
+            info("g-b@mean", "gen2act", "G", 2),
+            info("g-a@mean", "gen2act", "G", 1),
         ];
         let r = recipes(&policies);
         let got: Vec<(&str, Vec<&str>)> =
             r.iter().map(|r| (r.name.as_str(), r.runs.iter().map(String::as_str).collect())).collect();
         assert_eq!(
             got,
-            [("g-a", vec!["g-a", "g-b"]), ("r", vec!["r"]), ("old1", vec!["old1"]), ("old2", vec!["old2"])]
+            [
+                ("g-a", vec!["g-a", "g-b"]),
+                ("r", vec!["r"]),
+                ("old1", vec!["old1"]),
+                ("old2", vec!["old2"]),
+                ("g-a@mean", vec!["g-a@mean", "g-b@mean"]),
+            ],
+            "the same checkpoints decoded as means are a recipe of their own"
         );
     }
 
