@@ -118,6 +118,13 @@ impl ActionSpace {
         self.dims.get(i).map(|d| (d.high - d.low) / f64::from(self.bins))
     }
 
+    /// Dimension `d`'s value `bin` bins above its low bound: bin t's centre is at `t + 0.5`,
+    /// and a fractional position between centres is, for example, a probability-weighted mean
+    /// of the bins.
+    pub fn value_at(&self, d: &ActionDim, bin: f64) -> f64 {
+        d.low + bin * ((d.high - d.low) / f64::from(self.bins))
+    }
+
     /// Clips each value of `delta` to its dimension's bounds.
     pub fn clip(&self, delta: &[f64]) -> Result<Vec<f64>, ActionError> {
         self.check_len(delta.len())?;
@@ -160,8 +167,7 @@ impl ActionSpace {
                 if t >= self.bins {
                     return Err(ActionError::TokenOutOfRange { name: d.name.clone(), token: t, bins: self.bins });
                 }
-                let width = (d.high - d.low) / f64::from(self.bins);
-                Ok(d.low + (f64::from(t) + 0.5) * width)
+                Ok(self.value_at(d, f64::from(t) + 0.5))
             })
             .collect()
     }

@@ -379,9 +379,7 @@ pub fn status(a: StatusArgs) -> anyhow::Result<()> {
         let mut t = Table::new();
         t.load_preset(UTF8_FULL_CONDENSED)
             .set_header(["task", "state", "attempt", "worker", "progress", "ran", "error"]);
-        let now_ms = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX));
+        let now_ms = coordinator::service::now_ms();
         for task in &p.tasks {
             let state = if task.cached { format!("{} (cache)", task.state) } else { task.state.clone() };
             let error = task.error.as_deref().unwrap_or("");

@@ -175,7 +175,7 @@ impl Policy {
                     for (d, (value, dim)) in delta.iter_mut().zip(&space.dims).enumerate() {
                         let probs = &p[((e * h + c) * dims + d) * bins..][..bins];
                         let bin: f64 = probs.iter().enumerate().map(|(t, &q)| f64::from(q) * (t as f64 + 0.5)).sum();
-                        *value = dim.low + bin * (dim.high - dim.low) / f64::from(space.bins);
+                        *value = space.value_at(dim, bin);
                     }
                 }
                 chunk.push(Action {
