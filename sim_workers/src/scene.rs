@@ -35,6 +35,8 @@ pub const DRAWER_TRAVEL: f64 = 0.13;
 pub const DOOR_TRAVEL: f64 = 1.9;
 /// How far the button can be pushed in.
 pub const BUTTON_TRAVEL: f64 = 0.012;
+/// Half the drawer unit's width (x).
+pub const DRAWER_HALF_WIDTH: f64 = 0.11;
 /// The cabinet and the drawer unit are this deep (y) and their front faces sit at `y - DEPTH/2`.
 pub const FIXTURE_DEPTH: f64 = 0.14;
 /// Width of the door (x), hinge to free edge.
@@ -213,6 +215,45 @@ pub const TRACE_TOLERANCE: f64 = 0.03;
 /// The heights above the table a trace path's points are drawn from, metres.
 pub const TRACE_HEIGHTS: (f64, f64) = (0.07, 0.18);
 
+/// The grip centre's height above the table where a touch ends (`on_table` trace tasks):
+/// the closed fingertips, 2.5 cm below it, are then half a centimetre over the table.
+pub const TOUCH_HEIGHT: f64 = 0.03;
+/// How far a touch point stays from every object's footprint, metres: the palm, 11 cm wide,
+/// passes over a can beside the point without meeting it.
+pub const TOUCH_CLEARANCE: f64 = 0.06;
+
+/// Draws an `on_table` trace task's points: on the free table at [`TOUCH_HEIGHT`], between
+/// the fixtures from the front of the object region to behind the button (clear of its
+/// base by 9 cm, so no touch lands on it), clear of the objects by [`TOUCH_CLEARANCE`], of
+/// the drawer's and the door's sweeps and, for the palm, of the sides of the drawer unit and
+/// the cabinet, each at least 8 cm from the one before. None
+/// when the table has no room left.
+fn touch_points(rng: &mut SimRng, f: &Fixtures, discs: &[Disc], points: usize) -> Option<Vec<[f64; 3]>> {
+    let mut path: Vec<[f64; 3]> = Vec::with_capacity(points);
+    for _ in 0..400 {
+        if path.len() == points {
+            break;
+        }
+        let c = [rng.uniform(-0.22, 0.22), rng.uniform(-0.17, 0.27)];
+        let by_a_fixture = c[0].abs() > 0.1 && c[1] > 0.03;
+        // The palm (11 by 4.4 cm at rest yaw) stays a centimetre off the sides of the
+        // drawer unit and the cabinet wherever it could reach beside them.
+        let beside = |front_y: f64| c[1] + 0.032 > front_y - FIXTURE_DEPTH / 2.0;
+        let off_the_units = (!beside(f.drawer[1]) || c[0] <= f.drawer[0] - DRAWER_HALF_WIDTH - 0.065)
+            && (!beside(f.cabinet[1]) || c[0] >= f.cabinet[0] + DOOR_WIDTH / 2.0 + 0.065);
+        let p = [c[0], c[1], TOUCH_HEIGHT];
+        if !by_a_fixture
+            && off_the_units
+            && clear(discs, c, TOUCH_CLEARANCE)
+            && outside_fixture_sweeps(f, c, 0.02)
+            && path.last().is_none_or(|q| crate::operator::dist(&p, q) >= 0.08)
+        {
+            path.push(p);
+        }
+    }
+    (path.len() == points).then_some(path)
+}
+
 /// Draws a trace task's path: points 7-18 cm above the table (over the button; a distractor
 /// can, up to 9 cm tall, may be in the way, which the expert's 199 of 200 train scenes
 /// include), or all at the task's `height`, in front of the drawer and the cabinet (clear of
@@ -237,8 +278,8 @@ fn trace_path(rng: &mut SimRng, height: Option<f64>, points: usize) -> Vec<[f64;
 /// Keeps objects out of the places the drawer and the door sweep when they open.
 fn outside_fixture_sweeps(f: &Fixtures, c: [f64; 2], r: f64) -> bool {
     let drawer_front = f.drawer[1] - FIXTURE_DEPTH / 2.0;
-    let in_drawer = c[0] + r > f.drawer[0] - 0.11
-        && c[0] - r < f.drawer[0] + 0.11
+    let in_drawer = c[0] + r > f.drawer[0] - DRAWER_HALF_WIDTH
+        && c[0] - r < f.drawer[0] + DRAWER_HALF_WIDTH
         && c[1] + r > drawer_front - DRAWER_TRAVEL - HANDLE_STANDOFF - 0.01;
     let hinge = [f.cabinet[0] - DOOR_WIDTH / 2.0, f.cabinet[1] - FIXTURE_DEPTH / 2.0];
     let in_door = (c[0] - hinge[0]).hypot(c[1] - hinge[1]) < DOOR_WIDTH + HANDLE_STANDOFF + 0.02 + r;
@@ -457,8 +498,11 @@ impl SceneSpec {
             }
         }
 
-        let path = if task.family == Family::Trace {
-            trace_path(&mut rng, task.path_height, task.path_points.unwrap_or(TRACE_POINTS))
+        let points = task.path_points.unwrap_or(TRACE_POINTS);
+        let path = if task.family == Family::Trace && task.on_table {
+            touch_points(&mut rng, &fixtures, &discs, points).ok_or_else(|| place_err("touch point"))?
+        } else if task.family == Family::Trace {
+            trace_path(&mut rng, task.path_height, points)
         } else {
             Vec::new()
         };

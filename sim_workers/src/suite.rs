@@ -342,6 +342,13 @@ pub struct Task {
     /// [`crate::scene::TRACE_POINTS`]: one point is a reach to a place only the video shows.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub path_points: Option<usize>,
+    /// A trace task whose points lie on the table instead of in the air: each is where the
+    /// closed fingers touch the free table ([`crate::scene::TOUCH_HEIGHT`]), anywhere
+    /// between the fixtures and clear of the objects. A motion that ends on a surface: one
+    /// view's ray through the hand then meets the table at the point, so the image says
+    /// where it is, height included.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub on_table: bool,
 }
 
 /// A split or a level: tasks, instance set and scene distribution.
@@ -537,13 +544,23 @@ impl Suite {
                 return Err(bad(format!("task `{}` has max_steps {}; use 1 to 1000", t.name, t.max_steps)));
             }
             // The path's settings belong to a trace task alone.
-            for (field, set) in [("a path_height", t.path_height.is_some()), ("path_points", t.path_points.is_some())] {
+            for (field, set) in [
+                ("a path_height", t.path_height.is_some()),
+                ("path_points", t.path_points.is_some()),
+                ("on_table", t.on_table),
+            ] {
                 if set && t.family != Family::Trace {
                     return Err(bad(format!(
                         "task `{}` has {field}, which only a task of family trace has; remove it",
                         t.name
                     )));
                 }
+            }
+            if t.on_table && t.path_height.is_some() {
+                return Err(bad(format!(
+                    "task `{}` has both on_table and a path_height; its points are either on the table or in the air, so keep one",
+                    t.name
+                )));
             }
             let (low, high) = crate::scene::TRACE_HEIGHTS;
             if let Some(h) = t.path_height.filter(|h| !(low..=high).contains(h)) {
@@ -766,7 +783,7 @@ mod tests {
         // Listed twice, or an MTG task of a family the robot data may have through an opt-in
         // task, is refused.
         let err = refused(
-            "opt_in = [\"trace_path\", \"trace_flat\", \"reach_point\", \"reach_any_height\"]",
+            "opt_in = [\"trace_path\", \"trace_flat\", \"reach_point\", \"reach_any_height\", \"touch_table\"]",
             "opt_in = [\"trace_path\", \"trace_flat\", \"reach_point\", \"push_can\"]",
         );
         assert!(err.contains("`push_can` both in `tasks` and in `opt_in`"), "{err}");
@@ -797,6 +814,22 @@ mod tests {
             "family = \"press\"\nobject = \"button\"\nmax_steps = 25\npath_height = 0.1",
         );
         assert!(err.contains("task `press_button` has a path_height, which only a task of family trace has"), "{err}");
+    }
+
+    #[test]
+    fn on_table_belongs_to_a_trace_task_without_a_path_height() {
+        let s = Suite::builtin().expect("suite");
+        assert!(s.task("touch_table").is_some_and(|t| t.on_table && t.path_height.is_none()));
+        assert!(s.task("reach_point").is_some_and(|t| !t.on_table));
+        let err = refused("path_points = 1\non_table = true", "path_points = 1\non_table = true\npath_height = 0.1");
+        assert!(err.contains("task `touch_table` has both on_table and a path_height"), "{err}");
+        let err = refused(
+            "family = \"press\"\nobject = \"button\"\nmax_steps = 25",
+            "family = \"press\"\nobject = \"button\"\nmax_steps = 25\non_table = true",
+        );
+        assert!(err.contains("task `press_button` has on_table, which only a task of family trace has"), "{err}");
+        // A task without it serializes as before (no `on_table = false`).
+        assert!(!serde_json::to_string(s.task("reach_point").expect("task")).expect("json").contains("on_table"));
     }
 
     #[test]

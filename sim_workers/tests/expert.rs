@@ -99,6 +99,51 @@ fn an_idle_policy_hits_the_step_limit() {
     assert!((after - before).abs() < 0.005 && after > 0.05, "idle approach {before} -> {after} m");
 }
 
+#[test]
+fn a_touch_lands_on_the_free_table_away_from_the_button_and_touching_the_button_presses_it() {
+    use sim_workers::scene::{TOUCH_CLEARANCE, TOUCH_HEIGHT};
+    let suite = common::suite();
+    let mut near_the_button = 0;
+    for (split, seeds) in [(Split::Train, 0..60), (Split::Eval(sim_workers::Level::G), 1000..1040)] {
+        for seed in seeds {
+            let spec = SceneSpec::sample(&suite, "touch_table", split, seed).expect("scene");
+            let [p] = spec.path[..] else { panic!("{split} seed {seed}: one point, got {:?}", spec.path) };
+            assert_eq!(p[2], TOUCH_HEIGHT, "{split} seed {seed}: a touch is at the touch height");
+            let [bx, by] = spec.fixtures.button;
+            let from_the_button = (p[0] - bx).hypot(p[1] - by);
+            assert!(from_the_button >= 0.09, "{split} seed {seed}: {p:?} on the button");
+            near_the_button += u32::from(from_the_button < 0.12);
+            for o in spec.objects.iter().filter(|o| o.on_table) {
+                let d = (p[0] - o.pos[0]).hypot(p[1] - o.pos[1]);
+                assert!(
+                    d >= o.footprint() + TOUCH_CLEARANCE,
+                    "{split} seed {seed}: {p:?} {d} m from the {}",
+                    o.type_name
+                );
+            }
+        }
+    }
+    // The table just in front of the button is touched too (the fixtures leave little beside it).
+    assert!(near_the_button >= 5, "only {near_the_button} of 100 touches within 12 cm of the button");
+    assert_ne!(
+        SceneSpec::sample(&suite, "touch_table", Split::Train, 3).expect("scene").path,
+        SceneSpec::sample(&suite, "touch_table", Split::Train, 4).expect("scene").path
+    );
+    // Coming down over the button to where a touch ends presses it: the press is a touch at a
+    // place no touch is drawn.
+    for seed in 0..3 {
+        let mut env = common::env(&suite, "press_button", Split::Eval(sim_workers::Level::MTG), seed);
+        env.unstow().expect("unstow");
+        let [bx, by] = env.spec().fixtures.button;
+        assert_eq!(go_to(&mut env, [bx, by, 0.12]), None, "seed {seed}");
+        let mut end = None;
+        for _ in 0..3 {
+            end = end.or(go_to(&mut env, [bx, by, TOUCH_HEIGHT]));
+        }
+        assert_eq!(end, Some(EndReason::Success), "seed {seed}: touching the button presses it");
+    }
+}
+
 /// Moves the grip centre to `p` (closed, yaw at rest) with the end-effector actions, a few
 /// control steps at most; returns whether the episode ended on the way.
 fn go_to(env: &mut Env, p: [f64; 3]) -> Option<EndReason> {

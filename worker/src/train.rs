@@ -419,18 +419,18 @@ mod tests {
     fn an_opt_in_task_leaves_the_vocabulary_of_data_without_it_as_it_was() {
         let suite = Suite::builtin().expect("suite");
         // The built-in suite without its opt-in tasks: their tables and `opt_in` lines gone.
-        let mut without = sim_workers::suite::BUILTIN_SUITE
-            .replace("opt_in = [\"trace_path\", \"trace_flat\", \"reach_point\", \"reach_any_height\"]\n", "");
-        for task in ["trace_path", "trace_flat", "reach_point", "reach_any_height"] {
+        let opt_in = &suite.train.opt_in;
+        let line = format!("opt_in = [{}]\n", opt_in.iter().map(|t| format!("\"{t}\"")).collect::<Vec<_>>().join(", "));
+        assert!(sim_workers::suite::BUILTIN_SUITE.contains(&line), "{line}");
+        let mut without = sim_workers::suite::BUILTIN_SUITE.replace(&line, "");
+        for task in opt_in {
             let start = without.find(&format!("name = \"{task}\"")).expect("the trace task");
             let block = without[..start].rfind("[[tasks]]").expect("its table");
             let end = start + without[start..].find("\n\n").expect("its end");
             without.replace_range(block..end, "");
         }
         let before = Suite::parse(&without, "without the trace tasks").expect("suite without them");
-        assert!(
-            ["trace_path", "trace_flat", "reach_point", "reach_any_height"].iter().all(|t| before.task(t).is_none())
-        );
+        assert!(opt_in.len() >= 5 && opt_in.iter().all(|t| before.task(t).is_none()), "{opt_in:?}");
         let v = vocabulary(&suite, &[]);
         assert_eq!(v, vocabulary(&before, &[]));
         assert!(v.contains(&"cabinet".to_string()) && !v.contains(&"trace".to_string()), "{v:?}");
