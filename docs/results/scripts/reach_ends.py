@@ -73,16 +73,19 @@ def miss(point, end):
     return along, across
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def record_args(doc):
+    """A parser with the options that say where the records are (a store's stages, saved shards)."""
+    ap = argparse.ArgumentParser(description=doc.split("\n")[0])
     ap.add_argument("--store")
     ap.add_argument("--pipeline")
     ap.add_argument("--stages", default="", help="eval stages of the current revision, comma-separated")
     ap.add_argument("--shard", action="append", default=[], help="an eval shard's JSON (repeatable)")
-    ap.add_argument("--task", default="reach_any_height")
-    ap.add_argument("--level", default="G")
     ap.add_argument("--g2a", default="g2a")
-    a = ap.parse_args()
+    return ap
+
+
+def records(a):
+    """The episode records of the parsed options' stages and shards."""
     recs = []
     if a.stages:
         if not (a.store and a.pipeline):
@@ -91,6 +94,15 @@ def main():
     for path in a.shard:
         with open(path) as f:
             recs += json.load(f)["episodes"]
+    return recs
+
+
+def main():
+    ap = record_args(__doc__)
+    ap.add_argument("--task", default="reach_any_height")
+    ap.add_argument("--level", default="G")
+    a = ap.parse_args()
+    recs = records(a)
     first = {}
     for r in recs:
         first.setdefault((r["policy"], r["level"], r["task"], r["seed"]), r)

@@ -14,12 +14,10 @@ Reads the stages as reach_ends.py does; each seed's target through `g2a sim scen
 Standard library only.
 """
 
-import argparse
-import json
 import math
 import statistics as st
 
-from reach_ends import episodes, g2a_json
+from reach_ends import g2a_json, record_args, records
 
 LOW_CM = 6.0
 NEAR_CM = 3.0
@@ -34,21 +32,8 @@ def target(g2a, task, level, seed):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--store")
-    ap.add_argument("--pipeline")
-    ap.add_argument("--stages", default="", help="eval stages of the current revision, comma-separated")
-    ap.add_argument("--shard", action="append", default=[], help="an eval shard's JSON (repeatable)")
-    ap.add_argument("--g2a", default="g2a")
-    a = ap.parse_args()
-    recs = []
-    if a.stages:
-        if not (a.store and a.pipeline):
-            raise SystemExit("--stages reads a store: give --store DIR and --pipeline NAME too")
-        recs += episodes(a.g2a, a.store, a.pipeline, a.stages.split(","))
-    for path in a.shard:
-        with open(path) as f:
-            recs += json.load(f)["episodes"]
+    a = record_args(__doc__).parse_args()
+    recs = records(a)
     first = {}
     for r in recs:
         if TARGETS.get(r["task"]) == r["level"] and r.get("end_cm"):
