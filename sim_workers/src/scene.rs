@@ -223,11 +223,11 @@ pub const TOUCH_HEIGHT: f64 = 0.03;
 pub const TOUCH_CLEARANCE: f64 = 0.06;
 
 /// Draws an `on_table` trace task's points: on the free table at [`TOUCH_HEIGHT`], between
-/// the fixtures from the front of the object region to behind the button (clear of its
-/// base by 9 cm, so no touch lands on it), clear of the objects by [`TOUCH_CLEARANCE`], of
-/// the drawer's and the door's sweeps and, for the palm, of the sides of the drawer unit and
-/// the cabinet, each at least 8 cm from the one before. None
-/// when the table has no room left.
+/// the fixtures (y from -17 to 27 cm), 9 cm or more from the button's centre (so no touch
+/// lands on it; with the fixtures beside it, the nearest touches are in front of it), clear
+/// of the objects by [`TOUCH_CLEARANCE`], of the drawer's and the door's sweeps and, for the
+/// palm, of the sides of the drawer unit and the cabinet, each at least 8 cm from the one
+/// before. None when the table has no room left.
 fn touch_points(rng: &mut SimRng, f: &Fixtures, discs: &[Disc], points: usize) -> Option<Vec<[f64; 3]>> {
     let mut path: Vec<[f64; 3]> = Vec::with_capacity(points);
     for _ in 0..400 {
