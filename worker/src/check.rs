@@ -132,6 +132,8 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
                             ));
                         }
                     }
+                    crate::eval::PreviewOutcome::named(p.str("preview_outcome", "any")?)
+                        .map_err(|e| format!("stage `{name}`: {e}"))?;
                     crate::eval::decoding(p)?;
                     if let Some(v) = p.value("terminate")? {
                         keeps_terminate(v.as_str().unwrap_or("(not a string)"))
@@ -247,6 +249,12 @@ inputs = ["policy"]
 levels = ["G"]
 preview_levels = ["MTG"]
 [[stages]]
+name = "successful"
+kind = "eval"
+inputs = ["policy"]
+[stages.params]
+preview_outcome = "successes"
+[[stages]]
 name = "data"
 kind = "dataset"
 inputs = ["robot"]
@@ -345,6 +353,7 @@ decode = "median"
         assert!(problems.contains("stage `served`: `placement` is `gpu1`"), "{problems}");
         assert!(problems.contains("stage `diagnostic`: parameter `terminate` is `never`"), "{problems}");
         assert!(problems.contains("stage `shown`: `preview_levels` lists `MTG`"), "{problems}");
+        assert!(problems.contains("stage `successful`: parameter `preview_outcome` is `successes`"), "{problems}");
         assert!(problems.contains("stage `jittered`: train.contrast (1.5) must be in [0, 1)"), "{problems}");
         assert!(problems.contains("stage `dim`: parameter `brightness` must be a number"), "{problems}");
         assert!(problems.contains("stage `lit`: parameter `shadows` must be true or false"), "{problems}");

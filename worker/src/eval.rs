@@ -10,8 +10,9 @@
 //! random numbers: differences between policies are paired) at the control rate until it
 //! terminates, succeeds or reaches the step limit. Policies are loaded once per task and the
 //! renderer stays warm. Outputs: for the first `previews` episodes (default 1; only those
-//! of the levels `preview_levels` names, when it does) of each policy, an animated PNG of
-//! the generated video beside the rollout; last, `eval.json` (one record per policy and
+//! of the levels `preview_levels` names, when it does, and whose outcome `preview_outcome`
+//! admits, `"any"` unless set) of each policy, an animated PNG of the generated video beside
+//! the rollout; last, `eval.json` (one record per policy and
 //! episode, naming its preview by artifact id).
 
 use std::time::{Duration, Instant};
@@ -72,7 +73,8 @@ pub struct EpisodeRecord {
     #[serde(default)]
     pub inference_s: f64,
     /// Artifact id of the episode's animated preview (the generated human video beside the
-    /// robot rollout), for the first `previews` episodes of a shard.
+    /// robot rollout), for the first `previews` episodes of a shard that the stage's
+    /// `preview_levels` and `preview_outcome` admit.
     #[serde(default)]
     pub preview: Option<String>,
     /// BLAKE3 of the actions taken (their JSON): equal digests, equal rollouts.
@@ -574,18 +576,69 @@ pub fn side_by_side(video: &[sim_workers::Frame], robot: &[sim_workers::Frame]) 
         .collect()
 }
 
-/// Which of a shard's episodes get a preview: its first `previews`, counting only episodes
-/// of `levels` when it names any (the stage's `preview_levels`).
-fn preview_slots(jobs: &[sim_workers::EpisodeJob], previews: usize, levels: &[String]) -> Vec<bool> {
-    let mut left = previews;
-    jobs.iter()
-        .map(|j| {
-            let eligible = levels.is_empty() || levels.iter().any(|l| *l == j.split.to_string());
-            let keep = eligible && left > 0;
-            left -= usize::from(keep);
-            keep
-        })
-        .collect()
+/// Which outcomes an eval stage previews (`preview_outcome`): every episode (`"any"`, the
+/// default: every policy of a shard is previewed on the same episodes, side by side), or each
+/// policy's successes or failures alone (`"success"`, `"failure"`: what a policy does when it
+/// gets the task right, which a rare success leaves out of the first episodes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PreviewOutcome {
+    /// Every episode.
+    Any,
+    /// Successes only.
+    Success,
+    /// Failures only.
+    Failure,
+}
+
+impl PreviewOutcome {
+    /// From the parameter's value.
+    pub fn named(value: &str) -> Result<Self, String> {
+        match value {
+            "any" => Ok(Self::Any),
+            "success" => Ok(Self::Success),
+            "failure" => Ok(Self::Failure),
+            other => Err(format!(
+                "parameter `preview_outcome` is `{other}`; use \"any\" (the default), \"success\" or \"failure\""
+            )),
+        }
+    }
+
+    fn admits(self, success: bool) -> bool {
+        match self {
+            Self::Any => true,
+            Self::Success => success,
+            Self::Failure => !success,
+        }
+    }
+}
+
+/// Which of a shard's episodes get a preview, policy by policy: each policy's first
+/// `previews` episodes whose outcome the stage's `preview_outcome` admits, counting only
+/// episodes of `levels` when it names any (the stage's `preview_levels`). A rollout keeps its
+/// frames while its policy [`wants`](Self::wants) one; [`take`](Self::take) says, at its end,
+/// whether to write it.
+struct PreviewPicker {
+    left: Vec<usize>,
+    levels: Vec<String>,
+    outcome: PreviewOutcome,
+}
+
+impl PreviewPicker {
+    fn new(policies: usize, previews: usize, levels: Vec<String>, outcome: PreviewOutcome) -> Self {
+        PreviewPicker { left: vec![previews; policies], levels, outcome }
+    }
+
+    /// Whether policy `k`'s rollout of `job` may become a preview (its frames are kept).
+    fn wants(&self, k: usize, job: &sim_workers::EpisodeJob) -> bool {
+        self.left[k] > 0 && (self.levels.is_empty() || self.levels.iter().any(|l| *l == job.split.to_string()))
+    }
+
+    /// At the end of a rollout that [`wants`](Self::wants) said yes to: whether it is one.
+    fn take(&mut self, k: usize, success: bool) -> bool {
+        let take = self.left[k] > 0 && self.outcome.admits(success);
+        self.left[k] -= usize::from(take);
+        take
+    }
 }
 
 /// [`side_by_side`] as an animated PNG.
@@ -611,8 +664,17 @@ impl Eval {
 }
 
 /// The parameters an `eval` stage reads besides its videos' and its policies' placement.
-pub const PARAMS: &[&str] =
-    &["levels", "tasks", "episodes", "seed_start", "previews", "preview_levels", "terminate", "decode"];
+pub const PARAMS: &[&str] = &[
+    "levels",
+    "tasks",
+    "episodes",
+    "seed_start",
+    "previews",
+    "preview_levels",
+    "preview_outcome",
+    "terminate",
+    "decode",
+];
 
 /// Why a stage with `decode = "mean"` cannot name a policy server.
 pub const DECODE_ON_A_SERVER: &str =
@@ -687,6 +749,7 @@ impl Executor for Eval {
         let view = view(ctx.params())?;
         let previews = ctx.param_u64("previews", 1)? as usize;
         let preview_levels = ctx.param_strings("preview_levels")?;
+        let preview_outcome = PreviewOutcome::named(ctx.param_str("preview_outcome", "any")?)?;
         let use_terminate = crate::check::keeps_terminate(ctx.param_str("terminate", "policy")?)?;
         let decode = decoding(ctx.params())?;
         let end = start.checked_add(episodes).ok_or("`seed_start` + `episodes` overflow")?;
@@ -724,7 +787,7 @@ impl Executor for Eval {
         let mut records = Vec::new();
         let mut outputs = Vec::new();
         let total = mine.len() * policies.len();
-        let previewed = preview_slots(&mine, previews, &preview_levels);
+        let mut picker = PreviewPicker::new(policies.len(), previews, preview_levels, preview_outcome);
         for (e, job) in mine.iter().enumerate() {
             let t = Instant::now();
             let spec = SceneSpec::sample(&self.suite, &job.task, job.split, job.seed).map_err(|e| e.to_string())?;
@@ -739,7 +802,7 @@ impl Executor for Eval {
             for (k, (info, policy)) in policies.iter().enumerate() {
                 let t = Instant::now();
                 let mut robot_frames = Vec::new();
-                let keep = previewed[e].then_some(&mut robot_frames);
+                let keep = picker.wants(k, job).then_some(&mut robot_frames);
                 let mut timing = RolloutTiming::default();
                 let mut actor = placement.actor(
                     info,
@@ -766,7 +829,7 @@ impl Executor for Eval {
                 .map_err(|err| format!("{} on {} seed {}: {err}", info.policy, job.task, job.seed))?;
                 let RolloutEnd { success, steps, reason, .. } = end;
                 let wall_s = t.elapsed().as_secs_f64();
-                let preview_id = if robot_frames.is_empty() {
+                let preview_id = if robot_frames.is_empty() || !picker.take(k, success) {
                     None
                 } else {
                     let name = format!("preview-{}-{}-{}-{:06}.png", info.policy, job.split, job.task, job.seed);
@@ -846,14 +909,37 @@ mod tests {
     }
 
     #[test]
-    fn previews_are_the_first_episodes_of_the_chosen_levels() {
+    fn previews_are_the_first_episodes_of_the_chosen_levels_and_outcomes() {
+        use super::{PreviewOutcome, PreviewPicker};
         let level = |l: &str| Split::parse(l).expect("level");
         let job =
             |l: &str, seed| EpisodeJob { task: "t".into(), split: level(l), seed, operator: OperatorKind::Expert };
         let jobs = [job("MG", 1), job("MTG", 1), job("G", 1), job("MTG", 2), job("MTG", 3)];
-        assert_eq!(super::preview_slots(&jobs, 2, &[]), [true, true, false, false, false], "the shard's first");
-        let mtg = ["MTG".to_string()];
-        assert_eq!(super::preview_slots(&jobs, 2, &mtg), [false, true, false, true, false]);
-        assert_eq!(super::preview_slots(&jobs, 0, &mtg), [false; 5], "previews = 0: none");
+        // Two policies; the first succeeds on seeds 2 and 3 of MTG alone, the second never.
+        let success = |k: usize, j: &EpisodeJob| k == 0 && j.split == level("MTG") && j.seed >= 2;
+        let picked = |previews, levels: &[&str], outcome| {
+            let mut p = PreviewPicker::new(2, previews, levels.iter().map(|l| l.to_string()).collect(), outcome);
+            let mut out = [Vec::new(), Vec::new()];
+            for j in &jobs {
+                for (k, shown) in out.iter_mut().enumerate() {
+                    shown.push(p.wants(k, j) && p.take(k, success(k, j)));
+                }
+            }
+            out
+        };
+        let [a, b] = picked(2, &[], PreviewOutcome::Any);
+        assert_eq!(a, [true, true, false, false, false], "the shard's first");
+        assert_eq!(a, b, "every policy on the same episodes");
+        let [a, _] = picked(2, &["MTG"], PreviewOutcome::Any);
+        assert_eq!(a, [false, true, false, true, false]);
+        let [a, b] = picked(1, &[], PreviewOutcome::Success);
+        assert_eq!(a, [false, false, false, true, false], "the first success");
+        assert_eq!(b, [false; 5], "no success, no preview");
+        let [a, b] = picked(2, &["MTG"], PreviewOutcome::Failure);
+        assert_eq!(a, [false, true, false, false, false], "its one failure at MTG");
+        assert_eq!(b, [false, true, false, true, false]);
+        let [a, _] = picked(0, &["MTG"], PreviewOutcome::Any);
+        assert_eq!(a, [false; 5], "previews = 0: none");
+        assert!(PreviewOutcome::named("successes").expect_err("not an outcome").contains("use \"any\""));
     }
 }
