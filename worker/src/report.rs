@@ -30,7 +30,7 @@ use crate::eval::{EvalShard, PolicyInfo};
 mod paired;
 mod reach;
 
-pub use paired::{PairedCell, PairedRow, PooledRow, Recipe, holm, mcnemar_exact};
+pub use paired::{PairedCell, PairedRow, PooledRow, Recipe, RunPairing, RunSigns, holm, mcnemar_exact};
 pub use reach::{REACH_CM, ReachCell, ReachRow, ReachTaskRow};
 
 /// Levels in the paper's column order.
@@ -952,6 +952,53 @@ fn paired_table(s: &mut String, rows: &[PairedRow]) {
             r.all.text()
         );
     }
+    run_table(s, rows);
+}
+
+/// The comparisons of recipes with several runs, run by run: at each level with episodes
+/// (and over all levels where there are several), each run pairing's discordant pairs and
+/// the sign test over the pairings.
+fn run_table(s: &mut String, rows: &[PairedRow]) {
+    let rows: Vec<&PairedRow> = rows.iter().filter(|r| r.by_run.len() > 1).collect();
+    if rows.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        s,
+        "\nRun by run: the pairs only the first / only the second succeeded on, for each pairing of a training run with a run (in the recipes' run order; against a recipe of one run, each run of the other is set against it), and the pairings won, lost and even with the sign test's two-sided p. Runs of one recipe differ more than the episodes of one run do: the pooled test above speaks for these checkpoints, the sign test for the recipe (with n pairings its p cannot fall below 2^(1-n)).\n"
+    );
+    let _ = writeln!(s, "| first | second | level | each run pairing | won:lost (even) | sign test p |");
+    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    for r in rows {
+        let levels: Vec<usize> = (0..LEVELS.len()).filter(|&l| r.levels[l].pairs > 0).collect();
+        let mut scopes: Vec<(&str, Option<usize>)> = levels.iter().map(|&l| (LEVELS[l], Some(l))).collect();
+        if levels.len() > 1 {
+            scopes.push(("all", None));
+        }
+        for (name, level) in scopes {
+            let counts: Vec<String> = r
+                .by_run
+                .iter()
+                .map(|p| level.map_or(&p.all, |l| &p.levels[l]))
+                .filter(|c| c.pairs > 0)
+                .map(|c| format!("{}:{}", c.first_only, c.second_only))
+                .collect();
+            let signs = r.run_signs(level);
+            let _ = writeln!(
+                s,
+                "| {} (`{}`) | {} (`{}`) | {name} | {} | {}:{} ({}) | {:.3} |",
+                label(&r.first.variant),
+                r.first.name,
+                label(&r.second.variant),
+                r.second.name,
+                counts.join(", "),
+                signs.ahead,
+                signs.behind,
+                signs.even,
+                signs.p()
+            );
+        }
+    }
 }
 
 /// Table 1 broken down by task: one row per (level, task) that has episodes.
@@ -1330,6 +1377,12 @@ mod tests {
         assert_eq!((c.all.pairs, c.all.first_only, c.all.second_only), (2, 1, 0), "{c:?}");
         assert_eq!(r.paired_chains_tests, 2, "OTG and overall");
         assert!(md.contains("### Paired comparisons of whole chains"), "{md}");
+        // Run by run, each of g's runs against r's one: g on seed 1, g-seed1 on seed 2.
+        let runs: Vec<(&str, u64, u64)> =
+            c.by_run.iter().map(|p| (p.second.as_str(), p.all.first_only, p.all.second_only)).collect();
+        assert_eq!(runs, [("r", 1, 0), ("r", 1, 0)], "{c:?}");
+        assert_eq!(c.run_signs(None), super::RunSigns { ahead: 2, behind: 0, even: 0 });
+        assert!(md.contains("| OTG | 1:0, 1:0 | 2:0 (0) | 0.500 |"), "{md}");
         // `--compare` finds a pair that only chains compare, and narrows that family too.
         let mut narrowed = r.clone();
         narrowed.compare(&[("g-seed1".into(), "r".into())]).expect("a chain-only pair");

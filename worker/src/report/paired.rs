@@ -10,6 +10,11 @@
 //!   tests them with McNemar's exact test. Two recipes are compared run by run: their runs,
 //!   in training-seed order, are paired first with first, second with second; the runs one
 //!   recipe has beyond the other's are left out, so that no episode counts twice.
+//! - Training runs of one recipe differ more than the episodes of one run do, so the pooled
+//!   test speaks for the checkpoints compared, not for the recipe. Each comparison also keeps
+//!   every run pairing's own counts ([`PairedRow::by_run`]; against a recipe of one run,
+//!   every run of the other is set against it there), and [`PairedRow::run_signs`] counts
+//!   the runs ahead and behind: the sign test over runs, which is the test of the recipe.
 //! - A table of many comparisons has some small p-values by chance: every cell also carries
 //!   its p-value adjusted by Holm's step-down method over all the table's tested cells
 //!   ([`holm`]), which bounds the chance of any false claim among them at the level read.
@@ -176,6 +181,13 @@ impl PairedCell {
         }
     }
 
+    fn merge(&mut self, other: &PairedCell) {
+        self.pairs += other.pairs;
+        self.both += other.both;
+        self.first_only += other.first_only;
+        self.second_only += other.second_only;
+    }
+
     fn finish(&mut self) {
         if self.pairs > 0 {
             self.difference = (self.first_only as f64 - self.second_only as f64) / self.pairs as f64;
@@ -232,6 +244,66 @@ pub struct PairedRow {
     pub levels: Vec<PairedCell>,
     /// All levels together.
     pub all: PairedCell,
+    /// Each pairing of a run with a run, in run order: the first's runs with the second's
+    /// of the same rank, or, where one recipe has a single run and the other several, each of
+    /// the other's runs with that one (its episodes then count in every pairing, so `levels`
+    /// and `all` keep only the first). Empty in reports made before runs were kept.
+    #[serde(default)]
+    pub by_run: Vec<RunPairing>,
+}
+
+/// One run of a recipe against one run of another, on the episodes both ran.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunPairing {
+    /// The first recipe's run.
+    pub first: String,
+    /// The second's.
+    pub second: String,
+    /// By level, in [`LEVELS`] order (the p-values McNemar's, unadjusted).
+    pub levels: Vec<PairedCell>,
+    /// All levels together.
+    pub all: PairedCell,
+}
+
+/// Run pairings won by the first recipe (more pairs only it succeeded on), won by the
+/// second, and even (as many either way, none included), with the sign test's two-sided
+/// p-value of `ahead` against `behind`: the chance of so lopsided a split if either recipe
+/// were as likely to win a run. With n runs it cannot fall below 2^(1-n).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RunSigns {
+    /// Pairings the first won.
+    pub ahead: u64,
+    /// Pairings the second won.
+    pub behind: u64,
+    /// Pairings with as many discordant pairs either way.
+    pub even: u64,
+}
+
+impl RunSigns {
+    /// The sign test's two-sided p-value (even pairings left out).
+    pub fn p(&self) -> f64 {
+        mcnemar_exact(self.ahead, self.behind)
+    }
+}
+
+impl PairedRow {
+    /// The run pairings ahead, behind and even, at level `level` (an index into [`LEVELS`])
+    /// or over all levels (`None`), counting the pairings that ran episodes there.
+    pub fn run_signs(&self, level: Option<usize>) -> RunSigns {
+        let mut signs = RunSigns { ahead: 0, behind: 0, even: 0 };
+        for r in &self.by_run {
+            let c = level.map_or(&r.all, |l| &r.levels[l]);
+            if c.pairs == 0 {
+                continue;
+            }
+            match c.first_only.cmp(&c.second_only) {
+                std::cmp::Ordering::Greater => signs.ahead += 1,
+                std::cmp::Ordering::Less => signs.behind += 1,
+                std::cmp::Ordering::Equal => signs.even += 1,
+            }
+        }
+        signs
+    }
 }
 
 /// An episode's policy, level, task (or activity) and seed.
@@ -291,23 +363,49 @@ pub fn every_comparison<'a, E: Pairable + 'a>(
                 continue;
             }
             let runs = first.runs.len().min(second.runs.len());
+            // The pairings by rank; against a single run, every run of the other.
+            let pairings: Vec<(&String, &String)> = match (first.runs.as_slice(), second.runs.as_slice()) {
+                ([one], many) if many.len() > 1 => many.iter().map(|b| (one, b)).collect(),
+                (many, [one]) if many.len() > 1 => many.iter().map(|a| (a, one)).collect(),
+                _ => first.runs.iter().zip(&second.runs).collect(),
+            };
+            let mut by_run: Vec<RunPairing> = pairings
+                .into_iter()
+                .map(|(a, b)| {
+                    let mut run = RunPairing {
+                        first: a.clone(),
+                        second: b.clone(),
+                        levels: vec![PairedCell::default(); LEVELS.len()],
+                        all: PairedCell::default(),
+                    };
+                    for &((_, level, task, seed), mine) in by_policy.get(a.as_str()).into_iter().flatten() {
+                        let Some(&other) = outcomes.get(&(b.as_str(), level, task, seed)) else {
+                            continue;
+                        };
+                        if let Some(l) = LEVELS.iter().position(|l| *l == level) {
+                            run.levels[l].add(mine, other);
+                        }
+                        run.all.add(mine, other);
+                    }
+                    run.levels.iter_mut().for_each(PairedCell::finish);
+                    run.all.finish();
+                    run
+                })
+                .collect();
+            // The comparison's own cells sum the pairings of distinct runs: by rank, the
+            // first `runs` of them.
             let mut levels = vec![PairedCell::default(); LEVELS.len()];
             let mut all = PairedCell::default();
-            for (a, b) in first.runs.iter().zip(&second.runs) {
-                for &((_, level, task, seed), mine) in by_policy.get(a.as_str()).into_iter().flatten() {
-                    let Some(&other) = outcomes.get(&(b.as_str(), level, task, seed)) else {
-                        continue;
-                    };
-                    if let Some(l) = LEVELS.iter().position(|l| *l == level) {
-                        levels[l].add(mine, other);
-                    }
-                    all.add(mine, other);
+            for run in by_run.iter().take(runs) {
+                for (sum, c) in levels.iter_mut().zip(&run.levels).chain(std::iter::once((&mut all, &run.all))) {
+                    sum.merge(c);
                 }
             }
             levels.iter_mut().for_each(PairedCell::finish);
             all.finish();
+            by_run.retain(|r| r.all.pairs > 0);
             if all.pairs > 0 {
-                rows.push(PairedRow { first: first.clone(), second: second.clone(), runs, levels, all });
+                rows.push(PairedRow { first: first.clone(), second: second.clone(), runs, levels, all, by_run });
             }
         }
     }
@@ -409,6 +507,18 @@ mod tests {
         let all = row.all;
         assert_eq!((all.pairs, all.both, all.first_only, all.second_only), (5, 1, 2, 1));
         assert_eq!(all.text(), "+20 (2:1, p 1.000)");
+        // Against r's single run, each of Gen2Act's runs is set against it: g1 won seed 2.
+        let runs: Vec<(&str, &str, u64, u64)> = row
+            .by_run
+            .iter()
+            .map(|p| (p.first.as_str(), p.second.as_str(), p.levels[1].first_only, p.levels[1].second_only))
+            .collect();
+        assert_eq!(runs, [("g0", "r", 2, 0), ("g1", "r", 1, 0)]);
+        assert_eq!(row.by_run[0].all, row.all, "the comparison's own cells are the first run's");
+        assert_eq!(row.run_signs(Some(1)), RunSigns { ahead: 2, behind: 0, even: 0 });
+        assert_eq!(row.run_signs(Some(2)), RunSigns { ahead: 0, behind: 1, even: 0 }, "only g0 ran OTG");
+        assert_eq!(row.run_signs(Some(0)), RunSigns { ahead: 0, behind: 0, even: 0 });
+        assert!((row.run_signs(Some(1)).p() - 0.5).abs() < 1e-12);
         let even = PairedCell {
             pairs: 300,
             first_only: 3,
@@ -420,6 +530,46 @@ mod tests {
         assert_eq!(even.text(), "0 (3:4, p 1.000)", "no negative zero");
         let strong = PairedCell { pairs: 100, first_only: 20, difference: 0.2, p: 0.0001, holm: 0.004, ..even };
         assert_eq!(strong.text(), "+20 (20:4, p < 0.001*)", "significant after Holm's correction");
+    }
+
+    #[test]
+    fn recipes_of_several_runs_pair_by_rank_and_count_the_pairings_won() {
+        let recipes = recipes(&[
+            info("a0", "gen2act", "A", 0),
+            info("a1", "gen2act", "A", 1),
+            info("a2", "gen2act", "A", 2),
+            info("b0", "gen2act-notrack", "B", 0),
+            info("b1", "gen2act-notrack", "B", 1),
+        ]);
+        // On MTG seeds 1..=4: a0 wins 3 (b0 none); a1 wins 1 and b1 wins 1; a2 has no partner.
+        let mut outcomes = Vec::new();
+        for seed in 1..=4 {
+            outcomes.push(("a0", seed, seed <= 3));
+            outcomes.push(("b0", seed, false));
+            outcomes.push(("a1", seed, seed == 1));
+            outcomes.push(("b1", seed, seed == 2));
+            outcomes.push(("a2", seed, true));
+        }
+        let episodes: Vec<EpisodeRecord> = outcomes.iter().map(|&(p, s, ok)| episode(p, "MTG", s, ok)).collect();
+        let rows = gen2act_family(&recipes, &every_comparison(&recipes, episodes.iter(), |e| Some(e.success)));
+        let row = rows.iter().find(|r| r.second.name == "b0").expect("A against B");
+        assert_eq!(row.runs, 2);
+        let pairs: Vec<(&str, &str, u64, u64)> = row
+            .by_run
+            .iter()
+            .map(|p| (p.first.as_str(), p.second.as_str(), p.all.first_only, p.all.second_only))
+            .collect();
+        assert_eq!(pairs, [("a0", "b0", 3, 0), ("a1", "b1", 1, 1)], "a2 is left out");
+        let mtg = row.levels[3];
+        assert_eq!((mtg.pairs, mtg.first_only, mtg.second_only), (8, 4, 1), "the pairings summed");
+        assert!((row.by_run[0].all.p - 0.25).abs() < 1e-12, "each pairing's own McNemar p");
+        assert_eq!(row.run_signs(Some(3)), RunSigns { ahead: 1, behind: 0, even: 1 });
+        assert_eq!(row.run_signs(Some(3)).p(), 1.0, "one pairing won proves nothing about the recipe");
+        // Reports from before runs were kept read with none.
+        let mut old = serde_json::to_value(row).expect("json");
+        old.as_object_mut().expect("an object").remove("by_run");
+        let old: PairedRow = serde_json::from_value(old).expect("an old row");
+        assert!(old.by_run.is_empty() && old.run_signs(None) == RunSigns { ahead: 0, behind: 0, even: 0 });
     }
 
     #[test]
@@ -440,6 +590,7 @@ mod tests {
                 runs: 1,
                 levels: vec![cell(0.01, 5), cell(0.04, 5), cell(1.0, 0), cell(1.0, 0)],
                 all: cell(0.03, 10),
+                by_run: vec![],
             },
             PairedRow {
                 first: recipe.clone(),
@@ -447,6 +598,7 @@ mod tests {
                 runs: 1,
                 levels: vec![cell(0.005, 5), cell(1.0, 0), cell(1.0, 0), cell(0.5, 5)],
                 all: cell(0.2, 10),
+                by_run: vec![],
             },
         ];
         // Six tested cells (the ones with discordant pairs), in order 0.005, 0.01, 0.03, 0.04, 0.2, 0.5:
