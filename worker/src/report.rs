@@ -866,17 +866,33 @@ impl Report {
             }
         }
         let _ = writeln!(s, "\n## Failure analysis (Gen2Act policies)\n");
-        let _ = writeln!(
-            s,
-            "| level | episodes | failures | with a plausible video | with an implausible video | successes with an implausible video |"
-        );
-        let _ = writeln!(s, "|---|---|---|---|---|---|");
-        for f in &self.failures {
+        let evaluated: Vec<&FailureRow> = self.failures.iter().filter(|f| f.episodes > 0).collect();
+        if evaluated.is_empty() {
+            let _ = writeln!(s, "No Gen2Act policy was evaluated.");
+        } else {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} |",
-                f.level, f.episodes, f.failures, f.failures_plausible, f.failures_implausible, f.successes_implausible
+                "| level | episodes | failures | with a plausible video | with an implausible video | successes with an implausible video |"
             );
+            let _ = writeln!(s, "|---|---|---|---|---|---|");
+            for f in &evaluated {
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {} | {} | {} | {} |",
+                    f.level,
+                    f.episodes,
+                    f.failures,
+                    f.failures_plausible,
+                    f.failures_implausible,
+                    f.successes_implausible
+                );
+            }
+            if evaluated.iter().all(|f| f.failures_implausible + f.successes_implausible == 0) {
+                let _ = writeln!(
+                    s,
+                    "\nNo generated video of these episodes was implausible, so every failure is the policy's: an eval stage's `implausible` share makes some, to measure what a bad video costs."
+                );
+            }
         }
         let t = &self.timing;
         let _ = writeln!(s, "\n## Cost of the evaluation\n");
@@ -1485,10 +1501,16 @@ mod tests {
         let md = r.markdown();
         assert!(md.contains("Left out: 4 episode records that repeat an episode already counted"), "{md}");
         assert!(md.contains("1 of them ended otherwise or saw another video: g G/push/3"), "{md}");
+        // The failure analysis has a row for the level evaluated, and says no video was
+        // implausible.
+        assert!(md.contains("| G | 8 | 4 | 4 | 0 | 0 |") && !md.contains("| MG | 0 |"), "{md}");
+        assert!(md.contains("No generated video of these episodes was implausible"), "{md}");
+        assert_eq!(r.failures.len(), 4, "the JSON keeps every level");
         let alone = eval_shard(vec![policy("r", "rt1")], vec![episode("r", "G", "push", 1, Success)]);
         let once = Report::from_shards("p", &[alone], &[]).expect("report");
         assert_eq!(once.repeats, Repeats::default());
         assert!(!once.markdown().contains("Left out"));
+        assert!(once.markdown().contains("No Gen2Act policy was evaluated."), "{}", once.markdown());
     }
 
     #[test]
