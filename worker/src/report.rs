@@ -956,19 +956,14 @@ fn paired_table(s: &mut String, rows: &[PairedRow]) {
     let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
     for r in rows {
         let cells: Vec<String> = r.levels.iter().map(PairedCell::text).collect();
-        let _ = writeln!(
-            s,
-            "| {} (`{}`) | {} (`{}`) | {} | {} | {} |",
-            label(&r.first.variant),
-            r.first.name,
-            label(&r.second.variant),
-            r.second.name,
-            r.runs,
-            cells.join(" | "),
-            r.all.text()
-        );
+        let _ = writeln!(s, "| {} | {} | {} | {} |", pair_names(r), r.runs, cells.join(" | "), r.all.text());
     }
     run_table(s, rows);
+}
+
+/// A comparison's first two cells: each recipe's label and name.
+fn pair_names(r: &PairedRow) -> String {
+    format!("{} (`{}`) | {} (`{}`)", label(&r.first.variant), r.first.name, label(&r.second.variant), r.second.name)
 }
 
 /// The comparisons of recipes with several runs, run by run: at each level with episodes
@@ -1002,11 +997,8 @@ fn run_table(s: &mut String, rows: &[PairedRow]) {
             let signs = r.run_signs(level);
             let _ = writeln!(
                 s,
-                "| {} (`{}`) | {} (`{}`) | {name} | {} | {}:{} ({}) | {:.3} |",
-                label(&r.first.variant),
-                r.first.name,
-                label(&r.second.variant),
-                r.second.name,
+                "| {} | {name} | {} | {}:{} ({}) | {:.3} |",
+                pair_names(r),
                 counts.join(", "),
                 signs.ahead,
                 signs.behind,
