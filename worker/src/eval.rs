@@ -143,6 +143,38 @@ pub struct PolicyInfo {
     /// in records made before recipes were recorded: such a policy is a recipe of its own.
     #[serde(default)]
     pub recipe: String,
+    /// The training settings that differ from its named configuration's (the part of
+    /// `config` before any `+`), as `section.field=value`, besides the steps, seed and
+    /// action targets that have fields of their own: what tells two recipes of one
+    /// configuration apart (see [`settings_of`]). Empty for a configuration from a file, and
+    /// in records made before settings were recorded.
+    #[serde(default)]
+    pub settings: Vec<String>,
+}
+
+/// The settings of a checkpoint's configuration that differ from its named configuration's
+/// (see [`PolicyInfo::settings`]), in the configuration's field order.
+pub fn settings_of(config: &trainer::TrainerConfig) -> Vec<String> {
+    let base = config.name.split('+').next().unwrap_or_default();
+    if !trainer::config::BUILTIN.contains(&base) {
+        return Vec::new();
+    }
+    let Ok(named) = trainer::TrainerConfig::named_or_file(base) else { return Vec::new() };
+    let (Ok(mine), Ok(theirs)) = (serde_json::to_value(config), serde_json::to_value(&named)) else {
+        return Vec::new();
+    };
+    let own_fields = ["train.steps", "train.seed", "train.label_sigma"];
+    let mut out = Vec::new();
+    for (section, fields) in mine.as_object().into_iter().flatten() {
+        let Some(fields) = fields.as_object() else { continue };
+        for (field, value) in fields {
+            let key = format!("{section}.{field}");
+            if !own_fields.contains(&key.as_str()) && theirs.get(section).and_then(|s| s.get(field)) != Some(value) {
+                out.push(format!("{key}={value}"));
+            }
+        }
+    }
+    out
 }
 
 /// The recipe digest of a checkpoint (see [`PolicyInfo::recipe`]).
@@ -419,6 +451,7 @@ pub fn load_policies(ctx: &TaskContext, suite: &Suite) -> Result<Vec<(PolicyInfo
                 label_sigma: m.config.train.label_sigma,
                 seed: Some(m.config.train.seed),
                 recipe: recipe_of(&m),
+                settings: settings_of(&m.config),
             },
             p,
         ));
@@ -906,6 +939,26 @@ mod tests {
     #[test]
     fn the_record_version_is_the_kinds_task_key_version() {
         assert_eq!(protocol::spec::kind_version("eval"), super::EVAL_VERSION);
+    }
+
+    #[test]
+    fn settings_are_what_differs_from_the_named_configuration() {
+        use super::settings_of;
+        let tiny = trainer::TrainerConfig::named_or_file("tiny").expect("tiny");
+        assert!(settings_of(&tiny).is_empty());
+        // A stage's track weight and clipping; steps, seed and action targets have columns of
+        // their own; a `set` setting is named in the configuration's name and listed too.
+        let mut c = tiny.with_setting("model.patch=8").expect("a setting");
+        c.name = "tiny+model.patch=8".into();
+        c.train.track_weight = 0.25;
+        c.train.clip_norm = 0.0;
+        c.train.steps = 12_000;
+        c.train.seed = 3;
+        c.train.label_sigma = 2.0;
+        assert_eq!(settings_of(&c), ["model.patch=8", "train.clip_norm=0.0", "train.track_weight=0.25"]);
+        // A configuration from a file has no named one to differ from.
+        c.name = "my.toml".into();
+        assert!(settings_of(&c).is_empty());
     }
 
     #[test]

@@ -927,18 +927,19 @@ impl Report {
         let _ = writeln!(s, "Human videos: {}.\n", self.generators.join(", "));
         let _ = writeln!(
             s,
-            "| policy | variant | checkpoint | config | steps | seed | action targets | dataset | mixture |"
+            "| policy | variant | checkpoint | config | settings | steps | seed | action targets | dataset | mixture |"
         );
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
         for p in &self.policies {
             let mix: Vec<String> = p.mixture.iter().map(|m| format!("{}={}", m.source, m.weight)).collect();
             let _ = writeln!(
                 s,
-                "| `{}` | {} | `{}` | {} | {} | {} | {} | `{}` | {} |",
+                "| `{}` | {} | `{}` | {} | {} | {} | {} | {} | `{}` | {} |",
                 p.policy,
                 p.variant,
                 &p.checkpoint[..12.min(p.checkpoint.len())],
                 p.config,
+                if p.settings.is_empty() { "-".to_string() } else { format!("`{}`", p.settings.join("`, `")) },
                 p.steps,
                 p.seed.map_or("-".to_string(), |s| s.to_string()),
                 if p.label_sigma > 0.0 { format!("Gaussian, sigma {} bins", p.label_sigma) } else { "one-hot".into() },
@@ -1182,6 +1183,7 @@ mod fixtures {
             label_sigma: 0.0,
             seed: None,
             recipe: String::new(),
+            settings: Vec::new(),
         }
     }
 
@@ -1583,7 +1585,10 @@ mod tests {
     fn success_by_task_adds_up_to_table1() {
         use sim_workers::EndReason::{StepLimit, Success, Terminated};
         let shard = eval_shard(
-            vec![policy("g", "gen2act"), PolicyInfo { label_sigma: 4.0, ..policy("r", "rt1") }],
+            vec![
+                PolicyInfo { settings: vec!["train.track_weight=0.25".into()], ..policy("g", "gen2act") },
+                PolicyInfo { label_sigma: 4.0, ..policy("r", "rt1") },
+            ],
             vec![
                 episode("g", "G", "push", 1, Success),
                 episode("r", "G", "push", 1, Terminated),
@@ -1615,6 +1620,8 @@ mod tests {
         let provenance = |policy: &str| md.lines().find(|l| l.starts_with(&format!("| `{policy}` |"))).unwrap_or("");
         assert!(provenance("g").contains("| one-hot |"), "{md}");
         assert!(provenance("r").contains("| Gaussian, sigma 4 bins |"), "{md}");
+        assert!(provenance("g").contains("| tiny | `train.track_weight=0.25` | 1 |"), "{md}");
+        assert!(provenance("r").contains("| tiny | - | 1 |"), "{md}");
         for reason in [Success, Terminated, StepLimit] {
             assert_eq!(serde_json::to_value(reason).expect("json"), reason.as_str(), "records spell it the same");
         }
