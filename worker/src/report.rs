@@ -982,7 +982,10 @@ fn run_table(s: &mut String, rows: &[PairedRow]) {
     let _ = writeln!(s, "| first | second | level | each run pairing | won:lost (even) | sign test p |");
     let _ = writeln!(s, "|---|---|---|---|---|---|");
     for r in rows {
-        let levels: Vec<usize> = (0..LEVELS.len()).filter(|&l| r.levels[l].pairs > 0).collect();
+        // The levels any pairing ran: against a recipe of one run, the comparison's own cells
+        // count only the first pairing.
+        let levels: Vec<usize> =
+            (0..LEVELS.len()).filter(|&l| r.by_run.iter().any(|p| p.levels[l].pairs > 0)).collect();
         let mut scopes: Vec<(&str, Option<usize>)> = levels.iter().map(|&l| (LEVELS[l], Some(l))).collect();
         if levels.len() > 1 {
             scopes.push(("all", None));
@@ -1579,6 +1582,29 @@ mod tests {
         let only = eval_shard(vec![policy("g", "gen2act"), policy("r", "rt1")], Vec::new());
         let only_gen2act = Report::from_shards("p", &[only], &[]).expect("report");
         assert_eq!(only_gen2act.table3.iter().map(|t| t.policy.as_str()).collect::<Vec<_>>(), ["g"]);
+    }
+
+    #[test]
+    fn the_run_table_shows_a_level_only_a_later_run_ran() {
+        use sim_workers::EndReason::{StepLimit, Success};
+        let run = |name: &str, seed| PolicyInfo { seed: Some(seed), recipe: "g".into(), ..policy(name, "gen2act") };
+        // Against r's one run: g0 ran G alone, g1 ran G and OTG.
+        let shard = eval_shard(
+            vec![run("g0", 0), run("g1", 1), policy("r", "rt1")],
+            vec![
+                episode("g0", "G", "push", 1, Success),
+                episode("g1", "G", "push", 1, Success),
+                episode("g1", "OTG", "push", 2, Success),
+                episode("r", "G", "push", 1, StepLimit),
+                episode("r", "OTG", "push", 2, StepLimit),
+            ],
+        );
+        let r = Report::from_shards("p", &[shard], &[]).expect("report");
+        let row = r.paired.iter().find(|p| p.second.name == "r").expect("g against r");
+        assert_eq!(row.levels[2].pairs, 0, "the comparison's own cells are g0's");
+        let md = r.markdown();
+        assert!(md.contains("| G | 1:0, 1:0 | 2:0 (0) | 0.500 |"), "{md}");
+        assert!(md.contains("| OTG | 1:0 | 1:0 (0) | 1.000 |"), "{md}");
     }
 
     #[test]
