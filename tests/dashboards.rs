@@ -96,7 +96,17 @@ fn prometheus_scrapes_the_cluster_and_every_dashboard_query_is_served() {
     // Every metric name the coordinator and the workers export.
     let mut names = BTreeSet::new();
     exported(&http_get(&coord, "/metrics").1, &mut names);
-    let sd = json(&coord, "/sd");
+    // A worker's metrics address comes with its announcement, which the coordinator asks
+    // for when the worker appears and again after a back-off when it gets no answer: a
+    // worker can have leased and finished tasks before its answer is in.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let sd = loop {
+        let sd = json(&coord, "/sd");
+        if sd.as_array().is_some_and(|g| g.len() >= 2) || Instant::now() > deadline {
+            break sd;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
     let groups = sd.as_array().expect("sd list");
     assert_eq!(groups.len(), 2, "both workers are discoverable: {sd}");
     for g in groups {
