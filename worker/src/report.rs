@@ -752,7 +752,7 @@ impl Report {
                 let _ = writeln!(
                     s,
                     "| {} (`{}`) | {} | {:.0}% ({}/{}; runs {}) |",
-                    label(&r.recipe.variant),
+                    r.recipe.label(),
                     r.recipe.runs.join("`, `"),
                     cells.join(" | "),
                     100.0 * r.average.rate,
@@ -766,7 +766,7 @@ impl Report {
             let _ = writeln!(s, "\n## Paired comparisons\n");
             let _ = writeln!(
                 s,
-                "Over the episodes both policies ran (same scene, same generated video): the difference in success rate in points, the pairs only the first / only the second succeeded on, and McNemar's exact two-sided p. Recipes with several runs are paired run by run in seed order. `*`: still below 0.05 after Holm's correction over the table's {tests} tests (its cells with discordant pairs; the JSON's `holm`){chosen}; a p below 0.05 without it can be chance among so many.\n",
+                "Over the episodes both policies ran (same scene, same generated video): the difference in success rate in points, the pairs only the first / only the second succeeded on, and McNemar's exact two-sided p. Recipes with several runs are paired run by run: runs of the same training seed together, the others by rank in seed order. `*`: still below 0.05 after Holm's correction over the table's {tests} tests (its cells with discordant pairs; the JSON's `holm`){chosen}; a p below 0.05 without it can be chance among so many.\n",
                 tests = self.paired_tests,
                 chosen = if self.compared.is_empty() {
                     String::new()
@@ -791,7 +791,7 @@ impl Report {
                 let _ = writeln!(
                     s,
                     "| {} (`{}`) | {} | {} |",
-                    label(&r.recipe.variant),
+                    r.recipe.label(),
                     r.recipe.runs.join("`, `"),
                     cells.join(" | "),
                     if n == 0 { "-".to_string() } else { format!("{k}/{n}") }
@@ -849,7 +849,7 @@ impl Report {
             if !self.paired_chains.is_empty() {
                 let _ = writeln!(
                     s,
-                    "\n### Paired comparisons of whole chains\n\nOver the chain episodes both policies ran (the same activity and seed: the same table and the same first video), the outcome being the whole chain done, by the activity's level: the difference in points, the pairs only the first / only the second completed, McNemar's exact two-sided p, runs paired in seed order; `*`: below 0.05 after Holm's correction over this table's {} tests (the comparisons chosen with `--compare`, where given), a family of its own.\n",
+                    "\n### Paired comparisons of whole chains\n\nOver the chain episodes both policies ran (the same activity and seed: the same table and the same first video), the outcome being the whole chain done, by the activity's level: the difference in points, the pairs only the first / only the second completed, McNemar's exact two-sided p, runs paired by training seed (the others by rank in seed order); `*`: below 0.05 after Holm's correction over this table's {} tests (the comparisons chosen with `--compare`, where given), a family of its own.\n",
                     self.paired_chains_tests
                 );
                 paired_table(&mut s, &self.paired_chains);
@@ -964,7 +964,7 @@ fn paired_table(s: &mut String, rows: &[PairedRow]) {
 
 /// A comparison's first two cells: each recipe's label and name.
 fn pair_names(r: &PairedRow) -> String {
-    format!("{} (`{}`) | {} (`{}`)", label(&r.first.variant), r.first.name, label(&r.second.variant), r.second.name)
+    format!("{} (`{}`) | {} (`{}`)", r.first.label(), r.first.name, r.second.label(), r.second.name)
 }
 
 /// The comparisons of recipes with several runs, run by run: at each level with episodes
@@ -977,7 +977,7 @@ fn run_table(s: &mut String, rows: &[PairedRow]) {
     }
     let _ = writeln!(
         s,
-        "\nRun by run: the pairs only the first / only the second succeeded on, for each pairing of a training run with a run (in the recipes' run order; against a recipe of one run, each run of the other is set against it), and the pairings won, lost and even with the sign test's two-sided p. Runs of one recipe differ more than the episodes of one run do: the pooled test above speaks for these checkpoints, the sign test for the recipe (with n pairings its p cannot fall below 2^(1-n)).\n"
+        "\nRun by run: the pairs only the first / only the second succeeded on, for each pairing of a training run with a run (runs of the same training seed together, the others by rank in seed order; against a recipe of one run, each run of the other is set against it), and the pairings won, lost and even with the sign test's two-sided p. Runs of one recipe differ more than the episodes of one run do: the pooled test above speaks for these checkpoints, the sign test for the recipe (with n pairings its p cannot fall below 2^(1-n)).\n"
     );
     let _ = writeln!(s, "| first | second | level | each run pairing | won:lost (even) | sign test p |");
     let _ = writeln!(s, "|---|---|---|---|---|---|");

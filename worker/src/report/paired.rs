@@ -7,8 +7,9 @@
 //! - A paired comparison counts, over the (level, task, seed) episodes that two policies
 //!   both ran (the same scene and the same generated video, by the eval stage's matched
 //!   seeds), the pairs only the first succeeded on and the pairs only the second did, and
-//!   tests them with McNemar's exact test. Two recipes are compared run by run: their runs,
-//!   in training-seed order, are paired first with first, second with second; the runs one
+//!   tests them with McNemar's exact test. Two recipes are compared run by run: a run is
+//!   paired with the other recipe's run of the same training seed where there is one, and
+//!   the runs left are paired by rank in training-seed order, first with first; the runs one
 //!   recipe has beyond the other's are left out, so that no episode counts twice.
 //! - Training runs of one recipe differ more than the episodes of one run do, so the pooled
 //!   test speaks for the checkpoints compared, not for the recipe. Each comparison also keeps
@@ -56,6 +57,24 @@ pub struct Recipe {
     pub variant: String,
     /// Its runs' policies, in training-seed order (then by name).
     pub runs: Vec<String>,
+    /// Its runs' training seeds, in `runs` order (None where a record has none; empty in
+    /// reports made before seeds were kept).
+    #[serde(default)]
+    pub seeds: Vec<Option<u64>>,
+    /// The training settings in which its runs differ from their named configuration
+    /// ([`PolicyInfo::settings`]; empty in records made before they were kept).
+    #[serde(default)]
+    pub settings: Vec<String>,
+}
+
+impl Recipe {
+    /// The paper's name of its variant, with the settings that set it apart from the
+    /// variant's named configuration ("Gen2Act with train.track_weight=0.25"), so that two
+    /// recipes of one variant read apart in the tables.
+    pub fn label(&self) -> String {
+        let name = super::label(&self.variant);
+        if self.settings.is_empty() { name.to_string() } else { format!("{name} with {}", self.settings.join(", ")) }
+    }
 }
 
 /// The policies grouped by recipe, in the order of their first policy in `policies`. A
@@ -86,6 +105,8 @@ pub fn recipes(policies: &[PolicyInfo]) -> Vec<Recipe> {
                 name: runs[0].policy.clone(),
                 variant: runs[0].variant.clone(),
                 runs: runs.iter().map(|p| p.policy.clone()).collect(),
+                seeds: runs.iter().map(|p| p.seed).collect(),
+                settings: runs[0].settings.clone(),
             }
         })
         .collect()
@@ -340,6 +361,35 @@ pub fn gen2act_family(recipes: &[Recipe], every: &[PairedRow]) -> Vec<PairedRow>
         .collect()
 }
 
+/// The runs of `first` paired with the runs of `second`, in `first`'s run order. Against a
+/// single run, every run of the other recipe is set against it; otherwise each run meets the
+/// other recipe's run of the same training seed where there is one, and the runs left meet
+/// by rank in training-seed order, so that there are as many pairings as the fewer runs and
+/// no run is in two.
+fn run_pairings<'a>(first: &'a Recipe, second: &'a Recipe) -> Vec<(&'a String, &'a String)> {
+    match (first.runs.as_slice(), second.runs.as_slice()) {
+        ([one], many) if many.len() > 1 => return many.iter().map(|b| (one, b)).collect(),
+        (many, [one]) if many.len() > 1 => return many.iter().map(|a| (a, one)).collect(),
+        _ => {}
+    }
+    let seed = |r: &Recipe, i: usize| r.seeds.get(i).copied().flatten();
+    // (first's run, second's run), by index.
+    let mut pairs: Vec<(usize, usize)> = Vec::new();
+    let (mut first_taken, mut second_taken) = (vec![false; first.runs.len()], vec![false; second.runs.len()]);
+    for i in 0..first.runs.len() {
+        let Some(s) = seed(first, i) else { continue };
+        if let Some(j) = (0..second.runs.len()).find(|&j| !second_taken[j] && seed(second, j) == Some(s)) {
+            (first_taken[i], second_taken[j]) = (true, true);
+            pairs.push((i, j));
+        }
+    }
+    let first_left = (0..first.runs.len()).filter(|&i| !first_taken[i]);
+    let second_left = (0..second.runs.len()).filter(|&j| !second_taken[j]);
+    pairs.extend(first_left.zip(second_left));
+    pairs.sort_unstable();
+    pairs.into_iter().map(|(i, j)| (&first.runs[i], &second.runs[j])).collect()
+}
+
 /// Every recipe against every other that shares episodes with it, in both orders, paired
 /// run by run: the comparisons `--compare` may choose beyond the Gen2Act ones (a baseline
 /// co-trained against itself without, say).
@@ -363,13 +413,7 @@ pub fn every_comparison<'a, E: Pairable + 'a>(
                 continue;
             }
             let runs = first.runs.len().min(second.runs.len());
-            // The pairings by rank; against a single run, every run of the other.
-            let pairings: Vec<(&String, &String)> = match (first.runs.as_slice(), second.runs.as_slice()) {
-                ([one], many) if many.len() > 1 => many.iter().map(|b| (one, b)).collect(),
-                (many, [one]) if many.len() > 1 => many.iter().map(|a| (a, one)).collect(),
-                _ => first.runs.iter().zip(&second.runs).collect(),
-            };
-            let mut by_run: Vec<RunPairing> = pairings
+            let mut by_run: Vec<RunPairing> = run_pairings(first, second)
                 .into_iter()
                 .map(|(a, b)| {
                     let mut run = RunPairing {
@@ -392,8 +436,8 @@ pub fn every_comparison<'a, E: Pairable + 'a>(
                     run
                 })
                 .collect();
-            // The comparison's own cells sum the pairings of distinct runs: by rank, the
-            // first `runs` of them.
+            // The comparison's own cells sum the pairings of distinct runs: the first `runs`
+            // of them.
             let mut levels = vec![PairedCell::default(); LEVELS.len()];
             let mut all = PairedCell::default();
             for run in by_run.iter().take(runs) {
@@ -573,6 +617,59 @@ mod tests {
     }
 
     #[test]
+    fn runs_pair_by_training_seed_and_the_runs_left_by_rank() {
+        let mut policies: Vec<PolicyInfo> = (0..5).map(|s| info(&format!("a{s}"), "gen2act", "A", s)).collect();
+        policies.extend((2..8).map(|s| info(&format!("b{s}"), "gen2act-notrack", "B", s)));
+        // Old records without seeds pair by rank.
+        policies.extend((0..2).map(|k| PolicyInfo { seed: None, ..info(&format!("c{k}"), "rt1", "C", 0) }));
+        let recipes = recipes(&policies);
+        // Every run ran MTG seed 1; only the A runs succeeded.
+        let episodes: Vec<EpisodeRecord> =
+            policies.iter().map(|p| episode(&p.policy, "MTG", 1, p.variant == "gen2act")).collect();
+        let every = every_comparison(&recipes, episodes.iter(), |e| Some(e.success));
+        let pairings = |first: &str, second: &str| -> (usize, Vec<(String, String)>, u64) {
+            let row = every.iter().find(|r| r.first.name == first && r.second.name == second).expect("a comparison");
+            let pairs = row.by_run.iter().map(|p| (p.first.clone(), p.second.clone())).collect();
+            (row.runs, pairs, row.all.pairs)
+        };
+        let pairs = |v: &[(&str, &str)]| -> Vec<(String, String)> {
+            v.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect()
+        };
+        assert_eq!(
+            pairings("a0", "b2"),
+            (5, pairs(&[("a0", "b5"), ("a1", "b6"), ("a2", "b2"), ("a3", "b3"), ("a4", "b4")]), 5),
+            "seeds 2-4 meet their own seed; 0 and 1 meet 5 and 6; b7 is left out"
+        );
+        assert_eq!(
+            pairings("b2", "a0"),
+            (5, pairs(&[("b2", "a2"), ("b3", "a3"), ("b4", "a4"), ("b5", "a0"), ("b6", "a1")]), 5),
+            "the same pairings from the other side"
+        );
+        assert_eq!(pairings("c0", "a0"), (2, pairs(&[("c0", "a0"), ("c1", "a1")]), 2), "no seeds: by rank");
+        let a_b = every.iter().find(|r| r.first.name == "a0" && r.second.name == "b2").expect("A against B");
+        assert_eq!(a_b.run_signs(None), RunSigns { ahead: 5, behind: 0, even: 0 });
+        assert_eq!(a_b.first.seeds, (0..5).map(Some).collect::<Vec<_>>());
+        // Reports from before seeds were kept read with none, and pair by rank.
+        let mut old = serde_json::to_value(&a_b.first).expect("json");
+        old.as_object_mut().expect("an object").remove("seeds");
+        let old: Recipe = serde_json::from_value(old).expect("an old recipe");
+        assert!(old.seeds.is_empty());
+        let b = &a_b.second;
+        let got: Vec<(&str, &str)> = run_pairings(&old, b).into_iter().map(|(x, y)| (x.as_str(), y.as_str())).collect();
+        assert_eq!(got, [("a0", "b2"), ("a1", "b3"), ("a2", "b4"), ("a3", "b5"), ("a4", "b6")]);
+    }
+
+    #[test]
+    fn a_recipe_is_labelled_with_the_settings_that_set_it_apart() {
+        let plain = info("g", "gen2act", "G", 0);
+        let quarter = PolicyInfo { settings: vec!["train.track_weight=0.25".into()], ..info("q", "gen2act", "Q", 0) };
+        let r = recipes(&[plain, quarter]);
+        assert_eq!(r[0].label(), "Gen2Act");
+        assert_eq!(r[1].label(), "Gen2Act with train.track_weight=0.25");
+        assert_eq!(r[1].settings, ["train.track_weight=0.25"]);
+    }
+
+    #[test]
     fn holm_adjusts_every_tested_cell_step_down() {
         // `discordant` pairs, all won by the first.
         let cell = |p: f64, discordant: u64| PairedCell {
@@ -582,7 +679,13 @@ mod tests {
             holm: p,
             ..Default::default()
         };
-        let recipe = Recipe { name: "g".into(), variant: "gen2act".into(), runs: vec!["g".into()] };
+        let recipe = Recipe {
+            name: "g".into(),
+            variant: "gen2act".into(),
+            runs: vec!["g".into()],
+            seeds: vec![],
+            settings: vec![],
+        };
         let mut rows = vec![
             PairedRow {
                 first: recipe.clone(),

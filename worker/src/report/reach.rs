@@ -156,6 +156,8 @@ mod tests {
             name: name.into(),
             variant: "gen2act".into(),
             runs: runs.iter().map(|r| r.to_string()).collect(),
+            seeds: vec![],
+            settings: vec![],
         };
         let recipes = [recipe("g", &["g", "g-seed1"]), recipe("r", &["r"])];
         let unmeasured = [at("g", "MTG", 1, None), at("r", "MTG", 1, None)];
