@@ -2,6 +2,11 @@
 # Builds go to a persistent folder outside the clone so repeated runs (and CI) reuse them.
 CARGO_TARGET_DIR ?= $(HOME)/.cache/gen2act/target
 export CARGO_TARGET_DIR
+# The MuJoCo library that scripts/setup.sh installs, in one place for every clone: the
+# mujoco-rs build script reruns when this value changes, so a folder inside each clone
+# would rebuild it and everything above it in the shared target folder at each new clone.
+MUJOCO_DYNAMIC_LINK_DIR ?= $(HOME)/.cache/gen2act/mujoco-3.17.0/lib
+export MUJOCO_DYNAMIC_LINK_DIR
 CARGO ?= cargo
 
 .PHONY: setup build run demo test lint bench

@@ -6,12 +6,22 @@
 set -euo pipefail
 
 MUJOCO_VERSION="3.17.0"
-root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-dest="$root/third_party/mujoco"
-lib="$dest/lib"
-
 say() { printf 'setup: %s\n' "$*"; }
 fail() { printf 'setup: error: %s\n' "$*" >&2; exit 1; }
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+# Where MuJoCo goes: the folder above `$MUJOCO_DYNAMIC_LINK_DIR` where that is set (the
+# Makefile sets one outside the clone, shared by every clone), else third_party/mujoco,
+# where .cargo/config.toml points a plain `cargo` by default.
+in_clone="$root/third_party/mujoco"
+if [ -n "${MUJOCO_DYNAMIC_LINK_DIR:-}" ]; then
+  [ "$(basename "$MUJOCO_DYNAMIC_LINK_DIR")" = lib ] \
+    || fail "MUJOCO_DYNAMIC_LINK_DIR must name a folder called lib (it is $MUJOCO_DYNAMIC_LINK_DIR)"
+  dest="$(dirname "$MUJOCO_DYNAMIC_LINK_DIR")"
+else
+  dest="$in_clone"
+fi
+lib="$dest/lib"
+
 
 # --- MuJoCo ---------------------------------------------------------------------------
 if [ -f "$lib/libmujoco.so.$MUJOCO_VERSION" ] && [ -L "$lib/libmujoco.so" ] \
@@ -37,15 +47,22 @@ with zipfile.ZipFile(wheel) as z:
     for n in names:
         z.extract(n, out)
 PY
-  rm -rf "$dest.partial"
-  mkdir -p "$dest.partial/lib"
-  cp "$tmp/x/mujoco/libmujoco.so.$MUJOCO_VERSION" "$dest.partial/lib/" \
+  partial="$dest.partial.$$"   # this run's own, since clones share the folder
+  rm -rf "$partial"
+  mkdir -p "$partial/lib"
+  cp "$tmp/x/mujoco/libmujoco.so.$MUJOCO_VERSION" "$partial/lib/" \
     || fail "the wheel did not contain libmujoco.so.$MUJOCO_VERSION"
-  ln -sf "libmujoco.so.$MUJOCO_VERSION" "$dest.partial/lib/libmujoco.so"
-  cp -r "$tmp/x/mujoco/include" "$dest.partial/include"
+  ln -sf "libmujoco.so.$MUJOCO_VERSION" "$partial/lib/libmujoco.so"
+  cp -r "$tmp/x/mujoco/include" "$partial/include"
   rm -rf "$dest"
-  mv "$dest.partial" "$dest"   # the folder appears complete or not at all
+  mv -T "$partial" "$dest"   # the folder appears complete or not at all
   say "MuJoCo $MUJOCO_VERSION installed in $lib"
+fi
+# A plain `cargo` in this clone (.cargo/config.toml's third_party/mujoco) finds the same files.
+if [ "$dest" != "$in_clone" ] && [ ! -e "$in_clone" ]; then
+  mkdir -p "$(dirname "$in_clone")"
+  ln -s "$dest" "$in_clone"
+  say "linked $in_clone to $dest"
 fi
 
 # --- EGL (headless OpenGL through Mesa) -----------------------------------------------
