@@ -376,10 +376,10 @@ fn run_pairings<'a>(first: &'a Recipe, second: &'a Recipe) -> Vec<(&'a String, &
     // (first's run, second's run), by index.
     let mut pairs: Vec<(usize, usize)> = Vec::new();
     let (mut first_taken, mut second_taken) = (vec![false; first.runs.len()], vec![false; second.runs.len()]);
-    for i in 0..first.runs.len() {
+    for (i, taken) in first_taken.iter_mut().enumerate() {
         let Some(s) = seed(first, i) else { continue };
         if let Some(j) = (0..second.runs.len()).find(|&j| !second_taken[j] && seed(second, j) == Some(s)) {
-            (first_taken[i], second_taken[j]) = (true, true);
+            (*taken, second_taken[j]) = (true, true);
             pairs.push((i, j));
         }
     }
