@@ -5,7 +5,9 @@ export CARGO_TARGET_DIR
 # The MuJoCo library that scripts/setup.sh installs, in one place for every clone: the
 # mujoco-rs build script reruns when this value changes, so a folder inside each clone
 # would rebuild it and everything above it in the shared target folder at each new clone.
-MUJOCO_DYNAMIC_LINK_DIR ?= $(HOME)/.cache/gen2act/mujoco-3.17.0/lib
+# The version is setup.sh's, so that the folder's name cannot drift from what it holds.
+MUJOCO_VERSION := $(shell sed -n 's/^MUJOCO_VERSION="\(.*\)"$$/\1/p' scripts/setup.sh)
+MUJOCO_DYNAMIC_LINK_DIR ?= $(HOME)/.cache/gen2act/mujoco-$(MUJOCO_VERSION)/lib
 export MUJOCO_DYNAMIC_LINK_DIR
 CARGO ?= cargo
 
