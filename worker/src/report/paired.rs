@@ -61,15 +61,17 @@ pub struct Recipe {
     /// reports made before seeds were kept).
     #[serde(default)]
     pub seeds: Vec<Option<u64>>,
-    /// The training settings in which its runs differ from their named configuration
-    /// ([`PolicyInfo::settings`]; empty in records made before they were kept).
+    /// The training settings that set it apart from the report's other recipes of its
+    /// variant: those of its runs' records ([`PolicyInfo::settings`], the differences from
+    /// the named configuration) less the ones every recipe of the variant shares. Empty
+    /// where its records were made before settings were kept.
     #[serde(default)]
     pub settings: Vec<String>,
 }
 
 impl Recipe {
     /// The paper's name of its variant, with the settings that set it apart from the
-    /// variant's named configuration ("Gen2Act with train.track_weight=0.25"), so that two
+    /// variant's other recipes ("Gen2Act with train.track_weight=0.25"), so that two
     /// recipes of one variant read apart in the tables.
     pub fn label(&self) -> String {
         let name = super::label(&self.variant);
@@ -80,7 +82,9 @@ impl Recipe {
 /// The policies grouped by recipe, in the order of their first policy in `policies`. A
 /// recipe's runs are decoded alike: the mean-decoded records of a checkpoint
 /// ([`crate::eval::MEAN_SUFFIX`]) are runs of a recipe of their own, not more runs of the
-/// checkpoint's.
+/// checkpoint's. A recipe's settings are those of the first of its runs whose record has
+/// them (its runs share one digest, so one configuration), less those that every recipe
+/// of its variant shares (see [`Recipe::settings`]).
 pub fn recipes(policies: &[PolicyInfo]) -> Vec<Recipe> {
     let mut groups: Vec<(String, Vec<&PolicyInfo>)> = Vec::new();
     for p in policies {
@@ -97,7 +101,7 @@ pub fn recipes(policies: &[PolicyInfo]) -> Vec<Recipe> {
             None => groups.push((key, vec![p])),
         }
     }
-    groups
+    let mut out: Vec<Recipe> = groups
         .into_iter()
         .map(|(_, mut runs)| {
             runs.sort_by(|a, b| (a.seed, &a.policy).cmp(&(b.seed, &b.policy)));
@@ -106,10 +110,23 @@ pub fn recipes(policies: &[PolicyInfo]) -> Vec<Recipe> {
                 variant: runs[0].variant.clone(),
                 runs: runs.iter().map(|p| p.policy.clone()).collect(),
                 seeds: runs.iter().map(|p| p.seed).collect(),
-                settings: runs[0].settings.clone(),
+                settings: runs.iter().find(|p| !p.settings.is_empty()).map(|p| p.settings.clone()).unwrap_or_default(),
             }
         })
-        .collect()
+        .collect();
+    let shared: Vec<(String, Vec<String>)> = out
+        .iter()
+        .map(|r| {
+            let mut known = out.iter().filter(|o| o.variant == r.variant);
+            let first = known.next().map(|o| o.settings.clone()).unwrap_or_default();
+            let common = known.fold(first, |acc, o| acc.into_iter().filter(|s| o.settings.contains(s)).collect());
+            (r.variant.clone(), common)
+        })
+        .collect();
+    for (r, (_, common)) in out.iter_mut().zip(shared) {
+        r.settings.retain(|s| !common.contains(s));
+    }
+    out
 }
 
 /// Table 1 pooled over a recipe's runs.
@@ -667,6 +684,22 @@ mod tests {
         assert_eq!(r[0].label(), "Gen2Act");
         assert_eq!(r[1].label(), "Gen2Act with train.track_weight=0.25");
         assert_eq!(r[1].settings, ["train.track_weight=0.25"]);
+
+        // A setting every recipe of a variant shares sets none apart; a recipe whose first
+        // run's record predates settings takes them from a later run's.
+        let clip = "train.clip_norm=0.0".to_string();
+        let with =
+            |p: PolicyInfo, s: &[&String]| PolicyInfo { settings: s.iter().map(|s| s.to_string()).collect(), ..p };
+        let quarter = "train.track_weight=0.25".to_string();
+        let r = recipes(&[
+            info("g0", "gen2act", "G", 0),
+            with(info("g1", "gen2act", "G", 1), &[&clip]),
+            with(info("q", "gen2act", "Q", 0), &[&clip, &quarter]),
+            with(info("r", "rt1", "R", 0), &[&clip]),
+        ]);
+        let labels: Vec<String> = r.iter().map(Recipe::label).collect();
+        assert_eq!(labels, ["Gen2Act", "Gen2Act with train.track_weight=0.25", "RT1"]);
+        assert_eq!(r[0].runs, ["g0", "g1"]);
     }
 
     #[test]
