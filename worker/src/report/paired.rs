@@ -114,16 +114,18 @@ pub fn recipes(policies: &[PolicyInfo]) -> Vec<Recipe> {
             }
         })
         .collect();
-    let shared: Vec<(String, Vec<String>)> = out
+    // What every recipe of a variant shares sets none of them apart.
+    let shared: Vec<Vec<String>> = out
         .iter()
         .map(|r| {
-            let mut known = out.iter().filter(|o| o.variant == r.variant);
-            let first = known.next().map(|o| o.settings.clone()).unwrap_or_default();
-            let common = known.fold(first, |acc, o| acc.into_iter().filter(|s| o.settings.contains(s)).collect());
-            (r.variant.clone(), common)
+            let mut common = r.settings.clone();
+            for o in out.iter().filter(|o| o.variant == r.variant) {
+                common.retain(|s| o.settings.contains(s));
+            }
+            common
         })
         .collect();
-    for (r, (_, common)) in out.iter_mut().zip(shared) {
+    for (r, common) in out.iter_mut().zip(shared) {
         r.settings.retain(|s| !common.contains(s));
     }
     out
@@ -687,15 +689,13 @@ mod tests {
 
         // A setting every recipe of a variant shares sets none apart; a recipe whose first
         // run's record predates settings takes them from a later run's.
-        let clip = "train.clip_norm=0.0".to_string();
-        let with =
-            |p: PolicyInfo, s: &[&String]| PolicyInfo { settings: s.iter().map(|s| s.to_string()).collect(), ..p };
-        let quarter = "train.track_weight=0.25".to_string();
+        let (clip, quarter) = ("train.clip_norm=0.0", "train.track_weight=0.25");
+        let with = |p: PolicyInfo, s: &[&str]| PolicyInfo { settings: s.iter().map(|s| s.to_string()).collect(), ..p };
         let r = recipes(&[
             info("g0", "gen2act", "G", 0),
-            with(info("g1", "gen2act", "G", 1), &[&clip]),
-            with(info("q", "gen2act", "Q", 0), &[&clip, &quarter]),
-            with(info("r", "rt1", "R", 0), &[&clip]),
+            with(info("g1", "gen2act", "G", 1), &[clip]),
+            with(info("q", "gen2act", "Q", 0), &[clip, quarter]),
+            with(info("r", "rt1", "R", 0), &[clip]),
         ]);
         let labels: Vec<String> = r.iter().map(Recipe::label).collect();
         assert_eq!(labels, ["Gen2Act", "Gen2Act with train.track_weight=0.25", "RT1"]);
