@@ -98,4 +98,15 @@ need_tool prometheus prometheus "the Prometheus test in tests/dashboards.rs"
 need_tool chromium chromium "the browser test of the web dashboard in tests/web_dashboard.rs"
 need_tool openssl openssl "the certificates of the TLS test in tests/tls.rs"
 
+# --- OpenBLAS (the tuned sgemm that `g2a bench train` measures training against) -------
+if have_lib 'libopenblas.so.0'; then
+  say "OpenBLAS present"
+elif [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+  say "installing libopenblas0-pthread from Debian (the sgemm yardstick of g2a bench train)"
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends libopenblas0-pthread >/dev/null \
+    || fail "apt-get could not install libopenblas0-pthread"
+else
+  fail "the sgemm yardstick of g2a bench train needs OpenBLAS; run: sudo apt-get install libopenblas0-pthread"
+fi
+
 say "done"

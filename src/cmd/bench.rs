@@ -69,6 +69,12 @@ pub struct TrainBenchArgs {
     /// Inference calls timed per batch size.
     #[arg(long, default_value_t = 20)]
     repeats: usize,
+    /// Thread counts to run at, comma-separated (0: every core).
+    #[arg(long, value_delimiter = ',', default_value = "1,0")]
+    threads: Vec<usize>,
+    /// Samples per training step (default: the configuration's).
+    #[arg(long)]
+    batch: Option<usize>,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -152,41 +158,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Expert(a) => expert(a),
         BenchCommand::Eval(a) => super::bench_eval::run(a),
         BenchCommand::Follow(a) => follow(a),
-        BenchCommand::Train(a) => {
-            let cfg = trainer::TrainerConfig::named_or_file(&a.config)?;
-            eprintln!("benchmarking training and inference of `{}` on synthetic demos...", cfg.name);
-            let dir = tempfile::tempdir()?;
-            let b = trainer::bench::run(&cfg, a.steps, a.repeats, dir.path())?;
-            if a.json {
-                outln!("{}", serde_json::to_string_pretty(&b)?)?;
-            } else {
-                outln!("config {} (batch {}, {} inference parameters)", b.config, b.batch, b.inference_params)?;
-                outln!("train step (median)          {:>9.3} s", b.step_seconds)?;
-                outln!("train samples/s              {:>9.1}", b.train_samples_per_s)?;
-                outln!("waiting for batches          {:>8.1}%", 100.0 * b.data_wait_share)?;
-                outln!(
-                    "gradient norm per step       {:>9.4} s ({:.1}% of a step)",
-                    b.grad_norm_seconds,
-                    100.0 * b.grad_norm_seconds / b.step_seconds
-                )?;
-                outln!(
-                    "train GFLOP/s                {:>9.2}  ({:.3} GFLOP forward per sample)",
-                    b.train_gflops,
-                    b.forward_gflop_per_sample
-                )?;
-                outln!("actions/s batch 1            {:>9.1}", b.act_per_s_batch1)?;
-                outln!("actions/s batch 32           {:>9.1}", b.act_per_s_batch32)?;
-                outln!("inference GFLOP/s batch 32   {:>9.2}", b.act_gflops_batch32)?;
-                outln!("video conditioning           {:>9.3} s per episode", b.condition_seconds)?;
-                outln!("matmul 512^3 GFLOP/s         {:>9.2}", b.matmul_peak_gflops)?;
-                outln!(
-                    "share of matmul rate         train {:.0}%, inference {:.0}%",
-                    100.0 * b.train_gflops / b.matmul_peak_gflops,
-                    100.0 * b.act_gflops_batch32 / b.matmul_peak_gflops
-                )?;
-            }
-            Ok(())
-        }
+        BenchCommand::Train(a) => train(a),
         BenchCommand::Scheduler(a) => {
             eprintln!("benchmarking the scheduler on an in-process loopback cluster...");
             let probe_dir = tempfile::tempdir()?;
@@ -432,6 +404,74 @@ fn follow_print(b: &trainer::bench::FollowBench, json: bool) -> anyhow::Result<(
     outln!("{t}")?;
     outln!(
         "paired by training seed: at one seed, variants of one conditioning (gen2act and gen2act-notrack) start from the same policy weights and see the same batches, so they differ by the track loss alone"
+    )?;
+    Ok(())
+}
+
+/// `g2a bench train`.
+fn train(a: TrainBenchArgs) -> anyhow::Result<()> {
+    let mut cfg = trainer::TrainerConfig::named_or_file(&a.config)?;
+    if let Some(b) = a.batch {
+        anyhow::ensure!(b >= 1, "--batch must be at least 1");
+        cfg.train.batch = b;
+    }
+    eprintln!("benchmarking training and inference of `{}` on synthetic demos...", cfg.name);
+    let dir = tempfile::tempdir()?;
+    let b = trainer::bench::run(&cfg, a.steps, a.repeats, &a.threads, dir.path())?;
+    if a.json {
+        outln!("{}", serde_json::to_string_pretty(&b)?)?;
+        return Ok(());
+    }
+    outln!(
+        "config {} (batch {}, {} inference parameters, {:.3} GFLOP forward per training sample)",
+        b.config,
+        b.batch,
+        b.inference_params,
+        b.forward_gflop_per_sample
+    )?;
+    let mut rates = Table::new();
+    rates.load_preset(UTF8_FULL_CONDENSED).set_header(vec!["sgemm", "m x n x k", "threads", "GFLOP/s"]);
+    for r in &b.sgemm {
+        let shape = format!("{} ({} x {} x {})", r.shape.name, r.shape.m, r.shape.n, r.shape.k);
+        rates.add_row(vec![r.library.to_string(), shape, r.threads.to_string(), format!("{:.1}", r.gflops)]);
+    }
+    outln!("{rates}")?;
+    if let Some(why) = &b.openblas_missing {
+        outln!("(no OpenBLAS in the yardstick: {why})")?;
+    }
+    let mut runs = Table::new();
+    runs.load_preset(UTF8_FULL_CONDENSED).set_header(vec![
+        "threads",
+        "step s",
+        "train samples/s",
+        "train GFLOP/s",
+        "of sgemm",
+        "actions/s b1",
+        "actions/s b32",
+        "infer GFLOP/s b32",
+        "of sgemm",
+        "data wait",
+        "flex 512^3",
+    ]);
+    for r in &b.runs {
+        runs.add_row(vec![
+            r.threads.to_string(),
+            format!("{:.3}", r.step_seconds),
+            format!("{:.1}", r.train_samples_per_s),
+            format!("{:.1}", r.train_gflops),
+            format!("{:.0}%", 100.0 * r.train_share_of_sgemm),
+            format!("{:.0}", r.act_per_s_batch1),
+            format!("{:.0}", r.act_per_s_batch32),
+            format!("{:.1}", r.act_gflops_batch32),
+            format!("{:.0}%", 100.0 * r.act_share_of_sgemm),
+            format!("{:.1}%", 100.0 * r.data_wait_share),
+            format!("{:.1}", r.backend_matmul_gflops),
+        ]);
+    }
+    outln!("{runs}")?;
+    outln!(
+        "(\"of sgemm\": the share of the fastest 1024^3 sgemm above on as many threads; peak resident memory {:.2} GiB)",
+        b.peak_resident_bytes as f64 / f64::from(1u32 << 30)
     )?;
     Ok(())
 }

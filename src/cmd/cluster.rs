@@ -67,6 +67,10 @@ pub struct WorkerArgs {
     /// Concurrent tasks.
     #[arg(long, default_value_t = 1)]
     slots: u32,
+    /// Threads each training task computes on (default: the host's cores divided among the
+    /// slots; a host that runs several workers divides them among those too).
+    #[arg(long)]
+    threads: Option<usize>,
     /// Zenoh link lease, milliseconds (how fast a stopped worker is noticed).
     #[arg(long, default_value_t = 1000)]
     link_lease_ms: u64,
@@ -222,7 +226,11 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
             data_dir,
             metrics_http: (a.metrics != "off").then(|| a.metrics.clone()),
         },
-        super::executors::for_capabilities(&caps, &metrics)?,
+        super::executors::for_capabilities(
+            &caps,
+            &metrics,
+            a.threads.unwrap_or_else(|| trainer::train::threads_for(a.slots as usize)),
+        )?,
         metrics,
     )?;
     announce(outln!("worker {id} joined cluster `{}` via {}", a.cluster.cluster, a.cluster.connect.join(", ")));

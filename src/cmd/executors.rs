@@ -8,8 +8,13 @@ use worker::train::{Train, TrainMetrics};
 use worker::{Executor, WorkerMetrics};
 
 /// The executors for a worker with `caps`: the test executors with `test`; with `sim`,
-/// the simulator's `collect`, `generate`, `eval` and `chain`; with `train`, `train`; `dataset` (cheap bookkeeping) everywhere.
-pub fn for_capabilities(caps: &[Capability], metrics: &WorkerMetrics) -> anyhow::Result<Vec<Arc<dyn Executor>>> {
+/// the simulator's `collect`, `generate`, `eval` and `chain`; with `train`, `train` on
+/// `train_threads` threads a task; `dataset` (cheap bookkeeping) everywhere.
+pub fn for_capabilities(
+    caps: &[Capability],
+    metrics: &WorkerMetrics,
+    train_threads: usize,
+) -> anyhow::Result<Vec<Arc<dyn Executor>>> {
     let mut out: Vec<Arc<dyn Executor>> = Vec::new();
     if caps.contains(&Capability::Test) {
         out.extend(worker::executors::test_executors());
@@ -24,7 +29,7 @@ pub fn for_capabilities(caps: &[Capability], metrics: &WorkerMetrics) -> anyhow:
         out.push(Arc::new(worker::chain::Chain::new(suite.clone(), em)));
     }
     if caps.contains(&Capability::Train) {
-        out.push(Arc::new(Train::new(suite.clone(), TrainMetrics::new(metrics))));
+        out.push(Arc::new(Train::new(suite.clone(), TrainMetrics::new(metrics), train_threads)));
     }
     out.push(Arc::new(Dataset::new(suite)));
     Ok(out)

@@ -62,6 +62,8 @@ struct LocalWorkers {
     cluster: String,
     endpoint: String,
     out: PathBuf,
+    /// Threads of each worker's training tasks: the host's cores divided among the workers.
+    threads: usize,
 }
 
 impl LocalWorkers {
@@ -76,6 +78,7 @@ impl LocalWorkers {
         Command::new(&self.exe)
             .args(["worker", "--cluster", &self.cluster, "--connect", &self.endpoint, "--id", &format!("local-{i}")])
             .args(["--caps", "sim,render,train,test", "--slots", "1", "--metrics", "127.0.0.1:0", "--exit-with-parent"])
+            .args(["--threads", &self.threads.to_string()])
             .arg("--data-dir")
             .arg(self.out.join(format!("worker-{i}")))
             .stdout(log.try_clone()?)
@@ -157,6 +160,7 @@ impl LocalCluster {
             cluster: cluster.clone(),
             endpoint: endpoint.clone(),
             out: out.to_path_buf(),
+            threads: trainer::train::threads_for(workers),
         });
         let children: Arc<Mutex<Vec<Child>>> = Arc::default();
         let stop = Arc::new(AtomicBool::new(false));

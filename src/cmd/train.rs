@@ -38,6 +38,9 @@ pub struct TrainArgs {
     /// Continue from this checkpoint.
     #[arg(long)]
     resume: Option<PathBuf>,
+    /// Threads of the training (0: every core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
     /// Print the summary as JSON.
     #[arg(long)]
     json: bool,
@@ -125,6 +128,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             set: &set,
             out_dir: &a.out,
             resume: a.resume.as_deref(),
+            threads: a.threads,
         },
         &mut obs,
     )?;

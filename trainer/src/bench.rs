@@ -1,7 +1,9 @@
-//! The trainer's benchmark: training samples/s, inference actions/s at batch 1 and 32, and
-//! the achieved GFLOP/s against the backend's own matrix-multiply rate measured in the same
-//! run. Figures are medians over repeats; FLOPs are counted analytically (matrix multiplies
-//! only: 2 per multiply-add; a training step counts as 3 forward passes).
+//! The trainer's benchmark: training samples/s and inference actions/s at batch 1 and 32,
+//! at each thread count asked, against the host's tuned single-precision matrix multiply
+//! measured in the same run ([`crate::sgemm`]: the `gemm` crate that `flex` calls, and
+//! OpenBLAS where it is installed). Figures are medians over repeats; FLOPs are counted
+//! analytically (matrix multiplies only, attention included: 2 per multiply-add; a training
+//! step counts as 3 forward passes).
 
 use std::time::Instant;
 
@@ -11,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::{Conditioning, ModelConfig, TrainerConfig, Variant};
 use crate::error::TrainError;
 use crate::policy::Policy;
+use crate::sgemm;
 use crate::synthetic::Targets;
 use crate::train::{Observer, StepReport, TrainRun, inference_device, train};
 
@@ -23,26 +26,46 @@ pub struct TrainBench {
     pub batch: usize,
     /// Steps timed.
     pub steps: u64,
+    /// Forward GFLOP per training sample.
+    pub forward_gflop_per_sample: f64,
+    /// Parameters at inference.
+    pub inference_params: usize,
+    /// The yardstick: each library's rate at each thread count, at 1024^3 and at the model's
+    /// own shapes.
+    pub sgemm: Vec<sgemm::Rate>,
+    /// Why OpenBLAS is not in the yardstick, where it is not.
+    pub openblas_missing: Option<String>,
+    /// One row a thread count.
+    pub runs: Vec<ThreadsRun>,
+    /// Peak resident memory of the whole benchmark, bytes (`VmHWM`; 0 where unknown).
+    pub peak_resident_bytes: u64,
+}
+
+/// Training and inference on one thread count.
+#[derive(Debug, Clone, Serialize)]
+pub struct ThreadsRun {
+    /// Threads of the run's pool.
+    pub threads: usize,
     /// Median seconds per training step.
     pub step_seconds: f64,
     /// Training samples per second (batch / median step time).
     pub train_samples_per_s: f64,
-    /// Forward GFLOP per training sample.
-    pub forward_gflop_per_sample: f64,
     /// Achieved training GFLOP/s.
     pub train_gflops: f64,
+    /// `train_gflops` as a share of the fastest 1024^3 sgemm on as many threads.
+    pub train_share_of_sgemm: f64,
     /// Actions per second at batch 1 (one environment), conditioning cached.
     pub act_per_s_batch1: f64,
     /// Actions per second at batch 32 (32 environments at once).
     pub act_per_s_batch32: f64,
     /// Achieved inference GFLOP/s at batch 32.
     pub act_gflops_batch32: f64,
+    /// `act_gflops_batch32` as a share of the fastest 1024^3 sgemm on as many threads.
+    pub act_share_of_sgemm: f64,
     /// Seconds to encode one video's conditioning (once per episode).
     pub condition_seconds: f64,
-    /// The backend's f32 matrix-multiply rate on 512 x 512 matrices, GFLOP/s.
-    pub matmul_peak_gflops: f64,
-    /// Parameters at inference.
-    pub inference_params: usize,
+    /// The backend's own f32 matrix-multiply rate on 512 x 512 matrices, GFLOP/s.
+    pub backend_matmul_gflops: f64,
     /// Share of the training run spent waiting for batches.
     pub data_wait_share: f64,
     /// Median seconds to take the norm of all gradients together (every step does, for
@@ -133,73 +156,127 @@ impl Observer for StepTimes {
     }
 }
 
-/// Runs the benchmark for `config` (variant `gen2act`) on synthetic demos: `steps` training
-/// steps, then `repeats` inference calls at each batch size.
+/// The process's peak resident memory, bytes (Linux's `VmHWM`; 0 elsewhere).
+pub fn peak_resident_bytes() -> u64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        .map_or(0, |kb| kb * 1024)
+}
+
+/// Inference FLOPs of one action with a cached conditioning: the history encoder and the
+/// policy only.
+fn act_flops(m: &ModelConfig, conditioning: Conditioning) -> f64 {
+    let p = (m.image / m.patch).pow(2);
+    forward_flops(m, conditioning, false)
+        - m.video_frames as f64
+            * (linear(p, 3 * m.patch * m.patch, m.width) + transformer(p, m.width, m.mlp_ratio, m.vit_layers))
+        - resampler(m, m.video_frames)
+}
+
+/// Runs the benchmark for `config` (variant `gen2act`) on synthetic demos at each of
+/// `threads` (0: every core): the yardstick, then `steps` training steps and `repeats`
+/// inference calls at each batch size.
 pub fn run(
     config: &TrainerConfig,
     steps: u64,
     repeats: usize,
+    threads: &[usize],
     dir: &std::path::Path,
 ) -> Result<TrainBench, TrainError> {
+    let cores = std::thread::available_parallelism().map_or(1, usize::from);
+    let threads: Vec<usize> = threads.iter().map(|&t| if t == 0 { cores } else { t }).collect();
     let mut cfg = config.clone();
     cfg.train.steps = steps + 2;
     cfg.train.checkpoint_every = cfg.train.steps;
     cfg.train.warmup = 1;
     let m = cfg.model.clone();
+    let (rates, openblas_missing) = sgemm::measure(&sgemm::model_shapes(&m, cfg.train.batch), &threads, repeats.max(3));
     let set = crate::synthetic::demos(16, m.image, 24, 11);
-    let peak = matmul_gflops(repeats.max(5))?;
-    let mut obs = StepTimes { last: Instant::now(), times: Vec::new() };
-    let summary = train(
-        &TrainRun { config: &cfg, variant: "gen2act", mixture: &[], set: &set, out_dir: dir, resume: None },
-        &mut obs,
-    )?;
-    // The first two steps warm caches and the prefetch queue.
-    let step_seconds = median(obs.times.iter().skip(2).copied().collect());
-    let policy = Policy::load(&summary.checkpoint)?;
-    let d = &set.demos[0];
-    let t = Instant::now();
-    let cond = policy.condition(&d.video, &d.instruction)?;
-    let condition_seconds = t.elapsed().as_secs_f64();
-    let hist = &d.frames[..m.history];
-    let time_batch = |b: usize| -> Result<f64, TrainError> {
-        let envs: Vec<(&[crate::Image], &crate::EnvCondition)> = (0..b).map(|_| (hist, &cond)).collect();
-        policy.act(&envs)?;
-        let mut times = Vec::with_capacity(repeats);
-        for _ in 0..repeats {
-            let t = Instant::now();
-            policy.act(&envs)?;
-            times.push(t.elapsed().as_secs_f64());
-        }
-        Ok(b as f64 / median(times))
-    };
-    let act1 = time_batch(1)?;
-    let act32 = time_batch(32)?;
     let variant = Variant::named("gen2act")?;
     let fwd = forward_flops(&m, variant.conditioning, variant.track_loss);
-    // Inference with a cached conditioning runs the history encoder and the policy only.
-    let act_flops = forward_flops(&m, variant.conditioning, false)
-        - m.video_frames as f64
-            * (linear((m.image / m.patch).pow(2), 3 * m.patch * m.patch, m.width)
-                + transformer((m.image / m.patch).pow(2), m.width, m.mlp_ratio, m.vit_layers))
-        - resampler(&m, m.video_frames);
-    let grad_norm_seconds = time_grad_norm(&cfg, &set, repeats.max(5))?;
-    let samples = cfg.train.batch as f64 / step_seconds;
+    let mut runs = Vec::with_capacity(threads.len());
+    let mut inference_params = 0;
+    for &t in &threads {
+        let limit = sgemm::best_square(&rates, t).map_or(f64::NAN, |r| r.gflops);
+        let mut obs = StepTimes { last: Instant::now(), times: Vec::new() };
+        let out = dir.join(format!("threads-{t}"));
+        let summary = train(
+            &TrainRun {
+                config: &cfg,
+                variant: "gen2act",
+                mixture: &[],
+                set: &set,
+                out_dir: &out,
+                resume: None,
+                threads: t,
+            },
+            &mut obs,
+        )?;
+        // The first two steps warm caches and the prefetch queue.
+        let step_seconds = median(obs.times.iter().skip(2).copied().collect());
+        let policy = Policy::load(&summary.checkpoint)?;
+        inference_params = policy.num_params();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().map_err(|e| TrainError::Config {
+            origin: "threads".into(),
+            message: format!("a pool of {t} threads cannot be started: {e}"),
+        })?;
+        let (condition_seconds, act1, act32, backend_matmul_gflops, grad_norm_seconds) = pool.install(|| {
+            let d = &set.demos[0];
+            let c = Instant::now();
+            let cond = policy.condition(&d.video, &d.instruction)?;
+            let condition_seconds = c.elapsed().as_secs_f64();
+            let hist = &d.frames[..m.history];
+            let time_batch = |b: usize| -> Result<f64, TrainError> {
+                let envs: Vec<(&[crate::Image], &crate::EnvCondition)> = (0..b).map(|_| (hist, &cond)).collect();
+                policy.act(&envs)?;
+                let mut times = Vec::with_capacity(repeats);
+                for _ in 0..repeats {
+                    let t = Instant::now();
+                    policy.act(&envs)?;
+                    times.push(t.elapsed().as_secs_f64());
+                }
+                Ok(b as f64 / median(times))
+            };
+            Ok::<_, TrainError>((
+                condition_seconds,
+                time_batch(1)?,
+                time_batch(32)?,
+                matmul_gflops(repeats.max(5))?,
+                time_grad_norm(&cfg, &set, repeats.max(5))?,
+            ))
+        })?;
+        let samples = cfg.train.batch as f64 / step_seconds;
+        let train_gflops = 3.0 * fwd * samples / 1e9;
+        let act_gflops_batch32 = act_flops(&m, variant.conditioning) * act32 / 1e9;
+        runs.push(ThreadsRun {
+            threads: t,
+            step_seconds,
+            train_samples_per_s: samples,
+            train_gflops,
+            train_share_of_sgemm: train_gflops / limit,
+            act_per_s_batch1: act1,
+            act_per_s_batch32: act32,
+            act_gflops_batch32,
+            act_share_of_sgemm: act_gflops_batch32 / limit,
+            condition_seconds,
+            backend_matmul_gflops,
+            data_wait_share: summary.data_wait_share,
+            grad_norm_seconds,
+        });
+    }
     Ok(TrainBench {
         config: cfg.name.clone(),
         batch: cfg.train.batch,
         steps,
-        step_seconds,
-        train_samples_per_s: samples,
         forward_gflop_per_sample: fwd / 1e9,
-        train_gflops: 3.0 * fwd * samples / 1e9,
-        act_per_s_batch1: act1,
-        act_per_s_batch32: act32,
-        act_gflops_batch32: act_flops * act32 / 1e9,
-        condition_seconds,
-        matmul_peak_gflops: peak,
-        inference_params: policy.num_params(),
-        data_wait_share: summary.data_wait_share,
-        grad_norm_seconds,
+        inference_params,
+        sgemm: rates,
+        openblas_missing,
+        runs,
+        peak_resident_bytes: peak_resident_bytes(),
     })
 }
 
@@ -437,7 +514,7 @@ pub fn follow(
         let out = dir.join(format!("{variant}-{seed}"));
         let t = Instant::now();
         let summary = train(
-            &TrainRun { config: &config, variant, mixture: &[], set: &set, out_dir: &out, resume: None },
+            &TrainRun { config: &config, variant, mixture: &[], set: &set, out_dir: &out, resume: None, threads: 1 },
             &mut crate::Quiet,
         )?;
         let seconds = t.elapsed().as_secs_f64();

@@ -13,6 +13,7 @@ pub mod data;
 pub mod error;
 pub mod model;
 pub mod policy;
+pub mod sgemm;
 pub mod synthetic;
 pub mod train;
 

@@ -6,9 +6,10 @@
 //! the optimizer state, so a resumed run continues with the same batches, learning rates and
 //! moments as an uninterrupted one.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::mpsc::sync_channel;
-use std::time::Instant;
+use std::sync::mpsc::channel;
+use std::time::{Duration, Instant};
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer, grad_clipping::GradientClippingConfig};
@@ -76,6 +77,17 @@ pub struct TrainRun<'a> {
     pub out_dir: &'a Path,
     /// A checkpoint to continue from.
     pub resume: Option<&'a Path>,
+    /// Threads of the run's own pool, which the backend's tensor operations and the batch
+    /// builder share (0: every core of the host). Two runs side by side on one host each get
+    /// their share of its cores; see [`threads_for`].
+    pub threads: usize,
+}
+
+/// The threads a run gets when `slots` runs share the host: the cores divided among them, at
+/// least one each.
+pub fn threads_for(slots: usize) -> usize {
+    let cores = std::thread::available_parallelism().map_or(1, usize::from);
+    (cores / slots.max(1)).max(1)
 }
 
 /// One optimizer step, as reported to the observer.
@@ -97,8 +109,9 @@ pub struct StepReport {
     pub samples_per_s: f64,
 }
 
-/// Receives progress; returning `false` from `step` stops the run.
-pub trait Observer {
+/// Receives progress; returning `false` from `step` stops the run. `Send`, since the run's
+/// loop runs on a thread of its own pool.
+pub trait Observer: Send {
     /// After every step.
     fn step(&mut self, report: &StepReport) -> bool;
     /// After a checkpoint is written (upload it, record it); an error stops the run.
@@ -408,6 +421,69 @@ pub(crate) fn clip_global<M: Module>(
     grads
 }
 
+/// A pool of `threads` threads (0: one per core) for one run.
+fn thread_pool(threads: usize) -> Result<rayon::ThreadPool, TrainError> {
+    rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("g2a-train-{i}")).build().map_err(
+        |e| TrainError::Config {
+            origin: "threads".into(),
+            message: format!("a pool of {threads} threads cannot be started: {e}"),
+        },
+    )
+}
+
+/// Runs `body` with a source of the batches of steps `first..=last`, built up to `prefetch`
+/// steps ahead as jobs of the current rayon pool. A thread that waits for a batch runs the
+/// pool's pending jobs itself, so a pool of one thread builds its own batches instead of
+/// deadlocking, and a core that the optimizer's serial work leaves idle builds the next one.
+fn with_batches<R: Send>(
+    first: u64,
+    last: u64,
+    prefetch: usize,
+    build: &(dyn Fn(u64) -> Batch + Sync),
+    body: impl FnOnce(&mut dyn FnMut() -> Option<(u64, Batch)>) -> R + Send,
+) -> R {
+    rayon::scope(|s| {
+        let (tx, rx) = channel::<(u64, Batch)>();
+        let spawn = |step: u64| {
+            let tx = tx.clone();
+            // The receiver outlives every job: the scope ends after them.
+            s.spawn(move |_| drop(tx.send((step, build(step)))));
+        };
+        let mut spawned = first;
+        while spawned <= last && spawned < first + prefetch.max(1) as u64 {
+            spawn(spawned);
+            spawned += 1;
+        }
+        let (mut ready, mut want) = (BTreeMap::new(), first);
+        let mut next = || {
+            if want > last {
+                return None;
+            }
+            let batch = loop {
+                if let Some(b) = ready.remove(&want) {
+                    break b;
+                }
+                match rx.try_recv() {
+                    Ok((step, b)) => drop(ready.insert(step, b)),
+                    Err(_) if rayon::yield_now() == Some(rayon::Yield::Executed) => {}
+                    Err(_) => {
+                        if let Ok((step, b)) = rx.recv_timeout(Duration::from_micros(200)) {
+                            ready.insert(step, b);
+                        }
+                    }
+                }
+            };
+            if spawned <= last {
+                spawn(spawned);
+                spawned += 1;
+            }
+            want += 1;
+            Some((want - 1, batch))
+        };
+        body(&mut next)
+    })
+}
+
 /// Trains a policy. Progress and checkpoints go to `observer`.
 pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSummary, TrainError> {
     let cfg = run.config;
@@ -463,67 +539,62 @@ pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSum
         data: run.set.identity.clone(),
         history: history.to_vec(),
     };
-    let result: Result<(), TrainError> = std::thread::scope(|scope| {
-        let (tx, rx) = sync_channel::<(u64, Batch)>(cfg.train.prefetch);
-        let (set, m, t) = (run.set, &cfg.model, &cfg.train);
-        let mixture = &mixture;
-        scope.spawn(move || {
-            for step in start + 1..=steps {
-                if tx.send((step, build_batch(set, mixture, m, t, conditioning, step))).is_err() {
-                    break;
+    let (set, m, t) = (run.set, &cfg.model, &cfg.train);
+    let build = |step: u64| build_batch(set, &mixture, m, t, conditioning, step);
+    let pool = thread_pool(run.threads)?;
+    let result: Result<(), TrainError> = pool.install(|| {
+        with_batches(start + 1, steps, t.prefetch, &build, |next| {
+            loop {
+                let wait = Instant::now();
+                let Some((step, batch)) = next() else { break };
+                data_wait += wait.elapsed().as_secs_f64();
+                let bt = BatchTensors::new(&batch, m, conditioning, dims, &device);
+                let losses = forward_losses(&trainee, &bt, m, t);
+                let bc: f32 = losses.bc.clone().into_scalar();
+                let track: f32 = losses.track.as_ref().map_or(0.0, |x| x.clone().into_scalar());
+                if !bc.is_finite() || !track.is_finite() {
+                    return Err(TrainError::NotFinite { step, bc, track, last_checkpoint: last_checkpoint.clone() });
+                }
+                let mut grads = GradientsParams::from_grads(losses.total.backward(), &trainee);
+                let norm = grad_norm(&trainee, &grads);
+                if t.clipping() == Some(ClipScope::Global) {
+                    grads = clip_global(&trainee, grads, norm, t.clip_norm);
+                }
+                let lr = learning_rate(cfg, step);
+                trainee = optim.step(lr, trainee, grads);
+                done_here += 1;
+                history.push(LossPoint { step, bc, track, lr, grad_norm: Some(norm as f32) });
+                let samples_per_s = (done_here as f64 * t.batch as f64) / began.elapsed().as_secs_f64().max(1e-9);
+                if !observer.step(&StepReport { step, steps, bc, track, lr, grad_norm: norm as f32, samples_per_s }) {
+                    return Err(TrainError::Stopped(step));
+                }
+                if step % t.checkpoint_every == 0 || step == steps {
+                    let path = run.out_dir.join(format!("checkpoint-{step:08}.g2ackpt"));
+                    let ck = Checkpoint {
+                        meta: meta_for(step, &history),
+                        policy: record_bytes(&trainee.net, &path)?,
+                        tracks: match &trainee.tracks {
+                            Some(tr) => record_bytes(tr, &path)?,
+                            None => Vec::new(),
+                        },
+                        optimizer: optim
+                            .into_bytes()
+                            .map_err(|e| TrainError::Checkpoint {
+                                path: path.clone(),
+                                message: format!("encoding the optimizer state: {e:?}"),
+                            })?
+                            .to_vec(),
+                    };
+                    ck.write(&path)?;
+                    observer
+                        .checkpoint(&path, step)
+                        .map_err(|e| TrainError::Checkpoint { path: path.clone(), message: e })?;
+                    last_checkpoint = Some(path.clone());
+                    checkpoints.push(path);
                 }
             }
-        });
-        loop {
-            let wait = Instant::now();
-            let Ok((step, batch)) = rx.recv() else { break };
-            data_wait += wait.elapsed().as_secs_f64();
-            let bt = BatchTensors::new(&batch, m, conditioning, dims, &device);
-            let losses = forward_losses(&trainee, &bt, m, t);
-            let bc: f32 = losses.bc.clone().into_scalar();
-            let track: f32 = losses.track.as_ref().map_or(0.0, |x| x.clone().into_scalar());
-            if !bc.is_finite() || !track.is_finite() {
-                return Err(TrainError::NotFinite { step, bc, track, last_checkpoint: last_checkpoint.clone() });
-            }
-            let mut grads = GradientsParams::from_grads(losses.total.backward(), &trainee);
-            let norm = grad_norm(&trainee, &grads);
-            if t.clipping() == Some(ClipScope::Global) {
-                grads = clip_global(&trainee, grads, norm, t.clip_norm);
-            }
-            let lr = learning_rate(cfg, step);
-            trainee = optim.step(lr, trainee, grads);
-            done_here += 1;
-            history.push(LossPoint { step, bc, track, lr, grad_norm: Some(norm as f32) });
-            let samples_per_s = (done_here as f64 * t.batch as f64) / began.elapsed().as_secs_f64().max(1e-9);
-            if !observer.step(&StepReport { step, steps, bc, track, lr, grad_norm: norm as f32, samples_per_s }) {
-                return Err(TrainError::Stopped(step));
-            }
-            if step % t.checkpoint_every == 0 || step == steps {
-                let path = run.out_dir.join(format!("checkpoint-{step:08}.g2ackpt"));
-                let ck = Checkpoint {
-                    meta: meta_for(step, &history),
-                    policy: record_bytes(&trainee.net, &path)?,
-                    tracks: match &trainee.tracks {
-                        Some(tr) => record_bytes(tr, &path)?,
-                        None => Vec::new(),
-                    },
-                    optimizer: optim
-                        .into_bytes()
-                        .map_err(|e| TrainError::Checkpoint {
-                            path: path.clone(),
-                            message: format!("encoding the optimizer state: {e:?}"),
-                        })?
-                        .to_vec(),
-                };
-                ck.write(&path)?;
-                observer
-                    .checkpoint(&path, step)
-                    .map_err(|e| TrainError::Checkpoint { path: path.clone(), message: e })?;
-                last_checkpoint = Some(path.clone());
-                checkpoints.push(path);
-            }
-        }
-        Ok(())
+            Ok(())
+        })
     });
     result?;
     let elapsed = began.elapsed().as_secs_f64().max(1e-9);

@@ -39,7 +39,7 @@ fn small() -> TrainerConfig {
 }
 
 fn run<'a>(c: &'a TrainerConfig, variant: &'a str, set: &'a trainer::TrainSet, out: &'a Path) -> TrainRun<'a> {
-    TrainRun { config: c, variant, mixture: &[], set, out_dir: out, resume: None }
+    TrainRun { config: c, variant, mixture: &[], set, out_dir: out, resume: None, threads: 1 }
 }
 
 #[test]

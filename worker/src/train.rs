@@ -319,12 +319,13 @@ impl Observer for TaskObserver<'_> {
 pub struct Train {
     suite: Suite,
     metrics: TrainMetrics,
+    threads: usize,
 }
 
 impl Train {
-    /// With the task suite.
-    pub fn new(suite: Suite, metrics: TrainMetrics) -> Self {
-        Train { suite, metrics }
+    /// With the task suite, each task training on `threads` threads (0: every core).
+    pub fn new(suite: Suite, metrics: TrainMetrics, threads: usize) -> Self {
+        Train { suite, metrics, threads }
     }
 }
 
@@ -378,6 +379,7 @@ impl Executor for Train {
             set: &set,
             out_dir: &out_dir,
             resume: ctx.resume.as_deref(),
+            threads: self.threads,
         };
         let mut obs = TaskObserver {
             ctx,
