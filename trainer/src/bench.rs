@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::{Conditioning, ModelConfig, TrainerConfig, Variant};
 use crate::error::TrainError;
 use crate::policy::Policy;
-use crate::sgemm;
+use crate::sgemm::{self, median};
 use crate::synthetic::Targets;
 use crate::train::{Observer, StepReport, TrainRun, inference_device, train};
 
@@ -71,11 +71,6 @@ pub struct ThreadsRun {
     /// Median seconds to take the norm of all gradients together (every step does, for
     /// its history and the gradient-norm gauge).
     pub grad_norm_seconds: f64,
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
 }
 
 fn linear(tokens: usize, fan_in: usize, fan_out: usize) -> f64 {
@@ -217,7 +212,8 @@ pub fn run(
         )?;
         // The first two steps warm caches and the prefetch queue.
         let step_seconds = median(obs.times.iter().skip(2).copied().collect());
-        let policy = Policy::load(&summary.checkpoint)?;
+        let mut policy = Policy::load(&summary.checkpoint)?;
+        policy.set_threads(t)?;
         inference_params = policy.num_params();
         let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().map_err(|e| TrainError::Config {
             origin: "threads".into(),

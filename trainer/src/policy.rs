@@ -20,6 +20,22 @@ pub struct Policy {
     net: PolicyNet,
     meta: CheckpointMeta,
     device: Device,
+    /// Where its tensor operations run: one thread unless [`Policy::set_threads`] says more,
+    /// since a batch-1 step's products are too small to split (docs/training_speed.md) and
+    /// the global pool is shared with whatever else the process runs.
+    pool: std::sync::Arc<rayon::ThreadPool>,
+}
+
+fn inference_pool(threads: usize) -> Result<std::sync::Arc<rayon::ThreadPool>, TrainError> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.max(1))
+        .thread_name(|i| format!("g2a-policy-{i}"))
+        .build()
+        .map(std::sync::Arc::new)
+        .map_err(|e| TrainError::Config {
+            origin: "threads".into(),
+            message: format!("a pool of {threads} inference threads cannot be started: {e}"),
+        })
 }
 
 /// How an action dimension's value is read from its bins' logits.
@@ -71,7 +87,7 @@ impl Policy {
             &device,
         );
         let net = load_module(net, &ck.policy, path, "policy weights")?;
-        Ok(Policy { net, meta, device })
+        Ok(Policy { net, meta, device, pool: inference_pool(1)? })
     }
 
     /// What it was trained as.
@@ -100,7 +116,7 @@ impl Policy {
 
     /// Encodes one environment's conditioning: the video (Gen2Act, Vid2Robot), its last frame
     /// (RT1-GC), or the instruction (RT1); the others are ignored.
-    pub fn condition(&self, video: &[Image], instruction: &str) -> Result<EnvCondition, TrainError> {
+    fn condition_here(&self, video: &[Image], instruction: &str) -> Result<EnvCondition, TrainError> {
         let m = &self.meta.config.model;
         let s = m.image;
         let input = match self.meta.variant.conditioning {
@@ -134,7 +150,7 @@ impl Policy {
 
     /// [`Policy::act`], the action dimensions read as `decode` says (the gripper and
     /// terminate flags are always the more likely of their two values).
-    pub fn act_decoded(
+    fn act_decoded_here(
         &self,
         envs: &[(&[Image], &EnvCondition)],
         decode: Decode,
@@ -207,11 +223,36 @@ impl Policy {
     }
 
     /// The action logits `[B, h, D, bins]`, flattened (tests compare them across loads).
-    pub fn logits(&self, envs: &[(&[Image], &EnvCondition)]) -> Result<Vec<f32>, TrainError> {
+    fn logits_here(&self, envs: &[(&[Image], &EnvCondition)]) -> Result<Vec<f32>, TrainError> {
         if envs.is_empty() {
             return Ok(Vec::new());
         }
         let l = self.forward(envs)?;
         l.action.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| TrainError::Data(format!("{e:?}")))
+    }
+
+    /// Runs its tensor operations on `threads` threads from now on (1 when loaded).
+    pub fn set_threads(&mut self, threads: usize) -> Result<(), TrainError> {
+        self.pool = inference_pool(threads)?;
+        Ok(())
+    }
+
+    /// Encodes one episode's conditioning (its video, or its instruction), once per episode.
+    pub fn condition(&self, video: &[Image], instruction: &str) -> Result<EnvCondition, TrainError> {
+        self.pool.install(|| self.condition_here(video, instruction))
+    }
+
+    /// The next action chunk of each environment, decoded as `decode` says.
+    pub fn act_decoded(
+        &self,
+        envs: &[(&[Image], &EnvCondition)],
+        decode: Decode,
+    ) -> Result<Vec<Vec<Action>>, TrainError> {
+        self.pool.install(|| self.act_decoded_here(envs, decode))
+    }
+
+    /// The action logits `[B, h, D, bins]`, flattened (tests compare them across loads).
+    pub fn logits(&self, envs: &[(&[Image], &EnvCondition)]) -> Result<Vec<f32>, TrainError> {
+        self.pool.install(|| self.logits_here(envs))
     }
 }
