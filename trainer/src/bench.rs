@@ -215,10 +215,9 @@ pub fn run(
         let mut policy = Policy::load(&summary.checkpoint)?;
         policy.set_threads(t)?;
         inference_params = policy.num_params();
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().map_err(|e| TrainError::Config {
-            origin: "threads".into(),
-            message: format!("a pool of {t} threads cannot be started: {e}"),
-        })?;
+        // The policy computes on its own pool of `t`; the backend's matmul and the gradient norm
+        // on this one.
+        let pool = crate::train::thread_pool(t, "bench")?;
         let (condition_seconds, act1, act32, backend_matmul_gflops, grad_norm_seconds) = pool.install(|| {
             let d = &set.demos[0];
             let c = Instant::now();

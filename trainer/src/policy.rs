@@ -12,7 +12,7 @@ use crate::config::Conditioning;
 use crate::data::{Image, encode_words, history_indices, images_to_floats, sample_indices};
 use crate::error::TrainError;
 use crate::model::{CondTensor, Condition, PolicyNet};
-use crate::train::{inference_device, load_module};
+use crate::train::{inference_device, load_module, thread_pool};
 
 /// A loaded policy.
 #[derive(Debug)]
@@ -23,19 +23,7 @@ pub struct Policy {
     /// Where its tensor operations run: one thread unless [`Policy::set_threads`] says more,
     /// since a batch-1 step's products are too small to split (docs/training_speed.md) and
     /// the global pool is shared with whatever else the process runs.
-    pool: std::sync::Arc<rayon::ThreadPool>,
-}
-
-fn inference_pool(threads: usize) -> Result<std::sync::Arc<rayon::ThreadPool>, TrainError> {
-    rayon::ThreadPoolBuilder::new()
-        .num_threads(threads.max(1))
-        .thread_name(|i| format!("g2a-policy-{i}"))
-        .build()
-        .map(std::sync::Arc::new)
-        .map_err(|e| TrainError::Config {
-            origin: "threads".into(),
-            message: format!("a pool of {threads} inference threads cannot be started: {e}"),
-        })
+    pool: rayon::ThreadPool,
 }
 
 /// How an action dimension's value is read from its bins' logits.
@@ -87,7 +75,7 @@ impl Policy {
             &device,
         );
         let net = load_module(net, &ck.policy, path, "policy weights")?;
-        Ok(Policy { net, meta, device, pool: inference_pool(1)? })
+        Ok(Policy { net, meta, device, pool: thread_pool(1, "policy")? })
     }
 
     /// What it was trained as.
@@ -233,7 +221,7 @@ impl Policy {
 
     /// Runs its tensor operations on `threads` threads from now on (1 when loaded).
     pub fn set_threads(&mut self, threads: usize) -> Result<(), TrainError> {
-        self.pool = inference_pool(threads)?;
+        self.pool = thread_pool(threads.max(1), "policy")?;
         Ok(())
     }
 

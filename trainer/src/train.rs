@@ -421,14 +421,17 @@ pub(crate) fn clip_global<M: Module>(
     grads
 }
 
-/// A pool of `threads` threads (0: one per core) for one run.
-fn thread_pool(threads: usize) -> Result<rayon::ThreadPool, TrainError> {
-    rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("g2a-train-{i}")).build().map_err(
-        |e| TrainError::Config {
+/// A pool of `threads` threads (0: one per core), named `g2a-{name}-N`: a training's, a
+/// policy's or a benchmark's own.
+pub(crate) fn thread_pool(threads: usize, name: &'static str) -> Result<rayon::ThreadPool, TrainError> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(move |i| format!("g2a-{name}-{i}"))
+        .build()
+        .map_err(|e| TrainError::Config {
             origin: "threads".into(),
-            message: format!("a pool of {threads} threads cannot be started: {e}"),
-        },
-    )
+            message: format!("a pool of {threads} {name} threads cannot be started: {e}"),
+        })
 }
 
 /// Runs `body` with a source of the batches of steps `first..=last`, built up to `prefetch`
@@ -541,7 +544,7 @@ pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSum
     };
     let (set, m, t) = (run.set, &cfg.model, &cfg.train);
     let build = |step: u64| build_batch(set, &mixture, m, t, conditioning, step);
-    let pool = thread_pool(run.threads)?;
+    let pool = thread_pool(run.threads, "train")?;
     let result: Result<(), TrainError> = pool.install(|| {
         with_batches(start + 1, steps, t.prefetch, &build, |next| {
             loop {
