@@ -68,7 +68,7 @@ pub struct WorkerArgs {
     #[arg(long, default_value_t = 1)]
     slots: u32,
     /// Threads each training task computes on (default: the host's cores divided among the
-    /// slots; a host that runs several workers divides them among those too).
+    /// slots; `g2a run` passes the cores divided among its workers).
     #[arg(long)]
     threads: Option<usize>,
     /// Zenoh link lease, milliseconds (how fast a stopped worker is noticed).

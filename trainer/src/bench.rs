@@ -181,7 +181,7 @@ pub fn run(
     threads: &[usize],
     dir: &std::path::Path,
 ) -> Result<TrainBench, TrainError> {
-    let cores = std::thread::available_parallelism().map_or(1, usize::from);
+    let cores = crate::train::threads_for(1);
     let threads: Vec<usize> = threads.iter().map(|&t| if t == 0 { cores } else { t }).collect();
     let mut cfg = config.clone();
     cfg.train.steps = steps + 2;
