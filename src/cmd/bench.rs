@@ -75,6 +75,10 @@ pub struct TrainBenchArgs {
     /// Samples per training step (default: the configuration's).
     #[arg(long)]
     batch: Option<usize>,
+    /// Change one setting of the configuration, `section.field=value` (for example
+    /// `train.episode_samples=4`); repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    settings: Vec<String>,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -412,8 +416,10 @@ fn follow_print(b: &trainer::bench::FollowBench, json: bool) -> anyhow::Result<(
 fn train(a: TrainBenchArgs) -> anyhow::Result<()> {
     let mut cfg = trainer::TrainerConfig::named_or_file(&a.config)?;
     if let Some(b) = a.batch {
-        anyhow::ensure!(b >= 1, "--batch must be at least 1");
-        cfg.train.batch = b;
+        cfg = cfg.with_setting(&format!("train.batch={b}"))?;
+    }
+    for s in &a.settings {
+        cfg = cfg.with_setting(s)?;
     }
     eprintln!("benchmarking training and inference of `{}` on synthetic demos...", cfg.name);
     let dir = tempfile::tempdir()?;
@@ -423,9 +429,10 @@ fn train(a: TrainBenchArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     outln!(
-        "config {} (batch {}, {} inference parameters, {:.3} GFLOP forward per training sample)",
+        "config {} (batch {} in episodes of {}, {} inference parameters, {:.3} GFLOP forward per training sample)",
         b.config,
         b.batch,
+        b.episode_samples,
         b.inference_params,
         b.forward_gflop_per_sample
     )?;

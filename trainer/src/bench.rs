@@ -24,6 +24,8 @@ pub struct TrainBench {
     pub config: String,
     /// Samples per optimizer step.
     pub batch: usize,
+    /// Consecutive samples an episode in a batch (`train.episode_samples`).
+    pub episode_samples: usize,
     /// Steps timed.
     pub steps: u64,
     /// Forward GFLOP per training sample.
@@ -93,8 +95,9 @@ fn resampler(m: &ModelConfig, frames: usize) -> f64 {
             + 2.0 * linear(n, d, d * m.mlp_ratio))
 }
 
-/// Forward FLOPs of one sample (policy, and the track heads when `tracks`).
-pub fn forward_flops(m: &ModelConfig, conditioning: Conditioning, tracks: bool) -> f64 {
+/// Forward FLOPs of one sample (policy, and the track heads when `tracks`), of `group` that
+/// share their episode's encoded images (`train.episode_samples`; 1 at inference).
+pub fn forward_flops(m: &ModelConfig, conditioning: Conditioning, tracks: bool, group: usize) -> f64 {
     let p = (m.image / m.patch).pow(2);
     let d = m.width;
     let vit_frame = linear(p, 3 * m.patch * m.patch, d) + transformer(p, d, m.mlp_ratio, m.vit_layers);
@@ -103,11 +106,12 @@ pub fn forward_flops(m: &ModelConfig, conditioning: Conditioning, tracks: bool) 
         Conditioning::Goal => (1, m.latents),
         Conditioning::Language => (0, m.text_tokens),
     };
-    let mut f = (cond_frames + m.history) as f64 * vit_frame + resampler(m, m.history);
+    let g = group as f64;
+    let mut f = (cond_frames + m.history + group - 1) as f64 / g * vit_frame + resampler(m, m.history);
     f += match conditioning {
         Conditioning::Language => transformer(m.text_tokens, d, m.mlp_ratio, 1),
         _ => resampler(m, cond_frames),
-    };
+    } / g;
     let s = cond_tokens + m.latents + m.chunk;
     f += transformer(s, d, m.mlp_ratio, m.policy_layers) + linear(m.chunk, d, 256 * 8);
     if tracks {
@@ -165,7 +169,7 @@ pub fn peak_resident_bytes() -> u64 {
 /// policy only.
 fn act_flops(m: &ModelConfig, conditioning: Conditioning) -> f64 {
     let p = (m.image / m.patch).pow(2);
-    forward_flops(m, conditioning, false)
+    forward_flops(m, conditioning, false, 1)
         - m.video_frames as f64
             * (linear(p, 3 * m.patch * m.patch, m.width) + transformer(p, m.width, m.mlp_ratio, m.vit_layers))
         - resampler(m, m.video_frames)
@@ -188,10 +192,11 @@ pub fn run(
     cfg.train.checkpoint_every = cfg.train.steps;
     cfg.train.warmup = 1;
     let m = cfg.model.clone();
-    let (rates, openblas_missing) = sgemm::measure(&sgemm::model_shapes(&m, cfg.train.batch), &threads, repeats.max(3));
+    let (rates, openblas_missing) =
+        sgemm::measure(&sgemm::model_shapes(&m, cfg.train.batch, cfg.train.episode_samples), &threads, repeats.max(3));
     let set = crate::synthetic::demos(16, m.image, 24, 11);
     let variant = Variant::named("gen2act")?;
-    let fwd = forward_flops(&m, variant.conditioning, variant.track_loss);
+    let fwd = forward_flops(&m, variant.conditioning, variant.track_loss, cfg.train.episode_samples);
     let mut runs = Vec::with_capacity(threads.len());
     let mut inference_params = 0;
     for &t in &threads {
@@ -265,6 +270,7 @@ pub fn run(
     Ok(TrainBench {
         config: cfg.name.clone(),
         batch: cfg.train.batch,
+        episode_samples: cfg.train.episode_samples,
         steps,
         forward_gflop_per_sample: fwd / 1e9,
         inference_params,

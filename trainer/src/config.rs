@@ -110,6 +110,24 @@ pub struct TrainConfig {
     pub color: f64,
     /// Batches built ahead of the optimizer.
     pub prefetch: usize,
+    /// G: consecutive steps of one episode a batch takes together (it divides `batch`). The
+    /// episode's images are encoded once for them: its video (as inference encodes it once
+    /// an episode) and the `history + G - 1` robot frames their histories span, so a step
+    /// encodes `(video_frames + history + G - 1) / G` frames a sample instead of
+    /// `video_frames + history`. The price: the batch's samples come from `batch / G`
+    /// episodes, augmented alike within one. 1 (the default) draws every sample on its own
+    /// and is left out of the serialized configuration, so configurations made before it
+    /// keep their digests.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub episode_samples: usize,
+}
+
+fn one() -> usize {
+    1
+}
+
+fn is_one(v: &usize) -> bool {
+    *v == 1
 }
 
 /// A whole configuration.
@@ -261,9 +279,16 @@ impl TrainerConfig {
             ("model.track_layers", m.track_layers),
             ("train.batch", t.batch),
             ("train.prefetch", t.prefetch),
+            ("train.episode_samples", t.episode_samples),
         ];
         if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
             return Err(format!("{name} must be at least 1"));
+        }
+        if !t.batch.is_multiple_of(t.episode_samples) {
+            return Err(format!(
+                "train.episode_samples ({}) must divide train.batch ({}): a batch is whole episodes' samples",
+                t.episode_samples, t.batch
+            ));
         }
         if m.video_frames < 2 {
             return Err("model.video_frames must be at least 2 (the first and the last frame)".into());

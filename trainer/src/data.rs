@@ -199,19 +199,27 @@ impl Mixture {
     }
 }
 
-/// A batch laid out for the model: images as `[B, frames, 3, H, W]` floats in [-0.5, 0.5].
+/// A batch laid out for the model: images as `[frames, 3, H, W]` floats in [-0.5, 0.5].
+///
+/// Its `B` samples come in `E = B / G` episodes of `G = group` consecutive steps each (sample
+/// `i` is step `i % G` of episode `i / G`). The images are stored once an episode: its
+/// conditioning, and the robot frames that its samples' histories span, so that sample `s`'s
+/// `k` frames of history are frames `s .. s + k` of its episode's. With `G = 1` that is
+/// the plain layout of one history and one conditioning a sample.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Batch {
     /// Samples.
     pub size: usize,
-    /// `[B, k, 3, H, W]`: the last k robot frames, oldest first.
+    /// G: samples an episode.
+    pub group: usize,
+    /// `[E, k + G - 1, 3, H, W]`: each episode's robot frames, oldest first.
     pub history: Vec<f32>,
-    /// Conditioning images: `[B, T, 3, H, W]` (video: T = video_frames; goal: T = 1); empty
+    /// Conditioning images: `[E, T, 3, H, W]` (video: T = video_frames; goal: T = 1); empty
     /// for language.
     pub cond_images: Vec<f32>,
-    /// Frames per sample in `cond_images`.
+    /// Frames an episode in `cond_images`.
     pub cond_frames: usize,
-    /// `[B, text_tokens]` word ids (language conditioning only).
+    /// `[E, text_tokens]` word ids (language conditioning only).
     pub text: Vec<i64>,
     /// `[B, h, D]` action tokens.
     pub actions: Vec<i64>,
@@ -235,6 +243,70 @@ pub struct Batch {
     pub r_tracks: Vec<f32>,
     /// `[B, Q, k + h]` visibility.
     pub r_visible: Vec<f32>,
+}
+
+impl Batch {
+    /// Episodes `episodes` of the batch (its samples `episodes.start * G .. episodes.end * G`),
+    /// as a batch of their own.
+    pub fn episodes(&self, episodes: std::ops::Range<usize>) -> Batch {
+        let g = self.group.max(1);
+        let all = (self.size / g).max(1);
+        // Every array holds the same number of entries an episode.
+        fn take<T: Clone>(v: &[T], all: usize, episodes: &std::ops::Range<usize>) -> Vec<T> {
+            let per = v.len() / all;
+            v[per * episodes.start..per * episodes.end].to_vec()
+        }
+        Batch {
+            size: episodes.len() * g,
+            group: g,
+            history: take(&self.history, all, &episodes),
+            cond_images: take(&self.cond_images, all, &episodes),
+            cond_frames: self.cond_frames,
+            text: take(&self.text, all, &episodes),
+            actions: take(&self.actions, all, &episodes),
+            gripper: take(&self.gripper, all, &episodes),
+            terminate: take(&self.terminate, all, &episodes),
+            step_mask: take(&self.step_mask, all, &episodes),
+            g_points: take(&self.g_points, all, &episodes),
+            g_times: take(&self.g_times, all, &episodes),
+            g_tracks: take(&self.g_tracks, all, &episodes),
+            g_visible: take(&self.g_visible, all, &episodes),
+            r_points: take(&self.r_points, all, &episodes),
+            r_tracks: take(&self.r_tracks, all, &episodes),
+            r_visible: take(&self.r_visible, all, &episodes),
+        }
+    }
+
+    /// The sums the losses are normalised by: the chunk steps inside their episodes, and the
+    /// visible points of tau_g's and tau_r's targets.
+    pub fn loss_weights(&self) -> [f32; 3] {
+        let sum = |v: &[f32]| v.iter().sum::<f32>();
+        [sum(&self.step_mask), sum(&self.g_visible), sum(&self.r_visible)]
+    }
+
+    /// The same samples laid out one an episode (`group` 1): each with its own copy of its
+    /// episode's conditioning and its own `k` robot frames. What a batch of `group` G is the
+    /// shorthand of; `k` is the model's `history`.
+    pub fn ungrouped(&self, k: usize) -> Batch {
+        let g = self.group.max(1);
+        if g == 1 || self.size == 0 {
+            return Batch { group: 1, ..self.clone() };
+        }
+        let episodes = self.size / g;
+        let frame = self.history.len() / (episodes * (k + g - 1));
+        let (cond, text) = (self.cond_images.len() / episodes, self.text.len() / episodes);
+        let mut out =
+            Batch { group: 1, history: Vec::new(), cond_images: Vec::new(), text: Vec::new(), ..self.clone() };
+        for e in 0..episodes {
+            for s in 0..g {
+                let at = (e * (k + g - 1) + s) * frame;
+                out.history.extend_from_slice(&self.history[at..at + k * frame]);
+                out.cond_images.extend_from_slice(&self.cond_images[e * cond..(e + 1) * cond]);
+                out.text.extend_from_slice(&self.text[e * text..(e + 1) * text]);
+            }
+        }
+        out
+    }
 }
 
 /// Indices of `count` frames spread evenly over `len`, the first and the last included.
@@ -400,7 +472,9 @@ pub fn check(set: &TrainSet, model: &ModelConfig) -> Result<(), TrainError> {
     Ok(())
 }
 
-/// Builds the batch of `step`: `batch` samples drawn from the mixture, in parallel.
+/// Builds the batch of `step`: `batch / episode_samples` episodes drawn from the mixture,
+/// `episode_samples` consecutive steps of each (see [`TrainConfig::episode_samples`]), in
+/// parallel.
 pub fn build_batch(
     set: &TrainSet,
     mixture: &Mixture,
@@ -410,25 +484,33 @@ pub fn build_batch(
     step: u64,
 ) -> Batch {
     use rayon::prelude::*;
-    let parts: Vec<Batch> = (0..train.batch)
+    let g = train.episode_samples.max(1);
+    let parts: Vec<Batch> = (0..train.batch / g)
         .into_par_iter()
         .map(|i| {
             let mut rng = sample_rng(train.seed, step, i as u64);
             let d = &set.demos[mixture.draw(&mut rng)];
-            let t = rng.index(d.actions.len());
-            sample(set, d, t, model, train, conditioning, &mut rng, true)
+            // The first of `g` consecutive steps, so early that only the last of them is the
+            // episode's first step: every step of the episode is then in `g` of the equally
+            // likely starts. Steps outside the episode are masked out.
+            let first = rng.index(d.actions.len() + g - 1) as i64 - (g as i64 - 1);
+            episode_samples(set, d, first, g, model, train, conditioning, &mut rng, true)
         })
         .collect();
     concat(parts)
 }
 
-/// One sample at step `t` of demo `d`; with `augment` off it is the plain observation (as at
-/// inference).
+/// The samples at steps `first .. first + count` of demo `d`, sharing the demo's images: the
+/// conditioning once, and the robot frames from the oldest frame of the first step's history
+/// to the last step's (`history + count - 1` frames, indices clamped to the episode), all
+/// augmented alike. A step outside the episode is a sample whose losses are masked out. With
+/// `augment` off the images are the plain observation (as at inference).
 #[allow(clippy::too_many_arguments)]
-fn sample(
+fn episode_samples(
     set: &TrainSet,
     d: &Demo,
-    t: usize,
+    first: i64,
+    count: usize,
     m: &ModelConfig,
     train: &TrainConfig,
     conditioning: Conditioning,
@@ -447,10 +529,12 @@ fn sample(
     } else {
         (Aug::NONE, Aug::NONE)
     };
-    let hist = history_indices(t, m.history);
-    let mut history = Vec::with_capacity(m.history * 3 * m.image * m.image);
-    for &j in &hist {
-        robot_aug.write(&d.frames[j], &mut history);
+    let frames = m.history + count - 1;
+    let mut history = Vec::with_capacity(frames * 3 * m.image * m.image);
+    let last_frame = d.frames.len() as i64 - 1;
+    for u in 0..frames {
+        let j = (first - m.history as i64 + 1 + u as i64).clamp(0, last_frame);
+        robot_aug.write(&d.frames[j as usize], &mut history);
     }
     let vid_idx = sample_indices(d.video.len(), m.video_frames);
     let (mut cond_images, mut text) = (Vec::new(), Vec::new());
@@ -470,62 +554,61 @@ fn sample(
             0
         }
     };
-    let (mut actions, mut gripper, mut terminate, mut step_mask) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut out = Batch { size: 0, group: count, history, cond_images, cond_frames, text, ..Batch::default() };
+    let augs = Augs { robot: robot_aug, video: video_aug };
+    for s in 0..count as i64 {
+        targets(d, first + s, m, &augs, &vid_idx, rng, &mut out);
+    }
+    out
+}
+
+/// The augmentations of one episode's samples.
+struct Augs {
+    robot: Aug,
+    video: Aug,
+}
+
+/// Appends to `out` the targets of the sample at step `t` of `d` (masked out when `t` is not
+/// a step of the episode): actions, flags, and the track points it draws.
+fn targets(d: &Demo, t: i64, m: &ModelConfig, augs: &Augs, vid_idx: &[usize], rng: &mut Rng, out: &mut Batch) {
     let last = d.actions.len() - 1;
+    let inside = (0..=last as i64).contains(&t);
+    let t = t.clamp(0, last as i64) as usize;
+    let live = if inside { 1.0 } else { 0.0 };
+    out.size += 1;
     for c in 0..m.chunk {
         let s = (t + c).min(last);
-        actions.extend(d.actions[s].iter().map(|&a| i64::from(a)));
-        gripper.push(i64::from(d.gripper[s]));
-        terminate.push(i64::from(d.terminate[s]));
-        step_mask.push(if t + c <= last { 1.0 } else { 0.0 });
+        out.actions.extend(d.actions[s].iter().map(|&a| i64::from(a)));
+        out.gripper.push(i64::from(d.gripper[s]));
+        out.terminate.push(i64::from(d.terminate[s]));
+        out.step_mask.push(if t + c <= last { live } else { 0.0 });
     }
     // The track targets: a random subset of the query points (with repeats when there are few).
     let q = m.track_points;
     let pick_g: Vec<usize> = (0..q).map(|_| rng.index(d.tau_g.points)).collect();
     let pick_r: Vec<usize> = (0..q).map(|_| rng.index(d.tau_r.points)).collect();
-    let (mut g_points, mut g_times, mut g_tracks, mut g_visible) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let last_frame = d.tau_g.frames.saturating_sub(1).max(1) as f32;
     for &n in &pick_g {
         let s = d.tau_g.query_frame(n);
         let (p, _) = d.tau_g.at(s, n);
-        g_points.extend(video_aug.point(p, m.image));
-        g_times.push(s as f32 / last_frame);
-        for &j in &vid_idx {
+        out.g_points.extend(augs.video.point(p, m.image));
+        out.g_times.push(s as f32 / last_frame);
+        for &j in vid_idx {
             let (p, v) = d.tau_g.at(j, n);
-            g_tracks.extend(video_aug.point(p, m.image));
-            g_visible.push(if v { 1.0 } else { 0.0 });
+            out.g_tracks.extend(augs.video.point(p, m.image));
+            out.g_visible.push(if v { live } else { 0.0 });
         }
     }
-    let r_len = m.history + m.chunk;
-    let (mut r_points, mut r_tracks, mut r_visible) = (Vec::new(), Vec::new(), Vec::new());
-    let start = hist[0];
+    let start = history_indices(t, m.history)[0];
     for &n in &pick_r {
         let (p, _) = d.tau_r.at(start, n);
-        r_points.extend(robot_aug.point(p, m.image));
-        for j in 0..r_len {
+        out.r_points.extend(augs.robot.point(p, m.image));
+        for j in 0..m.history + m.chunk {
             let f = start + j;
             let (p, v) = d.tau_r.at(f, n);
-            r_tracks.extend(robot_aug.point(p, m.image));
-            r_visible.push(if v && f < d.tau_r.frames { 1.0 } else { 0.0 });
+            out.r_tracks.extend(augs.robot.point(p, m.image));
+            out.r_visible.push(if v && f < d.tau_r.frames { live } else { 0.0 });
         }
-    }
-    Batch {
-        size: 1,
-        history,
-        cond_images,
-        cond_frames,
-        text,
-        actions,
-        gripper,
-        terminate,
-        step_mask,
-        g_points,
-        g_times,
-        g_tracks,
-        g_visible,
-        r_points,
-        r_tracks,
-        r_visible,
     }
 }
 
@@ -533,6 +616,7 @@ fn concat(parts: Vec<Batch>) -> Batch {
     let mut out = Batch::default();
     for b in parts {
         out.size += b.size;
+        out.group = b.group;
         out.cond_frames = b.cond_frames;
         out.history.extend(b.history);
         out.cond_images.extend(b.cond_images);
@@ -567,6 +651,21 @@ pub fn images_to_floats(images: &[&Image], out: &mut Vec<f32>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The one sample at step `t` of `d`, as a batch of its own.
+    #[allow(clippy::too_many_arguments)]
+    fn sample(
+        set: &TrainSet,
+        d: &Demo,
+        t: usize,
+        m: &ModelConfig,
+        train: &TrainConfig,
+        conditioning: Conditioning,
+        rng: &mut Rng,
+        augment: bool,
+    ) -> Batch {
+        episode_samples(set, d, t as i64, 1, m, train, conditioning, rng, augment)
+    }
 
     fn gradient_image(size: usize) -> Image {
         let rgb =
@@ -694,6 +793,42 @@ mod tests {
             }
         }
         assert!(apart >= 6, "per stream, the video's offset is its own ({apart} of 8 apart)");
+    }
+
+    #[test]
+    fn an_episodes_samples_are_its_consecutive_steps_sharing_its_images_and_steps_outside_are_masked() {
+        let c = crate::TrainerConfig::named_or_file("tiny").expect("tiny");
+        let (m, train) = (&c.model, c.train.clone());
+        let set = crate::synthetic::demos(1, m.image, 6, 3);
+        let d = &set.demos[0];
+        let last = d.actions.len() as i64 - 1;
+        let (frame, q, h, dims) = (3 * m.image * m.image, m.track_points, m.chunk, set.action_space.dims.len());
+        for (first, count) in [(0, 4), (-3, 4), (last - 1, 4), (2, 1)] {
+            let b =
+                episode_samples(&set, d, first, count, m, &train, Conditioning::Video, &mut Rng::new(5, "t"), false);
+            assert_eq!((b.size, b.group), (count, count));
+            assert_eq!(b.history.len(), (m.history + count - 1) * frame, "the history's frames once");
+            assert_eq!(b.cond_images.len(), m.video_frames * frame, "the video once");
+            let one = b.ungrouped(m.history);
+            for s in 0..count {
+                let t = first + s as i64;
+                let inside = (0..=last).contains(&t);
+                let mask = &b.step_mask[s * h..(s + 1) * h];
+                if !inside {
+                    let g = &b.g_visible[s * q * m.video_frames..(s + 1) * q * m.video_frames];
+                    let r = &b.r_visible[s * q * (m.history + h)..(s + 1) * q * (m.history + h)];
+                    assert!(mask.iter().chain(g).chain(r).all(|&w| w == 0.0), "step {t} is outside: masked");
+                    continue;
+                }
+                let alone = sample(&set, d, t as usize, m, &train, Conditioning::Video, &mut Rng::new(5, "t"), false);
+                let hist = &one.history[s * m.history * frame..(s + 1) * m.history * frame];
+                assert!(hist == alone.history, "first {first}, sample {s}: the history of step {t}");
+                let video = &one.cond_images[s * m.video_frames * frame..(s + 1) * m.video_frames * frame];
+                assert!(video == alone.cond_images, "first {first}, sample {s}: the episode's video");
+                assert_eq!(b.actions[s * h * dims..][..h * dims], alone.actions[..], "first {first}, sample {s}");
+                assert_eq!(mask, &alone.step_mask[..], "first {first}, sample {s}");
+            }
+        }
     }
 
     #[test]

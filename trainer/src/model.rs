@@ -281,6 +281,21 @@ pub struct Condition {
     pub first: Option<Tensor<3>>,
 }
 
+impl Condition {
+    /// Each of `group` consecutive samples given its episode's conditioning: `[E, ..]` ->
+    /// `[E group, ..]`, episode-major.
+    pub fn per_sample(self, group: usize) -> Condition {
+        if group == 1 {
+            return self;
+        }
+        let repeat = |x: Tensor<3>| {
+            let [e, n, d] = x.dims();
+            x.unsqueeze_dim::<4>(1).expand([e, group, n, d]).reshape([e * group, n, d])
+        };
+        Condition { z: repeat(self.z), first: self.first.map(repeat) }
+    }
+}
+
 /// The policy pi(I_{t-k:t}, c): everything that runs at inference.
 #[derive(Module, Debug)]
 pub struct PolicyNet {
@@ -351,9 +366,23 @@ impl PolicyNet {
 
     /// Encodes the robot history `[B, k, 3, H, W]`: z_r, and the oldest frame's tokens.
     pub fn history(&self, x: Tensor<5>) -> (Tensor<3>, Tensor<3>) {
+        self.episode_histories(x, 1)
+    }
+
+    /// Encodes episodes' robot frames `[E, k + G - 1, 3, H, W]` once each and gives each of an
+    /// episode's `group` (G) consecutive samples its own k of them (sample `s` frames
+    /// `s .. s + k`): z_r `[E G, N, d]`, and each sample's oldest frame's tokens `[E G, P, d]`.
+    pub fn episode_histories(&self, x: Tensor<5>, group: usize) -> (Tensor<3>, Tensor<3>) {
         let tokens = self.encode_frames(x);
-        let [b, _, p, d] = tokens.dims();
-        let oldest = tokens.clone().narrow(1, 0, 1).reshape([b, p, d]);
+        let [e, frames, p, d] = tokens.dims();
+        let k = frames + 1 - group;
+        let tokens = if group == 1 {
+            tokens
+        } else {
+            let windows = (0..group).map(|s| tokens.clone().narrow(1, s, k)).collect();
+            Tensor::stack::<5>(windows, 1).reshape([e * group, k, p, d])
+        };
+        let oldest = tokens.clone().narrow(1, 0, 1).reshape([e * group, p, d]);
         (self.phi_r.forward(tokens), oldest)
     }
 

@@ -35,10 +35,11 @@ impl Shape {
 /// The square yardstick every host is compared at.
 pub const SQUARE: Shape = Shape { name: "1024^3", m: 1024, n: 1024, k: 1024 };
 
-/// The products that dominate the model's FLOPs at `batch` samples: the ViT's linear layers
-/// over every frame's tokens (the conditioning video's and the robot history's).
-pub fn model_shapes(m: &ModelConfig, batch: usize) -> Vec<Shape> {
-    let tokens = batch * (m.video_frames + m.history) * (m.image / m.patch).pow(2);
+/// The products that dominate the model's FLOPs at `batch` samples of `group` an episode:
+/// the ViT's linear layers over every frame's tokens (the conditioning videos' and the robot
+/// frames').
+pub fn model_shapes(m: &ModelConfig, batch: usize, group: usize) -> Vec<Shape> {
+    let tokens = batch / group * (m.video_frames + m.history + group - 1) * (m.image / m.patch).pow(2);
     let d = m.width;
     vec![
         Shape { name: "vit qkv", m: tokens, n: 3 * d, k: d },
@@ -307,9 +308,11 @@ mod tests {
     #[test]
     fn the_model_shapes_follow_the_configuration() {
         let m = crate::TrainerConfig::named_or_file("tiny").expect("tiny").model;
-        let s = model_shapes(&m, 8);
+        let s = model_shapes(&m, 8, 1);
         // 8 samples x 24 frames x 16 patches, 64 wide.
         assert_eq!((s[0].m, s[0].n, s[0].k), (3072, 192, 64));
         assert_eq!((s[2].m, s[2].n, s[2].k), (3072, 64, 128));
+        // 2 episodes of 4 samples: 16 video frames and 8 + 3 robot frames each.
+        assert_eq!(model_shapes(&m, 8, 4)[0].m, 2 * 27 * 16);
     }
 }

@@ -79,7 +79,11 @@ pub struct TrainRun<'a> {
     pub resume: Option<&'a Path>,
     /// Threads of the run's own pool, which the backend's tensor operations and the batch
     /// builder share (0: every core of the host). Two runs side by side on one host each get
-    /// their share of its cores; see [`threads_for`].
+    /// their share of its cores; see [`threads_for`]. Each step's batch is computed in as many
+    /// parts of whole episodes as there are threads (at most one an episode), each part's
+    /// passes on a thread ([`step_gradients`]): the same gradient whatever the count, up to
+    /// rounding, and the same bits for the same count, so a run resumes exactly on as many
+    /// threads as it began with.
     pub threads: usize,
 }
 
@@ -162,9 +166,11 @@ pub fn learning_rate(cfg: &TrainerConfig, step: u64) -> f64 {
 
 /// The tensors of a batch on `device`.
 pub struct BatchTensors {
-    /// `[B, k, 3, H, W]`.
+    /// G: samples an episode (see [`Batch`]).
+    pub group: usize,
+    /// `[E, k + G - 1, 3, H, W]`: each episode's robot frames.
     pub history: Tensor<5>,
-    /// The conditioning input.
+    /// The conditioning input, one an episode.
     pub cond: CondTensor,
     /// `[B, h, D]`.
     pub actions: Tensor<3, Int>,
@@ -180,6 +186,11 @@ pub struct BatchTensors {
     pub g: (Tensor<3>, Tensor<4>, Tensor<3>),
     /// Same for the robot video.
     pub r: (Tensor<3>, Tensor<4>, Tensor<3>),
+    /// This batch's share of a larger batch's losses it is a part of: its sums of the
+    /// behaviour-cloning, tau_g and tau_r weights over the whole batch's (see
+    /// [`Batch::loss_weights`]); 1 for a whole batch. The losses, means over this part, are
+    /// scaled by them, so the parts' losses add up to the whole's.
+    pub share: [f32; 3],
 }
 
 fn floats<const D: usize>(v: &[f32], shape: [usize; D], device: &Device) -> Tensor<D> {
@@ -194,13 +205,16 @@ impl BatchTensors {
     /// Lays `b` out as tensors.
     pub fn new(b: &Batch, m: &ModelConfig, conditioning: Conditioning, dims: usize, device: &Device) -> Self {
         let (n, s, h, q) = (b.size, m.image, m.chunk, m.track_points);
+        let group = b.group.max(1);
+        let e = n / group;
         let cond = match conditioning {
-            Conditioning::Language => CondTensor::Words(ints(&b.text, [n, m.text_tokens], device)),
-            _ => CondTensor::Images(floats(&b.cond_images, [n, b.cond_frames, 3, s, s], device)),
+            Conditioning::Language => CondTensor::Words(ints(&b.text, [e, m.text_tokens], device)),
+            _ => CondTensor::Images(floats(&b.cond_images, [e, b.cond_frames, 3, s, s], device)),
         };
         let (tg, tr) = (m.video_frames, m.history + m.chunk);
         BatchTensors {
-            history: floats(&b.history, [n, m.history, 3, s, s], device),
+            group,
+            history: floats(&b.history, [e, m.history + group - 1, 3, s, s], device),
             cond,
             actions: ints(&b.actions, [n, h, dims], device),
             gripper: ints(&b.gripper, [n, h], device),
@@ -217,8 +231,23 @@ impl BatchTensors {
                 floats(&b.r_tracks, [n, q, tr, 2], device),
                 floats(&b.r_visible, [n, q, tr], device),
             ),
+            share: [1.0; 3],
         }
     }
+
+    /// As [`BatchTensors::new`] for `part`, a part of a batch whose [`Batch::loss_weights`]
+    /// are `whole`.
+    pub fn part(part: &Batch, whole: [f32; 3], m: &ModelConfig, c: Conditioning, dims: usize, device: &Device) -> Self {
+        let mine = part.loss_weights();
+        // A loss is its weighted sum over its weights' sum clamped at 1 (see the masked losses).
+        let share = std::array::from_fn(|i| mine[i].max(1.0) / whole[i].max(1.0));
+        BatchTensors { share, ..Self::new(part, m, c, dims, device) }
+    }
+}
+
+/// `loss` scaled by `share` (nothing done at 1, so a whole batch computes what it always did).
+fn scaled(loss: Tensor<1>, share: f32) -> Tensor<1> {
+    if share == 1.0 { loss } else { loss.mul_scalar(share) }
 }
 
 /// Mean cross-entropy of `logits [M, C]` against `targets [M]`, weighted by `weights [M]`
@@ -300,18 +329,18 @@ pub struct Losses {
 
 /// The forward pass of training.
 pub fn forward_losses(t: &Trainee, b: &BatchTensors, m: &ModelConfig, train: &TrainConfig) -> Losses {
-    let cond = t.net.condition(b.cond.clone());
-    let (z_r, oldest) = t.net.history(b.history.clone());
+    let cond = t.net.condition(b.cond.clone()).per_sample(b.group);
+    let (z_r, oldest) = t.net.episode_histories(b.history.clone(), b.group);
     let logits = t.net.act(&cond, z_r.clone());
-    let bc = bc_loss(&logits, b, train.label_sigma);
+    let bc = scaled(bc_loss(&logits, b, train.label_sigma), b.share[0]);
     let patches = (m.image / m.patch) as f32;
     let track = match (&t.tracks, &cond.first) {
         (Some(heads), Some(first)) => {
             let pg = heads.psi_g.forward(b.g.0.clone(), Some(b.g_times.clone()), first.clone(), cond.z.clone());
             let pr = heads.psi_r.forward(b.r.0.clone(), None, oldest, z_r);
             Some(
-                masked_track_loss(pg, b.g.1.clone(), b.g.2.clone(), patches)
-                    + masked_track_loss(pr, b.r.1.clone(), b.r.2.clone(), patches),
+                scaled(masked_track_loss(pg, b.g.1.clone(), b.g.2.clone(), patches), b.share[1])
+                    + scaled(masked_track_loss(pr, b.r.1.clone(), b.r.2.clone(), patches), b.share[2]),
             )
         }
         _ => None,
@@ -321,6 +350,76 @@ pub fn forward_losses(t: &Trainee, b: &BatchTensors, m: &ModelConfig, train: &Tr
         None => bc.clone(),
     };
     Losses { total, bc, track }
+}
+
+/// What one batch gives the optimizer: its losses and the gradients of their total.
+pub struct StepGradients {
+    /// The behaviour-cloning loss.
+    pub bc: f32,
+    /// The track loss (0 without track heads).
+    pub track: f32,
+    /// The gradients of `bc + track_weight * track`.
+    pub grads: GradientsParams,
+}
+
+/// The losses and gradients of `batch`, computed in `parts` parts of whole episodes at once on
+/// the current rayon pool (each part's forward and backward pass on a thread of its own), their
+/// gradients added in order. The sum is the whole batch's gradient: each part's losses are
+/// scaled by its share of the batch's loss weights ([`BatchTensors::part`]). One part is the
+/// whole batch in one pass.
+#[allow(clippy::too_many_arguments)]
+pub fn step_gradients(
+    trainee: &Trainee,
+    batch: &Batch,
+    parts: usize,
+    m: &ModelConfig,
+    train: &TrainConfig,
+    conditioning: Conditioning,
+    dims: usize,
+    device: &Device,
+) -> StepGradients {
+    use rayon::prelude::*;
+    let one = |trainee: &Trainee, bt: BatchTensors| {
+        let losses = forward_losses(trainee, &bt, m, train);
+        let bc: f32 = losses.bc.clone().into_scalar();
+        let track: f32 = losses.track.as_ref().map_or(0.0, |x| x.clone().into_scalar());
+        StepGradients { bc, track, grads: GradientsParams::from_grads(losses.total.backward(), trainee) }
+    };
+    let episodes = batch.size / batch.group.max(1);
+    let parts = parts.clamp(1, episodes.max(1));
+    if parts == 1 {
+        return one(trainee, BatchTensors::new(batch, m, conditioning, dims, device));
+    }
+    let whole = batch.loss_weights();
+    let done: Vec<StepGradients> = (0..parts)
+        .into_par_iter()
+        .map(|p| {
+            let part = batch.episodes(p * episodes / parts..(p + 1) * episodes / parts);
+            one(&own_leaves(trainee), BatchTensors::part(&part, whole, m, conditioning, dims, device))
+        })
+        .collect();
+    let mut sum = burn::optim::GradientsAccumulator::<Trainee>::new();
+    let (mut bc, mut track) = (0.0, 0.0);
+    for d in done {
+        bc += d.bc;
+        track += d.track;
+        sum.accumulate(trainee, d.grads);
+    }
+    StepGradients { bc, track, grads: sum.grads() }
+}
+
+/// The trainee with the same parameters (values and ids) as leaves of its own. burn's autodiff
+/// joins every pass that reads one leaf into one graph behind one lock, so two parts' passes
+/// over the shared leaves would run one after the other, and a backward pass holding that
+/// graph's lock while another pass registers an operation can deadlock (seen in burn 0.22.1).
+fn own_leaves(trainee: &Trainee) -> Trainee {
+    struct Leaves;
+    impl burn::module::ModuleMapper for Leaves {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            param.map(|t| t.detach().require_grad())
+        }
+    }
+    trainee.clone().map(&mut Leaves)
 }
 
 /// A freshly initialised trainee for a run, seeded.
@@ -386,7 +485,7 @@ impl ModuleVisitor for GradSquares<'_> {
 }
 
 /// The L2 norm of all of `module`'s gradients together.
-pub(crate) fn grad_norm<M: Module>(module: &M, grads: &GradientsParams) -> f64 {
+pub fn grad_norm<M: Module>(module: &M, grads: &GradientsParams) -> f64 {
     let mut squares = GradSquares { grads, sum: None };
     module.visit(&mut squares);
     squares.sum.map_or(0.0, |s| f64::from(s.into_scalar::<f32>()).sqrt())
@@ -545,20 +644,19 @@ pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSum
     let (set, m, t) = (run.set, &cfg.model, &cfg.train);
     let build = |step: u64| build_batch(set, &mixture, m, t, conditioning, step);
     let pool = thread_pool(run.threads, "train")?;
+    // A part of the batch a thread, each part whole episodes.
+    let parts = pool.current_num_threads();
     let result: Result<(), TrainError> = pool.install(|| {
         with_batches(start + 1, steps, t.prefetch, &build, |next| {
             loop {
                 let wait = Instant::now();
                 let Some((step, batch)) = next() else { break };
                 data_wait += wait.elapsed().as_secs_f64();
-                let bt = BatchTensors::new(&batch, m, conditioning, dims, &device);
-                let losses = forward_losses(&trainee, &bt, m, t);
-                let bc: f32 = losses.bc.clone().into_scalar();
-                let track: f32 = losses.track.as_ref().map_or(0.0, |x| x.clone().into_scalar());
+                let StepGradients { bc, track, mut grads } =
+                    step_gradients(&trainee, &batch, parts, m, t, conditioning, dims, &device);
                 if !bc.is_finite() || !track.is_finite() {
                     return Err(TrainError::NotFinite { step, bc, track, last_checkpoint: last_checkpoint.clone() });
                 }
-                let mut grads = GradientsParams::from_grads(losses.total.backward(), &trainee);
                 let norm = grad_norm(&trainee, &grads);
                 if t.clipping() == Some(ClipScope::Global) {
                     grads = clip_global(&trainee, grads, norm, t.clip_norm);

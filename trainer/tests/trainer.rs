@@ -10,8 +10,8 @@ use trainer::config::{MixtureComponent, TrainerConfig, Variant};
 use trainer::data::{Mixture, build_batch};
 use trainer::model::{CondTensor, TrackHeads, Trainee};
 use trainer::train::{
-    BatchTensors, gaussian_targets, init_trainee, masked_cross_entropy, masked_soft_cross_entropy, masked_track_loss,
-    train_device,
+    BatchTensors, forward_losses, gaussian_targets, grad_norm, init_trainee, masked_cross_entropy,
+    masked_soft_cross_entropy, masked_track_loss, step_gradients, train_device,
 };
 use trainer::{Checkpoint, Decode, Policy, Quiet, TrainError, TrainRun, synthetic, train};
 
@@ -487,4 +487,60 @@ fn an_episode_gets_the_same_logits_alone_and_in_any_batch() {
     for (j, one) in alone.iter().rev().enumerate() {
         assert!(all[j * n..(j + 1) * n].iter().zip(one).all(|(x, y)| x.to_bits() == y.to_bits()), "row {j} reversed");
     }
+}
+
+#[test]
+fn episodes_encoded_once_give_the_losses_and_gradients_of_their_samples_one_by_one() {
+    let mut c = small();
+    c.train.batch = 6;
+    c.train.episode_samples = 3;
+    c.validate().expect("3 divides 6");
+    let set = synthetic::demos(4, c.model.image, 8, 3);
+    let device = train_device().expect("device");
+    let mixture = Mixture::new(&set.demos, &[]).expect("mixture");
+    let dims = set.action_space.dims.len();
+    for variant in ["gen2act", "rt1", "rt1-gc"] {
+        let v = Variant::named(variant).expect("variant");
+        let trainee = init_trainee(&c, v, &set, &device);
+        let grouped = build_batch(&set, &mixture, &c.model, &c.train, v.conditioning, 3);
+        assert_eq!((grouped.size, grouped.group), (6, 3));
+        let one_by_one = grouped.ungrouped(c.model.history);
+        let losses = |b: &trainer::data::Batch| {
+            let bt = BatchTensors::new(b, &c.model, v.conditioning, dims, &device);
+            let l = forward_losses(&trainee, &bt, &c.model, &c.train);
+            let scalar = |t: Tensor<1>| f64::from(t.into_scalar::<f32>());
+            let total = scalar(l.total.clone());
+            let grads = burn::optim::GradientsParams::from_grads(l.total.backward(), &trainee);
+            (total, scalar(l.bc), l.track.map(scalar), grad_norm(&trainee, &grads))
+        };
+        let (a, b) = (losses(&grouped), losses(&one_by_one));
+        eprintln!("{variant}: grouped {a:?}, one by one {b:?}");
+        let close = |x: f64, y: f64| (x - y).abs() <= 1e-5 * y.abs().max(1.0);
+        assert!(close(a.0, b.0) && close(a.1, b.1), "{variant}: {a:?} against {b:?}");
+        assert_eq!(a.2.is_some(), variant == "gen2act");
+        if let (Some(x), Some(y)) = (a.2, b.2) {
+            assert!(close(x, y), "{variant}: track loss {x} against {y}");
+        }
+        assert!(close(a.3, b.3), "{variant}: gradient norm {} against {}", a.3, b.3);
+        // In parts of whole episodes on two threads, the parts' gradients added: the same.
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().expect("pool");
+        let step = |b: &trainer::data::Batch, parts| {
+            let s =
+                pool.install(|| step_gradients(&trainee, b, parts, &c.model, &c.train, v.conditioning, dims, &device));
+            (f64::from(s.bc), f64::from(s.track), grad_norm(&trainee, &s.grads))
+        };
+        let whole = step(&grouped, 1);
+        assert!(close(whole.0, a.1) && close(whole.2, a.3), "{variant}: one part is the batch {whole:?} {a:?}");
+        for (b, parts) in [(&grouped, 2), (&one_by_one, 2), (&one_by_one, 4)] {
+            let split = step(b, parts);
+            eprintln!("{variant}: {parts} parts {split:?}, whole {whole:?}");
+            assert!(close(split.0, whole.0), "{variant}, {parts} parts: bc {} against {}", split.0, whole.0);
+            assert!(close(split.1, whole.1), "{variant}, {parts} parts: track {} against {}", split.1, whole.1);
+            assert!(close(split.2, whole.2), "{variant}, {parts} parts: gradient norm {} against {}", split.2, whole.2);
+        }
+    }
+    let mut bad = small();
+    bad.train.episode_samples = 3;
+    let err = bad.validate().expect_err("3 does not divide 4");
+    assert!(err.contains("train.episode_samples (3) must divide train.batch (4)"), "{err}");
 }
