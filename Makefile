@@ -11,7 +11,7 @@ MUJOCO_DYNAMIC_LINK_DIR ?= $(HOME)/.cache/gen2act/mujoco-$(MUJOCO_VERSION)/lib
 export MUJOCO_DYNAMIC_LINK_DIR
 CARGO ?= cargo
 
-.PHONY: setup build run demo test lint bench
+.PHONY: setup build run demo test test-backends lint bench
 
 setup:
 	@scripts/setup.sh
@@ -35,6 +35,10 @@ test: setup
 		echo "cargo-nextest not found; using cargo test"; \
 		$(CARGO) test --workspace --no-fail-fast; \
 	fi
+
+## The trainer's other CPU backend against flex (burn's ndarray, pure Rust; CI runs it).
+test-backends: setup
+	$(CARGO) nextest run -p trainer --features ndarray -E 'test(ndarray)'
 
 lint: setup
 	$(CARGO) fmt --all -- --check

@@ -429,8 +429,9 @@ fn train(a: TrainBenchArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     outln!(
-        "config {} (batch {} in episodes of {}, {} inference parameters, {:.3} GFLOP forward per training sample)",
+        "config {} on {} (batch {} in episodes of {}, {} inference parameters, {:.3} GFLOP forward per training sample)",
         b.config,
+        b.backend,
         b.batch,
         b.episode_samples,
         b.inference_params,
@@ -458,7 +459,7 @@ fn train(a: TrainBenchArgs) -> anyhow::Result<()> {
         "infer GFLOP/s b32",
         "of sgemm",
         "data wait",
-        "flex 512^3",
+        "backend 512^3",
     ]);
     for r in &b.runs {
         runs.add_row(vec![
@@ -477,8 +478,9 @@ fn train(a: TrainBenchArgs) -> anyhow::Result<()> {
     }
     outln!("{runs}")?;
     outln!(
-        "(\"of sgemm\": the share of the fastest 1024^3 sgemm above on as many threads; peak resident memory {:.2} GiB)",
-        b.peak_resident_bytes as f64 / f64::from(1u32 << 30)
+        "(\"of sgemm\": the share of the fastest 1024^3 sgemm above on as many threads; peak resident memory {:.2} GiB, the training's estimate {:.2} GiB)",
+        b.peak_resident_bytes as f64 / f64::from(1u32 << 30),
+        b.estimated_training_bytes / f64::from(1u32 << 30)
     )?;
     Ok(())
 }

@@ -22,6 +22,8 @@ use crate::train::{Observer, StepReport, TrainRun, inference_device, train};
 pub struct TrainBench {
     /// Configuration name.
     pub config: String,
+    /// The backend (`G2A_DEVICE`, `flex` unset).
+    pub backend: String,
     /// Samples per optimizer step.
     pub batch: usize,
     /// Consecutive samples an episode in a batch (`train.episode_samples`).
@@ -41,6 +43,8 @@ pub struct TrainBench {
     pub runs: Vec<ThreadsRun>,
     /// Peak resident memory of the whole benchmark, bytes (`VmHWM`; 0 where unknown).
     pub peak_resident_bytes: u64,
+    /// The training's estimated peak ([`crate::memory::training_bytes`]), bytes.
+    pub estimated_training_bytes: f64,
 }
 
 /// Training and inference on one thread count.
@@ -192,10 +196,13 @@ pub fn run(
     cfg.train.checkpoint_every = cfg.train.steps;
     cfg.train.warmup = 1;
     let m = cfg.model.clone();
+    let variant = Variant::named("gen2act")?;
+    if let Some(available) = crate::memory::available_bytes() {
+        crate::memory::check_fits(&cfg, variant, available)?;
+    }
     let (rates, openblas_missing) =
         sgemm::measure(&sgemm::model_shapes(&m, cfg.train.batch, cfg.train.episode_samples), &threads, repeats.max(3));
     let set = crate::synthetic::demos(16, m.image, 24, 11);
-    let variant = Variant::named("gen2act")?;
     let fwd = forward_flops(&m, variant.conditioning, variant.track_loss, cfg.train.episode_samples);
     let mut runs = Vec::with_capacity(threads.len());
     let mut inference_params = 0;
@@ -269,6 +276,7 @@ pub fn run(
     }
     Ok(TrainBench {
         config: cfg.name.clone(),
+        backend: std::env::var("G2A_DEVICE").unwrap_or_else(|_| "flex".into()),
         batch: cfg.train.batch,
         episode_samples: cfg.train.episode_samples,
         steps,
@@ -278,6 +286,7 @@ pub fn run(
         openblas_missing,
         runs,
         peak_resident_bytes: peak_resident_bytes(),
+        estimated_training_bytes: crate::memory::training_bytes(&cfg, variant),
     })
 }
 

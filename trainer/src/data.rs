@@ -256,25 +256,54 @@ impl Batch {
             let per = v.len() / all;
             v[per * episodes.start..per * episodes.end].to_vec()
         }
-        Batch {
-            size: episodes.len() * g,
-            group: g,
-            history: take(&self.history, all, &episodes),
-            cond_images: take(&self.cond_images, all, &episodes),
-            cond_frames: self.cond_frames,
-            text: take(&self.text, all, &episodes),
-            actions: take(&self.actions, all, &episodes),
-            gripper: take(&self.gripper, all, &episodes),
-            terminate: take(&self.terminate, all, &episodes),
-            step_mask: take(&self.step_mask, all, &episodes),
-            g_points: take(&self.g_points, all, &episodes),
-            g_times: take(&self.g_times, all, &episodes),
-            g_tracks: take(&self.g_tracks, all, &episodes),
-            g_visible: take(&self.g_visible, all, &episodes),
-            r_points: take(&self.r_points, all, &episodes),
-            r_tracks: take(&self.r_tracks, all, &episodes),
-            r_visible: take(&self.r_visible, all, &episodes),
+        let mut out = Batch { size: episodes.len() * g, group: g, cond_frames: self.cond_frames, ..Batch::default() };
+        let ((floats, ids), (out_floats, out_ids)) = (self.arrays(), out.arrays_mut());
+        for (from, to) in floats.into_iter().zip(out_floats) {
+            *to = take(from, all, &episodes);
         }
+        for (from, to) in ids.into_iter().zip(out_ids) {
+            *to = take(from, all, &episodes);
+        }
+        out
+    }
+
+    /// Every array that holds its samples' or episodes' entries one after the other: the
+    /// floats, then the ids, in one order.
+    fn arrays(&self) -> ([&Vec<f32>; 10], [&Vec<i64>; 4]) {
+        (
+            [
+                &self.history,
+                &self.cond_images,
+                &self.step_mask,
+                &self.g_points,
+                &self.g_times,
+                &self.g_tracks,
+                &self.g_visible,
+                &self.r_points,
+                &self.r_tracks,
+                &self.r_visible,
+            ],
+            [&self.text, &self.actions, &self.gripper, &self.terminate],
+        )
+    }
+
+    /// [`Batch::arrays`], to write.
+    fn arrays_mut(&mut self) -> ([&mut Vec<f32>; 10], [&mut Vec<i64>; 4]) {
+        (
+            [
+                &mut self.history,
+                &mut self.cond_images,
+                &mut self.step_mask,
+                &mut self.g_points,
+                &mut self.g_times,
+                &mut self.g_tracks,
+                &mut self.g_visible,
+                &mut self.r_points,
+                &mut self.r_tracks,
+                &mut self.r_visible,
+            ],
+            [&mut self.text, &mut self.actions, &mut self.gripper, &mut self.terminate],
+        )
     }
 
     /// The sums the losses are normalised by: the chunk steps inside their episodes, and the
@@ -618,20 +647,13 @@ fn concat(parts: Vec<Batch>) -> Batch {
         out.size += b.size;
         out.group = b.group;
         out.cond_frames = b.cond_frames;
-        out.history.extend(b.history);
-        out.cond_images.extend(b.cond_images);
-        out.text.extend(b.text);
-        out.actions.extend(b.actions);
-        out.gripper.extend(b.gripper);
-        out.terminate.extend(b.terminate);
-        out.step_mask.extend(b.step_mask);
-        out.g_points.extend(b.g_points);
-        out.g_times.extend(b.g_times);
-        out.g_tracks.extend(b.g_tracks);
-        out.g_visible.extend(b.g_visible);
-        out.r_points.extend(b.r_points);
-        out.r_tracks.extend(b.r_tracks);
-        out.r_visible.extend(b.r_visible);
+        let ((floats, ids), (out_floats, out_ids)) = (b.arrays(), out.arrays_mut());
+        for (from, to) in floats.into_iter().zip(out_floats) {
+            to.extend_from_slice(from);
+        }
+        for (from, to) in ids.into_iter().zip(out_ids) {
+            to.extend_from_slice(from);
+        }
     }
     out
 }
@@ -651,21 +673,6 @@ pub fn images_to_floats(images: &[&Image], out: &mut Vec<f32>) {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// The one sample at step `t` of `d`, as a batch of its own.
-    #[allow(clippy::too_many_arguments)]
-    fn sample(
-        set: &TrainSet,
-        d: &Demo,
-        t: usize,
-        m: &ModelConfig,
-        train: &TrainConfig,
-        conditioning: Conditioning,
-        rng: &mut Rng,
-        augment: bool,
-    ) -> Batch {
-        episode_samples(set, d, t as i64, 1, m, train, conditioning, rng, augment)
-    }
 
     fn gradient_image(size: usize) -> Image {
         let rgb =
@@ -750,16 +757,27 @@ mod tests {
     fn a_query_in_a_later_frame_is_the_tracks_point_there_with_its_time() {
         let c = crate::TrainerConfig::named_or_file("tiny").expect("tiny");
         let mut set = crate::synthetic::demos(1, c.model.image, 6, 3);
-        let first =
-            sample(&set, &set.demos[0], 2, &c.model, &c.train, Conditioning::Video, &mut Rng::new(1, "t"), false);
+        let at_step_2 = |set: &TrainSet| {
+            episode_samples(
+                set,
+                &set.demos[0],
+                2,
+                1,
+                &c.model,
+                &c.train,
+                Conditioning::Video,
+                &mut Rng::new(1, "t"),
+                false,
+            )
+        };
+        let first = at_step_2(&set);
         assert!(first.g_times.iter().all(|&t| t == 0.0), "first-frame queries have time 0");
         // Query the one tracked point in frame 3 of the video instead.
         let d = &mut set.demos[0];
         let frames = d.tau_g.frames;
         d.tau_g.query_frames = vec![3];
         let (at3, _) = d.tau_g.at(3, 0);
-        let later =
-            sample(&set, &set.demos[0], 2, &c.model, &c.train, Conditioning::Video, &mut Rng::new(1, "t"), false);
+        let later = at_step_2(&set);
         let q = c.model.track_points;
         assert_eq!(later.g_times, vec![3.0 / (frames - 1) as f32; q]);
         assert_eq!(&later.g_points[..2], &at3[..], "the query point is the track's position in its frame");
@@ -780,7 +798,7 @@ mod tests {
             let mut train = c.train.clone();
             train.shift_scope = scope;
             let d = &set.demos[0];
-            sample(&set, d, 0, &c.model, &train, Conditioning::Video, &mut Rng::new(seed, "t"), true)
+            episode_samples(&set, d, 0, 1, &c.model, &train, Conditioning::Video, &mut Rng::new(seed, "t"), true)
         };
         let mut apart = 0;
         for seed in 0..8 {
@@ -820,7 +838,8 @@ mod tests {
                     assert!(mask.iter().chain(g).chain(r).all(|&w| w == 0.0), "step {t} is outside: masked");
                     continue;
                 }
-                let alone = sample(&set, d, t as usize, m, &train, Conditioning::Video, &mut Rng::new(5, "t"), false);
+                let alone =
+                    episode_samples(&set, d, t, 1, m, &train, Conditioning::Video, &mut Rng::new(5, "t"), false);
                 let hist = &one.history[s * m.history * frame..(s + 1) * m.history * frame];
                 assert!(hist == alone.history, "first {first}, sample {s}: the history of step {t}");
                 let video = &one.cond_images[s * m.video_frames * frame..(s + 1) * m.video_frames * frame];

@@ -50,6 +50,22 @@ pub enum TrainError {
         /// The cause.
         cause: std::io::Error,
     },
+    /// A training whose estimated memory exceeds what the host has available.
+    #[error(
+        "configuration {config} at batch {batch} needs about {need_gib:.1} GiB to train (an estimate), and this host has {available_gib:.1} GiB available; {advice}, or set train.episode_samples (each episode's images encoded once for several of its steps), or train on a larger host"
+    )]
+    Memory {
+        /// The configuration's name.
+        config: String,
+        /// Its batch.
+        batch: usize,
+        /// The estimate, GiB.
+        need_gib: f64,
+        /// Available memory, GiB.
+        available_gib: f64,
+        /// The largest batch that fits, if any.
+        advice: String,
+    },
     /// The caller asked training to stop (its lease was lost, say).
     #[error("training stopped at step {0} on request")]
     Stopped(u64),

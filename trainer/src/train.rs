@@ -23,32 +23,43 @@ use crate::data::{Batch, Mixture, TrainSet, build_batch, check};
 use crate::error::TrainError;
 use crate::model::{CondTensor, Logits, PolicyNet, TrackHeads, Trainee};
 
-/// The backend named by `G2A_DEVICE`: `flex` (burn's CPU backend, the default), or `cuda` /
-/// `wgpu` in a build with the trainer's feature of that name.
+/// The backends of this build, by the names `G2A_DEVICE` takes.
+pub fn backends() -> Vec<&'static str> {
+    let mut have = vec!["flex"];
+    if cfg!(feature = "ndarray") {
+        have.push("ndarray");
+    }
+    if cfg!(feature = "cuda") {
+        have.push("cuda");
+    }
+    if cfg!(feature = "wgpu") {
+        have.push("wgpu");
+    }
+    have
+}
+
+/// The backend named by `G2A_DEVICE`: `flex` (burn's CPU backend, the default), `ndarray`
+/// (burn's ndarray backend, with OpenBLAS under the trainer's `openblas` feature), or `cuda`
+/// / `wgpu`, each in a build with the trainer's feature of that name.
 pub fn backend() -> Result<Device, TrainError> {
     let name = std::env::var("G2A_DEVICE").unwrap_or_else(|_| "flex".into());
     match name.as_str() {
         "flex" | "cpu" => Ok(Device::flex()),
+        #[cfg(feature = "ndarray")]
+        // burn 0.22 deprecates its ndarray backend in favour of flex; kept to compare them.
+        #[allow(deprecated)]
+        "ndarray" => Ok(Device::ndarray()),
         #[cfg(feature = "cuda")]
         "cuda" => Ok(Device::cuda(0)),
         #[cfg(feature = "wgpu")]
         "wgpu" => Ok(Device::wgpu(Default::default())),
-        other => {
-            let mut have = vec!["flex"];
-            if cfg!(feature = "cuda") {
-                have.push("cuda");
-            }
-            if cfg!(feature = "wgpu") {
-                have.push("wgpu");
-            }
-            Err(TrainError::Config {
-                origin: "G2A_DEVICE".into(),
-                message: format!(
-                    "`{other}` is not a backend of this build; use one of {} (GPU backends need the trainer's `cuda` or `wgpu` feature)",
-                    have.join(", ")
-                ),
-            })
-        }
+        other => Err(TrainError::Config {
+            origin: "G2A_DEVICE".into(),
+            message: format!(
+                "`{other}` is not a backend of this build; use one of {} (the others need the trainer's feature of their name: ndarray or openblas, cuda, wgpu)",
+                backends().join(", ")
+            ),
+        }),
     }
 }
 
@@ -591,6 +602,9 @@ pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSum
     let cfg = run.config;
     cfg.validate().map_err(|message| TrainError::Config { origin: cfg.name.clone(), message })?;
     let variant = Variant::named(run.variant)?;
+    if let Some(available) = crate::memory::available_bytes() {
+        crate::memory::check_fits(cfg, variant, available)?;
+    }
     run.set.action_space.validate().map_err(|e| TrainError::Data(format!("the action space: {e}")))?;
     check(run.set, &cfg.model)?;
     let mixture = Mixture::new(&run.set.demos, run.mixture)?;

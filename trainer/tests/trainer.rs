@@ -544,3 +544,52 @@ fn episodes_encoded_once_give_the_losses_and_gradients_of_their_samples_one_by_o
     let err = bad.validate().expect_err("3 does not divide 4");
     assert!(err.contains("train.episode_samples (3) must divide train.batch (4)"), "{err}");
 }
+
+#[test]
+fn a_training_that_cannot_fit_in_memory_is_refused_before_it_writes_anything() {
+    let mut c = small();
+    c.train.batch = 4_000_000;
+    let set = synthetic::demos(2, c.model.image, 8, 3);
+    let dir = tempfile::tempdir().expect("tmp");
+    let out = dir.path().join("never");
+    let err = train(&run(&c, "gen2act", &set, &out), &mut Quiet).expect_err("too large");
+    assert!(matches!(err, TrainError::Memory { .. }), "{err}");
+    assert!(err.to_string().contains("is the largest that fits"), "{err}");
+    assert!(!out.exists(), "nothing written");
+}
+
+/// burn's ndarray backend (the trainer's `ndarray` or `openblas` feature) computes the losses
+/// and gradients of `flex` on the same weights and batch.
+#[cfg(feature = "ndarray")]
+#[test]
+#[allow(deprecated)]
+fn the_ndarray_backend_gives_the_losses_and_gradients_of_flex() {
+    use burn::module::{ModuleMapper, Param};
+    use burn::tensor::Device;
+    struct To(Device);
+    impl ModuleMapper for To {
+        fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let device = self.0.clone();
+            p.map(|t| Tensor::from_data(t.into_data(), &device).require_grad())
+        }
+    }
+    let c = small();
+    let set = synthetic::demos(4, c.model.image, 8, 3);
+    let (flex, ndarray) = (Device::flex().autodiff(), Device::ndarray().autodiff());
+    let v = Variant::named("gen2act").expect("gen2act");
+    let on_flex = init_trainee(&c, v, &set, &flex);
+    let on_ndarray = on_flex.clone().map(&mut To(ndarray.clone()));
+    let mixture = Mixture::new(&set.demos, &[]).expect("mixture");
+    let dims = set.action_space.dims.len();
+    for step in 1..=3 {
+        let batch = build_batch(&set, &mixture, &c.model, &c.train, v.conditioning, step);
+        let run = |t: &Trainee, d: &burn::tensor::Device| {
+            let s = step_gradients(t, &batch, 1, &c.model, &c.train, v.conditioning, dims, d);
+            (f64::from(s.bc), f64::from(s.track), grad_norm(t, &s.grads))
+        };
+        let (a, b) = (run(&on_flex, &flex), run(&on_ndarray, &ndarray));
+        eprintln!("step {step}: flex {a:?}, ndarray {b:?}");
+        let close = |x: f64, y: f64| (x - y).abs() <= 1e-4 * y.abs().max(1.0);
+        assert!(close(a.0, b.0) && close(a.1, b.1) && close(a.2, b.2), "step {step}: flex {a:?}, ndarray {b:?}");
+    }
+}
