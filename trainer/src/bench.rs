@@ -105,17 +105,13 @@ pub fn forward_flops(m: &ModelConfig, conditioning: Conditioning, tracks: bool, 
     let p = (m.image / m.patch).pow(2);
     let d = m.width;
     let vit_frame = linear(p, 3 * m.patch * m.patch, d) + transformer(p, d, m.mlp_ratio, m.vit_layers);
-    let (cond_frames, cond_tokens) = match conditioning {
-        Conditioning::Video => (m.video_frames, m.latents),
-        Conditioning::Goal => (1, m.latents),
-        Conditioning::Language => (0, m.text_tokens),
-    };
-    let g = group as f64;
-    let mut f = (cond_frames + m.history + group - 1) as f64 / g * vit_frame + resampler(m, m.history);
+    let cond_frames = m.cond_frames(conditioning);
+    let cond_tokens = if conditioning == Conditioning::Language { m.text_tokens } else { m.latents };
+    let mut f = m.frames_per_sample(conditioning, group) * vit_frame + resampler(m, m.history);
     f += match conditioning {
         Conditioning::Language => transformer(m.text_tokens, d, m.mlp_ratio, 1),
         _ => resampler(m, cond_frames),
-    } / g;
+    } / group as f64;
     let s = cond_tokens + m.latents + m.chunk;
     f += transformer(s, d, m.mlp_ratio, m.policy_layers) + linear(m.chunk, d, 256 * 8);
     if tracks {

@@ -176,6 +176,25 @@ impl ShiftScope {
     }
 }
 
+impl ModelConfig {
+    /// Images of an episode's conditioning: the video's sampled frames, the goal image, or
+    /// none (words).
+    pub fn cond_frames(&self, conditioning: Conditioning) -> usize {
+        match conditioning {
+            Conditioning::Video => self.video_frames,
+            Conditioning::Goal => 1,
+            Conditioning::Language => 0,
+        }
+    }
+
+    /// Frames the image encoder encodes a training sample when `group` consecutive samples
+    /// share their episode's images (`train.episode_samples`): its conditioning and the
+    /// `history + group - 1` robot frames, over `group`.
+    pub fn frames_per_sample(&self, conditioning: Conditioning, group: usize) -> f64 {
+        (self.cond_frames(conditioning) + self.history + group - 1) as f64 / group as f64
+    }
+}
+
 impl TrainConfig {
     /// How gradients are clipped: `None` when `clip_norm` is 0.
     pub fn clipping(&self) -> Option<ClipScope> {

@@ -246,11 +246,21 @@ pub struct Batch {
 }
 
 impl Batch {
+    /// G, at least 1 (a default batch has no samples and no group).
+    pub fn samples_an_episode(&self) -> usize {
+        self.group.max(1)
+    }
+
+    /// E: its episodes.
+    pub fn episode_count(&self) -> usize {
+        self.size / self.samples_an_episode()
+    }
+
     /// Episodes `episodes` of the batch (its samples `episodes.start * G .. episodes.end * G`),
     /// as a batch of their own.
     pub fn episodes(&self, episodes: std::ops::Range<usize>) -> Batch {
-        let g = self.group.max(1);
-        let all = (self.size / g).max(1);
+        let g = self.samples_an_episode();
+        let all = self.episode_count().max(1);
         // Every array holds the same number of entries an episode.
         fn take<T: Clone>(v: &[T], all: usize, episodes: &std::ops::Range<usize>) -> Vec<T> {
             let per = v.len() / all;
@@ -317,11 +327,11 @@ impl Batch {
     /// episode's conditioning and its own `k` robot frames. What a batch of `group` G is the
     /// shorthand of; `k` is the model's `history`.
     pub fn ungrouped(&self, k: usize) -> Batch {
-        let g = self.group.max(1);
+        let g = self.samples_an_episode();
         if g == 1 || self.size == 0 {
             return Batch { group: 1, ..self.clone() };
         }
-        let episodes = self.size / g;
+        let episodes = self.episode_count();
         let frame = self.history.len() / (episodes * (k + g - 1));
         let (cond, text) = (self.cond_images.len() / episodes, self.text.len() / episodes);
         let mut out =

@@ -54,13 +54,8 @@ pub fn parameters(m: &ModelConfig, variant: Variant) -> f64 {
 fn activations(m: &ModelConfig, variant: Variant, group: usize) -> f64 {
     let p = (m.image / m.patch).pow(2);
     let g = group as f64;
-    let cond_frames = match variant.conditioning {
-        Conditioning::Video => m.video_frames,
-        Conditioning::Goal => 1,
-        Conditioning::Language => 0,
-    };
-    let frames = (cond_frames + m.history + group - 1) as f64 / g;
-    let vit = frames * stack(m, p, p, m.vit_heads, m.vit_layers);
+    let cond_frames = m.cond_frames(variant.conditioning);
+    let vit = m.frames_per_sample(variant.conditioning, group) * stack(m, p, p, m.vit_heads, m.vit_layers);
     let resample = |frames: usize| stack(m, m.latents, frames * p + m.latents, m.resampler_heads, m.resampler_layers);
     let cond = match variant.conditioning {
         Conditioning::Language => stack(m, m.text_tokens, m.text_tokens, m.policy_heads, 1),
@@ -77,7 +72,8 @@ fn activations(m: &ModelConfig, variant: Variant, group: usize) -> f64 {
 pub fn training_bytes(config: &TrainerConfig, variant: Variant) -> f64 {
     let (m, t) = (&config.model, &config.train);
     let image = (3 * m.image * m.image) as f64;
-    let frames = (m.video_frames + m.history + t.episode_samples - 1) as f64 / t.episode_samples as f64;
+    // The batches' images are counted at a video's frames whatever the conditioning.
+    let frames = m.frames_per_sample(Conditioning::Video, t.episode_samples);
     // Weights, gradients and AdamW's two moments, and while the optimizer steps, the new
     // weights and moments beside some of the old (6 floats a parameter fits the `paper` peaks
     // measured on 2026-12-23 within 5%).

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use crate::config::ModelConfig;
+use crate::config::{Conditioning, ModelConfig};
 
 /// A product `[m, k] x [k, n]`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -39,7 +39,8 @@ pub const SQUARE: Shape = Shape { name: "1024^3", m: 1024, n: 1024, k: 1024 };
 /// the ViT's linear layers over every frame's tokens (the conditioning videos' and the robot
 /// frames').
 pub fn model_shapes(m: &ModelConfig, batch: usize, group: usize) -> Vec<Shape> {
-    let tokens = batch / group * (m.video_frames + m.history + group - 1) * (m.image / m.patch).pow(2);
+    let frames = batch as f64 * m.frames_per_sample(Conditioning::Video, group);
+    let tokens = frames as usize * (m.image / m.patch).pow(2);
     let d = m.width;
     vec![
         Shape { name: "vit qkv", m: tokens, n: 3 * d, k: d },

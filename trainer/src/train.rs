@@ -216,8 +216,7 @@ impl BatchTensors {
     /// Lays `b` out as tensors.
     pub fn new(b: &Batch, m: &ModelConfig, conditioning: Conditioning, dims: usize, device: &Device) -> Self {
         let (n, s, h, q) = (b.size, m.image, m.chunk, m.track_points);
-        let group = b.group.max(1);
-        let e = n / group;
+        let (group, e) = (b.samples_an_episode(), b.episode_count());
         let cond = match conditioning {
             Conditioning::Language => CondTensor::Words(ints(&b.text, [e, m.text_tokens], device)),
             _ => CondTensor::Images(floats(&b.cond_images, [e, b.cond_frames, 3, s, s], device)),
@@ -396,7 +395,7 @@ pub fn step_gradients(
         let track: f32 = losses.track.as_ref().map_or(0.0, |x| x.clone().into_scalar());
         StepGradients { bc, track, grads: GradientsParams::from_grads(losses.total.backward(), trainee) }
     };
-    let episodes = batch.size / batch.group.max(1);
+    let episodes = batch.episode_count();
     let parts = parts.clamp(1, episodes.max(1));
     if parts == 1 {
         return one(trainee, BatchTensors::new(batch, m, conditioning, dims, device));
