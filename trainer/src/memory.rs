@@ -72,8 +72,7 @@ fn activations(m: &ModelConfig, variant: Variant, group: usize) -> f64 {
 pub fn training_bytes(config: &TrainerConfig, variant: Variant) -> f64 {
     let (m, t) = (&config.model, &config.train);
     let image = (3 * m.image * m.image) as f64;
-    // The batches' images are counted at a video's frames whatever the conditioning.
-    let frames = m.frames_per_sample(Conditioning::Video, t.episode_samples);
+    let frames = m.frames_per_sample(variant.conditioning, t.episode_samples);
     // Weights, gradients and AdamW's two moments, and while the optimizer steps, the new
     // weights and moments beside some of the old (6 floats a parameter fits the `paper` peaks
     // measured on 2026-12-23 within 5%).
