@@ -226,6 +226,25 @@ impl PipelineSpec {
         Ok(())
     }
 
+    /// Applies (`quick`) or drops each stage's `params.quick` table: the overrides a quick
+    /// run of the pipeline (`g2a run --quick`) takes in place of the stage's own values.
+    pub fn resolve_quick(&mut self, quick: bool) -> Result<(), String> {
+        for stage in &mut self.stages {
+            match stage.params.remove("quick") {
+                Some(toml::Value::Table(t)) if quick => stage.params.extend(t),
+                Some(toml::Value::Table(_)) | None => {}
+                Some(other) => {
+                    return Err(format!(
+                        "stage `{}`: `params.quick` must be a table, not {}",
+                        stage.name,
+                        other.type_str()
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// The stage named `name`.
     pub fn stage(&self, name: &str) -> Option<&StageSpec> {
         self.stages.iter().find(|s| s.name == name)

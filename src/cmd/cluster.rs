@@ -315,7 +315,7 @@ pub fn submit(a: SubmitArgs) -> anyhow::Result<()> {
 /// checked.
 pub fn load_checked(file: &std::path::Path, quick: bool, stages: &[String]) -> anyhow::Result<PipelineSpec> {
     let mut spec = PipelineSpec::load(file)?;
-    super::run::resolve_quick(&mut spec, quick)?;
+    spec.resolve_quick(quick).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
     spec.keep_stages(stages).map_err(|e| anyhow::anyhow!("--stages: {e}"))?;
     check_stages(&spec, file)?;
     Ok(spec)

@@ -88,23 +88,6 @@ impl LocalWorkers {
     }
 }
 
-/// Applies (`quick`) or drops each stage's `params.quick` table.
-pub fn resolve_quick(spec: &mut PipelineSpec, quick: bool) -> anyhow::Result<()> {
-    for stage in &mut spec.stages {
-        match stage.params.remove("quick") {
-            Some(toml::Value::Table(t)) if quick => {
-                for (k, v) in t {
-                    stage.params.insert(k, v);
-                }
-            }
-            Some(toml::Value::Table(_)) => {}
-            Some(other) => bail!("stage `{}`: `params.quick` must be a table, not {}", stage.name, other.type_str()),
-            None => {}
-        }
-    }
-    Ok(())
-}
-
 /// A local cluster on loopback: the coordinator in this process with its store in
 /// `out/store`, worker daemons as child processes of this binary (as on a real cluster),
 /// started once the coordinator has accepted the pipeline and restarted when one dies (a
