@@ -193,7 +193,7 @@ fn a_file_that_reuses_another_files_work_is_refused_on_a_store_without_it() {
     let dir = tempfile::tempdir().expect("tmp");
     let stage = |from_cache: bool| {
         format!(
-            "[[stages]]\nname = \"work\"\nkind = \"echo\"\nrequires = [\"test\"]\nfrom_cache = {from_cache}\n[stages.params]\nn = 1\n"
+            "[[stages]]\nname = \"work\"\nkind = \"echo\"\nrequires = [\"test\"]\nfrom_cache = {from_cache}\n[stages.params]\nsalt = 1\n"
         )
     };
     let first = dir.path().join("first.toml");

@@ -108,7 +108,7 @@ fn resubmission_is_served_from_the_cache_and_tokens_are_checked() {
     c.submit(spec);
     c.wait_done("p", 6, Duration::from_secs(30));
     assert!(c.submit(spec).contains("unchanged"));
-    let changed = spec.replace("inputs = [\"a\"]", "inputs = [\"a\"]\n[stages.params]\nx = 1");
+    let changed = spec.replace("inputs = [\"a\"]", "inputs = [\"a\"]\nparams = { salt = 1 }");
     let out = c.submit(&changed);
     assert!(out.contains("(5 tasks from the cache)"), "{out}");
     c.wait_done("p", 6, Duration::from_secs(30));

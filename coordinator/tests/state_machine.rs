@@ -283,7 +283,7 @@ kind = "echo"
 inputs = {join_inputs}
 from_cache = {join_from_cache}
 [stages.params]
-join = true
+salt = 1
 {more}"#
         )
     };

@@ -7,10 +7,13 @@
 
 pub mod action;
 pub mod ids;
+pub mod matrix;
 pub mod msg;
 pub mod rng;
 pub mod spec;
+pub mod stage;
 
 pub use action::{Action, ActionDim, ActionError, ActionSpace};
 pub use ids::{ArtifactId, TaskId, TaskKey};
 pub use spec::{Capability, PipelineSpec, SpecError, StageSpec};
+pub use stage::Stage;

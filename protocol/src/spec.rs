@@ -21,6 +21,10 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use toml::de::DeTable;
+
+use crate::stage::Stage;
+
 /// Worker capabilities a stage may require.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -122,13 +126,28 @@ impl PipelineSpec {
         Self::parse(&text, &origin)
     }
 
-    /// Parses and checks spec text; `origin` names it in errors.
+    /// Parses and checks spec text; `origin` names it in errors. Stages with a `matrix` are
+    /// expanded first ([`crate::matrix`]).
     pub fn parse(text: &str, origin: &str) -> Result<Self, SpecError> {
-        let spec: PipelineSpec = toml::from_str(text).map_err(|e| {
-            let at = e.span().map(|s| line_col(text, s.start)).map(|(l, c)| format!(":{l}:{c}")).unwrap_or_default();
-            SpecError { origin: origin.to_string(), at, message: e.message().trim().to_string() }
-        })?;
-        spec.check().map_err(|message| SpecError { origin: origin.to_string(), at: String::new(), message })?;
+        let located = |span: Option<std::ops::Range<usize>>, message: String| SpecError {
+            origin: origin.to_string(),
+            at: span.map(|s| line_col(text, s.start)).map(|(l, c)| format!(":{l}:{c}")).unwrap_or_default(),
+            message,
+        };
+        let doc = DeTable::parse(text).map_err(|e| located(e.span(), e.message().trim().to_string()))?;
+        let doc = crate::matrix::expand(doc).map_err(|e| located(Some(e.span), e.message))?;
+        let stages = doc.get_ref().get("stages").cloned();
+        let spec = PipelineSpec::deserialize(toml::de::Deserializer::from(doc))
+            .map_err(|e| located(e.span(), e.message().trim().to_string()))?;
+        spec.check().map_err(|message| located(None, message))?;
+        // Every stage's parameters as its kind's, so that an error names the parameter's place.
+        let stages = stages.as_ref().and_then(|s| s.get_ref().as_array());
+        for (i, stage) in spec.stages.iter().enumerate() {
+            let params =
+                stages.and_then(|a| a.get(i)).and_then(|s| s.get_ref().as_table()).and_then(|t| t.get("params"));
+            Stage::from_spanned(&stage.kind, params)
+                .map_err(|e| located(e.span, format!("stage `{}` ({}): {}", stage.name, stage.kind, e.message)))?;
+        }
         Ok(spec)
     }
 
@@ -257,6 +276,12 @@ impl PipelineSpec {
 }
 
 impl StageSpec {
+    /// The stage's parameters as its kind's ([`Stage`]); an error names the stage.
+    pub fn parsed(&self) -> Result<Stage, String> {
+        Stage::from_table(&self.kind, &self.params)
+            .map_err(|e| format!("stage `{}` ({}): {}", self.name, self.kind, e.message))
+    }
+
     /// A canonical JSON text of what decides this stage's outputs (name-independent
     /// scheduling fields excluded).
     pub fn effect_json(&self) -> String {
@@ -333,7 +358,7 @@ name = "train"
 kind = "echo"
 inputs = ["collect"]
 [stages.params]
-steps = 10
+salt = 10
 "#;
 
     #[test]

@@ -76,3 +76,11 @@ fn the_shipped_pipelines_give_the_stages_and_task_keys_they_gave() {
     );
     assert_eq!(recorded.lines().count(), now.lines().count(), "the number of stages changed");
 }
+
+#[test]
+fn the_touch_table_matrix_says_its_seventy_stages_in_under_a_hundred_lines() {
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/touch_table.toml");
+    let text = std::fs::read_to_string(&file).expect("touch_table.toml");
+    assert!(text.lines().count() < 100, "{} lines", text.lines().count());
+    assert_eq!(PipelineSpec::parse(&text, "touch_table.toml").expect("spec").stages.len(), 70);
+}

@@ -52,6 +52,15 @@ pub enum OperatorKind {
     Teleop,
 }
 
+impl From<protocol::stage::Operator> for OperatorKind {
+    fn from(op: protocol::stage::Operator) -> Self {
+        match op {
+            protocol::stage::Operator::Expert => OperatorKind::Expert,
+            protocol::stage::Operator::Teleop => OperatorKind::Teleop,
+        }
+    }
+}
+
 impl OperatorKind {
     /// Builds the operator for one episode.
     pub fn build(self, seed: u64) -> Box<dyn Operator> {

@@ -145,39 +145,7 @@ pub enum InstanceSet {
     Novel,
 }
 
-/// The generalization levels of the paper.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, Deserialize)]
-pub enum Level {
-    /// New configurations, lighting and background of seen tasks and objects.
-    MG,
-    /// New instances of seen object types.
-    G,
-    /// Object types absent from the robot data.
-    OTG,
-    /// Motion families absent from the robot data.
-    MTG,
-}
-
-impl Level {
-    /// Every level in the paper's column order.
-    pub const ALL: [Level; 4] = [Level::MG, Level::G, Level::OTG, Level::MTG];
-
-    /// The level's name.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Level::MG => "MG",
-            Level::G => "G",
-            Level::OTG => "OTG",
-            Level::MTG => "MTG",
-        }
-    }
-}
-
-impl fmt::Display for Level {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
+pub use protocol::stage::Level;
 
 /// Where an episode's scene comes from: a data split or an evaluation level.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, Deserialize)]

@@ -103,7 +103,7 @@ pub fn run(
         // The run number in the params keeps runs from being served from each other's cache.
         let spec = protocol::PipelineSpec::parse(
             &format!(
-                "name = \"{name}\"\n[[stages]]\nname = \"a\"\nkind = \"echo\"\nshards = {tasks}\nrequires = [\"test\"]\n[stages.params]\nrun = {run}\n"
+                "name = \"{name}\"\n[[stages]]\nname = \"a\"\nkind = \"echo\"\nshards = {tasks}\nrequires = [\"test\"]\n[stages.params]\nsalt = {run}\n"
             ),
             "bench",
         )?;

@@ -142,22 +142,7 @@ pub struct TrainerConfig {
     pub train: TrainConfig,
 }
 
-/// What gradient clipping bounds (`TrainConfig::clip_scope`).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ClipScope {
-    /// Each parameter tensor's gradient norm on its own.
-    #[default]
-    Tensor,
-    /// The norm of every gradient together.
-    Global,
-}
-
-impl ClipScope {
-    fn is_tensor(&self) -> bool {
-        *self == ClipScope::Tensor
-    }
-}
+pub use protocol::stage::ClipScope;
 
 /// Whose translation `augment_shift` draws (`TrainConfig::shift_scope`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -392,16 +377,7 @@ impl Variant {
     }
 }
 
-/// One dataset of a co-training mixture: the demos whose source (operator) is `source`, drawn
-/// with probability proportional to `weight`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct MixtureComponent {
-    /// The demos' source label (`expert`, `teleop`, ...).
-    pub source: String,
-    /// Relative weight, positive.
-    pub weight: f64,
-}
+pub use protocol::stage::MixtureComponent;
 
 #[cfg(test)]
 mod tests {

@@ -26,29 +26,7 @@ pub struct Policy {
     pool: rayon::ThreadPool,
 }
 
-/// How an action dimension's value is read from its bins' logits.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Decode {
-    /// The most likely bin's centre (RT-1's decoding, and the paper's).
-    #[default]
-    Mode,
-    /// The bins' centres weighted by their probabilities (a diagnostic): what the
-    /// distribution says beyond its peak, a height spread over the bins for example.
-    Mean,
-}
-
-impl Decode {
-    /// `"mode"` or `"mean"`.
-    pub fn named(name: &str) -> Result<Self, String> {
-        match name {
-            "mode" => Ok(Decode::Mode),
-            "mean" => Ok(Decode::Mean),
-            other => Err(format!(
-                "`{other}` is not a decoding; use \"mode\" (the most likely bin) or \"mean\" (the bins weighted by their probabilities)"
-            )),
-        }
-    }
-}
+pub use protocol::stage::Decode;
 
 /// The encoded conditioning of one environment (a video, goal image or instruction), computed
 /// once per episode.

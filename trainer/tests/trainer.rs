@@ -286,7 +286,6 @@ fn mean_decoding_weights_each_bin_by_its_probability() {
             assert!((dim.low..=dim.high).contains(&m.delta[k]));
         }
     }
-    assert!(Decode::named("median").expect_err("refused").contains("\"mode\""));
 }
 
 #[test]

@@ -22,8 +22,9 @@ use crate::eval::{
     EvalMetrics, Placement, PolicyInfo, Resized, RolloutTiming, Videos, inputs_of, load_policies, rollout,
     with_renderer,
 };
-use crate::planner::{ActivityRequest, PlannedActivity, Planner};
+use crate::planner::{ActivityRequest, Plan, PlannedActivity};
 use crate::{Executor, Output, TaskContext};
+use protocol::stage::{ChainParams, Stage};
 
 /// Chain output format version: 2, step records carry `closest_cm`; 3, the same fields, the
 /// actions batch-independent as `eval`'s 3; 4, step records carry `end_cm` (see
@@ -98,24 +99,12 @@ pub struct ChainShard {
     pub episodes: Vec<ChainRecord>,
 }
 
-/// The parameters a `chain` stage reads besides its videos' and its policies' placement.
-pub const PARAMS: &[&str] = &["activities", "planner", "episodes", "seed_start", "previews"];
-
-/// A stage's activities parameter: a list of names or inline tables.
-pub fn activity_requests(params: crate::Params, suite: &Suite) -> Result<Vec<ActivityRequest>, String> {
-    match params.value("activities")? {
+/// A stage's activities: those it names, or every activity of the suite.
+pub fn activity_requests(p: &ChainParams, suite: &Suite) -> Result<Vec<ActivityRequest>, String> {
+    match &p.activities {
         None => Ok(suite.activities.keys().cloned().map(ActivityRequest::Named).collect()),
-        Some(v) => {
-            let list: Vec<ActivityRequest> = v.clone().try_into().map_err(|e| {
-                format!(
-                    "`activities` must list names of the suite's activities or {{ name, description, level, steps }} tables: {e}"
-                )
-            })?;
-            if list.is_empty() {
-                return Err("`activities` is empty; name at least one activity".into());
-            }
-            Ok(list)
-        }
+        Some(list) if list.is_empty() => Err("`activities` is empty; name at least one activity".into()),
+        Some(list) => Ok(list.clone()),
     }
 }
 
@@ -138,14 +127,13 @@ impl Executor for Chain {
     }
 
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        let requests = activity_requests(ctx.params(), &self.suite)?;
-        let planner = Planner::from_param(ctx.params().value("planner")?)?;
+        let Stage::Chain(p) = &ctx.stage else { return Err(ctx.not_mine("chain")) };
+        let requests = activity_requests(p, &self.suite)?;
+        let planner = &p.planner;
         let activities = planner.plan_all(&self.suite, &requests)?;
-        let episodes = ctx.param_u64("episodes", 4)?;
-        let start = ctx.param_u64("seed_start", 5000)?;
-        let view = crate::eval::view(ctx.params())?;
-        let previews = ctx.param_u64("previews", 1)? as usize;
-        let end = start.checked_add(episodes).ok_or("`seed_start` + `episodes` overflow")?;
+        let (start, previews) = (p.seed_start, p.previews as usize);
+        let view = crate::eval::view(&p.view);
+        let end = start.checked_add(p.episodes).ok_or("`seed_start` + `episodes` overflow")?;
         let all: Vec<(usize, u64)> = (0..activities.len()).flat_map(|a| (start..end).map(move |s| (a, s))).collect();
         if all.is_empty() {
             return Err("no chain episodes: `episodes` is 0".into());
@@ -154,8 +142,8 @@ impl Executor for Chain {
         let mine: Vec<(usize, u64)> =
             all.into_iter().enumerate().filter(|(i, _)| i % shards == shard).map(|(_, j)| j).collect();
         let policies = load_policies(ctx, &self.suite)?;
-        let placement = Placement::from_params(ctx)?;
-        let mut videos = Videos::from_params(ctx, &self.suite, view)?;
+        let placement = Placement::from_params(ctx, &p.placement);
+        let mut videos = Videos::from_params(ctx, &self.suite, &p.video, view);
         let mut records = Vec::new();
         let mut outputs = Vec::new();
         let total = mine.len() * policies.len();

@@ -18,12 +18,13 @@
 use std::time::{Duration, Instant};
 
 use protocol::Action;
+use protocol::stage::{PlacementParams, PreviewOutcome, Stage, Terminate, Video, View};
 use serde::{Deserialize, Serialize};
 use sim_workers::GeneratedVideo;
 use sim_workers::datagen::jobs_for;
 use sim_workers::human::prompt_for;
 use sim_workers::{
-    EndReason, Env, GenerationRequest, Level, Plausibility, RecordSettings, RenderQuality, SceneSpec, SimHumanConfig,
+    EndReason, Env, GenerationRequest, Plausibility, RecordSettings, RenderQuality, SceneSpec, SimHumanConfig,
     SimHumanGenerator, Split, Suite, VideoGenerator,
 };
 use telemetry::prometheus::{Histogram, HistogramOpts, IntCounterVec, Opts};
@@ -264,7 +265,7 @@ impl Actor for LocalActor<'_> {
 }
 
 /// An actor whose terminate predictions are dropped: the episode ends only at success or
-/// the step limit. A diagnostic (the eval parameter `terminate = "ignore"`, see [`crate::check::keeps_terminate`]), not the
+/// the step limit. A diagnostic (the eval parameter `terminate = "ignore"`, [`Terminate::Ignore`]), not the
 /// paper's protocol: it separates "the policy stops too early" from "the policy does the
 /// wrong thing".
 pub struct IgnoreTerminate<'a>(pub Box<dyn Actor + 'a>);
@@ -384,17 +385,15 @@ pub enum Placement {
 
 impl Placement {
     /// From the stage's `placement` and `policy_timeout_secs` parameters.
-    pub fn from_params(ctx: &TaskContext) -> Result<Self, String> {
-        let Some(name) = crate::check::placement_server(ctx.param_str("placement", "in-process")?)
-            .map_err(|e| format!("parameter {e}"))?
-        else {
-            return Ok(Placement::InProcess);
+    pub fn from_params(ctx: &TaskContext, p: &PlacementParams) -> Self {
+        let protocol::stage::Placement::Server(name) = &p.placement else {
+            return Placement::InProcess;
         };
-        let timeout = match ctx.param_u64("policy_timeout_secs", 0)? {
+        let timeout = match p.policy_timeout_secs {
             0 => crate::policy_server::DEFAULT_TIMEOUT,
             s => Duration::from_secs(s),
         };
-        Ok(Placement::Server(crate::policy_server::PolicyClient::new(ctx.session.clone(), ctx.cluster, name, timeout)))
+        Placement::Server(crate::policy_server::PolicyClient::new(ctx.session.clone(), ctx.cluster, name, timeout))
     }
 
     /// An actor for one episode of `policy` (checkpoint `info.checkpoint`) conditioned on
@@ -412,7 +411,10 @@ impl Placement {
         let actor: Box<dyn Actor + 'a> = match self {
             Placement::InProcess => Box::new(LocalActor { decode, ..LocalActor::new(policy, video, instruction)? }),
             Placement::Server(_) if decode != Decode::Mode => {
-                return Err(format!("`decode = \"mean\"` runs in process only; {}", DECODE_ON_A_SERVER));
+                return Err(format!(
+                    "`decode = \"mean\"` runs in process only; {}",
+                    protocol::stage::DECODE_ON_A_SERVER
+                ));
             }
             Placement::Server(client) => {
                 let id = protocol::ArtifactId::try_from(info.checkpoint.clone())?;
@@ -477,10 +479,12 @@ pub struct Videos {
 impl Videos {
     /// From the stage's `generator`, `generator_timeout_secs`, `implausible`, `frames` and
     /// `fps` parameters, rendered as `view` says (the stage's robot frames are).
-    pub fn from_params(ctx: &TaskContext, suite: &Suite, view: RecordSettings) -> Result<Self, String> {
-        let (frames, fps, implausible) = video_shape(ctx.params())?;
-        let timeout = Duration::from_secs(ctx.param_u64("generator_timeout_secs", 120)?);
-        let model = crate::check::task_generator(ctx)?
+    pub fn from_params(ctx: &TaskContext, suite: &Suite, p: &Video, view: RecordSettings) -> Self {
+        let (frames, fps, implausible) = (p.frames, p.fps, p.implausible);
+        let timeout = Duration::from_secs(p.generator_timeout_secs);
+        let model = p
+            .generator
+            .external()
             .map(|name| crate::generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout));
         let sim = SimHumanGenerator::new(
             suite.clone(),
@@ -492,7 +496,7 @@ impl Videos {
                 ..Default::default()
             },
         );
-        Ok(Videos { sim, model, generator_id: String::new(), frames, fps, view })
+        Videos { sim, model, generator_id: String::new(), frames, fps, view }
     }
 
     /// The human video for `spec` (its first frame rendered here, arm stowed), generated
@@ -609,42 +613,6 @@ pub fn side_by_side(video: &[sim_workers::Frame], robot: &[sim_workers::Frame]) 
         .collect()
 }
 
-/// Which outcomes an eval stage previews (`preview_outcome`): every episode (`"any"`, the
-/// default: every policy of a shard is previewed on the same episodes, side by side), or each
-/// policy's successes or failures alone (`"success"`, `"failure"`: what a policy does when it
-/// gets the task right, which a rare success leaves out of the first episodes).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PreviewOutcome {
-    /// Every episode.
-    Any,
-    /// Successes only.
-    Success,
-    /// Failures only.
-    Failure,
-}
-
-impl PreviewOutcome {
-    /// From the parameter's value.
-    pub fn named(value: &str) -> Result<Self, String> {
-        match value {
-            "any" => Ok(Self::Any),
-            "success" => Ok(Self::Success),
-            "failure" => Ok(Self::Failure),
-            other => Err(format!(
-                "parameter `preview_outcome` is `{other}`; use \"any\" (the default), \"success\" or \"failure\""
-            )),
-        }
-    }
-
-    fn admits(self, success: bool) -> bool {
-        match self {
-            Self::Any => true,
-            Self::Success => success,
-            Self::Failure => !success,
-        }
-    }
-}
-
 /// Which of a shard's episodes get a preview, policy by policy: each policy's first
 /// `previews` episodes whose outcome the stage's `preview_outcome` admits, counting only
 /// episodes of `levels` when it names any (the stage's `preview_levels`). A rollout keeps its
@@ -696,74 +664,16 @@ impl Eval {
     }
 }
 
-/// The parameters an `eval` stage reads besides its videos' and its policies' placement.
-pub const PARAMS: &[&str] = &[
-    "levels",
-    "tasks",
-    "episodes",
-    "seed_start",
-    "previews",
-    "preview_levels",
-    "preview_outcome",
-    "terminate",
-    "decode",
-];
-
-/// Why a stage with `decode = "mean"` cannot name a policy server.
-pub const DECODE_ON_A_SERVER: &str =
-    "a policy server answers with the most likely bins; drop `placement` or `decode` from the stage";
-
 /// What the records of a stage with `decode = "mean"` add to each policy's name
 /// (`STAGE@mean`): a row of its own in the report, and a recipe of its own where the report
 /// pools training runs, since the same checkpoint decoded otherwise is another policy.
 pub const MEAN_SUFFIX: &str = "@mean";
 
-/// An eval stage's `decode`: `"mode"` (the default, the paper's) or `"mean"`, a diagnostic
-/// that reads each action dimension as its bins weighted by their probabilities (in process
-/// only). Its records name the policy `STAGE@mean` ([`MEAN_SUFFIX`]).
-pub fn decoding(p: crate::Params) -> Result<Decode, String> {
-    let decode = Decode::named(p.str("decode", "mode")?)
-        .map_err(|e| format!("stage `{}`: parameter `decode`: {e}", p.0.name))?;
-    if decode != Decode::Mode
-        && crate::check::placement_server(p.str("placement", "in-process")?)
-            .map_err(|e| format!("stage `{}`: parameter {e}", p.0.name))?
-            .is_some()
-    {
-        return Err(format!("stage `{}`: `decode = \"mean\"`: {DECODE_ON_A_SERVER}", p.0.name));
-    }
-    Ok(decode)
+/// A stage's images: `size` pixels a side, with `shadows` or not (the human video and the
+/// robot's frames alike).
+pub fn view(p: &View) -> RecordSettings {
+    RecordSettings { width: p.size, height: p.size, quality: RenderQuality { shadows: p.shadows, multisample: false } }
 }
-
-/// The parameters of the images a stage renders (`collect`, `eval`, `chain`; a `generate`
-/// stage renders its videos as its input episodes were).
-pub const VIEW_PARAMS: &[&str] = &["size", "shadows"];
-
-/// A stage's `size` (the images' side, pixels, 128 unless set) and `shadows` (off unless
-/// set; the human video and the robot's frames alike): the one reading of them.
-pub fn view(p: crate::Params) -> Result<RecordSettings, String> {
-    let size = u32::try_from(p.u64("size", 128)?).ok().filter(|s| (1..=2048).contains(s)).ok_or_else(|| {
-        format!("stage `{}`: parameter `size` must be 1 to 2048 (pixels a side of the square images)", p.0.name)
-    })?;
-    let quality = RenderQuality { shadows: p.bool("shadows", false)?, multisample: false };
-    Ok(RecordSettings { width: size, height: size, quality })
-}
-
-/// The parameters of the human videos a stage generates (`generate`, `eval`, `chain`).
-pub const VIDEO_PARAMS: &[&str] = &["generator", "generator_timeout_secs", "implausible", "frames", "fps"];
-
-/// A stage's `frames`, `fps` and `implausible` (the share of implausible videos, checked to be
-/// a share): the one reading of them, for `eval` and `chain` ([`Videos::from_params`]) and
-/// `generate` ([`crate::sim::generate_settings`]).
-pub fn video_shape(p: crate::Params) -> Result<(u32, f64, f64), String> {
-    let frames = u32::try_from(p.u64("frames", 32)?).map_err(|_| "`frames` is too large".to_string())?;
-    let fps = p.f64("fps", 8.0)?;
-    let implausible = p.f64("implausible", 0.0)?;
-    sim_workers::datagen::check_share("parameter `implausible`".into(), implausible)?;
-    Ok((frames, fps, implausible))
-}
-
-/// The parameters of where a stage's policies run (`eval`, `chain`).
-pub const PLACEMENT_PARAMS: &[&str] = &["placement", "policy_timeout_secs"];
 
 impl Executor for Eval {
     fn kind(&self) -> &str {
@@ -771,27 +681,14 @@ impl Executor for Eval {
     }
 
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        let levels = if ctx.params().value("levels")?.is_some() {
-            ctx.param_strings("levels")?
-        } else {
-            Level::ALL.iter().map(|l| l.as_str().to_string()).collect()
-        };
-        let tasks = ctx.param_strings("tasks")?;
-        let episodes = ctx.param_u64("episodes", 4)?;
-        let start = ctx.param_u64("seed_start", 1000)?;
-        let view = view(ctx.params())?;
-        let previews = ctx.param_u64("previews", 1)? as usize;
-        let preview_levels = ctx.param_strings("preview_levels")?;
-        let preview_outcome = PreviewOutcome::named(ctx.param_str("preview_outcome", "any")?)?;
-        let use_terminate = crate::check::keeps_terminate(ctx.param_str("terminate", "policy")?)?;
-        let decode = decoding(ctx.params())?;
-        let end = start.checked_add(episodes).ok_or("`seed_start` + `episodes` overflow")?;
+        let Stage::Eval(p) = &ctx.stage else { return Err(ctx.not_mine("eval")) };
+        let (tasks, levels, decode) = (&p.tasks, &p.levels, p.decode);
+        let view = view(&p.view);
+        let preview_levels: Vec<String> = p.preview_levels.iter().map(|l| l.to_string()).collect();
+        let end = p.seed_start.checked_add(p.episodes).ok_or("`seed_start` + `episodes` overflow")?;
         let mut all = Vec::new();
-        for l in &levels {
-            let split = Split::parse(l).map_err(|e| e.to_string())?;
-            if !matches!(split, Split::Eval(_)) {
-                return Err(format!("`levels` lists `{l}`; evaluation levels are MG, G, OTG and MTG"));
-            }
+        for l in levels {
+            let split = Split::Eval(*l);
             // Tasks a level does not have are skipped when `tasks` names them for another level.
             let names: Vec<String> = if tasks.is_empty() {
                 Vec::new()
@@ -801,7 +698,7 @@ impl Executor for Eval {
             if !tasks.is_empty() && names.is_empty() {
                 continue;
             }
-            all.extend(jobs_for(&self.suite, split, &names, start..end).map_err(|e| e.to_string())?);
+            all.extend(jobs_for(&self.suite, split, &names, p.seed_start..end).map_err(|e| e.to_string())?);
         }
         if all.is_empty() {
             return Err(format!("no episodes: none of the tasks {tasks:?} belongs to the levels {levels:?}"));
@@ -815,12 +712,12 @@ impl Executor for Eval {
             policies.iter_mut().for_each(|(info, _)| info.policy.push_str(MEAN_SUFFIX));
         }
         let mut task_timing = TaskTiming { loading_s: started.elapsed().as_secs_f64(), ..TaskTiming::default() };
-        let placement = Placement::from_params(ctx)?;
-        let mut videos = Videos::from_params(ctx, &self.suite, view)?;
+        let placement = Placement::from_params(ctx, &p.placement);
+        let mut videos = Videos::from_params(ctx, &self.suite, &p.video, view);
         let mut records = Vec::new();
         let mut outputs = Vec::new();
         let total = mine.len() * policies.len();
-        let mut picker = PreviewPicker::new(policies.len(), previews, preview_levels, preview_outcome);
+        let mut picker = PreviewPicker::new(policies.len(), p.previews as usize, preview_levels, p.preview_outcome);
         for (e, job) in mine.iter().enumerate() {
             let t = Instant::now();
             let spec = SceneSpec::sample(&self.suite, &job.task, job.split, job.seed).map_err(|e| e.to_string())?;
@@ -844,7 +741,7 @@ impl Executor for Eval {
                     decode,
                     &mut timing,
                 )?;
-                if !use_terminate {
+                if p.terminate == Terminate::Ignore {
                     actor = Box::new(IgnoreTerminate(actor));
                 }
                 let mut taken = Vec::new();
@@ -993,6 +890,5 @@ mod tests {
         assert_eq!(b, [false, true, false, true, false]);
         let [a, _] = picked(0, &["MTG"], PreviewOutcome::Any);
         assert_eq!(a, [false; 5], "previews = 0: none");
-        assert!(PreviewOutcome::named("successes").expect_err("not an outcome").contains("use \"any\""));
     }
 }

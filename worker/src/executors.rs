@@ -2,6 +2,8 @@
 
 use std::time::Duration;
 
+use protocol::Stage;
+
 use crate::{Executor, Output, TaskContext};
 
 /// Sleeps `ms` (reporting progress), then echoes its task id and inputs.
@@ -11,7 +13,8 @@ impl Executor for Sleep {
         "sleep"
     }
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        let ms = ctx.param_u64("ms", 100)?;
+        let Stage::Sleep(p) = &ctx.stage else { return Err(ctx.not_mine("sleep")) };
+        let ms = p.ms;
         let steps = (ms / 20).max(1);
         for i in 0..steps {
             std::thread::sleep(Duration::from_millis(ms / steps));
@@ -44,7 +47,8 @@ impl Executor for FailN {
         "fail_n"
     }
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        let n = ctx.param_u64("n", 1)?;
+        let Stage::FailN(p) = &ctx.stage else { return Err(ctx.not_mine("fail_n")) };
+        let n = p.n;
         if u64::from(ctx.lease.attempt) <= n {
             return Err(format!("fail_n: attempt {} of the first {n} fails on purpose", ctx.lease.attempt));
         }
@@ -59,7 +63,8 @@ impl Executor for Hang {
         "hang"
     }
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        std::thread::sleep(Duration::from_secs(ctx.param_u64("secs", 3600)?));
+        let Stage::Hang(p) = &ctx.stage else { return Err(ctx.not_mine("hang")) };
+        std::thread::sleep(Duration::from_secs(p.secs));
         Echo.run(ctx)
     }
 }
@@ -71,7 +76,8 @@ impl Executor for Crash {
         "crash"
     }
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        if u64::from(ctx.lease.attempt) <= ctx.param_u64("n", u64::MAX)? {
+        let Stage::Crash(p) = &ctx.stage else { return Err(ctx.not_mine("crash")) };
+        if u64::from(ctx.lease.attempt) <= p.n {
             std::process::abort();
         }
         Echo.run(ctx)
@@ -85,7 +91,8 @@ impl Executor for BigOutput {
         "big_output"
     }
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        let n = ctx.param_u64("bytes", 1 << 20)? as usize;
+        let Stage::BigOutput(p) = &ctx.stage else { return Err(ctx.not_mine("big_output")) };
+        let n = p.bytes as usize;
         let seed = protocol::ArtifactId::of(ctx.lease.task.to_string().as_bytes());
         let s = seed.as_str().as_bytes();
         ctx.progress(0.5, "generating");
@@ -103,9 +110,8 @@ impl Executor for Count {
         "count"
     }
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        let steps = ctx.param_u64("steps", 20)?;
-        let ms = ctx.param_u64("ms", 50)?;
-        let every = ctx.param_u64("every", 5)?.max(1);
+        let Stage::Count(p) = &ctx.stage else { return Err(ctx.not_mine("count")) };
+        let (steps, ms, every) = (p.steps, p.ms, p.every.max(1));
         let start = match &ctx.resume {
             Some(p) => {
                 let text =

@@ -45,6 +45,8 @@ pub use metrics::WorkerMetrics;
 pub struct TaskContext<'a> {
     /// The lease: task, attempt, stage spec, shards, inputs.
     pub lease: &'a Lease,
+    /// The stage's parameters, parsed as its kind's.
+    pub stage: protocol::Stage,
     /// The slot's working folder, empty when the attempt starts; emptied again once the
     /// outputs are uploaded.
     pub workdir: PathBuf,
@@ -97,187 +99,16 @@ impl<'a> TaskContext<'a> {
         self.fetch(id)
     }
 
+    /// The error of an executor handed a stage of another kind than its own (the worker
+    /// runs a task with the executor of its kind, so this is a bug).
+    pub fn not_mine(&self, kind: &str) -> String {
+        format!("internal error: the `{kind}` executor was given a `{}` stage", self.stage.kind())
+    }
+
     /// Reads input `i` into memory.
     pub fn read_input(&self, i: usize) -> Result<Vec<u8>, String> {
         let p = self.input(i)?;
         std::fs::read(&p).map_err(|e| format!("reading input {}: {e}", p.display()))
-    }
-
-    /// The stage's parameters.
-    pub fn params(&self) -> Params<'a> {
-        Params(&self.lease.stage)
-    }
-
-    /// A stage parameter as a string, or `default` when absent.
-    pub fn param_str<'b>(&'b self, name: &str, default: &'b str) -> Result<&'b str, String> {
-        self.params().str(name, default)
-    }
-
-    /// A stage parameter as a number (an integer is accepted), or `default` when absent.
-    pub fn param_f64(&self, name: &str, default: f64) -> Result<f64, String> {
-        self.params().f64(name, default)
-    }
-
-    /// A stage parameter as a list of strings, empty when absent.
-    pub fn param_strings(&self, name: &str) -> Result<Vec<String>, String> {
-        self.params().strings(name)
-    }
-
-    /// A stage parameter as an unsigned integer, or `default` when absent.
-    pub fn param_u64(&self, name: &str, default: u64) -> Result<u64, String> {
-        self.params().u64(name, default)
-    }
-}
-
-/// The parameters a stage of each kind this build executes may set: what its executor
-/// reads. `None` for kinds this build does not know (the test executors', a third
-/// party's). [`Params`] refuses to read a name its kind does not list, so an executor that
-/// starts to read a parameter this table lacks fails where that read runs (the tests run
-/// every executor); a listed name no executor reads any more is not caught.
-pub fn kind_params(kind: &str) -> Option<Vec<&'static str>> {
-    let lists: &[&[&'static str]] = match kind {
-        "collect" => &[sim::COLLECT_PARAMS, eval::VIEW_PARAMS],
-        "generate" => &[sim::GENERATE_PARAMS, eval::VIDEO_PARAMS],
-        "dataset" => &[],
-        "train" => &[train::PARAMS],
-        "eval" => &[eval::PARAMS, eval::VIEW_PARAMS, eval::VIDEO_PARAMS, eval::PLACEMENT_PARAMS],
-        "chain" => &[chain::PARAMS, eval::VIEW_PARAMS, eval::VIDEO_PARAMS, eval::PLACEMENT_PARAMS],
-        _ => return None,
-    };
-    Some(lists.iter().flat_map(|l| l.iter().copied()).collect())
-}
-
-/// The stage's parameters that its kind does not read (in its `quick` table of overrides
-/// too), as one error naming the stage, each unknown name with the nearest name the kind
-/// does read, and all of them; `None` when each is read (or the kind is not this build's).
-/// A misspelt `constrast` would otherwise train the plain recipe under the stage's name,
-/// and a worker built before a parameter existed would run the stage without it.
-pub fn unknown_param(stage: &protocol::StageSpec) -> Option<String> {
-    let known = kind_params(&stage.kind)?;
-    // (as written in the error, the name) of every parameter, the `quick` table's keys too.
-    let quick = match stage.params.get("quick") {
-        Some(toml::Value::Table(t)) => t.keys().map(|k| (format!("quick.{k}"), k.as_str())).collect(),
-        _ => Vec::new(),
-    };
-    let names = stage.params.keys().filter(|k| k.as_str() != "quick").map(|k| (k.clone(), k.as_str()));
-    let unknown: Vec<String> = names
-        .chain(quick)
-        .filter(|(_, name)| !known.contains(name))
-        .map(|(written, name)| {
-            let near = known
-                .iter()
-                .map(|n| (edit_distance(name, n), *n))
-                .filter(|(d, n)| *d <= 2.max(n.len() / 4) && *d < name.chars().count())
-                .min()
-                .map(|(_, n)| format!(" (did you mean `{n}`?)"))
-                .unwrap_or_default();
-            format!("`{written}`{near}")
-        })
-        .collect();
-    if unknown.is_empty() {
-        return None;
-    }
-    let takes = if known.is_empty() { "no parameters".to_string() } else { known.join(", ") };
-    Some(format!(
-        "stage `{}` ({}): unknown parameter{} {}; {} stages take {takes}",
-        stage.name,
-        stage.kind,
-        if unknown.len() == 1 { "" } else { "s" },
-        unknown.join(", "),
-        stage.kind
-    ))
-}
-
-/// Levenshtein distance over characters.
-fn edit_distance(a: &str, b: &str) -> usize {
-    let b: Vec<char> = b.chars().collect();
-    let mut row: Vec<usize> = (0..=b.len()).collect();
-    for (i, ca) in a.chars().enumerate() {
-        let mut diag = row[0];
-        row[0] = i + 1;
-        for (j, cb) in b.iter().enumerate() {
-            let next = (diag + usize::from(ca != *cb)).min(row[j] + 1).min(row[j + 1] + 1);
-            diag = row[j + 1];
-            row[j + 1] = next;
-        }
-    }
-    row[b.len()]
-}
-
-/// A stage's parameters, read as the executors read them, with the stage named in every
-/// error: the same reading serves a task and the checks made when a pipeline is submitted.
-/// Only the names [`kind_params`] lists for the stage's kind can be read.
-#[derive(Clone, Copy)]
-pub struct Params<'a>(pub &'a protocol::StageSpec);
-
-impl<'a> Params<'a> {
-    /// A parameter's value, `None` when the stage does not set it; an error when the
-    /// stage's kind does not list the name (a reading [`kind_params`] must be told of).
-    pub fn value(&self, name: &str) -> Result<Option<&'a toml::Value>, String> {
-        if let Some(known) = kind_params(&self.0.kind)
-            && !known.contains(&name)
-        {
-            return Err(format!(
-                "internal error: the `{}` executor reads parameter `{name}`, which `worker::kind_params` does not list",
-                self.0.kind
-            ));
-        }
-        Ok(self.0.params.get(name))
-    }
-
-    /// A parameter as a string, or `default` when absent.
-    pub fn str<'b>(&self, name: &str, default: &'b str) -> Result<&'b str, String>
-    where
-        'a: 'b,
-    {
-        match self.value(name)? {
-            None => Ok(default),
-            Some(v) => v.as_str().ok_or_else(|| self.bad(name, "a string")),
-        }
-    }
-
-    /// A parameter as a number (an integer is accepted), or `default` when absent.
-    pub fn f64(&self, name: &str, default: f64) -> Result<f64, String> {
-        match self.value(name)? {
-            None => Ok(default),
-            Some(v) => {
-                v.as_float().or_else(|| v.as_integer().map(|i| i as f64)).ok_or_else(|| self.bad(name, "a number"))
-            }
-        }
-    }
-
-    /// A parameter as a list of strings, empty when absent.
-    pub fn strings(&self, name: &str) -> Result<Vec<String>, String> {
-        match self.value(name)? {
-            None => Ok(Vec::new()),
-            Some(v) => v
-                .as_array()
-                .and_then(|a| a.iter().map(|x| x.as_str().map(str::to_string)).collect::<Option<Vec<_>>>())
-                .ok_or_else(|| self.bad(name, "a list of strings")),
-        }
-    }
-
-    /// A parameter as a boolean, or `default` when absent.
-    pub fn bool(&self, name: &str, default: bool) -> Result<bool, String> {
-        match self.value(name)? {
-            None => Ok(default),
-            Some(v) => v.as_bool().ok_or_else(|| self.bad(name, "true or false")),
-        }
-    }
-
-    /// A parameter as an unsigned integer, or `default` when absent.
-    pub fn u64(&self, name: &str, default: u64) -> Result<u64, String> {
-        match self.value(name)? {
-            None => Ok(default),
-            Some(v) => v
-                .as_integer()
-                .and_then(|v| u64::try_from(v).ok())
-                .ok_or_else(|| self.bad(name, "a non-negative integer")),
-        }
-    }
-
-    fn bad(&self, name: &str, what: &str) -> String {
-        format!("stage `{}`: parameter `{name}` must be {what}", self.0.name)
     }
 }
 
@@ -653,13 +484,13 @@ fn run_lease(
             .find(|e| e.kind() == lease.stage.kind)
             .ok_or_else(|| format!("worker {} has no executor for kind `{}`", cfg.id, lease.stage.kind))?;
         // Before anything is fetched: a parameter this build does not read would be ignored.
-        if let Some(e) = unknown_param(&lease.stage) {
-            return Err(format!(
-                "worker {} refuses the task: {e}. This worker's build does not read it (the worker was built before \
+        let stage = lease.stage.parsed().map_err(|e| {
+            format!(
+                "worker {} refuses the task: {e}. This worker's build does not take it (the worker was built before \
                  the parameter existed, or the name is wrong): upgrade the worker, or fix or remove the parameter",
                 cfg.id
-            ));
-        }
+            )
+        })?;
         let fetch = |id: &ArtifactId| -> Result<PathBuf, String> {
             let got = transfer::download(session, c, id, &ctx.cache)?;
             ctx.metrics.observe_download(got.hit, got.bytes);
@@ -698,6 +529,7 @@ fn run_lease(
         };
         let task_ctx = TaskContext {
             lease: &lease,
+            stage,
             workdir: workdir.clone(),
             resume,
             progress: &progress,
@@ -848,32 +680,6 @@ impl Inline {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn unknown_parameters_are_named_and_an_unlisted_name_cannot_be_read() {
-        let stage = |kind: &str, params: &str| -> protocol::StageSpec {
-            toml::from_str(&format!("name = \"s\"\nkind = \"{kind}\"\n[params]\n{params}")).expect("stage")
-        };
-        assert_eq!(unknown_param(&stage("eval", "episodes = 4\nquick = { episodes = 1 }\ngenerator = \"sim\"")), None);
-        let e = unknown_param(&stage("eval", "episodes = 4\nsteps = 10")).expect("steps is a train parameter");
-        assert!(e.starts_with("stage `s` (eval): unknown parameter `steps`; eval stages take levels, tasks,"), "{e}");
-        let e = unknown_param(&stage("train", "sed = 3\nquick = { stpes = 4, batch = 2 }\nx = 1")).expect("misspelt");
-        assert!(
-            e.contains("unknown parameters `sed` (did you mean `seed`?), `x`, `quick.stpes` (did you mean `steps`?);"),
-            "every unknown name, in the `quick` table too, and no guess for a one-letter name: {e}"
-        );
-        assert!(
-            unknown_param(&stage("dataset", "x = 1")).expect("dataset").ends_with("dataset stages take no parameters")
-        );
-        // Kinds this build does not know are not checked; their executors read what they like.
-        assert_eq!(unknown_param(&stage("sleep", "ms = 5")), None);
-        assert_eq!(Params(&stage("sleep", "ms = 5")).u64("ms", 0), Ok(5));
-        // A known kind's executor cannot read a name its list lacks.
-        let e = Params(&stage("eval", "")).u64("steps", 0).expect_err("not listed");
-        assert!(e.contains("the `eval` executor reads parameter `steps`, which `worker::kind_params` does not list"));
-        assert_eq!(edit_distance("constrast", "contrast"), 1);
-        assert_eq!(edit_distance("", "abc"), 3);
-    }
 
     #[test]
     fn a_report_carries_small_outputs_up_to_its_budget() {

@@ -14,6 +14,7 @@ use std::cell::RefCell;
 use std::time::Duration;
 
 use protocol::ArtifactId;
+use protocol::stage::{GenerateParams, Stage};
 use sim_workers::datagen::{
     HumanSource, MANIFEST_VERSION, Manifest, PairRecord, PairSettings, jobs_for, make_pair, replay_truth,
 };
@@ -23,7 +24,7 @@ use sim_workers::{
 };
 use telemetry::prometheus::{Histogram, HistogramOpts, IntCounter};
 
-use crate::{Executor, Output, Params, TaskContext, WorkerMetrics};
+use crate::{Executor, Output, TaskContext, WorkerMetrics};
 
 thread_local! {
     /// One renderer per slot thread, reused across episodes and tasks.
@@ -87,33 +88,19 @@ impl Collect {
     }
 }
 
-/// Every parameter a `collect` stage reads.
-pub const COLLECT_PARAMS: &[&str] = &["split", "tasks", "episodes", "seed_start", "operator"];
-
-/// The parameters a `generate` stage reads besides the generated videos' ([`crate::eval::VIDEO_PARAMS`]).
-pub const GENERATE_PARAMS: &[&str] = &["queries", "object_share", "hand_share", "seed_salt"];
-
-/// A `generate` stage's pair settings and the share of implausible videos, checked: the one
-/// reading of them, at submit ([`crate::check`]) and by the executor.
-pub fn generate_settings(p: Params) -> Result<(PairSettings, f64), String> {
-    let (video_frames, video_fps, implausible) = crate::eval::video_shape(p)?;
+/// A `generate` stage's pair settings, checked: the one reading of them, at submit
+/// ([`crate::check`]) and by the executor.
+pub fn generate_settings(p: &GenerateParams) -> Result<PairSettings, String> {
     let settings = PairSettings {
-        video_frames,
-        video_fps,
-        queries: p.u64("queries", 128)? as usize,
-        object_share: p.f64("object_share", 0.5)?,
-        hand_share: p.f64("hand_share", 0.0)?,
-        seed_salt: p.u64("seed_salt", 0)?,
+        video_frames: p.video.frames,
+        video_fps: p.video.fps,
+        queries: p.queries as usize,
+        object_share: p.object_share,
+        hand_share: p.hand_share,
+        seed_salt: p.seed_salt,
     };
     settings.check(&|field| format!("parameter `{field}`"))?;
-    let external = crate::check::generator_name(p.str("generator", "sim")?).map_err(|e| format!("parameter {e}"))?;
-    if settings.hand_share > 0.0 && external.is_some() {
-        return Err(format!(
-            "parameter `hand_share` is {}, but queries on the hand need the simulator's segmentation, which an external generator's videos do not have; set hand_share to 0 or use generator = \"sim\"",
-            settings.hand_share
-        ));
-    }
-    Ok((settings, implausible))
+    Ok(settings)
 }
 
 impl Executor for Collect {
@@ -122,20 +109,16 @@ impl Executor for Collect {
     }
 
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        let split = Split::parse(ctx.param_str("split", "train")?).map_err(|e| e.to_string())?;
-        let tasks = ctx.param_strings("tasks")?;
-        let episodes = ctx.param_u64("episodes", 4)?;
-        let start = ctx.param_u64("seed_start", 0)?;
-        let settings = crate::eval::view(ctx.params())?;
-        let end =
-            start.checked_add(episodes).ok_or_else(|| "parameters `seed_start` + `episodes` overflow".to_string())?;
-        let mut jobs = jobs_for(&self.suite, split, &tasks, start..end).map_err(|e| e.to_string())?;
-        if let Some(op) = ctx.params().value("operator")? {
-            let op: OperatorKind = op
-                .clone()
-                .try_into::<OperatorKind>()
-                .map_err(|_| "parameter `operator` must be \"expert\" or \"teleop\"".to_string())?;
-            jobs.iter_mut().for_each(|j| j.operator = op);
+        let Stage::Collect(p) = &ctx.stage else { return Err(ctx.not_mine("collect")) };
+        let split = Split::parse(&p.split).map_err(|e| e.to_string())?;
+        let settings = crate::eval::view(&p.view);
+        let end = p
+            .seed_start
+            .checked_add(p.episodes)
+            .ok_or_else(|| "parameters `seed_start` + `episodes` overflow".to_string())?;
+        let mut jobs = jobs_for(&self.suite, split, &p.tasks, p.seed_start..end).map_err(|e| e.to_string())?;
+        if let Some(op) = p.operator {
+            jobs.iter_mut().for_each(|j| j.operator = OperatorKind::from(op));
         }
         let mine = shard_of(&jobs, ctx);
         let mut out = Vec::with_capacity(mine.len());
@@ -195,9 +178,10 @@ impl Executor for Generate {
     }
 
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        let (settings, implausible) = generate_settings(ctx.params())?;
-        let generator = crate::check::task_generator(ctx)?;
-        let timeout = Duration::from_secs(ctx.param_u64("generator_timeout_secs", 120)?);
+        let Stage::Generate(p) = &ctx.stage else { return Err(ctx.not_mine("generate")) };
+        let settings = generate_settings(p)?;
+        let (implausible, generator) = (p.video.implausible, p.video.generator.external());
+        let timeout = Duration::from_secs(p.video.generator_timeout_secs);
         let episodes: Vec<(usize, ArtifactId)> = ctx.lease.inputs.iter().cloned().enumerate().collect();
         let mine = shard_of(&episodes, ctx);
         let mut out = Vec::with_capacity(mine.len() + 1);

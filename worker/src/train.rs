@@ -11,13 +11,14 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use protocol::ArtifactId;
+use protocol::stage::{Stage, TrainParams};
 use rayon::prelude::*;
 use serde::Serialize;
 use sim_workers::datagen::{MANIFEST_VERSION, Manifest, PairRecord};
 use sim_workers::pair::Pair;
 use sim_workers::{Episode, Suite};
 use telemetry::prometheus::{GaugeVec, Histogram, HistogramOpts, Opts};
-use trainer::{Demo, Image, MixtureComponent, Observer, StepReport, TrackSet, TrainRun, TrainSet, TrainerConfig};
+use trainer::{Demo, Image, Observer, StepReport, TrackSet, TrainRun, TrainSet, TrainerConfig};
 
 use crate::{Executor, Output, TaskContext, WorkerMetrics};
 
@@ -128,93 +129,62 @@ pub fn load_set(
     Ok(TrainSet { demos, action_space: space, vocabulary, identity })
 }
 
-/// Every parameter a train stage reads.
-pub const PARAMS: &[&str] = &[
-    "config",
-    "variant",
-    "splits",
-    "mixture",
-    "steps",
-    "batch",
-    "checkpoint_every",
-    "seed",
-    "lr",
-    "label_sigma",
-    "track_weight",
-    "clip_norm",
-    "clip_scope",
-    "warmup",
-    "weight_decay",
-    "augment_shift",
-    "brightness",
-    "contrast",
-    "saturation",
-    "color",
-    "set",
-];
-
-/// The training settings of a stage: a named configuration (or a file), with any of
-/// `steps`, `batch`, `checkpoint_every`, `seed`, `lr`, `warmup`, `weight_decay`, `clip_norm`,
-/// `clip_scope`, `label_sigma`, `track_weight` and the augmentation's `augment_shift`,
-/// `brightness`, `contrast`, `saturation`, `color` overridden by stage parameters, and any
-/// other setting by `set = ["model.patch=8", ...]` (`section.field=value`, as `g2a bench
-/// follow --set`; the configuration's name then records them, `tiny+model.patch=8`). The
-/// named parameters apply after `set`. `g2a submit` checks a pipeline's train stages with
-/// it, so a value out of range is refused before anything runs.
-pub fn stage_config(params: crate::Params) -> Result<TrainerConfig, String> {
-    let stage = &params.0.name;
-    let mut cfg = TrainerConfig::named_or_file(params.str("config", "tiny")?)
-        .map_err(|e| format!("stage `{stage}`: `config`: {e}"))?;
-    let settings = params.strings("set")?;
-    for setting in &settings {
+/// The training settings of a stage named `stage`: a named configuration (or a file), with
+/// any setting overridden by `set = ["model.patch=8", ...]` (`section.field=value`, as `g2a
+/// bench follow --set`; the configuration's name then records them, `tiny+model.patch=8`),
+/// then by the stage's named overrides ([`TrainParams`]). `g2a submit` checks a pipeline's
+/// train stages with it, so a value out of range is refused before anything runs.
+pub fn stage_config(stage: &str, p: &TrainParams) -> Result<TrainerConfig, String> {
+    let mut cfg = TrainerConfig::named_or_file(&p.config).map_err(|e| format!("stage `{stage}`: `config`: {e}"))?;
+    for setting in &p.set {
         cfg = cfg.with_setting(setting).map_err(|e| format!("stage `{stage}`: `set`: {e}"))?;
     }
-    if !settings.is_empty() {
-        cfg.name = format!("{}+{}", cfg.name, settings.join("+"));
+    if !p.set.is_empty() {
+        cfg.name = format!("{}+{}", cfg.name, p.set.join("+"));
     }
-    // Each getter returns the configuration's value when the stage does not set the parameter.
     let t = &mut cfg.train;
-    for (name, v) in [
-        ("steps", &mut t.steps),
-        ("checkpoint_every", &mut t.checkpoint_every),
-        ("seed", &mut t.seed),
-        ("warmup", &mut t.warmup),
-    ] {
-        *v = params.u64(name, *v)?;
+    let whole = [
+        (p.steps, &mut t.steps),
+        (p.checkpoint_every, &mut t.checkpoint_every),
+        (p.seed, &mut t.seed),
+        (p.warmup, &mut t.warmup),
+    ];
+    for (v, to) in whole {
+        if let Some(v) = v {
+            *to = v;
+        }
     }
-    for (name, v) in [("batch", &mut t.batch), ("augment_shift", &mut t.augment_shift)] {
-        *v = params.u64(name, *v as u64)? as usize;
+    for (v, to) in [(p.batch, &mut t.batch), (p.augment_shift, &mut t.augment_shift)] {
+        if let Some(v) = v {
+            *to = v as usize;
+        }
     }
-    for (name, v) in [
-        ("lr", &mut t.lr),
-        ("weight_decay", &mut t.weight_decay),
-        ("clip_norm", &mut t.clip_norm),
-        ("label_sigma", &mut t.label_sigma),
-        ("track_weight", &mut t.track_weight),
-        ("brightness", &mut t.brightness),
-        ("contrast", &mut t.contrast),
-        ("saturation", &mut t.saturation),
-        ("color", &mut t.color),
-    ] {
-        *v = params.f64(name, *v)?;
+    let reals = [
+        (p.lr, &mut t.lr),
+        (p.weight_decay, &mut t.weight_decay),
+        (p.clip_norm, &mut t.clip_norm),
+        (p.label_sigma, &mut t.label_sigma),
+        (p.track_weight, &mut t.track_weight),
+        (p.brightness, &mut t.brightness),
+        (p.contrast, &mut t.contrast),
+        (p.saturation, &mut t.saturation),
+        (p.color, &mut t.color),
+    ];
+    for (v, to) in reals {
+        if let Some(v) = v {
+            *to = v;
+        }
     }
-    if let Some(scope) = params.value("clip_scope")? {
-        t.clip_scope = scope.clone().try_into().map_err(|_| {
-            format!("stage `{stage}`: `clip_scope` is `{scope}`; write \"tensor\" (each gradient tensor) or \"global\" (all together)")
-        })?;
+    if let Some(scope) = p.clip_scope {
+        t.clip_scope = scope;
     }
     cfg.validate().map_err(|e| format!("stage `{stage}`: {e}"))?;
     Ok(cfg)
 }
 
-/// The stage's `mixture` parameter: `[{ source = "expert", weight = 1.0 }, ...]`.
-pub fn stage_mixture(params: crate::Params) -> Result<Vec<MixtureComponent>, String> {
-    match params.value("mixture")? {
-        None => Ok(Vec::new()),
-        Some(v) => v.clone().try_into().map_err(|e| {
-            format!("stage `{}`: `mixture` must be a list of {{ source = \"...\", weight = ... }}: {e}", params.0.name)
-        }),
-    }
+/// The splits a stage trains on: its `splits`, else [`DEFAULT_SPLITS`].
+pub fn stage_splits(p: &TrainParams) -> Vec<String> {
+    p.splits.clone().unwrap_or_else(|| DEFAULT_SPLITS.iter().map(|s| s.to_string()).collect())
 }
 
 /// The trainer's metrics in the worker's registry, labelled by task.
@@ -273,7 +243,7 @@ struct TrainRecord<'a> {
     format: &'static str,
     config: &'a TrainerConfig,
     variant: &'a str,
-    mixture: &'a [MixtureComponent],
+    mixture: &'a [trainer::MixtureComponent],
     dataset: &'a str,
     demos: usize,
     splits: &'a [String],
@@ -335,15 +305,12 @@ impl Executor for Train {
     }
 
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        let cfg = stage_config(ctx.params())?;
-        let variant = ctx.param_str("variant", "gen2act")?.to_string();
+        let Stage::Train(p) = &ctx.stage else { return Err(ctx.not_mine("train")) };
+        let cfg = stage_config(&ctx.lease.stage.name, p)?;
+        let variant = p.variant.clone();
         trainer::Variant::named(&variant).map_err(|e| e.to_string())?;
-        let mixture = stage_mixture(ctx.params())?;
-        let splits = if ctx.params().value("splits")?.is_some() {
-            ctx.param_strings("splits")?
-        } else {
-            DEFAULT_SPLITS.iter().map(|s| s.to_string()).collect()
-        };
+        let mixture = p.mixture.clone();
+        let splits = stage_splits(p);
         let group = ctx
             .lease
             .input_groups
@@ -410,11 +377,13 @@ mod tests {
     use super::*;
     use trainer::config::ClipScope;
 
-    /// A pipeline of one train stage, `policy`, with the parameter lines `params`.
-    fn one_train_stage(params: &str) -> protocol::PipelineSpec {
+    /// The configuration of a train stage, `policy`, with the parameter lines `params`.
+    fn one_train_stage(params: &str) -> Result<TrainerConfig, String> {
         let text =
             format!("name = \"p\"\n[[stages]]\nname = \"policy\"\nkind = \"train\"\n[stages.params]\n{params}\n");
-        protocol::PipelineSpec::parse(&text, "test.toml").expect("spec")
+        let spec = protocol::PipelineSpec::parse(&text, "test.toml").map_err(|e| e.to_string())?;
+        let Ok(Stage::Train(p)) = spec.stages[0].parsed() else { panic!("a train stage") };
+        stage_config("policy", &p)
     }
 
     #[test]
@@ -440,29 +409,11 @@ mod tests {
 
     #[test]
     fn stage_parameters_override_the_named_configuration() {
-        let spec = protocol::PipelineSpec::parse(
-            r#"
-name = "p"
-[[stages]]
-name = "policy"
-kind = "train"
-[stages.params]
-steps = 7
-batch = 3
-seed = 4
-augment_shift = 2
-lr = 1
-contrast = 0.25
-color = 0.1
-clip_norm = 0
-clip_scope = "global"
-warmup = 5
-weight_decay = 0.01
-"#,
-            "test.toml",
+        let cfg = one_train_stage(
+            "steps = 7\nbatch = 3\nseed = 4\naugment_shift = 2\nlr = 1\ncontrast = 0.25\ncolor = 0.1\nclip_norm = 0\n\
+             clip_scope = \"global\"\nwarmup = 5\nweight_decay = 0.01",
         )
-        .expect("spec");
-        let cfg = stage_config(crate::Params(&spec.stages[0])).expect("config");
+        .expect("config");
         let tiny = TrainerConfig::named_or_file("tiny").expect("tiny");
         let t = &cfg.train;
         assert_eq!((t.steps, t.batch, t.seed, t.augment_shift), (7, 3, 4, 2));
@@ -476,15 +427,12 @@ weight_decay = 0.01
         assert_eq!(cfg.model, tiny.model);
         // Any other setting by `set`, recorded in the configuration's name; a named
         // parameter applies after it.
-        let set = one_train_stage("set = [\"model.patch=8\", \"train.lr=0.5\"]\nlr = 0.25");
-        let cfg = stage_config(crate::Params(&set.stages[0])).expect("config");
+        let cfg = one_train_stage("set = [\"model.patch=8\", \"train.lr=0.5\"]\nlr = 0.25").expect("config");
         assert_eq!((cfg.model.patch, cfg.train.lr), (8, 0.25));
         assert_eq!(cfg.name, "tiny+model.patch=8+train.lr=0.5");
-        let odd = one_train_stage("set = [\"model.patch=7\"]");
-        let e = stage_config(crate::Params(&odd.stages[0])).expect_err("a patch that does not divide the image");
+        let e = one_train_stage("set = [\"model.patch=7\"]").expect_err("a patch that does not divide the image");
         assert!(e.contains("stage `policy`: `set`: ") && e.contains("model.patch=7"), "{e}");
-        let bad = one_train_stage("clip_scope = \"layer\"");
-        let e = stage_config(crate::Params(&bad.stages[0])).expect_err("an unknown scope");
-        assert!(e.contains("`policy`") && e.contains("\"global\""), "{e}");
+        let e = one_train_stage("clip_scope = \"layer\"").expect_err("an unknown scope");
+        assert!(e.contains("`policy`") && e.contains("`global`"), "{e}");
     }
 }

@@ -7,7 +7,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use sim_workers::{Level, Suite};
-use worker::planner::{ActivityRequest, ChatPlanner, Planner};
+use worker::planner::{ActivityRequest, ChatPlanner, InlineActivity, Plan, Planner};
 
 /// What the stand-in saw of one request.
 #[derive(Debug, Clone, Default)]
@@ -74,7 +74,12 @@ fn chat(url: &str, key_env: Option<&str>) -> Planner {
 }
 
 fn activity(description: &str) -> ActivityRequest {
-    ActivityRequest::Inline { name: "stow".into(), description: description.into(), level: Level::MG, steps: None }
+    ActivityRequest::Inline(InlineActivity {
+        name: "stow".into(),
+        description: description.into(),
+        level: Level::MG,
+        steps: None,
+    })
 }
 
 #[test]
