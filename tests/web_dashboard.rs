@@ -78,7 +78,7 @@ fn the_dashboard_shows_tasks_complete_curves_and_the_success_table_in_a_browser(
     let t = Instant::now();
     let late = loop {
         let dom = dump_dom(&base, profile.path(), &["--dump-dom"]);
-        if dom.contains("success-table") && dom.contains("polyline") {
+        if dom.contains("success-table") && dom.contains("polyline") && dom.contains("/api/image/") {
             break dom;
         }
         assert!(t.elapsed() < Duration::from_secs(60), "the page did not fill in:\n{dom}");
@@ -89,6 +89,23 @@ fn the_dashboard_shows_tasks_complete_curves_and_the_success_table_in_a_browser(
     assert!(!late.contains("data-state=\"leased\""), "{late}");
     assert!(late.contains("data-policy=\"gen2act\"") && (late.contains("0/1") || late.contains("1/1")), "{late}");
     assert!(late.contains("class=\"live ok\""), "the page reached the coordinator:\n{late}");
+    // The page's Table 1 is the markdown report's, cell for cell: both come from the report
+    // crate's one reading of the store.
+    let md = c.g2a(&["report", "web"]);
+    assert!(md.status.success(), "g2a report: {}", String::from_utf8_lossy(&md.stderr));
+    let md = String::from_utf8_lossy(&md.stdout);
+    let start = md.find("## Table 1: success by generalization level").expect("Table 1 in the report");
+    let rows: Vec<Vec<&str>> = md[start..]
+        .lines()
+        .skip(4)
+        .take_while(|l| l.starts_with("| "))
+        .map(|l| l.trim_matches('|').split(" | ").map(str::trim).collect())
+        .collect();
+    assert!(!rows.is_empty(), "{md}");
+    assert_eq!(late.matches("<tr data-policy=").count(), rows.len(), "a row a policy:\n{md}\n{late}");
+    for cell in rows.iter().flat_map(|r| &r[1..]) {
+        assert!(late.contains(&format!("<td>{cell}</td>")), "the page lacks the report's cell `{cell}`:\n{md}\n{late}");
+    }
     // The episode preview: the generated video beside the rollout, an animated PNG served by
     // the coordinator.
     let at = late.find("/api/image/").expect("an episode preview on the page");

@@ -846,6 +846,28 @@ impl Shared {
         serde_json::Value::Array(out)
     }
 
+    /// Table 1 of `pipeline` as the report prints it, from the report crate's one reading of
+    /// the store (the markdown report's own): the dashboard shows these cells.
+    fn report_json(
+        &self,
+        pipeline: Option<&String>,
+    ) -> Result<axum::Json<serde_json::Value>, (axum::http::StatusCode, String)> {
+        use axum::http::StatusCode;
+        let name =
+            pipeline.ok_or((StatusCode::BAD_REQUEST, "give the pipeline: /api/report?pipeline=NAME".to_string()))?;
+        let status = |e: &report::CollectError| match e {
+            report::CollectError::NoPipeline(_) | report::CollectError::Empty { .. } => StatusCode::NOT_FOUND,
+            _ => StatusCode::INTERNAL_SERVER_ERROR,
+        };
+        let r = report::collect(self, name).and_then(|c| c.report(name)).map_err(|e| (status(&e), e.to_string()))?;
+        Ok(axum::Json(serde_json::json!({
+            "pipeline": name,
+            "episodes": r.episodes,
+            "generators": r.generators,
+            "table1": r.table1_text(),
+        })))
+    }
+
     /// A stored artifact's bytes, refused past [`JSON_LIMIT`].
     fn small_artifact(&self, id: &str) -> Result<(protocol::ArtifactId, Vec<u8>), (axum::http::StatusCode, String)> {
         use axum::http::StatusCode;
@@ -884,6 +906,17 @@ impl Shared {
     }
 }
 
+/// The live coordinator as the report reads a store: its read calls, and its artifacts.
+impl report::Store for Shared {
+    fn call(&self, call: &Control) -> Result<ControlReply, Box<dyn std::error::Error + Send + Sync>> {
+        Ok(self.control(&msg::encode(call)))
+    }
+
+    fn bytes(&self, id: &protocol::ArtifactId) -> Result<Vec<u8>, Box<dyn std::error::Error + Send + Sync>> {
+        Ok(self.blobs.get(id)?)
+    }
+}
+
 fn asset(
     content_type: &'static str,
     body: &'static str,
@@ -894,7 +927,8 @@ fn asset(
 fn http_routes(shared: Arc<Shared>) -> axum::Router {
     use axum::extract::{Path, Query};
     use axum::routing::get;
-    let (m, sd, st, wk, pl, out, js) = (
+    let (m, sd, st, wk, pl, out, js, rp) = (
+        shared.clone(),
         shared.clone(),
         shared.clone(),
         shared.clone(),
@@ -953,6 +987,13 @@ fn http_routes(shared: Arc<Shared>) -> axum::Router {
             get(move |Query(q): Query<std::collections::BTreeMap<String, String>>| {
                 let out = out.clone();
                 async move { axum::Json(out.outputs_json(q.get("kind").map_or("", String::as_str))) }
+            }),
+        )
+        .route(
+            "/api/report",
+            get(move |Query(q): Query<std::collections::BTreeMap<String, String>>| {
+                let rp = rp.clone();
+                async move { rp.report_json(q.get("pipeline")) }
             }),
         )
         .route(

@@ -3,7 +3,6 @@
 "use strict";
 
 const LEVELS = ["MG", "G", "OTG", "MTG"];
-const ORDER = ["rt1", "rt1-gc", "vid2robot", "gen2act-notrack", "gen2act"];
 const cache = new Map(); // artifact id -> parsed JSON (artifacts never change)
 
 const el = (tag, attrs = {}, ...kids) => {
@@ -33,14 +32,6 @@ async function artifact(id) {
   const v = r.ok ? await r.json() : null; // not JSON (a checkpoint): remembered as null
   cache.set(id, v);
   return v;
-}
-
-function wilson(s, n) {
-  if (n === 0) return [0, 1];
-  const z = 1.959963984540054, p = s / n, d = 1 + (z * z) / n;
-  const c = (p + (z * z) / (2 * n)) / d;
-  const h = (z * Math.sqrt((p * (1 - p)) / n + (z * z) / (4 * n * n))) / d;
-  return [Math.max(0, c - h), Math.min(1, c + h)];
 }
 
 function bar(fraction) {
@@ -176,49 +167,44 @@ async function renderCurves() {
   box.replaceChildren(...runs.map(([name, v]) => curve(`${name} (${v.variant})`, v.history)));
 }
 
+// Table 1 of each pipeline as the report crate writes it (`/api/report`): the page shows the
+// cells the markdown report prints, computed once, in Rust.
 async function renderSuccess() {
+  const pipelines = await get("/api/pipelines");
+  const tables = [];
+  for (const p of pipelines) {
+    const r = await fetch(`/api/report?pipeline=${encodeURIComponent(p.name)}`, { cache: "no-store" });
+    if (!r.ok) continue; // no completed evaluation yet
+    const report = await r.json();
+    const table = el("table", { class: "success-table", "data-pipeline": p.name },
+      el("caption", {}, `${p.name}: ${report.episodes} episodes; generator ${report.generators.join(", ")}`),
+      el("thead", {}, el("tr", {}, el("th", {}, "policy"), ...LEVELS.map((l) => el("th", {}, l)), el("th", {}, "Avg"))));
+    const body = el("tbody");
+    for (const row of report.table1) {
+      body.append(el("tr", { "data-policy": row.policy }, el("td", {}, row.label.replaceAll("`", "")),
+        ...row.cells.map((c) => el("td", {}, c)), el("td", {}, row.average)));
+    }
+    table.append(body);
+    tables.push(table);
+  }
+  if (tables.length) document.getElementById("success").replaceChildren(...tables);
+}
+
+async function renderPreviews() {
   const outs = await get("/api/outputs?kind=eval");
-  const shards = [];
+  const box = document.getElementById("episodes");
+  const have = new Set([...box.querySelectorAll("img")].map((i) => i.dataset.id));
   for (const o of outs) {
     const v = await artifact(o.id);
-    if (v && v.format === "gen2act.eval") shards.push(v);
-  }
-  if (!shards.length) return;
-  const policies = new Map();
-  for (const s of shards) for (const p of s.policies) policies.set(p.policy, p);
-  const rows = [...policies.values()].sort((a, b) => {
-    const ra = ORDER.indexOf(a.variant), rb = ORDER.indexOf(b.variant);
-    return (ra < 0 ? 99 : ra) - (rb < 0 ? 99 : rb) || a.policy.localeCompare(b.policy);
-  });
-  const table = el("table", { id: "success-table" },
-    el("thead", {}, el("tr", {}, el("th", {}, "policy"), ...LEVELS.map((l) => el("th", {}, l)), el("th", {}, "episodes"))));
-  const body = el("tbody");
-  for (const p of rows) {
-    const cells = LEVELS.map((l) => {
-      const eps = shards.flatMap((s) => s.episodes).filter((e) => e.policy === p.policy && e.level === l);
-      if (!eps.length) return el("td", {}, "-");
-      const s = eps.filter((e) => e.success).length;
-      const [lo, hi] = wilson(s, eps.length);
-      return el("td", {}, `${s}/${eps.length} (${Math.round((100 * s) / eps.length)}% [${Math.round(100 * lo)}, ${Math.round(100 * hi)}])`);
-    });
-    const n = shards.flatMap((s) => s.episodes).filter((e) => e.policy === p.policy).length;
-    body.append(el("tr", { "data-policy": p.policy }, el("td", {}, `${p.policy} (${p.variant})`), ...cells, el("td", {}, n)));
-  }
-  table.append(body);
-  const previews = shards.flatMap((s) => s.episodes).filter((e) => e.preview);
-  if (previews.length) {
-    const box = document.getElementById("episodes");
-    const have = new Set([...box.querySelectorAll("img")].map((i) => i.dataset.id));
-    if (!have.size) box.replaceChildren();
-    for (const e of previews) {
-      if (have.has(e.preview)) continue;
+    if (!v || v.format !== "gen2act.eval") continue;
+    for (const e of v.episodes.filter((e) => e.preview && !have.has(e.preview))) {
+      if (!have.size) box.replaceChildren();
+      have.add(e.preview);
       box.append(el("figure", { class: "episode" },
         el("img", { src: `/api/image/${e.preview}`, "data-id": e.preview, alt: `${e.policy} ${e.level} ${e.task}` }),
         el("figcaption", {}, `${e.policy} · ${e.level} · ${e.task} seed ${e.seed}: ${e.success ? "success" : `failure (${e.reason})`}, ${e.steps} steps, video ${e.plausibility}${e.closest_cm == null ? "" : `, closest approach ${e.closest_cm.toFixed(1)} cm`}`)));
     }
   }
-  document.getElementById("success").replaceChildren(table,
-    el("p", { class: "muted" }, `${shards.length} eval shard(s); generator ${[...new Set(shards.map((s) => s.generator))].join(", ")}`));
 }
 
 async function tick() {
@@ -230,6 +216,7 @@ async function tick() {
     renderWorkers(workers);
     await renderCurves();
     await renderSuccess();
+    await renderPreviews();
     live.textContent = "live";
     live.className = "live ok";
     document.getElementById("updated").textContent = `updated ${new Date().toLocaleTimeString()}`;

@@ -9,6 +9,7 @@ pub mod action;
 pub mod ids;
 pub mod matrix;
 pub mod msg;
+pub mod records;
 pub mod rng;
 pub mod spec;
 pub mod stage;

@@ -25,28 +25,7 @@ pub const WORKSPACE: [[f64; 2]; 3] = [[-0.45, 0.45], [-0.38, 0.32], [0.018, 0.45
 pub const YAW_LIMIT: f64 = 1.7;
 const MAX_DQ: f64 = 0.15;
 
-/// Why an episode ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum EndReason {
-    /// The success check passed.
-    Success,
-    /// The operator or policy asked to terminate.
-    Terminated,
-    /// The task's step limit was reached.
-    StepLimit,
-}
-
-impl EndReason {
-    /// Its name, as records spell it.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            EndReason::Success => "success",
-            EndReason::Terminated => "terminated",
-            EndReason::StepLimit => "step_limit",
-        }
-    }
-}
+pub use protocol::records::EndReason;
 
 /// What one control step did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -11,8 +11,6 @@
 //! share of generations implausible in labelled ways, so that failure analysis has ground
 //! truth. A real image-to-video model plugs in behind the same [`VideoGenerator`] trait.
 
-use serde::{Deserialize, Serialize};
-
 use crate::env::Env;
 use crate::error::SimError;
 use crate::operator::{Waypoint, plan};
@@ -45,32 +43,7 @@ pub struct GenerationRequest {
     pub scene: Option<SceneSpec>,
 }
 
-/// How a generated video went wrong, if it did: the ground truth of failure analysis.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Plausibility {
-    /// The video shows the task done.
-    Plausible,
-    /// The hand acts on another object (or an empty spot).
-    WrongObject,
-    /// The motion stops partway and the hand freezes.
-    StopsHalfway,
-    /// The camera drifts during the video.
-    CameraMoves,
-    /// The manipulated object changes colour and size.
-    Morphs,
-}
-
-impl Plausibility {
-    /// The implausible kinds.
-    pub const IMPLAUSIBLE: [Plausibility; 4] =
-        [Plausibility::WrongObject, Plausibility::StopsHalfway, Plausibility::CameraMoves, Plausibility::Morphs];
-
-    /// Whether the label says the video is usable.
-    pub fn is_plausible(self) -> bool {
-        self == Plausibility::Plausible
-    }
-}
+pub use protocol::records::Plausibility;
 
 /// A generated video and the record of what was asked.
 #[derive(Debug, Clone, PartialEq)]

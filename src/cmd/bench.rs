@@ -332,7 +332,7 @@ fn follow_print(b: &trainer::bench::FollowBench, json: bool) -> anyhow::Result<(
         .pairs()
         .into_iter()
         .map(|p| {
-            let p_value = worker::report::mcnemar_exact(p.only_a as u64, p.only_b as u64);
+            let p_value = report::mcnemar_exact(p.only_a as u64, p.only_b as u64);
             let mut v = serde_json::to_value(&p).expect("a pair serialises");
             v["mcnemar_p"] = serde_json::json!(p_value);
             v

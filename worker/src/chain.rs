@@ -15,89 +15,16 @@
 
 use std::time::Instant;
 
-use serde::{Deserialize, Serialize};
-use sim_workers::{EndReason, Plausibility, SceneSpec, Split, Suite};
+use sim_workers::{SceneSpec, Split, Suite};
 
 use crate::eval::{
-    EvalMetrics, Placement, PolicyInfo, Resized, RolloutTiming, Videos, inputs_of, load_policies, rollout,
-    with_renderer,
+    EvalMetrics, Placement, Resized, RolloutTiming, Videos, inputs_of, load_policies, rollout, with_renderer,
 };
-use crate::planner::{ActivityRequest, Plan, PlannedActivity};
+use crate::planner::{ActivityRequest, Plan};
 use crate::{Executor, Output, TaskContext};
 use protocol::stage::{ChainParams, Stage};
 
-/// Chain output format version: 2, step records carry `closest_cm`; 3, the same fields, the
-/// actions batch-independent as `eval`'s 3; 4, step records carry `end_cm` (see
-/// [`protocol::spec::KIND_VERSIONS`], which this must equal).
-pub const CHAIN_VERSION: u32 = 4;
-/// The `chain` format name.
-pub const CHAIN_FORMAT: &str = "gen2act.chain";
-
-/// One step of a chain episode.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct StepRecord {
-    /// The step's task.
-    pub task: String,
-    /// Whether its success check passed.
-    pub success: bool,
-    /// Control steps taken.
-    pub steps: u32,
-    /// Why it ended.
-    pub reason: EndReason,
-    /// Plausibility of the step's generated video.
-    pub plausibility: Plausibility,
-    /// Seconds of wall time (video generation included).
-    pub wall_s: f64,
-    /// The closest the grip centre came to where the step's motion starts, cm (as an eval
-    /// episode's [`crate::eval::EpisodeRecord::closest_cm`]); None in records before version 2.
-    #[serde(default)]
-    pub closest_cm: Option<f64>,
-    /// Where the grip centre was when the step ended, cm (as an eval episode's
-    /// [`crate::eval::EpisodeRecord::end_cm`]); None in records before version 4.
-    #[serde(default)]
-    pub end_cm: Option<[f64; 3]>,
-}
-
-/// One policy's run through one activity.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ChainRecord {
-    /// The policy: its `train` stage's name.
-    pub policy: String,
-    /// Its variant.
-    pub variant: String,
-    /// The activity.
-    pub activity: String,
-    /// Its level.
-    pub level: String,
-    /// Scene seed.
-    pub seed: u64,
-    /// The steps run, up to and including the first failure.
-    pub steps: Vec<StepRecord>,
-    /// How many steps succeeded in a row from the start.
-    pub completed: u32,
-    /// Artifact id of the animated preview (each step's video beside its rollout), if made.
-    #[serde(default)]
-    pub preview: Option<String>,
-}
-
-/// The output of one chain task.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ChainShard {
-    /// Format version.
-    pub version: u32,
-    /// `gen2act.chain`.
-    pub format: String,
-    /// The generator of the human videos, with its version.
-    pub generator: String,
-    /// Where the plans came from (`builtin`, or `chat:MODEL@URL`).
-    pub planner: String,
-    /// The activities as planned.
-    pub activities: Vec<PlannedActivity>,
-    /// The policies compared.
-    pub policies: Vec<PolicyInfo>,
-    /// One record per policy and episode.
-    pub episodes: Vec<ChainRecord>,
-}
+pub use protocol::records::{CHAIN_FORMAT, CHAIN_VERSION, ChainRecord, ChainShard, StepRecord};
 
 /// A stage's activities: those it names, or every activity of the suite.
 pub fn activity_requests(p: &ChainParams, suite: &Suite) -> Result<Vec<ActivityRequest>, String> {

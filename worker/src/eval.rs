@@ -19,13 +19,12 @@ use std::time::{Duration, Instant};
 
 use protocol::Action;
 use protocol::stage::{PlacementParams, PreviewOutcome, Stage, Terminate, Video, View};
-use serde::{Deserialize, Serialize};
 use sim_workers::GeneratedVideo;
 use sim_workers::datagen::jobs_for;
 use sim_workers::human::prompt_for;
 use sim_workers::{
-    EndReason, Env, GenerationRequest, Plausibility, RecordSettings, RenderQuality, SceneSpec, SimHumanConfig,
-    SimHumanGenerator, Split, Suite, VideoGenerator,
+    EndReason, Env, GenerationRequest, RecordSettings, RenderQuality, SceneSpec, SimHumanConfig, SimHumanGenerator,
+    Split, Suite, VideoGenerator,
 };
 use telemetry::prometheus::{Histogram, HistogramOpts, IntCounterVec, Opts};
 use trainer::{Image, Policy};
@@ -35,69 +34,7 @@ use crate::train::resize;
 use crate::{Executor, Output, TaskContext};
 use trainer::Decode;
 
-/// Eval output format version: the `eval` kind's version in the task keys
-/// ([`protocol::spec::KIND_VERSIONS`]), so that a change here reruns evaluations. 2: the
-/// records carry `closest_cm`. 3: the same fields; the policy's actions no longer depend on
-/// the batch an episode is computed in. 4: the records carry `end_cm`.
-pub const EVAL_VERSION: u32 = 4;
-
-/// One policy's episode.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EpisodeRecord {
-    /// The policy: its `train` stage's name.
-    pub policy: String,
-    /// Its variant (`gen2act`, `rt1`, ...).
-    pub variant: String,
-    /// Task.
-    pub task: String,
-    /// Level (MG, G, OTG, MTG).
-    pub level: String,
-    /// Scene seed.
-    pub seed: u64,
-    /// Whether the success check passed.
-    pub success: bool,
-    /// Control steps taken.
-    pub steps: u32,
-    /// Why it ended.
-    pub reason: EndReason,
-    /// Plausibility label of the episode's generated video.
-    pub plausibility: Plausibility,
-    /// Seconds of wall time of the rollout.
-    pub wall_s: f64,
-    /// Of which: physics and control (unstowing included).
-    #[serde(default)]
-    pub physics_s: f64,
-    /// Rendering the observations.
-    #[serde(default)]
-    pub render_s: f64,
-    /// Policy inference.
-    #[serde(default)]
-    pub inference_s: f64,
-    /// Artifact id of the episode's animated preview (the generated human video beside the
-    /// robot rollout), for the first `previews` episodes of a shard that the stage's
-    /// `preview_levels` and `preview_outcome` admit.
-    #[serde(default)]
-    pub preview: Option<String>,
-    /// BLAKE3 of the actions taken (their JSON): equal digests, equal rollouts.
-    #[serde(default)]
-    pub actions_digest: String,
-    /// BLAKE3 of the generated video's frames (RGB, in order): every policy compared on a
-    /// seed sees the same video.
-    #[serde(default)]
-    pub video_digest: String,
-    /// The closest the grip centre came to the point where the task's motion starts (where
-    /// the expert and the generated video's hand go first: `sim_workers::operator::start_point`),
-    /// centimetres; None for tasks without one and in records from before version 2.
-    /// Partial progress where success is rare: did the robot go where the video went?
-    #[serde(default)]
-    pub closest_cm: Option<f64>,
-    /// Where the grip centre was when the episode ended, centimetres in the world frame (the
-    /// table top at z = 0): where the policy thought the task was done, which with the task's
-    /// target tells a miss in height from one along the camera's ray. None in records from
-    /// before version 4.
-    #[serde(default)]
-    pub end_cm: Option<[f64; 3]>,
-}
+pub use protocol::records::{EVAL_FORMAT, EVAL_VERSION, EpisodeRecord, EvalShard, MEAN_SUFFIX, PolicyInfo, TaskTiming};
 
 /// The digest of a video's frames (see [`EpisodeRecord::video_digest`]).
 pub fn frames_digest(frames: &[sim_workers::Frame]) -> String {
@@ -113,44 +50,6 @@ pub fn frames_digest(frames: &[sim_workers::Frame]) -> String {
 /// The digest of an action sequence (see [`EpisodeRecord::actions_digest`]).
 pub fn actions_digest(actions: &[Action]) -> String {
     protocol::ArtifactId::of(&serde_json::to_vec(actions).unwrap_or_default()).to_string()
-}
-
-/// What a policy was, for the report.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PolicyInfo {
-    /// Its `train` stage.
-    pub policy: String,
-    /// Variant.
-    pub variant: String,
-    /// Checkpoint artifact id.
-    pub checkpoint: String,
-    /// Configuration name.
-    pub config: String,
-    /// The dataset it was trained on.
-    pub dataset: String,
-    /// Its co-training mixture.
-    pub mixture: Vec<trainer::MixtureComponent>,
-    /// Training steps.
-    pub steps: u64,
-    /// The width, in bins, of its action dimensions' soft targets (0: one-hot).
-    #[serde(default)]
-    pub label_sigma: f64,
-    /// Its training seed (`None` in records made before seeds were recorded).
-    #[serde(default)]
-    pub seed: Option<u64>,
-    /// BLAKE3 of everything that trained it except the seed: variant, the whole
-    /// configuration, dataset, mixture and steps done (see [`recipe_of`]). Policies with one
-    /// recipe are runs of one experiment, which the report pools and pairs run by run. Empty
-    /// in records made before recipes were recorded: such a policy is a recipe of its own.
-    #[serde(default)]
-    pub recipe: String,
-    /// The training settings that differ from its named configuration's (the part of
-    /// `config` before any `+`), as `section.field=value`, besides the steps, seed and
-    /// action targets that have fields of their own: what tells two recipes of one
-    /// configuration apart (see [`settings_of`]). Empty for a configuration from a file, and
-    /// in records made before settings were recorded.
-    #[serde(default)]
-    pub settings: Vec<String>,
 }
 
 /// The settings of a checkpoint's configuration that differ from its named configuration's
@@ -191,38 +90,6 @@ pub fn recipe_of(meta: &trainer::CheckpointMeta) -> String {
     });
     protocol::ArtifactId::of(what.to_string().as_bytes()).to_string()
 }
-
-/// The output of one eval task.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EvalShard {
-    /// Format version.
-    pub version: u32,
-    /// `gen2act.eval`.
-    pub format: String,
-    /// The generator of the human videos, with its version.
-    pub generator: String,
-    /// The policies compared.
-    pub policies: Vec<PolicyInfo>,
-    /// One record per policy and episode.
-    pub episodes: Vec<EpisodeRecord>,
-    /// Where the task's own time went, seconds.
-    #[serde(default)]
-    pub task_timing: TaskTiming,
-}
-
-/// Where an eval task's time went, seconds (the rollouts' own split is in the records).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-pub struct TaskTiming {
-    /// The executor's whole run.
-    pub run_s: f64,
-    /// Fetching and loading the policies.
-    pub loading_s: f64,
-    /// Generating the human videos (first frames included).
-    pub generation_s: f64,
-}
-
-/// The `eval` format name.
-pub const EVAL_FORMAT: &str = "gen2act.eval";
 
 /// Where a rollout's time went.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -663,11 +530,6 @@ impl Eval {
         Eval { suite, metrics }
     }
 }
-
-/// What the records of a stage with `decode = "mean"` add to each policy's name
-/// (`STAGE@mean`): a row of its own in the report, and a recipe of its own where the report
-/// pools training runs, since the same checkpoint decoded otherwise is another policy.
-pub const MEAN_SUFFIX: &str = "@mean";
 
 /// A stage's images: `size` pixels a side, with `shadows` or not (the human video and the
 /// robot's frames alike).

@@ -34,7 +34,6 @@ pub mod generator;
 mod metrics;
 pub mod planner;
 pub mod policy_server;
-pub mod report;
 pub mod sim;
 pub mod train;
 pub mod transfer;

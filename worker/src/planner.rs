@@ -12,18 +12,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use sim_workers::{Level, Split, Suite};
 
-/// An activity with its steps.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PlannedActivity {
-    /// Its name.
-    pub name: String,
-    /// What is asked, in words.
-    pub description: String,
-    /// The level its scenes are drawn from.
-    pub level: Level,
-    /// Task names, in order.
-    pub steps: Vec<String>,
-}
+pub use protocol::records::PlannedActivity;
 
 pub use protocol::stage::{ActivityRequest, ChatPlanner, InlineActivity, Planner};
 

@@ -24,12 +24,14 @@ use std::fmt::Write as _;
 
 use serde::{Deserialize, Serialize};
 
-use crate::chain::ChainShard;
-use crate::eval::{EvalShard, PolicyInfo};
+use protocol::records::ChainShard;
+use protocol::records::{EvalShard, PolicyInfo};
 
+mod collect;
 mod paired;
 mod reach;
 
+pub use collect::{CollectError, Collected, Store, collect};
 pub use paired::{PairedCell, PairedRow, PooledRow, Recipe, RunPairing, RunSigns, holm, mcnemar_exact};
 pub use reach::{REACH_CM, ReachCell, ReachRow, ReachTaskRow};
 
@@ -94,6 +96,32 @@ impl Cell {
             100.0 * self.low,
             100.0 * self.high
         )
+    }
+}
+
+/// A row of a table as its cells read: what the markdown report prints and the web dashboard
+/// shows, from one function, so that the two cannot disagree.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RowText {
+    /// The policy's stage.
+    pub policy: String,
+    /// The row's label (the variant's name and the policy's).
+    pub label: String,
+    /// One cell a level, in [`LEVELS`] order: successes/episodes (rate [95% Wilson interval]).
+    pub cells: Vec<String>,
+    /// The mean of the level rates, with the pooled counts.
+    pub average: String,
+}
+
+impl RowText {
+    fn of(r: &Row, label: String) -> Self {
+        let a = &r.average;
+        RowText {
+            policy: r.policy.clone(),
+            label,
+            cells: r.levels.iter().map(Cell::text).collect(),
+            average: format!("{:.0}% ({}/{})", 100.0 * a.rate, a.successes, a.episodes),
+        }
     }
 }
 
@@ -445,7 +473,7 @@ impl Report {
         let recipes = paired::recipes(&policies);
         let pooled = paired::pooled(&recipes, &table1);
         let all_episodes = || shards.iter().flat_map(|s| &s.episodes);
-        let chain_done = |e: &crate::chain::ChainRecord| Some(e.completed as usize == e.steps.len());
+        let chain_done = |e: &protocol::records::ChainRecord| Some(e.completed as usize == e.steps.len());
         // Every pair once; the Gen2Act comparisons shown by default are a subset of them.
         let every = [
             paired::every_comparison(&recipes, all_episodes(), |e| Some(e.success)),
@@ -500,9 +528,9 @@ impl Report {
                 f
             })
             .collect();
-        let all: Vec<&crate::eval::EpisodeRecord> = every_rollout.iter().flat_map(|s| &s.episodes).collect();
+        let all: Vec<&protocol::records::EpisodeRecord> = every_rollout.iter().flat_map(|s| &s.episodes).collect();
         let wall: f64 = all.iter().map(|e| e.wall_s).sum();
-        let share = |f: fn(&crate::eval::EpisodeRecord) -> f64| {
+        let share = |f: fn(&protocol::records::EpisodeRecord) -> f64| {
             if wall > 0.0 { all.iter().map(|e| f(e)).sum::<f64>() / wall } else { 0.0 }
         };
         let (physics, render, inference) = (share(|e| e.physics_s), share(|e| e.render_s), share(|e| e.inference_s));
@@ -655,6 +683,11 @@ impl Report {
         Ok(())
     }
 
+    /// Table 1 as its cells read (see [`RowText`]).
+    pub fn table1_text(&self) -> Vec<RowText> {
+        self.table1.iter().map(|r| RowText::of(r, format!("{} (`{}`)", label(&r.variant), r.policy))).collect()
+    }
+
     /// The report as Markdown.
     pub fn markdown(&self) -> String {
         let mut s = String::new();
@@ -709,20 +742,13 @@ impl Report {
             let _ = writeln!(s, "|---|---|---|---|---|---|");
         };
         let line = |s: &mut String, r: &Row, label: String| {
-            let cells: Vec<String> = r.levels.iter().map(Cell::text).collect();
-            let _ = writeln!(
-                s,
-                "| {label} | {} | {:.0}% ({}/{}) |",
-                cells.join(" | "),
-                100.0 * r.average.rate,
-                r.average.successes,
-                r.average.episodes
-            );
+            let l = RowText::of(r, label);
+            let _ = writeln!(s, "| {} | {} | {} |", l.label, l.cells.join(" | "), l.average);
         };
         let _ = writeln!(s, "## Table 1: success by generalization level\n");
         header(&mut s, "policy");
-        for r in &self.table1 {
-            line(&mut s, r, format!("{} (`{}`)", label(&r.variant), r.policy));
+        for l in self.table1_text() {
+            let _ = writeln!(s, "| {} | {} | {} |", l.label, l.cells.join(" | "), l.average);
         }
         if !self.pooled.is_empty() {
             let _ = writeln!(s, "\n## Table 1 pooled over training runs\n");
@@ -1053,7 +1079,7 @@ fn chain_tables(s: &mut String, rows: &[ChainRow], cells: impl Fn(&ChainRow) -> 
 /// Table 2's rows: for every activity (in the order the chain shards planned them) and
 /// policy (in Table 1's order), success up to each step.
 fn chain_rows(policies: &[PolicyInfo], chains: &[ChainShard]) -> Result<(Vec<ChainRow>, Vec<String>), String> {
-    let mut activities: Vec<&crate::planner::PlannedActivity> = Vec::new();
+    let mut activities: Vec<&protocol::records::PlannedActivity> = Vec::new();
     let mut planners: Vec<String> = Vec::new();
     for c in chains {
         for a in &c.activities {
@@ -1075,7 +1101,7 @@ fn chain_rows(policies: &[PolicyInfo], chains: &[ChainShard]) -> Result<(Vec<Cha
     let mut rows = Vec::new();
     for a in activities {
         for p in policies {
-            let runs: Vec<&crate::chain::ChainRecord> = chains
+            let runs: Vec<&protocol::records::ChainRecord> = chains
                 .iter()
                 .flat_map(|c| &c.episodes)
                 .filter(|e| e.activity == a.name && e.policy == p.policy)
@@ -1095,7 +1121,7 @@ fn chain_row(
     level: String,
     steps: &[String],
     p: &PolicyInfo,
-    runs: &[&crate::chain::ChainRecord],
+    runs: &[&protocol::records::ChainRecord],
 ) -> ChainRow {
     let n = runs.len() as u64;
     let up_to = (0..steps.len())
@@ -1138,7 +1164,7 @@ fn chain_pooled(
                 .filter(|p| table2.iter().any(|r| r.activity == a.activity && r.policy == **p))
                 .collect();
             let Some(first) = runs.first().and_then(|p| info(p)) else { continue };
-            let episodes: Vec<&crate::chain::ChainRecord> = chains
+            let episodes: Vec<&protocol::records::ChainRecord> = chains
                 .iter()
                 .flat_map(|c| &c.episodes)
                 .filter(|e| e.activity == a.activity && runs.contains(&&e.policy))
@@ -1171,7 +1197,7 @@ pub fn label(variant: &str) -> &str {
 /// Records for the report's tests (here and in `paired`).
 #[cfg(test)]
 mod fixtures {
-    use crate::eval::{EpisodeRecord, PolicyInfo};
+    use protocol::records::{EpisodeRecord, PolicyInfo};
 
     /// A policy of `variant` trained once, with no seed or recipe recorded.
     pub fn policy(policy: &str, variant: &str) -> PolicyInfo {
@@ -1191,9 +1217,9 @@ mod fixtures {
     }
 
     /// An eval shard of the simulator's generator with these policies and episodes.
-    pub fn eval_shard(policies: Vec<PolicyInfo>, episodes: Vec<EpisodeRecord>) -> crate::eval::EvalShard {
-        crate::eval::EvalShard {
-            version: crate::eval::EVAL_VERSION,
+    pub fn eval_shard(policies: Vec<PolicyInfo>, episodes: Vec<EpisodeRecord>) -> protocol::records::EvalShard {
+        protocol::records::EvalShard {
+            version: protocol::records::EVAL_VERSION,
             format: "gen2act.eval".into(),
             generator: "sim@1".into(),
             policies,
@@ -1204,17 +1230,23 @@ mod fixtures {
 
     /// An episode of `policy` on `task` at `level` and `seed` that ended by `reason`, on the
     /// seed's generated video.
-    pub fn episode(policy: &str, level: &str, task: &str, seed: u64, reason: sim_workers::EndReason) -> EpisodeRecord {
+    pub fn episode(
+        policy: &str,
+        level: &str,
+        task: &str,
+        seed: u64,
+        reason: protocol::records::EndReason,
+    ) -> EpisodeRecord {
         EpisodeRecord {
             policy: policy.into(),
             variant: if policy == "g" { "gen2act" } else { "rt1" }.into(),
             task: task.into(),
             level: level.into(),
             seed,
-            success: reason == sim_workers::EndReason::Success,
+            success: reason == protocol::records::EndReason::Success,
             steps: 9,
             reason,
-            plausibility: sim_workers::Plausibility::Plausible,
+            plausibility: protocol::records::Plausibility::Plausible,
             wall_s: 1.0,
             physics_s: 0.5,
             render_s: 0.2,
@@ -1243,13 +1275,17 @@ mod tests {
         assert_eq!(wilson(0, 0), (0.0, 1.0));
     }
 
-    fn step(task: &str, success: bool) -> crate::chain::StepRecord {
-        crate::chain::StepRecord {
+    fn step(task: &str, success: bool) -> protocol::records::StepRecord {
+        protocol::records::StepRecord {
             task: task.into(),
             success,
             steps: 5,
-            reason: if success { sim_workers::EndReason::Success } else { sim_workers::EndReason::StepLimit },
-            plausibility: sim_workers::Plausibility::Plausible,
+            reason: if success {
+                protocol::records::EndReason::Success
+            } else {
+                protocol::records::EndReason::StepLimit
+            },
+            plausibility: protocol::records::Plausibility::Plausible,
             wall_s: 1.0,
             // Here every success reached its start point and no failure did.
             closest_cm: Some(if success { 1.0 } else { 10.0 }),
@@ -1263,9 +1299,9 @@ mod tests {
         variant: &str,
         level: &str,
         seed: u64,
-        steps: Vec<crate::chain::StepRecord>,
-    ) -> crate::chain::ChainRecord {
-        crate::chain::ChainRecord {
+        steps: Vec<protocol::records::StepRecord>,
+    ) -> protocol::records::ChainRecord {
+        protocol::records::ChainRecord {
             policy: policy.into(),
             variant: variant.into(),
             activity: "tidy".into(),
@@ -1279,20 +1315,20 @@ mod tests {
 
     /// A chain shard of activity `tidy` planned as `steps` at `level`.
     fn chain_shard(
-        level: sim_workers::Level,
+        level: protocol::stage::Level,
         steps: &[&str],
         policies: Vec<PolicyInfo>,
-        episodes: Vec<crate::chain::ChainRecord>,
+        episodes: Vec<protocol::records::ChainRecord>,
     ) -> ChainShard {
-        let plan = crate::planner::PlannedActivity {
+        let plan = protocol::records::PlannedActivity {
             name: "tidy".into(),
             description: "x".into(),
             level,
             steps: steps.iter().map(|s| s.to_string()).collect(),
         };
         ChainShard {
-            version: crate::chain::CHAIN_VERSION,
-            format: crate::chain::CHAIN_FORMAT.into(),
+            version: protocol::records::CHAIN_VERSION,
+            format: protocol::records::CHAIN_FORMAT.into(),
             generator: "sim@1".into(),
             planner: "builtin".into(),
             activities: vec![plan],
@@ -1305,7 +1341,7 @@ mod tests {
     fn table2_counts_success_up_to_each_step() {
         let run = |seed, steps| chain_record("g", "gen2act", "MG", seed, steps);
         let shard = chain_shard(
-            sim_workers::Level::MG,
+            protocol::stage::Level::MG,
             &["a", "b", "c"],
             vec![policy("g", "gen2act")],
             vec![
@@ -1336,7 +1372,7 @@ mod tests {
                 "policy": "g", "variant": "gen2act", "up_to": [] }))
             .expect("a row without reaching");
         assert!(legacy.reached.is_empty());
-        let step: crate::chain::StepRecord = serde_json::from_value(serde_json::json!({ "task": "a",
+        let step: protocol::records::StepRecord = serde_json::from_value(serde_json::json!({ "task": "a",
             "success": true, "steps": 5, "reason": "success", "plausibility": "plausible", "wall_s": 1.0 }))
         .expect("a version-1 step record");
         assert_eq!(step.closest_cm, None);
@@ -1349,7 +1385,7 @@ mod tests {
         let record =
             |p: &str, seed, steps| chain_record(p, if p == "r" { "rt1" } else { "gen2act" }, "OTG", seed, steps);
         let shard = chain_shard(
-            sim_workers::Level::OTG,
+            protocol::stage::Level::OTG,
             &["a", "b"],
             vec![run_of("g", 0), run_of("g-seed1", 1), policy("r", "rt1")],
             vec![
@@ -1405,13 +1441,13 @@ mod tests {
 
     #[test]
     fn compare_narrows_the_paired_table_and_its_family() {
-        use sim_workers::EndReason::{StepLimit, Success};
+        use protocol::records::EndReason::{StepLimit, Success};
         let info =
             |name: &str, variant: &str| PolicyInfo { seed: Some(0), recipe: name.into(), ..policy(name, variant) };
         let mut episodes = Vec::new();
         // g wins 12 of 12 against r, and against c 6 to 6; the two others tie with each other.
         // Reaching: measured at G alone; g reaches on every seed, r on none, c on the odd ones.
-        let near = |mut e: crate::eval::EpisodeRecord, cm: f64| {
+        let near = |mut e: protocol::records::EpisodeRecord, cm: f64| {
             e.closest_cm = Some(cm);
             e
         };
@@ -1471,7 +1507,7 @@ mod tests {
 
     #[test]
     fn an_episode_run_by_two_eval_stages_is_counted_once() {
-        use sim_workers::EndReason::{StepLimit, Success};
+        use protocol::records::EndReason::{StepLimit, Success};
         let won = |seed: u64| if seed.is_multiple_of(2) { Success } else { StepLimit };
         // The first stage: g and r on seeds 0-3. The second: g on seeds 0-7, its first four
         // the first stage's episodes again, one of them (seed 3) recorded as ending otherwise.
@@ -1518,13 +1554,13 @@ mod tests {
         // The first stage: g completes seeds 0-3, r none. The second: seeds 0-5 again for g, its
         // seed 2 recorded as failing the second step.
         let first = chain_shard(
-            sim_workers::Level::MG,
+            protocol::stage::Level::MG,
             &["a", "b"],
             policies(),
             (0..4).flat_map(|seed| [run("g", seed, done()), run("r", seed, vec![step("a", false)])]).collect(),
         );
         let second = chain_shard(
-            sim_workers::Level::MG,
+            protocol::stage::Level::MG,
             &["a", "b"],
             vec![policy("g", "gen2act")],
             (0..6)
@@ -1545,11 +1581,11 @@ mod tests {
 
     #[test]
     fn table3_lists_every_variant_evaluated_with_and_without_co_training() {
-        use sim_workers::EndReason::{StepLimit, Success};
+        use protocol::records::EndReason::{StepLimit, Success};
         let teleop = |p: PolicyInfo| PolicyInfo {
             mixture: vec![
-                trainer::MixtureComponent { source: "expert".into(), weight: 1.0 },
-                trainer::MixtureComponent { source: "teleop".into(), weight: 0.5 },
+                protocol::stage::MixtureComponent { source: "expert".into(), weight: 1.0 },
+                protocol::stage::MixtureComponent { source: "teleop".into(), weight: 0.5 },
             ],
             ..p
         };
@@ -1564,7 +1600,7 @@ mod tests {
             .iter()
             .map(|p| {
                 let won = p.policy.ends_with("-co");
-                crate::eval::EpisodeRecord {
+                protocol::records::EpisodeRecord {
                     variant: p.variant.clone(),
                     ..episode(&p.policy, "MG", "push", 1, if won { Success } else { StepLimit })
                 }
@@ -1586,7 +1622,7 @@ mod tests {
 
     #[test]
     fn the_run_table_shows_a_level_only_a_later_run_ran() {
-        use sim_workers::EndReason::{StepLimit, Success};
+        use protocol::records::EndReason::{StepLimit, Success};
         let run = |name: &str, seed| PolicyInfo { seed: Some(seed), recipe: "g".into(), ..policy(name, "gen2act") };
         // Against r's one run: g0 ran G alone, g1 ran G and OTG.
         let shard = eval_shard(
@@ -1609,7 +1645,7 @@ mod tests {
 
     #[test]
     fn success_by_task_adds_up_to_table1() {
-        use sim_workers::EndReason::{StepLimit, Success, Terminated};
+        use protocol::records::EndReason::{StepLimit, Success, Terminated};
         let shard = eval_shard(
             vec![
                 PolicyInfo { settings: vec!["train.track_weight=0.25".into()], ..policy("g", "gen2act") },

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use super::paired::Recipe;
 use super::{Cell, LEVELS};
-use crate::eval::EpisodeRecord;
+use protocol::records::EpisodeRecord;
 
 /// An episode reached the task's start point when its grip centre came this close, cm: a
 /// little over the expert's own waypoint tolerance (1.2 cm), and well under the distances
@@ -28,7 +28,7 @@ pub fn reached(e: &EpisodeRecord) -> Option<bool> {
 
 /// Reaching for each step of a chain: `i`'s cell counts the chain episodes that attempted
 /// step `i` (every earlier step succeeded) and measured their approach.
-pub fn chain_steps(runs: &[&crate::chain::ChainRecord], steps: usize) -> Vec<ReachCell> {
+pub fn chain_steps(runs: &[&protocol::records::ChainRecord], steps: usize) -> Vec<ReachCell> {
     (0..steps).map(|i| ReachCell::new(runs.iter().filter_map(|r| r.steps.get(i)?.closest_cm).collect())).collect()
 }
 
@@ -146,7 +146,7 @@ mod tests {
     #[test]
     fn rows_pool_a_recipes_runs_and_skip_unmeasured_records() {
         use super::super::fixtures::episode;
-        use sim_workers::EndReason;
+        use protocol::records::EndReason;
         let at = |policy: &str, level: &str, seed: u64, cm: Option<f64>| {
             let mut e = episode(policy, level, "t", seed, EndReason::StepLimit);
             e.closest_cm = cm;

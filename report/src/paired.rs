@@ -25,7 +25,7 @@ use std::collections::{BTreeMap, HashMap};
 use serde::{Deserialize, Serialize};
 
 use super::{Cell, LEVELS, Row};
-use crate::eval::{EpisodeRecord, PolicyInfo};
+use protocol::records::{EpisodeRecord, PolicyInfo};
 
 /// McNemar's exact test: the two-sided p-value of `b` pairs won by one side and `c` by
 /// the other, under the hypothesis that a discordant pair goes either way with probability
@@ -81,7 +81,7 @@ impl Recipe {
 
 /// The policies grouped by recipe, in the order of their first policy in `policies`. A
 /// recipe's runs are decoded alike: the mean-decoded records of a checkpoint
-/// ([`crate::eval::MEAN_SUFFIX`]) are runs of a recipe of their own, not more runs of the
+/// ([`protocol::records::MEAN_SUFFIX`]) are runs of a recipe of their own, not more runs of the
 /// checkpoint's. A recipe's settings are those of the first of its runs whose record has
 /// them (its runs share one digest, so one configuration), less those that every recipe
 /// of its variant shares (see [`Recipe::settings`]).
@@ -91,8 +91,8 @@ pub fn recipes(policies: &[PolicyInfo]) -> Vec<Recipe> {
         let key = if p.recipe.is_empty() {
             // A record without a recipe is a recipe of its own.
             p.policy.clone()
-        } else if p.policy.ends_with(crate::eval::MEAN_SUFFIX) {
-            format!("{}{}", p.recipe, crate::eval::MEAN_SUFFIX)
+        } else if p.policy.ends_with(protocol::records::MEAN_SUFFIX) {
+            format!("{}{}", p.recipe, protocol::records::MEAN_SUFFIX)
         } else {
             p.recipe.clone()
         };
@@ -362,7 +362,7 @@ impl Pairable for EpisodeRecord {
     }
 }
 
-impl Pairable for crate::chain::ChainRecord {
+impl Pairable for protocol::records::ChainRecord {
     fn key(&self) -> EpisodeKey<'_> {
         (&self.policy, &self.level, &self.activity, self.seed)
     }
@@ -527,7 +527,7 @@ mod tests {
     }
 
     fn episode(policy: &str, level: &str, seed: u64, success: bool) -> EpisodeRecord {
-        use sim_workers::EndReason::{StepLimit, Success};
+        use protocol::records::EndReason::{StepLimit, Success};
         super::super::fixtures::episode(policy, level, "push", seed, if success { Success } else { StepLimit })
     }
 
