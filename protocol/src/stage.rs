@@ -130,12 +130,12 @@ impl Stage {
             "train" => Stage::Train(p.own(&[])?),
             "eval" => {
                 let mut e: EvalParams = p.own(&with_view_video_placement)?;
-                (e.view, e.video, e.placement) = (p.section()?, p.section()?, p.section()?);
+                e.rollouts = p.rollouts()?;
                 Stage::Eval(e)
             }
             "chain" => {
                 let mut c: ChainParams = p.own(&with_view_video_placement)?;
-                (c.view, c.video, c.placement) = (p.section()?, p.section()?, p.section()?);
+                c.rollouts = p.rollouts()?;
                 Stage::Chain(c)
             }
             "sleep" => Stage::Sleep(p.own(&[])?),
@@ -179,8 +179,7 @@ impl Stage {
                 Ok(())
             }
             Stage::Eval(p) => {
-                p.view.check()?;
-                p.video.check()?;
+                p.rollouts.check()?;
                 if let Some(l) = p.preview_levels.iter().find(|l| !p.levels.contains(l)) {
                     let levels: Vec<&str> = p.levels.iter().map(|l| l.as_str()).collect();
                     return Err((
@@ -188,14 +187,13 @@ impl Stage {
                         format!("`preview_levels` lists `{l}`, which is not among its levels {levels:?}"),
                     ));
                 }
-                if p.decode != Decode::Mode && p.placement.placement != Placement::InProcess {
+                if p.decode != Decode::Mode && p.rollouts.placement.placement != Placement::InProcess {
                     return Err(("decode", format!("`decode = \"mean\"`: {DECODE_ON_A_SERVER}")));
                 }
                 Ok(())
             }
             Stage::Chain(p) => {
-                p.view.check()?;
-                p.video.check()?;
+                p.rollouts.check()?;
                 if let Planner::Chat(chat) = &p.planner {
                     chat.check().map_err(|e| ("planner", e))?;
                 }
@@ -277,6 +275,11 @@ impl<'i> Input<'i> {
     /// A section of parameters that several kinds take (the images', the videos').
     fn section<T: DeserializeOwned>(&self) -> Result<T, ParamError> {
         self.de()
+    }
+
+    /// The sections a stage that rolls policies out takes.
+    fn rollouts(&self) -> Result<Rollouts, ParamError> {
+        Ok(Rollouts { view: self.section()?, video: self.section()?, placement: self.section()? })
     }
 
     /// The kind's own parameters, after checking that every name is its own or one of
@@ -491,10 +494,10 @@ mod tests {
             toml::from_str("levels = [\"G\"]\nfps = 4\nplacement = \"server:gpu\"").expect("table");
         let Stage::Eval(e) = Stage::from_table("eval", &table).expect("eval") else { panic!("not eval") };
         assert_eq!(
-            (e.levels, e.episodes, e.seed_start, e.video.fps, e.video.frames),
+            (e.levels, e.episodes, e.seed_start, e.rollouts.video.fps, e.rollouts.video.frames),
             (vec![Level::G], 4, 1000, 4.0, 32)
         );
-        assert_eq!(e.placement.placement, Placement::Server("gpu".into()));
+        assert_eq!(e.rollouts.placement.placement, Placement::Server("gpu".into()));
         let table: toml::Table = toml::from_str("episodes = 4\nsteps = 10").expect("table");
         let e = Stage::from_table("eval", &table).expect_err("steps is train's");
         assert_eq!(e.span, None);

@@ -59,7 +59,7 @@ impl Executor for Chain {
         let planner = &p.planner;
         let activities = planner.plan_all(&self.suite, &requests)?;
         let (start, previews) = (p.seed_start, p.previews as usize);
-        let view = crate::eval::view(&p.view);
+        let view = crate::eval::view(&p.rollouts.view);
         let end = start.checked_add(p.episodes).ok_or("`seed_start` + `episodes` overflow")?;
         let all: Vec<(usize, u64)> = (0..activities.len()).flat_map(|a| (start..end).map(move |s| (a, s))).collect();
         if all.is_empty() {
@@ -69,8 +69,8 @@ impl Executor for Chain {
         let mine: Vec<(usize, u64)> =
             all.into_iter().enumerate().filter(|(i, _)| i % shards == shard).map(|(_, j)| j).collect();
         let policies = load_policies(ctx, &self.suite)?;
-        let placement = Placement::from_params(ctx, &p.placement);
-        let mut videos = Videos::from_params(ctx, &self.suite, &p.video, view);
+        let placement = Placement::from_params(ctx, &p.rollouts.placement);
+        let mut videos = Videos::from_params(ctx, &self.suite, &p.rollouts.video, view);
         let mut records = Vec::new();
         let mut outputs = Vec::new();
         let total = mine.len() * policies.len();

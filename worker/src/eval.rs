@@ -545,7 +545,7 @@ impl Executor for Eval {
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
         let Stage::Eval(p) = &ctx.stage else { return Err(ctx.not_mine("eval")) };
         let (tasks, levels, decode) = (&p.tasks, &p.levels, p.decode);
-        let view = view(&p.view);
+        let view = view(&p.rollouts.view);
         let preview_levels: Vec<String> = p.preview_levels.iter().map(|l| l.to_string()).collect();
         let end = p.seed_start.checked_add(p.episodes).ok_or("`seed_start` + `episodes` overflow")?;
         let mut all = Vec::new();
@@ -574,8 +574,8 @@ impl Executor for Eval {
             policies.iter_mut().for_each(|(info, _)| info.policy.push_str(MEAN_SUFFIX));
         }
         let mut task_timing = TaskTiming { loading_s: started.elapsed().as_secs_f64(), ..TaskTiming::default() };
-        let placement = Placement::from_params(ctx, &p.placement);
-        let mut videos = Videos::from_params(ctx, &self.suite, &p.video, view);
+        let placement = Placement::from_params(ctx, &p.rollouts.placement);
+        let mut videos = Videos::from_params(ctx, &self.suite, &p.rollouts.video, view);
         let mut records = Vec::new();
         let mut outputs = Vec::new();
         let total = mine.len() * policies.len();

@@ -3,7 +3,7 @@
 use serde::de::Error as _;
 use serde::{Deserialize, Deserializer, Serialize};
 
-use super::{PlacementParams, Video, View};
+use super::{Rollouts, Video, View};
 
 /// The generalization levels of the paper.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -284,15 +284,9 @@ pub struct EvalParams {
     pub terminate: Terminate,
     /// How actions are read from the policy's bins.
     pub decode: Decode,
-    /// The images.
+    /// Its images, videos and policies' placement.
     #[serde(skip)]
-    pub view: View,
-    /// The videos.
-    #[serde(skip)]
-    pub video: Video,
-    /// Where the policies run.
-    #[serde(skip)]
-    pub placement: PlacementParams,
+    pub rollouts: Rollouts,
 }
 
 impl Default for EvalParams {
@@ -307,9 +301,7 @@ impl Default for EvalParams {
             preview_outcome: PreviewOutcome::Any,
             terminate: Terminate::Policy,
             decode: Decode::Mode,
-            view: View::default(),
-            video: Video::default(),
-            placement: PlacementParams::default(),
+            rollouts: Rollouts::default(),
         }
     }
 }
@@ -463,15 +455,9 @@ pub struct ChainParams {
     pub seed_start: u64,
     /// Previews a policy and shard.
     pub previews: u64,
-    /// The images.
+    /// Its images, videos and policies' placement.
     #[serde(skip)]
-    pub view: View,
-    /// The videos.
-    #[serde(skip)]
-    pub video: Video,
-    /// Where the policies run.
-    #[serde(skip)]
-    pub placement: PlacementParams,
+    pub rollouts: Rollouts,
 }
 
 impl Default for ChainParams {
@@ -482,9 +468,7 @@ impl Default for ChainParams {
             episodes: 4,
             seed_start: 5000,
             previews: 1,
-            view: View::default(),
-            video: Video::default(),
-            placement: PlacementParams::default(),
+            rollouts: Rollouts::default(),
         }
     }
 }

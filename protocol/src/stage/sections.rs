@@ -135,3 +135,22 @@ impl TryFrom<String> for Placement {
         }
     }
 }
+
+/// What a stage that rolls policies out takes (`eval`, `chain`): its images, its human
+/// videos, and where its policies run.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Rollouts {
+    /// The images.
+    pub view: View,
+    /// The videos.
+    pub video: Video,
+    /// Where the policies run.
+    pub placement: PlacementParams,
+}
+
+impl Rollouts {
+    pub(crate) fn check(&self) -> Result<(), (&'static str, String)> {
+        self.view.check()?;
+        self.video.check()
+    }
+}
