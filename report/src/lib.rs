@@ -99,6 +99,18 @@ impl Cell {
     }
 }
 
+/// A table's header row: its first column's name, then the levels and their average.
+fn md_header(s: &mut String, first: &str) {
+    let _ = writeln!(s, "| {first} | MG | G | OTG | MTG | Avg |");
+    let _ = writeln!(s, "|---|---|---|---|---|---|");
+}
+
+/// A row of a table by level, labelled.
+fn md_line(s: &mut String, r: &Row, label: String) {
+    let l = RowText::of(r, label);
+    let _ = writeln!(s, "| {} | {} | {} |", l.label, l.cells.join(" | "), l.average);
+}
+
 /// A row of a table as its cells read: what the markdown report prints and the web dashboard
 /// shows, from one function, so that the two cannot disagree.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -691,6 +703,17 @@ impl Report {
     /// The report as Markdown.
     pub fn markdown(&self) -> String {
         let mut s = String::new();
+        self.md_intro(&mut s);
+        self.md_table1(&mut s);
+        self.md_paired_and_reach(&mut s);
+        self.md_tables_by_task_3_and_2(&mut s);
+        self.md_failures(&mut s);
+        self.md_cost_previews_provenance(&mut s);
+        s
+    }
+
+    /// The title, what the cells are, the matched comparisons and the records left out.
+    fn md_intro(&self, s: &mut String) {
         let _ = writeln!(s, "# Evaluation of `{}`\n", self.pipeline);
         let _ = writeln!(
             s,
@@ -737,16 +760,12 @@ impl Report {
                 }
             );
         }
-        let header = |s: &mut String, first: &str| {
-            let _ = writeln!(s, "| {first} | MG | G | OTG | MTG | Avg |");
-            let _ = writeln!(s, "|---|---|---|---|---|---|");
-        };
-        let line = |s: &mut String, r: &Row, label: String| {
-            let l = RowText::of(r, label);
-            let _ = writeln!(s, "| {} | {} | {} |", l.label, l.cells.join(" | "), l.average);
-        };
+    }
+
+    /// Table 1, and Table 1 pooled over training runs.
+    fn md_table1(&self, s: &mut String) {
         let _ = writeln!(s, "## Table 1: success by generalization level\n");
-        header(&mut s, "policy");
+        md_header(s, "policy");
         for l in self.table1_text() {
             let _ = writeln!(s, "| {} | {} | {} |", l.label, l.cells.join(" | "), l.average);
         }
@@ -756,7 +775,7 @@ impl Report {
                 s,
                 "Policies trained alike but for their seed, their episodes summed (the interval counts episodes, not runs); after each cell, the lowest and highest of the runs' own rates; each run's own average follows the pooled one.\n"
             );
-            header(&mut s, "recipe (runs)");
+            md_header(s, "recipe (runs)");
             for r in &self.pooled {
                 let cells: Vec<String> = r
                     .levels
@@ -788,6 +807,10 @@ impl Report {
                 );
             }
         }
+    }
+
+    /// The paired comparisons, and reaching the task's start point with its own.
+    fn md_paired_and_reach(&self, s: &mut String) {
         if !self.paired.is_empty() {
             let _ = writeln!(s, "\n## Paired comparisons\n");
             let _ = writeln!(
@@ -800,7 +823,7 @@ impl Report {
                     ", the comparisons chosen with `--compare`".to_string()
                 }
             );
-            paired_table(&mut s, &self.paired);
+            paired_table(s, &self.paired);
         }
         if !self.reach.is_empty() {
             let _ = writeln!(s, "\n## Reaching the task's start point\n");
@@ -841,8 +864,12 @@ impl Report {
                 "As the paired comparisons above, with reaching the start point as the outcome; `*`: below 0.05 after Holm's correction over this table's {} tests, a family of its own.\n",
                 self.paired_reach_tests
             );
-            paired_table(&mut s, &self.paired_reach);
+            paired_table(s, &self.paired_reach);
         }
+    }
+
+    /// Success by task, Table 3 and Table 2 with its pooled rows, paired chains and reaching.
+    fn md_tables_by_task_3_and_2(&self, s: &mut String) {
         if !self.by_task.is_empty() {
             let _ = writeln!(s, "\n## Success by task\n");
             let names: Vec<String> = self.policies.iter().map(|p| format!("`{}`", p.policy)).collect();
@@ -855,22 +882,22 @@ impl Report {
         }
         if !self.table3.is_empty() {
             let _ = writeln!(s, "\n## Table 3: co-training with teleop demos\n");
-            header(&mut s, "policy");
+            md_header(s, "policy");
             for r in &self.table3 {
                 let on = if r.cotrained { "on" } else { "off" };
-                line(&mut s, r, format!("{}, co-training {on} (`{}`)", label(&r.variant), r.policy));
+                md_line(s, r, format!("{}, co-training {on} (`{}`)", label(&r.variant), r.policy));
             }
         }
         if !self.table2.is_empty() {
             let _ = writeln!(s, "\n## Table 2: long-horizon chains (success up to each step)\n");
             let _ = writeln!(s, "Plans: {}.", self.planners.join(", "));
-            chain_tables(&mut s, &self.table2, |r| r.up_to.iter().map(Cell::text).collect());
+            chain_tables(s, &self.table2, |r| r.up_to.iter().map(Cell::text).collect());
             if !self.table2_pooled.is_empty() {
                 let _ = writeln!(
                     s,
                     "\n### Table 2 pooled over training runs\n\nPolicies trained alike but for their seed, their chain episodes summed (a recipe of one run as above)."
                 );
-                chain_tables(&mut s, &self.table2_pooled, |r| r.up_to.iter().map(Cell::text).collect());
+                chain_tables(s, &self.table2_pooled, |r| r.up_to.iter().map(Cell::text).collect());
             }
             if !self.paired_chains.is_empty() {
                 let _ = writeln!(
@@ -878,7 +905,7 @@ impl Report {
                     "\n### Paired comparisons of whole chains\n\nOver the chain episodes both policies ran (the same activity and seed: the same table and the same first video), the outcome being the whole chain done, by the activity's level: the difference in points, the pairs only the first / only the second completed, McNemar's exact two-sided p, runs paired by training seed (the others by rank in seed order); `*`: below 0.05 after Holm's correction over this table's {} tests (the comparisons chosen with `--compare`, where given), a family of its own.\n",
                     self.paired_chains_tests
                 );
-                paired_table(&mut s, &self.paired_chains);
+                paired_table(s, &self.paired_chains);
             }
             // By recipe where some recipe has several runs, by policy otherwise.
             let reach_rows = if self.table2_pooled.is_empty() { &self.table2 } else { &self.table2_pooled };
@@ -888,9 +915,13 @@ impl Report {
                     "\n### Chains: reaching each step's start point\n\nOf the episodes that attempted a step (every step before it succeeded), those whose grip centre came within {REACH_CM} cm of where the step's motion starts, and the median closest approach{}.",
                     if self.table2_pooled.is_empty() { "" } else { "; the recipes of the pooled table" }
                 );
-                chain_tables(&mut s, reach_rows, |r| r.reached.iter().map(ReachCell::text).collect());
+                chain_tables(s, reach_rows, |r| r.reached.iter().map(ReachCell::text).collect());
             }
         }
+    }
+
+    /// The failure analysis of the Gen2Act policies.
+    fn md_failures(&self, s: &mut String) {
         let _ = writeln!(s, "\n## Failure analysis (Gen2Act policies)\n");
         let evaluated: Vec<&FailureRow> = self.failures.iter().filter(|f| f.episodes > 0).collect();
         if evaluated.is_empty() {
@@ -920,6 +951,10 @@ impl Report {
                 );
             }
         }
+    }
+
+    /// What the evaluation cost, the episode previews, and every policy's provenance.
+    fn md_cost_previews_provenance(&self, s: &mut String) {
         let t = &self.timing;
         let _ = writeln!(s, "\n## Cost of the evaluation\n");
         let _ = writeln!(
@@ -973,7 +1008,6 @@ impl Report {
                 if mix.is_empty() { "all demos alike".to_string() } else { mix.join(", ") }
             );
         }
-        s
     }
 }
 
