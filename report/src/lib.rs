@@ -428,32 +428,7 @@ impl Report {
     /// Aggregates eval and chain shards. Records of a policy that no shard describes are
     /// refused.
     pub fn from_shards(pipeline: &str, shards: &[EvalShard], chains: &[ChainShard]) -> Result<Self, String> {
-        let mut policies: Vec<PolicyInfo> = Vec::new();
-        let mut generators: Vec<String> = Vec::new();
-        let described = shards
-            .iter()
-            .map(|s| (&s.policies, &s.generator))
-            .chain(chains.iter().map(|c| (&c.policies, &c.generator)));
-        for (shard_policies, generator) in described {
-            for p in shard_policies {
-                match policies.iter().find(|q| q.policy == p.policy) {
-                    Some(q) if q != p => {
-                        return Err(format!(
-                            "policy `{}` has two checkpoints ({} and {}); report one revision of the pipeline",
-                            p.policy, q.checkpoint, p.checkpoint
-                        ));
-                    }
-                    Some(_) => {}
-                    None => policies.push(p.clone()),
-                }
-            }
-            if !generators.contains(generator) {
-                generators.push(generator.clone());
-            }
-        }
-        policies.sort_by_key(|p| {
-            (ORDER.iter().position(|v| *v == p.variant).unwrap_or(ORDER.len()), cotrained(p), p.policy.clone())
-        });
+        let (policies, generators) = policies_of(shards, chains)?;
         // What the rollouts cost counts every record; everything else each episode once.
         let every_rollout = shards;
         let (kept, kept_chains, repeats) = without_repeats(shards, chains);
@@ -506,99 +481,12 @@ impl Report {
             table1.iter().filter(|r| r.variant == "gen2act" || both_ways(&r.variant)).cloned().collect();
         let gen2act: Vec<&str> =
             policies.iter().filter(|p| p.variant == "gen2act").map(|p| p.policy.as_str()).collect();
-        let failures = LEVELS
-            .iter()
-            .map(|l| {
-                let mut f = FailureRow {
-                    level: l.to_string(),
-                    episodes: 0,
-                    failures: 0,
-                    failures_plausible: 0,
-                    failures_implausible: 0,
-                    successes_implausible: 0,
-                };
-                for e in shards
-                    .iter()
-                    .flat_map(|s| &s.episodes)
-                    .filter(|e| e.level == *l && gen2act.contains(&e.policy.as_str()))
-                {
-                    f.episodes += 1;
-                    let plausible = e.plausibility.is_plausible();
-                    match (e.success, plausible) {
-                        (false, true) => {
-                            f.failures += 1;
-                            f.failures_plausible += 1;
-                        }
-                        (false, false) => {
-                            f.failures += 1;
-                            f.failures_implausible += 1;
-                        }
-                        (true, false) => f.successes_implausible += 1,
-                        (true, true) => {}
-                    }
-                }
-                f
-            })
-            .collect();
-        let all: Vec<&protocol::records::EpisodeRecord> = every_rollout.iter().flat_map(|s| &s.episodes).collect();
-        let wall: f64 = all.iter().map(|e| e.wall_s).sum();
-        let share = |f: fn(&protocol::records::EpisodeRecord) -> f64| {
-            if wall > 0.0 { all.iter().map(|e| f(e)).sum::<f64>() / wall } else { 0.0 }
-        };
-        let (physics, render, inference) = (share(|e| e.physics_s), share(|e| e.render_s), share(|e| e.inference_s));
-        let timing = Timing {
-            wall_s: wall,
-            episodes_per_hour_per_core: if wall > 0.0 { all.len() as f64 * 3600.0 / wall } else { 0.0 },
-            physics,
-            render,
-            inference,
-            other: (1.0 - physics - render - inference).max(0.0),
-            outside_rollouts: None,
-        };
+        let failures = failure_rows(shards, &gen2act);
+        let timing = timing_of(every_rollout);
         let (table2, planners) = chain_rows(&policies, chains)?;
         let table2_pooled = chain_pooled(&recipes, &policies, chains, &table2);
-        let mut videos: BTreeMap<String, Vec<&str>> = BTreeMap::new();
-        for e in shards.iter().flat_map(|s| &s.episodes) {
-            let seen = videos.entry(format!("{}/{}/{}", e.level, e.task, e.seed)).or_default();
-            if !seen.contains(&e.video_digest.as_str()) {
-                seen.push(&e.video_digest);
-            }
-        }
-        let mut matched = Matched::default();
-        for (episode, digests) in videos {
-            if digests.len() == 1 && !digests[0].is_empty() {
-                matched.episodes += 1;
-            } else {
-                matched.mismatched.push(episode);
-            }
-        }
-        let mut previews: Vec<Preview> = Vec::new();
-        for e in shards.iter().flat_map(|s| &s.episodes) {
-            if let Some(id) = &e.preview {
-                previews.push(Preview {
-                    policy: e.policy.clone(),
-                    what: e.task.clone(),
-                    level: e.level.clone(),
-                    seed: e.seed,
-                    success: e.success,
-                    artifact: id.clone(),
-                    file: format!("previews/{pipeline}/{}-{}-{}-{}.png", e.policy, e.level, e.task, e.seed),
-                });
-            }
-        }
-        for e in chains.iter().flat_map(|c| &c.episodes) {
-            if let Some(id) = &e.preview {
-                previews.push(Preview {
-                    policy: e.policy.clone(),
-                    what: e.activity.clone(),
-                    level: e.level.clone(),
-                    seed: e.seed,
-                    success: e.completed as usize == e.steps.len(),
-                    artifact: id.clone(),
-                    file: format!("previews/{pipeline}/chain-{}-{}-{}.png", e.policy, e.activity, e.seed),
-                });
-            }
-        }
+        let matched = matched_of(shards);
+        let previews = previews_of(pipeline, shards, chains);
         Ok(Report {
             pipeline: pipeline.into(),
             generators,
@@ -1229,6 +1117,145 @@ pub fn label(variant: &str) -> &str {
 }
 
 /// Records for the report's tests (here and in `paired`).
+/// The policies of every shard, each once and in Table 1's order, and the videos'
+/// generators; an error where one policy name has two checkpoints.
+fn policies_of(shards: &[EvalShard], chains: &[ChainShard]) -> Result<(Vec<PolicyInfo>, Vec<String>), String> {
+    let mut policies: Vec<PolicyInfo> = Vec::new();
+    let mut generators: Vec<String> = Vec::new();
+    let described =
+        shards.iter().map(|s| (&s.policies, &s.generator)).chain(chains.iter().map(|c| (&c.policies, &c.generator)));
+    for (shard_policies, generator) in described {
+        for p in shard_policies {
+            match policies.iter().find(|q| q.policy == p.policy) {
+                Some(q) if q != p => {
+                    return Err(format!(
+                        "policy `{}` has two checkpoints ({} and {}); report one revision of the pipeline",
+                        p.policy, q.checkpoint, p.checkpoint
+                    ));
+                }
+                Some(_) => {}
+                None => policies.push(p.clone()),
+            }
+        }
+        if !generators.contains(generator) {
+            generators.push(generator.clone());
+        }
+    }
+    policies.sort_by_key(|p| {
+        (ORDER.iter().position(|v| *v == p.variant).unwrap_or(ORDER.len()), cotrained(p), p.policy.clone())
+    });
+    Ok((policies, generators))
+}
+
+/// The failure analysis of the `gen2act` policies, by level.
+fn failure_rows(shards: &[EvalShard], gen2act: &[&str]) -> Vec<FailureRow> {
+    LEVELS
+        .iter()
+        .map(|l| {
+            let mut f = FailureRow {
+                level: l.to_string(),
+                episodes: 0,
+                failures: 0,
+                failures_plausible: 0,
+                failures_implausible: 0,
+                successes_implausible: 0,
+            };
+            for e in shards
+                .iter()
+                .flat_map(|s| &s.episodes)
+                .filter(|e| e.level == *l && gen2act.contains(&e.policy.as_str()))
+            {
+                f.episodes += 1;
+                let plausible = e.plausibility.is_plausible();
+                match (e.success, plausible) {
+                    (false, true) => {
+                        f.failures += 1;
+                        f.failures_plausible += 1;
+                    }
+                    (false, false) => {
+                        f.failures += 1;
+                        f.failures_implausible += 1;
+                    }
+                    (true, false) => f.successes_implausible += 1,
+                    (true, true) => {}
+                }
+            }
+            f
+        })
+        .collect()
+}
+
+/// Where the time of every rollout went (repeats counted: they ran).
+fn timing_of(every_rollout: &[EvalShard]) -> Timing {
+    let all: Vec<&protocol::records::EpisodeRecord> = every_rollout.iter().flat_map(|s| &s.episodes).collect();
+    let wall: f64 = all.iter().map(|e| e.wall_s).sum();
+    let share = |f: fn(&protocol::records::EpisodeRecord) -> f64| {
+        if wall > 0.0 { all.iter().map(|e| f(e)).sum::<f64>() / wall } else { 0.0 }
+    };
+    let (physics, render, inference) = (share(|e| e.physics_s), share(|e| e.render_s), share(|e| e.inference_s));
+    Timing {
+        wall_s: wall,
+        episodes_per_hour_per_core: if wall > 0.0 { all.len() as f64 * 3600.0 / wall } else { 0.0 },
+        physics,
+        render,
+        inference,
+        other: (1.0 - physics - render - inference).max(0.0),
+        outside_rollouts: None,
+    }
+}
+
+/// The (level, task, seed) episodes on which every policy saw one video, and the others.
+fn matched_of(shards: &[EvalShard]) -> Matched {
+    let mut videos: BTreeMap<String, Vec<&str>> = BTreeMap::new();
+    for e in shards.iter().flat_map(|s| &s.episodes) {
+        let seen = videos.entry(format!("{}/{}/{}", e.level, e.task, e.seed)).or_default();
+        if !seen.contains(&e.video_digest.as_str()) {
+            seen.push(&e.video_digest);
+        }
+    }
+    let mut matched = Matched::default();
+    for (episode, digests) in videos {
+        if digests.len() == 1 && !digests[0].is_empty() {
+            matched.episodes += 1;
+        } else {
+            matched.mismatched.push(episode);
+        }
+    }
+    matched
+}
+
+/// Every episode and chain with a preview, with the file the report writes it to.
+fn previews_of(pipeline: &str, shards: &[EvalShard], chains: &[ChainShard]) -> Vec<Preview> {
+    let mut previews: Vec<Preview> = Vec::new();
+    for e in shards.iter().flat_map(|s| &s.episodes) {
+        if let Some(id) = &e.preview {
+            previews.push(Preview {
+                policy: e.policy.clone(),
+                what: e.task.clone(),
+                level: e.level.clone(),
+                seed: e.seed,
+                success: e.success,
+                artifact: id.clone(),
+                file: format!("previews/{pipeline}/{}-{}-{}-{}.png", e.policy, e.level, e.task, e.seed),
+            });
+        }
+    }
+    for e in chains.iter().flat_map(|c| &c.episodes) {
+        if let Some(id) = &e.preview {
+            previews.push(Preview {
+                policy: e.policy.clone(),
+                what: e.activity.clone(),
+                level: e.level.clone(),
+                seed: e.seed,
+                success: e.completed as usize == e.steps.len(),
+                artifact: id.clone(),
+                file: format!("previews/{pipeline}/chain-{}-{}-{}.png", e.policy, e.activity, e.seed),
+            });
+        }
+    }
+    previews
+}
+
 #[cfg(test)]
 mod fixtures {
     use protocol::records::{EpisodeRecord, PolicyInfo};
