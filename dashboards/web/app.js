@@ -168,25 +168,34 @@ async function renderCurves() {
 }
 
 // Table 1 of each pipeline as the report crate writes it (`/api/report`): the page shows the
-// cells the markdown report prints, computed once, in Rust.
-async function renderSuccess() {
-  const pipelines = await get("/api/pipelines");
-  const tables = [];
-  for (const p of pipelines) {
-    const r = await fetch(`/api/report?pipeline=${encodeURIComponent(p.name)}`, { cache: "no-store" });
-    if (!r.ok) continue; // no completed evaluation yet
-    const report = await r.json();
-    const table = el("table", { class: "success-table", "data-pipeline": p.name },
-      el("caption", {}, `${p.name}: ${report.episodes} episodes; generator ${report.generators.join(", ")}`),
-      el("thead", {}, el("tr", {}, el("th", {}, "policy"), ...LEVELS.map((l) => el("th", {}, l)), el("th", {}, "Avg"))));
-    const body = el("tbody");
-    for (const row of report.table1) {
-      body.append(el("tr", { "data-policy": row.policy }, el("td", {}, row.label.replaceAll("`", "")),
-        ...row.cells.map((c) => el("td", {}, c)), el("td", {}, row.average)));
-    }
-    table.append(body);
-    tables.push(table);
+// cells the markdown report prints, computed once, in Rust. A pipeline's report is fetched
+// again only when its revision or its completed tasks' outputs change.
+const reports = new Map(); // pipeline -> { key, table }
+
+function successTable(name, report) {
+  const table = el("table", { class: "success-table", "data-pipeline": name },
+    el("caption", {}, `${name}: ${report.episodes} episodes; generator ${report.generators.join(", ")}`),
+    el("thead", {}, el("tr", {}, el("th", {}, "policy"), ...LEVELS.map((l) => el("th", {}, l)), el("th", {}, "Avg"))));
+  const body = el("tbody");
+  for (const row of report.table1) {
+    body.append(el("tr", { "data-policy": row.policy }, el("td", {}, row.label.replaceAll("`", "")),
+      ...row.cells.map((c) => el("td", {}, c)), el("td", {}, row.average)));
   }
+  table.append(body);
+  return table;
+}
+
+async function renderSuccess(status) {
+  for (const p of status.pipelines) {
+    const done = p.tasks.filter((t) => t.state === "completed").flatMap((t) => t.outputs);
+    const key = `${p.revision}:${done.join(",")}`;
+    if (reports.get(p.name)?.key === key) continue;
+    const r = await fetch(`/api/report?pipeline=${encodeURIComponent(p.name)}`, { cache: "no-store" });
+    if (r.ok) reports.set(p.name, { key, table: successTable(p.name, await r.json()) });
+    else if (r.status === 404) reports.set(p.name, { key, table: null }); // no completed evaluation yet
+    // Another failure is asked again on the next tick.
+  }
+  const tables = [...reports.values()].map((v) => v.table).filter(Boolean);
   if (tables.length) document.getElementById("success").replaceChildren(...tables);
 }
 
@@ -215,7 +224,7 @@ async function tick() {
     renderTasks(status);
     renderWorkers(workers);
     await renderCurves();
-    await renderSuccess();
+    await renderSuccess(status);
     await renderPreviews();
     live.textContent = "live";
     live.className = "live ok";

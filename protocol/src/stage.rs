@@ -208,12 +208,16 @@ impl Stage {
 pub const DECODE_ON_A_SERVER: &str =
     "a policy server answers with the most likely bins; drop `placement` or `decode` from the stage";
 
+/// Refuses `value` outside [0, 1], naming it `name`: the check of every share of a
+/// dataset's generation (implausible videos, queries on the object or the hand), for stage
+/// parameters and the simulator's own settings alike.
+pub fn check_share(name: &str, value: f64) -> Result<(), String> {
+    if (0.0..=1.0).contains(&value) { Ok(()) } else { Err(format!("{name} is {value}; it is a share between 0 and 1")) }
+}
+
+/// [`check_share`] of parameter `field`.
 fn share(field: &'static str, value: f64) -> Result<(), (&'static str, String)> {
-    if (0.0..=1.0).contains(&value) {
-        Ok(())
-    } else {
-        Err((field, format!("parameter `{field}` is {value}; it is a share between 0 and 1")))
-    }
+    check_share(&format!("parameter `{field}`"), value).map_err(|e| (field, e))
 }
 
 /// A stage's parameters that cannot be used: what is wrong, and where in the text when known.
@@ -486,6 +490,15 @@ mod tests {
             ("generate", "hand_share = 1.5", "parameter `hand_share` is 1.5; it is a share between 0 and 1"),
             ("eval", "tasks = \"push_block\"", "invalid type: string \"push_block\", expected a sequence"),
         ]);
+    }
+
+    #[test]
+    fn every_kind_listed_parses_with_its_defaults_and_names_itself() {
+        // `KINDS`, the parser's dispatch and `Stage::kind` each spell the kinds: they agree.
+        for kind in KINDS {
+            let stage = Stage::from_table(kind, &toml::Table::new()).unwrap_or_else(|e| panic!("{kind}: {e:?}"));
+            assert_eq!(stage.kind(), *kind);
+        }
     }
 
     #[test]

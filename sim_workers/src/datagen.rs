@@ -50,7 +50,7 @@ impl DatagenConfig {
     /// Refuses an implausible share or pair settings out of range (see
     /// [`PairSettings::check`]), naming each setting as `name` gives it.
     pub fn check(&self, name: &dyn Fn(&str) -> String) -> Result<(), String> {
-        check_share(name("implausible"), self.implausible_rate)?;
+        check_share(&name("implausible"), self.implausible_rate)?;
         self.pair_settings().check(name)
     }
 
@@ -93,8 +93,8 @@ impl PairSettings {
     /// Refuses shares outside [0, 1] and query counts outside 1..=4096, naming the setting as
     /// `name` gives it (a stage parameter, a command-line flag) from its field name.
     pub fn check(&self, name: &dyn Fn(&str) -> String) -> Result<(), String> {
-        check_share(name("object_share"), self.object_share)?;
-        check_share(name("hand_share"), self.hand_share)?;
+        check_share(&name("object_share"), self.object_share)?;
+        check_share(&name("hand_share"), self.hand_share)?;
         if self.queries == 0 || self.queries > 4096 {
             return Err(format!("{} is {}; use 1 to 4096", name("queries"), self.queries));
         }
@@ -102,11 +102,7 @@ impl PairSettings {
     }
 }
 
-/// Refuses `value` outside [0, 1], naming it `name`: the check of every share of a
-/// dataset's generation (implausible videos, queries on the object or the hand).
-pub fn check_share(name: String, value: f64) -> Result<(), String> {
-    if (0.0..=1.0).contains(&value) { Ok(()) } else { Err(format!("{name} is {value}; it is a share between 0 and 1")) }
-}
+pub use protocol::stage::check_share;
 
 /// Who generates the human video of a pair.
 pub enum HumanSource<'a> {

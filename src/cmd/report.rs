@@ -97,12 +97,6 @@ pub fn collect(source: Source<'_>, pipeline: &str) -> anyhow::Result<Collected> 
     Ok(got?)
 }
 
-/// The report of what was collected, with the share of the eval tasks' time spent outside
-/// rollouts.
-pub fn report_of(pipeline: &str, got: &Collected) -> anyhow::Result<Report> {
-    Ok(got.report(pipeline)?)
-}
-
 /// Writes report.md, report.json and the previews the report links (`previews/PIPELINE/`, so
 /// that another pipeline's previews in the same folder stay) into `dir`, each file whole or
 /// not at all ([`super::write_whole`]). Replacing another pipeline's report there is said on
@@ -143,7 +137,7 @@ pub fn run(a: ReportArgs) -> anyhow::Result<()> {
         None => Source::cluster(&a.cluster)?,
     };
     let got = collect(source, &a.pipeline)?;
-    let mut report = report_of(&a.pipeline, &got)?;
+    let mut report = got.report(&a.pipeline)?;
     report.compare(&compare).map_err(|e| anyhow::anyhow!(e))?;
     if let Some(dir) = &a.out {
         write(&report, &got.previews, dir)?;

@@ -229,7 +229,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     }
     let report = cluster.run_pipeline(spec).and_then(|()| {
         let got = super::report::collect(super::report::Source::cluster(&cluster.args)?, &name)?;
-        let mut r = super::report::report_of(&name, &got)?;
+        let mut r = got.report(&name)?;
         // A comparison the report cannot make still leaves the whole report written.
         let narrowed = r.compare(&compare);
         super::report::write(&r, &got.previews, &a.out)?;

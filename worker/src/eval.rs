@@ -18,7 +18,7 @@
 use std::time::{Duration, Instant};
 
 use protocol::Action;
-use protocol::stage::{PlacementParams, PreviewOutcome, Stage, Terminate, Video, View};
+use protocol::stage::{Level, PlacementParams, PreviewOutcome, Stage, Terminate, Video, View};
 use sim_workers::GeneratedVideo;
 use sim_workers::datagen::jobs_for;
 use sim_workers::human::prompt_for;
@@ -487,18 +487,18 @@ pub fn side_by_side(video: &[sim_workers::Frame], robot: &[sim_workers::Frame]) 
 /// whether to write it.
 struct PreviewPicker {
     left: Vec<usize>,
-    levels: Vec<String>,
+    levels: Vec<Level>,
     outcome: PreviewOutcome,
 }
 
 impl PreviewPicker {
-    fn new(policies: usize, previews: usize, levels: Vec<String>, outcome: PreviewOutcome) -> Self {
+    fn new(policies: usize, previews: usize, levels: Vec<Level>, outcome: PreviewOutcome) -> Self {
         PreviewPicker { left: vec![previews; policies], levels, outcome }
     }
 
     /// Whether policy `k`'s rollout of `job` may become a preview (its frames are kept).
     fn wants(&self, k: usize, job: &sim_workers::EpisodeJob) -> bool {
-        self.left[k] > 0 && (self.levels.is_empty() || self.levels.iter().any(|l| *l == job.split.to_string()))
+        self.left[k] > 0 && (self.levels.is_empty() || self.levels.iter().any(|l| job.split == Split::Eval(*l)))
     }
 
     /// At the end of a rollout that [`wants`](Self::wants) said yes to: whether it is one.
@@ -546,7 +546,6 @@ impl Executor for Eval {
         let Stage::Eval(p) = &ctx.stage else { return Err(ctx.not_mine("eval")) };
         let (tasks, levels, decode) = (&p.tasks, &p.levels, p.decode);
         let view = view(&p.rollouts.view);
-        let preview_levels: Vec<String> = p.preview_levels.iter().map(|l| l.to_string()).collect();
         let end = p.seed_start.checked_add(p.episodes).ok_or("`seed_start` + `episodes` overflow")?;
         let mut all = Vec::new();
         for l in levels {
@@ -579,7 +578,8 @@ impl Executor for Eval {
         let mut records = Vec::new();
         let mut outputs = Vec::new();
         let total = mine.len() * policies.len();
-        let mut picker = PreviewPicker::new(policies.len(), p.previews as usize, preview_levels, p.preview_outcome);
+        let mut picker =
+            PreviewPicker::new(policies.len(), p.previews as usize, p.preview_levels.clone(), p.preview_outcome);
         for (e, job) in mine.iter().enumerate() {
             let t = Instant::now();
             let spec = SceneSpec::sample(&self.suite, &job.task, job.split, job.seed).map_err(|e| e.to_string())?;
@@ -722,15 +722,15 @@ mod tests {
 
     #[test]
     fn previews_are_the_first_episodes_of_the_chosen_levels_and_outcomes() {
-        use super::{PreviewOutcome, PreviewPicker};
+        use super::{Level, PreviewOutcome, PreviewPicker};
         let level = |l: &str| Split::parse(l).expect("level");
         let job =
             |l: &str, seed| EpisodeJob { task: "t".into(), split: level(l), seed, operator: OperatorKind::Expert };
         let jobs = [job("MG", 1), job("MTG", 1), job("G", 1), job("MTG", 2), job("MTG", 3)];
         // Two policies; the first succeeds on seeds 2 and 3 of MTG alone, the second never.
         let success = |k: usize, j: &EpisodeJob| k == 0 && j.split == level("MTG") && j.seed >= 2;
-        let picked = |previews, levels: &[&str], outcome| {
-            let mut p = PreviewPicker::new(2, previews, levels.iter().map(|l| l.to_string()).collect(), outcome);
+        let picked = |previews, levels: &[Level], outcome| {
+            let mut p = PreviewPicker::new(2, previews, levels.to_vec(), outcome);
             let mut out = [Vec::new(), Vec::new()];
             for j in &jobs {
                 for (k, shown) in out.iter_mut().enumerate() {
@@ -742,15 +742,15 @@ mod tests {
         let [a, b] = picked(2, &[], PreviewOutcome::Any);
         assert_eq!(a, [true, true, false, false, false], "the shard's first");
         assert_eq!(a, b, "every policy on the same episodes");
-        let [a, _] = picked(2, &["MTG"], PreviewOutcome::Any);
+        let [a, _] = picked(2, &[Level::MTG], PreviewOutcome::Any);
         assert_eq!(a, [false, true, false, true, false]);
         let [a, b] = picked(1, &[], PreviewOutcome::Success);
         assert_eq!(a, [false, false, false, true, false], "the first success");
         assert_eq!(b, [false; 5], "no success, no preview");
-        let [a, b] = picked(2, &["MTG"], PreviewOutcome::Failure);
+        let [a, b] = picked(2, &[Level::MTG], PreviewOutcome::Failure);
         assert_eq!(a, [false, true, false, false, false], "its one failure at MTG");
         assert_eq!(b, [false, true, false, true, false]);
-        let [a, _] = picked(0, &["MTG"], PreviewOutcome::Any);
+        let [a, _] = picked(0, &[Level::MTG], PreviewOutcome::Any);
         assert_eq!(a, [false; 5], "previews = 0: none");
     }
 }
