@@ -30,10 +30,10 @@ demo: build
 ## The test suite (nextest when installed, cargo test otherwise).
 test: setup
 	@if $(CARGO) nextest --version >/dev/null 2>&1; then \
-		$(CARGO) nextest run --workspace --no-fail-fast; \
+		$(CARGO) nextest run --workspace --features gen2act/faults --no-fail-fast; \
 	else \
 		echo "cargo-nextest not found; using cargo test"; \
-		$(CARGO) test --workspace --no-fail-fast; \
+		$(CARGO) test --workspace --features gen2act/faults --no-fail-fast; \
 	fi
 
 ## The trainer's other CPU backend against flex (burn's ndarray, pure Rust; CI runs it).
@@ -42,7 +42,7 @@ test-backends: setup
 
 lint: setup
 	$(CARGO) fmt --all -- --check
-	$(CARGO) clippy --workspace --all-targets -- -D warnings
+	$(CARGO) clippy --workspace --all-targets --features gen2act/faults -- -D warnings
 
 ## Figures for the README.
 bench: build

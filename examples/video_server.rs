@@ -35,7 +35,7 @@ fn main() {
     };
     println!("serving video generator `{name}` of cluster `{cluster}` via {connect}");
     if let Err(e) =
-        worker::generator::serve(&session, &cluster, &name, "standin@1", &worker::generator::drifting_first_frame)
+        datagen::generator::serve(&session, &cluster, &name, "standin@1", &datagen::generator::drifting_first_frame)
     {
         eprintln!("error: {e}");
         std::process::exit(1);

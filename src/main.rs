@@ -1,5 +1,6 @@
 //! `g2a`: the gen2act command line.
 
+mod check;
 mod cmd;
 
 use clap::{Parser, Subcommand};

@@ -133,7 +133,7 @@ fn an_external_generator_serves_the_generate_stage_and_its_failures_fail_the_tas
     let session = zenoh::Wait::wait(zenoh::open(zc)).expect("open");
     let (s2, cluster) = (session.clone(), c.cluster.clone());
     std::thread::spawn(move || {
-        worker::generator::serve(&s2, &cluster, "standin", "standin@1", &worker::generator::drifting_first_frame)
+        datagen::generator::serve(&s2, &cluster, "standin", "standin@1", &datagen::generator::drifting_first_frame)
     });
     std::thread::sleep(Duration::from_millis(300));
     let spec = PAIRS

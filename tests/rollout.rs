@@ -2,9 +2,9 @@
 //! eval and chain records' `end_cm`). Here, not in `worker`'s unit tests, because this
 //! crate's test binaries carry MuJoCo's rpath (`build.rs`).
 
+use eval::rollout::{Actor, RolloutTiming, rollout};
 use protocol::Action;
 use sim_workers::{EndReason, RecordSettings, SceneSpec, Split, Suite};
-use worker::eval::{Actor, RolloutTiming, rollout};
 
 /// Moves the grip down `dz` a step for `steps` steps, then terminates.
 struct Descend {

@@ -232,6 +232,10 @@ fn a_long_task_resumes_from_its_checkpoint_after_its_worker_is_killed() {
 
 #[test]
 fn logs_workers_and_metrics_describe_the_cluster() {
+    // A runtime check, so that the rest of this file still runs without the feature.
+    if !cfg!(feature = "faults") {
+        panic!("this test runs the `fail_n` executor: build with `--features faults` (make test does)");
+    }
     let mut c = Cluster::new("obs");
     c.add_worker("w", "test");
     c.submit(

@@ -5,12 +5,18 @@
 //! After a change that is meant to move them, write the list anew with
 //! `G2A_BLESS=1 cargo test -p protocol --test stage_keys` and say in the commit why.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use protocol::PipelineSpec;
 
+/// This crate's folder, as the test runner says at run time: a binary built in a clone that
+/// shares this target folder keeps that clone's path in `env!`.
+fn manifest_dir() -> PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
+}
+
 fn examples() -> Vec<PathBuf> {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
+    let dir = manifest_dir().join("../examples");
     let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
         .expect("examples")
         .map(|e| e.expect("entry").path())
@@ -55,7 +61,7 @@ fn lines() -> String {
 
 #[test]
 fn the_shipped_pipelines_give_the_stages_and_task_keys_they_gave() {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/stage_keys.tsv");
+    let path = manifest_dir().join("tests/data/stage_keys.tsv");
     let now = lines();
     if std::env::var_os("G2A_BLESS").is_some() {
         std::fs::write(&path, &now).expect("write the list");
@@ -79,7 +85,7 @@ fn the_shipped_pipelines_give_the_stages_and_task_keys_they_gave() {
 
 #[test]
 fn the_touch_table_matrix_says_its_seventy_stages_in_under_a_hundred_lines() {
-    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/touch_table.toml");
+    let file = manifest_dir().join("../examples/touch_table.toml");
     let text = std::fs::read_to_string(&file).expect("touch_table.toml");
     assert!(text.lines().count() < 100, "{} lines", text.lines().count());
     assert_eq!(PipelineSpec::parse(&text, "touch_table.toml").expect("spec").stages.len(), 70);

@@ -94,8 +94,8 @@ pub fn run(a: EvalBenchArgs) -> anyhow::Result<()> {
         .and_then(|()| super::report::collect(super::report::Source::cluster(&cluster.args)?, "bench-eval"));
     cluster.stop();
     let got = got?;
-    let records: Vec<&worker::eval::EpisodeRecord> = got.evals.iter().flat_map(|(s, _)| &s.episodes).collect();
-    let sum = |f: fn(&worker::eval::EpisodeRecord) -> f64| records.iter().map(|e| f(e)).sum::<f64>();
+    let records: Vec<&eval::EpisodeRecord> = got.evals.iter().flat_map(|(s, _)| &s.episodes).collect();
+    let sum = |f: fn(&eval::EpisodeRecord) -> f64| records.iter().map(|e| f(e)).sum::<f64>();
     let (rollouts, physics, render, inference) =
         (sum(|e| e.wall_s), sum(|e| e.physics_s), sum(|e| e.render_s), sum(|e| e.inference_s));
     let task_seconds: f64 = got
@@ -103,8 +103,7 @@ pub fn run(a: EvalBenchArgs) -> anyhow::Result<()> {
         .iter()
         .map(|(_, w)| w.ok_or_else(|| anyhow::anyhow!("an eval task's wall time is missing from its log")))
         .sum::<anyhow::Result<f64>>()?;
-    let timing =
-        |f: fn(&worker::eval::TaskTiming) -> f64| got.evals.iter().map(|(s, _)| f(&s.task_timing)).sum::<f64>();
+    let timing = |f: fn(&eval::TaskTiming) -> f64| got.evals.iter().map(|(s, _)| f(&s.task_timing)).sum::<f64>();
     let (run_s, loading, generation) = (timing(|t| t.run_s), timing(|t| t.loading_s), timing(|t| t.generation_s));
     anyhow::ensure!(task_seconds > 0.0 && rollouts > 0.0, "the eval tasks recorded no time");
     let b = EvalBench {

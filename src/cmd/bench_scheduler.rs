@@ -94,7 +94,11 @@ pub fn run(
                         data_dir: data.path().join(format!("w{run}-{i}")),
                         metrics_http: None,
                     },
-                    worker::executors::test_executors(),
+                    {
+                        let mut r = worker::Registry::new();
+                        r.add_all(worker::testing::test_executors())?;
+                        r
+                    },
                 )
                 .map_err(|e| anyhow::anyhow!("{e}"))
             })

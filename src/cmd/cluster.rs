@@ -322,7 +322,7 @@ pub fn load_checked(file: &std::path::Path, quick: bool, stages: &[String]) -> a
 }
 
 fn check_stages(spec: &PipelineSpec, file: &std::path::Path) -> anyhow::Result<()> {
-    let problems = worker::check::check_pipeline(spec, &sim_workers::Suite::builtin()?);
+    let problems = crate::check::check_pipeline(spec, &sim_workers::Suite::builtin()?);
     if !problems.is_empty() {
         bail!("{}: the pipeline was not submitted:\n  {}", file.display(), problems.join("\n  "));
     }

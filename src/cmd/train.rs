@@ -104,9 +104,8 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         let files = |rec: &sim_workers::datagen::PairRecord| -> Result<(PathBuf, PathBuf), String> {
             Ok((dir.join("episodes").join(&rec.episode), dir.join("pairs").join(&rec.pair)))
         };
-        let set =
-            worker::train::load_set(&suite, &manifest, &splits, cfg.model.image, dir.display().to_string(), &files)
-                .map_err(|e| anyhow::anyhow!("dataset {}: {e}", dir.display()))?;
+        let set = training::load_set(&suite, &manifest, &splits, cfg.model.image, dir.display().to_string(), &files)
+            .map_err(|e| anyhow::anyhow!("dataset {}: {e}", dir.display()))?;
         sets.push(set);
     }
     let mut set = sets.remove(0);
@@ -117,7 +116,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         set.identity = format!("{}+{}", set.identity, s.identity);
         set.demos.extend(s.demos);
     }
-    set.vocabulary = worker::train::vocabulary(&suite, &set.demos);
+    set.vocabulary = training::vocabulary(&suite, &set.demos);
     let bar = super::progress_bar(cfg.train.steps, &format!("train {}", a.variant), "steps");
     let mut obs = Bar { bar };
     let summary = trainer::train(

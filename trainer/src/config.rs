@@ -358,8 +358,10 @@ pub const VARIANTS: &[&str] = &["gen2act", "gen2act-notrack", "rt1", "rt1-gc", "
 
 impl Variant {
     /// The variant called `name`. `vid2robot` is a video-conditioned policy without the
-    /// track loss; what makes it the Vid2Robot-style baseline is its data (human videos that
-    /// were not generated from the robot's first frame), which the pipeline chooses.
+    /// track loss; what makes it the Vid2Robot-style baseline is its data, which the pipeline
+    /// chooses: human videos of the same episodes, generated from the robot's first frame like
+    /// Gen2Act's but with no implausible generations and another seed (the simulator's
+    /// stand-in for real human videos).
     pub fn named(name: &str) -> Result<Self, TrainError> {
         let (conditioning, track_loss) = match name {
             "gen2act" => (Conditioning::Video, true),

@@ -23,7 +23,7 @@ use telemetry::prometheus::{Histogram, HistogramOpts};
 use trainer::{EnvCondition, Image, Policy};
 use zenoh::Wait;
 
-use crate::eval::Actor;
+use crate::rollout::Actor;
 
 /// How a policy server batches and what it keeps.
 #[derive(Debug, Clone, Copy)]
@@ -103,12 +103,34 @@ impl PolicyServer {
         Ok(PolicyServer { stop, thread: Some(thread) })
     }
 
+    /// The policy server as a worker service: it serves every checkpoint of the cluster
+    /// under the worker's id.
+    pub fn service(settings: ServeSettings) -> worker::StartService {
+        Box::new(move |sc: &worker::ServiceContext| {
+            let server = PolicyServer::start(
+                sc.session.clone(),
+                sc.cluster,
+                sc.worker,
+                sc.cache.clone(),
+                settings,
+                &sc.metrics.registry,
+            )?;
+            Ok(Box::new(server) as Box<dyn worker::Service>)
+        })
+    }
+
     /// Stops serving (after the batch in hand).
     pub fn close(mut self) {
         self.stop.store(true, Ordering::Relaxed);
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
+    }
+}
+
+impl worker::Service for PolicyServer {
+    fn close(self: Box<Self>) {
+        PolicyServer::close(*self)
     }
 }
 
@@ -148,7 +170,7 @@ fn images(bytes: &[u8], frames: u32, size: u32) -> Result<Vec<Image>, String> {
 impl Served {
     fn policy(&mut self, id: &ArtifactId) -> Result<&Policy, String> {
         if !self.policies.contains_key(id) {
-            let got = crate::transfer::download(&self.session, &self.cluster, id, &self.cache)
+            let got = worker::transfer::download(&self.session, &self.cluster, id, &self.cache)
                 .map_err(|e| format!("fetching checkpoint {id}: {e}"))?;
             let p = Policy::load(&got.path).map_err(|e| format!("checkpoint {id}: {e}"))?;
             self.policies.insert(id.clone(), p);
@@ -287,7 +309,7 @@ impl PolicyClient {
         for i in images {
             bytes.extend_from_slice(&i.rgb);
         }
-        let answer = crate::call_within(&self.session, &self.key, msg::encode_with_bytes(call, &bytes), timeout)
+        let answer = worker::call_within(&self.session, &self.key, msg::encode_with_bytes(call, &bytes), timeout)
             .ok_or_else(|| {
                 format!(
                     "policy server `{}` did not answer within {:.0} s at {}; start a worker with the `policy` capability and id `{}`, or use placement = \"in-process\"",

@@ -1,5 +1,9 @@
-//! Test executors, misbehaving on purpose: they prove the scheduler's promises.
+//! Test executors: they prove the scheduler's promises. `sleep`, `echo`, `big_output` and
+//! `count` behave (the scheduler benchmark runs them); `fail_n`, `hang` and `crash`
+//! misbehave on purpose, like the nodes of dora-rs's fault-tolerance tests, and exist only
+//! with the `faults` feature.
 
+use std::sync::Arc;
 use std::time::Duration;
 
 use protocol::Stage;
@@ -41,7 +45,9 @@ impl Executor for Echo {
 }
 
 /// Fails its first `n` attempts, then echoes.
+#[cfg(feature = "faults")]
 pub struct FailN;
+#[cfg(feature = "faults")]
 impl Executor for FailN {
     fn kind(&self) -> &str {
         "fail_n"
@@ -57,7 +63,9 @@ impl Executor for FailN {
 }
 
 /// Hangs without progress (so its heartbeats stop), for `secs`, then echoes.
+#[cfg(feature = "faults")]
 pub struct Hang;
+#[cfg(feature = "faults")]
 impl Executor for Hang {
     fn kind(&self) -> &str {
         "hang"
@@ -70,7 +78,9 @@ impl Executor for Hang {
 }
 
 /// Kills its own process on its first `n` attempts (default every attempt).
+#[cfg(feature = "faults")]
 pub struct Crash;
+#[cfg(feature = "faults")]
 impl Executor for Crash {
     fn kind(&self) -> &str {
         "crash"
@@ -137,15 +147,19 @@ impl Executor for Count {
     }
 }
 
-/// Every test executor.
-pub fn test_executors() -> Vec<std::sync::Arc<dyn Executor>> {
-    vec![
-        std::sync::Arc::new(Sleep),
-        std::sync::Arc::new(Echo),
-        std::sync::Arc::new(FailN),
-        std::sync::Arc::new(Hang),
-        std::sync::Arc::new(Crash),
-        std::sync::Arc::new(BigOutput),
-        std::sync::Arc::new(Count),
-    ]
+/// Every test executor this build has (the misbehaving ones with the `faults` feature).
+pub fn test_executors() -> Vec<Arc<dyn Executor>> {
+    let mut all: Vec<Arc<dyn Executor>> = vec![Arc::new(Sleep), Arc::new(Echo), Arc::new(BigOutput), Arc::new(Count)];
+    all.extend(faults());
+    all
+}
+
+#[cfg(feature = "faults")]
+fn faults() -> Vec<Arc<dyn Executor>> {
+    vec![Arc::new(FailN), Arc::new(Hang), Arc::new(Crash)]
+}
+
+#[cfg(not(feature = "faults"))]
+fn faults() -> Vec<Arc<dyn Executor>> {
+    Vec::new()
 }

@@ -20,7 +20,7 @@ use sim_workers::{Episode, Suite};
 use telemetry::prometheus::{GaugeVec, Histogram, HistogramOpts, Opts};
 use trainer::{Demo, Image, Observer, StepReport, TrackSet, TrainRun, TrainSet, TrainerConfig};
 
-use crate::{Executor, Output, TaskContext, WorkerMetrics};
+use worker::{Executor, Output, TaskContext, WorkerMetrics};
 
 /// Splits a `train` stage reads from its dataset unless it names others: the robot demos
 /// of the seen tasks and the teleop set.
@@ -41,7 +41,7 @@ fn tracks(q: &sim_workers::pair::QueryTracks, width: u32, height: u32) -> TrackS
 }
 
 /// A simulator frame resized to the policy's `size x size`.
-pub(crate) fn resize(f: &sim_workers::Frame, size: usize) -> Result<Image, String> {
+pub fn resize(f: &sim_workers::Frame, size: usize) -> Result<Image, String> {
     Image::resized(f.width as usize, f.height as usize, &f.rgb, size).map_err(|e| e.to_string())
 }
 

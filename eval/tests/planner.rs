@@ -6,8 +6,8 @@ use std::net::TcpListener;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use eval::planner::{ActivityRequest, ChatPlanner, InlineActivity, Plan, Planner};
 use sim_workers::{Level, Suite};
-use worker::planner::{ActivityRequest, ChatPlanner, InlineActivity, Plan, Planner};
 
 /// What the stand-in saw of one request.
 #[derive(Debug, Clone, Default)]

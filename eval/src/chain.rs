@@ -17,12 +17,12 @@ use std::time::Instant;
 
 use sim_workers::{SceneSpec, Split, Suite};
 
-use crate::eval::{
-    EvalMetrics, Placement, Resized, RolloutTiming, Videos, inputs_of, load_policies, rollout, with_renderer,
-};
+use crate::eval::{EvalMetrics, side_by_side};
 use crate::planner::{ActivityRequest, Plan};
-use crate::{Executor, Output, TaskContext};
+use crate::rollout::{Placement, Resized, RolloutTiming, Videos, inputs_of, load_policies, rollout};
+use datagen::{view, with_renderer};
 use protocol::stage::{ChainParams, Stage};
+use worker::{Executor, Output, TaskContext};
 
 pub use protocol::records::{CHAIN_FORMAT, CHAIN_VERSION, ChainRecord, ChainShard, StepRecord};
 
@@ -59,7 +59,7 @@ impl Executor for Chain {
         let planner = &p.planner;
         let activities = planner.plan_all(&self.suite, &requests)?;
         let (start, previews) = (p.seed_start, p.previews as usize);
-        let view = crate::eval::view(&p.rollouts.view);
+        let view = view(&p.rollouts.view);
         let end = start.checked_add(p.episodes).ok_or("`seed_start` + `episodes` overflow")?;
         let all: Vec<(usize, u64)> = (0..activities.len()).flat_map(|a| (start..end).map(move |s| (a, s))).collect();
         if all.is_empty() {
@@ -122,7 +122,7 @@ impl Executor for Chain {
                         format!("{} on activity {} step {i} ({task}) seed {seed}: {err}", info.policy, activity.name)
                     })?;
                     if keep_preview {
-                        preview_frames.extend(crate::eval::side_by_side(&video_ref.frames, &robot));
+                        preview_frames.extend(side_by_side(&video_ref.frames, &robot));
                     }
                     steps.push(StepRecord {
                         task: task.clone(),
@@ -155,7 +155,7 @@ impl Executor for Chain {
                     let name = format!("chain-{}-{}-{:06}.png", info.policy, activity.name, seed);
                     let path = ctx.workdir.join(&name);
                     sim_workers::preview::write_apng(&path, &preview_frames, 4).map_err(|e| e.to_string())?;
-                    let id = crate::transfer::hash_file(&path)?;
+                    let id = worker::transfer::hash_file(&path)?;
                     outputs.push(path.into());
                     Some(id.to_string())
                 };

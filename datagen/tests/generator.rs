@@ -4,9 +4,9 @@
 use std::sync::Arc;
 use std::time::Duration;
 
+use datagen::generator::{ZenohGenerator, drifting_first_frame, serve};
 use protocol::msg::GenerateRequest;
 use sim_workers::{Frame, GenerationRequest, VideoGenerator};
-use worker::generator::{ZenohGenerator, drifting_first_frame, serve};
 use zenoh::Wait;
 
 fn free_port() -> u16 {

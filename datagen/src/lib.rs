@@ -1,4 +1,4 @@
-//! The simulator's task kinds, wrapping `sim_workers`:
+//! The dataset-generation task kinds, as executors of the worker daemon, wrapping `sim_workers`:
 //!
 //! - `collect`: a shard of robot demonstrations (scripted expert or teleop operator),
 //!   one MCAP episode per output.
@@ -8,7 +8,9 @@
 //! - `dataset`: the dataset manifest, merged from the `generate` shards' manifests: every
 //!   pair with its split, task, level and plausibility label, by artifact id.
 //!
-//! Each worker thread keeps its renderer warm between tasks.
+//! Each worker thread keeps its renderer warm between tasks ([`with_renderer`], which the
+//! rollouts of the `eval` crate use too). External video generators are reached over Zenoh
+//! ([`generator`]).
 
 use std::cell::RefCell;
 use std::time::Duration;
@@ -24,11 +26,35 @@ use sim_workers::{
 };
 use telemetry::prometheus::{Histogram, HistogramOpts, IntCounter};
 
-use crate::{Executor, Output, TaskContext, WorkerMetrics};
+use protocol::stage::View;
+use sim_workers::{Env, RecordSettings, RenderQuality};
+use worker::{Executor, Output, TaskContext, WorkerMetrics};
+
+pub mod generator;
 
 thread_local! {
     /// One renderer per slot thread, reused across episodes and tasks.
-    pub(crate) static RENDERER: RefCell<Option<Renderer>> = const { RefCell::new(None) };
+    static RENDERER: RefCell<Option<Renderer>> = const { RefCell::new(None) };
+}
+
+/// Runs `f` with this slot thread's renderer, drawing as `view` says and prepared for `env`'s model.
+pub fn with_renderer<T>(
+    env: &mut Env,
+    view: RecordSettings,
+    f: impl FnOnce(&mut Renderer, &mut Env) -> Result<T, String>,
+) -> Result<T, String> {
+    RENDERER.with(|cell| {
+        let mut slot = cell.borrow_mut();
+        let r = Renderer::front_in(&mut slot, env.model(), view.width, view.height, view.quality)
+            .map_err(|e| e.to_string())?;
+        f(r, env)
+    })
+}
+
+/// A stage's images: `size` pixels a side, with `shadows` or not (the human video and the
+/// robot's frames alike).
+pub fn view(p: &View) -> RecordSettings {
+    RecordSettings { width: p.size, height: p.size, quality: RenderQuality { shadows: p.shadows, multisample: false } }
 }
 
 fn must<T>(r: Result<T, telemetry::prometheus::Error>) -> T {
@@ -69,12 +95,6 @@ impl SimMetrics {
     }
 }
 
-/// Items `i` of `n` with `i % shards == shard`: disjoint shards that cover everything.
-fn shard_of<T: Clone>(items: &[T], ctx: &TaskContext) -> Vec<T> {
-    let (shard, shards) = (ctx.lease.task.shard as usize, ctx.lease.shards.max(1) as usize);
-    items.iter().enumerate().filter(|(i, _)| i % shards == shard).map(|(_, x)| x.clone()).collect()
-}
-
 /// `collect`: records a shard of demonstrations.
 pub struct Collect {
     suite: Suite,
@@ -89,7 +109,7 @@ impl Collect {
 }
 
 /// A `generate` stage's pair settings, checked: the one reading of them, at submit
-/// ([`crate::check`]) and by the executor.
+/// (`g2a`'s checks) and by the executor.
 pub fn generate_settings(p: &GenerateParams) -> Result<PairSettings, String> {
     let settings = PairSettings {
         video_frames: p.video.frames,
@@ -111,7 +131,7 @@ impl Executor for Collect {
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
         let Stage::Collect(p) = &ctx.stage else { return Err(ctx.not_mine("collect")) };
         let split = Split::parse(&p.split).map_err(|e| e.to_string())?;
-        let settings = crate::eval::view(&p.view);
+        let settings = view(&p.view);
         let end = p
             .seed_start
             .checked_add(p.episodes)
@@ -120,7 +140,7 @@ impl Executor for Collect {
         if let Some(op) = p.operator {
             jobs.iter_mut().for_each(|j| j.operator = OperatorKind::from(op));
         }
-        let mine = shard_of(&jobs, ctx);
+        let mine = ctx.my_share(&jobs);
         let mut out = Vec::with_capacity(mine.len());
         for (k, job) in mine.iter().enumerate() {
             let mut op = job.operator.build(job.seed);
@@ -183,7 +203,7 @@ impl Executor for Generate {
         let (implausible, generator) = (p.video.implausible, p.video.generator.external());
         let timeout = Duration::from_secs(p.video.generator_timeout_secs);
         let episodes: Vec<(usize, ArtifactId)> = ctx.lease.inputs.iter().cloned().enumerate().collect();
-        let mine = shard_of(&episodes, ctx);
+        let mine = ctx.my_share(&episodes);
         let mut out = Vec::with_capacity(mine.len() + 1);
         let mut records = Vec::with_capacity(mine.len());
         let mut sim_gen = None;
@@ -212,7 +232,7 @@ impl Executor for Generate {
                     )
                 }
                 Some(name) => HumanSource::Model(model_gen.get_or_insert_with(|| {
-                    crate::generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout)
+                    generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout)
                 }) as &mut dyn VideoGenerator),
             };
             let pair = make_pair(&episode, &truth, link, human, &settings)
@@ -222,7 +242,7 @@ impl Executor for Generate {
             let name = format!("{}_{}_{}_{:06}.pair.mcap", spec.task, spec.split, episode.info.operator, spec.seed);
             let pair_path = ctx.workdir.join(&name);
             pair.write(&pair_path).map_err(|e| e.to_string())?;
-            let pair_id = crate::transfer::hash_file(&pair_path)?;
+            let pair_id = worker::transfer::hash_file(&pair_path)?;
             records.push(PairRecord::new(&self.suite, &episode, &pair, id.to_string(), pair_id.to_string()));
             out.push(pair_path.into());
             self.metrics.pairs.inc();

@@ -9,7 +9,7 @@ use protocol::stage::{ChainParams, CollectParams, EvalParams, Stage, TrainParams
 use protocol::{PipelineSpec, StageSpec};
 use sim_workers::{Split, Suite};
 
-use crate::planner::{Plan, Planner};
+use eval::planner::{Plan, Planner};
 
 /// Every problem found, one line each (empty: nothing found).
 pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
@@ -27,7 +27,7 @@ pub fn check_pipeline(spec: &PipelineSpec, suite: &Suite) -> Vec<String> {
         let result = stage.parsed().and_then(|parsed| match &parsed {
             Stage::Collect(p) => check_collect(stage, p, suite),
             Stage::Generate(p) => {
-                crate::sim::generate_settings(p).map(|_| ()).map_err(|e| format!("stage `{}`: {e}", stage.name))
+                datagen::generate_settings(p).map(|_| ()).map_err(|e| format!("stage `{}`: {e}", stage.name))
             }
             Stage::Dataset(_) => needs("generate"),
             Stage::Train(p) => needs("dataset").and_then(|()| check_train(stage, p)),
@@ -53,7 +53,7 @@ fn check_collect(stage: &StageSpec, p: &CollectParams, suite: &Suite) -> Result<
 
 fn check_train(stage: &StageSpec, p: &TrainParams) -> Result<(), String> {
     trainer::Variant::named(&p.variant).map_err(|e| format!("stage `{}`: {e}", stage.name))?;
-    crate::train::stage_config(&stage.name, p).map(|_| ())
+    training::stage_config(&stage.name, p).map(|_| ())
 }
 
 fn check_eval(stage: &StageSpec, p: &EvalParams, suite: &Suite) -> Result<(), String> {
@@ -72,7 +72,7 @@ fn check_eval(stage: &StageSpec, p: &EvalParams, suite: &Suite) -> Result<(), St
 
 fn check_chain(stage: &StageSpec, p: &ChainParams, suite: &Suite) -> Result<(), String> {
     let with_stage = |e: String| format!("stage `{}`: {e}", stage.name);
-    let requests = crate::chain::activity_requests(p, suite).map_err(with_stage)?;
+    let requests = eval::chain::activity_requests(p, suite).map_err(with_stage)?;
     // The built-in plans can be checked now; a chat planner's only when it answers.
     if p.planner == Planner::Builtin {
         p.planner.plan_all(suite, &requests).map_err(with_stage)?;
@@ -92,7 +92,7 @@ mod tests {
     fn the_shipped_pipelines_pass_and_what_the_suite_and_trainer_refuse_is_named() {
         let suite = Suite::builtin().expect("suite");
         // Every pipeline the project ships, so that a new example is checked without being listed.
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples");
         let mut files: Vec<std::path::PathBuf> = std::fs::read_dir(&dir)
             .expect("examples")
             .map(|e| e.expect("entry").path())

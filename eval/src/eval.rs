@@ -1,0 +1,348 @@
+//! The `eval` task kind: closed-loop rollouts of trained policies in the simulator, by
+//! generalization level, with matched comparisons.
+//!
+//! A stage lists `train` stages as inputs (their first output is the policy checkpoint). Its
+//! episodes are every (level, task, seed) of its `levels`, `tasks` and seeds
+//! `seed_start..seed_start + episodes`, sharded over its tasks (`i mod shards`: disjoint
+//! seed sets). For each episode the worker builds the scene from the seed, renders the first
+//! frame with the arm stowed, generates the human video once (the built-in generator, or
+//! `generator = "zenoh:NAME"`), and runs every policy on that same scene and video (common
+//! random numbers: differences between policies are paired) at the control rate until it
+//! terminates, succeeds or reaches the step limit. Policies are loaded once per task and the
+//! renderer stays warm. Outputs: for the first `previews` episodes (default 1; only those
+//! of the levels `preview_levels` names, when it does, and whose outcome `preview_outcome`
+//! admits, `"any"` unless set) of each policy, an animated PNG of the generated video beside
+//! the rollout; last, `eval.json` (one record per policy and
+//! episode, naming its preview by artifact id).
+
+use std::time::Instant;
+
+use protocol::stage::{Level, PreviewOutcome, Stage, Terminate};
+use sim_workers::datagen::jobs_for;
+use sim_workers::{SceneSpec, Split, Suite};
+use telemetry::prometheus::{Histogram, HistogramOpts, IntCounterVec, Opts};
+
+use datagen::view;
+use worker::{Executor, Output, TaskContext};
+
+use crate::rollout::{
+    IgnoreTerminate, Placement, Resized, RolloutEnd, RolloutTiming, Videos, actions_digest, frames_digest, inputs_of,
+    load_policies, rollout,
+};
+use trainer::Decode;
+
+pub use protocol::records::{EVAL_FORMAT, EVAL_VERSION, EpisodeRecord, EvalShard, MEAN_SUFFIX, PolicyInfo, TaskTiming};
+
+/// The evaluation's metrics in the worker's registry.
+#[derive(Clone)]
+pub struct EvalMetrics {
+    episodes: IntCounterVec,
+    pub(crate) inference_seconds: Histogram,
+}
+
+impl EvalMetrics {
+    /// Registers them.
+    pub fn new(m: &worker::WorkerMetrics) -> Self {
+        EvalMetrics {
+            episodes: telemetry::register(
+                &m.registry,
+                IntCounterVec::new(
+                    Opts::new("g2a_eval_episodes_total", "Evaluation episodes by policy, variant, level and outcome"),
+                    &["policy", "variant", "level", "outcome"],
+                ),
+            ),
+            inference_seconds: telemetry::register(
+                &m.registry,
+                Histogram::with_opts(
+                    HistogramOpts::new("g2a_policy_inference_seconds", "Seconds of one policy call (one action chunk)")
+                        .buckets(telemetry::FAST_SECONDS_BUCKETS.to_vec()),
+                ),
+            ),
+        }
+    }
+}
+
+/// The generated video beside the robot rollout, frame by frame: the video's frames are
+/// spread over the rollout's length.
+pub fn side_by_side(video: &[sim_workers::Frame], robot: &[sim_workers::Frame]) -> Vec<sim_workers::Frame> {
+    if video.is_empty() || robot.is_empty() {
+        return Vec::new();
+    }
+    let n = robot.len().max(video.len());
+    (0..n)
+        .map(|i| {
+            let v = &video[i * video.len() / n];
+            let r = &robot[i * robot.len() / n];
+            sim_workers::preview::hstack(&[v, r])
+        })
+        .collect()
+}
+
+/// Which of a shard's episodes get a preview, policy by policy: each policy's first
+/// `previews` episodes whose outcome the stage's `preview_outcome` admits, counting only
+/// episodes of `levels` when it names any (the stage's `preview_levels`). A rollout keeps its
+/// frames while its policy [`wants`](Self::wants) one; [`take`](Self::take) says, at its end,
+/// whether to write it.
+struct PreviewPicker {
+    left: Vec<usize>,
+    levels: Vec<Level>,
+    outcome: PreviewOutcome,
+}
+
+impl PreviewPicker {
+    fn new(policies: usize, previews: usize, levels: Vec<Level>, outcome: PreviewOutcome) -> Self {
+        PreviewPicker { left: vec![previews; policies], levels, outcome }
+    }
+
+    /// Whether policy `k`'s rollout of `job` may become a preview (its frames are kept).
+    fn wants(&self, k: usize, job: &sim_workers::EpisodeJob) -> bool {
+        self.left[k] > 0 && (self.levels.is_empty() || self.levels.iter().any(|l| job.split == Split::Eval(*l)))
+    }
+
+    /// At the end of a rollout that [`wants`](Self::wants) said yes to: whether it is one.
+    fn take(&mut self, k: usize, success: bool) -> bool {
+        let take = self.left[k] > 0 && self.outcome.admits(success);
+        self.left[k] -= usize::from(take);
+        take
+    }
+}
+
+/// [`side_by_side`] as an animated PNG.
+fn preview(video: &[sim_workers::Frame], robot: &[sim_workers::Frame], path: &std::path::Path) -> Result<(), String> {
+    let frames = side_by_side(video, robot);
+    if frames.is_empty() {
+        return Err("nothing to preview".into());
+    }
+    sim_workers::preview::write_apng(path, &frames, 4).map_err(|e| e.to_string())
+}
+
+/// `eval`: rollouts of the input policies on a shard of episodes.
+pub struct Eval {
+    suite: Suite,
+    metrics: EvalMetrics,
+}
+
+impl Eval {
+    /// With the task suite.
+    pub fn new(suite: Suite, metrics: EvalMetrics) -> Self {
+        Eval { suite, metrics }
+    }
+}
+
+impl Executor for Eval {
+    fn kind(&self) -> &str {
+        "eval"
+    }
+
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
+        let Stage::Eval(p) = &ctx.stage else { return Err(ctx.not_mine("eval")) };
+        let (tasks, levels, decode) = (&p.tasks, &p.levels, p.decode);
+        let view = view(&p.rollouts.view);
+        let end = p.seed_start.checked_add(p.episodes).ok_or("`seed_start` + `episodes` overflow")?;
+        let mut all = Vec::new();
+        for l in levels {
+            let split = Split::Eval(*l);
+            // Tasks a level does not have are skipped when `tasks` names them for another level.
+            let names: Vec<String> = if tasks.is_empty() {
+                Vec::new()
+            } else {
+                tasks.iter().filter(|t| self.suite.check_membership(t, split).is_ok()).cloned().collect()
+            };
+            if !tasks.is_empty() && names.is_empty() {
+                continue;
+            }
+            all.extend(jobs_for(&self.suite, split, &names, p.seed_start..end).map_err(|e| e.to_string())?);
+        }
+        if all.is_empty() {
+            return Err(format!("no episodes: none of the tasks {tasks:?} belongs to the levels {levels:?}"));
+        }
+        let (shard, shards) = (ctx.lease.task.shard as usize, ctx.lease.shards.max(1) as usize);
+        let mine: Vec<_> = all.into_iter().enumerate().filter(|(i, _)| i % shards == shard).map(|(_, j)| j).collect();
+
+        let started = Instant::now();
+        let mut policies = load_policies(ctx, &self.suite)?;
+        if decode == Decode::Mean {
+            policies.iter_mut().for_each(|(info, _)| info.policy.push_str(MEAN_SUFFIX));
+        }
+        let mut task_timing = TaskTiming { loading_s: started.elapsed().as_secs_f64(), ..TaskTiming::default() };
+        let placement = Placement::from_params(ctx, &p.rollouts.placement);
+        let mut videos = Videos::from_params(ctx, &self.suite, &p.rollouts.video, view);
+        let mut records = Vec::new();
+        let mut outputs = Vec::new();
+        let total = mine.len() * policies.len();
+        let mut picker =
+            PreviewPicker::new(policies.len(), p.previews as usize, p.preview_levels.clone(), p.preview_outcome);
+        for (e, job) in mine.iter().enumerate() {
+            let t = Instant::now();
+            let spec = SceneSpec::sample(&self.suite, &job.task, job.split, job.seed).map_err(|e| e.to_string())?;
+            let video = videos.generate(
+                &self.suite,
+                &spec,
+                protocol::rng::fnv1a(format!("gen/{}/{}", spec.task, spec.seed).as_bytes()),
+            )?;
+            task_timing.generation_s += t.elapsed().as_secs_f64();
+            let resized = Resized::new(&video, &policies)?;
+            let video_digest = frames_digest(&video.frames);
+            for (k, (info, policy)) in policies.iter().enumerate() {
+                let t = Instant::now();
+                let mut robot_frames = Vec::new();
+                let keep = picker.wants(k, job).then_some(&mut robot_frames);
+                let mut timing = RolloutTiming::default();
+                let mut actor = placement.actor(
+                    info,
+                    policy,
+                    (resized.for_policy(policy)?, &spec.instruction),
+                    decode,
+                    &mut timing,
+                )?;
+                if p.terminate == Terminate::Ignore {
+                    actor = Box::new(IgnoreTerminate(actor));
+                }
+                let mut taken = Vec::new();
+                let (end, _) = rollout(
+                    &self.suite,
+                    &spec,
+                    actor.as_mut(),
+                    inputs_of(policy),
+                    view,
+                    keep,
+                    Some(&mut taken),
+                    Some(&self.metrics.inference_seconds),
+                    &mut timing,
+                )
+                .map_err(|err| format!("{} on {} seed {}: {err}", info.policy, job.task, job.seed))?;
+                let RolloutEnd { success, steps, reason, .. } = end;
+                let wall_s = t.elapsed().as_secs_f64();
+                let preview_id = if robot_frames.is_empty() || !picker.take(k, success) {
+                    None
+                } else {
+                    let name = format!("preview-{}-{}-{}-{:06}.png", info.policy, job.split, job.task, job.seed);
+                    let path = ctx.workdir.join(&name);
+                    preview(&video.frames, &robot_frames, &path)?;
+                    let id = worker::transfer::hash_file(&path)?;
+                    outputs.push(path.into());
+                    Some(id.to_string())
+                };
+                self.metrics
+                    .episodes
+                    .with_label_values(&[
+                        info.policy.as_str(),
+                        info.variant.as_str(),
+                        job.split.to_string().as_str(),
+                        if success { "success" } else { "failure" },
+                    ])
+                    .inc();
+                records.push(EpisodeRecord {
+                    policy: info.policy.clone(),
+                    variant: info.variant.clone(),
+                    task: job.task.clone(),
+                    level: job.split.to_string(),
+                    seed: job.seed,
+                    success,
+                    steps,
+                    reason,
+                    plausibility: video.plausibility,
+                    wall_s,
+                    physics_s: timing.physics_s,
+                    render_s: timing.render_s,
+                    inference_s: timing.inference_s,
+                    preview: preview_id,
+                    actions_digest: actions_digest(&taken),
+                    video_digest: video_digest.clone(),
+                    closest_cm: end.closest_cm(),
+                    end_cm: Some(end.end_cm()),
+                });
+                let done = e * policies.len() + k + 1;
+                ctx.progress(
+                    done as f64 / total as f64,
+                    &format!(
+                        "{done}/{total}: {} {} {} seed {}: {}",
+                        info.policy,
+                        job.split,
+                        job.task,
+                        job.seed,
+                        if success { "success" } else { "failure" }
+                    ),
+                );
+            }
+        }
+        let shard = EvalShard {
+            version: EVAL_VERSION,
+            format: EVAL_FORMAT.into(),
+            generator: videos.generator_id,
+            policies: policies.into_iter().map(|(i, _)| i).collect(),
+            episodes: records,
+            task_timing: TaskTiming { run_s: started.elapsed().as_secs_f64(), ..task_timing },
+        };
+        let text = serde_json::to_vec_pretty(&shard).map_err(|e| e.to_string())?;
+        // The records last: the report and the dashboard find them as the last output.
+        outputs.push(ctx.output("eval.json", &text)?);
+        Ok(outputs)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use sim_workers::EpisodeJob;
+    use sim_workers::OperatorKind;
+    use sim_workers::Split;
+
+    #[test]
+    fn the_record_version_is_the_kinds_task_key_version() {
+        assert_eq!(protocol::spec::kind_version("eval"), super::EVAL_VERSION);
+    }
+
+    #[test]
+    fn settings_are_what_differs_from_the_named_configuration() {
+        use crate::rollout::settings_of;
+        let tiny = trainer::TrainerConfig::named_or_file("tiny").expect("tiny");
+        assert!(settings_of(&tiny).is_empty());
+        // A stage's track weight and clipping; steps, seed and action targets have columns of
+        // their own; a `set` setting is named in the configuration's name and listed too.
+        let mut c = tiny.with_setting("model.patch=8").expect("a setting");
+        c.name = "tiny+model.patch=8".into();
+        c.train.track_weight = 0.25;
+        c.train.clip_norm = 0.0;
+        c.train.steps = 12_000;
+        c.train.seed = 3;
+        c.train.label_sigma = 2.0;
+        assert_eq!(settings_of(&c), ["model.patch=8", "train.clip_norm=0.0", "train.track_weight=0.25"]);
+        // A configuration from a file has no named one to differ from.
+        c.name = "my.toml".into();
+        assert!(settings_of(&c).is_empty());
+    }
+
+    #[test]
+    fn previews_are_the_first_episodes_of_the_chosen_levels_and_outcomes() {
+        use super::{Level, PreviewOutcome, PreviewPicker};
+        let level = |l: &str| Split::parse(l).expect("level");
+        let job =
+            |l: &str, seed| EpisodeJob { task: "t".into(), split: level(l), seed, operator: OperatorKind::Expert };
+        let jobs = [job("MG", 1), job("MTG", 1), job("G", 1), job("MTG", 2), job("MTG", 3)];
+        // Two policies; the first succeeds on seeds 2 and 3 of MTG alone, the second never.
+        let success = |k: usize, j: &EpisodeJob| k == 0 && j.split == level("MTG") && j.seed >= 2;
+        let picked = |previews, levels: &[Level], outcome| {
+            let mut p = PreviewPicker::new(2, previews, levels.to_vec(), outcome);
+            let mut out = [Vec::new(), Vec::new()];
+            for j in &jobs {
+                for (k, shown) in out.iter_mut().enumerate() {
+                    shown.push(p.wants(k, j) && p.take(k, success(k, j)));
+                }
+            }
+            out
+        };
+        let [a, b] = picked(2, &[], PreviewOutcome::Any);
+        assert_eq!(a, [true, true, false, false, false], "the shard's first");
+        assert_eq!(a, b, "every policy on the same episodes");
+        let [a, _] = picked(2, &[Level::MTG], PreviewOutcome::Any);
+        assert_eq!(a, [false, true, false, true, false]);
+        let [a, b] = picked(1, &[], PreviewOutcome::Success);
+        assert_eq!(a, [false, false, false, true, false], "the first success");
+        assert_eq!(b, [false; 5], "no success, no preview");
+        let [a, b] = picked(2, &[Level::MTG], PreviewOutcome::Failure);
+        assert_eq!(a, [false, true, false, false, false], "its one failure at MTG");
+        assert_eq!(b, [false, true, false, true, false]);
+        let [a, _] = picked(0, &[Level::MTG], PreviewOutcome::Any);
+        assert_eq!(a, [false; 5], "previews = 0: none");
+    }
+}

@@ -1,0 +1,15 @@
+//! Closed-loop rollouts of trained policies in the simulator, as task kinds of the worker
+//! daemon: `eval` (rollouts by generalization level, [`eval`]) and `chain` (long-horizon
+//! activities as chains of tasks, [`chain`], their steps from a [`planner`]). The pieces
+//! both share are in [`rollout`]: actors, where a stage's policies run (in process, or on a
+//! [`policy_server`] over Zenoh), and where its human videos come from.
+
+pub mod chain;
+pub mod eval;
+pub mod planner;
+pub mod policy_server;
+pub mod rollout;
+
+pub use chain::Chain;
+pub use eval::{Eval, EvalMetrics};
+pub use protocol::records::{EpisodeRecord, TaskTiming};

@@ -1,0 +1,416 @@
+//! One slot's life: lease requests, each attempt with its heartbeats, outputs and report.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use protocol::ArtifactId;
+use protocol::msg::{
+    self, Ack, Heartbeat, InlineOutput, Lease, LeaseReply, LeaseRequest, Outcome, Report, ReportCall, ReportReply, keys,
+};
+
+use crate::{Ctx, Output, TaskContext, WorkerConfig, call, transfer};
+
+/// Log lines kept per attempt and sent with its report.
+const LOG_LINES: usize = 200;
+
+pub(crate) fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
+    let cfg = &ctx.cfg;
+    let request = LeaseRequest { worker: cfg.id.clone(), capabilities: cfg.capabilities.clone(), slots: 1 };
+    // One heartbeat thread per slot, for the slot's attempts one after the other.
+    let (beats, beat_rx) = std::sync::mpsc::channel::<Beat>();
+    let beater = {
+        let (session, cfg) = (ctx.session.clone(), cfg.clone());
+        std::thread::Builder::new()
+            .name(format!("g2a-worker-heartbeat-{slot}"))
+            .spawn(move || heartbeat_loop(&session, &cfg, &beat_rx))
+    };
+    if let Err(e) = &beater {
+        eprintln!("worker {}: slot {slot} cannot start its heartbeat thread: {e}", cfg.id);
+        return;
+    }
+    // The answer to the lease request that rode on the last report, if any.
+    let mut next: Option<LeaseReply> = None;
+    // A coordinator of another build answers in a form this one refuses; said once a slot.
+    let mut refused_said = false;
+    while !stop.load(Ordering::Relaxed) {
+        let lease = next.take().or_else(|| {
+            let answer = call(&ctx.session, &keys::lease(&cfg.cluster), msg::encode(&request))?;
+            match msg::decode::<LeaseReply>(&answer) {
+                Ok(reply) => Some(reply),
+                Err(e) => {
+                    if !refused_said {
+                        eprintln!("worker {}: slot {slot} cannot read the coordinator's answer: {e}", cfg.id);
+                        refused_said = true;
+                    }
+                    None
+                }
+            }
+        });
+        match lease {
+            Some(LeaseReply::Granted(l)) => {
+                ctx.metrics.busy.inc();
+                let ask = (!stop.load(Ordering::Relaxed)).then(|| request.clone());
+                next = run_lease(ctx, slot, &beats, *l, ask);
+                ctx.metrics.busy.dec();
+            }
+            _ => std::thread::sleep(Duration::from_millis(cfg.poll_ms)),
+        }
+    }
+    drop(beats);
+    if let Ok(h) = beater {
+        let _ = h.join();
+    }
+}
+
+/// An attempt handed to its slot's heartbeat thread.
+struct Beat {
+    lease: Lease,
+    att: Arc<Attempt>,
+    /// Closes when the attempt ends.
+    done: std::sync::mpsc::Receiver<()>,
+    /// Told when the thread has stopped beating for this attempt.
+    finished: std::sync::mpsc::Sender<()>,
+}
+
+/// Heartbeats while each attempt makes progress; a refusal means the lease is gone.
+fn heartbeat_loop(session: &zenoh::Session, cfg: &WorkerConfig, beats: &std::sync::mpsc::Receiver<Beat>) {
+    while let Ok(Beat { lease, att, done, finished }) = beats.recv() {
+        let period = Duration::from_millis(lease.heartbeat_ms);
+        let stall_ms = lease.heartbeat_ms.saturating_mul(6);
+        // Wakes every period, and at once when the attempt ends.
+        while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) = done.recv_timeout(period) {
+            let since =
+                (att.started.elapsed().as_millis() as u64).saturating_sub(att.last_progress_ms.load(Ordering::Relaxed));
+            if since > stall_ms {
+                continue;
+            }
+            let h = att.heartbeat(cfg, &lease, None);
+            if let Some(Ok(Ack::Refused(_))) =
+                call(session, &keys::heartbeat(&cfg.cluster), msg::encode(&h)).map(|p| msg::decode::<Ack>(&p))
+            {
+                att.fenced.store(true, Ordering::Relaxed);
+                break;
+            }
+        }
+        let _ = finished.send(());
+    }
+}
+
+/// The attempt's state shared with its heartbeat thread.
+struct Attempt {
+    started: Instant,
+    last_progress_ms: AtomicU64,
+    progress_bits: AtomicU64,
+    message: Mutex<String>,
+    log: Mutex<VecDeque<String>>,
+    fenced: AtomicBool,
+}
+
+impl Attempt {
+    /// Records progress `p` and status line `m` (a new line goes into the log).
+    fn progress(&self, p: f64, m: &str) {
+        self.last_progress_ms.store(self.started.elapsed().as_millis() as u64, Ordering::Relaxed);
+        self.progress_bits.store(p.to_bits(), Ordering::Relaxed);
+        if let Ok(mut msg) = self.message.lock()
+            && *msg != m
+        {
+            m.clone_into(&mut msg);
+            self.note(m.to_string());
+        }
+    }
+
+    fn note(&self, line: String) {
+        if let Ok(mut log) = self.log.lock() {
+            if log.back() == Some(&line) {
+                return;
+            }
+            if log.len() == LOG_LINES {
+                log.pop_front();
+            }
+            log.push_back(line);
+        }
+    }
+
+    fn heartbeat(&self, cfg: &WorkerConfig, lease: &Lease, checkpoint: Option<ArtifactId>) -> Heartbeat {
+        Heartbeat {
+            worker: cfg.id.clone(),
+            task: lease.task.clone(),
+            attempt: lease.attempt,
+            progress: f64::from_bits(self.progress_bits.load(Ordering::Relaxed)),
+            message: self.message.lock().map(|m| m.clone()).unwrap_or_default(),
+            checkpoint,
+        }
+    }
+}
+
+/// Runs one attempt and reports it; `next`, when given, rides on the report, and the
+/// coordinator's answer to it is returned.
+fn run_lease(
+    ctx: &Ctx,
+    slot: u32,
+    beats: &std::sync::mpsc::Sender<Beat>,
+    lease: Lease,
+    next: Option<LeaseRequest>,
+) -> Option<LeaseReply> {
+    let att = Arc::new(Attempt {
+        started: Instant::now(),
+        last_progress_ms: AtomicU64::new(0),
+        progress_bits: AtomicU64::new(0f64.to_bits()),
+        message: Mutex::new(String::new()),
+        log: Mutex::new(VecDeque::new()),
+        fenced: AtomicBool::new(false),
+    });
+    // The slot's heartbeat thread beats for this attempt until `done_tx` drops.
+    let (done_tx, done_rx) = std::sync::mpsc::channel::<()>();
+    let (finished_tx, finished_rx) = std::sync::mpsc::channel::<()>();
+    let beating =
+        beats.send(Beat { lease: lease.clone(), att: att.clone(), done: done_rx, finished: finished_tx }).is_ok();
+    // The slot's folder, emptied before and after each attempt: a folder made and removed
+    // per attempt cost more than the rest of a no-op task (ext4 looks past every recently
+    // deleted inode, one by one, each time it allocates a new one).
+    let workdir = ctx.cfg.data_dir.join("work").join(format!("slot{slot}"));
+    let outcome = run_attempt(ctx, &lease, &att, &workdir);
+    if let Err(e) = empty_folder(&workdir) {
+        att.note(format!("emptying the working folder {}: {e}", workdir.display()));
+    }
+    drop(done_tx);
+    if beating {
+        let _ = finished_rx.recv();
+    }
+    let secs = att.started.elapsed().as_secs_f64();
+    ctx.metrics.observe_task(&lease.stage.kind, outcome.is_ok(), secs);
+    if att.fenced.load(Ordering::Relaxed) {
+        // Another attempt owns the task now; our result would be refused anyway.
+        return None;
+    }
+    if let Err(e) = &outcome {
+        att.note(format!("error: {e}"));
+    }
+    send_report(ctx, &lease, &att, outcome, next)
+}
+
+/// The attempt itself: the executor of the lease's kind, run on its parsed stage with its
+/// inputs fetched on demand; then its outputs, inline or uploaded.
+fn run_attempt(ctx: &Ctx, lease: &Lease, att: &Attempt, workdir: &Path) -> Result<(Vec<ArtifactId>, Inline), String> {
+    let (session, cfg) = (&ctx.session, &ctx.cfg);
+    let c = cfg.cluster.as_str();
+    let exec = ctx
+        .executors
+        .get(&lease.stage.kind)
+        .ok_or_else(|| format!("worker {} has no executor for kind `{}`", cfg.id, lease.stage.kind))?;
+    // Before anything is fetched: a parameter this build does not read would be ignored.
+    let stage = lease.stage.parsed().map_err(|e| {
+        format!(
+            "worker {} refuses the task: {e}. This worker's build does not take it (the worker was built before \
+             the parameter existed, or the name is wrong): upgrade the worker, or fix or remove the parameter",
+            cfg.id
+        )
+    })?;
+    let fetch = |id: &ArtifactId| -> Result<PathBuf, String> {
+        let got = transfer::download(session, c, id, &ctx.cache)?;
+        ctx.metrics.observe_download(got.hit, got.bytes);
+        Ok(got.path)
+    };
+    let resume = lease.checkpoint.as_ref().map(fetch).transpose()?;
+    empty_folder(workdir).map_err(|e| format!("preparing the working folder {}: {e}", workdir.display()))?;
+    let progress = |p: f64, m: &str| att.progress(p, m);
+    // Names this attempt's uploads: two attempts uploading equal bytes never share a partial file.
+    static UPLOADS: AtomicU64 = AtomicU64::new(0);
+    let tag = format!("{}-{}-{}", cfg.id, lease.attempt, UPLOADS.fetch_add(1, Ordering::Relaxed));
+    let checkpoint = |file: &Path| checkpoint(ctx, lease, att, file, &tag);
+    let task_ctx = TaskContext {
+        lease,
+        stage,
+        workdir: workdir.to_path_buf(),
+        resume,
+        progress: &progress,
+        checkpoint: &checkpoint,
+        fetch: &fetch,
+        session,
+        cluster: c,
+    };
+    progress(0.0, "started");
+    // A panicking executor fails its attempt; it must not take the slot thread with it.
+    let outputs = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| exec.run(&task_ctx))).map_err(|p| {
+        let what = p
+            .downcast_ref::<String>()
+            .cloned()
+            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_default();
+        format!("executor `{}` panicked: {what}", lease.stage.kind)
+    })??;
+    place_outputs(ctx, outputs, workdir, &tag)
+}
+
+/// Uploads `file` as the attempt's checkpoint and records it with a heartbeat.
+fn checkpoint(ctx: &Ctx, lease: &Lease, att: &Attempt, file: &Path, tag: &str) -> Result<(), String> {
+    let (session, cfg) = (&ctx.session, &ctx.cfg);
+    let c = cfg.cluster.as_str();
+    let (id, bytes) = transfer::upload(session, c, file, tag)?;
+    ctx.metrics.artifact_bytes_out.inc_by(bytes);
+    let h = att.heartbeat(cfg, lease, Some(id.clone()));
+    match call(session, &keys::heartbeat(c), msg::encode(&h)).map(|p| msg::decode::<Ack>(&p)) {
+        Some(Ok(Ack::Ok)) => {
+            att.note(format!("checkpoint {id}"));
+            Ok(())
+        }
+        Some(Ok(Ack::Refused(e))) => {
+            att.fenced.store(true, Ordering::Relaxed);
+            Err(format!("checkpoint refused, the lease is gone: {e}"))
+        }
+        _ => Err("checkpoint not acknowledged: no coordinator answered".into()),
+    }
+}
+
+/// Small outputs ride in the report; the others (and bytes the report has no room left
+/// for, written to the working folder first) are uploaded.
+fn place_outputs(
+    ctx: &Ctx,
+    outputs: Vec<Output>,
+    workdir: &Path,
+    tag: &str,
+) -> Result<(Vec<ArtifactId>, Inline), String> {
+    let mut ids = Vec::new();
+    let mut inline = Inline::default();
+    for (i, output) in outputs.into_iter().enumerate() {
+        let file = match output {
+            Output::Bytes(b) => {
+                if let Some(id) = inline.try_push(&b) {
+                    ids.push(id);
+                    continue;
+                }
+                let file = workdir.join(format!("spilled-output-{i}"));
+                std::fs::write(&file, &b).map_err(|e| format!("writing output {}: {e}", file.display()))?;
+                file
+            }
+            Output::File(f) => {
+                if let Some(id) = inline.take(&f)? {
+                    ids.push(id);
+                    continue;
+                }
+                f
+            }
+        };
+        let (id, bytes) = transfer::upload(&ctx.session, &ctx.cfg.cluster, &file, tag)?;
+        ctx.metrics.artifact_bytes_out.inc_by(bytes);
+        ids.push(id);
+    }
+    ctx.metrics.artifact_bytes_out.inc_by(inline.bytes.len() as u64);
+    Ok((ids, inline))
+}
+
+/// Reports the attempt's outcome with its log and inline outputs, retrying a lost reply;
+/// returns the coordinator's answer to `next`.
+fn send_report(
+    ctx: &Ctx,
+    lease: &Lease,
+    att: &Attempt,
+    outcome: Result<(Vec<ArtifactId>, Inline), String>,
+    next: Option<LeaseRequest>,
+) -> Option<LeaseReply> {
+    let (session, cfg) = (&ctx.session, &ctx.cfg);
+    let (outcome, inline) = match outcome {
+        Ok((ids, inline)) => (Outcome::Completed(ids), inline),
+        Err(e) => (Outcome::Failed(e), Inline::default()),
+    };
+    let report = Report {
+        worker: cfg.id.clone(),
+        task: lease.task.clone(),
+        attempt: lease.attempt,
+        outcome,
+        log: att.log.lock().map(|l| l.iter().cloned().collect()).unwrap_or_default(),
+    };
+    let payload = msg::encode_with_bytes(&ReportCall { report, inline: inline.outputs, next }, &inline.bytes);
+    // A lost reply is retried: the coordinator refuses a duplicate, so at most one counts.
+    for _ in 0..20 {
+        if let Some(reply) = call(session, &keys::report(&cfg.cluster), payload.clone())
+            .and_then(|p| msg::decode::<ReportReply>(&p).ok())
+        {
+            if let Ack::Refused(e) = &reply.ack {
+                eprintln!("worker {}: the report of {} attempt {} was refused: {e}", cfg.id, lease.task, lease.attempt);
+            }
+            return reply.next;
+        }
+        std::thread::sleep(Duration::from_millis(250));
+    }
+    None
+}
+
+/// Makes `dir` an existing, empty folder, keeping the folder itself.
+fn empty_folder(dir: &Path) -> std::io::Result<()> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return std::fs::create_dir_all(dir),
+        Err(e) => return Err(e),
+    };
+    for entry in entries {
+        let entry = entry?;
+        if entry.file_type()?.is_dir() {
+            std::fs::remove_dir_all(entry.path())?;
+        } else {
+            std::fs::remove_file(entry.path())?;
+        }
+    }
+    Ok(())
+}
+
+/// The outputs that travel inside a report, and their bytes, concatenated.
+#[derive(Default)]
+struct Inline {
+    outputs: Vec<InlineOutput>,
+    bytes: Vec<u8>,
+}
+
+impl Inline {
+    /// The most bytes the next inline output may have.
+    fn room(&self) -> u64 {
+        msg::INLINE_REPORT_BYTES.saturating_sub(self.bytes.len() as u64).min(msg::INLINE_OUTPUT_BYTES)
+    }
+
+    /// Takes `file` into the report when it is small and the report has room; returns its
+    /// id then, `None` when it must be uploaded.
+    fn take(&mut self, file: &Path) -> Result<Option<ArtifactId>, String> {
+        let len = std::fs::metadata(file).map_err(|e| format!("reading output {}: {e}", file.display()))?.len();
+        if len > self.room() {
+            return Ok(None);
+        }
+        let bytes = std::fs::read(file).map_err(|e| format!("reading output {}: {e}", file.display()))?;
+        Ok(self.try_push(&bytes))
+    }
+
+    /// Takes bytes into the report when it has room; returns their id then.
+    fn try_push(&mut self, bytes: &[u8]) -> Option<ArtifactId> {
+        (bytes.len() as u64 <= self.room()).then(|| self.push(bytes))
+    }
+
+    fn push(&mut self, bytes: &[u8]) -> ArtifactId {
+        let id = ArtifactId::of(bytes);
+        self.outputs.push(InlineOutput { id: id.clone(), len: bytes.len() as u64 });
+        self.bytes.extend_from_slice(bytes);
+        id
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_report_carries_small_outputs_up_to_its_budget() {
+        let mut inline = Inline::default();
+        let per = msg::INLINE_OUTPUT_BYTES as usize;
+        assert_eq!(inline.try_push(&vec![1u8; per + 1]), None, "over the per-output bound");
+        let fits = (msg::INLINE_REPORT_BYTES / msg::INLINE_OUTPUT_BYTES) as u8;
+        for k in 0..fits {
+            let bytes = vec![k; per];
+            assert_eq!(inline.try_push(&bytes), Some(ArtifactId::of(&bytes)));
+        }
+        assert_eq!(inline.try_push(&[9u8]), None, "the report is full");
+        assert_eq!(inline.bytes.len() as u64, msg::INLINE_REPORT_BYTES);
+        let lens: Vec<u64> = inline.outputs.iter().map(|o| o.len).collect();
+        assert_eq!(lens, vec![msg::INLINE_OUTPUT_BYTES; usize::from(fits)]);
+    }
+}
