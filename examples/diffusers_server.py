@@ -6,7 +6,7 @@ contract itself is tested against the Rust stand-in.
     pip install eclipse-zenoh diffusers torch pillow
     python examples/diffusers_server.py tcp/COORDINATOR:7447 default i2v
 
-Contract (see the README): a query on g2a/<cluster>/generators/<name> carries one JSON line
+Contract (docs/cluster.md, "External video generator"): a query on g2a/<cluster>/generators/<name> carries one JSON line
 {"v":3,"body":{"request","prompt","seed","frames","width","height","fps"}} then the first
 frame's PNG bytes. Answer with several replies on the same key: a line
 {"v":3,"body":{"Accepted":{"request","generator","frames"}}}, then per frame a line

@@ -1,5 +1,5 @@
 //! A reference external video generator: serves `g2a/<cluster>/generators/<name>` by the
-//! contract of `protocol::msg::GenerateRequest` (see the README's "External video
+//! contract of `protocol::msg::GenerateRequest` (see `docs/cluster.md`, "External video
 //! generator"). This one serves the stand-in "model" (the first frame drifting sideways);
 //! a real server replaces `drifting_first_frame` with a call into an image-to-video model,
 //! such as a diffusers pipeline on a GPU host (`examples/diffusers_server.py` sketches that

@@ -18,8 +18,9 @@ use std::time::Instant;
 use sim_workers::{SceneSpec, Split, Suite};
 
 use crate::eval::{EvalMetrics, side_by_side};
+use crate::placement::Placement;
 use crate::planner::{ActivityRequest, Plan};
-use crate::rollout::{Placement, Resized, RolloutTiming, Videos, inputs_of, load_policies, rollout};
+use crate::rollout::{Resized, RolloutTiming, Videos, inputs_of, load_policies, rollout};
 use datagen::{view, with_renderer};
 use protocol::stage::{ChainParams, Stage};
 use worker::{Executor, Output, TaskContext};

@@ -25,8 +25,9 @@ use telemetry::prometheus::{Histogram, HistogramOpts, IntCounterVec, Opts};
 use datagen::view;
 use worker::{Executor, Output, TaskContext};
 
+use crate::placement::Placement;
 use crate::rollout::{
-    IgnoreTerminate, Placement, Resized, RolloutEnd, RolloutTiming, Videos, actions_digest, frames_digest, inputs_of,
+    IgnoreTerminate, Resized, RolloutEnd, RolloutTiming, Videos, actions_digest, frames_digest, inputs_of,
     load_policies, rollout,
 };
 use trainer::Decode;

@@ -6,7 +6,7 @@
 use std::time::{Duration, Instant};
 
 use protocol::Action;
-use protocol::stage::{PlacementParams, Video};
+use protocol::stage::Video;
 use sim_workers::GeneratedVideo;
 use sim_workers::human::prompt_for;
 use sim_workers::{
@@ -108,6 +108,11 @@ impl<'a> LocalActor<'a> {
     pub fn new(policy: &'a Policy, video: &[Image], instruction: &str) -> Result<Self, String> {
         let cond = policy.condition(video, instruction).map_err(|e| e.to_string())?;
         Ok(LocalActor { policy, cond, decode: Decode::Mode })
+    }
+
+    /// Its actions read as `decode` says.
+    pub fn decoding(self, decode: Decode) -> Self {
+        LocalActor { decode, ..self }
     }
 }
 
@@ -226,58 +231,6 @@ pub fn rollout(
         }
     })?;
     Ok((end, env))
-}
-
-/// Where a stage's policies run: in the sim worker's process (the default), or on a
-/// policy server (`placement = "server:NAME"`, NAME a worker with the `policy` capability).
-pub enum Placement {
-    /// In this process.
-    InProcess,
-    /// On a policy server.
-    Server(crate::policy_server::PolicyClient),
-}
-
-impl Placement {
-    /// From the stage's `placement` and `policy_timeout_secs` parameters.
-    pub fn from_params(ctx: &TaskContext, p: &PlacementParams) -> Self {
-        let protocol::stage::Placement::Server(name) = &p.placement else {
-            return Placement::InProcess;
-        };
-        let timeout = match p.policy_timeout_secs {
-            0 => crate::policy_server::DEFAULT_TIMEOUT,
-            s => Duration::from_secs(s),
-        };
-        Placement::Server(crate::policy_server::PolicyClient::new(ctx.session.clone(), ctx.cluster, name, timeout))
-    }
-
-    /// An actor for one episode of `policy` (checkpoint `info.checkpoint`) conditioned on
-    /// `video` and `instruction`, its actions read as `decode` says (a policy server reads
-    /// the most likely bins only); the conditioning counts as inference time.
-    pub fn actor<'a>(
-        &'a self,
-        info: &PolicyInfo,
-        policy: &'a Policy,
-        (video, instruction): (&[Image], &str),
-        decode: Decode,
-        timing: &mut RolloutTiming,
-    ) -> Result<Box<dyn Actor + 'a>, String> {
-        let t = Instant::now();
-        let actor: Box<dyn Actor + 'a> = match self {
-            Placement::InProcess => Box::new(LocalActor { decode, ..LocalActor::new(policy, video, instruction)? }),
-            Placement::Server(_) if decode != Decode::Mode => {
-                return Err(format!(
-                    "`decode = \"mean\"` runs in process only; {}",
-                    protocol::stage::DECODE_ON_A_SERVER
-                ));
-            }
-            Placement::Server(client) => {
-                let id = protocol::ArtifactId::try_from(info.checkpoint.clone())?;
-                Box::new(client.begin(&id, video, instruction)?)
-            }
-        };
-        timing.inference_s += t.elapsed().as_secs_f64();
-        Ok(actor)
-    }
 }
 
 /// The policies of a stage: the first output of every `train` input task, checked against

@@ -425,7 +425,7 @@ pub enum BlobPutReply {
 /// first a [`GenerateReply::Accepted`] (or [`GenerateReply::Refused`]) line, then one reply
 /// per frame, a [`GenerateReply::Frame`] line followed by that frame's PNG bytes, in any
 /// order. Frames are `width` x `height` RGB; frame 0 is the first frame as generated. See
-/// the README's "External video generator" and `examples/video_server.rs`.
+/// `docs/cluster.md`, "External video generator", and `examples/video_server.rs`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct GenerateRequest {
     /// The caller's request id (echoed back in every reply).

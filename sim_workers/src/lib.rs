@@ -5,7 +5,6 @@
 //! This crate is a library that takes inputs and writes files. It never talks to the
 //! network, the coordinator or the artifact store; the worker daemon wraps it.
 
-pub mod bench;
 pub mod control;
 pub mod datagen;
 pub mod env;

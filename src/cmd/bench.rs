@@ -139,7 +139,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Sim(a) => {
             let suite = a.suite.load()?;
             eprintln!("benchmarking the simulator ({} repeats, single thread)...", a.repeats);
-            let b = sim_workers::bench::run(&suite, a.repeats, 1)?;
+            let b = ::bench::sim::run(&suite, a.repeats, 1)?;
             if a.json {
                 outln!("{}", serde_json::to_string_pretty(&b)?)?;
             } else {
@@ -199,7 +199,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Datagen(a) => {
             let suite = a.suite.load()?;
             eprintln!("benchmarking generation and tracking ({} repeats)...", a.repeats);
-            let b = sim_workers::bench::data(&suite, a.repeats)?;
+            let b = ::bench::sim::data(&suite, a.repeats)?;
             if a.json {
                 outln!("{}", serde_json::to_string_pretty(&b)?)?;
             } else {
@@ -231,7 +231,7 @@ fn expert(a: ExpertBenchArgs) -> anyhow::Result<()> {
     let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     let bar = super::progress_bar(a.seeds * suite.tasks.len() as u64, op.as_str(), "episodes");
     let start = std::time::Instant::now();
-    let rows = sim_workers::bench::operator_success(&suite, 0..a.seeds, op, threads, &|| bar.inc(1))?;
+    let rows = ::bench::sim::operator_success(&suite, 0..a.seeds, op, threads, &|| bar.inc(1))?;
     bar.finish_and_clear();
     if a.json {
         outln!("{}", serde_json::to_string_pretty(&rows)?)?;
@@ -265,7 +265,7 @@ fn follow(a: FollowBenchArgs) -> anyhow::Result<()> {
 }
 
 /// `g2a bench follow --merge`: runs made apart, joined.
-fn follow_merge(a: &FollowBenchArgs) -> anyhow::Result<trainer::bench::FollowBench> {
+fn follow_merge(a: &FollowBenchArgs) -> anyhow::Result<::bench::follow::FollowBench> {
     if !a.settings.is_empty() {
         anyhow::bail!(
             "--set changes training, and --merge trains nothing; merge the outputs of runs made with the setting"
@@ -276,16 +276,16 @@ fn follow_merge(a: &FollowBenchArgs) -> anyhow::Result<trainer::bench::FollowBen
         let text = std::fs::read_to_string(path).map_err(|e| {
             anyhow::anyhow!("reading {}: {e}; --merge takes files of `g2a bench follow --json`", path.display())
         })?;
-        let b: trainer::bench::FollowBench = serde_json::from_str(&text)
+        let b: ::bench::follow::FollowBench = serde_json::from_str(&text)
             .map_err(|e| anyhow::anyhow!("{} is not a `g2a bench follow --json` output: {e}", path.display()))?;
         parts.push((path.display().to_string(), b));
     }
-    trainer::bench::FollowBench::merge(parts).map_err(anyhow::Error::msg)
+    ::bench::follow::FollowBench::merge(parts).map_err(anyhow::Error::msg)
 }
 
 /// `g2a bench follow`, training.
-fn follow_train(a: &FollowBenchArgs) -> anyhow::Result<trainer::bench::FollowBench> {
-    let mut config = trainer::bench::follow_config(a.steps)?;
+fn follow_train(a: &FollowBenchArgs) -> anyhow::Result<::bench::follow::FollowBench> {
+    let mut config = ::bench::follow::follow_config(a.steps)?;
     for s in &a.settings {
         config = config.with_setting(s)?;
     }
@@ -314,7 +314,7 @@ fn follow_train(a: &FollowBenchArgs) -> anyhow::Result<trainer::bench::FollowBen
         if a.settings.is_empty() { String::new() } else { format!(" ({})", a.settings.join(", ")) }
     );
     let dir = tempfile::tempdir()?;
-    Ok(trainer::bench::follow(&config, &a.variants, &a.seeds, a.demos, a.targets, dir.path())?)
+    Ok(::bench::follow::follow(&config, &a.variants, &a.seeds, a.demos, a.targets, dir.path())?)
 }
 
 fn parse_targets(s: &str) -> Result<trainer::synthetic::Targets, String> {
@@ -326,7 +326,7 @@ fn parse_targets(s: &str) -> Result<trainer::synthetic::Targets, String> {
 }
 
 /// The follow benchmark's tables, or its JSON.
-fn follow_print(b: &trainer::bench::FollowBench, json: bool) -> anyhow::Result<()> {
+fn follow_print(b: &::bench::follow::FollowBench, json: bool) -> anyhow::Result<()> {
     let steps = b.steps;
     let pairs: Vec<serde_json::Value> = b
         .pairs()
@@ -374,7 +374,7 @@ fn follow_print(b: &trainer::bench::FollowBench, json: bool) -> anyhow::Result<(
     outln!(
         "bc @N: mean behaviour-cloning loss over the 10% of steps before step N. A policy that ignores its inputs does no better than {:.2} on these demos (the entropy of their actions: the plateau); a run has left it where its loss is {:.0}% below that. rt1 can learn the target only from the robot's own motion, so a variant that also reads where the video's hand goes can end below rt1's",
         b.input_free_loss,
-        trainer::bench::PLATEAU_DROP * 100.0
+        ::bench::follow::PLATEAU_DROP * 100.0
     )?;
     if norms {
         outln!(
@@ -423,7 +423,7 @@ fn train(a: TrainBenchArgs) -> anyhow::Result<()> {
     }
     eprintln!("benchmarking training and inference of `{}` on synthetic demos...", cfg.name);
     let dir = tempfile::tempdir()?;
-    let b = trainer::bench::run(&cfg, a.steps, a.repeats, &a.threads, dir.path())?;
+    let b = ::bench::train::run(&cfg, a.steps, a.repeats, &a.threads, dir.path())?;
     if a.json {
         outln!("{}", serde_json::to_string_pretty(&b)?)?;
         return Ok(());

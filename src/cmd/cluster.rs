@@ -399,8 +399,7 @@ pub fn status(a: StatusArgs) -> anyhow::Result<()> {
                 task.attempt.to_string(),
                 task.worker.clone().unwrap_or_else(|| "-".into()),
                 task.progress.map_or_else(|| "-".into(), |x| format!("{:.0}%", x * 100.0)),
-                task.ran_ms(now_ms)
-                    .map_or_else(|| "-".into(), |ms| super::observe::clock(std::time::Duration::from_millis(ms))),
+                task.ran_ms(now_ms).map_or_else(|| "-".into(), |ms| super::clock(std::time::Duration::from_millis(ms))),
                 first,
             ]);
         }

@@ -34,6 +34,12 @@ pub fn progress_bar(len: u64, what: &str, unit: &str) -> indicatif::ProgressBar 
     bar
 }
 
+/// `h:mm:ss` of a wall time.
+pub fn clock(d: std::time::Duration) -> String {
+    let s = d.as_secs();
+    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
+
 /// Writes `bytes` to standard output. A reader that stops early (`| head`) is not an error:
 /// what it did not read is not wanted.
 pub fn write_stdout(bytes: &[u8]) -> anyhow::Result<()> {

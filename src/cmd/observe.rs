@@ -118,7 +118,7 @@ pub fn watch_pipelines(
                 .filter(|p| p.counts.get("failed").copied().unwrap_or(0) > 0)
                 .map(|p| format!("{} ({} failed tasks)", p.name, p.counts.get("failed").copied().unwrap_or(0)))
                 .collect();
-            eprintln!("finished in {} wall", clock(started.elapsed()));
+            eprintln!("finished in {} wall", super::clock(started.elapsed()));
             if !failed.is_empty() {
                 bail!("finished with failures: {}; `g2a logs TASK` shows why", failed.join(", "));
             }
@@ -126,12 +126,6 @@ pub fn watch_pipelines(
         }
         std::thread::sleep(Duration::from_millis(interval_ms.max(50)));
     }
-}
-
-/// `h:mm:ss` of a wall time.
-pub(crate) fn clock(d: Duration) -> String {
-    let s = d.as_secs();
-    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
 }
 
 /// The line a task's new state is worth, `None` when it is not new or not an event (waiting):
@@ -144,13 +138,13 @@ fn task_event(t: &protocol::msg::TaskView, before: Option<&str>, at: Duration) -
         "leased" => format!("leased by {}", t.worker.as_deref().unwrap_or("a worker")),
         "completed" if t.cached => "from the cache".to_string(),
         "completed" => match t.ran_ms(0) {
-            Some(ms) => format!("completed in {}", clock(Duration::from_millis(ms))),
+            Some(ms) => format!("completed in {}", super::clock(Duration::from_millis(ms))),
             None => "completed".to_string(),
         },
         "failed" => format!("failed: {}", t.error.as_deref().unwrap_or("no reason given")),
         other => other.to_string(),
     };
-    Some(format!("[{}] {} {what}", clock(at), t.name))
+    Some(format!("[{}] {} {what}", super::clock(at), t.name))
 }
 
 /// `g2a logs`.

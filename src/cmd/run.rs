@@ -135,7 +135,7 @@ impl LocalCluster {
         })
         .with_context(|| format!("starting the embedded coordinator with store {}", store.display()))?;
         if let Some(addr) = service.http_addr() {
-            eprintln!("embedded cluster `{cluster}` on {endpoint}; metrics at http://{addr}/metrics");
+            eprintln!("embedded cluster `{cluster}` on {endpoint}; dashboard at http://{addr}/ (metrics at /metrics)");
         }
         let exe = std::env::current_exe().context("locating the g2a binary to start workers")?;
         let local = Arc::new(LocalWorkers {

@@ -3,10 +3,9 @@
 //! checkpoints and inference, in burn 0.22 on its `flex` CPU backend.
 //!
 //! A library that reads demos from memory and writes checkpoint files; it never talks to the
-//! network or the store. The worker (and the local `g2a train`) decode MCAP artifacts into
+//! network or the store. The `training` crate (and the local `g2a train`) decode MCAP artifacts into
 //! [`data::Demo`]s and hand them over.
 
-pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
@@ -14,7 +13,6 @@ pub mod error;
 pub mod memory;
 pub mod model;
 pub mod policy;
-pub mod sgemm;
 pub mod synthetic;
 pub mod train;
 

@@ -532,7 +532,7 @@ pub(crate) fn clip_global<M: Module>(
 
 /// A pool of `threads` threads (0: one per core), named `g2a-{name}-N`: a training's, a
 /// policy's or a benchmark's own.
-pub(crate) fn thread_pool(threads: usize, name: &'static str) -> Result<rayon::ThreadPool, TrainError> {
+pub fn thread_pool(threads: usize, name: &'static str) -> Result<rayon::ThreadPool, TrainError> {
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .thread_name(move |i| format!("g2a-{name}-{i}"))

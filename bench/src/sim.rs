@@ -3,13 +3,13 @@
 
 use std::time::Instant;
 
-use crate::env::Env;
-use crate::error::SimError;
-use crate::operator::OperatorKind;
-use crate::record::{EpisodeJob, RecordSettings, run_episode};
-use crate::render::{RenderQuality, Renderer};
-use crate::scene::SceneSpec;
-use crate::suite::{Split, Suite};
+use sim_workers::env::Env;
+use sim_workers::error::SimError;
+use sim_workers::operator::OperatorKind;
+use sim_workers::record::{EpisodeJob, RecordSettings, run_episode};
+use sim_workers::render::{RenderQuality, Renderer};
+use sim_workers::scene::SceneSpec;
+use sim_workers::suite::{Split, Suite};
 
 /// Benchmark figures (medians).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -179,7 +179,7 @@ pub fn operator_success(
                         loop {
                             let a = op.act(&env);
                             if let Some(r) = env.step(&a)?.done {
-                                return Ok((r == crate::env::EndReason::Success, env.steps()));
+                                return Ok((r == sim_workers::env::EndReason::Success, env.steps()));
                             }
                         }
                     };
@@ -249,9 +249,9 @@ pub struct DataBench {
 
 /// Benchmarks the human-video generator and the trackers.
 pub fn data(suite: &Suite, repeats: usize) -> Result<DataBench, SimError> {
-    use crate::human::{GenerationRequest, SimHumanConfig, SimHumanGenerator, prompt_for};
-    use crate::lk::LucasKanade;
-    use crate::tracks::{Tracker, exact_tracks, sample_queries, track_error};
+    use sim_workers::human::{GenerationRequest, SimHumanConfig, SimHumanGenerator, prompt_for};
+    use sim_workers::lk::LucasKanade;
+    use sim_workers::tracks::{Tracker, exact_tracks, sample_queries, track_error};
     let repeats = repeats.max(1);
     let mut g = SimHumanGenerator::new(suite.clone(), SimHumanConfig::default());
     let tasks: Vec<(String, Split)> = suite
@@ -286,7 +286,7 @@ pub fn data(suite: &Suite, repeats: usize) -> Result<DataBench, SimError> {
             made.push(g.generate_with_truth(r, true)?);
         }
         vtps.push(made.len() as f64 / t.elapsed().as_secs_f64());
-        let mut rng = crate::rng::SimRng::new(rep as u64, "bench-queries");
+        let mut rng = sim_workers::rng::SimRng::new(rep as u64, "bench-queries");
         let (mut exact_secs, mut lk_secs, mut samples) = (0.0, 0.0, 0usize);
         for (video, truth) in &made {
             let Some(truth) = truth else { continue };

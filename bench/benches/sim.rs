@@ -1,4 +1,4 @@
-//! `cargo bench -p sim_workers`: the simulator's figures (see the README).
+//! `cargo bench -p bench`: the simulator's figures (docs/benchmarks.md).
 
 fn main() {
     let suite = match sim_workers::Suite::builtin() {
@@ -8,7 +8,7 @@ fn main() {
             std::process::exit(1);
         }
     };
-    match sim_workers::bench::run(&suite, 5, 1) {
+    match bench::sim::run(&suite, 5, 1) {
         Ok(b) => println!("{}", serde_json::to_string_pretty(&b).unwrap_or_default()),
         Err(e) => {
             eprintln!("error: {e}");

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use crate::config::{Conditioning, ModelConfig};
+use trainer::config::{Conditioning, ModelConfig};
 
 /// A product `[m, k] x [k, n]`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -308,7 +308,7 @@ mod tests {
 
     #[test]
     fn the_model_shapes_follow_the_configuration() {
-        let m = crate::TrainerConfig::named_or_file("tiny").expect("tiny").model;
+        let m = trainer::TrainerConfig::named_or_file("tiny").expect("tiny").model;
         let s = model_shapes(&m, 8, 1);
         // 8 samples x 24 frames x 16 patches, 64 wide.
         assert_eq!((s[0].m, s[0].n, s[0].k), (3072, 192, 64));
