@@ -10,8 +10,37 @@ use clap::{Parser, Subcommand};
 #[derive(Debug, Parser)]
 #[command(name = "g2a", version, about, propagate_version = true)]
 struct Cli {
+    /// How daemons log (the coordinator's and the workers' lines, each attempt's with its
+    /// task, attempt, worker and stage): `human` lines, or `json`, one object a line. The
+    /// level comes from `RUST_LOG` (default `info` for gen2act, `warn` for the rest).
+    #[arg(long, global = true, default_value = "human", env = "G2A_LOG_FORMAT")]
+    log_format: LogFormat,
     #[command(subcommand)]
     command: Command,
+}
+
+/// See [`Cli::log_format`].
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum LogFormat {
+    Human,
+    Json,
+}
+
+/// Logs `tracing` events to standard error, as `format` says.
+fn init_logging(format: LogFormat) {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        EnvFilter::new("warn,gen2act=info,worker=info,coordinator=info,datagen=info,training=info,eval=info")
+    });
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let _ = cmd::LOG_FORMAT.set(match format {
+        LogFormat::Human => "human",
+        LogFormat::Json => "json",
+    });
+    let _ = match format {
+        LogFormat::Human => builder.with_ansi(false).try_init(),
+        LogFormat::Json => builder.json().with_current_span(true).with_span_list(false).try_init(),
+    };
 }
 
 #[derive(Debug, Subcommand)]
@@ -63,6 +92,7 @@ enum Command {
 
 fn main() {
     let cli = Cli::parse();
+    init_logging(cli.log_format);
     let result = match cli.command {
         Command::Sim { command } => cmd::sim::run(command),
         Command::Bench { command } => cmd::bench::run(command),

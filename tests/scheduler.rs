@@ -324,3 +324,43 @@ fn logs_workers_and_metrics_describe_the_cluster() {
     assert!(body.contains("g2a_worker_tasks_total{kind=\"fail_n\",outcome=\"failed\"} 2"), "{body}");
     assert!(body.contains("g2a_worker_cache_misses_total"), "{body}");
 }
+
+#[test]
+fn failures_are_retried_by_kind_and_every_attempt_log_line_names_its_task() {
+    if !cfg!(feature = "faults") {
+        panic!("this test runs the `fail_n` executor: build with `--features faults` (make test does)");
+    }
+    let mut c = Cluster::new("kinds");
+    let log_path = c.store.path().join("worker-w.log");
+    let log = std::fs::File::create(&log_path).expect("log");
+    c.add_worker_logging("w", "test", 2, &["--log-format", "json"], log.into());
+    c.submit(
+        "name = \"kinds\"\n[[stages]]\nname = \"bad\"\nkind = \"fail_n\"\nretries = 3\nrequires = [\"test\"]\n[stages.params]\nn = 5\nbad_input = true\n[[stages]]\nname = \"flaky\"\nkind = \"fail_n\"\nretries = 3\nrequires = [\"test\"]\n[stages.params]\nn = 1\n",
+    );
+    let counts = c.wait_done("kinds", 2, Duration::from_secs(30));
+    assert_eq!((counts.get("failed"), counts.get("completed")), (Some(&1), Some(&1)), "{counts:?}");
+    // Bad input fails at once, with its retries unspent; an executor's failure is retried.
+    let o = c.g2a(&["logs", "kinds@1/bad/0"]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("not retried (bad input") && !text.contains("retry in"), "{text}");
+    let o = c.g2a(&["logs", "kinds@1/flaky/0"]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("attempt failed (executor)") && text.contains("retry in"), "{text}");
+    // The worker's JSON lines: each attempt's lines carry its task, attempt, worker and stage.
+    let worker_log = std::fs::read_to_string(&log_path).expect("worker log");
+    let mut attempt_lines = std::collections::BTreeSet::new();
+    for line in worker_log.lines().filter(|l| !l.trim().is_empty()) {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap_or_else(|e| panic!("not JSON ({e}): {line}"));
+        if v["target"] != "worker::task" {
+            continue;
+        }
+        let span = &v["span"];
+        assert_eq!(span["worker"], "w", "{line}");
+        let task = span["task"].as_str().unwrap_or_else(|| panic!("no task in {line}"));
+        assert!(span["attempt"].as_u64().is_some() && span["stage"].is_string(), "{line}");
+        attempt_lines.insert((task.to_string(), span["attempt"].as_u64().unwrap_or(0)));
+    }
+    for want in [("kinds@1/bad/0", 1), ("kinds@1/flaky/0", 1), ("kinds@1/flaky/0", 2)] {
+        assert!(attempt_lines.contains(&(want.0.to_string(), want.1)), "{want:?} not in {attempt_lines:?}");
+    }
+}

@@ -12,7 +12,7 @@
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 
-use protocol::msg::{Ack, Heartbeat, Lease, LeaseReply, Lineage, LogEvent, Outcome, Report, WorkerInfo};
+use protocol::msg::{Ack, FailureKind, Heartbeat, Lease, LeaseReply, Lineage, LogEvent, Outcome, Report, WorkerInfo};
 use protocol::{ArtifactId, Capability, PipelineSpec, TaskId, TaskKey};
 use serde::{Deserialize, Serialize};
 
@@ -425,7 +425,7 @@ impl Scheduler {
                 self.workers.remove(&worker);
                 let held: Vec<TaskId> = self.leases.remove(&worker).unwrap_or_default().into_iter().collect();
                 for id in &held {
-                    self.fail_attempt(id, format!("worker {worker} was lost"), now_ms, &mut ch);
+                    self.fail_attempt(id, FailureKind::Transport, format!("worker {worker} was lost"), now_ms, &mut ch);
                     ch.requeued += 1;
                 }
                 Reply::Done(held.len())
@@ -453,6 +453,7 @@ impl Scheduler {
                     let ms = timeout_of(&self.state, id);
                     self.fail_attempt(
                         id,
+                        FailureKind::Transport,
                         format!("lease expired: no heartbeat from {worker} for {ms} ms"),
                         now_ms,
                         &mut ch,
@@ -895,13 +896,14 @@ impl Scheduler {
                     self.advance(&r.task.pipeline, now_ms, ch);
                 }
             }
-            Outcome::Failed(error) => self.fail_attempt(&r.task, error, now_ms, ch),
+            Outcome::Failed { kind, error } => self.fail_attempt(&r.task, kind, error, now_ms, ch),
         }
         Ack::Ok
     }
 
-    /// An attempt ended badly: retry with backoff, or fail the task and its dependents.
-    fn fail_attempt(&mut self, id: &TaskId, error: String, now_ms: u64, ch: &mut Changes) {
+    /// An attempt ended badly: retry with backoff, or fail the task and its dependents (at
+    /// once when the failure is of a kind no retry mends).
+    fn fail_attempt(&mut self, id: &TaskId, kind: FailureKind, error: String, now_ms: u64, ch: &mut Changes) {
         let retries = self
             .state
             .pipelines
@@ -917,7 +919,7 @@ impl Scheduler {
         self.progress.remove(id);
         t.last_error = Some(error.clone());
         ch.tasks.insert(id.clone());
-        if t.retries_used < retries {
+        if kind.retryable() && t.retries_used < retries {
             t.retries_used += 1;
             // Full jitter: uniform in [0, min(cap, base * 2^(attempt - 1))].
             let bound = base.saturating_mul(1u64 << (t.attempt.saturating_sub(1)).min(20)).min(cap);
@@ -930,16 +932,15 @@ impl Scheduler {
                 now_ms,
                 t.attempt,
                 Some(&worker),
-                format!("attempt failed: {error}; retry in {delay} ms ({left} retries left)"),
+                format!("attempt failed ({}): {error}; retry in {delay} ms ({left} retries left)", kind.as_str()),
             );
         } else {
-            ch.log(
-                id,
-                now_ms,
-                t.attempt,
-                Some(&worker),
-                format!("failed for good after {} attempts: {error}", t.attempt),
-            );
+            let why = if kind.retryable() {
+                format!("failed for good after {} attempts ({}): {error}", t.attempt, kind.as_str())
+            } else {
+                format!("failed for good, not retried ({}: another attempt would fail alike): {error}", kind.as_str())
+            };
+            ch.log(id, now_ms, t.attempt, Some(&worker), why);
             t.enter(TaskState::Failed { error }, now_ms);
             let p = id.pipeline.clone();
             self.advance(&p, now_ms, ch);

@@ -2,7 +2,7 @@
 
 use coordinator::{Config, Event, Reply, Scheduler, State, TaskState};
 use proptest::prelude::*;
-use protocol::msg::{Ack, Heartbeat, LeaseReply, LeaseRequest, Outcome, Report};
+use protocol::msg::{Ack, FailureKind, Heartbeat, LeaseReply, LeaseRequest, Outcome, Report};
 use protocol::{ArtifactId, Capability, PipelineSpec, TaskId};
 
 fn spec(name: &str, shards: u32, retries: u32) -> PipelineSpec {
@@ -166,6 +166,30 @@ fn a_lost_worker_requeues_with_backoff_until_the_retry_limit_then_fails_dependen
 }
 
 #[test]
+fn a_bad_input_failure_is_not_retried_and_every_other_kind_is() {
+    use FailureKind::*;
+    for (kind, retried) in [(BadInput, false), (Worker, true), (Transport, true), (Storage, true), (Executor, true)] {
+        let mut s = Scheduler::new(Config { backoff_base_ms: 0, backoff_cap_ms: 0, ..Config::default() });
+        s.handle(0, Event::Submit(spec("p", 1, 3)));
+        let first = grant(&mut s, 1_000, "w").expect("a");
+        let (_, ch) = s.handle(1_500, report("w", &first.task, first.attempt, Outcome::failed(kind, "wrong")));
+        let t = &s.state().tasks[&first.task];
+        match (&t.state, retried) {
+            (TaskState::Ready { .. }, true) => assert_eq!(t.retries_used, 1, "{kind:?}"),
+            (TaskState::Failed { error }, false) => {
+                assert_eq!(t.retries_used, 0, "{kind:?}: no retry spent");
+                assert!(error.contains("wrong"), "{error}");
+            }
+            (state, _) => panic!("{kind:?}: a failure with 3 retries left went to {state:?}"),
+        }
+        let text: Vec<&str> = ch.events.iter().map(|(_, e)| e.text.as_str()).collect();
+        let text = text.join("\n");
+        let said = if retried { "retry in" } else { "not retried (bad input" };
+        assert!(text.contains(said), "{kind:?}: `{said}` missing from {text}");
+    }
+}
+
+#[test]
 fn a_task_keeps_when_its_last_attempt_was_leased_and_when_it_ended() {
     let mut s = Scheduler::new(Config { backoff_base_ms: 100, backoff_cap_ms: 1000, ..Config::default() });
     s.handle(0, Event::Submit(spec("p", 1, 1)));
@@ -176,7 +200,7 @@ fn a_task_keeps_when_its_last_attempt_was_leased_and_when_it_ended() {
     assert_eq!(times(&s, "a"), (None, None), "never leased");
     let first = grant(&mut s, 1_000, "w").expect("a");
     assert_eq!(times(&s, "a"), (Some(1_000), None));
-    s.handle(1_500, report("w", &first.task, first.attempt, Outcome::Failed("boom".into())));
+    s.handle(1_500, report("w", &first.task, first.attempt, Outcome::failed(FailureKind::Executor, "boom")));
     assert_eq!(times(&s, "a"), (Some(1_000), None), "a retry is not an end");
     let second = grant(&mut s, 5_000, "w").expect("a again");
     assert_eq!(times(&s, "a"), (Some(5_000), None), "the start is the attempt that holds it");
@@ -466,7 +490,7 @@ proptest! {
                 }
                 Op::Fail(k) => {
                     let (wk, t, a) = granted[k % granted.len()].clone();
-                    s.handle(now, report(&wk, &t, a, Outcome::Failed("boom".into())));
+                    s.handle(now, report(&wk, &t, a, Outcome::failed(FailureKind::Executor, "boom")));
                 }
                 Op::Heartbeat(k) => {
                     let (wk, t, a) = granted[k % granted.len()].clone();
@@ -562,14 +586,14 @@ fn completions_register_lineage_and_every_transition_is_logged() {
             worker: "w".into(),
             task: a.task.clone(),
             attempt: a.attempt,
-            outcome: Outcome::Failed("boom".into()),
+            outcome: Outcome::failed(FailureKind::Executor, "boom"),
             log: vec!["loading".into(), "error: boom".into()],
         }),
     );
     assert_eq!(ch.retried, 1);
     let texts: Vec<&str> = ch.events.iter().map(|(_, e)| e.text.as_str()).collect();
     assert!(texts.contains(&"loading") && texts.contains(&"error: boom"), "{texts:?}");
-    assert!(texts.iter().any(|t| t.starts_with("attempt failed: boom")), "{texts:?}");
+    assert!(texts.iter().any(|t| t.starts_with("attempt failed (executor): boom")), "{texts:?}");
     let a2 = (0..1000).find_map(|i| grant(&mut s, 100 + i, "w")).expect("retry");
     let out = ArtifactId::of(b"a-out");
     let (_, ch) = s.handle(2000, report("w", &a2.task, a2.attempt, Outcome::Completed(vec![out.clone()])));

@@ -28,7 +28,7 @@ use telemetry::prometheus::{Histogram, HistogramOpts, IntCounter};
 
 use protocol::stage::View;
 use sim_workers::{Env, RecordSettings, RenderQuality};
-use worker::{Executor, Output, TaskContext, WorkerMetrics};
+use worker::{ExecError, Executor, Output, TaskContext, WorkerMetrics};
 
 pub mod generator;
 
@@ -128,7 +128,7 @@ impl Executor for Collect {
         "collect"
     }
 
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let Stage::Collect(p) = &ctx.stage else { return Err(ctx.not_mine("collect")) };
         let split = Split::parse(&p.split).map_err(|e| e.to_string())?;
         let settings = view(&p.view);
@@ -197,7 +197,7 @@ impl Executor for Generate {
         "generate"
     }
 
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let Stage::Generate(p) = &ctx.stage else { return Err(ctx.not_mine("generate")) };
         let settings = generate_settings(p)?;
         let (implausible, generator) = (p.video.implausible, p.video.generator.external());
@@ -277,36 +277,37 @@ impl Executor for Dataset {
         "dataset"
     }
 
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let mut pairs = Vec::new();
         let mut generators = std::collections::BTreeSet::new();
         let groups: Vec<_> = ctx.lease.input_groups.iter().filter(|g| g.kind == "generate").collect();
         if groups.is_empty() {
-            return Err(format!(
+            return Err(ExecError::BadInput(format!(
                 "stage `{}` has no `generate` stage among its inputs; list one in `inputs`",
                 ctx.lease.stage.name
-            ));
+            )));
         }
         for g in groups {
             let Some(last) = g.outputs.last() else {
-                return Err(format!("generate shard {}/{} produced nothing", g.stage, g.shard));
+                return Err(ExecError::BadInput(format!("generate shard {}/{} produced nothing", g.stage, g.shard)));
             };
             let path = ctx.fetch(last)?;
-            let text = std::fs::read(&path).map_err(|e| format!("reading {}: {e}", path.display()))?;
-            let m: ShardManifest = serde_json::from_slice(&text)
-                .map_err(|e| format!("the last output of {}/{} is not a shard manifest: {e}", g.stage, g.shard))?;
+            let text = std::fs::read(&path).map_err(|e| ExecError::storage("reading", &path, e))?;
+            let m: ShardManifest = serde_json::from_slice(&text).map_err(|e| {
+                ExecError::BadInput(format!("the last output of {}/{} is not a shard manifest: {e}", g.stage, g.shard))
+            })?;
             if m.format != SHARD_FORMAT || m.version != MANIFEST_VERSION {
-                return Err(format!(
+                return Err(ExecError::BadInput(format!(
                     "{}/{}: shard manifest format {} v{} is not {SHARD_FORMAT} v{MANIFEST_VERSION}",
                     g.stage, g.shard, m.format, m.version
-                ));
+                )));
             }
             for p in &m.pairs {
                 if !g.outputs.iter().any(|o| o.as_str() == p.pair) {
-                    return Err(format!(
+                    return Err(ExecError::BadInput(format!(
                         "{}/{}: its manifest lists pair {} that the shard did not output",
                         g.stage, g.shard, p.pair
-                    ));
+                    )));
                 }
             }
             if !m.generator.is_empty() {

@@ -15,7 +15,9 @@
 
 use std::time::Instant;
 
-use sim_workers::{SceneSpec, Split, Suite};
+use protocol::records::{PlannedActivity, PolicyInfo};
+use sim_workers::{Frame, GeneratedVideo, RecordSettings, SceneSpec, Split, Suite};
+use trainer::Policy;
 
 use crate::eval::{EvalMetrics, side_by_side};
 use crate::placement::Placement;
@@ -23,7 +25,7 @@ use crate::planner::{ActivityRequest, Plan};
 use crate::rollout::{Resized, RolloutTiming, Videos, inputs_of, load_policies, rollout};
 use datagen::{view, with_renderer};
 use protocol::stage::{ChainParams, Stage};
-use worker::{Executor, Output, TaskContext};
+use worker::{ExecError, Executor, Output, TaskContext};
 
 pub use protocol::records::{CHAIN_FORMAT, CHAIN_VERSION, ChainRecord, ChainShard, StepRecord};
 
@@ -49,127 +51,151 @@ impl Chain {
     }
 }
 
+/// One task's chains in progress: what every chain of it shares.
+struct Run<'a> {
+    chain: &'a Chain,
+    view: RecordSettings,
+    placement: Placement,
+    videos: Videos,
+    policies: &'a [(PolicyInfo, Policy)],
+}
+
+/// A chain's first step: its scene, and the video every policy starts from (matched
+/// comparisons), at each policy's image size.
+struct First {
+    scene: SceneSpec,
+    video: GeneratedVideo,
+    resized: Resized,
+}
+
+impl Run<'_> {
+    /// `policy` through `activity`'s steps, from `first`, until a step fails: each step's
+    /// record and, with `keep_preview`, the preview's frames.
+    fn steps(
+        &mut self,
+        activity: &PlannedActivity,
+        seed: u64,
+        first: &First,
+        (info, policy): &(PolicyInfo, Policy),
+        keep_preview: bool,
+    ) -> Result<(Vec<StepRecord>, Vec<Frame>), ExecError> {
+        let suite = &self.chain.suite;
+        let mut spec = first.scene.clone();
+        let (mut steps, mut preview_frames) = (Vec::new(), Vec::new());
+        for (i, task) in activity.steps.iter().enumerate() {
+            let t = Instant::now();
+            let later = if i == 0 {
+                None
+            } else {
+                let v = self.videos.generate(suite, &spec, video_seed(&activity.name, i, seed))?;
+                let r = Resized::new(&v, self.policies)?;
+                Some((v, r))
+            };
+            let (video, resized) = later.as_ref().map_or((&first.video, &first.resized), |(v, r)| (v, r));
+            let mut timing = RolloutTiming::default();
+            let conditioning = (resized.for_policy(policy)?, spec.instruction.as_str());
+            let mut actor = self.placement.actor(info, policy, conditioning, trainer::Decode::Mode, &mut timing)?;
+            let mut robot = Vec::new();
+            let inference = Some(&self.chain.metrics.inference_seconds);
+            let keep = keep_preview.then_some(&mut robot);
+            let (outcome, mut env) =
+                rollout(suite, &spec, actor.as_mut(), inputs_of(policy), self.view, keep, None, inference, &mut timing)
+                    .map_err(|err| {
+                        format!("{} on activity {} step {i} ({task}) seed {seed}: {err}", info.policy, activity.name)
+                    })?;
+            if keep_preview {
+                preview_frames.extend(side_by_side(&video.frames, &robot));
+            }
+            steps.push(StepRecord {
+                task: task.clone(),
+                success: outcome.success,
+                steps: outcome.steps,
+                reason: outcome.reason,
+                plausibility: video.plausibility,
+                wall_s: t.elapsed().as_secs_f64(),
+                closest_cm: outcome.closest_cm(),
+                end_cm: Some(outcome.end_cm()),
+            });
+            let Some(next) = activity.steps.get(i + 1).filter(|_| outcome.success) else { break };
+            // The next step starts where this one left things, once the arm is out of the
+            // way: its first frame is this step's last.
+            env.retract().map_err(|err| err.to_string())?;
+            if keep_preview {
+                let last =
+                    with_renderer(&mut env, self.view, |r, env| r.render(env.data_mut()).map_err(|e| e.to_string()))?;
+                preview_frames.push(sim_workers::preview::hstack(&[&last, &last]));
+            }
+            spec = spec
+                .continued(suite, next, env.scene_state())
+                .map_err(|err| format!("activity `{}` seed {seed}: {err}", activity.name))?;
+        }
+        Ok((steps, preview_frames))
+    }
+}
+
+/// Writes a chain's preview into the working folder as an output; its artifact id.
+fn write_preview(
+    ctx: &TaskContext,
+    name: &str,
+    frames: &[Frame],
+    outputs: &mut Vec<Output>,
+) -> Result<String, ExecError> {
+    let path = ctx.workdir.join(name);
+    sim_workers::preview::write_apng(&path, frames, 4).map_err(|e| ExecError::storage("writing", &path, e))?;
+    let id = worker::transfer::hash_file(&path)?;
+    outputs.push(path.into());
+    Ok(id.to_string())
+}
+
 impl Executor for Chain {
     fn kind(&self) -> &str {
         "chain"
     }
 
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let Stage::Chain(p) = &ctx.stage else { return Err(ctx.not_mine("chain")) };
-        let requests = activity_requests(p, &self.suite)?;
-        let planner = &p.planner;
-        let activities = planner.plan_all(&self.suite, &requests)?;
+        let requests = activity_requests(p, &self.suite).map_err(ExecError::BadInput)?;
+        let activities = p.planner.plan_all(&self.suite, &requests)?;
         let (start, previews) = (p.seed_start, p.previews as usize);
         let view = view(&p.rollouts.view);
         let end = start.checked_add(p.episodes).ok_or("`seed_start` + `episodes` overflow")?;
         let all: Vec<(usize, u64)> = (0..activities.len()).flat_map(|a| (start..end).map(move |s| (a, s))).collect();
         if all.is_empty() {
-            return Err("no chain episodes: `episodes` is 0".into());
+            return Err(ExecError::BadInput("no chain episodes: `episodes` is 0".into()));
         }
-        let (shard, shards) = (ctx.lease.task.shard as usize, ctx.lease.shards.max(1) as usize);
-        let mine: Vec<(usize, u64)> =
-            all.into_iter().enumerate().filter(|(i, _)| i % shards == shard).map(|(_, j)| j).collect();
+        let mine = ctx.my_share(&all);
         let policies = load_policies(ctx, &self.suite)?;
-        let placement = Placement::from_params(ctx, &p.rollouts.placement);
-        let mut videos = Videos::from_params(ctx, &self.suite, &p.rollouts.video, view);
-        let mut records = Vec::new();
-        let mut outputs = Vec::new();
+        let mut run = Run {
+            chain: self,
+            view,
+            placement: Placement::from_params(ctx, &p.rollouts.placement),
+            videos: Videos::from_params(ctx, &self.suite, &p.rollouts.video, view),
+            policies: &policies,
+        };
+        let (mut records, mut outputs) = (Vec::new(), Vec::new());
         let total = mine.len() * policies.len();
         for (e, &(a, seed)) in mine.iter().enumerate() {
             let activity = &activities[a];
-            let split = Split::Eval(activity.level);
-            let scene = SceneSpec::sample_chain(&self.suite, &activity.steps, split, seed)
+            let scene = SceneSpec::sample_chain(&self.suite, &activity.steps, Split::Eval(activity.level), seed)
                 .map_err(|err| format!("activity `{}` seed {seed}: {err}", activity.name))?;
-            // The first step's video is the same for every policy (matched comparisons).
-            let first_video = videos.generate(&self.suite, &scene, video_seed(&activity.name, 0, seed))?;
-            let first_resized = Resized::new(&first_video, &policies)?;
-            for (k, (info, policy)) in policies.iter().enumerate() {
-                let mut spec = scene.clone();
-                let mut steps = Vec::new();
-                let mut preview_frames = Vec::new();
-                let keep_preview = e < previews;
-                for (i, task) in activity.steps.iter().enumerate() {
-                    let t = Instant::now();
-                    let (video, resized) = if i == 0 {
-                        (None, None)
-                    } else {
-                        let v = videos.generate(&self.suite, &spec, video_seed(&activity.name, i, seed))?;
-                        let r = Resized::new(&v, &policies)?;
-                        (Some(v), Some(r))
-                    };
-                    let video_ref = video.as_ref().unwrap_or(&first_video);
-                    let frames = resized.as_ref().unwrap_or(&first_resized).for_policy(policy)?;
-                    let mut timing = RolloutTiming::default();
-                    let mut actor = placement.actor(
-                        info,
-                        policy,
-                        (frames, &spec.instruction),
-                        trainer::Decode::Mode,
-                        &mut timing,
-                    )?;
-                    let mut robot = Vec::new();
-                    let (outcome, mut env) = rollout(
-                        &self.suite,
-                        &spec,
-                        actor.as_mut(),
-                        inputs_of(policy),
-                        view,
-                        keep_preview.then_some(&mut robot),
-                        None,
-                        Some(&self.metrics.inference_seconds),
-                        &mut timing,
-                    )
-                    .map_err(|err| {
-                        format!("{} on activity {} step {i} ({task}) seed {seed}: {err}", info.policy, activity.name)
-                    })?;
-                    if keep_preview {
-                        preview_frames.extend(side_by_side(&video_ref.frames, &robot));
-                    }
-                    steps.push(StepRecord {
-                        task: task.clone(),
-                        success: outcome.success,
-                        steps: outcome.steps,
-                        reason: outcome.reason,
-                        plausibility: video_ref.plausibility,
-                        wall_s: t.elapsed().as_secs_f64(),
-                        closest_cm: outcome.closest_cm(),
-                        end_cm: Some(outcome.end_cm()),
-                    });
-                    let Some(next) = activity.steps.get(i + 1).filter(|_| outcome.success) else { break };
-                    // The next step starts where this one left things, once the arm is out of
-                    // the way: its first frame is this step's last.
-                    env.retract().map_err(|err| err.to_string())?;
-                    if keep_preview {
-                        let last = with_renderer(&mut env, view, |r, env| {
-                            r.render(env.data_mut()).map_err(|e| e.to_string())
-                        })?;
-                        preview_frames.push(sim_workers::preview::hstack(&[&last, &last]));
-                    }
-                    spec = spec
-                        .continued(&self.suite, next, env.scene_state())
-                        .map_err(|err| format!("activity `{}` seed {seed}: {err}", activity.name))?;
-                }
+            let video = run.videos.generate(&self.suite, &scene, video_seed(&activity.name, 0, seed))?;
+            let resized = Resized::new(&video, &policies)?;
+            let first = First { scene, video, resized };
+            for (k, policy) in policies.iter().enumerate() {
+                let (steps, frames) = run.steps(activity, seed, &first, policy, e < previews)?;
+                let info = &policy.0;
                 let completed = steps.iter().take_while(|s| s.success).count() as u32;
-                let preview = if preview_frames.is_empty() {
+                let preview = if frames.is_empty() {
                     None
                 } else {
                     let name = format!("chain-{}-{}-{:06}.png", info.policy, activity.name, seed);
-                    let path = ctx.workdir.join(&name);
-                    sim_workers::preview::write_apng(&path, &preview_frames, 4).map_err(|e| e.to_string())?;
-                    let id = worker::transfer::hash_file(&path)?;
-                    outputs.push(path.into());
-                    Some(id.to_string())
+                    Some(write_preview(ctx, &name, &frames, &mut outputs)?)
                 };
                 let done = e * policies.len() + k + 1;
-                ctx.progress(
-                    done as f64 / total as f64,
-                    &format!(
-                        "{done}/{total}: {} {} seed {seed}: {completed}/{} steps",
-                        info.policy,
-                        activity.name,
-                        activity.steps.len()
-                    ),
-                );
+                let of = activity.steps.len();
+                let line =
+                    format!("{done}/{total}: {} {} seed {seed}: {completed}/{of} steps", info.policy, activity.name);
+                ctx.progress(done as f64 / total as f64, &line);
                 records.push(ChainRecord {
                     policy: info.policy.clone(),
                     variant: info.variant.clone(),
@@ -185,8 +211,8 @@ impl Executor for Chain {
         let out = ChainShard {
             version: CHAIN_VERSION,
             format: CHAIN_FORMAT.into(),
-            generator: videos.generator_id,
-            planner: planner.describe(),
+            generator: run.videos.generator_id,
+            planner: p.planner.describe(),
             activities,
             policies: policies.into_iter().map(|(i, _)| i).collect(),
             episodes: records,

@@ -17,20 +17,20 @@
 
 use std::time::Instant;
 
-use protocol::stage::{Level, PreviewOutcome, Stage, Terminate};
+use protocol::stage::{EvalParams, Level, PreviewOutcome, Stage, Terminate};
 use sim_workers::datagen::jobs_for;
-use sim_workers::{SceneSpec, Split, Suite};
+use sim_workers::{EpisodeJob, GeneratedVideo, RecordSettings, SceneSpec, Split, Suite};
 use telemetry::prometheus::{Histogram, HistogramOpts, IntCounterVec, Opts};
 
 use datagen::view;
-use worker::{Executor, Output, TaskContext};
+use worker::{ExecError, Executor, Output, TaskContext};
 
 use crate::placement::Placement;
 use crate::rollout::{
     IgnoreTerminate, Resized, RolloutEnd, RolloutTiming, Videos, actions_digest, frames_digest, inputs_of,
     load_policies, rollout,
 };
-use trainer::Decode;
+use trainer::{Decode, Policy};
 
 pub use protocol::records::{EVAL_FORMAT, EVAL_VERSION, EpisodeRecord, EvalShard, MEAN_SUFFIX, PolicyInfo, TaskTiming};
 
@@ -130,141 +130,181 @@ impl Eval {
     }
 }
 
-impl Executor for Eval {
-    fn kind(&self) -> &str {
-        "eval"
-    }
-
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
-        let Stage::Eval(p) = &ctx.stage else { return Err(ctx.not_mine("eval")) };
-        let (tasks, levels, decode) = (&p.tasks, &p.levels, p.decode);
-        let view = view(&p.rollouts.view);
+impl Eval {
+    /// The stage's episodes: every (level, task, seed) of its parameters, in order.
+    fn episodes(&self, p: &EvalParams) -> Result<Vec<EpisodeJob>, ExecError> {
         let end = p.seed_start.checked_add(p.episodes).ok_or("`seed_start` + `episodes` overflow")?;
         let mut all = Vec::new();
-        for l in levels {
+        for l in &p.levels {
             let split = Split::Eval(*l);
             // Tasks a level does not have are skipped when `tasks` names them for another level.
-            let names: Vec<String> = if tasks.is_empty() {
+            let names: Vec<String> = if p.tasks.is_empty() {
                 Vec::new()
             } else {
-                tasks.iter().filter(|t| self.suite.check_membership(t, split).is_ok()).cloned().collect()
+                p.tasks.iter().filter(|t| self.suite.check_membership(t, split).is_ok()).cloned().collect()
             };
-            if !tasks.is_empty() && names.is_empty() {
+            if !p.tasks.is_empty() && names.is_empty() {
                 continue;
             }
             all.extend(jobs_for(&self.suite, split, &names, p.seed_start..end).map_err(|e| e.to_string())?);
         }
         if all.is_empty() {
-            return Err(format!("no episodes: none of the tasks {tasks:?} belongs to the levels {levels:?}"));
+            return Err(ExecError::BadInput(format!(
+                "no episodes: none of the tasks {:?} belongs to the levels {:?}",
+                p.tasks, p.levels
+            )));
         }
-        let (shard, shards) = (ctx.lease.task.shard as usize, ctx.lease.shards.max(1) as usize);
-        let mine: Vec<_> = all.into_iter().enumerate().filter(|(i, _)| i % shards == shard).map(|(_, j)| j).collect();
+        Ok(all)
+    }
+}
 
+/// One task's evaluation in progress: what every rollout of it shares.
+struct Run<'a> {
+    eval: &'a Eval,
+    ctx: &'a TaskContext<'a>,
+    p: &'a EvalParams,
+    view: RecordSettings,
+    placement: Placement,
+    picker: PreviewPicker,
+    /// The preview files written so far.
+    outputs: Vec<Output>,
+}
+
+/// One episode's scene and generated video, which every policy is rolled out on.
+struct Episode<'a> {
+    job: &'a EpisodeJob,
+    spec: SceneSpec,
+    video: GeneratedVideo,
+    resized: Resized,
+    video_digest: String,
+}
+
+impl Run<'_> {
+    /// Rolls policy `k` out on `ep`; writes its preview when the picker wants one.
+    fn roll(
+        &mut self,
+        ep: &Episode,
+        k: usize,
+        (info, policy): &(PolicyInfo, Policy),
+    ) -> Result<EpisodeRecord, ExecError> {
+        let (job, spec) = (ep.job, &ep.spec);
+        let t = Instant::now();
+        let mut robot_frames = Vec::new();
+        let keep = self.picker.wants(k, job).then_some(&mut robot_frames);
+        let mut timing = RolloutTiming::default();
+        let conditioning = (ep.resized.for_policy(policy)?, spec.instruction.as_str());
+        let mut actor = self.placement.actor(info, policy, conditioning, self.p.decode, &mut timing)?;
+        if self.p.terminate == Terminate::Ignore {
+            actor = Box::new(IgnoreTerminate(actor));
+        }
+        let mut taken = Vec::new();
+        let suite = &self.eval.suite;
+        let inference = Some(&self.eval.metrics.inference_seconds);
+        let (end, _) = rollout(
+            suite,
+            spec,
+            actor.as_mut(),
+            inputs_of(policy),
+            self.view,
+            keep,
+            Some(&mut taken),
+            inference,
+            &mut timing,
+        )
+        .map_err(|err| format!("{} on {} seed {}: {err}", info.policy, job.task, job.seed))?;
+        let RolloutEnd { success, steps, reason, .. } = end;
+        let wall_s = t.elapsed().as_secs_f64();
+        let preview_id = if robot_frames.is_empty() || !self.picker.take(k, success) {
+            None
+        } else {
+            let name = format!("preview-{}-{}-{}-{:06}.png", info.policy, job.split, job.task, job.seed);
+            let path = self.ctx.workdir.join(&name);
+            preview(&ep.video.frames, &robot_frames, &path)?;
+            let id = worker::transfer::hash_file(&path)?;
+            self.outputs.push(path.into());
+            Some(id.to_string())
+        };
+        let outcome = if success { "success" } else { "failure" };
+        let level = job.split.to_string();
+        self.eval
+            .metrics
+            .episodes
+            .with_label_values(&[info.policy.as_str(), info.variant.as_str(), level.as_str(), outcome])
+            .inc();
+        Ok(EpisodeRecord {
+            policy: info.policy.clone(),
+            variant: info.variant.clone(),
+            task: job.task.clone(),
+            level,
+            seed: job.seed,
+            success,
+            steps,
+            reason,
+            plausibility: ep.video.plausibility,
+            wall_s,
+            physics_s: timing.physics_s,
+            render_s: timing.render_s,
+            inference_s: timing.inference_s,
+            preview: preview_id,
+            actions_digest: actions_digest(&taken),
+            video_digest: ep.video_digest.clone(),
+            closest_cm: end.closest_cm(),
+            end_cm: Some(end.end_cm()),
+        })
+    }
+}
+
+impl Executor for Eval {
+    fn kind(&self) -> &str {
+        "eval"
+    }
+
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
+        let Stage::Eval(p) = &ctx.stage else { return Err(ctx.not_mine("eval")) };
+        let mine = ctx.my_share(&self.episodes(p)?);
+        let view = view(&p.rollouts.view);
         let started = Instant::now();
         let mut policies = load_policies(ctx, &self.suite)?;
-        if decode == Decode::Mean {
+        if p.decode == Decode::Mean {
             policies.iter_mut().for_each(|(info, _)| info.policy.push_str(MEAN_SUFFIX));
         }
         let mut task_timing = TaskTiming { loading_s: started.elapsed().as_secs_f64(), ..TaskTiming::default() };
-        let placement = Placement::from_params(ctx, &p.rollouts.placement);
         let mut videos = Videos::from_params(ctx, &self.suite, &p.rollouts.video, view);
+        let mut run = Run {
+            eval: self,
+            ctx,
+            p,
+            view,
+            placement: Placement::from_params(ctx, &p.rollouts.placement),
+            picker: PreviewPicker::new(
+                policies.len(),
+                p.previews as usize,
+                p.preview_levels.clone(),
+                p.preview_outcome,
+            ),
+            outputs: Vec::new(),
+        };
         let mut records = Vec::new();
-        let mut outputs = Vec::new();
         let total = mine.len() * policies.len();
-        let mut picker =
-            PreviewPicker::new(policies.len(), p.previews as usize, p.preview_levels.clone(), p.preview_outcome);
         for (e, job) in mine.iter().enumerate() {
             let t = Instant::now();
             let spec = SceneSpec::sample(&self.suite, &job.task, job.split, job.seed).map_err(|e| e.to_string())?;
-            let video = videos.generate(
-                &self.suite,
-                &spec,
-                protocol::rng::fnv1a(format!("gen/{}/{}", spec.task, spec.seed).as_bytes()),
-            )?;
+            let seed = protocol::rng::fnv1a(format!("gen/{}/{}", spec.task, spec.seed).as_bytes());
+            let video = videos.generate(&self.suite, &spec, seed)?;
             task_timing.generation_s += t.elapsed().as_secs_f64();
             let resized = Resized::new(&video, &policies)?;
             let video_digest = frames_digest(&video.frames);
-            for (k, (info, policy)) in policies.iter().enumerate() {
-                let t = Instant::now();
-                let mut robot_frames = Vec::new();
-                let keep = picker.wants(k, job).then_some(&mut robot_frames);
-                let mut timing = RolloutTiming::default();
-                let mut actor = placement.actor(
-                    info,
-                    policy,
-                    (resized.for_policy(policy)?, &spec.instruction),
-                    decode,
-                    &mut timing,
-                )?;
-                if p.terminate == Terminate::Ignore {
-                    actor = Box::new(IgnoreTerminate(actor));
-                }
-                let mut taken = Vec::new();
-                let (end, _) = rollout(
-                    &self.suite,
-                    &spec,
-                    actor.as_mut(),
-                    inputs_of(policy),
-                    view,
-                    keep,
-                    Some(&mut taken),
-                    Some(&self.metrics.inference_seconds),
-                    &mut timing,
-                )
-                .map_err(|err| format!("{} on {} seed {}: {err}", info.policy, job.task, job.seed))?;
-                let RolloutEnd { success, steps, reason, .. } = end;
-                let wall_s = t.elapsed().as_secs_f64();
-                let preview_id = if robot_frames.is_empty() || !picker.take(k, success) {
-                    None
-                } else {
-                    let name = format!("preview-{}-{}-{}-{:06}.png", info.policy, job.split, job.task, job.seed);
-                    let path = ctx.workdir.join(&name);
-                    preview(&video.frames, &robot_frames, &path)?;
-                    let id = worker::transfer::hash_file(&path)?;
-                    outputs.push(path.into());
-                    Some(id.to_string())
-                };
-                self.metrics
-                    .episodes
-                    .with_label_values(&[
-                        info.policy.as_str(),
-                        info.variant.as_str(),
-                        job.split.to_string().as_str(),
-                        if success { "success" } else { "failure" },
-                    ])
-                    .inc();
-                records.push(EpisodeRecord {
-                    policy: info.policy.clone(),
-                    variant: info.variant.clone(),
-                    task: job.task.clone(),
-                    level: job.split.to_string(),
-                    seed: job.seed,
-                    success,
-                    steps,
-                    reason,
-                    plausibility: video.plausibility,
-                    wall_s,
-                    physics_s: timing.physics_s,
-                    render_s: timing.render_s,
-                    inference_s: timing.inference_s,
-                    preview: preview_id,
-                    actions_digest: actions_digest(&taken),
-                    video_digest: video_digest.clone(),
-                    closest_cm: end.closest_cm(),
-                    end_cm: Some(end.end_cm()),
-                });
+            let ep = Episode { job, spec, video, resized, video_digest };
+            for (k, policy) in policies.iter().enumerate() {
+                let record = run.roll(&ep, k, policy)?;
                 let done = e * policies.len() + k + 1;
-                ctx.progress(
-                    done as f64 / total as f64,
-                    &format!(
-                        "{done}/{total}: {} {} {} seed {}: {}",
-                        info.policy,
-                        job.split,
-                        job.task,
-                        job.seed,
-                        if success { "success" } else { "failure" }
-                    ),
+                let outcome = if record.success { "success" } else { "failure" };
+                let line = format!(
+                    "{done}/{total}: {} {} {} seed {}: {outcome}",
+                    record.policy, job.split, job.task, job.seed
                 );
+                ctx.progress(done as f64 / total as f64, &line);
+                records.push(record);
             }
         }
         let shard = EvalShard {
@@ -276,6 +316,7 @@ impl Executor for Eval {
             task_timing: TaskTiming { run_s: started.elapsed().as_secs_f64(), ..task_timing },
         };
         let text = serde_json::to_vec_pretty(&shard).map_err(|e| e.to_string())?;
+        let mut outputs = run.outputs;
         // The records last: the report and the dashboard find them as the last output.
         outputs.push(ctx.output("eval.json", &text)?);
         Ok(outputs)

@@ -9,7 +9,7 @@ use crate::spec::{Capability, PipelineSpec, StageSpec};
 
 /// Version of the wire encoding; a message of another version is refused. 3: the envelope
 /// carries the executor kinds' output versions ([`kinds_stamp`]).
-pub const WIRE_VERSION: u32 = 3;
+pub const WIRE_VERSION: u32 = 4;
 
 /// The executor kinds' output versions as every message carries them (`chain=3,eval=3`, from
 /// [`crate::spec::KIND_VERSIONS`]). A task key names the output version of its kind, so a
@@ -288,8 +288,57 @@ pub struct Heartbeat {
 pub enum Outcome {
     /// The task produced these artifacts (already uploaded).
     Completed(Vec<ArtifactId>),
-    /// The attempt failed with this error.
-    Failed(String),
+    /// The attempt failed.
+    Failed {
+        /// What kind of failure: the scheduler decides on it whether to retry.
+        kind: FailureKind,
+        /// The error, for people.
+        error: String,
+    },
+}
+
+impl Outcome {
+    /// A failure of `kind`.
+    pub fn failed(kind: FailureKind, error: impl Into<String>) -> Self {
+        Outcome::Failed { kind, error: error.into() }
+    }
+}
+
+/// Why an attempt failed. The scheduler retries every kind but [`FailureKind::BadInput`]:
+/// another attempt at the same inputs and parameters would fail the same way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FailureKind {
+    /// The task's inputs or parameters are wrong in a way any worker would find: a malformed
+    /// artifact, a checkpoint of another action space, a value out of range. Not retried.
+    BadInput,
+    /// This worker cannot run the task (no executor of its kind, a build that predates a
+    /// parameter): another worker may.
+    Worker,
+    /// A call or a transfer over the network failed, or the lease was lost.
+    Transport,
+    /// A file or the store could not be read or written.
+    Storage,
+    /// The executor failed otherwise (an error of its own, a panic).
+    Executor,
+}
+
+impl FailureKind {
+    /// Whether another attempt may succeed.
+    pub fn retryable(self) -> bool {
+        self != FailureKind::BadInput
+    }
+
+    /// Its name, as the task log writes it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FailureKind::BadInput => "bad input",
+            FailureKind::Worker => "worker",
+            FailureKind::Transport => "transport",
+            FailureKind::Storage => "storage",
+            FailureKind::Executor => "executor",
+        }
+    }
 }
 
 /// A worker reports an attempt's outcome.

@@ -182,7 +182,7 @@ pub fn coordinator(a: CoordinatorArgs) -> anyhow::Result<()> {
 /// goes on (its work does not depend on its output being read).
 fn announce(written: anyhow::Result<()>) {
     if let Err(e) = written {
-        eprintln!("warning: {e:#}");
+        tracing::warn!("{e:#}");
     }
 }
 
@@ -207,8 +207,9 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
     let data_dir = a.data_dir.unwrap_or_else(|| PathBuf::from("out/worker").join(&id));
     let metrics = worker::WorkerMetrics::new();
     // Joining waits, without a word of its own, until a coordinator's endpoint answers.
-    eprintln!(
-        "worker {id}: joining cluster `{}` via {} (waiting until its coordinator answers)",
+    tracing::info!(
+        worker = %id,
+        "joining cluster `{}` via {} (waiting until its coordinator answers)",
         a.cluster.cluster,
         a.cluster.connect.join(", ")
     );
@@ -253,7 +254,7 @@ fn exit_with_parent() -> anyhow::Result<()> {
             loop {
                 std::thread::sleep(Duration::from_millis(200));
                 if std::os::unix::process::parent_id() != parent {
-                    eprintln!("the process that started this worker (pid {parent}) has exited; stopping");
+                    tracing::warn!("the process that started this worker (pid {parent}) has exited; stopping");
                     std::process::exit(1);
                 }
             }

@@ -24,6 +24,10 @@ pub mod run;
 pub mod sim;
 pub mod train;
 
+/// The `--log-format` this process logs in (`human` or `json`), which `g2a run` passes on to
+/// the worker daemons it starts.
+pub static LOG_FORMAT: std::sync::OnceLock<&'static str> = std::sync::OnceLock::new();
+
 /// A progress bar for `len` items: `what` names the work, `unit` the items.
 pub fn progress_bar(len: u64, what: &str, unit: &str) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(len);

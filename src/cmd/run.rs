@@ -79,6 +79,7 @@ impl LocalWorkers {
             .args(["worker", "--cluster", &self.cluster, "--connect", &self.endpoint, "--id", &format!("local-{i}")])
             .args(["--caps", "sim,render,train,test", "--slots", "1", "--metrics", "127.0.0.1:0", "--exit-with-parent"])
             .args(["--threads", &self.threads.to_string()])
+            .args(["--log-format", super::LOG_FORMAT.get().copied().unwrap_or("human")])
             .arg("--data-dir")
             .arg(self.out.join(format!("worker-{i}")))
             .stdout(log.try_clone()?)

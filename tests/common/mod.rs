@@ -147,6 +147,11 @@ impl Cluster {
     }
 
     pub fn add_worker_with(&mut self, id: &str, caps: &str, slots: u32) -> usize {
+        self.add_worker_logging(id, caps, slots, &[], Stdio::null())
+    }
+
+    /// A worker with `extra` arguments whose standard error goes to `stderr`.
+    pub fn add_worker_logging(&mut self, id: &str, caps: &str, slots: u32, extra: &[&str], stderr: Stdio) -> usize {
         let child = Command::new(env!("CARGO_BIN_EXE_g2a"))
             .args([
                 "worker",
@@ -161,10 +166,11 @@ impl Cluster {
                 "--slots",
                 &slots.to_string(),
             ])
+            .args(extra)
             .arg("--data-dir")
             .arg(self.store.path().join(format!("worker-{id}")))
             .stdout(Stdio::null())
-            .stderr(Stdio::null())
+            .stderr(stderr)
             .spawn()
             .expect("worker");
         self.workers.push(child);

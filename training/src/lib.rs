@@ -20,7 +20,7 @@ use sim_workers::{Episode, Suite};
 use telemetry::prometheus::{GaugeVec, Histogram, HistogramOpts, Opts};
 use trainer::{Demo, Image, Observer, StepReport, TrackSet, TrainRun, TrainSet, TrainerConfig};
 
-use worker::{Executor, Output, TaskContext, WorkerMetrics};
+use worker::{ExecError, Executor, Output, TaskContext, WorkerMetrics};
 
 /// Splits a `train` stage reads from its dataset unless it names others: the robot demos
 /// of the seen tasks and the teleop set.
@@ -96,33 +96,41 @@ pub fn load_set(
     size: usize,
     identity: String,
     files: &PairFiles<'_>,
-) -> Result<TrainSet, String> {
+) -> Result<TrainSet, ExecError> {
     if manifest.version != MANIFEST_VERSION {
-        return Err(format!("dataset manifest version {} is not {MANIFEST_VERSION}", manifest.version));
+        return Err(ExecError::BadInput(format!(
+            "dataset manifest version {} is not {MANIFEST_VERSION}",
+            manifest.version
+        )));
     }
     let records: Vec<&PairRecord> = manifest.pairs.iter().filter(|p| splits.contains(&p.split)).collect();
     if records.is_empty() {
         let mut have: Vec<&str> = manifest.pairs.iter().map(|p| p.split.as_str()).collect();
         have.sort_unstable();
         have.dedup();
-        return Err(format!(
+        return Err(ExecError::BadInput(format!(
             "the dataset has no pairs of splits {}; it has {}",
             splits.join(", "),
             if have.is_empty() { "none".to_string() } else { have.join(", ") }
-        ));
+        )));
     }
     let loaded: Vec<(Demo, protocol::ActionSpace)> = records
         .par_iter()
         .map(|rec| {
-            let (ep, pr) = files(rec)?;
-            let episode = Episode::read(&ep).map_err(|e| format!("episode of {} seed {}: {e}", rec.task, rec.seed))?;
-            let pair = Pair::read(&pr).map_err(|e| format!("pair of {} seed {}: {e}", rec.task, rec.seed))?;
-            Ok((demo_of(&episode, &pair, size)?, episode.info.action_space.clone()))
+            let (ep, pr) = files(rec).map_err(ExecError::Transport)?;
+            let bad =
+                |what: &str, e: String| ExecError::BadInput(format!("{what} of {} seed {}: {e}", rec.task, rec.seed));
+            let episode = Episode::read(&ep).map_err(|e| bad("episode", e.to_string()))?;
+            let pair = Pair::read(&pr).map_err(|e| bad("pair", e.to_string()))?;
+            let demo = demo_of(&episode, &pair, size).map_err(|e| bad("demo", e))?;
+            Ok((demo, episode.info.action_space.clone()))
         })
-        .collect::<Result<_, String>>()?;
+        .collect::<Result<_, ExecError>>()?;
     let space = loaded[0].1.clone();
     if loaded.iter().any(|(_, s)| *s != space) {
-        return Err("the dataset's episodes use different action spaces; record them with one suite".into());
+        return Err(ExecError::BadInput(
+            "the dataset's episodes use different action spaces; record them with one suite".into(),
+        ));
     }
     let demos: Vec<Demo> = loaded.into_iter().map(|(d, _)| d).collect();
     let vocabulary = vocabulary(suite, &demos);
@@ -281,7 +289,7 @@ impl Observer for TaskObserver<'_> {
         let began = Instant::now();
         let r = self.ctx.checkpoint(path);
         self.metrics.checkpoint_seconds.observe(began.elapsed().as_secs_f64());
-        r
+        r.map_err(String::from)
     }
 }
 
@@ -304,7 +312,7 @@ impl Executor for Train {
         "train"
     }
 
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let Stage::Train(p) = &ctx.stage else { return Err(ctx.not_mine("train")) };
         let cfg = stage_config(&ctx.lease.stage.name, p)?;
         let variant = p.variant.clone();
@@ -325,7 +333,9 @@ impl Executor for Train {
         let manifest: Manifest = serde_json::from_slice(
             &std::fs::read(&manifest_path).map_err(|e| format!("reading {}: {e}", manifest_path.display()))?,
         )
-        .map_err(|e| format!("the output of {}/{} is not a dataset manifest: {e}", group.stage, group.shard))?;
+        .map_err(|e| {
+            ExecError::BadInput(format!("the output of {}/{} is not a dataset manifest: {e}", group.stage, group.shard))
+        })?;
         ctx.progress(0.0, &format!("fetching and decoding {} pairs", manifest.pairs.len()));
         let id = |s: &str, what: &str| -> Result<ArtifactId, String> {
             ArtifactId::try_from(s.to_string()).map_err(|e| format!("the manifest's {what}: {e}"))

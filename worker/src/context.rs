@@ -3,7 +3,65 @@
 use std::path::{Path, PathBuf};
 
 use protocol::ArtifactId;
-use protocol::msg::{self, Lease};
+use protocol::msg::{self, FailureKind, Lease};
+
+/// Why an attempt failed, as the executor or the daemon knows it. Its kind travels to the
+/// coordinator, which retries on it ([`FailureKind`]): everything but bad input is retried.
+/// An error of an executor's own (a `String`, through `?`) is [`ExecError::Failed`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ExecError {
+    /// The task's inputs or parameters are wrong in a way any worker would find.
+    #[error("{0}")]
+    BadInput(String),
+    /// This worker cannot run the task; another may.
+    #[error("{0}")]
+    Worker(String),
+    /// A call or a transfer failed, or the lease is gone.
+    #[error("{0}")]
+    Transport(String),
+    /// A file could not be read or written.
+    #[error("{0}")]
+    Storage(String),
+    /// Anything else the executor met.
+    #[error("{0}")]
+    Failed(String),
+}
+
+impl ExecError {
+    /// The kind the coordinator decides a retry on.
+    pub fn kind(&self) -> FailureKind {
+        match self {
+            ExecError::BadInput(_) => FailureKind::BadInput,
+            ExecError::Worker(_) => FailureKind::Worker,
+            ExecError::Transport(_) => FailureKind::Transport,
+            ExecError::Storage(_) => FailureKind::Storage,
+            ExecError::Failed(_) => FailureKind::Executor,
+        }
+    }
+
+    /// A file at `path` that could not be `what` (read, written...).
+    pub fn storage(what: &str, path: &Path, e: impl std::fmt::Display) -> Self {
+        ExecError::Storage(format!("{what} {}: {e}", path.display()))
+    }
+}
+
+impl From<String> for ExecError {
+    fn from(e: String) -> Self {
+        ExecError::Failed(e)
+    }
+}
+
+impl From<&str> for ExecError {
+    fn from(e: &str) -> Self {
+        ExecError::Failed(e.to_string())
+    }
+}
+
+impl From<ExecError> for String {
+    fn from(e: ExecError) -> Self {
+        e.to_string()
+    }
+}
 
 /// What an executor gets for one attempt.
 pub struct TaskContext<'a> {
@@ -35,38 +93,38 @@ impl<'a> TaskContext<'a> {
     /// Uploads `file` as this task's checkpoint; a later attempt of the task (after this
     /// worker is lost, say) gets it as [`TaskContext::resume`]. Returns once the coordinator
     /// has recorded it; an error means the lease is gone or the upload failed.
-    pub fn checkpoint(&self, file: &Path) -> Result<(), String> {
-        (self.checkpoint)(file)
+    pub fn checkpoint(&self, file: &Path) -> Result<(), ExecError> {
+        (self.checkpoint)(file).map_err(ExecError::Transport)
     }
 
     /// An output made of `bytes`: kept in memory when it is small enough to ride in the
     /// report (no file made and removed per attempt), else written into the working folder
     /// as `name`.
-    pub fn output(&self, name: &str, bytes: &[u8]) -> Result<Output, String> {
+    pub fn output(&self, name: &str, bytes: &[u8]) -> Result<Output, ExecError> {
         if bytes.len() as u64 <= msg::INLINE_OUTPUT_BYTES {
             return Ok(Output::Bytes(bytes.to_vec()));
         }
         let p = self.workdir.join(name);
-        std::fs::write(&p, bytes).map_err(|e| format!("writing output {}: {e}", p.display()))?;
+        std::fs::write(&p, bytes).map_err(|e| ExecError::storage("writing output", &p, e))?;
         Ok(Output::File(p))
     }
 
     /// The verified file of artifact `id` (usually one of the lease's inputs), from the
     /// worker's cache or downloaded into it: executors fetch only what they use.
-    pub fn fetch(&self, id: &ArtifactId) -> Result<PathBuf, String> {
-        (self.fetch)(id)
+    pub fn fetch(&self, id: &ArtifactId) -> Result<PathBuf, ExecError> {
+        (self.fetch)(id).map_err(ExecError::Transport)
     }
 
     /// Input `i` of the lease, fetched.
-    pub fn input(&self, i: usize) -> Result<PathBuf, String> {
-        let id = self.lease.inputs.get(i).ok_or_else(|| format!("the task has no input {i}"))?;
+    pub fn input(&self, i: usize) -> Result<PathBuf, ExecError> {
+        let id = self.lease.inputs.get(i).ok_or_else(|| ExecError::BadInput(format!("the task has no input {i}")))?;
         self.fetch(id)
     }
 
     /// The error of an executor handed a stage of another kind than its own (the worker
     /// runs a task with the executor of its kind, so this is a bug).
-    pub fn not_mine(&self, kind: &str) -> String {
-        format!("internal error: the `{kind}` executor was given a `{}` stage", self.stage.kind())
+    pub fn not_mine(&self, kind: &str) -> ExecError {
+        ExecError::Worker(format!("internal error: the `{kind}` executor was given a `{}` stage", self.stage.kind()))
     }
 
     /// This task's share of `items`: item `i` of `n` when `i % shards == shard`, so the
@@ -77,9 +135,9 @@ impl<'a> TaskContext<'a> {
     }
 
     /// Reads input `i` into memory.
-    pub fn read_input(&self, i: usize) -> Result<Vec<u8>, String> {
+    pub fn read_input(&self, i: usize) -> Result<Vec<u8>, ExecError> {
         let p = self.input(i)?;
-        std::fs::read(&p).map_err(|e| format!("reading input {}: {e}", p.display()))
+        std::fs::read(&p).map_err(|e| ExecError::storage("reading input", &p, e))
     }
 }
 
@@ -104,5 +162,5 @@ pub trait Executor: Send + Sync {
     fn kind(&self) -> &str;
     /// Runs one attempt; returns the output files (usually in the working folder), in a
     /// deterministic order.
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String>;
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError>;
 }

@@ -11,7 +11,7 @@ use protocol::msg::{
     self, Ack, Heartbeat, InlineOutput, Lease, LeaseReply, LeaseRequest, Outcome, Report, ReportCall, ReportReply, keys,
 };
 
-use crate::{Ctx, Output, TaskContext, WorkerConfig, call, transfer};
+use crate::{Ctx, ExecError, Output, TaskContext, WorkerConfig, call, transfer};
 
 /// Log lines kept per attempt and sent with its report.
 const LOG_LINES: usize = 200;
@@ -28,7 +28,7 @@ pub(crate) fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
             .spawn(move || heartbeat_loop(&session, &cfg, &beat_rx))
     };
     if let Err(e) = &beater {
-        eprintln!("worker {}: slot {slot} cannot start its heartbeat thread: {e}", cfg.id);
+        tracing::error!(worker = %cfg.id, slot, "cannot start the slot's heartbeat thread: {e}");
         return;
     }
     // The answer to the lease request that rode on the last report, if any.
@@ -42,7 +42,7 @@ pub(crate) fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
                 Ok(reply) => Some(reply),
                 Err(e) => {
                     if !refused_said {
-                        eprintln!("worker {}: slot {slot} cannot read the coordinator's answer: {e}", cfg.id);
+                        tracing::warn!(worker = %cfg.id, slot, "cannot read the coordinator's answer: {e}");
                         refused_said = true;
                     }
                     None
@@ -122,11 +122,14 @@ impl Attempt {
         }
     }
 
+    /// One line of the attempt's log: a `tracing` event (in the attempt's span, so it carries
+    /// the task, attempt, worker and stage), and a line of the log its report carries.
     fn note(&self, line: String) {
         if let Ok(mut log) = self.log.lock() {
             if log.back() == Some(&line) {
                 return;
             }
+            tracing::info!(target: "worker::task", "{line}");
             if log.len() == LOG_LINES {
                 log.pop_front();
             }
@@ -155,6 +158,16 @@ fn run_lease(
     lease: Lease,
     next: Option<LeaseRequest>,
 ) -> Option<LeaseReply> {
+    // Every line of the attempt, the executor's included, is in this span.
+    let span = tracing::info_span!(
+        "attempt",
+        task = %lease.task,
+        attempt = lease.attempt,
+        worker = %ctx.cfg.id,
+        stage = %lease.stage.name,
+        kind = %lease.stage.kind,
+    );
+    let _entered = span.enter();
     let att = Arc::new(Attempt {
         started: Instant::now(),
         last_progress_ms: AtomicU64::new(0),
@@ -187,35 +200,39 @@ fn run_lease(
         return None;
     }
     if let Err(e) = &outcome {
-        att.note(format!("error: {e}"));
+        att.note(format!("error ({}): {e}", e.kind().as_str()));
     }
     send_report(ctx, &lease, &att, outcome, next)
 }
 
 /// The attempt itself: the executor of the lease's kind, run on its parsed stage with its
 /// inputs fetched on demand; then its outputs, inline or uploaded.
-fn run_attempt(ctx: &Ctx, lease: &Lease, att: &Attempt, workdir: &Path) -> Result<(Vec<ArtifactId>, Inline), String> {
+fn run_attempt(
+    ctx: &Ctx,
+    lease: &Lease,
+    att: &Attempt,
+    workdir: &Path,
+) -> Result<(Vec<ArtifactId>, Inline), ExecError> {
     let (session, cfg) = (&ctx.session, &ctx.cfg);
     let c = cfg.cluster.as_str();
-    let exec = ctx
-        .executors
-        .get(&lease.stage.kind)
-        .ok_or_else(|| format!("worker {} has no executor for kind `{}`", cfg.id, lease.stage.kind))?;
+    let exec = ctx.executors.get(&lease.stage.kind).ok_or_else(|| {
+        ExecError::Worker(format!("worker {} has no executor for kind `{}`", cfg.id, lease.stage.kind))
+    })?;
     // Before anything is fetched: a parameter this build does not read would be ignored.
     let stage = lease.stage.parsed().map_err(|e| {
-        format!(
+        ExecError::Worker(format!(
             "worker {} refuses the task: {e}. This worker's build does not take it (the worker was built before \
              the parameter existed, or the name is wrong): upgrade the worker, or fix or remove the parameter",
             cfg.id
-        )
+        ))
     })?;
     let fetch = |id: &ArtifactId| -> Result<PathBuf, String> {
         let got = transfer::download(session, c, id, &ctx.cache)?;
         ctx.metrics.observe_download(got.hit, got.bytes);
         Ok(got.path)
     };
-    let resume = lease.checkpoint.as_ref().map(fetch).transpose()?;
-    empty_folder(workdir).map_err(|e| format!("preparing the working folder {}: {e}", workdir.display()))?;
+    let resume = lease.checkpoint.as_ref().map(fetch).transpose().map_err(ExecError::Transport)?;
+    empty_folder(workdir).map_err(|e| ExecError::storage("preparing the working folder", workdir, e))?;
     let progress = |p: f64, m: &str| att.progress(p, m);
     // Names this attempt's uploads: two attempts uploading equal bytes never share a partial file.
     static UPLOADS: AtomicU64 = AtomicU64::new(0);
@@ -240,7 +257,7 @@ fn run_attempt(ctx: &Ctx, lease: &Lease, att: &Attempt, workdir: &Path) -> Resul
             .cloned()
             .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
             .unwrap_or_default();
-        format!("executor `{}` panicked: {what}", lease.stage.kind)
+        ExecError::Failed(format!("executor `{}` panicked: {what}", lease.stage.kind))
     })??;
     place_outputs(ctx, outputs, workdir, &tag)
 }
@@ -272,7 +289,7 @@ fn place_outputs(
     outputs: Vec<Output>,
     workdir: &Path,
     tag: &str,
-) -> Result<(Vec<ArtifactId>, Inline), String> {
+) -> Result<(Vec<ArtifactId>, Inline), ExecError> {
     let mut ids = Vec::new();
     let mut inline = Inline::default();
     for (i, output) in outputs.into_iter().enumerate() {
@@ -283,7 +300,7 @@ fn place_outputs(
                     continue;
                 }
                 let file = workdir.join(format!("spilled-output-{i}"));
-                std::fs::write(&file, &b).map_err(|e| format!("writing output {}: {e}", file.display()))?;
+                std::fs::write(&file, &b).map_err(|e| ExecError::storage("writing output", &file, e))?;
                 file
             }
             Output::File(f) => {
@@ -294,7 +311,7 @@ fn place_outputs(
                 f
             }
         };
-        let (id, bytes) = transfer::upload(&ctx.session, &ctx.cfg.cluster, &file, tag)?;
+        let (id, bytes) = transfer::upload(&ctx.session, &ctx.cfg.cluster, &file, tag).map_err(ExecError::Transport)?;
         ctx.metrics.artifact_bytes_out.inc_by(bytes);
         ids.push(id);
     }
@@ -308,13 +325,13 @@ fn send_report(
     ctx: &Ctx,
     lease: &Lease,
     att: &Attempt,
-    outcome: Result<(Vec<ArtifactId>, Inline), String>,
+    outcome: Result<(Vec<ArtifactId>, Inline), ExecError>,
     next: Option<LeaseRequest>,
 ) -> Option<LeaseReply> {
     let (session, cfg) = (&ctx.session, &ctx.cfg);
     let (outcome, inline) = match outcome {
         Ok((ids, inline)) => (Outcome::Completed(ids), inline),
-        Err(e) => (Outcome::Failed(e), Inline::default()),
+        Err(e) => (Outcome::failed(e.kind(), e.to_string()), Inline::default()),
     };
     let report = Report {
         worker: cfg.id.clone(),
@@ -330,7 +347,7 @@ fn send_report(
             .and_then(|p| msg::decode::<ReportReply>(&p).ok())
         {
             if let Ack::Refused(e) = &reply.ack {
-                eprintln!("worker {}: the report of {} attempt {} was refused: {e}", cfg.id, lease.task, lease.attempt);
+                tracing::warn!("the coordinator refused the report: {e}");
             }
             return reply.next;
         }
@@ -372,12 +389,12 @@ impl Inline {
 
     /// Takes `file` into the report when it is small and the report has room; returns its
     /// id then, `None` when it must be uploaded.
-    fn take(&mut self, file: &Path) -> Result<Option<ArtifactId>, String> {
-        let len = std::fs::metadata(file).map_err(|e| format!("reading output {}: {e}", file.display()))?.len();
+    fn take(&mut self, file: &Path) -> Result<Option<ArtifactId>, ExecError> {
+        let len = std::fs::metadata(file).map_err(|e| ExecError::storage("reading output", file, e))?.len();
         if len > self.room() {
             return Ok(None);
         }
-        let bytes = std::fs::read(file).map_err(|e| format!("reading output {}: {e}", file.display()))?;
+        let bytes = std::fs::read(file).map_err(|e| ExecError::storage("reading output", file, e))?;
         Ok(self.try_push(&bytes))
     }
 

@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use protocol::Stage;
 
-use crate::{Executor, Output, TaskContext};
+use crate::{ExecError, Executor, Output, TaskContext};
 
 /// Sleeps `ms` (reporting progress), then echoes its task id and inputs.
 pub struct Sleep;
@@ -16,7 +16,7 @@ impl Executor for Sleep {
     fn kind(&self) -> &str {
         "sleep"
     }
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let Stage::Sleep(p) = &ctx.stage else { return Err(ctx.not_mine("sleep")) };
         let ms = p.ms;
         let steps = (ms / 20).max(1);
@@ -34,7 +34,7 @@ impl Executor for Echo {
     fn kind(&self) -> &str {
         "echo"
     }
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let mut out = format!("{}\n", ctx.lease.task).into_bytes();
         for i in 0..ctx.lease.inputs.len() {
             out.extend_from_slice(protocol::ArtifactId::of(&ctx.read_input(i)?).as_str().as_bytes());
@@ -44,7 +44,7 @@ impl Executor for Echo {
     }
 }
 
-/// Fails its first `n` attempts, then echoes.
+/// Fails its first `n` attempts (as bad input with `bad_input`), then echoes.
 #[cfg(feature = "faults")]
 pub struct FailN;
 #[cfg(feature = "faults")]
@@ -52,11 +52,12 @@ impl Executor for FailN {
     fn kind(&self) -> &str {
         "fail_n"
     }
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let Stage::FailN(p) = &ctx.stage else { return Err(ctx.not_mine("fail_n")) };
         let n = p.n;
         if u64::from(ctx.lease.attempt) <= n {
-            return Err(format!("fail_n: attempt {} of the first {n} fails on purpose", ctx.lease.attempt));
+            let e = format!("fail_n: attempt {} of the first {n} fails on purpose", ctx.lease.attempt);
+            return Err(if p.bad_input { ExecError::BadInput(e) } else { ExecError::Failed(e) });
         }
         Echo.run(ctx)
     }
@@ -70,7 +71,7 @@ impl Executor for Hang {
     fn kind(&self) -> &str {
         "hang"
     }
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let Stage::Hang(p) = &ctx.stage else { return Err(ctx.not_mine("hang")) };
         std::thread::sleep(Duration::from_secs(p.secs));
         Echo.run(ctx)
@@ -85,7 +86,7 @@ impl Executor for Crash {
     fn kind(&self) -> &str {
         "crash"
     }
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let Stage::Crash(p) = &ctx.stage else { return Err(ctx.not_mine("crash")) };
         if u64::from(ctx.lease.attempt) <= p.n {
             std::process::abort();
@@ -100,7 +101,7 @@ impl Executor for BigOutput {
     fn kind(&self) -> &str {
         "big_output"
     }
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let Stage::BigOutput(p) = &ctx.stage else { return Err(ctx.not_mine("big_output")) };
         let n = p.bytes as usize;
         let seed = protocol::ArtifactId::of(ctx.lease.task.to_string().as_bytes());
@@ -119,7 +120,7 @@ impl Executor for Count {
     fn kind(&self) -> &str {
         "count"
     }
-    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, String> {
+    fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let Stage::Count(p) = &ctx.stage else { return Err(ctx.not_mine("count")) };
         let (steps, ms, every) = (p.steps, p.ms, p.every.max(1));
         let start = match &ctx.resume {

@@ -473,7 +473,7 @@ impl Default for ChainParams {
     }
 }
 
-/// Declares a test kind's parameters: each a `u64` with its default.
+/// Declares a test kind's parameters, each with its default.
 macro_rules! test_params {
     ($($(#[$doc:meta])* $name:ident { $($(#[$fdoc:meta])* $field:ident: $ty:ty = $default:expr),* $(,)? })*) => {$(
         $(#[$doc])*
@@ -505,6 +505,8 @@ test_params! {
     FailNParams {
         /// Attempts that fail.
         n: u64 = 1,
+        /// Whether its failures say the input is bad (which is not retried).
+        bad_input: bool = false,
     }
     /// `hang`: hangs without progress for `secs`, then echoes.
     HangParams {
