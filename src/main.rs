@@ -76,7 +76,7 @@ enum Command {
     /// Stored artifacts: list, download, garbage-collect.
     Artifacts {
         #[command(subcommand)]
-        command: cmd::cluster::ArtifactsCommand,
+        command: cmd::artifacts::ArtifactsCommand,
     },
     /// Record demonstrations, generate human videos, track points: a paired dataset.
     Datagen(cmd::datagen::DatagenArgs),
@@ -106,7 +106,7 @@ fn main() {
         Command::Cancel(a) => cmd::cluster::cancel(a),
         Command::RetryFailed(a) => cmd::cluster::retry_failed(a),
         Command::Workers(a) => cmd::cluster::workers(a),
-        Command::Artifacts { command } => cmd::cluster::artifacts(command),
+        Command::Artifacts { command } => cmd::artifacts::artifacts(command),
         Command::Demo(args) => cmd::demo::run(args),
         Command::Train(args) => cmd::train::run(args),
         Command::Run(args) => cmd::run::run(args),

@@ -11,6 +11,7 @@ macro_rules! outln {
     };
 }
 
+pub mod artifacts;
 pub mod bench;
 pub mod bench_eval;
 pub mod bench_scheduler;
