@@ -173,7 +173,7 @@ pub struct Env {
     traced: usize,
     wiped: Vec<bool>,
     physics_steps: u64,
-    /// [`crate::operator::start_point`] as unstowing left the scene.
+    /// [`crate::plan::start_point_of`] as unstowing left the scene.
     start_point: Option<[f64; 3]>,
     /// Closest the grip centre has come to `start_point` since unstowing, metres.
     closest: f64,
@@ -334,7 +334,11 @@ impl Env {
         self.target_pos = pos;
         self.target_yaw = yaw;
         self.rest = self.spec.target.map(|i| self.data.xpos()[self.ids.objects[i]]);
-        self.start_point = crate::operator::start_point(self);
+        self.start_point = crate::plan::start_point_of(
+            &self.spec,
+            self.fixture_state(),
+            self.spec.target.and_then(|i| self.object_pose(i)),
+        );
         self.closest = f64::INFINITY;
         self.traced = 0;
         self.track_progress();
@@ -342,7 +346,7 @@ impl Env {
     }
 
     /// The closest the grip centre has come, since [`Env::unstow`], to the point where the
-    /// expert's (and the human hand's) motion starts ([`crate::operator::start_point`]),
+    /// expert's (and the human hand's) motion starts ([`crate::plan::start_point_of`]),
     /// metres; measured with the task's checks, several times a control step. None before
     /// unstowing or when the task has no such point.
     pub fn closest_approach(&self) -> Option<f64> {
@@ -585,14 +589,14 @@ impl Env {
     pub(crate) fn track_progress(&mut self) {
         if let Some(p) = self.start_point {
             let (ee, _) = self.ee_pose();
-            self.closest = self.closest.min(crate::operator::dist(&ee, &p));
+            self.closest = self.closest.min(scene::dist(&ee, &p));
         }
         if -self.data.qpos()[self.ids.button_q] >= 0.008 {
             self.pressed = true;
         }
         if let Some(next) = self.spec.path.get(self.traced) {
             let (ee, _) = self.ee_pose();
-            if crate::operator::dist(&ee, next) <= scene::TRACE_TOLERANCE {
+            if scene::dist(&ee, next) <= scene::TRACE_TOLERANCE {
                 self.traced += 1;
             }
         }

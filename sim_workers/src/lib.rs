@@ -14,6 +14,7 @@ pub mod human;
 pub mod lk;
 pub mod operator;
 pub mod pair;
+pub mod plan;
 mod pool;
 pub mod preview;
 pub mod record;

@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::SimError;
 use crate::rng::SimRng;
 use crate::suite::{Family, InstanceSet, Shape, Split, Suite, Task};
+pub use crate::suite::{TRACE_HEIGHTS, TRACE_MAX_POINTS};
 
 mod mjcf;
 
@@ -209,13 +210,8 @@ fn clear(discs: &[Disc], c: [f64; 2], r: f64) -> bool {
 
 /// How many points a trace task's path has, unless the task says (`path_points`).
 pub const TRACE_POINTS: usize = 3;
-/// The most points a trace task may ask for.
-pub const TRACE_MAX_POINTS: usize = 6;
 /// How close the grip centre must come to each point of a trace path, metres.
 pub const TRACE_TOLERANCE: f64 = 0.03;
-
-/// The heights above the table a trace path's points are drawn from, metres.
-pub const TRACE_HEIGHTS: (f64, f64) = (0.07, 0.18);
 
 /// The grip centre's height above the table where a touch ends (`on_table` trace tasks):
 /// the closed fingertips, 2.5 cm below it, are then half a centimetre over the table.
@@ -248,7 +244,7 @@ fn touch_points(rng: &mut SimRng, f: &Fixtures, discs: &[Disc], points: usize) -
             && off_the_units
             && clear(discs, c, TOUCH_CLEARANCE)
             && outside_fixture_sweeps(f, c, 0.02)
-            && path.last().is_none_or(|q| crate::operator::dist(&p, q) >= 0.08)
+            && path.last().is_none_or(|q| dist(&p, q) >= 0.08)
         {
             path.push(p);
         }
@@ -270,7 +266,7 @@ fn trace_path(rng: &mut SimRng, height: Option<f64>, points: usize) -> Vec<[f64;
             p[2] = h;
         }
         let by_a_fixture = p[0].abs() > 0.1 && p[1] > 0.03;
-        if !by_a_fixture && path.last().is_none_or(|q| crate::operator::dist(&p, q) >= 0.08) {
+        if !by_a_fixture && path.last().is_none_or(|q| dist(&p, q) >= 0.08) {
             path.push(p);
         }
     }
@@ -607,6 +603,11 @@ impl SceneSpec {
         }
         out
     }
+}
+
+/// The distance between two points, metres.
+pub(crate) fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
 fn push_lane(task: &Task) -> Option<[f64; 2]> {

@@ -15,6 +15,12 @@ use serde::Deserialize;
 
 use crate::error::SimError;
 
+/// The most points a trace task may ask for.
+pub const TRACE_MAX_POINTS: usize = 6;
+
+/// The heights above the table a trace path's points are drawn from, metres.
+pub const TRACE_HEIGHTS: (f64, f64) = (0.07, 0.18);
+
 /// The suite that ships with the simulator.
 pub const BUILTIN_SUITE: &str = include_str!("../assets/suite.toml");
 
@@ -306,7 +312,7 @@ pub struct Task {
     /// where the point is, which a single view of a path at several heights cannot.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub path_height: Option<f64>,
-    /// A trace task's number of points (1 to [`crate::scene::TRACE_MAX_POINTS`]) instead of
+    /// A trace task's number of points (1 to [`TRACE_MAX_POINTS`]) instead of
     /// [`crate::scene::TRACE_POINTS`]: one point is a reach to a place only the video shows.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub path_points: Option<usize>,
@@ -530,16 +536,12 @@ impl Suite {
                     t.name
                 )));
             }
-            let (low, high) = crate::scene::TRACE_HEIGHTS;
+            let (low, high) = TRACE_HEIGHTS;
             if let Some(h) = t.path_height.filter(|h| !(low..=high).contains(h)) {
                 return Err(bad(format!("task `{}` has path_height {h}; use {low} to {high} metres", t.name)));
             }
-            if let Some(n) = t.path_points.filter(|n| !(1..=crate::scene::TRACE_MAX_POINTS).contains(n)) {
-                return Err(bad(format!(
-                    "task `{}` has path_points {n}; use 1 to {}",
-                    t.name,
-                    crate::scene::TRACE_MAX_POINTS
-                )));
+            if let Some(n) = t.path_points.filter(|n| !(1..=TRACE_MAX_POINTS).contains(n)) {
+                return Err(bad(format!("task `{}` has path_points {n}; use 1 to {}", t.name, TRACE_MAX_POINTS)));
             }
         }
         let check_draw = |what: &str, d: &Draw| -> Result<(), SimError> {
