@@ -14,7 +14,7 @@ struct Descend {
 }
 
 impl Actor for Descend {
-    fn act(&mut self, _history: &[trainer::Image]) -> Result<Vec<Action>, String> {
+    fn act(&mut self, _history: &[trainer::Image]) -> Result<Vec<Action>, worker::ExecError> {
         self.taken += 1;
         Ok(vec![Action {
             delta: vec![0.0, 0.0, -self.dz, 0.0],

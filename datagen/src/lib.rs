@@ -38,11 +38,11 @@ thread_local! {
 }
 
 /// Runs `f` with this slot thread's renderer, drawing as `view` says and prepared for `env`'s model.
-pub fn with_renderer<T>(
+pub fn with_renderer<T, E: From<String>>(
     env: &mut Env,
     view: RecordSettings,
-    f: impl FnOnce(&mut Renderer, &mut Env) -> Result<T, String>,
-) -> Result<T, String> {
+    f: impl FnOnce(&mut Renderer, &mut Env) -> Result<T, E>,
+) -> Result<T, E> {
     RENDERER.with(|cell| {
         let mut slot = cell.borrow_mut();
         let r = Renderer::front_in(&mut slot, env.model(), view.width, view.height, view.quality)

@@ -101,7 +101,10 @@ impl Run<'_> {
             let (outcome, mut env) =
                 rollout(suite, &spec, actor.as_mut(), inputs_of(policy), self.view, keep, None, inference, &mut timing)
                     .map_err(|err| {
-                        format!("{} on activity {} step {i} ({task}) seed {seed}: {err}", info.policy, activity.name)
+                        err.context(format!(
+                            "{} on activity {} step {i} ({task}) seed {seed}",
+                            info.policy, activity.name
+                        ))
                     })?;
             if keep_preview {
                 preview_frames.extend(side_by_side(&video.frames, &robot));

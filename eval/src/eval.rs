@@ -211,7 +211,7 @@ impl Run<'_> {
             inference,
             &mut timing,
         )
-        .map_err(|err| format!("{} on {} seed {}: {err}", info.policy, job.task, job.seed))?;
+        .map_err(|err| err.context(format!("{} on {} seed {}", info.policy, job.task, job.seed)))?;
         let RolloutEnd { success, steps, reason, .. } = end;
         let wall_s = t.elapsed().as_secs_f64();
         let preview_id = if robot_frames.is_empty() || !self.picker.take(k, success) {

@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 use protocol::records::PolicyInfo;
 use protocol::stage::PlacementParams;
 use trainer::{Decode, Image, Policy};
-use worker::TaskContext;
+use worker::{ExecError, TaskContext};
 
 use crate::policy_server::{DEFAULT_TIMEOUT, PolicyClient};
 use crate::rollout::{Actor, LocalActor, RolloutTiming};
@@ -42,15 +42,15 @@ impl Placement {
         (video, instruction): (&[Image], &str),
         decode: Decode,
         timing: &mut RolloutTiming,
-    ) -> Result<Box<dyn Actor + 'a>, String> {
+    ) -> Result<Box<dyn Actor + 'a>, ExecError> {
         let t = Instant::now();
         let actor: Box<dyn Actor + 'a> = match self {
             Placement::InProcess => Box::new(LocalActor::new(policy, video, instruction)?.decoding(decode)),
             Placement::Server(_) if decode != Decode::Mode => {
-                return Err(format!(
+                return Err(ExecError::BadInput(format!(
                     "`decode = \"mean\"` runs in process only; {}",
                     protocol::stage::DECODE_ON_A_SERVER
-                ));
+                )));
             }
             Placement::Server(client) => {
                 let id = protocol::ArtifactId::try_from(info.checkpoint.clone())?;

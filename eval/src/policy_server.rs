@@ -21,6 +21,7 @@ use protocol::msg::{self, PolicyAnswer, PolicyCall, keys};
 use protocol::{Action, ArtifactId};
 use telemetry::prometheus::{Histogram, HistogramOpts};
 use trainer::{EnvCondition, Image, Policy};
+use worker::ExecError;
 use zenoh::Wait;
 
 use crate::rollout::Actor;
@@ -300,27 +301,27 @@ impl PolicyClient {
         PolicyClient { session, key: keys::policy_server(cluster, name), name: name.to_string(), timeout }
     }
 
-    fn call(&self, call: &PolicyCall, images: &[Image]) -> Result<PolicyAnswer, String> {
+    fn call(&self, call: &PolicyCall, images: &[Image]) -> Result<PolicyAnswer, ExecError> {
         self.call_within(call, images, self.timeout)
     }
 
-    fn call_within(&self, call: &PolicyCall, images: &[Image], timeout: Duration) -> Result<PolicyAnswer, String> {
+    fn call_within(&self, call: &PolicyCall, images: &[Image], timeout: Duration) -> Result<PolicyAnswer, ExecError> {
         let mut bytes = Vec::with_capacity(images.iter().map(|i| i.rgb.len()).sum());
         for i in images {
             bytes.extend_from_slice(&i.rgb);
         }
         let answer = worker::call_within(&self.session, &self.key, msg::encode_with_bytes(call, &bytes), timeout)
             .ok_or_else(|| {
-                format!(
+                ExecError::Transport(format!(
                     "policy server `{}` did not answer within {:.0} s at {}; start a worker with the `policy` capability and id `{}`, or use placement = \"in-process\"",
                     self.name,
                     timeout.as_secs_f64(),
                     self.key,
                     self.name
-                )
+                ))
             })?;
         msg::decode::<PolicyAnswer>(&answer)
-            .map_err(|e| format!("policy server `{}`: malformed answer: {e}", self.name))
+            .map_err(|e| ExecError::Transport(format!("policy server `{}`: malformed answer: {e}", self.name)))
     }
 
     /// Begins an episode of `checkpoint` conditioned on `video` (frames at the policy's size)
@@ -330,7 +331,7 @@ impl PolicyClient {
         checkpoint: &ArtifactId,
         video: &[Image],
         instruction: &str,
-    ) -> Result<RemoteActor<'_>, String> {
+    ) -> Result<RemoteActor<'_>, ExecError> {
         let episode = format!(
             "{}-{}-{}",
             std::process::id(),
@@ -348,9 +349,9 @@ impl PolicyClient {
         match self.call(&call, video)? {
             PolicyAnswer::Ready { episode: e, .. } if e == episode => Ok(RemoteActor { client: self, episode }),
             PolicyAnswer::Refused { reason, .. } => {
-                Err(format!("policy server `{}` refused the episode: {reason}", self.name))
+                Err(format!("policy server `{}` refused the episode: {reason}", self.name).into())
             }
-            other => Err(format!("policy server `{}` answered {other:?} to a begin", self.name)),
+            other => Err(ExecError::Transport(format!("policy server `{}` answered {other:?} to a begin", self.name))),
         }
     }
 }
@@ -362,7 +363,7 @@ pub struct RemoteActor<'a> {
 }
 
 impl Actor for RemoteActor<'_> {
-    fn act(&mut self, history: &[Image]) -> Result<Vec<Action>, String> {
+    fn act(&mut self, history: &[Image]) -> Result<Vec<Action>, ExecError> {
         let size = history.first().map(|i| i.width).unwrap_or(0);
         let call = PolicyCall::Act {
             episode: self.episode.clone(),
@@ -371,8 +372,12 @@ impl Actor for RemoteActor<'_> {
         };
         match self.client.call(&call, history)? {
             PolicyAnswer::Actions { episode, actions, .. } if episode == self.episode => Ok(actions),
-            PolicyAnswer::Refused { reason, .. } => Err(format!("policy server `{}`: {reason}", self.client.name)),
-            other => Err(format!("policy server `{}` answered {other:?} to an act", self.client.name)),
+            PolicyAnswer::Refused { reason, .. } => {
+                Err(format!("policy server `{}`: {reason}", self.client.name).into())
+            }
+            other => {
+                Err(ExecError::Transport(format!("policy server `{}` answered {other:?} to an act", self.client.name)))
+            }
         }
     }
 }

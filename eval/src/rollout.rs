@@ -19,7 +19,7 @@ use trainer::{Image, Policy};
 use datagen::with_renderer;
 use trainer::Decode;
 use training::resize;
-use worker::TaskContext;
+use worker::{ExecError, TaskContext};
 
 pub use protocol::records::{EVAL_FORMAT, EVAL_VERSION, EpisodeRecord, EvalShard, MEAN_SUFFIX, PolicyInfo, TaskTiming};
 
@@ -93,7 +93,7 @@ pub struct RolloutTiming {
 /// video (or instruction), wherever it runs.
 pub trait Actor {
     /// The action chunk for the last `history` frames (oldest first, at the policy's size).
-    fn act(&mut self, history: &[Image]) -> Result<Vec<Action>, String>;
+    fn act(&mut self, history: &[Image]) -> Result<Vec<Action>, ExecError>;
 }
 
 /// A policy in this process, conditioned on one episode.
@@ -117,9 +117,9 @@ impl<'a> LocalActor<'a> {
 }
 
 impl Actor for LocalActor<'_> {
-    fn act(&mut self, history: &[Image]) -> Result<Vec<Action>, String> {
+    fn act(&mut self, history: &[Image]) -> Result<Vec<Action>, ExecError> {
         let mut chunks = self.policy.act_decoded(&[(history, &self.cond)], self.decode).map_err(|e| e.to_string())?;
-        chunks.pop().ok_or_else(|| "the policy returned no action chunk".to_string())
+        Ok(chunks.pop().ok_or("the policy returned no action chunk")?)
     }
 }
 
@@ -130,7 +130,7 @@ impl Actor for LocalActor<'_> {
 pub struct IgnoreTerminate<'a>(pub Box<dyn Actor + 'a>);
 
 impl Actor for IgnoreTerminate<'_> {
-    fn act(&mut self, history: &[Image]) -> Result<Vec<Action>, String> {
+    fn act(&mut self, history: &[Image]) -> Result<Vec<Action>, ExecError> {
         let mut chunk = self.0.act(history)?;
         for a in &mut chunk {
             a.terminate = false;
@@ -182,13 +182,13 @@ pub fn rollout(
     mut actions: Option<&mut Vec<Action>>,
     inference: Option<&Histogram>,
     timing: &mut RolloutTiming,
-) -> Result<(RolloutEnd, Env), String> {
+) -> Result<(RolloutEnd, Env), ExecError> {
     let t = Instant::now();
     let mut env = Env::new(suite, spec.clone()).map_err(|e| e.to_string())?;
     env.unstow().map_err(|e| e.to_string())?;
     timing.physics_s += t.elapsed().as_secs_f64();
     let mut history: Vec<Image> = Vec::with_capacity(history_len + 1);
-    let end = with_renderer(&mut env, view, |r, env| {
+    let end = with_renderer::<_, ExecError>(&mut env, view, |r, env| {
         loop {
             let t = Instant::now();
             let frame = r.render(env.data_mut()).map_err(|e| e.to_string())?;

@@ -39,6 +39,18 @@ impl ExecError {
         }
     }
 
+    /// The same error, its message prefixed with `what` (where it happened), its kind kept.
+    pub fn context(self, what: impl std::fmt::Display) -> Self {
+        let with = |e: String| format!("{what}: {e}");
+        match self {
+            ExecError::BadInput(e) => ExecError::BadInput(with(e)),
+            ExecError::Worker(e) => ExecError::Worker(with(e)),
+            ExecError::Transport(e) => ExecError::Transport(with(e)),
+            ExecError::Storage(e) => ExecError::Storage(with(e)),
+            ExecError::Failed(e) => ExecError::Failed(with(e)),
+        }
+    }
+
     /// A file at `path` that could not be `what` (read, written...).
     pub fn storage(what: &str, path: &Path, e: impl std::fmt::Display) -> Self {
         ExecError::Storage(format!("{what} {}: {e}", path.display()))
