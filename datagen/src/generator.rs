@@ -72,53 +72,16 @@ impl VideoGenerator for ZenohGenerator {
             .timeout(self.timeout)
             .wait()
             .map_err(|e| self.err(format!("query failed: {e}")))?;
-        let mut accepted: Option<(String, u32)> = None;
-        let mut frames: BTreeMap<u32, Frame> = BTreeMap::new();
+        let mut got = Received { id: &id, key: &self.key, req: &req, accepted: None, frames: BTreeMap::new() };
         while let Ok(reply) = replies.recv() {
             let Ok(sample) = reply.result() else { continue };
             let payload = sample.payload().to_bytes();
-            let (line, bytes) = msg::decode_with_bytes::<GenerateReply>(&payload)
-                .map_err(|e| self.err(format!("malformed reply: {e}")))?;
-            match line {
-                GenerateReply::Refused { request, reason } if request == id => {
-                    return Err(self.err(format!("refused the request: {reason}")));
-                }
-                GenerateReply::Accepted { request, generator, frames: n } if request == id => {
-                    if n != req.frames {
-                        return Err(self.err(format!("will send {n} frames, {} were asked for", req.frames)));
-                    }
-                    // Two servers under one name would interleave their frames.
-                    if accepted.is_some() {
-                        return Err(self.err(format!(
-                            "more than one server answered at {}; give each generator server its own name",
-                            self.key
-                        )));
-                    }
-                    accepted = Some((generator, n));
-                }
-                GenerateReply::Frame { request, index } if request == id => {
-                    if index >= req.frames {
-                        return Err(self.err(format!("sent frame {index}, only {} were asked for", req.frames)));
-                    }
-                    let frame =
-                        decode_png(bytes).map_err(|e| self.err(format!("frame {index} does not decode: {e}")))?;
-                    if (frame.width, frame.height) != (req.width, req.height) {
-                        return Err(self.err(format!(
-                            "frame {index} is {}x{}, {}x{} was asked for",
-                            frame.width, frame.height, req.width, req.height
-                        )));
-                    }
-                    if frames.insert(index, frame).is_some() {
-                        return Err(self.err(format!("sent frame {index} twice")));
-                    }
-                }
-                // Another request's reply (a retried query): not ours.
-                _ => {}
-            }
-            if accepted.is_some() && frames.len() == req.frames as usize {
+            got.take(&payload).map_err(|message| self.err(message))?;
+            if got.accepted.is_some() && got.frames.len() == req.frames as usize {
                 break;
             }
         }
+        let Received { accepted, frames, .. } = got;
         let Some((generator, _)) = accepted else {
             return Err(self.err(format!(
                 "no answer within {:.1} s at {}; is the generator server running?",
@@ -144,6 +107,61 @@ impl VideoGenerator for ZenohGenerator {
             // A video model cannot know whether its video is plausible.
             plausibility: Plausibility::Plausible,
         })
+    }
+}
+
+/// What has arrived of one request's video so far.
+struct Received<'a> {
+    id: &'a str,
+    key: &'a str,
+    req: &'a GenerateRequest,
+    /// The generator that accepted, and the frames it will send.
+    accepted: Option<(String, u32)>,
+    frames: BTreeMap<u32, Frame>,
+}
+
+impl Received<'_> {
+    /// Takes one reply; an error is a broken contract, in words for [`ZenohGenerator::err`].
+    fn take(&mut self, payload: &[u8]) -> Result<(), String> {
+        let (id, req) = (self.id, self.req);
+        let (line, bytes) =
+            msg::decode_with_bytes::<GenerateReply>(payload).map_err(|e| format!("malformed reply: {e}"))?;
+        match line {
+            GenerateReply::Refused { request, reason } if request == id => {
+                return Err(format!("refused the request: {reason}"));
+            }
+            GenerateReply::Accepted { request, generator, frames: n } if request == id => {
+                if n != req.frames {
+                    return Err(format!("will send {n} frames, {} were asked for", req.frames));
+                }
+                // Two servers under one name would interleave their frames.
+                if self.accepted.is_some() {
+                    return Err(format!(
+                        "more than one server answered at {}; give each generator server its own name",
+                        self.key
+                    ));
+                }
+                self.accepted = Some((generator, n));
+            }
+            GenerateReply::Frame { request, index } if request == id => {
+                if index >= req.frames {
+                    return Err(format!("sent frame {index}, only {} were asked for", req.frames));
+                }
+                let frame = decode_png(bytes).map_err(|e| format!("frame {index} does not decode: {e}"))?;
+                if (frame.width, frame.height) != (req.width, req.height) {
+                    return Err(format!(
+                        "frame {index} is {}x{}, {}x{} was asked for",
+                        frame.width, frame.height, req.width, req.height
+                    ));
+                }
+                if self.frames.insert(index, frame).is_some() {
+                    return Err(format!("sent frame {index} twice"));
+                }
+            }
+            // Another request's reply (a retried query): not ours.
+            _ => {}
+        }
+        Ok(())
     }
 }
 

@@ -10,6 +10,12 @@ use crate::error::SimError;
 use crate::scene::{self, FINGER_OPEN, MAT_HALF, SPILL_CELL, SceneSpec};
 use crate::suite::{Family, Shape, Suite};
 
+mod model;
+mod progress;
+
+use model::{Ids, id};
+pub use model::{compile, load_mjcf};
+
 /// Joint angles of the stowed arm: facing away from the table, folded behind the robot,
 /// out of the camera's view (the paper's first frame shows no robot).
 pub const STOW_POSE: [f64; 5] = [std::f64::consts::PI, 1.0, 1.6, std::f64::consts::PI - 2.6, 0.0];
@@ -64,95 +70,6 @@ pub struct BodyPose {
     pub pos: [f64; 3],
     /// World orientation quaternion (w, x, y, z).
     pub quat: [f64; 4],
-}
-
-struct Ids {
-    arm_qpos: [usize; 5],
-    arm_dof: [usize; 5],
-    finger_qpos: [usize; 2],
-    ee_site: usize,
-    objects: Vec<usize>,
-    object_qpos: Vec<usize>,
-    object_dof: Vec<usize>,
-    drawer_q: usize,
-    door_q: usize,
-    button_q: usize,
-    fixture_dof: [usize; 3],
-    spill_mocap: Vec<usize>,
-    tracked: Vec<(String, usize)>,
-}
-
-fn id(model: &MjModel, kind: MjtObjBase, label: &'static str, name: &str) -> Result<usize, SimError> {
-    model.name_to_id(kind, name).ok_or_else(|| SimError::MissingElement { kind: label, name: name.to_string() })
-}
-
-fn qpos_of(model: &MjModel, joint: &str) -> Result<usize, SimError> {
-    let j = id(model, MjtObjBase::mjOBJ_JOINT, "joint", joint)?;
-    Ok(model.jnt_qposadr()[j] as usize)
-}
-
-fn dof_of(model: &MjModel, joint: &str) -> Result<usize, SimError> {
-    let j = id(model, MjtObjBase::mjOBJ_JOINT, "joint", joint)?;
-    Ok(model.jnt_dofadr()[j] as usize)
-}
-
-impl Ids {
-    fn find(model: &MjModel, spec: &SceneSpec) -> Result<Self, SimError> {
-        let joints = ["j1", "j2", "j3", "j4", "j5"];
-        let mut arm_qpos = [0; 5];
-        let mut arm_dof = [0; 5];
-        for (k, j) in joints.iter().enumerate() {
-            arm_qpos[k] = qpos_of(model, j)?;
-            arm_dof[k] = dof_of(model, j)?;
-        }
-        let objects = spec
-            .objects
-            .iter()
-            .map(|o| id(model, MjtObjBase::mjOBJ_BODY, "body", &o.body_name()))
-            .collect::<Result<Vec<_>, _>>()?;
-        let object_qpos = spec.objects.iter().map(|o| qpos_of(model, &o.body_name())).collect::<Result<Vec<_>, _>>()?;
-        let object_dof = spec.objects.iter().map(|o| dof_of(model, &o.body_name())).collect::<Result<Vec<_>, _>>()?;
-        let (nx, ny) = scene::SPILL_CELLS;
-        let mut spill_mocap = Vec::new();
-        for i in 0..nx * ny {
-            let b = id(model, MjtObjBase::mjOBJ_BODY, "body", &format!("spill_{i}"))?;
-            spill_mocap.push(model.body_mocapid()[b] as usize);
-        }
-        let mut tracked = Vec::new();
-        for name in spec.objects.iter().filter(|o| o.on_table).map(|o| o.body_name()).chain(
-            ["drawer", "door", "button", "hand", "finger_l", "finger_r", "link2", "link3", "link4"].map(String::from),
-        ) {
-            let b = id(model, MjtObjBase::mjOBJ_BODY, "body", &name)?;
-            tracked.push((name, b));
-        }
-        Ok(Ids {
-            arm_qpos,
-            arm_dof,
-            finger_qpos: [qpos_of(model, "finger_l")?, qpos_of(model, "finger_r")?],
-            ee_site: id(model, MjtObjBase::mjOBJ_SITE, "site", "ee")?,
-            objects,
-            object_qpos,
-            object_dof,
-            drawer_q: qpos_of(model, "drawer")?,
-            door_q: qpos_of(model, "door")?,
-            button_q: qpos_of(model, "button")?,
-            fixture_dof: [dof_of(model, "drawer")?, dof_of(model, "door")?, dof_of(model, "button")?],
-            spill_mocap,
-            tracked,
-        })
-    }
-}
-
-/// Compiles MJCF text; `what` names the model in the error.
-pub fn compile(xml: &str, what: &str) -> Result<MjModel, SimError> {
-    MjModel::from_xml_string(xml).map_err(|e| SimError::Model { what: what.to_string(), message: e.to_string() })
-}
-
-/// Loads an MJCF file, for example to check a hand-edited scene.
-pub fn load_mjcf(path: &std::path::Path) -> Result<MjModel, SimError> {
-    let xml = std::fs::read_to_string(path)
-        .map_err(|e| SimError::ModelFile { path: path.to_path_buf(), message: e.to_string() })?;
-    MjModel::from_xml_string(&xml).map_err(|e| SimError::ModelFile { path: path.to_path_buf(), message: e.to_string() })
 }
 
 /// One episode's simulation.
@@ -582,90 +499,6 @@ impl Env {
             ctrl[k] = (q + dq[k].clamp(-MAX_DQ, MAX_DQ)).clamp(range[0], range[1]);
         }
         self.data.ctrl_mut()[..5].copy_from_slice(&ctrl);
-    }
-
-    /// Notes the grip centre's closest approach, latches the button press and marks wiped
-    /// spill cells.
-    pub(crate) fn track_progress(&mut self) {
-        if let Some(p) = self.start_point {
-            let (ee, _) = self.ee_pose();
-            self.closest = self.closest.min(scene::dist(&ee, &p));
-        }
-        if -self.data.qpos()[self.ids.button_q] >= 0.008 {
-            self.pressed = true;
-        }
-        if let Some(next) = self.spec.path.get(self.traced) {
-            let (ee, _) = self.ee_pose();
-            if scene::dist(&ee, next) <= scene::TRACE_TOLERANCE {
-                self.traced += 1;
-            }
-        }
-        if self.spec.spill.is_none() {
-            return;
-        }
-        let Some(sponge) = self.spec.objects.iter().position(|o| o.shape == Shape::Sponge) else { return };
-        let o = &self.spec.objects[sponge];
-        let b = self.ids.objects[sponge];
-        let p = self.data.xpos()[b];
-        let m = self.data.xmat()[b];
-        let (hx, hy, hz) = (0.045 * o.scale, 0.028 * o.scale, 0.016 * o.scale);
-        // Flat enough and touching the table.
-        if m[8] < 0.9 || p[2] - hz > 0.012 {
-            return;
-        }
-        let cells = self.spec.spill_cells();
-        for (i, c) in cells.iter().enumerate() {
-            if self.wiped[i] {
-                continue;
-            }
-            let d = [c[0] - p[0], c[1] - p[1]];
-            // Local coordinates: project on the sponge's x and y axes (columns of xmat).
-            let lx = d[0] * m[0] + d[1] * m[3];
-            let ly = d[0] * m[1] + d[1] * m[4];
-            if lx.abs() < hx + SPILL_CELL.0 * 0.25 && ly.abs() < hy + SPILL_CELL.1 * 0.25 {
-                self.wiped[i] = true;
-                let mocap = self.ids.spill_mocap[i];
-                // Under the table top: out of sight, and no model change.
-                self.data.mocap_pos_mut()[mocap] = [c[0], c[1], -0.2];
-            }
-        }
-    }
-
-    /// The task's success check on the current state.
-    pub fn success(&self) -> bool {
-        let (drawer, door, _button) = self.fixture_state();
-        let target = self.spec.target.and_then(|i| Some((i, self.object_pose(i)?)));
-        let upright = |quat: &[f64; 4]| 1.0 - 2.0 * (quat[1] * quat[1] + quat[2] * quat[2]) > 0.85;
-        match self.spec.family {
-            Family::Pick => match (target, self.rest) {
-                (Some((_, (p, _))), Some(rest)) => p[2] - rest[2] >= 0.06,
-                _ => false,
-            },
-            Family::PickPlace => match (target, self.rest) {
-                (Some((_, (p, q))), Some(rest)) => {
-                    (p[0] - self.spec.mat[0]).abs() <= MAT_HALF
-                        && (p[1] - self.spec.mat[1]).abs() <= MAT_HALF
-                        && (p[2] - rest[2]).abs() < 0.02
-                        && upright(&q)
-                        && !self.gripper_closed
-                }
-                _ => false,
-            },
-            Family::Push => match (target, self.rest) {
-                (Some((_, (p, q))), Some(rest)) => {
-                    let dir = scene::push_direction(&self.spec.instruction);
-                    (p[0] - rest[0]) * dir >= 0.08 && p[2] - rest[2] < 0.02 && upright(&q)
-                }
-                _ => false,
-            },
-            Family::SlideOpen => drawer >= 0.08,
-            Family::SlideClose => drawer <= 0.015,
-            Family::HingeOpen => door >= 1.0,
-            Family::HingeClose => door <= 0.15,
-            Family::Press => self.pressed,
-            Family::Wipe => self.wiped_share() >= 0.8,
-            Family::Trace => !self.spec.path.is_empty() && self.traced == self.spec.path.len(),
-        }
     }
 
     /// Sets a free object's pose and stops it (kinematic manipulation by the human hand).

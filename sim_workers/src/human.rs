@@ -20,6 +20,9 @@ use crate::scene::{self, DOOR_WIDTH, FIXTURE_DEPTH, SceneSpec};
 use crate::suite::{Family, Suite};
 use crate::tracks::SimTruth;
 
+mod distortion;
+use distortion::Distortion;
+
 /// The prompt the paper uses for a task: "A person {task}, static camera".
 pub fn prompt_for(instruction: &str) -> String {
     format!("A person {instruction}, static camera")
@@ -298,26 +301,7 @@ impl SimHumanGenerator {
         let stretch = if natural > duration { duration / natural } else { 1.0 };
         let stop_at = (plausibility == Plausibility::StopsHalfway).then(|| natural * stretch * rng.uniform(0.35, 0.6));
 
-        let cam = env.model().name_to_id(mujoco_rs::prelude::MjtObjBase::mjOBJ_CAMERA, "front").unwrap_or(0);
-        let (cam_pos0, cam_xmat0) = (env.data().cam_xpos()[cam], env.data().cam_xmat()[cam]);
-        let cam_drift = [
-            rng.uniform(0.08, 0.16) * if rng.chance(0.5) { 1.0 } else { -1.0 },
-            rng.uniform(-0.06, 0.06),
-            rng.uniform(-0.05, 0.05),
-        ];
-        let cam_turn = rng.uniform(-0.18, 0.18);
-        let morph_geoms: Vec<usize> = match (plausibility, spec.target) {
-            (Plausibility::Morphs, Some(t)) => {
-                let body =
-                    env.model().name_to_id(mujoco_rs::prelude::MjtObjBase::mjOBJ_BODY, &spec.objects[t].body_name());
-                let gb = env.model().geom_bodyid();
-                (0..gb.len()).filter(|&g| Some(gb[g] as usize) == body).collect()
-            }
-            _ => Vec::new(),
-        };
-        let morph_rgb = [rng.unit() as f32, rng.unit() as f32, rng.unit() as f32];
-        let morph_scale = if rng.chance(0.5) { rng.uniform(0.55, 0.7) } else { rng.uniform(1.3, 1.5) } as f32;
-        let base_rgb = spec.target_object().map(|o| o.rgb.map(|v| v as f32)).unwrap_or([0.5; 3]);
+        let look = Distortion::draw(&env, &spec, plausibility, &mut rng);
 
         let dt = env.model().opt().timestep;
         let mut frames = Vec::with_capacity(request.frames as usize);
@@ -338,28 +322,11 @@ impl SimHumanGenerator {
                     env.track_progress();
                 }
             }
-            let s = min_jerk(f64::from(k) / f64::from((request.frames - 1).max(1)));
-            let mut tweaks = ViewTweaks::default();
-            if plausibility == Plausibility::CameraMoves {
-                let pos = lerp3(
-                    cam_pos0,
-                    [cam_pos0[0] + cam_drift[0], cam_pos0[1] + cam_drift[1], cam_pos0[2] + cam_drift[2]],
-                    s,
-                );
-                tweaks.camera = Some((pos, rotate_z(&cam_xmat0, cam_turn * s)));
-            }
-            if !morph_geoms.is_empty() {
-                let m = ((f64::from(k) / f64::from(request.frames - 1) - 0.3) / 0.7).clamp(0.0, 1.0) as f32;
-                let rgb = [0, 1, 2].map(|i| base_rgb[i] + (morph_rgb[i] - base_rgb[i]) * m);
-                tweaks.geoms = morph_geoms
-                    .iter()
-                    .map(|&g| (g, [rgb[0], rgb[1], rgb[2], 1.0], 1.0 + (morph_scale - 1.0) * m))
-                    .collect();
-            }
+            let tweaks = look.at(k, request.frames);
             frames.push(r.render_view(env.data_mut(), &tweaks)?);
             if let Some(tr) = tr.as_mut() {
                 let seen = r.render_depth_seg_view(env.data_mut(), &tweaks)?;
-                tr.push(&env, seen, tweaks.camera.unwrap_or((cam_pos0, cam_xmat0)));
+                tr.push(&env, seen, tweaks.camera.unwrap_or(look.camera));
             }
         }
         let video = GeneratedVideo {

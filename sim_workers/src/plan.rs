@@ -61,6 +61,7 @@ fn door_point(hinge: [f64; 2], theta: f64, local: [f64; 2]) -> [f64; 2] {
 /// Plans the waypoints that solve the task of `spec` from a state: the fixtures' joint
 /// positions (drawer, door, button; [`crate::Env::fixture_state`]) and the pose of the
 /// task's object (position, quaternion), if it has one.
+// Over 80 lines: one match arm per task family, each arm that family's whole plan.
 pub fn plan_of(
     spec: &SceneSpec,
     fixtures: (f64, f64, f64),

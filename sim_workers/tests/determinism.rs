@@ -119,3 +119,34 @@ fn a_reused_renderer_and_a_replayed_rollout_match_fresh_ones() {
     assert!(qa == qb, "the same actions moved the scene differently");
     assert!(fa == fb, "the same rollout rendered differently");
 }
+
+/// Every scene the sampler draws, as one digest: a change to the sampler that changes any
+/// scene (the order of its random draws, say) changes the tasks' scenes and so every cached
+/// episode and result, and must be made on purpose, with this digest updated in the same
+/// change. It covers every task in every split and level that has it, seeds 0 to 4, and
+/// every activity's chained scene.
+#[test]
+fn the_sampler_draws_the_scenes_it_always_drew() {
+    let suite = common::suite();
+    let mut all = String::new();
+    for task in &suite.tasks {
+        for split in suite.memberships(&task.name) {
+            for seed in 0..5 {
+                let s = SceneSpec::sample(&suite, &task.name, split, seed).expect("scene");
+                all.push_str(&serde_json::to_string(&s).expect("json"));
+            }
+        }
+    }
+    for (name, activity) in &suite.activities {
+        for seed in 0..5 {
+            let s = SceneSpec::sample_chain(&suite, &activity.steps, Split::Eval(activity.level), seed)
+                .unwrap_or_else(|e| panic!("{name}: {e}"));
+            all.push_str(&serde_json::to_string(&s).expect("json"));
+        }
+    }
+    let digest = protocol::ArtifactId::of(all.as_bytes()).to_string();
+    assert_eq!(
+        digest, "a7051983afcda56024438c8d371bbf1fdb0ccf2615d08b135f7ce688069d5c9f",
+        "the sampler's scenes changed"
+    );
+}

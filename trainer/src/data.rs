@@ -13,6 +13,9 @@ use crate::config::{Conditioning, MixtureComponent, ModelConfig, ShiftScope, Tra
 use crate::error::TrainError;
 use protocol::rng::SimRng as Rng;
 
+mod augment;
+use augment::{Aug, Photometric};
+
 /// An RGB image, rows top to bottom.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Image {
@@ -360,111 +363,6 @@ pub fn sample_indices(len: usize, count: usize) -> Vec<usize> {
 /// episode starts).
 pub fn history_indices(t: usize, k: usize) -> Vec<usize> {
     (0..k).map(|j| (t + j + 1).saturating_sub(k)).collect()
-}
-
-/// How one image stream is augmented: a translation, a brightness factor, and the colour
-/// jitter of [`Photometric`] (drawn only where it is on, so that a configuration without it
-/// draws what it always drew).
-#[derive(Debug, Clone, Copy)]
-struct Aug {
-    dx: i64,
-    dy: i64,
-    gain: f32,
-    /// Per-channel gains (a colour cast), multiplying `gain`.
-    channel: [f32; 3],
-    /// Contrast factor about each frame's mean luminance.
-    contrast: f32,
-    /// Saturation factor about each pixel's luminance.
-    saturation: f32,
-}
-
-/// The colour-jitter shares of a training configuration (each 0 when off).
-#[derive(Debug, Clone, Copy)]
-struct Photometric {
-    brightness: f64,
-    contrast: f64,
-    saturation: f64,
-    color: f64,
-}
-
-impl Photometric {
-    fn of(t: &TrainConfig) -> Self {
-        Photometric { brightness: t.brightness, contrast: t.contrast, saturation: t.saturation, color: t.color }
-    }
-}
-
-/// Rec. 601 luma weights.
-const LUMA: [f32; 3] = [0.299, 0.587, 0.114];
-
-impl Aug {
-    fn draw(rng: &mut Rng, shift: usize, p: Photometric) -> Self {
-        let s = shift as i64;
-        let pick = |rng: &mut Rng| if s == 0 { 0 } else { rng.index((2 * s + 1) as usize) as i64 - s };
-        let dx = pick(rng);
-        let dy = pick(rng);
-        let factor = |rng: &mut Rng, share: f64| (1.0 + share * (2.0 * rng.unit() - 1.0)) as f32;
-        let gain = factor(rng, p.brightness);
-        let mut aug = Aug { dx, dy, gain, ..Aug::NONE };
-        if p.color > 0.0 {
-            aug.channel = [factor(rng, p.color), factor(rng, p.color), factor(rng, p.color)];
-        }
-        if p.contrast > 0.0 {
-            aug.contrast = factor(rng, p.contrast);
-        }
-        if p.saturation > 0.0 {
-            aug.saturation = factor(rng, p.saturation);
-        }
-        aug
-    }
-
-    const NONE: Aug = Aug { dx: 0, dy: 0, gain: 1.0, channel: [1.0; 3], contrast: 1.0, saturation: 1.0 };
-
-    /// Writes `img` translated by (dx, dy) (edges repeat), its colours jittered, into `out` as
-    /// CHW floats in [-0.5, 0.5].
-    fn write(&self, img: &Image, out: &mut Vec<f32>) {
-        let (w, h) = (img.width as i64, img.height as i64);
-        let plane = (w * h) as usize;
-        let gains = self.channel.map(|c| self.gain * c);
-        let base = out.len();
-        out.resize(base + 3 * plane, 0.0);
-        // Contrast pivots on the frame's mean luminance after its gains (before translation).
-        let mean = if self.contrast == 1.0 {
-            0.0
-        } else {
-            let sum: f32 = img
-                .rgb
-                .chunks_exact(3)
-                .map(|px| (0..3).map(|c| LUMA[c] * f32::from(px[c]) / 255.0 * gains[c]).sum::<f32>())
-                .sum();
-            sum / plane as f32
-        };
-        for y in 0..h {
-            let sy = (y - self.dy).clamp(0, h - 1);
-            for x in 0..w {
-                let sx = (x - self.dx).clamp(0, w - 1);
-                let src = ((sy * w + sx) * 3) as usize;
-                let mut v = [0.0f32; 3];
-                for c in 0..3 {
-                    v[c] = f32::from(img.rgb[src + c]) / 255.0 * gains[c];
-                }
-                if self.contrast != 1.0 {
-                    v = v.map(|u| (u - mean) * self.contrast + mean);
-                }
-                if self.saturation != 1.0 {
-                    let gray: f32 = (0..3).map(|c| LUMA[c] * v[c]).sum();
-                    v = v.map(|u| gray + (u - gray) * self.saturation);
-                }
-                let at = (y * w + x) as usize;
-                for c in 0..3 {
-                    out[base + c * plane + at] = v[c].clamp(0.0, 1.0) - 0.5;
-                }
-            }
-        }
-    }
-
-    fn point(&self, p: [f32; 2], size: usize) -> [f32; 2] {
-        [p[0] + self.dx as f32 / size as f32, p[1] + self.dy as f32 / size as f32]
-    }
 }
 
 /// Checks that every demo fits the model: images at its size, actions in the space, tracks

@@ -8,6 +8,7 @@ use super::*;
 
 impl SceneSpec {
     /// The scene as MJCF text.
+    // Over 80 lines: the MJCF document written top to bottom, one element after another.
     pub fn to_mjcf(&self) -> String {
         let mut x = String::with_capacity(24 * 1024);
         let t = self.table_rgb;
@@ -278,6 +279,8 @@ fn write_human(x: &mut String) {
     );
 }
 
+/// One free object: its body and free joint, then its geoms by shape.
+// Over 80 lines: one MJCF body written top to bottom, one shape arm a geom list.
 fn write_object(x: &mut String, o: &PlacedObject) {
     let s = o.scale;
     // The colour is in the object's material (declared with the assets).
