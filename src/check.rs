@@ -53,7 +53,7 @@ fn check_collect(stage: &StageSpec, p: &CollectParams, suite: &Suite) -> Result<
 
 fn check_train(stage: &StageSpec, p: &TrainParams) -> Result<(), String> {
     trainer::Variant::named(&p.variant).map_err(|e| format!("stage `{}`: {e}", stage.name))?;
-    training::stage_config(&stage.name, p).map(|_| ())
+    training::stage_config(&stage.name, p).map(|_| ()).map_err(|e| e.to_string())
 }
 
 fn check_eval(stage: &StageSpec, p: &EvalParams, suite: &Suite) -> Result<(), String> {
@@ -71,7 +71,7 @@ fn check_eval(stage: &StageSpec, p: &EvalParams, suite: &Suite) -> Result<(), St
 }
 
 fn check_chain(stage: &StageSpec, p: &ChainParams, suite: &Suite) -> Result<(), String> {
-    let with_stage = |e: String| format!("stage `{}`: {e}", stage.name);
+    let with_stage = |e: eval::planner::PlanError| format!("stage `{}`: {e}", stage.name);
     let requests = eval::chain::activity_requests(p, suite).map_err(with_stage)?;
     // The built-in plans can be checked now; a chat planner's only when it answers.
     if p.planner == Planner::Builtin {

@@ -148,7 +148,7 @@ impl Observer for StepTimes {
         self.last = Instant::now();
         true
     }
-    fn checkpoint(&mut self, _: &std::path::Path, _: u64) -> Result<(), String> {
+    fn checkpoint(&mut self, _: &std::path::Path, _: u64) -> Result<(), trainer::TrainError> {
         self.last = Instant::now();
         Ok(())
     }
@@ -222,34 +222,8 @@ pub fn run(
         let mut policy = Policy::load(&summary.checkpoint)?;
         policy.set_threads(t)?;
         inference_params = policy.num_params();
-        // The policy computes on its own pool of `t`; the backend's matmul and the gradient norm
-        // on this one.
-        let pool = trainer::train::thread_pool(t, "bench")?;
-        let (condition_seconds, act1, act32, backend_matmul_gflops, grad_norm_seconds) = pool.install(|| {
-            let d = &set.demos[0];
-            let c = Instant::now();
-            let cond = policy.condition(&d.video, &d.instruction)?;
-            let condition_seconds = c.elapsed().as_secs_f64();
-            let hist = &d.frames[..m.history];
-            let time_batch = |b: usize| -> Result<f64, TrainError> {
-                let envs: Vec<(&[trainer::Image], &trainer::EnvCondition)> = (0..b).map(|_| (hist, &cond)).collect();
-                policy.act(&envs)?;
-                let mut times = Vec::with_capacity(repeats);
-                for _ in 0..repeats {
-                    let t = Instant::now();
-                    policy.act(&envs)?;
-                    times.push(t.elapsed().as_secs_f64());
-                }
-                Ok(b as f64 / median(times))
-            };
-            Ok::<_, TrainError>((
-                condition_seconds,
-                time_batch(1)?,
-                time_batch(32)?,
-                matmul_gflops(repeats.max(5))?,
-                time_grad_norm(&cfg, &set, repeats.max(5))?,
-            ))
-        })?;
+        let (condition_seconds, act1, act32, backend_matmul_gflops, grad_norm_seconds) =
+            time_inference(&policy, &set, &cfg, t, repeats)?;
         let samples = cfg.train.batch as f64 / step_seconds;
         let train_gflops = 3.0 * fwd * samples / 1e9;
         let act_gflops_batch32 = act_flops(&m, variant.conditioning) * act32 / 1e9;
@@ -282,6 +256,47 @@ pub fn run(
         runs,
         peak_resident_bytes: peak_resident_bytes(),
         estimated_training_bytes: trainer::memory::training_bytes(&cfg, variant),
+    })
+}
+
+/// Inference on `threads` threads, each figure a median of `repeats`: seconds to condition a
+/// policy on one episode, actions per second at batch 1 and 32, burn's matmul GFLOP/s, and
+/// seconds of one gradient norm.
+fn time_inference(
+    policy: &Policy,
+    set: &trainer::TrainSet,
+    cfg: &TrainerConfig,
+    threads: usize,
+    repeats: usize,
+) -> Result<(f64, f64, f64, f64, f64), TrainError> {
+    let m = &cfg.model;
+    // The policy computes on its own pool of `threads`; the backend's matmul and the gradient norm
+    // on this one.
+    let pool = trainer::train::thread_pool(threads, "bench")?;
+    pool.install(|| {
+        let d = &set.demos[0];
+        let c = Instant::now();
+        let cond = policy.condition(&d.video, &d.instruction)?;
+        let condition_seconds = c.elapsed().as_secs_f64();
+        let hist = &d.frames[..m.history];
+        let time_batch = |b: usize| -> Result<f64, TrainError> {
+            let envs: Vec<(&[trainer::Image], &trainer::EnvCondition)> = (0..b).map(|_| (hist, &cond)).collect();
+            policy.act(&envs)?;
+            let mut times = Vec::with_capacity(repeats);
+            for _ in 0..repeats {
+                let t = Instant::now();
+                policy.act(&envs)?;
+                times.push(t.elapsed().as_secs_f64());
+            }
+            Ok(b as f64 / median(times))
+        };
+        Ok::<_, TrainError>((
+            condition_seconds,
+            time_batch(1)?,
+            time_batch(32)?,
+            matmul_gflops(repeats.max(5))?,
+            time_grad_norm(cfg, set, repeats.max(5))?,
+        ))
     })
 }
 

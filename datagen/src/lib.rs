@@ -22,13 +22,14 @@ use sim_workers::datagen::{
 };
 use sim_workers::pair::EpisodeLink;
 use sim_workers::{
-    Episode, OperatorKind, Renderer, SimHumanConfig, SimHumanGenerator, Split, Suite, VideoGenerator, run_episode,
+    Episode, OperatorKind, Renderer, SimError, SimHumanConfig, SimHumanGenerator, Split, Suite, VideoGenerator,
+    run_episode,
 };
 use telemetry::prometheus::{Histogram, HistogramOpts, IntCounter};
 
 use protocol::stage::View;
 use sim_workers::{Env, RecordSettings, RenderQuality};
-use worker::{ExecError, Executor, Output, TaskContext, WorkerMetrics};
+use worker::{Context, ExecError, Executor, Output, TaskContext, WorkerMetrics};
 
 pub mod generator;
 
@@ -38,15 +39,14 @@ thread_local! {
 }
 
 /// Runs `f` with this slot thread's renderer, drawing as `view` says and prepared for `env`'s model.
-pub fn with_renderer<T, E: From<String>>(
+pub fn with_renderer<T, E: From<SimError>>(
     env: &mut Env,
     view: RecordSettings,
     f: impl FnOnce(&mut Renderer, &mut Env) -> Result<T, E>,
 ) -> Result<T, E> {
     RENDERER.with(|cell| {
         let mut slot = cell.borrow_mut();
-        let r = Renderer::front_in(&mut slot, env.model(), view.width, view.height, view.quality)
-            .map_err(|e| e.to_string())?;
+        let r = Renderer::front_in(&mut slot, env.model(), view.width, view.height, view.quality)?;
         f(r, env)
     })
 }
@@ -130,13 +130,13 @@ impl Executor for Collect {
 
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let Stage::Collect(p) = &ctx.stage else { return Err(ctx.not_mine("collect")) };
-        let split = Split::parse(&p.split).map_err(|e| e.to_string())?;
+        let split = Split::parse(&p.split)?;
         let settings = view(&p.view);
         let end = p
             .seed_start
             .checked_add(p.episodes)
-            .ok_or_else(|| "parameters `seed_start` + `episodes` overflow".to_string())?;
-        let mut jobs = jobs_for(&self.suite, split, &p.tasks, p.seed_start..end).map_err(|e| e.to_string())?;
+            .ok_or_else(|| ExecError::BadInput("parameters `seed_start` + `episodes` overflow".into()))?;
+        let mut jobs = jobs_for(&self.suite, split, &p.tasks, p.seed_start..end)?;
         if let Some(op) = p.operator {
             jobs.iter_mut().for_each(|j| j.operator = OperatorKind::from(op));
         }
@@ -146,9 +146,9 @@ impl Executor for Collect {
             let mut op = job.operator.build(job.seed);
             let (episode, timing) = RENDERER
                 .with(|r| run_episode(&self.suite, job, op.as_mut(), &mut r.borrow_mut(), settings))
-                .map_err(|e| format!("episode {}: {e}", job.file_name()))?;
+                .context(format!("episode {}", job.file_name()))?;
             let path = ctx.workdir.join(job.file_name());
-            episode.write(&path).map_err(|e| e.to_string())?;
+            episode.write(&path)?;
             self.metrics.episodes.inc();
             self.metrics.physics_steps.inc_by(episode.result.physics_steps);
             self.metrics.control_steps.inc_by(u64::from(episode.result.steps));
@@ -199,7 +199,7 @@ impl Executor for Generate {
 
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let Stage::Generate(p) = &ctx.stage else { return Err(ctx.not_mine("generate")) };
-        let settings = generate_settings(p)?;
+        let settings = generate_settings(p).map_err(ExecError::BadInput)?;
         let (implausible, generator) = (p.video.implausible, p.video.generator.external());
         let timeout = Duration::from_secs(p.video.generator_timeout_secs);
         let episodes: Vec<(usize, ArtifactId)> = ctx.lease.inputs.iter().cloned().enumerate().collect();
@@ -211,10 +211,9 @@ impl Executor for Generate {
         let mut generator_id = String::new();
         for (k, (index, id)) in mine.iter().enumerate() {
             let path = ctx.fetch(id)?;
-            let episode = Episode::read(&path).map_err(|e| format!("input {index} ({id}): {e}"))?;
-            let truth = RENDERER
-                .with(|r| replay_truth(&self.suite, &episode, &mut r.borrow_mut()))
-                .map_err(|e| format!("input {index} ({id}): {e}"))?;
+            let input = format!("input {index} ({id})");
+            let episode = Episode::read(&path).context(&input)?;
+            let truth = RENDERER.with(|r| replay_truth(&self.suite, &episode, &mut r.borrow_mut())).context(&input)?;
             let link = EpisodeLink { file: id.to_string(), blake3: id.to_string() };
             let human = match generator {
                 // The video is rendered as its robot episode was: its size, and its shadows.
@@ -235,13 +234,12 @@ impl Executor for Generate {
                     generator::ZenohGenerator::new(ctx.session.clone(), ctx.cluster, name, timeout)
                 }) as &mut dyn VideoGenerator),
             };
-            let pair = make_pair(&episode, &truth, link, human, &settings)
-                .map_err(|e| format!("input {index} ({id}): {e}"))?;
+            let pair = make_pair(&episode, &truth, link, human, &settings).context(&input)?;
             generator_id = format!("{}@{}", pair.info.generator, pair.info.generator_version);
             let spec = &episode.info.scene;
             let name = format!("{}_{}_{}_{:06}.pair.mcap", spec.task, spec.split, episode.info.operator, spec.seed);
             let pair_path = ctx.workdir.join(&name);
-            pair.write(&pair_path).map_err(|e| e.to_string())?;
+            pair.write(&pair_path)?;
             let pair_id = worker::transfer::hash_file(&pair_path)?;
             records.push(PairRecord::new(&self.suite, &episode, &pair, id.to_string(), pair_id.to_string()));
             out.push(pair_path.into());
@@ -254,8 +252,7 @@ impl Executor for Generate {
             generator: generator_id,
             pairs: records,
         };
-        let text = serde_json::to_vec_pretty(&manifest).map_err(|e| e.to_string())?;
-        out.push(ctx.output("shard-manifest.json", &text)?);
+        out.push(ctx.output_json("shard-manifest.json", &manifest)?);
         Ok(out)
     }
 }
@@ -325,7 +322,6 @@ impl Executor for Dataset {
             pairs,
         };
         ctx.progress(1.0, &format!("{} pairs", manifest.pairs.len()));
-        let text = serde_json::to_vec_pretty(&manifest).map_err(|e| e.to_string())?;
-        Ok(vec![ctx.output("manifest.json", &text)?])
+        Ok(vec![ctx.output_json("manifest.json", &manifest)?])
     }
 }

@@ -5,7 +5,7 @@
 //! suite's `[activities]`, or inline `{ name, description, level, steps? }`), planned by its
 //! `planner` (the built-in table by default, or an OpenAI-compatible chat endpoint; see
 //! [`crate::planner`]). Its episodes are every (activity, seed) of seeds
-//! `seed_start..seed_start + episodes`, sharded over its tasks. For each episode the worker
+//! `seed_start..seed_start + episodes`, sharded over its tasks by index. For each episode the worker
 //! draws one table with every step's objects ([`SceneSpec::sample_chain`]) and, for every
 //! policy: for each step, generates the human video from the step's first frame (for the
 //! first step the scene as drawn, the same video for every policy; later, the last frame
@@ -21,19 +21,21 @@ use trainer::Policy;
 
 use crate::eval::{EvalMetrics, side_by_side};
 use crate::placement::Placement;
-use crate::planner::{ActivityRequest, Plan};
+use crate::planner::{ActivityRequest, Plan, PlanError};
 use crate::rollout::{Resized, RolloutTiming, Videos, inputs_of, load_policies, rollout};
 use datagen::{view, with_renderer};
 use protocol::stage::{ChainParams, Stage};
-use worker::{ExecError, Executor, Output, TaskContext};
+use worker::{Context, ExecError, Executor, Output, TaskContext};
 
 pub use protocol::records::{CHAIN_FORMAT, CHAIN_VERSION, ChainRecord, ChainShard, StepRecord};
 
 /// A stage's activities: those it names, or every activity of the suite.
-pub fn activity_requests(p: &ChainParams, suite: &Suite) -> Result<Vec<ActivityRequest>, String> {
+pub fn activity_requests(p: &ChainParams, suite: &Suite) -> Result<Vec<ActivityRequest>, PlanError> {
     match &p.activities {
         None => Ok(suite.activities.keys().cloned().map(ActivityRequest::Named).collect()),
-        Some(list) if list.is_empty() => Err("`activities` is empty; name at least one activity".into()),
+        Some(list) if list.is_empty() => {
+            Err(PlanError::Invalid("`activities` is empty; name at least one activity".into()))
+        }
         Some(list) => Ok(list.clone()),
     }
 }
@@ -122,15 +124,14 @@ impl Run<'_> {
             let Some(next) = activity.steps.get(i + 1).filter(|_| outcome.success) else { break };
             // The next step starts where this one left things, once the arm is out of the
             // way: its first frame is this step's last.
-            env.retract().map_err(|err| err.to_string())?;
+            env.retract()?;
             if keep_preview {
-                let last =
-                    with_renderer(&mut env, self.view, |r, env| r.render(env.data_mut()).map_err(|e| e.to_string()))?;
+                let last = with_renderer::<_, ExecError>(&mut env, self.view, |r, env| Ok(r.render(env.data_mut())?))?;
                 preview_frames.push(sim_workers::preview::hstack(&[&last, &last]));
             }
             spec = spec
                 .continued(suite, next, env.scene_state())
-                .map_err(|err| format!("activity `{}` seed {seed}: {err}", activity.name))?;
+                .context(format!("activity `{}` seed {seed}", activity.name))?;
         }
         Ok((steps, preview_frames))
     }
@@ -144,7 +145,7 @@ fn write_preview(
     outputs: &mut Vec<Output>,
 ) -> Result<String, ExecError> {
     let path = ctx.workdir.join(name);
-    sim_workers::preview::write_apng(&path, frames, 4).map_err(|e| ExecError::storage("writing", &path, e))?;
+    sim_workers::preview::write_apng(&path, frames, 4)?;
     let id = worker::transfer::hash_file(&path)?;
     outputs.push(path.into());
     Ok(id.to_string())
@@ -157,11 +158,13 @@ impl Executor for Chain {
 
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let Stage::Chain(p) = &ctx.stage else { return Err(ctx.not_mine("chain")) };
-        let requests = activity_requests(p, &self.suite).map_err(ExecError::BadInput)?;
+        let requests = activity_requests(p, &self.suite)?;
         let activities = p.planner.plan_all(&self.suite, &requests)?;
         let (start, previews) = (p.seed_start, p.previews as usize);
         let view = view(&p.rollouts.view);
-        let end = start.checked_add(p.episodes).ok_or("`seed_start` + `episodes` overflow")?;
+        let end = start
+            .checked_add(p.episodes)
+            .ok_or_else(|| ExecError::BadInput("`seed_start` + `episodes` overflow".into()))?;
         let all: Vec<(usize, u64)> = (0..activities.len()).flat_map(|a| (start..end).map(move |s| (a, s))).collect();
         if all.is_empty() {
             return Err(ExecError::BadInput("no chain episodes: `episodes` is 0".into()));
@@ -180,7 +183,7 @@ impl Executor for Chain {
         for (e, &(a, seed)) in mine.iter().enumerate() {
             let activity = &activities[a];
             let scene = SceneSpec::sample_chain(&self.suite, &activity.steps, Split::Eval(activity.level), seed)
-                .map_err(|err| format!("activity `{}` seed {seed}: {err}", activity.name))?;
+                .context(format!("activity `{}` seed {seed}", activity.name))?;
             let video = run.videos.generate(&self.suite, &scene, video_seed(&activity.name, 0, seed))?;
             let resized = Resized::new(&video, &policies)?;
             let first = First { scene, video, resized };
@@ -220,9 +223,8 @@ impl Executor for Chain {
             policies: policies.into_iter().map(|(i, _)| i).collect(),
             episodes: records,
         };
-        let text = serde_json::to_vec_pretty(&out).map_err(|e| e.to_string())?;
         // The records last: the report finds them as the last output.
-        outputs.push(ctx.output("chain.json", &text)?);
+        outputs.push(ctx.output_json("chain.json", &out)?);
         Ok(outputs)
     }
 }

@@ -3,8 +3,8 @@
 //!
 //! A stage lists `train` stages as inputs (their first output is the policy checkpoint). Its
 //! episodes are every (level, task, seed) of its `levels`, `tasks` and seeds
-//! `seed_start..seed_start + episodes`, sharded over its tasks (`i mod shards`: disjoint
-//! seed sets). For each episode the worker builds the scene from the seed, renders the first
+//! `seed_start..seed_start + episodes`, sharded over its tasks by index (episode `i` goes to
+//! shard `i mod shards`, so one seed's levels and tasks may land in several shards). For each episode the worker builds the scene from the seed, renders the first
 //! frame with the arm stowed, generates the human video once (the built-in generator, or
 //! `generator = "zenoh:NAME"`), and runs every policy on that same scene and video (common
 //! random numbers: differences between policies are paired) at the control rate until it
@@ -109,12 +109,16 @@ impl PreviewPicker {
 }
 
 /// [`side_by_side`] as an animated PNG.
-fn preview(video: &[sim_workers::Frame], robot: &[sim_workers::Frame], path: &std::path::Path) -> Result<(), String> {
+fn preview(
+    video: &[sim_workers::Frame],
+    robot: &[sim_workers::Frame],
+    path: &std::path::Path,
+) -> Result<(), ExecError> {
     let frames = side_by_side(video, robot);
     if frames.is_empty() {
-        return Err("nothing to preview".into());
+        return Err(ExecError::Failed(format!("internal error: no frames to preview in {}", path.display())));
     }
-    sim_workers::preview::write_apng(path, &frames, 4).map_err(|e| e.to_string())
+    Ok(sim_workers::preview::write_apng(path, &frames, 4)?)
 }
 
 /// `eval`: rollouts of the input policies on a shard of episodes.
@@ -133,7 +137,10 @@ impl Eval {
 impl Eval {
     /// The stage's episodes: every (level, task, seed) of its parameters, in order.
     fn episodes(&self, p: &EvalParams) -> Result<Vec<EpisodeJob>, ExecError> {
-        let end = p.seed_start.checked_add(p.episodes).ok_or("`seed_start` + `episodes` overflow")?;
+        let end = p
+            .seed_start
+            .checked_add(p.episodes)
+            .ok_or_else(|| ExecError::BadInput("`seed_start` + `episodes` overflow".into()))?;
         let mut all = Vec::new();
         for l in &p.levels {
             let split = Split::Eval(*l);
@@ -146,7 +153,7 @@ impl Eval {
             if !p.tasks.is_empty() && names.is_empty() {
                 continue;
             }
-            all.extend(jobs_for(&self.suite, split, &names, p.seed_start..end).map_err(|e| e.to_string())?);
+            all.extend(jobs_for(&self.suite, split, &names, p.seed_start..end)?);
         }
         if all.is_empty() {
             return Err(ExecError::BadInput(format!(
@@ -288,7 +295,7 @@ impl Executor for Eval {
         let total = mine.len() * policies.len();
         for (e, job) in mine.iter().enumerate() {
             let t = Instant::now();
-            let spec = SceneSpec::sample(&self.suite, &job.task, job.split, job.seed).map_err(|e| e.to_string())?;
+            let spec = SceneSpec::sample(&self.suite, &job.task, job.split, job.seed)?;
             let seed = protocol::rng::fnv1a(format!("gen/{}/{}", spec.task, spec.seed).as_bytes());
             let video = videos.generate(&self.suite, &spec, seed)?;
             task_timing.generation_s += t.elapsed().as_secs_f64();
@@ -315,10 +322,9 @@ impl Executor for Eval {
             episodes: records,
             task_timing: TaskTiming { run_s: started.elapsed().as_secs_f64(), ..task_timing },
         };
-        let text = serde_json::to_vec_pretty(&shard).map_err(|e| e.to_string())?;
         let mut outputs = run.outputs;
         // The records last: the report and the dashboard find them as the last output.
-        outputs.push(ctx.output("eval.json", &text)?);
+        outputs.push(ctx.output_json("eval.json", &shard)?);
         Ok(outputs)
     }
 }

@@ -53,7 +53,7 @@ impl Placement {
                 )));
             }
             Placement::Server(client) => {
-                let id = protocol::ArtifactId::try_from(info.checkpoint.clone())?;
+                let id = protocol::ArtifactId::try_from(info.checkpoint.clone()).map_err(ExecError::BadInput)?;
                 Box::new(client.begin(&id, video, instruction)?)
             }
         };

@@ -16,14 +16,39 @@ pub use protocol::records::PlannedActivity;
 
 pub use protocol::stage::{ActivityRequest, ChatPlanner, InlineActivity, Planner};
 
+/// Why an activity could not be planned.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PlanError {
+    /// The request or its plan does not fit the suite: an unknown activity, no steps, a
+    /// step that is not a task of the activity's level.
+    #[error("{0}")]
+    Invalid(String),
+    /// The chat endpoint did not answer, or answered with something that is not a plan.
+    #[error("{0}")]
+    Endpoint(String),
+    /// This worker lacks what the planner needs (its API key variable).
+    #[error("{0}")]
+    Worker(String),
+}
+
+impl protocol::Classified for PlanError {
+    fn kind(&self) -> protocol::FailureKind {
+        match self {
+            PlanError::Invalid(_) => protocol::FailureKind::BadInput,
+            PlanError::Endpoint(_) => protocol::FailureKind::Transport,
+            PlanError::Worker(_) => protocol::FailureKind::Worker,
+        }
+    }
+}
+
 /// Planning with a chain stage's planner.
 pub trait Plan {
     /// What the report says the plans came from.
     fn describe(&self) -> String;
     /// Plans every activity of `requests` and checks each plan against the suite.
-    fn plan_all(&self, suite: &Suite, requests: &[ActivityRequest]) -> Result<Vec<PlannedActivity>, String>;
+    fn plan_all(&self, suite: &Suite, requests: &[ActivityRequest]) -> Result<Vec<PlannedActivity>, PlanError>;
     /// Plans one activity.
-    fn plan(&self, suite: &Suite, request: &ActivityRequest) -> Result<PlannedActivity, String>;
+    fn plan(&self, suite: &Suite, request: &ActivityRequest) -> Result<PlannedActivity, PlanError>;
 }
 
 impl Plan for Planner {
@@ -34,19 +59,19 @@ impl Plan for Planner {
         }
     }
 
-    fn plan_all(&self, suite: &Suite, requests: &[ActivityRequest]) -> Result<Vec<PlannedActivity>, String> {
+    fn plan_all(&self, suite: &Suite, requests: &[ActivityRequest]) -> Result<Vec<PlannedActivity>, PlanError> {
         requests.iter().map(|r| self.plan(suite, r)).collect()
     }
 
-    fn plan(&self, suite: &Suite, request: &ActivityRequest) -> Result<PlannedActivity, String> {
+    fn plan(&self, suite: &Suite, request: &ActivityRequest) -> Result<PlannedActivity, PlanError> {
         let (name, description, level, steps) = resolve(suite, request)?;
         let steps = match (self, steps) {
             (Planner::Builtin, Some(steps)) => steps,
             (Planner::Builtin, None) => {
-                return Err(format!(
+                return Err(PlanError::Invalid(format!(
                     "activity `{name}` gives no `steps`, and the built-in planner only knows the suite's table ({}); give its steps or a chat planner",
                     known(suite)
-                ));
+                )));
             }
             (Planner::Chat(chat), _) => chat_plan(chat, suite, &name, &description, level)?,
         };
@@ -63,15 +88,15 @@ fn known(suite: &Suite) -> String {
 /// Name, description, level and (if known) steps of a request.
 type Resolved = (String, String, Level, Option<Vec<String>>);
 
-fn resolve(suite: &Suite, request: &ActivityRequest) -> Result<Resolved, String> {
+fn resolve(suite: &Suite, request: &ActivityRequest) -> Result<Resolved, PlanError> {
     match request {
         ActivityRequest::Named(name) => {
             let a = suite.activities.get(name).ok_or_else(|| {
-                format!(
+                PlanError::Invalid(format!(
                     "activity `{name}` is not in suite `{}`'s table; the activities are {}",
                     suite.name,
                     known(suite)
-                )
+                ))
             })?;
             Ok((name.clone(), a.description.clone(), a.level, Some(a.steps.clone())))
         }
@@ -80,14 +105,18 @@ fn resolve(suite: &Suite, request: &ActivityRequest) -> Result<Resolved, String>
 }
 
 /// Every step a task of the activity's level, at least one step, at most 12.
-pub fn check_plan(suite: &Suite, plan: &PlannedActivity) -> Result<(), String> {
+pub fn check_plan(suite: &Suite, plan: &PlannedActivity) -> Result<(), PlanError> {
     if plan.steps.is_empty() || plan.steps.len() > 12 {
-        return Err(format!("activity `{}` has {} steps; a chain has 1 to 12", plan.name, plan.steps.len()));
+        return Err(PlanError::Invalid(format!(
+            "activity `{}` has {} steps; a chain has 1 to 12",
+            plan.name,
+            plan.steps.len()
+        )));
     }
     for step in &plan.steps {
         suite
             .check_membership(step, Split::Eval(plan.level))
-            .map_err(|e| format!("activity `{}`: step `{step}`: {e}", plan.name))?;
+            .map_err(|e| PlanError::Invalid(format!("activity `{}`: step `{step}`: {e}", plan.name)))?;
     }
     Ok(())
 }
@@ -141,7 +170,7 @@ fn chat_plan(
     name: &str,
     description: &str,
     level: Level,
-) -> Result<Vec<String>, String> {
+) -> Result<Vec<String>, PlanError> {
     let url = format!("{}/chat/completions", chat.url.trim_end_matches('/'));
     let body = ChatRequest {
         model: &chat.model,
@@ -154,7 +183,7 @@ fn chat_plan(
             ChatMessage { role: "user", content: chat_prompt(suite, description, level) },
         ],
     };
-    let body = serde_json::to_string(&body).map_err(|e| e.to_string())?;
+    let body = serde_json::to_string(&body).map_err(|e| PlanError::Endpoint(format!("encoding the request: {e}")))?;
     let agent: ureq::Agent = ureq::Agent::config_builder()
         .timeout_global(Some(Duration::from_secs(chat.timeout_secs)))
         .http_status_as_error(false)
@@ -163,34 +192,35 @@ fn chat_plan(
     let mut request = agent.post(&url).header("content-type", "application/json");
     if let Some(var) = &chat.api_key_env {
         let key = std::env::var(var).map_err(|_| {
-            format!(
+            PlanError::Worker(format!(
                 "the planner's API key variable `{var}` is not set on this worker; export it before starting the worker"
-            )
+            ))
         })?;
         request = request.header("authorization", &format!("Bearer {key}"));
     }
     let unreachable = |e: ureq::Error| {
-        format!(
+        PlanError::Endpoint(format!(
             "the planner endpoint {url} did not answer for activity `{name}`: {e}; start it, check `planner.url`, or use planner = \"builtin\""
-        )
+        ))
     };
     let mut response = request.send(body.as_str()).map_err(unreachable)?;
     let status = response.status();
     let text = response.body_mut().read_to_string().map_err(unreachable)?;
     if !status.is_success() {
         let head: String = text.chars().take(300).collect();
-        return Err(format!("the planner endpoint {url} answered {status} for activity `{name}`: {head}"));
+        return Err(PlanError::Endpoint(format!(
+            "the planner endpoint {url} answered {status} for activity `{name}`: {head}"
+        )));
     }
-    let answer: ChatResponse = serde_json::from_str(&text)
-        .map_err(|e| format!("the planner endpoint {url} sent no chat completion for activity `{name}`: {e}"))?;
-    let content = answer
-        .choices
-        .into_iter()
-        .next()
-        .map(|c| c.message.content)
-        .ok_or_else(|| format!("the planner endpoint {url} sent no choices for activity `{name}`"))?;
-    parse_steps(&content)
-        .map_err(|e| format!("the planner's answer for activity `{name}` is not a JSON array of skills: {e}"))
+    let answer: ChatResponse = serde_json::from_str(&text).map_err(|e| {
+        PlanError::Endpoint(format!("the planner endpoint {url} sent no chat completion for activity `{name}`: {e}"))
+    })?;
+    let content = answer.choices.into_iter().next().map(|c| c.message.content).ok_or_else(|| {
+        PlanError::Endpoint(format!("the planner endpoint {url} sent no choices for activity `{name}`"))
+    })?;
+    parse_steps(&content).map_err(|e| {
+        PlanError::Endpoint(format!("the planner's answer for activity `{name}` is not a JSON array of skills: {e}"))
+    })
 }
 
 /// The first JSON array of strings in a model's answer (models like to wrap it in prose or a
@@ -211,6 +241,8 @@ mod tests {
         let plan = Planner::Builtin.plan(&suite, &ActivityRequest::Named("tidy_block".into())).expect("plan");
         assert_eq!(plan.steps, ["open_drawer", "block_on_mat", "close_drawer"]);
         let err = Planner::Builtin.plan(&suite, &ActivityRequest::Named("juggle".into())).expect_err("unknown");
+        assert!(matches!(err, PlanError::Invalid(_)), "{err}");
+        let err = err.to_string();
         assert!(err.contains("`juggle`") && err.contains("tidy_block"), "{err}");
         let inline = ActivityRequest::Inline(InlineActivity {
             name: "mixed".into(),
@@ -219,7 +251,7 @@ mod tests {
             steps: Some(vec!["open_drawer".into(), "open_door".into()]),
         });
         let err = Planner::Builtin.plan(&suite, &inline).expect_err("open_door is MTG");
-        assert!(err.contains("step `open_door`"), "{err}");
+        assert!(err.to_string().contains("step `open_door`"), "{err}");
     }
 
     #[test]

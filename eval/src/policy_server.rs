@@ -343,13 +343,14 @@ impl PolicyClient {
             episode: episode.clone(),
             checkpoint: checkpoint.clone(),
             instruction: instruction.to_string(),
-            frames: u32::try_from(video.len()).map_err(|_| "too many video frames")?,
-            size: u32::try_from(size).map_err(|_| "frames too large")?,
+            frames: u32::try_from(video.len()).map_err(|_| ExecError::BadInput("too many video frames".into()))?,
+            size: u32::try_from(size).map_err(|_| ExecError::BadInput("frames too large".into()))?,
         };
         match self.call(&call, video)? {
             PolicyAnswer::Ready { episode: e, .. } if e == episode => Ok(RemoteActor { client: self, episode }),
+            // The answer does not say which kind of refusal it is: the attempt is retried.
             PolicyAnswer::Refused { reason, .. } => {
-                Err(format!("policy server `{}` refused the episode: {reason}", self.name).into())
+                Err(ExecError::Failed(format!("policy server `{}` refused the episode: {reason}", self.name)))
             }
             other => Err(ExecError::Transport(format!("policy server `{}` answered {other:?} to a begin", self.name))),
         }
@@ -367,13 +368,13 @@ impl Actor for RemoteActor<'_> {
         let size = history.first().map(|i| i.width).unwrap_or(0);
         let call = PolicyCall::Act {
             episode: self.episode.clone(),
-            frames: u32::try_from(history.len()).map_err(|_| "too many frames")?,
-            size: u32::try_from(size).map_err(|_| "frames too large")?,
+            frames: u32::try_from(history.len()).map_err(|_| ExecError::BadInput("too many frames".into()))?,
+            size: u32::try_from(size).map_err(|_| ExecError::BadInput("frames too large".into()))?,
         };
         match self.client.call(&call, history)? {
             PolicyAnswer::Actions { episode, actions, .. } if episode == self.episode => Ok(actions),
             PolicyAnswer::Refused { reason, .. } => {
-                Err(format!("policy server `{}`: {reason}", self.client.name).into())
+                Err(ExecError::Failed(format!("policy server `{}`: {reason}", self.client.name)))
             }
             other => {
                 Err(ExecError::Transport(format!("policy server `{}` answered {other:?} to an act", self.client.name)))

@@ -19,7 +19,7 @@ use trainer::{Image, Policy};
 use datagen::with_renderer;
 use trainer::Decode;
 use training::resize;
-use worker::{ExecError, TaskContext};
+use worker::{Context, ExecError, TaskContext};
 
 pub use protocol::records::{EVAL_FORMAT, EVAL_VERSION, EpisodeRecord, EvalShard, MEAN_SUFFIX, PolicyInfo, TaskTiming};
 
@@ -105,8 +105,8 @@ pub struct LocalActor<'a> {
 
 impl<'a> LocalActor<'a> {
     /// Conditions `policy` on `video` (frames at the policy's size) and `instruction`.
-    pub fn new(policy: &'a Policy, video: &[Image], instruction: &str) -> Result<Self, String> {
-        let cond = policy.condition(video, instruction).map_err(|e| e.to_string())?;
+    pub fn new(policy: &'a Policy, video: &[Image], instruction: &str) -> Result<Self, ExecError> {
+        let cond = policy.condition(video, instruction).context("conditioning the policy")?;
         Ok(LocalActor { policy, cond, decode: Decode::Mode })
     }
 
@@ -118,8 +118,8 @@ impl<'a> LocalActor<'a> {
 
 impl Actor for LocalActor<'_> {
     fn act(&mut self, history: &[Image]) -> Result<Vec<Action>, ExecError> {
-        let mut chunks = self.policy.act_decoded(&[(history, &self.cond)], self.decode).map_err(|e| e.to_string())?;
-        Ok(chunks.pop().ok_or("the policy returned no action chunk")?)
+        let mut chunks = self.policy.act_decoded(&[(history, &self.cond)], self.decode)?;
+        chunks.pop().ok_or_else(|| ExecError::Failed("the policy returned no action chunk".into()))
     }
 }
 
@@ -184,14 +184,14 @@ pub fn rollout(
     timing: &mut RolloutTiming,
 ) -> Result<(RolloutEnd, Env), ExecError> {
     let t = Instant::now();
-    let mut env = Env::new(suite, spec.clone()).map_err(|e| e.to_string())?;
-    env.unstow().map_err(|e| e.to_string())?;
+    let mut env = Env::new(suite, spec.clone())?;
+    env.unstow()?;
     timing.physics_s += t.elapsed().as_secs_f64();
     let mut history: Vec<Image> = Vec::with_capacity(history_len + 1);
     let end = with_renderer::<_, ExecError>(&mut env, view, |r, env| {
         loop {
             let t = Instant::now();
-            let frame = r.render(env.data_mut()).map_err(|e| e.to_string())?;
+            let frame = r.render(env.data_mut())?;
             history.push(resize(&frame, image)?);
             timing.render_s += t.elapsed().as_secs_f64();
             if let Some(keep) = frames.as_mut() {
@@ -208,11 +208,11 @@ pub fn rollout(
                 h.observe(secs);
             }
             if chunk.is_empty() {
-                return Err("the policy returned an empty action chunk".into());
+                return Err(ExecError::Failed("the policy returned an empty action chunk".into()));
             }
             for action in chunk {
                 let t = Instant::now();
-                let outcome = env.step(&action).map_err(|e| e.to_string())?;
+                let outcome = env.step(&action)?;
                 timing.physics_s += t.elapsed().as_secs_f64();
                 if let Some(keep) = actions.as_mut() {
                     keep.push(action);
@@ -235,18 +235,21 @@ pub fn rollout(
 
 /// The policies of a stage: the first output of every `train` input task, checked against
 /// the suite's action space.
-pub fn load_policies(ctx: &TaskContext, suite: &Suite) -> Result<Vec<(PolicyInfo, Policy)>, String> {
+pub fn load_policies(ctx: &TaskContext, suite: &Suite) -> Result<Vec<(PolicyInfo, Policy)>, ExecError> {
     let mut policies = Vec::new();
     for g in ctx.lease.input_groups.iter().filter(|g| g.kind == "train") {
-        let id = g.outputs.first().ok_or_else(|| format!("train task {}/{} produced nothing", g.stage, g.shard))?;
+        let id = g
+            .outputs
+            .first()
+            .ok_or_else(|| ExecError::BadInput(format!("train task {}/{} produced nothing", g.stage, g.shard)))?;
         let path = ctx.fetch(id)?;
-        let p = Policy::load(&path).map_err(|e| format!("the policy of stage `{}`: {e}", g.stage))?;
+        let p = Policy::load(&path).context(format!("the policy of stage `{}`", g.stage))?;
         let m = p.meta().clone();
         if m.action_space != suite.action {
-            return Err(format!(
+            return Err(ExecError::BadInput(format!(
                 "the policy of stage `{}` predicts another action space than suite `{}`'s; train it on this suite's data",
                 g.stage, suite.name
-            ));
+            )));
         }
         policies.push((
             PolicyInfo {
@@ -266,7 +269,10 @@ pub fn load_policies(ctx: &TaskContext, suite: &Suite) -> Result<Vec<(PolicyInfo
         ));
     }
     if policies.is_empty() {
-        return Err(format!("stage `{}` has no `train` stage among its inputs", ctx.lease.stage.name));
+        return Err(ExecError::BadInput(format!(
+            "stage `{}` has no `train` stage among its inputs",
+            ctx.lease.stage.name
+        )));
     }
     Ok(policies)
 }
@@ -308,7 +314,7 @@ impl Videos {
 
     /// The human video for `spec` (its first frame rendered here, arm stowed), generated
     /// with `seed`.
-    pub fn generate(&mut self, suite: &Suite, spec: &SceneSpec, seed: u64) -> Result<GeneratedVideo, String> {
+    pub fn generate(&mut self, suite: &Suite, spec: &SceneSpec, seed: u64) -> Result<GeneratedVideo, ExecError> {
         let request = GenerationRequest {
             first_frame: first_frame(suite, spec, self.view)?,
             prompt: prompt_for(&spec.instruction),
@@ -321,7 +327,7 @@ impl Videos {
             Some(g) => g.generate(&request),
             None => self.sim.generate(&request),
         }
-        .map_err(|e| format!("generating the human video of {} seed {}: {e}", spec.task, spec.seed))?;
+        .context(format!("generating the human video of {} seed {}", spec.task, spec.seed))?;
         self.generator_id = format!("{}@{}", video.generator, video.generator_version);
         Ok(video)
     }
@@ -332,7 +338,7 @@ pub struct Resized(Vec<(usize, Vec<Image>)>);
 
 impl Resized {
     /// Resizes `video` for every policy's input size.
-    pub fn new(video: &GeneratedVideo, policies: &[(PolicyInfo, Policy)]) -> Result<Self, String> {
+    pub fn new(video: &GeneratedVideo, policies: &[(PolicyInfo, Policy)]) -> Result<Self, ExecError> {
         let mut by_size: Vec<(usize, Vec<Image>)> = Vec::new();
         for (_, p) in policies {
             let s = p.meta().config.model.image;
@@ -344,9 +350,10 @@ impl Resized {
     }
 
     /// The frames for `policy`.
-    pub fn for_policy(&self, policy: &Policy) -> Result<&[Image], String> {
+    pub fn for_policy(&self, policy: &Policy) -> Result<&[Image], ExecError> {
         let s = policy.meta().config.model.image;
-        self.0.iter().find(|(z, _)| *z == s).map(|(_, v)| v.as_slice()).ok_or_else(|| "no resized video".into())
+        let found = self.0.iter().find(|(z, _)| *z == s).map(|(_, v)| v.as_slice());
+        found.ok_or_else(|| ExecError::Failed(format!("internal error: the video was not resized to {s}x{s}")))
     }
 }
 
@@ -356,7 +363,11 @@ pub fn inputs_of(policy: &Policy) -> (usize, usize) {
 }
 
 /// The first frame of a scene, arm stowed, rendered as `view` says.
-pub(crate) fn first_frame(suite: &Suite, spec: &SceneSpec, view: RecordSettings) -> Result<sim_workers::Frame, String> {
-    let mut env = Env::new(suite, spec.clone()).map_err(|e| e.to_string())?;
-    with_renderer(&mut env, view, |r, env| r.render(env.data_mut()).map_err(|e| e.to_string()))
+pub(crate) fn first_frame(
+    suite: &Suite,
+    spec: &SceneSpec,
+    view: RecordSettings,
+) -> Result<sim_workers::Frame, ExecError> {
+    let mut env = Env::new(suite, spec.clone())?;
+    with_renderer(&mut env, view, |r, env| Ok(r.render(env.data_mut())?))
 }

@@ -7,6 +7,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use eval::planner::{ActivityRequest, ChatPlanner, InlineActivity, Plan, Planner};
+use protocol::{Classified, FailureKind};
 use sim_workers::{Level, Suite};
 
 /// What the stand-in saw of one request.
@@ -106,12 +107,18 @@ fn the_chat_planner_plans_from_a_compatible_endpoint_and_its_answer_is_checked()
     assert!(prompt.contains("put the block away") && prompt.contains("- open_drawer: open the drawer"), "{prompt}");
     assert!(!prompt.contains("open_door"), "only the level's tasks are offered: {prompt}");
 
+    // Each failure has the kind the scheduler retries on: a plan that does not fit the suite
+    // is bad input, an answer that is not a plan is the endpoint's, a missing key the worker's.
     let err = planner.plan(&suite, &activity("something else")).expect_err("an unknown skill");
-    assert!(err.contains("step `fly_away`"), "{err}");
+    assert_eq!(err.kind(), FailureKind::BadInput, "{err}");
+    assert!(err.to_string().contains("step `fly_away`"), "{err}");
     let err = planner.plan(&suite, &activity("something else")).expect_err("no array");
-    assert!(err.contains("not a JSON array"), "{err}");
+    assert_eq!(err.kind(), FailureKind::Transport, "{err}");
+    assert!(err.to_string().contains("not a JSON array"), "{err}");
 
     let err = chat(&url, Some(key_var)).plan(&suite, &activity("x")).expect_err("the key variable is unset");
+    assert_eq!(err.kind(), FailureKind::Worker, "{err}");
+    let err = err.to_string();
     assert!(err.contains(key_var) && err.contains("not set"), "{err}");
 }
 
@@ -125,5 +132,7 @@ fn a_planner_endpoint_that_is_down_is_a_clear_error() {
         .plan(&suite, &activity("open the drawer"))
         .expect_err("nothing listens");
     assert!(started.elapsed() < Duration::from_secs(5));
+    assert_eq!(err.kind(), FailureKind::Transport, "{err}");
+    let err = err.to_string();
     assert!(err.contains("did not answer") && err.contains("planner = \"builtin\""), "{err}");
 }

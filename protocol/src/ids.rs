@@ -12,7 +12,12 @@ pub struct ArtifactId(String);
 impl ArtifactId {
     /// The id of `bytes`.
     pub fn of(bytes: &[u8]) -> Self {
-        ArtifactId(blake3::hash(bytes).to_hex().to_string())
+        Self::from_hash(blake3::hash(bytes))
+    }
+
+    /// The id of bytes whose BLAKE3 hash is `hash` (a file hashed as it streams by).
+    pub fn from_hash(hash: blake3::Hash) -> Self {
+        ArtifactId(hash.to_hex().to_string())
     }
 
     /// The hex digits.

@@ -16,5 +16,6 @@ pub mod stage;
 
 pub use action::{Action, ActionDim, ActionError, ActionSpace};
 pub use ids::{ArtifactId, TaskId, TaskKey};
+pub use msg::{Classified, FailureKind};
 pub use spec::{Capability, PipelineSpec, SpecError, StageSpec};
 pub use stage::Stage;

@@ -8,10 +8,11 @@ use crate::ids::{ArtifactId, TaskId};
 use crate::spec::{Capability, PipelineSpec, StageSpec};
 
 /// Version of the wire encoding; a message of another version is refused. 3: the envelope
-/// carries the executor kinds' output versions ([`kinds_stamp`]).
+/// carries the executor kinds' output versions ([`kinds_stamp`]). 4: a failed attempt's
+/// outcome carries its [`FailureKind`].
 pub const WIRE_VERSION: u32 = 4;
 
-/// The executor kinds' output versions as every message carries them (`chain=3,eval=3`, from
+/// The executor kinds' output versions as every message carries them (`chain=4,eval=4,...`, from
 /// [`crate::spec::KIND_VERSIONS`]). A task key names the output version of its kind, so a
 /// worker of a build whose kinds make other outputs would store them under this build's keys:
 /// a message with another stamp is refused, like one of another wire version. A message
@@ -339,6 +340,14 @@ impl FailureKind {
             FailureKind::Executor => "executor",
         }
     }
+}
+
+/// An error that knows its [`FailureKind`]: the library errors an executor meets (the
+/// simulator's, the trainer's) say which kind they are where they arise, so the worker
+/// reports them with it and the scheduler retries on it.
+pub trait Classified: std::fmt::Display {
+    /// What kind of failure it is.
+    fn kind(&self) -> FailureKind;
 }
 
 /// A worker reports an attempt's outcome.

@@ -123,3 +123,48 @@ impl From<protocol::ActionError> for SimError {
         SimError::Action(e)
     }
 }
+
+impl protocol::Classified for SimError {
+    /// A scene, task, level, seed range, model or recording that is wrong is bad input: any
+    /// worker would find it so. A worker that cannot render is that worker's failure; a file
+    /// it cannot read or write is storage; a video model served elsewhere that fails or
+    /// breaks its contract is transport.
+    fn kind(&self) -> protocol::FailureKind {
+        use protocol::FailureKind as K;
+        match self {
+            SimError::Suite { .. }
+            | SimError::UnknownTask { .. }
+            | SimError::UnknownLevel(_)
+            | SimError::TaskNotInLevel { .. }
+            | SimError::BadSeeds(_)
+            | SimError::NoRoom { .. }
+            | SimError::Model { .. }
+            | SimError::ModelFile { .. }
+            | SimError::MissingElement { .. }
+            | SimError::Action(_)
+            | SimError::Episode { .. } => K::BadInput,
+            SimError::Egl(_) | SimError::Render(_) => K::Worker,
+            SimError::Io { .. } => K::Storage,
+            SimError::Generator { .. } => K::Transport,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use protocol::{Classified, FailureKind};
+
+    #[test]
+    fn a_worker_that_cannot_render_is_its_own_failure_and_a_bad_scene_is_any_workers() {
+        assert_eq!(SimError::Egl("no display".into()).kind(), FailureKind::Worker);
+        assert_eq!(
+            SimError::UnknownTask { name: "juggle".into(), known: "pick_block".into() }.kind(),
+            FailureKind::BadInput
+        );
+        let io = SimError::Io { what: "writing".into(), path: "x".into(), cause: std::io::Error::other("full") };
+        assert_eq!(io.kind(), FailureKind::Storage);
+        let model = SimError::Generator { generator: "zenoh/wan".into(), message: "no answer".into() };
+        assert_eq!(model.kind(), FailureKind::Transport);
+    }
+}

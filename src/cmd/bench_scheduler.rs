@@ -76,22 +76,48 @@ pub fn run(
         ClusterArgs { cluster: cluster.clone(), connect: vec![endpoint.clone()], zenoh_config: None, timeout: 10 };
     let zc = coordinator::service::zenoh_config(None, "client", &[], &args.connect)?;
     let probe = zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    let bench = Bench { cluster, endpoint, token, args, probe, data: data.path().to_path_buf() };
     let mut rows = Vec::new();
     for (run, &n) in worker_counts.iter().enumerate() {
-        let workers: Vec<worker::Worker> = (0..n)
+        let workers = bench.workers(run, n)?;
+        rows.push(bench.pipeline(run, n, tasks, group_commit)?);
+        for w in workers {
+            w.close();
+        }
+    }
+    let (up, down) = if blob_mib == 0 { (f64::NAN, f64::NAN) } else { bench.transfer(blob_mib)? };
+    let _ = bench.probe.close().wait();
+    service.close();
+    Ok((rows, up, down))
+}
+
+/// A benchmark's cluster: its coordinator's address and token, and a probe session.
+struct Bench {
+    cluster: String,
+    endpoint: String,
+    token: String,
+    args: ClusterArgs,
+    probe: zenoh::Session,
+    data: std::path::PathBuf,
+}
+
+impl Bench {
+    /// `n` workers of the test kinds, one slot each, named for run `run`.
+    fn workers(&self, run: usize, n: usize) -> anyhow::Result<Vec<worker::Worker>> {
+        (0..n)
             .map(|i| {
                 worker::Worker::start(
                     worker::WorkerConfig {
-                        cluster: cluster.clone(),
+                        cluster: self.cluster.clone(),
                         id: format!("bench-{run}-{i}"),
-                        connect: vec![endpoint.clone()],
+                        connect: vec![self.endpoint.clone()],
                         capabilities: vec![protocol::Capability::Test],
                         slots: 1,
                         gpus: 0,
                         poll_ms: 5,
                         link_lease_ms: 1000,
                         zenoh_config: None,
-                        data_dir: data.path().join(format!("w{run}-{i}")),
+                        data_dir: self.data.join(format!("w{run}-{i}")),
                         metrics_http: None,
                     },
                     {
@@ -102,7 +128,13 @@ pub fn run(
                 )
                 .map_err(|e| anyhow::anyhow!("{e}"))
             })
-            .collect::<anyhow::Result<_>>()?;
+            .collect()
+    }
+
+    /// Run `run`: a pipeline of `tasks` no-op tasks on the `workers` started for it, timed,
+    /// with lease round trips probed while it runs.
+    fn pipeline(&self, run: usize, workers: usize, tasks: u32, group_commit: bool) -> anyhow::Result<Row> {
+        let (args, cluster) = (&self.args, &self.cluster);
         let name = format!("noop{run}{}", if group_commit { "g" } else { "s" });
         // The run number in the params keeps runs from being served from each other's cache.
         let spec = protocol::PipelineSpec::parse(
@@ -112,7 +144,7 @@ pub fn run(
             "bench",
         )?;
         let start = Instant::now();
-        match client_call(&args, &Control::Submit { token: token.clone(), spec })? {
+        match client_call(args, &Control::Submit { token: self.token.clone(), spec })? {
             ControlReply::Ok(_) => {}
             other => anyhow::bail!("submit refused: {other:?}"),
         }
@@ -123,7 +155,7 @@ pub fn run(
             for _ in 0..20 {
                 let t = Instant::now();
                 let replies =
-                    probe.get(keys::lease(&cluster)).payload(req.clone()).timeout(Duration::from_secs(5)).wait();
+                    self.probe.get(keys::lease(cluster)).payload(req.clone()).timeout(Duration::from_secs(5)).wait();
                 if let Ok(r) = replies
                     && r.recv().is_ok()
                 {
@@ -133,7 +165,7 @@ pub fn run(
                 // coordinator the way a 17th worker in a tight loop would.
                 std::thread::sleep(Duration::from_millis(5));
             }
-            let ControlReply::Status(s) = client_call(&args, &Control::Status { pipeline: Some(name.clone()) })? else {
+            let ControlReply::Status(s) = client_call(args, &Control::Status { pipeline: Some(name.clone()) })? else {
                 anyhow::bail!("no status")
             };
             let done = s.pipelines.first().and_then(|p| p.counts.get("completed")).copied().unwrap_or(0);
@@ -143,37 +175,32 @@ pub fn run(
             anyhow::ensure!(start.elapsed() < Duration::from_secs(600), "the benchmark pipeline did not finish");
         }
         let secs = start.elapsed().as_secs_f64();
-        rows.push(Row {
+        Ok(Row {
             group_commit,
-            workers: n,
+            workers,
             tasks,
             tasks_per_sec: f64::from(tasks) / secs,
             lease_rtt_p50_us: quantile(&mut rtts, 0.5),
             lease_rtt_p99_us: quantile(&mut rtts, 0.99),
-        });
-        for w in workers {
-            w.close();
-        }
+        })
     }
-    if blob_mib == 0 {
-        let _ = probe.close().wait();
-        service.close();
-        return Ok((rows, f64::NAN, f64::NAN));
+
+    /// Artifact transfer: one blob of `mib` MiB up and back down, in chunks, as workers move
+    /// them; MB/s each way.
+    fn transfer(&self, mib: usize) -> anyhow::Result<(f64, f64)> {
+        let (probe, cluster) = (&self.probe, &self.cluster);
+        let blob: Vec<u8> = (0..mib << 20).map(|i| (i as u32).wrapping_mul(2_654_435_761) as u8).collect();
+        let file = self.data.join("blob.bin");
+        std::fs::write(&file, &blob)?;
+        drop(blob);
+        let t = Instant::now();
+        let (id, _) = worker::transfer::upload(probe, cluster, &file, "bench")?;
+        let up = (mib << 20) as f64 / 1e6 / t.elapsed().as_secs_f64();
+        let cache = blobstore::BlobStore::open(&self.data.join("cache"))?;
+        let t = Instant::now();
+        let got = worker::transfer::download(probe, cluster, &id, &cache)?;
+        let down = (mib << 20) as f64 / 1e6 / t.elapsed().as_secs_f64();
+        anyhow::ensure!(got.bytes == (mib << 20) as u64 && !got.hit, "blob download moved {} bytes", got.bytes);
+        Ok((up, down))
     }
-    // Artifact transfer: one blob up, and back down, in chunks, as workers move them.
-    let blob: Vec<u8> = (0..blob_mib << 20).map(|i| (i as u32).wrapping_mul(2_654_435_761) as u8).collect();
-    let file = data.path().join("blob.bin");
-    std::fs::write(&file, &blob)?;
-    drop(blob);
-    let t = Instant::now();
-    let (id, _) = worker::transfer::upload(&probe, &cluster, &file, "bench").map_err(|e| anyhow::anyhow!(e))?;
-    let up = (blob_mib << 20) as f64 / 1e6 / t.elapsed().as_secs_f64();
-    let cache = blobstore::BlobStore::open(&data.path().join("cache"))?;
-    let t = Instant::now();
-    let got = worker::transfer::download(&probe, &cluster, &id, &cache).map_err(|e| anyhow::anyhow!(e))?;
-    let down = (blob_mib << 20) as f64 / 1e6 / t.elapsed().as_secs_f64();
-    anyhow::ensure!(got.bytes == (blob_mib << 20) as u64 && !got.hit, "blob download moved {} bytes", got.bytes);
-    let _ = probe.close().wait();
-    service.close();
-    Ok((rows, up, down))
 }

@@ -77,7 +77,7 @@ impl Observer for Bar {
         ));
         true
     }
-    fn checkpoint(&mut self, path: &Path, step: u64) -> Result<(), String> {
+    fn checkpoint(&mut self, path: &Path, step: u64) -> Result<(), trainer::TrainError> {
         self.bar.println(format!("step {step}: checkpoint {}", path.display()));
         Ok(())
     }
@@ -101,7 +101,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             s.dedup();
             s
         };
-        let files = |rec: &sim_workers::datagen::PairRecord| -> Result<(PathBuf, PathBuf), String> {
+        let files = |rec: &sim_workers::datagen::PairRecord| -> Result<(PathBuf, PathBuf), worker::ExecError> {
             Ok((dir.join("episodes").join(&rec.episode), dir.join("pairs").join(&rec.pair)))
         };
         let set = training::load_set(&suite, &manifest, &splits, cfg.model.image, dir.display().to_string(), &files)

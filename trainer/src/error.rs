@@ -69,4 +69,58 @@ pub enum TrainError {
     /// The caller asked training to stop (its lease was lost, say).
     #[error("training stopped at step {0} on request")]
     Stopped(u64),
+    /// The observer could not take a checkpoint (its upload failed, say); the run stops.
+    #[error("checkpoint of step {step}: {message}")]
+    Observer {
+        /// The step of the checkpoint.
+        step: u64,
+        /// What kind of failure the observer met.
+        kind: protocol::FailureKind,
+        /// What it says.
+        message: String,
+    },
+}
+
+impl protocol::Classified for TrainError {
+    /// A configuration, data or checkpoint that does not fit is bad input; a training too
+    /// large for this host is this worker's failure (a larger one may run it); a file is
+    /// storage; a run stopped on request has lost its lease; a loss that is not finite is
+    /// the run's own failure.
+    fn kind(&self) -> protocol::FailureKind {
+        use protocol::FailureKind as K;
+        match self {
+            TrainError::Config { .. } | TrainError::Data(_) | TrainError::Checkpoint { .. } => K::BadInput,
+            TrainError::NotFinite { .. } => K::Executor,
+            TrainError::Io { .. } => K::Storage,
+            TrainError::Memory { .. } => K::Worker,
+            TrainError::Stopped(_) => K::Transport,
+            TrainError::Observer { kind, .. } => *kind,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use protocol::{Classified, FailureKind};
+
+    #[test]
+    fn a_training_too_large_for_the_host_may_run_on_another_and_a_bad_configuration_on_none() {
+        let memory = TrainError::Memory {
+            config: "paper".into(),
+            batch: 32,
+            need_gib: 246.0,
+            available_gib: 20.0,
+            advice: "use batch 1".into(),
+        };
+        assert_eq!(memory.kind(), FailureKind::Worker);
+        let config = TrainError::Config { origin: "stage `p`".into(), message: "model.patch".into() };
+        assert_eq!(config.kind(), FailureKind::BadInput);
+        assert!(!config.kind().retryable() && memory.kind().retryable());
+        let lost = TrainError::Observer { step: 4, kind: FailureKind::Transport, message: "the lease is gone".into() };
+        assert_eq!(
+            (lost.kind(), lost.to_string().as_str()),
+            (FailureKind::Transport, "checkpoint of step 4: the lease is gone")
+        );
+    }
 }

@@ -14,14 +14,19 @@ use std::time::{Duration, Instant};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer, grad_clipping::GradientClippingConfig};
 use burn::store::ModuleRecord;
-use burn::tensor::activation::{log_softmax, softmax};
-use burn::tensor::{Bytes, Device, Int, Tensor, TensorData};
+use burn::tensor::{Bytes, Device, Tensor};
 
 use crate::checkpoint::{CHECKPOINT_VERSION, Checkpoint, CheckpointMeta, LossPoint};
 use crate::config::{ClipScope, Conditioning, MixtureComponent, ModelConfig, TrainConfig, TrainerConfig, Variant};
 use crate::data::{Batch, Mixture, TrainSet, build_batch, check};
 use crate::error::TrainError;
-use crate::model::{CondTensor, Logits, PolicyNet, TrackHeads, Trainee};
+use crate::model::{PolicyNet, TrackHeads, Trainee};
+
+mod loss;
+pub use loss::{
+    BatchTensors, Losses, bc_loss, forward_losses, gaussian_targets, masked_cross_entropy, masked_soft_cross_entropy,
+    masked_track_loss,
+};
 
 /// The backends of this build, by the names `G2A_DEVICE` takes.
 pub fn backends() -> Vec<&'static str> {
@@ -129,8 +134,9 @@ pub struct StepReport {
 pub trait Observer: Send {
     /// After every step.
     fn step(&mut self, report: &StepReport) -> bool;
-    /// After a checkpoint is written (upload it, record it); an error stops the run.
-    fn checkpoint(&mut self, path: &Path, step: u64) -> Result<(), String>;
+    /// After a checkpoint is written (upload it, record it); an error (a
+    /// [`TrainError::Observer`]) stops the run.
+    fn checkpoint(&mut self, path: &Path, step: u64) -> Result<(), TrainError>;
 }
 
 /// An observer that does nothing.
@@ -140,7 +146,7 @@ impl Observer for Quiet {
     fn step(&mut self, _: &StepReport) -> bool {
         true
     }
-    fn checkpoint(&mut self, _: &Path, _: u64) -> Result<(), String> {
+    fn checkpoint(&mut self, _: &Path, _: u64) -> Result<(), TrainError> {
         Ok(())
     }
 }
@@ -173,193 +179,6 @@ pub fn learning_rate(cfg: &TrainerConfig, step: u64) -> f64 {
     let span = t.steps.saturating_sub(t.warmup).max(1) as f64;
     let progress = ((step - t.warmup) as f64 / span).min(1.0);
     t.lr * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
-}
-
-/// The tensors of a batch on `device`.
-pub struct BatchTensors {
-    /// G: samples an episode (see [`Batch`]).
-    pub group: usize,
-    /// `[E, k + G - 1, 3, H, W]`: each episode's robot frames.
-    pub history: Tensor<5>,
-    /// The conditioning input, one an episode.
-    pub cond: CondTensor,
-    /// `[B, h, D]`.
-    pub actions: Tensor<3, Int>,
-    /// `[B, h]`.
-    pub gripper: Tensor<2, Int>,
-    /// `[B, h]`.
-    pub terminate: Tensor<2, Int>,
-    /// `[B, h]`.
-    pub step_mask: Tensor<2>,
-    /// `[B, Q, 1]` the frames tau_g's query points were chosen in (0 the first, 1 the last).
-    pub g_times: Tensor<3>,
-    /// Track targets: points, tracks, visibility, for g and r.
-    pub g: (Tensor<3>, Tensor<4>, Tensor<3>),
-    /// Same for the robot video.
-    pub r: (Tensor<3>, Tensor<4>, Tensor<3>),
-    /// This batch's share of a larger batch's losses it is a part of: its sums of the
-    /// behaviour-cloning, tau_g and tau_r weights over the whole batch's (see
-    /// [`Batch::loss_weights`]); 1 for a whole batch. The losses, means over this part, are
-    /// scaled by them, so the parts' losses add up to the whole's.
-    pub share: [f32; 3],
-}
-
-fn floats<const D: usize>(v: &[f32], shape: [usize; D], device: &Device) -> Tensor<D> {
-    Tensor::from_data(TensorData::new(v.to_vec(), shape), device)
-}
-
-fn ints<const D: usize>(v: &[i64], shape: [usize; D], device: &Device) -> Tensor<D, Int> {
-    Tensor::from_data(TensorData::new(v.to_vec(), shape), device)
-}
-
-impl BatchTensors {
-    /// Lays `b` out as tensors.
-    pub fn new(b: &Batch, m: &ModelConfig, conditioning: Conditioning, dims: usize, device: &Device) -> Self {
-        let (n, s, h, q) = (b.size, m.image, m.chunk, m.track_points);
-        let (group, e) = (b.samples_an_episode(), b.episode_count());
-        let cond = match conditioning {
-            Conditioning::Language => CondTensor::Words(ints(&b.text, [e, m.text_tokens], device)),
-            _ => CondTensor::Images(floats(&b.cond_images, [e, b.cond_frames, 3, s, s], device)),
-        };
-        let (tg, tr) = (m.video_frames, m.history + m.chunk);
-        BatchTensors {
-            group,
-            history: floats(&b.history, [e, m.history + group - 1, 3, s, s], device),
-            cond,
-            actions: ints(&b.actions, [n, h, dims], device),
-            gripper: ints(&b.gripper, [n, h], device),
-            terminate: ints(&b.terminate, [n, h], device),
-            step_mask: floats(&b.step_mask, [n, h], device),
-            g_times: floats(&b.g_times, [n, q, 1], device),
-            g: (
-                floats(&b.g_points, [n, q, 2], device),
-                floats(&b.g_tracks, [n, q, tg, 2], device),
-                floats(&b.g_visible, [n, q, tg], device),
-            ),
-            r: (
-                floats(&b.r_points, [n, q, 2], device),
-                floats(&b.r_tracks, [n, q, tr, 2], device),
-                floats(&b.r_visible, [n, q, tr], device),
-            ),
-            share: [1.0; 3],
-        }
-    }
-
-    /// As [`BatchTensors::new`] for `part`, a part of a batch whose [`Batch::loss_weights`]
-    /// are `whole`.
-    pub fn part(part: &Batch, whole: [f32; 3], m: &ModelConfig, c: Conditioning, dims: usize, device: &Device) -> Self {
-        let mine = part.loss_weights();
-        // A loss is its weighted sum over its weights' sum clamped at 1 (see the masked losses).
-        let share = std::array::from_fn(|i| mine[i].max(1.0) / whole[i].max(1.0));
-        BatchTensors { share, ..Self::new(part, m, c, dims, device) }
-    }
-}
-
-/// `loss` scaled by `share` (nothing done at 1, so a whole batch computes what it always did).
-fn scaled(loss: Tensor<1>, share: f32) -> Tensor<1> {
-    if share == 1.0 { loss } else { loss.mul_scalar(share) }
-}
-
-/// Mean cross-entropy of `logits [M, C]` against `targets [M]`, weighted by `weights [M]`
-/// (a weight of 0 masks the row out).
-pub fn masked_cross_entropy(logits: Tensor<2>, targets: Tensor<1, Int>, weights: Tensor<1>) -> Tensor<1> {
-    let [m, _] = logits.dims();
-    let picked: Tensor<1> = log_softmax(logits, 1).gather(1, targets.reshape([m, 1])).reshape([m]);
-    (picked * weights.clone()).sum().neg() / weights.sum().clamp_min(1.0)
-}
-
-/// Gaussian soft targets over `bins` classes, one row per target: row i is proportional to
-/// exp(-(c - targets[i])^2 / (2 sigma^2)) over the bin indices c, cut at the range's ends and
-/// renormalised. `sigma` is in bins and must be positive.
-pub fn gaussian_targets(targets: Tensor<1, Int>, bins: usize, sigma: f64) -> Tensor<2> {
-    let [m] = targets.dims();
-    let device = targets.device();
-    let centres: Tensor<2> = Tensor::<1, Int>::arange(0..bins as i64, &device).float().reshape([1, bins]);
-    let offset = centres.expand([m, bins]) - targets.float().reshape([m, 1]).expand([m, bins]);
-    softmax(offset.powi_scalar(2).mul_scalar(-0.5 / (sigma * sigma)), 1)
-}
-
-/// Mean KL divergence from the target distributions `q [M, C]` (rows summing to 1) to
-/// softmax(`logits [M, C]`), weighted by `weights [M]`: the cross-entropy less the targets'
-/// own entropy, so it is 0 when the prediction matches the targets, and equal to
-/// [`masked_cross_entropy`] for one-hot targets.
-pub fn masked_soft_cross_entropy(logits: Tensor<2>, q: Tensor<2>, weights: Tensor<1>) -> Tensor<1> {
-    let [m, _] = logits.dims();
-    let gap = q.clone().clamp_min(1e-12).log() - log_softmax(logits, 1);
-    let kl: Tensor<1> = (q * gap).sum_dim(1).reshape([m]);
-    (kl * weights.clone()).sum() / weights.sum().clamp_min(1.0)
-}
-
-/// Mean squared distance between predicted and target tracks over the visible points, in
-/// patch units (a point one patch off costs 1).
-pub fn masked_track_loss(pred: Tensor<4>, target: Tensor<4>, visible: Tensor<3>, patches: f32) -> Tensor<1> {
-    let [b, q, t, _] = pred.dims();
-    let d2: Tensor<3> = (pred - target).mul_scalar(patches).powf_scalar(2.0).sum_dim(3).reshape([b, q, t]);
-    (d2 * visible.clone()).sum() / visible.sum().clamp_min(1.0)
-}
-
-/// The behaviour-cloning loss of `logits` against the batch: action dimensions' mean
-/// cross-entropy (against Gaussian soft targets `label_sigma` bins wide when that is
-/// positive, as a KL divergence) plus the gripper's and terminate's, over the chunk steps
-/// inside the episode.
-pub fn bc_loss(logits: &Logits, b: &BatchTensors, label_sigma: f64) -> Tensor<1> {
-    let [n, h, dims, bins] = logits.action.dims();
-    let mask = b.step_mask.clone();
-    let action_w: Tensor<1> = mask.clone().unsqueeze_dim::<3>(2).repeat_dim(2, dims).reshape([n * h * dims]);
-    let step_w: Tensor<1> = mask.reshape([n * h]);
-    let action_logits = logits.action.clone().reshape([n * h * dims, bins]);
-    let action_targets = b.actions.clone().reshape([n * h * dims]);
-    let actions = if label_sigma > 0.0 {
-        masked_soft_cross_entropy(action_logits, gaussian_targets(action_targets, bins, label_sigma), action_w)
-    } else {
-        masked_cross_entropy(action_logits, action_targets, action_w)
-    };
-    let gripper = masked_cross_entropy(
-        logits.gripper.clone().reshape([n * h, 2]),
-        b.gripper.clone().reshape([n * h]),
-        step_w.clone(),
-    );
-    let terminate = masked_cross_entropy(
-        logits.terminate.clone().reshape([n * h, 2]),
-        b.terminate.clone().reshape([n * h]),
-        step_w,
-    );
-    actions + gripper + terminate
-}
-
-/// Losses of one forward pass.
-pub struct Losses {
-    /// bc + track_weight * track.
-    pub total: Tensor<1>,
-    /// Behaviour cloning.
-    pub bc: Tensor<1>,
-    /// Track prediction (absent without track heads).
-    pub track: Option<Tensor<1>>,
-}
-
-/// The forward pass of training.
-pub fn forward_losses(t: &Trainee, b: &BatchTensors, m: &ModelConfig, train: &TrainConfig) -> Losses {
-    let cond = t.net.condition(b.cond.clone()).per_sample(b.group);
-    let (z_r, oldest) = t.net.episode_histories(b.history.clone(), b.group);
-    let logits = t.net.act(&cond, z_r.clone());
-    let bc = scaled(bc_loss(&logits, b, train.label_sigma), b.share[0]);
-    let patches = (m.image / m.patch) as f32;
-    let track = match (&t.tracks, &cond.first) {
-        (Some(heads), Some(first)) => {
-            let pg = heads.psi_g.forward(b.g.0.clone(), Some(b.g_times.clone()), first.clone(), cond.z.clone());
-            let pr = heads.psi_r.forward(b.r.0.clone(), None, oldest, z_r);
-            Some(
-                scaled(masked_track_loss(pg, b.g.1.clone(), b.g.2.clone(), patches), b.share[1])
-                    + scaled(masked_track_loss(pr, b.r.1.clone(), b.r.2.clone(), patches), b.share[2]),
-            )
-        }
-        _ => None,
-    };
-    let total = match &track {
-        Some(tr) => bc.clone() + tr.clone().mul_scalar(train.track_weight),
-        None => bc.clone(),
-    };
-    Losses { total, bc, track }
 }
 
 /// What one batch gives the optimizer: its losses and the gradients of their total.
@@ -596,8 +415,9 @@ fn with_batches<R: Send>(
     })
 }
 
-/// Trains a policy. Progress and checkpoints go to `observer`.
-pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSummary, TrainError> {
+/// Refuses a run that cannot succeed before anything is allocated: its configuration, its
+/// variant, the host's memory, its data and mixture; makes its checkpoint folder.
+fn prepare(run: &TrainRun<'_>) -> Result<(Variant, Mixture), TrainError> {
     let cfg = run.config;
     cfg.validate().map_err(|message| TrainError::Config { origin: cfg.name.clone(), message })?;
     let variant = Variant::named(run.variant)?;
@@ -612,25 +432,63 @@ pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSum
         path: run.out_dir.into(),
         cause,
     })?;
-    let device = train_device()?;
-    let mut trainee = init_trainee(cfg, variant, run.set, &device);
-    let mut optim = optimizer(cfg);
-    let mut start = 0u64;
-    let mut history = Vec::new();
-    if let Some(path) = run.resume {
-        let ck = Checkpoint::read(path, true)?;
-        ck.check_resumable(path, cfg, run.variant)?;
-        trainee.net = load_module(trainee.net, &ck.policy, path, "policy weights")?;
-        if let Some(tr) = trainee.tracks.take() {
-            trainee.tracks = Some(load_module(tr, &ck.tracks, path, "track-head weights")?);
-        }
-        optim = optim.from_bytes(Bytes::from_bytes_vec(ck.optimizer.clone())).map_err(|e| TrainError::Checkpoint {
-            path: path.into(),
-            message: format!("its optimizer state: {e:?}"),
-        })?;
-        start = ck.meta.step;
-        history = ck.meta.history;
+    Ok((variant, mixture))
+}
+
+/// Where the run starts: fresh weights at step 0, or (resuming) the checkpoint's weights,
+/// optimizer state, step and loss history.
+fn start_state(
+    run: &TrainRun<'_>,
+    variant: Variant,
+    device: &Device,
+) -> Result<(Trainee, ModuleOptimizer, u64, Vec<LossPoint>), TrainError> {
+    let cfg = run.config;
+    let mut trainee = init_trainee(cfg, variant, run.set, device);
+    let optim = optimizer(cfg);
+    let Some(path) = run.resume else { return Ok((trainee, optim, 0, Vec::new())) };
+    let ck = Checkpoint::read(path, true)?;
+    ck.check_resumable(path, cfg, run.variant)?;
+    trainee.net = load_module(trainee.net, &ck.policy, path, "policy weights")?;
+    if let Some(tr) = trainee.tracks.take() {
+        trainee.tracks = Some(load_module(tr, &ck.tracks, path, "track-head weights")?);
     }
+    let optim = optim
+        .from_bytes(Bytes::from_bytes_vec(ck.optimizer.clone()))
+        .map_err(|e| TrainError::Checkpoint { path: path.into(), message: format!("its optimizer state: {e:?}") })?;
+    Ok((trainee, optim, ck.meta.step, ck.meta.history))
+}
+
+/// A checkpoint of `trainee` and `optim` at `meta`'s step, written to `path`.
+fn write_checkpoint(
+    trainee: &Trainee,
+    optim: &ModuleOptimizer,
+    meta: CheckpointMeta,
+    path: &Path,
+) -> Result<(), TrainError> {
+    let ck = Checkpoint {
+        meta,
+        policy: record_bytes(&trainee.net, path)?,
+        tracks: match &trainee.tracks {
+            Some(tr) => record_bytes(tr, path)?,
+            None => Vec::new(),
+        },
+        optimizer: optim
+            .into_bytes()
+            .map_err(|e| TrainError::Checkpoint {
+                path: path.into(),
+                message: format!("encoding the optimizer state: {e:?}"),
+            })?
+            .to_vec(),
+    };
+    ck.write(path)
+}
+
+/// Trains a policy. Progress and checkpoints go to `observer`.
+pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSummary, TrainError> {
+    let cfg = run.config;
+    let (variant, mixture) = prepare(run)?;
+    let device = train_device()?;
+    let (mut trainee, mut optim, start, mut history) = start_state(run, variant, &device)?;
     let steps = cfg.train.steps;
     let dims = run.set.action_space.dims.len();
     let conditioning = variant.conditioning;
@@ -684,25 +542,8 @@ pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSum
                 }
                 if step % t.checkpoint_every == 0 || step == steps {
                     let path = run.out_dir.join(format!("checkpoint-{step:08}.g2ackpt"));
-                    let ck = Checkpoint {
-                        meta: meta_for(step, &history),
-                        policy: record_bytes(&trainee.net, &path)?,
-                        tracks: match &trainee.tracks {
-                            Some(tr) => record_bytes(tr, &path)?,
-                            None => Vec::new(),
-                        },
-                        optimizer: optim
-                            .into_bytes()
-                            .map_err(|e| TrainError::Checkpoint {
-                                path: path.clone(),
-                                message: format!("encoding the optimizer state: {e:?}"),
-                            })?
-                            .to_vec(),
-                    };
-                    ck.write(&path)?;
-                    observer
-                        .checkpoint(&path, step)
-                        .map_err(|e| TrainError::Checkpoint { path: path.clone(), message: e })?;
+                    write_checkpoint(&trainee, &optim, meta_for(step, &history), &path)?;
+                    observer.checkpoint(&path, step)?;
                     last_checkpoint = Some(path.clone());
                     checkpoints.push(path);
                 }
@@ -729,6 +570,7 @@ pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSum
 mod tests {
     use super::*;
     use burn::nn::{Linear, LinearConfig};
+    use burn::tensor::TensorData;
 
     fn norms(m: &Linear, grads: &GradientsParams) -> (f64, Vec<f32>) {
         let weight: Vec<f32> =

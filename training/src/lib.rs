@@ -18,9 +18,9 @@ use sim_workers::datagen::{MANIFEST_VERSION, Manifest, PairRecord};
 use sim_workers::pair::Pair;
 use sim_workers::{Episode, Suite};
 use telemetry::prometheus::{GaugeVec, Histogram, HistogramOpts, Opts};
-use trainer::{Demo, Image, Observer, StepReport, TrackSet, TrainRun, TrainSet, TrainerConfig};
+use trainer::{Demo, Image, Observer, StepReport, TrackSet, TrainError, TrainRun, TrainSet, TrainerConfig};
 
-use worker::{ExecError, Executor, Output, TaskContext, WorkerMetrics};
+use worker::{Context, ExecError, Executor, Output, TaskContext, WorkerMetrics};
 
 /// Splits a `train` stage reads from its dataset unless it names others: the robot demos
 /// of the seen tasks and the teleop set.
@@ -41,12 +41,12 @@ fn tracks(q: &sim_workers::pair::QueryTracks, width: u32, height: u32) -> TrackS
 }
 
 /// A simulator frame resized to the policy's `size x size`.
-pub fn resize(f: &sim_workers::Frame, size: usize) -> Result<Image, String> {
-    Image::resized(f.width as usize, f.height as usize, &f.rgb, size).map_err(|e| e.to_string())
+pub fn resize(f: &sim_workers::Frame, size: usize) -> Result<Image, TrainError> {
+    Image::resized(f.width as usize, f.height as usize, &f.rgb, size)
 }
 
 /// One demo from a recorded episode and its pair, images at `size`.
-pub fn demo_of(episode: &Episode, pair: &Pair, size: usize) -> Result<Demo, String> {
+pub fn demo_of(episode: &Episode, pair: &Pair, size: usize) -> Result<Demo, TrainError> {
     let frames = episode.frames.iter().map(|f| resize(f, size)).collect::<Result<Vec<_>, _>>()?;
     let video = pair.frames.iter().map(|f| resize(f, size)).collect::<Result<Vec<_>, _>>()?;
     let (vw, vh) = pair.frames.first().map_or((1, 1), |f| (f.width, f.height));
@@ -85,7 +85,7 @@ pub fn vocabulary(suite: &Suite, demos: &[Demo]) -> Vec<String> {
 
 /// Where a manifest line's episode and pair files are (a local dataset folder, or the
 /// artifacts fetched into the worker's cache).
-pub type PairFiles<'a> = dyn Fn(&PairRecord) -> Result<(PathBuf, PathBuf), String> + Sync + 'a;
+pub type PairFiles<'a> = dyn Fn(&PairRecord) -> Result<(PathBuf, PathBuf), ExecError> + Sync + 'a;
 
 /// Decodes the manifest's pairs of `splits` into a training set; `files` gives the episode
 /// and pair file of a record.
@@ -117,12 +117,11 @@ pub fn load_set(
     let loaded: Vec<(Demo, protocol::ActionSpace)> = records
         .par_iter()
         .map(|rec| {
-            let (ep, pr) = files(rec).map_err(ExecError::Transport)?;
-            let bad =
-                |what: &str, e: String| ExecError::BadInput(format!("{what} of {} seed {}: {e}", rec.task, rec.seed));
-            let episode = Episode::read(&ep).map_err(|e| bad("episode", e.to_string()))?;
-            let pair = Pair::read(&pr).map_err(|e| bad("pair", e.to_string()))?;
-            let demo = demo_of(&episode, &pair, size).map_err(|e| bad("demo", e))?;
+            let (ep, pr) = files(rec)?;
+            let of = |what: &str| format!("{what} of {} seed {}", rec.task, rec.seed);
+            let episode = Episode::read(&ep).context(of("episode"))?;
+            let pair = Pair::read(&pr).context(of("pair"))?;
+            let demo = demo_of(&episode, &pair, size).context(of("demo"))?;
             Ok((demo, episode.info.action_space.clone()))
         })
         .collect::<Result<_, ExecError>>()?;
@@ -142,10 +141,11 @@ pub fn load_set(
 /// bench follow --set`; the configuration's name then records them, `tiny+model.patch=8`),
 /// then by the stage's named overrides ([`TrainParams`]). `g2a submit` checks a pipeline's
 /// train stages with it, so a value out of range is refused before anything runs.
-pub fn stage_config(stage: &str, p: &TrainParams) -> Result<TrainerConfig, String> {
-    let mut cfg = TrainerConfig::named_or_file(&p.config).map_err(|e| format!("stage `{stage}`: `config`: {e}"))?;
+pub fn stage_config(stage: &str, p: &TrainParams) -> Result<TrainerConfig, TrainError> {
+    let bad = |message: String| TrainError::Config { origin: format!("stage `{stage}`"), message };
+    let mut cfg = TrainerConfig::named_or_file(&p.config).map_err(|e| bad(format!("`config`: {e}")))?;
     for setting in &p.set {
-        cfg = cfg.with_setting(setting).map_err(|e| format!("stage `{stage}`: `set`: {e}"))?;
+        cfg = cfg.with_setting(setting).map_err(|e| bad(format!("`set`: {e}")))?;
     }
     if !p.set.is_empty() {
         cfg.name = format!("{}+{}", cfg.name, p.set.join("+"));
@@ -186,7 +186,7 @@ pub fn stage_config(stage: &str, p: &TrainParams) -> Result<TrainerConfig, Strin
     if let Some(scope) = p.clip_scope {
         t.clip_scope = scope;
     }
-    cfg.validate().map_err(|e| format!("stage `{stage}`: {e}"))?;
+    cfg.validate().map_err(bad)?;
     Ok(cfg)
 }
 
@@ -285,11 +285,11 @@ impl Observer for TaskObserver<'_> {
         true
     }
 
-    fn checkpoint(&mut self, path: &Path, _step: u64) -> Result<(), String> {
+    fn checkpoint(&mut self, path: &Path, step: u64) -> Result<(), TrainError> {
         let began = Instant::now();
         let r = self.ctx.checkpoint(path);
         self.metrics.checkpoint_seconds.observe(began.elapsed().as_secs_f64());
-        r.map_err(String::from)
+        r.map_err(|e| TrainError::Observer { step, kind: e.kind(), message: e.to_string() })
     }
 }
 
@@ -316,31 +316,27 @@ impl Executor for Train {
         let Stage::Train(p) = &ctx.stage else { return Err(ctx.not_mine("train")) };
         let cfg = stage_config(&ctx.lease.stage.name, p)?;
         let variant = p.variant.clone();
-        trainer::Variant::named(&variant).map_err(|e| e.to_string())?;
+        trainer::Variant::named(&variant)?;
         let mixture = p.mixture.clone();
         let splits = stage_splits(p);
-        let group = ctx
-            .lease
-            .input_groups
-            .iter()
-            .find(|g| g.kind == "dataset")
-            .ok_or_else(|| format!("stage `{}` needs a `dataset` stage among its inputs", ctx.lease.stage.name))?;
-        let manifest_id = group
-            .outputs
-            .last()
-            .ok_or_else(|| format!("dataset task {}/{} produced nothing", group.stage, group.shard))?;
+        let group = ctx.lease.input_groups.iter().find(|g| g.kind == "dataset").ok_or_else(|| {
+            ExecError::BadInput(format!("stage `{}` needs a `dataset` stage among its inputs", ctx.lease.stage.name))
+        })?;
+        let manifest_id = group.outputs.last().ok_or_else(|| {
+            ExecError::BadInput(format!("dataset task {}/{} produced nothing", group.stage, group.shard))
+        })?;
         let manifest_path = ctx.fetch(manifest_id)?;
         let manifest: Manifest = serde_json::from_slice(
-            &std::fs::read(&manifest_path).map_err(|e| format!("reading {}: {e}", manifest_path.display()))?,
+            &std::fs::read(&manifest_path).map_err(|e| ExecError::storage("reading", &manifest_path, e))?,
         )
         .map_err(|e| {
             ExecError::BadInput(format!("the output of {}/{} is not a dataset manifest: {e}", group.stage, group.shard))
         })?;
         ctx.progress(0.0, &format!("fetching and decoding {} pairs", manifest.pairs.len()));
-        let id = |s: &str, what: &str| -> Result<ArtifactId, String> {
-            ArtifactId::try_from(s.to_string()).map_err(|e| format!("the manifest's {what}: {e}"))
+        let id = |s: &str, what: &str| -> Result<ArtifactId, ExecError> {
+            ArtifactId::try_from(s.to_string()).map_err(|e| ExecError::BadInput(format!("the manifest's {what}: {e}")))
         };
-        let files = |rec: &PairRecord| -> Result<(PathBuf, PathBuf), String> {
+        let files = |rec: &PairRecord| -> Result<(PathBuf, PathBuf), ExecError> {
             Ok((ctx.fetch(&id(&rec.episode, "episode")?)?, ctx.fetch(&id(&rec.pair, "pair")?)?))
         };
         let set = load_set(&self.suite, &manifest, &splits, cfg.model.image, manifest_id.to_string(), &files)?;
@@ -364,9 +360,10 @@ impl Executor for Train {
             task: ctx.lease.task.to_string(),
             last_progress: Instant::now(),
         };
-        let summary = trainer::train(&run, &mut obs).map_err(|e| e.to_string())?;
+        let summary = trainer::train(&run, &mut obs)?;
         let policy = ctx.workdir.join("policy.g2ackpt");
-        std::fs::copy(&summary.checkpoint, &policy).map_err(|e| format!("copying the final checkpoint: {e}"))?;
+        std::fs::copy(&summary.checkpoint, &policy)
+            .map_err(|e| ExecError::storage("copying", &summary.checkpoint, e))?;
         let record = TrainRecord {
             format: "gen2act.train",
             config: &cfg,
@@ -377,8 +374,7 @@ impl Executor for Train {
             splits: &splits,
             history: &summary.history,
         };
-        let text = serde_json::to_vec_pretty(&record).map_err(|e| e.to_string())?;
-        Ok(vec![Output::File(policy), ctx.output("train.json", &text)?])
+        Ok(vec![Output::File(policy), ctx.output_json("train.json", &record)?])
     }
 }
 
@@ -393,7 +389,7 @@ mod tests {
             format!("name = \"p\"\n[[stages]]\nname = \"policy\"\nkind = \"train\"\n[stages.params]\n{params}\n");
         let spec = protocol::PipelineSpec::parse(&text, "test.toml").map_err(|e| e.to_string())?;
         let Ok(Stage::Train(p)) = spec.stages[0].parsed() else { panic!("a train stage") };
-        stage_config("policy", &p)
+        stage_config("policy", &p).map_err(|e| e.to_string())
     }
 
     #[test]

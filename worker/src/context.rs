@@ -7,7 +7,8 @@ use protocol::msg::{self, FailureKind, Lease};
 
 /// Why an attempt failed, as the executor or the daemon knows it. Its kind travels to the
 /// coordinator, which retries on it ([`FailureKind`]): everything but bad input is retried.
-/// An error of an executor's own (a `String`, through `?`) is [`ExecError::Failed`].
+/// Each is built where the failure is known: by hand, or from a library error that knows
+/// its kind ([`protocol::Classified`], through `?`); a bare string is not an `ExecError`.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum ExecError {
     /// The task's inputs or parameters are wrong in a way any worker would find.
@@ -51,27 +52,40 @@ impl ExecError {
         }
     }
 
+    /// A failure of `kind`.
+    pub fn new(kind: FailureKind, message: impl Into<String>) -> Self {
+        let m = message.into();
+        match kind {
+            FailureKind::BadInput => ExecError::BadInput(m),
+            FailureKind::Worker => ExecError::Worker(m),
+            FailureKind::Transport => ExecError::Transport(m),
+            FailureKind::Storage => ExecError::Storage(m),
+            FailureKind::Executor => ExecError::Failed(m),
+        }
+    }
+
     /// A file at `path` that could not be `what` (read, written...).
     pub fn storage(what: &str, path: &Path, e: impl std::fmt::Display) -> Self {
         ExecError::Storage(format!("{what} {}: {e}", path.display()))
     }
 }
 
-impl From<String> for ExecError {
-    fn from(e: String) -> Self {
-        ExecError::Failed(e)
+/// A library error that knows its kind (the simulator's, the trainer's) keeps it.
+impl<E: protocol::Classified> From<E> for ExecError {
+    fn from(e: E) -> Self {
+        ExecError::new(e.kind(), e.to_string())
     }
 }
 
-impl From<&str> for ExecError {
-    fn from(e: &str) -> Self {
-        ExecError::Failed(e.to_string())
-    }
+/// Where a failure happened, its kind kept: `Episode::read(&path).context("input 3")?`.
+pub trait Context<T> {
+    /// The error as an [`ExecError`] of its own kind, its message prefixed with `what`.
+    fn context(self, what: impl std::fmt::Display) -> Result<T, ExecError>;
 }
 
-impl From<ExecError> for String {
-    fn from(e: ExecError) -> Self {
-        e.to_string()
+impl<T, E: Into<ExecError>> Context<T> for Result<T, E> {
+    fn context(self, what: impl std::fmt::Display) -> Result<T, ExecError> {
+        self.map_err(|e| e.into().context(what))
     }
 }
 
@@ -87,8 +101,8 @@ pub struct TaskContext<'a> {
     /// The checkpoint an earlier attempt left (verified), to resume from.
     pub resume: Option<PathBuf>,
     pub(crate) progress: &'a (dyn Fn(f64, &str) + Sync),
-    pub(crate) checkpoint: &'a (dyn Fn(&Path) -> Result<(), String> + Sync),
-    pub(crate) fetch: &'a (dyn Fn(&ArtifactId) -> Result<PathBuf, String> + Sync),
+    pub(crate) checkpoint: &'a (dyn Fn(&Path) -> Result<(), ExecError> + Sync),
+    pub(crate) fetch: &'a (dyn Fn(&ArtifactId) -> Result<PathBuf, ExecError> + Sync),
     /// Extra state shared by the worker's executors (a Zenoh session for external services).
     pub session: &'a zenoh::Session,
     /// The cluster name.
@@ -106,7 +120,7 @@ impl<'a> TaskContext<'a> {
     /// worker is lost, say) gets it as [`TaskContext::resume`]. Returns once the coordinator
     /// has recorded it; an error means the lease is gone or the upload failed.
     pub fn checkpoint(&self, file: &Path) -> Result<(), ExecError> {
-        (self.checkpoint)(file).map_err(ExecError::Transport)
+        (self.checkpoint)(file)
     }
 
     /// An output made of `bytes`: kept in memory when it is small enough to ride in the
@@ -121,10 +135,17 @@ impl<'a> TaskContext<'a> {
         Ok(Output::File(p))
     }
 
+    /// An output of `value` as pretty JSON (see [`TaskContext::output`]).
+    pub fn output_json(&self, name: &str, value: &impl serde::Serialize) -> Result<Output, ExecError> {
+        let bytes = serde_json::to_vec_pretty(value)
+            .map_err(|e| ExecError::Failed(format!("encoding output {name} as JSON: {e}")))?;
+        self.output(name, &bytes)
+    }
+
     /// The verified file of artifact `id` (usually one of the lease's inputs), from the
     /// worker's cache or downloaded into it: executors fetch only what they use.
     pub fn fetch(&self, id: &ArtifactId) -> Result<PathBuf, ExecError> {
-        (self.fetch)(id).map_err(ExecError::Transport)
+        (self.fetch)(id)
     }
 
     /// Input `i` of the lease, fetched.
@@ -175,4 +196,50 @@ pub trait Executor: Send + Sync {
     /// Runs one attempt; returns the output files (usually in the working folder), in a
     /// deterministic order.
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError>;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A library error that says its kind, as the simulator's and the trainer's do.
+    #[derive(Debug)]
+    struct Full(FailureKind);
+
+    impl std::fmt::Display for Full {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            write!(f, "the disk is full")
+        }
+    }
+
+    impl protocol::Classified for Full {
+        fn kind(&self) -> FailureKind {
+            self.0
+        }
+    }
+
+    fn read(kind: FailureKind) -> Result<(), Full> {
+        Err(Full(kind))
+    }
+
+    #[test]
+    fn a_library_error_keeps_its_kind_through_question_mark_and_context() {
+        for kind in [
+            FailureKind::BadInput,
+            FailureKind::Worker,
+            FailureKind::Transport,
+            FailureKind::Storage,
+            FailureKind::Executor,
+        ] {
+            let run = || -> Result<(), ExecError> {
+                read(kind)?;
+                Ok(())
+            };
+            let e = run().expect_err("fails");
+            assert_eq!((e.kind(), e.to_string().as_str()), (kind, "the disk is full"));
+            let e = read(kind).context("input 3").expect_err("fails");
+            assert_eq!((e.kind(), e.to_string().as_str()), (kind, "input 3: the disk is full"));
+            assert_eq!(ExecError::new(kind, "x").kind(), kind);
+        }
+    }
 }

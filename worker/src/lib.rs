@@ -29,7 +29,7 @@ mod slot;
 pub mod testing;
 pub mod transfer;
 
-pub use context::{ExecError, Executor, Output, TaskContext};
+pub use context::{Context, ExecError, Executor, Output, TaskContext};
 pub use metrics::WorkerMetrics;
 
 /// How to run a worker.

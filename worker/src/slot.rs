@@ -226,12 +226,12 @@ fn run_attempt(
             cfg.id
         ))
     })?;
-    let fetch = |id: &ArtifactId| -> Result<PathBuf, String> {
+    let fetch = |id: &ArtifactId| -> Result<PathBuf, ExecError> {
         let got = transfer::download(session, c, id, &ctx.cache)?;
         ctx.metrics.observe_download(got.hit, got.bytes);
         Ok(got.path)
     };
-    let resume = lease.checkpoint.as_ref().map(fetch).transpose().map_err(ExecError::Transport)?;
+    let resume = lease.checkpoint.as_ref().map(fetch).transpose()?;
     empty_folder(workdir).map_err(|e| ExecError::storage("preparing the working folder", workdir, e))?;
     let progress = |p: f64, m: &str| att.progress(p, m);
     // Names this attempt's uploads: two attempts uploading equal bytes never share a partial file.
@@ -263,7 +263,7 @@ fn run_attempt(
 }
 
 /// Uploads `file` as the attempt's checkpoint and records it with a heartbeat.
-fn checkpoint(ctx: &Ctx, lease: &Lease, att: &Attempt, file: &Path, tag: &str) -> Result<(), String> {
+fn checkpoint(ctx: &Ctx, lease: &Lease, att: &Attempt, file: &Path, tag: &str) -> Result<(), ExecError> {
     let (session, cfg) = (&ctx.session, &ctx.cfg);
     let c = cfg.cluster.as_str();
     let (id, bytes) = transfer::upload(session, c, file, tag)?;
@@ -276,9 +276,9 @@ fn checkpoint(ctx: &Ctx, lease: &Lease, att: &Attempt, file: &Path, tag: &str) -
         }
         Some(Ok(Ack::Refused(e))) => {
             att.fenced.store(true, Ordering::Relaxed);
-            Err(format!("checkpoint refused, the lease is gone: {e}"))
+            Err(ExecError::Transport(format!("checkpoint refused, the lease is gone: {e}")))
         }
-        _ => Err("checkpoint not acknowledged: no coordinator answered".into()),
+        _ => Err(ExecError::Transport("checkpoint not acknowledged: no coordinator answered".into())),
     }
 }
 
@@ -311,7 +311,7 @@ fn place_outputs(
                 f
             }
         };
-        let (id, bytes) = transfer::upload(&ctx.session, &ctx.cfg.cluster, &file, tag).map_err(ExecError::Transport)?;
+        let (id, bytes) = transfer::upload(&ctx.session, &ctx.cfg.cluster, &file, tag)?;
         ctx.metrics.artifact_bytes_out.inc_by(bytes);
         ids.push(id);
     }

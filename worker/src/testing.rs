@@ -125,9 +125,9 @@ impl Executor for Count {
         let (steps, ms, every) = (p.steps, p.ms, p.every.max(1));
         let start = match &ctx.resume {
             Some(p) => {
-                let text =
-                    std::fs::read_to_string(p).map_err(|e| format!("reading checkpoint {}: {e}", p.display()))?;
-                text.trim().parse::<u64>().map_err(|_| format!("checkpoint {} is not a step number", p.display()))?
+                let text = std::fs::read_to_string(p).map_err(|e| ExecError::storage("reading checkpoint", p, e))?;
+                let step = text.trim().parse::<u64>();
+                step.map_err(|_| ExecError::BadInput(format!("checkpoint {} is not a step number", p.display())))?
             }
             None => 0,
         };
@@ -138,7 +138,7 @@ impl Executor for Count {
             if done % every == 0 && done < steps {
                 let file = ctx.workdir.join("checkpoint.txt");
                 std::fs::write(&file, done.to_string())
-                    .map_err(|e| format!("writing checkpoint {}: {e}", file.display()))?;
+                    .map_err(|e| ExecError::storage("writing checkpoint", &file, e))?;
                 ctx.checkpoint(&file)?;
             }
         }

@@ -1,13 +1,17 @@
 //! Chunked artifact transfers with the coordinator: downloads land in a content-addressed
 //! cache (checked against their id before they are usable, so a cached file is always
-//! whole), uploads stream a file in chunks that the coordinator checks as a whole.
+//! whole), uploads stream a file in chunks that the coordinator checks as a whole. A
+//! coordinator that does not answer, or answers wrong, is a [`ExecError::Transport`]; a
+//! local file that cannot be read or written is [`ExecError::Storage`].
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use blobstore::{BlobStore, ChunkProgress};
+use blobstore::{BlobError, BlobStore, ChunkProgress};
 use protocol::ArtifactId;
+
+use crate::ExecError;
 use protocol::msg::{self, BlobChunk, BlobGet, BlobPut, BlobPutReply, CHUNK_BYTES, keys};
 
 /// How long one chunk may take.
@@ -36,7 +40,7 @@ pub fn download(
     cluster: &str,
     id: &ArtifactId,
     cache: &BlobStore,
-) -> Result<Fetched, String> {
+) -> Result<Fetched, ExecError> {
     if cache.contains(id) {
         return Ok(Fetched { path: cache.path_of(id), bytes: 0, hit: true });
     }
@@ -56,7 +60,7 @@ fn download_as(
     id: &ArtifactId,
     cache: &BlobStore,
     tag: &str,
-) -> Result<Fetched, String> {
+) -> Result<Fetched, ExecError> {
     let mut offset = 0u64;
     let mut moved = 0u64;
     let mut tries = 0;
@@ -65,54 +69,62 @@ fn download_as(
         let Some(reply) = call(session, &keys::blob_get(cluster), msg::encode(&req)) else {
             tries += 1;
             if tries >= CHUNK_TRIES {
-                return Err(format!("artifact {id}: no coordinator answered for the chunk at byte {offset}"));
+                return Err(ExecError::Transport(format!(
+                    "artifact {id}: no coordinator answered for the chunk at byte {offset}"
+                )));
             }
             continue;
         };
-        let (header, bytes) = msg::decode_with_bytes::<BlobChunk>(&reply).map_err(|e| format!("artifact {id}: {e}"))?;
+        let (header, bytes) = msg::decode_with_bytes::<BlobChunk>(&reply)
+            .map_err(|e| ExecError::Transport(format!("artifact {id}: {e}")))?;
         let total = match header {
             BlobChunk::Data { offset: at, total } if at == offset => total,
             BlobChunk::Data { offset: at, .. } => {
-                return Err(format!("artifact {id}: asked for byte {offset}, the coordinator sent byte {at}"));
+                return Err(ExecError::Transport(format!(
+                    "artifact {id}: asked for byte {offset}, the coordinator sent byte {at}"
+                )));
             }
-            BlobChunk::Error(e) => return Err(format!("artifact {id}: {e}")),
+            BlobChunk::Error(e) => return Err(ExecError::Transport(format!("artifact {id}: {e}"))),
         };
         moved += bytes.len() as u64;
         match cache.put_chunk(tag, id, offset, total, bytes) {
             Ok(ChunkProgress::Stored) => return Ok(Fetched { path: cache.path_of(id), bytes: moved, hit: false }),
             Ok(ChunkProgress::Need(n)) if n == offset && bytes.is_empty() => {
-                return Err(format!("artifact {id}: the coordinator sent an empty chunk at byte {offset} of {total}"));
+                return Err(ExecError::Transport(format!(
+                    "artifact {id}: the coordinator sent an empty chunk at byte {offset} of {total}"
+                )));
             }
             // Usually the next chunk; after an interrupted download, where its partial file ends.
             Ok(ChunkProgress::Need(n)) => offset = n,
             // A mismatch removed the partial file: the next try starts over.
-            Err(e) => return Err(format!("download of {e}")),
+            Err(e @ BlobError::Io { .. }) => return Err(ExecError::Storage(format!("download of {id}: {e}"))),
+            Err(e) => return Err(ExecError::Transport(format!("download of {id}: {e}"))),
         }
     }
 }
 
 /// Hashes a file without reading it into memory.
-pub fn hash_file(path: &Path) -> Result<ArtifactId, String> {
-    let mut f = std::fs::File::open(path).map_err(|e| format!("opening {}: {e}", path.display()))?;
+pub fn hash_file(path: &Path) -> Result<ArtifactId, ExecError> {
+    let mut f = std::fs::File::open(path).map_err(|e| ExecError::storage("opening", path, e))?;
     let mut h = blake3::Hasher::new();
-    h.update_reader(&mut f).map_err(|e| format!("reading {}: {e}", path.display()))?;
-    ArtifactId::try_from(h.finalize().to_hex().to_string())
+    h.update_reader(&mut f).map_err(|e| ExecError::storage("reading", path, e))?;
+    Ok(ArtifactId::from_hash(h.finalize()))
 }
 
 /// Uploads a file in chunks; returns its id once the coordinator has stored it.
-pub fn upload(session: &zenoh::Session, cluster: &str, path: &Path, tag: &str) -> Result<(ArtifactId, u64), String> {
+pub fn upload(session: &zenoh::Session, cluster: &str, path: &Path, tag: &str) -> Result<(ArtifactId, u64), ExecError> {
     let id = hash_file(path)?;
-    let mut f = std::fs::File::open(path).map_err(|e| format!("opening {}: {e}", path.display()))?;
-    let total = f.metadata().map_err(|e| format!("reading {}: {e}", path.display()))?.len();
+    let mut f = std::fs::File::open(path).map_err(|e| ExecError::storage("opening", path, e))?;
+    let total = f.metadata().map_err(|e| ExecError::storage("reading", path, e))?.len();
     let mut offset = 0u64;
     let mut moved = 0u64;
     let mut tries = 0;
     let mut buf = vec![0u8; total.min(CHUNK_BYTES) as usize];
     loop {
         use std::io::Seek;
-        f.seek(std::io::SeekFrom::Start(offset)).map_err(|e| format!("seeking in {}: {e}", path.display()))?;
+        f.seek(std::io::SeekFrom::Start(offset)).map_err(|e| ExecError::storage("seeking in", path, e))?;
         let want = (total - offset).min(CHUNK_BYTES) as usize;
-        f.read_exact(&mut buf[..want]).map_err(|e| format!("reading {}: {e}", path.display()))?;
+        f.read_exact(&mut buf[..want]).map_err(|e| ExecError::storage("reading", path, e))?;
         let put = BlobPut { upload: tag.to_string(), id: id.clone(), offset, total };
         let reply = call(session, &keys::blob_put(cluster), msg::encode_with_bytes(&put, &buf[..want]))
             .and_then(|p| msg::decode::<BlobPutReply>(&p).ok());
@@ -123,13 +135,19 @@ pub fn upload(session: &zenoh::Session, cluster: &str, path: &Path, tag: &str) -
                 offset = n;
             }
             Some(BlobPutReply::Need(n)) => {
-                return Err(format!("upload of {id}: the coordinator asked for byte {n} of {total}"));
+                return Err(ExecError::Transport(format!(
+                    "upload of {id}: the coordinator asked for byte {n} of {total}"
+                )));
             }
-            Some(BlobPutReply::Refused(e)) => return Err(format!("upload of {id} refused: {e}")),
+            Some(BlobPutReply::Refused(e)) => {
+                return Err(ExecError::Transport(format!("upload of {id} refused: {e}")));
+            }
             None => {
                 tries += 1;
                 if tries >= CHUNK_TRIES {
-                    return Err(format!("upload of {id}: no coordinator answered for the chunk at byte {offset}"));
+                    return Err(ExecError::Transport(format!(
+                        "upload of {id}: no coordinator answered for the chunk at byte {offset}"
+                    )));
                 }
             }
         }
