@@ -100,6 +100,10 @@ pub enum SimError {
         /// The underlying error.
         cause: std::io::Error,
     },
+    /// A generation request that the built-in generator cannot serve (no scene behind the
+    /// first frame, a frame count or rate out of range).
+    #[error("video generation request: {0}")]
+    Request(String),
     /// A video generator failed or broke its contract.
     #[error("video generator {generator}: {message}")]
     Generator {
@@ -142,7 +146,8 @@ impl protocol::Classified for SimError {
             | SimError::ModelFile { .. }
             | SimError::MissingElement { .. }
             | SimError::Action(_)
-            | SimError::Episode { .. } => K::BadInput,
+            | SimError::Episode { .. }
+            | SimError::Request(_) => K::BadInput,
             SimError::Egl(_) | SimError::Render(_) => K::Worker,
             SimError::Io { .. } => K::Storage,
             SimError::Generator { .. } => K::Transport,
@@ -166,5 +171,6 @@ mod tests {
         assert_eq!(io.kind(), FailureKind::Storage);
         let model = SimError::Generator { generator: "zenoh/wan".into(), message: "no answer".into() };
         assert_eq!(model.kind(), FailureKind::Transport);
+        assert_eq!(SimError::Request("asked for 0 frames".into()).kind(), FailureKind::BadInput);
     }
 }

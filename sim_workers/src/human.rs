@@ -274,13 +274,13 @@ impl SimHumanGenerator {
         truth: bool,
     ) -> Result<(GeneratedVideo, Option<SimTruth>), SimError> {
         let Some(spec) = request.scene.clone() else {
-            return Err(SimError::Render(
+            return Err(SimError::Request(
                 "the built-in simulator generator needs the scene behind the first frame (GenerationRequest::scene)"
                     .into(),
             ));
         };
         if request.frames < 2 || request.frames > 1000 || !(request.fps > 0.0 && request.fps <= 60.0) {
-            return Err(SimError::Render(format!(
+            return Err(SimError::Request(format!(
                 "asked for {} frames at {} fps; use 2 to 1000 frames at up to 60 fps",
                 request.frames, request.fps
             )));
