@@ -147,12 +147,8 @@ impl BlobStore {
         })();
         let finished = copied.and_then(|()| file.sync_all().map_err(io("syncing", &tmp)));
         drop(file);
-        let id = ArtifactId::try_from(hasher.finalize().to_hex().to_string()).map_err(|e| BlobError::Io {
-            what: "hashing",
-            path: tmp.clone(),
-            cause: std::io::Error::other(e),
-        });
-        let outcome = finished.and(id).and_then(|id| match expected {
+        let id = ArtifactId::from_hash(hasher.finalize());
+        let outcome = finished.map(|()| id).and_then(|id| match expected {
             Some(e) if *e != id => Err(BlobError::HashMismatch { expected: e.clone(), got: id }),
             _ => Ok(id),
         });
@@ -287,11 +283,7 @@ impl BlobStore {
         f.seek(SeekFrom::Start(0)).map_err(io("seeking in", &tmp))?;
         let mut hasher = blake3::Hasher::new();
         hasher.update_reader(&mut f).map_err(io("hashing", &tmp))?;
-        let got = ArtifactId::try_from(hasher.finalize().to_hex().to_string()).map_err(|e| BlobError::Io {
-            what: "hashing",
-            path: tmp.clone(),
-            cause: std::io::Error::other(e),
-        })?;
+        let got = ArtifactId::from_hash(hasher.finalize());
         if got != *id {
             drop(f);
             let _ = std::fs::remove_file(&tmp);

@@ -199,14 +199,9 @@ impl Report {
             }
         }
         if !self.reach_by_task.is_empty() {
-            let _ = writeln!(s, "\n### Reaching by task\n");
-            let names: Vec<String> = self.reach.iter().map(|r| format!("`{}`", r.recipe.name)).collect();
-            let _ = writeln!(s, "| level | task | {} |", names.join(" | "));
-            let _ = writeln!(s, "|---|---|{}", "---|".repeat(names.len()));
-            for r in &self.reach_by_task {
-                let cells: Vec<String> = r.cells.iter().map(ReachCell::text).collect();
-                let _ = writeln!(s, "| {} | {} | {} |", r.level, r.task, cells.join(" | "));
-            }
+            let names = self.reach.iter().map(|r| r.recipe.name.as_str());
+            let rows = self.reach_by_task.iter().map(|r| (&r.level, &r.task, r.cells.iter().map(ReachCell::text)));
+            by_task_table(s, "\n### Reaching by task\n", names, rows);
         }
         if !self.paired_reach.is_empty() {
             let _ = writeln!(s, "\n## Paired comparisons of reaching\n");
@@ -222,14 +217,9 @@ impl Report {
     /// Success by task, Table 3 and Table 2 with its pooled rows, paired chains and reaching.
     fn md_tables_by_task_3_and_2(&self, s: &mut String) {
         if !self.by_task.is_empty() {
-            let _ = writeln!(s, "\n## Success by task\n");
-            let names: Vec<String> = self.policies.iter().map(|p| format!("`{}`", p.policy)).collect();
-            let _ = writeln!(s, "| level | task | {} |", names.join(" | "));
-            let _ = writeln!(s, "|---|---|{}", "---|".repeat(names.len()));
-            for r in &self.by_task {
-                let cells: Vec<String> = r.cells.iter().map(Cell::text).collect();
-                let _ = writeln!(s, "| {} | {} | {} |", r.level, r.task, cells.join(" | "));
-            }
+            let names = self.policies.iter().map(|p| p.policy.as_str());
+            let rows = self.by_task.iter().map(|r| (&r.level, &r.task, r.cells.iter().map(Cell::text)));
+            by_task_table(s, "\n## Success by task\n", names, rows);
         }
         if !self.table3.is_empty() {
             let _ = writeln!(s, "\n## Table 3: co-training with teleop demos\n");
@@ -363,6 +353,22 @@ impl Report {
 }
 
 /// The rows of a paired-comparison table, under its header.
+/// A table of one row a (level, task) and a column a policy (its `names`), under `heading`.
+fn by_task_table<'a, C: Iterator<Item = String>>(
+    s: &mut String,
+    heading: &str,
+    names: impl Iterator<Item = &'a str>,
+    rows: impl Iterator<Item = (&'a String, &'a String, C)>,
+) {
+    let names: Vec<String> = names.map(|n| format!("`{n}`")).collect();
+    let _ = writeln!(s, "{heading}");
+    let _ = writeln!(s, "| level | task | {} |", names.join(" | "));
+    let _ = writeln!(s, "|---|---|{}", "---|".repeat(names.len()));
+    for (level, task, cells) in rows {
+        let _ = writeln!(s, "| {level} | {task} | {} |", cells.collect::<Vec<_>>().join(" | "));
+    }
+}
+
 fn paired_table(s: &mut String, rows: &[PairedRow]) {
     let _ = writeln!(s, "| first | second | runs | MG | G | OTG | MTG | all |");
     let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");

@@ -42,14 +42,7 @@ impl ExecError {
 
     /// The same error, its message prefixed with `what` (where it happened), its kind kept.
     pub fn context(self, what: impl std::fmt::Display) -> Self {
-        let with = |e: String| format!("{what}: {e}");
-        match self {
-            ExecError::BadInput(e) => ExecError::BadInput(with(e)),
-            ExecError::Worker(e) => ExecError::Worker(with(e)),
-            ExecError::Transport(e) => ExecError::Transport(with(e)),
-            ExecError::Storage(e) => ExecError::Storage(with(e)),
-            ExecError::Failed(e) => ExecError::Failed(with(e)),
-        }
+        ExecError::new(self.kind(), format!("{what}: {self}"))
     }
 
     /// A failure of `kind`.

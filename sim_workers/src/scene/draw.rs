@@ -131,9 +131,10 @@ struct Filling<'a> {
 }
 
 impl Filling<'_> {
-    /// `task`'s object on the table, an instance of the draw's set, with a free lane for a
-    /// push; its index (`None`: it already stands there). `Err(())`: no room.
-    fn put(&mut self, task: &Task, yaw: f64) -> Result<Option<usize>, ()> {
+    /// `task`'s object on the table, an instance of the draw's set, turned by up to 0.6 rad,
+    /// with a free lane for a push; its index (`None`: it already stands there). `Err(())`: no
+    /// room.
+    fn put(&mut self, task: &Task) -> Result<Option<usize>, ()> {
         let Some(idx) = self.objects.iter().position(|o| o.type_name == task.object) else { return Err(()) };
         if self.objects[idx].on_table {
             return Ok(None);
@@ -141,7 +142,7 @@ impl Filling<'_> {
         pick_instance(self.suite, &mut self.rng, &mut self.objects[idx], self.instances);
         let r = self.objects[idx].footprint();
         let c = self.table.place(&mut self.rng, r, push_lane(task)).ok_or(())?;
-        stand(&mut self.objects[idx], c, self.rng.uniform(-yaw, yaw));
+        stand(&mut self.objects[idx], c, self.rng.uniform(-0.6, 0.6));
         Ok(Some(idx))
     }
 
@@ -206,11 +207,11 @@ impl SceneSpec {
         // The target first (a push needs a free lane), then a chain's later steps' objects,
         // then the spill and the mat.
         let target = match suite.object_type(task) {
-            Some(_) => Some(d.put(task, 0.6).ok().flatten().ok_or_else(|| place_err("object"))?),
+            Some(_) => Some(d.put(task).ok().flatten().ok_or_else(|| place_err("object"))?),
             None => None,
         };
         for later in also.iter().filter(|t| suite.object_type(t).is_some()) {
-            d.put(later, 0.6).map_err(|()| place_err("object of a later step"))?;
+            d.put(later).map_err(|()| place_err("object of a later step"))?;
         }
         let wipes = task.family == Family::Wipe || also.iter().any(|t| t.family == Family::Wipe);
         let spill =
