@@ -36,9 +36,12 @@ test: setup
 		$(CARGO) test --workspace --features gen2act/faults --no-fail-fast; \
 	fi
 
-## The trainer's other CPU backend against flex (burn's ndarray, pure Rust; CI runs it).
+## The trainer's other CPU backends against flex (CI runs both): burn's ndarray (pure Rust),
+## and LibTorch from PyPI's torch wheel (scripts/libtorch.sh downloads it once, 0.9 GB).
 test-backends: setup
 	$(CARGO) nextest run -p trainer --features ndarray -E 'test(ndarray)'
+	libtorch="$$(scripts/libtorch.sh)" && LIBTORCH="$$libtorch" LD_LIBRARY_PATH="$$libtorch/lib" \
+		$(CARGO) nextest run -p trainer --features tch -E 'test(libtorch)'
 
 lint: setup
 	$(CARGO) fmt --all -- --check

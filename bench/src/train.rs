@@ -164,14 +164,19 @@ pub fn peak_resident_bytes() -> u64 {
         .map_or(0, |kb| kb * 1024)
 }
 
-/// Inference FLOPs of one action with a cached conditioning: the history encoder and the
-/// policy only.
+/// Inference FLOPs of one action in a rollout: the conditioning is encoded once an episode and
+/// each frame once (the k - 1 others of a history were encoded at earlier steps), so one new
+/// frame through chi, then Phi_r and the policy.
 fn act_flops(m: &ModelConfig, conditioning: Conditioning) -> f64 {
     let p = (m.image / m.patch).pow(2);
+    let vit_frame = linear(p, 3 * m.patch * m.patch, m.width) + transformer(p, m.width, m.mlp_ratio, m.vit_layers);
+    let conditioning_encoder = match conditioning {
+        Conditioning::Language => transformer(m.text_tokens, m.width, m.mlp_ratio, 1),
+        _ => resampler(m, m.cond_frames(conditioning)),
+    };
     forward_flops(m, conditioning, false, 1)
-        - m.video_frames as f64
-            * (linear(p, 3 * m.patch * m.patch, m.width) + transformer(p, m.width, m.mlp_ratio, m.vit_layers))
-        - resampler(m, m.video_frames)
+        - (m.cond_frames(conditioning) + m.history - 1) as f64 * vit_frame
+        - conditioning_encoder
 }
 
 /// Runs the benchmark for `config` (variant `gen2act`) on synthetic demos at each of
@@ -278,14 +283,28 @@ fn time_inference(
         let c = Instant::now();
         let cond = policy.condition(&d.video, &d.instruction)?;
         let condition_seconds = c.elapsed().as_secs_f64();
-        let hist = &d.frames[..m.history];
+        // As in rollouts: each environment its own conditioning (so its own kept frame
+        // tokens) and, at each call, its history one frame further along a stream of frames.
+        let stream: Vec<trainer::Image> = set.demos.iter().flat_map(|d| d.frames.iter().cloned()).collect();
+        let k = m.history;
         let time_batch = |b: usize| -> Result<f64, TrainError> {
-            let envs: Vec<(&[trainer::Image], &trainer::EnvCondition)> = (0..b).map(|_| (hist, &cond)).collect();
-            policy.act(&envs)?;
+            let conds: Vec<trainer::EnvCondition> = (0..b).map(|_| cond.clone()).collect();
+            let call = |n: usize| -> Result<(), TrainError> {
+                let envs: Vec<(&[trainer::Image], &trainer::EnvCondition)> = conds
+                    .iter()
+                    .enumerate()
+                    .map(|(e, c)| {
+                        let start = (e * 7 + n) % (stream.len() - k);
+                        (&stream[start..start + k], c)
+                    })
+                    .collect();
+                policy.act(&envs).map(|_| ())
+            };
+            call(0)?;
             let mut times = Vec::with_capacity(repeats);
-            for _ in 0..repeats {
+            for n in 1..=repeats {
                 let t = Instant::now();
-                policy.act(&envs)?;
+                call(n)?;
                 times.push(t.elapsed().as_secs_f64());
             }
             Ok(b as f64 / median(times))

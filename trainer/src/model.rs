@@ -386,6 +386,11 @@ impl PolicyNet {
         (self.phi_r.forward(tokens), oldest)
     }
 
+    /// Phi_r over robot frames' tokens `[B, k, P, d]` (from [`PolicyNet::encode_frames`]): z_r.
+    pub fn resample_history(&self, tokens: Tensor<4>) -> Tensor<3> {
+        self.phi_r.forward(tokens)
+    }
+
     /// The action logits for a conditioning and a robot history.
     pub fn act(&self, cond: &Condition, z_r: Tensor<3>) -> Logits {
         self.head.forward(cond.z.clone(), z_r)

@@ -2,6 +2,7 @@
 //! acting on one environment or on many at once.
 
 use std::path::Path;
+use std::sync::Mutex;
 
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
@@ -29,9 +30,51 @@ pub struct Policy {
 pub use protocol::stage::Decode;
 
 /// The encoded conditioning of one environment (a video, goal image or instruction), computed
-/// once per episode.
-#[derive(Debug, Clone)]
-pub struct EnvCondition(Condition);
+/// once per episode, and the ViT tokens of the robot frames the environment's last step read.
+/// chi encodes each frame on its own (no product mixes two frames' tokens, and
+/// [`crate::model::MAX_DOT`] keeps a frame's bits independent of the frames encoded beside
+/// it), so a frame already in the previous step's history is not encoded again: a rollout's
+/// step encodes its one new frame instead of all k. A clone starts with no frames kept.
+#[derive(Debug)]
+pub struct EnvCondition {
+    cond: Condition,
+    frames: Mutex<Vec<KeptFrame>>,
+}
+
+impl Clone for EnvCondition {
+    fn clone(&self) -> Self {
+        EnvCondition::new(self.cond.clone())
+    }
+}
+
+impl EnvCondition {
+    fn new(cond: Condition) -> Self {
+        EnvCondition { cond, frames: Mutex::new(Vec::new()) }
+    }
+}
+
+/// One robot frame's tokens `[P, d]`, with the pixels they were computed from.
+#[derive(Debug)]
+struct KeptFrame {
+    hash: u64,
+    rgb: Vec<u8>,
+    tokens: Tensor<2>,
+}
+
+/// Where a history frame's tokens come from.
+enum Slot {
+    /// Kept from the environment's last step.
+    Kept(Box<Tensor<2>>),
+    /// The batch's new frame of this index.
+    New(usize),
+}
+
+fn pixels_hash(rgb: &[u8]) -> u64 {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    rgb.hash(&mut h);
+    h.finish()
+}
 
 impl Policy {
     /// Loads the policy of a checkpoint onto the CPU inference backend.
@@ -105,7 +148,7 @@ impl Policy {
                 CondTensor::Words(Tensor::<2, Int>::from_data(TensorData::new(ids, [1, m.text_tokens]), &self.device))
             }
         };
-        Ok(EnvCondition(self.net.condition(input)))
+        Ok(EnvCondition::new(self.net.condition(input)))
     }
 
     /// One action chunk (h actions) per environment: `envs[i]` is environment i's robot
@@ -174,17 +217,65 @@ impl Policy {
     fn forward(&self, envs: &[(&[Image], &EnvCondition)]) -> Result<crate::model::Logits, TrainError> {
         let m = &self.meta.config.model;
         let s = m.image;
-        let mut hist = Vec::with_capacity(envs.len() * m.history * 3 * s * s);
-        for (frames, _) in envs {
+        // Each environment's k frames: tokens it kept from its last step, or a frame to encode
+        // now (each distinct new frame of the batch once).
+        let mut fresh: Vec<(u64, &Image)> = Vec::new();
+        let mut rows: Vec<Vec<(u64, Slot)>> = Vec::with_capacity(envs.len());
+        for (frames, env) in envs {
             self.check_images(frames, "the robot history")?;
-            let idx = history_indices(frames.len() - 1, m.history);
-            let picked: Vec<&Image> = idx.iter().map(|&i| &frames[i]).collect();
-            images_to_floats(&picked, &mut hist);
+            let kept = env.frames.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+            let row = history_indices(frames.len() - 1, m.history)
+                .into_iter()
+                .map(|i| {
+                    let img = &frames[i];
+                    let hash = pixels_hash(&img.rgb);
+                    let slot = match kept.iter().find(|k| k.hash == hash && k.rgb == img.rgb) {
+                        Some(k) => Slot::Kept(Box::new(k.tokens.clone())),
+                        None => Slot::New(match fresh.iter().position(|(h, f)| *h == hash && f.rgb == img.rgb) {
+                            Some(j) => j,
+                            None => {
+                                fresh.push((hash, img));
+                                fresh.len() - 1
+                            }
+                        }),
+                    };
+                    (hash, slot)
+                })
+                .collect();
+            rows.push(row);
         }
-        let history: Tensor<5> =
-            Tensor::from_data(TensorData::new(hist, [envs.len(), m.history, 3, s, s]), &self.device);
-        let z = Tensor::cat(envs.iter().map(|(_, c)| c.0.z.clone()).collect(), 0);
-        let (z_r, _) = self.net.history(history);
+        let encoded: Vec<Tensor<2>> = if fresh.is_empty() {
+            Vec::new()
+        } else {
+            let mut pixels = Vec::with_capacity(fresh.len() * 3 * s * s);
+            images_to_floats(&fresh.iter().map(|(_, f)| *f).collect::<Vec<_>>(), &mut pixels);
+            let x = Tensor::from_data(TensorData::new(pixels, [1, fresh.len(), 3, s, s]), &self.device);
+            let tokens = self.net.encode_frames(x);
+            let [_, n, p, d] = tokens.dims();
+            let tokens: Tensor<3> = tokens.reshape([n, p, d]);
+            (0..n).map(|j| tokens.clone().narrow(0, j, 1).reshape([p, d])).collect()
+        };
+        let mut history = Vec::with_capacity(envs.len() * m.history);
+        for ((frames, env), row) in envs.iter().zip(&rows) {
+            let mut kept = env.frames.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+            let mut next: Vec<KeptFrame> = Vec::with_capacity(m.history);
+            for (i, (hash, slot)) in history_indices(frames.len() - 1, m.history).into_iter().zip(row) {
+                let tokens = match slot {
+                    Slot::Kept(t) => (**t).clone(),
+                    Slot::New(j) => encoded[*j].clone(),
+                };
+                history.push(tokens.clone());
+                let rgb = &frames[i].rgb;
+                if !next.iter().any(|k| k.hash == *hash && &k.rgb == rgb) {
+                    next.push(KeptFrame { hash: *hash, rgb: rgb.clone(), tokens });
+                }
+            }
+            *kept = next;
+        }
+        let [p, d] = history[0].dims();
+        let tokens: Tensor<4> = Tensor::stack::<3>(history, 0).reshape([envs.len(), m.history, p, d]);
+        let z = Tensor::cat(envs.iter().map(|(_, c)| c.cond.z.clone()).collect(), 0);
+        let z_r = self.net.resample_history(tokens);
         Ok(self.net.act(&Condition { z, first: None }, z_r))
     }
 

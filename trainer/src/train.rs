@@ -34,6 +34,9 @@ pub fn backends() -> Vec<&'static str> {
     if cfg!(feature = "ndarray") {
         have.push("ndarray");
     }
+    if cfg!(feature = "tch") {
+        have.extend(["libtorch", "libtorch-cuda"]);
+    }
     if cfg!(feature = "cuda") {
         have.push("cuda");
     }
@@ -54,6 +57,19 @@ pub fn backend() -> Result<Device, TrainError> {
         // burn 0.22 deprecates its ndarray backend in favour of flex; kept to compare them.
         #[allow(deprecated)]
         "ndarray" => Ok(Device::ndarray()),
+        #[cfg(feature = "tch")]
+        // burn 0.22 deprecates its LibTorch backend; kept to compare it (docs/training_speed.md).
+        #[allow(deprecated)]
+        "libtorch" => {
+            // LibTorch's operations would each spread over its own OpenMP threads, on top of
+            // the training's parts on its rayon pool (one a thread): one thread each keeps the
+            // count of busy threads the pool's, as with flex.
+            tch::set_num_threads(1);
+            Ok(Device::libtorch())
+        }
+        #[cfg(feature = "tch")]
+        #[allow(deprecated)]
+        "libtorch-cuda" => Ok(Device::libtorch_cuda(0)),
         #[cfg(feature = "cuda")]
         "cuda" => Ok(Device::cuda(0)),
         #[cfg(feature = "wgpu")]
@@ -61,7 +77,7 @@ pub fn backend() -> Result<Device, TrainError> {
         other => Err(TrainError::Config {
             origin: "G2A_DEVICE".into(),
             message: format!(
-                "`{other}` is not a backend of this build; use one of {} (the others need the trainer's feature of their name: ndarray or openblas, cuda, wgpu)",
+                "`{other}` is not a backend of this build; use one of {} (the others need the trainer's feature of their name: ndarray or openblas, tch for libtorch, cuda, wgpu)",
                 backends().join(", ")
             ),
         }),

@@ -470,10 +470,17 @@ fn an_episode_gets_the_same_logits_alone_and_in_any_batch() {
     // Histories of several lengths, so that rows differ in what they repeat too.
     let envs: Vec<(&[trainer::Image], &trainer::EnvCondition)> =
         set.demos.iter().zip(&conds).enumerate().map(|(i, (d, c))| (&d.frames[..2 + i % 7], c)).collect();
-    let alone: Vec<Vec<f32>> = envs.iter().map(|e| p.logits(&[*e]).expect("one")).collect();
+    // Each call on fresh clones of the conditions, which keep no frame tokens: every frame
+    // is encoded in that call's batch.
+    let fresh = |envs: &[(&[trainer::Image], &trainer::EnvCondition)]| -> Vec<f32> {
+        let conds: Vec<trainer::EnvCondition> = envs.iter().map(|(_, c)| (*c).clone()).collect();
+        let envs: Vec<_> = envs.iter().zip(&conds).map(|((f, _), c)| (*f, c)).collect();
+        p.logits(&envs).expect("logits")
+    };
+    let alone: Vec<Vec<f32>> = envs.iter().map(|e| fresh(&[*e])).collect();
     let n = alone[0].len();
     for b in 2..=envs.len() {
-        let all = p.logits(&envs[..b]).expect("batch");
+        let all = fresh(&envs[..b]);
         for (i, one) in alone.iter().enumerate().take(b) {
             let got = &all[i * n..(i + 1) * n];
             let differ = got.iter().zip(one).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
@@ -482,7 +489,7 @@ fn an_episode_gets_the_same_logits_alone_and_in_any_batch() {
     }
     // In another order too.
     let reversed: Vec<_> = envs.iter().rev().copied().collect();
-    let all = p.logits(&reversed).expect("reversed");
+    let all = fresh(&reversed);
     for (j, one) in alone.iter().rev().enumerate() {
         assert!(all[j * n..(j + 1) * n].iter().zip(one).all(|(x, y)| x.to_bits() == y.to_bits()), "row {j} reversed");
     }
@@ -557,12 +564,10 @@ fn a_training_that_cannot_fit_in_memory_is_refused_before_it_writes_anything() {
     assert!(!out.exists(), "nothing written");
 }
 
-/// burn's ndarray backend (the trainer's `ndarray` or `openblas` feature) computes the losses
-/// and gradients of `flex` on the same weights and batch.
-#[cfg(feature = "ndarray")]
-#[test]
-#[allow(deprecated)]
-fn the_ndarray_backend_gives_the_losses_and_gradients_of_flex() {
+/// `other` computes the losses and gradient norm of `flex` on the same weights and batches,
+/// to 1e-4 of each (three steps' batches of Gen2Act with its track heads).
+#[cfg(any(feature = "ndarray", feature = "tch"))]
+fn gives_the_losses_and_gradients_of_flex(other: burn::tensor::Device, name: &str) {
     use burn::module::{ModuleMapper, Param};
     use burn::tensor::Device;
     struct To(Device);
@@ -574,10 +579,11 @@ fn the_ndarray_backend_gives_the_losses_and_gradients_of_flex() {
     }
     let c = small();
     let set = synthetic::demos(4, c.model.image, 8, 3);
-    let (flex, ndarray) = (Device::flex().autodiff(), Device::ndarray().autodiff());
+    let flex = Device::flex().autodiff();
+    let other = other.autodiff();
     let v = Variant::named("gen2act").expect("gen2act");
     let on_flex = init_trainee(&c, v, &set, &flex);
-    let on_ndarray = on_flex.clone().map(&mut To(ndarray.clone()));
+    let on_other = on_flex.clone().map(&mut To(other.clone()));
     let mixture = Mixture::new(&set.demos, &[]).expect("mixture");
     let dims = set.action_space.dims.len();
     for step in 1..=3 {
@@ -586,9 +592,51 @@ fn the_ndarray_backend_gives_the_losses_and_gradients_of_flex() {
             let s = step_gradients(t, &batch, 1, &c.model, &c.train, v.conditioning, dims, d);
             (f64::from(s.bc), f64::from(s.track), grad_norm(t, &s.grads))
         };
-        let (a, b) = (run(&on_flex, &flex), run(&on_ndarray, &ndarray));
-        eprintln!("step {step}: flex {a:?}, ndarray {b:?}");
+        let (a, b) = (run(&on_flex, &flex), run(&on_other, &other));
+        eprintln!("step {step}: flex {a:?}, {name} {b:?}");
         let close = |x: f64, y: f64| (x - y).abs() <= 1e-4 * y.abs().max(1.0);
-        assert!(close(a.0, b.0) && close(a.1, b.1) && close(a.2, b.2), "step {step}: flex {a:?}, ndarray {b:?}");
+        assert!(close(a.0, b.0) && close(a.1, b.1) && close(a.2, b.2), "step {step}: flex {a:?}, {name} {b:?}");
     }
+}
+
+/// burn's ndarray backend (the trainer's `ndarray` or `openblas` feature).
+#[cfg(feature = "ndarray")]
+#[test]
+#[allow(deprecated)]
+fn the_ndarray_backend_gives_the_losses_and_gradients_of_flex() {
+    gives_the_losses_and_gradients_of_flex(burn::tensor::Device::ndarray(), "ndarray");
+}
+
+/// burn's LibTorch backend on the CPU (the trainer's `tch` feature; scripts/libtorch.sh).
+#[cfg(feature = "tch")]
+#[test]
+#[allow(deprecated)]
+fn the_libtorch_backend_gives_the_losses_and_gradients_of_flex() {
+    gives_the_losses_and_gradients_of_flex(burn::tensor::Device::libtorch(), "libtorch");
+}
+
+/// A rollout's conditions keep the tokens of the frames their last step read; a step's logits
+/// are the bits of the same step on a fresh condition that encodes all k frames, whether the
+/// history slid by one frame, grew, jumped to other frames, or one environment came twice.
+#[test]
+fn kept_frame_tokens_give_the_logits_of_frames_encoded_afresh() {
+    let (p, set) = tiny_policy(3);
+    let (a, b) = (&set.demos[0], &set.demos[1]);
+    let ca = p.condition(&a.video, "").expect("condition a");
+    let cb = p.condition(&b.video, "").expect("condition b");
+    let afresh =
+        |frames: &[trainer::Image], c: &trainer::EnvCondition| p.logits(&[(frames, &c.clone())]).expect("afresh");
+    for t in 1..=a.frames.len() {
+        // `a` grows and slides one frame a step; `b` jumps back and forth.
+        let hb: &[trainer::Image] = if t % 2 == 0 { &b.frames[..t.min(b.frames.len())] } else { &b.frames[..2] };
+        let both = p.logits(&[(&a.frames[..t], &ca), (hb, &cb)]).expect("kept");
+        let n = both.len() / 2;
+        assert_eq!(both[..n], afresh(&a.frames[..t], &ca)[..], "env a at step {t}");
+        assert_eq!(both[n..], afresh(hb, &cb)[..], "env b at step {t}");
+    }
+    // One condition twice in a batch, at two histories.
+    let twice = p.logits(&[(&a.frames[..4], &ca), (&a.frames[..6], &ca)]).expect("twice");
+    let n = twice.len() / 2;
+    assert_eq!(twice[..n], afresh(&a.frames[..4], &ca)[..]);
+    assert_eq!(twice[n..], afresh(&a.frames[..6], &ca)[..]);
 }
