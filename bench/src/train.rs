@@ -285,7 +285,19 @@ fn time_inference(
         let condition_seconds = c.elapsed().as_secs_f64();
         // As in rollouts: each environment its own conditioning (so its own kept frame
         // tokens) and, at each call, its history one frame further along a stream of frames.
-        let stream: Vec<trainer::Image> = set.demos.iter().flat_map(|d| d.frames.iter().cloned()).collect();
+        // Each frame of the stream is made distinct (its index in its first bytes): the
+        // synthetic square stops moving once it reaches its target, and a frame equal to one
+        // already read would be served from the kept tokens without being encoded.
+        let stream: Vec<trainer::Image> = set
+            .demos
+            .iter()
+            .flat_map(|d| d.frames.iter().cloned())
+            .enumerate()
+            .map(|(j, mut frame)| {
+                frame.rgb[..8].copy_from_slice(&(j as u64).to_le_bytes());
+                frame
+            })
+            .collect();
         let k = m.history;
         let time_batch = |b: usize| -> Result<f64, TrainError> {
             let conds: Vec<trainer::EnvCondition> = (0..b).map(|_| cond.clone()).collect();
