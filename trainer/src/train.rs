@@ -63,8 +63,16 @@ pub fn backend() -> Result<Device, TrainError> {
         "libtorch" => {
             // LibTorch's operations would each spread over its own OpenMP threads, on top of
             // the training's parts on its rayon pool (one a thread): one thread each keeps the
-            // count of busy threads the pool's, as with flex.
-            tch::set_num_threads(1);
+            // count of busy threads the pool's, as with flex. A run whose batch is one part
+            // (`paper` at batch 1) can give them the cores with G2A_LIBTORCH_THREADS.
+            let threads = match std::env::var("G2A_LIBTORCH_THREADS") {
+                Err(_) => 1,
+                Ok(v) => v.parse::<i32>().ok().filter(|&n| n >= 1).ok_or_else(|| TrainError::Config {
+                    origin: "G2A_LIBTORCH_THREADS".into(),
+                    message: format!("`{v}` is not a thread count; give a whole number of at least 1"),
+                })?,
+            };
+            tch::set_num_threads(threads);
             Ok(Device::libtorch())
         }
         #[cfg(feature = "tch")]
