@@ -98,21 +98,30 @@ fn resampler(m: &ModelConfig, frames: usize) -> f64 {
             + 2.0 * linear(n, d, d * m.mlp_ratio))
 }
 
+/// FLOPs of chi over one frame.
+fn vit_frame(m: &ModelConfig) -> f64 {
+    let p = (m.image / m.patch).pow(2);
+    linear(p, 3 * m.patch * m.patch, m.width) + transformer(p, m.width, m.mlp_ratio, m.vit_layers)
+}
+
+/// FLOPs of the policy transformer and its action heads over one sample's tokens.
+fn policy_head(m: &ModelConfig, conditioning: Conditioning) -> f64 {
+    let cond_tokens = if conditioning == Conditioning::Language { m.text_tokens } else { m.latents };
+    let s = cond_tokens + m.latents + m.chunk;
+    transformer(s, m.width, m.mlp_ratio, m.policy_layers) + linear(m.chunk, m.width, 256 * 8)
+}
+
 /// Forward FLOPs of one sample (policy, and the track heads when `tracks`), of `group` that
 /// share their episode's encoded images (`train.episode_samples`; 1 at inference).
 pub fn forward_flops(m: &ModelConfig, conditioning: Conditioning, tracks: bool, group: usize) -> f64 {
     let p = (m.image / m.patch).pow(2);
     let d = m.width;
-    let vit_frame = linear(p, 3 * m.patch * m.patch, d) + transformer(p, d, m.mlp_ratio, m.vit_layers);
-    let cond_frames = m.cond_frames(conditioning);
-    let cond_tokens = if conditioning == Conditioning::Language { m.text_tokens } else { m.latents };
-    let mut f = m.frames_per_sample(conditioning, group) * vit_frame + resampler(m, m.history);
+    let mut f = m.frames_per_sample(conditioning, group) * vit_frame(m) + resampler(m, m.history);
     f += match conditioning {
         Conditioning::Language => transformer(m.text_tokens, d, m.mlp_ratio, 1),
-        _ => resampler(m, cond_frames),
+        _ => resampler(m, m.cond_frames(conditioning)),
     } / group as f64;
-    let s = cond_tokens + m.latents + m.chunk;
-    f += transformer(s, d, m.mlp_ratio, m.policy_layers) + linear(m.chunk, d, 256 * 8);
+    f += policy_head(m, conditioning);
     if tracks {
         let sg = m.track_points + p + m.latents;
         f += 2.0 * transformer(sg, d, m.mlp_ratio, m.track_layers);
@@ -168,15 +177,7 @@ pub fn peak_resident_bytes() -> u64 {
 /// each frame once (the k - 1 others of a history were encoded at earlier steps), so one new
 /// frame through chi, then Phi_r and the policy.
 fn act_flops(m: &ModelConfig, conditioning: Conditioning) -> f64 {
-    let p = (m.image / m.patch).pow(2);
-    let vit_frame = linear(p, 3 * m.patch * m.patch, m.width) + transformer(p, m.width, m.mlp_ratio, m.vit_layers);
-    let conditioning_encoder = match conditioning {
-        Conditioning::Language => transformer(m.text_tokens, m.width, m.mlp_ratio, 1),
-        _ => resampler(m, m.cond_frames(conditioning)),
-    };
-    forward_flops(m, conditioning, false, 1)
-        - (m.cond_frames(conditioning) + m.history - 1) as f64 * vit_frame
-        - conditioning_encoder
+    vit_frame(m) + resampler(m, m.history) + policy_head(m, conditioning)
 }
 
 /// Runs the benchmark for `config` (variant `gen2act`) on synthetic demos at each of

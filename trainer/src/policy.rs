@@ -62,12 +62,17 @@ struct KeptFrame {
 }
 
 /// Where a history frame's tokens come from.
+#[derive(Clone, Copy)]
 enum Slot {
-    /// Kept from the environment's last step.
-    Kept(Box<Tensor<2>>),
+    /// The environment's kept frame of this index.
+    Kept(usize),
     /// The batch's new frame of this index.
     New(usize),
 }
+
+/// A history frame of one environment: its index in the frames given, its pixels' hash, and
+/// where its tokens come from.
+type HistoryFrame = (usize, u64, Slot);
 
 fn pixels_hash(rgb: &[u8]) -> u64 {
     use std::hash::{Hash, Hasher};
@@ -217,20 +222,24 @@ impl Policy {
     fn forward(&self, envs: &[(&[Image], &EnvCondition)]) -> Result<crate::model::Logits, TrainError> {
         let m = &self.meta.config.model;
         let s = m.image;
-        // Each environment's k frames: tokens it kept from its last step, or a frame to encode
-        // now (each distinct new frame of the batch once).
-        let mut fresh: Vec<(u64, &Image)> = Vec::new();
-        let mut rows: Vec<Vec<(u64, Slot)>> = Vec::with_capacity(envs.len());
-        for (frames, env) in envs {
+        for (frames, _) in envs {
             self.check_images(frames, "the robot history")?;
-            let kept = env.frames.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        }
+        // Each environment's k frames: tokens it kept from its last step (taken out of it
+        // until this call puts back what it read), or a frame to encode now (each distinct new
+        // frame of the batch once). An environment that comes twice in a batch finds nothing
+        // kept the second time, and encodes its frames again.
+        let mut fresh: Vec<(u64, &Image)> = Vec::new();
+        let mut rows: Vec<(Vec<KeptFrame>, Vec<HistoryFrame>)> = Vec::with_capacity(envs.len());
+        for (frames, env) in envs {
+            let kept = std::mem::take(&mut *env.frames.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
             let row = history_indices(frames.len() - 1, m.history)
                 .into_iter()
                 .map(|i| {
                     let img = &frames[i];
                     let hash = pixels_hash(&img.rgb);
-                    let slot = match kept.iter().find(|k| k.hash == hash && k.rgb == img.rgb) {
-                        Some(k) => Slot::Kept(Box::new(k.tokens.clone())),
+                    let slot = match kept.iter().position(|k| k.hash == hash && k.rgb == img.rgb) {
+                        Some(j) => Slot::Kept(j),
                         None => Slot::New(match fresh.iter().position(|(h, f)| *h == hash && f.rgb == img.rgb) {
                             Some(j) => j,
                             None => {
@@ -239,10 +248,10 @@ impl Policy {
                             }
                         }),
                     };
-                    (hash, slot)
+                    (i, hash, slot)
                 })
                 .collect();
-            rows.push(row);
+            rows.push((kept, row));
         }
         let encoded: Vec<Tensor<2>> = if fresh.is_empty() {
             Vec::new()
@@ -255,22 +264,29 @@ impl Policy {
             let tokens: Tensor<3> = tokens.reshape([n, p, d]);
             (0..n).map(|j| tokens.clone().narrow(0, j, 1).reshape([p, d])).collect()
         };
+        // The history's tokens; each environment then keeps the distinct frames it read: the
+        // kept ones moved back, the new ones with a copy of their pixels.
         let mut history = Vec::with_capacity(envs.len() * m.history);
-        for ((frames, env), row) in envs.iter().zip(&rows) {
-            let mut kept = env.frames.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        for ((frames, env), (kept, row)) in envs.iter().zip(rows) {
+            let mut read = vec![false; kept.len()];
             let mut next: Vec<KeptFrame> = Vec::with_capacity(m.history);
-            for (i, (hash, slot)) in history_indices(frames.len() - 1, m.history).into_iter().zip(row) {
-                let tokens = match slot {
-                    Slot::Kept(t) => (**t).clone(),
-                    Slot::New(j) => encoded[*j].clone(),
-                };
-                history.push(tokens.clone());
-                let rgb = &frames[i].rgb;
-                if !next.iter().any(|k| k.hash == *hash && &k.rgb == rgb) {
-                    next.push(KeptFrame { hash: *hash, rgb: rgb.clone(), tokens });
+            for (i, hash, slot) in row {
+                match slot {
+                    Slot::Kept(j) => {
+                        history.push(kept[j].tokens.clone());
+                        read[j] = true;
+                    }
+                    Slot::New(j) => {
+                        history.push(encoded[j].clone());
+                        let rgb = &frames[i].rgb;
+                        if !next.iter().any(|k| k.hash == hash && &k.rgb == rgb) {
+                            next.push(KeptFrame { hash, rgb: rgb.clone(), tokens: encoded[j].clone() });
+                        }
+                    }
                 }
             }
-            *kept = next;
+            next.extend(kept.into_iter().zip(read).filter_map(|(k, read)| read.then_some(k)));
+            *env.frames.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = next;
         }
         let [p, d] = history[0].dims();
         let tokens: Tensor<4> = Tensor::stack::<3>(history, 0).reshape([envs.len(), m.history, p, d]);
