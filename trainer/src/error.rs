@@ -50,6 +50,15 @@ pub enum TrainError {
         /// The cause.
         cause: std::io::Error,
     },
+    /// What this host cannot do as it is set up (its environment's backend or thread
+    /// settings, its threads): another host may.
+    #[error("{origin}: {message}")]
+    Host {
+        /// The setting or resource.
+        origin: String,
+        /// What is wrong.
+        message: String,
+    },
     /// A training whose estimated memory exceeds what the host has available.
     #[error(
         "configuration {config} at batch {batch} needs about {need_gib:.1} GiB to train (an estimate), and this host has {available_gib:.1} GiB available; {advice}, or set train.episode_samples (each episode's images encoded once for several of its steps), or train on a larger host"
@@ -83,16 +92,16 @@ pub enum TrainError {
 
 impl protocol::Classified for TrainError {
     /// A configuration, data or checkpoint that does not fit is bad input; a training too
-    /// large for this host is this worker's failure (a larger one may run it); a file is
-    /// storage; a run stopped on request has lost its lease; a loss that is not finite is
-    /// the run's own failure.
+    /// large for this host, or a backend or threads this host lacks, is this worker's failure
+    /// (another may run it); a file is storage; a run stopped on request has lost its lease;
+    /// a loss that is not finite is the run's own failure.
     fn kind(&self) -> protocol::FailureKind {
         use protocol::FailureKind as K;
         match self {
             TrainError::Config { .. } | TrainError::Data(_) | TrainError::Checkpoint { .. } => K::BadInput,
             TrainError::NotFinite { .. } => K::Executor,
             TrainError::Io { .. } => K::Storage,
-            TrainError::Memory { .. } => K::Worker,
+            TrainError::Memory { .. } | TrainError::Host { .. } => K::Worker,
             TrainError::Stopped(_) => K::Transport,
             TrainError::Observer { kind, .. } => *kind,
         }
@@ -117,6 +126,9 @@ mod tests {
         let config = TrainError::Config { origin: "stage `p`".into(), message: "model.patch".into() };
         assert_eq!(config.kind(), FailureKind::BadInput);
         assert!(!config.kind().retryable() && memory.kind().retryable());
+        let host =
+            TrainError::Host { origin: "G2A_DEVICE".into(), message: "`cuda` is not a backend of this build".into() };
+        assert_eq!(host.kind(), FailureKind::Worker);
         let lost = TrainError::Observer { step: 4, kind: FailureKind::Transport, message: "the lease is gone".into() };
         assert_eq!(
             (lost.kind(), lost.to_string().as_str()),

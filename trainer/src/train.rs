@@ -67,7 +67,7 @@ pub fn backend() -> Result<Device, TrainError> {
             // (`paper` at batch 1) can give them the cores with G2A_LIBTORCH_THREADS.
             let threads = match std::env::var("G2A_LIBTORCH_THREADS") {
                 Err(_) => 1,
-                Ok(v) => v.parse::<i32>().ok().filter(|&n| n >= 1).ok_or_else(|| TrainError::Config {
+                Ok(v) => v.parse::<i32>().ok().filter(|&n| n >= 1).ok_or_else(|| TrainError::Host {
                     origin: "G2A_LIBTORCH_THREADS".into(),
                     message: format!("`{v}` is not a thread count; give a whole number of at least 1"),
                 })?,
@@ -82,7 +82,7 @@ pub fn backend() -> Result<Device, TrainError> {
         "cuda" => Ok(Device::cuda(0)),
         #[cfg(feature = "wgpu")]
         "wgpu" => Ok(Device::wgpu(Default::default())),
-        other => Err(TrainError::Config {
+        other => Err(TrainError::Host {
             origin: "G2A_DEVICE".into(),
             message: format!(
                 "`{other}` is not a backend of this build; use one of {} (the others need the trainer's feature of their name: ndarray or openblas, tch for libtorch, cuda, wgpu)",
@@ -380,7 +380,7 @@ pub fn thread_pool(threads: usize, name: &'static str) -> Result<rayon::ThreadPo
         .num_threads(threads)
         .thread_name(move |i| format!("g2a-{name}-{i}"))
         .build()
-        .map_err(|e| TrainError::Config {
+        .map_err(|e| TrainError::Host {
             origin: "threads".into(),
             message: format!("a pool of {threads} {name} threads cannot be started: {e}"),
         })
