@@ -137,8 +137,8 @@ impl Run<'_> {
     }
 }
 
-/// Writes a chain's preview into the working folder as an output; its artifact id.
-fn write_preview(
+/// Writes a preview (an animated PNG) into the working folder as an output; its artifact id.
+pub(crate) fn write_preview(
     ctx: &TaskContext,
     name: &str,
     frames: &[Frame],

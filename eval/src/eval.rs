@@ -25,6 +25,7 @@ use telemetry::prometheus::{Histogram, HistogramOpts, IntCounterVec, Opts};
 use datagen::view;
 use worker::{ExecError, Executor, Output, TaskContext};
 
+use crate::chain::write_preview;
 use crate::placement::Placement;
 use crate::rollout::{
     IgnoreTerminate, Resized, RolloutEnd, RolloutTiming, Videos, actions_digest, frames_digest, inputs_of,
@@ -106,19 +107,6 @@ impl PreviewPicker {
         self.left[k] -= usize::from(take);
         take
     }
-}
-
-/// [`side_by_side`] as an animated PNG.
-fn preview(
-    video: &[sim_workers::Frame],
-    robot: &[sim_workers::Frame],
-    path: &std::path::Path,
-) -> Result<(), ExecError> {
-    let frames = side_by_side(video, robot);
-    if frames.is_empty() {
-        return Err(ExecError::Failed(format!("internal error: no frames to preview in {}", path.display())));
-    }
-    Ok(sim_workers::preview::write_apng(path, &frames, 4)?)
 }
 
 /// `eval`: rollouts of the input policies on a shard of episodes.
@@ -225,11 +213,7 @@ impl Run<'_> {
             None
         } else {
             let name = format!("preview-{}-{}-{}-{:06}.png", info.policy, job.split, job.task, job.seed);
-            let path = self.ctx.workdir.join(&name);
-            preview(&ep.video.frames, &robot_frames, &path)?;
-            let id = worker::transfer::hash_file(&path)?;
-            self.outputs.push(path.into());
-            Some(id.to_string())
+            Some(write_preview(self.ctx, &name, &side_by_side(&ep.video.frames, &robot_frames), &mut self.outputs)?)
         };
         let outcome = if success { "success" } else { "failure" };
         let level = job.split.to_string();

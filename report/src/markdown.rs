@@ -352,7 +352,6 @@ impl Report {
     }
 }
 
-/// The rows of a paired-comparison table, under its header.
 /// A table of one row a (level, task) and a column a policy (its `names`), under `heading`.
 fn by_task_table<'a, C: Iterator<Item = String>>(
     s: &mut String,
@@ -369,6 +368,7 @@ fn by_task_table<'a, C: Iterator<Item = String>>(
     }
 }
 
+/// The rows of a paired-comparison table, under its header.
 fn paired_table(s: &mut String, rows: &[PairedRow]) {
     let _ = writeln!(s, "| first | second | runs | MG | G | OTG | MTG | all |");
     let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
