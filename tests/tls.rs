@@ -122,6 +122,7 @@ fn a_cluster_runs_over_tls_with_password_authentication() {
     let spawn = |config: &Path, args: &[&str]| {
         Command::new(env!("CARGO_BIN_EXE_g2a"))
             .env("G2A_ZENOH_CONFIG", config)
+            .env("G2A_TOKEN", common::TOKEN)
             .args(args)
             .stdout(Stdio::null())
             .stderr(Stdio::null())

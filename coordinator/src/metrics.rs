@@ -10,6 +10,9 @@ use telemetry::prometheus::{
 
 use crate::sm::{Changes, Scheduler, TaskState};
 
+/// The calls whose proofs the coordinator checks (the `call` label of `g2a_auth_refused_total`).
+pub const REFUSABLE_CALLS: [&str; 6] = ["lease", "heartbeat", "report", "upload", "download", "control"];
+
 /// Every metric the coordinator exports.
 pub struct Metrics {
     /// The registry `/metrics` serves.
@@ -31,8 +34,8 @@ pub struct Metrics {
     pub artifact_bytes_out: IntCounter,
     /// Seconds each store commit (write and flush) took.
     pub store_commit_seconds: Histogram,
-    /// Mutating calls refused for a wrong cluster token.
-    pub auth_refused: IntCounter,
+    /// Calls refused for a missing or wrong proof (cluster token or lease secret), by call.
+    auth_refused: IntCounterVec,
 }
 
 impl Metrics {
@@ -67,7 +70,7 @@ impl Metrics {
                     .buckets(telemetry::FAST_SECONDS_BUCKETS.to_vec()),
             ),
         );
-        Metrics {
+        let metrics = Metrics {
             tasks: gauge_vec("g2a_tasks", "Tasks of current pipeline revisions by state and kind", &["state", "kind"]),
             queue_depth: gauge_vec("g2a_queue_depth", "Runnable tasks waiting for a worker, by kind", &["kind"]),
             pipelines: gauge("g2a_pipelines", "Pipelines known to the coordinator"),
@@ -82,12 +85,32 @@ impl Metrics {
             stale: counter("g2a_stale_reports_refused_total", "Heartbeats and reports refused by fencing"),
             artifact_bytes_in: counter("g2a_artifact_bytes_in_total", "Artifact bytes received"),
             artifact_bytes_out: counter("g2a_artifact_bytes_out_total", "Artifact bytes sent"),
-            auth_refused: counter("g2a_auth_refused_total", "Mutating calls refused for a wrong cluster token"),
+            auth_refused: telemetry::register(
+                &registry,
+                IntCounterVec::new(
+                    Opts::new(
+                        "g2a_auth_refused_total",
+                        "Calls refused for a missing or wrong cluster token or lease secret, by call",
+                    ),
+                    &["call"],
+                ),
+            ),
             task_seconds,
             tasks_finished,
             store_commit_seconds,
             registry,
+        };
+        // Each call's count exists from the start, at 0: a dashboard's rate is then 0, not empty.
+        for call in REFUSABLE_CALLS {
+            metrics.auth_refused.with_label_values(&[call]);
         }
+        metrics
+    }
+
+    /// Counts a call refused for its proof: `call` is lease, heartbeat, report, upload,
+    /// download or control.
+    pub fn refused(&self, call: &str) {
+        self.auth_refused.with_label_values(&[call]).inc();
     }
 
     /// Counts what one event changed.

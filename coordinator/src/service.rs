@@ -41,8 +41,11 @@ pub struct ServiceConfig {
     pub connect: Vec<String>,
     /// Folder of the sled database and the blobs.
     pub store: PathBuf,
-    /// The cluster token that mutating calls must carry.
-    pub token: String,
+    /// The cluster token: every lease request, upload and mutating call must carry it.
+    pub token: protocol::Token,
+    /// Whether read-only calls (status, logs, downloads) are answered without the token:
+    /// fine where every endpoint is on loopback, not on a network ([`reads_open_by_default`]).
+    pub open_reads: bool,
     /// A Zenoh configuration file (TLS, authentication, access control) to start from.
     pub zenoh_config: Option<PathBuf>,
     /// How often leases are checked for expiry.
@@ -54,6 +57,23 @@ pub struct ServiceConfig {
     pub group_commit: bool,
     /// Scheduler settings.
     pub scheduler: Config,
+    /// The checks a submission meets besides its spec's own ([`protocol::PipelineSpec::validate`]):
+    /// the binary's, which know the task suite and the kinds' inputs, so a submission over
+    /// the wire meets exactly those `g2a submit` makes.
+    pub check: SpecCheck,
+}
+
+/// A check of a submitted spec: its problems, one line each; none means it may run.
+pub type CheckFn = dyn Fn(&protocol::PipelineSpec) -> Vec<String> + Send + Sync;
+
+/// The checks a coordinator makes of every submission ([`ServiceConfig::check`]).
+#[derive(Clone)]
+pub struct SpecCheck(pub Arc<CheckFn>);
+
+impl std::fmt::Debug for SpecCheck {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("SpecCheck")
+    }
 }
 
 /// Errors of the service.
@@ -75,6 +95,16 @@ pub enum ServiceError {
 
 fn zerr(e: impl std::fmt::Display) -> ServiceError {
     ServiceError::Zenoh(e.to_string())
+}
+
+/// Whether a coordinator listening on `listen` serves reads without the token when not told:
+/// only when every endpoint is on loopback, where every caller is on this host already.
+pub fn reads_open_by_default(listen: &[String]) -> bool {
+    listen.iter().all(|e| {
+        let addr = e.split_once('/').map_or(e.as_str(), |(_, a)| a);
+        let host = addr.rsplit_once(':').map_or(addr, |(h, _)| h).trim_start_matches('[').trim_end_matches(']');
+        host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
+    })
 }
 
 /// Milliseconds since the Unix epoch: persisted deadlines must survive a restart.
@@ -247,7 +277,11 @@ struct Shared {
     flusher: SledStore,
     blobs: Artifacts,
     metrics: Metrics,
-    token: String,
+    token: protocol::Token,
+    /// Lease secrets derive from it ([`crate::auth`]).
+    lease_key: crate::auth::LeaseKey,
+    open_reads: bool,
+    check: SpecCheck,
     cluster: String,
     group_commit: bool,
     commits: GroupCommit,
@@ -342,7 +376,11 @@ impl Service {
     pub fn start(cfg: ServiceConfig) -> Result<Self, ServiceError> {
         let (store, blobs) = open_store(&cfg.store)?;
         let sched = restored(&store, cfg.scheduler.clone())?;
+        let lease_key = store.lease_key()?;
         let shared = Arc::new(Shared {
+            lease_key,
+            open_reads: cfg.open_reads,
+            check: cfg.check.clone(),
             flusher: store.clone(),
             core: Mutex::new(Core { sched, store }),
             blobs,
@@ -395,5 +433,19 @@ impl Service {
         for t in self.threads {
             let _ = t.join();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::reads_open_by_default;
+
+    #[test]
+    fn reads_are_open_by_default_only_when_every_endpoint_is_on_loopback() {
+        let open = |e: &[&str]| reads_open_by_default(&e.iter().map(|s| s.to_string()).collect::<Vec<_>>());
+        assert!(open(&["tcp/127.0.0.1:7447", "tls/localhost:7448", "tcp/[::1]:7449"]));
+        assert!(!open(&["tcp/127.0.0.1:7447", "tcp/0.0.0.0:7448"]), "every interface");
+        assert!(!open(&["tcp/10.0.0.5:7447"]));
+        assert!(!open(&["tcp/[::]:7447"]));
     }
 }

@@ -124,6 +124,23 @@ impl SledStore {
         Ok(store)
     }
 
+    /// The key lease secrets derive from ([`crate::auth`]): made on the first call and kept,
+    /// so a restarted coordinator still knows the leases it granted.
+    pub fn lease_key(&self) -> Result<crate::auth::LeaseKey, StoreError> {
+        if let Some(v) = self.meta.get("lease_key").map_err(|e| self.backend(e))? {
+            let bytes: [u8; 32] = v.as_ref().try_into().map_err(|_| StoreError::Corrupt {
+                path: self.path.clone(),
+                key: "meta/lease_key".into(),
+                message: format!("{} bytes, not 32", v.len()),
+            })?;
+            return Ok(crate::auth::LeaseKey::from_bytes(bytes));
+        }
+        let key = crate::auth::LeaseKey::random().map_err(|e| self.backend(e))?;
+        self.meta.insert("lease_key", key.bytes().as_slice()).map_err(|e| self.backend(e))?;
+        self.db.flush().map_err(|e| self.backend(e))?;
+        Ok(key)
+    }
+
     /// Another tree of the same database, flushed with it (the small artifacts live in one).
     pub fn tree(&self, name: &str) -> Result<sled::Tree, StoreError> {
         self.db.open_tree(name).map_err(|e| self.backend(e))

@@ -134,10 +134,10 @@ fn a_store_reader_answers_reads_and_refuses_changes() {
     }
     assert_eq!(r.artifacts().get(&id).expect("bytes"), b"records");
     assert!(matches!(r.call(&Control::Lineage { id: id.clone() }), ControlReply::Refused(_)), "no task made it");
-    // A call that changes the cluster is refused, without repeating the token it carries.
-    let cancel = Control::Cancel { token: "s3cret".into(), pipeline: "p".into() };
+    // A call that changes the cluster is refused.
+    let cancel = Control::Cancel { pipeline: "p".into() };
     match r.call(&cancel) {
-        ControlReply::Refused(m) => assert!(m.contains("running coordinator") && !m.contains("s3cret"), "{m}"),
+        ControlReply::Refused(m) => assert!(m.contains("running coordinator"), "{m}"),
         other => panic!("cancel: {other:?}"),
     }
     // The reader holds the store's lock while it is open.

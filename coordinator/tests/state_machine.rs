@@ -31,7 +31,12 @@ heartbeat_timeout_ms = 1000
 }
 
 fn req(worker: &str) -> Event {
-    Event::LeaseRequest(LeaseRequest { worker: worker.into(), capabilities: vec![Capability::Test], slots: 4 })
+    Event::LeaseRequest(LeaseRequest {
+        worker: worker.into(),
+        capabilities: vec![Capability::Test],
+        slots: 4,
+        token: Default::default(),
+    })
 }
 
 fn grant(s: &mut Scheduler, now: u64, worker: &str) -> Option<protocol::msg::Lease> {
@@ -42,7 +47,14 @@ fn grant(s: &mut Scheduler, now: u64, worker: &str) -> Option<protocol::msg::Lea
 }
 
 fn report(worker: &str, task: &TaskId, attempt: u32, outcome: Outcome) -> Event {
-    Event::Report(Report { worker: worker.into(), task: task.clone(), attempt, outcome, log: Vec::new() })
+    Event::Report(Report {
+        worker: worker.into(),
+        task: task.clone(),
+        attempt,
+        secret: Default::default(),
+        outcome,
+        log: Vec::new(),
+    })
 }
 
 fn done(task: &TaskId) -> Outcome {
@@ -86,6 +98,7 @@ fn a_stage_starts_when_its_inputs_complete_and_gets_their_outputs() {
         worker: "w".into(),
         task: l1.task.clone(),
         attempt: l1.attempt,
+        secret: Default::default(),
         progress: 0.5,
         message: String::new(),
         checkpoint: None,
@@ -123,6 +136,7 @@ fn stale_and_foreign_reports_are_refused_and_change_nothing() {
         worker: "w1".into(),
         task: l.task.clone(),
         attempt: l.attempt,
+        secret: Default::default(),
         progress: 0.5,
         message: String::new(),
         checkpoint: None,
@@ -409,7 +423,12 @@ fn pipelines_share_the_fleet_by_priority_and_capabilities_gate_tasks() {
     let r = s
         .handle(
             2,
-            Event::LeaseRequest(LeaseRequest { worker: "gpu".into(), capabilities: vec![Capability::Gpu], slots: 1 }),
+            Event::LeaseRequest(LeaseRequest {
+                worker: "gpu".into(),
+                capabilities: vec![Capability::Gpu],
+                slots: 1,
+                token: Default::default(),
+            }),
         )
         .0;
     assert_eq!(r, Reply::Lease(LeaseReply::NoWork));
@@ -494,7 +513,7 @@ proptest! {
                 }
                 Op::Heartbeat(k) => {
                     let (wk, t, a) = granted[k % granted.len()].clone();
-                    s.handle(now, Event::Heartbeat(Heartbeat { worker: wk, task: t, attempt: a, progress: 0.5, message: String::new(), checkpoint: None }));
+                    s.handle(now, Event::Heartbeat(Heartbeat { worker: wk, task: t, attempt: a, secret: Default::default(), progress: 0.5, message: String::new(), checkpoint: None }));
                 }
                 Op::Stale(k) => {
                     let (wk, t, a) = granted[k % granted.len()].clone();
@@ -557,6 +576,7 @@ fn a_checkpoint_survives_the_loss_of_its_worker_and_reaches_the_next_attempt() {
         worker: "w1".into(),
         task: l1.task.clone(),
         attempt: l1.attempt,
+        secret: Default::default(),
         progress: 0.5,
         message: "step 5/10".into(),
         checkpoint: Some(ckpt.clone()),
@@ -586,6 +606,7 @@ fn completions_register_lineage_and_every_transition_is_logged() {
             worker: "w".into(),
             task: a.task.clone(),
             attempt: a.attempt,
+            secret: Default::default(),
             outcome: Outcome::failed(FailureKind::Executor, "boom"),
             log: vec!["loading".into(), "error: boom".into()],
         }),

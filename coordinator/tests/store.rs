@@ -23,7 +23,12 @@ fn work(store: &mut SledStore, s: &mut Scheduler, n: usize, out: &mut dyn Write)
         let now = i as u64;
         let (r, ch) = s.handle(
             now,
-            Event::LeaseRequest(LeaseRequest { worker: "w".into(), capabilities: vec![Capability::Test], slots: 1 }),
+            Event::LeaseRequest(LeaseRequest {
+                worker: "w".into(),
+                capabilities: vec![Capability::Test],
+                slots: 1,
+                token: Default::default(),
+            }),
         );
         store.commit(s.state(), &ch).expect("commit");
         let Reply::Lease(LeaseReply::Granted(l)) = r else { return };
@@ -34,6 +39,7 @@ fn work(store: &mut SledStore, s: &mut Scheduler, n: usize, out: &mut dyn Write)
                 worker: "w".into(),
                 task: l.task.clone(),
                 attempt: l.attempt,
+                secret: Default::default(),
                 outcome: Outcome::Completed(outputs),
                 log: Vec::new(),
             }),
@@ -127,7 +133,12 @@ fn kill_9_loses_no_acknowledged_transition() {
         let mut s = Scheduler::restore(Config::default(), state, 1_000_000);
         let (r, _) = s.handle(
             1_000_000,
-            Event::LeaseRequest(LeaseRequest { worker: "w2".into(), capabilities: vec![Capability::Test], slots: 1 }),
+            Event::LeaseRequest(LeaseRequest {
+                worker: "w2".into(),
+                capabilities: vec![Capability::Test],
+                slots: 1,
+                token: Default::default(),
+            }),
         );
         assert!(matches!(r, Reply::Lease(LeaseReply::Granted(_))));
     }
@@ -150,7 +161,12 @@ fn task_logs_and_lineage_are_durable() {
         store.commit(s.state(), &ch).expect("commit");
         let (r, ch) = s.handle(
             1,
-            Event::LeaseRequest(LeaseRequest { worker: "w".into(), capabilities: vec![Capability::Test], slots: 1 }),
+            Event::LeaseRequest(LeaseRequest {
+                worker: "w".into(),
+                capabilities: vec![Capability::Test],
+                slots: 1,
+                token: Default::default(),
+            }),
         );
         store.commit(s.state(), &ch).expect("commit");
         let Reply::Lease(LeaseReply::Granted(l)) = r else { panic!("no lease") };
@@ -161,6 +177,7 @@ fn task_logs_and_lineage_are_durable() {
                 worker: "w".into(),
                 task: l.task.clone(),
                 attempt: l.attempt,
+                secret: Default::default(),
                 outcome: Outcome::Completed(vec![out.clone()]),
                 log: vec!["hello from the executor".into()],
             }),

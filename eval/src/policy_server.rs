@@ -34,11 +34,14 @@ pub struct ServeSettings {
     /// Episodes kept at once; beyond it the least recently used is forgotten (a caller that
     /// died never sends `End`).
     pub max_episodes: usize,
+    /// Checkpoints kept loaded at once; beyond it the least recently used is dropped (and
+    /// loaded again from the cache if an episode still asks for it).
+    pub max_policies: usize,
 }
 
 impl Default for ServeSettings {
     fn default() -> Self {
-        ServeSettings { max_batch: 32, max_episodes: 4096 }
+        ServeSettings { max_batch: 32, max_episodes: 4096, max_policies: 8 }
     }
 }
 
@@ -49,15 +52,10 @@ pub struct PolicyServer {
 }
 
 impl PolicyServer {
-    /// Serves as `name` on `cluster` over `session`, fetching checkpoints into `cache`.
-    pub fn start(
-        session: zenoh::Session,
-        cluster: &str,
-        name: &str,
-        cache: BlobStore,
-        settings: ServeSettings,
-        registry: &telemetry::prometheus::Registry,
-    ) -> Result<Self, String> {
+    /// Serves under the worker's id on its session, fetching checkpoints into its cache.
+    pub fn start(sc: &worker::ServiceContext, settings: ServeSettings) -> Result<Self, String> {
+        let (session, cluster, name) = (sc.session.clone(), sc.cluster, sc.worker);
+        let (cache, token, registry) = (sc.cache.clone(), sc.token.clone(), &sc.metrics.registry);
         let queryable = session
             .declare_queryable(keys::policy_server(cluster, name))
             .wait()
@@ -79,6 +77,7 @@ impl PolicyServer {
                     session,
                     cluster,
                     cache,
+                    token,
                     settings,
                     policies: HashMap::new(),
                     episodes: HashMap::new(),
@@ -108,14 +107,7 @@ impl PolicyServer {
     /// under the worker's id.
     pub fn service(settings: ServeSettings) -> worker::StartService {
         Box::new(move |sc: &worker::ServiceContext| {
-            let server = PolicyServer::start(
-                sc.session.clone(),
-                sc.cluster,
-                sc.worker,
-                sc.cache.clone(),
-                settings,
-                &sc.metrics.registry,
-            )?;
+            let server = PolicyServer::start(sc, settings)?;
             Ok(Box::new(server) as Box<dyn worker::Service>)
         })
     }
@@ -148,8 +140,10 @@ struct Served {
     session: zenoh::Session,
     cluster: String,
     cache: BlobStore,
+    token: protocol::Token,
     settings: ServeSettings,
-    policies: HashMap<ArtifactId, Policy>,
+    /// Loaded checkpoints, with when each was last used.
+    policies: HashMap<ArtifactId, (Policy, u64)>,
     episodes: HashMap<String, Episode>,
     clock: u64,
 }
@@ -169,14 +163,27 @@ fn images(bytes: &[u8], frames: u32, size: u32) -> Result<Vec<Image>, String> {
 }
 
 impl Served {
+    /// The loaded policy of checkpoint `id`, loaded now (fetched first if the cache lacks it)
+    /// if it is not, making room by dropping the least recently used.
     fn policy(&mut self, id: &ArtifactId) -> Result<&Policy, String> {
+        self.clock += 1;
         if !self.policies.contains_key(id) {
-            let got = worker::transfer::download(&self.session, &self.cluster, id, &self.cache)
+            let got = worker::transfer::download(&self.session, &self.cluster, id, &self.cache, &self.token)
                 .map_err(|e| format!("fetching checkpoint {id}: {e}"))?;
             let p = Policy::load(&got.path).map_err(|e| format!("checkpoint {id}: {e}"))?;
-            self.policies.insert(id.clone(), p);
+            while self.policies.len() >= self.settings.max_policies.max(1) {
+                let Some(oldest) = self.policies.iter().min_by_key(|(_, (_, used))| *used).map(|(k, _)| k.clone())
+                else {
+                    break;
+                };
+                self.policies.remove(&oldest);
+            }
+            self.policies.insert(id.clone(), (p, self.clock));
         }
-        self.policies.get(id).ok_or_else(|| "the policy vanished".into())
+        let clock = self.clock;
+        let (policy, used) = self.policies.get_mut(id).ok_or_else(|| "the policy vanished".to_string())?;
+        *used = clock;
+        Ok(policy)
     }
 
     fn serve(&mut self, waiting: Vec<zenoh::query::Query>, batch_sizes: &Histogram) {
@@ -232,14 +239,13 @@ impl Served {
                     e.used = self.clock;
                 }
             }
-            let result = match self.policies.get(&id) {
-                Some(policy) => {
-                    let envs: Vec<(&[Image], &EnvCondition)> =
-                        group.iter().map(|(_, e, h)| (h.as_slice(), &self.episodes[e].cond)).collect();
-                    policy.act(&envs).map_err(|e| e.to_string())
-                }
-                None => Err(format!("checkpoint {id} is not loaded")),
-            };
+            // Loaded again if it was dropped to make room while its episodes ran.
+            let result = self.policy(&id).map(|_| ()).and_then(|()| {
+                let (policy, _) = self.policies.get(&id).ok_or_else(|| format!("checkpoint {id} is not loaded"))?;
+                let envs: Vec<(&[Image], &EnvCondition)> =
+                    group.iter().map(|(_, e, h)| (h.as_slice(), &self.episodes[e].cond)).collect();
+                policy.act(&envs).map_err(|e| e.to_string())
+            });
             batch_sizes.observe(group.len() as f64);
             let batch = u32::try_from(group.len()).unwrap_or(u32::MAX);
             match result {

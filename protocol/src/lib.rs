@@ -6,6 +6,7 @@
 //! This crate has no heavy dependencies and performs no I/O beyond reading a spec file.
 
 pub mod action;
+pub mod auth;
 pub mod ids;
 pub mod matrix;
 pub mod msg;
@@ -15,6 +16,7 @@ pub mod spec;
 pub mod stage;
 
 pub use action::{Action, ActionDim, ActionError, ActionSpace};
+pub use auth::{LeaseSecret, Token};
 pub use ids::{ArtifactId, TaskId, TaskKey};
 pub use msg::{Classified, FailureKind};
 pub use spec::{Capability, PipelineSpec, SpecError, StageSpec};

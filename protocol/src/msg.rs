@@ -4,13 +4,16 @@
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+use crate::auth::{LeaseSecret, Token};
 use crate::ids::{ArtifactId, TaskId};
 use crate::spec::{Capability, PipelineSpec, StageSpec};
 
 /// Version of the wire encoding; a message of another version is refused. 3: the envelope
 /// carries the executor kinds' output versions ([`kinds_stamp`]). 4: a failed attempt's
-/// outcome carries its [`FailureKind`].
-pub const WIRE_VERSION: u32 = 4;
+/// outcome carries its [`FailureKind`]. 5: calls carry proofs ([`crate::auth`]): lease
+/// requests, uploads and client calls the cluster token, heartbeats, reports and a lease's
+/// uploads the lease's secret.
+pub const WIRE_VERSION: u32 = 5;
 
 /// The executor kinds' output versions as every message carries them (`chain=4,eval=4,...`, from
 /// [`crate::spec::KIND_VERSIONS`]). A task key names the output version of its kind, so a
@@ -218,6 +221,8 @@ pub struct LeaseRequest {
     pub capabilities: Vec<Capability>,
     /// Free slots.
     pub slots: u32,
+    /// The cluster token: only the cluster's own workers get work.
+    pub token: Token,
 }
 
 /// A lease: the right to run one attempt of one task.
@@ -227,6 +232,8 @@ pub struct Lease {
     pub task: TaskId,
     /// The attempt (fencing token).
     pub attempt: u32,
+    /// The lease's secret, which this attempt's heartbeats, uploads and report carry.
+    pub secret: LeaseSecret,
     /// The stage spec the task runs.
     pub stage: StageSpec,
     /// Total shards of the stage.
@@ -264,6 +271,8 @@ pub enum LeaseReply {
     Granted(Box<Lease>),
     /// Nothing to do now; ask again later.
     NoWork,
+    /// This worker gets no work (a wrong cluster token), and why.
+    Refused(String),
 }
 
 /// Progress of a leased task.
@@ -275,6 +284,8 @@ pub struct Heartbeat {
     pub task: TaskId,
     /// The attempt the worker holds.
     pub attempt: u32,
+    /// The lease's secret.
+    pub secret: LeaseSecret,
     /// Done share, 0 to 1.
     pub progress: f64,
     /// A free-form status line (step, losses, samples/s...).
@@ -359,6 +370,8 @@ pub struct Report {
     pub task: TaskId,
     /// The attempt.
     pub attempt: u32,
+    /// The lease's secret.
+    pub secret: LeaseSecret,
     /// What happened.
     pub outcome: Outcome,
     /// The attempt's last log lines (its progress messages and error), oldest first.
@@ -434,6 +447,9 @@ pub struct BlobGet {
     pub offset: u64,
     /// At most this many bytes.
     pub len: u64,
+    /// The cluster token (not needed where the coordinator serves reads openly).
+    #[serde(default)]
+    pub token: Token,
 }
 
 /// The header of a chunk reply; the chunk's bytes follow it.
@@ -463,6 +479,27 @@ pub struct BlobPut {
     pub offset: u64,
     /// The artifact's size.
     pub total: u64,
+    /// What entitles the caller to upload.
+    pub grant: UploadGrant,
+}
+
+/// What entitles a caller to upload: a lease it holds (a worker's outputs and checkpoints),
+/// or the cluster token (a client's).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum UploadGrant {
+    /// The lease the upload belongs to.
+    Lease {
+        /// The worker holding it.
+        worker: String,
+        /// Its task.
+        task: TaskId,
+        /// Its attempt.
+        attempt: u32,
+        /// Its secret.
+        secret: LeaseSecret,
+    },
+    /// The cluster token.
+    Token(Token),
 }
 
 /// The coordinator's answer to an uploaded chunk.
@@ -539,27 +576,33 @@ pub enum Ack {
     Refused(String),
 }
 
-/// Client calls; mutating ones carry the cluster token.
+/// What a client sends on [`keys::control`]: a call and the cluster token, which mutating
+/// calls always need and read-only ones need where the coordinator does not serve reads
+/// openly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ControlCall {
+    /// The cluster token (empty for none).
+    #[serde(default)]
+    pub token: Token,
+    /// The call.
+    pub call: Control,
+}
+
+/// Client calls.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Control {
     /// Submit (or resubmit) a pipeline.
     Submit {
-        /// Cluster token.
-        token: String,
         /// The spec.
         spec: PipelineSpec,
     },
     /// Cancel a pipeline's unfinished tasks.
     Cancel {
-        /// Cluster token.
-        token: String,
         /// Pipeline name.
         pipeline: String,
     },
     /// Requeue a pipeline's failed tasks.
     RetryFailed {
-        /// Cluster token.
-        token: String,
         /// Pipeline name.
         pipeline: String,
     },
@@ -573,10 +616,7 @@ pub enum Control {
     /// The stored artifacts.
     Artifacts,
     /// Remove the artifacts nothing references.
-    ArtifactGc {
-        /// Cluster token.
-        token: String,
-    },
+    ArtifactGc,
     /// A task's history: attempts, workers, errors, the attempts' log lines.
     Logs {
         /// The task.
@@ -589,13 +629,28 @@ pub enum Control {
     },
 }
 
+impl Control {
+    /// Whether the call changes the cluster (and so always needs the token).
+    pub fn mutates(&self) -> bool {
+        matches!(
+            self,
+            Control::Submit { .. } | Control::Cancel { .. } | Control::RetryFailed { .. } | Control::ArtifactGc
+        )
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
     fn wire_round_trip_and_version_check() {
-        let req = LeaseRequest { worker: "w1".into(), capabilities: vec![Capability::Sim], slots: 2 };
+        let req = LeaseRequest {
+            worker: "w1".into(),
+            capabilities: vec![Capability::Sim],
+            slots: 2,
+            token: Token::new("t0123456"),
+        };
         let bytes = encode(&req);
         assert_eq!(decode::<LeaseRequest>(&bytes), Ok(req.clone()));
         let text = String::from_utf8(bytes).expect("utf8");
@@ -608,8 +663,9 @@ mod tests {
         assert_eq!(err, WireError::Kinds { got: "chain=2,eval=2".into() });
         assert!(err.to_string().contains("chain=2,eval=2") && err.to_string().contains(kinds_stamp()), "{err}");
         // An external video generator's message has no stamp and is read.
-        let bare =
-            format!("{{\"v\":{WIRE_VERSION},\"body\":{{\"worker\":\"w1\",\"capabilities\":[\"sim\"],\"slots\":2}}}}");
+        let bare = format!(
+            "{{\"v\":{WIRE_VERSION},\"body\":{{\"worker\":\"w1\",\"capabilities\":[\"sim\"],\"slots\":2,\"token\":\"t0123456\"}}}}"
+        );
         assert_eq!(decode::<LeaseRequest>(bare.as_bytes()), Ok(req));
         assert!(matches!(decode::<LeaseRequest>(b"nope"), Err(WireError::Malformed(_))));
     }

@@ -43,6 +43,19 @@ pub enum Capability {
     Test,
 }
 
+/// The most shards one stage may have.
+pub const MAX_SHARDS: u32 = 100_000;
+/// The most shards a pipeline's stages may have together.
+pub const MAX_PIPELINE_TASKS: u64 = 1_000_000;
+/// The most stages a pipeline may have.
+pub const MAX_STAGES: usize = 1_000;
+/// The most retries a stage may have.
+pub const MAX_RETRIES: u32 = 100;
+/// The longest a stage's heartbeat timeout may be, milliseconds (a day).
+pub const MAX_HEARTBEAT_TIMEOUT_MS: u64 = 86_400_000;
+/// The highest priority a pipeline may have.
+pub const MAX_PRIORITY: u32 = 10_000;
+
 /// One stage: an executor kind, its parameters, how many shards, what it needs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -151,15 +164,34 @@ impl PipelineSpec {
         Ok(spec)
     }
 
+    /// The checks [`PipelineSpec::parse`] makes, for a spec that arrived another way (over the
+    /// wire, as JSON): its shape and bounds, then each stage's parameters as its kind's.
+    pub fn validate(&self) -> Result<(), String> {
+        self.check()?;
+        for s in &self.stages {
+            s.parsed().map_err(|e| format!("stage `{}` ({}): {e}", s.name, s.kind))?;
+        }
+        Ok(())
+    }
+
     fn check(&self) -> Result<(), String> {
         if self.name.is_empty() || !self.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
             return Err(format!("pipeline name `{}` must be non-empty letters, digits, `-` or `_`", self.name));
         }
-        if self.priority == 0 {
-            return Err("priority must be at least 1".into());
+        if self.priority == 0 || self.priority > MAX_PRIORITY {
+            return Err(format!("priority {} is out of range; use 1 to {MAX_PRIORITY}", self.priority));
         }
         if self.stages.is_empty() {
             return Err("the pipeline has no stages; add a [[stages]] table".into());
+        }
+        if self.stages.len() > MAX_STAGES {
+            return Err(format!("the pipeline has {} stages; use at most {MAX_STAGES}", self.stages.len()));
+        }
+        let tasks: u64 = self.stages.iter().map(|s| u64::from(s.shards)).sum();
+        if tasks > MAX_PIPELINE_TASKS {
+            return Err(format!(
+                "the pipeline's stages have {tasks} shards in all; use at most {MAX_PIPELINE_TASKS} (split it into pipelines)"
+            ));
         }
         let mut names = BTreeSet::new();
         for s in &self.stages {
@@ -172,14 +204,17 @@ impl PipelineSpec {
             if s.kind.is_empty() {
                 return Err(format!("stage `{}` has an empty kind", s.name));
             }
-            if s.shards == 0 || s.shards > 100_000 {
-                return Err(format!("stage `{}` has {} shards; use 1 to 100000", s.name, s.shards));
+            if s.shards == 0 || s.shards > MAX_SHARDS {
+                return Err(format!("stage `{}` has {} shards; use 1 to {MAX_SHARDS}", s.name, s.shards));
             }
-            if s.heartbeat_timeout_ms < 100 {
+            if !(100..=MAX_HEARTBEAT_TIMEOUT_MS).contains(&s.heartbeat_timeout_ms) {
                 return Err(format!(
-                    "stage `{}` has heartbeat_timeout_ms {}; use at least 100",
+                    "stage `{}` has heartbeat_timeout_ms {}; use 100 to {MAX_HEARTBEAT_TIMEOUT_MS} (a day)",
                     s.name, s.heartbeat_timeout_ms
                 ));
+            }
+            if s.retries > MAX_RETRIES {
+                return Err(format!("stage `{}` has {} retries; use at most {MAX_RETRIES}", s.name, s.retries));
             }
         }
         for s in &self.stages {

@@ -520,6 +520,14 @@ fn matched_of(shards: &[EvalShard]) -> Matched {
     matched
 }
 
+/// A name from a worker-written record as part of a file name: anything but letters, digits,
+/// `-` and `_` becomes `_`, so no record can name a file outside the report's folder.
+fn file_part(name: &str) -> String {
+    let part: String =
+        name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
+    if part.is_empty() { "_".into() } else { part }
+}
+
 /// Every episode and chain with a preview, with the file the report writes it to.
 fn previews_of(pipeline: &str, shards: &[EvalShard], chains: &[ChainShard]) -> Vec<Preview> {
     let mut previews: Vec<Preview> = Vec::new();
@@ -532,7 +540,14 @@ fn previews_of(pipeline: &str, shards: &[EvalShard], chains: &[ChainShard]) -> V
                 seed: e.seed,
                 success: e.success,
                 artifact: id.clone(),
-                file: format!("previews/{pipeline}/{}-{}-{}-{}.png", e.policy, e.level, e.task, e.seed),
+                file: format!(
+                    "previews/{}/{}-{}-{}-{}.png",
+                    file_part(pipeline),
+                    file_part(&e.policy),
+                    file_part(&e.level),
+                    file_part(&e.task),
+                    e.seed
+                ),
             });
         }
     }
@@ -545,9 +560,35 @@ fn previews_of(pipeline: &str, shards: &[EvalShard], chains: &[ChainShard]) -> V
                 seed: e.seed,
                 success: e.completed as usize == e.steps.len(),
                 artifact: id.clone(),
-                file: format!("previews/{pipeline}/chain-{}-{}-{}.png", e.policy, e.activity, e.seed),
+                file: format!(
+                    "previews/{}/chain-{}-{}-{}.png",
+                    file_part(pipeline),
+                    file_part(&e.policy),
+                    file_part(&e.activity),
+                    e.seed
+                ),
             });
         }
     }
     previews
+}
+
+#[cfg(test)]
+mod tests {
+    use super::file_part;
+
+    #[test]
+    fn a_record_cannot_name_a_preview_file_outside_the_reports_folder() {
+        for evil in ["../../etc/passwd", "/abs", "a/../../b", "..", "", "x\0y"] {
+            let file = format!("previews/p/{}-G-t-1.png", file_part(evil));
+            let path = std::path::Path::new(&file);
+            assert!(
+                path.components().all(|c| matches!(c, std::path::Component::Normal(_)))
+                    && path.components().count() == 3,
+                "{evil:?} gave {file}"
+            );
+        }
+        assert_eq!(file_part("rt1-gc"), "rt1-gc", "the names real records use are kept");
+        assert_eq!(file_part("push_block"), "push_block");
+    }
 }

@@ -65,9 +65,6 @@ pub enum ArtifactsCommand {
     Gc {
         #[command(flatten)]
         cluster: ClusterArgs,
-        /// Cluster token.
-        #[arg(long, env = "G2A_TOKEN", hide_env_values = true)]
-        token: String,
     },
 }
 
@@ -129,7 +126,7 @@ pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
             let session = open_client(&cluster)?;
             let tmp = tempfile::tempdir()?;
             let cache = blobstore::BlobStore::open(tmp.path())?;
-            let got = worker::transfer::download(&session, &cluster.cluster, &id, &cache);
+            let got = worker::transfer::download(&session, &cluster.cluster, &id, &cache, &cluster.token());
             let _ = session.close().wait();
             let got = got.map_err(|e| anyhow::anyhow!(e).context(format!("at {}", cluster.connect.join(", "))))?;
             // The cache and the destination may be on different file systems: copy, then rename.
@@ -149,6 +146,6 @@ pub fn artifacts(cmd: ArtifactsCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        ArtifactsCommand::Gc { cluster, token } => expect_ok(client_call(&cluster, &Control::ArtifactGc { token })?),
+        ArtifactsCommand::Gc { cluster } => expect_ok(client_call(&cluster, &Control::ArtifactGc)?),
     }
 }

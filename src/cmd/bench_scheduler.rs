@@ -58,22 +58,29 @@ pub fn run(
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let store = tempfile::tempdir()?;
     let cluster = format!("bench-{}", std::process::id());
-    let token = "bench-token".to_string();
+    let token = protocol::Token::new("bench-token");
     let service = coordinator::service::Service::start(coordinator::service::ServiceConfig {
         cluster: cluster.clone(),
         listen: vec![endpoint.clone()],
         connect: Vec::new(),
         store: store.path().to_path_buf(),
         token: token.clone(),
+        open_reads: true,
         zenoh_config: None,
         tick_ms: 100,
         http: None,
         group_commit,
         scheduler: coordinator::Config::default(),
+        check: super::cluster::submission_check()?,
     })?;
     let data = tempfile::tempdir()?;
-    let args =
-        ClusterArgs { cluster: cluster.clone(), connect: vec![endpoint.clone()], zenoh_config: None, timeout: 10 };
+    let args = ClusterArgs {
+        cluster: cluster.clone(),
+        connect: vec![endpoint.clone()],
+        zenoh_config: None,
+        timeout: 10,
+        token: Some("bench-token".into()),
+    };
     let zc = coordinator::service::zenoh_config(None, "client", &[], &args.connect)?;
     let probe = zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     let bench = Bench { cluster, endpoint, token, args, probe, data: data.path().to_path_buf() };
@@ -95,7 +102,7 @@ pub fn run(
 struct Bench {
     cluster: String,
     endpoint: String,
-    token: String,
+    token: protocol::Token,
     args: ClusterArgs,
     probe: zenoh::Session,
     data: std::path::PathBuf,
@@ -111,6 +118,7 @@ impl Bench {
                         cluster: self.cluster.clone(),
                         id: format!("bench-{run}-{i}"),
                         connect: vec![self.endpoint.clone()],
+                        token: self.token.clone(),
                         capabilities: vec![protocol::Capability::Test],
                         slots: 1,
                         gpus: 0,
@@ -144,13 +152,18 @@ impl Bench {
             "bench",
         )?;
         let start = Instant::now();
-        match client_call(args, &Control::Submit { token: self.token.clone(), spec })? {
+        match client_call(args, &Control::Submit { spec })? {
             ControlReply::Ok(_) => {}
             other => anyhow::bail!("submit refused: {other:?}"),
         }
         // Probe lease round trips while the workers run (the probe can run nothing), every 5 ms.
         let mut rtts = Vec::new();
-        let req = msg::encode(&LeaseRequest { worker: "probe".into(), capabilities: vec![], slots: 1 });
+        let req = msg::encode(&LeaseRequest {
+            worker: "probe".into(),
+            capabilities: vec![],
+            slots: 1,
+            token: self.token.clone(),
+        });
         loop {
             for _ in 0..20 {
                 let t = Instant::now();
@@ -194,11 +207,12 @@ impl Bench {
         std::fs::write(&file, &blob)?;
         drop(blob);
         let t = Instant::now();
-        let (id, _) = worker::transfer::upload(probe, cluster, &file, "bench")?;
+        let grant = msg::UploadGrant::Token(self.token.clone());
+        let (id, _) = worker::transfer::upload(probe, cluster, &file, "bench", &grant)?;
         let up = (mib << 20) as f64 / 1e6 / t.elapsed().as_secs_f64();
         let cache = blobstore::BlobStore::open(&self.data.join("cache"))?;
         let t = Instant::now();
-        let got = worker::transfer::download(probe, cluster, &id, &cache)?;
+        let got = worker::transfer::download(probe, cluster, &id, &cache, &self.token)?;
         let down = (mib << 20) as f64 / 1e6 / t.elapsed().as_secs_f64();
         anyhow::ensure!(got.bytes == (mib << 20) as u64 && !got.hit, "blob download moved {} bytes", got.bytes);
         Ok((up, down))

@@ -27,6 +27,17 @@ pub struct ClusterArgs {
     /// Seconds to wait for the coordinator.
     #[arg(long, default_value_t = 5)]
     pub timeout: u64,
+    /// The cluster token: calls that change the cluster and a worker's calls carry it, and
+    /// so do reads from a coordinator that does not serve them openly.
+    #[arg(long, env = "G2A_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+}
+
+impl ClusterArgs {
+    /// The token the calls carry (empty when none was given).
+    pub fn token(&self) -> protocol::Token {
+        protocol::Token::new(self.token.clone().unwrap_or_default())
+    }
 }
 
 /// `g2a coordinator`.
@@ -41,9 +52,15 @@ pub struct CoordinatorArgs {
     /// Store folder (sled database and artifact blobs).
     #[arg(long, default_value = "out/coordinator")]
     store: PathBuf,
-    /// Cluster token for mutating calls.
+    /// The cluster token: lease requests, uploads and calls that change the cluster must
+    /// carry it (at least 8 characters).
     #[arg(long, env = "G2A_TOKEN", hide_env_values = true)]
     token: String,
+    /// Who may read (status, logs, artifacts): `open`, any caller that reaches the endpoint,
+    /// or `token`, only callers with the cluster token. Default: open when every listen
+    /// endpoint is on loopback, token otherwise.
+    #[arg(long, value_enum)]
+    reads: Option<Reads>,
     /// A Zenoh configuration file.
     #[arg(long, env = "G2A_ZENOH_CONFIG")]
     zenoh_config: Option<PathBuf>,
@@ -51,6 +68,15 @@ pub struct CoordinatorArgs {
     /// unless told otherwise.
     #[arg(long, default_value = "127.0.0.1:9464")]
     http: String,
+}
+
+/// Who may read from a coordinator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Reads {
+    /// Any caller that reaches an endpoint.
+    Open,
+    /// Only callers with the cluster token.
+    Token,
 }
 
 /// `g2a worker`.
@@ -97,9 +123,6 @@ pub struct SubmitArgs {
     file: PathBuf,
     #[command(flatten)]
     cluster: ClusterArgs,
-    /// Cluster token.
-    #[arg(long, env = "G2A_TOKEN", hide_env_values = true)]
-    token: String,
     /// Use each stage's `params.quick` overrides, as `g2a run --quick` does (without it they
     /// are dropped, so the tasks are those `g2a run` makes and their work is shared).
     #[arg(long)]
@@ -132,9 +155,6 @@ pub struct PipelineCallArgs {
     pipeline: String,
     #[command(flatten)]
     cluster: ClusterArgs,
-    /// Cluster token.
-    #[arg(long, env = "G2A_TOKEN", hide_env_values = true)]
-    token: String,
 }
 
 fn parse_caps(caps: &[String]) -> anyhow::Result<Vec<Capability>> {
@@ -156,12 +176,17 @@ pub fn coordinator(a: CoordinatorArgs) -> anyhow::Result<()> {
         listen: a.listen.clone(),
         connect: Vec::new(),
         store: a.store.clone(),
-        token: a.token,
+        open_reads: match a.reads {
+            Some(r) => r == Reads::Open,
+            None => coordinator::service::reads_open_by_default(&a.listen),
+        },
+        token: protocol::Token::new(a.token),
         zenoh_config: a.zenoh_config,
         tick_ms: 100,
         http: (a.http != "off").then(|| a.http.clone()),
         group_commit: true,
         scheduler: coordinator::Config::default(),
+        check: submission_check()?,
     })
     .with_context(|| format!("starting the coordinator with store {}", a.store.display()))?;
     announce(outln!(
@@ -201,6 +226,10 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
         exit_with_parent()?;
     }
     let caps = parse_caps(&a.caps)?;
+    let token = a.cluster.token();
+    if token.is_empty() {
+        bail!("a worker needs the cluster's token: pass --token or set G2A_TOKEN, as for the coordinator");
+    }
     let id = a.id.unwrap_or_else(|| {
         format!("{}-{}", std::env::var("HOSTNAME").unwrap_or_else(|_| "worker".into()), std::process::id())
     });
@@ -218,6 +247,7 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
             cluster: a.cluster.cluster.clone(),
             id: id.clone(),
             connect: a.cluster.connect.clone(),
+            token,
             capabilities: caps.clone(),
             slots: a.slots,
             gpus: a.gpus,
@@ -282,7 +312,7 @@ pub fn client_call(c: &ClusterArgs, call: &Control) -> anyhow::Result<ControlRep
     let session = zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}").context(unreachable()))?;
     let replies = session
         .get(keys::control(&c.cluster))
-        .payload(msg::encode(call))
+        .payload(msg::encode(&msg::ControlCall { token: c.token(), call: call.clone() }))
         .timeout(Duration::from_secs(c.timeout))
         .wait()
         .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
@@ -307,7 +337,7 @@ pub fn expect_ok(r: ControlReply) -> anyhow::Result<()> {
 /// `g2a submit`.
 pub fn submit(a: SubmitArgs) -> anyhow::Result<()> {
     let spec = load_checked(&a.file, a.quick, &a.stages)?;
-    expect_ok(client_call(&a.cluster, &Control::Submit { token: a.token, spec })?)
+    expect_ok(client_call(&a.cluster, &Control::Submit { spec })?)
 }
 
 /// Refuses a pipeline whose stage parameters are wrong where that is known before it runs.
@@ -322,6 +352,12 @@ pub fn load_checked(file: &std::path::Path, quick: bool, stages: &[String]) -> a
     Ok(spec)
 }
 
+/// The checks `g2a submit` makes, for the coordinator to make of every submission.
+pub fn submission_check() -> anyhow::Result<coordinator::service::SpecCheck> {
+    let suite = sim_workers::Suite::builtin()?;
+    Ok(coordinator::service::SpecCheck(std::sync::Arc::new(move |spec| crate::check::check_pipeline(spec, &suite))))
+}
+
 fn check_stages(spec: &PipelineSpec, file: &std::path::Path) -> anyhow::Result<()> {
     let problems = crate::check::check_pipeline(spec, &sim_workers::Suite::builtin()?);
     if !problems.is_empty() {
@@ -332,12 +368,12 @@ fn check_stages(spec: &PipelineSpec, file: &std::path::Path) -> anyhow::Result<(
 
 /// `g2a cancel`.
 pub fn cancel(a: PipelineCallArgs) -> anyhow::Result<()> {
-    expect_ok(client_call(&a.cluster, &Control::Cancel { token: a.token, pipeline: a.pipeline })?)
+    expect_ok(client_call(&a.cluster, &Control::Cancel { pipeline: a.pipeline })?)
 }
 
 /// `g2a retry-failed`.
 pub fn retry_failed(a: PipelineCallArgs) -> anyhow::Result<()> {
-    expect_ok(client_call(&a.cluster, &Control::RetryFailed { token: a.token, pipeline: a.pipeline })?)
+    expect_ok(client_call(&a.cluster, &Control::RetryFailed { pipeline: a.pipeline })?)
 }
 
 /// `g2a status`.

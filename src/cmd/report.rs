@@ -78,7 +78,7 @@ impl report::Store for Source<'_> {
     fn bytes(&self, id: &protocol::ArtifactId) -> Result<Vec<u8>, Box<dyn std::error::Error + Send + Sync>> {
         match self {
             Source::Cluster { args, session, cache, .. } => {
-                let got = worker::transfer::download(session, &args.cluster, id, cache)?;
+                let got = worker::transfer::download(session, &args.cluster, id, cache, &args.token())?;
                 Ok(std::fs::read(&got.path)?)
             }
             Source::Store(reader) => Ok(reader.artifacts().get(id)?),

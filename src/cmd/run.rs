@@ -61,6 +61,9 @@ struct LocalWorkers {
     exe: PathBuf,
     cluster: String,
     endpoint: String,
+    /// The cluster token, handed to each worker in its environment (never on its command line,
+    /// which every user of the host can read).
+    token: String,
     out: PathBuf,
     /// Threads of each worker's training tasks: the host's cores divided among the workers.
     threads: usize,
@@ -82,11 +85,19 @@ impl LocalWorkers {
             .args(["--log-format", super::LOG_FORMAT.get().copied().unwrap_or("human")])
             .arg("--data-dir")
             .arg(self.out.join(format!("worker-{i}")))
+            .env("G2A_TOKEN", &self.token)
             .stdout(log.try_clone()?)
             .stderr(log)
             .spawn()
             .context("starting a worker daemon")
     }
+}
+
+/// A token for a local cluster, from the system's random source: 32 hex digits.
+fn fresh_token() -> anyhow::Result<String> {
+    let mut bytes = [0u8; 16];
+    getrandom::fill(&mut bytes).map_err(|e| anyhow::anyhow!("the system's random source failed: {e}"))?;
+    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
 }
 
 /// A local cluster on loopback: the coordinator in this process with its store in
@@ -100,10 +111,8 @@ pub struct LocalCluster {
     children: Arc<Mutex<Vec<Child>>>,
     stop: Arc<AtomicBool>,
     supervisor: std::thread::JoinHandle<()>,
-    /// How clients reach it.
+    /// How clients reach it (with its token).
     pub args: ClusterArgs,
-    /// Its token.
-    pub token: String,
 }
 
 impl LocalCluster {
@@ -118,21 +127,20 @@ impl LocalCluster {
         let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
         let endpoint = format!("tcp/127.0.0.1:{port}");
         let cluster = format!("run-{}", std::process::id());
-        let token = format!(
-            "{:016x}",
-            protocol::rng::fnv1a(format!("{cluster}/{:?}", std::time::SystemTime::now()).as_bytes())
-        );
+        let token = fresh_token()?;
         let service = coordinator::service::Service::start(coordinator::service::ServiceConfig {
             cluster: cluster.clone(),
             listen: vec![endpoint.clone()],
             connect: Vec::new(),
             store: store.clone(),
-            token: token.clone(),
+            token: protocol::Token::new(token.clone()),
+            open_reads: true,
             zenoh_config: None,
             tick_ms: 100,
             http: (http != "off").then(|| http.to_string()),
             group_commit: true,
             scheduler: coordinator::Config::default(),
+            check: super::cluster::submission_check()?,
         })
         .with_context(|| format!("starting the embedded coordinator with store {}", store.display()))?;
         if let Some(addr) = service.http_addr() {
@@ -143,6 +151,7 @@ impl LocalCluster {
             exe,
             cluster: cluster.clone(),
             endpoint: endpoint.clone(),
+            token: token.clone(),
             out: out.to_path_buf(),
             threads: trainer::train::threads_for(workers),
         });
@@ -166,15 +175,21 @@ impl LocalCluster {
                 }
             })
         };
-        let args = ClusterArgs { cluster, connect: vec![endpoint], zenoh_config: None, timeout: 10 };
-        Ok(LocalCluster { service, local, workers, children, stop, supervisor, args, token })
+        let args = ClusterArgs {
+            cluster,
+            connect: vec![endpoint],
+            zenoh_config: None,
+            timeout: 10,
+            token: Some(token.clone()),
+        };
+        Ok(LocalCluster { service, local, workers, children, stop, supervisor, args })
     }
 
     /// Submits `spec`, starts the worker daemons if they are not running yet, and follows
     /// the pipeline (progress bars) until it finishes. A refused submission starts nothing.
     pub fn run_pipeline(&self, spec: PipelineSpec) -> anyhow::Result<()> {
         let name = spec.name.clone();
-        match super::cluster::client_call(&self.args, &Control::Submit { token: self.token.clone(), spec })? {
+        match super::cluster::client_call(&self.args, &Control::Submit { spec })? {
             ControlReply::Ok(msg) => eprintln!("{msg}"),
             ControlReply::Refused(m) => bail!("the pipeline was not submitted: {m}"),
             other => bail!("the embedded coordinator gave an unexpected reply to the submission: {other:?}"),

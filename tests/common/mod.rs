@@ -70,6 +70,11 @@ pub struct Cluster {
     pub store: tempfile::TempDir,
     pub coordinator: Option<Child>,
     pub workers: Vec<Child>,
+    /// Arguments the coordinator starts with besides its cluster, endpoints, token and store.
+    pub coordinator_args: Vec<String>,
+    /// The token [`Cluster::g2a`] calls carry (in `G2A_TOKEN`), none by default: reads on
+    /// loopback need none, and a call that changes the cluster passes `--token`.
+    pub client_token: Option<String>,
 }
 
 impl Cluster {
@@ -77,6 +82,12 @@ impl Cluster {
     /// another test's process before the coordinator binds it; a coordinator that exits
     /// saying so is started again on other ports.
     pub fn new(name: &str) -> Self {
+        Self::with_coordinator_args(name, &[])
+    }
+
+    /// A cluster whose coordinator starts with `args` too; with `--reads token`, this
+    /// harness's own calls carry the token.
+    pub fn with_coordinator_args(name: &str, args: &[&str]) -> Self {
         let mut attempt = 0;
         loop {
             attempt += 1;
@@ -87,6 +98,8 @@ impl Cluster {
                 store: tempfile::tempdir().expect("store"),
                 coordinator: None,
                 workers: Vec::new(),
+                coordinator_args: args.iter().map(|a| a.to_string()).collect(),
+                client_token: args.windows(2).any(|w| w == ["--reads", "token"]).then(|| TOKEN.to_string()),
             };
             match c.try_start_coordinator() {
                 Ok(()) => return c,
@@ -115,6 +128,7 @@ impl Cluster {
             .args(["coordinator", "--cluster", &self.cluster, "--listen", &self.endpoint, "--token", TOKEN])
             .args(["--http", &format!("127.0.0.1:{}", self.http_port), "--store"])
             .arg(self.store.path())
+            .args(&self.coordinator_args)
             .stdout(Stdio::null())
             .stderr(log)
             .spawn()
@@ -150,7 +164,8 @@ impl Cluster {
         self.add_worker_logging(id, caps, slots, &[], Stdio::null())
     }
 
-    /// A worker with `extra` arguments whose standard error goes to `stderr`.
+    /// A worker with `extra` arguments whose standard error goes to `stderr`; it has the
+    /// cluster's token in its environment (`--token` in `extra` overrides it).
     pub fn add_worker_logging(&mut self, id: &str, caps: &str, slots: u32, extra: &[&str], stderr: Stdio) -> usize {
         let child = Command::new(env!("CARGO_BIN_EXE_g2a"))
             .args([
@@ -169,6 +184,7 @@ impl Cluster {
             .args(extra)
             .arg("--data-dir")
             .arg(self.store.path().join(format!("worker-{id}")))
+            .env("G2A_TOKEN", TOKEN)
             .stdout(Stdio::null())
             .stderr(stderr)
             .spawn()
@@ -178,11 +194,30 @@ impl Cluster {
     }
 
     pub fn g2a(&self, args: &[&str]) -> std::process::Output {
-        Command::new(env!("CARGO_BIN_EXE_g2a"))
-            .args(args)
-            .args(["--cluster", &self.cluster, "--connect", &self.endpoint, "--timeout", "3"])
-            .output()
-            .expect("g2a")
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_g2a"));
+        cmd.args(args).args(["--cluster", &self.cluster, "--connect", &self.endpoint, "--timeout", "3"]);
+        cmd.env_remove("G2A_TOKEN");
+        if let Some(t) = &self.client_token {
+            cmd.env("G2A_TOKEN", t);
+        }
+        cmd.output().expect("g2a")
+    }
+
+    /// A raw Zenoh client session to this cluster's coordinator (what any peer can open).
+    pub fn peer(&self) -> zenoh::Session {
+        let mut zc = zenoh::Config::default();
+        zc.insert_json5("mode", "\"client\"").expect("mode");
+        zc.insert_json5("connect/endpoints", &format!("[\"{}\"]", self.endpoint)).expect("connect");
+        zc.insert_json5("scouting/multicast/enabled", "false").expect("scouting");
+        zenoh::Wait::wait(zenoh::open(zc)).expect("open a zenoh session")
+    }
+
+    /// One call on `key` from `session`; the reply's payload, if one came within 5 s.
+    pub fn ask(session: &zenoh::Session, key: &str, payload: Vec<u8>) -> Option<Vec<u8>> {
+        let replies =
+            zenoh::Wait::wait(session.get(key).payload(payload).timeout(Duration::from_secs(5))).expect("get");
+        let reply = replies.recv_timeout(Duration::from_secs(5)).ok().flatten()?;
+        reply.result().ok().map(|s| s.payload().to_bytes().into_owned())
     }
 
     pub fn submit(&self, spec: &str) -> String {

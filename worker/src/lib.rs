@@ -41,6 +41,8 @@ pub struct WorkerConfig {
     pub id: String,
     /// Coordinator endpoints (for example `tcp/127.0.0.1:7447`).
     pub connect: Vec<String>,
+    /// The cluster token, which its lease requests, uploads and downloads carry.
+    pub token: protocol::Token,
     /// What it can run.
     pub capabilities: Vec<Capability>,
     /// Concurrent tasks.
@@ -105,6 +107,8 @@ pub struct ServiceContext<'a> {
     pub worker: &'a str,
     /// The worker's download cache.
     pub cache: &'a BlobStore,
+    /// The cluster token, for the service's downloads.
+    pub token: &'a protocol::Token,
     /// The worker's metrics.
     pub metrics: &'a WorkerMetrics,
 }
@@ -252,6 +256,7 @@ impl Worker {
             cluster: &cfg.cluster,
             worker: &cfg.id,
             cache: &cache,
+            token: &cfg.token,
             metrics: &metrics,
         };
         let mut services = Vec::new();

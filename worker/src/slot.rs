@@ -18,7 +18,12 @@ const LOG_LINES: usize = 200;
 
 pub(crate) fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
     let cfg = &ctx.cfg;
-    let request = LeaseRequest { worker: cfg.id.clone(), capabilities: cfg.capabilities.clone(), slots: 1 };
+    let request = LeaseRequest {
+        worker: cfg.id.clone(),
+        capabilities: cfg.capabilities.clone(),
+        slots: 1,
+        token: cfg.token.clone(),
+    };
     // One heartbeat thread per slot, for the slot's attempts one after the other.
     let (beats, beat_rx) = std::sync::mpsc::channel::<Beat>();
     let beater = {
@@ -50,6 +55,13 @@ pub(crate) fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
             }
         });
         match lease {
+            Some(LeaseReply::Refused(why)) => {
+                if !refused_said {
+                    tracing::error!(worker = %cfg.id, slot, "the coordinator gives this worker no work: {why}");
+                    refused_said = true;
+                }
+                std::thread::sleep(Duration::from_millis(cfg.poll_ms.max(1000)));
+            }
             Some(LeaseReply::Granted(l)) => {
                 ctx.metrics.busy.inc();
                 let ask = (!stop.load(Ordering::Relaxed)).then(|| request.clone());
@@ -142,6 +154,7 @@ impl Attempt {
             worker: cfg.id.clone(),
             task: lease.task.clone(),
             attempt: lease.attempt,
+            secret: lease.secret.clone(),
             progress: f64::from_bits(self.progress_bits.load(Ordering::Relaxed)),
             message: self.message.lock().map(|m| m.clone()).unwrap_or_default(),
             checkpoint,
@@ -227,7 +240,7 @@ fn run_attempt(
         ))
     })?;
     let fetch = |id: &ArtifactId| -> Result<PathBuf, ExecError> {
-        let got = transfer::download(session, c, id, &ctx.cache)?;
+        let got = transfer::download(session, c, id, &ctx.cache, &cfg.token)?;
         ctx.metrics.observe_download(got.hit, got.bytes);
         Ok(got.path)
     };
@@ -259,14 +272,24 @@ fn run_attempt(
             .unwrap_or_default();
         ExecError::Failed(format!("executor `{}` panicked: {what}", lease.stage.kind))
     })??;
-    place_outputs(ctx, outputs, workdir, &tag)
+    place_outputs(ctx, lease, outputs, workdir, &tag)
+}
+
+/// What entitles this attempt's uploads: its lease.
+fn grant(cfg: &WorkerConfig, lease: &Lease) -> msg::UploadGrant {
+    msg::UploadGrant::Lease {
+        worker: cfg.id.clone(),
+        task: lease.task.clone(),
+        attempt: lease.attempt,
+        secret: lease.secret.clone(),
+    }
 }
 
 /// Uploads `file` as the attempt's checkpoint and records it with a heartbeat.
 fn checkpoint(ctx: &Ctx, lease: &Lease, att: &Attempt, file: &Path, tag: &str) -> Result<(), ExecError> {
     let (session, cfg) = (&ctx.session, &ctx.cfg);
     let c = cfg.cluster.as_str();
-    let (id, bytes) = transfer::upload(session, c, file, tag)?;
+    let (id, bytes) = transfer::upload(session, c, file, tag, &grant(cfg, lease))?;
     ctx.metrics.artifact_bytes_out.inc_by(bytes);
     let h = att.heartbeat(cfg, lease, Some(id.clone()));
     match call(session, &keys::heartbeat(c), msg::encode(&h)).map(|p| msg::decode::<Ack>(&p)) {
@@ -286,6 +309,7 @@ fn checkpoint(ctx: &Ctx, lease: &Lease, att: &Attempt, file: &Path, tag: &str) -
 /// for, written to the working folder first) are uploaded.
 fn place_outputs(
     ctx: &Ctx,
+    lease: &Lease,
     outputs: Vec<Output>,
     workdir: &Path,
     tag: &str,
@@ -311,7 +335,7 @@ fn place_outputs(
                 f
             }
         };
-        let (id, bytes) = transfer::upload(&ctx.session, &ctx.cfg.cluster, &file, tag)?;
+        let (id, bytes) = transfer::upload(&ctx.session, &ctx.cfg.cluster, &file, tag, &grant(&ctx.cfg, lease))?;
         ctx.metrics.artifact_bytes_out.inc_by(bytes);
         ids.push(id);
     }
@@ -337,6 +361,7 @@ fn send_report(
         worker: cfg.id.clone(),
         task: lease.task.clone(),
         attempt: lease.attempt,
+        secret: lease.secret.clone(),
         outcome,
         log: att.log.lock().map(|l| l.iter().cloned().collect()).unwrap_or_default(),
     };

@@ -12,7 +12,8 @@ use blobstore::{BlobError, BlobStore, ChunkProgress};
 use protocol::ArtifactId;
 
 use crate::ExecError;
-use protocol::msg::{self, BlobChunk, BlobGet, BlobPut, BlobPutReply, CHUNK_BYTES, keys};
+use protocol::Token;
+use protocol::msg::{self, BlobChunk, BlobGet, BlobPut, BlobPutReply, CHUNK_BYTES, UploadGrant, keys};
 
 /// How long one chunk may take.
 const CHUNK_TIMEOUT: Duration = Duration::from_secs(30);
@@ -40,6 +41,7 @@ pub fn download(
     cluster: &str,
     id: &ArtifactId,
     cache: &BlobStore,
+    token: &Token,
 ) -> Result<Fetched, ExecError> {
     if cache.contains(id) {
         return Ok(Fetched { path: cache.path_of(id), bytes: 0, hit: true });
@@ -47,7 +49,7 @@ pub fn download(
     // One partial file per download: two slots fetching the same input must not share it.
     static DOWNLOADS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let tag = format!("dl{}-{}", std::process::id(), DOWNLOADS.fetch_add(1, std::sync::atomic::Ordering::Relaxed));
-    let got = download_as(session, cluster, id, cache, &tag);
+    let got = download_as(session, cluster, id, cache, &tag, token);
     if got.is_err() {
         cache.discard_partial(&tag, id);
     }
@@ -60,12 +62,13 @@ fn download_as(
     id: &ArtifactId,
     cache: &BlobStore,
     tag: &str,
+    token: &Token,
 ) -> Result<Fetched, ExecError> {
     let mut offset = 0u64;
     let mut moved = 0u64;
     let mut tries = 0;
     loop {
-        let req = BlobGet { id: id.clone(), offset, len: CHUNK_BYTES };
+        let req = BlobGet { id: id.clone(), offset, len: CHUNK_BYTES, token: token.clone() };
         let Some(reply) = call(session, &keys::blob_get(cluster), msg::encode(&req)) else {
             tries += 1;
             if tries >= CHUNK_TRIES {
@@ -111,8 +114,14 @@ pub fn hash_file(path: &Path) -> Result<ArtifactId, ExecError> {
     Ok(ArtifactId::from_hash(h.finalize()))
 }
 
-/// Uploads a file in chunks; returns its id once the coordinator has stored it.
-pub fn upload(session: &zenoh::Session, cluster: &str, path: &Path, tag: &str) -> Result<(ArtifactId, u64), ExecError> {
+/// Uploads a file in chunks under `grant`; returns its id once the coordinator has stored it.
+pub fn upload(
+    session: &zenoh::Session,
+    cluster: &str,
+    path: &Path,
+    tag: &str,
+    grant: &UploadGrant,
+) -> Result<(ArtifactId, u64), ExecError> {
     let id = hash_file(path)?;
     let mut f = std::fs::File::open(path).map_err(|e| ExecError::storage("opening", path, e))?;
     let total = f.metadata().map_err(|e| ExecError::storage("reading", path, e))?.len();
@@ -125,7 +134,7 @@ pub fn upload(session: &zenoh::Session, cluster: &str, path: &Path, tag: &str) -
         f.seek(std::io::SeekFrom::Start(offset)).map_err(|e| ExecError::storage("seeking in", path, e))?;
         let want = (total - offset).min(CHUNK_BYTES) as usize;
         f.read_exact(&mut buf[..want]).map_err(|e| ExecError::storage("reading", path, e))?;
-        let put = BlobPut { upload: tag.to_string(), id: id.clone(), offset, total };
+        let put = BlobPut { upload: tag.to_string(), id: id.clone(), offset, total, grant: grant.clone() };
         let reply = call(session, &keys::blob_put(cluster), msg::encode_with_bytes(&put, &buf[..want]))
             .and_then(|p| msg::decode::<BlobPutReply>(&p).ok());
         match reply {

@@ -10,8 +10,8 @@ use std::time::{Duration, Instant};
 
 use protocol::TaskId;
 use protocol::msg::{
-    self, Ack, BlobChunk, BlobGet, BlobPut, BlobPutReply, Control, ControlReply, StatusView, WorkerInfo, WorkerView,
-    keys,
+    self, Ack, BlobChunk, BlobGet, BlobPut, BlobPutReply, Control, ControlCall, ControlReply, StatusView, UploadGrant,
+    WorkerInfo, WorkerView, keys,
 };
 use zenoh::Wait;
 
@@ -35,10 +35,16 @@ pub(super) fn serve(
         (
             keys::lease(c),
             Arc::new(|s, p| match msg::decode::<msg::LeaseRequest>(p) {
-                Ok(r) => reply_of(s, Event::LeaseRequest(r), |r| match r {
-                    Reply::Lease(l) => msg::encode(&l),
-                    _ => msg::encode(&msg::LeaseReply::NoWork),
-                }),
+                Ok(r) => {
+                    if let Err(refused) = s.admit(&r) {
+                        return msg::encode(&refused);
+                    }
+                    let worker = r.worker.clone();
+                    reply_of(s, Event::LeaseRequest(r), |r| match r {
+                        Reply::Lease(l) => msg::encode(&s.sealed(&worker, l)),
+                        _ => msg::encode(&msg::LeaseReply::NoWork),
+                    })
+                }
                 Err(e) => {
                     // A worker of another build asks again every poll: said at the 1st,
                     // 2nd, 4th, 8th ... refusal, so the log says it without filling up.
@@ -51,14 +57,15 @@ pub(super) fn serve(
                 }
             }),
         ),
-        (keys::heartbeat(c), Arc::new(|s, p| ack_call(s, msg::decode::<msg::Heartbeat>(p).map(Event::Heartbeat)))),
+        (keys::heartbeat(c), Arc::new(|s, p| s.heartbeat_call(p))),
         (keys::report(c), Arc::new(|s, p| s.report_call(p))),
         (keys::control(c), Arc::new(|s, p| msg::encode(&s.control(p)))),
         (keys::blob_put(c), Arc::new(|s, p| msg::encode(&s.blob_put(p)))),
         (keys::blob_get(c), Arc::new(|s, p| s.blob_get(p))),
     ];
     for (key, handler) in handlers {
-        let q = Arc::new(session.declare_queryable(&key).wait().map_err(zerr)?);
+        // Complete: it answers every query on its key, so a caller needs no other answer.
+        let q = Arc::new(session.declare_queryable(&key).complete(true).wait().map_err(zerr)?);
         let short = key.trim_start_matches(&format!("g2a/{c}/coord/")).replace('/', "-");
         for i in 0..THREADS_PER_ENDPOINT {
             let (q, shared, stop, handler) = (q.clone(), shared.clone(), stop.clone(), handler.clone());
@@ -219,24 +226,26 @@ impl Shared {
     }
 
     pub(super) fn control(&self, payload: &[u8]) -> ControlReply {
-        let call = match msg::decode::<Control>(payload) {
+        let ControlCall { token, call } = match msg::decode::<ControlCall>(payload) {
             Ok(c) => c,
             Err(e) => return ControlReply::Refused(e.to_string()),
         };
-        // The refusal of a mutating call with a wrong token, `None` when the token is right.
-        let refused = |t: &str| {
-            if t == self.token {
-                None
-            } else {
-                // Logged without the value.
-                tracing::warn!("refused a mutating call with a wrong cluster token");
-                self.metrics.auth_refused.inc();
-                Some(ControlReply::Refused(
-                    "wrong cluster token; pass the cluster's token with --token or G2A_TOKEN".into(),
-                ))
-            }
-        };
-        let (token, event) = match call {
+        if (call.mutates() || !self.open_reads) && !token.matches(&self.token) {
+            // Logged without the value.
+            tracing::warn!(mutating = call.mutates(), "refused a client call without the right cluster token");
+            self.metrics.refused("control");
+            let what = if call.mutates() { "a call that changes the cluster" } else { "this coordinator's reads" };
+            let why = if token.is_empty() { "no cluster token" } else { "a wrong cluster token" };
+            return ControlReply::Refused(format!(
+                "{why} for {what}; pass the cluster's token with --token or G2A_TOKEN"
+            ));
+        }
+        self.answer(call)
+    }
+
+    /// Answers a client call whose caller has shown what it needs.
+    pub(super) fn answer(&self, call: Control) -> ControlReply {
+        let event = match call {
             Control::Status { pipeline } => {
                 return self.status(pipeline.as_deref()).map_or_else(poisoned, ControlReply::Status);
             }
@@ -246,10 +255,7 @@ impl Shared {
             Control::Lineage { id } => {
                 return self.core.lock().map_or_else(|_| poisoned(), |core| core.lineage(&id));
             }
-            Control::ArtifactGc { token: t } => {
-                if let Some(r) = refused(&t) {
-                    return r;
-                }
+            Control::ArtifactGc => {
                 // References are read under the lock, blobs removed outside it (heartbeats must not
                 // queue behind a folder walk). A blob that becomes referenced meanwhile is either
                 // already referenced (cache hits, inputs) or was just uploaded, which refreshes its
@@ -266,13 +272,22 @@ impl Shared {
                     Err(e) => ControlReply::Refused(e.to_string()),
                 };
             }
-            Control::Submit { token, spec } => (token, Event::Submit(spec)),
-            Control::Cancel { token, pipeline } => (token, Event::Cancel(pipeline)),
-            Control::RetryFailed { token, pipeline } => (token, Event::RetryFailed(pipeline)),
+            Control::Submit { spec } => {
+                let mut problems: Vec<String> = spec.validate().err().into_iter().collect();
+                if problems.is_empty() {
+                    problems = (self.check.0)(&spec);
+                }
+                if !problems.is_empty() {
+                    return ControlReply::Refused(format!(
+                        "the pipeline was not submitted:\n  {}",
+                        problems.join("\n  ")
+                    ));
+                }
+                Event::Submit(spec)
+            }
+            Control::Cancel { pipeline } => Event::Cancel(pipeline),
+            Control::RetryFailed { pipeline } => Event::RetryFailed(pipeline),
         };
-        if let Some(r) = refused(&token) {
-            return r;
-        }
         match self.apply(event) {
             Ok(Reply::Submitted { pipeline, revision, unchanged, cached }) => ControlReply::Ok(if unchanged {
                 format!("pipeline {pipeline} revision {revision} unchanged")
@@ -286,22 +301,28 @@ impl Shared {
         }
     }
 
-    /// A report call: stores its inline outputs, judges the report, and answers the next
-    /// lease request it carries, all in one commit.
+    /// A report call: checks its lease's secret, stores its inline outputs, judges the
+    /// report, and answers the next lease request it carries, all in one commit.
     pub(super) fn report_call(&self, payload: &[u8]) -> Vec<u8> {
         let (call, bytes) = match msg::decode_with_bytes::<msg::ReportCall>(payload) {
             Ok(x) => x,
             Err(e) => return msg::encode(&msg::ReportReply { ack: Ack::Refused(e.to_string()), next: None }),
         };
-        let mut report = call.report;
-        if let Err(e) = self.store_inline(&call.inline, bytes)
-            && matches!(report.outcome, msg::Outcome::Completed(_))
-        {
-            report.outcome = msg::Outcome::failed(msg::FailureKind::Storage, e);
+        let r = &call.report;
+        // Judged before anything is stored: a report without its lease's secret stores no byte.
+        if let Err(e) = self.holds_secret("report", &r.worker, &r.task, r.attempt, &r.secret) {
+            return msg::encode(&msg::ReportReply { ack: Ack::Refused(e), next: None });
         }
-        let mut events = vec![self.checked_report(report)];
-        let asked = call.next.is_some();
-        events.extend(call.next.map(Event::LeaseRequest));
+        // A next request without the token: the report still counts, and the worker learns why
+        // it gets no next task.
+        let (next, refused) = match call.next.map(|n| self.admit(&n).map(|()| n)) {
+            Some(Ok(n)) => (Some(n), None),
+            Some(Err(refused)) => (None, Some(refused)),
+            None => (None, None),
+        };
+        let mut events = vec![self.checked_report_after_inline(call.report, &call.inline, bytes)];
+        let asked = next.as_ref().map(|r| r.worker.clone());
+        events.extend(next.map(Event::LeaseRequest));
         match self.apply_all(events) {
             Ok(replies) => {
                 let mut replies = replies.into_iter();
@@ -309,10 +330,13 @@ impl Shared {
                     Some(Reply::Ack(a)) => a,
                     other => Ack::Refused(format!("unexpected reply {other:?}")),
                 };
-                let next = asked.then(|| match replies.next() {
-                    Some(Reply::Lease(l)) => l,
-                    _ => msg::LeaseReply::NoWork,
-                });
+                let next = match asked {
+                    Some(worker) => Some(match replies.next() {
+                        Some(Reply::Lease(l)) => self.sealed(&worker, l),
+                        _ => msg::LeaseReply::NoWork,
+                    }),
+                    None => refused,
+                };
                 msg::encode(&msg::ReportReply { ack, next })
             }
             // Not durable, so not acknowledged: the worker asks again.
@@ -325,6 +349,13 @@ impl Shared {
 
     /// Stores the outputs whose bytes came with a report, each checked against its id.
     pub(super) fn store_inline(&self, inline: &[msg::InlineOutput], bytes: &[u8]) -> Result<(), String> {
+        if bytes.len() as u64 > msg::INLINE_REPORT_BYTES {
+            return Err(format!(
+                "the report carried {} bytes of inline outputs, over the {} a report may carry; upload larger outputs",
+                bytes.len(),
+                msg::INLINE_REPORT_BYTES
+            ));
+        }
         let mut at = 0usize;
         for o in inline {
             let end = usize::try_from(o.len).ok().and_then(|n| at.checked_add(n)).filter(|e| *e <= bytes.len());
@@ -362,6 +393,20 @@ impl Shared {
             Ok(x) => x,
             Err(e) => return BlobPutReply::Refused(e.to_string()),
         };
+        let granted = match &put.grant {
+            UploadGrant::Lease { worker, task, attempt, secret } => {
+                self.holds_secret("upload", worker, task, *attempt, secret)
+            }
+            UploadGrant::Token(t) if t.matches(&self.token) => Ok(()),
+            UploadGrant::Token(_) => {
+                self.metrics.refused("upload");
+                Err("an upload needs a lease's secret or the cluster token; pass the token with --token or G2A_TOKEN"
+                    .to_string())
+            }
+        };
+        if let Err(e) = granted {
+            return BlobPutReply::Refused(e);
+        }
         self.metrics.artifact_bytes_in.inc_by(bytes.len() as u64);
         match self.blobs.put_chunk(&put.upload, &put.id, put.offset, put.total, bytes) {
             Ok(ChunkProgress::Need(n)) => BlobPutReply::Need(n),
@@ -375,6 +420,12 @@ impl Shared {
             Ok(g) => g,
             Err(e) => return msg::encode_with_bytes(&BlobChunk::Error(e.to_string()), &[]),
         };
+        if !self.open_reads && !get.token.matches(&self.token) {
+            self.metrics.refused("download");
+            let refusal =
+                "this coordinator serves artifacts only with the cluster token; pass it with --token or G2A_TOKEN";
+            return msg::encode_with_bytes(&BlobChunk::Error(refusal.into()), &[]);
+        }
         match self.blobs.read_chunk(&get.id, get.offset, get.len.min(msg::CHUNK_BYTES)) {
             Ok((total, bytes)) => {
                 self.metrics.artifact_bytes_out.inc_by(bytes.len() as u64);
@@ -413,12 +464,87 @@ fn reply_of(shared: &Shared, event: Event, f: impl Fn(Reply) -> Vec<u8>) -> Vec<
     }
 }
 
-fn ack_call(shared: &Shared, event: Result<Event, msg::WireError>) -> Vec<u8> {
-    match event {
-        Ok(e) => reply_of(shared, e, |r| match r {
+impl Shared {
+    /// Lets a lease request in when it carries the cluster token; the refusal otherwise.
+    pub(super) fn admit(&self, r: &msg::LeaseRequest) -> Result<(), msg::LeaseReply> {
+        if r.token.matches(&self.token) {
+            return Ok(());
+        }
+        self.metrics.refused("lease");
+        // Said at the 1st, 2nd, 4th ... refusal: such a worker asks again every poll.
+        static REFUSED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = REFUSED.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        if n.is_power_of_two() {
+            tracing::warn!(worker = %r.worker, "refused a lease request without the right cluster token ({n} so far)");
+        }
+        Err(msg::LeaseReply::Refused(
+            "this worker's cluster token is wrong or missing: start it with the cluster's token (--token or G2A_TOKEN)"
+                .into(),
+        ))
+    }
+
+    /// A granted lease with its secret, which only the worker it is granted to learns.
+    pub(super) fn sealed(&self, worker: &str, reply: msg::LeaseReply) -> msg::LeaseReply {
+        match reply {
+            msg::LeaseReply::Granted(mut l) => {
+                l.secret = self.lease_key.secret(worker, &l.task, l.attempt);
+                msg::LeaseReply::Granted(l)
+            }
+            other => other,
+        }
+    }
+
+    /// Checks that a `call` for (worker, task, attempt) carries that lease's secret; a call
+    /// without it is refused and counted.
+    pub(super) fn holds_secret(
+        &self,
+        call: &str,
+        worker: &str,
+        task: &TaskId,
+        attempt: u32,
+        secret: &protocol::LeaseSecret,
+    ) -> Result<(), String> {
+        if self.lease_key.verify(worker, task, attempt, secret) {
+            return Ok(());
+        }
+        self.metrics.refused(call);
+        tracing::warn!(worker = %worker, task = %task, attempt, "refused a {call} without its lease's secret");
+        Err(format!("the {call} does not carry the secret of {worker}'s lease on attempt {attempt} of {task}"))
+    }
+
+    /// A heartbeat: its lease's secret checked, and its checkpoint, when it names one, uploaded.
+    pub(super) fn heartbeat_call(&self, payload: &[u8]) -> Vec<u8> {
+        let hb = match msg::decode::<msg::Heartbeat>(payload) {
+            Ok(hb) => hb,
+            Err(e) => return msg::encode(&Ack::Refused(e.to_string())),
+        };
+        if let Err(e) = self.holds_secret("heartbeat", &hb.worker, &hb.task, hb.attempt, &hb.secret) {
+            return msg::encode(&Ack::Refused(e));
+        }
+        if let Some(c) = hb.checkpoint.as_ref().filter(|c| !self.blobs.contains(c)) {
+            return msg::encode(&Ack::Refused(format!(
+                "checkpoint {c} is not in the artifact store; a checkpoint is uploaded before the heartbeat that names it"
+            )));
+        }
+        reply_of(self, Event::Heartbeat(hb), |r| match r {
             Reply::Ack(a) => msg::encode(&a),
             other => msg::encode(&Ack::Refused(format!("unexpected reply {other:?}"))),
-        }),
-        Err(e) => msg::encode(&Ack::Refused(e.to_string())),
+        })
+    }
+
+    /// A report's event once its inline outputs are stored (a failed attempt's, if they could
+    /// not be), and its outputs all found in the store.
+    fn checked_report_after_inline(
+        &self,
+        mut report: msg::Report,
+        inline: &[msg::InlineOutput],
+        bytes: &[u8],
+    ) -> Event {
+        if let Err(e) = self.store_inline(inline, bytes)
+            && matches!(report.outcome, msg::Outcome::Completed(_))
+        {
+            report.outcome = msg::Outcome::failed(msg::FailureKind::Storage, e);
+        }
+        self.checked_report(report)
     }
 }

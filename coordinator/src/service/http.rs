@@ -4,7 +4,7 @@
 
 use std::sync::Arc;
 
-use protocol::msg::{self, Control, ControlReply};
+use protocol::msg::{Control, ControlReply};
 
 use super::Shared;
 use crate::store::Store;
@@ -111,7 +111,10 @@ impl Shared {
 /// The live coordinator as the report reads a store: its read calls, and its artifacts.
 impl report::Store for Shared {
     fn call(&self, call: &Control) -> Result<ControlReply, Box<dyn std::error::Error + Send + Sync>> {
-        Ok(self.control(&msg::encode(call)))
+        if call.mutates() {
+            return Ok(ControlReply::Refused("the report only reads".into()));
+        }
+        Ok(self.answer(call.clone()))
     }
 
     fn bytes(&self, id: &protocol::ArtifactId) -> Result<Vec<u8>, Box<dyn std::error::Error + Send + Sync>> {

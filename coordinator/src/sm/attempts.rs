@@ -82,6 +82,8 @@ impl Scheduler {
         LeaseReply::Granted(Box::new(Lease {
             task: id,
             attempt: t.attempt,
+            // The service seals it: the state machine holds no secret.
+            secret: protocol::LeaseSecret::default(),
             shards: stage.shards,
             heartbeat_ms: (stage.heartbeat_timeout_ms / 3).max(50),
             inputs: t.inputs.clone(),
