@@ -248,13 +248,21 @@ fn a_submission_over_the_wire_meets_the_checks_the_cli_makes() {
         "ev.toml",
     )
     .expect("an eval spec");
+    let mut task = PipelineSpec::parse(
+        "name = \"co\"\n[[stages]]\nname = \"c\"\nkind = \"collect\"\nrequires = [\"sim\"]\n[stages.params]\nsplit = \"train\"\ntasks = [\"push_block\"]\nepisodes = 1\n",
+        "co.toml",
+    )
+    .expect("a collect spec");
     level.stages[0].params.insert("levels".into(), toml::Value::Array(vec![toml::Value::String("XX".into())]));
+    // Only the checks that know the task suite find this one.
+    task.stages[0].params.insert("tasks".into(), toml::Value::Array(vec![toml::Value::String("no_such_task".into())]));
     for (what, spec, says) in [
         ("shards", shards, "shards"),
         ("heartbeat", heartbeat, "heartbeat_timeout_ms"),
         ("retries", retries, "retries"),
         ("an unknown parameter", params, "no_such_param"),
         ("an unknown level", level, "XX"),
+        ("a task the suite lacks", task, "no_such_task"),
     ] {
         let t = Instant::now();
         match submit(spec) {
