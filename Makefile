@@ -11,7 +11,7 @@ MUJOCO_DYNAMIC_LINK_DIR ?= $(HOME)/.cache/gen2act/mujoco-$(MUJOCO_VERSION)/lib
 export MUJOCO_DYNAMIC_LINK_DIR
 CARGO ?= cargo
 
-.PHONY: setup build run run-full demo test test-backends lint bench
+.PHONY: setup build run run-full demo test test-backends lint bench fuzz fuzz-seeds
 
 setup:
 	@scripts/setup.sh
@@ -56,3 +56,22 @@ bench: build
 	$(CARGO_TARGET_DIR)/release/g2a bench sim
 	$(CARGO_TARGET_DIR)/release/g2a bench expert --seeds 100
 	$(CARGO_TARGET_DIR)/release/g2a bench eval --episodes 3
+
+## Fuzzing with cargo-fuzz (libFuzzer; needs a nightly toolchain, and installs cargo-fuzz
+## from crates.io when missing): every target of fuzz/ for FUZZ_SECS seconds each, from the
+## seeds the tests write. `make fuzz FUZZ_SECS=3600 FUZZ_TARGETS=wire` runs one for an hour;
+## a crash lands in fuzz/artifacts/TARGET/ and stops the run.
+FUZZ_SECS ?= 60
+FUZZ_TARGETS ?= wire spec task_id episode pair png
+fuzz-seeds: setup
+	mkdir -p fuzz/corpus/spec
+	cp examples/*.toml fuzz/corpus/spec/
+	G2A_FUZZ_SEEDS=$(CURDIR)/fuzz/corpus $(CARGO) nextest run --workspace -E \
+		'test(every_sample_message_decodes_to_what_was_encoded) | test(episode_round_trips_through_mcap) | test(a_recorded_episode_replays_to_the_same_tracks_and_a_tampered_one_is_refused)'
+	mkdir -p fuzz/corpus/task_id && printf 'tabletop@1/eval/3' > fuzz/corpus/task_id/seed
+
+fuzz: fuzz-seeds
+	@$(CARGO) fuzz --version >/dev/null 2>&1 || $(CARGO) install cargo-fuzz --locked
+	cd fuzz && for t in $(FUZZ_TARGETS); do \
+		env -u CARGO_TARGET_DIR $(CARGO) +nightly fuzz run -O $$t corpus/$$t -- -max_total_time=$(FUZZ_SECS) || exit 1; \
+	done

@@ -277,3 +277,90 @@ fn a_submission_over_the_wire_meets_the_checks_the_cli_makes() {
     assert!(matches!(submit(base), ControlReply::Ok(_)));
     let _ = zenoh::Wait::wait(peer.close());
 }
+
+#[test]
+fn messages_and_uploads_over_the_coordinators_limits_are_refused_and_counted() {
+    let c = Cluster::with_coordinator_args(
+        "sec-limits",
+        &["--max-artifact-mib", "1", "--max-pending-upload-mib", "2", "--max-message-mib", "2"],
+    );
+    let peer = c.peer();
+    let put = |total: u64, tag: &str, len: usize| {
+        let bytes = vec![7u8; len];
+        let put = BlobPut {
+            upload: tag.into(),
+            id: ArtifactId::of(tag.as_bytes()),
+            offset: 0,
+            total,
+            grant: UploadGrant::Token(Token::new(TOKEN)),
+        };
+        let reply =
+            Cluster::ask(&peer, &keys::blob_put(&c.cluster), msg::encode_with_bytes(&put, &bytes)).expect("answer");
+        msg::decode::<BlobPutReply>(&reply).expect("put reply")
+    };
+    let mib = 1u64 << 20;
+    match put(2 * mib, "big", 1024) {
+        BlobPutReply::Refused(e) => assert!(e.contains("--max-artifact-mib"), "{e}"),
+        other => panic!("an artifact over the limit was taken: {other:?}"),
+    }
+    // Two partial uploads that hold almost 1 MiB each fit in the 2 MiB of pending bytes; a
+    // third that would pass the bound is refused.
+    let most = (mib - 1) as usize;
+    assert_eq!(put(mib, "first", most), BlobPutReply::Need(mib - 1));
+    assert_eq!(put(mib, "second", most), BlobPutReply::Need(mib - 1));
+    match put(mib, "third", 1024) {
+        BlobPutReply::Refused(e) => assert!(e.contains("--max-pending-upload-mib"), "{e}"),
+        other => panic!("an upload past the pending bound was taken: {other:?}"),
+    }
+    // A message over the size bound gets no answer, and a cut one a clear refusal; the
+    // coordinator serves on.
+    let other = c.peer();
+    let huge = vec![b'x'; 3 << 20];
+    assert_eq!(Cluster::ask(&other, &keys::control(&c.cluster), huge), None, "an oversized message was answered");
+    let _ = zenoh::Wait::wait(other.close());
+    let cut = msg::encode(&ControlCall { token: Token::new(TOKEN), call: Control::Status { pipeline: None } });
+    let reply = Cluster::ask(&peer, &keys::control(&c.cluster), cut[..cut.len() / 2].to_vec()).expect("answer");
+    assert!(matches!(msg::decode::<ControlReply>(&reply), Ok(ControlReply::Refused(m)) if m.contains("malformed")));
+    assert!(c.status().is_some(), "the coordinator stopped answering");
+    let metrics = {
+        let mut s = std::net::TcpStream::connect(("127.0.0.1", c.http_port)).expect("connect");
+        s.write_all(b"GET /metrics HTTP/1.0\r\nHost: x\r\n\r\n").expect("write");
+        let mut body = String::new();
+        s.read_to_string(&mut body).expect("read");
+        body
+    };
+    for limit in ["artifact_bytes", "pending_upload_bytes"] {
+        let hits: Vec<&str> = metrics
+            .lines()
+            .filter(|l| l.starts_with("g2a_limit_hits_total{") && l.contains(&format!("limit=\"{limit}\"")))
+            .collect();
+        assert!(hits.len() == 1 && hits[0].ends_with(" 1"), "{limit}: {hits:?}");
+    }
+    let _ = zenoh::Wait::wait(peer.close());
+}
+
+#[test]
+fn a_rogue_queryable_on_the_coordinators_keys_receives_no_call() {
+    let c = Cluster::new("sec-rogue-queryable");
+    let rogue = c.peer();
+    let heard = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let q = zenoh::Wait::wait(rogue.declare_queryable(keys::control(&c.cluster)).complete(true)).expect("declare");
+    let counter = heard.clone();
+    std::thread::spawn(move || {
+        while let Ok(query) = q.recv() {
+            counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let forged = msg::encode(&ControlReply::Ok("pipeline taken over".into()));
+            let _ = zenoh::Wait::wait(query.reply(query.key_expr().clone(), forged));
+        }
+    });
+    std::thread::sleep(Duration::from_millis(500));
+    // Clients' calls, the token of a submission included, reach the coordinator alone.
+    for _ in 0..5 {
+        let s = c.status().expect("the coordinator answers");
+        assert!(s["pipelines"].is_array(), "{s}");
+    }
+    let out = c.submit(TWO);
+    assert!(out.contains("submitted") && !out.contains("taken over"), "{out}");
+    assert_eq!(heard.load(std::sync::atomic::Ordering::Relaxed), 0, "the rogue queryable received calls");
+    let _ = zenoh::Wait::wait(rogue.close());
+}

@@ -299,6 +299,30 @@ impl BlobStore {
         }
     }
 
+    /// Bytes that partial uploads hold in `tmp/` now.
+    pub fn partial_bytes(&self) -> u64 {
+        let tmp = self.root.join("tmp");
+        let Ok(entries) = std::fs::read_dir(&tmp) else { return 0 };
+        entries.filter_map(|e| e.ok()?.metadata().ok()).map(|m| m.len()).sum()
+    }
+
+    /// Removes partial uploads untouched for `older_than` (their senders gave up, or died);
+    /// returns how many, and their bytes. A sender that comes back starts over.
+    pub fn sweep_partials(&self, older_than: Duration) -> Result<(usize, u64), BlobError> {
+        let tmp = self.root.join("tmp");
+        let mut swept = (0, 0);
+        for e in std::fs::read_dir(&tmp).map_err(io("listing", &tmp))? {
+            let path = e.map_err(io("listing", &tmp))?.path();
+            let Ok(meta) = std::fs::metadata(&path) else { continue };
+            let idle = meta.modified().ok().and_then(|m| m.elapsed().ok()).unwrap_or_default();
+            if path.extension().is_some_and(|x| x == "part") && idle >= older_than {
+                std::fs::remove_file(&path).map_err(io("removing an expired partial upload", &path))?;
+                swept = (swept.0 + 1, swept.1 + meta.len());
+            }
+        }
+        Ok(swept)
+    }
+
     fn partial_path(&self, upload: &str, id: &ArtifactId) -> PathBuf {
         let tag: String = upload.chars().filter(|c| c.is_ascii_alphanumeric() || *c == '-' || *c == '_').collect();
         self.root.join("tmp").join(format!("{id}-{tag}.part"))

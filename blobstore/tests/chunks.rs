@@ -39,3 +39,20 @@ fn a_corrupted_chunked_upload_stores_nothing() {
     // After the failure the upload starts over from byte 0.
     assert_eq!(store.put_chunk("u", &id, 0, 10, b"0123456789").expect("whole"), ChunkProgress::Stored);
 }
+
+#[test]
+fn abandoned_partial_uploads_are_counted_and_swept_when_idle() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let store = BlobStore::open(dir.path()).expect("open");
+    let id = ArtifactId::of(b"0123456789");
+    assert_eq!(store.put_chunk("u", &id, 0, 10, b"01234").expect("c0"), ChunkProgress::Need(5));
+    assert_eq!(store.partial_bytes(), 5);
+    // Not idle long enough: kept, and the upload resumes.
+    assert_eq!(store.sweep_partials(std::time::Duration::from_secs(3600)).expect("sweep"), (0, 0));
+    assert_eq!(store.put_chunk("u", &id, 5, 10, b"5").expect("c1"), ChunkProgress::Need(6));
+    // Idle past the expiry: removed, and a sender that comes back starts over.
+    assert_eq!(store.sweep_partials(std::time::Duration::ZERO).expect("sweep"), (1, 6));
+    assert_eq!(store.partial_bytes(), 0);
+    assert_eq!(store.put_chunk("u", &id, 6, 10, b"6789").expect("late"), ChunkProgress::Need(0));
+    assert!(store.list().expect("list").is_empty(), "nothing half-written was stored");
+}

@@ -13,6 +13,10 @@ use crate::sm::{Changes, Scheduler, TaskState};
 /// The calls whose proofs the coordinator checks (the `call` label of `g2a_auth_refused_total`).
 pub const REFUSABLE_CALLS: [&str; 6] = ["lease", "heartbeat", "report", "upload", "download", "control"];
 
+/// The coordinator's limits (the `limit` label of `g2a_limit_hits_total`).
+pub const LIMITS: [&str; 5] =
+    ["artifact_bytes", "pending_upload_bytes", "partial_upload_expiry", "log_lines", "log_line_chars"];
+
 /// Every metric the coordinator exports.
 pub struct Metrics {
     /// The registry `/metrics` serves.
@@ -36,6 +40,7 @@ pub struct Metrics {
     pub store_commit_seconds: Histogram,
     /// Calls refused for a missing or wrong proof (cluster token or lease secret), by call.
     auth_refused: IntCounterVec,
+    limit_hits: IntCounterVec,
 }
 
 impl Metrics {
@@ -95,6 +100,16 @@ impl Metrics {
                     &["call"],
                 ),
             ),
+            limit_hits: telemetry::register(
+                &registry,
+                IntCounterVec::new(
+                    Opts::new(
+                        "g2a_limit_hits_total",
+                        "Calls refused or cut by one of the coordinator's limits, by limit",
+                    ),
+                    &["limit"],
+                ),
+            ),
             task_seconds,
             tasks_finished,
             store_commit_seconds,
@@ -104,6 +119,9 @@ impl Metrics {
         for call in REFUSABLE_CALLS {
             metrics.auth_refused.with_label_values(&[call]);
         }
+        for limit in LIMITS {
+            metrics.limit_hits.with_label_values(&[limit]);
+        }
         metrics
     }
 
@@ -111,6 +129,11 @@ impl Metrics {
     /// download or control.
     pub fn refused(&self, call: &str) {
         self.auth_refused.with_label_values(&[call]).inc();
+    }
+
+    /// Counts `n` hits of `limit` (one of [`LIMITS`]).
+    pub fn limit_hit(&self, limit: &str, n: u64) {
+        self.limit_hits.with_label_values(&[limit]).inc_by(n);
     }
 
     /// Counts what one event changed.

@@ -61,6 +61,46 @@ pub struct ServiceConfig {
     /// the binary's, which know the task suite and the kinds' inputs, so a submission over
     /// the wire meets exactly those `g2a submit` makes.
     pub check: SpecCheck,
+    /// What one caller may make the coordinator hold.
+    pub limits: Limits,
+}
+
+/// The coordinator's bounds on what callers send; each hit is refused or cut, and counted
+/// in `g2a_limit_hits_total{limit}`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Limits {
+    /// Largest Zenoh message the coordinator takes (a bigger one is dropped by Zenoh).
+    pub max_message_bytes: u64,
+    /// Largest artifact an upload may announce.
+    pub max_artifact_bytes: u64,
+    /// Bytes partial uploads may hold in all; an upload that would pass it is refused.
+    pub max_pending_upload_bytes: u64,
+    /// A partial upload untouched this long is removed (its sender starts over if it returns).
+    pub partial_upload_expiry_secs: u64,
+    /// Lines of an attempt's log a report may store; the oldest are dropped.
+    pub max_log_lines: usize,
+    /// Characters of one log line or heartbeat status; the rest is cut.
+    pub max_log_line_chars: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_message_bytes: 64 << 20,
+            max_artifact_bytes: 64 << 30,
+            max_pending_upload_bytes: 16 << 30,
+            partial_upload_expiry_secs: 3600,
+            max_log_lines: 200,
+            max_log_line_chars: 2000,
+        }
+    }
+}
+
+/// `line` cut to `max` characters, saying so.
+pub(crate) fn cut_line(line: &str, max: usize) -> Option<String> {
+    let mut chars = line.char_indices();
+    let (end, _) = chars.nth(max)?;
+    Some(format!("{}… ({} bytes cut)", &line[..end], line.len() - end))
 }
 
 /// A check of a submitted spec: its problems, one line each; none means it may run.
@@ -130,6 +170,31 @@ pub fn zenoh_config(
     c.insert_json5("connect/endpoints", &json(connect)).map_err(zerr)?;
     c.insert_json5("scouting/multicast/enabled", "false").map_err(zerr)?;
     Ok(c)
+}
+
+/// Zenoh access control on the coordinator's router: no remote peer may declare a queryable
+/// on the coordinator's keys or reply on them, so a rogue process cannot receive the calls
+/// meant for the coordinator (tokens included) or answer them. A configuration file that
+/// sets its own `access_control` keeps it, and must include such a rule.
+fn guard_coordinator_keys(c: &mut zenoh::Config, cluster: &str) -> Result<(), ServiceError> {
+    let set = c.get_json("access_control/enabled").map_err(zerr)?;
+    if set.trim() == "true" {
+        return Ok(());
+    }
+    let acl = serde_json::json!({
+        "enabled": true,
+        "default_permission": "allow",
+        "rules": [{
+            "id": "g2a-coordinator-keys",
+            "messages": ["declare_queryable", "reply"],
+            "flows": ["ingress"],
+            "permission": "deny",
+            "key_exprs": [format!("g2a/{cluster}/coord/**")],
+        }],
+        "subjects": [{ "id": "g2a-every-peer" }],
+        "policies": [{ "id": "g2a-coordinator-only", "rules": ["g2a-coordinator-keys"], "subjects": ["g2a-every-peer"] }],
+    });
+    c.insert_json5("access_control", &acl.to_string()).map_err(zerr)
 }
 
 struct Core {
@@ -282,6 +347,7 @@ struct Shared {
     lease_key: crate::auth::LeaseKey,
     open_reads: bool,
     check: SpecCheck,
+    limits: Limits,
     cluster: String,
     group_commit: bool,
     commits: GroupCommit,
@@ -381,6 +447,7 @@ impl Service {
             lease_key,
             open_reads: cfg.open_reads,
             check: cfg.check.clone(),
+            limits: cfg.limits.clone(),
             flusher: store.clone(),
             core: Mutex::new(Core { sched, store }),
             blobs,
@@ -390,7 +457,10 @@ impl Service {
             group_commit: cfg.group_commit,
             commits: GroupCommit::default(),
         });
-        let zc = zenoh_config(cfg.zenoh_config.as_ref(), "router", &cfg.listen, &cfg.connect)?;
+        let mut zc = zenoh_config(cfg.zenoh_config.as_ref(), "router", &cfg.listen, &cfg.connect)?;
+        zc.insert_json5("transport/link/rx/max_message_size", &cfg.limits.max_message_bytes.to_string())
+            .map_err(zerr)?;
+        guard_coordinator_keys(&mut zc, &cfg.cluster)?;
         let session = zenoh::open(zc).wait().map_err(zerr)?;
         let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let mut threads = Vec::new();
@@ -401,10 +471,15 @@ impl Service {
         threads.push(spawn(
             "g2a-coord-tick".into(),
             Box::new(move || {
+                let mut swept = Instant::now();
                 while !stop2.load(std::sync::atomic::Ordering::Relaxed) {
                     std::thread::sleep(tick);
                     if let Err(e) = shared2.apply(Event::Tick) {
                         tracing::error!("store commit failed: {e}");
+                    }
+                    if swept.elapsed() >= Duration::from_secs(60) {
+                        swept = Instant::now();
+                        shared2.sweep_partial_uploads();
                     }
                 }
             }),
@@ -438,7 +513,16 @@ impl Service {
 
 #[cfg(test)]
 mod tests {
-    use super::reads_open_by_default;
+    use super::{cut_line, reads_open_by_default};
+
+    #[test]
+    fn a_long_line_is_cut_at_a_character_and_says_how_much_went() {
+        assert_eq!(cut_line("short", 10), None);
+        assert_eq!(cut_line("abcdef", 6), None);
+        assert_eq!(cut_line("abcdefgh", 3).as_deref(), Some("abc… (5 bytes cut)"));
+        // Multi-byte characters are never split.
+        assert_eq!(cut_line("ééé", 1).as_deref(), Some("é… (4 bytes cut)"));
+    }
 
     #[test]
     fn reads_are_open_by_default_only_when_every_endpoint_is_on_loopback() {

@@ -102,14 +102,19 @@ impl Pair {
 
     /// Reads a pair written by [`Pair::write`].
     pub fn read(path: &Path) -> Result<Self, SimError> {
-        let bad = |message: String| SimError::Episode { path: PathBuf::from(path), message };
         let bytes = std::fs::read(path).map_err(|e| SimError::Io {
             what: "reading the pair".into(),
             path: path.to_path_buf(),
             cause: e,
         })?;
+        Self::from_mcap(&bytes, path)
+    }
+
+    /// Parses pair bytes; `path` names them in errors.
+    pub fn from_mcap(bytes: &[u8], path: &Path) -> Result<Self, SimError> {
+        let bad = |message: String| SimError::Episode { path: PathBuf::from(path), message };
         let (mut info, mut episode, mut tau_g, mut tau_r, mut frames) = (None, None, None, None, Vec::new());
-        for msg in mcap::MessageStream::new(&bytes).map_err(|e| bad(e.to_string()))? {
+        for msg in mcap::MessageStream::new(bytes).map_err(|e| bad(e.to_string()))? {
             let msg = msg.map_err(|e| bad(e.to_string()))?;
             let topic = msg.channel.topic.as_str();
             let pe = |e: serde_json::Error| bad(format!("message on {topic}: {e}"));

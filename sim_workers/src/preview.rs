@@ -32,11 +32,19 @@ pub fn png_bytes(frame: &Frame) -> Vec<u8> {
     out
 }
 
+/// The most pixels a decoded frame may have (4096 x 4096): a PNG's header names its size,
+/// and a forged one must not make the decoder allocate terabytes.
+pub const MAX_PNG_PIXELS: u64 = 1 << 24;
+
 /// Decodes PNG bytes into an RGB frame.
 pub fn decode_png(bytes: &[u8]) -> Result<Frame, String> {
     let mut dec = png::Decoder::new(std::io::Cursor::new(bytes));
     dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
     let mut reader = dec.read_info().map_err(|e| e.to_string())?;
+    let (w, h) = (reader.info().width, reader.info().height);
+    if u64::from(w) * u64::from(h) > MAX_PNG_PIXELS {
+        return Err(format!("a PNG of {w}x{h} is over the {MAX_PNG_PIXELS} pixels a frame may have"));
+    }
     let size = reader.output_buffer_size().ok_or("PNG too large")?;
     let mut buf = vec![0; size];
     let info = reader.next_frame(&mut buf).map_err(|e| e.to_string())?;

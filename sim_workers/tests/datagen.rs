@@ -133,6 +133,7 @@ fn a_recorded_episode_replays_to_the_same_tracks_and_a_tampered_one_is_refused()
     let dir = tempfile::tempdir().expect("dir");
     h.write(&dir.path().join("h.pair.mcap")).expect("write");
     let back = sim_workers::pair::Pair::read(&dir.path().join("h.pair.mcap")).expect("read");
+    common::keep_seed("pair", "h.pair.mcap", &std::fs::read(dir.path().join("h.pair.mcap")).expect("pair bytes"));
     assert_eq!(back.tau_g, h.tau_g, "query frames survive the file");
     let mut tampered = episode.clone();
     if let Some(act) = tampered.actions.get_mut(1) {

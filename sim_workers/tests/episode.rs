@@ -16,6 +16,8 @@ fn episode_round_trips_through_mcap() {
     let rec = record(dir.path(), std::slice::from_ref(&job));
     let path = &rec[0].path;
     let ep = Episode::read(path).expect("read");
+    common::keep_seed("episode", "block_on_mat-3.mcap", &std::fs::read(path).expect("episode bytes"));
+    common::keep_seed("png", "first_frame.png", &sim_workers::preview::png_bytes(&ep.first_frame));
     assert!(ep.result.success);
     assert_eq!(ep.frames.len(), ep.actions.len() + 1);
     assert_eq!(ep.states.len(), ep.frames.len());
@@ -96,4 +98,15 @@ fn parallel_recording_leaves_only_complete_files() {
     for r in &rec {
         Episode::read(&r.path).expect("every file is a whole episode");
     }
+}
+
+#[test]
+fn a_png_whose_header_names_a_huge_frame_is_refused_before_anything_is_allocated() {
+    // Found by the `png` fuzz target: a header of 255 x 4,294,903,104 pixels made the decoder
+    // ask for 3 TB and abort the process.
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/fuzz-png-huge-header.png");
+    let err = sim_workers::preview::decode_png(&std::fs::read(path).expect("the crash input")).expect_err("refused");
+    assert!(err.contains("pixels a frame may have"), "{err}");
+    let frame = sim_workers::Frame { width: 4, height: 2, rgb: vec![9; 24] };
+    assert_eq!(sim_workers::preview::decode_png(&sim_workers::preview::png_bytes(&frame)), Ok(frame));
 }

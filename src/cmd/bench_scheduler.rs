@@ -72,6 +72,7 @@ pub fn run(
         group_commit,
         scheduler: coordinator::Config::default(),
         check: super::cluster::submission_check()?,
+        limits: coordinator::service::Limits::default(),
     })?;
     let data = tempfile::tempdir()?;
     let args = ClusterArgs {

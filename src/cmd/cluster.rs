@@ -64,6 +64,24 @@ pub struct CoordinatorArgs {
     /// A Zenoh configuration file.
     #[arg(long, env = "G2A_ZENOH_CONFIG")]
     zenoh_config: Option<PathBuf>,
+    /// Largest message taken, MiB (Zenoh drops bigger ones).
+    #[arg(long, default_value_t = 64)]
+    max_message_mib: u64,
+    /// Largest artifact an upload may announce, MiB.
+    #[arg(long, default_value_t = 65536)]
+    max_artifact_mib: u64,
+    /// Bytes all partial uploads may hold together, MiB.
+    #[arg(long, default_value_t = 16384)]
+    max_pending_upload_mib: u64,
+    /// A partial upload untouched this long is removed, seconds.
+    #[arg(long, default_value_t = 3600)]
+    partial_upload_expiry_secs: u64,
+    /// Lines of an attempt's log kept (the last ones).
+    #[arg(long, default_value_t = 200)]
+    max_log_lines: usize,
+    /// Characters of one log line or status line kept.
+    #[arg(long, default_value_t = 2000)]
+    max_log_line_chars: usize,
     /// HTTP address of `/metrics`, `/sd` and `/api/status` (`off` for none). Loopback
     /// unless told otherwise.
     #[arg(long, default_value = "127.0.0.1:9464")]
@@ -187,6 +205,14 @@ pub fn coordinator(a: CoordinatorArgs) -> anyhow::Result<()> {
         group_commit: true,
         scheduler: coordinator::Config::default(),
         check: submission_check()?,
+        limits: coordinator::service::Limits {
+            max_message_bytes: a.max_message_mib.saturating_mul(1 << 20),
+            max_artifact_bytes: a.max_artifact_mib.saturating_mul(1 << 20),
+            max_pending_upload_bytes: a.max_pending_upload_mib.saturating_mul(1 << 20),
+            partial_upload_expiry_secs: a.partial_upload_expiry_secs,
+            max_log_lines: a.max_log_lines,
+            max_log_line_chars: a.max_log_line_chars,
+        },
     })
     .with_context(|| format!("starting the coordinator with store {}", a.store.display()))?;
     announce(outln!(

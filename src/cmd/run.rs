@@ -141,6 +141,7 @@ impl LocalCluster {
             group_commit: true,
             scheduler: coordinator::Config::default(),
             check: super::cluster::submission_check()?,
+            limits: coordinator::service::Limits::default(),
         })
         .with_context(|| format!("starting the embedded coordinator with store {}", store.display()))?;
         if let Some(addr) = service.http_addr() {

@@ -320,7 +320,9 @@ impl Shared {
             Some(Err(refused)) => (None, Some(refused)),
             None => (None, None),
         };
-        let mut events = vec![self.checked_report_after_inline(call.report, &call.inline, bytes)];
+        let mut report = call.report;
+        report.log = self.capped_log(std::mem::take(&mut report.log));
+        let mut events = vec![self.checked_report_after_inline(report, &call.inline, bytes)];
         let asked = next.as_ref().map(|r| r.worker.clone());
         events.extend(next.map(Event::LeaseRequest));
         match self.apply_all(events) {
@@ -406,6 +408,23 @@ impl Shared {
         };
         if let Err(e) = granted {
             return BlobPutReply::Refused(e);
+        }
+        let limits = &self.limits;
+        if put.total > limits.max_artifact_bytes {
+            self.metrics.limit_hit("artifact_bytes", 1);
+            return BlobPutReply::Refused(format!(
+                "an artifact of {} bytes is over this coordinator's {} (--max-artifact-mib)",
+                put.total, limits.max_artifact_bytes
+            ));
+        }
+        if put.offset == 0
+            && self.blobs.files().partial_bytes().saturating_add(put.total) > limits.max_pending_upload_bytes
+        {
+            self.metrics.limit_hit("pending_upload_bytes", 1);
+            return BlobPutReply::Refused(format!(
+                "partial uploads hold too much to start one of {} bytes (at most {} in all, --max-pending-upload-mib); try again later",
+                put.total, limits.max_pending_upload_bytes
+            ));
         }
         self.metrics.artifact_bytes_in.inc_by(bytes.len() as u64);
         match self.blobs.put_chunk(&put.upload, &put.id, put.offset, put.total, bytes) {
@@ -512,14 +531,48 @@ impl Shared {
         Err(format!("the {call} does not carry the secret of {worker}'s lease on attempt {attempt} of {task}"))
     }
 
+    /// An attempt's log as the store keeps it: its last `max_log_lines` lines, each cut to
+    /// `max_log_line_chars`.
+    fn capped_log(&self, mut log: Vec<String>) -> Vec<String> {
+        let limits = &self.limits;
+        if log.len() > limits.max_log_lines {
+            self.metrics.limit_hit("log_lines", 1);
+            log.drain(..log.len() - limits.max_log_lines);
+        }
+        for line in &mut log {
+            if let Some(cut) = super::cut_line(line, limits.max_log_line_chars) {
+                self.metrics.limit_hit("log_line_chars", 1);
+                *line = cut;
+            }
+        }
+        log
+    }
+
+    /// Removes partial uploads idle past their expiry.
+    pub(super) fn sweep_partial_uploads(&self) {
+        let expiry = Duration::from_secs(self.limits.partial_upload_expiry_secs);
+        match self.blobs.files().sweep_partials(expiry) {
+            Ok((0, _)) => {}
+            Ok((n, bytes)) => {
+                self.metrics.limit_hit("partial_upload_expiry", n as u64);
+                tracing::info!("removed {n} partial uploads ({bytes} bytes) idle for over {expiry:?}");
+            }
+            Err(e) => tracing::warn!("sweeping partial uploads: {e}"),
+        }
+    }
+
     /// A heartbeat: its lease's secret checked, and its checkpoint, when it names one, uploaded.
     pub(super) fn heartbeat_call(&self, payload: &[u8]) -> Vec<u8> {
-        let hb = match msg::decode::<msg::Heartbeat>(payload) {
+        let mut hb = match msg::decode::<msg::Heartbeat>(payload) {
             Ok(hb) => hb,
             Err(e) => return msg::encode(&Ack::Refused(e.to_string())),
         };
         if let Err(e) = self.holds_secret("heartbeat", &hb.worker, &hb.task, hb.attempt, &hb.secret) {
             return msg::encode(&Ack::Refused(e));
+        }
+        if let Some(cut) = super::cut_line(&hb.message, self.limits.max_log_line_chars) {
+            self.metrics.limit_hit("log_line_chars", 1);
+            hb.message = cut;
         }
         if let Some(c) = hb.checkpoint.as_ref().filter(|c| !self.blobs.contains(c)) {
             return msg::encode(&Ack::Refused(format!(

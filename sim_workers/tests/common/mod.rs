@@ -22,3 +22,13 @@ pub fn env(suite: &Suite, task: &str, split: Split, seed: u64) -> Env {
 pub fn renderer(env: &Env, size: u32) -> Renderer {
     Renderer::new(env.model(), "front", size, size, RenderQuality::default()).expect("renderer")
 }
+
+/// Keeps a copy of a file a test wrote as a seed of fuzz target `target`, when
+/// `G2A_FUZZ_SEEDS` names the corpus folder (`make fuzz-seeds` sets it).
+pub fn keep_seed(target: &str, name: &str, bytes: &[u8]) {
+    if let Some(dir) = std::env::var_os("G2A_FUZZ_SEEDS") {
+        let dir = std::path::Path::new(&dir).join(target);
+        std::fs::create_dir_all(&dir).expect("seed folder");
+        std::fs::write(dir.join(name), bytes).expect("seed");
+    }
+}
