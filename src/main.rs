@@ -73,6 +73,11 @@ enum Command {
     RetryFailed(cmd::cluster::PipelineCallArgs),
     /// Live workers and their leases.
     Workers(cmd::cluster::WorkersArgs),
+    /// Setting up a cluster: certificates for TLS.
+    Cluster {
+        #[command(subcommand)]
+        command: cmd::certs::ClusterCommand,
+    },
     /// Stored artifacts: list, download, garbage-collect.
     Artifacts {
         #[command(subcommand)]
@@ -107,6 +112,7 @@ fn main() {
         Command::RetryFailed(a) => cmd::cluster::retry_failed(a),
         Command::Workers(a) => cmd::cluster::workers(a),
         Command::Artifacts { command } => cmd::artifacts::artifacts(command),
+        Command::Cluster { command } => cmd::certs::run(command),
         Command::Demo(args) => cmd::demo::run(args),
         Command::Train(args) => cmd::train::run(args),
         Command::Run(args) => cmd::run::run(args),

@@ -277,6 +277,7 @@ impl Episode {
     /// Parses episode bytes; `path` names them in errors.
     pub fn from_mcap(bytes: &[u8], path: &Path) -> Result<Self, SimError> {
         let bad = |message: String| SimError::Episode { path: PathBuf::from(path), message };
+        check_record_lengths(bytes).map_err(bad)?;
         let mut info: Option<EpisodeInfo> = None;
         let mut first: Option<Frame> = None;
         let mut result: Option<EpisodeResult> = None;
@@ -332,4 +333,33 @@ impl Episode {
     pub fn ee_array(&self) -> Vec<[f64; 3]> {
         self.states.iter().map(|s| s.ee_pos).collect()
     }
+}
+
+/// The longest record an MCAP file of `len` bytes may hold, decompressed: 64 times the file
+/// (JSON compresses, images hardly) and at least 1 MiB, at most 1 GiB.
+fn record_length_limit(len: usize) -> usize {
+    len.saturating_mul(64).clamp(1 << 20, 1 << 30)
+}
+
+/// Refuses MCAP bytes in which a record, or a chunk's content, claims a length past
+/// [`record_length_limit`]. The mcap crate's message stream trusts those lengths (a forged
+/// one made it allocate exabytes, found by the `episode` and `pair` fuzz targets), so every
+/// reader of a worker-written file walks it once with a bounded reader first.
+pub(crate) fn check_record_lengths(bytes: &[u8]) -> Result<(), String> {
+    use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    let limit = record_length_limit(bytes.len());
+    let mut reader = LinearReader::new_with_options(LinearReaderOptions::default().with_record_length_limit(limit));
+    let mut at = 0usize;
+    while let Some(event) = reader.next_event() {
+        match event.map_err(|e| e.to_string())? {
+            LinearReadEvent::ReadRequest(want) => {
+                let take = want.min(bytes.len() - at);
+                reader.insert(take).copy_from_slice(&bytes[at..at + take]);
+                reader.notify_read(take);
+                at += take;
+            }
+            LinearReadEvent::Record { .. } => {}
+        }
+    }
+    Ok(())
 }

@@ -113,6 +113,7 @@ impl Pair {
     /// Parses pair bytes; `path` names them in errors.
     pub fn from_mcap(bytes: &[u8], path: &Path) -> Result<Self, SimError> {
         let bad = |message: String| SimError::Episode { path: PathBuf::from(path), message };
+        crate::episode::check_record_lengths(bytes).map_err(bad)?;
         let (mut info, mut episode, mut tau_g, mut tau_r, mut frames) = (None, None, None, None, Vec::new());
         for msg in mcap::MessageStream::new(bytes).map_err(|e| bad(e.to_string()))? {
             let msg = msg.map_err(|e| bad(e.to_string()))?;

@@ -110,3 +110,16 @@ fn a_png_whose_header_names_a_huge_frame_is_refused_before_anything_is_allocated
     let frame = sim_workers::Frame { width: 4, height: 2, rgb: vec![9; 24] };
     assert_eq!(sim_workers::preview::decode_png(&sim_workers::preview::png_bytes(&frame)), Ok(frame));
 }
+
+#[test]
+fn an_mcap_whose_record_claims_a_huge_length_is_refused_before_anything_is_allocated() {
+    // Found by the `episode` and `pair` fuzz targets: a record inside a chunk claimed about
+    // 6e18 bytes, and the mcap crate's message stream reserved that much and aborted.
+    let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data");
+    let episode = std::fs::read(data.join("fuzz-episode-huge-record.mcap")).expect("the episode crash input");
+    let err = Episode::from_mcap(&episode, std::path::Path::new("e.mcap")).expect_err("refused").to_string();
+    assert!(err.contains("e.mcap"), "{err}");
+    let pair = std::fs::read(data.join("fuzz-pair-huge-record.mcap")).expect("the pair crash input");
+    let err = sim_workers::pair::Pair::from_mcap(&pair, std::path::Path::new("p.mcap")).expect_err("refused");
+    assert!(err.to_string().contains("p.mcap"), "{err}");
+}

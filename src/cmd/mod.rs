@@ -15,6 +15,7 @@ pub mod artifacts;
 pub mod bench;
 pub mod bench_eval;
 pub mod bench_scheduler;
+pub mod certs;
 pub mod cluster;
 pub mod datagen;
 pub mod demo;
