@@ -146,8 +146,8 @@ def scheduler():
         w=8,
     )
     b.panel(
-        "Mutating calls refused (wrong token)",
-        [(f"sum(increase(g2a_auth_refused_total{{{C}}}[5m]))", "refused in 5 min")],
+        "Calls refused for their proof (token, lease secret), by call",
+        [(f"sum by (call) (increase(g2a_auth_refused_total{{{C}}}[5m]))", "{{call}}")],
         w=8,
     )
     b.panel("Task duration by kind", quantiles("g2a_task_duration_seconds", "kind"), unit="s")
@@ -161,6 +161,12 @@ def scheduler():
         unit="Bps",
     )
     b.panel("Pipelines", [(f"sum(g2a_pipelines{{{C}}})", "pipelines")], kind="stat", w=12, h=4)
+    b.panel(
+        "Calls refused or cut by a limit, by limit",
+        [(f"sum by (limit) (increase(g2a_limit_hits_total{{{C}}}[5m]))", "{{limit}}")],
+        w=12,
+        h=4,
+    )
     return b
 
 

@@ -141,4 +141,20 @@ fn server_placement_gives_the_same_actions_as_in_process_placement() {
     assert!(status.contains("policy server `nobody` did not answer"), "{status}");
     let (_, chains) = http_get(&addr, "/api/outputs?kind=chain");
     assert!(chains.contains("chain-server"), "{chains}");
+    // A call without the cluster's token is refused: the server loads and computes nothing
+    // for a peer outside the cluster.
+    let peer = c.peer();
+    let call = protocol::msg::PolicyRequest {
+        token: protocol::Token::new("wrong-token-456"),
+        call: protocol::msg::PolicyCall::End { episode: "rogue-1".into() },
+    };
+    let key = protocol::msg::keys::policy_server(&c.cluster, "gpu1");
+    let reply = common::Cluster::ask(&peer, &key, protocol::msg::encode_with_bytes(&call, &[])).expect("an answer");
+    match protocol::msg::decode::<protocol::msg::PolicyAnswer>(&reply).expect("answer") {
+        protocol::msg::PolicyAnswer::Refused { episode, reason } => {
+            assert!(episode == "rogue-1" && reason.contains("cluster's token"), "{reason}")
+        }
+        other => panic!("a call without the token was served: {other:?}"),
+    }
+    let _ = zenoh::Wait::wait(peer.close());
 }

@@ -29,7 +29,7 @@ impl Placement {
             0 => DEFAULT_TIMEOUT,
             s => Duration::from_secs(s),
         };
-        Placement::Server(PolicyClient::new(ctx.session.clone(), ctx.cluster, name, timeout))
+        Placement::Server(PolicyClient::new(ctx.session.clone(), ctx.cluster, name, timeout, ctx.token.clone()))
     }
 
     /// An actor for one episode of `policy` (checkpoint `info.checkpoint`) conditioned on

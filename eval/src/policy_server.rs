@@ -17,7 +17,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use blobstore::BlobStore;
-use protocol::msg::{self, PolicyAnswer, PolicyCall, keys};
+use protocol::msg::{self, PolicyAnswer, PolicyCall, PolicyRequest, keys};
 use protocol::{Action, ArtifactId};
 use telemetry::prometheus::{Histogram, HistogramOpts};
 use trainer::{EnvCondition, Image, Policy};
@@ -191,8 +191,18 @@ impl Served {
         let mut acts: Vec<WaitingAct> = Vec::new();
         for query in waiting {
             let payload = query.payload().map(|z| z.to_bytes().into_owned()).unwrap_or_default();
-            let (call, bytes) = match msg::decode_with_bytes::<PolicyCall>(&payload) {
-                Ok(x) => x,
+            let (call, bytes) = match msg::decode_with_bytes::<PolicyRequest>(&payload) {
+                Ok((PolicyRequest { token, call }, bytes)) if token.matches(&self.token) => (call, bytes),
+                Ok((PolicyRequest { call, .. }, _)) => {
+                    let episode = match &call {
+                        PolicyCall::Begin { episode, .. }
+                        | PolicyCall::Act { episode, .. }
+                        | PolicyCall::End { episode } => episode.clone(),
+                    };
+                    let reason = "the call does not carry the cluster's token".to_string();
+                    reply(&query, &PolicyAnswer::Refused { episode, reason });
+                    continue;
+                }
                 Err(e) => {
                     let reason = format!("malformed policy call: {e}");
                     reply(&query, &PolicyAnswer::Refused { episode: String::new(), reason });
@@ -297,14 +307,16 @@ pub struct PolicyClient {
     key: String,
     name: String,
     timeout: Duration,
+    token: protocol::Token,
 }
 
 static EPISODES: AtomicU64 = AtomicU64::new(0);
 
 impl PolicyClient {
-    /// The policy server `name` of `cluster`, waiting at most `timeout` per call.
-    pub fn new(session: zenoh::Session, cluster: &str, name: &str, timeout: Duration) -> Self {
-        PolicyClient { session, key: keys::policy_server(cluster, name), name: name.to_string(), timeout }
+    /// The policy server `name` of `cluster`, waiting at most `timeout` per call; the calls
+    /// carry `token`.
+    pub fn new(session: zenoh::Session, cluster: &str, name: &str, timeout: Duration, token: protocol::Token) -> Self {
+        PolicyClient { session, key: keys::policy_server(cluster, name), name: name.to_string(), timeout, token }
     }
 
     fn call(&self, call: &PolicyCall, images: &[Image]) -> Result<PolicyAnswer, ExecError> {
@@ -316,7 +328,8 @@ impl PolicyClient {
         for i in images {
             bytes.extend_from_slice(&i.rgb);
         }
-        let answer = worker::call_within(&self.session, &self.key, msg::encode_with_bytes(call, &bytes), timeout)
+        let request = PolicyRequest { token: self.token.clone(), call: call.clone() };
+        let answer = worker::call_within(&self.session, &self.key, msg::encode_with_bytes(&request, &bytes), timeout)
             .ok_or_else(|| {
                 ExecError::Transport(format!(
                     "policy server `{}` did not answer within {:.0} s at {}; start a worker with the `policy` capability and id `{}`, or use placement = \"in-process\"",

@@ -38,5 +38,5 @@ fuzz_target!(|bytes: &[u8]| {
     let _ = msg::decode_with_bytes::<ReportCall>(bytes);
     let _ = msg::decode_with_bytes::<BlobPut>(bytes);
     let _ = msg::decode_with_bytes::<BlobChunk>(bytes);
-    let _ = msg::decode_with_bytes::<PolicyCall>(bytes);
+    let _ = msg::decode_with_bytes::<PolicyRequest>(bytes);
 });

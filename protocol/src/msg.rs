@@ -78,9 +78,19 @@ pub mod keys {
     }
 }
 
+/// What a rollout sends a policy server (with [`encode_with_bytes`]): a call and the cluster
+/// token, without which the server neither loads a checkpoint nor computes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyRequest {
+    /// The cluster token.
+    pub token: Token,
+    /// The call.
+    pub call: PolicyCall,
+}
+
 /// A call to a policy server: rollouts on sim workers ask a policy served elsewhere (one
-/// accelerator host for many CPU hosts) for their actions. Sent with [`encode_with_bytes`];
-/// the bytes are `frames` RGB images of `size` x `size`, back to back.
+/// accelerator host for many CPU hosts) for their actions. Sent in a [`PolicyRequest`]; the
+/// bytes are `frames` RGB images of `size` x `size`, back to back.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "call", rename_all = "snake_case")]
 pub enum PolicyCall {

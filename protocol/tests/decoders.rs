@@ -7,7 +7,7 @@ use proptest::prelude::*;
 use protocol::msg::{
     self, Ack, BlobChunk, BlobGet, BlobPut, BlobPutReply, Control, ControlCall, ControlReply, GenerateReply,
     GenerateRequest, Heartbeat, InlineOutput, Lease, LeaseReply, LeaseRequest, Outcome, PolicyAnswer, PolicyCall,
-    Report, ReportCall, ReportReply, UploadGrant, WorkerInfo,
+    PolicyRequest, Report, ReportCall, ReportReply, UploadGrant, WorkerInfo,
 };
 use protocol::{ArtifactId, Capability, FailureKind, LeaseSecret, PipelineSpec, TaskId, Token};
 
@@ -33,7 +33,7 @@ fn decode_all(bytes: &[u8]) {
     let _ = msg::decode_with_bytes::<ReportCall>(bytes);
     let _ = msg::decode_with_bytes::<BlobPut>(bytes);
     let _ = msg::decode_with_bytes::<BlobChunk>(bytes);
-    let _ = msg::decode_with_bytes::<PolicyCall>(bytes);
+    let _ = msg::decode_with_bytes::<PolicyRequest>(bytes);
     let _ = msg::decode_with_bytes::<GenerateReply>(bytes);
 }
 
@@ -107,7 +107,16 @@ fn samples() -> Vec<Vec<u8>> {
         ),
         msg::encode_with_bytes(&BlobChunk::Data { offset: 0, total: 3 }, b"out"),
         msg::encode_with_bytes(
-            &PolicyCall::Begin { episode: "e".into(), checkpoint: id, instruction: "push".into(), frames: 1, size: 1 },
+            &PolicyRequest {
+                token: Token::new("token-123"),
+                call: PolicyCall::Begin {
+                    episode: "e".into(),
+                    checkpoint: id,
+                    instruction: "push".into(),
+                    frames: 1,
+                    size: 1,
+                },
+            },
             &[1, 2, 3],
         ),
         msg::encode(&GenerateRequest {

@@ -100,6 +100,8 @@ pub struct TaskContext<'a> {
     pub session: &'a zenoh::Session,
     /// The cluster name.
     pub cluster: &'a str,
+    /// The cluster token, for the calls an executor makes to other workers' services.
+    pub token: &'a protocol::Token,
 }
 
 impl<'a> TaskContext<'a> {

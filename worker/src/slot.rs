@@ -261,6 +261,7 @@ fn run_attempt(
         fetch: &fetch,
         session,
         cluster: c,
+        token: &cfg.token,
     };
     progress(0.0, "started");
     // A panicking executor fails its attempt; it must not take the slot thread with it.
