@@ -23,12 +23,18 @@ const HELD: &str =
 
 const TWO: &str = "name = \"two\"\n[[stages]]\nname = \"a\"\nkind = \"echo\"\nshards = 2\nrequires = [\"test\"]\n";
 
-/// The value of the coordinator's `g2a_auth_refused_total` for `call`.
-fn refused(c: &Cluster, call: &str) -> f64 {
+/// The coordinator's `/metrics` page.
+fn metrics(c: &Cluster) -> String {
     let mut s = std::net::TcpStream::connect(("127.0.0.1", c.http_port)).expect("connect");
     s.write_all(b"GET /metrics HTTP/1.0\r\nHost: x\r\n\r\n").expect("write");
     let mut body = String::new();
     s.read_to_string(&mut body).expect("read");
+    body
+}
+
+/// The value of the coordinator's `g2a_auth_refused_total` for `call`.
+fn refused(c: &Cluster, call: &str) -> f64 {
+    let body = metrics(c);
     let prefix = "g2a_auth_refused_total{";
     body.lines()
         .filter(|l| l.starts_with(prefix) && l.contains(&format!("call=\"{call}\"")))
@@ -322,13 +328,7 @@ fn messages_and_uploads_over_the_coordinators_limits_are_refused_and_counted() {
     let reply = Cluster::ask(&peer, &keys::control(&c.cluster), cut[..cut.len() / 2].to_vec()).expect("answer");
     assert!(matches!(msg::decode::<ControlReply>(&reply), Ok(ControlReply::Refused(m)) if m.contains("malformed")));
     assert!(c.status().is_some(), "the coordinator stopped answering");
-    let metrics = {
-        let mut s = std::net::TcpStream::connect(("127.0.0.1", c.http_port)).expect("connect");
-        s.write_all(b"GET /metrics HTTP/1.0\r\nHost: x\r\n\r\n").expect("write");
-        let mut body = String::new();
-        s.read_to_string(&mut body).expect("read");
-        body
-    };
+    let metrics = metrics(&c);
     for limit in ["artifact_bytes", "pending_upload_bytes"] {
         let hits: Vec<&str> = metrics
             .lines()

@@ -30,6 +30,19 @@ impl Drop for Killed {
     }
 }
 
+/// A daemon (`g2a coordinator` or `g2a worker`) started from Zenoh configuration `config`,
+/// with the test cluster's token.
+fn spawn(config: &Path, args: &[&str]) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_g2a"))
+        .env("G2A_ZENOH_CONFIG", config)
+        .env("G2A_TOKEN", common::TOKEN)
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn")
+}
+
 fn g2a(config: &Path, args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_g2a")).env("G2A_ZENOH_CONFIG", config).args(args).output().expect("g2a")
 }
@@ -121,16 +134,6 @@ fn a_cluster_runs_over_tls_with_password_authentication() {
 
     let endpoint = format!("tls/127.0.0.1:{}", free_port());
     let cluster = format!("tls-{}", std::process::id());
-    let spawn = |config: &Path, args: &[&str]| {
-        Command::new(env!("CARGO_BIN_EXE_g2a"))
-            .env("G2A_ZENOH_CONFIG", config)
-            .env("G2A_TOKEN", common::TOKEN)
-            .args(args)
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("spawn")
-    };
     let store = p("store");
     let coordinator = spawn(
         &router,
@@ -217,16 +220,6 @@ fn a_cluster_runs_over_mutual_tls_from_g2a_cluster_certs_and_a_peer_without_a_ce
 
     let endpoint = format!("tls/127.0.0.1:{}", free_port());
     let cluster = format!("mtls-{}", std::process::id());
-    let spawn = |config: &Path, args: &[&str]| {
-        Command::new(env!("CARGO_BIN_EXE_g2a"))
-            .env("G2A_ZENOH_CONFIG", config)
-            .env("G2A_TOKEN", common::TOKEN)
-            .args(args)
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("spawn")
-    };
     let store = d.join("store").display().to_string();
     let coordinator = spawn(
         &ours.join("coordinator.json5"),

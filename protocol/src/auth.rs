@@ -13,6 +13,27 @@ fn same(a: &str, b: &str) -> bool {
     blake3::hash(a.as_bytes()) == blake3::hash(b.as_bytes())
 }
 
+/// A secret's `Debug` (redacted) and `PartialEq` (in constant time).
+macro_rules! secret {
+    ($t:ident) => {
+        impl fmt::Debug for $t {
+            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                let shown = if self.0.is_empty() { "none" } else { "<redacted>" };
+                write!(f, "{}({shown})", stringify!($t))
+            }
+        }
+
+        impl PartialEq for $t {
+            fn eq(&self, other: &Self) -> bool {
+                same(&self.0, &other.0)
+            }
+        }
+    };
+}
+
+secret!(Token);
+secret!(LeaseSecret);
+
 /// The cluster's shared secret, as clients and workers present it.
 #[derive(Clone, Default, Serialize, Deserialize)]
 #[serde(transparent)]
@@ -40,18 +61,6 @@ impl Token {
     }
 }
 
-impl fmt::Debug for Token {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(if self.0.is_empty() { "Token(none)" } else { "Token(<redacted>)" })
-    }
-}
-
-impl PartialEq for Token {
-    fn eq(&self, other: &Self) -> bool {
-        same(&self.0, &other.0)
-    }
-}
-
 /// A lease's secret: what proves that a heartbeat, checkpoint, upload or report comes from
 /// the worker the lease was granted to (the task and attempt alone are public: every worker
 /// publishes them in its status). 32 lowercase hex digits.
@@ -70,18 +79,6 @@ impl LeaseSecret {
     /// Whether this is `expected`, compared in constant time; an empty secret is never right.
     pub fn matches(&self, expected: &LeaseSecret) -> bool {
         !expected.0.is_empty() & same(&self.0, &expected.0)
-    }
-}
-
-impl fmt::Debug for LeaseSecret {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(if self.0.is_empty() { "LeaseSecret(none)" } else { "LeaseSecret(<redacted>)" })
-    }
-}
-
-impl PartialEq for LeaseSecret {
-    fn eq(&self, other: &Self) -> bool {
-        same(&self.0, &other.0)
     }
 }
 

@@ -640,3 +640,50 @@ fn kept_frame_tokens_give_the_logits_of_frames_encoded_afresh() {
     assert_eq!(twice[..n], afresh(&a.frames[..4], &ca)[..]);
     assert_eq!(twice[n..], afresh(&a.frames[..6], &ca)[..]);
 }
+
+/// Every decoder of a file another host wrote returns an error, never panics: a real
+/// checkpoint cut short and with bytes changed, at a few hundred seeded places (the header,
+/// the metadata, the policy's record), read as `Checkpoint::read` and `Policy::load` do.
+#[test]
+fn a_checkpoint_cut_or_changed_anywhere_is_refused_or_read_but_never_panics() {
+    let mut c = small();
+    c.train.steps = 1;
+    c.train.checkpoint_every = 1;
+    let set = synthetic::demos(2, c.model.image, 6, 2);
+    let dir = tempfile::tempdir().expect("tmp");
+    let s = train(&run(&c, "gen2act", &set, dir.path()), &mut Quiet).expect("train");
+    let good = std::fs::read(&s.checkpoint).expect("checkpoint bytes");
+    let path = dir.path().join("mangled.g2ackpt");
+    let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        rng
+    };
+    let (mut refused, mut read) = (0, 0);
+    for case in 0..300u32 {
+        let mut bytes = good.clone();
+        // Most changes land in the first 4 KiB, where the header, lengths and metadata are.
+        for _ in 0..1 + next() % 4 {
+            let span = if next() % 4 == 0 { bytes.len() } else { bytes.len().min(4096) } as u64;
+            let at = (next() % span) as usize;
+            bytes[at] ^= (1 + next() % 255) as u8;
+        }
+        if case % 3 == 0 {
+            bytes.truncate((next() % bytes.len() as u64) as usize);
+        }
+        std::fs::write(&path, &bytes).expect("write");
+        let outcome = std::panic::catch_unwind(|| {
+            let ck = Checkpoint::read(&path, true).is_ok();
+            let policy = Policy::load(&path).is_ok();
+            ck && policy
+        });
+        match outcome {
+            Ok(true) => read += 1,
+            Ok(false) => refused += 1,
+            Err(_) => panic!("case {case}: reading a mangled checkpoint panicked"),
+        }
+    }
+    assert!(refused > 100, "{refused} refused, {read} read");
+}
