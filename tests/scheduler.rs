@@ -101,6 +101,29 @@ fn a_stopped_worker_is_detected_and_its_task_finishes_elsewhere() {
 }
 
 #[test]
+fn a_hung_task_whose_worker_lives_loses_its_lease_by_its_heartbeats_stopping() {
+    // `hang` makes no progress: the worker stops heartbeating it after six heartbeat periods
+    // (its stall check), so the lease runs out although the worker and its link are alive.
+    let mut c = Cluster::new("hung");
+    c.add_worker_with("w", "test", 1);
+    c.submit(
+        "name = \"hung\"\n[[stages]]\nname = \"a\"\nkind = \"hang\"\nrequires = [\"test\"]\nretries = 1\nheartbeat_timeout_ms = 1500\n[stages.params]\nsecs = 3600\n",
+    );
+    // w's one slot stays busy with the hung executor: the retry runs on another worker.
+    c.add_worker_with("h", "test", 1);
+    let counts = c.wait_done("hung", 1, Duration::from_secs(40));
+    assert_eq!(counts.get("failed").copied(), Some(1), "{counts:?}");
+    let o = c.g2a(&["logs", "hung@1/a/0"]);
+    let log = String::from_utf8_lossy(&o.stdout);
+    assert_eq!(log.matches("lease expired: no heartbeat").count(), 2, "{log}");
+    assert!(log.contains("leased by w") && log.contains("leased by h"), "{log}");
+    // Both workers are alive all along: the leases ran out by their heartbeats alone.
+    let o = c.g2a(&["workers", "--json"]);
+    let workers: serde_json::Value = serde_json::from_slice(&o.stdout).expect("workers");
+    assert_eq!(workers.as_array().map(Vec::len), Some(2), "{workers}");
+}
+
+#[test]
 fn resubmission_is_served_from_the_cache_and_tokens_are_checked() {
     let mut c = Cluster::new("cache");
     c.add_worker("w", "test");
