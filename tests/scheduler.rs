@@ -94,10 +94,34 @@ fn a_stopped_worker_is_detected_and_its_task_finishes_elsewhere() {
     let counts = c.wait_done("one", 1, Duration::from_secs(20));
     assert_eq!(counts.get("completed").copied(), Some(1));
     let s = c.status().expect("status");
-    let task = &s["pipelines"][0]["tasks"][0];
+    let task = s["pipelines"][0]["tasks"][0].clone();
     assert_eq!(task["attempt"], 2, "{task}");
     assert!(t.elapsed() < Duration::from_secs(20));
+    // Woken, the stopped worker finishes attempt 1 and reports it: fencing refuses the stale
+    // report, and the task keeps attempt 2's outputs.
+    let stale = || {
+        let (_, text) = common::http_get(&format!("127.0.0.1:{}", c.http_port), "/metrics");
+        text.lines()
+            .find(|l| l.starts_with("g2a_stale_reports_refused_total"))
+            .and_then(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
+    let before = stale();
     signal(&c.workers[slow], "-CONT");
+    let t = Instant::now();
+    while stale() <= before {
+        assert!(t.elapsed() < Duration::from_secs(20), "the woken worker's stale heartbeats and report were never refused");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let s = c.status().expect("status");
+    let after = &s["pipelines"][0]["tasks"][0];
+    assert_eq!(
+        (&after["attempt"], &after["outputs"], &after["state"]),
+        (&task["attempt"], &task["outputs"], &task["state"])
+    );
+    let o = c.g2a(&["logs", "one@1/a/0"]);
+    let log = String::from_utf8_lossy(&o.stdout);
+    assert_eq!(log.matches("completed:").count(), 1, "one completion only: {log}");
 }
 
 #[test]
