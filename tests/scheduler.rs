@@ -110,7 +110,10 @@ fn a_stopped_worker_is_detected_and_its_task_finishes_elsewhere() {
     signal(&c.workers[slow], "-CONT");
     let t = Instant::now();
     while stale() <= before {
-        assert!(t.elapsed() < Duration::from_secs(20), "the woken worker's stale heartbeats and report were never refused");
+        assert!(
+            t.elapsed() < Duration::from_secs(20),
+            "the woken worker's stale heartbeats and report were never refused"
+        );
         std::thread::sleep(Duration::from_millis(200));
     }
     let s = c.status().expect("status");
