@@ -96,12 +96,14 @@ fn a_chain_of_tasks_from_another_level_or_without_their_object_is_refused() {
     )
     .expect_err("open_door is not an MG task");
     assert!(err.to_string().contains("open_door"), "{err}");
-    let spec = SceneSpec::sample(&suite, "open_drawer", Split::Eval(sim_workers::Level::MG), 1).expect("scene");
+    // A scene whose can is parked off the table (the first seed that has one): a chain cannot
+    // continue into picking it.
+    let parked = (1..200)
+        .map(|seed| SceneSpec::sample(&suite, "open_drawer", Split::Eval(sim_workers::Level::MG), seed).expect("scene"))
+        .find(|spec| spec.objects.iter().any(|o| o.type_name == "can" && !o.on_table));
+    let spec = parked.expect("some seed of open_drawer at MG parks a can off the table");
     let env = Env::new(&suite, spec.clone()).expect("env");
-    let parked_can = spec.objects.iter().any(|o| o.type_name == "can" && !o.on_table);
-    if parked_can {
-        let err = spec.continued(&suite, "pick_can", env.scene_state()).expect_err("the can is parked");
-        assert!(err.to_string().contains("sample_chain"), "{err}");
-    }
+    let err = spec.continued(&suite, "pick_can", env.scene_state()).expect_err("the can is parked");
+    assert!(err.to_string().contains("sample_chain"), "{err}");
     assert!(SceneSpec::sample_chain(&suite, &[], Split::Eval(sim_workers::Level::MG), 1).is_err());
 }

@@ -70,6 +70,7 @@ fn first_frame_shows_no_robot_and_later_frames_do() {
 #[test]
 fn segmentation_and_depth_agree_with_the_geometry() {
     let suite = common::suite();
+    let mut table_checked = 0;
     for seed in 0..4 {
         let mut env = common::env(&suite, "pick_can", Split::Train, seed);
         let mut r = common::renderer(&env, SIZE);
@@ -96,10 +97,13 @@ fn segmentation_and_depth_agree_with_the_geometry() {
         let (u, v, z) = project(&env, probe);
         let i = (v * SIZE + u) as usize;
         let table = env.model().name_to_id(MjtObjBase::mjOBJ_GEOM, "table").expect("table") as i32;
+        // An object may stand on the probe point; the check runs where the table shows.
         if ds.geom[i] == table {
             assert!((f64::from(ds.depth_m[i]) - z).abs() < 0.01, "table depth {} vs {z}", ds.depth_m[i]);
+            table_checked += 1;
         }
     }
+    assert!(table_checked >= 2, "the bare-table probe showed the table in {table_checked} of 4 scenes");
 }
 
 /// What [`render_scenes`] keeps of a scene: the first frame, then the RGB, depth and

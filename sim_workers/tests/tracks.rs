@@ -144,7 +144,7 @@ fn lucas_kanade_error_against_exact_tracks_is_bounded() {
     // one, it is within a few pixels (medians 5.2 px for the lifted mug on the unseen
     // scenes' checkered table, 4.1 px for the drawer; 3 px bounded both on the plain tables of
     // the generator's version 1).
-    assert!(moving.is_empty() || worst(&moving, 0) < 6.0, "moving samples: {moving:?}");
+    assert!(!moving.is_empty() && worst(&moving, 0) < 6.0, "moving samples: {moving:?}");
 }
 
 #[test]
