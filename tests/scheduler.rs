@@ -42,12 +42,21 @@ fn a_200_task_pipeline_survives_a_killed_worker_and_a_killed_coordinator() {
     let mut victim = c.workers.remove(0);
     let _ = victim.kill();
     let _ = victim.wait();
+    let tasks_of = |s: &serde_json::Value| -> Vec<serde_json::Value> {
+        s["pipelines"][0]["tasks"].as_array().expect("the status lists the tasks").clone()
+    };
     // Then SIGKILL the coordinator, and restart it on the same store and port.
     while c.counts("big").get("completed").copied().unwrap_or(0) < 80 {
         assert!(t.elapsed() < Duration::from_secs(90), "no progress: {:?}", c.counts("big"));
         std::thread::sleep(Duration::from_millis(50));
     }
-    let before = c.counts("big").get("completed").copied().unwrap_or(0);
+    let done_before: std::collections::BTreeMap<String, (serde_json::Value, serde_json::Value)> =
+        tasks_of(&c.status().expect("status"))
+            .into_iter()
+            .filter(|t| t["state"] == "completed")
+            .map(|t| (t["name"].as_str().expect("name").to_string(), (t["attempt"].clone(), t["outputs"].clone())))
+            .collect();
+    let before = done_before.len() as u64;
     c.kill_coordinator();
     std::thread::sleep(Duration::from_millis(300));
     c.start_coordinator();
@@ -57,8 +66,22 @@ fn a_200_task_pipeline_survives_a_killed_worker_and_a_killed_coordinator() {
     assert_eq!(counts.get("completed").copied(), Some(201), "{counts:?}");
     // Every output is in the store, intact, exactly once.
     let s = c.status().expect("status");
-    let tasks = s["pipelines"][0]["tasks"].as_array().expect("tasks").clone();
+    let tasks = tasks_of(&s);
     assert_eq!(tasks.len(), 201);
+    // The dead worker's tasks ran again; what had completed before the coordinator's kill
+    // was not run again (same attempt, same outputs).
+    let by_name: std::collections::BTreeMap<&str, &serde_json::Value> =
+        tasks.iter().map(|t| (t["name"].as_str().expect("name"), t)).collect();
+    let requeued = tasks
+        .iter()
+        .filter(|t| t["error"].as_str().is_some_and(|e| e.contains("worker w0 was lost")))
+        .filter(|t| t["attempt"].as_u64() >= Some(2))
+        .count();
+    assert!(requeued >= 1, "no task of the killed worker was requeued and run again");
+    for (name, (attempt, outputs)) in &done_before {
+        let t = by_name[name.as_str()];
+        assert_eq!((&t["attempt"], &t["outputs"]), (attempt, outputs), "{name} changed after the restart");
+    }
     // The outputs are small, so they came inside the reports and live in the database: the
     // kill -9 of the coordinator lost none that a completion named.
     let o = c.g2a(&["artifacts", "ls", "--json"]);
