@@ -175,7 +175,8 @@ fn a_hung_task_whose_worker_lives_loses_its_lease_by_its_heartbeats_stopping() {
 
 #[test]
 fn resubmission_is_served_from_the_cache_and_tokens_are_checked() {
-    let mut c = Cluster::new("cache");
+    // gc keeps nothing for its age here: what it keeps, it keeps because it is referenced.
+    let mut c = Cluster::with_coordinator_args("cache", &["--gc-min-age-secs", "0"]);
     c.add_worker("w", "test");
     let spec = "name = \"p\"\n[[stages]]\nname = \"a\"\nkind = \"echo\"\nshards = 5\nrequires = [\"test\"]\n[[stages]]\nname = \"b\"\nkind = \"echo\"\ninputs = [\"a\"]\nrequires = [\"test\"]\n";
     c.submit(spec);
@@ -212,13 +213,33 @@ fn resubmission_is_served_from_the_cache_and_tokens_are_checked() {
     let o = c.g2a(&["artifacts", "get", &id, "--out", out.to_str().expect("utf8")]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(protocol::ArtifactId::of(&std::fs::read(&out).expect("read")).to_string(), id);
-    // Everything is still referenced (both revisions' tasks are kept), so gc keeps it all.
+    // An upload that nothing references, beside the pipeline's outputs, which both revisions'
+    // tasks reference: gc removes the one and keeps the other seven.
+    let stray = b"referenced by nothing".to_vec();
+    let stray_id = protocol::ArtifactId::of(&stray);
+    let put = protocol::msg::BlobPut {
+        upload: "stray".into(),
+        id: stray_id.clone(),
+        offset: 0,
+        total: stray.len() as u64,
+        grant: protocol::msg::UploadGrant::Token(protocol::Token::new(TOKEN)),
+    };
+    let peer = c.peer();
+    let key = protocol::msg::keys::blob_put(&c.cluster);
+    let reply = Cluster::ask(&peer, &key, protocol::msg::encode_with_bytes(&put, &stray)).expect("an answer");
+    assert_eq!(protocol::msg::decode::<protocol::msg::BlobPutReply>(&reply), Ok(protocol::msg::BlobPutReply::Stored));
+    let _ = zenoh::Wait::wait(peer.close());
     let o = c.g2a(&["artifacts", "gc", "--token", TOKEN]);
     assert!(
-        String::from_utf8_lossy(&o.stdout).contains("removed 0 artifacts"),
+        String::from_utf8_lossy(&o.stdout).contains("removed 1 artifacts"),
         "{}",
         String::from_utf8_lossy(&o.stdout)
     );
+    let o = c.g2a(&["artifacts", "ls", "--json"]);
+    let left: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    let left: Vec<&str> = left.as_array().expect("list").iter().map(|a| a["id"].as_str().expect("id")).collect();
+    assert_eq!(left.len(), 7, "{left:?}");
+    assert!(!left.contains(&stray_id.as_str()), "the stray upload survived gc");
     let o = c.g2a(&["workers", "--json"]);
     let workers: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
     assert!(workers.as_array().expect("workers").iter().any(|w| w["info"]["worker"] == "w"), "{workers}");

@@ -81,6 +81,9 @@ pub struct Limits {
     pub max_log_lines: usize,
     /// Characters of one log line or heartbeat status; the rest is cut.
     pub max_log_line_chars: usize,
+    /// Artifact gc keeps every blob younger than this, referenced or not (an output just
+    /// uploaded whose report is on its way), seconds.
+    pub gc_min_age_secs: u64,
 }
 
 impl Default for Limits {
@@ -92,6 +95,7 @@ impl Default for Limits {
             partial_upload_expiry_secs: 3600,
             max_log_lines: 200,
             max_log_line_chars: 2000,
+            gc_min_age_secs: 600,
         }
     }
 }

@@ -82,6 +82,9 @@ pub struct CoordinatorArgs {
     /// Characters of one log line or status line kept.
     #[arg(long, default_value_t = 2000)]
     max_log_line_chars: usize,
+    /// `artifacts gc` keeps every blob younger than this, referenced or not, seconds.
+    #[arg(long, default_value_t = 600)]
+    gc_min_age_secs: u64,
     /// HTTP address of `/metrics`, `/sd` and `/api/status` (`off` for none). Loopback
     /// unless told otherwise.
     #[arg(long, default_value = "127.0.0.1:9464")]
@@ -212,6 +215,7 @@ pub fn coordinator(a: CoordinatorArgs) -> anyhow::Result<()> {
             partial_upload_expiry_secs: a.partial_upload_expiry_secs,
             max_log_lines: a.max_log_lines,
             max_log_line_chars: a.max_log_line_chars,
+            gc_min_age_secs: a.gc_min_age_secs,
         },
     })
     .with_context(|| format!("starting the coordinator with store {}", a.store.display()))?;

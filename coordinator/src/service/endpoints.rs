@@ -259,14 +259,15 @@ impl Shared {
                 // References are read under the lock, blobs removed outside it (heartbeats must not
                 // queue behind a folder walk). A blob that becomes referenced meanwhile is either
                 // already referenced (cache hits, inputs) or was just uploaded, which refreshes its
-                // time, and gc keeps everything younger than 10 minutes.
+                // time, and gc keeps everything younger than its minimum age (10 minutes by default).
                 let keep = match self.core.lock() {
                     Ok(c) => crate::blobs::referenced(c.sched.state()),
                     Err(_) => return poisoned(),
                 };
-                return match self.blobs.gc(&keep, Duration::from_secs(600)) {
+                let min_age = self.limits.gc_min_age_secs;
+                return match self.blobs.gc(&keep, Duration::from_secs(min_age)) {
                     Ok(r) => ControlReply::Ok(format!(
-                        "removed {} artifacts ({} bytes), kept {} (blobs younger than 10 minutes are always kept)",
+                        "removed {} artifacts ({} bytes), kept {} (blobs younger than {min_age} s are always kept)",
                         r.removed, r.bytes_freed, r.kept
                     )),
                     Err(e) => ControlReply::Refused(e.to_string()),
