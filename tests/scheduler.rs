@@ -174,6 +174,33 @@ fn a_hung_task_whose_worker_lives_loses_its_lease_by_its_heartbeats_stopping() {
 }
 
 #[test]
+fn an_input_used_by_many_tasks_crosses_the_network_once_per_worker() {
+    // One 200 KB output (too big to ride in a report, so it is a chunked upload) read by
+    // six tasks on one worker: downloaded once, then served from the worker's cache.
+    let mut c = Cluster::new("lazy");
+    c.add_worker_with("w", "test", 1);
+    c.submit(
+        "name = \"lazy\"\n[[stages]]\nname = \"a\"\nkind = \"big_output\"\nrequires = [\"test\"]\n[stages.params]\nbytes = 200000\n[[stages]]\nname = \"b\"\nkind = \"echo\"\nshards = 6\ninputs = [\"a\"]\nrequires = [\"test\"]\n",
+    );
+    let counts = c.wait_done("lazy", 7, Duration::from_secs(30));
+    assert_eq!(counts.get("completed").copied(), Some(7), "{counts:?}");
+    let o = c.g2a(&["workers", "--json"]);
+    let workers: serde_json::Value = serde_json::from_slice(&o.stdout).expect("workers");
+    let addr = workers[0]["info"]["metrics_addr"].as_str().expect("the worker's metrics address").to_string();
+    let (_, text) = common::http_get(&addr, "/metrics");
+    let value = |name: &str| -> f64 {
+        text.lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.rsplit(' ').next()?.parse().ok())
+            .unwrap_or_else(|| panic!("no {name} in the worker's /metrics"))
+    };
+    assert_eq!(value("g2a_worker_cache_misses_total"), 1.0, "the input was downloaded more than once");
+    assert_eq!(value("g2a_worker_cache_hits_total"), 5.0);
+    assert!(value("g2a_worker_artifact_bytes_in_total") >= 200_000.0);
+    assert!(value("g2a_worker_artifact_bytes_in_total") < 400_000.0, "the input's bytes crossed twice");
+}
+
+#[test]
 fn resubmission_is_served_from_the_cache_and_tokens_are_checked() {
     // gc keeps nothing for its age here: what it keeps, it keeps because it is referenced.
     let mut c = Cluster::with_coordinator_args("cache", &["--gc-min-age-secs", "0"]);
