@@ -324,7 +324,7 @@ impl BlobStore {
     }
 
     fn partial_path(&self, upload: &str, id: &ArtifactId) -> PathBuf {
-        let tag: String = upload.chars().filter(|c| c.is_ascii_alphanumeric() || *c == '-' || *c == '_').collect();
+        let tag: String = upload.chars().filter(|c| protocol::ids::is_name_char(*c)).collect();
         self.root.join("tmp").join(format!("{id}-{tag}.part"))
     }
 

@@ -162,6 +162,15 @@ fn images(bytes: &[u8], frames: u32, size: u32) -> Result<Vec<Image>, String> {
     Ok(bytes.chunks_exact(one).map(|c| Image { width: s, height: s, rgb: c.to_vec() }).collect())
 }
 
+/// Drops the least recently `used` entries of `map` until one more fits under `max` (at
+/// least 1).
+fn make_room<K: Clone + Eq + std::hash::Hash, V>(map: &mut HashMap<K, V>, max: usize, used: impl Fn(&V) -> u64) {
+    while map.len() >= max.max(1) {
+        let Some(oldest) = map.iter().min_by_key(|(_, v)| used(v)).map(|(k, _)| k.clone()) else { return };
+        map.remove(&oldest);
+    }
+}
+
 impl Served {
     /// The loaded policy of checkpoint `id`, loaded now (fetched first if the cache lacks it)
     /// if it is not, making room by dropping the least recently used.
@@ -171,13 +180,7 @@ impl Served {
             let got = worker::transfer::download(&self.session, &self.cluster, id, &self.cache, &self.token)
                 .map_err(|e| format!("fetching checkpoint {id}: {e}"))?;
             let p = Policy::load(&got.path).map_err(|e| format!("checkpoint {id}: {e}"))?;
-            while self.policies.len() >= self.settings.max_policies.max(1) {
-                let Some(oldest) = self.policies.iter().min_by_key(|(_, (_, used))| *used).map(|(k, _)| k.clone())
-                else {
-                    break;
-                };
-                self.policies.remove(&oldest);
-            }
+            make_room(&mut self.policies, self.settings.max_policies, |(_, used)| *used);
             self.policies.insert(id.clone(), (p, self.clock));
         }
         let clock = self.clock;
@@ -194,11 +197,7 @@ impl Served {
             let (call, bytes) = match msg::decode_with_bytes::<PolicyRequest>(&payload) {
                 Ok((PolicyRequest { token, call }, bytes)) if token.matches(&self.token) => (call, bytes),
                 Ok((PolicyRequest { call, .. }, _)) => {
-                    let episode = match &call {
-                        PolicyCall::Begin { episode, .. }
-                        | PolicyCall::Act { episode, .. }
-                        | PolicyCall::End { episode } => episode.clone(),
-                    };
+                    let episode = call.episode().to_string();
                     let reason = "the call does not carry the cluster's token".to_string();
                     reply(&query, &PolicyAnswer::Refused { episode, reason });
                     continue;
@@ -291,11 +290,7 @@ impl Served {
         let variant = policy.meta().variant_name.clone();
         let cond = policy.condition(&video, instruction).map_err(|e| e.to_string())?;
         self.clock += 1;
-        if self.episodes.len() >= self.settings.max_episodes.max(1)
-            && let Some(oldest) = self.episodes.iter().min_by_key(|(_, e)| e.used).map(|(k, _)| k.clone())
-        {
-            self.episodes.remove(&oldest);
-        }
+        make_room(&mut self.episodes, self.settings.max_episodes, |e| e.used);
         self.episodes.insert(episode.to_string(), Episode { checkpoint: checkpoint.clone(), cond, used: self.clock });
         Ok(variant)
     }

@@ -4,6 +4,12 @@ use std::fmt;
 
 use serde::{Deserialize, Serialize};
 
+/// Whether `c` may stand in a name that becomes part of a key or a file name (pipeline
+/// names, upload tags, preview files, certificate names): an ASCII letter or digit, `-`, `_`.
+pub fn is_name_char(c: char) -> bool {
+    c.is_ascii_alphanumeric() || c == '-' || c == '_'
+}
+
 /// Content address of an artifact: the BLAKE3 hash of its bytes, as 64 lowercase hex digits.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(try_from = "String", into = "String")]

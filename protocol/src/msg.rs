@@ -125,6 +125,17 @@ pub enum PolicyCall {
     },
 }
 
+impl PolicyCall {
+    /// The episode the call is about.
+    pub fn episode(&self) -> &str {
+        match self {
+            PolicyCall::Begin { episode, .. } | PolicyCall::Act { episode, .. } | PolicyCall::End { episode } => {
+                episode
+            }
+        }
+    }
+}
+
 /// A policy server's answer.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "answer", rename_all = "snake_case")]

@@ -175,7 +175,7 @@ impl PipelineSpec {
     }
 
     fn check(&self) -> Result<(), String> {
-        if self.name.is_empty() || !self.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+        if self.name.is_empty() || !self.name.chars().all(crate::ids::is_name_char) {
             return Err(format!("pipeline name `{}` must be non-empty letters, digits, `-` or `_`", self.name));
         }
         if self.priority == 0 || self.priority > MAX_PRIORITY {

@@ -523,8 +523,7 @@ fn matched_of(shards: &[EvalShard]) -> Matched {
 /// A name from a worker-written record as part of a file name: anything but letters, digits,
 /// `-` and `_` becomes `_`, so no record can name a file outside the report's folder.
 fn file_part(name: &str) -> String {
-    let part: String =
-        name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
+    let part: String = name.chars().map(|c| if protocol::ids::is_name_char(c) { c } else { '_' }).collect();
     if part.is_empty() { "_".into() } else { part }
 }
 

@@ -77,12 +77,11 @@ fn certs(a: CertsArgs) -> anyhow::Result<()> {
     if a.days == 0 {
         bail!("--days must be at least 1");
     }
-    if let Some(bad) = a.names.iter().find(|n| {
-        n.is_empty()
-            || *n == "coordinator"
-            || *n == "ca"
-            || !n.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-    }) {
+    if let Some(bad) = a
+        .names
+        .iter()
+        .find(|n| n.is_empty() || *n == "coordinator" || *n == "ca" || !n.chars().all(protocol::ids::is_name_char))
+    {
         bail!("--names: `{bad}` must be letters, digits, `-` or `_`, and not `coordinator` or `ca`");
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;

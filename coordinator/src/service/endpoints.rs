@@ -4,7 +4,7 @@
 //! each what it is.
 
 use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, AtomicU64};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -46,11 +46,9 @@ pub(super) fn serve(
                     })
                 }
                 Err(e) => {
-                    // A worker of another build asks again every poll: said at the 1st,
-                    // 2nd, 4th, 8th ... refusal, so the log says it without filling up.
-                    static REFUSED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-                    let n = REFUSED.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-                    if n.is_power_of_two() {
+                    // A worker of another build asks again every poll.
+                    static REFUSED: AtomicU64 = AtomicU64::new(0);
+                    if let Some(n) = now_and_then(&REFUSED) {
                         tracing::warn!("bad lease request ({n} so far): {e}");
                     }
                     msg::encode(&msg::LeaseReply::NoWork)
@@ -323,7 +321,7 @@ impl Shared {
         };
         let mut report = call.report;
         report.log = self.capped_log(std::mem::take(&mut report.log));
-        let mut events = vec![self.checked_report_after_inline(report, &call.inline, bytes)];
+        let mut events = vec![self.report_event(report, &call.inline, bytes)];
         let asked = next.as_ref().map(|r| r.worker.clone());
         events.extend(next.map(Event::LeaseRequest));
         match self.apply_all(events) {
@@ -375,20 +373,6 @@ impl Shared {
             at = end;
         }
         Ok(())
-    }
-
-    /// A completion whose outputs are not all stored is a failed attempt: registering it
-    /// would point the cache and every downstream task at missing bytes.
-    pub(super) fn checked_report(&self, mut r: msg::Report) -> Event {
-        if let msg::Outcome::Completed(outputs) = &r.outcome
-            && let Some(missing) = outputs.iter().find(|id| !self.blobs.contains(id))
-        {
-            r.outcome = msg::Outcome::failed(
-                msg::FailureKind::Transport,
-                format!("output {missing} is not in the artifact store; outputs must be uploaded before the report"),
-            );
-        }
-        Event::Report(r)
     }
 
     pub(super) fn blob_put(&self, payload: &[u8]) -> BlobPutReply {
@@ -473,6 +457,13 @@ impl Shared {
     }
 }
 
+/// Counts one more of something that repeats every poll; its count when it is the 1st, 2nd,
+/// 4th, 8th ... time, so a log says it without filling up.
+fn now_and_then(counter: &AtomicU64) -> Option<u64> {
+    let n = counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+    n.is_power_of_two().then_some(n)
+}
+
 fn reply_of(shared: &Shared, event: Event, f: impl Fn(Reply) -> Vec<u8>) -> Vec<u8> {
     match shared.apply(event) {
         Ok(r) => f(r),
@@ -491,10 +482,9 @@ impl Shared {
             return Ok(());
         }
         self.metrics.refused("lease");
-        // Said at the 1st, 2nd, 4th ... refusal: such a worker asks again every poll.
-        static REFUSED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-        let n = REFUSED.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-        if n.is_power_of_two() {
+        // Such a worker asks again every poll.
+        static REFUSED: AtomicU64 = AtomicU64::new(0);
+        if let Some(n) = now_and_then(&REFUSED) {
             tracing::warn!(worker = %r.worker, "refused a lease request without the right cluster token ({n} so far)");
         }
         Err(msg::LeaseReply::Refused(
@@ -586,19 +576,23 @@ impl Shared {
         })
     }
 
-    /// A report's event once its inline outputs are stored (a failed attempt's, if they could
-    /// not be), and its outputs all found in the store.
-    fn checked_report_after_inline(
-        &self,
-        mut report: msg::Report,
-        inline: &[msg::InlineOutput],
-        bytes: &[u8],
-    ) -> Event {
+    /// A report's event once its inline outputs are stored. A completion whose inline
+    /// outputs could not be stored, or whose outputs are not all in the store, is a failed
+    /// attempt: registering it would point the cache and every downstream task at missing bytes.
+    fn report_event(&self, mut report: msg::Report, inline: &[msg::InlineOutput], bytes: &[u8]) -> Event {
         if let Err(e) = self.store_inline(inline, bytes)
             && matches!(report.outcome, msg::Outcome::Completed(_))
         {
             report.outcome = msg::Outcome::failed(msg::FailureKind::Storage, e);
         }
-        self.checked_report(report)
+        if let msg::Outcome::Completed(outputs) = &report.outcome
+            && let Some(missing) = outputs.iter().find(|id| !self.blobs.contains(id))
+        {
+            report.outcome = msg::Outcome::failed(
+                msg::FailureKind::Transport,
+                format!("output {missing} is not in the artifact store; outputs must be uploaded before the report"),
+            );
+        }
+        Event::Report(report)
     }
 }
