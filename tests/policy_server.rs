@@ -129,11 +129,7 @@ fn server_placement_gives_the_same_actions_as_in_process_placement() {
     let gpu = workers.iter().find(|w| w["info"]["worker"] == "gpu1").expect("gpu1");
     let metrics_addr = gpu["info"]["metrics_addr"].as_str().expect("metrics address");
     let (_, text) = http_get(metrics_addr, "/metrics");
-    let batches: f64 = text
-        .lines()
-        .find_map(|l| l.strip_prefix("g2a_policy_server_batch_size_count"))
-        .and_then(|v| v.split_whitespace().last()?.parse().ok())
-        .expect("the batch histogram");
+    let batches = common::metric(&text, "g2a_policy_server_batch_size_count", "").expect("the batch histogram");
     assert!(batches >= 10.0, "the server answered {batches} batches");
     // The chain ran on the server, and the stage pointing at nobody says why it failed.
     let o = c.g2a(&["status", "placement", "--json"]);

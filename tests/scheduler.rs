@@ -124,10 +124,7 @@ fn a_stopped_worker_is_detected_and_its_task_finishes_elsewhere() {
     // report, and the task keeps attempt 2's outputs.
     let stale = || {
         let (_, text) = common::http_get(&format!("127.0.0.1:{}", c.http_port), "/metrics");
-        text.lines()
-            .find(|l| l.starts_with("g2a_stale_reports_refused_total"))
-            .and_then(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
-            .unwrap_or(0.0)
+        common::metric(&text, "g2a_stale_reports_refused_total", "").unwrap_or(0.0)
     };
     let before = stale();
     signal(&c.workers[slow], "-CONT");
@@ -189,10 +186,7 @@ fn an_input_used_by_many_tasks_crosses_the_network_once_per_worker() {
     let addr = workers[0]["info"]["metrics_addr"].as_str().expect("the worker's metrics address").to_string();
     let (_, text) = common::http_get(&addr, "/metrics");
     let value = |name: &str| -> f64 {
-        text.lines()
-            .find(|l| l.starts_with(name))
-            .and_then(|l| l.rsplit(' ').next()?.parse().ok())
-            .unwrap_or_else(|| panic!("no {name} in the worker's /metrics"))
+        common::metric(&text, name, "").unwrap_or_else(|| panic!("no {name} in the worker's /metrics"))
     };
     assert_eq!(value("g2a_worker_cache_misses_total"), 1.0, "the input was downloaded more than once");
     assert_eq!(value("g2a_worker_cache_hits_total"), 5.0);

@@ -3,7 +3,6 @@
 //! another worker's lease, and a submission with absurd numbers. Each refusal is clear,
 //! counted in `g2a_auth_refused_total{call}`, and changes nothing.
 
-use std::io::{Read, Write};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -25,22 +24,14 @@ const TWO: &str = "name = \"two\"\n[[stages]]\nname = \"a\"\nkind = \"echo\"\nsh
 
 /// The coordinator's `/metrics` page.
 fn metrics(c: &Cluster) -> String {
-    let mut s = std::net::TcpStream::connect(("127.0.0.1", c.http_port)).expect("connect");
-    s.write_all(b"GET /metrics HTTP/1.0\r\nHost: x\r\n\r\n").expect("write");
-    let mut body = String::new();
-    s.read_to_string(&mut body).expect("read");
-    body
+    common::http_get(&format!("127.0.0.1:{}", c.http_port), "/metrics").1
 }
 
 /// The value of the coordinator's `g2a_auth_refused_total` for `call`.
 fn refused(c: &Cluster, call: &str) -> f64 {
-    let body = metrics(c);
-    let prefix = "g2a_auth_refused_total{";
-    body.lines()
-        .filter(|l| l.starts_with(prefix) && l.contains(&format!("call=\"{call}\"")))
-        .filter_map(|l| l.rsplit(' ').next()?.parse().ok())
-        .next()
-        .unwrap_or_else(|| panic!("no {prefix}call=\"{call}\"}} in /metrics"))
+    let label = format!("call=\"{call}\"");
+    common::metric(&metrics(c), "g2a_auth_refused_total{", &label)
+        .unwrap_or_else(|| panic!("no g2a_auth_refused_total{{{label}}} in /metrics"))
 }
 
 fn stderr(o: &std::process::Output) -> String {

@@ -285,6 +285,12 @@ pub fn http_get(addr: &str, path: &str) -> (String, String) {
     (head.lines().next().unwrap_or("").to_string(), body.to_string())
 }
 
+/// The value of the first sample in Prometheus text `text` whose line starts with `name` and
+/// contains `label` (`""` for any).
+pub fn metric(text: &str, name: &str, label: &str) -> Option<f64> {
+    text.lines().filter(|l| l.starts_with(name) && l.contains(label)).find_map(|l| l.rsplit(' ').next()?.parse().ok())
+}
+
 pub fn signal(child: &Child, sig: &str) {
     let ok = Command::new("kill").args([sig, &child.id().to_string()]).status().expect("kill").success();
     assert!(ok, "kill {sig} failed");
