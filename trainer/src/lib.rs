@@ -10,6 +10,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod data;
 pub mod error;
+pub mod fused;
 pub mod memory;
 pub mod model;
 pub mod policy;

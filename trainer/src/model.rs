@@ -19,13 +19,13 @@
 //!   for the first frame.
 
 use burn::module::{Module, Param};
-use burn::nn::attention::{MhaInput, MultiHeadAttention, MultiHeadAttentionConfig};
-use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig, TransformerEncoderInput};
+use burn::nn::attention::{MultiHeadAttention, MultiHeadAttentionConfig};
+use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig};
 use burn::nn::{Embedding, EmbeddingConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::tensor::activation::gelu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::config::{Conditioning, ModelConfig};
+use crate::fused;
 
 fn normal<const D: usize>(shape: [usize; D], device: &Device) -> Param<Tensor<D>> {
     Initializer::Normal { mean: 0.0, std: 0.02 }.init(shape, device)
@@ -39,7 +39,32 @@ fn blocks(width: usize, heads: usize, layers: usize, ratio: usize, device: &Devi
     TransformerEncoderConfig::new(width, width * ratio, heads, layers)
         .with_dropout(0.0)
         .with_norm_first(true)
+        .with_layer_norm_eps(fused::LAYER_NORM_EPS)
         .init(device)
+}
+
+/// A layer norm of `width` features, with the epsilon [`fused::layer_norm`] assumes.
+fn layer_norm(width: usize, device: &Device) -> LayerNorm {
+    LayerNormConfig::new(width).with_epsilon(fused::LAYER_NORM_EPS).init(device)
+}
+
+/// burn's pre-norm transformer blocks (`norm_first`, no dropout, no masks), their attention,
+/// layer norms and GELU through [`fused`]: the same computation as `TransformerEncoder::forward`.
+fn encode(blocks: &TransformerEncoder, mut x: Tensor<3>) -> Tensor<3> {
+    for layer in &blocks.layers {
+        let normed = fused::layer_norm(&layer.norm_2, x.clone());
+        x = x + attend(&layer.mha, normed.clone(), normed);
+        let normed = fused::layer_norm(&layer.norm_1, x.clone());
+        x = x + layer.pwff.linear_outer.forward(fused::gelu(layer.pwff.linear_inner.forward(normed)));
+    }
+    x
+}
+
+/// `MultiHeadAttention::forward`'s context (queries from `q`, keys and values from `kv`),
+/// its attention through [`fused::attention`].
+fn attend(mha: &MultiHeadAttention, q: Tensor<3>, kv: Tensor<3>) -> Tensor<3> {
+    let (k, v) = (mha.key.forward(kv.clone()), mha.value.forward(kv));
+    mha.output.forward(fused::attention(mha.query.forward(q), k, v, mha.n_heads))
 }
 
 /// The ViT frame encoder chi.
@@ -60,7 +85,7 @@ impl Vit {
             patch_embed: LinearConfig::new(3 * p * p, m.width).init(device),
             pos: normal([n, m.width], device),
             blocks: blocks(m.width, m.vit_heads, m.vit_layers, m.mlp_ratio, device),
-            norm: LayerNormConfig::new(m.width).init(device),
+            norm: layer_norm(m.width, device),
             patch: p,
         }
     }
@@ -72,7 +97,7 @@ impl Vit {
         let (gh, gw) = (h / p, w / p);
         let x: Tensor<3> = x.reshape([b, c, gh, p, gw, p]).permute([0, 2, 4, 1, 3, 5]).reshape([b, gh * gw, c * p * p]);
         let x = self.embed(x) + self.pos.val().unsqueeze::<3>();
-        self.norm.forward(self.blocks.forward(TransformerEncoderInput::new(x)))
+        fused::layer_norm(&self.norm, encode(&self.blocks, x))
     }
 
     /// The patch embedding, `[B, P, 3 p p]` -> `[B, P, d]`, as a sum of products over at most
@@ -132,12 +157,12 @@ impl ResamplerLayer {
     fn new(m: &ModelConfig, device: &Device) -> Self {
         let d = m.width;
         ResamplerLayer {
-            norm_x: LayerNormConfig::new(d).init(device),
-            norm_l: LayerNormConfig::new(d).init(device),
+            norm_x: layer_norm(d, device),
+            norm_l: layer_norm(d, device),
             attn: MultiHeadAttentionConfig::new(d, m.resampler_heads).with_dropout(0.0).init(device),
             // tanh(0.5) ~ 0.46: open enough that a small model learns from the first step.
             attn_gate: constant(0.5, device),
-            norm_ff: LayerNormConfig::new(d).init(device),
+            norm_ff: layer_norm(d, device),
             ff_in: LinearConfig::new(d, d * m.mlp_ratio).init(device),
             ff_out: LinearConfig::new(d * m.mlp_ratio, d).init(device),
             ff_gate: constant(0.5, device),
@@ -145,11 +170,11 @@ impl ResamplerLayer {
     }
 
     fn forward(&self, x: Tensor<3>, latents: Tensor<3>) -> Tensor<3> {
-        let ln = self.norm_l.forward(latents.clone());
-        let kv = Tensor::cat(vec![self.norm_x.forward(x), ln.clone()], 1);
-        let a = self.attn.forward(MhaInput::new(ln, kv.clone(), kv)).context;
+        let ln = fused::layer_norm(&self.norm_l, latents.clone());
+        let kv = Tensor::cat(vec![fused::layer_norm(&self.norm_x, x), ln.clone()], 1);
+        let a = attend(&self.attn, ln, kv);
         let latents = latents + a * self.attn_gate.val().tanh().unsqueeze::<3>();
-        let f = self.ff_out.forward(gelu(self.ff_in.forward(self.norm_ff.forward(latents.clone()))));
+        let f = self.ff_out.forward(fused::gelu(self.ff_in.forward(fused::layer_norm(&self.norm_ff, latents.clone()))));
         latents + f * self.ff_gate.val().tanh().unsqueeze::<3>()
     }
 }
@@ -169,7 +194,7 @@ impl Resampler {
             latents: normal([m.latents, m.width], device),
             time: normal([max_frames, m.width], device),
             layers: (0..m.resampler_layers).map(|_| ResamplerLayer::new(m, device)).collect(),
-            norm: LayerNormConfig::new(m.width).init(device),
+            norm: layer_norm(m.width, device),
         }
     }
 
@@ -182,7 +207,7 @@ impl Resampler {
         for layer in &self.layers {
             l = layer.forward(x.clone(), l);
         }
-        self.norm.forward(l)
+        fused::layer_norm(&self.norm, l)
     }
 }
 
@@ -201,14 +226,14 @@ impl TextEncoder {
             embed: EmbeddingConfig::new(vocabulary + 2, m.width).init(device),
             pos: normal([m.text_tokens, m.width], device),
             blocks: blocks(m.width, m.policy_heads, 1, m.mlp_ratio, device),
-            norm: LayerNormConfig::new(m.width).init(device),
+            norm: layer_norm(m.width, device),
         }
     }
 
     /// `[B, L]` word ids -> `[B, L, d]`.
     pub fn forward(&self, ids: Tensor<2, Int>) -> Tensor<3> {
         let x = self.embed.forward(ids) + self.pos.val().unsqueeze::<3>();
-        self.norm.forward(self.blocks.forward(TransformerEncoderInput::new(x)))
+        fused::layer_norm(&self.norm, encode(&self.blocks, x))
     }
 }
 
@@ -243,7 +268,7 @@ impl PolicyHead {
             kinds: normal([3, m.width], device),
             readout: normal([m.chunk, m.width], device),
             blocks: blocks(m.width, m.policy_heads, m.policy_layers, m.mlp_ratio, device),
-            norm: LayerNormConfig::new(m.width).init(device),
+            norm: layer_norm(m.width, device),
             action: LinearConfig::new(m.width, dims * bins).init(device),
             gripper: LinearConfig::new(m.width, 2).init(device),
             terminate: LinearConfig::new(m.width, 2).init(device),
@@ -262,7 +287,7 @@ impl PolicyHead {
         let ro = (self.readout.val() + k.narrow(0, 2, 1)).unsqueeze::<3>().repeat_dim(0, b);
         let seq = Tensor::cat(vec![zc, zr, ro], 1);
         let s = seq.dims()[1];
-        let out = self.norm.forward(self.blocks.forward(TransformerEncoderInput::new(seq)).narrow(1, s - h, h));
+        let out = fused::layer_norm(&self.norm, encode(&self.blocks, seq).narrow(1, s - h, h));
         Logits {
             action: self.action.forward(out.clone()).reshape([b, h, self.dims, self.bins]),
             gripper: self.gripper.forward(out.clone()),
@@ -429,7 +454,7 @@ impl TrackHead {
             embed: LinearConfig::new(2, m.width).init(device),
             kinds: normal([3, m.width], device),
             blocks: blocks(m.width, m.track_heads, m.track_layers, m.mlp_ratio, device),
-            norm: LayerNormConfig::new(m.width).init(device),
+            norm: layer_norm(m.width, device),
             out: LinearConfig::new(m.width, frames * 2).init(device),
             frames,
         }
@@ -449,7 +474,7 @@ impl TrackHead {
             vec![queries, tokens + k.clone().narrow(0, 1, 1).unsqueeze::<3>(), z + k.narrow(0, 2, 1).unsqueeze::<3>()],
             1,
         );
-        let out = self.norm.forward(self.blocks.forward(TransformerEncoderInput::new(seq)).narrow(1, 0, q));
+        let out = fused::layer_norm(&self.norm, encode(&self.blocks, seq).narrow(1, 0, q));
         let delta: Tensor<4> = self.out.forward(out).reshape([b, q, self.frames, 2]);
         points.unsqueeze_dim::<4>(2) + delta
     }

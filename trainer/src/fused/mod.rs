@@ -1,0 +1,391 @@
+//! Fused operations with backward passes of their own, for burn's `flex` CPU backend.
+//!
+//! burn 0.22's autodiff has no backward for its fused attention op: a training step falls
+//! back to the decomposed form, one small matrix product per frame and head, with the heads
+//! moved into and out of `[B, H, n, dh]` copies (docs/training_speed.md, "Where a `tiny`
+//! training step goes"). [`attention`] is one op over every row and head instead, forward
+//! and backward, reading the linear layers' `[B, n, H * dh]` layout in place. Layer norm
+//! ([`layer_norm`]) is likewise one op instead of ten, and [`gelu`] computes `erf` without a
+//! library call. On any other backend each is burn's own form, as its modules compute it.
+
+pub mod kernels;
+pub mod math;
+pub mod norm;
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Dispatch, DispatchDevice, ExtensionType, Flex, backend_extension};
+use burn::nn::LayerNorm;
+use burn::tensor::activation::softmax;
+use burn::tensor::{Device, Tensor, TensorData};
+
+use kernels::Dims;
+use rayon::prelude::*;
+
+/// Queries, keys and values of one attention call, `[B, nq, H dh]`, `[B, nk, H dh]` twice.
+#[derive(ExtensionType)]
+pub struct Qkv<B: Backend> {
+    /// Queries.
+    pub q: FloatTensor<B>,
+    /// Keys.
+    pub k: FloatTensor<B>,
+    /// Values.
+    pub v: FloatTensor<B>,
+}
+
+/// A layer norm's input `[.., d]` and its scale and shift `[d]`.
+#[derive(ExtensionType)]
+pub struct NormInput<B: Backend> {
+    /// The input.
+    pub x: FloatTensor<B>,
+    /// The scale.
+    pub gamma: FloatTensor<B>,
+    /// The shift.
+    pub beta: FloatTensor<B>,
+}
+
+/// The fused operations, on `flex` and on `flex` with autodiff.
+#[backend_extension(Flex, Autodiff)]
+pub trait FusedOps: Backend {
+    /// Multi-head attention of `heads` heads: `[B, nq, H dh]` out.
+    fn fused_attention(#[extension_type] qkv: Qkv<Self>, heads: usize) -> FloatTensor<Self>;
+    /// Layer norm over the last dimension.
+    fn fused_layer_norm(#[extension_type] input: NormInput<Self>, epsilon: f32) -> FloatTensor<Self>;
+    /// GELU, elementwise.
+    fn fused_gelu(x: FloatTensor<Self>) -> FloatTensor<Self>;
+}
+
+/// The epsilon of every layer norm of the model (burn's default, set explicitly where each
+/// norm is made so that [`layer_norm`] uses the one the module has).
+pub const LAYER_NORM_EPS: f64 = 1e-5;
+
+/// `norm.forward(x)`, fused on `flex`. `norm` must have been made with [`LAYER_NORM_EPS`]
+/// (burn keeps a norm's epsilon private) and a shift.
+pub fn layer_norm<const D: usize>(norm: &LayerNorm, x: Tensor<D>) -> Tensor<D> {
+    let beta = norm.beta.as_ref().expect("the model's layer norms have a shift");
+    if !is_flex(&x.device()) {
+        return norm.forward(x);
+    }
+    let input =
+        NormInput { x: x.into_dispatch(), gamma: norm.gamma.val().into_dispatch(), beta: beta.val().into_dispatch() };
+    Tensor::from_dispatch(<Dispatch as FusedOps>::fused_layer_norm(input, LAYER_NORM_EPS as f32))
+}
+
+/// GELU (burn's exact form), fused on `flex`.
+pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    if !is_flex(&x.device()) {
+        return burn::tensor::activation::gelu(x);
+    }
+    Tensor::from_dispatch(<Dispatch as FusedOps>::fused_gelu(x.into_dispatch()))
+}
+
+/// Whether `device` computes with `flex`, where the fused operations run.
+pub fn is_flex(device: &Device) -> bool {
+    matches!(device.as_dispatch().clone().inner(), DispatchDevice::Flex(_))
+}
+
+/// `softmax(q k^T / sqrt(dh)) v` over `heads` heads of `q: [B, nq, d]`, `k, v: [B, nk, d]`,
+/// the heads side by side in `d` (as `MultiHeadAttention`'s linear layers give them):
+/// `[B, nq, d]`, ready for the output layer.
+pub fn attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize) -> Tensor<3> {
+    if is_flex(&q.device()) {
+        let qkv = Qkv { q: q.into_dispatch(), k: k.into_dispatch(), v: v.into_dispatch() };
+        return Tensor::from_dispatch(<Dispatch as FusedOps>::fused_attention(qkv, heads));
+    }
+    let ([b, nq, d], [_, nk, _]) = (q.dims(), k.dims());
+    let dh = d / heads;
+    let split = |x: Tensor<3>, n: usize| x.reshape([b, n, heads, dh]).swap_dims(1, 2);
+    let scores = split(q, nq).matmul(split(k, nk).transpose()).div_scalar((dh as f32).sqrt());
+    softmax(scores, 3).matmul(split(v, nk)).swap_dims(1, 2).reshape([b, nq, d])
+}
+
+/// The sizes of a call, checked: the three tensors' shapes agree and `heads` divides `d`.
+fn dims(q: &FlexTensor, k: &FlexTensor, v: &FlexTensor, heads: usize) -> Dims {
+    let (qs, ks, vs) = (q.layout().shape(), k.layout().shape(), v.layout().shape());
+    assert!(qs.num_dims() == 3 && ks.num_dims() == 3, "fused attention takes [B, n, d] tensors");
+    assert!(ks == vs && qs[0] == ks[0] && qs[2] == ks[2], "fused attention: q {qs:?}, k {ks:?}, v {vs:?}");
+    assert!(heads > 0 && qs[2] % heads == 0, "fused attention: {heads} heads do not divide {}", qs[2]);
+    Dims { batch: qs[0], nq: qs[1], nk: ks[1], heads, dh: qs[2] / heads }
+}
+
+/// A tensor's floats, in its logical order.
+fn floats(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
+    match t.as_slice::<f32>() {
+        Some(s) => std::borrow::Cow::Borrowed(s),
+        None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().expect("contiguous").to_vec()),
+    }
+}
+
+fn tensor<S: Into<burn::tensor::Shape>>(data: Vec<f32>, shape: S) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(data, shape))
+}
+
+fn shape_of(t: &FlexTensor) -> burn::tensor::Shape {
+    t.layout().shape().clone()
+}
+
+/// The layer norm's output, and each row's mean and reciprocal standard deviation.
+fn norm_forward(input: &NormInput<Flex>, eps: f32) -> (FlexTensor, Vec<f32>, Vec<f32>) {
+    let (gamma, beta) = (floats(&input.gamma), floats(&input.beta));
+    let shape = shape_of(&input.x);
+    assert!(
+        shape.num_dims() >= 1 && shape[shape.num_dims() - 1] == gamma.len() && beta.len() == gamma.len(),
+        "fused layer norm: input {shape:?}, {} scales, {} shifts",
+        gamma.len(),
+        beta.len()
+    );
+    let (y, mean, rstd) = norm::forward(&floats(&input.x), &gamma, &beta, eps);
+    (tensor(y, shape), mean, rstd)
+}
+
+fn gelu_map(x: &FlexTensor, f: impl Fn(f32, f32) -> f32 + Sync, other: Option<&FlexTensor>) -> FlexTensor {
+    let xs = floats(x);
+    let mut out = vec![0.0f32; xs.len()];
+    match other {
+        None => out.par_chunks_mut(4096).zip(xs.par_chunks(4096)).for_each(|(o, x)| {
+            for (o, &x) in o.iter_mut().zip(x) {
+                *o = f(x, 0.0);
+            }
+        }),
+        Some(g) => {
+            let gs = floats(g);
+            out.par_chunks_mut(4096).zip(xs.par_chunks(4096)).zip(gs.par_chunks(4096)).for_each(|((o, x), g)| {
+                for ((o, &x), &g) in o.iter_mut().zip(x).zip(g) {
+                    *o = f(x, g);
+                }
+            })
+        }
+    }
+    tensor(out, shape_of(x))
+}
+
+fn flex_forward(q: &FlexTensor, k: &FlexTensor, v: &FlexTensor, heads: usize, probs: Option<&mut [f32]>) -> FlexTensor {
+    let d = dims(q, k, v, heads);
+    let out = kernels::forward(&floats(q), &floats(k), &floats(v), d, probs);
+    tensor(out, [d.batch, d.nq, d.width()])
+}
+
+impl FusedOps for Flex {
+    fn fused_attention(qkv: Qkv<Self>, heads: usize) -> FloatTensor<Self> {
+        flex_forward(&qkv.q, &qkv.k, &qkv.v, heads, None)
+    }
+
+    fn fused_layer_norm(input: NormInput<Self>, epsilon: f32) -> FloatTensor<Self> {
+        norm_forward(&input, epsilon).0
+    }
+
+    fn fused_gelu(x: FloatTensor<Self>) -> FloatTensor<Self> {
+        gelu_map(&x, |x, _| math::gelu(x), None)
+    }
+}
+
+/// The backward step of [`layer_norm`]: the input, the scale, and each row's mean and
+/// reciprocal standard deviation kept.
+#[derive(Debug)]
+struct NormBackward;
+
+impl Backward<Flex, 3> for NormBackward {
+    type State = (FlexTensor, FlexTensor, Vec<f32>, Vec<f32>);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node_x, node_gamma, node_beta] = ops.parents;
+        let grad = grads.consume::<Flex>(&ops.node);
+        let (x, gamma, mean, rstd) = ops.state;
+        let (dx, dgamma, dbeta) = norm::backward(&floats(&x), &floats(&gamma), &mean, &rstd, &floats(&grad));
+        let d = dgamma.len();
+        for (node, g, shape) in
+            [(node_x, dx, shape_of(&x)), (node_gamma, dgamma, [d].into()), (node_beta, dbeta, [d].into())]
+        {
+            if let Some(node) = node {
+                grads.register::<Flex>(node.id, tensor(g, shape));
+            }
+        }
+    }
+}
+
+/// The backward step of [`gelu`]: its input kept.
+#[derive(Debug)]
+struct GeluBackward;
+
+impl Backward<Flex, 1> for GeluBackward {
+    type State = FlexTensor;
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node] = ops.parents;
+        let grad = grads.consume::<Flex>(&ops.node);
+        if let Some(node) = node {
+            grads.register::<Flex>(node.id, gelu_map(&ops.state, |x, g| g * math::gelu_slope(x), Some(&grad)));
+        }
+    }
+}
+
+/// The backward step of [`attention`]: the forward's inputs and softmax probabilities kept.
+#[derive(Debug)]
+struct AttentionBackward {
+    heads: usize,
+}
+
+impl Backward<Flex, 3> for AttentionBackward {
+    type State = (FlexTensor, FlexTensor, FlexTensor, Vec<f32>);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node_q, node_k, node_v] = ops.parents;
+        let grad = grads.consume::<Flex>(&ops.node);
+        let (q, k, v, probs) = ops.state;
+        let d = dims(&q, &k, &v, self.heads);
+        let (dq, dk, dv) = kernels::backward(&floats(&q), &floats(&k), &floats(&v), &probs, &floats(&grad), d);
+        let kv = [d.batch, d.nk, d.width()];
+        for (node, g, shape) in [(node_q, dq, [d.batch, d.nq, d.width()]), (node_k, dk, kv), (node_v, dv, kv)] {
+            if let Some(node) = node {
+                grads.register::<Flex>(node.id, tensor(g, shape));
+            }
+        }
+    }
+}
+
+impl<C: CheckpointStrategy> FusedOps for Autodiff<Flex, C> {
+    fn fused_attention(qkv: Qkv<Self>, heads: usize) -> FloatTensor<Self> {
+        let Qkv { q, k, v } = qkv;
+        let step = AttentionBackward { heads };
+        match step.prepare::<C>([q.node(), k.node(), v.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let (q, k, v) = (q.primitive().clone(), k.primitive().clone(), v.primitive().clone());
+                let mut probs = vec![0.0f32; dims(&q, &k, &v, heads).probs_len()];
+                let out = flex_forward(&q, &k, &v, heads, Some(&mut probs));
+                prep.finish((q, k, v, probs), out)
+            }
+            OpsKind::UnTracked(prep) => {
+                prep.finish(flex_forward(q.primitive(), k.primitive(), v.primitive(), heads, None))
+            }
+        }
+    }
+
+    fn fused_layer_norm(input: NormInput<Self>, epsilon: f32) -> FloatTensor<Self> {
+        let NormInput { x, gamma, beta } = input;
+        let nodes = [x.node(), gamma.node(), beta.node()];
+        let flex =
+            NormInput { x: x.primitive().clone(), gamma: gamma.primitive().clone(), beta: beta.primitive().clone() };
+        let (out, mean, rstd) = norm_forward(&flex, epsilon);
+        match NormBackward.prepare::<C>(nodes).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish((flex.x, flex.gamma, mean, rstd), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    }
+
+    fn fused_gelu(x: FloatTensor<Self>) -> FloatTensor<Self> {
+        let out = gelu_map(x.primitive(), |x, _| math::gelu(x), None);
+        match GeluBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(x.primitive().clone(), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::LayerNormConfig;
+    use burn::tensor::Distribution;
+
+    fn random<const D: usize>(shape: [usize; D], device: &Device) -> Tensor<D> {
+        Tensor::random(shape, Distribution::Normal(0.0, 1.0), device)
+    }
+
+    fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().expect("f32")
+    }
+
+    fn close(a: &[f32], b: &[f32], tolerance: f32, what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}");
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() < tolerance, "{what}: {x} against {y}");
+        }
+    }
+
+    /// Runs `op` on fresh leaves made from `inputs` and returns its output and the inputs'
+    /// gradients of `sum(output * weights)`.
+    fn run<const D: usize, const E: usize>(
+        inputs: &[Tensor<D>],
+        weights: &Tensor<E>,
+        op: impl Fn(&[Tensor<D>]) -> Tensor<E>,
+    ) -> Vec<Vec<f32>> {
+        let device = weights.device();
+        let leaves: Vec<Tensor<D>> =
+            inputs.iter().map(|t| Tensor::<D>::from_data(t.clone().into_data(), &device).require_grad()).collect();
+        let out = op(&leaves);
+        let grads = (out.clone() * weights.clone()).sum().backward();
+        let mut all = vec![values(out)];
+        all.extend(leaves.iter().map(|t| values(t.grad(&grads).expect("a gradient"))));
+        all
+    }
+
+    fn flex() -> Device {
+        let device = Device::flex().autodiff();
+        assert!(is_flex(&device), "the fused path is the one under test");
+        device
+    }
+
+    /// The fused op against burn's decomposed attention, forward and gradients, on `flex`.
+    #[test]
+    fn fused_attention_gives_the_decomposed_forms_values_and_gradients() {
+        let device = flex();
+        let inputs = [random([3, 5, 8], &device), random([3, 7, 8], &device), random([3, 7, 8], &device)];
+        let weights = random([3, 5, 8], &device);
+        let fused = run(&inputs, &weights, |t| attention(t[0].clone(), t[1].clone(), t[2].clone(), 2));
+        // The decomposed path, forced: the same formula `attention` uses off flex.
+        let plain = run(&inputs, &weights, |t| {
+            let (q, k, v) = (t[0].clone(), t[1].clone(), t[2].clone());
+            let ([b, nq, d], [_, nk, _]) = (q.dims(), k.dims());
+            let split = |x: Tensor<3>, n: usize| x.reshape([b, n, 2, d / 2]).swap_dims(1, 2);
+            let s = split(q, nq).matmul(split(k, nk).transpose()).div_scalar(((d / 2) as f32).sqrt());
+            softmax(s, 3).matmul(split(v, nk)).swap_dims(1, 2).reshape([b, nq, d])
+        });
+        for (i, what) in ["output", "query gradient", "key gradient", "value gradient"].iter().enumerate() {
+            close(&fused[i], &plain[i], 1e-5, what);
+        }
+    }
+
+    /// The fused layer norm against burn's `LayerNorm`, forward and gradients of the input,
+    /// the scale and the shift, over more rows than one parallel block.
+    #[test]
+    fn fused_layer_norm_gives_burns_values_and_gradients() {
+        let device = flex();
+        let d = 24;
+        let norm = LayerNormConfig::new(d).with_epsilon(LAYER_NORM_EPS).init(&device);
+        let x = random([150, d], &device) * 2.0 + 0.5;
+        let (gamma, beta) = (random([d], &device) * 0.3 + 1.0, random([d], &device));
+        let weights = random([150, d], &device);
+        let run = |fused: bool| {
+            let leaf = |t: &Tensor<1>| Tensor::<1>::from_data(t.clone().into_data(), &device).require_grad();
+            let (g, b) = (leaf(&gamma), leaf(&beta));
+            let mut n = norm.clone();
+            n.gamma = burn::module::Param::from_tensor(g.clone());
+            n.beta = Some(burn::module::Param::from_tensor(b.clone()));
+            let xl = Tensor::<2>::from_data(x.clone().into_data(), &device).require_grad();
+            let out = if fused { layer_norm(&n, xl.clone()) } else { n.forward(xl.clone()) };
+            let grads = (out.clone() * weights.clone()).sum().backward();
+            let grad = |t: &Tensor<1>| values(t.grad(&grads).expect("a gradient"));
+            vec![values(out), values(xl.grad(&grads).expect("a gradient")), grad(&g), grad(&b)]
+        };
+        let (fused, plain) = (run(true), run(false));
+        for (i, what) in ["output", "input gradient", "scale gradient", "shift gradient"].iter().enumerate() {
+            close(&fused[i], &plain[i], 2e-4, what);
+        }
+    }
+
+    /// The fused GELU against burn's, forward and gradient.
+    #[test]
+    fn fused_gelu_gives_burns_values_and_gradients() {
+        let device = flex();
+        let inputs = [random([7, 300], &device) * 3.0];
+        let weights = random([7, 300], &device);
+        let fused = run(&inputs, &weights, |t| gelu(t[0].clone()));
+        let plain = run(&inputs, &weights, |t| burn::tensor::activation::gelu(t[0].clone()));
+        close(&fused[0], &plain[0], 2e-6, "output");
+        close(&fused[1], &plain[1], 2e-6, "gradient");
+    }
+}
