@@ -55,16 +55,26 @@ fn encode(blocks: &TransformerEncoder, mut x: Tensor<3>) -> Tensor<3> {
         let normed = fused::layer_norm(&layer.norm_2, x.clone());
         x = x + attend(&layer.mha, normed.clone(), normed);
         let normed = fused::layer_norm(&layer.norm_1, x.clone());
-        x = x + layer.pwff.linear_outer.forward(fused::gelu(layer.pwff.linear_inner.forward(normed)));
+        x = x + dense(&layer.pwff.linear_outer, fused::gelu(dense(&layer.pwff.linear_inner, normed)));
     }
     x
+}
+
+/// `linear.forward(x)` with `x`'s leading dimensions folded into one `[B n, in] x [in, out]`
+/// product. burn keeps a `[B, n, in]` input whose `n` fills its tiles (the ViT's 16 tokens a
+/// frame) as B small products, each reading the whole weight, forward and backward.
+fn dense(linear: &Linear, x: Tensor<3>) -> Tensor<3> {
+    let [b, n, d] = x.dims();
+    let y = linear.forward(x.reshape([b * n, d]));
+    let out = y.dims()[1];
+    y.reshape([b, n, out])
 }
 
 /// `MultiHeadAttention::forward`'s context (queries from `q`, keys and values from `kv`),
 /// its attention through [`fused::attention`].
 fn attend(mha: &MultiHeadAttention, q: Tensor<3>, kv: Tensor<3>) -> Tensor<3> {
-    let (k, v) = (mha.key.forward(kv.clone()), mha.value.forward(kv));
-    mha.output.forward(fused::attention(mha.query.forward(q), k, v, mha.n_heads))
+    let (k, v) = (dense(&mha.key, kv.clone()), dense(&mha.value, kv));
+    dense(&mha.output, fused::attention(dense(&mha.query, q), k, v, mha.n_heads))
 }
 
 /// The ViT frame encoder chi.
@@ -174,7 +184,7 @@ impl ResamplerLayer {
         let kv = Tensor::cat(vec![fused::layer_norm(&self.norm_x, x), ln.clone()], 1);
         let a = attend(&self.attn, ln, kv);
         let latents = latents + a * self.attn_gate.val().tanh().unsqueeze::<3>();
-        let f = self.ff_out.forward(fused::gelu(self.ff_in.forward(fused::layer_norm(&self.norm_ff, latents.clone()))));
+        let f = dense(&self.ff_out, fused::gelu(dense(&self.ff_in, fused::layer_norm(&self.norm_ff, latents.clone()))));
         latents + f * self.ff_gate.val().tanh().unsqueeze::<3>()
     }
 }
@@ -289,9 +299,9 @@ impl PolicyHead {
         let s = seq.dims()[1];
         let out = fused::layer_norm(&self.norm, encode(&self.blocks, seq).narrow(1, s - h, h));
         Logits {
-            action: self.action.forward(out.clone()).reshape([b, h, self.dims, self.bins]),
-            gripper: self.gripper.forward(out.clone()),
-            terminate: self.terminate.forward(out),
+            action: dense(&self.action, out.clone()).reshape([b, h, self.dims, self.bins]),
+            gripper: dense(&self.gripper, out.clone()),
+            terminate: dense(&self.terminate, out),
         }
     }
 }
@@ -465,7 +475,7 @@ impl TrackHead {
     pub fn forward(&self, points: Tensor<3>, times: Option<Tensor<3>>, tokens: Tensor<3>, z: Tensor<3>) -> Tensor<4> {
         let [b, q, _] = points.dims();
         let k = self.kinds.val();
-        let mut queries = self.embed.forward(points.clone() - 0.5) + k.clone().narrow(0, 0, 1).unsqueeze::<3>();
+        let mut queries = dense(&self.embed, points.clone() - 0.5) + k.clone().narrow(0, 0, 1).unsqueeze::<3>();
         if let Some(t) = times {
             let width = queries.dims()[2];
             queries = queries + time_features(t, width);
@@ -475,7 +485,7 @@ impl TrackHead {
             1,
         );
         let out = fused::layer_norm(&self.norm, encode(&self.blocks, seq).narrow(1, 0, q));
-        let delta: Tensor<4> = self.out.forward(out).reshape([b, q, self.frames, 2]);
+        let delta: Tensor<4> = dense(&self.out, out).reshape([b, q, self.frames, 2]);
         points.unsqueeze_dim::<4>(2) + delta
     }
 }

@@ -12,6 +12,8 @@
 
 use rayon::prelude::*;
 
+use super::simd;
+
 /// The sizes of one attention call.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Dims {
@@ -81,36 +83,48 @@ fn softmax(s: &mut [f32]) {
 pub fn forward(q: &[f32], k: &[f32], v: &[f32], d: Dims, probs: Option<&mut [f32]>) -> Vec<f32> {
     let w = d.width();
     let mut out = vec![0.0f32; d.batch * d.nq * w];
-    let row = |(b, (out, probs)): (usize, (&mut [f32], &mut [f32]))| {
-        let (q, k, v) =
-            (&q[b * d.nq * w..][..d.nq * w], &k[b * d.nk * w..][..d.nk * w], &v[b * d.nk * w..][..d.nk * w]);
-        let mut kt = vec![0.0f32; d.dh * d.nk];
-        let mut s = vec![0.0f32; d.nk];
-        for h in 0..d.heads {
-            let start = h * d.dh;
-            transpose_head(k, d.nk, w, start, d.dh, &mut kt);
-            for i in 0..d.nq {
-                s.fill(0.0);
-                for (c, &x) in q[i * w + start..][..d.dh].iter().enumerate() {
-                    axpy(x * d.scale(), &kt[c * d.nk..][..d.nk], &mut s);
-                }
-                softmax(&mut s);
-                let o = &mut out[i * w + start..][..d.dh];
-                for (j, &p) in s.iter().enumerate() {
-                    axpy(p, &v[j * w + start..][..d.dh], o);
-                }
-                if !probs.is_empty() {
-                    probs[(h * d.nq + i) * d.nk..][..d.nk].copy_from_slice(&s);
-                }
-            }
-        }
-    };
-    let per_row = d.heads * d.nq * d.nk;
+    let rows =
+        |b: usize| (&q[b * d.nq * w..][..d.nq * w], &k[b * d.nk * w..][..d.nk * w], &v[b * d.nk * w..][..d.nk * w]);
     match probs {
-        Some(p) => out.par_chunks_mut(d.nq * w).zip(p.par_chunks_mut(per_row)).enumerate().for_each(row),
-        None => out.par_chunks_mut(d.nq * w).enumerate().for_each(|(b, out)| row((b, (out, &mut [])))),
+        Some(p) => out.par_chunks_mut(d.nq * w).zip(p.par_chunks_mut(d.heads * d.nq * d.nk)).enumerate().for_each(
+            |(b, (out, probs))| {
+                let (q, k, v) = rows(b);
+                simd::wide(|| forward_row(q, k, v, d, out, Some(probs)))
+            },
+        ),
+        None => out.par_chunks_mut(d.nq * w).enumerate().for_each(|(b, out)| {
+            let (q, k, v) = rows(b);
+            simd::wide(|| forward_row(q, k, v, d, out, None))
+        }),
     }
     out
+}
+
+/// [`forward`] of one batch row: its `q: [nq, w]`, `k, v: [nk, w]`, `out: [nq, w]`, and its
+/// probabilities `[H, nq, nk]`.
+#[inline(always)]
+fn forward_row(q: &[f32], k: &[f32], v: &[f32], d: Dims, out: &mut [f32], mut probs: Option<&mut [f32]>) {
+    let w = d.width();
+    let mut kt = vec![0.0f32; d.dh * d.nk];
+    let mut s = vec![0.0f32; d.nk];
+    for h in 0..d.heads {
+        let start = h * d.dh;
+        transpose_head(k, d.nk, w, start, d.dh, &mut kt);
+        for i in 0..d.nq {
+            s.fill(0.0);
+            for (c, &x) in q[i * w + start..][..d.dh].iter().enumerate() {
+                axpy(x * d.scale(), &kt[c * d.nk..][..d.nk], &mut s);
+            }
+            softmax(&mut s);
+            let o = &mut out[i * w + start..][..d.dh];
+            for (j, &p) in s.iter().enumerate() {
+                axpy(p, &v[j * w + start..][..d.dh], o);
+            }
+            if let Some(probs) = probs.as_deref_mut() {
+                probs[(h * d.nq + i) * d.nk..][..d.nk].copy_from_slice(&s);
+            }
+        }
+    }
 }
 
 /// The gradients of `q`, `k` and `v` from the output's gradient `grad` and the kept
@@ -126,41 +140,61 @@ pub fn backward(
     let w = d.width();
     let (mut dq, mut dk, mut dv) =
         (vec![0.0f32; d.batch * d.nq * w], vec![0.0f32; d.batch * d.nk * w], vec![0.0f32; d.batch * d.nk * w]);
-    let scale = d.scale();
     dq.par_chunks_mut(d.nq * w).zip(dk.par_chunks_mut(d.nk * w)).zip(dv.par_chunks_mut(d.nk * w)).enumerate().for_each(
         |(b, ((dq, dk), dv))| {
-            let (q, k, v) =
-                (&q[b * d.nq * w..][..d.nq * w], &k[b * d.nk * w..][..d.nk * w], &v[b * d.nk * w..][..d.nk * w]);
-            let g = &grad[b * d.nq * w..][..d.nq * w];
-            let mut vt = vec![0.0f32; d.dh * d.nk];
-            let mut dp = vec![0.0f32; d.nk];
-            for h in 0..d.heads {
-                let start = h * d.dh;
-                transpose_head(v, d.nk, w, start, d.dh, &mut vt);
-                for i in 0..d.nq {
-                    let p = &probs[((b * d.heads + h) * d.nq + i) * d.nk..][..d.nk];
-                    let gi = &g[i * w + start..][..d.dh];
-                    // dP = dO v^T, then dS = P (dP - sum_j P dP) / sqrt(dh).
-                    dp.fill(0.0);
-                    for (c, &x) in gi.iter().enumerate() {
-                        axpy(x, &vt[c * d.nk..][..d.nk], &mut dp);
-                    }
-                    let dot: f32 = p.iter().zip(&dp).map(|(p, g)| p * g).sum();
-                    for (g, &p) in dp.iter_mut().zip(p) {
-                        *g = p * (*g - dot) * scale;
-                    }
-                    let qi = &q[i * w + start..][..d.dh];
-                    let dqi = &mut dq[i * w + start..][..d.dh];
-                    for j in 0..d.nk {
-                        axpy(dp[j], &k[j * w + start..][..d.dh], dqi);
-                        axpy(dp[j], qi, &mut dk[j * w + start..][..d.dh]);
-                        axpy(p[j], gi, &mut dv[j * w + start..][..d.dh]);
-                    }
-                }
-            }
+            let row = Row {
+                q: &q[b * d.nq * w..][..d.nq * w],
+                k: &k[b * d.nk * w..][..d.nk * w],
+                v: &v[b * d.nk * w..][..d.nk * w],
+                probs: &probs[b * d.heads * d.nq * d.nk..][..d.heads * d.nq * d.nk],
+                grad: &grad[b * d.nq * w..][..d.nq * w],
+            };
+            simd::wide(|| backward_row(row, d, dq, dk, dv))
         },
     );
     (dq, dk, dv)
+}
+
+/// One batch row's inputs to [`backward`].
+struct Row<'a> {
+    q: &'a [f32],
+    k: &'a [f32],
+    v: &'a [f32],
+    probs: &'a [f32],
+    grad: &'a [f32],
+}
+
+/// [`backward`] of one batch row, into its `dq: [nq, w]`, `dk, dv: [nk, w]` (zeroed).
+#[inline(always)]
+fn backward_row(r: Row<'_>, d: Dims, dq: &mut [f32], dk: &mut [f32], dv: &mut [f32]) {
+    let w = d.width();
+    let scale = d.scale();
+    let mut vt = vec![0.0f32; d.dh * d.nk];
+    let mut dp = vec![0.0f32; d.nk];
+    for h in 0..d.heads {
+        let start = h * d.dh;
+        transpose_head(r.v, d.nk, w, start, d.dh, &mut vt);
+        for i in 0..d.nq {
+            let p = &r.probs[(h * d.nq + i) * d.nk..][..d.nk];
+            let gi = &r.grad[i * w + start..][..d.dh];
+            // dP = dO v^T, then dS = P (dP - sum_j P dP) / sqrt(dh).
+            dp.fill(0.0);
+            for (c, &x) in gi.iter().enumerate() {
+                axpy(x, &vt[c * d.nk..][..d.nk], &mut dp);
+            }
+            let dot: f32 = p.iter().zip(&dp).map(|(p, g)| p * g).sum();
+            for (g, &p) in dp.iter_mut().zip(p) {
+                *g = p * (*g - dot) * scale;
+            }
+            let qi = &r.q[i * w + start..][..d.dh];
+            let dqi = &mut dq[i * w + start..][..d.dh];
+            for j in 0..d.nk {
+                axpy(dp[j], &r.k[j * w + start..][..d.dh], dqi);
+                axpy(dp[j], qi, &mut dk[j * w + start..][..d.dh]);
+                axpy(p[j], gi, &mut dv[j * w + start..][..d.dh]);
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -228,6 +262,28 @@ mod tests {
         let (qw, kw) = (5 * 8, 7 * 8);
         let last = forward(&q[2 * qw..], &k[2 * kw..], &v[2 * kw..], one, None);
         assert_eq!(&all[2 * qw..], &last[..], "bit for bit");
+    }
+
+    /// The AVX2 build of the kernels and the baseline build give the same bits.
+    #[test]
+    fn the_wide_and_the_baseline_kernels_agree_bit_for_bit() {
+        let (q, k, v) = (values(3 * 5 * 8, 11), values(3 * 7 * 8, 12), values(3 * 7 * 8, 13));
+        let g = values(3 * 5 * 8, 14);
+        let mut probs = vec![0.0; D.probs_len()];
+        let wide = forward(&q, &k, &v, D, Some(&mut probs));
+        let (qw, kw, pw) = (5 * 8, 7 * 8, 2 * 5 * 7);
+        let mut base = vec![0.0f32; wide.len()];
+        let mut base_probs = vec![0.0f32; probs.len()];
+        let (mut dq, mut dk, mut dv) = (vec![0.0f32; q.len()], vec![0.0f32; k.len()], vec![0.0f32; v.len()]);
+        for b in 0..D.batch {
+            let (qb, kb, vb) = (&q[b * qw..][..qw], &k[b * kw..][..kw], &v[b * kw..][..kw]);
+            forward_row(qb, kb, vb, D, &mut base[b * qw..][..qw], Some(&mut base_probs[b * pw..][..pw]));
+            let row = Row { q: qb, k: kb, v: vb, probs: &probs[b * pw..][..pw], grad: &g[b * qw..][..qw] };
+            backward_row(row, D, &mut dq[b * qw..][..qw], &mut dk[b * kw..][..kw], &mut dv[b * kw..][..kw]);
+        }
+        assert_eq!(wide, base);
+        assert_eq!(probs, base_probs);
+        assert_eq!(backward(&q, &k, &v, &probs, &g, D), (dq, dk, dv));
     }
 
     #[test]

@@ -9,19 +9,22 @@
 /// normal range of the result.
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
-    // 1.5 * 2^23: adding and subtracting it rounds to the nearest whole number.
+    // 1.5 * 2^23: adding it rounds to a whole number n, which then sits in the sum's low
+    // bits (its bits are ROUND's plus n), so 2^n is made from bits alone: no float-to-int
+    // conversion, which would keep the loop from vectorising.
     const ROUND: f32 = 12_582_912.0;
     // ln 2 in two parts, the first with few enough bits that `n * LN2_HI` is exact.
     const LN2_HI: f32 = 0.693_359_375;
     const LN2_LO: f32 = -2.121_944_4e-4;
-    let x = x.clamp(-87.0, 88.0);
-    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let x = x.max(-87.0).min(88.0);
+    let v = x * std::f32::consts::LOG2_E + ROUND;
+    let n = v - ROUND;
     let r = (x - n * LN2_HI) - n * LN2_LO;
     let mut p = 1.0 / 5040.0;
     for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
         p = p * r + c;
     }
-    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    p * f32::from_bits(v.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23)
 }
 
 /// The coefficients of `q(t)`, highest power first, in `erfc(a) = t exp(-a^2 + q(t))` with

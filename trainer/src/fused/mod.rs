@@ -11,6 +11,7 @@
 pub mod kernels;
 pub mod math;
 pub mod norm;
+pub mod simd;
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -83,9 +84,12 @@ pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     Tensor::from_dispatch(<Dispatch as FusedOps>::fused_gelu(x.into_dispatch()))
 }
 
-/// Whether `device` computes with `flex`, where the fused operations run.
+/// Whether `device` computes with `flex`, where the fused operations run (unless
+/// `G2A_FUSED=0` turns them off, to compare against burn's own forms).
 pub fn is_flex(device: &Device) -> bool {
-    matches!(device.as_dispatch().clone().inner(), DispatchDevice::Flex(_))
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var("G2A_FUSED").map_or(true, |v| v != "0"))
+        && matches!(device.as_dispatch().clone().inner(), DispatchDevice::Flex(_))
 }
 
 /// `softmax(q k^T / sqrt(dh)) v` over `heads` heads of `q: [B, nq, d]`, `k, v: [B, nk, d]`,
@@ -147,16 +151,20 @@ fn gelu_map(x: &FlexTensor, f: impl Fn(f32, f32) -> f32 + Sync, other: Option<&F
     let mut out = vec![0.0f32; xs.len()];
     match other {
         None => out.par_chunks_mut(4096).zip(xs.par_chunks(4096)).for_each(|(o, x)| {
-            for (o, &x) in o.iter_mut().zip(x) {
-                *o = f(x, 0.0);
-            }
+            simd::wide(|| {
+                for (o, &x) in o.iter_mut().zip(x) {
+                    *o = f(x, 0.0);
+                }
+            })
         }),
         Some(g) => {
             let gs = floats(g);
             out.par_chunks_mut(4096).zip(xs.par_chunks(4096)).zip(gs.par_chunks(4096)).for_each(|((o, x), g)| {
-                for ((o, &x), &g) in o.iter_mut().zip(x).zip(g) {
-                    *o = f(x, g);
-                }
+                simd::wide(|| {
+                    for ((o, &x), &g) in o.iter_mut().zip(x).zip(g) {
+                        *o = f(x, g);
+                    }
+                })
             })
         }
     }
@@ -387,5 +395,58 @@ mod tests {
         let plain = run(&inputs, &weights, |t| burn::tensor::activation::gelu(t[0].clone()));
         close(&fused[0], &plain[0], 2e-6, "output");
         close(&fused[1], &plain[1], 2e-6, "gradient");
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+    use burn::tensor::Distribution;
+    use std::time::Instant;
+
+    fn time(label: &str, mut f: impl FnMut()) {
+        f();
+        let mut best = f64::MAX;
+        for _ in 0..5 {
+            let t = Instant::now();
+            for _ in 0..10 {
+                f();
+            }
+            best = best.min(t.elapsed().as_secs_f64() / 10.0);
+        }
+        println!("{label}: {:.3} ms", best * 1e3);
+    }
+
+    #[test]
+    #[ignore = "a timing, run by hand in release"]
+    fn fused_against_burn() {
+        let device = Device::flex().autodiff();
+        let r = |s: [usize; 3]| Tensor::<3>::random(s, Distribution::Normal(0.0, 1.0), &device).require_grad();
+        let (q, k, v) = (r([192, 16, 64]), r([192, 16, 64]), r([192, 16, 64]));
+        time("attention fused fwd+bwd", || {
+            let _ = attention(q.clone(), k.clone(), v.clone(), 4).sum().backward();
+        });
+        time("attention burn fwd+bwd", || {
+            let split = |x: Tensor<3>| x.reshape([192, 16, 4, 16]).swap_dims(1, 2);
+            let s = split(q.clone()).matmul(split(k.clone()).transpose()).div_scalar(4.0);
+            let _ = softmax(s, 3).matmul(split(v.clone())).swap_dims(1, 2).reshape([192, 16, 64]).sum().backward();
+        });
+        let norm = burn::nn::LayerNormConfig::new(64).with_epsilon(LAYER_NORM_EPS).init(&device);
+        time("layer norm fused fwd+bwd", || {
+            let _ = layer_norm(&norm, q.clone()).sum().backward();
+        });
+        time("layer norm burn fwd+bwd", || {
+            let _ = norm.forward(q.clone()).sum().backward();
+        });
+        let h = r([192, 16, 128]);
+        time("gelu fused fwd+bwd", || {
+            let _ = gelu(h.clone()).sum().backward();
+        });
+        time("gelu burn fwd+bwd", || {
+            let _ = burn::tensor::activation::gelu(h.clone()).sum().backward();
+        });
+        time("sum only fwd+bwd", || {
+            let _ = h.clone().sum().backward();
+        });
     }
 }

@@ -6,6 +6,8 @@
 
 use rayon::prelude::*;
 
+use super::simd;
+
 /// Rows a parallel job takes.
 const BLOCK: usize = 64;
 
@@ -41,27 +43,29 @@ pub fn backward(x: &[f32], gamma: &[f32], mean: &[f32], rstd: &[f32], grad: &[f3
         .par_chunks_mut(d * BLOCK)
         .enumerate()
         .map(|(block, dx)| {
-            let (mut dgamma, mut dbeta) = (vec![0.0f32; d], vec![0.0f32; d]);
-            let mut xhat = vec![0.0f32; d];
-            for (r, dx) in dx.chunks_mut(d).enumerate() {
-                let row = block * BLOCK + r;
-                let (x, g) = (&x[row * d..][..d], &grad[row * d..][..d]);
-                let (m, s) = (mean[row], rstd[row]);
-                let (mut a, mut b) = (0.0f32, 0.0f32);
-                for c in 0..d {
-                    xhat[c] = (x[c] - m) * s;
-                    let gc = g[c] * gamma[c];
-                    a += gc;
-                    b += gc * xhat[c];
-                    dgamma[c] += g[c] * xhat[c];
-                    dbeta[c] += g[c];
+            simd::wide(|| {
+                let (mut dgamma, mut dbeta) = (vec![0.0f32; d], vec![0.0f32; d]);
+                let mut xhat = vec![0.0f32; d];
+                for (r, dx) in dx.chunks_mut(d).enumerate() {
+                    let row = block * BLOCK + r;
+                    let (x, g) = (&x[row * d..][..d], &grad[row * d..][..d]);
+                    let (m, s) = (mean[row], rstd[row]);
+                    let (mut a, mut b) = (0.0f32, 0.0f32);
+                    for c in 0..d {
+                        xhat[c] = (x[c] - m) * s;
+                        let gc = g[c] * gamma[c];
+                        a += gc;
+                        b += gc * xhat[c];
+                        dgamma[c] += g[c] * xhat[c];
+                        dbeta[c] += g[c];
+                    }
+                    let (a, b) = (a / d as f32, b / d as f32);
+                    for c in 0..d {
+                        dx[c] = s * (g[c] * gamma[c] - a - xhat[c] * b);
+                    }
                 }
-                let (a, b) = (a / d as f32, b / d as f32);
-                for c in 0..d {
-                    dx[c] = s * (g[c] * gamma[c] - a - xhat[c] * b);
-                }
-            }
-            (dgamma, dbeta)
+                (dgamma, dbeta)
+            })
         })
         .collect();
     let (mut dgamma, mut dbeta) = (vec![0.0f32; d], vec![0.0f32; d]);
