@@ -12,7 +12,7 @@
 
 use rayon::prelude::*;
 
-use super::simd;
+use super::{math, simd};
 
 /// The sizes of one attention call.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -46,35 +46,31 @@ impl Dims {
     }
 }
 
-/// One head of one row: its `dh` columns of a `[n, H * dh]` block, laid out `[dh, n]`.
-fn transpose_head(rows: &[f32], n: usize, width: usize, start: usize, dh: usize, out: &mut [f32]) {
-    for j in 0..n {
-        let row = &rows[j * width + start..j * width + start + dh];
-        for (c, &x) in row.iter().enumerate() {
-            out[c * n + j] = x;
-        }
-    }
-}
-
-/// `out[j] += a * x[j]` (the loop the compiler vectorises).
-#[inline(always)]
-fn axpy(a: f32, x: &[f32], out: &mut [f32]) {
-    for (o, &x) in out.iter_mut().zip(x) {
-        *o += a * x;
-    }
-}
-
 /// Softmax of `s` in place (the max subtracted first, as burn's `softmax`).
+#[inline(always)]
 fn softmax(s: &mut [f32]) {
     let max = s.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut sum = 0.0;
     for x in s.iter_mut() {
-        *x = (*x - max).exp();
+        *x = math::exp(*x - max);
         sum += *x;
     }
     let inv = 1.0 / sum;
     for x in s.iter_mut() {
         *x *= inv;
+    }
+}
+
+/// Calls `f` with the head width `dh` as a constant where it is one of the usual widths, so
+/// that the loops over a head's columns inlined into `f` are unrolled for it.
+#[inline(always)]
+fn with_head_width<R>(dh: usize, f: impl FnOnce(usize) -> R) -> R {
+    match dh {
+        8 => f(8),
+        16 => f(16),
+        32 => f(32),
+        64 => f(64),
+        dh => f(dh),
     }
 }
 
@@ -104,27 +100,41 @@ pub fn forward(q: &[f32], k: &[f32], v: &[f32], d: Dims, probs: Option<&mut [f32
 /// probabilities `[H, nq, nk]`.
 #[inline(always)]
 fn forward_row(q: &[f32], k: &[f32], v: &[f32], d: Dims, out: &mut [f32], mut probs: Option<&mut [f32]>) {
-    let w = d.width();
-    let mut kt = vec![0.0f32; d.dh * d.nk];
-    let mut s = vec![0.0f32; d.nk];
-    for h in 0..d.heads {
-        let start = h * d.dh;
-        transpose_head(k, d.nk, w, start, d.dh, &mut kt);
-        for i in 0..d.nq {
-            s.fill(0.0);
-            for (c, &x) in q[i * w + start..][..d.dh].iter().enumerate() {
-                axpy(x * d.scale(), &kt[c * d.nk..][..d.nk], &mut s);
+    with_head_width(d.dh, |dh| {
+        let (w, nk, scale) = (d.width(), d.nk, d.scale());
+        // One head's keys transposed `[dh, nk]` and values `[nk, dh]`, gathered once a head.
+        let (mut kt, mut vh) = (vec![0.0f32; dh * nk], vec![0.0f32; nk * dh]);
+        let (mut s, mut o) = (vec![0.0f32; nk], vec![0.0f32; dh]);
+        for h in 0..d.heads {
+            let cols = h * dh..(h + 1) * dh;
+            for (j, (kr, vr)) in k.chunks_exact(w).zip(v.chunks_exact(w)).enumerate() {
+                for (c, &x) in kr[cols.clone()].iter().enumerate() {
+                    kt[c * nk + j] = x;
+                }
+                vh[j * dh..(j + 1) * dh].copy_from_slice(&vr[cols.clone()]);
             }
-            softmax(&mut s);
-            let o = &mut out[i * w + start..][..d.dh];
-            for (j, &p) in s.iter().enumerate() {
-                axpy(p, &v[j * w + start..][..d.dh], o);
-            }
-            if let Some(probs) = probs.as_deref_mut() {
-                probs[(h * d.nq + i) * d.nk..][..d.nk].copy_from_slice(&s);
+            for (i, (qr, or)) in q.chunks_exact(w).zip(out.chunks_exact_mut(w)).enumerate() {
+                s.fill(0.0);
+                for (&x, ktc) in qr[cols.clone()].iter().zip(kt.chunks_exact(nk)) {
+                    let a = x * scale;
+                    for (sj, &y) in s.iter_mut().zip(ktc) {
+                        *sj += a * y;
+                    }
+                }
+                softmax(&mut s);
+                o.fill(0.0);
+                for (&p, vj) in s.iter().zip(vh.chunks_exact(dh)) {
+                    for (oc, &y) in o.iter_mut().zip(vj) {
+                        *oc += p * y;
+                    }
+                }
+                or[cols.clone()].copy_from_slice(&o);
+                if let Some(probs) = probs.as_deref_mut() {
+                    probs[(h * d.nq + i) * nk..][..nk].copy_from_slice(&s);
+                }
             }
         }
-    }
+    })
 }
 
 /// The gradients of `q`, `k` and `v` from the output's gradient `grad` and the kept
@@ -164,37 +174,62 @@ struct Row<'a> {
     grad: &'a [f32],
 }
 
-/// [`backward`] of one batch row, into its `dq: [nq, w]`, `dk, dv: [nk, w]` (zeroed).
+/// [`backward`] of one batch row, into its `dq: [nq, w]`, `dk, dv: [nk, w]`.
 #[inline(always)]
 fn backward_row(r: Row<'_>, d: Dims, dq: &mut [f32], dk: &mut [f32], dv: &mut [f32]) {
-    let w = d.width();
-    let scale = d.scale();
-    let mut vt = vec![0.0f32; d.dh * d.nk];
-    let mut dp = vec![0.0f32; d.nk];
-    for h in 0..d.heads {
-        let start = h * d.dh;
-        transpose_head(r.v, d.nk, w, start, d.dh, &mut vt);
-        for i in 0..d.nq {
-            let p = &r.probs[(h * d.nq + i) * d.nk..][..d.nk];
-            let gi = &r.grad[i * w + start..][..d.dh];
-            // dP = dO v^T, then dS = P (dP - sum_j P dP) / sqrt(dh).
-            dp.fill(0.0);
-            for (c, &x) in gi.iter().enumerate() {
-                axpy(x, &vt[c * d.nk..][..d.nk], &mut dp);
+    with_head_width(d.dh, |dh| {
+        let (w, nk, scale) = (d.width(), d.nk, d.scale());
+        // One head's keys `[nk, dh]`, values transposed `[dh, nk]`, and the gradients of its
+        // keys and values `[nk, dh]`, summed over the queries.
+        let (mut kh, mut vt) = (vec![0.0f32; nk * dh], vec![0.0f32; dh * nk]);
+        let (mut dkh, mut dvh) = (vec![0.0f32; nk * dh], vec![0.0f32; nk * dh]);
+        let (mut dp, mut dqi) = (vec![0.0f32; nk], vec![0.0f32; dh]);
+        for h in 0..d.heads {
+            let cols = h * dh..(h + 1) * dh;
+            for (j, (kr, vr)) in r.k.chunks_exact(w).zip(r.v.chunks_exact(w)).enumerate() {
+                kh[j * dh..(j + 1) * dh].copy_from_slice(&kr[cols.clone()]);
+                for (c, &x) in vr[cols.clone()].iter().enumerate() {
+                    vt[c * nk + j] = x;
+                }
             }
-            let dot: f32 = p.iter().zip(&dp).map(|(p, g)| p * g).sum();
-            for (g, &p) in dp.iter_mut().zip(p) {
-                *g = p * (*g - dot) * scale;
+            dkh.fill(0.0);
+            dvh.fill(0.0);
+            let rows = r.q.chunks_exact(w).zip(r.grad.chunks_exact(w)).zip(dq.chunks_exact_mut(w));
+            for (i, ((qr, gr), dqr)) in rows.enumerate() {
+                let p = &r.probs[(h * d.nq + i) * nk..][..nk];
+                let (qi, gi) = (&qr[cols.clone()], &gr[cols.clone()]);
+                // dP = dO v^T, then dS = P (dP - sum_j P dP) / sqrt(dh).
+                dp.fill(0.0);
+                for (&x, vtc) in gi.iter().zip(vt.chunks_exact(nk)) {
+                    for (g, &y) in dp.iter_mut().zip(vtc) {
+                        *g += x * y;
+                    }
+                }
+                let dot: f32 = p.iter().zip(&dp).map(|(p, g)| p * g).sum();
+                for (g, &p) in dp.iter_mut().zip(p) {
+                    *g = p * (*g - dot) * scale;
+                }
+                dqi.fill(0.0);
+                let keys = kh.chunks_exact(dh).zip(dkh.chunks_exact_mut(dh)).zip(dvh.chunks_exact_mut(dh));
+                for (((kj, dkj), dvj), (&ds, &pj)) in keys.zip(dp.iter().zip(p)) {
+                    for ((((dqc, dkc), dvc), &kc), (&qc, &gc)) in
+                        dqi.iter_mut().zip(dkj.iter_mut()).zip(dvj.iter_mut()).zip(kj).zip(qi.iter().zip(gi))
+                    {
+                        *dqc += ds * kc;
+                        *dkc += ds * qc;
+                        *dvc += pj * gc;
+                    }
+                }
+                dqr[cols.clone()].copy_from_slice(&dqi);
             }
-            let qi = &r.q[i * w + start..][..d.dh];
-            let dqi = &mut dq[i * w + start..][..d.dh];
-            for j in 0..d.nk {
-                axpy(dp[j], &r.k[j * w + start..][..d.dh], dqi);
-                axpy(dp[j], qi, &mut dk[j * w + start..][..d.dh]);
-                axpy(p[j], gi, &mut dv[j * w + start..][..d.dh]);
+            for ((dkr, dvr), (dkj, dvj)) in
+                dk.chunks_exact_mut(w).zip(dv.chunks_exact_mut(w)).zip(dkh.chunks_exact(dh).zip(dvh.chunks_exact(dh)))
+            {
+                dkr[cols.clone()].copy_from_slice(dkj);
+                dvr[cols.clone()].copy_from_slice(dvj);
             }
         }
-    }
+    })
 }
 
 #[cfg(test)]
@@ -238,83 +273,97 @@ mod tests {
             .collect()
     }
 
-    const D: Dims = Dims { batch: 3, nq: 5, nk: 7, heads: 2, dh: 4 };
+    /// A head width the kernels take as it comes, and one they unroll for.
+    const SIZES: [Dims; 2] =
+        [Dims { batch: 3, nq: 5, nk: 7, heads: 2, dh: 4 }, Dims { batch: 2, nq: 3, nk: 6, heads: 2, dh: 16 }];
+
+    /// Queries, keys, values and an output gradient of `d`'s sizes.
+    fn inputs(d: Dims, seed: u32) -> [Vec<f32>; 4] {
+        let (qn, kn) = (d.batch * d.nq * d.width(), d.batch * d.nk * d.width());
+        [values(qn, seed), values(kn, seed + 1), values(kn, seed + 2), values(qn, seed + 3)]
+    }
 
     #[test]
     fn forward_matches_the_formula() {
-        let (q, k, v) = (values(3 * 5 * 8, 1), values(3 * 7 * 8, 2), values(3 * 7 * 8, 3));
-        let mut probs = vec![0.0; D.probs_len()];
-        let out = forward(&q, &k, &v, D, Some(&mut probs));
-        for (a, b) in out.iter().zip(reference(&q, &k, &v, D)) {
-            assert!((*a as f64 - b).abs() < 1e-5, "{a} against {b}");
-        }
-        assert_eq!(out, forward(&q, &k, &v, D, None), "the probabilities kept or not, the same output");
-        for row in probs.chunks(D.nk) {
-            assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        for d in SIZES {
+            let [q, k, v, _] = inputs(d, 1);
+            let mut probs = vec![0.0; d.probs_len()];
+            let out = forward(&q, &k, &v, d, Some(&mut probs));
+            for (a, b) in out.iter().zip(reference(&q, &k, &v, d)) {
+                assert!((*a as f64 - b).abs() < 1e-5, "{d:?}: {a} against {b}");
+            }
+            assert_eq!(out, forward(&q, &k, &v, d, None), "the probabilities kept or not, the same output");
+            for row in probs.chunks(d.nk) {
+                assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+            }
         }
     }
 
     #[test]
     fn a_rows_output_does_not_depend_on_the_other_rows() {
-        let (q, k, v) = (values(3 * 5 * 8, 4), values(3 * 7 * 8, 5), values(3 * 7 * 8, 6));
-        let all = forward(&q, &k, &v, D, None);
-        let one = Dims { batch: 1, ..D };
-        let (qw, kw) = (5 * 8, 7 * 8);
-        let last = forward(&q[2 * qw..], &k[2 * kw..], &v[2 * kw..], one, None);
-        assert_eq!(&all[2 * qw..], &last[..], "bit for bit");
+        for d in SIZES {
+            let [q, k, v, _] = inputs(d, 4);
+            let all = forward(&q, &k, &v, d, None);
+            let one = Dims { batch: 1, ..d };
+            let (qw, kw, last) = (d.nq * d.width(), d.nk * d.width(), d.batch - 1);
+            let alone = forward(&q[last * qw..], &k[last * kw..], &v[last * kw..], one, None);
+            assert_eq!(&all[last * qw..], &alone[..], "bit for bit");
+        }
     }
 
     /// The AVX2 build of the kernels and the baseline build give the same bits.
     #[test]
     fn the_wide_and_the_baseline_kernels_agree_bit_for_bit() {
-        let (q, k, v) = (values(3 * 5 * 8, 11), values(3 * 7 * 8, 12), values(3 * 7 * 8, 13));
-        let g = values(3 * 5 * 8, 14);
-        let mut probs = vec![0.0; D.probs_len()];
-        let wide = forward(&q, &k, &v, D, Some(&mut probs));
-        let (qw, kw, pw) = (5 * 8, 7 * 8, 2 * 5 * 7);
-        let mut base = vec![0.0f32; wide.len()];
-        let mut base_probs = vec![0.0f32; probs.len()];
-        let (mut dq, mut dk, mut dv) = (vec![0.0f32; q.len()], vec![0.0f32; k.len()], vec![0.0f32; v.len()]);
-        for b in 0..D.batch {
-            let (qb, kb, vb) = (&q[b * qw..][..qw], &k[b * kw..][..kw], &v[b * kw..][..kw]);
-            forward_row(qb, kb, vb, D, &mut base[b * qw..][..qw], Some(&mut base_probs[b * pw..][..pw]));
-            let row = Row { q: qb, k: kb, v: vb, probs: &probs[b * pw..][..pw], grad: &g[b * qw..][..qw] };
-            backward_row(row, D, &mut dq[b * qw..][..qw], &mut dk[b * kw..][..kw], &mut dv[b * kw..][..kw]);
+        for d in SIZES {
+            let [q, k, v, g] = inputs(d, 11);
+            let mut probs = vec![0.0; d.probs_len()];
+            let wide = forward(&q, &k, &v, d, Some(&mut probs));
+            let (qw, kw, pw) = (d.nq * d.width(), d.nk * d.width(), d.heads * d.nq * d.nk);
+            let mut base = vec![0.0f32; wide.len()];
+            let mut base_probs = vec![0.0f32; probs.len()];
+            let (mut dq, mut dk, mut dv) = (vec![0.0f32; q.len()], vec![0.0f32; k.len()], vec![0.0f32; v.len()]);
+            for b in 0..d.batch {
+                let (qb, kb, vb) = (&q[b * qw..][..qw], &k[b * kw..][..kw], &v[b * kw..][..kw]);
+                forward_row(qb, kb, vb, d, &mut base[b * qw..][..qw], Some(&mut base_probs[b * pw..][..pw]));
+                let row = Row { q: qb, k: kb, v: vb, probs: &probs[b * pw..][..pw], grad: &g[b * qw..][..qw] };
+                backward_row(row, d, &mut dq[b * qw..][..qw], &mut dk[b * kw..][..kw], &mut dv[b * kw..][..kw]);
+            }
+            assert_eq!(wide, base);
+            assert_eq!(probs, base_probs);
+            assert_eq!(backward(&q, &k, &v, &probs, &g, d), (dq, dk, dv));
         }
-        assert_eq!(wide, base);
-        assert_eq!(probs, base_probs);
-        assert_eq!(backward(&q, &k, &v, &probs, &g, D), (dq, dk, dv));
     }
 
     #[test]
     fn backward_matches_finite_differences() {
-        let (q, k, v) = (values(3 * 5 * 8, 7), values(3 * 7 * 8, 8), values(3 * 7 * 8, 9));
-        let g = values(3 * 5 * 8, 10);
-        let mut probs = vec![0.0; D.probs_len()];
-        forward(&q, &k, &v, D, Some(&mut probs));
-        let (dq, dk, dv) = backward(&q, &k, &v, &probs, &g, D);
-        // The loss sum(g * out), in f64 from the reference, differentiated numerically.
-        let loss = |q: &[f32], k: &[f32], v: &[f32]| -> f64 {
-            reference(q, k, v, D).iter().zip(&g).map(|(o, g)| o * *g as f64).sum()
-        };
-        let eps = 1e-3f32;
-        let check = |which: usize, grads: &[f32]| {
-            for idx in (0..grads.len()).step_by(5) {
-                let mut t = [q.clone(), k.clone(), v.clone()];
-                t[which][idx] += eps;
-                let up = loss(&t[0], &t[1], &t[2]);
-                t[which][idx] -= 2.0 * eps;
-                let down = loss(&t[0], &t[1], &t[2]);
-                let numeric = (up - down) / (2.0 * eps as f64);
-                assert!(
-                    (grads[idx] as f64 - numeric).abs() < 1e-3,
-                    "input {which} [{idx}]: {} against {numeric}",
-                    grads[idx]
-                );
-            }
-        };
-        check(0, &dq);
-        check(1, &dk);
-        check(2, &dv);
+        for d in SIZES {
+            let [q, k, v, g] = inputs(d, 7);
+            let mut probs = vec![0.0; d.probs_len()];
+            forward(&q, &k, &v, d, Some(&mut probs));
+            let (dq, dk, dv) = backward(&q, &k, &v, &probs, &g, d);
+            // The loss sum(g * out), in f64 from the reference, differentiated numerically.
+            let loss = |q: &[f32], k: &[f32], v: &[f32]| -> f64 {
+                reference(q, k, v, d).iter().zip(&g).map(|(o, g)| o * *g as f64).sum()
+            };
+            let eps = 1e-3f32;
+            let check = |which: usize, grads: &[f32]| {
+                for idx in (0..grads.len()).step_by(5) {
+                    let mut t = [q.clone(), k.clone(), v.clone()];
+                    t[which][idx] += eps;
+                    let up = loss(&t[0], &t[1], &t[2]);
+                    t[which][idx] -= 2.0 * eps;
+                    let down = loss(&t[0], &t[1], &t[2]);
+                    let numeric = (up - down) / (2.0 * eps as f64);
+                    assert!(
+                        (grads[idx] as f64 - numeric).abs() < 1e-3,
+                        "{d:?}, input {which} [{idx}]: {} against {numeric}",
+                        grads[idx]
+                    );
+                }
+            };
+            check(0, &dq);
+            check(1, &dk);
+            check(2, &dv);
+        }
     }
 }
