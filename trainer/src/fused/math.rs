@@ -14,9 +14,9 @@ pub fn exp(x: f32) -> f32 {
     // conversion, which would keep the loop from vectorising.
     const ROUND: f32 = 12_582_912.0;
     // ln 2 in two parts, the first with few enough bits that `n * LN2_HI` is exact.
-    const LN2_HI: f32 = 0.693_359_375;
+    const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
-    let x = x.max(-87.0).min(88.0);
+    let x = x.clamp(-87.0, 88.0);
     let v = x * std::f32::consts::LOG2_E + ROUND;
     let n = v - ROUND;
     let r = (x - n * LN2_HI) - n * LN2_LO;
@@ -30,6 +30,7 @@ pub fn exp(x: f32) -> f32 {
 /// The coefficients of `q(t)`, highest power first, in `erfc(a) = t exp(-a^2 + q(t))` with
 /// `t = 1 / (1 + a / 2)`: a least-squares fit of degree 10 over `a` in [0, 10], made for
 /// this file (its error in f64 is 2.4e-8).
+#[allow(clippy::excessive_precision)] // the fit's digits as printed, rounded to f32 here
 const ERFC_FIT: [f32; 11] = [
     -1.322_038_9e-1,
     9.185_590_8e-1,

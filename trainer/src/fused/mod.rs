@@ -1,12 +1,13 @@
 //! Fused operations with backward passes of their own, for burn's `flex` CPU backend.
 //!
-//! burn 0.22's autodiff has no backward for its fused attention op: a training step falls
-//! back to the decomposed form, one small matrix product per frame and head, with the heads
-//! moved into and out of `[B, H, n, dh]` copies (docs/training_speed.md, "Where a `tiny`
-//! training step goes"). [`attention`] is one op over every row and head instead, forward
-//! and backward, reading the linear layers' `[B, n, H * dh]` layout in place. Layer norm
-//! ([`layer_norm`]) is likewise one op instead of ten, and [`gelu`] computes `erf` without a
-//! library call. On any other backend each is burn's own form, as its modules compute it.
+//! burn 0.22's autodiff has no layer norm op (ten small ops with ten backward steps) and its
+//! GELU calls libm's scalar `erf`. [`layer_norm`] is one op forward and backward, and
+//! [`gelu`] computes `erf` without a library call, vectorised ([`math`]): together they
+//! make a `tiny` training step 1.13x faster (docs/training_speed.md). [`attention`] can also
+//! run as one op over every row and head in the linear layers' `[B, n, H * dh]` layout; it
+//! keeps a quarter of the floats a score that the decomposed form keeps, but is slower than
+//! it in a whole step, so it runs only when `G2A_FUSED` names it. On any other backend each
+//! is burn's own form, as its modules compute it.
 
 pub mod kernels;
 pub mod math;
@@ -67,10 +68,14 @@ pub const LAYER_NORM_EPS: f64 = 1e-5;
 /// `norm.forward(x)`, fused on `flex`. `norm` must have been made with [`LAYER_NORM_EPS`]
 /// (burn keeps a norm's epsilon private) and a shift.
 pub fn layer_norm<const D: usize>(norm: &LayerNorm, x: Tensor<D>) -> Tensor<D> {
-    let beta = norm.beta.as_ref().expect("the model's layer norms have a shift");
-    if !is_flex(&x.device()) {
+    if !fused("norm", &x.device()) {
         return norm.forward(x);
     }
+    layer_norm_op(norm, x)
+}
+
+fn layer_norm_op<const D: usize>(norm: &LayerNorm, x: Tensor<D>) -> Tensor<D> {
+    let beta = norm.beta.as_ref().expect("the model's layer norms have a shift");
     let input =
         NormInput { x: x.into_dispatch(), gamma: norm.gamma.val().into_dispatch(), beta: beta.val().into_dispatch() };
     Tensor::from_dispatch(<Dispatch as FusedOps>::fused_layer_norm(input, LAYER_NORM_EPS as f32))
@@ -78,33 +83,56 @@ pub fn layer_norm<const D: usize>(norm: &LayerNorm, x: Tensor<D>) -> Tensor<D> {
 
 /// GELU (burn's exact form), fused on `flex`.
 pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    if !is_flex(&x.device()) {
+    if !fused("gelu", &x.device()) {
         return burn::tensor::activation::gelu(x);
     }
+    gelu_op(x)
+}
+
+fn gelu_op<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     Tensor::from_dispatch(<Dispatch as FusedOps>::fused_gelu(x.into_dispatch()))
 }
 
-/// Whether `device` computes with `flex`, where the fused operations run (unless
-/// `G2A_FUSED=0` turns them off, to compare against burn's own forms).
+/// Whether `device` computes with `flex`, where the fused operations run.
 pub fn is_flex(device: &Device) -> bool {
-    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *ON.get_or_init(|| std::env::var("G2A_FUSED").map_or(true, |v| v != "0"))
-        && matches!(device.as_dispatch().clone().inner(), DispatchDevice::Flex(_))
+    matches!(device.as_dispatch().clone().inner(), DispatchDevice::Flex(_))
+}
+
+/// The fused operations a build runs by default: layer norm and GELU. The fused attention
+/// is measured slower than burn's decomposed form in a whole `tiny` step (it keeps a quarter
+/// of the decomposed form's floats a score for the backward pass; docs/training_speed.md),
+/// so it runs only when named.
+const DEFAULT_FUSED: [&str; 2] = ["norm", "gelu"];
+
+/// Whether the fused operation `name` (`attention`, `norm`, `gelu`) runs on `device`: on
+/// `flex`, when `G2A_FUSED` (a comma-separated list of names, `0` for none) names it, or by
+/// [`DEFAULT_FUSED`] when it is unset.
+fn fused(name: &str, device: &Device) -> bool {
+    static ON: std::sync::OnceLock<Vec<String>> = std::sync::OnceLock::new();
+    let on = ON.get_or_init(|| match std::env::var("G2A_FUSED") {
+        Ok(list) => list.split(',').map(|s| s.trim().to_string()).collect(),
+        Err(_) => DEFAULT_FUSED.map(String::from).to_vec(),
+    });
+    on.iter().any(|n| n == name) && is_flex(device)
 }
 
 /// `softmax(q k^T / sqrt(dh)) v` over `heads` heads of `q: [B, nq, d]`, `k, v: [B, nk, d]`,
 /// the heads side by side in `d` (as `MultiHeadAttention`'s linear layers give them):
 /// `[B, nq, d]`, ready for the output layer.
 pub fn attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize) -> Tensor<3> {
-    if is_flex(&q.device()) {
-        let qkv = Qkv { q: q.into_dispatch(), k: k.into_dispatch(), v: v.into_dispatch() };
-        return Tensor::from_dispatch(<Dispatch as FusedOps>::fused_attention(qkv, heads));
+    if fused("attention", &q.device()) {
+        return attention_op(q, k, v, heads);
     }
     let ([b, nq, d], [_, nk, _]) = (q.dims(), k.dims());
     let dh = d / heads;
     let split = |x: Tensor<3>, n: usize| x.reshape([b, n, heads, dh]).swap_dims(1, 2);
     let scores = split(q, nq).matmul(split(k, nk).transpose()).div_scalar((dh as f32).sqrt());
     softmax(scores, 3).matmul(split(v, nk)).swap_dims(1, 2).reshape([b, nq, d])
+}
+
+fn attention_op(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize) -> Tensor<3> {
+    let qkv = Qkv { q: q.into_dispatch(), k: k.into_dispatch(), v: v.into_dispatch() };
+    Tensor::from_dispatch(<Dispatch as FusedOps>::fused_attention(qkv, heads))
 }
 
 /// The sizes of a call, checked: the three tensors' shapes agree and `heads` divides `d`.
@@ -343,7 +371,7 @@ mod tests {
         let device = flex();
         let inputs = [random([3, 5, 8], &device), random([3, 7, 8], &device), random([3, 7, 8], &device)];
         let weights = random([3, 5, 8], &device);
-        let fused = run(&inputs, &weights, |t| attention(t[0].clone(), t[1].clone(), t[2].clone(), 2));
+        let fused = run(&inputs, &weights, |t| attention_op(t[0].clone(), t[1].clone(), t[2].clone(), 2));
         // The decomposed path, forced: the same formula `attention` uses off flex.
         let plain = run(&inputs, &weights, |t| {
             let (q, k, v) = (t[0].clone(), t[1].clone(), t[2].clone());
@@ -374,7 +402,7 @@ mod tests {
             n.gamma = burn::module::Param::from_tensor(g.clone());
             n.beta = Some(burn::module::Param::from_tensor(b.clone()));
             let xl = Tensor::<2>::from_data(x.clone().into_data(), &device).require_grad();
-            let out = if fused { layer_norm(&n, xl.clone()) } else { n.forward(xl.clone()) };
+            let out = if fused { layer_norm_op(&n, xl.clone()) } else { n.forward(xl.clone()) };
             let grads = (out.clone() * weights.clone()).sum().backward();
             let grad = |t: &Tensor<1>| values(t.grad(&grads).expect("a gradient"));
             vec![values(out), values(xl.grad(&grads).expect("a gradient")), grad(&g), grad(&b)]
@@ -391,7 +419,7 @@ mod tests {
         let device = flex();
         let inputs = [random([7, 300], &device) * 3.0];
         let weights = random([7, 300], &device);
-        let fused = run(&inputs, &weights, |t| gelu(t[0].clone()));
+        let fused = run(&inputs, &weights, |t| gelu_op(t[0].clone()));
         let plain = run(&inputs, &weights, |t| burn::tensor::activation::gelu(t[0].clone()));
         close(&fused[0], &plain[0], 2e-6, "output");
         close(&fused[1], &plain[1], 2e-6, "gradient");
@@ -424,7 +452,7 @@ mod speed {
         let r = |s: [usize; 3]| Tensor::<3>::random(s, Distribution::Normal(0.0, 1.0), &device).require_grad();
         let (q, k, v) = (r([192, 16, 64]), r([192, 16, 64]), r([192, 16, 64]));
         time("attention fused fwd+bwd", || {
-            let _ = attention(q.clone(), k.clone(), v.clone(), 4).sum().backward();
+            let _ = attention_op(q.clone(), k.clone(), v.clone(), 4).sum().backward();
         });
         time("attention burn fwd+bwd", || {
             let split = |x: Tensor<3>| x.reshape([192, 16, 4, 16]).swap_dims(1, 2);
@@ -433,14 +461,14 @@ mod speed {
         });
         let norm = burn::nn::LayerNormConfig::new(64).with_epsilon(LAYER_NORM_EPS).init(&device);
         time("layer norm fused fwd+bwd", || {
-            let _ = layer_norm(&norm, q.clone()).sum().backward();
+            let _ = layer_norm_op(&norm, q.clone()).sum().backward();
         });
         time("layer norm burn fwd+bwd", || {
             let _ = norm.forward(q.clone()).sum().backward();
         });
         let h = r([192, 16, 128]);
         time("gelu fused fwd+bwd", || {
-            let _ = gelu(h.clone()).sum().backward();
+            let _ = gelu_op(h.clone()).sum().backward();
         });
         time("gelu burn fwd+bwd", || {
             let _ = burn::tensor::activation::gelu(h.clone()).sum().backward();
