@@ -61,43 +61,6 @@ fn softmax(s: &mut [f32]) {
     }
 }
 
-/// `out = sum_r coeffs[r] rows[r]` over the rows of `rows` (`coeffs.len()` rows of
-/// `out.len()`), in four interleaved partial sums added at the end (`tmp` holds three of
-/// them): each a chain of its own, so the multiply-adds are not waiting on one another.
-/// The order is fixed, so the result is the same bits for the same inputs.
-#[inline(always)]
-fn combine(coeffs: &[f32], rows: &[f32], out: &mut [f32], tmp: &mut [f32]) {
-    let n = out.len();
-    let (a1, rest) = tmp.split_at_mut(n);
-    let (a2, a3) = rest.split_at_mut(n);
-    for acc in [&mut *out, &mut *a1, &mut *a2, &mut *a3] {
-        acc.fill(0.0);
-    }
-    let whole = coeffs.len() / 4 * 4;
-    for (c, r) in coeffs[..whole].chunks_exact(4).zip(rows.chunks_exact(4 * n)) {
-        let (r0, r) = r.split_at(n);
-        let (r1, r) = r.split_at(n);
-        let (r2, r3) = r.split_at(n);
-        let rows = r0.iter().zip(r1).zip(r2.iter().zip(r3));
-        for ((((o, b1), b2), b3), ((&x0, &x1), (&x2, &x3))) in
-            out.iter_mut().zip(a1.iter_mut()).zip(a2.iter_mut()).zip(a3.iter_mut()).zip(rows)
-        {
-            *o += c[0] * x0;
-            *b1 += c[1] * x1;
-            *b2 += c[2] * x2;
-            *b3 += c[3] * x3;
-        }
-    }
-    for (&c, r) in coeffs[whole..].iter().zip(rows[whole * n..].chunks_exact(n)) {
-        for (o, &x) in out.iter_mut().zip(r) {
-            *o += c * x;
-        }
-    }
-    for (((o, &b1), &b2), &b3) in out.iter_mut().zip(a1.iter()).zip(a2.iter()).zip(a3.iter()) {
-        *o = (*o + b1) + (b2 + b3);
-    }
-}
-
 /// Calls `f` with the head width `dh` as a constant where it is one of the usual widths, so
 /// that the loops over a head's columns inlined into `f` are unrolled for it.
 #[inline(always)]
@@ -141,8 +104,7 @@ fn forward_row(q: &[f32], k: &[f32], v: &[f32], d: Dims, out: &mut [f32], mut pr
         let (w, nk, scale) = (d.width(), d.nk, d.scale());
         // One head's keys transposed `[dh, nk]` and values `[nk, dh]`, gathered once a head.
         let (mut kt, mut vh) = (vec![0.0f32; dh * nk], vec![0.0f32; nk * dh]);
-        let (mut s, mut o, mut qs) = (vec![0.0f32; nk], vec![0.0f32; dh], vec![0.0f32; dh]);
-        let mut tmp = vec![0.0f32; 3 * nk.max(dh)];
+        let (mut s, mut o) = (vec![0.0f32; nk], vec![0.0f32; dh]);
         for h in 0..d.heads {
             let cols = h * dh..(h + 1) * dh;
             for (j, (kr, vr)) in k.chunks_exact(w).zip(v.chunks_exact(w)).enumerate() {
@@ -152,12 +114,20 @@ fn forward_row(q: &[f32], k: &[f32], v: &[f32], d: Dims, out: &mut [f32], mut pr
                 vh[j * dh..(j + 1) * dh].copy_from_slice(&vr[cols.clone()]);
             }
             for (i, (qr, or)) in q.chunks_exact(w).zip(out.chunks_exact_mut(w)).enumerate() {
-                for (a, &x) in qs.iter_mut().zip(&qr[cols.clone()]) {
-                    *a = x * scale;
+                s.fill(0.0);
+                for (&x, ktc) in qr[cols.clone()].iter().zip(kt.chunks_exact(nk)) {
+                    let a = x * scale;
+                    for (sj, &y) in s.iter_mut().zip(ktc) {
+                        *sj += a * y;
+                    }
                 }
-                combine(&qs, &kt, &mut s, &mut tmp[..3 * nk]);
                 softmax(&mut s);
-                combine(&s, &vh, &mut o, &mut tmp[..3 * dh]);
+                o.fill(0.0);
+                for (&p, vj) in s.iter().zip(vh.chunks_exact(dh)) {
+                    for (oc, &y) in o.iter_mut().zip(vj) {
+                        *oc += p * y;
+                    }
+                }
                 or[cols.clone()].copy_from_slice(&o);
                 if let Some(probs) = probs.as_deref_mut() {
                     probs[(h * d.nq + i) * nk..][..nk].copy_from_slice(&s);
@@ -214,7 +184,6 @@ fn backward_row(r: Row<'_>, d: Dims, dq: &mut [f32], dk: &mut [f32], dv: &mut [f
         let (mut kh, mut vt) = (vec![0.0f32; nk * dh], vec![0.0f32; dh * nk]);
         let (mut dkh, mut dvh) = (vec![0.0f32; nk * dh], vec![0.0f32; nk * dh]);
         let (mut dp, mut dqi) = (vec![0.0f32; nk], vec![0.0f32; dh]);
-        let mut tmp = vec![0.0f32; 3 * nk.max(dh)];
         for h in 0..d.heads {
             let cols = h * dh..(h + 1) * dh;
             for (j, (kr, vr)) in r.k.chunks_exact(w).zip(r.v.chunks_exact(w)).enumerate() {
@@ -230,16 +199,23 @@ fn backward_row(r: Row<'_>, d: Dims, dq: &mut [f32], dk: &mut [f32], dv: &mut [f
                 let p = &r.probs[(h * d.nq + i) * nk..][..nk];
                 let (qi, gi) = (&qr[cols.clone()], &gr[cols.clone()]);
                 // dP = dO v^T, then dS = P (dP - sum_j P dP) / sqrt(dh).
-                combine(gi, &vt, &mut dp, &mut tmp[..3 * nk]);
+                dp.fill(0.0);
+                for (&x, vtc) in gi.iter().zip(vt.chunks_exact(nk)) {
+                    for (g, &y) in dp.iter_mut().zip(vtc) {
+                        *g += x * y;
+                    }
+                }
                 let dot: f32 = p.iter().zip(&dp).map(|(p, g)| p * g).sum();
                 for (g, &p) in dp.iter_mut().zip(p) {
                     *g = p * (*g - dot) * scale;
                 }
-                combine(&dp, &kh, &mut dqi, &mut tmp[..3 * dh]);
-                for ((dkj, dvj), (&ds, &pj)) in
-                    dkh.chunks_exact_mut(dh).zip(dvh.chunks_exact_mut(dh)).zip(dp.iter().zip(p))
-                {
-                    for ((dkc, dvc), (&qc, &gc)) in dkj.iter_mut().zip(dvj.iter_mut()).zip(qi.iter().zip(gi)) {
+                dqi.fill(0.0);
+                let keys = kh.chunks_exact(dh).zip(dkh.chunks_exact_mut(dh)).zip(dvh.chunks_exact_mut(dh));
+                for (((kj, dkj), dvj), (&ds, &pj)) in keys.zip(dp.iter().zip(p)) {
+                    for ((((dqc, dkc), dvc), &kc), (&qc, &gc)) in
+                        dqi.iter_mut().zip(dkj.iter_mut()).zip(dvj.iter_mut()).zip(kj).zip(qi.iter().zip(gi))
+                    {
+                        *dqc += ds * kc;
                         *dkc += ds * qc;
                         *dvc += pj * gc;
                     }
