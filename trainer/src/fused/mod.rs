@@ -123,6 +123,11 @@ pub fn attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize) -> Tens
     if fused("attention", &q.device()) {
         return attention_op(q, k, v, heads);
     }
+    decomposed_attention(q, k, v, heads)
+}
+
+/// [`attention`] in burn's tensor operations, as `MultiHeadAttention` computes it.
+fn decomposed_attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize) -> Tensor<3> {
     let ([b, nq, d], [_, nk, _]) = (q.dims(), k.dims());
     let dh = d / heads;
     let split = |x: Tensor<3>, n: usize| x.reshape([b, n, heads, dh]).swap_dims(1, 2);
@@ -372,14 +377,7 @@ mod tests {
         let inputs = [random([3, 5, 8], &device), random([3, 7, 8], &device), random([3, 7, 8], &device)];
         let weights = random([3, 5, 8], &device);
         let fused = run(&inputs, &weights, |t| attention_op(t[0].clone(), t[1].clone(), t[2].clone(), 2));
-        // The decomposed path, forced: the same formula `attention` uses off flex.
-        let plain = run(&inputs, &weights, |t| {
-            let (q, k, v) = (t[0].clone(), t[1].clone(), t[2].clone());
-            let ([b, nq, d], [_, nk, _]) = (q.dims(), k.dims());
-            let split = |x: Tensor<3>, n: usize| x.reshape([b, n, 2, d / 2]).swap_dims(1, 2);
-            let s = split(q, nq).matmul(split(k, nk).transpose()).div_scalar(((d / 2) as f32).sqrt());
-            softmax(s, 3).matmul(split(v, nk)).swap_dims(1, 2).reshape([b, nq, d])
-        });
+        let plain = run(&inputs, &weights, |t| decomposed_attention(t[0].clone(), t[1].clone(), t[2].clone(), 2));
         for (i, what) in ["output", "query gradient", "key gradient", "value gradient"].iter().enumerate() {
             close(&fused[i], &plain[i], 1e-5, what);
         }
@@ -455,9 +453,7 @@ mod speed {
             let _ = attention_op(q.clone(), k.clone(), v.clone(), 4).sum().backward();
         });
         time("attention burn fwd+bwd", || {
-            let split = |x: Tensor<3>| x.reshape([192, 16, 4, 16]).swap_dims(1, 2);
-            let s = split(q.clone()).matmul(split(k.clone()).transpose()).div_scalar(4.0);
-            let _ = softmax(s, 3).matmul(split(v.clone())).swap_dims(1, 2).reshape([192, 16, 64]).sum().backward();
+            let _ = decomposed_attention(q.clone(), k.clone(), v.clone(), 4).sum().backward();
         });
         let norm = burn::nn::LayerNormConfig::new(64).with_epsilon(LAYER_NORM_EPS).init(&device);
         time("layer norm fused fwd+bwd", || {
