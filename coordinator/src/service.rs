@@ -28,7 +28,7 @@ pub use reader::{StoreReader, artifact_views};
 use crate::blobs::{Artifacts, BlobStore};
 use crate::metrics::Metrics;
 use crate::sm::{Config, Event, Reply, Scheduler, TaskState};
-use crate::store::{SledStore, Store};
+use crate::store::{FaultyStore, SledStore, Store, StoreError, StoreFaults};
 
 /// How to run the coordinator.
 #[derive(Debug, Clone)]
@@ -57,6 +57,8 @@ pub struct ServiceConfig {
     pub group_commit: bool,
     /// Scheduler settings.
     pub scheduler: Config,
+    /// Store writes or flushes that fail on purpose (none but in tests of fail-stop storage).
+    pub store_faults: StoreFaults,
     /// The checks a submission meets besides its spec's own ([`protocol::PipelineSpec::validate`]):
     /// the binary's, which know the task suite and the kinds' inputs, so a submission over
     /// the wire meets exactly those `g2a submit` makes.
@@ -135,6 +137,12 @@ pub enum ServiceError {
     /// The HTTP side failed to start.
     #[error(transparent)]
     Http(#[from] telemetry::HttpError),
+    /// The coordinator stopped after a store failure (fail-stop) and answers nothing more.
+    #[error(
+        "the coordinator stopped: {0}. Nothing after the failure was acknowledged; mend the store's disk and \
+         start the coordinator again, and it resumes from the store"
+    )]
+    Halted(String),
 }
 
 fn zerr(e: impl std::fmt::Display) -> ServiceError {
@@ -203,8 +211,11 @@ fn guard_coordinator_keys(c: &mut zenoh::Config, cluster: &str) -> Result<(), Se
 
 struct Core {
     sched: Scheduler,
-    store: SledStore,
+    store: DynStore,
 }
+
+/// The store the service writes through: sled, or sled failing on purpose ([`StoreFaults`]).
+type DynStore = Box<dyn Store + Send + Sync>;
 
 impl Core {
     /// The pipelines (or the one named) with their current revision's tasks.
@@ -291,43 +302,69 @@ impl Core {
 /// Group commit: writes are numbered under the scheduler lock; a caller waits until a flush
 /// that began after its write has finished. The first waiter flushes for everyone who wrote
 /// before it started (one disk sync for many calls); the others sleep until it is done.
+///
+/// A failed flush is never tried again: after a failed `fsync` the kernel may have dropped
+/// the dirty pages, so a later flush could succeed for data that is gone. Every write not
+/// yet durable fails with it, and so does every wait after it (fail-stop).
 #[derive(Default)]
 struct GroupCommit {
-    /// (last write number, last durable write number, a flush is running)
-    state: Mutex<(u64, u64, bool)>,
+    state: Mutex<Commits>,
     done: std::sync::Condvar,
 }
 
+#[derive(Default)]
+struct Commits {
+    /// The number of the last write, durable or not.
+    written: u64,
+    /// The number of the last durable write.
+    durable: u64,
+    /// A flush is running.
+    flushing: bool,
+    /// The failed flush's error: nothing is durable after it.
+    failed: Option<String>,
+}
+
 impl GroupCommit {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Commits> {
+        // Its holders run no code that can panic between its updates.
+        self.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
     /// The number of the last write (durable or not).
     fn last(&self) -> u64 {
-        self.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner).0
+        self.lock().written
     }
 
+    /// Numbers one more write; called under the lock its write was made under.
     fn written(&self) -> u64 {
-        let mut g = self.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-        g.0 += 1;
-        g.0
+        let mut g = self.lock();
+        g.written += 1;
+        g.written
     }
 
-    fn wait_durable(&self, seq: u64, store: &SledStore) -> Result<(), ServiceError> {
-        let mut g = self.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    /// Returns once write `seq` is durable, flushing with `flush` when no flush that began
+    /// after it is running; the failed flush's error when it cannot become durable.
+    fn wait_durable(&self, seq: u64, flush: impl Fn() -> Result<(), StoreError>) -> Result<(), String> {
+        let mut g = self.lock();
         loop {
-            if g.1 >= seq {
+            if g.durable >= seq {
                 return Ok(());
             }
-            if !g.2 {
-                g.2 = true;
-                let target = g.0;
+            if let Some(e) = &g.failed {
+                return Err(e.clone());
+            }
+            if !g.flushing {
+                g.flushing = true;
+                let target = g.written;
                 drop(g);
-                let flushed = store.flush();
-                g = self.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-                g.2 = false;
-                if flushed.is_ok() {
-                    g.1 = g.1.max(target);
+                let flushed = flush();
+                g = self.lock();
+                g.flushing = false;
+                match flushed {
+                    Ok(()) => g.durable = g.durable.max(target),
+                    Err(e) => g.failed = Some(e.to_string()),
                 }
                 self.done.notify_all();
-                flushed?;
                 continue;
             }
             g = self.done.wait(g).unwrap_or_else(std::sync::PoisonError::into_inner);
@@ -343,7 +380,11 @@ const WORKER_INFO_ASKS: u32 = 7;
 struct Shared {
     core: Mutex<Core>,
     /// A handle on the same database, flushed outside the lock.
-    flusher: SledStore,
+    flusher: DynStore,
+    /// Why the coordinator stopped serving: its first store failure (fail-stop). Its
+    /// in-memory state may then be ahead of the disk, so it answers nothing more, and a
+    /// restart resumes from what the store holds.
+    halted: std::sync::OnceLock<String>,
     blobs: Artifacts,
     metrics: Metrics,
     token: protocol::Token,
@@ -364,12 +405,32 @@ impl Shared {
         replies.pop().ok_or_else(|| ServiceError::Zenoh("the scheduler gave no reply".into()))
     }
 
+    /// The state machine and its store, unless the coordinator has stopped.
+    fn core(&self) -> Result<std::sync::MutexGuard<'_, Core>, ServiceError> {
+        if let Some(why) = self.halted.get() {
+            return Err(ServiceError::Halted(why.clone()));
+        }
+        self.core.lock().map_err(|_| self.halt("a thread panicked while it held the scheduler's state".into()))
+    }
+
+    /// Stops serving for good (fail-stop): every call from now on is refused with `why`.
+    fn halt(&self, why: String) -> ServiceError {
+        if self.halted.set(why.clone()).is_ok() {
+            tracing::error!(
+                "the coordinator stops: {why}; nothing after it was acknowledged, and a restart resumes from the store"
+            );
+        }
+        ServiceError::Halted(self.halted.get().cloned().unwrap_or(why))
+    }
+
     /// Runs events in order under one hold of the lock; returns their replies once all their
-    /// changes are durable (one wait for the group commit, however many events).
+    /// changes are durable (one wait for the group commit, however many events). A failed
+    /// write or flush stops the coordinator ([`Shared::halt`]): the state machine has moved
+    /// ahead of the disk, and none of it may be acknowledged or judged on again.
     fn apply_all(&self, events: Vec<Event>) -> Result<Vec<Reply>, ServiceError> {
         let started = Instant::now();
         let (replies, seq) = {
-            let mut core = self.core.lock().map_err(|_| ServiceError::Zenoh("coordinator state is poisoned".into()))?;
+            let mut core = self.core()?;
             let mut replies = Vec::with_capacity(events.len());
             let mut seq: Option<u64> = None;
             for event in events {
@@ -385,26 +446,34 @@ impl Shared {
                     continue;
                 }
                 let Core { sched, store } = &mut *core;
-                store.write(sched.state(), &changes)?;
+                // Halted under the lock: no other call sees the state this write left behind.
+                if let Err(e) = store.write(sched.state(), &changes) {
+                    return Err(self.halt(format!("a store write failed: {e}")));
+                }
                 if self.group_commit {
                     seq = Some(self.commits.written());
                 } else {
-                    store.flush()?;
+                    if let Err(e) = store.flush() {
+                        return Err(self.halt(format!("a store flush failed: {e}")));
+                    }
                     self.metrics.store_commit_seconds.observe(started.elapsed().as_secs_f64());
                 }
             }
             (replies, seq)
         };
         if let Some(seq) = seq {
-            self.commits.wait_durable(seq, &self.flusher)?;
+            if let Err(e) = self.commits.wait_durable(seq, || self.flusher.flush()) {
+                return Err(self.halt(format!("a store flush failed: {e}")));
+            }
             self.metrics.store_commit_seconds.observe(started.elapsed().as_secs_f64());
         }
         Ok(replies)
     }
 }
 
-fn poisoned() -> ControlReply {
-    ControlReply::Refused("coordinator state is poisoned".into())
+/// A refusal that says why the scheduler's state cannot be read.
+fn refused(e: &ServiceError) -> ControlReply {
+    ControlReply::Refused(e.to_string())
 }
 
 /// Opens a coordinator's store folder (`db`, the sled database; `blobs`, the uploaded
@@ -421,7 +490,7 @@ pub fn open_store(dir: &std::path::Path) -> Result<(SledStore, Artifacts), Servi
 }
 
 /// The scheduler restarted from the state `store` holds (a new one for an empty store).
-fn restored(store: &SledStore, cfg: crate::Config) -> Result<Scheduler, ServiceError> {
+fn restored(store: &dyn Store, cfg: crate::Config) -> Result<Scheduler, ServiceError> {
     Ok(match store.load()? {
         Some(state) => Scheduler::restore(cfg, state, now_ms()),
         None => Scheduler::new(cfg),
@@ -439,21 +508,24 @@ pub struct Service {
     threads: Vec<std::thread::JoinHandle<()>>,
     stop: Arc<std::sync::atomic::AtomicBool>,
     http: Option<telemetry::HttpServer>,
+    shared: Arc<Shared>,
 }
 
 impl Service {
     /// Opens the store, restarts the scheduler from it, and starts serving.
     pub fn start(cfg: ServiceConfig) -> Result<Self, ServiceError> {
-        let (store, blobs) = open_store(&cfg.store)?;
+        let (sled, blobs) = open_store(&cfg.store)?;
+        let lease_key = sled.lease_key()?;
+        let store = FaultyStore::new(sled, cfg.store_faults);
         let sched = restored(&store, cfg.scheduler.clone())?;
-        let lease_key = store.lease_key()?;
         let shared = Arc::new(Shared {
             lease_key,
             open_reads: cfg.open_reads,
             check: cfg.check.clone(),
             limits: cfg.limits.clone(),
-            flusher: store.clone(),
-            core: Mutex::new(Core { sched, store }),
+            flusher: Box::new(store.clone()),
+            halted: std::sync::OnceLock::new(),
+            core: Mutex::new(Core { sched, store: Box::new(store) }),
             blobs,
             metrics: Metrics::new(&cfg.cluster),
             token: cfg.token.clone(),
@@ -478,8 +550,11 @@ impl Service {
                 let mut swept = Instant::now();
                 while !stop2.load(std::sync::atomic::Ordering::Relaxed) {
                     std::thread::sleep(tick);
-                    if let Err(e) = shared2.apply(Event::Tick) {
-                        tracing::error!("store commit failed: {e}");
+                    match shared2.apply(Event::Tick) {
+                        Ok(_) => {}
+                        // Said once, when it stopped.
+                        Err(ServiceError::Halted(_)) => return,
+                        Err(e) => tracing::error!("store commit failed: {e}"),
                     }
                     if swept.elapsed() >= Duration::from_secs(60) {
                         swept = Instant::now();
@@ -494,7 +569,13 @@ impl Service {
             }
             None => None,
         };
-        Ok(Service { session, threads, stop, http })
+        Ok(Service { session, threads, stop, http, shared })
+    }
+
+    /// Why the coordinator stopped serving, once a store failure stopped it: the process
+    /// should then exit, so that a restart resumes from the store.
+    pub fn halted(&self) -> Option<String> {
+        self.shared.halted.get().cloned()
     }
 
     /// Where the HTTP side listens, if it does.
@@ -517,7 +598,72 @@ impl Service {
 
 #[cfg(test)]
 mod tests {
-    use super::{cut_line, reads_open_by_default};
+    use std::sync::Mutex;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    use std::time::Duration;
+
+    use super::{GroupCommit, StoreError, cut_line, reads_open_by_default};
+
+    fn failed_flush() -> StoreError {
+        StoreError::Backend { path: "db".into(), message: "fsync: input/output error".into() }
+    }
+
+    #[test]
+    fn a_caller_returns_only_once_a_flush_that_began_after_its_write_has_finished() {
+        let commits = GroupCommit::default();
+        // The writes made (under the scheduler's lock, which numbers them), and how many of
+        // them a finished flush made durable: a flush covers what was written when it began.
+        let written = Mutex::new(0u64);
+        let durable = AtomicU64::new(0);
+        let flushes = AtomicU64::new(0);
+        let flush = || {
+            let covered = *written.lock().expect("writes");
+            std::thread::sleep(Duration::from_millis(2));
+            durable.fetch_max(covered, Ordering::SeqCst);
+            flushes.fetch_add(1, Ordering::SeqCst);
+            Ok(())
+        };
+        let (threads, calls) = (8, 25);
+        std::thread::scope(|s| {
+            for _ in 0..threads {
+                s.spawn(|| {
+                    for _ in 0..calls {
+                        let (mine, seq) = {
+                            let mut w = written.lock().expect("writes");
+                            *w += 1;
+                            (*w, commits.written())
+                        };
+                        commits.wait_durable(seq, &flush).expect("flushed");
+                        let on_disk = durable.load(Ordering::SeqCst);
+                        assert!(on_disk >= mine, "write {mine} acknowledged while only {on_disk} were durable");
+                    }
+                });
+            }
+        });
+        let n = flushes.load(Ordering::SeqCst);
+        assert!(n < threads * calls, "{n} flushes for {} calls: none was shared", threads * calls);
+    }
+
+    #[test]
+    fn a_failed_flush_fails_every_write_not_yet_durable_and_is_never_tried_again() {
+        let commits = GroupCommit::default();
+        let tries = AtomicU64::new(0);
+        let flush = || match tries.fetch_add(1, Ordering::SeqCst) + 1 {
+            2 => Err(failed_flush()),
+            _ => Ok(()),
+        };
+        let first = commits.written();
+        commits.wait_durable(first, &flush).expect("the first flush succeeds");
+        let second = commits.written();
+        let e = commits.wait_durable(second, &flush).expect_err("the second flush fails");
+        assert!(e.contains("input/output error"), "{e}");
+        // A flush after a failed fsync could succeed for pages the kernel dropped.
+        let third = commits.written();
+        let e = commits.wait_durable(third, &flush).expect_err("nothing is durable after a failed flush");
+        assert!(e.contains("input/output error"), "{e}");
+        assert_eq!(tries.load(Ordering::SeqCst), 2, "the failed flush was tried again");
+        commits.wait_durable(first, &flush).expect("a write made durable before the failure stays so");
+    }
 
     #[test]
     fn a_long_line_is_cut_at_a_character_and_says_how_much_went() {

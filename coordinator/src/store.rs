@@ -7,6 +7,8 @@
 //! the flush).
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use protocol::msg::{Lineage, LogEvent};
 use protocol::{ArtifactId, TaskId, TaskKey};
@@ -237,6 +239,102 @@ impl Store for SledStore {
         match self.lineage.get(id.as_str()).map_err(|e| self.backend(e))? {
             Some(v) => Ok(Some(self.decode("lineage", id.as_str().as_bytes(), &v)?)),
             None => Ok(None),
+        }
+    }
+}
+
+/// Store failures made on purpose, for the tests of fail-stop storage: the `write`-th write
+/// or the `flush`-th flush (counted from 1, across clones) fails; the ones after it succeed
+/// again, as a disk may report one failed `fsync` and then succeed for data it dropped.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StoreFaults {
+    /// The write that fails.
+    pub write: Option<u64>,
+    /// The flush that fails.
+    pub flush: Option<u64>,
+}
+
+impl std::str::FromStr for StoreFaults {
+    type Err = String;
+
+    /// `write:N`, `flush:N`, or both separated by a comma.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let mut f = StoreFaults::default();
+        for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+            let bad = || format!("store fault `{part}`: write `write:N` or `flush:N` (N from 1), comma-separated");
+            let (what, n) = part.split_once(':').ok_or_else(bad)?;
+            let n: u64 = n.parse().ok().filter(|n| *n >= 1).ok_or_else(bad)?;
+            match what {
+                "write" => f.write = Some(n),
+                "flush" => f.flush = Some(n),
+                _ => return Err(bad()),
+            }
+        }
+        Ok(f)
+    }
+}
+
+/// A store whose writes and flushes fail as its [`StoreFaults`] say; otherwise the store it wraps.
+#[derive(Debug, Clone)]
+pub struct FaultyStore<S> {
+    inner: S,
+    faults: StoreFaults,
+    writes: Arc<AtomicU64>,
+    flushes: Arc<AtomicU64>,
+}
+
+impl<S: Store> FaultyStore<S> {
+    /// `inner`, failing as `faults` says.
+    pub fn new(inner: S, faults: StoreFaults) -> Self {
+        FaultyStore { inner, faults, writes: Arc::default(), flushes: Arc::default() }
+    }
+
+    fn injected(what: &str, n: u64) -> StoreError {
+        StoreError::Backend { path: PathBuf::from("(faulty store)"), message: format!("{what} {n} failed on purpose") }
+    }
+}
+
+impl<S: Store> Store for FaultyStore<S> {
+    fn load(&self) -> Result<Option<State>, StoreError> {
+        self.inner.load()
+    }
+
+    fn write(&mut self, state: &State, changes: &Changes) -> Result<(), StoreError> {
+        let n = self.writes.fetch_add(1, Ordering::SeqCst) + 1;
+        if self.faults.write == Some(n) {
+            return Err(Self::injected("write", n));
+        }
+        self.inner.write(state, changes)
+    }
+
+    fn flush(&self) -> Result<(), StoreError> {
+        let n = self.flushes.fetch_add(1, Ordering::SeqCst) + 1;
+        if self.faults.flush == Some(n) {
+            return Err(Self::injected("flush", n));
+        }
+        self.inner.flush()
+    }
+
+    fn events(&self, task: &TaskId) -> Result<Vec<LogEvent>, StoreError> {
+        self.inner.events(task)
+    }
+
+    fn lineage(&self, id: &ArtifactId) -> Result<Option<Lineage>, StoreError> {
+        self.inner.lineage(id)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::StoreFaults;
+
+    #[test]
+    fn store_faults_parse_and_refuse_by_name() {
+        assert_eq!("write:3".parse::<StoreFaults>(), Ok(StoreFaults { write: Some(3), flush: None }));
+        assert_eq!("flush:1, write:9".parse(), Ok(StoreFaults { write: Some(9), flush: Some(1) }));
+        for bad in ["write", "write:0", "fsync:2", "flush:x"] {
+            let e = bad.parse::<StoreFaults>().expect_err(bad);
+            assert!(e.contains(bad) && e.contains("write:N"), "{e}");
         }
     }
 }

@@ -116,7 +116,9 @@ fn kill_9_loses_no_acknowledged_transition() {
                 }
             }
         }
-        // SIGKILL mid-work: no chance to flush or close.
+        assert_eq!(acked.len(), target, "trial {trial}: the child acknowledged {} writes, not {target}", acked.len());
+        // SIGKILL mid-work, while it still writes: no chance to flush or close.
+        assert!(child.try_wait().expect("child status").is_none(), "trial {trial}: the child ended before the kill");
         child.kill().expect("kill");
         let _ = child.wait();
         let store = SledStore::open(dir.path()).expect("reopen after kill -9");

@@ -207,6 +207,7 @@ pub fn coordinator(a: CoordinatorArgs) -> anyhow::Result<()> {
         http: (a.http != "off").then(|| a.http.clone()),
         group_commit: true,
         scheduler: coordinator::Config::default(),
+        store_faults: store_faults()?,
         check: submission_check()?,
         limits: coordinator::service::Limits {
             max_message_bytes: a.max_message_mib.saturating_mul(1 << 20),
@@ -228,9 +229,25 @@ pub fn coordinator(a: CoordinatorArgs) -> anyhow::Result<()> {
     if let Some(addr) = service.http_addr() {
         announce(outln!("http: http://{addr}/ (metrics at /metrics, worker discovery at /sd)"));
     }
-    wait_for_signal();
-    service.close();
-    Ok(())
+    // Runs until the process is stopped, or until a store failure stops the service: the
+    // process then exits, and whatever restarts it resumes from the store.
+    loop {
+        std::thread::sleep(Duration::from_millis(100));
+        if let Some(why) = service.halted() {
+            service.close();
+            bail!("{} (store {})", coordinator::service::ServiceError::Halted(why), a.store.display());
+        }
+    }
+}
+
+/// The store failures `G2A_FAULT_STORE` asks for (`write:N`, `flush:N`): only in a build
+/// with the `faults` feature, for the tests of fail-stop storage.
+fn store_faults() -> anyhow::Result<coordinator::store::StoreFaults> {
+    let Ok(plan) = std::env::var("G2A_FAULT_STORE") else { return Ok(Default::default()) };
+    if !cfg!(feature = "faults") {
+        bail!("G2A_FAULT_STORE is set, but this g2a was built without the `faults` feature: unset it");
+    }
+    plan.parse().map_err(|e: String| anyhow::anyhow!("G2A_FAULT_STORE: {e}"))
 }
 
 /// A daemon's start-up line that could not be written: said on standard error, and the daemon

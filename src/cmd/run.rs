@@ -140,6 +140,7 @@ impl LocalCluster {
             http: (http != "off").then(|| http.to_string()),
             group_commit: true,
             scheduler: coordinator::Config::default(),
+            store_faults: Default::default(),
             check: super::cluster::submission_check()?,
             limits: coordinator::service::Limits::default(),
         })

@@ -15,7 +15,7 @@ use protocol::msg::{
 };
 use zenoh::Wait;
 
-use super::{ServiceError, Shared, WORKER_INFO_ASKS, artifact_views, poisoned, spawn, zerr};
+use super::{ServiceError, Shared, WORKER_INFO_ASKS, artifact_views, refused, spawn, zerr};
 use crate::blobs::ChunkProgress;
 use crate::sm::{Event, Reply};
 
@@ -108,8 +108,9 @@ pub(super) fn watch_workers(
                         }
                         zenoh::sample::SampleKind::Delete => Event::WorkerLost { worker },
                     };
-                    if let Err(e) = shared.apply(event) {
-                        tracing::error!("store commit failed: {e}");
+                    match shared.apply(event) {
+                        Ok(_) | Err(ServiceError::Halted(_)) => {}
+                        Err(e) => tracing::error!("store commit failed: {e}"),
                     }
                 }
             }),
@@ -150,7 +151,7 @@ fn ask_workers(shared: &Shared, session: &zenoh::Session, cluster: &str, ask: &s
         if attempt == 0 {
             again.retain(|r| r.0 != worker);
         } else {
-            let alive = shared.core.lock().is_ok_and(|c| c.sched.workers().contains_key(&worker));
+            let alive = shared.core().is_ok_and(|c| c.sched.workers().contains_key(&worker));
             if !alive {
                 continue;
             }
@@ -184,12 +185,17 @@ fn ask_workers(shared: &Shared, session: &zenoh::Session, cluster: &str, ask: &s
 }
 
 impl Shared {
+    /// Why the scheduler's state could not be read, as a refusal.
+    fn unreadable(&self) -> ControlReply {
+        self.core().err().map_or_else(|| ControlReply::Refused("the scheduler's state is unreadable".into()), |e| refused(&e))
+    }
+
     pub(super) fn status(&self, only: Option<&str>) -> Option<StatusView> {
-        Some(self.core.lock().ok()?.status(only))
+        Some(self.core().ok()?.status(only))
     }
 
     pub(super) fn workers(&self) -> Option<Vec<WorkerView>> {
-        let core = self.core.lock().ok()?;
+        let core = self.core().ok()?;
         let sched = &core.sched;
         Some(
             sched
@@ -213,13 +219,13 @@ impl Shared {
     }
 
     pub(super) fn logs(&self, task: &TaskId) -> ControlReply {
-        self.core.lock().map_or_else(|_| poisoned(), |core| core.logs(task))
+        self.core().map_or_else(|e| refused(&e), |core| core.logs(task))
     }
 
     pub(super) fn artifacts(&self) -> ControlReply {
         // Outside the scheduler lock: the folder walk must not hold up leases and heartbeats,
         // and lineage reads need only a handle on the database (sled is safe to share).
-        artifact_views(&self.blobs, &self.flusher)
+        artifact_views(&self.blobs, &*self.flusher)
             .map_or_else(|e| ControlReply::Refused(e.to_string()), ControlReply::Artifacts)
     }
 
@@ -245,22 +251,22 @@ impl Shared {
     pub(super) fn answer(&self, call: Control) -> ControlReply {
         let event = match call {
             Control::Status { pipeline } => {
-                return self.status(pipeline.as_deref()).map_or_else(poisoned, ControlReply::Status);
+                return self.status(pipeline.as_deref()).map_or_else(|| self.unreadable(), ControlReply::Status);
             }
-            Control::Workers => return self.workers().map_or_else(poisoned, ControlReply::Workers),
+            Control::Workers => return self.workers().map_or_else(|| self.unreadable(), ControlReply::Workers),
             Control::Artifacts => return self.artifacts(),
             Control::Logs { task } => return self.logs(&task),
             Control::Lineage { id } => {
-                return self.core.lock().map_or_else(|_| poisoned(), |core| core.lineage(&id));
+                return self.core().map_or_else(|e| refused(&e), |core| core.lineage(&id));
             }
             Control::ArtifactGc => {
                 // References are read under the lock, blobs removed outside it (heartbeats must not
                 // queue behind a folder walk). A blob that becomes referenced meanwhile is either
                 // already referenced (cache hits, inputs) or was just uploaded, which refreshes its
                 // time, and gc keeps everything younger than its minimum age (10 minutes by default).
-                let keep = match self.core.lock() {
+                let keep = match self.core() {
                     Ok(c) => crate::blobs::referenced(c.sched.state()),
-                    Err(_) => return poisoned(),
+                    Err(e) => return refused(&e),
                 };
                 let min_age = self.limits.gc_min_age_secs;
                 return match self.blobs.gc(&keep, Duration::from_secs(min_age)) {
@@ -342,7 +348,7 @@ impl Shared {
             }
             // Not durable, so not acknowledged: the worker asks again.
             Err(e) => {
-                tracing::error!("store commit failed: {e}");
+                not_durable(&e);
                 Vec::new()
             }
         }
@@ -469,9 +475,17 @@ fn reply_of(shared: &Shared, event: Event, f: impl Fn(Reply) -> Vec<u8>) -> Vec<
         Ok(r) => f(r),
         // The change is not durable, so it must not be acknowledged.
         Err(e) => {
-            tracing::error!("store commit failed: {e}");
+            not_durable(&e);
             Vec::new()
         }
+    }
+}
+
+/// Logs a call left unanswered because its change is not durable (once for a stopped
+/// coordinator: it said why when it stopped).
+fn not_durable(e: &ServiceError) {
+    if !matches!(e, ServiceError::Halted(_)) {
+        tracing::error!("store commit failed: {e}");
     }
 }
 

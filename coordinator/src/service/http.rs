@@ -7,7 +7,6 @@ use std::sync::Arc;
 use protocol::msg::{Control, ControlReply};
 
 use super::Shared;
-use crate::store::Store;
 
 /// The web dashboard's files, compiled in: it loads nothing from anywhere else.
 const DASHBOARD_HTML: &str = include_str!("../../../dashboards/web/index.html");
@@ -20,7 +19,7 @@ const JSON_LIMIT: u64 = 16 << 20;
 impl Shared {
     /// Pipelines with their specs (the stage DAG) for the dashboard.
     fn pipelines_json(&self) -> serde_json::Value {
-        let Ok(core) = self.core.lock() else { return serde_json::Value::Null };
+        let Ok(core) = self.core() else { return serde_json::Value::Null };
         let list: Vec<serde_json::Value> = core
             .sched
             .state()
@@ -36,7 +35,7 @@ impl Shared {
     /// Artifacts made by tasks of `kind`, with their producing task.
     fn outputs_json(&self, kind: &str) -> serde_json::Value {
         let Ok(list) = self.blobs.list() else { return serde_json::Value::Null };
-        let Ok(core) = self.core.lock() else { return serde_json::Value::Null };
+        let Ok(core) = self.core() else { return serde_json::Value::Null };
         let out: Vec<serde_json::Value> = list
             .into_iter()
             .filter_map(|(id, size)| {
@@ -152,7 +151,7 @@ pub(super) fn http_routes(shared: Arc<Shared>) -> axum::Router {
             get(move || {
                 let m = m.clone();
                 async move {
-                    if let Ok(core) = m.core.lock() {
+                    if let Ok(core) = m.core() {
                         m.metrics.refresh(&core.sched);
                     }
                     telemetry::metrics_response(&m.metrics.registry)

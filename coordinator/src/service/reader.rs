@@ -4,7 +4,7 @@ use protocol::msg::{ArtifactView, Control, ControlReply};
 
 use super::{Core, ServiceError, open_store, restored};
 use crate::blobs::Artifacts;
-use crate::store::{SledStore, Store};
+use crate::store::Store;
 
 /// A store folder that no coordinator is serving, answering the calls that change nothing
 /// (status, logs, lineage, the artifact list) as its coordinator would, from the state it
@@ -23,7 +23,7 @@ impl StoreReader {
     pub fn open(dir: &std::path::Path) -> Result<Self, ServiceError> {
         let (store, blobs) = open_store(dir)?;
         let sched = restored(&store, crate::Config::default())?;
-        Ok(StoreReader { core: Core { sched, store }, blobs })
+        Ok(StoreReader { core: Core { sched, store: Box::new(store) }, blobs })
     }
 
     /// The store's artifacts.
@@ -38,7 +38,7 @@ impl StoreReader {
             Control::Status { pipeline } => ControlReply::Status(self.core.status(pipeline.as_deref())),
             Control::Logs { task } => self.core.logs(task),
             Control::Lineage { id } => self.core.lineage(id),
-            Control::Artifacts => artifact_views(&self.blobs, &self.core.store)
+            Control::Artifacts => artifact_views(&self.blobs, &*self.core.store)
                 .map_or_else(|e| ControlReply::Refused(e.to_string()), ControlReply::Artifacts),
             // Not the call itself in the message: some carry the cluster token.
             _ => ControlReply::Refused(
@@ -51,7 +51,7 @@ impl StoreReader {
 
 /// Every stored artifact, sorted by id, with its size and the task that made it (none for
 /// uploads by hand): `g2a artifacts ls`, from the cluster or from a store folder.
-pub fn artifact_views(blobs: &Artifacts, store: &SledStore) -> Result<Vec<ArtifactView>, crate::blobs::BlobError> {
+pub fn artifact_views(blobs: &Artifacts, store: &dyn Store) -> Result<Vec<ArtifactView>, crate::blobs::BlobError> {
     Ok(blobs
         .list()?
         .into_iter()
