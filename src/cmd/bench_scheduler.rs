@@ -71,7 +71,7 @@ pub fn run(
         http: None,
         group_commit,
         scheduler: coordinator::Config::default(),
-            store_faults: Default::default(),
+        store_faults: Default::default(),
         check: super::cluster::submission_check()?,
         limits: coordinator::service::Limits::default(),
     })?;

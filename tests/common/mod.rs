@@ -72,6 +72,10 @@ pub struct Cluster {
     pub workers: Vec<Child>,
     /// Arguments the coordinator starts with besides its cluster, endpoints, token and store.
     pub coordinator_args: Vec<String>,
+    /// Environment variables the coordinator starts with (a fault to inject, say).
+    pub coordinator_env: Vec<(String, String)>,
+    /// Where the coordinator keeps its store, when not in [`Cluster::store`].
+    pub coordinator_store: Option<std::path::PathBuf>,
     /// The token [`Cluster::g2a`] calls carry (in `G2A_TOKEN`), none by default: reads on
     /// loopback need none, and a call that changes the cluster passes `--token`.
     pub client_token: Option<String>,
@@ -88,6 +92,12 @@ impl Cluster {
     /// A cluster whose coordinator starts with `args` too; with `--reads token`, this
     /// harness's own calls carry the token.
     pub fn with_coordinator_args(name: &str, args: &[&str]) -> Self {
+        Self::configured(name, args, &[], None)
+    }
+
+    /// A cluster whose coordinator starts with `args` and the environment `env`, its store
+    /// in `store` (a folder of its own, a small file system say) or else in [`Cluster::store`].
+    pub fn configured(name: &str, args: &[&str], env: &[(&str, &str)], store: Option<std::path::PathBuf>) -> Self {
         let mut attempt = 0;
         loop {
             attempt += 1;
@@ -99,6 +109,8 @@ impl Cluster {
                 coordinator: None,
                 workers: Vec::new(),
                 coordinator_args: args.iter().map(|a| a.to_string()).collect(),
+                coordinator_env: env.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect(),
+                coordinator_store: store.clone(),
                 client_token: args.windows(2).any(|w| w == ["--reads", "token"]).then(|| TOKEN.to_string()),
             };
             match c.try_start_coordinator() {
@@ -127,8 +139,9 @@ impl Cluster {
         let mut child = Command::new(env!("CARGO_BIN_EXE_g2a"))
             .args(["coordinator", "--cluster", &self.cluster, "--listen", &self.endpoint, "--token", TOKEN])
             .args(["--http", &format!("127.0.0.1:{}", self.http_port), "--store"])
-            .arg(self.store.path())
+            .arg(self.coordinator_store.as_deref().unwrap_or(self.store.path()))
             .args(&self.coordinator_args)
+            .envs(self.coordinator_env.iter().map(|(k, v)| (k, v)))
             .stdout(Stdio::null())
             .stderr(log)
             .spawn()

@@ -187,7 +187,9 @@ fn ask_workers(shared: &Shared, session: &zenoh::Session, cluster: &str, ask: &s
 impl Shared {
     /// Why the scheduler's state could not be read, as a refusal.
     fn unreadable(&self) -> ControlReply {
-        self.core().err().map_or_else(|| ControlReply::Refused("the scheduler's state is unreadable".into()), |e| refused(&e))
+        self.core()
+            .err()
+            .map_or_else(|| ControlReply::Refused("the scheduler's state is unreadable".into()), |e| refused(&e))
     }
 
     pub(super) fn status(&self, only: Option<&str>) -> Option<StatusView> {

@@ -1,0 +1,199 @@
+//! Fail-stop storage end to end: a coordinator whose store fails (on purpose, or because its
+//! disk is full) stops without acknowledging what is not durable; started again on the same
+//! store, it finishes the pipeline with every task completed exactly once and every
+//! downstream task given the outputs the store accepted.
+
+use std::time::{Duration, Instant};
+
+mod common;
+
+use common::Cluster;
+
+const PIPELINE: &str = r#"
+name = "durable"
+[[stages]]
+name = "work"
+kind = "sleep"
+shards = 40
+requires = ["test"]
+heartbeat_timeout_ms = 2000
+[stages.params]
+ms = 150
+[[stages]]
+name = "reduce"
+kind = "echo"
+inputs = ["work"]
+requires = ["test"]
+"#;
+
+const TASKS: u64 = 41;
+
+fn coordinator_log(c: &Cluster) -> String {
+    std::fs::read_to_string(c.store.path().join("coordinator.log")).unwrap_or_default()
+}
+
+/// Waits until `completed` tasks of the pipeline have completed.
+fn wait_completed(c: &Cluster, completed: u64) {
+    let t = Instant::now();
+    while c.counts("durable").get("completed").copied().unwrap_or(0) < completed {
+        assert!(t.elapsed() < Duration::from_secs(60), "no progress: {:?}", c.counts("durable"));
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The coordinator exits on its own, non-zero, its log saying it stopped and `why`; started
+/// again without the fault, it finishes the pipeline, each task completed once.
+fn stops_then_resumes(c: &mut Cluster, why: &str) {
+    let t = Instant::now();
+    let exit = loop {
+        if let Some(exit) = c.coordinator.as_mut().expect("a coordinator").try_wait().expect("its status") {
+            break exit;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "the coordinator went on after its store failed ({:?}); its log:\n{}",
+            c.counts("durable"),
+            coordinator_log(c)
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let log = coordinator_log(c);
+    assert!(!exit.success(), "it stopped with {exit}:\n{log}");
+    assert!(log.contains("the coordinator stopped") && log.contains(why), "{log}");
+    c.coordinator = None;
+    c.coordinator_env.clear();
+    c.start_coordinator();
+    let counts = c.wait_done("durable", TASKS, Duration::from_secs(120));
+    assert_eq!(counts.get("completed").copied(), Some(TASKS), "{counts:?}");
+    completed_once_on_the_accepted_inputs(c);
+}
+
+/// Every task completed exactly once in the store's history, and the reduce task read the
+/// outputs the store holds for the work tasks, in shard order.
+fn completed_once_on_the_accepted_inputs(c: &Cluster) {
+    let status = c.status().expect("status");
+    let tasks = status["pipelines"][0]["tasks"].as_array().expect("tasks").clone();
+    assert_eq!(tasks.len() as u64, TASKS);
+    let names: Vec<String> = tasks.iter().map(|t| t["name"].as_str().expect("name").to_string()).collect();
+    let completions: Vec<(String, usize)> = std::thread::scope(|s| {
+        let per = names.len().div_ceil(4);
+        let handles: Vec<_> = names
+            .chunks(per)
+            .map(|chunk| {
+                s.spawn(move || {
+                    chunk
+                        .iter()
+                        .map(|name| {
+                            let o = c.g2a(&["logs", name, "--json"]);
+                            assert!(o.status.success(), "logs {name}: {}", String::from_utf8_lossy(&o.stderr));
+                            let log: serde_json::Value = serde_json::from_slice(&o.stdout).expect("a task log");
+                            let n = log["events"]
+                                .as_array()
+                                .expect("events")
+                                .iter()
+                                .filter(|e| e["text"].as_str().is_some_and(|t| t.starts_with("completed:")))
+                                .count();
+                            (name.clone(), n)
+                        })
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        handles.into_iter().flat_map(|h| h.join().expect("logs thread")).collect()
+    });
+    for (name, n) in &completions {
+        assert_eq!(*n, 1, "task {name} completed {n} times in the store's history");
+    }
+    let mut work: Vec<(u64, String)> = tasks
+        .iter()
+        .filter(|t| t["task"]["stage"] == "work")
+        .map(|t| (t["task"]["shard"].as_u64().expect("shard"), t["outputs"][0].as_str().expect("output").to_string()))
+        .collect();
+    work.sort();
+    let reduce = tasks.iter().find(|t| t["task"]["stage"] == "reduce").expect("the reduce task");
+    let out = c.store.path().join("reduce.txt");
+    let id = reduce["outputs"][0].as_str().expect("reduce output");
+    let o = c.g2a(&["artifacts", "get", id, "--out", out.to_str().expect("utf8")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(&out).expect("reduce output");
+    let read: Vec<&str> = text.lines().skip(1).collect();
+    let accepted: Vec<&str> = work.iter().map(|(_, id)| id.as_str()).collect();
+    assert_eq!(read, accepted, "the reduce task read other outputs than the store accepted");
+}
+
+#[test]
+fn a_failed_store_write_stops_the_coordinator_and_a_restart_finishes_the_work_once() {
+    let mut c = Cluster::configured("failwrite", &[], &[("G2A_FAULT_STORE", "write:40")], None);
+    c.add_worker("w0", "test");
+    c.add_worker("w1", "test");
+    c.submit(PIPELINE);
+    stops_then_resumes(&mut c, "write 40 failed on purpose");
+}
+
+#[test]
+fn a_failed_store_flush_stops_the_coordinator_and_a_restart_finishes_the_work_once() {
+    let mut c = Cluster::configured("failflush", &[], &[("G2A_FAULT_STORE", "flush:15")], None);
+    c.add_worker("w0", "test");
+    c.add_worker("w1", "test");
+    c.submit(PIPELINE);
+    stops_then_resumes(&mut c, "flush 15 failed on purpose");
+}
+
+/// A tmpfs mounted for one test, unmounted when dropped.
+struct SmallDisk(std::path::PathBuf);
+
+impl SmallDisk {
+    fn mount(at: std::path::PathBuf, size: &str) -> Self {
+        std::fs::create_dir_all(&at).expect("mount point");
+        let o = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(&at)
+            .output()
+            .expect("mount");
+        assert!(
+            o.status.success(),
+            "this test mounts a {size} tmpfs to fill a disk, which needs root (CI runs as root): {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        SmallDisk(at)
+    }
+
+    /// Writes a file until the disk is full.
+    fn fill(&self) {
+        use std::io::Write;
+        let mut f = std::fs::File::create(self.0.join("filler")).expect("filler");
+        let chunk = vec![0u8; 16 << 10];
+        while f.write_all(&chunk).and_then(|()| f.flush()).is_ok() {}
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn a_full_disk_stops_the_coordinator_and_once_space_is_freed_a_restart_finishes_the_work_once() {
+    let root = tempfile::tempdir().expect("tmp");
+    let disk = SmallDisk::mount(root.path().join("disk"), "16m");
+    let store = disk.0.join("store");
+    let mut c = Cluster::configured("fulldisk", &[], &[], Some(store));
+    c.add_worker("w0", "test");
+    c.add_worker("w1", "test");
+    c.submit(PIPELINE);
+    wait_completed(&c, 8);
+    disk.fill();
+    let t = Instant::now();
+    while c.coordinator.as_mut().expect("a coordinator").try_wait().expect("its status").is_none() {
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "the coordinator went on with a full disk ({:?}); its log:\n{}",
+            c.counts("durable"),
+            coordinator_log(&c)
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::fs::remove_file(disk.0.join("filler")).expect("free the disk");
+    stops_then_resumes(&mut c, "No space left on device");
+}
