@@ -159,9 +159,33 @@ pub fn reads_open_by_default(listen: &[String]) -> bool {
     })
 }
 
-/// Milliseconds since the Unix epoch: persisted deadlines must survive a restart.
+/// The coordinator's clock, in milliseconds since the Unix epoch as the wall clock read when
+/// the process first asked, advanced since by the monotonic clock: a wall-clock step (NTP,
+/// an operator) moves no lease deadline or backoff. Times from another run's clock are
+/// re-based when a store is restored ([`Scheduler::restore`]).
 pub fn now_ms() -> u64 {
+    static CLOCK: std::sync::OnceLock<Clock> = std::sync::OnceLock::new();
+    CLOCK.get_or_init(|| Clock::starting_at(wall_ms())).now_ms()
+}
+
+fn wall_ms() -> u64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
+}
+
+/// A wall-clock reading advanced by the monotonic clock.
+struct Clock {
+    base_ms: u64,
+    started: Instant,
+}
+
+impl Clock {
+    fn starting_at(wall_ms: u64) -> Self {
+        Clock { base_ms: wall_ms, started: Instant::now() }
+    }
+
+    fn now_ms(&self) -> u64 {
+        self.base_ms.saturating_add(self.started.elapsed().as_millis() as u64)
+    }
 }
 
 /// Builds a Zenoh configuration: the file's settings, then the endpoints, multicast
@@ -602,7 +626,18 @@ mod tests {
     use std::sync::atomic::{AtomicU64, Ordering};
     use std::time::Duration;
 
-    use super::{GroupCommit, StoreError, cut_line, reads_open_by_default};
+    use super::{Clock, GroupCommit, StoreError, cut_line, reads_open_by_default};
+
+    #[test]
+    fn the_clock_moves_with_the_monotonic_clock_whatever_the_wall_clock_does() {
+        let at = 1_800_000_000_000;
+        let clock = Clock::starting_at(at);
+        let first = clock.now_ms();
+        std::thread::sleep(Duration::from_millis(20));
+        let second = clock.now_ms();
+        assert!(first >= at && second >= first + 20, "{at} {first} {second}");
+        assert!(second - at < 5_000, "the clock ran ahead of the time that passed: {}", second - at);
+    }
 
     fn failed_flush() -> StoreError {
         StoreError::Backend { path: "db".into(), message: "fsync: input/output error".into() }

@@ -58,12 +58,19 @@ impl Scheduler {
     }
 
     /// Restarts from a persisted state at `now_ms`: no worker is known yet, and every live
-    /// lease gets a fresh deadline so that a worker that reconnects can keep it.
+    /// lease gets a fresh deadline so that a worker that reconnects can keep it. Times come
+    /// from another run's clock, so none is trusted to lie in the future: a retry's backoff
+    /// ends within the longest backoff from now (a wall clock stepped back between the runs
+    /// would otherwise hold the task for as long as the step).
     pub fn restore(config: Config, mut state: State, now_ms: u64) -> Self {
         let mut leases: BTreeMap<String, BTreeSet<TaskId>> = BTreeMap::new();
         let timeouts: BTreeMap<TaskId, u64> =
             state.tasks.keys().map(|id| (id.clone(), timeout_of(&state, id))).collect();
+        let latest_retry = now_ms.saturating_add(config.backoff_cap_ms);
         for t in state.tasks.values_mut() {
+            if let TaskState::Ready { not_before_ms } = &mut t.state {
+                *not_before_ms = (*not_before_ms).min(latest_retry);
+            }
             if let TaskState::Leased { worker, deadline_ms, since_ms } = &mut t.state {
                 *deadline_ms = now_ms + timeouts.get(&t.id).copied().unwrap_or(10_000);
                 if *since_ms == 0 {

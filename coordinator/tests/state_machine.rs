@@ -653,3 +653,21 @@ fn a_late_worker_announcement_does_not_revive_a_lost_worker_and_an_unreadable_on
     assert!(matches!(s.handle(3, late).0, Reply::Refused(_)));
     assert!(s.workers().is_empty());
 }
+
+#[test]
+fn a_restored_backoff_ends_within_the_longest_backoff_whatever_clock_wrote_it() {
+    let config = Config::default();
+    let mut s = Scheduler::new(config.clone());
+    s.handle(0, Event::Submit(spec("p", 1, 3)));
+    let l = grant(&mut s, 0, "w").expect("lease");
+    s.handle(1, report("w", &l.task, l.attempt, Outcome::failed(FailureKind::Transport, "lost")));
+    // The store of a run whose wall clock was a day ahead of this one's.
+    let mut state = s.state().clone();
+    let t = state.tasks.get_mut(&l.task).expect("task");
+    t.state = TaskState::Ready { not_before_ms: 86_400_000 };
+    let now = 10_000;
+    let mut s = Scheduler::restore(config.clone(), state, now);
+    assert!(grant(&mut s, now + config.backoff_cap_ms - 1, "w").is_none(), "a backoff may still run its course");
+    let again = grant(&mut s, now + config.backoff_cap_ms, "w").expect("leased within the longest backoff");
+    assert_eq!((again.task, again.attempt), (l.task, 2));
+}
