@@ -479,3 +479,73 @@ fn failures_are_retried_by_kind_and_every_attempt_log_line_names_its_task() {
         assert!(attempt_lines.contains(&(want.0.to_string(), want.1)), "{want:?} not in {attempt_lines:?}");
     }
 }
+
+/// A peer standing in for a worker whose replies are lost: every call is made twice.
+#[test]
+fn a_call_sent_again_after_a_lost_reply_gets_the_first_answer_and_a_worker_holds_at_most_its_slots() {
+    use protocol::msg::{self, Ack, InlineOutput, LeaseReply, LeaseRequest, Outcome, Report, ReportCall, ReportReply};
+    use protocol::{ArtifactId, Capability, Token};
+    let c = Cluster::new("again");
+    c.submit("name = \"again\"\n[[stages]]\nname = \"a\"\nkind = \"echo\"\nshards = 3\nrequires = [\"test\"]\n");
+    let (peer, cl) = (c.peer(), c.cluster.clone());
+    let request = |request: u64| LeaseRequest {
+        worker: "raw".into(),
+        capabilities: vec![Capability::Test],
+        slots: 1,
+        token: Token::new(TOKEN),
+        request,
+        capacity: 1,
+    };
+    let lease = |r: &LeaseRequest| {
+        let reply = Cluster::ask(&peer, &keys::lease(&cl), msg::encode(r)).expect("an answer");
+        msg::decode::<LeaseReply>(&reply).expect("a lease reply")
+    };
+    let LeaseReply::Granted(first) = lease(&request(11)) else { panic!("no lease") };
+    let LeaseReply::Granted(again) = lease(&request(11)) else { panic!("the request asked again got no lease") };
+    assert_eq!(again, first, "the request asked again got another lease");
+    // One slot, one lease: a new request while it is held gets none.
+    assert_eq!(lease(&request(12)), LeaseReply::NoWork);
+    // Its report, with the next request riding on it, sent twice.
+    let bytes = b"raw output".to_vec();
+    let id = ArtifactId::of(&bytes);
+    let call = ReportCall {
+        report: Report {
+            worker: "raw".into(),
+            task: first.task.clone(),
+            attempt: first.attempt,
+            secret: first.secret.clone(),
+            outcome: Outcome::Completed(vec![id.clone()]),
+            log: Vec::new(),
+        },
+        inline: vec![InlineOutput { id, len: bytes.len() as u64 }],
+        next: Some(request(13)),
+    };
+    let report = || {
+        let reply = Cluster::ask(&peer, &keys::report(&cl), msg::encode_with_bytes(&call, &bytes)).expect("an answer");
+        msg::decode::<ReportReply>(&reply).expect("a report reply")
+    };
+    let (one, two) = (report(), report());
+    assert_eq!(one.ack, Ack::Ok);
+    assert_eq!(two, one, "the report sent again was answered otherwise");
+    let Some(LeaseReply::Granted(next)) = one.next else { panic!("no next lease: {one:?}") };
+    assert_ne!(next.task, first.task);
+    // The store holds each lease once and the completion once.
+    let s = c.status().expect("status");
+    let tasks = s["pipelines"][0]["tasks"].as_array().expect("tasks");
+    let attempts: u64 = tasks.iter().map(|t| t["attempt"].as_u64().expect("attempt")).sum();
+    assert_eq!(attempts, 2, "two leases granted, each one attempt: {tasks:?}");
+    let o = c.g2a(&["logs", &first.task.to_string(), "--json"]);
+    let log: serde_json::Value = serde_json::from_slice(&o.stdout).expect("a task log");
+    let completions = log["events"]
+        .as_array()
+        .expect("events")
+        .iter()
+        .filter(|e| e["text"].as_str().is_some_and(|t| t.starts_with("completed:")))
+        .count();
+    assert_eq!(completions, 1, "{log}");
+    let m = http_get(&format!("127.0.0.1:{}", c.http_port), "/metrics").1;
+    // Request 11 and the request riding on the report, each asked twice.
+    assert_eq!(common::metric(&m, "g2a_repeated_calls_total", "call=\"lease\""), Some(2.0), "{m}");
+    assert_eq!(common::metric(&m, "g2a_repeated_calls_total", "call=\"report\""), Some(1.0));
+    assert_eq!(common::metric(&m, "g2a_lease_requests_at_capacity_total", ""), Some(1.0));
+}

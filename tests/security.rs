@@ -135,6 +135,7 @@ fn a_peer_cannot_heartbeat_upload_or_report_for_another_workers_lease() {
             capabilities: vec![Capability::Test],
             slots: 1,
             token: Token::default(),
+            ..Default::default()
         }),
     };
     let reply = Cluster::ask(&peer, &keys::report(&cl), msg::encode_with_bytes(&call, &forged)).expect("an answer");
@@ -163,6 +164,7 @@ fn a_peer_cannot_heartbeat_upload_or_report_for_another_workers_lease() {
         capabilities: vec![Capability::Test],
         slots: 1,
         token: Token::new("wrong-token-456"),
+        ..Default::default()
     };
     let reply = Cluster::ask(&peer, &keys::lease(&cl), msg::encode(&req)).expect("an answer");
     assert!(matches!(msg::decode::<LeaseReply>(&reply), Ok(LeaseReply::Refused(_))), "{reply:?}");

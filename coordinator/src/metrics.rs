@@ -32,6 +32,8 @@ pub struct Metrics {
     lease_expiries: IntCounter,
     retries: IntCounter,
     stale: IntCounter,
+    repeated: IntCounterVec,
+    at_capacity: IntCounter,
     /// Artifact bytes received from workers and clients.
     pub artifact_bytes_in: IntCounter,
     /// Artifact bytes sent to workers and clients.
@@ -88,6 +90,20 @@ impl Metrics {
             ),
             retries: counter("g2a_task_retries_total", "Failed attempts requeued for a retry"),
             stale: counter("g2a_stale_reports_refused_total", "Heartbeats and reports refused by fencing"),
+            repeated: telemetry::register(
+                &registry,
+                IntCounterVec::new(
+                    Opts::new(
+                        "g2a_repeated_calls_total",
+                        "Lease requests and reports sent again after a lost reply, answered as the first was, by call",
+                    ),
+                    &["call"],
+                ),
+            ),
+            at_capacity: counter(
+                "g2a_lease_requests_at_capacity_total",
+                "Lease requests of a worker that held as many leases as it has slots, given no work",
+            ),
             artifact_bytes_in: counter("g2a_artifact_bytes_in_total", "Artifact bytes received"),
             artifact_bytes_out: counter("g2a_artifact_bytes_out_total", "Artifact bytes sent"),
             auth_refused: telemetry::register(
@@ -141,6 +157,12 @@ impl Metrics {
         self.lease_expiries.inc_by(ch.requeued as u64);
         self.retries.inc_by(ch.retried as u64);
         self.stale.inc_by(ch.stale as u64);
+        for (call, n) in [("lease", ch.regranted), ("report", ch.duplicate_reports)] {
+            if n > 0 {
+                self.repeated.with_label_values(&[call]).inc_by(n as u64);
+            }
+        }
+        self.at_capacity.inc_by(ch.at_capacity as u64);
         for (kind, outcome, secs) in &ch.finished {
             self.task_seconds.with_label_values(&[kind.as_str(), outcome]).observe(*secs);
             self.tasks_finished.with_label_values(&[kind.as_str(), outcome]).inc();

@@ -71,7 +71,7 @@ impl Scheduler {
             if let TaskState::Ready { not_before_ms } = &mut t.state {
                 *not_before_ms = (*not_before_ms).min(latest_retry);
             }
-            if let TaskState::Leased { worker, deadline_ms, since_ms } = &mut t.state {
+            if let TaskState::Leased { worker, deadline_ms, since_ms, .. } = &mut t.state {
                 *deadline_ms = now_ms + timeouts.get(&t.id).copied().unwrap_or(10_000);
                 if *since_ms == 0 {
                     // A lease from a store written before leases recorded their start.
@@ -239,6 +239,7 @@ impl Scheduler {
                         checkpoint: None,
                         started_ms: None,
                         finished_ms: None,
+                        reported: None,
                     },
                 );
             }

@@ -36,6 +36,7 @@ fn req(worker: &str) -> Event {
         capabilities: vec![Capability::Test],
         slots: 4,
         token: Default::default(),
+        ..Default::default()
     })
 }
 
@@ -144,11 +145,13 @@ fn stale_and_foreign_reports_are_refused_and_change_nothing() {
     assert!(matches!(s.handle(60_001, Event::Heartbeat(hb)).0, Reply::Ack(Ack::Refused(_))));
     assert_eq!(s.state(), &before);
     assert_eq!(s.handle(60_002, report("w2", &l2.task, l2.attempt, done(&l2.task))).0, Reply::Ack(Ack::Ok));
-    // A duplicate of an accepted completion is refused: no effect recorded twice.
-    assert!(matches!(
-        s.handle(60_003, report("w2", &l2.task, l2.attempt, done(&l2.task))).0,
-        Reply::Ack(Ack::Refused(_))
-    ));
+    // A duplicate of an accepted completion is acknowledged as the first was, and no effect
+    // is recorded twice.
+    let before = s.state().clone();
+    let (r, ch) = s.handle(60_003, report("w2", &l2.task, l2.attempt, done(&l2.task)));
+    assert_eq!(r, Reply::Ack(Ack::Ok));
+    assert!(ch.is_empty(), "{ch:?}");
+    assert_eq!(s.state(), &before);
 }
 
 #[test]
@@ -428,6 +431,7 @@ fn pipelines_share_the_fleet_by_priority_and_capabilities_gate_tasks() {
                 capabilities: vec![Capability::Gpu],
                 slots: 1,
                 token: Default::default(),
+                ..Default::default()
             }),
         )
         .0;
@@ -517,11 +521,17 @@ proptest! {
                 }
                 Op::Stale(k) => {
                     let (wk, t, a) = granted[k % granted.len()].clone();
-                    let current = s.state().tasks.get(&t).map(|r| (r.attempt, matches!(&r.state, TaskState::Leased { worker, .. } if *worker == wk)));
-                    if current.is_some_and(|(cur, held)| cur != a || !held) {
+                    let current = s.state().tasks.get(&t).map(|r| (r.attempt, matches!(&r.state, TaskState::Leased { worker, .. } if *worker == wk), r.reported));
+                    if current.is_some_and(|(cur, held, _)| cur != a || !held) {
+                        // Its own accepted report sent again is acknowledged; any other refused.
+                        let repeat = current.is_some_and(|(cur, _, reported)| cur == a && reported == Some(a));
                         let before = s.state().clone();
                         let (r, _) = s.handle(now, report(&wk, &t, a, done(&t)));
-                        prop_assert!(matches!(r, Reply::Ack(Ack::Refused(_))));
+                        if repeat {
+                            prop_assert_eq!(r, Reply::Ack(Ack::Ok));
+                        } else {
+                            prop_assert!(matches!(r, Reply::Ack(Ack::Refused(_))));
+                        }
                         prop_assert_eq!(s.state(), &before);
                     }
                 }
@@ -670,4 +680,76 @@ fn a_restored_backoff_ends_within_the_longest_backoff_whatever_clock_wrote_it() 
     assert!(grant(&mut s, now + config.backoff_cap_ms - 1, "w").is_none(), "a backoff may still run its course");
     let again = grant(&mut s, now + config.backoff_cap_ms, "w").expect("leased within the longest backoff");
     assert_eq!((again.task, again.attempt), (l.task, 2));
+}
+
+fn asked(worker: &str, request: u64, capacity: u32) -> Event {
+    Event::LeaseRequest(LeaseRequest {
+        worker: worker.into(),
+        capabilities: vec![Capability::Test],
+        slots: 1,
+        request,
+        capacity,
+        ..Default::default()
+    })
+}
+
+fn granted(r: Reply) -> Option<protocol::msg::Lease> {
+    match r {
+        Reply::Lease(LeaseReply::Granted(l)) => Some(*l),
+        _ => None,
+    }
+}
+
+#[test]
+fn a_lease_request_asked_again_gets_the_lease_it_was_granted_and_a_worker_holds_at_most_its_slots() {
+    let mut s = Scheduler::new(Config::default());
+    s.handle(0, Event::Submit(spec("p", 4, 0)));
+    let first = granted(s.handle(0, asked("w", 7, 2)).0).expect("a lease");
+    // Its reply was lost: the same request again is the same lease, and nothing changes.
+    let (r, ch) = s.handle(5, asked("w", 7, 2));
+    let again = granted(r).expect("the lease again");
+    assert_eq!((&again.task, again.attempt), (&first.task, first.attempt));
+    assert!(ch.is_empty() && ch.regranted == 1, "{ch:?}");
+    assert_eq!(s.leases_of("w"), 1);
+    let second = granted(s.handle(10, asked("w", 8, 2)).0).expect("a second slot's lease");
+    assert_ne!(second.task, first.task);
+    // Two slots, two leases: a third request gets no work, whatever its id.
+    let (r, ch) = s.handle(20, asked("w", 9, 2));
+    assert!(granted(r).is_none() && ch.at_capacity == 1, "a third lease for a worker of two slots");
+    // Another worker's request with the same id is its own.
+    let other = granted(s.handle(20, asked("v", 7, 2)).0).expect("another worker's lease");
+    assert!(other.task != first.task && other.task != second.task);
+    // A report frees its slot.
+    s.handle(30, report("w", &first.task, first.attempt, done(&first.task)));
+    let third = granted(s.handle(40, asked("w", 9, 2)).0).expect("a lease once a slot is free");
+    assert!(third.task != first.task && third.task != second.task && third.task != other.task);
+    // Once the attempt ended, its request asked again gets new work (or none), never it.
+    let late = granted(s.handle(50, asked("w", 7, 3)).0);
+    assert!(late.as_ref().is_none_or(|l| l.task != first.task), "{late:?}");
+}
+
+#[test]
+fn a_report_sent_again_is_acknowledged_as_the_first_was_and_applied_once() {
+    let mut s = Scheduler::new(Config::default());
+    s.handle(0, Event::Submit(spec("p", 1, 2)));
+    let l = grant(&mut s, 0, "w").expect("lease");
+    let (r, ch) = s.handle(10, report("w", &l.task, l.attempt, done(&l.task)));
+    assert!(matches!(r, Reply::Ack(Ack::Ok)) && !ch.is_empty());
+    let (r, ch) = s.handle(20, report("w", &l.task, l.attempt, done(&l.task)));
+    assert!(matches!(r, Reply::Ack(Ack::Ok)), "{r:?}");
+    assert!(ch.is_empty() && ch.duplicate_reports == 1 && ch.stale == 0, "{ch:?}");
+    // A failure reported twice is one failed attempt: one retry spent, not two.
+    let mut s = Scheduler::new(Config::default());
+    s.handle(0, Event::Submit(spec("p", 1, 2)));
+    let l = grant(&mut s, 0, "w").expect("lease");
+    let failed = || Outcome::failed(FailureKind::Transport, "lost");
+    s.handle(10, report("w", &l.task, l.attempt, failed()));
+    let (r, ch) = s.handle(20, report("w", &l.task, l.attempt, failed()));
+    assert!(matches!(r, Reply::Ack(Ack::Ok)) && ch.is_empty(), "{r:?} {ch:?}");
+    assert_eq!(s.state().tasks[&l.task].retries_used, 1);
+    // The report of an attempt whose lease expired was never accepted: it stays refused.
+    let l2 = grant(&mut s, 100_000, "w").expect("the retry");
+    s.handle(200_000, Event::Tick);
+    let (r, ch) = s.handle(200_001, report("w", &l2.task, l2.attempt, done(&l2.task)));
+    assert!(matches!(r, Reply::Ack(Ack::Refused(_))) && ch.stale == 1, "{r:?}");
 }

@@ -28,6 +28,7 @@ fn work(store: &mut SledStore, s: &mut Scheduler, n: usize, out: &mut dyn Write)
                 capabilities: vec![Capability::Test],
                 slots: 1,
                 token: Default::default(),
+                ..Default::default()
             }),
         );
         store.commit(s.state(), &ch).expect("commit");
@@ -140,6 +141,7 @@ fn kill_9_loses_no_acknowledged_transition() {
                 capabilities: vec![Capability::Test],
                 slots: 1,
                 token: Default::default(),
+                ..Default::default()
             }),
         );
         assert!(matches!(r, Reply::Lease(LeaseReply::Granted(_))));
@@ -168,6 +170,7 @@ fn task_logs_and_lineage_are_durable() {
                 capabilities: vec![Capability::Test],
                 slots: 1,
                 token: Default::default(),
+                ..Default::default()
             }),
         );
         store.commit(s.state(), &ch).expect("commit");

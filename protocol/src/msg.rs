@@ -12,8 +12,9 @@ use crate::spec::{Capability, PipelineSpec, StageSpec};
 /// carries the executor kinds' output versions ([`kinds_stamp`]). 4: a failed attempt's
 /// outcome carries its [`FailureKind`]. 5: calls carry proofs ([`crate::auth`]): lease
 /// requests, uploads and client calls the cluster token, heartbeats, reports and a lease's
-/// uploads the lease's secret.
-pub const WIRE_VERSION: u32 = 5;
+/// uploads the lease's secret. 6: a lease request carries its request id and the worker's
+/// slot count, and a request asked again gets the lease it was granted.
+pub const WIRE_VERSION: u32 = 6;
 
 /// The executor kinds' output versions as every message carries them (`chain=4,eval=4,...`, from
 /// [`crate::spec::KIND_VERSIONS`]). A task key names the output version of its kind, so a
@@ -234,7 +235,7 @@ pub fn decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, WireError> {
 }
 
 /// A worker asks for work.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct LeaseRequest {
     /// The worker's id.
     pub worker: String,
@@ -244,6 +245,15 @@ pub struct LeaseRequest {
     pub slots: u32,
     /// The cluster token: only the cluster's own workers get work.
     pub token: Token,
+    /// The request's id, unique among the worker's requests and the same when it asks again
+    /// after a lost reply: the coordinator answers such a request with the lease it granted
+    /// it, so a lost reply costs no attempt. 0: none (every request is new).
+    #[serde(default)]
+    pub request: u64,
+    /// The most leases the worker holds at once (its slot count); a request beyond it gets
+    /// no work. 0: no bound.
+    #[serde(default)]
+    pub capacity: u32,
 }
 
 /// A lease: the right to run one attempt of one task.
@@ -671,6 +681,7 @@ mod tests {
             capabilities: vec![Capability::Sim],
             slots: 2,
             token: Token::new("t0123456"),
+            ..Default::default()
         };
         let bytes = encode(&req);
         assert_eq!(decode::<LeaseRequest>(&bytes), Ok(req.clone()));

@@ -51,6 +51,7 @@ fn samples() -> Vec<Vec<u8>> {
         capabilities: vec![Capability::Sim, Capability::Test],
         slots: 2,
         token: Token::new("token-123"),
+        ..Default::default()
     };
     let lease = Lease {
         task: task(),

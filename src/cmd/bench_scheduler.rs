@@ -165,6 +165,7 @@ impl Bench {
             capabilities: vec![],
             slots: 1,
             token: self.token.clone(),
+            ..Default::default()
         });
         loop {
             for _ in 0..20 {

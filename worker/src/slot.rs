@@ -23,7 +23,13 @@ pub(crate) fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
         capabilities: cfg.capabilities.clone(),
         slots: 1,
         token: cfg.token.clone(),
+        request: 0,
+        capacity: cfg.slots,
     };
+    // Each request gets an id of its own; one whose answer never came is sent again with
+    // its id, so the coordinator answers with the lease it may have granted it.
+    let fresh = || LeaseRequest { request: request_id(), ..request.clone() };
+    let mut unanswered: Option<LeaseRequest> = None;
     // One heartbeat thread per slot, for the slot's attempts one after the other.
     let (beats, beat_rx) = std::sync::mpsc::channel::<Beat>();
     let beater = {
@@ -42,7 +48,11 @@ pub(crate) fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
     let mut refused_said = false;
     while !stop.load(Ordering::Relaxed) {
         let lease = next.take().or_else(|| {
-            let answer = call(&ctx.session, &keys::lease(&cfg.cluster), msg::encode(&request))?;
+            let asked = unanswered.take().unwrap_or_else(fresh);
+            let Some(answer) = call(&ctx.session, &keys::lease(&cfg.cluster), msg::encode(&asked)) else {
+                unanswered = Some(asked);
+                return None;
+            };
             match msg::decode::<LeaseReply>(&answer) {
                 Ok(reply) => Some(reply),
                 Err(e) => {
@@ -64,8 +74,13 @@ pub(crate) fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
             }
             Some(LeaseReply::Granted(l)) => {
                 ctx.metrics.busy.inc();
-                let ask = (!stop.load(Ordering::Relaxed)).then(|| request.clone());
-                next = run_lease(ctx, slot, &beats, *l, ask);
+                let ask = (!stop.load(Ordering::Relaxed)).then(fresh);
+                next = run_lease(ctx, slot, &beats, *l, ask.clone());
+                if next.is_none() {
+                    // The report's answer never came (or it was not sent): what rode on it
+                    // is asked again with its id.
+                    unanswered = ask;
+                }
                 ctx.metrics.busy.dec();
             }
             _ => std::thread::sleep(Duration::from_millis(cfg.poll_ms)),
@@ -74,6 +89,24 @@ pub(crate) fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
     drop(beats);
     if let Ok(h) = beater {
         let _ = h.join();
+    }
+}
+
+/// A lease request id no other request of this worker has had, nor (but by a chance of
+/// one in 2^64) one of another incarnation of a worker of the same name.
+fn request_id() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    static NEXT: std::sync::OnceLock<AtomicU64> = std::sync::OnceLock::new();
+    let next = NEXT.get_or_init(|| {
+        // A random start: std's hasher keys are drawn from the operating system.
+        let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+        h.write_u32(std::process::id());
+        AtomicU64::new(h.finish())
+    });
+    // 0 means "no id"; skip it.
+    match next.fetch_add(1, Ordering::Relaxed) {
+        0 => next.fetch_add(1, Ordering::Relaxed),
+        n => n,
     }
 }
 

@@ -20,6 +20,15 @@ impl Scheduler {
         if req.slots == 0 {
             return LeaseReply::NoWork;
         }
+        // Asked again after a lost reply: the lease it was granted, not a second one.
+        if let Some(id) = self.granted_to(&req) {
+            ch.regranted += 1;
+            return self.regrant(&id, now_ms);
+        }
+        if req.capacity > 0 && self.leases_of(&req.worker) >= req.capacity as usize {
+            ch.at_capacity += 1;
+            return LeaseReply::NoWork;
+        }
         // The runnable task of each pipeline, in stage order then shard order; each stage's
         // scan starts past its leading terminal tasks, and moves that start on.
         let mut best: Option<(f64, String, TaskId)> = None;
@@ -65,7 +74,6 @@ impl Scheduler {
         p.pass += 1.0 / f64::from(p.spec.priority.max(1));
         let Some(stage) = p.spec.stage(&id.stage).cloned() else { return LeaseReply::NoWork };
         ch.pipelines.insert(pname);
-        let input_groups = self.input_groups(&id, &stage);
         let Some(t) = self.state.tasks.get_mut(&id) else { return LeaseReply::NoWork };
         t.attempt += 1;
         self.progress.insert(id.clone(), (0.0, String::new()));
@@ -73,14 +81,47 @@ impl Scheduler {
             worker: req.worker.clone(),
             deadline_ms: now_ms + stage.heartbeat_timeout_ms,
             since_ms: now_ms,
+            request: req.request,
         };
         t.enter(leased, now_ms);
         ch.tasks.insert(id.clone());
         let resume = t.checkpoint.as_ref().map(|c| format!(", resuming from checkpoint {c}")).unwrap_or_default();
         ch.log(&id, now_ms, t.attempt, Some(&req.worker), format!("leased by {}{resume}", req.worker));
         self.leases.entry(req.worker).or_default().insert(id.clone());
+        self.granted(&id, stage)
+    }
+
+    /// The task a worker holds by the lease request `req` (asked again), if any.
+    fn granted_to(&self, req: &protocol::msg::LeaseRequest) -> Option<TaskId> {
+        if req.request == 0 {
+            return None;
+        }
+        self.leases.get(&req.worker)?.iter().find_map(|id| match self.state.tasks.get(id).map(|t| &t.state) {
+            Some(TaskState::Leased { request, .. }) if *request == req.request => Some(id.clone()),
+            _ => None,
+        })
+    }
+
+    /// The lease on `id` granted before, its deadline renewed as a heartbeat renews it (not
+    /// persisted: a restart gives every lease a fresh one).
+    fn regrant(&mut self, id: &TaskId, now_ms: u64) -> LeaseReply {
+        let timeout = timeout_of(&self.state, id);
+        let Some(stage) = self.state.pipelines.get(&id.pipeline).and_then(|p| p.spec.stage(&id.stage)).cloned() else {
+            return LeaseReply::NoWork;
+        };
+        if let Some(t) = self.state.tasks.get_mut(id)
+            && let TaskState::Leased { deadline_ms, .. } = &mut t.state
+        {
+            *deadline_ms = now_ms + timeout;
+        }
+        self.granted(id, stage)
+    }
+
+    /// The lease of the current attempt of the leased task `id`, of stage `stage`.
+    fn granted(&self, id: &TaskId, stage: protocol::StageSpec) -> LeaseReply {
+        let Some(t) = self.state.tasks.get(id) else { return LeaseReply::NoWork };
         LeaseReply::Granted(Box::new(Lease {
-            task: id,
+            task: id.clone(),
             attempt: t.attempt,
             // The service seals it: the state machine holds no secret.
             secret: protocol::LeaseSecret::default(),
@@ -88,7 +129,7 @@ impl Scheduler {
             heartbeat_ms: (stage.heartbeat_timeout_ms / 3).max(50),
             inputs: t.inputs.clone(),
             checkpoint: t.checkpoint.clone(),
-            input_groups,
+            input_groups: self.input_groups(id, &stage),
             stage,
         }))
     }
@@ -152,8 +193,16 @@ impl Scheduler {
 
     pub(super) fn report(&mut self, r: Report, now_ms: u64, ch: &mut Changes) -> Ack {
         if let Err(e) = self.holds(&r.worker, &r.task, r.attempt) {
+            // Sent again after a lost reply: acknowledged as the first was, applied once.
+            if self.state.tasks.get(&r.task).is_some_and(|t| t.reported == Some(r.attempt) && t.attempt == r.attempt) {
+                ch.duplicate_reports += 1;
+                return Ack::Ok;
+            }
             ch.stale += 1;
             return Ack::Refused(e);
+        }
+        if let Some(t) = self.state.tasks.get_mut(&r.task) {
+            t.reported = Some(r.attempt);
         }
         if let Some(l) = self.leases.get_mut(&r.worker) {
             l.remove(&r.task);

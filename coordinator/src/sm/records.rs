@@ -44,6 +44,9 @@ pub enum TaskState {
         /// When the lease was granted.
         #[serde(default)]
         since_ms: u64,
+        /// The lease request it answered ([`protocol::msg::LeaseRequest::request`]), 0 for none.
+        #[serde(default)]
+        request: u64,
     },
     /// Done.
     Completed {
@@ -108,6 +111,10 @@ pub struct TaskRec {
     /// epoch); none while it is not one of those.
     #[serde(default)]
     pub finished_ms: Option<u64>,
+    /// The last attempt whose report was accepted: that report sent again (its reply was
+    /// lost) is acknowledged as the first was, and not applied twice.
+    #[serde(default)]
+    pub reported: Option<u32>,
 }
 
 impl TaskRec {
@@ -264,6 +271,12 @@ pub struct Changes {
     pub requeued: usize,
     /// Stale heartbeats or reports refused (for metrics).
     pub stale: usize,
+    /// Lease requests asked again, answered with the lease granted before (for metrics).
+    pub regranted: usize,
+    /// Reports sent again, acknowledged as the first was and not applied again (for metrics).
+    pub duplicate_reports: usize,
+    /// Lease requests of a worker that held as many leases as it has slots (for metrics).
+    pub at_capacity: usize,
     /// Attempts that failed and were requeued for a retry (for metrics).
     pub retried: usize,
     /// Attempts that ended, as (executor kind, outcome, seconds under lease) (for metrics).
