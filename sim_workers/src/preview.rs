@@ -94,13 +94,20 @@ pub fn grid(frames: &[&Frame], cols: usize) -> Frame {
     Frame { width, height, rgb }
 }
 
-/// Writes an atomic file: a temporary sibling first, renamed into place when complete.
+/// Writes an atomic file: a temporary sibling first, renamed into place when complete. A
+/// write that fails (a full disk, say) leaves neither: the temporary file is removed.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SimError> {
     let tmp = partial_path(path);
-    let mut f = std::fs::File::create(&tmp).map_err(io_err("creating", &tmp))?;
-    f.write_all(bytes).map_err(io_err("writing", &tmp))?;
-    f.sync_all().map_err(io_err("syncing", &tmp))?;
-    std::fs::rename(&tmp, path).map_err(io_err("renaming into place", path))
+    let written = (|| {
+        let mut f = std::fs::File::create(&tmp).map_err(io_err("creating", &tmp))?;
+        f.write_all(bytes).map_err(io_err("writing", &tmp))?;
+        f.sync_all().map_err(io_err("syncing", &tmp))?;
+        std::fs::rename(&tmp, path).map_err(io_err("renaming into place", path))
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
 }
 
 /// The temporary name a file is written under before it is complete.

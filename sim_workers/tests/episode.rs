@@ -100,6 +100,57 @@ fn parallel_recording_leaves_only_complete_files() {
     }
 }
 
+/// Recording onto a disk that fills up fails, naming the file, and leaves only whole
+/// episodes: nothing at an episode's name until it is complete, and no temporary file.
+#[test]
+fn recording_onto_a_full_disk_fails_and_leaves_only_complete_files() {
+    let job = |seed| EpisodeJob {
+        task: "press_button".into(),
+        split: Split::Eval(sim_workers::Level::MTG),
+        seed,
+        operator: OperatorKind::Expert,
+    };
+    let sizing = tempfile::tempdir().expect("tmp");
+    let one = record(sizing.path(), &[job(0)]);
+    let bytes = std::fs::metadata(&one[0].path).expect("an episode").len();
+    // Room for about two and a half episodes.
+    let root = tempfile::tempdir().expect("tmp");
+    let disk = root.path().join("disk");
+    std::fs::create_dir_all(&disk).expect("mount point");
+    let size = (bytes * 5 / 2).div_ceil(4096) * 4096;
+    let mounted = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+        .arg(&disk)
+        .output()
+        .expect("mount");
+    assert!(
+        mounted.status.success(),
+        "this test mounts a small tmpfs to fill a disk, which needs root (CI runs as root): {}",
+        String::from_utf8_lossy(&mounted.stderr)
+    );
+    struct Unmount<'a>(&'a std::path::Path);
+    impl Drop for Unmount<'_> {
+        fn drop(&mut self) {
+            let _ = std::process::Command::new("umount").arg("-l").arg(self.0).status();
+        }
+    }
+    let _unmount = Unmount(&disk);
+    let jobs: Vec<EpisodeJob> = (0..6).map(job).collect();
+    let settings = RecordSettings { width: 64, height: 64, ..Default::default() };
+    let err = record_many(&common::suite(), &jobs, &disk, settings, 2, &|_| {}).expect_err("the disk is full");
+    let text = err.to_string();
+    assert!(text.contains(".mcap") && text.to_lowercase().contains("space"), "{text}");
+    let names: Vec<String> = std::fs::read_dir(&disk)
+        .expect("dir")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(!names.is_empty() && names.len() < jobs.len(), "{names:?}");
+    for name in &names {
+        assert!(name.ends_with(".mcap"), "a temporary file was left behind: {names:?}");
+        Episode::read(&disk.join(name)).expect("every file left is a whole episode");
+    }
+}
+
 #[test]
 fn a_png_whose_header_names_a_huge_frame_is_refused_before_anything_is_allocated() {
     // Found by the `png` fuzz target: a header of 255 x 4,294,903,104 pixels made the decoder
