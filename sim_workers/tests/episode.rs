@@ -149,6 +149,13 @@ fn recording_onto_a_full_disk_fails_and_leaves_only_complete_files() {
         assert!(name.ends_with(".mcap"), "a temporary file was left behind: {names:?}");
         Episode::read(&disk.join(name)).expect("every file left is a whole episode");
     }
+    // Recording an episode again where there is no room for it keeps the one there.
+    let kept = jobs.iter().find(|j| names.contains(&j.file_name())).expect("a recorded job");
+    let before = std::fs::read(disk.join(kept.file_name())).expect("the episode");
+    record_many(&common::suite(), std::slice::from_ref(kept), &disk, settings, 1, &|_| {})
+        .expect_err("no room for another episode");
+    let after = std::fs::read(disk.join(kept.file_name())).expect("the episode is still there");
+    assert!(after == before, "a failed rewrite changed the episode that was there");
 }
 
 #[test]
