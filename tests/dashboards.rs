@@ -3,8 +3,8 @@
 //! and two workers on loopback, finds the workers through the coordinator's service
 //! discovery, and scrapes them; every Grafana dashboard imports as shipped (unique panel
 //! ids, the datasource and cluster variables, a grid that fits) and queries only metric
-//! names the code exports, in PromQL that Prometheus accepts (and that returns data for the
-//! evaluation's Wilson bounds).
+//! names the code exports, in PromQL that Prometheus accepts and that returns data for a
+//! pipeline it watched (with a retry, a refused call and a limit hit among its events).
 
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -15,7 +15,9 @@ mod common;
 
 use common::{Cluster, free_port, http_get};
 
-/// The small pipeline plus 4 no-op tasks on a test worker.
+/// The small pipeline plus 4 no-op tasks on a test worker, and a task that fails its first
+/// attempt at the end (the failures annotation has a failure to show, after a `fail_n` task
+/// that completed at the start made its series).
 const NOOP_STAGE: &str = r#"
 [[stages]]
 name = "noop"
@@ -24,6 +26,20 @@ shards = 4
 requires = ["test"]
 [stages.params]
 ms = 10
+[[stages]]
+name = "warm"
+kind = "fail_n"
+requires = ["test"]
+[stages.params]
+n = 0
+[[stages]]
+name = "flaky"
+kind = "fail_n"
+inputs = ["eval"]
+requires = ["test"]
+retries = 2
+[stages.params]
+n = 1
 "#;
 
 struct Prometheus(Child);
@@ -85,13 +101,59 @@ fn encode(q: &str) -> String {
 
 #[test]
 fn prometheus_scrapes_the_cluster_and_every_dashboard_query_is_served() {
-    let mut c = Cluster::new("dash");
+    // Few log lines an attempt: the limit panel has a hit to show.
+    let mut c = Cluster::with_coordinator_args("dash", &["--max-log-lines", "3"]);
+    let coord = format!("127.0.0.1:{}", c.http_port);
+
+    // A real Prometheus with the shipped scrape configuration, watching from the start.
+    let tsdb = tempfile::tempdir().expect("tsdb");
+    let shipped = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("dashboards/prometheus.yml"))
+        .expect("dashboards/prometheus.yml");
+    let config = shipped
+        .replace("127.0.0.1:9464", &coord)
+        .replace("cluster: g2a", &format!("cluster: {}", c.cluster))
+        .replace("5s", "1s");
+    let config_path = tsdb.path().join("prometheus.yml");
+    std::fs::write(&config_path, config).expect("config");
+    let port = free_port();
+    let prom_addr = format!("127.0.0.1:{port}");
+    let child = Command::new("prometheus")
+        .arg(format!("--config.file={}", config_path.display()))
+        .arg(format!("--storage.tsdb.path={}", tsdb.path().join("data").display()))
+        .arg(format!("--web.listen-address={prom_addr}"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("the `prometheus` binary (Debian's prometheus package; scripts/setup.sh installs it)");
+    let _prom = Prometheus(child);
+    let t = Instant::now();
+    while std::net::TcpStream::connect(&prom_addr).is_err() {
+        assert!(t.elapsed() < Duration::from_secs(30), "prometheus did not start listening on {prom_addr}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    // It listens before its storage is open and answers 503 until then: wait for `/-/ready`.
+    while !http_get(&prom_addr, "/-/ready").0.contains("200") {
+        assert!(t.elapsed() < Duration::from_secs(30), "prometheus on {prom_addr} did not become ready");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    // Scraped once before anything happens: every increase is seen from its start.
+    while json(&prom_addr, "/api/v1/targets")["data"]["activeTargets"]
+        .as_array()
+        .is_none_or(|ts| !ts.iter().any(|t| t["labels"]["job"] == "g2a-coordinator" && t["health"] == "up"))
+    {
+        assert!(t.elapsed() < Duration::from_secs(30), "prometheus did not scrape the coordinator");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+
     c.add_worker("sim", "sim,render,train");
     c.add_worker("tester", "test");
     c.submit(&(common::small_pipeline("metrics") + NOOP_STAGE));
-    let counts = c.wait_done("metrics", 9, Duration::from_secs(300));
-    assert_eq!(counts.get("completed").copied(), Some(9), "{counts:?}");
-    let coord = format!("127.0.0.1:{}", c.http_port);
+    let counts = c.wait_done("metrics", 11, Duration::from_secs(300));
+    assert_eq!(counts.get("completed").copied(), Some(11), "{counts:?}");
+    let done = Instant::now();
+    // A call with a wrong token, for the refusals panel.
+    let o = c.g2a(&["cancel", "metrics", "--token", "wrong-token-456"]);
+    assert!(!o.status.success(), "a cancel with a wrong token was taken");
 
     // Every metric name the coordinator and the workers export.
     let mut names = BTreeSet::new();
@@ -116,39 +178,8 @@ fn prometheus_scrapes_the_cluster_and_every_dashboard_query_is_served() {
         }
     }
 
-    // A real Prometheus with the shipped scrape configuration.
-    let tsdb = tempfile::tempdir().expect("tsdb");
-    let shipped = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("dashboards/prometheus.yml"))
-        .expect("dashboards/prometheus.yml");
-    let config = shipped
-        .replace("127.0.0.1:9464", &coord)
-        .replace("cluster: g2a", &format!("cluster: {}", c.cluster))
-        .replace("5s", "1s");
-    let config_path = tsdb.path().join("prometheus.yml");
-    std::fs::write(&config_path, config).expect("config");
-    let port = free_port();
-    let prom_addr = format!("127.0.0.1:{port}");
-    let child = Command::new("prometheus")
-        .arg(format!("--config.file={}", config_path.display()))
-        .arg(format!("--storage.tsdb.path={}", tsdb.path().join("data").display()))
-        .arg(format!("--web.listen-address={prom_addr}"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("the `prometheus` binary (Debian's prometheus package; scripts/setup.sh installs it)");
-    let _prom = Prometheus(child);
-
     // The coordinator and both discovered workers become healthy targets.
     let t = Instant::now();
-    while std::net::TcpStream::connect(&prom_addr).is_err() {
-        assert!(t.elapsed() < Duration::from_secs(30), "prometheus did not start listening on {prom_addr}");
-        std::thread::sleep(Duration::from_millis(200));
-    }
-    // It listens before its storage is open and answers 503 until then: wait for `/-/ready`.
-    while !http_get(&prom_addr, "/-/ready").0.contains("200") {
-        assert!(t.elapsed() < Duration::from_secs(30), "prometheus on {prom_addr} did not become ready");
-        std::thread::sleep(Duration::from_millis(200));
-    }
     loop {
         let up = json(&prom_addr, "/api/v1/targets");
         let healthy = up["data"]["activeTargets"]
@@ -181,9 +212,23 @@ fn prometheus_scrapes_the_cluster_and_every_dashboard_query_is_served() {
         std::thread::sleep(Duration::from_millis(500));
     }
 
+    // Rates need two samples: every target is scraped twice more after the pipeline ended.
+    let t = Instant::now();
+    loop {
+        let secs = done.elapsed().as_secs();
+        let q = format!("min(count_over_time(up[{}s]))", secs.max(1));
+        let v = json(&prom_addr, &format!("/api/v1/query?query={}", encode(&q)));
+        let scrapes: f64 = v["data"]["result"][0]["value"][1].as_str().and_then(|n| n.parse().ok()).unwrap_or(0.0);
+        if scrapes >= 2.0 {
+            break;
+        }
+        assert!(t.elapsed() < Duration::from_secs(30), "targets not scraped twice since the pipeline ended: {v}");
+        std::thread::sleep(Duration::from_millis(500));
+    }
     // Every dashboard: imports as shipped, and every query is served.
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("dashboards/grafana");
     let mut boards = 0;
+    let mut empty = Vec::new();
     for entry in std::fs::read_dir(&dir).expect("dashboards/grafana") {
         let path = entry.expect("entry").path();
         let board: serde_json::Value =
@@ -217,13 +262,16 @@ fn prometheus_scrapes_the_cluster_and_every_dashboard_query_is_served() {
                 .iter()
                 .map(|t| t["expr"].as_str().expect("expr").to_string())
                 .collect();
-            exprs.extend(
-                board["annotations"]["list"]
-                    .as_array()
-                    .into_iter()
-                    .flatten()
-                    .filter_map(|a| a["expr"].as_str().map(String::from)),
-            );
+            if p == &panels[0] {
+                // The board's annotations, once.
+                exprs.extend(
+                    board["annotations"]["list"]
+                        .as_array()
+                        .into_iter()
+                        .flatten()
+                        .filter_map(|a| a["expr"].as_str().map(String::from)),
+                );
+            }
             for expr in exprs {
                 assert!(expr.contains("$cluster"), "{}: `{expr}` ignores the cluster variable", path.display());
                 for name in metric_names(&expr) {
@@ -232,8 +280,12 @@ fn prometheus_scrapes_the_cluster_and_every_dashboard_query_is_served() {
                 let q = expr.replace("$cluster", ".*");
                 let v = json(&prom_addr, &format!("/api/v1/query?query={}", encode(&q)));
                 assert_eq!(v["status"], "success", "{}: Prometheus refused `{q}`: {v}", path.display());
+                if v["data"]["result"].as_array().is_none_or(Vec::is_empty) {
+                    empty.push(format!("{}: {} `{q}`", path.display(), p["title"]));
+                }
             }
         }
     }
     assert!(boards >= 4, "the scheduler, workers, training and evaluation dashboards");
+    assert!(empty.is_empty(), "queries that return no data for a pipeline Prometheus watched:\n{}", empty.join("\n"));
 }

@@ -165,7 +165,11 @@ impl Metrics {
         self.at_capacity.inc_by(ch.at_capacity as u64);
         for (kind, outcome, secs) in &ch.finished {
             self.task_seconds.with_label_values(&[kind.as_str(), outcome]).observe(*secs);
-            self.tasks_finished.with_label_values(&[kind.as_str(), outcome]).inc();
+            // Both outcomes' series exist once a kind's first attempt ends: a panel or an
+            // annotation of failures sees the first one as an increase from 0.
+            for o in ["completed", "failed"] {
+                self.tasks_finished.with_label_values(&[kind.as_str(), o]).inc_by(u64::from(o == *outcome));
+            }
         }
     }
 

@@ -217,13 +217,13 @@ impl Run<'_> {
             let name = format!("preview-{}-{}-{}-{:06}.png", info.policy, job.split, job.task, job.seed);
             Some(write_preview(self.ctx, &name, &side_by_side(&ep.video.frames, &robot_frames), &mut self.outputs)?)
         };
-        let outcome = if success { "success" } else { "failure" };
         let level = job.split.to_string();
-        self.eval
-            .metrics
-            .episodes
-            .with_label_values(&[info.policy.as_str(), info.variant.as_str(), level.as_str(), outcome])
-            .inc();
+        // Both outcomes' series exist once either does: a success rate with no success yet is
+        // 0 on a dashboard, not "no data".
+        for (outcome, this) in [("success", success), ("failure", !success)] {
+            let labels = [info.policy.as_str(), info.variant.as_str(), level.as_str(), outcome];
+            self.eval.metrics.episodes.with_label_values(&labels).inc_by(u64::from(this));
+        }
         Ok(EpisodeRecord {
             policy: info.policy.clone(),
             variant: info.variant.clone(),
