@@ -549,3 +549,47 @@ fn a_call_sent_again_after_a_lost_reply_gets_the_first_answer_and_a_worker_holds
     assert_eq!(common::metric(&m, "g2a_repeated_calls_total", "call=\"report\""), Some(1.0));
     assert_eq!(common::metric(&m, "g2a_lease_requests_at_capacity_total", ""), Some(1.0));
 }
+
+/// A coordinator down longer than the worker tries its reports, and the worker restarted
+/// meanwhile: the finished attempts wait in the worker's outbox and count when it returns.
+#[test]
+fn finished_work_waits_in_the_outbox_across_a_coordinator_outage_and_a_worker_restart() {
+    let mut c = Cluster::new("outbox");
+    c.add_worker_with("w", "test", 2);
+    c.submit(
+        "name = \"held\"\n[[stages]]\nname = \"a\"\nkind = \"sleep\"\nshards = 2\nrequires = [\"test\"]\n\
+         heartbeat_timeout_ms = 5000\n[stages.params]\nms = 1500\n",
+    );
+    let t = Instant::now();
+    while c.counts("held").get("leased").copied().unwrap_or(0) < 2 {
+        assert!(t.elapsed() < Duration::from_secs(30), "not leased: {:?}", c.counts("held"));
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    c.kill_coordinator();
+    // Both attempts finish with no coordinator to report to, and wait on disk.
+    let outbox = c.store.path().join("worker-w").join("outbox");
+    let waiting = || std::fs::read_dir(&outbox).map(|d| d.count()).unwrap_or(0);
+    let t = Instant::now();
+    while waiting() < 2 {
+        assert!(t.elapsed() < Duration::from_secs(20), "{} attempts wait in {}", waiting(), outbox.display());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // The worker is killed while they wait, and comes back (same name, same folder) after
+    // the coordinator does.
+    let mut w = c.workers.remove(0);
+    let _ = w.kill();
+    let _ = w.wait();
+    c.start_coordinator();
+    c.add_worker_with("w", "test", 2);
+    let counts = c.wait_done("held", 2, Duration::from_secs(60));
+    assert_eq!(counts.get("completed").copied(), Some(2), "{counts:?}");
+    let s = c.status().expect("status");
+    for task in s["pipelines"][0]["tasks"].as_array().expect("tasks") {
+        assert_eq!(task["attempt"], 1, "an attempt that finished was run again: {task}");
+    }
+    let t = Instant::now();
+    while waiting() > 0 {
+        assert!(t.elapsed() < Duration::from_secs(10), "answered attempts stay in the outbox");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}

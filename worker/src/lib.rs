@@ -25,6 +25,7 @@ use zenoh::Wait;
 
 mod context;
 mod metrics;
+mod outbox;
 mod slot;
 pub mod testing;
 pub mod transfer;
@@ -76,6 +77,14 @@ pub enum WorkerError {
     /// Two executors of one kind were registered.
     #[error("two executors of kind `{0}` were registered; a worker runs each kind with one")]
     DuplicateKind(String),
+    /// The outbox folder cannot be used.
+    #[error("the outbox {} cannot be used: {why}", path.display())]
+    Outbox {
+        /// The folder.
+        path: PathBuf,
+        /// Why.
+        why: String,
+    },
     /// A service could not start.
     #[error("service `{name}` cannot start: {why}")]
     Service {
@@ -202,6 +211,8 @@ struct Ctx {
     executors: BTreeMap<String, Arc<dyn Executor>>,
     cache: BlobStore,
     metrics: WorkerMetrics,
+    /// Finished attempts until the coordinator answers their reports.
+    outbox: outbox::Outbox,
 }
 
 impl Worker {
@@ -266,7 +277,22 @@ impl Worker {
         }
         let token = session.liveliness().declare_token(keys::worker(&cfg.cluster, &cfg.id)).wait().map_err(zerr)?;
         let stop = Arc::new(AtomicBool::new(false));
-        let ctx = Arc::new(Ctx { session: session.clone(), cfg: cfg.clone(), executors, cache, metrics });
+        let outbox = outbox::Outbox::open(cfg.data_dir.join("outbox"))
+            .map_err(|e| WorkerError::Outbox { path: cfg.data_dir.join("outbox"), why: e.to_string() })?;
+        let waiting = outbox.len();
+        if waiting > 0 {
+            tracing::info!(worker = %cfg.id, "{waiting} finished attempts from before the restart wait in the outbox");
+        }
+        let ctx = Arc::new(Ctx { session: session.clone(), cfg: cfg.clone(), executors, cache, metrics, outbox });
+        {
+            let (ctx, stop) = (ctx.clone(), stop.clone());
+            threads.push(
+                std::thread::Builder::new()
+                    .name("g2a-worker-outbox".into())
+                    .spawn(move || ctx.outbox.resend_loop(&ctx, &stop))
+                    .map_err(zerr)?,
+            );
+        }
         for slot in 0..cfg.slots.max(1) {
             let (ctx, stop) = (ctx.clone(), stop.clone());
             threads.push(

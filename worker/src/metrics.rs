@@ -11,6 +11,8 @@ pub struct WorkerMetrics {
     pub slots: IntGauge,
     /// Slots running a task.
     pub busy: IntGauge,
+    /// Finished attempts whose reports no coordinator has answered yet.
+    pub outbox: IntGauge,
     tasks: IntCounterVec,
     task_seconds: HistogramVec,
     /// Artifact bytes uploaded.
@@ -44,6 +46,7 @@ impl WorkerMetrics {
         WorkerMetrics {
             slots: gauge("g2a_worker_slots", "Task slots of this worker"),
             busy: gauge("g2a_worker_slots_busy", "Slots running a task"),
+            outbox: gauge("g2a_worker_outbox_attempts", "Finished attempts waiting in the outbox for the coordinator"),
             artifact_bytes_out: counter("g2a_worker_artifact_bytes_out_total", "Artifact bytes uploaded"),
             artifact_bytes_in: counter("g2a_worker_artifact_bytes_in_total", "Artifact bytes downloaded"),
             cache_hits: counter("g2a_worker_cache_hits_total", "Inputs found in the download cache"),

@@ -7,14 +7,14 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use protocol::ArtifactId;
-use protocol::msg::{
-    self, Ack, Heartbeat, InlineOutput, Lease, LeaseReply, LeaseRequest, Outcome, Report, ReportCall, ReportReply, keys,
-};
+use protocol::msg::{self, Ack, Heartbeat, Lease, LeaseReply, LeaseRequest, keys};
 
-use crate::{Ctx, ExecError, Output, TaskContext, WorkerConfig, call, transfer};
+use crate::{Ctx, ExecError, Output, TaskContext, WorkerConfig, call, outbox, transfer};
 
 /// Log lines kept per attempt and sent with its report.
 const LOG_LINES: usize = 200;
+/// Tries of the slot's own report before it is left to the outbox's thread.
+const REPORT_TRIES: u32 = 3;
 
 pub(crate) fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
     let cfg = &ctx.cfg;
@@ -232,6 +232,22 @@ fn run_lease(
     // deleted inode, one by one, each time it allocates a new one).
     let workdir = ctx.cfg.data_dir.join("work").join(format!("slot{slot}"));
     let outcome = run_attempt(ctx, &lease, &att, &workdir);
+    let secs = att.started.elapsed().as_secs_f64();
+    ctx.metrics.observe_task(&lease.stage.kind, outcome.is_ok(), secs);
+    if let Err(e) = &outcome {
+        att.note(format!("error ({}): {e}", e.kind().as_str()));
+    }
+    // On disk before anything is sent, and its uploads made while the heartbeats go on.
+    let log = att.log.lock().map(|l| l.iter().cloned().collect()).unwrap_or_default();
+    let entry = ctx.outbox.put(&lease, outcome, log, &workdir).or_else(|e| {
+        att.note(format!("the outcome could not be kept on disk: {e}"));
+        let log = att.log.lock().map(|l| l.iter().cloned().collect()).unwrap_or_default();
+        ctx.outbox.put(&lease, Err(e), log, &workdir)
+    });
+    if let Ok(name) = &entry {
+        att.progress(1.0, "uploading outputs");
+        ctx.outbox.send(ctx, name, false, None, 1);
+    }
     if let Err(e) = empty_folder(&workdir) {
         att.note(format!("emptying the working folder {}: {e}", workdir.display()));
     }
@@ -239,26 +255,33 @@ fn run_lease(
     if beating {
         let _ = finished_rx.recv();
     }
-    let secs = att.started.elapsed().as_secs_f64();
-    ctx.metrics.observe_task(&lease.stage.kind, outcome.is_ok(), secs);
+    let name = match entry {
+        Ok(name) => name,
+        Err(e) => {
+            tracing::error!("the attempt's outcome was not kept, and is lost: {e}");
+            return None;
+        }
+    };
     if att.fenced.load(Ordering::Relaxed) {
         // Another attempt owns the task now; our result would be refused anyway.
+        ctx.outbox.drop_entry(&name);
         return None;
     }
-    if let Err(e) = &outcome {
-        att.note(format!("error ({}): {e}", e.kind().as_str()));
+    // The slot sends its own report first: its answer carries the next lease. What no
+    // coordinator answers now waits in the outbox, whose thread sends it later.
+    match ctx.outbox.send(ctx, &name, true, next, REPORT_TRIES) {
+        Some(outbox::Sent::Answered(next)) => next,
+        _ => {
+            att.note("no coordinator answered the report: it waits in the outbox".into());
+            ctx.outbox.sync(&name);
+            None
+        }
     }
-    send_report(ctx, &lease, &att, outcome, next)
 }
 
 /// The attempt itself: the executor of the lease's kind, run on its parsed stage with its
 /// inputs fetched on demand; then its outputs, inline or uploaded.
-fn run_attempt(
-    ctx: &Ctx,
-    lease: &Lease,
-    att: &Attempt,
-    workdir: &Path,
-) -> Result<(Vec<ArtifactId>, Inline), ExecError> {
+fn run_attempt(ctx: &Ctx, lease: &Lease, att: &Attempt, workdir: &Path) -> Result<Vec<Output>, ExecError> {
     let (session, cfg) = (&ctx.session, &ctx.cfg);
     let c = cfg.cluster.as_str();
     let exec = ctx.executors.get(&lease.stage.kind).ok_or_else(|| {
@@ -298,15 +321,14 @@ fn run_attempt(
     };
     progress(0.0, "started");
     // A panicking executor fails its attempt; it must not take the slot thread with it.
-    let outputs = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| exec.run(&task_ctx))).map_err(|p| {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| exec.run(&task_ctx))).map_err(|p| {
         let what = p
             .downcast_ref::<String>()
             .cloned()
             .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
             .unwrap_or_default();
         ExecError::Failed(format!("executor `{}` panicked: {what}", lease.stage.kind))
-    })??;
-    place_outputs(ctx, lease, outputs, workdir, &tag)
+    })?
 }
 
 /// What entitles this attempt's uploads: its lease.
@@ -339,82 +361,6 @@ fn checkpoint(ctx: &Ctx, lease: &Lease, att: &Attempt, file: &Path, tag: &str) -
     }
 }
 
-/// Small outputs ride in the report; the others (and bytes the report has no room left
-/// for, written to the working folder first) are uploaded.
-fn place_outputs(
-    ctx: &Ctx,
-    lease: &Lease,
-    outputs: Vec<Output>,
-    workdir: &Path,
-    tag: &str,
-) -> Result<(Vec<ArtifactId>, Inline), ExecError> {
-    let mut ids = Vec::new();
-    let mut inline = Inline::default();
-    for (i, output) in outputs.into_iter().enumerate() {
-        let file = match output {
-            Output::Bytes(b) => {
-                if let Some(id) = inline.try_push(&b) {
-                    ids.push(id);
-                    continue;
-                }
-                let file = workdir.join(format!("spilled-output-{i}"));
-                std::fs::write(&file, &b).map_err(|e| ExecError::storage("writing output", &file, e))?;
-                file
-            }
-            Output::File(f) => {
-                if let Some(id) = inline.take(&f)? {
-                    ids.push(id);
-                    continue;
-                }
-                f
-            }
-        };
-        let (id, bytes) = transfer::upload(&ctx.session, &ctx.cfg.cluster, &file, tag, &grant(&ctx.cfg, lease))?;
-        ctx.metrics.artifact_bytes_out.inc_by(bytes);
-        ids.push(id);
-    }
-    ctx.metrics.artifact_bytes_out.inc_by(inline.bytes.len() as u64);
-    Ok((ids, inline))
-}
-
-/// Reports the attempt's outcome with its log and inline outputs, retrying a lost reply;
-/// returns the coordinator's answer to `next`.
-fn send_report(
-    ctx: &Ctx,
-    lease: &Lease,
-    att: &Attempt,
-    outcome: Result<(Vec<ArtifactId>, Inline), ExecError>,
-    next: Option<LeaseRequest>,
-) -> Option<LeaseReply> {
-    let (session, cfg) = (&ctx.session, &ctx.cfg);
-    let (outcome, inline) = match outcome {
-        Ok((ids, inline)) => (Outcome::Completed(ids), inline),
-        Err(e) => (Outcome::failed(e.kind(), e.to_string()), Inline::default()),
-    };
-    let report = Report {
-        worker: cfg.id.clone(),
-        task: lease.task.clone(),
-        attempt: lease.attempt,
-        secret: lease.secret.clone(),
-        outcome,
-        log: att.log.lock().map(|l| l.iter().cloned().collect()).unwrap_or_default(),
-    };
-    let payload = msg::encode_with_bytes(&ReportCall { report, inline: inline.outputs, next }, &inline.bytes);
-    // A lost reply is retried: the coordinator refuses a duplicate, so at most one counts.
-    for _ in 0..20 {
-        if let Some(reply) = call(session, &keys::report(&cfg.cluster), payload.clone())
-            .and_then(|p| msg::decode::<ReportReply>(&p).ok())
-        {
-            if let Ack::Refused(e) = &reply.ack {
-                tracing::warn!("the coordinator refused the report: {e}");
-            }
-            return reply.next;
-        }
-        std::thread::sleep(Duration::from_millis(250));
-    }
-    None
-}
-
 /// Makes `dir` an existing, empty folder, keeping the folder itself.
 fn empty_folder(dir: &Path) -> std::io::Result<()> {
     let entries = match std::fs::read_dir(dir) {
@@ -431,62 +377,4 @@ fn empty_folder(dir: &Path) -> std::io::Result<()> {
         }
     }
     Ok(())
-}
-
-/// The outputs that travel inside a report, and their bytes, concatenated.
-#[derive(Default)]
-struct Inline {
-    outputs: Vec<InlineOutput>,
-    bytes: Vec<u8>,
-}
-
-impl Inline {
-    /// The most bytes the next inline output may have.
-    fn room(&self) -> u64 {
-        msg::INLINE_REPORT_BYTES.saturating_sub(self.bytes.len() as u64).min(msg::INLINE_OUTPUT_BYTES)
-    }
-
-    /// Takes `file` into the report when it is small and the report has room; returns its
-    /// id then, `None` when it must be uploaded.
-    fn take(&mut self, file: &Path) -> Result<Option<ArtifactId>, ExecError> {
-        let len = std::fs::metadata(file).map_err(|e| ExecError::storage("reading output", file, e))?.len();
-        if len > self.room() {
-            return Ok(None);
-        }
-        let bytes = std::fs::read(file).map_err(|e| ExecError::storage("reading output", file, e))?;
-        Ok(self.try_push(&bytes))
-    }
-
-    /// Takes bytes into the report when it has room; returns their id then.
-    fn try_push(&mut self, bytes: &[u8]) -> Option<ArtifactId> {
-        (bytes.len() as u64 <= self.room()).then(|| self.push(bytes))
-    }
-
-    fn push(&mut self, bytes: &[u8]) -> ArtifactId {
-        let id = ArtifactId::of(bytes);
-        self.outputs.push(InlineOutput { id: id.clone(), len: bytes.len() as u64 });
-        self.bytes.extend_from_slice(bytes);
-        id
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_report_carries_small_outputs_up_to_its_budget() {
-        let mut inline = Inline::default();
-        let per = msg::INLINE_OUTPUT_BYTES as usize;
-        assert_eq!(inline.try_push(&vec![1u8; per + 1]), None, "over the per-output bound");
-        let fits = (msg::INLINE_REPORT_BYTES / msg::INLINE_OUTPUT_BYTES) as u8;
-        for k in 0..fits {
-            let bytes = vec![k; per];
-            assert_eq!(inline.try_push(&bytes), Some(ArtifactId::of(&bytes)));
-        }
-        assert_eq!(inline.try_push(&[9u8]), None, "the report is full");
-        assert_eq!(inline.bytes.len() as u64, msg::INLINE_REPORT_BYTES);
-        let lens: Vec<u64> = inline.outputs.iter().map(|o| o.len).collect();
-        assert_eq!(lens, vec![msg::INLINE_OUTPUT_BYTES; usize::from(fits)]);
-    }
 }

@@ -122,18 +122,59 @@ pub fn upload(
     tag: &str,
     grant: &UploadGrant,
 ) -> Result<(ArtifactId, u64), ExecError> {
-    let id = hash_file(path)?;
-    let mut f = std::fs::File::open(path).map_err(|e| ExecError::storage("opening", path, e))?;
-    let total = f.metadata().map_err(|e| ExecError::storage("reading", path, e))?.len();
+    try_upload(session, cluster, path, tag, grant).map_err(UploadError::into_inner)
+}
+
+/// Why an upload did not finish.
+#[derive(Debug)]
+pub(crate) enum UploadError {
+    /// No coordinator answered: the same upload may succeed later.
+    Unanswered(ExecError),
+    /// The coordinator or the local file refused it: it will not succeed as it is.
+    Failed(ExecError),
+}
+
+impl UploadError {
+    pub(crate) fn into_inner(self) -> ExecError {
+        match self {
+            UploadError::Unanswered(e) | UploadError::Failed(e) => e,
+        }
+    }
+}
+
+/// [`upload`], saying whether a failure was for want of an answer.
+pub(crate) fn try_upload(
+    session: &zenoh::Session,
+    cluster: &str,
+    path: &Path,
+    tag: &str,
+    grant: &UploadGrant,
+) -> Result<(ArtifactId, u64), UploadError> {
+    upload_file(session, cluster, path, tag, grant)
+        .map_err(|(answered, e)| if answered { UploadError::Failed(e) } else { UploadError::Unanswered(e) })
+}
+
+/// The upload; an error says whether the coordinator answered.
+fn upload_file(
+    session: &zenoh::Session,
+    cluster: &str,
+    path: &Path,
+    tag: &str,
+    grant: &UploadGrant,
+) -> Result<(ArtifactId, u64), (bool, ExecError)> {
+    let answered = |e: ExecError| (true, e);
+    let id = hash_file(path).map_err(answered)?;
+    let mut f = std::fs::File::open(path).map_err(|e| answered(ExecError::storage("opening", path, e)))?;
+    let total = f.metadata().map_err(|e| answered(ExecError::storage("reading", path, e)))?.len();
     let mut offset = 0u64;
     let mut moved = 0u64;
     let mut tries = 0;
     let mut buf = vec![0u8; total.min(CHUNK_BYTES) as usize];
     loop {
         use std::io::Seek;
-        f.seek(std::io::SeekFrom::Start(offset)).map_err(|e| ExecError::storage("seeking in", path, e))?;
+        f.seek(std::io::SeekFrom::Start(offset)).map_err(|e| answered(ExecError::storage("seeking in", path, e)))?;
         let want = (total - offset).min(CHUNK_BYTES) as usize;
-        f.read_exact(&mut buf[..want]).map_err(|e| ExecError::storage("reading", path, e))?;
+        f.read_exact(&mut buf[..want]).map_err(|e| answered(ExecError::storage("reading", path, e)))?;
         let put = BlobPut { upload: tag.to_string(), id: id.clone(), offset, total, grant: grant.clone() };
         let reply = call(session, &keys::blob_put(cluster), msg::encode_with_bytes(&put, &buf[..want]))
             .and_then(|p| msg::decode::<BlobPutReply>(&p).ok());
@@ -144,19 +185,22 @@ pub fn upload(
                 offset = n;
             }
             Some(BlobPutReply::Need(n)) => {
-                return Err(ExecError::Transport(format!(
+                return Err(answered(ExecError::Transport(format!(
                     "upload of {id}: the coordinator asked for byte {n} of {total}"
-                )));
+                ))));
             }
             Some(BlobPutReply::Refused(e)) => {
-                return Err(ExecError::Transport(format!("upload of {id} refused: {e}")));
+                return Err(answered(ExecError::Transport(format!("upload of {id} refused: {e}"))));
             }
             None => {
                 tries += 1;
                 if tries >= CHUNK_TRIES {
-                    return Err(ExecError::Transport(format!(
-                        "upload of {id}: no coordinator answered for the chunk at byte {offset}"
-                    )));
+                    return Err((
+                        false,
+                        ExecError::Transport(format!(
+                            "upload of {id}: no coordinator answered for the chunk at byte {offset}"
+                        )),
+                    ));
                 }
             }
         }

@@ -1,0 +1,402 @@
+//! Finished attempts waiting for the coordinator. An attempt's outcome, log and outputs go
+//! to disk (`outbox/` in the worker's data folder) before its report is first sent, and stay
+//! until the coordinator answers the report: a coordinator down for any length of time, or a
+//! worker restarted meanwhile, loses no finished work. The slot sends its own attempt's
+//! report first (its answer carries the slot's next lease); what no coordinator answered
+//! then is sent by the outbox's thread, again and again, until one does.
+//!
+//! An entry is a folder: `entry.json` (the report without its outputs' bytes), `inline.bin`
+//! (the small outputs, one after the other) and the output files to upload. It is written
+//! under a temporary name and renamed into place whole, so a worker killed while writing one
+//! leaves no half entry. An entry is synced to disk once its report goes unanswered (it will
+//! wait), so one that waits survives the host's crash as well as the worker's. A report sent twice (a reply lost, or the slot and the thread both
+//! sending) is answered as the first was: the coordinator applies it once.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+use protocol::msg::{self, Ack, FailureKind, InlineOutput, Lease, LeaseRequest, Outcome, Report, ReportCall, keys};
+use protocol::{ArtifactId, LeaseSecret, TaskId};
+use serde::{Deserialize, Serialize};
+
+use crate::transfer::{UploadError, try_upload};
+use crate::{Ctx, ExecError, Output, call};
+
+/// How often the outbox's thread sends what waits.
+const RESEND_EVERY: Duration = Duration::from_millis(500);
+
+/// The finished attempts on disk, and which of them a sender holds now.
+pub(crate) struct Outbox {
+    dir: PathBuf,
+    sending: Mutex<BTreeSet<String>>,
+}
+
+/// What a report needs besides its outputs' bytes.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Entry {
+    task: TaskId,
+    attempt: u32,
+    secret: LeaseSecret,
+    /// Its outputs in order, `None` for a failed attempt.
+    outputs: Option<Vec<Placed>>,
+    /// A failed attempt's kind and error.
+    failure: Option<(FailureKind, String)>,
+    log: Vec<String>,
+}
+
+/// Where an output waits.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+enum Placed {
+    /// In `inline.bin`, at its place in the order.
+    Inline { id: ArtifactId, len: u64 },
+    /// A file of the entry's folder, to upload.
+    File { name: String },
+    /// Uploaded (its file removed from the entry).
+    Uploaded { id: ArtifactId },
+}
+
+/// What sending an entry came to.
+pub(crate) enum Sent {
+    /// The coordinator answered the report (and the lease request riding on it, if any).
+    Answered(Option<msg::LeaseReply>),
+    /// No coordinator answered: the entry waits.
+    Waiting,
+}
+
+impl Outbox {
+    /// The outbox in `dir`; temporary entries left by a worker killed while writing them go.
+    pub(crate) fn open(dir: PathBuf) -> std::io::Result<Self> {
+        std::fs::create_dir_all(&dir)?;
+        for e in std::fs::read_dir(&dir)? {
+            let e = e?;
+            if e.file_name().to_string_lossy().starts_with("tmp-") {
+                std::fs::remove_dir_all(e.path())?;
+            }
+        }
+        Ok(Outbox { dir, sending: Mutex::new(BTreeSet::new()) })
+    }
+
+    /// How many finished attempts wait.
+    pub(crate) fn len(&self) -> usize {
+        self.names().len()
+    }
+
+    fn names(&self) -> Vec<String> {
+        let Ok(entries) = std::fs::read_dir(&self.dir) else { return Vec::new() };
+        let mut names: Vec<String> = entries
+            .filter_map(|e| e.ok()?.file_name().into_string().ok())
+            .filter(|n| n.starts_with("attempt-"))
+            .collect();
+        names.sort();
+        names
+    }
+
+    /// Writes an attempt's outcome to disk: outputs small enough ride in the report, the
+    /// others are moved (or copied, when they are not the attempt's own files under
+    /// `workdir`) into the entry. Returns the entry's name.
+    pub(crate) fn put(
+        &self,
+        lease: &Lease,
+        outcome: Result<Vec<Output>, ExecError>,
+        log: Vec<String>,
+        workdir: &Path,
+    ) -> Result<String, ExecError> {
+        static TMP: AtomicU64 = AtomicU64::new(0);
+        let name = format!("attempt-{}-{}", blake3::hash(lease.task.to_string().as_bytes()).to_hex(), lease.attempt);
+        let tmp = self.dir.join(format!("tmp-{}-{}", std::process::id(), TMP.fetch_add(1, Ordering::Relaxed)));
+        let written = self.write_entry(&tmp, lease, outcome, log, workdir).and_then(|()| {
+            let at = self.dir.join(&name);
+            // A stale entry of the same attempt (a worker restarted mid-send) is replaced.
+            let _ = std::fs::remove_dir_all(&at);
+            std::fs::rename(&tmp, &at).map_err(|e| ExecError::storage("placing the outbox entry", &at, e))
+        });
+        if let Err(e) = written {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
+        Ok(name)
+    }
+
+    fn write_entry(
+        &self,
+        dir: &Path,
+        lease: &Lease,
+        outcome: Result<Vec<Output>, ExecError>,
+        log: Vec<String>,
+        workdir: &Path,
+    ) -> Result<(), ExecError> {
+        let store = |what: &str, path: &Path, e| ExecError::storage(what, path, e);
+        std::fs::create_dir_all(dir).map_err(|e| store("creating the outbox entry", dir, e))?;
+        let mut inline = Vec::new();
+        let (outputs, failure) = match outcome {
+            Ok(outs) => {
+                let mut placed = Vec::new();
+                for (i, out) in outs.into_iter().enumerate() {
+                    placed.push(place(dir, i, out, workdir, &mut inline)?);
+                }
+                (Some(placed), None)
+            }
+            Err(e) => (None, Some((e.kind(), e.to_string()))),
+        };
+        let entry = Entry {
+            task: lease.task.clone(),
+            attempt: lease.attempt,
+            secret: lease.secret.clone(),
+            outputs,
+            failure,
+            log,
+        };
+        let bin = dir.join("inline.bin");
+        std::fs::write(&bin, &inline).map_err(|e| store("writing", &bin, e))?;
+        let json = dir.join("entry.json");
+        let text =
+            serde_json::to_vec(&entry).map_err(|e| ExecError::Storage(format!("encoding an outbox entry: {e}")))?;
+        std::fs::write(&json, text).map_err(|e| store("writing", &json, e))
+    }
+
+    /// Makes entry `name` survive the host's crash too (a worker process killed keeps it
+    /// without): done for an entry that waits, not on the way of every report.
+    pub(crate) fn sync(&self, name: &str) {
+        let dir = self.dir.join(name);
+        let files = std::fs::read_dir(&dir).into_iter().flatten().filter_map(|e| Some(e.ok()?.path()));
+        for f in files.chain([dir.clone(), self.dir.clone()]) {
+            if let Err(e) = std::fs::File::open(&f).and_then(|f| f.sync_all()) {
+                tracing::warn!("syncing the outbox entry {}: {e}", f.display());
+            }
+        }
+    }
+
+    /// Sends entry `name`: its uploads, then (with `report`) its report with `next` riding
+    /// on it, tried `tries` times. The entry goes once the coordinator answers the report; it
+    /// waits when none does. `None` when another sender holds it now, or it is gone.
+    pub(crate) fn send(
+        &self,
+        ctx: &Ctx,
+        name: &str,
+        report: bool,
+        next: Option<LeaseRequest>,
+        tries: u32,
+    ) -> Option<Sent> {
+        if !self.sending.lock().ok()?.insert(name.to_string()) {
+            return None;
+        }
+        let sent = self.send_held(ctx, name, report, next, tries);
+        if let Ok(mut s) = self.sending.lock() {
+            s.remove(name);
+        }
+        sent
+    }
+
+    fn send_held(&self, ctx: &Ctx, name: &str, report: bool, next: Option<LeaseRequest>, tries: u32) -> Option<Sent> {
+        let dir = self.dir.join(name);
+        let json = dir.join("entry.json");
+        let mut entry: Entry = serde_json::from_slice(&std::fs::read(&json).ok()?).ok()?;
+        if !upload(ctx, &dir, &mut entry) {
+            return Some(Sent::Waiting);
+        }
+        // What was uploaded is not uploaded again.
+        if let Ok(text) = serde_json::to_vec(&entry) {
+            let _ = std::fs::write(&json, text);
+        }
+        if !report {
+            return Some(Sent::Waiting);
+        }
+        let (session, cfg) = (&ctx.session, &ctx.cfg);
+        let mut outcome = match &entry.failure {
+            Some((kind, error)) => Outcome::failed(*kind, error.clone()),
+            None => Outcome::Completed(Vec::new()),
+        };
+        let mut inline = Vec::new();
+        if let Outcome::Completed(ids) = &mut outcome {
+            for p in entry.outputs.iter().flatten() {
+                match p {
+                    Placed::Inline { id, len } => {
+                        inline.push(InlineOutput { id: id.clone(), len: *len });
+                        ids.push(id.clone());
+                    }
+                    Placed::Uploaded { id } => ids.push(id.clone()),
+                    Placed::File { .. } => return Some(Sent::Waiting),
+                }
+            }
+        }
+        let bytes = if inline.is_empty() { Vec::new() } else { std::fs::read(dir.join("inline.bin")).ok()? };
+        let report = Report {
+            worker: cfg.id.clone(),
+            task: entry.task.clone(),
+            attempt: entry.attempt,
+            secret: entry.secret.clone(),
+            outcome,
+            log: entry.log.clone(),
+        };
+        let payload = msg::encode_with_bytes(&ReportCall { report, inline, next }, &bytes);
+        for i in 0..tries {
+            if i > 0 {
+                std::thread::sleep(Duration::from_millis(250));
+            }
+            let Some(reply) = call(session, &keys::report(&cfg.cluster), payload.clone())
+                .and_then(|p| msg::decode::<msg::ReportReply>(&p).ok())
+            else {
+                continue;
+            };
+            if let Ack::Refused(e) = &reply.ack {
+                tracing::warn!(task = %entry.task, attempt = entry.attempt, "the coordinator refused the report: {e}");
+            }
+            if let Err(e) = std::fs::remove_dir_all(&dir) {
+                tracing::warn!("removing the answered outbox entry {}: {e}", dir.display());
+            }
+            return Some(Sent::Answered(reply.next));
+        }
+        Some(Sent::Waiting)
+    }
+
+    /// Forgets entry `name` unsent (its attempt was fenced: another attempt owns the task).
+    pub(crate) fn drop_entry(&self, name: &str) {
+        let _ = std::fs::remove_dir_all(self.dir.join(name));
+    }
+
+    /// Sends what waits, every [`RESEND_EVERY`], until `stop`.
+    pub(crate) fn resend_loop(&self, ctx: &Ctx, stop: &std::sync::atomic::AtomicBool) {
+        while !stop.load(Ordering::Relaxed) {
+            let waiting = self.names();
+            ctx.metrics.outbox.set(waiting.len() as i64);
+            for name in waiting {
+                if stop.load(Ordering::Relaxed) {
+                    return;
+                }
+                let _ = self.send(ctx, &name, true, None, 1);
+            }
+            std::thread::sleep(RESEND_EVERY);
+        }
+    }
+}
+
+/// Uploads the entry's files, each marked uploaded as it goes; `false` when no coordinator
+/// answered (the rest wait). An upload the coordinator refused fails the attempt.
+fn upload(ctx: &Ctx, dir: &Path, entry: &mut Entry) -> bool {
+    let (session, cfg) = (&ctx.session, &ctx.cfg);
+    let grant = msg::UploadGrant::Lease {
+        worker: cfg.id.clone(),
+        task: entry.task.clone(),
+        attempt: entry.attempt,
+        secret: entry.secret.clone(),
+    };
+    let tag = format!("{}-{}-{}", cfg.id, entry.attempt, blake3::hash(entry.task.to_string().as_bytes()).to_hex());
+    let Some(outputs) = entry.outputs.as_mut() else { return true };
+    for p in outputs.iter_mut() {
+        let Placed::File { name } = p else { continue };
+        let file = dir.join(&*name);
+        match try_upload(session, &cfg.cluster, &file, &tag, &grant) {
+            Ok((id, bytes)) => {
+                ctx.metrics.artifact_bytes_out.inc_by(bytes);
+                let _ = std::fs::remove_file(&file);
+                *p = Placed::Uploaded { id };
+            }
+            Err(UploadError::Unanswered(_)) => return false,
+            Err(UploadError::Failed(e)) => {
+                entry.outputs = None;
+                entry.failure = Some((e.kind(), e.to_string()));
+                return true;
+            }
+        }
+    }
+    true
+}
+
+/// An output into entry folder `dir`: inline when small, else a file of the folder.
+fn place(dir: &Path, i: usize, out: Output, workdir: &Path, inline: &mut Vec<u8>) -> Result<Placed, ExecError> {
+    let room =
+        |inline: &Vec<u8>| msg::INLINE_REPORT_BYTES.saturating_sub(inline.len() as u64).min(msg::INLINE_OUTPUT_BYTES);
+    let name = format!("output-{i}");
+    let to = dir.join(&name);
+    match out {
+        Output::Bytes(b) => {
+            if b.len() as u64 <= room(inline) {
+                inline.extend_from_slice(&b);
+                return Ok(Placed::Inline { id: ArtifactId::of(&b), len: b.len() as u64 });
+            }
+            std::fs::write(&to, &b).map_err(|e| ExecError::storage("writing output", &to, e))?;
+        }
+        Output::File(f) => {
+            let len = std::fs::metadata(&f).map_err(|e| ExecError::storage("reading output", &f, e))?.len();
+            if len <= room(inline) {
+                let b = std::fs::read(&f).map_err(|e| ExecError::storage("reading output", &f, e))?;
+                inline.extend_from_slice(&b);
+                return Ok(Placed::Inline { id: ArtifactId::of(&b), len });
+            }
+            // The attempt's own files move; anything else (a cached input passed on) is copied.
+            let moved = f.starts_with(workdir) && std::fs::rename(&f, &to).is_ok();
+            if !moved {
+                std::fs::copy(&f, &to).map_err(|e| ExecError::storage("copying output", &f, e))?;
+            }
+        }
+    }
+    Ok(Placed::File { name })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_outputs_ride_inline_up_to_the_report_budget_and_the_rest_wait_as_files() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let (entry, work) = (dir.path().join("entry"), dir.path().join("work"));
+        std::fs::create_dir_all(&entry).expect("entry");
+        std::fs::create_dir_all(&work).expect("work");
+        let mut inline = Vec::new();
+        let per = msg::INLINE_OUTPUT_BYTES as usize;
+        let big = place(&entry, 0, Output::Bytes(vec![1u8; per + 1]), &work, &mut inline).expect("placed");
+        assert!(matches!(big, Placed::File { .. }), "over the per-output bound");
+        let fits = (msg::INLINE_REPORT_BYTES / msg::INLINE_OUTPUT_BYTES) as usize;
+        for k in 0..fits {
+            let bytes = vec![k as u8; per];
+            let p = place(&entry, k + 1, Output::Bytes(bytes.clone()), &work, &mut inline).expect("placed");
+            assert!(matches!(p, Placed::Inline { ref id, len } if *id == ArtifactId::of(&bytes) && len == per as u64));
+        }
+        let full = place(&entry, fits + 1, Output::Bytes(vec![9u8]), &work, &mut inline).expect("placed");
+        assert!(matches!(full, Placed::File { .. }), "the report is full");
+        assert_eq!(inline.len() as u64, msg::INLINE_REPORT_BYTES);
+        // The attempt's own file moves into the entry; any other is copied, and stays.
+        let (own, other) = (work.join("own.bin"), dir.path().join("cached.bin"));
+        std::fs::write(&own, vec![3u8; per + 1]).expect("own");
+        std::fs::write(&other, vec![4u8; per + 1]).expect("other");
+        let Placed::File { name } = place(&entry, 90, Output::File(own.clone()), &work, &mut inline).expect("own")
+        else {
+            panic!("a big file waits as a file")
+        };
+        assert!(!own.exists() && entry.join(name).exists(), "the attempt's file was not moved");
+        place(&entry, 91, Output::File(other.clone()), &work, &mut inline).expect("other");
+        assert!(other.exists() && entry.join("output-91").exists(), "a file not the attempt's own was moved");
+    }
+
+    #[test]
+    fn an_entry_is_whole_or_absent_and_a_half_written_one_goes_at_open() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let outbox_dir = dir.path().join("outbox");
+        std::fs::create_dir_all(outbox_dir.join("tmp-99-0")).expect("a half-written entry");
+        let outbox = Outbox::open(outbox_dir.clone()).expect("open");
+        assert!(!outbox_dir.join("tmp-99-0").exists());
+        assert_eq!(outbox.len(), 0);
+        let task = TaskId { pipeline: "p".into(), revision: 1, stage: "a".into(), shard: 0 };
+        let lease: Lease = serde_json::from_value(serde_json::json!({
+            "task": task, "attempt": 2, "secret": "", "shards": 1, "heartbeat_ms": 100, "inputs": [],
+            "checkpoint": null, "input_groups": [],
+            "stage": protocol::PipelineSpec::parse(
+                "name = \"p\"\n[[stages]]\nname = \"a\"\nkind = \"echo\"\n", "t").expect("spec").stages[0],
+        }))
+        .expect("a lease");
+        let name = outbox.put(&lease, Ok(vec![Output::Bytes(b"out".to_vec())]), vec!["line".into()], dir.path());
+        let name = name.expect("put");
+        assert_eq!(outbox.len(), 1);
+        let entry: Entry =
+            serde_json::from_slice(&std::fs::read(outbox_dir.join(&name).join("entry.json")).expect("entry.json"))
+                .expect("an entry");
+        assert_eq!((entry.task, entry.attempt, entry.log), (task, 2, vec!["line".to_string()]));
+        assert_eq!(std::fs::read(outbox_dir.join(&name).join("inline.bin")).expect("inline"), b"out");
+        outbox.drop_entry(&name);
+        assert_eq!(outbox.len(), 0);
+    }
+}
