@@ -354,5 +354,5 @@ fn the_python_generator_sketch_speaks_the_current_wire_version() {
         "{} encodes another version",
         path.display()
     );
-    assert!(!text.contains("\"v\":1,") && !text.contains("\"v\":2,"), "its docstring names an old version");
+    assert!((1..v).all(|old| !text.contains(&format!("\"v\":{old},"))), "its docstring names an old version");
 }
