@@ -122,7 +122,11 @@ def quantiles(metric, by, scale=""):
 
 def scheduler():
     b = Board("g2a-scheduler", "gen2act / Scheduler", "Tasks, queue, leases, fencing and the store of the coordinator.")
-    b.annotate("retries", f"sum by (kind) (increase(g2a_task_retries_total{{{C}}}[1m])) > 0", "orange")
+    b.annotate(
+        "failed attempts",
+        f'sum by (kind) (increase(g2a_task_attempts_total{{{C}, outcome="failed"}}[1m])) > 0',
+        "orange",
+    )
     b.panel("Tasks by state", [(f"sum by (state) (g2a_tasks{{{C}}})", "{{state}}")], stack=True)
     b.panel("Tasks by kind and state", [(f"sum by (kind, state) (g2a_tasks{{{C}}})", "{{kind}} {{state}}")])
     b.panel("Queue depth (runnable, waiting for a worker)", [(f"sum by (kind) (g2a_queue_depth{{{C}}})", "{{kind}}")])
@@ -253,6 +257,10 @@ def workers():
     )
     b.panel("Attempt duration on workers", quantiles("g2a_worker_task_duration_seconds", "kind"), unit="s")
     b.panel("Policy inference latency (one action chunk)", quantiles("g2a_policy_inference_seconds", "worker"), unit="s")
+    b.panel(
+        "Finished attempts waiting for the coordinator (outbox), per worker",
+        [(f'sum by (worker) (g2a_worker_outbox_attempts{{{C}, job="g2a-worker"}})', "{{worker}}")],
+    )
     return b
 
 
