@@ -11,7 +11,7 @@ MUJOCO_DYNAMIC_LINK_DIR ?= $(HOME)/.cache/gen2act/mujoco-$(MUJOCO_VERSION)/lib
 export MUJOCO_DYNAMIC_LINK_DIR
 CARGO ?= cargo
 
-.PHONY: setup build run run-full demo test test-backends lint bench fuzz fuzz-seeds
+.PHONY: setup build run run-full demo test test-backends lint bench fuzz fuzz-seeds soak
 
 setup:
 	@scripts/setup.sh
@@ -56,6 +56,12 @@ bench: build
 	$(CARGO_TARGET_DIR)/release/g2a bench sim
 	$(CARGO_TARGET_DIR)/release/g2a bench expert --seeds 100
 	$(CARGO_TARGET_DIR)/release/g2a bench eval --episodes 3
+
+## The nemesis for a given time (SOAK_SECS, default 600): pipelines of 1,002 tasks, one after
+## the other, while workers and the coordinator are killed, frozen and restarted; prints the figures.
+SOAK_SECS ?= 600
+soak: setup
+	G2A_SOAK_SECS=$(SOAK_SECS) $(CARGO) nextest run --features gen2act/faults --test nemesis --no-capture
 
 ## Fuzzing with cargo-fuzz (libFuzzer; needs a nightly toolchain, and installs cargo-fuzz
 ## from crates.io when missing): every target of fuzz/ for FUZZ_SECS seconds each, from the
