@@ -57,7 +57,7 @@ bench: build
 	$(CARGO_TARGET_DIR)/release/g2a bench expert --seeds 100
 	$(CARGO_TARGET_DIR)/release/g2a bench eval --episodes 3
 
-## The nemesis for a given time (SOAK_SECS, default 600): pipelines of 1,002 tasks, one after
+## The nemesis for a given time (SOAK_SECS, default 600): pipelines of 1,018 tasks, one after
 ## the other, while workers and the coordinator are killed, frozen and restarted; prints the figures.
 SOAK_SECS ?= 600
 soak: setup

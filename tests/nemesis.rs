@@ -1,5 +1,8 @@
 //! The nemesis: a pipeline of 1,000+ tasks with an input every task reads and a multi-chunk
-//! output, on 4 worker daemons, while a nemesis kills workers with SIGKILL, freezes them
+//! output, and 16 tasks of 3 s that a frozen worker wakes up in the middle of (its link
+//! lease gives it up after 1 s, so its stale heartbeats and reports meet the next attempt's
+//! lease: fencing is what refuses them), on
+//! 4 worker daemons, while a nemesis kills workers with SIGKILL, freezes them
 //! with SIGSTOP/SIGCONT, kills and restarts the coordinator, and runs artifact gc. Then a
 //! checker reads the whole history from the store and verifies: every task completed
 //! exactly once, no result accepted from a fenced attempt, every artifact's bytes match its
@@ -42,6 +45,15 @@ retries = 20
 heartbeat_timeout_ms = 2000
 [stages.params]
 ms = 100
+[[stages]]
+name = "long"
+kind = "sleep"
+shards = 16
+requires = ["test"]
+retries = 20
+heartbeat_timeout_ms = 8000
+[stages.params]
+ms = 3000
 [[stages]]
 name = "reduce"
 kind = "echo"
@@ -254,8 +266,8 @@ fn a_pipeline_under_a_nemesis_completes_every_task_exactly_once_and_loses_nothin
         let name = format!("nemesis{round}");
         let shards = 1000;
         c.submit(&pipeline(&name, shards));
-        let seen = under_nemesis(&mut c, &name, u64::from(shards) + 2, &mut rng, &mut faults, Duration::from_secs(240));
-        tasks += u64::from(shards) + 2;
+        let seen = under_nemesis(&mut c, &name, u64::from(shards) + 18, &mut rng, &mut faults, Duration::from_secs(240));
+        tasks += u64::from(shards) + 18;
         // The checker reads the store of a stopped coordinator; it restarts after.
         c.kill_coordinator();
         let (events, artifacts) = check(c.store.path(), &name, &seen);
@@ -263,7 +275,7 @@ fn a_pipeline_under_a_nemesis_completes_every_task_exactly_once_and_loses_nothin
         eprintln!(
             "nemesis round {round}: {} tasks, {events} history events, {artifacts} artifacts; {} worker kills, \
              {} freezes, {} coordinator restarts, {} gc runs so far; checker: every promise held",
-            shards + 2,
+            shards + 18,
             faults.worker_kills,
             faults.freezes,
             faults.coordinator_restarts,
