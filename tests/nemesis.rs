@@ -1,7 +1,7 @@
 //! The nemesis: a pipeline of 1,000+ tasks with an input every task reads and a multi-chunk
-//! output, and 16 tasks of 3 s that a frozen worker wakes up in the middle of (its link
-//! lease gives it up after 1 s, so its stale heartbeats and reports meet the next attempt's
-//! lease: fencing is what refuses them), on
+//! output, and 16 tasks of 3 s that a frozen worker wakes up in the middle of (a 5 s freeze
+//! outlasts their 4 s heartbeat deadline, so its stale heartbeats and reports meet the next
+//! attempt's lease: fencing is what refuses them; with fencing off the checker fails), on
 //! 4 worker daemons, while a nemesis kills workers with SIGKILL, freezes them
 //! with SIGSTOP/SIGCONT, kills and restarts the coordinator, and runs artifact gc. Then a
 //! checker reads the whole history from the store and verifies: every task completed
@@ -23,6 +23,8 @@ use protocol::ArtifactId;
 use protocol::msg::{Control, ControlReply};
 
 const WORKERS: usize = 4;
+/// How long a frozen worker stays frozen: past the 3 s tasks' 4 s heartbeat deadline.
+const FREEZE: Duration = Duration::from_millis(5000);
 
 fn pipeline(name: &str, shards: u32) -> String {
     format!(
@@ -51,7 +53,7 @@ kind = "sleep"
 shards = 16
 requires = ["test"]
 retries = 20
-heartbeat_timeout_ms = 8000
+heartbeat_timeout_ms = 4000
 [stages.params]
 ms = 3000
 [[stages]]
@@ -129,7 +131,7 @@ fn under_nemesis(
         }
         assert!(t.elapsed() < limit, "{name} did not finish within {limit:?} under the nemesis ({faults:?})");
         if let Some((i, since)) = frozen
-            && since.elapsed() > Duration::from_millis(2500)
+            && since.elapsed() > FREEZE
         {
             signal(&c.workers[i], "-CONT");
             frozen = None;
@@ -266,7 +268,8 @@ fn a_pipeline_under_a_nemesis_completes_every_task_exactly_once_and_loses_nothin
         let name = format!("nemesis{round}");
         let shards = 1000;
         c.submit(&pipeline(&name, shards));
-        let seen = under_nemesis(&mut c, &name, u64::from(shards) + 18, &mut rng, &mut faults, Duration::from_secs(240));
+        let seen =
+            under_nemesis(&mut c, &name, u64::from(shards) + 18, &mut rng, &mut faults, Duration::from_secs(240));
         tasks += u64::from(shards) + 18;
         // The checker reads the store of a stopped coordinator; it restarts after.
         c.kill_coordinator();
@@ -287,7 +290,7 @@ fn a_pipeline_under_a_nemesis_completes_every_task_exactly_once_and_loses_nothin
     }
     println!(
         "nemesis: {round} pipelines, {tasks} tasks in {:.0} s; {} worker kills (SIGKILL), {} freezes (SIGSTOP \
-         2.5 s), {} coordinator restarts (SIGKILL), {} gc runs; checker: every task completed exactly once, no \
+         5 s), {} coordinator restarts (SIGKILL), {} gc runs; checker: every task completed exactly once, no \
          fenced result accepted, every artifact matches its id, every downstream task read the accepted outputs, \
          no acknowledged completion lost",
         started.elapsed().as_secs_f64(),
