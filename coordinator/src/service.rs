@@ -668,7 +668,7 @@ mod tests {
                             *w += 1;
                             (*w, commits.written())
                         };
-                        commits.wait_durable(seq, &flush).expect("flushed");
+                        commits.wait_durable(seq, flush).expect("flushed");
                         let on_disk = durable.load(Ordering::SeqCst);
                         assert!(on_disk >= mine, "write {mine} acknowledged while only {on_disk} were durable");
                     }
@@ -688,16 +688,16 @@ mod tests {
             _ => Ok(()),
         };
         let first = commits.written();
-        commits.wait_durable(first, &flush).expect("the first flush succeeds");
+        commits.wait_durable(first, flush).expect("the first flush succeeds");
         let second = commits.written();
-        let e = commits.wait_durable(second, &flush).expect_err("the second flush fails");
+        let e = commits.wait_durable(second, flush).expect_err("the second flush fails");
         assert!(e.contains("input/output error"), "{e}");
         // A flush after a failed fsync could succeed for pages the kernel dropped.
         let third = commits.written();
-        let e = commits.wait_durable(third, &flush).expect_err("nothing is durable after a failed flush");
+        let e = commits.wait_durable(third, flush).expect_err("nothing is durable after a failed flush");
         assert!(e.contains("input/output error"), "{e}");
         assert_eq!(tries.load(Ordering::SeqCst), 2, "the failed flush was tried again");
-        commits.wait_durable(first, &flush).expect("a write made durable before the failure stays so");
+        commits.wait_durable(first, flush).expect("a write made durable before the failure stays so");
     }
 
     #[test]
