@@ -9,30 +9,13 @@ mod common;
 use common::{Cluster, TOKEN, free_port, http_get, signal};
 use protocol::msg::keys;
 
-const BIG: &str = r#"
-name = "big"
-[[stages]]
-name = "work"
-kind = "sleep"
-shards = 200
-requires = ["test"]
-heartbeat_timeout_ms = 2000
-[stages.params]
-ms = 40
-[[stages]]
-name = "reduce"
-kind = "echo"
-inputs = ["work"]
-requires = ["test"]
-"#;
-
 #[test]
 fn a_200_task_pipeline_survives_a_killed_worker_and_a_killed_coordinator() {
     let mut c = Cluster::new("kill");
     for i in 0..3 {
         c.add_worker(&format!("w{i}"), "test");
     }
-    c.submit(BIG);
+    c.submit(&common::work_then_reduce("big", 200, 40));
     // Mid-pipeline: SIGKILL a worker while it holds tasks.
     let t = Instant::now();
     while c.counts("big").get("completed").copied().unwrap_or(0) < 30 {

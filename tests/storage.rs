@@ -9,23 +9,6 @@ mod common;
 
 use common::Cluster;
 
-const PIPELINE: &str = r#"
-name = "durable"
-[[stages]]
-name = "work"
-kind = "sleep"
-shards = 40
-requires = ["test"]
-heartbeat_timeout_ms = 2000
-[stages.params]
-ms = 150
-[[stages]]
-name = "reduce"
-kind = "echo"
-inputs = ["work"]
-requires = ["test"]
-"#;
-
 const TASKS: u64 = 41;
 
 fn coordinator_log(c: &Cluster) -> String {
@@ -126,7 +109,7 @@ fn a_failed_store_write_stops_the_coordinator_and_a_restart_finishes_the_work_on
     let mut c = Cluster::configured("failwrite", &[], &[("G2A_FAULT_STORE", "write:40")], None);
     c.add_worker("w0", "test");
     c.add_worker("w1", "test");
-    c.submit(PIPELINE);
+    c.submit(&common::work_then_reduce("durable", 40, 150));
     stops_then_resumes(&mut c, "write 40 failed on purpose");
 }
 
@@ -135,7 +118,7 @@ fn a_failed_store_flush_stops_the_coordinator_and_a_restart_finishes_the_work_on
     let mut c = Cluster::configured("failflush", &[], &[("G2A_FAULT_STORE", "flush:15")], None);
     c.add_worker("w0", "test");
     c.add_worker("w1", "test");
-    c.submit(PIPELINE);
+    c.submit(&common::work_then_reduce("durable", 40, 150));
     stops_then_resumes(&mut c, "flush 15 failed on purpose");
 }
 
@@ -181,7 +164,7 @@ fn a_full_disk_stops_the_coordinator_and_once_space_is_freed_a_restart_finishes_
     let mut c = Cluster::configured("fulldisk", &[], &[], Some(store));
     c.add_worker("w0", "test");
     c.add_worker("w1", "test");
-    c.submit(PIPELINE);
+    c.submit(&common::work_then_reduce("durable", 40, 150));
     wait_completed(&c, 8);
     disk.fill();
     let t = Instant::now();

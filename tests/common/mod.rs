@@ -59,6 +59,16 @@ size = 64
 frames = 8
 "#;
 
+/// A pipeline of `shards` `sleep` tasks of `ms` each (heartbeat deadline 2 s), then one
+/// `echo` task that reads all their outputs.
+pub fn work_then_reduce(name: &str, shards: u32, ms: u64) -> String {
+    format!(
+        "name = \"{name}\"\n[[stages]]\nname = \"work\"\nkind = \"sleep\"\nshards = {shards}\nrequires = [\"test\"]\n\
+         heartbeat_timeout_ms = 2000\n[stages.params]\nms = {ms}\n[[stages]]\nname = \"reduce\"\nkind = \"echo\"\n\
+         inputs = [\"work\"]\nrequires = [\"test\"]\n"
+    )
+}
+
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
 }
