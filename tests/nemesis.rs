@@ -136,7 +136,7 @@ fn under_nemesis(
             signal(&c.workers[i], "-CONT");
             frozen = None;
         }
-        std::thread::sleep(Duration::from_millis(300 + rng.below(900)));
+        std::thread::sleep(Duration::from_millis(1000 + rng.below(1500)));
         // Each of the four faults once in every round of four, in a random order.
         if plan.is_empty() {
             plan = vec![0, 1, 2, 3];

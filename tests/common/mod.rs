@@ -69,8 +69,19 @@ pub fn work_then_reduce(name: &str, shards: u32, ms: u64) -> String {
     )
 }
 
+/// A port free now, below the kernel's ephemeral range (32768 and up here): a port the
+/// kernel hands out for port 0 (another test's `free_port` of old, any outgoing connection)
+/// can never be one of these, so a coordinator restarted on its port finds it free again.
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
+    use std::hash::{BuildHasher, Hasher};
+    loop {
+        let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+        h.write_u32(std::process::id());
+        let port = 20_000 + (h.finish() % 12_000) as u16;
+        if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
+            return port;
+        }
+    }
 }
 
 pub struct Cluster {

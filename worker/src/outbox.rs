@@ -5,12 +5,17 @@
 //! report first (its answer carries the slot's next lease); what no coordinator answered
 //! then is sent by the outbox's thread, again and again, until one does.
 //!
-//! An entry is a folder: `entry.json` (the report without its outputs' bytes), `inline.bin`
-//! (the small outputs, one after the other) and the output files to upload. It is written
-//! under a temporary name and renamed into place whole, so a worker killed while writing one
-//! leaves no half entry. An entry is synced to disk once its report goes unanswered (it will
-//! wait), so one that waits survives the host's crash as well as the worker's. A report sent twice (a reply lost, or the slot and the thread both
-//! sending) is answered as the first was: the coordinator applies it once.
+//! An entry is one file, `attempt-*.entry`: the report without its outputs' bytes (a JSON
+//! line), then the small outputs' bytes one after the other. Outputs too large to ride in the
+//! report wait beside it in `attempt-*.files/` until they are uploaded. The entry file is
+//! written under a temporary name and renamed into place, so it is whole or absent, and its
+//! appearing is what makes the attempt wait (a `.files` folder without its entry is left
+//! over from a worker killed while writing, and goes at the next start). An entry is synced
+//! to disk once its report goes unanswered (it will wait), so one that waits survives the
+//! host's crash as well as the worker's; the happy path pays no `fsync`, and no folder is
+//! made or removed for an attempt whose outputs all ride in its report. A report sent twice
+//! (a reply lost, or the slot and the thread both sending) is answered as the first was:
+//! the coordinator applies it once.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -66,13 +71,37 @@ pub(crate) enum Sent {
     Waiting,
 }
 
+/// An entry read into memory: what a sender sends.
+pub(crate) struct Waiting {
+    name: String,
+    entry: Entry,
+    inline: Vec<u8>,
+}
+
+impl Waiting {
+    /// The entry's name.
+    pub(crate) fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Whether outputs wait to be uploaded.
+    pub(crate) fn uploads(&self) -> bool {
+        self.entry.outputs.iter().flatten().any(|p| matches!(p, Placed::File { .. }))
+    }
+}
+
 impl Outbox {
-    /// The outbox in `dir`; temporary entries left by a worker killed while writing them go.
+    /// The outbox in `dir`; what a worker killed while writing an entry left goes.
     pub(crate) fn open(dir: PathBuf) -> std::io::Result<Self> {
         std::fs::create_dir_all(&dir)?;
         for e in std::fs::read_dir(&dir)? {
             let e = e?;
-            if e.file_name().to_string_lossy().starts_with("tmp-") {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with("tmp-") {
+                std::fs::remove_file(e.path())?;
+            } else if let Some(stem) = name.strip_suffix(".files")
+                && !dir.join(format!("{stem}.entry")).exists()
+            {
                 std::fs::remove_dir_all(e.path())?;
             }
         }
@@ -87,55 +116,40 @@ impl Outbox {
     fn names(&self) -> Vec<String> {
         let Ok(entries) = std::fs::read_dir(&self.dir) else { return Vec::new() };
         let mut names: Vec<String> = entries
-            .filter_map(|e| e.ok()?.file_name().into_string().ok())
-            .filter(|n| n.starts_with("attempt-"))
+            .filter_map(|e| e.ok()?.file_name().into_string().ok()?.strip_suffix(".entry").map(str::to_string))
             .collect();
         names.sort();
         names
     }
 
+    fn entry_path(&self, name: &str) -> PathBuf {
+        self.dir.join(format!("{name}.entry"))
+    }
+
+    fn files_dir(&self, name: &str) -> PathBuf {
+        self.dir.join(format!("{name}.files"))
+    }
+
     /// Writes an attempt's outcome to disk: outputs small enough ride in the report, the
     /// others are moved (or copied, when they are not the attempt's own files under
-    /// `workdir`) into the entry. Returns the entry's name.
+    /// `workdir`) beside the entry.
     pub(crate) fn put(
         &self,
         lease: &Lease,
         outcome: Result<Vec<Output>, ExecError>,
         log: Vec<String>,
         workdir: &Path,
-    ) -> Result<String, ExecError> {
-        static TMP: AtomicU64 = AtomicU64::new(0);
+    ) -> Result<Waiting, ExecError> {
         let name = format!("attempt-{}-{}", blake3::hash(lease.task.to_string().as_bytes()).to_hex(), lease.attempt);
-        let tmp = self.dir.join(format!("tmp-{}-{}", std::process::id(), TMP.fetch_add(1, Ordering::Relaxed)));
-        let written = self.write_entry(&tmp, lease, outcome, log, workdir).and_then(|()| {
-            let at = self.dir.join(&name);
-            // A stale entry of the same attempt (a worker restarted mid-send) is replaced.
-            let _ = std::fs::remove_dir_all(&at);
-            std::fs::rename(&tmp, &at).map_err(|e| ExecError::storage("placing the outbox entry", &at, e))
-        });
-        if let Err(e) = written {
-            let _ = std::fs::remove_dir_all(&tmp);
-            return Err(e);
-        }
-        Ok(name)
-    }
-
-    fn write_entry(
-        &self,
-        dir: &Path,
-        lease: &Lease,
-        outcome: Result<Vec<Output>, ExecError>,
-        log: Vec<String>,
-        workdir: &Path,
-    ) -> Result<(), ExecError> {
-        let store = |what: &str, path: &Path, e| ExecError::storage(what, path, e);
-        std::fs::create_dir_all(dir).map_err(|e| store("creating the outbox entry", dir, e))?;
+        let files = self.files_dir(&name);
+        // A stale entry of the same attempt (a worker restarted mid-send) is replaced.
+        let _ = std::fs::remove_dir_all(&files);
         let mut inline = Vec::new();
         let (outputs, failure) = match outcome {
             Ok(outs) => {
                 let mut placed = Vec::new();
                 for (i, out) in outs.into_iter().enumerate() {
-                    placed.push(place(dir, i, out, workdir, &mut inline)?);
+                    placed.push(place(&files, i, out, workdir, &mut inline)?);
                 }
                 (Some(placed), None)
             }
@@ -149,61 +163,91 @@ impl Outbox {
             failure,
             log,
         };
-        let bin = dir.join("inline.bin");
-        std::fs::write(&bin, &inline).map_err(|e| store("writing", &bin, e))?;
-        let json = dir.join("entry.json");
-        let text =
-            serde_json::to_vec(&entry).map_err(|e| ExecError::Storage(format!("encoding an outbox entry: {e}")))?;
-        std::fs::write(&json, text).map_err(|e| store("writing", &json, e))
+        let waiting = Waiting { name, entry, inline };
+        if let Err(e) = self.write(&waiting) {
+            let _ = std::fs::remove_dir_all(&files);
+            return Err(e);
+        }
+        Ok(waiting)
+    }
+
+    /// Writes (or rewrites) the entry file, whole or not at all.
+    fn write(&self, w: &Waiting) -> Result<(), ExecError> {
+        static TMP: AtomicU64 = AtomicU64::new(0);
+        let tmp = self.dir.join(format!("tmp-{}-{}", std::process::id(), TMP.fetch_add(1, Ordering::Relaxed)));
+        let mut bytes =
+            serde_json::to_vec(&w.entry).map_err(|e| ExecError::Storage(format!("encoding an outbox entry: {e}")))?;
+        bytes.push(b'\n');
+        bytes.extend_from_slice(&w.inline);
+        let at = self.entry_path(&w.name);
+        let written =
+            std::fs::write(&tmp, &bytes).map_err(|e| ExecError::storage("writing the outbox entry", &tmp, e)).and_then(
+                |()| std::fs::rename(&tmp, &at).map_err(|e| ExecError::storage("placing the outbox entry", &at, e)),
+            );
+        if written.is_err() {
+            let _ = std::fs::remove_file(&tmp);
+        }
+        written
+    }
+
+    /// Entry `name` read from disk.
+    fn load(&self, name: &str) -> Option<Waiting> {
+        let bytes = std::fs::read(self.entry_path(name)).ok()?;
+        let cut = bytes.iter().position(|b| *b == b'\n')?;
+        let entry: Entry = serde_json::from_slice(&bytes[..cut]).ok()?;
+        Some(Waiting { name: name.to_string(), entry, inline: bytes[cut + 1..].to_vec() })
     }
 
     /// Makes entry `name` survive the host's crash too (a worker process killed keeps it
     /// without): done for an entry that waits, not on the way of every report.
     pub(crate) fn sync(&self, name: &str) {
-        let dir = self.dir.join(name);
-        let files = std::fs::read_dir(&dir).into_iter().flatten().filter_map(|e| Some(e.ok()?.path()));
-        for f in files.chain([dir.clone(), self.dir.clone()]) {
-            if let Err(e) = std::fs::File::open(&f).and_then(|f| f.sync_all()) {
+        let files = self.files_dir(name);
+        let uploads = std::fs::read_dir(&files).into_iter().flatten().filter_map(|e| Some(e.ok()?.path()));
+        let all: Vec<PathBuf> = uploads.chain([files.clone(), self.entry_path(name), self.dir.clone()]).collect();
+        for f in all.iter().filter(|f| f.exists()) {
+            if let Err(e) = std::fs::File::open(f).and_then(|f| f.sync_all()) {
                 tracing::warn!("syncing the outbox entry {}: {e}", f.display());
             }
         }
     }
 
-    /// Sends entry `name`: its uploads, then (with `report`) its report with `next` riding
-    /// on it, tried `tries` times. The entry goes once the coordinator answers the report; it
-    /// waits when none does. `None` when another sender holds it now, or it is gone.
+    /// Sends `w`: its uploads, then (with `report`) its report with `next` riding on it,
+    /// tried `tries` times. The entry goes once the coordinator answers the report; it waits
+    /// when none does. `None` when another sender holds it now.
     pub(crate) fn send(
         &self,
         ctx: &Ctx,
-        name: &str,
+        w: &mut Waiting,
         report: bool,
         next: Option<LeaseRequest>,
         tries: u32,
     ) -> Option<Sent> {
-        if !self.sending.lock().ok()?.insert(name.to_string()) {
+        if !self.sending.lock().ok()?.insert(w.name.clone()) {
             return None;
         }
-        let sent = self.send_held(ctx, name, report, next, tries);
+        let sent = self.send_held(ctx, w, report, next, tries);
         if let Ok(mut s) = self.sending.lock() {
-            s.remove(name);
+            s.remove(&w.name);
         }
-        sent
+        Some(sent)
     }
 
-    fn send_held(&self, ctx: &Ctx, name: &str, report: bool, next: Option<LeaseRequest>, tries: u32) -> Option<Sent> {
-        let dir = self.dir.join(name);
-        let json = dir.join("entry.json");
-        let mut entry: Entry = serde_json::from_slice(&std::fs::read(&json).ok()?).ok()?;
-        if !upload(ctx, &dir, &mut entry) {
-            return Some(Sent::Waiting);
-        }
-        // What was uploaded is not uploaded again.
-        if let Ok(text) = serde_json::to_vec(&entry) {
-            let _ = std::fs::write(&json, text);
+    fn send_held(&self, ctx: &Ctx, w: &mut Waiting, report: bool, next: Option<LeaseRequest>, tries: u32) -> Sent {
+        let files = self.files_dir(&w.name);
+        match upload(ctx, &files, &mut w.entry) {
+            Uploads::None => {}
+            // What was uploaded is not uploaded again.
+            Uploads::Some => {
+                if let Err(e) = self.write(w) {
+                    tracing::warn!("rewriting the outbox entry {}: {e}", w.name);
+                }
+            }
+            Uploads::Unanswered => return Sent::Waiting,
         }
         if !report {
-            return Some(Sent::Waiting);
+            return Sent::Waiting;
         }
+        let entry = &w.entry;
         let (session, cfg) = (&ctx.session, &ctx.cfg);
         let mut outcome = match &entry.failure {
             Some((kind, error)) => Outcome::failed(*kind, error.clone()),
@@ -218,11 +262,11 @@ impl Outbox {
                         ids.push(id.clone());
                     }
                     Placed::Uploaded { id } => ids.push(id.clone()),
-                    Placed::File { .. } => return Some(Sent::Waiting),
+                    Placed::File { .. } => return Sent::Waiting,
                 }
             }
         }
-        let bytes = if inline.is_empty() { Vec::new() } else { std::fs::read(dir.join("inline.bin")).ok()? };
+        let bytes: &[u8] = if inline.is_empty() { &[] } else { &w.inline };
         let report = Report {
             worker: cfg.id.clone(),
             task: entry.task.clone(),
@@ -231,7 +275,7 @@ impl Outbox {
             outcome,
             log: entry.log.clone(),
         };
-        let payload = msg::encode_with_bytes(&ReportCall { report, inline, next }, &bytes);
+        let payload = msg::encode_with_bytes(&ReportCall { report, inline, next }, bytes);
         for i in 0..tries {
             if i > 0 {
                 std::thread::sleep(Duration::from_millis(250));
@@ -244,17 +288,20 @@ impl Outbox {
             if let Ack::Refused(e) = &reply.ack {
                 tracing::warn!(task = %entry.task, attempt = entry.attempt, "the coordinator refused the report: {e}");
             }
-            if let Err(e) = std::fs::remove_dir_all(&dir) {
-                tracing::warn!("removing the answered outbox entry {}: {e}", dir.display());
-            }
-            return Some(Sent::Answered(reply.next));
+            self.drop_entry(&w.name);
+            return Sent::Answered(reply.next);
         }
-        Some(Sent::Waiting)
+        Sent::Waiting
     }
 
-    /// Forgets entry `name` unsent (its attempt was fenced: another attempt owns the task).
+    /// Forgets entry `name`: answered, or its attempt fenced (another attempt owns the task).
     pub(crate) fn drop_entry(&self, name: &str) {
-        let _ = std::fs::remove_dir_all(self.dir.join(name));
+        if let Err(e) = std::fs::remove_file(self.entry_path(name))
+            && e.kind() != std::io::ErrorKind::NotFound
+        {
+            tracing::warn!("removing the outbox entry {name}: {e}");
+        }
+        let _ = std::fs::remove_dir_all(self.files_dir(name));
     }
 
     /// Sends what waits, every [`RESEND_EVERY`], until `stop`.
@@ -266,16 +313,29 @@ impl Outbox {
                 if stop.load(Ordering::Relaxed) {
                     return;
                 }
-                let _ = self.send(ctx, &name, true, None, 1);
+                if let Some(mut w) = self.load(&name) {
+                    let _ = self.send(ctx, &mut w, true, None, 1);
+                }
             }
             std::thread::sleep(RESEND_EVERY);
         }
     }
 }
 
-/// Uploads the entry's files, each marked uploaded as it goes; `false` when no coordinator
-/// answered (the rest wait). An upload the coordinator refused fails the attempt.
-fn upload(ctx: &Ctx, dir: &Path, entry: &mut Entry) -> bool {
+/// What uploading an entry's files came to.
+enum Uploads {
+    /// Nothing was uploaded (nothing waited, or the coordinator refused one: the attempt
+    /// is then reported failed).
+    None,
+    /// Some were uploaded.
+    Some,
+    /// No coordinator answered: the rest wait.
+    Unanswered,
+}
+
+/// Uploads the entry's files from `files`, each marked uploaded as it goes. An upload the
+/// coordinator refused fails the attempt.
+fn upload(ctx: &Ctx, files: &Path, entry: &mut Entry) -> Uploads {
     let (session, cfg) = (&ctx.session, &ctx.cfg);
     let grant = msg::UploadGrant::Lease {
         worker: cfg.id.clone(),
@@ -284,39 +344,44 @@ fn upload(ctx: &Ctx, dir: &Path, entry: &mut Entry) -> bool {
         secret: entry.secret.clone(),
     };
     let tag = format!("{}-{}-{}", cfg.id, entry.attempt, blake3::hash(entry.task.to_string().as_bytes()).to_hex());
-    let Some(outputs) = entry.outputs.as_mut() else { return true };
+    let Some(outputs) = entry.outputs.as_mut() else { return Uploads::None };
+    let mut done = Uploads::None;
     for p in outputs.iter_mut() {
         let Placed::File { name } = p else { continue };
-        let file = dir.join(&*name);
+        let file = files.join(&*name);
         match try_upload(session, &cfg.cluster, &file, &tag, &grant) {
             Ok((id, bytes)) => {
                 ctx.metrics.artifact_bytes_out.inc_by(bytes);
                 let _ = std::fs::remove_file(&file);
                 *p = Placed::Uploaded { id };
+                done = Uploads::Some;
             }
-            Err(UploadError::Unanswered(_)) => return false,
+            Err(UploadError::Unanswered(_)) => return Uploads::Unanswered,
             Err(UploadError::Failed(e)) => {
                 entry.outputs = None;
                 entry.failure = Some((e.kind(), e.to_string()));
-                return true;
+                return Uploads::Some;
             }
         }
     }
-    true
+    done
 }
 
-/// An output into entry folder `dir`: inline when small, else a file of the folder.
+/// An output of an entry: inline when small, else a file of the entry's folder `dir` (made
+/// when the first such output comes).
 fn place(dir: &Path, i: usize, out: Output, workdir: &Path, inline: &mut Vec<u8>) -> Result<Placed, ExecError> {
     let room =
         |inline: &Vec<u8>| msg::INLINE_REPORT_BYTES.saturating_sub(inline.len() as u64).min(msg::INLINE_OUTPUT_BYTES);
     let name = format!("output-{i}");
     let to = dir.join(&name);
+    let folder = || std::fs::create_dir_all(dir).map_err(|e| ExecError::storage("creating the outbox folder", dir, e));
     match out {
         Output::Bytes(b) => {
             if b.len() as u64 <= room(inline) {
                 inline.extend_from_slice(&b);
                 return Ok(Placed::Inline { id: ArtifactId::of(&b), len: b.len() as u64 });
             }
+            folder()?;
             std::fs::write(&to, &b).map_err(|e| ExecError::storage("writing output", &to, e))?;
         }
         Output::File(f) => {
@@ -326,6 +391,7 @@ fn place(dir: &Path, i: usize, out: Output, workdir: &Path, inline: &mut Vec<u8>
                 inline.extend_from_slice(&b);
                 return Ok(Placed::Inline { id: ArtifactId::of(&b), len });
             }
+            folder()?;
             // The attempt's own files move; anything else (a cached input passed on) is copied.
             let moved = f.starts_with(workdir) && std::fs::rename(&f, &to).is_ok();
             if !moved {
@@ -373,12 +439,13 @@ mod tests {
     }
 
     #[test]
-    fn an_entry_is_whole_or_absent_and_a_half_written_one_goes_at_open() {
+    fn an_entry_is_whole_or_absent_and_what_a_half_written_one_left_goes_at_open() {
         let dir = tempfile::tempdir().expect("tmp");
         let outbox_dir = dir.path().join("outbox");
-        std::fs::create_dir_all(outbox_dir.join("tmp-99-0")).expect("a half-written entry");
+        std::fs::create_dir_all(outbox_dir.join("attempt-x-1.files")).expect("files without their entry");
+        std::fs::write(outbox_dir.join("tmp-99-0"), b"half").expect("a half-written entry");
         let outbox = Outbox::open(outbox_dir.clone()).expect("open");
-        assert!(!outbox_dir.join("tmp-99-0").exists());
+        assert!(!outbox_dir.join("tmp-99-0").exists() && !outbox_dir.join("attempt-x-1.files").exists());
         assert_eq!(outbox.len(), 0);
         let task = TaskId { pipeline: "p".into(), revision: 1, stage: "a".into(), shard: 0 };
         let lease: Lease = serde_json::from_value(serde_json::json!({
@@ -388,15 +455,17 @@ mod tests {
                 "name = \"p\"\n[[stages]]\nname = \"a\"\nkind = \"echo\"\n", "t").expect("spec").stages[0],
         }))
         .expect("a lease");
-        let name = outbox.put(&lease, Ok(vec![Output::Bytes(b"out".to_vec())]), vec!["line".into()], dir.path());
-        let name = name.expect("put");
+        let big = vec![7u8; msg::INLINE_OUTPUT_BYTES as usize + 1];
+        let outputs = vec![Output::Bytes(b"out".to_vec()), Output::Bytes(big.clone())];
+        let w = outbox.put(&lease, Ok(outputs), vec!["line".into()], dir.path()).expect("put");
+        assert!(w.uploads(), "the big output waits to be uploaded");
         assert_eq!(outbox.len(), 1);
-        let entry: Entry =
-            serde_json::from_slice(&std::fs::read(outbox_dir.join(&name).join("entry.json")).expect("entry.json"))
-                .expect("an entry");
-        assert_eq!((entry.task, entry.attempt, entry.log), (task, 2, vec!["line".to_string()]));
-        assert_eq!(std::fs::read(outbox_dir.join(&name).join("inline.bin")).expect("inline"), b"out");
-        outbox.drop_entry(&name);
+        let read = outbox.load(w.name()).expect("the entry reads back");
+        assert_eq!((&read.entry.task, read.entry.attempt, &read.entry.log), (&task, 2, &vec!["line".to_string()]));
+        assert_eq!(read.inline, b"out");
+        assert_eq!(std::fs::read(outbox.files_dir(w.name()).join("output-1")).expect("the big output"), big);
+        outbox.drop_entry(w.name());
         assert_eq!(outbox.len(), 0);
+        assert!(!outbox.files_dir(w.name()).exists());
     }
 }

@@ -239,14 +239,16 @@ fn run_lease(
     }
     // On disk before anything is sent, and its uploads made while the heartbeats go on.
     let log = att.log.lock().map(|l| l.iter().cloned().collect()).unwrap_or_default();
-    let entry = ctx.outbox.put(&lease, outcome, log, &workdir).or_else(|e| {
+    let mut entry = ctx.outbox.put(&lease, outcome, log, &workdir).or_else(|e| {
         att.note(format!("the outcome could not be kept on disk: {e}"));
         let log = att.log.lock().map(|l| l.iter().cloned().collect()).unwrap_or_default();
         ctx.outbox.put(&lease, Err(e), log, &workdir)
     });
-    if let Ok(name) = &entry {
+    if let Ok(w) = &mut entry
+        && w.uploads()
+    {
         att.progress(1.0, "uploading outputs");
-        ctx.outbox.send(ctx, name, false, None, 1);
+        ctx.outbox.send(ctx, w, false, None, 1);
     }
     if let Err(e) = empty_folder(&workdir) {
         att.note(format!("emptying the working folder {}: {e}", workdir.display()));
@@ -255,8 +257,8 @@ fn run_lease(
     if beating {
         let _ = finished_rx.recv();
     }
-    let name = match entry {
-        Ok(name) => name,
+    let mut waiting = match entry {
+        Ok(w) => w,
         Err(e) => {
             tracing::error!("the attempt's outcome was not kept, and is lost: {e}");
             return None;
@@ -264,16 +266,16 @@ fn run_lease(
     };
     if att.fenced.load(Ordering::Relaxed) {
         // Another attempt owns the task now; our result would be refused anyway.
-        ctx.outbox.drop_entry(&name);
+        ctx.outbox.drop_entry(waiting.name());
         return None;
     }
     // The slot sends its own report first: its answer carries the next lease. What no
     // coordinator answers now waits in the outbox, whose thread sends it later.
-    match ctx.outbox.send(ctx, &name, true, next, REPORT_TRIES) {
+    match ctx.outbox.send(ctx, &mut waiting, true, next, REPORT_TRIES) {
         Some(outbox::Sent::Answered(next)) => next,
         _ => {
             att.note("no coordinator answered the report: it waits in the outbox".into());
-            ctx.outbox.sync(&name);
+            ctx.outbox.sync(waiting.name());
             None
         }
     }
