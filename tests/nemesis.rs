@@ -254,7 +254,10 @@ fn check(store: &std::path::Path, name: &str, seen: &BTreeMap<String, (u64, serd
 #[test]
 fn a_pipeline_under_a_nemesis_completes_every_task_exactly_once_and_loses_nothing() {
     let soak = std::env::var("G2A_SOAK_SECS").ok().and_then(|s| s.parse::<u64>().ok());
-    let mut c = Cluster::with_coordinator_args("nemesis", &["--gc-min-age-secs", "0"]);
+    // gc keeps what was stored in the last 10 s, referenced or not: an output on its way to
+    // being referenced (its report in flight). At 0 the nemesis found that race: gc took its
+    // references, a report stored an output and was accepted, and gc removed the output.
+    let mut c = Cluster::with_coordinator_args("nemesis", &["--gc-min-age-secs", "10"]);
     for i in 0..WORKERS {
         c.add_worker(&format!("w{i}"), "test");
     }

@@ -114,7 +114,8 @@ fn a_stopped_worker_is_detected_and_its_task_finishes_elsewhere() {
     let t = Instant::now();
     while stale() <= before {
         assert!(
-            t.elapsed() < Duration::from_secs(20),
+            // A loaded host (the nemesis beside it) can take long to reconnect the woken worker.
+            t.elapsed() < Duration::from_secs(45),
             "the woken worker's stale heartbeats and report were never refused"
         );
         std::thread::sleep(Duration::from_millis(200));

@@ -85,9 +85,11 @@ impl Artifacts {
         if got != *expected {
             return Err(BlobError::HashMismatch { expected: expected.clone(), got });
         }
-        if self.contains(expected) {
+        if self.files.contains(expected) {
             return Ok(());
         }
+        // Stored again (by a report sent again, or a rerun that made the same bytes), it gets
+        // a fresh time: gc keeps what was stored this recently, and its report is on its way.
         let mut value = Vec::with_capacity(8 + bytes.len());
         value.extend_from_slice(&now_ms().to_be_bytes());
         value.extend_from_slice(bytes);
