@@ -55,9 +55,9 @@ struct Entry {
 /// Where an output waits.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 enum Placed {
-    /// In `inline.bin`, at its place in the order.
+    /// In the entry file after its JSON line, at its place in the order.
     Inline { id: ArtifactId, len: u64 },
-    /// A file of the entry's folder, to upload.
+    /// A file of the entry's `.files` folder, to upload.
     File { name: String },
     /// Uploaded (its file removed from the entry).
     Uploaded { id: ArtifactId },
@@ -234,7 +234,7 @@ impl Outbox {
 
     fn send_held(&self, ctx: &Ctx, w: &mut Waiting, report: bool, next: Option<LeaseRequest>, tries: u32) -> Sent {
         let files = self.files_dir(&w.name);
-        match upload(ctx, &files, &mut w.entry) {
+        match upload(ctx, &w.name, &files, &mut w.entry) {
             Uploads::None => {}
             // What was uploaded is not uploaded again.
             Uploads::Some => {
@@ -288,6 +288,7 @@ impl Outbox {
             if let Ack::Refused(e) = &reply.ack {
                 tracing::warn!(task = %entry.task, attempt = entry.attempt, "the coordinator refused the report: {e}");
             }
+            ctx.metrics.artifact_bytes_out.inc_by(bytes.len() as u64);
             self.drop_entry(&w.name);
             return Sent::Answered(reply.next);
         }
@@ -333,9 +334,9 @@ enum Uploads {
     Unanswered,
 }
 
-/// Uploads the entry's files from `files`, each marked uploaded as it goes. An upload the
-/// coordinator refused fails the attempt.
-fn upload(ctx: &Ctx, files: &Path, entry: &mut Entry) -> Uploads {
+/// Uploads the files of entry `name` from `files`, each marked uploaded as it goes. An upload
+/// the coordinator refused fails the attempt.
+fn upload(ctx: &Ctx, name: &str, files: &Path, entry: &mut Entry) -> Uploads {
     let (session, cfg) = (&ctx.session, &ctx.cfg);
     let grant = msg::UploadGrant::Lease {
         worker: cfg.id.clone(),
@@ -343,12 +344,13 @@ fn upload(ctx: &Ctx, files: &Path, entry: &mut Entry) -> Uploads {
         attempt: entry.attempt,
         secret: entry.secret.clone(),
     };
-    let tag = format!("{}-{}-{}", cfg.id, entry.attempt, blake3::hash(entry.task.to_string().as_bytes()).to_hex());
+    // Names the upload's partial file at the coordinator: one per worker and attempt.
+    let tag = format!("{}-{name}", cfg.id);
     let Some(outputs) = entry.outputs.as_mut() else { return Uploads::None };
     let mut done = Uploads::None;
     for p in outputs.iter_mut() {
-        let Placed::File { name } = p else { continue };
-        let file = files.join(&*name);
+        let Placed::File { name: file } = p else { continue };
+        let file = files.join(&*file);
         match try_upload(session, &cfg.cluster, &file, &tag, &grant) {
             Ok((id, bytes)) => {
                 ctx.metrics.artifact_bytes_out.inc_by(bytes);

@@ -150,31 +150,19 @@ pub(crate) fn try_upload(
     tag: &str,
     grant: &UploadGrant,
 ) -> Result<(ArtifactId, u64), UploadError> {
-    upload_file(session, cluster, path, tag, grant)
-        .map_err(|(answered, e)| if answered { UploadError::Failed(e) } else { UploadError::Unanswered(e) })
-}
-
-/// The upload; an error says whether the coordinator answered.
-fn upload_file(
-    session: &zenoh::Session,
-    cluster: &str,
-    path: &Path,
-    tag: &str,
-    grant: &UploadGrant,
-) -> Result<(ArtifactId, u64), (bool, ExecError)> {
-    let answered = |e: ExecError| (true, e);
-    let id = hash_file(path).map_err(answered)?;
-    let mut f = std::fs::File::open(path).map_err(|e| answered(ExecError::storage("opening", path, e)))?;
-    let total = f.metadata().map_err(|e| answered(ExecError::storage("reading", path, e)))?.len();
+    let failed = UploadError::Failed;
+    let id = hash_file(path).map_err(failed)?;
+    let mut f = std::fs::File::open(path).map_err(|e| failed(ExecError::storage("opening", path, e)))?;
+    let total = f.metadata().map_err(|e| failed(ExecError::storage("reading", path, e)))?.len();
     let mut offset = 0u64;
     let mut moved = 0u64;
     let mut tries = 0;
     let mut buf = vec![0u8; total.min(CHUNK_BYTES) as usize];
     loop {
         use std::io::Seek;
-        f.seek(std::io::SeekFrom::Start(offset)).map_err(|e| answered(ExecError::storage("seeking in", path, e)))?;
+        f.seek(std::io::SeekFrom::Start(offset)).map_err(|e| failed(ExecError::storage("seeking in", path, e)))?;
         let want = (total - offset).min(CHUNK_BYTES) as usize;
-        f.read_exact(&mut buf[..want]).map_err(|e| answered(ExecError::storage("reading", path, e)))?;
+        f.read_exact(&mut buf[..want]).map_err(|e| failed(ExecError::storage("reading", path, e)))?;
         let put = BlobPut { upload: tag.to_string(), id: id.clone(), offset, total, grant: grant.clone() };
         let reply = call(session, &keys::blob_put(cluster), msg::encode_with_bytes(&put, &buf[..want]))
             .and_then(|p| msg::decode::<BlobPutReply>(&p).ok());
@@ -185,22 +173,19 @@ fn upload_file(
                 offset = n;
             }
             Some(BlobPutReply::Need(n)) => {
-                return Err(answered(ExecError::Transport(format!(
+                return Err(failed(ExecError::Transport(format!(
                     "upload of {id}: the coordinator asked for byte {n} of {total}"
                 ))));
             }
             Some(BlobPutReply::Refused(e)) => {
-                return Err(answered(ExecError::Transport(format!("upload of {id} refused: {e}"))));
+                return Err(failed(ExecError::Transport(format!("upload of {id} refused: {e}"))));
             }
             None => {
                 tries += 1;
                 if tries >= CHUNK_TRIES {
-                    return Err((
-                        false,
-                        ExecError::Transport(format!(
-                            "upload of {id}: no coordinator answered for the chunk at byte {offset}"
-                        )),
-                    ));
+                    return Err(UploadError::Unanswered(ExecError::Transport(format!(
+                        "upload of {id}: no coordinator answered for the chunk at byte {offset}"
+                    ))));
                 }
             }
         }
