@@ -439,12 +439,12 @@ impl Shared {
 
     /// Stops serving for good (fail-stop): every call from now on is refused with `why`.
     fn halt(&self, why: String) -> ServiceError {
-        if self.halted.set(why.clone()).is_ok() {
-            tracing::error!(
-                "the coordinator stops: {why}; nothing after it was acknowledged, and a restart resumes from the store"
-            );
+        let first = self.halted.set(why.clone()).is_ok();
+        let stopped = ServiceError::Halted(self.halted.get().cloned().unwrap_or(why));
+        if first {
+            tracing::error!("{stopped}");
         }
-        ServiceError::Halted(self.halted.get().cloned().unwrap_or(why))
+        stopped
     }
 
     /// Runs events in order under one hold of the lock; returns their replies once all their

@@ -185,39 +185,30 @@ fn ask_workers(shared: &Shared, session: &zenoh::Session, cluster: &str, ask: &s
 }
 
 impl Shared {
-    /// Why the scheduler's state could not be read, as a refusal.
-    fn unreadable(&self) -> ControlReply {
-        self.core()
-            .err()
-            .map_or_else(|| ControlReply::Refused("the scheduler's state is unreadable".into()), |e| refused(&e))
+    pub(super) fn status(&self, only: Option<&str>) -> Result<StatusView, ServiceError> {
+        Ok(self.core()?.status(only))
     }
 
-    pub(super) fn status(&self, only: Option<&str>) -> Option<StatusView> {
-        Some(self.core().ok()?.status(only))
-    }
-
-    pub(super) fn workers(&self) -> Option<Vec<WorkerView>> {
-        let core = self.core().ok()?;
+    pub(super) fn workers(&self) -> Result<Vec<WorkerView>, ServiceError> {
+        let core = self.core()?;
         let sched = &core.sched;
-        Some(
-            sched
-                .workers()
-                .iter()
-                .map(|(id, w)| WorkerView {
-                    info: w.info.clone().unwrap_or_else(|| WorkerInfo {
-                        worker: id.clone(),
-                        capabilities: w.capabilities.iter().copied().collect(),
-                        slots: w.slots,
-                        gpus: 0,
-                        metrics_addr: None,
-                        version: String::new(),
-                        kinds: Vec::new(),
-                    }),
-                    leases: sched.leases_of(id),
-                    problem: w.problem.clone(),
-                })
-                .collect(),
-        )
+        Ok(sched
+            .workers()
+            .iter()
+            .map(|(id, w)| WorkerView {
+                info: w.info.clone().unwrap_or_else(|| WorkerInfo {
+                    worker: id.clone(),
+                    capabilities: w.capabilities.iter().copied().collect(),
+                    slots: w.slots,
+                    gpus: 0,
+                    metrics_addr: None,
+                    version: String::new(),
+                    kinds: Vec::new(),
+                }),
+                leases: sched.leases_of(id),
+                problem: w.problem.clone(),
+            })
+            .collect())
     }
 
     pub(super) fn logs(&self, task: &TaskId) -> ControlReply {
@@ -253,9 +244,9 @@ impl Shared {
     pub(super) fn answer(&self, call: Control) -> ControlReply {
         let event = match call {
             Control::Status { pipeline } => {
-                return self.status(pipeline.as_deref()).map_or_else(|| self.unreadable(), ControlReply::Status);
+                return self.status(pipeline.as_deref()).map_or_else(|e| refused(&e), ControlReply::Status);
             }
-            Control::Workers => return self.workers().map_or_else(|| self.unreadable(), ControlReply::Workers),
+            Control::Workers => return self.workers().map_or_else(|e| refused(&e), ControlReply::Workers),
             Control::Artifacts => return self.artifacts(),
             Control::Logs { task } => return self.logs(&task),
             Control::Lineage { id } => {

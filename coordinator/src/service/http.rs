@@ -169,14 +169,14 @@ pub(super) fn http_routes(shared: Arc<Shared>) -> axum::Router {
             "/api/status",
             get(move || {
                 let st = st.clone();
-                async move { axum::Json(st.status(None)) }
+                async move { axum::Json(st.status(None).ok()) }
             }),
         )
         .route(
             "/api/workers",
             get(move || {
                 let wk = wk.clone();
-                async move { axum::Json(wk.workers()) }
+                async move { axum::Json(wk.workers().ok()) }
             }),
         )
         .route(
