@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 
 mod common;
 
-use common::{Cluster, TOKEN, signal};
+use common::{Cluster, History, TOKEN, echoed_inputs, signal};
 use protocol::ArtifactId;
 use protocol::msg::{Control, ControlReply};
 
@@ -181,18 +181,13 @@ fn under_nemesis(
 
 /// Reads the whole history of `name` from the stopped cluster's store and checks it.
 fn check(store: &std::path::Path, name: &str, seen: &BTreeMap<String, (u64, serde_json::Value)>) -> (usize, usize) {
-    let reader = coordinator::service::StoreReader::open(store).expect("the store opens");
-    let ControlReply::Status(status) = reader.call(&Control::Status { pipeline: Some(name.into()) }) else {
-        panic!("no status from the store")
-    };
-    let tasks = &status.pipelines[0].tasks;
+    let history = History::open(store);
+    let tasks = history.tasks(name);
     let mut by_stage: BTreeMap<&str, Vec<&protocol::msg::TaskView>> = BTreeMap::new();
     let mut events = 0;
-    for t in tasks {
+    for t in &tasks {
         assert_eq!(t.state, "completed", "{}: {}", t.name, t.state);
-        let ControlReply::Logs(log) = reader.call(&Control::Logs { task: t.task.clone() }) else {
-            panic!("no log for {}", t.name)
-        };
+        let log = history.log(&t.task);
         events += log.events.len();
         let completions: Vec<u32> =
             log.events.iter().filter(|e| e.text.starts_with("completed:")).map(|e| e.attempt).collect();
@@ -202,7 +197,7 @@ fn check(store: &std::path::Path, name: &str, seen: &BTreeMap<String, (u64, serd
         assert!(leases.windows(2).all(|w| w[0] < w[1]), "{}: attempts not increasing: {leases:?}", t.name);
         // The accepted result is the final attempt's: fenced attempts' results never count.
         for id in &t.outputs {
-            let ControlReply::Lineage(l) = reader.call(&Control::Lineage { id: id.clone() }) else {
+            let ControlReply::Lineage(l) = history.0.call(&Control::Lineage { id: id.clone() }) else {
                 panic!("no lineage for {id}")
             };
             assert_eq!((&l.task, l.attempt), (&t.task, t.attempt), "{id}: registered by another attempt");
@@ -219,35 +214,25 @@ fn check(store: &std::path::Path, name: &str, seen: &BTreeMap<String, (u64, serd
         by_stage.entry(t.task.stage.as_str()).or_default().push(t);
     }
     // Every artifact's bytes match its id.
-    let blobs = reader.artifacts();
-    let read = |id: &ArtifactId| -> Vec<u8> {
-        let mut bytes = Vec::new();
-        loop {
-            let (total, chunk) = blobs.read_chunk(id, bytes.len() as u64, 4 << 20).expect("readable");
-            bytes.extend_from_slice(&chunk);
-            if bytes.len() as u64 >= total || chunk.is_empty() {
-                return bytes;
-            }
-        }
-    };
-    let listed = blobs.list().expect("list");
+    let listed = history.0.artifacts().list().expect("list");
     for (id, _) in &listed {
-        assert_eq!(&ArtifactId::of(&read(id)), id, "an artifact's bytes do not match its id");
+        assert_eq!(&ArtifactId::of(&history.bytes(id)), id, "an artifact's bytes do not match its id");
     }
     // Every downstream task read the accepted outputs, in shard order.
-    let ids_in = |bytes: Vec<u8>| -> Vec<String> {
-        String::from_utf8(bytes).expect("utf8").lines().skip(1).map(str::to_string).collect()
-    };
     let seed = &by_stage["seed"][0].outputs;
     let mut work = by_stage["work"].clone();
     work.sort_by_key(|t| t.task.shard);
     for t in &work {
-        let read_inputs = ids_in(read(&t.outputs[0]));
+        let read_inputs = echoed_inputs(&history.bytes(&t.outputs[0]));
         assert_eq!(read_inputs, vec![seed[0].to_string()], "{} read another seed", t.name);
     }
     let reduce = by_stage["reduce"][0];
     let accepted: Vec<String> = work.iter().map(|t| t.outputs[0].to_string()).collect();
-    assert_eq!(ids_in(read(&reduce.outputs[0])), accepted, "the reduce task read other outputs than were accepted");
+    assert_eq!(
+        echoed_inputs(&history.bytes(&reduce.outputs[0])),
+        accepted,
+        "the reduce task read other outputs than were accepted"
+    );
     (events, listed.len())
 }
 

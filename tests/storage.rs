@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 mod common;
 
-use common::Cluster;
+use common::{Cluster, History, echoed_inputs};
 
 const TASKS: u64 = 41;
 
@@ -52,55 +52,22 @@ fn stops_then_resumes(c: &mut Cluster, why: &str) {
 }
 
 /// Every task completed exactly once in the store's history, and the reduce task read the
-/// outputs the store holds for the work tasks, in shard order.
-fn completed_once_on_the_accepted_inputs(c: &Cluster) {
-    let status = c.status().expect("status");
-    let tasks = status["pipelines"][0]["tasks"].as_array().expect("tasks").clone();
+/// outputs the store holds for the work tasks, in shard order. Stops the coordinator to read
+/// its store.
+fn completed_once_on_the_accepted_inputs(c: &mut Cluster) {
+    c.kill_coordinator();
+    let history = History::open(c.coordinator_store.as_deref().unwrap_or(c.store.path()));
+    let mut tasks = history.tasks("durable");
     assert_eq!(tasks.len() as u64, TASKS);
-    let names: Vec<String> = tasks.iter().map(|t| t["name"].as_str().expect("name").to_string()).collect();
-    let completions: Vec<(String, usize)> = std::thread::scope(|s| {
-        let per = names.len().div_ceil(4);
-        let handles: Vec<_> = names
-            .chunks(per)
-            .map(|chunk| {
-                s.spawn(move || {
-                    chunk
-                        .iter()
-                        .map(|name| {
-                            let o = c.g2a(&["logs", name, "--json"]);
-                            assert!(o.status.success(), "logs {name}: {}", String::from_utf8_lossy(&o.stderr));
-                            let log: serde_json::Value = serde_json::from_slice(&o.stdout).expect("a task log");
-                            let n = log["events"]
-                                .as_array()
-                                .expect("events")
-                                .iter()
-                                .filter(|e| e["text"].as_str().is_some_and(|t| t.starts_with("completed:")))
-                                .count();
-                            (name.clone(), n)
-                        })
-                        .collect::<Vec<_>>()
-                })
-            })
-            .collect();
-        handles.into_iter().flat_map(|h| h.join().expect("logs thread")).collect()
-    });
-    for (name, n) in &completions {
-        assert_eq!(*n, 1, "task {name} completed {n} times in the store's history");
+    for t in &tasks {
+        let n = history.completions(&t.task).len();
+        assert_eq!(n, 1, "task {} completed {n} times in the store's history", t.name);
     }
-    let mut work: Vec<(u64, String)> = tasks
-        .iter()
-        .filter(|t| t["task"]["stage"] == "work")
-        .map(|t| (t["task"]["shard"].as_u64().expect("shard"), t["outputs"][0].as_str().expect("output").to_string()))
-        .collect();
-    work.sort();
-    let reduce = tasks.iter().find(|t| t["task"]["stage"] == "reduce").expect("the reduce task");
-    let out = c.store.path().join("reduce.txt");
-    let id = reduce["outputs"][0].as_str().expect("reduce output");
-    let o = c.g2a(&["artifacts", "get", id, "--out", out.to_str().expect("utf8")]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let text = std::fs::read_to_string(&out).expect("reduce output");
-    let read: Vec<&str> = text.lines().skip(1).collect();
-    let accepted: Vec<&str> = work.iter().map(|(_, id)| id.as_str()).collect();
+    tasks.sort_by_key(|t| t.task.shard);
+    let accepted: Vec<String> =
+        tasks.iter().filter(|t| t.task.stage == "work").map(|t| t.outputs[0].to_string()).collect();
+    let reduce = tasks.iter().find(|t| t.task.stage == "reduce").expect("the reduce task");
+    let read = echoed_inputs(&history.bytes(&reduce.outputs[0]));
     assert_eq!(read, accepted, "the reduce task read other outputs than the store accepted");
 }
 

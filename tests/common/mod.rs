@@ -329,3 +329,53 @@ pub fn signal(child: &Child, sig: &str) {
     let ok = Command::new("kill").args([sig, &child.id().to_string()]).status().expect("kill").success();
     assert!(ok, "kill {sig} failed");
 }
+
+/// The history a stopped coordinator left in its store, read as `g2a ... --store` reads it.
+pub struct History(pub coordinator::service::StoreReader);
+
+impl History {
+    /// Opens the store folder `store` (no coordinator may hold it).
+    pub fn open(store: &std::path::Path) -> Self {
+        History(coordinator::service::StoreReader::open(store).expect("the store opens"))
+    }
+
+    /// The tasks of `pipeline`'s current revision.
+    pub fn tasks(&self, pipeline: &str) -> Vec<protocol::msg::TaskView> {
+        match self.0.call(&protocol::msg::Control::Status { pipeline: Some(pipeline.into()) }) {
+            protocol::msg::ControlReply::Status(mut s) => s.pipelines.pop().expect("the pipeline").tasks,
+            other => panic!("no status from the store: {other:?}"),
+        }
+    }
+
+    /// A task's log.
+    pub fn log(&self, task: &protocol::TaskId) -> protocol::msg::TaskLog {
+        match self.0.call(&protocol::msg::Control::Logs { task: task.clone() }) {
+            protocol::msg::ControlReply::Logs(log) => log,
+            other => panic!("no log for {task}: {other:?}"),
+        }
+    }
+
+    /// The attempts whose completion a task's history records, oldest first.
+    pub fn completions(&self, task: &protocol::TaskId) -> Vec<u32> {
+        let log = self.log(task);
+        log.events.iter().filter(|e| e.text.starts_with("completed:")).map(|e| e.attempt).collect()
+    }
+
+    /// An artifact's bytes.
+    pub fn bytes(&self, id: &protocol::ArtifactId) -> Vec<u8> {
+        let blobs = self.0.artifacts();
+        let mut bytes = Vec::new();
+        loop {
+            let (total, chunk) = blobs.read_chunk(id, bytes.len() as u64, 4 << 20).expect("readable");
+            bytes.extend_from_slice(&chunk);
+            if bytes.len() as u64 >= total || chunk.is_empty() {
+                return bytes;
+            }
+        }
+    }
+}
+
+/// The input ids an `echo` (or `sleep`) output lists, after its first line (its task).
+pub fn echoed_inputs(bytes: &[u8]) -> Vec<String> {
+    String::from_utf8_lossy(bytes).lines().skip(1).map(str::to_string).collect()
+}
