@@ -3,7 +3,15 @@
 # the official PyPI wheel, the Mesa EGL libraries for headless rendering, and Prometheus and
 # Chromium for the dashboards tests.
 # Nothing is downloaded from anywhere but PyPI and Debian's package archive.
+# `--runtime`: only what the g2a binary needs to run (MuJoCo and EGL), not the test suite's
+# tools (a container image's, deploy/Containerfile).
 set -euo pipefail
+runtime_only=false
+case "${1:-}" in
+  --runtime) runtime_only=true ;;
+  "") ;;
+  *) printf 'setup: error: unknown argument %s (use --runtime or nothing)\n' "$1" >&2; exit 2 ;;
+esac
 
 MUJOCO_VERSION="3.17.0"
 say() { printf 'setup: %s\n' "$*"; }
@@ -80,6 +88,11 @@ else
   fi
 fi
 
+if $runtime_only; then
+  say "done (runtime only)"
+  exit 0
+fi
+
 # --- Prometheus and Chromium (the dashboards tests run a real server and a real browser) --
 # Debian's packages; no service is left running (the tests start their own on free ports).
 need_tool() { # command package why
@@ -97,6 +110,7 @@ need_tool() { # command package why
 need_tool prometheus prometheus "the Prometheus test in tests/dashboards.rs"
 need_tool chromium chromium "the browser test of the web dashboard in tests/web_dashboard.rs"
 need_tool openssl openssl "the certificates of the TLS test in tests/tls.rs"
+need_tool ip iproute2 "the hosts (network namespaces) of tests/multihost.rs and tests/nemesis.rs"
 
 # --- OpenBLAS (the tuned sgemm that `g2a bench train` measures training against) -------
 if have_lib 'libopenblas.so.0'; then

@@ -2,8 +2,10 @@
 //! output, and 16 tasks of 3 s that a frozen worker wakes up in the middle of (a 5 s freeze
 //! outlasts their 4 s heartbeat deadline, so its stale heartbeats and reports meet the next
 //! attempt's lease: fencing is what refuses them; with fencing off the checker fails), on
-//! 4 worker daemons, while a nemesis kills workers with SIGKILL, freezes them
-//! with SIGSTOP/SIGCONT, kills and restarts the coordinator, and runs artifact gc. Then a
+//! 4 worker daemons, each on a host of its own and the coordinator on a fifth (network
+//! namespaces on one switch, `common::net`), while a nemesis kills workers with SIGKILL,
+//! freezes them with SIGSTOP/SIGCONT, kills and restarts the coordinator, runs artifact gc,
+//! and cuts a host (a worker's, or the coordinator's) off the network for 1 to 4 s. Then a
 //! checker reads the whole history from the store and verifies: every task completed
 //! exactly once, no result accepted from a fenced attempt, every artifact's bytes match its
 //! id, every downstream task read the accepted outputs, and nothing seen acknowledged was
@@ -11,7 +13,7 @@
 //!
 //! `make test` runs it for about a minute; `make soak SOAK_SECS=N` keeps the nemesis going
 //! for N seconds over as many pipelines as fit (`G2A_SOAK_SECS`), and prints the figures.
-//! Network partitions and delays are not among its faults yet (see docs/cluster.md).
+//! Delays and packet loss are not among its faults: this kernel has no `netem`.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -25,8 +27,12 @@ use protocol::msg::{Control, ControlReply};
 const WORKERS: usize = 4;
 /// How long a frozen worker stays frozen: past the 3 s tasks' 4 s heartbeat deadline.
 const FREEZE: Duration = Duration::from_millis(5000);
+/// The coordinator's host; worker `w{i}` runs on host `h{i}`.
+const COORDINATOR: &str = "coordinator";
 
-fn pipeline(name: &str, shards: u32) -> String {
+/// Round `round`'s pipeline: its parameters differ from every other round's by `round`, so
+/// no task of it is served from an earlier round's cache.
+fn pipeline(name: &str, shards: u32, round: u64) -> String {
     format!(
         r#"
 name = "{name}"
@@ -36,7 +42,7 @@ kind = "big_output"
 requires = ["test"]
 retries = 20
 [stages.params]
-bytes = 6000000
+bytes = {bytes}
 [[stages]]
 name = "work"
 kind = "sleep"
@@ -46,7 +52,7 @@ requires = ["test"]
 retries = 20
 heartbeat_timeout_ms = 2000
 [stages.params]
-ms = 100
+ms = {work_ms}
 [[stages]]
 name = "long"
 kind = "sleep"
@@ -55,7 +61,7 @@ requires = ["test"]
 retries = 20
 heartbeat_timeout_ms = 4000
 [stages.params]
-ms = 3000
+ms = {long_ms}
 [[stages]]
 name = "reduce"
 kind = "echo"
@@ -63,7 +69,10 @@ inputs = ["work"]
 requires = ["test"]
 retries = 20
 heartbeat_timeout_ms = 5000
-"#
+"#,
+        bytes = 6_000_000 + round,
+        work_ms = 100 + round,
+        long_ms = 3000 + round,
     )
 }
 
@@ -85,13 +94,23 @@ struct Faults {
     freezes: u32,
     coordinator_restarts: u32,
     gc_runs: u32,
+    partitions: u32,
+    coordinator_partitions: u32,
+}
+
+fn host(i: usize) -> String {
+    format!("h{i}")
+}
+
+fn add_worker(c: &mut Cluster, i: usize) -> usize {
+    c.add_worker_on(Some(&host(i)), &format!("w{i}"), "test", 2, &[], std::process::Stdio::null())
 }
 
 /// Replaces worker `i` (id `w{i}`, same data folder) with a new process.
 fn respawn(c: &mut Cluster, i: usize) {
     let _ = c.workers[i].kill();
     let _ = c.workers[i].wait();
-    let n = c.add_worker(&format!("w{i}"), "test");
+    let n = add_worker(c, i);
     c.workers.swap(i, n);
     c.workers.pop();
 }
@@ -109,6 +128,8 @@ fn under_nemesis(
     let mut seen: BTreeMap<String, (u64, serde_json::Value)> = BTreeMap::new();
     let t = Instant::now();
     let mut frozen: Option<(usize, Instant)> = None;
+    let mut cut: Option<(String, Instant, Duration)> = None;
+    let hosts = c.hosts.clone().expect("the nemesis's hosts");
     let mut plan: Vec<u64> = Vec::new();
     loop {
         if let Some(s) = c.status() {
@@ -136,10 +157,16 @@ fn under_nemesis(
             signal(&c.workers[i], "-CONT");
             frozen = None;
         }
+        if let Some((h, since, length)) = &cut
+            && since.elapsed() > *length
+        {
+            hosts.heal(h);
+            cut = None;
+        }
         std::thread::sleep(Duration::from_millis(1000 + rng.below(1500)));
-        // Each of the four faults once in every round of four, in a random order.
+        // Each of the five faults once in every round of five, in a random order.
         if plan.is_empty() {
-            plan = vec![0, 1, 2, 3];
+            plan = vec![0, 1, 2, 3, 4];
             for k in (1..plan.len()).rev() {
                 plan.swap(k, rng.below(k as u64 + 1) as usize);
             }
@@ -170,11 +197,23 @@ fn under_nemesis(
                 // A gc call may meet the coordinator just restarted, or lose its answer.
                 faults.gc_runs += u32::from(o.status.success());
             }
+            4 if cut.is_none() => {
+                // A worker's host, or one time in five the coordinator's (every worker at once).
+                let k = rng.below(WORKERS as u64 + 1) as usize;
+                let h = if k == WORKERS { COORDINATOR.to_string() } else { host(k) };
+                hosts.partition(&h);
+                faults.partitions += 1;
+                faults.coordinator_partitions += u32::from(k == WORKERS);
+                cut = Some((h, Instant::now(), Duration::from_millis(1000 + rng.below(3000))));
+            }
             _ => {}
         }
     }
     if let Some((i, _)) = frozen {
         signal(&c.workers[i], "-CONT");
+    }
+    if let Some((h, _, _)) = cut {
+        hosts.heal(&h);
     }
     seen
 }
@@ -187,6 +226,7 @@ fn check(store: &std::path::Path, name: &str, seen: &BTreeMap<String, (u64, serd
     let mut events = 0;
     for t in &tasks {
         assert_eq!(t.state, "completed", "{}: {}", t.name, t.state);
+        assert!(!t.cached, "{}: served from an earlier pipeline's cache, so the nemesis tested nothing of it", t.name);
         let log = history.log(&t.task);
         events += log.events.len();
         let completions: Vec<u32> =
@@ -242,9 +282,11 @@ fn a_pipeline_under_a_nemesis_completes_every_task_exactly_once_and_loses_nothin
     // gc keeps what was stored in the last 10 s, referenced or not: an output on its way to
     // being referenced (its report in flight). At 0 the nemesis found that race: gc took its
     // references, a report stored an output and was accepted, and gc removed the output.
-    let mut c = Cluster::with_coordinator_args("nemesis", &["--gc-min-age-secs", "10"]);
+    let hosts: Vec<String> = std::iter::once(COORDINATOR.to_string()).chain((0..WORKERS).map(host)).collect();
+    let hosts: Vec<&str> = hosts.iter().map(String::as_str).collect();
+    let mut c = Cluster::on_hosts("nemesis", &hosts, &["--gc-min-age-secs", "10"]);
     for i in 0..WORKERS {
-        c.add_worker(&format!("w{i}"), "test");
+        add_worker(&mut c, i);
     }
     let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
     let mut faults = Faults::default();
@@ -255,7 +297,7 @@ fn a_pipeline_under_a_nemesis_completes_every_task_exactly_once_and_loses_nothin
         round += 1;
         let name = format!("nemesis{round}");
         let shards = 1000;
-        c.submit(&pipeline(&name, shards));
+        c.submit(&pipeline(&name, shards, round));
         let seen =
             under_nemesis(&mut c, &name, u64::from(shards) + 18, &mut rng, &mut faults, Duration::from_secs(240));
         tasks += u64::from(shards) + 18;
@@ -265,12 +307,15 @@ fn a_pipeline_under_a_nemesis_completes_every_task_exactly_once_and_loses_nothin
         c.start_coordinator();
         eprintln!(
             "nemesis round {round}: {} tasks, {events} history events, {artifacts} artifacts; {} worker kills, \
-             {} freezes, {} coordinator restarts, {} gc runs so far; checker: every promise held",
+             {} freezes, {} coordinator restarts, {} gc runs, {} partitions ({} of the coordinator) so far; \
+             checker: every promise held",
             shards + 18,
             faults.worker_kills,
             faults.freezes,
             faults.coordinator_restarts,
-            faults.gc_runs
+            faults.gc_runs,
+            faults.partitions,
+            faults.coordinator_partitions
         );
         if soak.is_none_or(|secs| started.elapsed() >= Duration::from_secs(secs)) {
             break;
@@ -278,17 +323,23 @@ fn a_pipeline_under_a_nemesis_completes_every_task_exactly_once_and_loses_nothin
     }
     println!(
         "nemesis: {round} pipelines, {tasks} tasks in {:.0} s; {} worker kills (SIGKILL), {} freezes (SIGSTOP \
-         5 s), {} coordinator restarts (SIGKILL), {} gc runs; checker: every task completed exactly once, no \
-         fenced result accepted, every artifact matches its id, every downstream task read the accepted outputs, \
-         no acknowledged completion lost",
+         5 s), {} coordinator restarts (SIGKILL), {} gc runs, {} partitions of 1-4 s ({} of the coordinator's \
+         host); checker: every task completed exactly once, no fenced result accepted, every artifact matches its \
+         id, every downstream task read the accepted outputs, no acknowledged completion lost",
         started.elapsed().as_secs_f64(),
         faults.worker_kills,
         faults.freezes,
         faults.coordinator_restarts,
-        faults.gc_runs
+        faults.gc_runs,
+        faults.partitions,
+        faults.coordinator_partitions
     );
     assert!(
-        faults.worker_kills > 0 && faults.freezes > 0 && faults.coordinator_restarts > 0 && faults.gc_runs > 0,
+        faults.worker_kills > 0
+            && faults.freezes > 0
+            && faults.coordinator_restarts > 0
+            && faults.gc_runs > 0
+            && faults.partitions > 0,
         "the nemesis did not do each of its faults: {faults:?}"
     );
 }

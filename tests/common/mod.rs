@@ -2,7 +2,10 @@
 //! multicast scouting off; shared by the end-to-end tests.
 #![allow(dead_code)]
 
+pub mod net;
+
 use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 pub const TOKEN: &str = "test-token-123";
@@ -100,6 +103,11 @@ pub struct Cluster {
     /// The token [`Cluster::g2a`] calls carry (in `G2A_TOKEN`), none by default: reads on
     /// loopback need none, and a call that changes the cluster passes `--token`.
     pub client_token: Option<String>,
+    /// The hosts (network namespaces) this cluster runs on, when not all on this one: the
+    /// coordinator and the CLI calls on [`Cluster::coordinator_host`], each worker where
+    /// [`Cluster::add_worker_on`] puts it.
+    pub hosts: Option<Arc<net::Hosts>>,
+    pub coordinator_host: Option<String>,
 }
 
 impl Cluster {
@@ -119,11 +127,31 @@ impl Cluster {
     /// A cluster whose coordinator starts with `args` and the environment `env`, its store
     /// in `store` (a folder of its own, a small file system say) or else in [`Cluster::store`].
     pub fn configured(name: &str, args: &[&str], env: &[(&str, &str)], store: Option<std::path::PathBuf>) -> Self {
+        Self::placed(name, args, env, store, None)
+    }
+
+    /// A cluster on `hosts` (network namespaces of [`net::Hosts`]): the coordinator on the
+    /// first, listening on its address there, and the calls of [`Cluster::g2a`] made from
+    /// it (with the token: a coordinator off loopback serves no reads without one). Workers
+    /// go where [`Cluster::add_worker_on`] puts them.
+    pub fn on_hosts(name: &str, hosts: &[&str], args: &[&str]) -> Self {
+        let net = Arc::new(net::Hosts::new(hosts));
+        Self::placed(name, args, &[], None, Some((net, hosts[0].to_string())))
+    }
+
+    fn placed(
+        name: &str,
+        args: &[&str],
+        env: &[(&str, &str)],
+        store: Option<std::path::PathBuf>,
+        hosts: Option<(Arc<net::Hosts>, String)>,
+    ) -> Self {
         let mut attempt = 0;
+        let listen_on = hosts.as_ref().map_or("127.0.0.1".to_string(), |(h, first)| h.addr(first));
         loop {
             attempt += 1;
             let mut c = Cluster {
-                endpoint: format!("tcp/127.0.0.1:{}", free_port()),
+                endpoint: format!("tcp/{listen_on}:{}", free_port()),
                 http_port: free_port(),
                 cluster: format!("{name}-{}", std::process::id()),
                 store: tempfile::tempdir().expect("store"),
@@ -132,7 +160,10 @@ impl Cluster {
                 coordinator_args: args.iter().map(|a| a.to_string()).collect(),
                 coordinator_env: env.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect(),
                 coordinator_store: store.clone(),
-                client_token: args.windows(2).any(|w| w == ["--reads", "token"]).then(|| TOKEN.to_string()),
+                client_token: (hosts.is_some() || args.windows(2).any(|w| w == ["--reads", "token"]))
+                    .then(|| TOKEN.to_string()),
+                hosts: hosts.as_ref().map(|(h, _)| h.clone()),
+                coordinator_host: hosts.as_ref().map(|(_, first)| first.clone()),
             };
             match c.try_start_coordinator() {
                 Ok(()) => return c,
@@ -157,7 +188,8 @@ impl Cluster {
     fn try_start_coordinator(&mut self) -> Result<(), String> {
         let log_path = self.store.path().join("coordinator.log");
         let log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path).expect("coordinator.log");
-        let mut child = Command::new(env!("CARGO_BIN_EXE_g2a"))
+        let mut child = self
+            .command(self.coordinator_host.as_deref())
             .args(["coordinator", "--cluster", &self.cluster, "--listen", &self.endpoint, "--token", TOKEN])
             .args(["--http", &format!("127.0.0.1:{}", self.http_port), "--store"])
             .arg(self.coordinator_store.as_deref().unwrap_or(self.store.path()))
@@ -201,7 +233,21 @@ impl Cluster {
     /// A worker with `extra` arguments whose standard error goes to `stderr`; it has the
     /// cluster's token in its environment (`--token` in `extra` overrides it).
     pub fn add_worker_logging(&mut self, id: &str, caps: &str, slots: u32, extra: &[&str], stderr: Stdio) -> usize {
-        let child = Command::new(env!("CARGO_BIN_EXE_g2a"))
+        self.add_worker_on(None, id, caps, slots, extra, stderr)
+    }
+
+    /// [`Cluster::add_worker_logging`] on `host` (one of [`Cluster::hosts`]; `None`: this one).
+    pub fn add_worker_on(
+        &mut self,
+        host: Option<&str>,
+        id: &str,
+        caps: &str,
+        slots: u32,
+        extra: &[&str],
+        stderr: Stdio,
+    ) -> usize {
+        let child = self
+            .command(host)
             .args([
                 "worker",
                 "--cluster",
@@ -227,8 +273,17 @@ impl Cluster {
         self.workers.len() - 1
     }
 
+    /// The `g2a` binary to run on `host` (`None`: this one).
+    pub fn command(&self, host: Option<&str>) -> Command {
+        match (host, &self.hosts) {
+            (None, _) => Command::new(env!("CARGO_BIN_EXE_g2a")),
+            (Some(h), Some(hosts)) => hosts.command(h, env!("CARGO_BIN_EXE_g2a")),
+            (Some(h), None) => panic!("this cluster has no host `{h}`: start it with Cluster::on_hosts"),
+        }
+    }
+
     pub fn g2a(&self, args: &[&str]) -> std::process::Output {
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_g2a"));
+        let mut cmd = self.command(self.coordinator_host.as_deref());
         cmd.args(args).args(["--cluster", &self.cluster, "--connect", &self.endpoint, "--timeout", "3"]);
         cmd.env_remove("G2A_TOKEN");
         if let Some(t) = &self.client_token {

@@ -1,0 +1,160 @@
+//! The cluster across hosts: the coordinator, the sim worker, the trainer and the policy
+//! server each on a host of its own (Linux network namespaces on one switch, see
+//! `common::net`), so every artifact and every policy call crosses a network between hosts;
+//! and a host cut off from the switch mid-task, whose lease moves to another host and whose
+//! late report, once its cable is back, is refused.
+
+use std::collections::BTreeMap;
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+mod common;
+
+use common::{Cluster, History};
+
+/// The small pipeline, then its evaluation again through the policy server `gpu1`.
+fn pipeline() -> String {
+    common::small_pipeline("hosts")
+        + r#"
+[[stages]]
+name = "eval-server"
+kind = "eval"
+inputs = ["gen2act", "eval"]
+requires = ["sim", "render"]
+[stages.params]
+levels = ["MG"]
+tasks = ["push_block"]
+episodes = 1
+size = 64
+frames = 8
+placement = "server:gpu1"
+"#
+}
+
+/// Every episode record that `stage`'s outputs hold, by (task, seed), read from the store.
+fn records(
+    history: &History,
+    tasks: &[protocol::msg::TaskView],
+    stage: &str,
+) -> BTreeMap<(String, u64), serde_json::Value> {
+    let mut out = BTreeMap::new();
+    for t in tasks.iter().filter(|t| t.task.stage == stage) {
+        for id in &t.outputs {
+            // Its previews are images; its records, JSON.
+            let Ok(shard) = serde_json::from_slice::<serde_json::Value>(&history.bytes(id)) else { continue };
+            for e in shard["episodes"].as_array().into_iter().flatten() {
+                let key = (e["task"].as_str().expect("task").to_string(), e["seed"].as_u64().expect("seed"));
+                out.insert(key, e.clone());
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn artifacts_and_policy_calls_cross_hosts() {
+    let mut c = Cluster::on_hosts("hosts", &["coordinator", "sim", "trainer", "gpu"], &[]);
+    c.add_worker_on(Some("sim"), "sim1", "sim,render", 1, &[], Stdio::null());
+    c.add_worker_on(Some("trainer"), "train1", "train", 1, &[], Stdio::null());
+    c.add_worker_on(Some("gpu"), "gpu1", "policy", 1, &[], Stdio::null());
+    c.submit(&pipeline());
+    let counts = c.wait_done("hosts", 6, Duration::from_secs(300));
+    assert_eq!(counts.get("completed").copied(), Some(6), "{counts:?}");
+    let o = c.g2a(&["status", "hosts", "--json"]);
+    assert!(o.status.success(), "status from the coordinator's host: {}", String::from_utf8_lossy(&o.stderr));
+    c.kill_coordinator();
+    let history = History::open(c.store.path());
+    let tasks = history.tasks("hosts");
+    // Each stage ran on the host its capabilities name: the episodes crossed from the sim
+    // host to the trainer's, the checkpoint from the trainer's to the sim's and the server's.
+    let ran_on = |stage: &str| {
+        let t = tasks.iter().find(|t| t.task.stage == stage).expect("the stage's task");
+        let log = history.log(&t.task);
+        log.events.iter().rev().filter(|e| e.text.starts_with("leased by")).find_map(|e| e.worker.clone())
+    };
+    assert_eq!(ran_on("robot").as_deref(), Some("sim1"));
+    assert_eq!(ran_on("gen2act").as_deref(), Some("train1"));
+    assert_eq!(ran_on("eval").as_deref(), Some("sim1"));
+    // The evaluation through the server on its own host took the same actions as in process.
+    let local = records(&history, &tasks, "eval");
+    let served = records(&history, &tasks, "eval-server");
+    assert!(!local.is_empty(), "no eval records in the store");
+    assert_eq!(local.keys().collect::<Vec<_>>(), served.keys().collect::<Vec<_>>());
+    for (key, a) in &local {
+        let b = &served[key];
+        for field in ["video_digest", "actions_digest", "steps", "success"] {
+            assert_eq!(a[field], b[field], "{key:?}: {field} differs between placements:\n{a}\n{b}");
+        }
+    }
+}
+
+/// One task of `ms` with a 2 s heartbeat deadline, retried up to 3 times.
+fn one_long_task(name: &str, ms: u64) -> String {
+    format!(
+        "name = \"{name}\"\n[[stages]]\nname = \"long\"\nkind = \"sleep\"\nrequires = [\"test\"]\nretries = 3\n\
+         heartbeat_timeout_ms = 2000\n[stages.params]\nms = {ms}\n"
+    )
+}
+
+/// The task of a one-task pipeline as the status shows it.
+fn the_task(c: &Cluster, pipeline: &str) -> Option<serde_json::Value> {
+    let s = c.status()?;
+    let p = s["pipelines"].as_array()?.iter().find(|p| p["name"] == pipeline)?.clone();
+    p["tasks"].as_array()?.first().cloned()
+}
+
+fn wait_for(c: &Cluster, pipeline: &str, what: &str, limit: Duration, ok: impl Fn(&serde_json::Value) -> bool) {
+    let t = Instant::now();
+    loop {
+        if let Some(task) = the_task(c, pipeline)
+            && ok(&task)
+        {
+            return;
+        }
+        assert!(t.elapsed() < limit, "{what} within {limit:?}: {:?}", the_task(c, pipeline));
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn a_partitioned_host_loses_its_lease_and_its_late_report_is_refused() {
+    let mut c = Cluster::on_hosts("partition", &["coordinator", "a", "b"], &[]);
+    let log_a = c.store.path().join("worker-a.log");
+    let stderr = std::fs::File::create(&log_a).expect("worker log");
+    c.add_worker_on(Some("a"), "wa", "test", 1, &[], stderr.into());
+    c.submit(&one_long_task("partition", 6000));
+    wait_for(&c, "partition", "leased by wa", Duration::from_secs(30), |t| t["worker"] == "wa");
+    let hosts = c.hosts.clone().expect("hosts");
+    hosts.partition("a");
+    let cut = Instant::now();
+    c.add_worker_on(Some("b"), "wb", "test", 1, &[], Stdio::null());
+    // The coordinator stops hearing wa's heartbeats (2 s deadline) and its link (1 s lease):
+    // the task goes to wb as attempt 2.
+    wait_for(&c, "partition", "re-leased to wb", Duration::from_secs(20), |t| t["worker"] == "wb" && t["attempt"] == 2);
+    let moved = cut.elapsed();
+    // wa's attempt ends while it is cut off (6 s): its report waits in its outbox.
+    std::thread::sleep(Duration::from_millis(7000).saturating_sub(cut.elapsed()));
+    hosts.heal("a");
+    wait_for(&c, "partition", "completed", Duration::from_secs(30), |t| t["state"] == "completed");
+    // wa reconnects and sends its report; the coordinator refuses it (attempt 1 is fenced).
+    let t = Instant::now();
+    let refused = loop {
+        let log = std::fs::read_to_string(&log_a).unwrap_or_default();
+        if log.contains("refused the report") {
+            break log;
+        }
+        assert!(t.elapsed() < Duration::from_secs(30), "wa's late report was never refused; its log:\n{log}");
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert!(refused.contains("attempt=1"), "{refused}");
+    let outbox = c.store.path().join("worker-wa").join("outbox");
+    let left: Vec<_> =
+        std::fs::read_dir(&outbox).map(|d| d.flatten().map(|e| e.file_name()).collect()).unwrap_or_default();
+    assert!(left.is_empty(), "wa kept its refused report: {left:?}");
+    c.kill_coordinator();
+    let history = History::open(c.store.path());
+    let task = history.tasks("partition").pop().expect("the task");
+    assert_eq!((task.state.as_str(), task.attempt), ("completed", 2));
+    assert_eq!(history.completions(&task.task), vec![2], "a fenced attempt's result was accepted");
+    eprintln!("partition: the task moved to another host {:.1} s after its host was cut off", moved.as_secs_f64());
+}
