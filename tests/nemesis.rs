@@ -279,12 +279,13 @@ fn check(store: &std::path::Path, name: &str, seen: &BTreeMap<String, (u64, serd
 #[test]
 fn a_pipeline_under_a_nemesis_completes_every_task_exactly_once_and_loses_nothing() {
     let soak = std::env::var("G2A_SOAK_SECS").ok().and_then(|s| s.parse::<u64>().ok());
-    // gc keeps what was stored in the last 10 s, referenced or not: an output on its way to
-    // being referenced (its report in flight). At 0 the nemesis found that race: gc took its
-    // references, a report stored an output and was accepted, and gc removed the output.
+    // gc at a minimum age of 0 keeps only what is referenced, so every gc run races the
+    // reports in flight: that is how the nemesis once found gc removing an output accepted
+    // after gc read its references (the coordinator now reads them again, with reports held
+    // off, before it removes anything).
     let hosts: Vec<String> = std::iter::once(COORDINATOR.to_string()).chain((0..WORKERS).map(host)).collect();
     let hosts: Vec<&str> = hosts.iter().map(String::as_str).collect();
-    let mut c = Cluster::on_hosts("nemesis", &hosts, &["--gc-min-age-secs", "10"]);
+    let mut c = Cluster::on_hosts("nemesis", &hosts, &["--gc-min-age-secs", "0"]);
     for i in 0..WORKERS {
         add_worker(&mut c, i);
     }

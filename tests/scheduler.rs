@@ -577,3 +577,117 @@ fn finished_work_waits_in_the_outbox_across_a_coordinator_outage_and_a_worker_re
         std::thread::sleep(Duration::from_millis(100));
     }
 }
+
+/// gc finds what to remove, looks at the references again with reports held off, then
+/// removes (held 3 s after each of the first two steps here, by `G2A_FAULT_STORE=gc_pause:3000`).
+/// Two outputs are uploaded before gc looks, referenced by nothing yet. One is reported
+/// while gc waits after its plan: accepted, referenced by gc's second look, and kept. The
+/// other is reported while gc holds reports off: its report waits, finds its output removed,
+/// and its attempt fails instead of completing on missing bytes. Without the second look the
+/// first output is removed under a completed task; without the guard, the second.
+#[test]
+fn gc_never_removes_an_output_that_a_report_made_referenced() {
+    use protocol::ArtifactId;
+    use protocol::msg::{
+        self, Ack, BlobPut, BlobPutReply, Lease, LeaseReply, LeaseRequest, Outcome, Report, ReportCall, ReportReply,
+        UploadGrant,
+    };
+    let c = Cluster::configured("gcrace", &["--gc-min-age-secs", "0"], &[("G2A_FAULT_STORE", "gc_pause:3000")], None);
+    c.submit("name = \"gcrace\"\n[[stages]]\nname = \"a\"\nkind = \"echo\"\nshards = 2\nrequires = [\"test\"]\n");
+    let (peer, cl) = (c.peer(), c.cluster.clone());
+    let lease = |request: u64| {
+        let r = LeaseRequest {
+            worker: "raw".into(),
+            capabilities: vec![protocol::Capability::Test],
+            slots: 2,
+            token: protocol::Token::new(TOKEN),
+            request,
+            capacity: 2,
+        };
+        let reply = Cluster::ask(&peer, &keys::lease(&cl), msg::encode(&r)).expect("an answer");
+        match msg::decode::<LeaseReply>(&reply).expect("a lease reply") {
+            LeaseReply::Granted(l) => l,
+            other => panic!("no lease: {other:?}"),
+        }
+    };
+    // Outputs too big to ride in a report, uploaded under their leases.
+    let upload = |l: &Lease, fill: u8| {
+        let bytes = vec![fill; 200_000];
+        let id = ArtifactId::of(&bytes);
+        let put = BlobPut {
+            upload: format!("raw-{fill}"),
+            id: id.clone(),
+            offset: 0,
+            total: bytes.len() as u64,
+            grant: UploadGrant::Lease {
+                worker: "raw".into(),
+                task: l.task.clone(),
+                attempt: l.attempt,
+                secret: l.secret.clone(),
+            },
+        };
+        let reply = Cluster::ask(&peer, &keys::blob_put(&cl), msg::encode_with_bytes(&put, &bytes)).expect("an answer");
+        assert_eq!(msg::decode::<BlobPutReply>(&reply).expect("a put reply"), BlobPutReply::Stored);
+        (id, bytes)
+    };
+    let report = |l: &Lease, id: &ArtifactId| {
+        let call = ReportCall {
+            report: Report {
+                worker: "raw".into(),
+                task: l.task.clone(),
+                attempt: l.attempt,
+                secret: l.secret.clone(),
+                outcome: Outcome::Completed(vec![id.clone()]),
+                log: Vec::new(),
+            },
+            inline: Vec::new(),
+            next: None,
+        };
+        let reply = Cluster::ask(&peer, &keys::report(&cl), msg::encode_with_bytes(&call, &[])).expect("an answer");
+        msg::decode::<ReportReply>(&reply).expect("a report reply").ack
+    };
+    let (first, second) = (lease(1), lease(2));
+    let (kept, kept_bytes) = upload(&first, 1);
+    let (removed, _) = upload(&second, 2);
+    let gc = std::thread::scope(|s| {
+        let gc = s.spawn(|| {
+            c.command(None)
+                .args(["artifacts", "gc", "--token", TOKEN, "--cluster", &c.cluster, "--connect", &c.endpoint])
+                .args(["--timeout", "30"])
+                .output()
+                .expect("g2a")
+        });
+        // gc has planned (both outputs unreferenced, old enough at a minimum age of 0) and waits.
+        std::thread::sleep(Duration::from_millis(1500));
+        assert_eq!(report(&first, &kept), Ack::Ok);
+        // gc has looked again (the first output referenced now) and holds reports off.
+        std::thread::sleep(Duration::from_millis(3000));
+        assert!(!gc.is_finished(), "gc did not wait: the reports did not land while it ran");
+        assert_eq!(report(&second, &removed), Ack::Ok, "the report waits for gc, then counts as a failed attempt");
+        gc.join().expect("gc thread")
+    });
+    assert!(gc.status.success(), "gc: {}", String::from_utf8_lossy(&gc.stderr));
+    let said = String::from_utf8_lossy(&gc.stdout).trim().to_string();
+    let out = c.store.path().join("got");
+    let o = c.g2a(&["artifacts", "get", kept.as_str(), "--out", out.to_str().expect("utf8")]);
+    assert!(
+        o.status.success(),
+        "gc ({said}) removed an output accepted while it ran: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert_eq!(std::fs::read(&out).expect("the output"), kept_bytes);
+    let s = c.status().expect("status");
+    let task = |l: &Lease| {
+        s["pipelines"][0]["tasks"]
+            .as_array()
+            .expect("tasks")
+            .iter()
+            .find(|t| t["task"]["shard"] == l.task.shard)
+            .cloned()
+    };
+    let (a, b) = (task(&first).expect("first"), task(&second).expect("second"));
+    assert_eq!(a["state"], "completed", "{a}");
+    assert_ne!(b["state"], "completed", "gc ({said}) removed the output of a task it let complete: {b}");
+    assert!(b["error"].as_str().is_some_and(|e| e.contains("not in the artifact store")), "{b}");
+    let _ = zenoh::Wait::wait(peer.close());
+}

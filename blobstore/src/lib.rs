@@ -196,27 +196,39 @@ impl BlobStore {
         Ok(out)
     }
 
-    /// Removes every blob not in `keep` that is older than `min_age` (a blob just uploaded
-    /// by a task that has not reported yet is referenced by nothing for a moment).
-    pub fn gc(&self, keep: &BTreeSet<ArtifactId>, min_age: Duration) -> Result<GcReport, BlobError> {
-        let mut report = GcReport::default();
+    /// What garbage collection may remove: every blob not in `keep` that is older than
+    /// `min_age` (a blob just uploaded by a task that has not reported yet is referenced by
+    /// nothing for a moment), with its size, and how many it keeps.
+    pub fn collectable(
+        &self,
+        keep: &BTreeSet<ArtifactId>,
+        min_age: Duration,
+    ) -> Result<(Vec<(ArtifactId, u64)>, usize), BlobError> {
         let now = SystemTime::now();
+        let (mut out, mut kept) = (Vec::new(), 0);
         for (id, size) in self.list()? {
-            let p = self.path_of(&id);
-            let young = std::fs::metadata(&p)
+            let young = std::fs::metadata(self.path_of(&id))
                 .and_then(|m| m.modified())
                 .map(|t| now.duration_since(t).unwrap_or_default() < min_age)
                 .unwrap_or(false);
             if keep.contains(&id) || young {
-                report.kept += 1;
+                kept += 1;
             } else {
-                let p = self.path_of(&id);
-                std::fs::remove_file(&p).map_err(io("removing", &p))?;
-                report.removed += 1;
-                report.bytes_freed += size;
+                out.push((id, size));
             }
         }
-        Ok(report)
+        Ok((out, kept))
+    }
+
+    /// Removes blob `id`; one already gone is no error.
+    pub fn remove(&self, id: &ArtifactId) -> Result<(), BlobError> {
+        let p = self.path_of(id);
+        match std::fs::remove_file(&p) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                Err(BlobError::Io { what: "removing", path: p, cause: e })
+            }
+            _ => Ok(()),
+        }
     }
 
     /// One chunk of a blob: `len` bytes from `offset` (fewer at the end) and the blob's size.

@@ -164,22 +164,53 @@ impl Artifacts {
 
     /// Removes every artifact not in `keep` and older than `min_age`, in both parts.
     pub fn gc(&self, keep: &BTreeSet<ArtifactId>, min_age: Duration) -> Result<GcReport, BlobError> {
-        let mut report = self.files.gc(keep, min_age)?;
+        let plan = self.collectable(keep, min_age)?;
+        self.remove_unless(plan, keep)
+    }
+
+    /// What [`Artifacts::gc`] would remove: every artifact not in `keep` and older than
+    /// `min_age`, in both parts. Nothing is removed yet.
+    pub fn collectable(&self, keep: &BTreeSet<ArtifactId>, min_age: Duration) -> Result<GcPlan, BlobError> {
+        let (mut remove, mut kept) = self.files.collectable(keep, min_age)?;
         let oldest_kept = now_ms().saturating_sub(min_age.as_millis() as u64);
         for kv in self.small.iter() {
             let (k, v) = kv.map_err(|e| self.db_error("listing small artifacts", e))?;
             let (at, bytes) = split_value(&v);
-            let kept =
-                ArtifactId::try_from(String::from_utf8_lossy(&k).into_owned()).is_ok_and(|id| keep.contains(&id));
-            if kept || at > oldest_kept {
+            let Ok(id) = ArtifactId::try_from(String::from_utf8_lossy(&k).into_owned()) else { continue };
+            if keep.contains(&id) || at > oldest_kept {
+                kept += 1;
+            } else {
+                remove.push((id, bytes.len() as u64));
+            }
+        }
+        Ok(GcPlan { remove, kept })
+    }
+
+    /// Removes what `plan` holds except what is in `keep` (the references as they are now:
+    /// what became referenced since the plan was made stays).
+    pub fn remove_unless(&self, plan: GcPlan, keep: &BTreeSet<ArtifactId>) -> Result<GcReport, BlobError> {
+        let mut report = GcReport { kept: plan.kept, ..GcReport::default() };
+        for (id, size) in plan.remove {
+            if keep.contains(&id) {
                 report.kept += 1;
                 continue;
             }
-            self.small.remove(&k).map_err(|e| self.db_error("removing a small artifact", e))?;
+            // In whichever part holds it (both, for bytes uploaded once and inline once).
+            self.small.remove(id.as_str()).map_err(|e| self.db_error("removing a small artifact", e))?;
+            self.files.remove(&id)?;
             report.removed += 1;
-            report.bytes_freed += bytes.len() as u64;
+            report.bytes_freed += size;
         }
         self.small.flush().map_err(|e| self.db_error("flushing", e))?;
         Ok(report)
     }
+}
+
+/// What garbage collection may remove, found by [`Artifacts::collectable`].
+#[derive(Debug, Default)]
+pub struct GcPlan {
+    /// The artifacts, with their sizes.
+    remove: Vec<(ArtifactId, u64)>,
+    /// How many it keeps.
+    kept: usize,
 }

@@ -410,6 +410,14 @@ struct Shared {
     /// restart resumes from what the store holds.
     halted: std::sync::OnceLock<String>,
     blobs: Artifacts,
+    /// Orders gc's removals with the calls that make an artifact referenced: a report's
+    /// outputs and a heartbeat's checkpoint are checked to be in the store and applied under
+    /// its read side, and gc reads the references again and removes under its write side.
+    /// So an artifact is either referenced before gc looks again (and kept), or removed
+    /// before the call checks it (and the call says it is missing): never referenced and gone.
+    gc_guard: std::sync::RwLock<()>,
+    /// How long gc waits after its plan and before its removals (tests only: [`StoreFaults`]).
+    gc_pause: Duration,
     metrics: Metrics,
     token: protocol::Token,
     /// Lease secrets derive from it ([`crate::auth`]).
@@ -549,6 +557,8 @@ impl Service {
             limits: cfg.limits.clone(),
             flusher: Box::new(store.clone()),
             halted: std::sync::OnceLock::new(),
+            gc_guard: std::sync::RwLock::new(()),
+            gc_pause: Duration::from_millis(cfg.store_faults.gc_pause_ms.unwrap_or(0)),
             core: Mutex::new(Core { sched, store: Box::new(store) }),
             blobs,
             metrics: Metrics::new(&cfg.cluster),

@@ -243,30 +243,39 @@ impl Store for SledStore {
     }
 }
 
-/// Store failures made on purpose, for the tests of fail-stop storage: the `write`-th write
-/// or the `flush`-th flush (counted from 1, across clones) fails; the ones after it succeed
-/// again, as a disk may report one failed `fsync` and then succeed for data it dropped.
+/// Store faults made on purpose, for the tests of fail-stop storage and of gc: the
+/// `write`-th write or the `flush`-th flush (counted from 1, across clones) fails; the ones
+/// after it succeed again, as a disk may report one failed `fsync` and then succeed for data
+/// it dropped. `gc_pause_ms` holds artifact gc that long after finding what to remove, and
+/// again after its second look at the references, so a test can land a report in each gap.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct StoreFaults {
     /// The write that fails.
     pub write: Option<u64>,
     /// The flush that fails.
     pub flush: Option<u64>,
+    /// How long gc waits after its plan, and again before its removals, milliseconds.
+    pub gc_pause_ms: Option<u64>,
 }
 
 impl std::str::FromStr for StoreFaults {
     type Err = String;
 
-    /// `write:N`, `flush:N`, or both separated by a comma.
+    /// `write:N`, `flush:N`, `gc_pause:MS`, comma-separated.
     fn from_str(s: &str) -> Result<Self, String> {
         let mut f = StoreFaults::default();
         for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-            let bad = || format!("store fault `{part}`: write `write:N` or `flush:N` (N from 1), comma-separated");
+            let bad = || {
+                format!(
+                    "store fault `{part}`: write `write:N`, `flush:N` or `gc_pause:MS` (N, MS from 1), comma-separated"
+                )
+            };
             let (what, n) = part.split_once(':').ok_or_else(bad)?;
             let n: u64 = n.parse().ok().filter(|n| *n >= 1).ok_or_else(bad)?;
             match what {
                 "write" => f.write = Some(n),
                 "flush" => f.flush = Some(n),
+                "gc_pause" => f.gc_pause_ms = Some(n),
                 _ => return Err(bad()),
             }
         }
@@ -330,8 +339,11 @@ mod tests {
 
     #[test]
     fn store_faults_parse_and_refuse_by_name() {
-        assert_eq!("write:3".parse::<StoreFaults>(), Ok(StoreFaults { write: Some(3), flush: None }));
-        assert_eq!("flush:1, write:9".parse(), Ok(StoreFaults { write: Some(9), flush: Some(1) }));
+        assert_eq!("write:3".parse::<StoreFaults>(), Ok(StoreFaults { write: Some(3), ..Default::default() }));
+        assert_eq!(
+            "flush:1, write:9,gc_pause:500".parse(),
+            Ok(StoreFaults { write: Some(9), flush: Some(1), gc_pause_ms: Some(500) })
+        );
         for bad in ["write", "write:0", "fsync:2", "flush:x"] {
             let e = bad.parse::<StoreFaults>().expect_err(bad);
             assert!(e.contains(bad) && e.contains("write:N"), "{e}");

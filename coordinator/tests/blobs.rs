@@ -48,9 +48,38 @@ fn leftovers_of_a_crash_are_cleared_and_gc_keeps_only_what_is_referenced() {
     let store = BlobStore::open(dir.path()).expect("reopen");
     assert_eq!(std::fs::read_dir(dir.path().join("tmp")).expect("tmp").count(), 0);
     let keep: BTreeSet<ArtifactId> = [ArtifactId::of(b"keep")].into_iter().collect();
-    let report = store.gc(&keep, std::time::Duration::ZERO).expect("gc");
-    assert_eq!((report.removed, report.kept, report.bytes_freed), (1, 1, 4));
+    let (collectable, kept) = store.collectable(&keep, std::time::Duration::ZERO).expect("gc");
+    assert_eq!((collectable, kept), (vec![(ArtifactId::of(b"drop"), 4)], 1));
+    assert!(store.contains(&ArtifactId::of(b"drop")), "finding what gc may remove removes nothing");
+    store.remove(&ArtifactId::of(b"drop")).expect("remove");
+    store.remove(&ArtifactId::of(b"drop")).expect("a blob already gone is no error");
     assert!(store.contains(&ArtifactId::of(b"keep")) && !store.contains(&ArtifactId::of(b"drop")));
+}
+
+/// The coordinator's gc plans without a lock, then removes with the references read again:
+/// what became referenced in between (an output whose report was accepted) stays.
+#[test]
+fn gc_keeps_what_became_referenced_after_it_planned() {
+    use coordinator::blobs::{Artifacts, SMALL_TREE};
+    let dir = tempfile::tempdir().expect("tmp");
+    let db = sled::open(dir.path().join("db")).expect("db");
+    let a = Artifacts::new(
+        BlobStore::open(&dir.path().join("blobs")).expect("open"),
+        db.open_tree(SMALL_TREE).expect("tree"),
+        dir.path().join("db"),
+    );
+    let (small, late_small) = (b"small".to_vec(), b"small, accepted late".to_vec());
+    for bytes in [&small, &late_small] {
+        a.put_small(bytes, &ArtifactId::of(bytes)).expect("put small");
+    }
+    let (file, late_file) =
+        (a.files().put(b"a file").expect("put"), a.files().put(b"a file, accepted late").expect("put"));
+    let plan = a.collectable(&BTreeSet::new(), std::time::Duration::ZERO).expect("plan");
+    let now: BTreeSet<ArtifactId> = [ArtifactId::of(&late_small), late_file.clone()].into_iter().collect();
+    let r = a.remove_unless(plan, &now).expect("gc");
+    assert_eq!((r.removed, r.kept), (2, 2), "{r:?}");
+    assert!(a.contains(&ArtifactId::of(&late_small)) && a.contains(&late_file), "a late reference was removed");
+    assert!(!a.contains(&ArtifactId::of(&small)) && !a.contains(&file), "the unreferenced stayed");
 }
 
 #[test]

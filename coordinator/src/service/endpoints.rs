@@ -253,16 +253,29 @@ impl Shared {
                 return self.core().map_or_else(|e| refused(&e), |core| core.lineage(&id));
             }
             Control::ArtifactGc => {
-                // References are read under the lock, blobs removed outside it (heartbeats must not
-                // queue behind a folder walk). A blob that becomes referenced meanwhile is either
-                // already referenced (cache hits, inputs) or was just uploaded, which refreshes its
-                // time, and gc keeps everything younger than its minimum age (10 minutes by default).
-                let keep = match self.core() {
-                    Ok(c) => crate::blobs::referenced(c.sched.state()),
+                // What to remove is found without any lock (heartbeats must not queue behind a
+                // folder walk). Then, with reports and checkpoints held off by the gc guard, the
+                // references are read again and only what is still unreferenced goes: an output
+                // accepted in between stays. The minimum age (10 minutes by default) spares
+                // what was uploaded for a report not yet sent.
+                let min_age = self.limits.gc_min_age_secs;
+                let referenced = || self.core().map(|c| crate::blobs::referenced(c.sched.state()));
+                let keep = match referenced() {
+                    Ok(keep) => keep,
                     Err(e) => return refused(&e),
                 };
-                let min_age = self.limits.gc_min_age_secs;
-                return match self.blobs.gc(&keep, Duration::from_secs(min_age)) {
+                let plan = match self.blobs.collectable(&keep, Duration::from_secs(min_age)) {
+                    Ok(plan) => plan,
+                    Err(e) => return ControlReply::Refused(e.to_string()),
+                };
+                std::thread::sleep(self.gc_pause);
+                let _no_new_references = self.gc_guard.write().unwrap_or_else(std::sync::PoisonError::into_inner);
+                let keep = match referenced() {
+                    Ok(keep) => keep,
+                    Err(e) => return refused(&e),
+                };
+                std::thread::sleep(self.gc_pause);
+                return match self.blobs.remove_unless(plan, &keep) {
                     Ok(r) => ControlReply::Ok(format!(
                         "removed {} artifacts ({} bytes), kept {} (blobs younger than {min_age} s are always kept)",
                         r.removed, r.bytes_freed, r.kept
@@ -320,6 +333,8 @@ impl Shared {
         };
         let mut report = call.report;
         report.log = self.capped_log(std::mem::take(&mut report.log));
+        // From the outputs' check until the completion is in the state: see `gc_guard`.
+        let _pinned = self.gc_guard.read().unwrap_or_else(std::sync::PoisonError::into_inner);
         let mut events = vec![self.report_event(report, &call.inline, bytes)];
         let asked = next.as_ref().map(|r| r.worker.clone());
         events.extend(next.map(Event::LeaseRequest));
@@ -572,6 +587,9 @@ impl Shared {
             self.metrics.limit_hit("log_line_chars", 1);
             hb.message = cut;
         }
+        // From the checkpoint's check until it is in the state: see `gc_guard`.
+        let _pinned =
+            hb.checkpoint.is_some().then(|| self.gc_guard.read().unwrap_or_else(std::sync::PoisonError::into_inner));
         if let Some(c) = hb.checkpoint.as_ref().filter(|c| !self.blobs.contains(c)) {
             return msg::encode(&Ack::Refused(format!(
                 "checkpoint {c} is not in the artifact store; a checkpoint is uploaded before the heartbeat that names it"
