@@ -116,26 +116,49 @@ fn wait_for(c: &Cluster, pipeline: &str, what: &str, limit: Duration, ok: impl F
     }
 }
 
-#[test]
-fn a_partitioned_host_loses_its_lease_and_its_late_report_is_refused() {
-    let mut c = Cluster::on_hosts("partition", &["coordinator", "a", "b"], &[]);
+/// Cuts worker `wa`'s host off while it runs a 6 s task with a 2 s heartbeat deadline, for
+/// `cut_for`; a worker `wb` on another host is started at the cut. Returns once the task is
+/// completed, with the cluster, `wa`'s log file and how long the task took to move.
+fn cut_off_mid_task(name: &str, cut_for: Duration) -> (Cluster, std::path::PathBuf, Duration) {
+    let mut c = Cluster::on_hosts(name, &["coordinator", "a", "b"], &[]);
     let log_a = c.store.path().join("worker-a.log");
     let stderr = std::fs::File::create(&log_a).expect("worker log");
     c.add_worker_on(Some("a"), "wa", "test", 1, &[], stderr.into());
-    c.submit(&one_long_task("partition", 6000));
-    wait_for(&c, "partition", "leased by wa", Duration::from_secs(30), |t| t["worker"] == "wa");
+    c.submit(&one_long_task(name, 6000));
+    wait_for(&c, name, "leased by wa", Duration::from_secs(30), |t| t["worker"] == "wa");
     let hosts = c.hosts.clone().expect("hosts");
     hosts.partition("a");
     let cut = Instant::now();
     c.add_worker_on(Some("b"), "wb", "test", 1, &[], Stdio::null());
     // The coordinator stops hearing wa's heartbeats (2 s deadline) and its link (1 s lease):
     // the task goes to wb as attempt 2.
-    wait_for(&c, "partition", "re-leased to wb", Duration::from_secs(20), |t| t["worker"] == "wb" && t["attempt"] == 2);
+    wait_for(&c, name, "re-leased to wb", Duration::from_secs(20), |t| t["worker"] == "wb" && t["attempt"] == 2);
     let moved = cut.elapsed();
-    // wa's attempt ends while it is cut off (6 s): its report waits in its outbox.
-    std::thread::sleep(Duration::from_millis(7000).saturating_sub(cut.elapsed()));
+    std::thread::sleep(cut_for.saturating_sub(cut.elapsed()));
     hosts.heal("a");
-    wait_for(&c, "partition", "completed", Duration::from_secs(30), |t| t["state"] == "completed");
+    wait_for(&c, name, "completed", Duration::from_secs(30), |t| t["state"] == "completed");
+    (c, log_a, moved)
+}
+
+/// What the store says of the one task of `name`: its attempt, and the attempts it records
+/// completing; and whether wa's outbox is empty.
+fn settle(mut c: Cluster, name: &str) -> (u32, Vec<u32>) {
+    let outbox = c.store.path().join("worker-wa").join("outbox");
+    let left: Vec<_> =
+        std::fs::read_dir(&outbox).map(|d| d.flatten().map(|e| e.file_name()).collect()).unwrap_or_default();
+    assert!(left.is_empty(), "wa kept a report it cannot send: {left:?}");
+    c.kill_coordinator();
+    let history = History::open(c.store.path());
+    let task = history.tasks(name).pop().expect("the task");
+    assert_eq!(task.state, "completed");
+    (task.attempt, history.completions(&task.task))
+}
+
+/// Cut off past its task's end: the attempt ends while its host is cut off, so its report
+/// waits in its outbox; once the cable is back the worker sends it, and it is refused.
+#[test]
+fn a_partitioned_host_loses_its_lease_and_its_late_report_is_refused() {
+    let (c, log_a, moved) = cut_off_mid_task("partition", Duration::from_millis(7000));
     // wa reconnects and sends its report; the coordinator refuses it (attempt 1 is fenced).
     let t = Instant::now();
     let refused = loop {
@@ -147,14 +170,15 @@ fn a_partitioned_host_loses_its_lease_and_its_late_report_is_refused() {
         std::thread::sleep(Duration::from_millis(200));
     };
     assert!(refused.contains("attempt=1"), "{refused}");
-    let outbox = c.store.path().join("worker-wa").join("outbox");
-    let left: Vec<_> =
-        std::fs::read_dir(&outbox).map(|d| d.flatten().map(|e| e.file_name()).collect()).unwrap_or_default();
-    assert!(left.is_empty(), "wa kept its refused report: {left:?}");
-    c.kill_coordinator();
-    let history = History::open(c.store.path());
-    let task = history.tasks("partition").pop().expect("the task");
-    assert_eq!((task.state.as_str(), task.attempt), ("completed", 2));
-    assert_eq!(history.completions(&task.task), vec![2], "a fenced attempt's result was accepted");
+    assert_eq!(settle(c, "partition"), (2, vec![2]), "a fenced attempt's result was accepted");
     eprintln!("partition: the task moved to another host {:.1} s after its host was cut off", moved.as_secs_f64());
+}
+
+/// Cut off for 3 s of its 6 s task: the worker comes back while the other host's attempt
+/// holds the lease, and its heartbeats and its result meet fencing, which refuses them
+/// (with fencing off, its attempt 1 completes the task under attempt 2's lease).
+#[test]
+fn a_host_back_from_a_partition_is_fenced_while_another_holds_its_task() {
+    let (c, _, _) = cut_off_mid_task("fenced", Duration::from_millis(3000));
+    assert_eq!(settle(c, "fenced"), (2, vec![2]), "a fenced attempt's result was accepted");
 }
