@@ -96,6 +96,10 @@ pub struct SchedulerBenchArgs {
     /// Size of the transferred blob, MiB.
     #[arg(long, default_value_t = 256)]
     blob_mib: usize,
+    /// Also run every worker count as worker daemon processes (`g2a worker`, one slot
+    /// each), as a cluster runs them.
+    #[arg(long)]
+    daemons: bool,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -167,9 +171,9 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             eprintln!("benchmarking the scheduler on an in-process loopback cluster...");
             let probe_dir = tempfile::tempdir()?;
             let fsync_before = super::bench_scheduler::fsync_p50_us(probe_dir.path())?;
-            let (mut rows, up, down) = super::bench_scheduler::run(a.tasks, &a.workers, a.blob_mib, true)?;
+            let (mut rows, up, down) = super::bench_scheduler::run(a.tasks, &a.workers, a.blob_mib, true, a.daemons)?;
             // The same runs flushing every call under the lock, for the ratio.
-            rows.extend(super::bench_scheduler::run(a.tasks, &a.workers, 0, false)?.0);
+            rows.extend(super::bench_scheduler::run(a.tasks, &a.workers, 0, false, false)?.0);
             let fsync_after = super::bench_scheduler::fsync_p50_us(probe_dir.path())?;
             if a.json {
                 outln!(
@@ -183,8 +187,9 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
                 outln!("disk: 4 KiB write + fdatasync p50 {fsync_before:.0} us before, {fsync_after:.0} us after")?;
                 for r in &rows {
                     outln!(
-                        "{:>2} workers, {}: {:>7.0} no-op tasks/s ({} tasks); lease round trip p50 {:.0} us, p99 {:.0} us",
+                        "{:>2} {}, {}: {:>7.0} no-op tasks/s ({} tasks); lease round trip p50 {:.0} us, p99 {:.0} us",
                         r.workers,
+                        if r.daemons { "worker daemons" } else { "workers       " },
                         if r.group_commit { "group commit " } else { "flush per call" },
                         r.tasks_per_sec,
                         r.tasks,
@@ -192,7 +197,9 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
                         r.lease_rtt_p99_us
                     )?;
                 }
-                outln!("artifact of {} MiB: upload {up:.0} MB/s, download {down:.0} MB/s", a.blob_mib)?;
+                if a.blob_mib > 0 {
+                    outln!("artifact of {} MiB: upload {up:.0} MB/s, download {down:.0} MB/s", a.blob_mib)?;
+                }
             }
             Ok(())
         }

@@ -1,5 +1,6 @@
 //! `g2a bench scheduler`: no-op task throughput and lease round trips with 1, 4 and 16
-//! workers, and artifact transfer rates, on an in-process cluster over loopback Zenoh.
+//! workers, and artifact transfer rates, on an in-process coordinator over loopback Zenoh;
+//! its workers are in-process loops, and with `--daemons` also worker daemon processes.
 
 use std::time::{Duration, Instant};
 
@@ -8,6 +9,9 @@ use protocol::msg::{self, Control, ControlReply, LeaseRequest, keys};
 use zenoh::Wait;
 
 use super::cluster::{ClusterArgs, client_call};
+
+/// The benchmark cluster's token.
+const TOKEN: &str = "bench-token";
 
 fn quantile(v: &mut [f64], q: f64) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -21,6 +25,9 @@ pub struct Row {
     pub group_commit: bool,
     /// Workers.
     pub workers: usize,
+    /// Whether they were worker daemon processes (`g2a worker`, one slot each) rather than
+    /// loops in this process.
+    pub daemons: bool,
     /// No-op tasks.
     pub tasks: u32,
     /// Completed tasks per second.
@@ -47,18 +54,20 @@ pub fn fsync_p50_us(dir: &std::path::Path) -> anyhow::Result<f64> {
     Ok(quantile(&mut v, 0.5))
 }
 
-/// Runs the benchmark: every worker count, then a `blob_mib` transfer (none for 0).
+/// Runs the benchmark: every worker count (as in-process loops, then as daemons too when
+/// `daemons`), then a `blob_mib` transfer (none for 0).
 pub fn run(
     tasks: u32,
     worker_counts: &[usize],
     blob_mib: usize,
     group_commit: bool,
+    daemons: bool,
 ) -> anyhow::Result<(Vec<Row>, f64, f64)> {
     let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let store = tempfile::tempdir()?;
     let cluster = format!("bench-{}", std::process::id());
-    let token = protocol::Token::new("bench-token");
+    let token = protocol::Token::new(TOKEN);
     let service = coordinator::service::Service::start(coordinator::service::ServiceConfig {
         cluster: cluster.clone(),
         listen: vec![endpoint.clone()],
@@ -81,7 +90,7 @@ pub fn run(
         connect: vec![endpoint.clone()],
         zenoh_config: None,
         timeout: 10,
-        token: Some("bench-token".into()),
+        token: Some(TOKEN.into()),
     };
     let zc = coordinator::service::zenoh_config(None, "client", &[], &args.connect)?;
     let probe = zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
@@ -89,15 +98,34 @@ pub fn run(
     let mut rows = Vec::new();
     for (run, &n) in worker_counts.iter().enumerate() {
         let workers = bench.workers(run, n)?;
-        rows.push(bench.pipeline(run, n, tasks, group_commit)?);
+        rows.push(bench.pipeline(run, n, tasks, group_commit, false)?);
         for w in workers {
             w.close();
+        }
+        if daemons {
+            let run = run + worker_counts.len();
+            let daemons = bench.daemons(run, n)?;
+            let row = bench.pipeline(run, n, tasks, group_commit, true);
+            drop(daemons);
+            rows.push(row?);
         }
     }
     let (up, down) = if blob_mib == 0 { (f64::NAN, f64::NAN) } else { bench.transfer(blob_mib)? };
     let _ = bench.probe.close().wait();
     service.close();
     Ok((rows, up, down))
+}
+
+/// Worker daemon processes, killed when dropped.
+struct Daemons(Vec<std::process::Child>);
+
+impl Drop for Daemons {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
 }
 
 /// A benchmark's cluster: its coordinator's address and token, and a probe session.
@@ -141,9 +169,46 @@ impl Bench {
             .collect()
     }
 
+    /// `n` worker daemons (this executable's `g2a worker`, the test kinds, one slot each),
+    /// named for run `run`; returns once the coordinator lists every one of them.
+    fn daemons(&self, run: usize, n: usize) -> anyhow::Result<Daemons> {
+        let exe = std::env::current_exe()?;
+        let mut daemons = Daemons(Vec::new());
+        let ids: Vec<String> = (0..n).map(|i| format!("bench-{run}-{i}")).collect();
+        for id in &ids {
+            let child = std::process::Command::new(&exe)
+                .args(["worker", "--cluster", &self.cluster, "--connect", &self.endpoint, "--id", id])
+                .args(["--caps", "test", "--slots", "1", "--metrics", "off", "--exit-with-parent", "--data-dir"])
+                .arg(self.data.join(id))
+                .env("G2A_TOKEN", TOKEN)
+                .stdout(std::process::Stdio::null())
+                .stderr(std::process::Stdio::null())
+                .spawn()
+                .map_err(|e| anyhow::anyhow!("starting a worker daemon ({}): {e}", exe.display()))?;
+            daemons.0.push(child);
+        }
+        let start = Instant::now();
+        loop {
+            if let ControlReply::Workers(list) = client_call(&self.args, &Control::Workers)?
+                && ids.iter().all(|id| list.iter().any(|w| &w.info.worker == id))
+            {
+                return Ok(daemons);
+            }
+            anyhow::ensure!(start.elapsed() < Duration::from_secs(60), "the worker daemons did not join within 60 s");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
     /// Run `run`: a pipeline of `tasks` no-op tasks on the `workers` started for it, timed,
     /// with lease round trips probed while it runs.
-    fn pipeline(&self, run: usize, workers: usize, tasks: u32, group_commit: bool) -> anyhow::Result<Row> {
+    fn pipeline(
+        &self,
+        run: usize,
+        workers: usize,
+        tasks: u32,
+        group_commit: bool,
+        daemons: bool,
+    ) -> anyhow::Result<Row> {
         let (args, cluster) = (&self.args, &self.cluster);
         let name = format!("noop{run}{}", if group_commit { "g" } else { "s" });
         // The run number in the params keeps runs from being served from each other's cache.
@@ -194,6 +259,7 @@ impl Bench {
         Ok(Row {
             group_commit,
             workers,
+            daemons,
             tasks,
             tasks_per_sec: f64::from(tasks) / secs,
             lease_rtt_p50_us: quantile(&mut rtts, 0.5),
