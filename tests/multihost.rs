@@ -12,23 +12,17 @@ mod common;
 
 use common::{Cluster, History};
 
-/// The small pipeline, then its evaluation again through the policy server `gpu1`.
+/// The small pipeline, then its evaluation stage again, through the policy server `gpu1`.
 fn pipeline() -> String {
-    common::small_pipeline("hosts")
-        + r#"
-[[stages]]
-name = "eval-server"
-kind = "eval"
-inputs = ["gen2act", "eval"]
-requires = ["sim", "render"]
-[stages.params]
-levels = ["MG"]
-tasks = ["push_block"]
-episodes = 1
-size = 64
-frames = 8
-placement = "server:gpu1"
-"#
+    let base = common::small_pipeline("hosts");
+    let eval = &base[base.find("[[stages]]\nname = \"eval\"").expect("the small pipeline's eval stage")..];
+    let served = eval.replacen("name = \"eval\"", "name = \"eval-server\"", 1).replacen(
+        "inputs = [\"gen2act\"]",
+        "inputs = [\"gen2act\", \"eval\"]",
+        1,
+    );
+    assert!(served.contains("eval-server") && served.contains("\"eval\"]"), "{served}");
+    format!("{base}{served}placement = \"server:gpu1\"\n")
 }
 
 /// Every episode record that `stage`'s outputs hold, by (task, seed), read from the store.
