@@ -176,3 +176,26 @@ fn a_host_back_from_a_partition_is_fenced_while_another_holds_its_task() {
     let (c, _, _) = cut_off_mid_task("fenced", Duration::from_millis(3000));
     assert_eq!(settle(c, "fenced"), (2, vec![2]), "a fenced attempt's result was accepted");
 }
+
+/// A worker on a slow uplink (5 MB/s) uploads a 40 MB output after its executor returns,
+/// for about 8 s: four times the task's 2 s heartbeat deadline, and longer than the
+/// worker's stall check (no progress for two deadlines stops an attempt's heartbeats, for an
+/// executor that hangs). The upload is not the executor: its heartbeats go on, the attempt
+/// keeps its lease, and the task completes on its first attempt.
+#[test]
+fn a_slow_upload_keeps_its_lease() {
+    let mut c = Cluster::on_hosts("upload", &["coordinator", "slow"], &[]);
+    c.hosts.clone().expect("hosts").limit("slow", "40mbit");
+    c.add_worker_on(Some("slow"), "w", "test", 1, &[], Stdio::null());
+    let t = Instant::now();
+    c.submit(
+        "name = \"upload\"\n[[stages]]\nname = \"big\"\nkind = \"big_output\"\nrequires = [\"test\"]\nretries = 0\n\
+         heartbeat_timeout_ms = 2000\n[stages.params]\nbytes = 40000000\n",
+    );
+    let counts = c.wait_done("upload", 1, Duration::from_secs(120));
+    let took = t.elapsed();
+    let task = the_task(&c, "upload");
+    assert_eq!(counts.get("completed").copied(), Some(1), "{task:?}");
+    assert_eq!(task.as_ref().map(|t| t["attempt"].clone()), Some(serde_json::json!(1)));
+    assert!(took > Duration::from_secs(5), "the upload took {took:?}: the link was not slow, so this tested nothing");
+}

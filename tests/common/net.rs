@@ -5,8 +5,9 @@
 //! ([`Hosts::partition`]) drops its packets both ways, as a dead switch port does, until
 //! [`Hosts::heal`]. Needs root and iproute2 (CI runs as root).
 //!
-//! Delays and loss are not here: the kernel of these machines has no `netem` queueing
-//! discipline (`tc qdisc add ... netem` says "Specified qdisc kind is unknown").
+//! A host's outgoing link can be slowed to a rate ([`Hosts::limit`], a token bucket). Delays
+//! and loss are not here: the kernel of these machines has no `netem` queueing discipline
+//! (`tc qdisc add ... netem` says "Specified qdisc kind is unknown").
 
 use std::process::Command;
 
@@ -88,6 +89,16 @@ impl Hosts {
     /// lost until [`Hosts::heal`].
     pub fn partition(&self, host: &str) {
         ip(&["-n", &self.switch(), "link", "set", &format!("v{}", self.index(host)), "down"]);
+    }
+
+    /// Limits what `host` sends to `rate` (`tc` units: `40mbit`), as a slow uplink does.
+    pub fn limit(&self, host: &str, rate: &str) {
+        let out = self
+            .command(host, "tc")
+            .args(["qdisc", "replace", "dev", "eth0", "root", "tbf", "rate", rate, "burst", "64kb", "latency", "200ms"])
+            .output()
+            .expect("tc (iproute2)");
+        assert!(out.status.success(), "limiting {host} to {rate}: {}", String::from_utf8_lossy(&out.stderr).trim());
     }
 
     /// Plugs `host`'s cable back in.

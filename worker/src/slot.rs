@@ -129,7 +129,10 @@ fn heartbeat_loop(session: &zenoh::Session, cfg: &WorkerConfig, beats: &std::syn
         while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) = done.recv_timeout(period) {
             let since =
                 (att.started.elapsed().as_millis() as u64).saturating_sub(att.last_progress_ms.load(Ordering::Relaxed));
-            if since > stall_ms {
+            // An executor without progress for two deadlines is taken for hung: its
+            // heartbeats stop, so its lease expires. Uploads after it returns, however long,
+            // keep theirs (they give up by themselves when no coordinator answers).
+            if since > stall_ms && !att.executor_done.load(Ordering::Relaxed) {
                 continue;
             }
             let h = att.heartbeat(cfg, &lease, None);
@@ -152,6 +155,9 @@ struct Attempt {
     message: Mutex<String>,
     log: Mutex<VecDeque<String>>,
     fenced: AtomicBool,
+    /// The executor has returned: what follows (keeping the outcome, uploading the outputs)
+    /// is the worker's own work, which the stall check does not judge.
+    executor_done: AtomicBool,
 }
 
 impl Attempt {
@@ -221,6 +227,7 @@ fn run_lease(
         message: Mutex::new(String::new()),
         log: Mutex::new(VecDeque::new()),
         fenced: AtomicBool::new(false),
+        executor_done: AtomicBool::new(false),
     });
     // The slot's heartbeat thread beats for this attempt until `done_tx` drops.
     let (done_tx, done_rx) = std::sync::mpsc::channel::<()>();
@@ -232,6 +239,7 @@ fn run_lease(
     // deleted inode, one by one, each time it allocates a new one).
     let workdir = ctx.cfg.data_dir.join("work").join(format!("slot{slot}"));
     let outcome = run_attempt(ctx, &lease, &att, &workdir);
+    att.executor_done.store(true, Ordering::Relaxed);
     let secs = att.started.elapsed().as_secs_f64();
     ctx.metrics.observe_task(&lease.stage.kind, outcome.is_ok(), secs);
     if let Err(e) = &outcome {
