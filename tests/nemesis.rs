@@ -5,7 +5,8 @@
 //! 4 worker daemons, each on a host of its own and the coordinator on a fifth (network
 //! namespaces on one switch, `common::net`), while a nemesis kills workers with SIGKILL,
 //! freezes them with SIGSTOP/SIGCONT, kills and restarts the coordinator, runs artifact gc,
-//! and cuts a host (a worker's, or the coordinator's) off the network for 1 to 4 s. Then a
+//! cuts a host (a worker's, or the coordinator's) off the network for 1 to 4 s, and slows a
+//! worker host's uplink to 8 Mbit/s for 2 to 6 s (its heartbeats queue behind its uploads). Then a
 //! checker reads the whole history from the store and verifies: every task completed
 //! exactly once, no result accepted from a fenced attempt, every artifact's bytes match its
 //! id, every downstream task read the accepted outputs, and nothing seen acknowledged was
@@ -13,7 +14,8 @@
 //!
 //! `make test` runs it for about a minute; `make soak SOAK_SECS=N` keeps the nemesis going
 //! for N seconds over as many pipelines as fit (`G2A_SOAK_SECS`), and prints the figures.
-//! Delays and packet loss are not among its faults: this kernel has no `netem`.
+//! Delays and packet loss are not among its faults: this kernel has no `netem`; the slow
+//! uplink is a token bucket.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -96,6 +98,7 @@ struct Faults {
     gc_runs: u32,
     partitions: u32,
     coordinator_partitions: u32,
+    slow_links: u32,
 }
 
 fn host(i: usize) -> String {
@@ -129,6 +132,7 @@ fn under_nemesis(
     let t = Instant::now();
     let mut frozen: Option<(usize, Instant)> = None;
     let mut cut: Option<(String, Instant, Duration)> = None;
+    let mut slow: Option<(String, Instant, Duration)> = None;
     let hosts = c.hosts.clone().expect("the nemesis's hosts");
     let mut plan: Vec<u64> = Vec::new();
     loop {
@@ -163,10 +167,16 @@ fn under_nemesis(
             hosts.heal(h);
             cut = None;
         }
+        if let Some((h, since, length)) = &slow
+            && since.elapsed() > *length
+        {
+            hosts.unlimit(h);
+            slow = None;
+        }
         std::thread::sleep(Duration::from_millis(1000 + rng.below(1500)));
-        // Each of the five faults once in every round of five, in a random order.
+        // Each of the six faults once in every round of six, in a random order.
         if plan.is_empty() {
-            plan = vec![0, 1, 2, 3, 4];
+            plan = vec![0, 1, 2, 3, 4, 5];
             for k in (1..plan.len()).rev() {
                 plan.swap(k, rng.below(k as u64 + 1) as usize);
             }
@@ -206,6 +216,12 @@ fn under_nemesis(
                 faults.coordinator_partitions += u32::from(k == WORKERS);
                 cut = Some((h, Instant::now(), Duration::from_millis(1000 + rng.below(3000))));
             }
+            5 if slow.is_none() => {
+                let h = host(rng.below(WORKERS as u64) as usize);
+                hosts.limit(&h, "8mbit");
+                faults.slow_links += 1;
+                slow = Some((h, Instant::now(), Duration::from_millis(2000 + rng.below(4000))));
+            }
             _ => {}
         }
     }
@@ -214,6 +230,9 @@ fn under_nemesis(
     }
     if let Some((h, _, _)) = cut {
         hosts.heal(&h);
+    }
+    if let Some((h, _, _)) = slow {
+        hosts.unlimit(&h);
     }
     seen
 }
@@ -308,15 +327,16 @@ fn a_pipeline_under_a_nemesis_completes_every_task_exactly_once_and_loses_nothin
         c.start_coordinator();
         eprintln!(
             "nemesis round {round}: {} tasks, {events} history events, {artifacts} artifacts; {} worker kills, \
-             {} freezes, {} coordinator restarts, {} gc runs, {} partitions ({} of the coordinator) so far; \
-             checker: every promise held",
+             {} freezes, {} coordinator restarts, {} gc runs, {} partitions ({} of the coordinator), {} slow \
+             links so far; checker: every promise held",
             shards + 18,
             faults.worker_kills,
             faults.freezes,
             faults.coordinator_restarts,
             faults.gc_runs,
             faults.partitions,
-            faults.coordinator_partitions
+            faults.coordinator_partitions,
+            faults.slow_links
         );
         if soak.is_none_or(|secs| started.elapsed() >= Duration::from_secs(secs)) {
             break;
@@ -325,7 +345,7 @@ fn a_pipeline_under_a_nemesis_completes_every_task_exactly_once_and_loses_nothin
     println!(
         "nemesis: {round} pipelines, {tasks} tasks in {:.0} s; {} worker kills (SIGKILL), {} freezes (SIGSTOP \
          5 s), {} coordinator restarts (SIGKILL), {} gc runs, {} partitions of 1-4 s ({} of the coordinator's \
-         host); checker: every task completed exactly once, no fenced result accepted, every artifact matches its \
+         host), {} slow links (8 Mbit/s for 2-6 s); checker: every task completed exactly once, no fenced result accepted, every artifact matches its \
          id, every downstream task read the accepted outputs, no acknowledged completion lost",
         started.elapsed().as_secs_f64(),
         faults.worker_kills,
@@ -333,14 +353,16 @@ fn a_pipeline_under_a_nemesis_completes_every_task_exactly_once_and_loses_nothin
         faults.coordinator_restarts,
         faults.gc_runs,
         faults.partitions,
-        faults.coordinator_partitions
+        faults.coordinator_partitions,
+        faults.slow_links
     );
     assert!(
         faults.worker_kills > 0
             && faults.freezes > 0
             && faults.coordinator_restarts > 0
             && faults.gc_runs > 0
-            && faults.partitions > 0,
+            && faults.partitions > 0
+            && faults.slow_links > 0,
         "the nemesis did not do each of its faults: {faults:?}"
     );
 }

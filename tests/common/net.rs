@@ -101,6 +101,12 @@ impl Hosts {
         assert!(out.status.success(), "limiting {host} to {rate}: {}", String::from_utf8_lossy(&out.stderr).trim());
     }
 
+    /// Lifts [`Hosts::limit`] from `host`.
+    pub fn unlimit(&self, host: &str) {
+        let out = self.command(host, "tc").args(["qdisc", "del", "dev", "eth0", "root"]).output().expect("tc");
+        assert!(out.status.success(), "unlimiting {host}: {}", String::from_utf8_lossy(&out.stderr).trim());
+    }
+
     /// Plugs `host`'s cable back in.
     pub fn heal(&self, host: &str) {
         ip(&["-n", &self.switch(), "link", "set", &format!("v{}", self.index(host)), "up"]);
