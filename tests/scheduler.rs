@@ -539,40 +539,64 @@ fn a_call_sent_again_after_a_lost_reply_gets_the_first_answer_and_a_worker_holds
 #[test]
 fn finished_work_waits_in_the_outbox_across_a_coordinator_outage_and_a_worker_restart() {
     let mut c = Cluster::new("outbox");
-    c.add_worker_with("w", "test", 2);
+    c.add_worker_with("w", "test", 3);
+    // Two tasks whose outputs ride in their reports, and one whose 5 MB output must be
+    // uploaded first: its upload waits in the outbox too.
     c.submit(
         "name = \"held\"\n[[stages]]\nname = \"a\"\nkind = \"sleep\"\nshards = 2\nrequires = [\"test\"]\n\
-         heartbeat_timeout_ms = 5000\n[stages.params]\nms = 1500\n",
+         heartbeat_timeout_ms = 5000\n[stages.params]\nms = 1500\n[[stages]]\nname = \"b\"\nkind = \"big_output\"\n\
+         requires = [\"test\"]\nheartbeat_timeout_ms = 5000\n[stages.params]\nbytes = 5000000\nms = 1500\n",
     );
     let t = Instant::now();
-    while c.counts("held").get("leased").copied().unwrap_or(0) < 2 {
+    while c.counts("held").get("leased").copied().unwrap_or(0) < 3 {
         assert!(t.elapsed() < Duration::from_secs(30), "not leased: {:?}", c.counts("held"));
-        std::thread::sleep(Duration::from_millis(50));
+        std::thread::sleep(Duration::from_millis(20));
     }
     c.kill_coordinator();
-    // Both attempts finish with no coordinator to report to, and wait on disk.
+    // The three attempts finish with no coordinator to report or upload to, and wait on disk.
     let outbox = c.store.path().join("worker-w").join("outbox");
-    let waiting = || std::fs::read_dir(&outbox).map(|d| d.count()).unwrap_or(0);
+    let waiting = || {
+        std::fs::read_dir(&outbox)
+            .map(|d| d.flatten().filter(|e| e.file_name().to_string_lossy().ends_with(".entry")).count())
+            .unwrap_or(0)
+    };
     let t = Instant::now();
-    while waiting() < 2 {
-        assert!(t.elapsed() < Duration::from_secs(20), "{} attempts wait in {}", waiting(), outbox.display());
+    while waiting() < 3 {
+        assert!(t.elapsed() < Duration::from_secs(30), "{} attempts wait in {}", waiting(), outbox.display());
         std::thread::sleep(Duration::from_millis(100));
     }
+    // The big output waits as a file of its entry, not uploaded.
+    let pending: Vec<_> = std::fs::read_dir(&outbox)
+        .expect("the outbox")
+        .flatten()
+        .filter(|e| e.path().is_dir())
+        .flat_map(|d| std::fs::read_dir(d.path()).into_iter().flatten().flatten())
+        .map(|f| f.metadata().map(|m| m.len()).unwrap_or(0))
+        .collect();
+    assert_eq!(pending, vec![5_000_000], "the output to upload does not wait in the outbox");
     // The worker is killed while they wait, and comes back (same name, same folder) after
     // the coordinator does.
     let mut w = c.workers.remove(0);
     let _ = w.kill();
     let _ = w.wait();
     c.start_coordinator();
-    c.add_worker_with("w", "test", 2);
-    let counts = c.wait_done("held", 2, Duration::from_secs(60));
-    assert_eq!(counts.get("completed").copied(), Some(2), "{counts:?}");
+    c.add_worker_with("w", "test", 3);
+    let counts = c.wait_done("held", 3, Duration::from_secs(60));
+    assert_eq!(counts.get("completed").copied(), Some(3), "{counts:?}");
     let s = c.status().expect("status");
     for task in s["pipelines"][0]["tasks"].as_array().expect("tasks") {
         assert_eq!(task["attempt"], 1, "an attempt that finished was run again: {task}");
     }
+    // The uploaded output is whole.
+    let big = s["pipelines"][0]["tasks"].as_array().expect("tasks").iter().find(|t| t["task"]["stage"] == "b").cloned();
+    let id = big.as_ref().and_then(|t| t["outputs"][0].as_str()).expect("the big output").to_string();
+    let out = c.store.path().join("big.bin");
+    let o = c.g2a(&["artifacts", "get", &id, "--out", out.to_str().expect("utf8")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let bytes = std::fs::read(&out).expect("the big output");
+    assert_eq!((bytes.len(), protocol::ArtifactId::of(&bytes).to_string()), (5_000_000, id));
     let t = Instant::now();
-    while waiting() > 0 {
+    while std::fs::read_dir(&outbox).map(|d| d.count()).unwrap_or(0) > 0 {
         assert!(t.elapsed() < Duration::from_secs(10), "answered attempts stay in the outbox");
         std::thread::sleep(Duration::from_millis(100));
     }

@@ -103,6 +103,10 @@ impl Executor for BigOutput {
     }
     fn run(&self, ctx: &TaskContext) -> Result<Vec<Output>, ExecError> {
         let Stage::BigOutput(p) = &ctx.stage else { return Err(ctx.not_mine("big_output")) };
+        for waited in (0..p.ms).step_by(20) {
+            std::thread::sleep(Duration::from_millis(20.min(p.ms - waited)));
+            ctx.progress(0.5 * (waited + 20).min(p.ms) as f64 / p.ms as f64, "waiting");
+        }
         let n = p.bytes as usize;
         let seed = protocol::ArtifactId::of(ctx.lease.task.to_string().as_bytes());
         let s = seed.as_str().as_bytes();

@@ -535,10 +535,12 @@ test_params! {
         /// Attempts that crash.
         n: u64 = u64::MAX,
     }
-    /// `big_output`: outputs `bytes` deterministic bytes.
+    /// `big_output`: sleeps `ms` (reporting progress), then outputs `bytes` deterministic bytes.
     BigOutputParams {
         /// Bytes.
         bytes: u64 = 1 << 20,
+        /// Milliseconds before the output.
+        ms: u64 = 0,
     }
     /// `count`: counts to `steps`, `ms` a step, checkpointing every `every` steps.
     CountParams {
