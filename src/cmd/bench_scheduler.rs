@@ -176,15 +176,13 @@ impl Bench {
         let mut daemons = Daemons(Vec::new());
         let ids: Vec<String> = (0..n).map(|i| format!("bench-{run}-{i}")).collect();
         for id in &ids {
-            let child = std::process::Command::new(&exe)
-                .args(["worker", "--cluster", &self.cluster, "--connect", &self.endpoint, "--id", id])
-                .args(["--caps", "test", "--slots", "1", "--metrics", "off", "--exit-with-parent", "--data-dir"])
-                .arg(self.data.join(id))
-                .env("G2A_TOKEN", TOKEN)
-                .stdout(std::process::Stdio::null())
-                .stderr(std::process::Stdio::null())
-                .spawn()
-                .map_err(|e| anyhow::anyhow!("starting a worker daemon ({}): {e}", exe.display()))?;
+            let child =
+                super::run::worker_daemon(&exe, &self.cluster, &self.endpoint, TOKEN, id, "test", &self.data.join(id))
+                    .args(["--metrics", "off"])
+                    .stdout(std::process::Stdio::null())
+                    .stderr(std::process::Stdio::null())
+                    .spawn()
+                    .map_err(|e| anyhow::anyhow!("starting a worker daemon ({}): {e}", exe.display()))?;
             daemons.0.push(child);
         }
         let start = Instant::now();

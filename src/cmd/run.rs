@@ -78,19 +78,36 @@ impl LocalWorkers {
             .append(true)
             .open(&log_path)
             .with_context(|| format!("opening {}", log_path.display()))?;
-        Command::new(&self.exe)
-            .args(["worker", "--cluster", &self.cluster, "--connect", &self.endpoint, "--id", &format!("local-{i}")])
-            .args(["--caps", "sim,render,train,test", "--slots", "1", "--metrics", "127.0.0.1:0", "--exit-with-parent"])
-            .args(["--threads", &self.threads.to_string()])
+        let id = format!("local-{i}");
+        let data = self.out.join(format!("worker-{i}"));
+        worker_daemon(&self.exe, &self.cluster, &self.endpoint, &self.token, &id, "sim,render,train,test", &data)
+            .args(["--metrics", "127.0.0.1:0", "--threads", &self.threads.to_string()])
             .args(["--log-format", super::LOG_FORMAT.get().copied().unwrap_or("human")])
-            .arg("--data-dir")
-            .arg(self.out.join(format!("worker-{i}")))
-            .env("G2A_TOKEN", &self.token)
             .stdout(log.try_clone()?)
             .stderr(log)
             .spawn()
             .context("starting a worker daemon")
     }
+}
+
+/// `exe`'s `g2a worker` as a child of this process: one slot of `caps`, stopping when this
+/// process exits, its token in its environment (never on its command line, which every user
+/// of the host can read). Callers add its metrics address, threads and output.
+pub(super) fn worker_daemon(
+    exe: &std::path::Path,
+    cluster: &str,
+    endpoint: &str,
+    token: &str,
+    id: &str,
+    caps: &str,
+    data_dir: &std::path::Path,
+) -> Command {
+    let mut cmd = Command::new(exe);
+    cmd.args(["worker", "--cluster", cluster, "--connect", endpoint, "--id", id])
+        .args(["--caps", caps, "--slots", "1", "--exit-with-parent", "--data-dir"])
+        .arg(data_dir)
+        .env("G2A_TOKEN", token);
+    cmd
 }
 
 /// A token for a local cluster, from the system's random source: 32 hex digits.
