@@ -93,11 +93,33 @@ fn enc<T: serde::Serialize>(v: &T) -> Vec<u8> {
     serde_json::to_vec(v).unwrap_or_default()
 }
 
+/// How long [`SledStore::open`] waits for the database's file lock.
+const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// Opens the sled database in `path`, waiting up to [`LOCK_WAIT`] for its file lock. A
+/// database dropped in this process lets go of its lock only when sled's background
+/// writers have finished with its file, a moment after the drop (a coordinator restarted
+/// in process, a test reopening its store); another process that holds the lock still
+/// gets sled's error, [`LOCK_WAIT`] later.
+fn open_locked(path: &Path) -> sled::Result<sled::Db> {
+    let deadline = std::time::Instant::now() + LOCK_WAIT;
+    loop {
+        match sled::Config::new().path(path).open() {
+            Err(sled::Error::Io(e))
+                if e.kind() == std::io::ErrorKind::WouldBlock && std::time::Instant::now() < deadline =>
+            {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            other => return other,
+        }
+    }
+}
+
 impl SledStore {
     /// Opens (or creates) the store in `path`.
     pub fn open(path: &Path) -> Result<Self, StoreError> {
         let err = |e: sled::Error| StoreError::Backend { path: path.to_path_buf(), message: e.to_string() };
-        let db = sled::Config::new().path(path).open().map_err(err)?;
+        let db = open_locked(path).map_err(err)?;
         let tree = |n: &str| db.open_tree(n).map_err(err);
         let store = SledStore {
             path: path.to_path_buf(),
