@@ -7,11 +7,11 @@ contract itself is tested against the Rust stand-in.
     python examples/diffusers_server.py tcp/COORDINATOR:7447 default i2v
 
 Contract (docs/cluster.md, "External video generator"): a query on g2a/<cluster>/generators/<name> carries one JSON line
-{"v":6,"body":{"request","prompt","seed","frames","width","height","fps"}} then the first
+{"v":7,"body":{"request","prompt","seed","frames","width","height","fps"}} then the first
 frame's PNG bytes. Answer with several replies on the same key: a line
-{"v":6,"body":{"Accepted":{"request","generator","frames"}}}, then per frame a line
-{"v":6,"body":{"Frame":{"request","index"}}} followed by that frame's PNG bytes; or one
-{"v":6,"body":{"Refused":{"request","reason"}}}. "v" is gen2act's wire version
+{"v":7,"body":{"Accepted":{"request","generator","frames"}}}, then per frame a line
+{"v":7,"body":{"Frame":{"request","index"}}} followed by that frame's PNG bytes; or one
+{"v":7,"body":{"Refused":{"request","reason"}}}. "v" is gen2act's wire version
 (protocol::msg::WIRE_VERSION; tests/cli.rs checks that this file says the current one).
 """
 import io
@@ -31,7 +31,7 @@ def load_pipeline():
 
 
 def line(body):
-    return json.dumps({"v": 6, "body": body}).encode() + b"\n"
+    return json.dumps({"v": 7, "body": body}).encode() + b"\n"
 
 
 def main():

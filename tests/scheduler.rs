@@ -467,7 +467,9 @@ fn failures_are_retried_by_kind_and_every_attempt_log_line_names_its_task() {
 /// A peer standing in for a worker whose replies are lost: every call is made twice.
 #[test]
 fn a_call_sent_again_after_a_lost_reply_gets_the_first_answer_and_a_worker_holds_at_most_its_slots() {
-    use protocol::msg::{self, Ack, InlineOutput, LeaseReply, LeaseRequest, Outcome, Report, ReportCall, ReportReply};
+    use protocol::msg::{
+        self, Ack, InlineOutput, LeaseReply, LeaseRequest, Outcome, Report, ReportCall, ReportItem, ReportReply,
+    };
     use protocol::{ArtifactId, Capability, Token};
     let c = Cluster::new("again");
     c.submit("name = \"again\"\n[[stages]]\nname = \"a\"\nkind = \"echo\"\nshards = 3\nrequires = [\"test\"]\n");
@@ -487,21 +489,24 @@ fn a_call_sent_again_after_a_lost_reply_gets_the_first_answer_and_a_worker_holds
     let LeaseReply::Granted(first) = lease(&request(11)) else { panic!("no lease") };
     let LeaseReply::Granted(again) = lease(&request(11)) else { panic!("the request asked again got no lease") };
     assert_eq!(again, first, "the request asked again got another lease");
+    let [first] = &first[..] else { panic!("one slot asked, {} leases granted", first.len()) };
     // One slot, one lease: a new request while it is held gets none.
     assert_eq!(lease(&request(12)), LeaseReply::NoWork);
     // Its report, with the next request riding on it, sent twice.
     let bytes = b"raw output".to_vec();
     let id = ArtifactId::of(&bytes);
     let call = ReportCall {
-        report: Report {
-            worker: "raw".into(),
-            task: first.task.clone(),
-            attempt: first.attempt,
-            secret: first.secret.clone(),
-            outcome: Outcome::Completed(vec![id.clone()]),
-            log: Vec::new(),
-        },
-        inline: vec![InlineOutput { id, len: bytes.len() as u64 }],
+        reports: vec![ReportItem {
+            report: Report {
+                worker: "raw".into(),
+                task: first.task.clone(),
+                attempt: first.attempt,
+                secret: first.secret.clone(),
+                outcome: Outcome::Completed(vec![id.clone()]),
+                log: Vec::new(),
+            },
+            inline: vec![InlineOutput { id, len: bytes.len() as u64 }],
+        }],
         next: Some(request(13)),
     };
     let report = || {
@@ -509,10 +514,10 @@ fn a_call_sent_again_after_a_lost_reply_gets_the_first_answer_and_a_worker_holds
         msg::decode::<ReportReply>(&reply).expect("a report reply")
     };
     let (one, two) = (report(), report());
-    assert_eq!(one.ack, Ack::Ok);
+    assert_eq!(one.acks, vec![Ack::Ok]);
     assert_eq!(two, one, "the report sent again was answered otherwise");
-    let Some(LeaseReply::Granted(next)) = one.next else { panic!("no next lease: {one:?}") };
-    assert_ne!(next.task, first.task);
+    let Some(LeaseReply::Granted(next)) = &one.next else { panic!("no next lease: {one:?}") };
+    assert!(next.len() == 1 && next[0].task != first.task, "{next:?}");
     // The store holds each lease once and the completion once.
     let s = c.status().expect("status");
     let tasks = s["pipelines"][0]["tasks"].as_array().expect("tasks");
@@ -613,8 +618,8 @@ fn finished_work_waits_in_the_outbox_across_a_coordinator_outage_and_a_worker_re
 fn gc_never_removes_an_output_that_a_report_made_referenced() {
     use protocol::ArtifactId;
     use protocol::msg::{
-        self, Ack, BlobPut, BlobPutReply, Lease, LeaseReply, LeaseRequest, Outcome, Report, ReportCall, ReportReply,
-        UploadGrant,
+        self, Ack, BlobPut, BlobPutReply, Lease, LeaseReply, LeaseRequest, Outcome, Report, ReportCall, ReportItem,
+        ReportReply, UploadGrant,
     };
     let c = Cluster::configured("gcrace", &["--gc-min-age-secs", "0"], &[("G2A_FAULT_STORE", "gc_pause:3000")], None);
     c.submit("name = \"gcrace\"\n[[stages]]\nname = \"a\"\nkind = \"echo\"\nshards = 2\nrequires = [\"test\"]\n");
@@ -623,15 +628,15 @@ fn gc_never_removes_an_output_that_a_report_made_referenced() {
         let r = LeaseRequest {
             worker: "raw".into(),
             capabilities: vec![protocol::Capability::Test],
-            slots: 2,
+            slots: 1,
             token: protocol::Token::new(TOKEN),
             request,
             capacity: 2,
         };
         let reply = Cluster::ask(&peer, &keys::lease(&cl), msg::encode(&r)).expect("an answer");
         match msg::decode::<LeaseReply>(&reply).expect("a lease reply") {
-            LeaseReply::Granted(l) => l,
-            other => panic!("no lease: {other:?}"),
+            LeaseReply::Granted(mut l) if l.len() == 1 => l.remove(0),
+            other => panic!("not one lease: {other:?}"),
         }
     };
     // Outputs too big to ride in a report, uploaded under their leases.
@@ -656,19 +661,22 @@ fn gc_never_removes_an_output_that_a_report_made_referenced() {
     };
     let report = |l: &Lease, id: &ArtifactId| {
         let call = ReportCall {
-            report: Report {
-                worker: "raw".into(),
-                task: l.task.clone(),
-                attempt: l.attempt,
-                secret: l.secret.clone(),
-                outcome: Outcome::Completed(vec![id.clone()]),
-                log: Vec::new(),
-            },
-            inline: Vec::new(),
+            reports: vec![ReportItem {
+                report: Report {
+                    worker: "raw".into(),
+                    task: l.task.clone(),
+                    attempt: l.attempt,
+                    secret: l.secret.clone(),
+                    outcome: Outcome::Completed(vec![id.clone()]),
+                    log: Vec::new(),
+                },
+                inline: Vec::new(),
+            }],
             next: None,
         };
         let reply = Cluster::ask(&peer, &keys::report(&cl), msg::encode_with_bytes(&call, &[])).expect("an answer");
-        msg::decode::<ReportReply>(&reply).expect("a report reply").ack
+        let acks = msg::decode::<ReportReply>(&reply).expect("a report reply").acks;
+        acks.into_iter().next().expect("an ack")
     };
     let (first, second) = (lease(1), lease(2));
     let (kept, kept_bytes) = upload(&first, 1);
@@ -714,4 +722,33 @@ fn gc_never_removes_an_output_that_a_report_made_referenced() {
     assert_ne!(b["state"], "completed", "gc ({said}) removed the output of a task it let complete: {b}");
     assert!(b["error"].as_str().is_some_and(|e| e.contains("not in the artifact store")), "{b}");
     let _ = zenoh::Wait::wait(peer.close());
+}
+
+/// A worker that holds leases ahead of its slot sends its finished attempts' reports
+/// together, with the request for the next leases riding on them: one call and one commit
+/// for several tasks. Each of the coordinator's commits is one call's, so a one-slot worker
+/// that reported task by task would make at least one commit a task.
+#[test]
+fn a_worker_with_a_prefetch_reports_several_tasks_in_one_call() {
+    let tasks = 300u64;
+    let commits = |c: &Cluster| {
+        let (_, text) = common::http_get(&format!("127.0.0.1:{}", c.http_port), "/metrics");
+        common::metric(&text, "g2a_store_commit_seconds_count", "").expect("g2a_store_commit_seconds_count")
+    };
+    let mut c = Cluster::new("batched");
+    let before = commits(&c);
+    c.add_worker_logging("w", "test", 1, &["--prefetch", "8"], std::process::Stdio::null());
+    c.submit(&format!(
+        "name = \"batched\"\n[[stages]]\nname = \"a\"\nkind = \"echo\"\nshards = {tasks}\nrequires = [\"test\"]\n"
+    ));
+    let counts = c.wait_done("batched", tasks, Duration::from_secs(60));
+    assert_eq!(counts.get("completed"), Some(&tasks), "{counts:?}");
+    let made = commits(&c) - before;
+    // The submission's commit, and at most about one for each several tasks.
+    assert!(made < 0.8 * tasks as f64, "{made} commits for {tasks} tasks: the reports were not batched");
+    // Every task ran once: a batch's reports are each their own attempt's.
+    let s = c.status().expect("status");
+    let attempts: u64 =
+        s["pipelines"][0]["tasks"].as_array().expect("tasks").iter().map(|t| t["attempt"].as_u64().unwrap_or(0)).sum();
+    assert_eq!(attempts, tasks, "each task leased once");
 }

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use protocol::msg::{
     self, Ack, BlobChunk, BlobGet, BlobPut, BlobPutReply, Control, ControlCall, ControlReply, Heartbeat, InlineOutput,
-    LeaseReply, LeaseRequest, Outcome, Report, ReportCall, ReportReply, UploadGrant, keys,
+    LeaseReply, LeaseRequest, Outcome, Report, ReportCall, ReportItem, ReportReply, UploadGrant, keys,
 };
 use protocol::{ArtifactId, Capability, LeaseSecret, PipelineSpec, TaskId, Token};
 
@@ -121,15 +121,17 @@ fn a_peer_cannot_heartbeat_upload_or_report_for_another_workers_lease() {
     let forged = b"forged output".to_vec();
     let forged_id = ArtifactId::of(&forged);
     let call = ReportCall {
-        report: Report {
-            worker: "w".into(),
-            task: id.clone(),
-            attempt: 1,
-            secret: guess.clone(),
-            outcome: Outcome::Completed(vec![forged_id.clone()]),
-            log: vec!["forged log line".into()],
-        },
-        inline: vec![InlineOutput { id: forged_id.clone(), len: forged.len() as u64 }],
+        reports: vec![ReportItem {
+            report: Report {
+                worker: "w".into(),
+                task: id.clone(),
+                attempt: 1,
+                secret: guess.clone(),
+                outcome: Outcome::Completed(vec![forged_id.clone()]),
+                log: vec!["forged log line".into()],
+            },
+            inline: vec![InlineOutput { id: forged_id.clone(), len: forged.len() as u64 }],
+        }],
         next: Some(LeaseRequest {
             worker: "w".into(),
             capabilities: vec![Capability::Test],
@@ -140,7 +142,7 @@ fn a_peer_cannot_heartbeat_upload_or_report_for_another_workers_lease() {
     };
     let reply = Cluster::ask(&peer, &keys::report(&cl), msg::encode_with_bytes(&call, &forged)).expect("an answer");
     let reply: ReportReply = msg::decode(&reply).expect("report reply");
-    assert!(matches!(&reply.ack, Ack::Refused(e) if e.contains("secret")), "{reply:?}");
+    assert!(matches!(&reply.acks[..], [Ack::Refused(e)] if e.contains("secret")), "{reply:?}");
     assert_eq!(reply.next, None, "a refused report asks for nothing");
 
     // Uploads under w's lease with a guessed secret, and under a wrong token.
@@ -317,7 +319,10 @@ fn messages_and_uploads_over_the_coordinators_limits_are_refused_and_counted() {
     let huge = vec![b'x'; 3 << 20];
     assert_eq!(Cluster::ask(&other, &keys::control(&c.cluster), huge), None, "an oversized message was answered");
     let _ = zenoh::Wait::wait(other.close());
-    let cut = msg::encode(&ControlCall { token: Token::new(TOKEN), call: Control::Status { pipeline: None } });
+    let cut = msg::encode(&ControlCall {
+        token: Token::new(TOKEN),
+        call: Control::Status { pipeline: None, counts_only: false },
+    });
     let reply = Cluster::ask(&peer, &keys::control(&c.cluster), cut[..cut.len() / 2].to_vec()).expect("answer");
     assert!(matches!(msg::decode::<ControlReply>(&reply), Ok(ControlReply::Refused(m)) if m.contains("malformed")));
     assert!(c.status().is_some(), "the coordinator stopped answering");

@@ -242,8 +242,9 @@ struct Core {
 type DynStore = Box<dyn Store + Send + Sync>;
 
 impl Core {
-    /// The pipelines (or the one named) with their current revision's tasks.
-    fn status(&self, only: Option<&str>) -> StatusView {
+    /// The pipelines (or the one named) with their current revision's tasks (only their
+    /// counts by state with `counts_only`).
+    fn status(&self, only: Option<&str>, counts_only: bool) -> StatusView {
         let sched = &self.sched;
         let st = sched.state();
         let pipelines = st
@@ -251,10 +252,13 @@ impl Core {
             .iter()
             .filter(|(n, _)| only.is_none_or(|o| o == n.as_str()))
             .map(|(name, p)| {
-                let tasks: Vec<TaskView> = st
-                    .tasks
-                    .values()
-                    .filter(|t| t.id.pipeline == *name && t.id.revision == p.revision)
+                let current = st.tasks.values().filter(|t| t.id.pipeline == *name && t.id.revision == p.revision);
+                let mut counts = std::collections::BTreeMap::new();
+                for t in current.clone() {
+                    *counts.entry(t.state.name().to_string()).or_insert(0) += 1;
+                }
+                let tasks: Vec<TaskView> = current
+                    .filter(|_| !counts_only)
                     .map(|t| TaskView {
                         name: t.id.to_string(),
                         task: t.id.clone(),
@@ -278,10 +282,6 @@ impl Core {
                         finished_ms: t.finished_ms,
                     })
                     .collect();
-                let mut counts = std::collections::BTreeMap::new();
-                for t in &tasks {
-                    *counts.entry(t.state.clone()).or_insert(0) += 1;
-                }
                 PipelineView {
                     name: name.clone(),
                     revision: p.revision,

@@ -150,7 +150,7 @@ fn a_store_reader_answers_reads_and_refuses_changes() {
         coordinator::Store::flush(&store).expect("flush");
     }
     let r = StoreReader::open(dir.path()).expect("open");
-    match r.call(&Control::Status { pipeline: None }) {
+    match r.call(&Control::Status { pipeline: None, counts_only: false }) {
         ControlReply::Status(s) => assert!(s.pipelines.is_empty(), "{s:?}"),
         other => panic!("status: {other:?}"),
     }

@@ -30,19 +30,23 @@ heartbeat_timeout_ms = 1000
     .expect("spec")
 }
 
-fn req(worker: &str) -> Event {
-    Event::LeaseRequest(LeaseRequest {
+fn leasing(worker: &str) -> LeaseRequest {
+    LeaseRequest {
         worker: worker.into(),
         capabilities: vec![Capability::Test],
-        slots: 4,
+        slots: 1,
         token: Default::default(),
         ..Default::default()
-    })
+    }
+}
+
+fn req(worker: &str) -> Event {
+    Event::LeaseRequest(leasing(worker))
 }
 
 fn grant(s: &mut Scheduler, now: u64, worker: &str) -> Option<protocol::msg::Lease> {
     match s.handle(now, req(worker)).0 {
-        Reply::Lease(LeaseReply::Granted(l)) => Some(*l),
+        Reply::Lease(LeaseReply::Granted(l)) => l.into_iter().next(),
         _ => None,
     }
 }
@@ -446,7 +450,7 @@ fn pipelines_share_the_fleet_by_priority_and_capabilities_gate_tasks() {
 enum Op {
     Join(u8),
     Lose(u8),
-    Lease(u8),
+    Lease(u8, u32),
     Complete(usize),
     Fail(usize),
     Heartbeat(usize),
@@ -461,7 +465,7 @@ fn op() -> impl Strategy<Value = Op> {
     prop_oneof![
         2 => (0u8..3).prop_map(Op::Join),
         2 => (0u8..3).prop_map(Op::Lose),
-        4 => (0u8..3).prop_map(Op::Lease),
+        4 => (0u8..3, 1u32..4).prop_map(|(i, n)| Op::Lease(i, n)),
         4 => any::<usize>().prop_map(Op::Complete),
         2 => any::<usize>().prop_map(Op::Fail),
         2 => any::<usize>().prop_map(Op::Heartbeat),
@@ -495,12 +499,18 @@ proptest! {
             match op {
                 Op::Join(i) => { s.handle(now, Event::WorkerJoined { worker: w(i), capabilities: vec![Capability::Test], slots: 2 }); }
                 Op::Lose(i) => { s.handle(now, Event::WorkerLost { worker: w(i) }); }
-                Op::Lease(i) => {
-                    if let Some(l) = grant(&mut s, now, &w(i)) {
+                Op::Lease(i, n) => {
+                    let ask = Event::LeaseRequest(LeaseRequest { slots: n, ..leasing(&w(i)) });
+                    let leases = match s.handle(now, ask).0 {
+                        Reply::Lease(LeaseReply::Granted(l)) => l,
+                        _ => Vec::new(),
+                    };
+                    prop_assert!(leases.len() <= n as usize, "{} leases for {n} slots", leases.len());
+                    for l in leases {
                         let live = s.state().tasks.values().filter(|t| t.id == l.task && matches!(t.state, TaskState::Leased { .. })).count();
                         prop_assert_eq!(live, 1);
                         // A new lease is a new attempt: the fencing token of every earlier
-                        // lease of this task is now stale.
+                        // lease of this task is now stale (a batch never holds a task twice).
                         let newest = granted.iter().filter(|g| g.1 == l.task).map(|g| g.2).max();
                         prop_assert!(newest.is_none_or(|a| l.attempt > a), "lease of {} reused attempt {}", l.task, l.attempt);
                         granted.push((w(i), l.task, l.attempt));
@@ -695,7 +705,7 @@ fn asked(worker: &str, request: u64, capacity: u32) -> Event {
 
 fn granted(r: Reply) -> Option<protocol::msg::Lease> {
     match r {
-        Reply::Lease(LeaseReply::Granted(l)) => Some(*l),
+        Reply::Lease(LeaseReply::Granted(l)) => l.into_iter().next(),
         _ => None,
     }
 }
@@ -726,6 +736,46 @@ fn a_lease_request_asked_again_gets_the_lease_it_was_granted_and_a_worker_holds_
     // Once the attempt ended, its request asked again gets new work (or none), never it.
     let late = granted(s.handle(50, asked("w", 7, 3)).0);
     assert!(late.as_ref().is_none_or(|l| l.task != first.task), "{late:?}");
+}
+
+#[test]
+fn a_request_for_several_leases_gets_up_to_its_count_within_the_capacity_and_asked_again_the_same_ones() {
+    let mut s = Scheduler::new(Config::default());
+    s.handle(0, Event::Submit(spec("p", 10, 0)));
+    let many =
+        |request, slots, capacity| Event::LeaseRequest(LeaseRequest { slots, request, capacity, ..leasing("w") });
+    let leases = |r: Reply| match r {
+        Reply::Lease(LeaseReply::Granted(l)) => l,
+        other => panic!("no leases: {other:?}"),
+    };
+    // Three asked, a capacity of five: three leases, each a task of its own, in shard order.
+    let first = leases(s.handle(0, many(1, 3, 5)).0);
+    let shards: Vec<u32> = first.iter().map(|l| l.task.shard).collect();
+    assert_eq!(shards, vec![0, 1, 2]);
+    assert_eq!(s.leases_of("w"), 3);
+    // Its reply was lost: asked again, the same three, and nothing changes.
+    let (r, ch) = s.handle(5, many(1, 3, 5));
+    let again = leases(r);
+    let key = |v: &[protocol::msg::Lease]| v.iter().map(|l| (l.task.clone(), l.attempt)).collect::<Vec<_>>();
+    assert_eq!(key(&again), key(&first));
+    assert!(ch.is_empty() && ch.regranted == 3, "{ch:?}");
+    // Four more asked with room for two: two.
+    let second = leases(s.handle(10, many(2, 4, 5)).0);
+    assert_eq!(second.iter().map(|l| l.task.shard).collect::<Vec<_>>(), vec![3, 4]);
+    let (r, ch) = s.handle(20, many(3, 4, 5));
+    assert!(matches!(r, Reply::Lease(LeaseReply::NoWork)) && ch.at_capacity == 1, "{r:?}");
+    // No bound: at most what a request may be granted, and never more than there is.
+    let rest = leases(s.handle(30, Event::LeaseRequest(LeaseRequest { slots: 1000, request: 4, ..leasing("v") })).0);
+    assert_eq!(rest.len(), 5, "the five tasks left");
+    // Every lease's report is its own: each completes its task.
+    for l in first.iter().chain(&second).chain(&rest) {
+        let worker = if rest.contains(l) { "v" } else { "w" };
+        let (r, _) = s.handle(40, report(worker, &l.task, l.attempt, done(&l.task)));
+        assert_eq!(r, Reply::Ack(Ack::Ok), "{}", l.task);
+    }
+    assert!(
+        s.state().tasks.values().filter(|t| t.id.stage == "a").all(|t| matches!(t.state, TaskState::Completed { .. }))
+    );
 }
 
 #[test]

@@ -33,6 +33,7 @@ fn work(store: &mut SledStore, s: &mut Scheduler, n: usize, out: &mut dyn Write)
         );
         store.commit(s.state(), &ch).expect("commit");
         let Reply::Lease(LeaseReply::Granted(l)) = r else { return };
+        let l = &l[0];
         let outputs = vec![ArtifactId::of(l.task.to_string().as_bytes())];
         let (_, ch) = s.handle(
             now,
@@ -175,6 +176,7 @@ fn task_logs_and_lineage_are_durable() {
         );
         store.commit(s.state(), &ch).expect("commit");
         let Reply::Lease(LeaseReply::Granted(l)) = r else { panic!("no lease") };
+        let l = &l[0];
         task = l.task.clone();
         let (_, ch) = s.handle(
             2,

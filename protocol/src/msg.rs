@@ -13,8 +13,9 @@ use crate::spec::{Capability, PipelineSpec, StageSpec};
 /// outcome carries its [`FailureKind`]. 5: calls carry proofs ([`crate::auth`]): lease
 /// requests, uploads and client calls the cluster token, heartbeats, reports and a lease's
 /// uploads the lease's secret. 6: a lease request carries its request id and the worker's
-/// slot count, and a request asked again gets the lease it was granted.
-pub const WIRE_VERSION: u32 = 6;
+/// slot count, and a request asked again gets the lease it was granted. 7: a lease request
+/// is granted up to its `slots` leases at once, and a report call carries several reports.
+pub const WIRE_VERSION: u32 = 7;
 
 /// The executor kinds' output versions as every message carries them (`chain=4,eval=4,...`, from
 /// [`crate::spec::KIND_VERSIONS`]). A task key names the output version of its kind, so a
@@ -241,7 +242,8 @@ pub struct LeaseRequest {
     pub worker: String,
     /// What it can run.
     pub capabilities: Vec<Capability>,
-    /// Free slots.
+    /// How many leases it asks for: its free slots, and the prefetch it may hold (at most
+    /// [`MAX_LEASES_PER_REQUEST`] are granted at once).
     pub slots: u32,
     /// The cluster token: only the cluster's own workers get work.
     pub token: Token,
@@ -250,8 +252,8 @@ pub struct LeaseRequest {
     /// it, so a lost reply costs no attempt. 0: none (every request is new).
     #[serde(default)]
     pub request: u64,
-    /// The most leases the worker holds at once (its slot count); a request beyond it gets
-    /// no work. 0: no bound.
+    /// The most leases the worker holds at once (its slots and prefetch); a request beyond
+    /// it gets no work, one near it fewer leases than it asked for. 0: no bound.
     #[serde(default)]
     pub capacity: u32,
 }
@@ -295,11 +297,14 @@ pub struct InputGroup {
     pub outputs: Vec<ArtifactId>,
 }
 
+/// The most leases one request is granted, and the most reports one call carries.
+pub const MAX_LEASES_PER_REQUEST: u32 = 64;
+
 /// The coordinator's answer to a lease request.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum LeaseReply {
-    /// Run this.
-    Granted(Box<Lease>),
+    /// Run these: one or more, at most the request's `slots`.
+    Granted(Vec<Lease>),
     /// Nothing to do now; ask again later.
     NoWork,
     /// This worker gets no work (a wrong cluster token), and why.
@@ -425,17 +430,26 @@ pub struct InlineOutput {
     pub len: u64,
 }
 
-/// What a worker sends on [`keys::report`]: the report, the bytes of its small outputs
-/// (stored before the report is judged, so a completion never names a missing output), and
-/// optionally the next lease request, answered in the same round trip and the same commit.
+/// One attempt's report in a [`ReportCall`], with the small outputs whose bytes follow the
+/// call's header.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ReportCall {
+pub struct ReportItem {
     /// The attempt's outcome.
     pub report: Report,
-    /// Outputs whose bytes follow the header, in order.
+    /// Outputs whose bytes follow the header, in order, after those of the reports before.
     #[serde(default)]
     pub inline: Vec<InlineOutput>,
-    /// Asks for the next task at once.
+}
+
+/// What a worker sends on [`keys::report`]: one or more reports (at most
+/// [`MAX_LEASES_PER_REQUEST`]), the bytes of their small outputs (stored before a report is
+/// judged, so a completion never names a missing output), and optionally the next lease
+/// request, answered in the same round trip and the same commit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReportCall {
+    /// The attempts' outcomes.
+    pub reports: Vec<ReportItem>,
+    /// Asks for the next tasks at once.
     #[serde(default)]
     pub next: Option<LeaseRequest>,
 }
@@ -443,8 +457,8 @@ pub struct ReportCall {
 /// The coordinator's answer to a [`ReportCall`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ReportReply {
-    /// Whether the report was accepted.
-    pub ack: Ack,
+    /// Whether each report was accepted, in the call's order.
+    pub acks: Vec<Ack>,
     /// The answer to `next`, when it was asked.
     #[serde(default)]
     pub next: Option<LeaseReply>,
@@ -641,6 +655,10 @@ pub enum Control {
     Status {
         /// One pipeline, or all.
         pipeline: Option<String>,
+        /// Only each pipeline's counts by state and why its tasks wait, without the task
+        /// rows (what a progress poll needs, at a cost that does not grow with the tasks).
+        #[serde(default)]
+        counts_only: bool,
     },
     /// The live workers and their leases.
     Workers,
@@ -686,8 +704,8 @@ mod tests {
         let bytes = encode(&req);
         assert_eq!(decode::<LeaseRequest>(&bytes), Ok(req.clone()));
         let text = String::from_utf8(bytes).expect("utf8");
-        let other = text.replace(&format!("\"v\":{WIRE_VERSION}"), "\"v\":7");
-        assert_eq!(decode::<LeaseRequest>(other.as_bytes()), Err(WireError::Version { got: 7 }));
+        let other = text.replace(&format!("\"v\":{WIRE_VERSION}"), &format!("\"v\":{}", WIRE_VERSION + 1));
+        assert_eq!(decode::<LeaseRequest>(other.as_bytes()), Err(WireError::Version { got: WIRE_VERSION + 1 }));
         // A build whose kinds make other outputs (an eval kind a version behind, say).
         assert!(kinds_stamp().contains("eval="), "{}", kinds_stamp());
         let older = text.replace(kinds_stamp(), "chain=2,eval=2");

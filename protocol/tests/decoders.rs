@@ -7,7 +7,7 @@ use proptest::prelude::*;
 use protocol::msg::{
     self, Ack, BlobChunk, BlobGet, BlobPut, BlobPutReply, Control, ControlCall, ControlReply, GenerateReply,
     GenerateRequest, Heartbeat, InlineOutput, Lease, LeaseReply, LeaseRequest, Outcome, PolicyAnswer, PolicyCall,
-    PolicyRequest, Report, ReportCall, ReportReply, UploadGrant, WorkerInfo,
+    PolicyRequest, Report, ReportCall, ReportItem, ReportReply, UploadGrant, WorkerInfo,
 };
 use protocol::{ArtifactId, Capability, FailureKind, LeaseSecret, PipelineSpec, TaskId, Token};
 
@@ -74,7 +74,7 @@ fn samples() -> Vec<Vec<u8>> {
     };
     vec![
         msg::encode(&request),
-        msg::encode(&LeaseReply::Granted(Box::new(lease))),
+        msg::encode(&LeaseReply::Granted(vec![lease])),
         msg::encode(&Heartbeat {
             worker: "w".into(),
             task: task(),
@@ -86,13 +86,18 @@ fn samples() -> Vec<Vec<u8>> {
         }),
         msg::encode_with_bytes(
             &ReportCall {
-                report: Report { outcome: Outcome::Completed(vec![id.clone()]), ..report.clone() },
-                inline: vec![InlineOutput { id: id.clone(), len: 3 }],
+                reports: vec![
+                    ReportItem {
+                        report: Report { outcome: Outcome::Completed(vec![id.clone()]), ..report.clone() },
+                        inline: vec![InlineOutput { id: id.clone(), len: 3 }],
+                    },
+                    ReportItem { report: report.clone(), inline: Vec::new() },
+                ],
                 next: Some(request),
             },
             b"out",
         ),
-        msg::encode(&ReportReply { ack: Ack::Refused("stale".into()), next: Some(LeaseReply::NoWork) }),
+        msg::encode(&ReportReply { acks: vec![Ack::Ok, Ack::Refused("stale".into())], next: Some(LeaseReply::NoWork) }),
         msg::encode(&ControlCall { token: Token::new("token-123"), call: Control::Submit { spec } }),
         msg::encode(&ControlCall { token: Token::default(), call: Control::Logs { task: task() } }),
         msg::encode(&BlobGet { id: id.clone(), offset: 4, len: 1 << 20, token: Token::default() }),

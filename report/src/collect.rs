@@ -84,7 +84,7 @@ pub struct Collected {
 /// those served from the cache (made by an earlier revision's task) included.
 pub fn collect(store: &dyn Store, pipeline: &str) -> Result<Collected, CollectError> {
     let call = |c: &Control| store.call(c).map_err(CollectError::Call);
-    let st = match call(&Control::Status { pipeline: Some(pipeline.into()) })? {
+    let st = match call(&Control::Status { pipeline: Some(pipeline.into()), counts_only: false })? {
         ControlReply::Status(st) => st,
         ControlReply::Refused(m) => return Err(CollectError::Refused(m)),
         _ => return Err(CollectError::Unexpected("status")),

@@ -100,6 +100,9 @@ pub struct SchedulerBenchArgs {
     /// each), as a cluster runs them.
     #[arg(long)]
     daemons: bool,
+    /// Leases each worker holds ahead of its slot (`g2a worker --prefetch`); 0 for none.
+    #[arg(long, default_value_t = 4)]
+    prefetch: u32,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -171,9 +174,10 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             eprintln!("benchmarking the scheduler on an in-process loopback cluster...");
             let probe_dir = tempfile::tempdir()?;
             let fsync_before = super::bench_scheduler::fsync_p50_us(probe_dir.path())?;
-            let (mut rows, up, down) = super::bench_scheduler::run(a.tasks, &a.workers, a.blob_mib, true, a.daemons)?;
+            let (mut rows, up, down) =
+                super::bench_scheduler::run(a.tasks, &a.workers, a.blob_mib, true, a.daemons, a.prefetch)?;
             // The same runs flushing every call under the lock, for the ratio.
-            rows.extend(super::bench_scheduler::run(a.tasks, &a.workers, 0, false, false)?.0);
+            rows.extend(super::bench_scheduler::run(a.tasks, &a.workers, 0, false, false, a.prefetch)?.0);
             let fsync_after = super::bench_scheduler::fsync_p50_us(probe_dir.path())?;
             if a.json {
                 outln!(

@@ -28,6 +28,8 @@ pub struct Row {
     /// Whether they were worker daemon processes (`g2a worker`, one slot each) rather than
     /// loops in this process.
     pub daemons: bool,
+    /// Leases each worker held ahead of its slot.
+    pub prefetch: u32,
     /// No-op tasks.
     pub tasks: u32,
     /// Completed tasks per second.
@@ -62,6 +64,7 @@ pub fn run(
     blob_mib: usize,
     group_commit: bool,
     daemons: bool,
+    prefetch: u32,
 ) -> anyhow::Result<(Vec<Row>, f64, f64)> {
     let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
@@ -94,7 +97,7 @@ pub fn run(
     };
     let zc = coordinator::service::zenoh_config(None, "client", &[], &args.connect)?;
     let probe = zenoh::open(zc).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-    let bench = Bench { cluster, endpoint, token, args, probe, data: data.path().to_path_buf() };
+    let bench = Bench { cluster, endpoint, token, args, probe, data: data.path().to_path_buf(), prefetch };
     let mut rows = Vec::new();
     for (run, &n) in worker_counts.iter().enumerate() {
         let workers = bench.workers(run, n)?;
@@ -136,6 +139,8 @@ struct Bench {
     args: ClusterArgs,
     probe: zenoh::Session,
     data: std::path::PathBuf,
+    /// Leases each worker holds ahead of its slot.
+    prefetch: u32,
 }
 
 impl Bench {
@@ -151,6 +156,7 @@ impl Bench {
                         token: self.token.clone(),
                         capabilities: vec![protocol::Capability::Test],
                         slots: 1,
+                        prefetch: self.prefetch,
                         gpus: 0,
                         poll_ms: 5,
                         link_lease_ms: 1000,
@@ -178,7 +184,7 @@ impl Bench {
         for id in &ids {
             let child =
                 super::run::worker_daemon(&exe, &self.cluster, &self.endpoint, TOKEN, id, "test", &self.data.join(id))
-                    .args(["--metrics", "off"])
+                    .args(["--metrics", "off", "--prefetch", &self.prefetch.to_string()])
                     .stdout(std::process::Stdio::null())
                     .stderr(std::process::Stdio::null())
                     .spawn()
@@ -244,7 +250,9 @@ impl Bench {
                 // coordinator the way a 17th worker in a tight loop would.
                 std::thread::sleep(Duration::from_millis(5));
             }
-            let ControlReply::Status(s) = client_call(args, &Control::Status { pipeline: Some(name.clone()) })? else {
+            let ControlReply::Status(s) =
+                client_call(args, &Control::Status { pipeline: Some(name.clone()), counts_only: true })?
+            else {
                 anyhow::bail!("no status")
             };
             let done = s.pipelines.first().and_then(|p| p.counts.get("completed")).copied().unwrap_or(0);
@@ -258,6 +266,7 @@ impl Bench {
             group_commit,
             workers,
             daemons,
+            prefetch: self.prefetch,
             tasks,
             tasks_per_sec: f64::from(tasks) / secs,
             lease_rtt_p50_us: quantile(&mut rtts, 0.5),

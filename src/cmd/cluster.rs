@@ -114,6 +114,11 @@ pub struct WorkerArgs {
     /// Concurrent tasks.
     #[arg(long, default_value_t = 1)]
     slots: u32,
+    /// Leases held ahead of the slots while the tasks are short (a median under 100 ms), so
+    /// that a slot starts its next task without waiting for the coordinator; long tasks get
+    /// none, so that a queued one never waits for a busy worker while another is free.
+    #[arg(long, default_value_t = 4)]
+    prefetch: u32,
     /// Threads each training task computes on (default: the host's cores divided among the
     /// slots; `g2a run` passes the cores divided among its workers).
     #[arg(long)]
@@ -297,6 +302,7 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
             token,
             capabilities: caps.clone(),
             slots: a.slots,
+            prefetch: a.prefetch,
             gpus: a.gpus,
             poll_ms: 50,
             link_lease_ms: a.link_lease_ms,
@@ -425,7 +431,11 @@ pub fn retry_failed(a: PipelineCallArgs) -> anyhow::Result<()> {
 
 /// `g2a status`.
 pub fn status(a: StatusArgs) -> anyhow::Result<()> {
-    let s = match read_call(&a.cluster, a.store.as_deref(), &Control::Status { pipeline: a.pipeline.clone() })? {
+    let s = match read_call(
+        &a.cluster,
+        a.store.as_deref(),
+        &Control::Status { pipeline: a.pipeline.clone(), counts_only: false },
+    )? {
         ControlReply::Status(s) => s,
         ControlReply::Refused(m) => bail!("{m}"),
         _ => bail!("unexpected reply to a status call"),

@@ -69,7 +69,7 @@ pub fn watch_pipelines(
     let started = std::time::Instant::now();
     loop {
         let ControlReply::Status(s) =
-            client_call(cluster, &Control::Status { pipeline: pipeline.map(str::to_string) })?
+            client_call(cluster, &Control::Status { pipeline: pipeline.map(str::to_string), counts_only: false })?
         else {
             bail!("unexpected reply to a status call")
         };

@@ -396,7 +396,7 @@ impl History {
 
     /// The tasks of `pipeline`'s current revision.
     pub fn tasks(&self, pipeline: &str) -> Vec<protocol::msg::TaskView> {
-        match self.0.call(&protocol::msg::Control::Status { pipeline: Some(pipeline.into()) }) {
+        match self.0.call(&protocol::msg::Control::Status { pipeline: Some(pipeline.into()), counts_only: false }) {
             protocol::msg::ControlReply::Status(mut s) => s.pipelines.pop().expect("the pipeline").tasks,
             other => panic!("no status from the store: {other:?}"),
         }

@@ -4,8 +4,9 @@
 //! content-addressed cache (chunked, checked on arrival, reused across tasks); runs the task
 //! in an executor with a fresh working folder; heartbeats while the executor makes progress;
 //! uploads checkpoints and large outputs in chunks; reports the outcome, its log lines, its
-//! fencing attempt and the bytes of its small outputs, and asks for the next lease in the
-//! same call (one round trip per task). Serves Prometheus `/metrics`.
+//! fencing attempt and the bytes of its small outputs. One courier thread sends the finished
+//! attempts' reports together with the request for the next leases in one call, while the
+//! slots run what it queued ([`courier`]). Serves Prometheus `/metrics`.
 //!
 //! What it runs is a [`Registry`]: an [`Executor`] per stage kind, and the [`Service`]s it
 //! serves besides (the policy server, say). The task kinds themselves live in the crates
@@ -24,6 +25,7 @@ use protocol::msg::{self, WorkerInfo, keys};
 use zenoh::Wait;
 
 mod context;
+mod courier;
 mod metrics;
 mod outbox;
 mod slot;
@@ -31,6 +33,7 @@ pub mod testing;
 pub mod transfer;
 
 pub use context::{Context, ExecError, Executor, Output, TaskContext};
+pub use courier::PREFETCH_BELOW;
 pub use metrics::WorkerMetrics;
 
 /// How to run a worker.
@@ -48,6 +51,9 @@ pub struct WorkerConfig {
     pub capabilities: Vec<Capability>,
     /// Concurrent tasks.
     pub slots: u32,
+    /// Leases held ahead of the slots while the attempts are short (a median under
+    /// [`PREFETCH_BELOW`]), so that a slot starts its next task without a round trip.
+    pub prefetch: u32,
     /// GPUs it has.
     pub gpus: u32,
     /// Wait between lease requests when there is no work, milliseconds.
@@ -179,6 +185,7 @@ impl Registry {
 /// A running worker.
 pub struct Worker {
     session: zenoh::Session,
+    ctx: Arc<Ctx>,
     _token: zenoh::liveliness::LivelinessToken,
     threads: Vec<std::thread::JoinHandle<()>>,
     stop: Arc<AtomicBool>,
@@ -213,6 +220,8 @@ struct Ctx {
     metrics: WorkerMetrics,
     /// Finished attempts until the coordinator answers their reports.
     outbox: outbox::Outbox,
+    /// The leases the slots run next, and the reports they finished.
+    courier: courier::Courier,
 }
 
 impl Worker {
@@ -283,13 +292,30 @@ impl Worker {
         if waiting > 0 {
             tracing::info!(worker = %cfg.id, "{waiting} finished attempts from before the restart wait in the outbox");
         }
-        let ctx = Arc::new(Ctx { session: session.clone(), cfg: cfg.clone(), executors, cache, metrics, outbox });
+        let ctx = Arc::new(Ctx {
+            session: session.clone(),
+            cfg: cfg.clone(),
+            executors,
+            cache,
+            metrics,
+            outbox,
+            courier: courier::Courier::new(),
+        });
         {
             let (ctx, stop) = (ctx.clone(), stop.clone());
             threads.push(
                 std::thread::Builder::new()
                     .name("g2a-worker-outbox".into())
                     .spawn(move || ctx.outbox.resend_loop(&ctx, &stop))
+                    .map_err(zerr)?,
+            );
+        }
+        {
+            let (ctx, stop) = (ctx.clone(), stop.clone());
+            threads.push(
+                std::thread::Builder::new()
+                    .name("g2a-worker-courier".into())
+                    .spawn(move || ctx.courier.run(&ctx, &stop))
                     .map_err(zerr)?,
             );
         }
@@ -302,7 +328,7 @@ impl Worker {
                     .map_err(zerr)?,
             );
         }
-        Ok(Worker { session, _token: token, threads, stop, http, services })
+        Ok(Worker { session, ctx, _token: token, threads, stop, http, services })
     }
 
     /// Where `/metrics` is served, if it is.
@@ -313,6 +339,7 @@ impl Worker {
     /// Stops after the running tasks.
     pub fn close(self) {
         self.stop.store(true, Ordering::Relaxed);
+        self.ctx.courier.wake_all();
         for s in self.services {
             s.close();
         }

@@ -1,9 +1,10 @@
 //! Finished attempts waiting for the coordinator. An attempt's outcome, log and outputs go
 //! to disk (`outbox/` in the worker's data folder) before its report is first sent, and stay
 //! until the coordinator answers the report: a coordinator down for any length of time, or a
-//! worker restarted meanwhile, loses no finished work. The slot sends its own attempt's
-//! report first (its answer carries the slot's next lease); what no coordinator answered
-//! then is sent by the outbox's thread, again and again, until one does.
+//! worker restarted meanwhile, loses no finished work. An entry is held by its slot, then by
+//! the courier, which sends its report first (with others, and the next lease request riding
+//! on them); what no coordinator answered then is sent by the outbox's thread, again and
+//! again, until one does.
 //!
 //! An entry is one file, `attempt-*.entry`: the report without its outputs' bytes (a JSON
 //! line), then the small outputs' bytes one after the other. Outputs too large to ride in the
@@ -14,7 +15,7 @@
 //! to disk once its report goes unanswered (it will wait), so one that waits survives the
 //! host's crash as well as the worker's; the happy path pays no `fsync`, and no folder is
 //! made or removed for an attempt whose outputs all ride in its report. A report sent twice
-//! (a reply lost, or the slot and the thread both sending) is answered as the first was:
+//! (a reply lost, or the courier and the thread both sending) is answered as the first was:
 //! the coordinator applies it once.
 
 use std::collections::BTreeSet;
@@ -23,7 +24,7 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
-use protocol::msg::{self, Ack, FailureKind, InlineOutput, Lease, LeaseRequest, Outcome, Report, ReportCall, keys};
+use protocol::msg::{self, Ack, FailureKind, InlineOutput, Lease, Outcome, Report, ReportCall, ReportItem, keys};
 use protocol::{ArtifactId, LeaseSecret, TaskId};
 use serde::{Deserialize, Serialize};
 
@@ -64,9 +65,9 @@ enum Placed {
 }
 
 /// What sending an entry came to.
-pub(crate) enum Sent {
-    /// The coordinator answered the report (and the lease request riding on it, if any).
-    Answered(Option<msg::LeaseReply>),
+enum Sent {
+    /// The coordinator answered the report.
+    Answered,
     /// No coordinator answered: the entry waits.
     Waiting,
 }
@@ -164,11 +165,25 @@ impl Outbox {
             log,
         };
         let waiting = Waiting { name, entry, inline };
+        // Held by its slot from the start: the outbox's thread leaves it alone until the
+        // slot (or the courier after it) lets go of it.
+        if let Ok(mut s) = self.sending.lock() {
+            s.insert(waiting.name.clone());
+        }
         if let Err(e) = self.write(&waiting) {
+            self.release(&waiting.name);
             let _ = std::fs::remove_dir_all(&files);
             return Err(e);
         }
         Ok(waiting)
+    }
+
+    /// Lets go of entry `name`, held since [`Outbox::put`]: from now on the outbox's thread
+    /// sends it while it waits.
+    pub(crate) fn release(&self, name: &str) {
+        if let Ok(mut s) = self.sending.lock() {
+            s.remove(name);
+        }
     }
 
     /// Writes (or rewrites) the entry file, whole or not at all.
@@ -211,44 +226,38 @@ impl Outbox {
         }
     }
 
-    /// Sends `w`: its uploads, then (with `report`) its report with `next` riding on it,
-    /// tried `tries` times. The entry goes once the coordinator answers the report; it waits
-    /// when none does. `None` when another sender holds it now.
-    pub(crate) fn send(
-        &self,
-        ctx: &Ctx,
-        w: &mut Waiting,
-        report: bool,
-        next: Option<LeaseRequest>,
-        tries: u32,
-    ) -> Option<Sent> {
+    /// Sends `w`, which no sender holds: its uploads, then its report, tried once. The
+    /// entry goes once the coordinator answers the report; it waits when none does. `None`
+    /// when another sender holds it now.
+    fn send(&self, ctx: &Ctx, w: &mut Waiting) -> Option<Sent> {
         if !self.sending.lock().ok()?.insert(w.name.clone()) {
             return None;
         }
-        let sent = self.send_held(ctx, w, report, next, tries);
-        if let Ok(mut s) = self.sending.lock() {
-            s.remove(&w.name);
-        }
+        let sent = if self.upload_held(ctx, w) { self.report_held(ctx, w) } else { Sent::Waiting };
+        self.release(&w.name);
         Some(sent)
     }
 
-    fn send_held(&self, ctx: &Ctx, w: &mut Waiting, report: bool, next: Option<LeaseRequest>, tries: u32) -> Sent {
+    /// Uploads what of held entry `w` waits to be uploaded; whether nothing is left to upload.
+    pub(crate) fn upload_held(&self, ctx: &Ctx, w: &mut Waiting) -> bool {
         let files = self.files_dir(&w.name);
         match upload(ctx, &w.name, &files, &mut w.entry) {
-            Uploads::None => {}
+            Uploads::None => true,
             // What was uploaded is not uploaded again.
             Uploads::Some => {
                 if let Err(e) = self.write(w) {
                     tracing::warn!("rewriting the outbox entry {}: {e}", w.name);
                 }
+                !w.uploads()
             }
-            Uploads::Unanswered => return Sent::Waiting,
+            Uploads::Unanswered => false,
         }
-        if !report {
-            return Sent::Waiting;
-        }
+    }
+
+    /// Held entry `w`'s report and the bytes of its inline outputs; `None` while an output
+    /// waits to be uploaded.
+    pub(crate) fn item<'a>(&self, cfg: &crate::WorkerConfig, w: &'a Waiting) -> Option<(ReportItem, &'a [u8])> {
         let entry = &w.entry;
-        let (session, cfg) = (&ctx.session, &ctx.cfg);
         let mut outcome = match &entry.failure {
             Some((kind, error)) => Outcome::failed(*kind, error.clone()),
             None => Outcome::Completed(Vec::new()),
@@ -262,7 +271,7 @@ impl Outbox {
                         ids.push(id.clone());
                     }
                     Placed::Uploaded { id } => ids.push(id.clone()),
-                    Placed::File { .. } => return Sent::Waiting,
+                    Placed::File { .. } => return None,
                 }
             }
         }
@@ -275,24 +284,35 @@ impl Outbox {
             outcome,
             log: entry.log.clone(),
         };
-        let payload = msg::encode_with_bytes(&ReportCall { report, inline, next }, bytes);
-        for i in 0..tries {
-            if i > 0 {
-                std::thread::sleep(Duration::from_millis(250));
+        Some((ReportItem { report, inline }, bytes))
+    }
+
+    /// Held entry `w`'s report, on its own, tried once.
+    fn report_held(&self, ctx: &Ctx, w: &Waiting) -> Sent {
+        let Some((item, bytes)) = self.item(&ctx.cfg, w) else { return Sent::Waiting };
+        let payload = msg::encode_with_bytes(&ReportCall { reports: vec![item], next: None }, bytes);
+        let Some(reply) = call(&ctx.session, &keys::report(&ctx.cfg.cluster), payload)
+            .and_then(|p| msg::decode::<msg::ReportReply>(&p).ok())
+        else {
+            return Sent::Waiting;
+        };
+        self.answered(ctx, w, reply.acks.first(), bytes.len());
+        Sent::Answered
+    }
+
+    /// Held entry `w` was answered with `ack`: said when refused, and forgotten.
+    pub(crate) fn answered(&self, ctx: &Ctx, w: &Waiting, ack: Option<&Ack>, inline_bytes: usize) {
+        match ack {
+            Some(Ack::Ok) => {}
+            Some(Ack::Refused(e)) => {
+                tracing::warn!(task = %w.entry.task, attempt = w.entry.attempt, "the coordinator refused the report: {e}");
             }
-            let Some(reply) = call(session, &keys::report(&cfg.cluster), payload.clone())
-                .and_then(|p| msg::decode::<msg::ReportReply>(&p).ok())
-            else {
-                continue;
-            };
-            if let Ack::Refused(e) = &reply.ack {
-                tracing::warn!(task = %entry.task, attempt = entry.attempt, "the coordinator refused the report: {e}");
+            None => {
+                tracing::warn!(task = %w.entry.task, attempt = w.entry.attempt, "the coordinator did not answer the report")
             }
-            ctx.metrics.artifact_bytes_out.inc_by(bytes.len() as u64);
-            self.drop_entry(&w.name);
-            return Sent::Answered(reply.next);
         }
-        Sent::Waiting
+        ctx.metrics.artifact_bytes_out.inc_by(inline_bytes as u64);
+        self.drop_entry(&w.name);
     }
 
     /// Forgets entry `name`: answered, or its attempt fenced (another attempt owns the task).
@@ -315,7 +335,7 @@ impl Outbox {
                     return;
                 }
                 if let Some(mut w) = self.load(&name) {
-                    let _ = self.send(ctx, &mut w, true, None, 1);
+                    let _ = self.send(ctx, &mut w);
                 }
             }
             std::thread::sleep(RESEND_EVERY);

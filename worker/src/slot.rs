@@ -7,29 +7,15 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use protocol::ArtifactId;
-use protocol::msg::{self, Ack, Heartbeat, Lease, LeaseReply, LeaseRequest, keys};
+use protocol::msg::{self, Ack, Heartbeat, Lease, keys};
 
 use crate::{Ctx, ExecError, Output, TaskContext, WorkerConfig, call, outbox, transfer};
 
 /// Log lines kept per attempt and sent with its report.
 const LOG_LINES: usize = 200;
-/// Tries of the slot's own report before it is left to the outbox's thread.
-const REPORT_TRIES: u32 = 3;
 
 pub(crate) fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
     let cfg = &ctx.cfg;
-    let request = LeaseRequest {
-        worker: cfg.id.clone(),
-        capabilities: cfg.capabilities.clone(),
-        slots: 1,
-        token: cfg.token.clone(),
-        request: 0,
-        capacity: cfg.slots,
-    };
-    // Each request gets an id of its own; one whose answer never came is sent again with
-    // its id, so the coordinator answers with the lease it may have granted it.
-    let fresh = || LeaseRequest { request: request_id(), ..request.clone() };
-    let mut unanswered: Option<LeaseRequest> = None;
     // One heartbeat thread per slot, for the slot's attempts one after the other.
     let (beats, beat_rx) = std::sync::mpsc::channel::<Beat>();
     let beater = {
@@ -42,71 +28,16 @@ pub(crate) fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
         tracing::error!(worker = %cfg.id, slot, "cannot start the slot's heartbeat thread: {e}");
         return;
     }
-    // The answer to the lease request that rode on the last report, if any.
-    let mut next: Option<LeaseReply> = None;
-    // A coordinator of another build answers in a form this one refuses; said once a slot.
-    let mut refused_said = false;
-    while !stop.load(Ordering::Relaxed) {
-        let lease = next.take().or_else(|| {
-            let asked = unanswered.take().unwrap_or_else(fresh);
-            let Some(answer) = call(&ctx.session, &keys::lease(&cfg.cluster), msg::encode(&asked)) else {
-                unanswered = Some(asked);
-                return None;
-            };
-            match msg::decode::<LeaseReply>(&answer) {
-                Ok(reply) => Some(reply),
-                Err(e) => {
-                    if !refused_said {
-                        tracing::warn!(worker = %cfg.id, slot, "cannot read the coordinator's answer: {e}");
-                        refused_said = true;
-                    }
-                    None
-                }
-            }
-        });
-        match lease {
-            Some(LeaseReply::Refused(why)) => {
-                if !refused_said {
-                    tracing::error!(worker = %cfg.id, slot, "the coordinator gives this worker no work: {why}");
-                    refused_said = true;
-                }
-                std::thread::sleep(Duration::from_millis(cfg.poll_ms.max(1000)));
-            }
-            Some(LeaseReply::Granted(l)) => {
-                ctx.metrics.busy.inc();
-                let ask = (!stop.load(Ordering::Relaxed)).then(fresh);
-                next = run_lease(ctx, slot, &beats, *l, ask.clone());
-                if next.is_none() {
-                    // The report's answer never came (or it was not sent): what rode on it
-                    // is asked again with its id.
-                    unanswered = ask;
-                }
-                ctx.metrics.busy.dec();
-            }
-            _ => std::thread::sleep(Duration::from_millis(cfg.poll_ms)),
-        }
+    while let Some(lease) = ctx.courier.take(stop) {
+        ctx.metrics.busy.inc();
+        let started = Instant::now();
+        let report = run_lease(ctx, slot, &beats, lease);
+        ctx.courier.finished(report, started.elapsed());
+        ctx.metrics.busy.dec();
     }
     drop(beats);
     if let Ok(h) = beater {
         let _ = h.join();
-    }
-}
-
-/// A lease request id no other request of this worker has had, nor (but by a chance of
-/// one in 2^64) one of another incarnation of a worker of the same name.
-fn request_id() -> u64 {
-    use std::hash::{BuildHasher, Hasher};
-    static NEXT: std::sync::OnceLock<AtomicU64> = std::sync::OnceLock::new();
-    let next = NEXT.get_or_init(|| {
-        // A random start: std's hasher keys are drawn from the operating system.
-        let mut h = std::collections::hash_map::RandomState::new().build_hasher();
-        h.write_u32(std::process::id());
-        AtomicU64::new(h.finish())
-    });
-    // 0 means "no id"; skip it.
-    match next.fetch_add(1, Ordering::Relaxed) {
-        0 => next.fetch_add(1, Ordering::Relaxed),
-        n => n,
     }
 }
 
@@ -201,15 +132,11 @@ impl Attempt {
     }
 }
 
-/// Runs one attempt and reports it; `next`, when given, rides on the report, and the
-/// coordinator's answer to it is returned.
-fn run_lease(
-    ctx: &Ctx,
-    slot: u32,
-    beats: &std::sync::mpsc::Sender<Beat>,
-    lease: Lease,
-    next: Option<LeaseRequest>,
-) -> Option<LeaseReply> {
+/// Runs one attempt and keeps its outcome in the outbox, its outputs uploaded; returns the
+/// entry (held) whose report the courier sends next, or `None` when there is none to send
+/// now (the attempt was fenced, its outcome was lost, or its uploads wait for a coordinator,
+/// and the outbox's thread sends it later).
+fn run_lease(ctx: &Ctx, slot: u32, beats: &std::sync::mpsc::Sender<Beat>, lease: Lease) -> Option<outbox::Waiting> {
     // Every line of the attempt, the executor's included, is in this span.
     let span = tracing::info_span!(
         "attempt",
@@ -252,11 +179,12 @@ fn run_lease(
         let log = att.log.lock().map(|l| l.iter().cloned().collect()).unwrap_or_default();
         ctx.outbox.put(&lease, Err(e), log, &workdir)
     });
+    let mut uploaded = true;
     if let Ok(w) = &mut entry
         && w.uploads()
     {
         att.progress(1.0, "uploading outputs");
-        ctx.outbox.send(ctx, w, false, None, 1);
+        uploaded = ctx.outbox.upload_held(ctx, w);
     }
     if let Err(e) = empty_folder(&workdir) {
         att.note(format!("emptying the working folder {}: {e}", workdir.display()));
@@ -265,7 +193,7 @@ fn run_lease(
     if beating {
         let _ = finished_rx.recv();
     }
-    let mut waiting = match entry {
+    let waiting = match entry {
         Ok(w) => w,
         Err(e) => {
             tracing::error!("the attempt's outcome was not kept, and is lost: {e}");
@@ -275,18 +203,16 @@ fn run_lease(
     if att.fenced.load(Ordering::Relaxed) {
         // Another attempt owns the task now; our result would be refused anyway.
         ctx.outbox.drop_entry(waiting.name());
+        ctx.outbox.release(waiting.name());
         return None;
     }
-    // The slot sends its own report first: its answer carries the next lease. What no
-    // coordinator answers now waits in the outbox, whose thread sends it later.
-    match ctx.outbox.send(ctx, &mut waiting, true, next, REPORT_TRIES) {
-        Some(outbox::Sent::Answered(next)) => next,
-        _ => {
-            att.note("no coordinator answered the report: it waits in the outbox".into());
-            ctx.outbox.sync(waiting.name());
-            None
-        }
+    if !uploaded {
+        att.note("no coordinator took the outputs: the attempt waits in the outbox".into());
+        ctx.outbox.sync(waiting.name());
+        ctx.outbox.release(waiting.name());
+        return None;
     }
+    Some(waiting)
 }
 
 /// The attempt itself: the executor of the lease's kind, run on its parsed stage with its

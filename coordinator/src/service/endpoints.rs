@@ -185,8 +185,8 @@ fn ask_workers(shared: &Shared, session: &zenoh::Session, cluster: &str, ask: &s
 }
 
 impl Shared {
-    pub(super) fn status(&self, only: Option<&str>) -> Result<StatusView, ServiceError> {
-        Ok(self.core()?.status(only))
+    pub(super) fn status(&self, only: Option<&str>, counts_only: bool) -> Result<StatusView, ServiceError> {
+        Ok(self.core()?.status(only, counts_only))
     }
 
     pub(super) fn workers(&self) -> Result<Vec<WorkerView>, ServiceError> {
@@ -243,8 +243,10 @@ impl Shared {
     /// Answers a client call whose caller has shown what it needs.
     pub(super) fn answer(&self, call: Control) -> ControlReply {
         let event = match call {
-            Control::Status { pipeline } => {
-                return self.status(pipeline.as_deref()).map_or_else(|e| refused(&e), ControlReply::Status);
+            Control::Status { pipeline, counts_only } => {
+                return self
+                    .status(pipeline.as_deref(), counts_only)
+                    .map_or_else(|e| refused(&e), ControlReply::Status);
             }
             Control::Workers => return self.workers().map_or_else(|e| refused(&e), ControlReply::Workers),
             Control::Artifacts => return self.artifacts(),
@@ -312,39 +314,63 @@ impl Shared {
         }
     }
 
-    /// A report call: checks its lease's secret, stores its inline outputs, judges the
-    /// report, and answers the next lease request it carries, all in one commit.
+    /// A report call: checks each report's lease secret, stores its inline outputs, judges
+    /// the reports, and answers the next lease request the call carries, all in one commit.
     pub(super) fn report_call(&self, payload: &[u8]) -> Vec<u8> {
         let (call, bytes) = match msg::decode_with_bytes::<msg::ReportCall>(payload) {
             Ok(x) => x,
-            Err(e) => return msg::encode(&msg::ReportReply { ack: Ack::Refused(e.to_string()), next: None }),
+            Err(e) => return msg::encode(&msg::ReportReply { acks: vec![Ack::Refused(e.to_string())], next: None }),
         };
-        let r = &call.report;
-        // Judged before anything is stored: a report without its lease's secret stores no byte.
-        if let Err(e) = self.holds_secret("report", &r.worker, &r.task, r.attempt, &r.secret) {
-            return msg::encode(&msg::ReportReply { ack: Ack::Refused(e), next: None });
+        let n = call.reports.len();
+        if n > msg::MAX_LEASES_PER_REQUEST as usize {
+            self.metrics.limit_hit("reports_per_call", 1);
+            let why = format!(
+                "the call carried {n} reports, over the {} one call may carry: send them in several calls",
+                msg::MAX_LEASES_PER_REQUEST
+            );
+            return msg::encode(&msg::ReportReply { acks: vec![Ack::Refused(why); n], next: None });
         }
-        // A next request without the token: the report still counts, and the worker learns why
-        // it gets no next task.
+        // Judged before anything is stored: a call with a report that lacks its lease's
+        // secret stores no byte, judges no report and asks for nothing (a worker's own
+        // reports always carry their secrets, so it is a forgery).
+        for item in &call.reports {
+            let r = &item.report;
+            if let Err(e) = self.holds_secret("report", &r.worker, &r.task, r.attempt, &r.secret) {
+                return msg::encode(&msg::ReportReply { acks: vec![Ack::Refused(e); n], next: None });
+            }
+        }
+        // A next request without the token: the reports still count, and the worker learns
+        // why it gets no next task.
         let (next, refused) = match call.next.map(|n| self.admit(&n).map(|()| n)) {
             Some(Ok(n)) => (Some(n), None),
             Some(Err(refused)) => (None, Some(refused)),
             None => (None, None),
         };
-        let mut report = call.report;
-        report.log = self.capped_log(std::mem::take(&mut report.log));
-        // From the outputs' check until the completion is in the state: see `gc_guard`.
+        // From the outputs' check until the completions are in the state: see `gc_guard`.
         let _pinned = self.gc_guard.read().unwrap_or_else(std::sync::PoisonError::into_inner);
-        let mut events = vec![self.report_event(report, &call.inline, bytes)];
+        let mut events = Vec::with_capacity(n + 1);
+        let mut rest = bytes;
+        for item in call.reports {
+            // Its outputs' bytes come first in what is left (all of it if they claim more).
+            let len =
+                item.inline.iter().try_fold(0usize, |a, o| usize::try_from(o.len).ok().and_then(|l| a.checked_add(l)));
+            let (mine, after) = rest.split_at(len.unwrap_or(usize::MAX).min(rest.len()));
+            rest = after;
+            let mut report = item.report;
+            report.log = self.capped_log(std::mem::take(&mut report.log));
+            events.push(self.report_event(report, &item.inline, mine));
+        }
         let asked = next.as_ref().map(|r| r.worker.clone());
         events.extend(next.map(Event::LeaseRequest));
         match self.apply_all(events) {
             Ok(replies) => {
                 let mut replies = replies.into_iter();
-                let ack = match replies.next() {
-                    Some(Reply::Ack(a)) => a,
-                    other => Ack::Refused(format!("unexpected reply {other:?}")),
-                };
+                let acks = (0..n)
+                    .map(|_| match replies.next() {
+                        Some(Reply::Ack(a)) => a,
+                        other => Ack::Refused(format!("unexpected reply {other:?}")),
+                    })
+                    .collect();
                 let next = match asked {
                     Some(worker) => Some(match replies.next() {
                         Some(Reply::Lease(l)) => self.sealed(&worker, l),
@@ -352,7 +378,7 @@ impl Shared {
                     }),
                     None => refused,
                 };
-                msg::encode(&msg::ReportReply { ack, next })
+                msg::encode(&msg::ReportReply { acks, next })
             }
             // Not durable, so not acknowledged: the worker asks again.
             Err(e) => {
@@ -518,9 +544,11 @@ impl Shared {
     /// A granted lease with its secret, which only the worker it is granted to learns.
     pub(super) fn sealed(&self, worker: &str, reply: msg::LeaseReply) -> msg::LeaseReply {
         match reply {
-            msg::LeaseReply::Granted(mut l) => {
-                l.secret = self.lease_key.secret(worker, &l.task, l.attempt);
-                msg::LeaseReply::Granted(l)
+            msg::LeaseReply::Granted(mut leases) => {
+                for l in &mut leases {
+                    l.secret = self.lease_key.secret(worker, &l.task, l.attempt);
+                }
+                msg::LeaseReply::Granted(leases)
             }
             other => other,
         }

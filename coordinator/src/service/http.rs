@@ -169,7 +169,7 @@ pub(super) fn http_routes(shared: Arc<Shared>) -> axum::Router {
             "/api/status",
             get(move || {
                 let st = st.clone();
-                async move { axum::Json(st.status(None).ok()) }
+                async move { axum::Json(st.status(None, false).ok()) }
             }),
         )
         .route(

@@ -35,7 +35,9 @@ impl StoreReader {
     /// live workers) is refused, naming the running coordinator it needs.
     pub fn call(&self, call: &Control) -> ControlReply {
         match call {
-            Control::Status { pipeline } => ControlReply::Status(self.core.status(pipeline.as_deref())),
+            Control::Status { pipeline, counts_only } => {
+                ControlReply::Status(self.core.status(pipeline.as_deref(), *counts_only))
+            }
             Control::Logs { task } => self.core.logs(task),
             Control::Lineage { id } => self.core.lineage(id),
             Control::Artifacts => artifact_views(&self.blobs, &*self.core.store)

@@ -15,20 +15,46 @@ impl Scheduler {
             problem: None,
         });
         worker.capabilities = req.capabilities.iter().copied().collect();
-        worker.slots = req.slots.max(worker.slots);
+        // Until the worker says what it is, its requests say at least how many leases it takes.
+        if worker.info.is_none() {
+            worker.slots = req.slots.max(worker.slots);
+        }
         let caps = worker.capabilities.clone();
         if req.slots == 0 {
             return LeaseReply::NoWork;
         }
-        // Asked again after a lost reply: the lease it was granted, not a second one.
-        if let Some(id) = self.granted_to(&req) {
-            ch.regranted += 1;
-            return self.regrant(&id, now_ms);
+        // Asked again after a lost reply: the leases it was granted, not new ones.
+        let again = self.granted_to(&req);
+        if !again.is_empty() {
+            ch.regranted += again.len();
+            let leases: Vec<Lease> = again.iter().filter_map(|id| self.regrant(id, now_ms)).collect();
+            return if leases.is_empty() { LeaseReply::NoWork } else { LeaseReply::Granted(leases) };
         }
-        if req.capacity > 0 && self.leases_of(&req.worker) >= req.capacity as usize {
+        let held = self.leases_of(&req.worker);
+        let room = if req.capacity > 0 { (req.capacity as usize).saturating_sub(held) } else { usize::MAX };
+        if room == 0 {
             ch.at_capacity += 1;
             return LeaseReply::NoWork;
         }
+        let want = (req.slots.min(protocol::msg::MAX_LEASES_PER_REQUEST) as usize).min(room);
+        let mut leases = Vec::with_capacity(want);
+        while leases.len() < want {
+            match self.lease_one(&req, &caps, now_ms, ch) {
+                Some(l) => leases.push(l),
+                None => break,
+            }
+        }
+        if leases.is_empty() { LeaseReply::NoWork } else { LeaseReply::Granted(leases) }
+    }
+
+    /// Leases the next runnable task that `caps` can run to `req`'s worker, if any.
+    fn lease_one(
+        &mut self,
+        req: &protocol::msg::LeaseRequest,
+        caps: &BTreeSet<protocol::Capability>,
+        now_ms: u64,
+        ch: &mut Changes,
+    ) -> Option<Lease> {
         // The runnable task of each pipeline, in stage order then shard order; each stage's
         // scan starts past its leading terminal tasks, and moves that start on.
         let mut best: Option<(f64, String, TaskId)> = None;
@@ -69,12 +95,12 @@ impl Scheduler {
             }
         }
         self.scan_from.extend(moved);
-        let Some((_, pname, id)) = best else { return LeaseReply::NoWork };
-        let Some(p) = self.state.pipelines.get_mut(&pname) else { return LeaseReply::NoWork };
+        let (_, pname, id) = best?;
+        let p = self.state.pipelines.get_mut(&pname)?;
         p.pass += 1.0 / f64::from(p.spec.priority.max(1));
-        let Some(stage) = p.spec.stage(&id.stage).cloned() else { return LeaseReply::NoWork };
+        let stage = p.spec.stage(&id.stage).cloned()?;
         ch.pipelines.insert(pname);
-        let Some(t) = self.state.tasks.get_mut(&id) else { return LeaseReply::NoWork };
+        let t = self.state.tasks.get_mut(&id)?;
         t.attempt += 1;
         self.progress.insert(id.clone(), (0.0, String::new()));
         let leased = TaskState::Leased {
@@ -87,28 +113,30 @@ impl Scheduler {
         ch.tasks.insert(id.clone());
         let resume = t.checkpoint.as_ref().map(|c| format!(", resuming from checkpoint {c}")).unwrap_or_default();
         ch.log(&id, now_ms, t.attempt, Some(&req.worker), format!("leased by {}{resume}", req.worker));
-        self.leases.entry(req.worker).or_default().insert(id.clone());
+        self.leases.entry(req.worker.clone()).or_default().insert(id.clone());
         self.granted(&id, stage)
     }
 
-    /// The task a worker holds by the lease request `req` (asked again), if any.
-    fn granted_to(&self, req: &protocol::msg::LeaseRequest) -> Option<TaskId> {
+    /// The tasks a worker holds by the lease request `req` (asked again), if any.
+    fn granted_to(&self, req: &protocol::msg::LeaseRequest) -> Vec<TaskId> {
         if req.request == 0 {
-            return None;
+            return Vec::new();
         }
-        self.leases.get(&req.worker)?.iter().find_map(|id| match self.state.tasks.get(id).map(|t| &t.state) {
-            Some(TaskState::Leased { request, .. }) if *request == req.request => Some(id.clone()),
-            _ => None,
-        })
+        let Some(held) = self.leases.get(&req.worker) else { return Vec::new() };
+        held.iter()
+            .filter(|id| {
+                matches!(self.state.tasks.get(*id).map(|t| &t.state),
+                    Some(TaskState::Leased { request, .. }) if *request == req.request)
+            })
+            .cloned()
+            .collect()
     }
 
     /// The lease on `id` granted before, its deadline renewed as a heartbeat renews it (not
     /// persisted: a restart gives every lease a fresh one).
-    fn regrant(&mut self, id: &TaskId, now_ms: u64) -> LeaseReply {
+    fn regrant(&mut self, id: &TaskId, now_ms: u64) -> Option<Lease> {
         let timeout = timeout_of(&self.state, id);
-        let Some(stage) = self.state.pipelines.get(&id.pipeline).and_then(|p| p.spec.stage(&id.stage)).cloned() else {
-            return LeaseReply::NoWork;
-        };
+        let stage = self.state.pipelines.get(&id.pipeline).and_then(|p| p.spec.stage(&id.stage)).cloned()?;
         if let Some(t) = self.state.tasks.get_mut(id)
             && let TaskState::Leased { deadline_ms, .. } = &mut t.state
         {
@@ -118,9 +146,9 @@ impl Scheduler {
     }
 
     /// The lease of the current attempt of the leased task `id`, of stage `stage`.
-    fn granted(&self, id: &TaskId, stage: protocol::StageSpec) -> LeaseReply {
-        let Some(t) = self.state.tasks.get(id) else { return LeaseReply::NoWork };
-        LeaseReply::Granted(Box::new(Lease {
+    fn granted(&self, id: &TaskId, stage: protocol::StageSpec) -> Option<Lease> {
+        let t = self.state.tasks.get(id)?;
+        Some(Lease {
             task: id.clone(),
             attempt: t.attempt,
             // The service seals it: the state machine holds no secret.
@@ -131,7 +159,7 @@ impl Scheduler {
             checkpoint: t.checkpoint.clone(),
             input_groups: self.input_groups(id, &stage),
             stage,
-        }))
+        })
     }
 
     /// The outputs of the input stages' tasks, in the order `advance` concatenated them.
