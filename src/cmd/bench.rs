@@ -101,7 +101,7 @@ pub struct SchedulerBenchArgs {
     #[arg(long)]
     daemons: bool,
     /// Leases each worker holds ahead of its slot (`g2a worker --prefetch`); 0 for none.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 16)]
     prefetch: u32,
     /// Print JSON.
     #[arg(long)]

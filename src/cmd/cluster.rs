@@ -117,7 +117,7 @@ pub struct WorkerArgs {
     /// Leases held ahead of the slots while the tasks are short (a median under 100 ms), so
     /// that a slot starts its next task without waiting for the coordinator; long tasks get
     /// none, so that a queued one never waits for a busy worker while another is free.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 16)]
     prefetch: u32,
     /// Threads each training task computes on (default: the host's cores divided among the
     /// slots; `g2a run` passes the cores divided among its workers).
