@@ -752,3 +752,30 @@ fn a_worker_with_a_prefetch_reports_several_tasks_in_one_call() {
         s["pipelines"][0]["tasks"].as_array().expect("tasks").iter().map(|t| t["attempt"].as_u64().unwrap_or(0)).sum();
     assert_eq!(attempts, tasks, "each task leased once");
 }
+
+/// An idle worker asks for work at once when the coordinator publishes that tasks became
+/// runnable, not only at its next poll: this one polls once a minute, and its tasks (a
+/// submission, then a stage whose input just completed) still start within seconds.
+#[test]
+fn an_idle_worker_is_told_when_tasks_become_runnable() {
+    let mut c = Cluster::new("told");
+    c.add_worker_logging("w", "test", 1, &["--poll-ms", "60000"], std::process::Stdio::null());
+    // Joined and idle: its first request found no work, so its next poll is a minute away.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while !String::from_utf8_lossy(&c.g2a(&["workers"]).stdout).contains("w ") {
+        assert!(Instant::now() < deadline, "the worker never joined");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let started = Instant::now();
+    c.submit(
+        "name = \"told\"\n[[stages]]\nname = \"a\"\nkind = \"echo\"\nrequires = [\"test\"]\n[[stages]]\nname = \"b\"\nkind = \"echo\"\ninputs = [\"a\"]\nrequires = [\"test\"]\n",
+    );
+    let counts = c.wait_done("told", 2, Duration::from_secs(30));
+    assert_eq!(counts.get("completed"), Some(&2), "{counts:?}");
+    assert!(
+        started.elapsed() < Duration::from_secs(20),
+        "the tasks waited for the worker's poll: {:?}",
+        started.elapsed()
+    );
+}

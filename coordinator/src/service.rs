@@ -209,8 +209,8 @@ pub fn zenoh_config(
 }
 
 /// Zenoh access control on the coordinator's router: no remote peer may declare a queryable
-/// on the coordinator's keys or reply on them, so a rogue process cannot receive the calls
-/// meant for the coordinator (tokens included) or answer them. A configuration file that
+/// on the coordinator's keys, reply on them or publish on them, so a rogue process cannot
+/// receive the calls meant for the coordinator (tokens included), answer them, or speak for it. A configuration file that
 /// sets its own `access_control` keeps it, and must include such a rule.
 fn guard_coordinator_keys(c: &mut zenoh::Config, cluster: &str) -> Result<(), ServiceError> {
     let set = c.get_json("access_control/enabled").map_err(zerr)?;
@@ -222,7 +222,7 @@ fn guard_coordinator_keys(c: &mut zenoh::Config, cluster: &str) -> Result<(), Se
         "default_permission": "allow",
         "rules": [{
             "id": "g2a-coordinator-keys",
-            "messages": ["declare_queryable", "reply"],
+            "messages": ["declare_queryable", "reply", "put"],
             "flows": ["ingress"],
             "permission": "deny",
             "key_exprs": [format!("g2a/{cluster}/coord/**")],
@@ -428,6 +428,8 @@ struct Shared {
     cluster: String,
     group_commit: bool,
     commits: GroupCommit,
+    /// Tells idle workers that tasks became runnable ([`protocol::msg::keys::ready`]).
+    ready: std::sync::OnceLock<zenoh::pubsub::Publisher<'static>>,
 }
 
 impl Shared {
@@ -461,14 +463,20 @@ impl Shared {
     /// ahead of the disk, and none of it may be acknowledged or judged on again.
     fn apply_all(&self, events: Vec<Event>) -> Result<Vec<Reply>, ServiceError> {
         let started = Instant::now();
-        let (replies, seq) = {
+        let (replies, seq, readied) = {
             let mut core = self.core()?;
             let mut replies = Vec::with_capacity(events.len());
             let mut seq: Option<u64> = None;
+            let mut readied = false;
             for event in events {
                 let (reply, changes) = core.sched.handle(now_ms(), event);
                 self.metrics.observe(&changes);
                 replies.push(reply);
+                let st = core.sched.state();
+                readied |= changes
+                    .tasks
+                    .iter()
+                    .any(|id| matches!(st.tasks.get(id).map(|t| &t.state), Some(TaskState::Ready { .. })));
                 if changes.is_empty() {
                     // A reply that changes nothing was still judged on state that may not be
                     // durable yet (a lease just expired, say): it waits for the writes before it.
@@ -491,13 +499,17 @@ impl Shared {
                     self.metrics.store_commit_seconds.observe(started.elapsed().as_secs_f64());
                 }
             }
-            (replies, seq)
+            (replies, seq, readied)
         };
         if let Some(seq) = seq {
             if let Err(e) = self.commits.wait_durable(seq, || self.flusher.flush()) {
                 return Err(self.halt(format!("a store flush failed: {e}")));
             }
             self.metrics.store_commit_seconds.observe(started.elapsed().as_secs_f64());
+        }
+        // Once durable, as a lease of those tasks would be: idle workers ask now.
+        if readied && let Some(p) = self.ready.get() {
+            let _ = p.put(Vec::<u8>::new()).wait();
         }
         Ok(replies)
     }
@@ -566,12 +578,15 @@ impl Service {
             cluster: cfg.cluster.clone(),
             group_commit: cfg.group_commit,
             commits: GroupCommit::default(),
+            ready: std::sync::OnceLock::new(),
         });
         let mut zc = zenoh_config(cfg.zenoh_config.as_ref(), "router", &cfg.listen, &cfg.connect)?;
         zc.insert_json5("transport/link/rx/max_message_size", &cfg.limits.max_message_bytes.to_string())
             .map_err(zerr)?;
         guard_coordinator_keys(&mut zc, &cfg.cluster)?;
         let session = zenoh::open(zc).wait().map_err(zerr)?;
+        let ready = session.declare_publisher(protocol::msg::keys::ready(&cfg.cluster)).wait().map_err(zerr)?;
+        let _ = shared.ready.set(ready);
         let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let mut threads = Vec::new();
         endpoints::serve(&session, &shared, &cfg.cluster, &stop, &mut threads)?;

@@ -154,7 +154,8 @@ impl Scheduler {
                 self.workers.remove(&worker);
                 let held: Vec<TaskId> = self.leases.remove(&worker).unwrap_or_default().into_iter().collect();
                 for id in &held {
-                    self.fail_attempt(id, FailureKind::Transport, format!("worker {worker} was lost"), now_ms, &mut ch);
+                    let lost = format!("worker {worker} was lost");
+                    self.fail_attempt_at_once(id, FailureKind::Transport, lost, now_ms, &mut ch);
                     ch.requeued += 1;
                 }
                 Reply::Done(held.len())

@@ -187,6 +187,37 @@ fn a_lost_worker_requeues_with_backoff_until_the_retry_limit_then_fails_dependen
 }
 
 #[test]
+fn a_task_lost_with_its_worker_is_runnable_at_once_and_backs_off_when_lost_again() {
+    // A backoff long enough that any wait for it shows.
+    let mut s = Scheduler::new(Config { backoff_base_ms: 10_000, backoff_cap_ms: 60_000, ..Config::default() });
+    s.handle(0, Event::Submit(spec("p", 1, 3)));
+    let first = grant(&mut s, 0, "w").expect("a lease");
+    s.handle(5, Event::WorkerLost { worker: "w".into() });
+    // Another worker gets it in the same millisecond: the loss says nothing against the task.
+    let again = grant(&mut s, 5, "v").expect("the task at once, on another worker");
+    assert_eq!((again.task.clone(), again.attempt), (first.task.clone(), 2));
+    // Lost a second time, it waits as after any failure (a task that takes its workers
+    // down keeps backing off).
+    let waits: Vec<u64> = (0..64u64)
+        .map(|seed| {
+            let mut t = Scheduler::new(Config { backoff_base_ms: 10_000, backoff_cap_ms: 60_000, ..Config::default() });
+            t.handle(0, Event::Submit(spec(&format!("p{seed}"), 1, 3)));
+            grant(&mut t, 0, "w").expect("a lease");
+            t.handle(1, Event::WorkerLost { worker: "w".into() });
+            grant(&mut t, 1, "v").expect("the first retry");
+            t.handle(2, Event::WorkerLost { worker: "v".into() });
+            let rec = t.state().tasks.values().find(|r| r.id.stage == "a").expect("a");
+            match rec.state {
+                TaskState::Ready { not_before_ms } => not_before_ms - 2,
+                ref other => panic!("{other:?}"),
+            }
+        })
+        .collect();
+    assert!(waits.iter().any(|w| *w > 0), "the second retry never backed off: {waits:?}");
+    assert!(waits.iter().all(|w| *w <= 20_000), "beyond the second retry's bound: {waits:?}");
+}
+
+#[test]
 fn a_bad_input_failure_is_not_retried_and_every_other_kind_is() {
     use FailureKind::*;
     for (kind, retried) in [(BadInput, false), (Worker, true), (Transport, true), (Storage, true), (Executor, true)] {

@@ -46,6 +46,11 @@ pub mod keys {
     pub fn report(cluster: &str) -> String {
         format!("g2a/{cluster}/coord/report")
     }
+    /// Publication: tasks became runnable (a submission, a requeue, a stage's inputs done);
+    /// idle workers ask for leases at once instead of at their next poll. Empty payload.
+    pub fn ready(cluster: &str) -> String {
+        format!("g2a/{cluster}/coord/ready")
+    }
     /// Queryable: client calls (submit, cancel, retry, status).
     pub fn control(cluster: &str) -> String {
         format!("g2a/{cluster}/coord/control")

@@ -100,6 +100,10 @@ pub struct SchedulerBenchArgs {
     /// each), as a cluster runs them.
     #[arg(long)]
     daemons: bool,
+    /// Repeats of the failover measurement: how long a task waits for another worker
+    /// daemon after its own is killed (SIGKILL) or frozen (SIGSTOP); 0 for none.
+    #[arg(long, default_value_t = 0)]
+    failover: usize,
     /// Leases each worker holds ahead of its slot (`g2a worker --prefetch`); 0 for none.
     #[arg(long, default_value_t = 16)]
     prefetch: u32,
@@ -174,10 +178,11 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             eprintln!("benchmarking the scheduler on an in-process loopback cluster...");
             let probe_dir = tempfile::tempdir()?;
             let fsync_before = super::bench_scheduler::fsync_p50_us(probe_dir.path())?;
-            let (mut rows, up, down) =
-                super::bench_scheduler::run(a.tasks, &a.workers, a.blob_mib, true, a.daemons, a.prefetch)?;
+            let figures =
+                super::bench_scheduler::run(a.tasks, &a.workers, a.blob_mib, true, a.daemons, a.prefetch, a.failover)?;
+            let (mut rows, up, down, failover) = (figures.rows, figures.up, figures.down, figures.failover);
             // The same runs flushing every call under the lock, for the ratio.
-            rows.extend(super::bench_scheduler::run(a.tasks, &a.workers, 0, false, false, a.prefetch)?.0);
+            rows.extend(super::bench_scheduler::run(a.tasks, &a.workers, 0, false, false, a.prefetch, 0)?.rows);
             let fsync_after = super::bench_scheduler::fsync_p50_us(probe_dir.path())?;
             if a.json {
                 outln!(
@@ -185,6 +190,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
                     serde_json::to_string_pretty(&serde_json::json!({
                         "runs": rows, "blob_mib": a.blob_mib, "upload_mb_per_sec": up, "download_mb_per_sec": down,
                         "fsync_p50_us_before": fsync_before, "fsync_p50_us_after": fsync_after,
+                        "failover": failover,
                     }))?
                 )?;
             } else {
@@ -203,6 +209,17 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
                 }
                 if a.blob_mib > 0 {
                     outln!("artifact of {} MiB: upload {up:.0} MB/s, download {down:.0} MB/s", a.blob_mib)?;
+                }
+                let ms = |v: &[f64]| v.iter().map(|m| format!("{m:.0}")).collect::<Vec<_>>().join(", ");
+                if !failover.killed_ms.is_empty() {
+                    outln!(
+                        "failover: a task leased again {} ms after its worker was killed (SIGKILL)",
+                        ms(&failover.killed_ms)
+                    )?;
+                    outln!(
+                        "failover: a task leased again {} ms after its worker was frozen (SIGSTOP)",
+                        ms(&failover.frozen_ms)
+                    )?;
                 }
             }
             Ok(())

@@ -56,8 +56,32 @@ pub fn fsync_p50_us(dir: &std::path::Path) -> anyhow::Result<f64> {
     Ok(quantile(&mut v, 0.5))
 }
 
+/// How long a task waited for another worker after its worker was stopped, milliseconds
+/// from the signal to the new lease, one figure a repeat.
+#[derive(Debug, Default, serde::Serialize)]
+pub struct Failover {
+    /// After SIGKILL: the worker's liveliness token vanishes with its connection.
+    pub killed_ms: Vec<f64>,
+    /// After SIGSTOP: the token vanishes when the worker's Zenoh link lease (1 s) runs out.
+    pub frozen_ms: Vec<f64>,
+}
+
+/// What one [`run`] measured.
+#[derive(Debug)]
+pub struct Figures {
+    /// Throughput and round trips, a row per worker count and layout.
+    pub rows: Vec<Row>,
+    /// Artifact upload and download, MB/s (NaN when not measured).
+    pub up: f64,
+    /// See `up`.
+    pub down: f64,
+    /// Failover times (empty when not measured).
+    pub failover: Failover,
+}
+
 /// Runs the benchmark: every worker count (as in-process loops, then as daemons too when
-/// `daemons`), then a `blob_mib` transfer (none for 0).
+/// `daemons`), then a `blob_mib` transfer (none for 0), then `failover` repeats of the
+/// failover measurement (none for 0).
 pub fn run(
     tasks: u32,
     worker_counts: &[usize],
@@ -65,7 +89,8 @@ pub fn run(
     group_commit: bool,
     daemons: bool,
     prefetch: u32,
-) -> anyhow::Result<(Vec<Row>, f64, f64)> {
+    failover: usize,
+) -> anyhow::Result<Figures> {
     let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let store = tempfile::tempdir()?;
@@ -114,17 +139,26 @@ pub fn run(
         }
     }
     let (up, down) = if blob_mib == 0 { (f64::NAN, f64::NAN) } else { bench.transfer(blob_mib)? };
+    let mut times = Failover::default();
+    for i in 0..failover {
+        let run = 2 * worker_counts.len() + i;
+        times.killed_ms.push(bench.failover(run, false)?);
+        times.frozen_ms.push(bench.failover(run, true)?);
+    }
     let _ = bench.probe.close().wait();
     service.close();
-    Ok((rows, up, down))
+    Ok(Figures { rows, up, down, failover: times })
 }
 
-/// Worker daemon processes, killed when dropped.
-struct Daemons(Vec<std::process::Child>);
+/// Worker daemon processes and their ids, killed when dropped.
+struct Daemons {
+    children: Vec<std::process::Child>,
+    ids: Vec<String>,
+}
 
 impl Drop for Daemons {
     fn drop(&mut self) {
-        for c in &mut self.0 {
+        for c in &mut self.children {
             let _ = c.kill();
             let _ = c.wait();
         }
@@ -179,8 +213,8 @@ impl Bench {
     /// named for run `run`; returns once the coordinator lists every one of them.
     fn daemons(&self, run: usize, n: usize) -> anyhow::Result<Daemons> {
         let exe = std::env::current_exe()?;
-        let mut daemons = Daemons(Vec::new());
         let ids: Vec<String> = (0..n).map(|i| format!("bench-{run}-{i}")).collect();
+        let mut daemons = Daemons { children: Vec::new(), ids: ids.clone() };
         for id in &ids {
             let child =
                 super::run::worker_daemon(&exe, &self.cluster, &self.endpoint, TOKEN, id, "test", &self.data.join(id))
@@ -189,7 +223,7 @@ impl Bench {
                     .stderr(std::process::Stdio::null())
                     .spawn()
                     .map_err(|e| anyhow::anyhow!("starting a worker daemon ({}): {e}", exe.display()))?;
-            daemons.0.push(child);
+            daemons.children.push(child);
         }
         let start = Instant::now();
         loop {
@@ -272,6 +306,70 @@ impl Bench {
             lease_rtt_p50_us: quantile(&mut rtts, 0.5),
             lease_rtt_p99_us: quantile(&mut rtts, 0.99),
         })
+    }
+
+    /// Run `run` of the failover measurement: two worker daemons, one long task; once one of
+    /// them holds its lease, that one is killed (SIGKILL), or frozen (SIGSTOP) with `freeze`;
+    /// returns the milliseconds from the signal to the other's lease, as the task's log
+    /// records it (the coordinator's clock, which is this process's).
+    fn failover(&self, run: usize, freeze: bool) -> anyhow::Result<f64> {
+        let name = format!("failover{run}{}", if freeze { "f" } else { "k" });
+        let mut daemons = self.daemons(run + 1000 * usize::from(freeze) + 100, 2)?;
+        // The lease outlives the measurement: only the worker's liveliness ends it.
+        let spec = protocol::PipelineSpec::parse(
+            &format!(
+                "name = \"{name}\"\n[[stages]]\nname = \"a\"\nkind = \"sleep\"\nrequires = [\"test\"]\nheartbeat_timeout_ms = 60000\nretries = 2\n[stages.params]\nms = 600000\n"
+            ),
+            "bench",
+        )?;
+        match client_call(&self.args, &Control::Submit { spec })? {
+            ControlReply::Ok(_) => {}
+            other => anyhow::bail!("submit refused: {other:?}"),
+        }
+        let task = protocol::TaskId { pipeline: name.clone(), revision: 1, stage: "a".into(), shard: 0 };
+        let leased_by = |log: &protocol::msg::TaskLog| -> Vec<(String, u64)> {
+            log.events
+                .iter()
+                .filter_map(|e| Some((e.text.strip_prefix("leased by ")?.split(',').next()?.to_string(), e.at_ms)))
+                .collect()
+        };
+        let logs = || -> anyhow::Result<protocol::msg::TaskLog> {
+            match client_call(&self.args, &Control::Logs { task: task.clone() })? {
+                ControlReply::Logs(l) => Ok(l),
+                other => anyhow::bail!("no log of {task}: {other:?}"),
+            }
+        };
+        let start = Instant::now();
+        let first = loop {
+            if let Some((w, _)) = leased_by(&logs()?).into_iter().next() {
+                break w;
+            }
+            anyhow::ensure!(start.elapsed() < Duration::from_secs(30), "the failover task was never leased");
+            std::thread::sleep(Duration::from_millis(5));
+        };
+        let holder =
+            daemons.ids.iter().position(|id| *id == first).ok_or_else(|| anyhow::anyhow!("leased by {first}"))?;
+        let at = coordinator::service::now_ms();
+        if freeze {
+            let pid = daemons.children[holder].id().to_string();
+            anyhow::ensure!(std::process::Command::new("kill").args(["-STOP", &pid]).status()?.success(), "kill -STOP");
+        } else {
+            daemons.children[holder].kill()?;
+        }
+        let again = loop {
+            if let Some((_, ms)) = leased_by(&logs()?).into_iter().find(|(w, _)| *w != first) {
+                break ms;
+            }
+            anyhow::ensure!(start.elapsed() < Duration::from_secs(60), "the failover task was never leased again");
+            std::thread::sleep(Duration::from_millis(5));
+        };
+        if freeze {
+            let pid = daemons.children[holder].id().to_string();
+            let _ = std::process::Command::new("kill").args(["-CONT", &pid]).status();
+        }
+        let _ = client_call(&self.args, &Control::Cancel { pipeline: name });
+        drop(daemons);
+        Ok(again.saturating_sub(at) as f64)
     }
 
     /// Artifact transfer: one blob of `mib` MiB up and back down, in chunks, as workers move

@@ -119,6 +119,10 @@ pub struct WorkerArgs {
     /// none, so that a queued one never waits for a busy worker while another is free.
     #[arg(long, default_value_t = 16)]
     prefetch: u32,
+    /// How long an idle worker waits before it asks for work again, milliseconds (it also
+    /// asks at once when the coordinator says tasks became runnable).
+    #[arg(long, default_value_t = 50)]
+    poll_ms: u64,
     /// Threads each training task computes on (default: the host's cores divided among the
     /// slots; `g2a run` passes the cores divided among its workers).
     #[arg(long)]
@@ -304,7 +308,7 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
             slots: a.slots,
             prefetch: a.prefetch,
             gpus: a.gpus,
-            poll_ms: 50,
+            poll_ms: a.poll_ms,
             link_lease_ms: a.link_lease_ms,
             zenoh_config: a.cluster.zenoh_config.clone(),
             data_dir,

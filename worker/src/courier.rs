@@ -8,7 +8,8 @@
 //! Room is the worker's slots, plus a prefetch of leases held ahead while its attempts are
 //! short ([`PREFETCH_BELOW`]): a queued lease of a long task would keep it from a worker that
 //! frees first, so long tasks get none. A queued lease heartbeats while it waits, and goes
-//! when its heartbeat is refused (the coordinator gave it away).
+//! when its heartbeat is refused (the coordinator gave it away). An idle worker asks again
+//! every poll, and at once when the coordinator publishes that tasks became runnable.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -46,6 +47,8 @@ struct Queue {
     reports: Vec<Waiting>,
     /// Run times of the last attempts, milliseconds.
     recent_ms: VecDeque<u64>,
+    /// The coordinator said tasks became runnable: ask now, whatever the poll's wait.
+    poked: bool,
 }
 
 struct Queued {
@@ -93,6 +96,12 @@ impl Courier {
         self.work.notify_one();
     }
 
+    /// Tasks became runnable ([`protocol::msg::keys::ready`]): the next request goes now.
+    pub(crate) fn poke(&self) {
+        self.lock().poked = true;
+        self.work.notify_one();
+    }
+
     /// Wakes every slot waiting for a lease (the worker stops).
     pub(crate) fn wake_all(&self) {
         self.leased.notify_all();
@@ -120,6 +129,9 @@ impl Courier {
         while !stop.load(Ordering::Relaxed) {
             let (reports, ask) = {
                 let mut q = self.lock();
+                if std::mem::take(&mut q.poked) {
+                    quiet_until = Instant::now();
+                }
                 let room = self.room(&q, cfg.slots.max(1) as usize, cfg.prefetch as usize);
                 let n = q.reports.len().min(msg::MAX_LEASES_PER_REQUEST as usize);
                 let reports: Vec<Waiting> = q.reports.drain(..n).collect();
@@ -127,11 +139,14 @@ impl Courier {
                 if reports.is_empty() && !asking {
                     let due = self.due_heartbeat(&q);
                     let wait = quiet_until.saturating_duration_since(Instant::now()).min(LOOK_EVERY).min(due);
-                    let q = self
+                    let mut q = self
                         .work
                         .wait_timeout(q, wait.max(Duration::from_millis(1)))
                         .unwrap_or_else(|e| e.into_inner())
                         .0;
+                    if std::mem::take(&mut q.poked) {
+                        quiet_until = Instant::now();
+                    }
                     drop(q);
                     self.beat_queued(ctx);
                     continue;

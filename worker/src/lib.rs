@@ -187,6 +187,7 @@ pub struct Worker {
     session: zenoh::Session,
     ctx: Arc<Ctx>,
     _token: zenoh::liveliness::LivelinessToken,
+    _ready: zenoh::pubsub::Subscriber<()>,
     threads: Vec<std::thread::JoinHandle<()>>,
     stop: Arc<AtomicBool>,
     http: Option<telemetry::HttpServer>,
@@ -319,6 +320,15 @@ impl Worker {
                     .map_err(zerr)?,
             );
         }
+        // Told when tasks become runnable, an idle worker asks at once instead of at its next poll.
+        let ready = {
+            let ctx = ctx.clone();
+            session
+                .declare_subscriber(keys::ready(&cfg.cluster))
+                .callback(move |_| ctx.courier.poke())
+                .wait()
+                .map_err(zerr)?
+        };
         for slot in 0..cfg.slots.max(1) {
             let (ctx, stop) = (ctx.clone(), stop.clone());
             threads.push(
@@ -328,7 +338,7 @@ impl Worker {
                     .map_err(zerr)?,
             );
         }
-        Ok(Worker { session, ctx, _token: token, threads, stop, http, services })
+        Ok(Worker { session, ctx, _token: token, _ready: ready, threads, stop, http, services })
     }
 
     /// Where `/metrics` is served, if it is.

@@ -301,6 +301,33 @@ impl Scheduler {
         now_ms: u64,
         ch: &mut Changes,
     ) {
+        self.fail_attempt_after(id, kind, error, now_ms, false, ch);
+    }
+
+    /// [`Scheduler::fail_attempt`] for an attempt lost with its worker: its task's first
+    /// retry is runnable at once, as a pod of a lost node is placed again at once (the loss
+    /// says nothing against the task); a task whose workers keep being lost backs off from
+    /// its second retry on, as after any failure.
+    pub(super) fn fail_attempt_at_once(
+        &mut self,
+        id: &TaskId,
+        kind: FailureKind,
+        error: String,
+        now_ms: u64,
+        ch: &mut Changes,
+    ) {
+        self.fail_attempt_after(id, kind, error, now_ms, true, ch);
+    }
+
+    fn fail_attempt_after(
+        &mut self,
+        id: &TaskId,
+        kind: FailureKind,
+        error: String,
+        now_ms: u64,
+        first_at_once: bool,
+        ch: &mut Changes,
+    ) {
         let retries = self
             .state
             .pipelines
@@ -320,7 +347,7 @@ impl Scheduler {
             t.retries_used += 1;
             // Full jitter: uniform in [0, min(cap, base * 2^(attempt - 1))].
             let bound = base.saturating_mul(1u64 << (t.attempt.saturating_sub(1)).min(20)).min(cap);
-            let delay = jitter % (bound + 1);
+            let delay = if first_at_once && t.retries_used == 1 { 0 } else { jitter % (bound + 1) };
             t.enter(TaskState::Ready { not_before_ms: now_ms + delay }, now_ms);
             ch.retried += 1;
             let left = retries - t.retries_used;
