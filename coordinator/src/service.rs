@@ -479,8 +479,10 @@ impl Shared {
                     .any(|id| matches!(st.tasks.get(id).map(|t| &t.state), Some(TaskState::Ready { .. })));
                 if changes.is_empty() {
                     // A reply that changes nothing was still judged on state that may not be
-                    // durable yet (a lease just expired, say): it waits for the writes before it.
-                    if self.group_commit {
+                    // durable yet (a lease just expired, say): it waits for the writes before
+                    // it. But "no work" promises nothing, whatever the disk holds.
+                    let promises = !matches!(replies.last(), Some(Reply::Lease(protocol::msg::LeaseReply::NoWork)));
+                    if self.group_commit && promises {
                         seq = seq.max(Some(self.commits.last()).filter(|s| *s > 0));
                     }
                     continue;
