@@ -155,7 +155,7 @@ impl Scheduler {
                 let held: Vec<TaskId> = self.leases.remove(&worker).unwrap_or_default().into_iter().collect();
                 for id in &held {
                     let lost = format!("worker {worker} was lost");
-                    self.fail_attempt_at_once(id, FailureKind::Transport, lost, now_ms, &mut ch);
+                    self.fail_attempt(id, (FailureKind::Transport, lost, true), now_ms, &mut ch);
                     ch.requeued += 1;
                 }
                 Reply::Done(held.len())
@@ -181,13 +181,8 @@ impl Scheduler {
                         l.remove(id);
                     }
                     let ms = timeout_of(&self.state, id);
-                    self.fail_attempt(
-                        id,
-                        FailureKind::Transport,
-                        format!("lease expired: no heartbeat from {worker} for {ms} ms"),
-                        now_ms,
-                        &mut ch,
-                    );
+                    let expired = format!("lease expired: no heartbeat from {worker} for {ms} ms");
+                    self.fail_attempt(id, (FailureKind::Transport, expired, false), now_ms, &mut ch);
                     ch.requeued += 1;
                 }
                 Reply::Done(expired.len())

@@ -212,6 +212,9 @@ pub fn call_within(session: &zenoh::Session, key: &str, payload: Vec<u8>, timeou
     None
 }
 
+/// A worker thread's body, run until the flag is set.
+type Loop = fn(&Ctx, &AtomicBool);
+
 /// What the slot threads share.
 struct Ctx {
     session: zenoh::Session,
@@ -302,23 +305,14 @@ impl Worker {
             outbox,
             courier: courier::Courier::new(),
         });
-        {
+        // The outbox's resends and the courier, each on a thread of its own.
+        let loops: [(&str, Loop); 2] = [
+            ("g2a-worker-outbox", |ctx, stop| ctx.outbox.resend_loop(ctx, stop)),
+            ("g2a-worker-courier", |ctx, stop| ctx.courier.run(ctx, stop)),
+        ];
+        for (name, run) in loops {
             let (ctx, stop) = (ctx.clone(), stop.clone());
-            threads.push(
-                std::thread::Builder::new()
-                    .name("g2a-worker-outbox".into())
-                    .spawn(move || ctx.outbox.resend_loop(&ctx, &stop))
-                    .map_err(zerr)?,
-            );
-        }
-        {
-            let (ctx, stop) = (ctx.clone(), stop.clone());
-            threads.push(
-                std::thread::Builder::new()
-                    .name("g2a-worker-courier".into())
-                    .spawn(move || ctx.courier.run(&ctx, &stop))
-                    .map_err(zerr)?,
-            );
+            threads.push(std::thread::Builder::new().name(name.into()).spawn(move || run(&ctx, &stop)).map_err(zerr)?);
         }
         // Told when tasks become runnable, an idle worker asks at once instead of at its next poll.
         let ready = {

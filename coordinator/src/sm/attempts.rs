@@ -286,48 +286,24 @@ impl Scheduler {
                     self.advance(&r.task.pipeline, now_ms, ch);
                 }
             }
-            Outcome::Failed { kind, error } => self.fail_attempt(&r.task, kind, error, now_ms, ch),
+            Outcome::Failed { kind, error } => self.fail_attempt(&r.task, (kind, error, false), now_ms, ch),
         }
         Ack::Ok
     }
 
     /// An attempt ended badly: retry with backoff, or fail the task and its dependents (at
-    /// once when the failure is of a kind no retry mends).
+    /// once when the failure is of a kind no retry mends). With `lost` (the attempt was
+    /// lost with its worker) the task's first retry is runnable at once, as a pod of a lost
+    /// node is placed again at once (the loss says nothing against the task); a task whose
+    /// workers keep being lost backs off from its second retry on, as after any failure.
     pub(super) fn fail_attempt(
         &mut self,
         id: &TaskId,
-        kind: FailureKind,
-        error: String,
+        failure: (FailureKind, String, bool),
         now_ms: u64,
         ch: &mut Changes,
     ) {
-        self.fail_attempt_after(id, kind, error, now_ms, false, ch);
-    }
-
-    /// [`Scheduler::fail_attempt`] for an attempt lost with its worker: its task's first
-    /// retry is runnable at once, as a pod of a lost node is placed again at once (the loss
-    /// says nothing against the task); a task whose workers keep being lost backs off from
-    /// its second retry on, as after any failure.
-    pub(super) fn fail_attempt_at_once(
-        &mut self,
-        id: &TaskId,
-        kind: FailureKind,
-        error: String,
-        now_ms: u64,
-        ch: &mut Changes,
-    ) {
-        self.fail_attempt_after(id, kind, error, now_ms, true, ch);
-    }
-
-    fn fail_attempt_after(
-        &mut self,
-        id: &TaskId,
-        kind: FailureKind,
-        error: String,
-        now_ms: u64,
-        first_at_once: bool,
-        ch: &mut Changes,
-    ) {
+        let (kind, error, lost) = failure;
         let retries = self
             .state
             .pipelines
@@ -347,7 +323,7 @@ impl Scheduler {
             t.retries_used += 1;
             // Full jitter: uniform in [0, min(cap, base * 2^(attempt - 1))].
             let bound = base.saturating_mul(1u64 << (t.attempt.saturating_sub(1)).min(20)).min(cap);
-            let delay = if first_at_once && t.retries_used == 1 { 0 } else { jitter % (bound + 1) };
+            let delay = if lost && t.retries_used == 1 { 0 } else { jitter % (bound + 1) };
             t.enter(TaskState::Ready { not_before_ms: now_ms + delay }, now_ms);
             ch.retried += 1;
             let left = retries - t.retries_used;
