@@ -326,8 +326,31 @@ fn messages_and_uploads_over_the_coordinators_limits_are_refused_and_counted() {
     let reply = Cluster::ask(&peer, &keys::control(&c.cluster), cut[..cut.len() / 2].to_vec()).expect("answer");
     assert!(matches!(msg::decode::<ControlReply>(&reply), Ok(ControlReply::Refused(m)) if m.contains("malformed")));
     assert!(c.status().is_some(), "the coordinator stopped answering");
+    // A report call over the reports one call may carry is refused whole, every report
+    // named, before any is judged.
+    let many = msg::MAX_LEASES_PER_REQUEST as usize + 1;
+    let report = |shard| ReportItem {
+        report: Report {
+            worker: "w".into(),
+            task: protocol::TaskId { pipeline: "p".into(), revision: 1, stage: "a".into(), shard },
+            attempt: 1,
+            secret: LeaseSecret::default(),
+            outcome: Outcome::Completed(Vec::new()),
+            log: Vec::new(),
+        },
+        inline: Vec::new(),
+    };
+    let call = ReportCall { reports: (0..many as u32).map(report).collect(), next: None };
+    let reply = Cluster::ask(&peer, &keys::report(&c.cluster), msg::encode_with_bytes(&call, &[])).expect("answer");
+    let reply: ReportReply = msg::decode(&reply).expect("report reply");
+    assert_eq!(reply.acks.len(), many, "{reply:?}");
+    assert!(
+        reply.acks.iter().all(|a| matches!(a, Ack::Refused(e) if e.contains(&format!("{many} reports")))),
+        "{:?}",
+        reply.acks[0]
+    );
     let metrics = metrics(&c);
-    for limit in ["artifact_bytes", "pending_upload_bytes"] {
+    for limit in ["artifact_bytes", "pending_upload_bytes", "reports_per_call"] {
         let hits: Vec<&str> = metrics
             .lines()
             .filter(|l| l.starts_with("g2a_limit_hits_total{") && l.contains(&format!("limit=\"{limit}\"")))
