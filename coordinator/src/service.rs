@@ -457,18 +457,20 @@ impl Shared {
         stopped
     }
 
-    /// Runs events in order under one hold of the lock; returns their replies once all their
-    /// changes are durable (one wait for the group commit, however many events). A failed
-    /// write or flush stops the coordinator ([`Shared::halt`]): the state machine has moved
-    /// ahead of the disk, and none of it may be acknowledged or judged on again.
+    /// Runs events in order, each with its write under one hold of the lock (other calls'
+    /// events may come between them: a batch of reports does not hold up a lease request for
+    /// all of its length); returns their replies once all their changes are durable (one
+    /// wait for the group commit, however many events). A failed write or flush stops the
+    /// coordinator ([`Shared::halt`]): the state machine has moved ahead of the disk, and
+    /// none of it may be acknowledged or judged on again.
     fn apply_all(&self, events: Vec<Event>) -> Result<Vec<Reply>, ServiceError> {
         let started = Instant::now();
         let (replies, seq, readied) = {
-            let mut core = self.core()?;
             let mut replies = Vec::with_capacity(events.len());
             let mut seq: Option<u64> = None;
             let mut readied = false;
             for event in events {
+                let mut core = self.core()?;
                 let (reply, changes) = core.sched.handle(now_ms(), event);
                 self.metrics.observe(&changes);
                 replies.push(reply);
