@@ -422,6 +422,7 @@ fn logs_workers_and_metrics_describe_the_cluster() {
     assert!(status.contains("200"), "{status}");
     assert!(body.contains("g2a_worker_tasks_total{kind=\"fail_n\",outcome=\"failed\"} 2"), "{body}");
     assert!(body.contains("g2a_worker_cache_misses_total"), "{body}");
+    assert!(body.contains("g2a_worker_queued_leases"), "{body}");
 }
 
 #[test]

@@ -129,6 +129,7 @@ impl Courier {
         while !stop.load(Ordering::Relaxed) {
             let (reports, ask) = {
                 let mut q = self.lock();
+                ctx.metrics.queued.set(q.leases.len() as i64);
                 if std::mem::take(&mut q.poked) {
                     quiet_until = Instant::now();
                 }

@@ -13,6 +13,8 @@ pub struct WorkerMetrics {
     pub busy: IntGauge,
     /// Finished attempts whose reports no coordinator has answered yet.
     pub outbox: IntGauge,
+    /// Leases granted and not yet started: the prefetch at work.
+    pub queued: IntGauge,
     tasks: IntCounterVec,
     task_seconds: HistogramVec,
     /// Artifact bytes uploaded.
@@ -47,6 +49,7 @@ impl WorkerMetrics {
             slots: gauge("g2a_worker_slots", "Task slots of this worker"),
             busy: gauge("g2a_worker_slots_busy", "Slots running a task"),
             outbox: gauge("g2a_worker_outbox_attempts", "Finished attempts waiting in the outbox for the coordinator"),
+            queued: gauge("g2a_worker_queued_leases", "Leases granted and not yet started (the prefetch)"),
             artifact_bytes_out: counter("g2a_worker_artifact_bytes_out_total", "Artifact bytes uploaded"),
             artifact_bytes_in: counter("g2a_worker_artifact_bytes_in_total", "Artifact bytes downloaded"),
             cache_hits: counter("g2a_worker_cache_hits_total", "Inputs found in the download cache"),
