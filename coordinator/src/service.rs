@@ -210,8 +210,9 @@ pub fn zenoh_config(
 
 /// Zenoh access control on the coordinator's router: no remote peer may declare a queryable
 /// on the coordinator's keys, reply on them or publish on them, so a rogue process cannot
-/// receive the calls meant for the coordinator (tokens included), answer them, or speak for it. A configuration file that
-/// sets its own `access_control` keeps it, and must include such a rule.
+/// receive the calls meant for the coordinator (tokens included), answer them, or speak for
+/// it. A configuration file that sets its own `access_control` keeps it, and must include
+/// such a rule.
 fn guard_coordinator_keys(c: &mut zenoh::Config, cluster: &str) -> Result<(), ServiceError> {
     let set = c.get_json("access_control/enabled").map_err(zerr)?;
     if set.trim() == "true" {

@@ -141,9 +141,10 @@ pub fn run(
     let (up, down) = if blob_mib == 0 { (f64::NAN, f64::NAN) } else { bench.transfer(blob_mib)? };
     let mut times = Failover::default();
     for i in 0..failover {
-        let run = 2 * worker_counts.len() + i;
+        // Runs of their own, after the throughput runs' (as in-process loops, then as daemons).
+        let run = 2 * (worker_counts.len() + i);
         times.killed_ms.push(bench.failover(run, false)?);
-        times.frozen_ms.push(bench.failover(run, true)?);
+        times.frozen_ms.push(bench.failover(run + 1, true)?);
     }
     let _ = bench.probe.close().wait();
     service.close();
@@ -314,7 +315,7 @@ impl Bench {
     /// records it (the coordinator's clock, which is this process's).
     fn failover(&self, run: usize, freeze: bool) -> anyhow::Result<f64> {
         let name = format!("failover{run}{}", if freeze { "f" } else { "k" });
-        let mut daemons = self.daemons(run + 1000 * usize::from(freeze) + 100, 2)?;
+        let mut daemons = self.daemons(run, 2)?;
         // The lease outlives the measurement: only the worker's liveliness ends it.
         let spec = protocol::PipelineSpec::parse(
             &format!(

@@ -51,6 +51,27 @@ struct Queue {
     poked: bool,
 }
 
+impl Queue {
+    /// How many more leases the worker has room for: its slots, and its prefetch while its
+    /// attempts are short, less what it holds.
+    fn room(&self, slots: usize, prefetch: usize) -> usize {
+        let mut recent: Vec<u64> = self.recent_ms.iter().copied().collect();
+        recent.sort_unstable();
+        let short = recent.get(recent.len() / 2).is_some_and(|m| *m < PREFETCH_BELOW.as_millis() as u64);
+        let capacity = slots + if short { prefetch } else { 0 };
+        capacity.saturating_sub(self.running + self.leases.len())
+    }
+
+    /// How long until a queued lease is due a heartbeat.
+    fn due_heartbeat(&self) -> Duration {
+        self.leases
+            .iter()
+            .map(|l| Duration::from_millis(l.lease.heartbeat_ms).saturating_sub(l.beat.elapsed()))
+            .min()
+            .unwrap_or(LOOK_EVERY)
+    }
+}
+
 struct Queued {
     lease: Lease,
     /// When it last heartbeat (or was granted).
@@ -133,12 +154,12 @@ impl Courier {
                 if std::mem::take(&mut q.poked) {
                     quiet_until = Instant::now();
                 }
-                let room = self.room(&q, cfg.slots.max(1) as usize, cfg.prefetch as usize);
+                let room = q.room(cfg.slots.max(1) as usize, cfg.prefetch as usize);
                 let n = q.reports.len().min(msg::MAX_LEASES_PER_REQUEST as usize);
                 let reports: Vec<Waiting> = q.reports.drain(..n).collect();
                 let asking = room > 0 && (!reports.is_empty() || Instant::now() >= quiet_until);
                 if reports.is_empty() && !asking {
-                    let due = self.due_heartbeat(&q);
+                    let due = q.due_heartbeat();
                     let wait = quiet_until.saturating_duration_since(Instant::now()).min(LOOK_EVERY).min(due);
                     let mut q = self
                         .work
@@ -193,7 +214,7 @@ impl Courier {
                 }
                 Answer::Replied { acks, next } => {
                     for (i, w) in reports.iter().enumerate() {
-                        ctx.outbox.answered(ctx, w, acks.get(i), 0);
+                        ctx.outbox.answered(w, acks.get(i));
                         ctx.outbox.release(w.name());
                     }
                     match next {
@@ -218,25 +239,6 @@ impl Courier {
             self.beat_queued(ctx);
         }
         self.wake_all();
-    }
-
-    /// How many more leases the worker has room for: its slots, and its prefetch while its
-    /// attempts are short, less what it holds.
-    fn room(&self, q: &Queue, slots: usize, prefetch: usize) -> usize {
-        let mut recent: Vec<u64> = q.recent_ms.iter().copied().collect();
-        recent.sort_unstable();
-        let short = recent.get(recent.len() / 2).is_some_and(|m| *m < PREFETCH_BELOW.as_millis() as u64);
-        let capacity = slots + if short { prefetch } else { 0 };
-        capacity.saturating_sub(q.running + q.leases.len())
-    }
-
-    /// How long until a queued lease is due a heartbeat.
-    fn due_heartbeat(&self, q: &Queue) -> Duration {
-        q.leases
-            .iter()
-            .map(|l| Duration::from_millis(l.lease.heartbeat_ms).saturating_sub(l.beat.elapsed()))
-            .min()
-            .unwrap_or(LOOK_EVERY)
     }
 
     /// Heartbeats each queued lease that is due; one whose heartbeat is refused leaves the

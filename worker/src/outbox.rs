@@ -296,12 +296,13 @@ impl Outbox {
         else {
             return Sent::Waiting;
         };
-        self.answered(ctx, w, reply.acks.first(), bytes.len());
+        ctx.metrics.artifact_bytes_out.inc_by(bytes.len() as u64);
+        self.answered(w, reply.acks.first());
         Sent::Answered
     }
 
     /// Held entry `w` was answered with `ack`: said when refused, and forgotten.
-    pub(crate) fn answered(&self, ctx: &Ctx, w: &Waiting, ack: Option<&Ack>, inline_bytes: usize) {
+    pub(crate) fn answered(&self, w: &Waiting, ack: Option<&Ack>) {
         match ack {
             Some(Ack::Ok) => {}
             Some(Ack::Refused(e)) => {
@@ -311,7 +312,6 @@ impl Outbox {
                 tracing::warn!(task = %w.entry.task, attempt = w.entry.attempt, "the coordinator did not answer the report")
             }
         }
-        ctx.metrics.artifact_bytes_out.inc_by(inline_bytes as u64);
         self.drop_entry(&w.name);
     }
 
