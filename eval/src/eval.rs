@@ -245,6 +245,7 @@ impl Run<'_> {
             end_cm: Some(end.end_cm()),
             grasped: end.grasped,
             new_words: new_words(&spec.instruction, &self.trained_words[k]),
+            twin: spec.target.map(|_| spec.objects.iter().any(|o| o.twin && o.on_table)),
         })
     }
 }

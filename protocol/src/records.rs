@@ -63,8 +63,9 @@ impl Plausibility {
 /// the batch an episode is computed in. 4: the records carry `end_cm`. 5: the same fields;
 /// the generator's version 2 and OTG and MTG in unseen scenes. 6: the records carry
 /// `grasped` and `new_words`. 7: `new_words` against the policy's training instructions (6's
-/// were against its language encoder's vocabulary, which has every word of the suite).
-pub const EVAL_VERSION: u32 = 7;
+/// were against its language encoder's vocabulary, which has every word of the suite). 8:
+/// the suite's version 2 (half the scenes hold the target's twin); the records carry `twin`.
+pub const EVAL_VERSION: u32 = 8;
 
 /// One policy's episode.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -134,6 +135,12 @@ pub struct EpisodeRecord {
     /// before version 6.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub new_words: Vec<String>,
+    /// Whether the scene held the target's twin (a second instance of its type in another
+    /// colour, `sim_workers::suite::SceneDist::twins`): then only the instruction's colour,
+    /// or the video's hand, said which of the two to act on. None for tasks without a free
+    /// target and in records from before version 8.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub twin: Option<bool>,
 }
 
 /// What a policy was, for the report.
@@ -214,8 +221,8 @@ pub const MEAN_SUFFIX: &str = "@mean";
 /// Chain output format version: 2, step records carry `closest_cm`; 3, the same fields, the
 /// actions batch-independent as `eval`'s 3; 4, step records carry `end_cm` (see
 /// [`protocol::spec::KIND_VERSIONS`], which this must equal); 5, as `eval`'s 5; 6, step
-/// records carry `grasped`; 7, as `eval`'s 7.
-pub const CHAIN_VERSION: u32 = 7;
+/// records carry `grasped`; 7 and 8, as `eval`'s.
+pub const CHAIN_VERSION: u32 = 8;
 /// The `chain` format name.
 pub const CHAIN_FORMAT: &str = "gen2act.chain";
 

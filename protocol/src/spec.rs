@@ -339,13 +339,18 @@ pub const KIND_VERSIONS: &[(&str, u32)] = &[
     // 6: episode records carry whether the robot got hold of the task's object and the
     // instruction's words its training never had. 7: those words against the policy's
     // training instructions (6's against its vocabulary, which has every word of the suite).
-    ("eval", 7),
+    // 8: the built-in suite's version 2 (half the scenes with an object task hold the
+    // target's twin); records carry `twin`.
+    ("eval", 8),
     // 2: chain step records carry the same closest approach, step by step. 3 to 5: as
-    // `eval`'s. 6: step records carry `grasped`. 7: as `eval`'s.
-    ("chain", 7),
+    // `eval`'s. 6: step records carry `grasped`. 7 and 8: as `eval`'s.
+    ("chain", 8),
     // 2: pairs of format 2, whose queries name their frames (and may lie on the human hand,
     // `hand_share`). 3: the built-in generator's version 2; recorded videos (`recorded`).
-    ("generate", 3),
+    // 4: the suite's version 2 (recorded scenes draw target's twins too).
+    ("generate", 4),
+    // 2: the built-in suite's version 2: half the demos' scenes hold the target's twin.
+    ("collect", 2),
 ];
 
 /// The output version of an executor kind (see [`KIND_VERSIONS`]).

@@ -131,6 +131,7 @@ impl Report {
             table1.iter().filter(|r| r.variant == "gen2act" || both_ways(&r.variant)).cloned().collect();
         let failures = failure_rows(shards, &policies);
         let words = word_rows(shards);
+        let twins = twin_rows(shards, &policies);
         let timing = timing_of(every_rollout);
         let (table2, planners) = chain_rows(&policies, chains)?;
         let table2_pooled = chain_pooled(&recipes, &policies, chains, &table2);
@@ -145,6 +146,7 @@ impl Report {
             table3,
             failures,
             words,
+            twins,
             episodes,
             timing,
             table2,
@@ -440,6 +442,34 @@ fn failure_rows(shards: &[EvalShard], policies: &[PolicyInfo]) -> Vec<FailureRow
             }
             if f.episodes > 0 {
                 rows.push(f);
+            }
+        }
+    }
+    rows
+}
+
+/// Each policy's success by level with and without the target's twin in the scene (levels
+/// with a record that says, in Table 1's order).
+fn twin_rows(shards: &[EvalShard], policies: &[PolicyInfo]) -> Vec<TwinRow> {
+    let mut rows = Vec::new();
+    for p in policies {
+        for l in LEVELS {
+            let mut counts = [(0, 0); 2];
+            for e in shards.iter().flat_map(|s| &s.episodes).filter(|e| e.level == l && e.policy == p.policy) {
+                if let Some(twin) = e.twin {
+                    let c = &mut counts[usize::from(twin)];
+                    c.0 += u64::from(e.success);
+                    c.1 += 1;
+                }
+            }
+            if counts[1].1 > 0 {
+                rows.push(TwinRow {
+                    policy: p.policy.clone(),
+                    variant: p.variant.clone(),
+                    level: l.to_string(),
+                    with_twin: Cell::new(counts[1].0, counts[1].1),
+                    without: Cell::new(counts[0].0, counts[0].1),
+                });
             }
         }
     }

@@ -194,6 +194,23 @@ pub struct WordsRow {
     pub new_words: Vec<String>,
 }
 
+/// One policy's success at one level in the scenes that held the target's twin and in those
+/// that did not: where only the instruction's colour or the video's hand says which of two
+/// objects to act on, against where the object's type alone says it.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TwinRow {
+    /// The policy.
+    pub policy: String,
+    /// Its variant.
+    pub variant: String,
+    /// Level.
+    pub level: String,
+    /// Episodes with the twin on the table.
+    pub with_twin: Cell,
+    /// Episodes without it (of tasks with a free target).
+    pub without: Cell,
+}
+
 /// The whole report.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Report {
@@ -216,6 +233,10 @@ pub struct Report {
     /// Per OTG and MTG task, whether its instructions' words occur in training.
     #[serde(default)]
     pub words: Vec<WordsRow>,
+    /// Success with and without the target's twin in the scene, per policy and level (the
+    /// levels whose records say; none before the records' version 8).
+    #[serde(default)]
+    pub twins: Vec<TwinRow>,
     /// Episodes counted.
     pub episodes: usize,
     /// Where the rollouts' time went.
@@ -451,6 +472,7 @@ mod fixtures {
             end_cm: None,
             grasped: None,
             new_words: Vec::new(),
+            twin: None,
         }
     }
 }
@@ -882,5 +904,40 @@ mod tests {
         for reason in [Success, Terminated, StepLimit] {
             assert_eq!(serde_json::to_value(reason).expect("json"), reason.as_str(), "records spell it the same");
         }
+    }
+
+    #[test]
+    fn success_is_split_by_the_targets_twin_where_the_records_say() {
+        use protocol::records::EndReason::{StepLimit, Success};
+        let mut episodes = Vec::new();
+        // RT1 succeeds without the twin (even seeds) and fails with it (odd ones) at G; at
+        // MTG no record says (no free target), so there is no row.
+        for seed in 0..8 {
+            let twin = seed % 2 == 1;
+            let mut e = episode("r", "G", "push", seed, if twin { StepLimit } else { Success });
+            e.twin = Some(twin);
+            episodes.push(e);
+            let mut g = episode("g", "G", "push", seed, if seed < 6 { Success } else { StepLimit });
+            g.twin = Some(twin);
+            episodes.push(g);
+            episodes.push(episode("r", "MTG", "press", 100 + seed, StepLimit));
+        }
+        let shard = eval_shard(vec![policy("g", "gen2act"), policy("r", "rt1")], episodes);
+        let r = Report::from_shards("p", &[shard], &[]).expect("report");
+        let cells: Vec<_> = r
+            .twins
+            .iter()
+            .map(|t| {
+                (t.policy.as_str(), t.level.as_str(), t.with_twin.successes, t.with_twin.episodes, t.without.successes)
+            })
+            .collect();
+        assert_eq!(cells, [("r", "G", 0, 4, 4), ("g", "G", 3, 4, 3)], "in Table 1's order: RT1 first");
+        let md = r.markdown();
+        assert!(md.contains("### With and without the target's twin"), "{md}");
+        assert!(md.contains("| RT1 (`r`) | G | 0/4 (0% [0, 49]) | 4/4 (100% [51, 100]) |"), "{md}");
+        // Records from before version 8 say nothing: no rows, no section.
+        let old = eval_shard(vec![policy("r", "rt1")], vec![episode("r", "G", "push", 1, Success)]);
+        let r = Report::from_shards("p", &[old], &[]).expect("report");
+        assert!(r.twins.is_empty() && !r.markdown().contains("target's twin"));
     }
 }

@@ -315,6 +315,31 @@ impl Report {
                 let _ = writeln!(s, "| {} | {} | {}/{} | {} |", w.level, w.task, w.all_seen, w.episodes, new);
             }
         }
+        self.md_twins(s);
+    }
+
+    /// Success with and without the target's twin on the table, per policy and level.
+    fn md_twins(&self, s: &mut String) {
+        if self.twins.is_empty() {
+            return;
+        }
+        let _ = writeln!(
+            s,
+            "\n### With and without the target's twin\n\nIn the scenes that hold the target's twin (a second instance of its type in another colour), only the instruction's colour (RT1) or where the generated video's hand goes (the video-conditioned policies; RT1-GC's goal image) says which of the two to act on; in the others the object's type alone says it. Success in each (not paired: different scenes).\n"
+        );
+        let _ = writeln!(s, "| policy | level | with the twin | without |");
+        let _ = writeln!(s, "|---|---|---|---|");
+        for t in &self.twins {
+            let _ = writeln!(
+                s,
+                "| {} (`{}`) | {} | {} | {} |",
+                label(&t.variant),
+                t.policy,
+                t.level,
+                t.with_twin.text(),
+                t.without.text()
+            );
+        }
     }
 
     /// Where the failure figure goes, beside the report: in the pipeline's previews folder.

@@ -275,9 +275,18 @@ impl SimHumanGenerator {
         let seed = fnv1a(format!("recorded/{}/{}/{salt}", spec.task, spec.seed).as_bytes());
         let mut scene = SceneSpec::sample(&self.suite, &spec.task, spec.split, seed)?;
         if let (Some(a), Some(b)) = (spec.target, scene.target) {
+            let drawn = (scene.objects[b].color.clone(), scene.objects[b].rgb);
             let (from, to) = (&spec.objects[a], &mut scene.objects[b]);
             (to.color, to.rgb, to.scale) = (from.color.clone(), from.rgb, from.scale);
             to.pos[2] = to.half_height();
+            // A twin keeps another colour than the target's: it takes the one the target
+            // was drawn with, which its own colour was drawn to differ from.
+            let (color, shape) = (from.color.clone(), from.shape);
+            if let Some(t) =
+                scene.objects.iter_mut().find(|o| o.twin && o.on_table && o.shape == shape && o.color == color)
+            {
+                (t.color, t.rgb) = drawn;
+            }
         }
         scene.instruction = spec.instruction.clone();
         Ok(scene)

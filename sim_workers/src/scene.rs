@@ -55,7 +55,8 @@ const LANE_STOPS: [f64; 7] = [-0.6, -0.3, 0.25, 0.5, 0.75, 1.0, 0.0];
 const PARK_X: f64 = 1.4;
 const FLOOR_Z: f64 = -0.75;
 
-/// One free object of the scene (one slot per shape).
+/// One free object of the scene (one slot per shape, and a second where the scene can hold
+/// a target's twin).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PlacedObject {
     /// The object type's name in the suite (`block`, `can`, ...).
@@ -74,12 +75,21 @@ pub struct PlacedObject {
     pub pos: [f64; 3],
     /// Initial rotation about the vertical axis, radians.
     pub yaw: f64,
+    /// Whether it is the second object of its shape (a target's twin, see
+    /// [`SceneDist::twins`](crate::suite::SceneDist::twins)); absent from scenes without one.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub twin: bool,
 }
 
 impl PlacedObject {
     /// The body name of this object in the MJCF.
     pub fn body_name(&self) -> String {
-        format!("obj_{}", shape_key(self.shape))
+        format!("obj_{}{}", shape_key(self.shape), if self.twin { "_twin" } else { "" })
+    }
+
+    /// The name of its material (its colour) in the MJCF.
+    pub fn material_name(&self) -> String {
+        format!("mat_{}{}", shape_key(self.shape), if self.twin { "_twin" } else { "" })
     }
 
     /// Half height of the object (its centre's height above the table when resting).

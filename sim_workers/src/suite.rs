@@ -293,6 +293,11 @@ pub struct SceneDist {
     pub fixture_jitter: f64,
     /// How many distractor objects to add.
     pub distractors: CountRange,
+    /// The share of scenes with a free target that also hold a second instance of the
+    /// target's type in another colour (its twin), so that only the colour in the
+    /// instruction, or the video, says which of the two is meant. 0 (the default): never.
+    #[serde(default)]
+    pub twins: f64,
 }
 
 /// One task of the suite.

@@ -100,7 +100,7 @@ fn a_chain_of_tasks_from_another_level_or_without_their_object_is_refused() {
     // continue into picking it.
     let parked = (1..200)
         .map(|seed| SceneSpec::sample(&suite, "open_drawer", Split::Eval(sim_workers::Level::MG), seed).expect("scene"))
-        .find(|spec| spec.objects.iter().any(|o| o.type_name == "can" && !o.on_table));
+        .find(|spec| spec.objects.iter().any(|o| o.type_name == "can" && !o.twin && !o.on_table));
     let spec = parked.expect("some seed of open_drawer at MG parks a can off the table");
     let env = Env::new(&suite, spec.clone()).expect("env");
     let err = spec.continued(&suite, "pick_can", env.scene_state()).expect_err("the can is parked");

@@ -157,7 +157,7 @@ fn the_sampler_draws_the_scenes_it_always_drew() {
     }
     let digest = protocol::ArtifactId::of(all.as_bytes()).to_string();
     assert_eq!(
-        digest, "077049302d373a9d0b64112fd00cee41c9fcd1a4c615d461729f992f198fc128",
+        digest, "c39636e8d33a9a700cd8ee610da2813d8b630d19132037f3d159497bbfd17d4b",
         "the sampler's scenes changed"
     );
 }

@@ -5,6 +5,9 @@
 use super::*;
 use crate::suite::{Draw, Region, SceneDist};
 
+/// How far a target's twin stands from the target at least, centre to centre, metres.
+const TWIN_APART: f64 = 0.12;
+
 /// The table as it fills up: the object region, the fixtures' sweeps, and the discs taken.
 struct Table<'a> {
     region: Region,
@@ -67,26 +70,32 @@ fn distractor_types<'a>(suite: &'a Suite, draw: &Draw) -> Vec<&'a str> {
     allowed
 }
 
-/// One object of each shape, parked off the table (each in its slot on the floor).
-fn parked_objects(suite: &Suite) -> Result<Vec<PlacedObject>, SimError> {
+/// One object of each shape, parked off the table (each in its slot on the floor), and with
+/// `twins` a second of each after them, for a target's twin.
+fn parked_objects(suite: &Suite, twins: bool) -> Result<Vec<PlacedObject>, SimError> {
     let mut objects = Vec::new();
-    for (slot, shape) in Shape::ALL.iter().enumerate() {
-        let Some((type_name, _)) = suite.objects.iter().find(|(_, o)| o.shape == *shape) else {
-            return Err(SimError::Suite {
-                origin: suite.name.clone(),
-                message: format!("no object type has shape {shape:?}; the scene needs one of each"),
+    let copies: &[bool] = if twins { &[false, true] } else { &[false] };
+    for &twin in copies {
+        for (i, shape) in Shape::ALL.iter().enumerate() {
+            let Some((type_name, _)) = suite.objects.iter().find(|(_, o)| o.shape == *shape) else {
+                return Err(SimError::Suite {
+                    origin: suite.name.clone(),
+                    message: format!("no object type has shape {shape:?}; the scene needs one of each"),
+                });
+            };
+            let slot = i + if twin { Shape::ALL.len() } else { 0 };
+            objects.push(PlacedObject {
+                type_name: type_name.clone(),
+                shape: *shape,
+                color: String::new(),
+                rgb: [0.5; 3],
+                scale: 1.0,
+                on_table: false,
+                pos: [PARK_X + 0.3 * slot as f64, 0.6, FLOOR_Z + nominal_half_height(*shape)],
+                yaw: 0.0,
+                twin,
             });
-        };
-        objects.push(PlacedObject {
-            type_name: type_name.clone(),
-            shape: *shape,
-            color: String::new(),
-            rgb: [0.5; 3],
-            scale: 1.0,
-            on_table: false,
-            pos: [PARK_X + 0.3 * slot as f64, 0.6, FLOOR_Z + nominal_half_height(*shape)],
-            yaw: 0.0,
-        });
+        }
     }
     Ok(objects)
 }
@@ -154,7 +163,9 @@ impl Filling<'_> {
                 .objects
                 .iter()
                 .enumerate()
-                .filter(|(i, o)| Some(*i) != target && !o.on_table && allowed.contains(&o.type_name.as_str()))
+                .filter(|(i, o)| {
+                    Some(*i) != target && !o.twin && !o.on_table && allowed.contains(&o.type_name.as_str())
+                })
                 .map(|(i, _)| i)
                 .collect();
             if candidates.is_empty() {
@@ -165,6 +176,38 @@ impl Filling<'_> {
             if let Some(c) = self.table.place(&mut self.rng, r, None) {
                 stand(&mut self.objects[idx], c, self.rng.uniform(-1.5, 1.5));
             }
+        }
+    }
+
+    /// With probability `share`, the target's twin on the table: an instance of the draw's
+    /// set in another colour than the target's (none where the set has one colour, or no
+    /// room is left). Its numbers come from `rng`, a stream of its own, so that a scene
+    /// without a twin is drawn as it was before twins existed.
+    fn twin(&mut self, rng: &mut SimRng, share: f64, target: usize) {
+        if share <= 0.0 || rng.uniform(0.0, 1.0) >= share {
+            return;
+        }
+        let shape = self.objects[target].shape;
+        let Some(idx) = self.objects.iter().position(|o| o.twin && o.shape == shape) else { return };
+        let inst = self.suite.objects[&self.objects[idx].type_name].instances(self.instances);
+        let others: Vec<&String> = inst.colors.iter().filter(|c| **c != self.objects[target].color).collect();
+        if others.is_empty() {
+            return;
+        }
+        let color = others[rng.index(others.len())].clone();
+        self.objects[idx].rgb = self.suite.colors[&color];
+        self.objects[idx].color = color;
+        self.objects[idx].scale = rng.uniform(inst.scale.low, inst.scale.high);
+        let r = self.objects[idx].footprint();
+        // At least TWIN_APART from the target's centre, so that a video's hand (planned from
+        // a perceived frame) or a policy's reach says which of the two it means.
+        let at = self.objects[target].pos;
+        let keep_out = self.table.discs.len();
+        self.table.discs.push(Disc { c: [at[0], at[1]], r: (TWIN_APART - r).max(0.0) });
+        let spot = self.table.place(rng, r, None);
+        self.table.discs.remove(keep_out);
+        if let Some(c) = spot {
+            stand(&mut self.objects[idx], c, rng.uniform(-1.5, 1.5));
         }
     }
 }
@@ -190,10 +233,11 @@ impl SceneSpec {
         let mut rng = SimRng::new(seed, &format!("scene/{}/{}{chain}/{}/{attempt}", suite.name, task.name, split));
         let fixtures = draw_fixtures(&mut rng, dist.fixture_jitter, task.family);
         let allowed = distractor_types(suite, draw);
-        let mut objects = parked_objects(suite)?;
+        let mut objects = parked_objects(suite, dist.twins > 0.0)?;
+        let mut twin_rng = SimRng::new(seed, &format!("twin/{}/{}{chain}/{}/{attempt}", suite.name, task.name, split));
         // Parked objects still get a (train) colour so the scene text is complete.
         for o in objects.iter_mut() {
-            pick_instance(suite, &mut rng, o, InstanceSet::Train);
+            pick_instance(suite, if o.twin { &mut twin_rng } else { &mut rng }, o, InstanceSet::Train);
         }
         let table = Table { region: dist.object_region, fixtures: &fixtures, discs: Vec::new() };
         let mut d = Filling { suite, rng, table, objects, instances: draw.instances };
@@ -218,6 +262,10 @@ impl SceneSpec {
             if wipes { Some(d.table.place(&mut d.rng, 0.085, None).ok_or_else(|| place_err("spill"))?) } else { None };
         let mat = d.table.place(&mut d.rng, MAT_HALF * 1.2, None).ok_or_else(|| place_err("mat"))?;
         let n = dist.distractors.low + d.rng.index((dist.distractors.high - dist.distractors.low + 1) as usize) as u32;
+        // The twin before the distractors: where the table is crowded, they give way.
+        if let Some(t) = target {
+            d.twin(&mut twin_rng, dist.twins, t);
+        }
         d.distractors(n, &allowed, target);
         let points = task.path_points.unwrap_or(TRACE_POINTS);
         let path = if task.family == Family::Trace && task.on_table {

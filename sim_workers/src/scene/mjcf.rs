@@ -50,6 +50,11 @@ impl SceneSpec {
     <default class="decor">
       <geom contype="0" conaffinity="0"/>
     </default>
+    <!-- An object parked off the table touches nothing and floats (its body compensates
+         gravity): the solver spends nothing on it. -->
+    <default class="parked">
+      <geom contype="0" conaffinity="0"/>
+    </default>
   </default>
   <worldbody>
     <light name="key" pos="{lx} {ly} {lz}" dir="{ldx} {ldy} {ldz}" diffuse="{l} {l} {l}" specular="0.1 0.1 0.1" castshadow="true"/>
@@ -64,8 +69,8 @@ impl SceneSpec {
             obj_assets = self.objects.iter().fold(String::new(), |mut a, o| {
                 let _ = writeln!(
                     a,
-                    r#"    <material name="mat_{}" texture="obj_tex" rgba="{} {} {} 1" specular="0.2"/>"#,
-                    shape_key(o.shape),
+                    r#"    <material name="{}" texture="obj_tex" rgba="{} {} {} 1" specular="0.2"/>"#,
+                    o.material_name(),
                     f3(o.rgb[0]),
                     f3(o.rgb[1]),
                     f3(o.rgb[2])
@@ -280,11 +285,26 @@ fn write_human(x: &mut String) {
 }
 
 /// One free object: its body and free joint, then its geoms by shape.
-// Over 80 lines: one MJCF body written top to bottom, one shape arm a geom list.
+/// One free object; parked off the table, it floats and collides with nothing.
 fn write_object(x: &mut String, o: &PlacedObject) {
+    let mut body = String::new();
+    write_object_body(&mut body, o);
+    if o.on_table {
+        x.push_str(&body);
+    } else {
+        x.push_str(
+            &body
+                .replacen("><freejoint", r#" gravcomp="1"><freejoint"#, 1)
+                .replace(r#"class="obj""#, r#"class="parked""#),
+        );
+    }
+}
+
+// Over 80 lines: one MJCF body written top to bottom, one shape arm a geom list.
+fn write_object_body(x: &mut String, o: &PlacedObject) {
     let s = o.scale;
     // The colour is in the object's material (declared with the assets).
-    let material = format!("mat_{}", shape_key(o.shape));
+    let material = o.material_name();
     let (c, sn) = ((o.yaw / 2.0).cos(), (o.yaw / 2.0).sin());
     let _ = writeln!(
         x,

@@ -87,6 +87,9 @@ impl SuiteFile {
             if s.distractors.high > 2 {
                 return Err(format!("scene `{name}` asks for up to {} distractors; at most 2 fit", s.distractors.high));
             }
+            if !(0.0..=1.0).contains(&s.twins) {
+                return Err(format!("scene `{name}` has twins {}; it is a share of scenes, 0 to 1", s.twins));
+            }
         }
         Ok(())
     }
