@@ -102,11 +102,7 @@ impl Vit {
 
     /// `[B, 3, H, W]` -> `[B, P, d]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<3> {
-        let [b, c, h, w] = x.dims();
-        let p = self.patch;
-        let (gh, gw) = (h / p, w / p);
-        let x: Tensor<3> = x.reshape([b, c, gh, p, gw, p]).permute([0, 2, 4, 1, 3, 5]).reshape([b, gh * gw, c * p * p]);
-        let x = self.embed(x) + self.pos.val().unsqueeze::<3>();
+        let x = self.embed(fused::patches(x, self.patch)) + self.pos.val().unsqueeze::<3>();
         fused::layer_norm(&self.norm, encode(&self.blocks, x))
     }
 

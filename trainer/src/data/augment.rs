@@ -80,26 +80,32 @@ impl Aug {
                 .sum();
             sum / plane as f32
         };
-        for y in 0..h {
-            let sy = (y - self.dy).clamp(0, h - 1);
-            for x in 0..w {
-                let sx = (x - self.dx).clamp(0, w - 1);
-                let src = ((sy * w + sx) * 3) as usize;
-                let mut v = [0.0f32; 3];
-                for c in 0..3 {
-                    v[c] = f32::from(img.rgb[src + c]) / 255.0 * gains[c];
-                }
-                if self.contrast != 1.0 {
+        // Each channel's byte values scaled by its gain, and each column's source column:
+        // computed once a frame instead of once a pixel (the same floats either way).
+        let scaled: [[f32; 256]; 3] = std::array::from_fn(|c| std::array::from_fn(|b| b as f32 / 255.0 * gains[c]));
+        let source = |i: i64, shift: i64, n: i64| (i - shift).clamp(0, n - 1) as usize;
+        let columns: Vec<usize> = (0..w).map(|x| source(x, self.dx, w)).collect();
+        let (contrast, saturation) = (self.contrast != 1.0, self.saturation != 1.0);
+        let (r, rest) = out[base..].split_at_mut(plane);
+        let (g, b) = rest.split_at_mut(plane);
+        let row = w as usize;
+        for (y, ((r, g), b)) in
+            r.chunks_exact_mut(row).zip(g.chunks_exact_mut(row)).zip(b.chunks_exact_mut(row)).enumerate()
+        {
+            let src = &img.rgb[source(y as i64, self.dy, h) * row * 3..][..row * 3];
+            for (((r, g), b), &sx) in r.iter_mut().zip(g.iter_mut()).zip(b.iter_mut()).zip(&columns) {
+                let px = &src[sx * 3..][..3];
+                let mut v = [scaled[0][px[0] as usize], scaled[1][px[1] as usize], scaled[2][px[2] as usize]];
+                if contrast {
                     v = v.map(|u| (u - mean) * self.contrast + mean);
                 }
-                if self.saturation != 1.0 {
+                if saturation {
                     let gray: f32 = (0..3).map(|c| LUMA[c] * v[c]).sum();
                     v = v.map(|u| gray + (u - gray) * self.saturation);
                 }
-                let at = (y * w + x) as usize;
-                for c in 0..3 {
-                    out[base + c * plane + at] = v[c].clamp(0.0, 1.0) - 0.5;
-                }
+                *r = v[0].clamp(0.0, 1.0) - 0.5;
+                *g = v[1].clamp(0.0, 1.0) - 0.5;
+                *b = v[2].clamp(0.0, 1.0) - 0.5;
             }
         }
     }

@@ -61,17 +61,21 @@ fn softmax(s: &mut [f32]) {
     }
 }
 
-/// Calls `f` with the head width `dh` as a constant where it is one of the usual widths, so
-/// that the loops over a head's columns inlined into `f` are unrolled for it.
-#[inline(always)]
-fn with_head_width<R>(dh: usize, f: impl FnOnce(usize) -> R) -> R {
-    match dh {
-        8 => f(8),
-        16 => f(16),
-        32 => f(32),
-        64 => f(64),
-        dh => f(dh),
-    }
+/// Calls the kernel `$f` with its arguments and the head width `$dh`, as a constant where it
+/// is one of the usual widths, so that the loops over a head's columns inlined into `$f` are
+/// unrolled for it. (A macro, not a function taking a closure: a closure is inlined only when
+/// the compiler finds it small, and the kernels' were not, so they ran as compiled for the
+/// baseline CPU; see [`simd::kernel`].)
+macro_rules! with_head_width {
+    ($dh:expr, $f:ident($($arg:expr),* $(,)?)) => {
+        match $dh {
+            8 => $f($($arg,)* 8),
+            16 => $f($($arg,)* 16),
+            32 => $f($($arg,)* 32),
+            64 => $f($($arg,)* 64),
+            dh => $f($($arg,)* dh),
+        }
+    };
 }
 
 /// `softmax(q k^T / sqrt(dh)) v` for every row and head. Writes the probabilities to `probs`
@@ -85,56 +89,68 @@ pub fn forward(q: &[f32], k: &[f32], v: &[f32], d: Dims, probs: Option<&mut [f32
         Some(p) => out.par_chunks_mut(d.nq * w).zip(p.par_chunks_mut(d.heads * d.nq * d.nk)).enumerate().for_each(
             |(b, (out, probs))| {
                 let (q, k, v) = rows(b);
-                simd::wide(|| forward_row(q, k, v, d, out, Some(probs)))
+                forward_row_wide(q, k, v, d, out, Some(probs))
             },
         ),
         None => out.par_chunks_mut(d.nq * w).enumerate().for_each(|(b, out)| {
             let (q, k, v) = rows(b);
-            simd::wide(|| forward_row(q, k, v, d, out, None))
+            forward_row_wide(q, k, v, d, out, None)
         }),
     }
     out
 }
 
-/// [`forward`] of one batch row: its `q: [nq, w]`, `k, v: [nk, w]`, `out: [nq, w]`, and its
-/// probabilities `[H, nq, nk]`.
+simd::kernel! {
+    /// [`forward`] of one batch row: its `q: [nq, w]`, `k, v: [nk, w]`, `out: [nq, w]`, and
+    /// its probabilities `[H, nq, nk]` when kept.
+    fn forward_row / forward_row_wide(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        d: Dims,
+        out: &mut [f32],
+        probs: Option<&mut [f32]>,
+    ) {
+        with_head_width!(d.dh, forward_heads(q, k, v, d, out, probs))
+    }
+}
+
+/// [`forward_row`] for heads of width `dh` (`d.dh`).
 #[inline(always)]
-fn forward_row(q: &[f32], k: &[f32], v: &[f32], d: Dims, out: &mut [f32], mut probs: Option<&mut [f32]>) {
-    with_head_width(d.dh, |dh| {
-        let (w, nk, scale) = (d.width(), d.nk, d.scale());
-        // One head's keys transposed `[dh, nk]` and values `[nk, dh]`, gathered once a head.
-        let (mut kt, mut vh) = (vec![0.0f32; dh * nk], vec![0.0f32; nk * dh]);
-        let (mut s, mut o) = (vec![0.0f32; nk], vec![0.0f32; dh]);
-        for h in 0..d.heads {
-            let cols = h * dh..(h + 1) * dh;
-            for (j, (kr, vr)) in k.chunks_exact(w).zip(v.chunks_exact(w)).enumerate() {
-                for (c, &x) in kr[cols.clone()].iter().enumerate() {
-                    kt[c * nk + j] = x;
-                }
-                vh[j * dh..(j + 1) * dh].copy_from_slice(&vr[cols.clone()]);
+fn forward_heads(q: &[f32], k: &[f32], v: &[f32], d: Dims, out: &mut [f32], mut probs: Option<&mut [f32]>, dh: usize) {
+    let (w, nk, scale) = (d.width(), d.nk, d.scale());
+    // One head's keys transposed `[dh, nk]` and values `[nk, dh]`, gathered once a head.
+    let (mut kt, mut vh) = (vec![0.0f32; dh * nk], vec![0.0f32; nk * dh]);
+    let (mut s, mut o) = (vec![0.0f32; nk], vec![0.0f32; dh]);
+    for h in 0..d.heads {
+        let cols = h * dh..(h + 1) * dh;
+        for (j, (kr, vr)) in k.chunks_exact(w).zip(v.chunks_exact(w)).enumerate() {
+            for (c, &x) in kr[cols.clone()].iter().enumerate() {
+                kt[c * nk + j] = x;
             }
-            for (i, (qr, or)) in q.chunks_exact(w).zip(out.chunks_exact_mut(w)).enumerate() {
-                s.fill(0.0);
-                for (&x, ktc) in qr[cols.clone()].iter().zip(kt.chunks_exact(nk)) {
-                    let a = x * scale;
-                    for (sj, &y) in s.iter_mut().zip(ktc) {
-                        *sj += a * y;
-                    }
+            vh[j * dh..(j + 1) * dh].copy_from_slice(&vr[cols.clone()]);
+        }
+        for (i, (qr, or)) in q.chunks_exact(w).zip(out.chunks_exact_mut(w)).enumerate() {
+            s.fill(0.0);
+            for (&x, ktc) in qr[cols.clone()].iter().zip(kt.chunks_exact(nk)) {
+                let a = x * scale;
+                for (sj, &y) in s.iter_mut().zip(ktc) {
+                    *sj += a * y;
                 }
-                softmax(&mut s);
-                o.fill(0.0);
-                for (&p, vj) in s.iter().zip(vh.chunks_exact(dh)) {
-                    for (oc, &y) in o.iter_mut().zip(vj) {
-                        *oc += p * y;
-                    }
+            }
+            softmax(&mut s);
+            o.fill(0.0);
+            for (&p, vj) in s.iter().zip(vh.chunks_exact(dh)) {
+                for (oc, &y) in o.iter_mut().zip(vj) {
+                    *oc += p * y;
                 }
-                or[cols.clone()].copy_from_slice(&o);
-                if let Some(probs) = probs.as_deref_mut() {
-                    probs[(h * d.nq + i) * nk..][..nk].copy_from_slice(&s);
-                }
+            }
+            or[cols.clone()].copy_from_slice(&o);
+            if let Some(probs) = probs.as_deref_mut() {
+                probs[(h * d.nq + i) * nk..][..nk].copy_from_slice(&s);
             }
         }
-    })
+    }
 }
 
 /// The gradients of `q`, `k` and `v` from the output's gradient `grad` and the kept
@@ -159,7 +175,7 @@ pub fn backward(
                 probs: &probs[b * d.heads * d.nq * d.nk..][..d.heads * d.nq * d.nk],
                 grad: &grad[b * d.nq * w..][..d.nq * w],
             };
-            simd::wide(|| backward_row(row, d, dq, dk, dv))
+            backward_row_wide(row, d, dq, dk, dv)
         },
     );
     (dq, dk, dv)
@@ -174,62 +190,67 @@ struct Row<'a> {
     grad: &'a [f32],
 }
 
-/// [`backward`] of one batch row, into its `dq: [nq, w]`, `dk, dv: [nk, w]`.
+simd::kernel! {
+    /// [`backward`] of one batch row, into its `dq: [nq, w]`, `dk, dv: [nk, w]`.
+    fn backward_row / backward_row_wide(r: Row<'_>, d: Dims, dq: &mut [f32], dk: &mut [f32], dv: &mut [f32]) {
+        with_head_width!(d.dh, backward_heads(r, d, dq, dk, dv))
+    }
+}
+
+/// [`backward_row`] for heads of width `dh` (`d.dh`).
 #[inline(always)]
-fn backward_row(r: Row<'_>, d: Dims, dq: &mut [f32], dk: &mut [f32], dv: &mut [f32]) {
-    with_head_width(d.dh, |dh| {
-        let (w, nk, scale) = (d.width(), d.nk, d.scale());
-        // One head's keys `[nk, dh]`, values transposed `[dh, nk]`, and the gradients of its
-        // keys and values `[nk, dh]`, summed over the queries.
-        let (mut kh, mut vt) = (vec![0.0f32; nk * dh], vec![0.0f32; dh * nk]);
-        let (mut dkh, mut dvh) = (vec![0.0f32; nk * dh], vec![0.0f32; nk * dh]);
-        let (mut dp, mut dqi) = (vec![0.0f32; nk], vec![0.0f32; dh]);
-        for h in 0..d.heads {
-            let cols = h * dh..(h + 1) * dh;
-            for (j, (kr, vr)) in r.k.chunks_exact(w).zip(r.v.chunks_exact(w)).enumerate() {
-                kh[j * dh..(j + 1) * dh].copy_from_slice(&kr[cols.clone()]);
-                for (c, &x) in vr[cols.clone()].iter().enumerate() {
-                    vt[c * nk + j] = x;
-                }
-            }
-            dkh.fill(0.0);
-            dvh.fill(0.0);
-            let rows = r.q.chunks_exact(w).zip(r.grad.chunks_exact(w)).zip(dq.chunks_exact_mut(w));
-            for (i, ((qr, gr), dqr)) in rows.enumerate() {
-                let p = &r.probs[(h * d.nq + i) * nk..][..nk];
-                let (qi, gi) = (&qr[cols.clone()], &gr[cols.clone()]);
-                // dP = dO v^T, then dS = P (dP - sum_j P dP) / sqrt(dh).
-                dp.fill(0.0);
-                for (&x, vtc) in gi.iter().zip(vt.chunks_exact(nk)) {
-                    for (g, &y) in dp.iter_mut().zip(vtc) {
-                        *g += x * y;
-                    }
-                }
-                let dot: f32 = p.iter().zip(&dp).map(|(p, g)| p * g).sum();
-                for (g, &p) in dp.iter_mut().zip(p) {
-                    *g = p * (*g - dot) * scale;
-                }
-                dqi.fill(0.0);
-                let keys = kh.chunks_exact(dh).zip(dkh.chunks_exact_mut(dh)).zip(dvh.chunks_exact_mut(dh));
-                for (((kj, dkj), dvj), (&ds, &pj)) in keys.zip(dp.iter().zip(p)) {
-                    for ((((dqc, dkc), dvc), &kc), (&qc, &gc)) in
-                        dqi.iter_mut().zip(dkj.iter_mut()).zip(dvj.iter_mut()).zip(kj).zip(qi.iter().zip(gi))
-                    {
-                        *dqc += ds * kc;
-                        *dkc += ds * qc;
-                        *dvc += pj * gc;
-                    }
-                }
-                dqr[cols.clone()].copy_from_slice(&dqi);
-            }
-            for ((dkr, dvr), (dkj, dvj)) in
-                dk.chunks_exact_mut(w).zip(dv.chunks_exact_mut(w)).zip(dkh.chunks_exact(dh).zip(dvh.chunks_exact(dh)))
-            {
-                dkr[cols.clone()].copy_from_slice(dkj);
-                dvr[cols.clone()].copy_from_slice(dvj);
+fn backward_heads(r: Row<'_>, d: Dims, dq: &mut [f32], dk: &mut [f32], dv: &mut [f32], dh: usize) {
+    let (w, nk, scale) = (d.width(), d.nk, d.scale());
+    // One head's keys `[nk, dh]`, values transposed `[dh, nk]`, and the gradients of its
+    // keys and values `[nk, dh]`, summed over the queries.
+    let (mut kh, mut vt) = (vec![0.0f32; nk * dh], vec![0.0f32; dh * nk]);
+    let (mut dkh, mut dvh) = (vec![0.0f32; nk * dh], vec![0.0f32; nk * dh]);
+    let (mut dp, mut dqi) = (vec![0.0f32; nk], vec![0.0f32; dh]);
+    for h in 0..d.heads {
+        let cols = h * dh..(h + 1) * dh;
+        for (j, (kr, vr)) in r.k.chunks_exact(w).zip(r.v.chunks_exact(w)).enumerate() {
+            kh[j * dh..(j + 1) * dh].copy_from_slice(&kr[cols.clone()]);
+            for (c, &x) in vr[cols.clone()].iter().enumerate() {
+                vt[c * nk + j] = x;
             }
         }
-    })
+        dkh.fill(0.0);
+        dvh.fill(0.0);
+        let rows = r.q.chunks_exact(w).zip(r.grad.chunks_exact(w)).zip(dq.chunks_exact_mut(w));
+        for (i, ((qr, gr), dqr)) in rows.enumerate() {
+            let p = &r.probs[(h * d.nq + i) * nk..][..nk];
+            let (qi, gi) = (&qr[cols.clone()], &gr[cols.clone()]);
+            // dP = dO v^T, then dS = P (dP - sum_j P dP) / sqrt(dh).
+            dp.fill(0.0);
+            for (&x, vtc) in gi.iter().zip(vt.chunks_exact(nk)) {
+                for (g, &y) in dp.iter_mut().zip(vtc) {
+                    *g += x * y;
+                }
+            }
+            let dot: f32 = p.iter().zip(&dp).map(|(p, g)| p * g).sum();
+            for (g, &p) in dp.iter_mut().zip(p) {
+                *g = p * (*g - dot) * scale;
+            }
+            dqi.fill(0.0);
+            let keys = kh.chunks_exact(dh).zip(dkh.chunks_exact_mut(dh)).zip(dvh.chunks_exact_mut(dh));
+            for (((kj, dkj), dvj), (&ds, &pj)) in keys.zip(dp.iter().zip(p)) {
+                for ((((dqc, dkc), dvc), &kc), (&qc, &gc)) in
+                    dqi.iter_mut().zip(dkj.iter_mut()).zip(dvj.iter_mut()).zip(kj).zip(qi.iter().zip(gi))
+                {
+                    *dqc += ds * kc;
+                    *dkc += ds * qc;
+                    *dvc += pj * gc;
+                }
+            }
+            dqr[cols.clone()].copy_from_slice(&dqi);
+        }
+        for ((dkr, dvr), (dkj, dvj)) in
+            dk.chunks_exact_mut(w).zip(dv.chunks_exact_mut(w)).zip(dkh.chunks_exact(dh).zip(dvh.chunks_exact(dh)))
+        {
+            dkr[cols.clone()].copy_from_slice(dkj);
+            dvr[cols.clone()].copy_from_slice(dvj);
+        }
+    }
 }
 
 #[cfg(test)]

@@ -1,9 +1,11 @@
 //! Fused operations with backward passes of their own, for burn's `flex` CPU backend.
 //!
-//! burn 0.22's autodiff has no layer norm op (ten small ops with ten backward steps) and its
-//! GELU calls libm's scalar `erf`. [`layer_norm`] is one op forward and backward, and
-//! [`gelu`] computes `erf` without a library call, vectorised ([`math`]): together they
-//! make a `tiny` training step 1.13x faster (docs/training_speed.md). [`attention`] can also
+//! burn 0.22's autodiff has no layer norm op (ten small ops with ten backward steps), its
+//! GELU calls libm's scalar `erf`, its softmax is five ops, and cutting images into patches
+//! is a reshape, a permute and a strided copy. [`layer_norm`], [`scaled_softmax`] (attention's
+//! division by `sqrt(dh)` inside it) and [`patches`] are one op each forward and backward, and
+//! [`gelu`] computes `erf` without a library call, vectorised ([`math`]); see
+//! docs/training_speed.md for what each gives a `tiny` training step. [`attention`] can also
 //! run as one op over every row and head in the linear layers' `[B, n, H * dh]` layout; it
 //! keeps a quarter of the floats a score that the decomposed form keeps, but is slower than
 //! it in a whole step, so it runs only when `G2A_FUSED` names it. On any other backend each
@@ -12,7 +14,9 @@
 pub mod kernels;
 pub mod math;
 pub mod norm;
+pub mod patches;
 pub mod simd;
+pub mod softmax;
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -22,7 +26,7 @@ use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, DispatchDevice, ExtensionType, Flex, backend_extension};
 use burn::nn::LayerNorm;
-use burn::tensor::activation::softmax;
+use burn::tensor::activation;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use kernels::Dims;
@@ -59,6 +63,10 @@ pub trait FusedOps: Backend {
     fn fused_layer_norm(#[extension_type] input: NormInput<Self>, epsilon: f32) -> FloatTensor<Self>;
     /// GELU, elementwise.
     fn fused_gelu(x: FloatTensor<Self>) -> FloatTensor<Self>;
+    /// `softmax(x * scale)` over the last dimension, `scale` > 0.
+    fn fused_softmax(x: FloatTensor<Self>, scale: f32) -> FloatTensor<Self>;
+    /// Images `[B, C, H, W]` cut into patches of `patch` pixels a side: `[B, P, C patch^2]`.
+    fn fused_patches(x: FloatTensor<Self>, patch: usize) -> FloatTensor<Self>;
 }
 
 /// The epsilon of every layer norm of the model (burn's default, set explicitly where each
@@ -84,7 +92,7 @@ fn layer_norm_op<const D: usize>(norm: &LayerNorm, x: Tensor<D>) -> Tensor<D> {
 /// GELU (burn's exact form), fused on `flex`.
 pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     if !fused("gelu", &x.device()) {
-        return burn::tensor::activation::gelu(x);
+        return activation::gelu(x);
     }
     gelu_op(x)
 }
@@ -93,18 +101,38 @@ fn gelu_op<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     Tensor::from_dispatch(<Dispatch as FusedOps>::fused_gelu(x.into_dispatch()))
 }
 
+/// `softmax(x / divisor)` over the last dimension (`divisor` > 0: attention's `sqrt(dh)`),
+/// fused on `flex`.
+pub fn scaled_softmax<const D: usize>(x: Tensor<D>, divisor: f32) -> Tensor<D> {
+    if !fused("softmax", &x.device()) {
+        return activation::softmax(x.div_scalar(divisor), D - 1);
+    }
+    Tensor::from_dispatch(<Dispatch as FusedOps>::fused_softmax(x.into_dispatch(), 1.0 / divisor))
+}
+
+/// Images `[B, C, H, W]` cut into `[B, (H/p)(W/p), C p p]` patches of `p` pixels a side, in
+/// row-major order of patches, each patch channel-major; fused on `flex`.
+pub fn patches(x: Tensor<4>, p: usize) -> Tensor<3> {
+    if !fused("patches", &x.device()) {
+        let [b, c, h, w] = x.dims();
+        let (gh, gw) = (h / p, w / p);
+        return x.reshape([b, c, gh, p, gw, p]).permute([0, 2, 4, 1, 3, 5]).reshape([b, gh * gw, c * p * p]);
+    }
+    Tensor::from_dispatch(<Dispatch as FusedOps>::fused_patches(x.into_dispatch(), p))
+}
+
 /// Whether `device` computes with `flex`, where the fused operations run.
 pub fn is_flex(device: &Device) -> bool {
     matches!(device.as_dispatch().clone().inner(), DispatchDevice::Flex(_))
 }
 
-/// The fused operations a build runs by default: layer norm and GELU. The fused attention
-/// is measured slower than burn's decomposed form in a whole `tiny` step (it keeps a quarter
-/// of the decomposed form's floats a score for the backward pass; docs/training_speed.md),
-/// so it runs only when named.
-const DEFAULT_FUSED: [&str; 2] = ["norm", "gelu"];
+/// The fused operations a build runs by default: layer norm, GELU and softmax. The fused
+/// attention is measured slower than burn's decomposed form (its matrix products are loops of
+/// its own where the decomposed form's are the `gemm` crate's) with the softmax fused inside
+/// it (docs/training_speed.md), so it runs only when named.
+const DEFAULT_FUSED: [&str; 4] = ["norm", "gelu", "softmax", "patches"];
 
-/// Whether the fused operation `name` (`attention`, `norm`, `gelu`) runs on `device`: on
+/// Whether the fused operation `name` (`attention`, `norm`, `gelu`, `softmax`, `patches`) runs on `device`: on
 /// `flex`, when `G2A_FUSED` (a comma-separated list of names, `0` for none) names it, or by
 /// [`DEFAULT_FUSED`] when it is unset.
 fn fused(name: &str, device: &Device) -> bool {
@@ -131,8 +159,8 @@ fn decomposed_attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize) 
     let ([b, nq, d], [_, nk, _]) = (q.dims(), k.dims());
     let dh = d / heads;
     let split = |x: Tensor<3>, n: usize| x.reshape([b, n, heads, dh]).swap_dims(1, 2);
-    let scores = split(q, nq).matmul(split(k, nk).transpose()).div_scalar((dh as f32).sqrt());
-    softmax(scores, 3).matmul(split(v, nk)).swap_dims(1, 2).reshape([b, nq, d])
+    let scores = split(q, nq).matmul(split(k, nk).transpose());
+    scaled_softmax(scores, (dh as f32).sqrt()).matmul(split(v, nk)).swap_dims(1, 2).reshape([b, nq, d])
 }
 
 fn attention_op(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize) -> Tensor<3> {
@@ -179,29 +207,69 @@ fn norm_forward(input: &NormInput<Flex>, eps: f32) -> (FlexTensor, Vec<f32>, Vec
     (tensor(y, shape), mean, rstd)
 }
 
-fn gelu_map(x: &FlexTensor, f: impl Fn(f32, f32) -> f32 + Sync, other: Option<&FlexTensor>) -> FlexTensor {
+/// GELU of every element of `x`.
+fn gelu_forward(x: &FlexTensor) -> FlexTensor {
     let xs = floats(x);
     let mut out = vec![0.0f32; xs.len()];
-    match other {
-        None => out.par_chunks_mut(4096).zip(xs.par_chunks(4096)).for_each(|(o, x)| {
-            simd::wide(|| {
-                for (o, &x) in o.iter_mut().zip(x) {
-                    *o = f(x, 0.0);
-                }
-            })
-        }),
-        Some(g) => {
-            let gs = floats(g);
-            out.par_chunks_mut(4096).zip(xs.par_chunks(4096)).zip(gs.par_chunks(4096)).for_each(|((o, x), g)| {
-                simd::wide(|| {
-                    for ((o, &x), &g) in o.iter_mut().zip(x).zip(g) {
-                        *o = f(x, g);
-                    }
-                })
-            })
+    out.par_chunks_mut(4096).zip(xs.par_chunks(4096)).for_each(|(o, x)| gelu_values_wide(o, x));
+    tensor(out, shape_of(x))
+}
+
+/// GELU's input gradient: `grad` times its slope at each element of `x`.
+fn gelu_backward(x: &FlexTensor, grad: &FlexTensor) -> FlexTensor {
+    let (xs, gs) = (floats(x), floats(grad));
+    let mut out = vec![0.0f32; xs.len()];
+    out.par_chunks_mut(4096)
+        .zip(xs.par_chunks(4096))
+        .zip(gs.par_chunks(4096))
+        .for_each(|((o, x), g)| gelu_gradients_wide(o, x, g));
+    tensor(out, shape_of(x))
+}
+
+simd::kernel! {
+    /// GELU of each of `x` into `out`.
+    fn gelu_values / gelu_values_wide(out: &mut [f32], x: &[f32]) {
+        for (o, &x) in out.iter_mut().zip(x) {
+            *o = math::gelu(x);
         }
     }
-    tensor(out, shape_of(x))
+}
+
+simd::kernel! {
+    /// `grad` times GELU's slope at each of `x`, into `out`.
+    fn gelu_gradients / gelu_gradients_wide(out: &mut [f32], x: &[f32], grad: &[f32]) {
+        for ((o, &x), &g) in out.iter_mut().zip(x).zip(grad) {
+            *o = g * math::gelu_slope(x);
+        }
+    }
+}
+
+/// The softmax's rows: the last dimension's length.
+fn last_len(x: &FlexTensor) -> usize {
+    let shape = shape_of(x);
+    assert!(shape.num_dims() >= 1 && shape[shape.num_dims() - 1] > 0, "fused softmax: input {shape:?}");
+    shape[shape.num_dims() - 1]
+}
+
+fn softmax_forward(x: &FlexTensor, scale: f32) -> FlexTensor {
+    tensor(softmax::forward(&floats(x), last_len(x), scale), shape_of(x))
+}
+
+/// The sizes of a [`patches`] call on images of `shape`.
+fn patch_dims(shape: &burn::tensor::Shape, patch: usize) -> patches::Dims {
+    assert!(shape.num_dims() == 4, "fused patches take [B, C, H, W] images, not {shape:?}");
+    patches::Dims { batch: shape[0], channels: shape[1], height: shape[2], width: shape[3], patch }
+}
+
+/// The shape of the patches of images of `d`'s sizes.
+fn patches_shape(d: patches::Dims) -> [usize; 3] {
+    let p = d.patch;
+    [d.batch, (d.height / p) * (d.width / p), d.channels * p * p]
+}
+
+fn patches_forward(x: &FlexTensor, patch: usize) -> FlexTensor {
+    let d = patch_dims(&shape_of(x), patch);
+    tensor(patches::forward(&floats(x), d), patches_shape(d))
 }
 
 fn flex_forward(q: &FlexTensor, k: &FlexTensor, v: &FlexTensor, heads: usize, probs: Option<&mut [f32]>) -> FlexTensor {
@@ -220,7 +288,15 @@ impl FusedOps for Flex {
     }
 
     fn fused_gelu(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        gelu_map(&x, |x, _| math::gelu(x), None)
+        gelu_forward(&x)
+    }
+
+    fn fused_softmax(x: FloatTensor<Self>, scale: f32) -> FloatTensor<Self> {
+        softmax_forward(&x, scale)
+    }
+
+    fn fused_patches(x: FloatTensor<Self>, patch: usize) -> FloatTensor<Self> {
+        patches_forward(&x, patch)
     }
 }
 
@@ -259,7 +335,45 @@ impl Backward<Flex, 1> for GeluBackward {
         let [node] = ops.parents;
         let grad = grads.consume::<Flex>(&ops.node);
         if let Some(node) = node {
-            grads.register::<Flex>(node.id, gelu_map(&ops.state, |x, g| g * math::gelu_slope(x), Some(&grad)));
+            grads.register::<Flex>(node.id, gelu_backward(&ops.state, &grad));
+        }
+    }
+}
+
+/// The backward step of [`scaled_softmax`]: its output and scale kept.
+#[derive(Debug)]
+struct SoftmaxBackward {
+    scale: f32,
+}
+
+impl Backward<Flex, 1> for SoftmaxBackward {
+    type State = FlexTensor;
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node] = ops.parents;
+        let grad = grads.consume::<Flex>(&ops.node);
+        if let Some(node) = node {
+            let y = &ops.state;
+            let dx = softmax::backward(&floats(y), &floats(&grad), last_len(y), self.scale);
+            grads.register::<Flex>(node.id, tensor(dx, shape_of(y)));
+        }
+    }
+}
+
+/// The backward step of [`patches`]: the images' sizes kept.
+#[derive(Debug)]
+struct PatchesBackward;
+
+impl Backward<Flex, 1> for PatchesBackward {
+    type State = patches::Dims;
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node] = ops.parents;
+        let grad = grads.consume::<Flex>(&ops.node);
+        if let Some(node) = node {
+            let d = ops.state;
+            let images = patches::backward(&floats(&grad), d);
+            grads.register::<Flex>(node.id, tensor(images, [d.batch, d.channels, d.height, d.width]));
         }
     }
 }
@@ -318,9 +432,25 @@ impl<C: CheckpointStrategy> FusedOps for Autodiff<Flex, C> {
     }
 
     fn fused_gelu(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        let out = gelu_map(x.primitive(), |x, _| math::gelu(x), None);
+        let out = gelu_forward(x.primitive());
         match GeluBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
             OpsKind::Tracked(prep) => prep.finish(x.primitive().clone(), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    }
+
+    fn fused_patches(x: FloatTensor<Self>, patch: usize) -> FloatTensor<Self> {
+        let out = patches_forward(x.primitive(), patch);
+        match PatchesBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(patch_dims(&shape_of(x.primitive()), patch), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    }
+
+    fn fused_softmax(x: FloatTensor<Self>, scale: f32) -> FloatTensor<Self> {
+        let out = softmax_forward(x.primitive(), scale);
+        match (SoftmaxBackward { scale }).prepare::<C>([x.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(out.clone(), out),
             OpsKind::UnTracked(prep) => prep.finish(out),
         }
     }
@@ -411,6 +541,40 @@ mod tests {
         }
     }
 
+    /// The fused softmax against burn's of the divided scores, forward and gradient, over more
+    /// rows than one parallel block.
+    #[test]
+    fn fused_softmax_gives_burns_values_and_gradients() {
+        let device = flex();
+        let inputs = [random([3, 4, 30, 17], &device) * 4.0];
+        let weights = random([3, 4, 30, 17], &device);
+        let fused = run(&inputs, &weights, |t| scaled_softmax(t[0].clone(), 4.0));
+        let plain = run(&inputs, &weights, |t| activation::softmax(t[0].clone().div_scalar(4.0), 3));
+        close(&fused[0], &plain[0], 1e-6, "output");
+        close(&fused[1], &plain[1], 1e-6, "gradient");
+    }
+
+    /// The fused patches against burn's reshape and permute, forward and gradient, for one
+    /// channel and three, square and not.
+    #[test]
+    fn fused_patches_give_burns_values_and_gradients() {
+        let device = flex();
+        for (shape, p) in [([2, 3, 8, 12], 4), ([3, 1, 6, 6], 3), ([1, 3, 16, 16], 16)] {
+            let [b, c, h, w] = shape;
+            let inputs = [random(shape, &device)];
+            let weights = random([b, (h / p) * (w / p), c * p * p], &device);
+            let fused = run(&inputs, &weights, |t| patches(t[0].clone(), p));
+            let plain = run(&inputs, &weights, |t| {
+                t[0].clone().reshape([b, c, h / p, p, w / p, p]).permute([0, 2, 4, 1, 3, 5]).reshape([
+                    b,
+                    (h / p) * (w / p),
+                    c * p * p,
+                ])
+            });
+            assert_eq!(fused, plain, "{shape:?} by {p}: the same floats, moved");
+        }
+    }
+
     /// The fused GELU against burn's, forward and gradient.
     #[test]
     fn fused_gelu_gives_burns_values_and_gradients() {
@@ -418,7 +582,7 @@ mod tests {
         let inputs = [random([7, 300], &device) * 3.0];
         let weights = random([7, 300], &device);
         let fused = run(&inputs, &weights, |t| gelu_op(t[0].clone()));
-        let plain = run(&inputs, &weights, |t| burn::tensor::activation::gelu(t[0].clone()));
+        let plain = run(&inputs, &weights, |t| activation::gelu(t[0].clone()));
         close(&fused[0], &plain[0], 2e-6, "output");
         close(&fused[1], &plain[1], 2e-6, "gradient");
     }
@@ -467,7 +631,7 @@ mod speed {
             let _ = gelu_op(h.clone()).sum().backward();
         });
         time("gelu burn fwd+bwd", || {
-            let _ = burn::tensor::activation::gelu(h.clone()).sum().backward();
+            let _ = activation::gelu(h.clone()).sum().backward();
         });
         time("sum only fwd+bwd", || {
             let _ = h.clone().sum().backward();
