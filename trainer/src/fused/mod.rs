@@ -332,11 +332,21 @@ impl Backward<Flex, 1> for GeluBackward {
     type State = FlexTensor;
 
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
-        let [node] = ops.parents;
-        let grad = grads.consume::<Flex>(&ops.node);
-        if let Some(node) = node {
-            grads.register::<Flex>(node.id, gelu_backward(&ops.state, &grad));
-        }
+        one_input_backward(ops, grads, gelu_backward);
+    }
+}
+
+/// The backward step of an op of one input: the input's gradient, when it is tracked, from
+/// the state the op kept and the output's gradient.
+fn one_input_backward<S: Clone + Send + std::fmt::Debug + 'static>(
+    ops: Ops<S, 1>,
+    grads: &mut Gradients,
+    input_grad: impl FnOnce(&S, &FlexTensor) -> FlexTensor,
+) {
+    let [node] = ops.parents;
+    let grad = grads.consume::<Flex>(&ops.node);
+    if let Some(node) = node {
+        grads.register::<Flex>(node.id, input_grad(&ops.state, &grad));
     }
 }
 
@@ -350,13 +360,9 @@ impl Backward<Flex, 1> for SoftmaxBackward {
     type State = FlexTensor;
 
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
-        let [node] = ops.parents;
-        let grad = grads.consume::<Flex>(&ops.node);
-        if let Some(node) = node {
-            let y = &ops.state;
-            let dx = softmax::backward(&floats(y), &floats(&grad), last_len(y), self.scale);
-            grads.register::<Flex>(node.id, tensor(dx, shape_of(y)));
-        }
+        one_input_backward(ops, grads, |y, grad| {
+            tensor(softmax::backward(&floats(y), &floats(grad), last_len(y), self.scale), shape_of(y))
+        });
     }
 }
 
@@ -368,13 +374,9 @@ impl Backward<Flex, 1> for PatchesBackward {
     type State = patches::Dims;
 
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
-        let [node] = ops.parents;
-        let grad = grads.consume::<Flex>(&ops.node);
-        if let Some(node) = node {
-            let d = ops.state;
-            let images = patches::backward(&floats(&grad), d);
-            grads.register::<Flex>(node.id, tensor(images, [d.batch, d.channels, d.height, d.width]));
-        }
+        one_input_backward(ops, grads, |d, grad| {
+            tensor(patches::backward(&floats(grad), *d), [d.batch, d.channels, d.height, d.width])
+        });
     }
 }
 
