@@ -59,6 +59,7 @@ impl Report {
         self.md_paired_and_reach(&mut s);
         self.md_tables_by_task_3_and_2(&mut s);
         self.md_failures(&mut s);
+        self.md_twins(&mut s);
         self.md_cost_previews_provenance(&mut s);
         s
     }
@@ -315,7 +316,6 @@ impl Report {
                 let _ = writeln!(s, "| {} | {} | {}/{} | {} |", w.level, w.task, w.all_seen, w.episodes, new);
             }
         }
-        self.md_twins(s);
     }
 
     /// Success with and without the target's twin on the table, per policy and level.

@@ -84,12 +84,17 @@ pub struct PlacedObject {
 impl PlacedObject {
     /// The body name of this object in the MJCF.
     pub fn body_name(&self) -> String {
-        format!("obj_{}{}", shape_key(self.shape), if self.twin { "_twin" } else { "" })
+        format!("obj_{}", self.mjcf_key())
     }
 
     /// The name of its material (its colour) in the MJCF.
     pub fn material_name(&self) -> String {
-        format!("mat_{}{}", shape_key(self.shape), if self.twin { "_twin" } else { "" })
+        format!("mat_{}", self.mjcf_key())
+    }
+
+    /// What its MJCF names are made of: its shape's key, and `_twin` for a target's twin.
+    fn mjcf_key(&self) -> String {
+        format!("{}{}", shape_key(self.shape), if self.twin { "_twin" } else { "" })
     }
 
     /// Half height of the object (its centre's height above the table when resting).

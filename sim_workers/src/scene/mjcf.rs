@@ -284,31 +284,18 @@ fn write_human(x: &mut String) {
     );
 }
 
-/// One free object: its body and free joint, then its geoms by shape.
-/// One free object; parked off the table, it floats and collides with nothing.
-fn write_object(x: &mut String, o: &PlacedObject) {
-    let mut body = String::new();
-    write_object_body(&mut body, o);
-    if o.on_table {
-        x.push_str(&body);
-    } else {
-        x.push_str(
-            &body
-                .replacen("><freejoint", r#" gravcomp="1"><freejoint"#, 1)
-                .replace(r#"class="obj""#, r#"class="parked""#),
-        );
-    }
-}
-
+/// One free object: its body and free joint, then its geoms by shape. Parked off the table,
+/// it floats (its body compensates gravity) and its geoms collide with nothing.
 // Over 80 lines: one MJCF body written top to bottom, one shape arm a geom list.
-fn write_object_body(x: &mut String, o: &PlacedObject) {
+fn write_object(x: &mut String, o: &PlacedObject) {
+    let (class, gravcomp) = if o.on_table { ("obj", "") } else { ("parked", r#" gravcomp="1""#) };
     let s = o.scale;
     // The colour is in the object's material (declared with the assets).
     let material = o.material_name();
     let (c, sn) = ((o.yaw / 2.0).cos(), (o.yaw / 2.0).sin());
     let _ = writeln!(
         x,
-        r#"    <body name="{}" pos="{} {} {}" quat="{} 0 0 {}"><freejoint name="{}"/>"#,
+        r#"    <body name="{}" pos="{} {} {}" quat="{} 0 0 {}"{gravcomp}><freejoint name="{}"/>"#,
         o.body_name(),
         f5(o.pos[0]),
         f5(o.pos[1]),
@@ -322,14 +309,14 @@ fn write_object_body(x: &mut String, o: &PlacedObject) {
         Shape::Box => {
             let _ = writeln!(
                 x,
-                r#"      <geom class="obj" type="box" size="{0} {0} {0}" material="{material}" density="900"/>"#,
+                r#"      <geom class="{class}" type="box" size="{0} {0} {0}" material="{material}" density="900"/>"#,
                 m(0.022)
             );
         }
         Shape::Cylinder => {
             let _ = writeln!(
                 x,
-                r#"      <geom class="obj" type="cylinder" size="{} {}" material="{material}" density="450"/>"#,
+                r#"      <geom class="{class}" type="cylinder" size="{} {}" material="{material}" density="450"/>"#,
                 m(0.029),
                 m(0.042)
             );
@@ -344,13 +331,13 @@ fn write_object_body(x: &mut String, o: &PlacedObject) {
         Shape::Mug => {
             let _ = writeln!(
                 x,
-                r#"      <geom class="obj" type="cylinder" size="{} {}" material="{material}" density="500"/>"#,
+                r#"      <geom class="{class}" type="cylinder" size="{} {}" material="{material}" density="500"/>"#,
                 m(0.03),
                 m(0.04)
             );
             let _ = writeln!(
                 x,
-                r#"      <geom class="obj" type="box" size="{} {} {}" pos="{} 0 0" material="{material}" density="500"/>"#,
+                r#"      <geom class="{class}" type="box" size="{} {} {}" pos="{} 0 0" material="{material}" density="500"/>"#,
                 m(0.005),
                 m(0.007),
                 m(0.026),
@@ -359,7 +346,7 @@ fn write_object_body(x: &mut String, o: &PlacedObject) {
             for z in [0.022, -0.022] {
                 let _ = writeln!(
                     x,
-                    r#"      <geom class="obj" type="box" size="{} {} {}" pos="{} 0 {}" material="{material}" density="500"/>"#,
+                    r#"      <geom class="{class}" type="box" size="{} {} {}" pos="{} 0 {}" material="{material}" density="500"/>"#,
                     m(0.011),
                     m(0.007),
                     m(0.005),
@@ -371,7 +358,7 @@ fn write_object_body(x: &mut String, o: &PlacedObject) {
         Shape::Bowl => {
             let _ = writeln!(
                 x,
-                r#"      <geom class="obj" type="cylinder" size="{} {}" pos="0 0 {}" material="{material}" density="600"/>"#,
+                r#"      <geom class="{class}" type="cylinder" size="{} {}" pos="0 0 {}" material="{material}" density="600"/>"#,
                 m(0.042),
                 m(0.004),
                 m(-0.016)
@@ -381,7 +368,7 @@ fn write_object_body(x: &mut String, o: &PlacedObject) {
                 let (ca, sa) = ((a / 2.0).cos(), (a / 2.0).sin());
                 let _ = writeln!(
                     x,
-                    r#"      <geom class="obj" type="box" size="{} {} {}" pos="{} {} {}" quat="{} 0 0 {}" material="{material}" density="600"/>"#,
+                    r#"      <geom class="{class}" type="box" size="{} {} {}" pos="{} {} {}" quat="{} 0 0 {}" material="{material}" density="600"/>"#,
                     m(0.005),
                     m(0.019),
                     m(0.018),
@@ -396,7 +383,7 @@ fn write_object_body(x: &mut String, o: &PlacedObject) {
         Shape::Sponge => {
             let _ = writeln!(
                 x,
-                r#"      <geom class="obj" type="box" size="{} {} {}" material="{material}" density="150"/>"#,
+                r#"      <geom class="{class}" type="box" size="{} {} {}" material="{material}" density="150"/>"#,
                 m(0.045),
                 m(0.028),
                 m(0.016)

@@ -12,7 +12,7 @@
 
 use rayon::prelude::*;
 
-use super::{math, simd};
+use super::{simd, softmax};
 
 /// The sizes of one attention call.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -43,21 +43,6 @@ impl Dims {
     /// Floats of the kept probabilities, `B * H * nq * nk`.
     pub fn probs_len(&self) -> usize {
         self.batch * self.heads * self.nq * self.nk
-    }
-}
-
-/// Softmax of `s` in place (the max subtracted first, as burn's `softmax`).
-#[inline(always)]
-fn softmax(s: &mut [f32]) {
-    let max = s.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let mut sum = 0.0;
-    for x in s.iter_mut() {
-        *x = math::exp(*x - max);
-        sum += *x;
-    }
-    let inv = 1.0 / sum;
-    for x in s.iter_mut() {
-        *x *= inv;
     }
 }
 
@@ -138,7 +123,7 @@ fn forward_heads(q: &[f32], k: &[f32], v: &[f32], d: Dims, out: &mut [f32], mut 
                     *sj += a * y;
                 }
             }
-            softmax(&mut s);
+            softmax::in_place(&mut s);
             o.fill(0.0);
             for (&p, vj) in s.iter().zip(vh.chunks_exact(dh)) {
                 for (oc, &y) in o.iter_mut().zip(vj) {

@@ -114,11 +114,16 @@ pub fn scaled_softmax<const D: usize>(x: Tensor<D>, divisor: f32) -> Tensor<D> {
 /// row-major order of patches, each patch channel-major; fused on `flex`.
 pub fn patches(x: Tensor<4>, p: usize) -> Tensor<3> {
     if !fused("patches", &x.device()) {
-        let [b, c, h, w] = x.dims();
-        let (gh, gw) = (h / p, w / p);
-        return x.reshape([b, c, gh, p, gw, p]).permute([0, 2, 4, 1, 3, 5]).reshape([b, gh * gw, c * p * p]);
+        return decomposed_patches(x, p);
     }
     Tensor::from_dispatch(<Dispatch as FusedOps>::fused_patches(x.into_dispatch(), p))
+}
+
+/// [`patches`] in burn's tensor operations: a reshape, a permute and a reshape.
+fn decomposed_patches(x: Tensor<4>, p: usize) -> Tensor<3> {
+    let [b, c, h, w] = x.dims();
+    let (gh, gw) = (h / p, w / p);
+    x.reshape([b, c, gh, p, gw, p]).permute([0, 2, 4, 1, 3, 5]).reshape([b, gh * gw, c * p * p])
 }
 
 /// Whether `device` computes with `flex`, where the fused operations run.
@@ -126,15 +131,15 @@ pub fn is_flex(device: &Device) -> bool {
     matches!(device.as_dispatch().clone().inner(), DispatchDevice::Flex(_))
 }
 
-/// The fused operations a build runs by default: layer norm, GELU and softmax. The fused
-/// attention is measured slower than burn's decomposed form (its matrix products are loops of
-/// its own where the decomposed form's are the `gemm` crate's) with the softmax fused inside
-/// it (docs/training_speed.md), so it runs only when named.
+/// The fused operations a build runs by default: all but the attention. The fused attention
+/// is measured slower in a whole step than burn's decomposed form with the fused softmax (its
+/// matrix products are loops of its own where the decomposed form's are the `gemm` crate's;
+/// docs/training_speed.md), so it runs only when named.
 const DEFAULT_FUSED: [&str; 4] = ["norm", "gelu", "softmax", "patches"];
 
-/// Whether the fused operation `name` (`attention`, `norm`, `gelu`, `softmax`, `patches`) runs on `device`: on
-/// `flex`, when `G2A_FUSED` (a comma-separated list of names, `0` for none) names it, or by
-/// [`DEFAULT_FUSED`] when it is unset.
+/// Whether the fused operation `name` (`attention`, `norm`, `gelu`, `softmax`, `patches`)
+/// runs on `device`: on `flex`, when `G2A_FUSED` (a comma-separated list of names, `0` for
+/// none) names it, or by [`DEFAULT_FUSED`] when it is unset.
 fn fused(name: &str, device: &Device) -> bool {
     static ON: std::sync::OnceLock<Vec<String>> = std::sync::OnceLock::new();
     let on = ON.get_or_init(|| match std::env::var("G2A_FUSED") {
@@ -267,9 +272,10 @@ fn patches_shape(d: patches::Dims) -> [usize; 3] {
     [d.batch, (d.height / p) * (d.width / p), d.channels * p * p]
 }
 
-fn patches_forward(x: &FlexTensor, patch: usize) -> FlexTensor {
+/// The patches of `x`, and the sizes the backward step keeps.
+fn patches_forward(x: &FlexTensor, patch: usize) -> (FlexTensor, patches::Dims) {
     let d = patch_dims(&shape_of(x), patch);
-    tensor(patches::forward(&floats(x), d), patches_shape(d))
+    (tensor(patches::forward(&floats(x), d), patches_shape(d)), d)
 }
 
 fn flex_forward(q: &FlexTensor, k: &FlexTensor, v: &FlexTensor, heads: usize, probs: Option<&mut [f32]>) -> FlexTensor {
@@ -296,7 +302,7 @@ impl FusedOps for Flex {
     }
 
     fn fused_patches(x: FloatTensor<Self>, patch: usize) -> FloatTensor<Self> {
-        patches_forward(&x, patch)
+        patches_forward(&x, patch).0
     }
 }
 
@@ -442,9 +448,9 @@ impl<C: CheckpointStrategy> FusedOps for Autodiff<Flex, C> {
     }
 
     fn fused_patches(x: FloatTensor<Self>, patch: usize) -> FloatTensor<Self> {
-        let out = patches_forward(x.primitive(), patch);
+        let (out, d) = patches_forward(x.primitive(), patch);
         match PatchesBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
-            OpsKind::Tracked(prep) => prep.finish(patch_dims(&shape_of(x.primitive()), patch), out),
+            OpsKind::Tracked(prep) => prep.finish(d, out),
             OpsKind::UnTracked(prep) => prep.finish(out),
         }
     }
@@ -566,13 +572,7 @@ mod tests {
             let inputs = [random(shape, &device)];
             let weights = random([b, (h / p) * (w / p), c * p * p], &device);
             let fused = run(&inputs, &weights, |t| patches(t[0].clone(), p));
-            let plain = run(&inputs, &weights, |t| {
-                t[0].clone().reshape([b, c, h / p, p, w / p, p]).permute([0, 2, 4, 1, 3, 5]).reshape([
-                    b,
-                    (h / p) * (w / p),
-                    c * p * p,
-                ])
-            });
+            let plain = run(&inputs, &weights, |t| decomposed_patches(t[0].clone(), p));
             assert_eq!(fused, plain, "{shape:?} by {p}: the same floats, moved");
         }
     }

@@ -38,18 +38,18 @@ simd::kernel! {
         mean: &mut [f32],
         rstd: &mut [f32],
     ) {
-    let d = gamma.len();
-    for (r, (x, y)) in x.chunks(d).zip(y.chunks_mut(d)).enumerate() {
-        let m = x.iter().sum::<f32>() / d as f32;
-        let var = x.iter().map(|&v| (v - m) * (v - m)).sum::<f32>() / d as f32;
-        let s = 1.0 / (var + eps).sqrt();
-        for c in 0..d {
-            y[c] = (x[c] - m) * s * gamma[c] + beta[c];
+        let d = gamma.len();
+        for (r, (x, y)) in x.chunks(d).zip(y.chunks_mut(d)).enumerate() {
+            let m = x.iter().sum::<f32>() / d as f32;
+            let var = x.iter().map(|&v| (v - m) * (v - m)).sum::<f32>() / d as f32;
+            let s = 1.0 / (var + eps).sqrt();
+            for c in 0..d {
+                y[c] = (x[c] - m) * s * gamma[c] + beta[c];
+            }
+            mean[r] = m;
+            rstd[r] = s;
         }
-        mean[r] = m;
-        rstd[r] = s;
     }
-}
 }
 
 /// The gradients of the input, `gamma` and `beta` from the output's gradient `grad`.
@@ -87,26 +87,26 @@ simd::kernel! {
         rstd: &[f32],
         dx: &mut [f32],
     ) -> (Vec<f32>, Vec<f32>) {
-    let d = gamma.len();
-    let (mut dgamma, mut dbeta) = (vec![0.0f32; d], vec![0.0f32; d]);
-    let mut xhat = vec![0.0f32; d];
-    for (r, dx) in dx.chunks_mut(d).enumerate() {
-        let (x, g) = (&x[r * d..][..d], &grad[r * d..][..d]);
-        let (m, s) = (mean[r], rstd[r]);
-        let (mut a, mut b) = (0.0f32, 0.0f32);
-        for c in 0..d {
-            xhat[c] = (x[c] - m) * s;
-            let gc = g[c] * gamma[c];
-            a += gc;
-            b += gc * xhat[c];
-            dgamma[c] += g[c] * xhat[c];
-            dbeta[c] += g[c];
+        let d = gamma.len();
+        let (mut dgamma, mut dbeta) = (vec![0.0f32; d], vec![0.0f32; d]);
+        let mut xhat = vec![0.0f32; d];
+        for (r, dx) in dx.chunks_mut(d).enumerate() {
+            let (x, g) = (&x[r * d..][..d], &grad[r * d..][..d]);
+            let (m, s) = (mean[r], rstd[r]);
+            let (mut a, mut b) = (0.0f32, 0.0f32);
+            for c in 0..d {
+                xhat[c] = (x[c] - m) * s;
+                let gc = g[c] * gamma[c];
+                a += gc;
+                b += gc * xhat[c];
+                dgamma[c] += g[c] * xhat[c];
+                dbeta[c] += g[c];
+            }
+            let (a, b) = (a / d as f32, b / d as f32);
+            for c in 0..d {
+                dx[c] = s * (g[c] * gamma[c] - a - xhat[c] * b);
+            }
         }
-        let (a, b) = (a / d as f32, b / d as f32);
-        for c in 0..d {
-            dx[c] = s * (g[c] * gamma[c] - a - xhat[c] * b);
-        }
+        (dgamma, dbeta)
     }
-    (dgamma, dbeta)
-}
 }

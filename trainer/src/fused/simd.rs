@@ -6,8 +6,6 @@
 //! the kernels' loops are elementwise or sum in one fixed order, and no multiply and add is
 //! fused into one rounding (FMA is not enabled).
 
-#![allow(unsafe_code)]
-
 /// Defines a kernel twice: `$name`, compiled for the baseline and inlined where it is called,
 /// and `$wide`, the same body compiled inside a function with AVX2 enabled when this CPU has
 /// it, the baseline's otherwise. The body is inlined into the AVX2 function by a direct call

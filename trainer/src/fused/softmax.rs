@@ -30,20 +30,30 @@ pub fn backward(y: &[f32], grad: &[f32], n: usize, scale: f32) -> Vec<f32> {
     dx
 }
 
+/// Softmax of `s` in place (the maximum subtracted first, as burn's `softmax`): the row of
+/// [`forward`], and of the fused attention's kernel.
+#[inline(always)]
+pub fn in_place(s: &mut [f32]) {
+    let max = s.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0.0;
+    for x in s.iter_mut() {
+        *x = math::exp(*x - max);
+        sum += *x;
+    }
+    let inv = 1.0 / sum;
+    for x in s.iter_mut() {
+        *x *= inv;
+    }
+}
+
 simd::kernel! {
     /// [`forward`] of a block of rows into `out`.
     fn forward_rows / forward_rows_wide(x: &[f32], n: usize, scale: f32, out: &mut [f32]) {
         for (x, y) in x.chunks_exact(n).zip(out.chunks_exact_mut(n)) {
-            let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max) * scale;
-            let mut sum = 0.0;
             for (y, &x) in y.iter_mut().zip(x) {
-                *y = math::exp(x * scale - max);
-                sum += *y;
+                *y = x * scale;
             }
-            let inv = 1.0 / sum;
-            for y in y.iter_mut() {
-                *y *= inv;
-            }
+            in_place(y);
         }
     }
 }
