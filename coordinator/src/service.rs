@@ -27,7 +27,7 @@ pub use reader::{StoreReader, artifact_views};
 
 use crate::blobs::{Artifacts, BlobStore};
 use crate::metrics::Metrics;
-use crate::sm::{Config, Event, Reply, Scheduler, TaskState};
+use crate::sm::{Changes, Config, Event, Reply, Scheduler, TaskState};
 use crate::store::{FaultyStore, SledStore, Store, StoreError, StoreFaults};
 
 /// How to run the coordinator.
@@ -458,41 +458,41 @@ impl Shared {
         stopped
     }
 
-    /// Runs events in order, each with its write under one hold of the lock (other calls'
-    /// events may come between them: a batch of reports does not hold up a lease request for
-    /// all of its length); returns their replies once all their changes are durable (one
-    /// wait for the group commit, however many events). A failed write or flush stops the
+    /// Runs events in order under one hold of the lock and writes what they changed in one
+    /// store write; returns their replies once it is durable (one wait for the group commit,
+    /// however many events). The events of one call are a worker's reports and its next lease
+    /// request: one write for all of them costs the lock less than one a report (a sled
+    /// transaction's own cost is most of a small write's). A failed write or flush stops the
     /// coordinator ([`Shared::halt`]): the state machine has moved ahead of the disk, and
     /// none of it may be acknowledged or judged on again.
     fn apply_all(&self, events: Vec<Event>) -> Result<Vec<Reply>, ServiceError> {
         let started = Instant::now();
         let (replies, seq, readied) = {
             let mut replies = Vec::with_capacity(events.len());
-            let mut seq: Option<u64> = None;
+            let mut written = Changes::default();
+            // A reply judged on state that may not be durable yet (a lease just expired,
+            // say) waits for the writes before it, even when its event changed nothing. But
+            // "no work" promises nothing, whatever the disk holds.
+            let mut promises = false;
             let mut readied = false;
+            let mut core = self.core()?;
             for event in events {
-                let mut core = self.core()?;
                 let (reply, changes) = core.sched.handle(now_ms(), event);
                 self.metrics.observe(&changes);
-                replies.push(reply);
                 let st = core.sched.state();
                 readied |= changes
                     .tasks
                     .iter()
                     .any(|id| matches!(st.tasks.get(id).map(|t| &t.state), Some(TaskState::Ready { .. })));
-                if changes.is_empty() {
-                    // A reply that changes nothing was still judged on state that may not be
-                    // durable yet (a lease just expired, say): it waits for the writes before
-                    // it. But "no work" promises nothing, whatever the disk holds.
-                    let promises = !matches!(replies.last(), Some(Reply::Lease(protocol::msg::LeaseReply::NoWork)));
-                    if self.group_commit && promises {
-                        seq = seq.max(Some(self.commits.last()).filter(|s| *s > 0));
-                    }
-                    continue;
-                }
+                promises |= changes.is_empty() && !matches!(reply, Reply::Lease(protocol::msg::LeaseReply::NoWork));
+                replies.push(reply);
+                written.absorb(changes);
+            }
+            let mut seq = None;
+            if !written.is_empty() {
                 let Core { sched, store } = &mut *core;
                 // Halted under the lock: no other call sees the state this write left behind.
-                if let Err(e) = store.write(sched.state(), &changes) {
+                if let Err(e) = store.write(sched.state(), &written) {
                     return Err(self.halt(format!("a store write failed: {e}")));
                 }
                 if self.group_commit {
@@ -503,6 +503,8 @@ impl Shared {
                     }
                     self.metrics.store_commit_seconds.observe(started.elapsed().as_secs_f64());
                 }
+            } else if self.group_commit && promises {
+                seq = Some(self.commits.last()).filter(|s| *s > 0);
             }
             (replies, seq, readied)
         };

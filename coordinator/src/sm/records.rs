@@ -297,6 +297,17 @@ impl Changes {
             && self.lineage.is_empty()
     }
 
+    /// Adds the records `later` names to this write: the records are written as they are in
+    /// the state after both, and `later`'s history entries and lineage come after these.
+    /// (The counters for metrics are not carried: each change's are observed on its own.)
+    pub fn absorb(&mut self, later: Changes) {
+        self.tasks.extend(later.tasks);
+        self.pipelines.extend(later.pipelines);
+        self.cache.extend(later.cache);
+        self.events.extend(later.events);
+        self.lineage.extend(later.lineage);
+    }
+
     pub(crate) fn log(&mut self, task: &TaskId, at_ms: u64, attempt: u32, worker: Option<&str>, text: String) {
         self.events.push((task.clone(), LogEvent { at_ms, attempt, worker: worker.map(str::to_string), text }));
     }
