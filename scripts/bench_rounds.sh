@@ -14,13 +14,15 @@ TASKS=${3:-2000}
 ROUNDS=${4:-3}
 RAY_PYTHON=${RAY_PYTHON:-$HOME/.cache/gen2act/ray-venv/bin/python}
 here=$(cd "$(dirname "$0")" && pwd)
+# The runs' own logs (g2a's daemons at info, Ray's start-up) go here, not to the terminal;
+# a run that fails stops the script, and its error is at the end of this file.
+log=$(mktemp -t bench_rounds.XXXXXX.log)
+echo "the runs' logs: $log"
 for r in $(seq 1 "$ROUNDS"); do
-    for side in before after; do
-        bin=$BEFORE
-        [ "$side" = after ] && bin=$AFTER
-        echo "== round $r $side"
-        "$bin" bench scheduler --workers 4 --tasks "$TASKS" --blob-mib 0 --daemons 2>/dev/null | grep -E "tasks/s"
+    for bin in "$BEFORE" "$AFTER"; do
+        echo "== round $r $bin"
+        "$bin" bench scheduler --workers 4 --tasks "$TASKS" --blob-mib 0 --daemons 2>>"$log" | grep -E "tasks/s"
     done
     echo "== round $r ray"
-    "$RAY_PYTHON" "$here/bench_ray.py" --workers 4 --tasks "$TASKS" --repeats 1 2>/dev/null | tail -1
+    "$RAY_PYTHON" "$here/bench_ray.py" --workers 4 --tasks "$TASKS" --repeats 1 2>>"$log" | tail -1
 done
