@@ -53,3 +53,61 @@ fn a_rollout_records_where_the_grip_ended() {
     assert!(off < 0.015, "ended at {:?}, {off} m from {wanted:?}", end.end_m);
     assert_eq!(end.end_cm(), end.end_m.map(|m| m * 100.0));
 }
+
+/// Returns chunks of `chunk` actions that move the grip down, keeping every history it was
+/// given.
+struct Chunked {
+    chunk: usize,
+    seen: Vec<Vec<trainer::Image>>,
+}
+
+impl Actor for Chunked {
+    fn act(&mut self, history: &[trainer::Image]) -> Result<Vec<Action>, worker::ExecError> {
+        self.seen.push(history.to_vec());
+        let last = self.seen.len() >= 3;
+        Ok((0..self.chunk)
+            .map(|i| Action {
+                delta: vec![0.0, 0.0, -0.02, 0.0],
+                gripper_closed: false,
+                terminate: last && i + 1 == self.chunk,
+            })
+            .collect())
+    }
+}
+
+#[test]
+fn a_chunk_is_taken_whole_and_the_history_has_every_step() {
+    let suite = Suite::builtin().expect("suite");
+    let split = Split::parse("G").expect("level");
+    let spec = SceneSpec::sample(&suite, "reach_any_height", split, 3).expect("scene");
+    let mut actor = Chunked { chunk: 3, seen: Vec::new() };
+    let (mut frames, mut actions) = (Vec::new(), Vec::new());
+    let view = RecordSettings { width: 16, height: 16, ..Default::default() };
+    let (end, _) = rollout(
+        &suite,
+        &spec,
+        &mut actor,
+        (16, 4),
+        view,
+        Some(&mut frames),
+        Some(&mut actions),
+        None,
+        &mut RolloutTiming::default(),
+    )
+    .expect("rollout");
+    assert_eq!((end.reason, end.steps), (EndReason::Terminated, 9), "{end:?}");
+    assert_eq!(actions.len(), 9, "every action of the three chunks taken");
+    assert_eq!(actor.seen.len(), 3, "the policy asked once a chunk");
+    // A frame a step, as training's histories are consecutive steps: the policy's n-th call
+    // sees the last four of the 3n + 1 frames rendered by then.
+    assert_eq!(frames.len(), 9, "one frame before each step");
+    let resized: Vec<trainer::Image> =
+        frames.iter().map(|f| trainer::Image { width: 16, height: 16, rgb: f.rgb.clone() }).collect();
+    for (n, history) in actor.seen.iter().enumerate() {
+        let upto = 3 * n + 1;
+        let want = &resized[upto.saturating_sub(4)..upto];
+        assert_eq!(history.len(), want.len(), "call {n}");
+        assert!(history.iter().zip(want).all(|(a, b)| a.rgb == b.rgb), "call {n} saw other frames than the last steps'");
+    }
+    assert_ne!(frames[0].rgb, frames[8].rgb, "the grip moved between the frames");
+}

@@ -190,6 +190,10 @@ pub fn rollout(
     env.unstow()?;
     timing.physics_s += t.elapsed().as_secs_f64();
     let mut history: Vec<Image> = Vec::with_capacity(history_len + 1);
+    // The actions of the last chunk not yet taken. Every step is rendered into the history,
+    // as training's histories are consecutive steps; the policy is asked again when its
+    // chunk is used up.
+    let mut pending: std::collections::VecDeque<Action> = std::collections::VecDeque::new();
     let end = with_renderer::<_, ExecError>(&mut env, view, |r, env| {
         loop {
             let t = Instant::now();
@@ -202,34 +206,36 @@ pub fn rollout(
             if history.len() > history_len {
                 history.remove(0);
             }
-            let t = Instant::now();
-            let chunk = actor.act(&history)?;
-            let secs = t.elapsed().as_secs_f64();
-            timing.inference_s += secs;
-            if let Some(h) = inference {
-                h.observe(secs);
-            }
-            if chunk.is_empty() {
-                return Err(ExecError::Failed("the policy returned an empty action chunk".into()));
-            }
-            for action in chunk {
+            if pending.is_empty() {
                 let t = Instant::now();
-                let outcome = env.step(&action)?;
-                timing.physics_s += t.elapsed().as_secs_f64();
-                if let Some(keep) = actions.as_mut() {
-                    keep.push(action);
+                let chunk = actor.act(&history)?;
+                let secs = t.elapsed().as_secs_f64();
+                timing.inference_s += secs;
+                if let Some(h) = inference {
+                    h.observe(secs);
                 }
-                if let Some(reason) = outcome.done {
-                    let success = outcome.success || reason == EndReason::Success;
-                    return Ok(RolloutEnd {
-                        success,
-                        steps: env.steps(),
-                        reason,
-                        closest_m: env.closest_approach(),
-                        grasped: env.grasped(),
-                        end_m: env.ee_pose().0,
-                    });
+                if chunk.is_empty() {
+                    return Err(ExecError::Failed("the policy returned an empty action chunk".into()));
                 }
+                pending.extend(chunk);
+            }
+            let action = pending.pop_front().expect("a chunk of at least one action");
+            let t = Instant::now();
+            let outcome = env.step(&action)?;
+            timing.physics_s += t.elapsed().as_secs_f64();
+            if let Some(keep) = actions.as_mut() {
+                keep.push(action);
+            }
+            if let Some(reason) = outcome.done {
+                let success = outcome.success || reason == EndReason::Success;
+                return Ok(RolloutEnd {
+                    success,
+                    steps: env.steps(),
+                    reason,
+                    closest_m: env.closest_approach(),
+                    grasped: env.grasped(),
+                    end_m: env.ee_pose().0,
+                });
             }
         }
     })?;
