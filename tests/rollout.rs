@@ -107,7 +107,10 @@ fn a_chunk_is_taken_whole_and_the_history_has_every_step() {
         let upto = 3 * n + 1;
         let want = &resized[upto.saturating_sub(4)..upto];
         assert_eq!(history.len(), want.len(), "call {n}");
-        assert!(history.iter().zip(want).all(|(a, b)| a.rgb == b.rgb), "call {n} saw other frames than the last steps'");
+        assert!(
+            history.iter().zip(want).all(|(a, b)| a.rgb == b.rgb),
+            "call {n} saw other frames than the last steps'"
+        );
     }
     assert_ne!(frames[0].rgb, frames[8].rgb, "the grip moved between the frames");
 }
