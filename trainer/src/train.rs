@@ -223,7 +223,7 @@ pub struct StepGradients {
 #[allow(clippy::too_many_arguments)]
 pub fn step_gradients(
     trainee: &Trainee,
-    batch: &Batch,
+    batch: Batch,
     parts: usize,
     m: &ModelConfig,
     train: &TrainConfig,
@@ -241,14 +241,14 @@ pub fn step_gradients(
     let episodes = batch.episode_count();
     let parts = parts.clamp(1, episodes.max(1));
     if parts == 1 {
-        return one(trainee, BatchTensors::new(batch, m, conditioning, dims, device));
+        return one(trainee, BatchTensors::from_batch(batch, m, conditioning, dims, device));
     }
     let whole = batch.loss_weights();
     let done: Vec<StepGradients> = (0..parts)
         .into_par_iter()
         .map(|p| {
             let part = batch.episodes(p * episodes / parts..(p + 1) * episodes / parts);
-            one(&own_leaves(trainee), BatchTensors::part(&part, whole, m, conditioning, dims, device))
+            one(&own_leaves(trainee), BatchTensors::part(part, whole, m, conditioning, dims, device))
         })
         .collect();
     let mut sum = burn::optim::GradientsAccumulator::<Trainee>::new();
@@ -548,7 +548,7 @@ pub fn train(run: &TrainRun<'_>, observer: &mut dyn Observer) -> Result<TrainSum
                 let Some((step, batch)) = next() else { break };
                 data_wait += wait.elapsed().as_secs_f64();
                 let StepGradients { bc, track, mut grads } =
-                    step_gradients(&trainee, &batch, parts, m, t, conditioning, dims, &device);
+                    step_gradients(&trainee, batch, parts, m, t, conditioning, dims, &device);
                 if !bc.is_finite() || !track.is_finite() {
                     return Err(TrainError::NotFinite { step, bc, track, last_checkpoint: last_checkpoint.clone() });
                 }

@@ -531,8 +531,9 @@ fn episodes_encoded_once_give_the_losses_and_gradients_of_their_samples_one_by_o
         // In parts of whole episodes on two threads, the parts' gradients added: the same.
         let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().expect("pool");
         let step = |b: &trainer::data::Batch, parts| {
-            let s =
-                pool.install(|| step_gradients(&trainee, b, parts, &c.model, &c.train, v.conditioning, dims, &device));
+            let s = pool.install(|| {
+                step_gradients(&trainee, b.clone(), parts, &c.model, &c.train, v.conditioning, dims, &device)
+            });
             (f64::from(s.bc), f64::from(s.track), grad_norm(&trainee, &s.grads))
         };
         let whole = step(&grouped, 1);
@@ -589,7 +590,7 @@ fn gives_the_losses_and_gradients_of_flex(other: burn::tensor::Device, name: &st
     for step in 1..=3 {
         let batch = build_batch(&set, &mixture, &c.model, &c.train, v.conditioning, step);
         let run = |t: &Trainee, d: &burn::tensor::Device| {
-            let s = step_gradients(t, &batch, 1, &c.model, &c.train, v.conditioning, dims, d);
+            let s = step_gradients(t, batch.clone(), 1, &c.model, &c.train, v.conditioning, dims, d);
             (f64::from(s.bc), f64::from(s.track), grad_norm(t, &s.grads))
         };
         let (a, b) = (run(&on_flex, &flex), run(&on_other, &other));

@@ -37,54 +37,59 @@ pub struct BatchTensors {
     pub share: [f32; 3],
 }
 
-fn floats<const D: usize>(v: &[f32], shape: [usize; D], device: &Device) -> Tensor<D> {
-    Tensor::from_data(TensorData::new(v.to_vec(), shape), device)
+fn floats<const D: usize>(v: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
+    Tensor::from_data(TensorData::new(v, shape), device)
 }
 
-fn ints<const D: usize>(v: &[i64], shape: [usize; D], device: &Device) -> Tensor<D, Int> {
-    Tensor::from_data(TensorData::new(v.to_vec(), shape), device)
+fn ints<const D: usize>(v: Vec<i64>, shape: [usize; D], device: &Device) -> Tensor<D, Int> {
+    Tensor::from_data(TensorData::new(v, shape), device)
 }
 
 impl BatchTensors {
-    /// Lays `b` out as tensors.
+    /// Lays `b` out as tensors (a copy of its data: [`BatchTensors::from_batch`] moves it).
     pub fn new(b: &Batch, m: &ModelConfig, conditioning: Conditioning, dims: usize, device: &Device) -> Self {
+        Self::from_batch(b.clone(), m, conditioning, dims, device)
+    }
+
+    /// Lays `b` out as tensors, its arrays moved into them rather than copied.
+    pub fn from_batch(b: Batch, m: &ModelConfig, conditioning: Conditioning, dims: usize, device: &Device) -> Self {
         let (n, s, h, q) = (b.size, m.image, m.chunk, m.track_points);
         let (group, e) = (b.samples_an_episode(), b.episode_count());
         let cond = match conditioning {
-            Conditioning::Language => CondTensor::Words(ints(&b.text, [e, m.text_tokens], device)),
-            _ => CondTensor::Images(floats(&b.cond_images, [e, b.cond_frames, 3, s, s], device)),
+            Conditioning::Language => CondTensor::Words(ints(b.text, [e, m.text_tokens], device)),
+            _ => CondTensor::Images(floats(b.cond_images, [e, b.cond_frames, 3, s, s], device)),
         };
         let (tg, tr) = (m.video_frames, m.history + m.chunk);
         BatchTensors {
             group,
-            history: floats(&b.history, [e, m.history + group - 1, 3, s, s], device),
+            history: floats(b.history, [e, m.history + group - 1, 3, s, s], device),
             cond,
-            actions: ints(&b.actions, [n, h, dims], device),
-            gripper: ints(&b.gripper, [n, h], device),
-            terminate: ints(&b.terminate, [n, h], device),
-            step_mask: floats(&b.step_mask, [n, h], device),
-            g_times: floats(&b.g_times, [n, q, 1], device),
+            actions: ints(b.actions, [n, h, dims], device),
+            gripper: ints(b.gripper, [n, h], device),
+            terminate: ints(b.terminate, [n, h], device),
+            step_mask: floats(b.step_mask, [n, h], device),
+            g_times: floats(b.g_times, [n, q, 1], device),
             g: (
-                floats(&b.g_points, [n, q, 2], device),
-                floats(&b.g_tracks, [n, q, tg, 2], device),
-                floats(&b.g_visible, [n, q, tg], device),
+                floats(b.g_points, [n, q, 2], device),
+                floats(b.g_tracks, [n, q, tg, 2], device),
+                floats(b.g_visible, [n, q, tg], device),
             ),
             r: (
-                floats(&b.r_points, [n, q, 2], device),
-                floats(&b.r_tracks, [n, q, tr, 2], device),
-                floats(&b.r_visible, [n, q, tr], device),
+                floats(b.r_points, [n, q, 2], device),
+                floats(b.r_tracks, [n, q, tr, 2], device),
+                floats(b.r_visible, [n, q, tr], device),
             ),
             share: [1.0; 3],
         }
     }
 
-    /// As [`BatchTensors::new`] for `part`, a part of a batch whose [`Batch::loss_weights`]
-    /// are `whole`.
-    pub fn part(part: &Batch, whole: [f32; 3], m: &ModelConfig, c: Conditioning, dims: usize, device: &Device) -> Self {
+    /// As [`BatchTensors::from_batch`] for `part`, a part of a batch whose
+    /// [`Batch::loss_weights`] are `whole`.
+    pub fn part(part: Batch, whole: [f32; 3], m: &ModelConfig, c: Conditioning, dims: usize, device: &Device) -> Self {
         let mine = part.loss_weights();
         // A loss is its weighted sum over its weights' sum clamped at 1 (see the masked losses).
         let share = std::array::from_fn(|i| mine[i].max(1.0) / whole[i].max(1.0));
-        BatchTensors { share, ..Self::new(part, m, c, dims, device) }
+        BatchTensors { share, ..Self::from_batch(part, m, c, dims, device) }
     }
 }
 
