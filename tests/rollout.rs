@@ -101,8 +101,7 @@ fn a_chunk_is_taken_whole_and_the_history_has_every_step() {
     // A frame a step, as training's histories are consecutive steps: the policy's n-th call
     // sees the last four of the 3n + 1 frames rendered by then.
     assert_eq!(frames.len(), 9, "one frame before each step");
-    let resized: Vec<trainer::Image> =
-        frames.iter().map(|f| trainer::Image { width: 16, height: 16, rgb: f.rgb.clone() }).collect();
+    let resized: Vec<trainer::Image> = frames.iter().map(|f| training::resize(f, 16).expect("resize")).collect();
     for (n, history) in actor.seen.iter().enumerate() {
         let upto = 3 * n + 1;
         let want = &resized[upto.saturating_sub(4)..upto];

@@ -3,6 +3,7 @@
 //! [`rollout`] itself, where a stage's policies come from and where they run, where its
 //! human videos come from, and the digests its records keep.
 
+use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use protocol::Action;
@@ -193,7 +194,7 @@ pub fn rollout(
     // The actions of the last chunk not yet taken. Every step is rendered into the history,
     // as training's histories are consecutive steps; the policy is asked again when its
     // chunk is used up.
-    let mut pending: std::collections::VecDeque<Action> = std::collections::VecDeque::new();
+    let mut pending: VecDeque<Action> = VecDeque::new();
     let end = with_renderer::<_, ExecError>(&mut env, view, |r, env| {
         loop {
             let t = Instant::now();
