@@ -38,6 +38,9 @@ const RESEND_EVERY: Duration = Duration::from_millis(500);
 pub(crate) struct Outbox {
     dir: PathBuf,
     sending: Mutex<BTreeSet<String>>,
+    /// The entries that may have a `.files` folder: so an attempt whose outputs all ride in
+    /// its report costs no look for one.
+    with_files: Mutex<BTreeSet<String>>,
 }
 
 /// What a report needs besides its outputs' bytes.
@@ -95,18 +98,33 @@ impl Outbox {
     /// The outbox in `dir`; what a worker killed while writing an entry left goes.
     pub(crate) fn open(dir: PathBuf) -> std::io::Result<Self> {
         std::fs::create_dir_all(&dir)?;
+        let mut with_files = BTreeSet::new();
         for e in std::fs::read_dir(&dir)? {
             let e = e?;
             let name = e.file_name().to_string_lossy().into_owned();
             if name.starts_with("tmp-") {
                 std::fs::remove_file(e.path())?;
-            } else if let Some(stem) = name.strip_suffix(".files")
-                && !dir.join(format!("{stem}.entry")).exists()
-            {
-                std::fs::remove_dir_all(e.path())?;
+            } else if let Some(stem) = name.strip_suffix(".files") {
+                if dir.join(format!("{stem}.entry")).exists() {
+                    with_files.insert(stem.to_string());
+                } else {
+                    std::fs::remove_dir_all(e.path())?;
+                }
             }
         }
-        Ok(Outbox { dir, sending: Mutex::new(BTreeSet::new()) })
+        Ok(Outbox { dir, sending: Mutex::new(BTreeSet::new()), with_files: Mutex::new(with_files) })
+    }
+
+    /// Entry `name` may have a `.files` folder from now on.
+    fn note_files(&self, name: &str) {
+        self.with_files.lock().unwrap_or_else(std::sync::PoisonError::into_inner).insert(name.to_string());
+    }
+
+    /// Removes entry `name`'s `.files` folder, where it may have one.
+    fn remove_files(&self, name: &str) {
+        if self.with_files.lock().unwrap_or_else(std::sync::PoisonError::into_inner).remove(name) {
+            let _ = std::fs::remove_dir_all(self.files_dir(name));
+        }
     }
 
     /// How many finished attempts wait.
@@ -144,13 +162,23 @@ impl Outbox {
         let name = format!("attempt-{}-{}", blake3::hash(lease.task.to_string().as_bytes()).to_hex(), lease.attempt);
         let files = self.files_dir(&name);
         // A stale entry of the same attempt (a worker restarted mid-send) is replaced.
-        let _ = std::fs::remove_dir_all(&files);
+        self.remove_files(&name);
         let mut inline = Vec::new();
         let (outputs, failure) = match outcome {
             Ok(outs) => {
                 let mut placed = Vec::new();
                 for (i, out) in outs.into_iter().enumerate() {
-                    placed.push(place(&files, i, out, workdir, &mut inline)?);
+                    match place(&files, i, out, workdir, &mut inline) {
+                        Ok(p) => placed.push(p),
+                        Err(e) => {
+                            // Its folder may have been made before the failure.
+                            self.note_files(&name);
+                            return Err(e);
+                        }
+                    }
+                }
+                if placed.iter().any(|p| matches!(p, Placed::File { .. })) {
+                    self.note_files(&name);
                 }
                 (Some(placed), None)
             }
@@ -172,7 +200,7 @@ impl Outbox {
         }
         if let Err(e) = self.write(&waiting) {
             self.release(&waiting.name);
-            let _ = std::fs::remove_dir_all(&files);
+            self.remove_files(&waiting.name);
             return Err(e);
         }
         Ok(waiting)
@@ -322,7 +350,7 @@ impl Outbox {
         {
             tracing::warn!("removing the outbox entry {name}: {e}");
         }
-        let _ = std::fs::remove_dir_all(self.files_dir(name));
+        self.remove_files(name);
     }
 
     /// Sends what waits, every [`RESEND_EVERY`], until `stop`.

@@ -17,64 +17,150 @@ const LOG_LINES: usize = 200;
 pub(crate) fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
     let cfg = &ctx.cfg;
     // One heartbeat thread per slot, for the slot's attempts one after the other.
-    let (beats, beat_rx) = std::sync::mpsc::channel::<Beat>();
+    let beats = Arc::new(Beats::default());
     let beater = {
-        let (session, cfg) = (ctx.session.clone(), cfg.clone());
+        let (session, cfg, beats) = (ctx.session.clone(), cfg.clone(), beats.clone());
         std::thread::Builder::new()
             .name(format!("g2a-worker-heartbeat-{slot}"))
-            .spawn(move || heartbeat_loop(&session, &cfg, &beat_rx))
+            .spawn(move || heartbeat_loop(&session, &cfg, &beats))
     };
     if let Err(e) = &beater {
         tracing::error!(worker = %cfg.id, slot, "cannot start the slot's heartbeat thread: {e}");
         return;
     }
+    // Whether the slot's working folder is known empty (emptied after the last attempt).
+    let mut clean = false;
     while let Some(lease) = ctx.courier.take(stop) {
         ctx.metrics.busy.inc();
         let started = Instant::now();
-        let report = run_lease(ctx, slot, &beats, lease);
+        let report = run_lease(ctx, slot, &beats, lease, &mut clean);
         ctx.courier.finished(report, started.elapsed());
         ctx.metrics.busy.dec();
     }
-    drop(beats);
+    beats.stop();
     if let Ok(h) = beater {
         let _ = h.join();
     }
 }
 
-/// An attempt handed to its slot's heartbeat thread.
-struct Beat {
-    lease: Lease,
+/// What a slot shares with its heartbeat thread: the attempt it beats for. Handing an
+/// attempt over and taking it back wake the thread only when it has nothing to wait for, so
+/// a short attempt costs it no wake-up at all (it looks when the next beat is due).
+#[derive(Default)]
+struct Beats {
+    state: Mutex<BeatState>,
+    changed: std::sync::Condvar,
+}
+
+#[derive(Default)]
+struct BeatState {
+    /// The attempt beaten for, if any.
+    current: Option<Current>,
+    /// The thread is in a heartbeat call for `current`'s attempt.
+    calling: bool,
+    /// The thread waits without a deadline: a new attempt must wake it.
+    idle: bool,
+    stop: bool,
+}
+
+/// An attempt as its heartbeats need it.
+struct Current {
     att: Arc<Attempt>,
-    /// Closes when the attempt ends.
-    done: std::sync::mpsc::Receiver<()>,
-    /// Told when the thread has stopped beating for this attempt.
-    finished: std::sync::mpsc::Sender<()>,
+    task: protocol::TaskId,
+    attempt: u32,
+    secret: protocol::LeaseSecret,
+    period: Duration,
+    /// No progress for this long stops the heartbeats (see [`heartbeat_loop`]).
+    stall_ms: u64,
+    /// When the next heartbeat is due.
+    due: Instant,
+}
+
+impl Beats {
+    fn lock(&self) -> std::sync::MutexGuard<'_, BeatState> {
+        self.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// The thread beats for `att` of `lease` from now on, the first beat a period after it
+    /// started.
+    fn start(&self, lease: &Lease, att: &Arc<Attempt>) {
+        let period = Duration::from_millis(lease.heartbeat_ms);
+        let mut s = self.lock();
+        s.current = Some(Current {
+            att: att.clone(),
+            task: lease.task.clone(),
+            attempt: lease.attempt,
+            secret: lease.secret.clone(),
+            period,
+            stall_ms: lease.heartbeat_ms.saturating_mul(6),
+            due: att.started + period,
+        });
+        if s.idle {
+            self.changed.notify_all();
+        }
+    }
+
+    /// The thread beats no more for the current attempt: returns once no heartbeat of it
+    /// is on its way.
+    fn finish(&self) {
+        let mut s = self.lock();
+        s.current = None;
+        while s.calling {
+            s = self.changed.wait(s).unwrap_or_else(std::sync::PoisonError::into_inner);
+        }
+    }
+
+    fn stop(&self) {
+        self.lock().stop = true;
+        self.changed.notify_all();
+    }
 }
 
 /// Heartbeats while each attempt makes progress; a refusal means the lease is gone.
-fn heartbeat_loop(session: &zenoh::Session, cfg: &WorkerConfig, beats: &std::sync::mpsc::Receiver<Beat>) {
-    while let Ok(Beat { lease, att, done, finished }) = beats.recv() {
-        let period = Duration::from_millis(lease.heartbeat_ms);
-        let stall_ms = lease.heartbeat_ms.saturating_mul(6);
-        // Wakes every period, and at once when the attempt ends.
-        while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) = done.recv_timeout(period) {
-            let since =
-                (att.started.elapsed().as_millis() as u64).saturating_sub(att.last_progress_ms.load(Ordering::Relaxed));
-            // An executor without progress for two deadlines is taken for hung: its
-            // heartbeats stop, so its lease expires. Uploads after it returns, however long,
-            // keep theirs (they give up by themselves when no coordinator answers).
-            if since > stall_ms && !att.executor_done.load(Ordering::Relaxed) {
-                continue;
-            }
-            let h = att.heartbeat(cfg, &lease, None);
-            if let Some(Ok(Ack::Refused(_))) =
-                call(session, &keys::heartbeat(&cfg.cluster), msg::encode(&h)).map(|p| msg::decode::<Ack>(&p))
-            {
-                att.fenced.store(true, Ordering::Relaxed);
-                break;
+fn heartbeat_loop(session: &zenoh::Session, cfg: &WorkerConfig, beats: &Beats) {
+    let mut s = beats.lock();
+    loop {
+        if s.stop {
+            return;
+        }
+        let now = Instant::now();
+        let Some(cur) = s.current.as_mut() else {
+            s.idle = true;
+            s = beats.changed.wait(s).unwrap_or_else(std::sync::PoisonError::into_inner);
+            s.idle = false;
+            continue;
+        };
+        if now < cur.due {
+            let wait = cur.due - now;
+            s = beats.changed.wait_timeout(s, wait).unwrap_or_else(std::sync::PoisonError::into_inner).0;
+            continue;
+        }
+        cur.due = now + cur.period;
+        let att = cur.att.clone();
+        let since =
+            (att.started.elapsed().as_millis() as u64).saturating_sub(att.last_progress_ms.load(Ordering::Relaxed));
+        // An executor without progress for two deadlines is taken for hung: its heartbeats
+        // stop, so its lease expires. Uploads after it returns, however long, keep theirs
+        // (they give up by themselves when no coordinator answers).
+        if since > cur.stall_ms && !att.executor_done.load(Ordering::Relaxed) {
+            continue;
+        }
+        let h = att.heartbeat(cfg, (&cur.task, cur.attempt, &cur.secret), None);
+        s.calling = true;
+        drop(s);
+        let refused = matches!(
+            call(session, &keys::heartbeat(&cfg.cluster), msg::encode(&h)).map(|p| msg::decode::<Ack>(&p)),
+            Some(Ok(Ack::Refused(_)))
+        );
+        s = beats.lock();
+        s.calling = false;
+        if refused {
+            att.fenced.store(true, Ordering::Relaxed);
+            if s.current.as_ref().is_some_and(|c| Arc::ptr_eq(&c.att, &att)) {
+                s.current = None;
             }
         }
-        let _ = finished.send(());
+        beats.changed.notify_all();
     }
 }
 
@@ -119,12 +205,17 @@ impl Attempt {
         }
     }
 
-    fn heartbeat(&self, cfg: &WorkerConfig, lease: &Lease, checkpoint: Option<ArtifactId>) -> Heartbeat {
+    fn heartbeat(
+        &self,
+        cfg: &WorkerConfig,
+        (task, attempt, secret): (&protocol::TaskId, u32, &protocol::LeaseSecret),
+        checkpoint: Option<ArtifactId>,
+    ) -> Heartbeat {
         Heartbeat {
             worker: cfg.id.clone(),
-            task: lease.task.clone(),
-            attempt: lease.attempt,
-            secret: lease.secret.clone(),
+            task: task.clone(),
+            attempt,
+            secret: secret.clone(),
             progress: f64::from_bits(self.progress_bits.load(Ordering::Relaxed)),
             message: self.message.lock().map(|m| m.clone()).unwrap_or_default(),
             checkpoint,
@@ -136,7 +227,7 @@ impl Attempt {
 /// entry (held) whose report the courier sends next, or `None` when there is none to send
 /// now (the attempt was fenced, its outcome was lost, or its uploads wait for a coordinator,
 /// and the outbox's thread sends it later).
-fn run_lease(ctx: &Ctx, slot: u32, beats: &std::sync::mpsc::Sender<Beat>, lease: Lease) -> Option<outbox::Waiting> {
+fn run_lease(ctx: &Ctx, slot: u32, beats: &Beats, lease: Lease, clean: &mut bool) -> Option<outbox::Waiting> {
     // Every line of the attempt, the executor's included, is in this span.
     let span = tracing::info_span!(
         "attempt",
@@ -156,16 +247,14 @@ fn run_lease(ctx: &Ctx, slot: u32, beats: &std::sync::mpsc::Sender<Beat>, lease:
         fenced: AtomicBool::new(false),
         executor_done: AtomicBool::new(false),
     });
-    // The slot's heartbeat thread beats for this attempt until `done_tx` drops.
-    let (done_tx, done_rx) = std::sync::mpsc::channel::<()>();
-    let (finished_tx, finished_rx) = std::sync::mpsc::channel::<()>();
-    let beating =
-        beats.send(Beat { lease: lease.clone(), att: att.clone(), done: done_rx, finished: finished_tx }).is_ok();
-    // The slot's folder, emptied before and after each attempt: a folder made and removed
-    // per attempt cost more than the rest of a no-op task (ext4 looks past every recently
-    // deleted inode, one by one, each time it allocates a new one).
+    // The slot's heartbeat thread beats for this attempt until `beats.finish()`.
+    beats.start(&lease, &att);
+    // The slot's folder, emptied after each attempt, and before one when that failed or the
+    // slot is new: a folder made and removed per attempt cost more than the rest of a no-op
+    // task (ext4 looks past every recently deleted inode, one by one, each time it allocates
+    // a new one).
     let workdir = ctx.cfg.data_dir.join("work").join(format!("slot{slot}"));
-    let outcome = run_attempt(ctx, &lease, &att, &workdir);
+    let outcome = run_attempt(ctx, &lease, &att, &workdir, std::mem::take(clean));
     att.executor_done.store(true, Ordering::Relaxed);
     let secs = att.started.elapsed().as_secs_f64();
     ctx.metrics.observe_task(&lease.stage.kind, outcome.is_ok(), secs);
@@ -186,13 +275,11 @@ fn run_lease(ctx: &Ctx, slot: u32, beats: &std::sync::mpsc::Sender<Beat>, lease:
         att.progress(1.0, "uploading outputs");
         uploaded = ctx.outbox.upload_held(ctx, w);
     }
-    if let Err(e) = empty_folder(&workdir) {
-        att.note(format!("emptying the working folder {}: {e}", workdir.display()));
+    match empty_folder(&workdir) {
+        Ok(()) => *clean = true,
+        Err(e) => att.note(format!("emptying the working folder {}: {e}", workdir.display())),
     }
-    drop(done_tx);
-    if beating {
-        let _ = finished_rx.recv();
-    }
+    beats.finish();
     let waiting = match entry {
         Ok(w) => w,
         Err(e) => {
@@ -217,7 +304,8 @@ fn run_lease(ctx: &Ctx, slot: u32, beats: &std::sync::mpsc::Sender<Beat>, lease:
 
 /// The attempt itself: the executor of the lease's kind, run on its parsed stage with its
 /// inputs fetched on demand; then its outputs, inline or uploaded.
-fn run_attempt(ctx: &Ctx, lease: &Lease, att: &Attempt, workdir: &Path) -> Result<Vec<Output>, ExecError> {
+/// `clean`: the working folder is known empty.
+fn run_attempt(ctx: &Ctx, lease: &Lease, att: &Attempt, workdir: &Path, clean: bool) -> Result<Vec<Output>, ExecError> {
     let (session, cfg) = (&ctx.session, &ctx.cfg);
     let c = cfg.cluster.as_str();
     let exec = ctx.executors.get(&lease.stage.kind).ok_or_else(|| {
@@ -237,7 +325,9 @@ fn run_attempt(ctx: &Ctx, lease: &Lease, att: &Attempt, workdir: &Path) -> Resul
         Ok(got.path)
     };
     let resume = lease.checkpoint.as_ref().map(fetch).transpose()?;
-    empty_folder(workdir).map_err(|e| ExecError::storage("preparing the working folder", workdir, e))?;
+    if !clean {
+        empty_folder(workdir).map_err(|e| ExecError::storage("preparing the working folder", workdir, e))?;
+    }
     let progress = |p: f64, m: &str| att.progress(p, m);
     // Names this attempt's uploads: two attempts uploading equal bytes never share a partial file.
     static UPLOADS: AtomicU64 = AtomicU64::new(0);
@@ -283,7 +373,7 @@ fn checkpoint(ctx: &Ctx, lease: &Lease, att: &Attempt, file: &Path, tag: &str) -
     let c = cfg.cluster.as_str();
     let (id, bytes) = transfer::upload(session, c, file, tag, &grant(cfg, lease))?;
     ctx.metrics.artifact_bytes_out.inc_by(bytes);
-    let h = att.heartbeat(cfg, lease, Some(id.clone()));
+    let h = att.heartbeat(cfg, (&lease.task, lease.attempt, &lease.secret), Some(id.clone()));
     match call(session, &keys::heartbeat(c), msg::encode(&h)).map(|p| msg::decode::<Ack>(&p)) {
         Some(Ok(Ack::Ok)) => {
             att.note(format!("checkpoint {id}"));
