@@ -1,7 +1,7 @@
 //! Building a [`Report`] from eval and chain records: the policies and their order, the
 //! tables' rows, pooling by recipe, paired comparisons, failures, timing, previews.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use protocol::records::{ChainShard, EvalShard, PolicyInfo};
 
@@ -236,23 +236,41 @@ impl Report {
     }
 }
 
+/// A task's row and, per policy, the action digests its episodes took.
+type RowDigests<'a> = (TaskRow, Vec<BTreeSet<&'a str>>);
+
 /// Table 1 broken down by task: one row per (level, task) that has episodes.
 fn task_rows(policies: &[PolicyInfo], shards: &[EvalShard]) -> Vec<TaskRow> {
-    let mut rows: BTreeMap<(usize, String), TaskRow> = BTreeMap::new();
+    let mut rows: BTreeMap<(usize, String), RowDigests<'_>> = BTreeMap::new();
     for e in shards.iter().flat_map(|s| &s.episodes) {
         let Some(k) = policies.iter().position(|p| p.policy == e.policy) else { continue };
         let level = LEVELS.iter().position(|l| *l == e.level).unwrap_or(LEVELS.len());
-        let row = rows.entry((level, e.task.clone())).or_insert_with(|| TaskRow {
-            level: e.level.clone(),
-            task: e.task.clone(),
-            cells: vec![Cell::default(); policies.len()],
-            ends: vec![BTreeMap::new(); policies.len()],
+        let (row, digests) = rows.entry((level, e.task.clone())).or_insert_with(|| {
+            let row = TaskRow {
+                level: e.level.clone(),
+                task: e.task.clone(),
+                cells: vec![Cell::default(); policies.len()],
+                ends: vec![BTreeMap::new(); policies.len()],
+                distinct: vec![(0, 0); policies.len()],
+            };
+            (row, vec![BTreeSet::new(); policies.len()])
         });
         let c = &row.cells[k];
         row.cells[k] = Cell::new(c.successes + u64::from(e.success), c.episodes + 1);
         *row.ends[k].entry(e.reason.as_str().to_string()).or_default() += 1;
+        if !e.actions_digest.is_empty() {
+            digests[k].insert(&e.actions_digest);
+            row.distinct[k] = (digests[k].len() as u64, row.distinct[k].1 + 1);
+        }
     }
-    rows.into_values().collect()
+    rows.into_values()
+        .map(|(mut row, _)| {
+            if row.distinct.iter().all(|&(_, n)| n == 0) {
+                row.distinct.clear();
+            }
+            row
+        })
+        .collect()
 }
 
 /// Table 2's rows: for every activity (in the order the chain shards planned them) and

@@ -131,6 +131,13 @@ pub struct TaskRow {
     /// How the episodes ended (`success`, `terminated`, `step_limit`...) with their counts,
     /// per policy in the same order.
     pub ends: Vec<BTreeMap<String, u64>>,
+    /// Per policy in the same order, how many distinct action sequences its episodes with an
+    /// action digest took, and how many such episodes it has: every episode is a scene of its
+    /// own, so a policy that acts on what it sees takes about one sequence an episode, and one
+    /// that replays a few trajectories whatever the scene holds takes far fewer. Empty in
+    /// reports made before it.
+    #[serde(default)]
+    pub distinct: Vec<(u64, u64)>,
 }
 
 /// One policy's failures at one level, by what went wrong: the generated video was
@@ -858,6 +865,44 @@ mod tests {
         let md = r.markdown();
         assert!(md.contains("| G | 1:0, 1:0 | 2:0 (0) | 0.500 |"), "{md}");
         assert!(md.contains("| OTG | 1:0 | 1:0 (0) | 1.000 |"), "{md}");
+    }
+
+    #[test]
+    fn distinct_action_sequences_tell_a_policy_that_replays_one_trajectory() {
+        use protocol::records::EndReason::{StepLimit, Success};
+        let acted = |policy: &str, seed: u64, digest: &str| protocol::records::EpisodeRecord {
+            actions_digest: digest.into(),
+            ..episode(policy, "G", "pick", seed, if seed == 1 { Success } else { StepLimit })
+        };
+        let shard = eval_shard(
+            vec![policy("g", "gen2act"), policy("r", "rt1")],
+            vec![
+                acted("g", 1, "a1"),
+                acted("g", 2, "a2"),
+                acted("g", 3, "a3"),
+                acted("r", 1, "same"),
+                acted("r", 2, "same"),
+                acted("r", 3, "other"),
+                // A record from before digests counts in success, not here.
+                episode("r", "G", "pick", 4, StepLimit),
+            ],
+        );
+        let r = Report::from_shards("p", &[shard], &[]).expect("report");
+        let order: Vec<&str> = r.policies.iter().map(|p| p.policy.as_str()).collect();
+        let (g, rt) =
+            (order.iter().position(|p| *p == "g").expect("g"), order.iter().position(|p| *p == "r").expect("r"));
+        assert_eq!(r.by_task[0].distinct[g], (3, 3));
+        assert_eq!(r.by_task[0].distinct[rt], (2, 3));
+        assert_eq!(r.by_task[0].cells[rt].episodes, 4);
+        let md = r.markdown();
+        assert!(md.contains("### Distinct action sequences by task"), "{md}");
+        let row = md.lines().skip_while(|l| !l.starts_with("### Distinct")).find(|l| l.starts_with("| G | pick |"));
+        let want = if g < rt { "| G | pick | 3/3 | 2/3 |" } else { "| G | pick | 2/3 | 3/3 |" };
+        assert_eq!(row, Some(want), "{md}");
+        let none = eval_shard(vec![policy("r", "rt1")], vec![episode("r", "G", "pick", 1, StepLimit)]);
+        let old = Report::from_shards("p", &[none], &[]).expect("report");
+        assert!(old.by_task[0].distinct.is_empty(), "no digests, no counts");
+        assert!(!old.markdown().contains("Distinct action sequences"));
     }
 
     #[test]

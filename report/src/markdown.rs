@@ -222,6 +222,22 @@ impl Report {
             let rows = self.by_task.iter().map(|r| (&r.level, &r.task, r.cells.iter().map(Cell::text)));
             by_task_table(s, "\n## Success by task\n", names, rows);
         }
+        if self.by_task.iter().any(|r| !r.distinct.is_empty()) {
+            let names = self.policies.iter().map(|p| p.policy.as_str());
+            let rows = self.by_task.iter().map(|r| {
+                let cells = (0..self.policies.len()).map(|k| match r.distinct.get(k) {
+                    Some(&(d, n)) if n > 0 => format!("{d}/{n}"),
+                    _ => "-".to_string(),
+                });
+                (&r.level, &r.task, cells)
+            });
+            by_task_table(
+                s,
+                "\n### Distinct action sequences by task\n\nOf each policy's episodes of a task, how many different action sequences they took. Every episode is a scene of its own (placements, colours, light), so a policy that acts on what it sees takes about one sequence an episode; far fewer means it replays a few trajectories whatever the scene holds, and its successes are where those happen to work.\n",
+                names,
+                rows,
+            );
+        }
         if !self.table3.is_empty() {
             let _ = writeln!(s, "\n## Table 3: co-training with teleop demos\n");
             md_header(s, "policy");
