@@ -20,9 +20,14 @@ pub(crate) fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
     let beats = Arc::new(Beats::default());
     let beater = {
         let (session, cfg, beats) = (ctx.session.clone(), cfg.clone(), beats.clone());
-        std::thread::Builder::new()
-            .name(format!("g2a-worker-heartbeat-{slot}"))
-            .spawn(move || heartbeat_loop(&session, &cfg, &beats))
+        std::thread::Builder::new().name(format!("g2a-worker-heartbeat-{slot}")).spawn(move || {
+            heartbeat_loop(&cfg.id, &beats, |h| {
+                matches!(
+                    call(&session, &keys::heartbeat(&cfg.cluster), msg::encode(h)).map(|p| msg::decode::<Ack>(&p)),
+                    Some(Ok(Ack::Refused(_)))
+                )
+            })
+        })
     };
     if let Err(e) = &beater {
         tracing::error!(worker = %cfg.id, slot, "cannot start the slot's heartbeat thread: {e}");
@@ -84,15 +89,25 @@ impl Beats {
     /// The thread beats for `att` of `lease` from now on, the first beat a period after it
     /// started.
     fn start(&self, lease: &Lease, att: &Arc<Attempt>) {
-        let period = Duration::from_millis(lease.heartbeat_ms);
+        self.start_for(att, (&lease.task, lease.attempt, &lease.secret), lease.heartbeat_ms);
+    }
+
+    /// [`Beats::start`] from the lease's parts.
+    fn start_for(
+        &self,
+        att: &Arc<Attempt>,
+        (task, attempt, secret): (&protocol::TaskId, u32, &protocol::LeaseSecret),
+        heartbeat_ms: u64,
+    ) {
+        let period = Duration::from_millis(heartbeat_ms);
         let mut s = self.lock();
         s.current = Some(Current {
             att: att.clone(),
-            task: lease.task.clone(),
-            attempt: lease.attempt,
-            secret: lease.secret.clone(),
+            task: task.clone(),
+            attempt,
+            secret: secret.clone(),
             period,
-            stall_ms: lease.heartbeat_ms.saturating_mul(6),
+            stall_ms: heartbeat_ms.saturating_mul(6),
             due: att.started + period,
         });
         if s.idle {
@@ -116,8 +131,9 @@ impl Beats {
     }
 }
 
-/// Heartbeats while each attempt makes progress; a refusal means the lease is gone.
-fn heartbeat_loop(session: &zenoh::Session, cfg: &WorkerConfig, beats: &Beats) {
+/// Heartbeats of worker `worker` while each attempt makes progress, each sent by `send`, which
+/// says whether the coordinator refused it: a refusal means the lease is gone.
+fn heartbeat_loop(worker: &str, beats: &Beats, mut send: impl FnMut(&Heartbeat) -> bool) {
     let mut s = beats.lock();
     loop {
         if s.stop {
@@ -145,13 +161,10 @@ fn heartbeat_loop(session: &zenoh::Session, cfg: &WorkerConfig, beats: &Beats) {
         if since > cur.stall_ms && !att.executor_done.load(Ordering::Relaxed) {
             continue;
         }
-        let h = att.heartbeat(cfg, (&cur.task, cur.attempt, &cur.secret), None);
+        let h = att.heartbeat(worker, (&cur.task, cur.attempt, &cur.secret), None);
         s.calling = true;
         drop(s);
-        let refused = matches!(
-            call(session, &keys::heartbeat(&cfg.cluster), msg::encode(&h)).map(|p| msg::decode::<Ack>(&p)),
-            Some(Ok(Ack::Refused(_)))
-        );
+        let refused = send(&h);
         s = beats.lock();
         s.calling = false;
         if refused {
@@ -178,6 +191,19 @@ struct Attempt {
 }
 
 impl Attempt {
+    /// An attempt starting now.
+    fn new() -> Self {
+        Attempt {
+            started: Instant::now(),
+            last_progress_ms: AtomicU64::new(0),
+            progress_bits: AtomicU64::new(0f64.to_bits()),
+            message: Mutex::new(String::new()),
+            log: Mutex::new(VecDeque::new()),
+            fenced: AtomicBool::new(false),
+            executor_done: AtomicBool::new(false),
+        }
+    }
+
     /// Records progress `p` and status line `m` (a new line goes into the log).
     fn progress(&self, p: f64, m: &str) {
         self.last_progress_ms.store(self.started.elapsed().as_millis() as u64, Ordering::Relaxed);
@@ -207,12 +233,12 @@ impl Attempt {
 
     fn heartbeat(
         &self,
-        cfg: &WorkerConfig,
+        worker: &str,
         (task, attempt, secret): (&protocol::TaskId, u32, &protocol::LeaseSecret),
         checkpoint: Option<ArtifactId>,
     ) -> Heartbeat {
         Heartbeat {
-            worker: cfg.id.clone(),
+            worker: worker.to_string(),
             task: task.clone(),
             attempt,
             secret: secret.clone(),
@@ -238,15 +264,7 @@ fn run_lease(ctx: &Ctx, slot: u32, beats: &Beats, lease: Lease, clean: &mut bool
         kind = %lease.stage.kind,
     );
     let _entered = span.enter();
-    let att = Arc::new(Attempt {
-        started: Instant::now(),
-        last_progress_ms: AtomicU64::new(0),
-        progress_bits: AtomicU64::new(0f64.to_bits()),
-        message: Mutex::new(String::new()),
-        log: Mutex::new(VecDeque::new()),
-        fenced: AtomicBool::new(false),
-        executor_done: AtomicBool::new(false),
-    });
+    let att = Arc::new(Attempt::new());
     // The slot's heartbeat thread beats for this attempt until `beats.finish()`.
     beats.start(&lease, &att);
     // The slot's folder, emptied after each attempt, and before one when that failed or the
@@ -373,7 +391,7 @@ fn checkpoint(ctx: &Ctx, lease: &Lease, att: &Attempt, file: &Path, tag: &str) -
     let c = cfg.cluster.as_str();
     let (id, bytes) = transfer::upload(session, c, file, tag, &grant(cfg, lease))?;
     ctx.metrics.artifact_bytes_out.inc_by(bytes);
-    let h = att.heartbeat(cfg, (&lease.task, lease.attempt, &lease.secret), Some(id.clone()));
+    let h = att.heartbeat(&cfg.id, (&lease.task, lease.attempt, &lease.secret), Some(id.clone()));
     match call(session, &keys::heartbeat(c), msg::encode(&h)).map(|p| msg::decode::<Ack>(&p)) {
         Some(Ok(Ack::Ok)) => {
             att.note(format!("checkpoint {id}"));
@@ -403,4 +421,79 @@ fn empty_folder(dir: &Path) -> std::io::Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// What the fake coordinator saw: each heartbeat's attempt, and when its call began and ended.
+    type Sent = Arc<Mutex<Vec<(u32, Instant, Instant)>>>;
+
+    fn wait_for(what: &str, mut done: impl FnMut() -> bool) {
+        let until = Instant::now() + Duration::from_secs(5);
+        while !done() {
+            assert!(Instant::now() < until, "timed out waiting for {what}");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    #[test]
+    fn a_short_attempt_is_not_beaten_for_and_finish_waits_out_a_beat_in_flight() {
+        let beats = Arc::new(Beats::default());
+        let sent: Sent = Arc::default();
+        let refuse = Arc::new(AtomicBool::new(false));
+        let thread = {
+            let (beats, sent, refuse) = (beats.clone(), sent.clone(), refuse.clone());
+            std::thread::spawn(move || {
+                heartbeat_loop("w", &beats, |h| {
+                    let began = Instant::now();
+                    std::thread::sleep(Duration::from_millis(60));
+                    sent.lock().expect("sent").push((h.attempt, began, Instant::now()));
+                    refuse.load(Ordering::Relaxed)
+                })
+            })
+        };
+        let task: protocol::TaskId = "p@1/s/0".parse().expect("task id");
+        let secret = protocol::LeaseSecret::from_hash(&blake3::hash(b"secret"));
+        let count = || sent.lock().expect("sent").len();
+
+        // Over before its first beat is due (a period after it started): never beaten for.
+        let short = Arc::new(Attempt::new());
+        beats.start_for(&short, (&task, 1, &secret), 150);
+        beats.finish();
+        std::thread::sleep(Duration::from_millis(300));
+        assert_eq!(count(), 0, "a finished attempt was beaten for");
+
+        // A long one is beaten for every period; `finish` returns only once the beat in
+        // flight has ended, and none follows.
+        let long = Arc::new(Attempt::new());
+        long.executor_done.store(true, Ordering::Relaxed);
+        beats.start_for(&long, (&task, 2, &secret), 20);
+        wait_for("a beat in flight", || beats.lock().calling);
+        beats.finish();
+        let finished = Instant::now();
+        let after = count();
+        assert!(after >= 1, "the long attempt got no heartbeat");
+        assert!(
+            sent.lock().expect("sent").iter().all(|&(a, _, ended)| a == 2 && ended <= finished),
+            "a beat outlived finish"
+        );
+        std::thread::sleep(Duration::from_millis(150));
+        assert_eq!(count(), after, "a beat came after finish");
+
+        // Refused: the lease is gone, the attempt is fenced and beaten for no more.
+        refuse.store(true, Ordering::Relaxed);
+        let fenced = Arc::new(Attempt::new());
+        fenced.executor_done.store(true, Ordering::Relaxed);
+        beats.start_for(&fenced, (&task, 3, &secret), 20);
+        wait_for("the refusal", || fenced.fenced.load(Ordering::Relaxed));
+        let refused_at = count();
+        std::thread::sleep(Duration::from_millis(150));
+        assert_eq!(count(), refused_at, "beats went on after a refusal");
+        beats.finish();
+
+        beats.stop();
+        thread.join().expect("the heartbeat thread");
+    }
 }
