@@ -49,8 +49,9 @@ pub(crate) fn slot_loop(ctx: &Ctx, slot: u32, stop: &AtomicBool) {
 }
 
 /// What a slot shares with its heartbeat thread: the attempt it beats for. Handing an
-/// attempt over and taking it back wake the thread only when it has nothing to wait for, so
-/// a short attempt costs it no wake-up at all (it looks when the next beat is due).
+/// attempt over wakes the thread only when it would otherwise sleep past the attempt's first
+/// beat (it has nothing to wait for, or waits for a later moment), and taking it back never
+/// does, so a stream of short attempts costs it no wake-up at all.
 #[derive(Default)]
 struct Beats {
     state: Mutex<BeatState>,
@@ -63,9 +64,21 @@ struct BeatState {
     current: Option<Current>,
     /// The thread is in a heartbeat call for `current`'s attempt.
     calling: bool,
-    /// The thread waits without a deadline: a new attempt must wake it.
-    idle: bool,
+    /// How the thread sleeps, when it does.
+    sleep: Sleep,
     stop: bool,
+}
+
+/// How a slot's heartbeat thread sleeps.
+#[derive(Default, Clone, Copy)]
+enum Sleep {
+    /// It does not.
+    #[default]
+    Awake,
+    /// Until this moment, or until woken.
+    Until(Instant),
+    /// Until woken.
+    Idle,
 }
 
 /// An attempt as its heartbeats need it.
@@ -110,7 +123,8 @@ impl Beats {
             stall_ms: heartbeat_ms.saturating_mul(6),
             due: att.started + period,
         });
-        if s.idle {
+        let due = att.started + period;
+        if matches!(s.sleep, Sleep::Idle) || matches!(s.sleep, Sleep::Until(t) if t > due) {
             self.changed.notify_all();
         }
     }
@@ -141,14 +155,16 @@ fn heartbeat_loop(worker: &str, beats: &Beats, mut send: impl FnMut(&Heartbeat) 
         }
         let now = Instant::now();
         let Some(cur) = s.current.as_mut() else {
-            s.idle = true;
+            s.sleep = Sleep::Idle;
             s = beats.changed.wait(s).unwrap_or_else(std::sync::PoisonError::into_inner);
-            s.idle = false;
+            s.sleep = Sleep::Awake;
             continue;
         };
         if now < cur.due {
-            let wait = cur.due - now;
+            let (wait, due) = (cur.due - now, cur.due);
+            s.sleep = Sleep::Until(due);
             s = beats.changed.wait_timeout(s, wait).unwrap_or_else(std::sync::PoisonError::into_inner).0;
+            s.sleep = Sleep::Awake;
             continue;
         }
         cur.due = now + cur.period;
@@ -482,6 +498,21 @@ mod tests {
         std::thread::sleep(Duration::from_millis(150));
         assert_eq!(count(), after, "a beat came after finish");
 
+        // A short period after a long one: the thread, asleep until the long attempt's beat,
+        // is woken for the short one's first.
+        let slow = Arc::new(Attempt::new());
+        beats.start_for(&slow, (&task, 4, &secret), 5_000);
+        wait_for("the thread asleep until the slow beat", || matches!(beats.lock().sleep, Sleep::Until(_)));
+        beats.finish();
+        let quick = Arc::new(Attempt::new());
+        quick.executor_done.store(true, Ordering::Relaxed);
+        let started = Instant::now();
+        beats.start_for(&quick, (&task, 5, &secret), 20);
+        wait_for("the quick attempt's beat", || sent.lock().expect("sent").iter().any(|&(a, _, _)| a == 5));
+        assert!(started.elapsed() < Duration::from_secs(1), "the first beat waited out the slow attempt's period");
+        beats.finish();
+        let before_refusal = count();
+
         // Refused: the lease is gone, the attempt is fenced and beaten for no more.
         refuse.store(true, Ordering::Relaxed);
         let fenced = Arc::new(Attempt::new());
@@ -489,6 +520,7 @@ mod tests {
         beats.start_for(&fenced, (&task, 3, &secret), 20);
         wait_for("the refusal", || fenced.fenced.load(Ordering::Relaxed));
         let refused_at = count();
+        assert!(refused_at > before_refusal, "the refused beat was not sent");
         std::thread::sleep(Duration::from_millis(150));
         assert_eq!(count(), refused_at, "beats went on after a refusal");
         beats.finish();
