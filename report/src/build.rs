@@ -260,13 +260,16 @@ fn task_rows(policies: &[PolicyInfo], shards: &[EvalShard]) -> Vec<TaskRow> {
         *row.ends[k].entry(e.reason.as_str().to_string()).or_default() += 1;
         if !e.actions_digest.is_empty() {
             digests[k].insert(&e.actions_digest);
-            row.distinct[k] = (digests[k].len() as u64, row.distinct[k].1 + 1);
+            row.distinct[k].1 += 1;
         }
     }
     rows.into_values()
-        .map(|(mut row, _)| {
+        .map(|(mut row, digests)| {
             if row.distinct.iter().all(|&(_, n)| n == 0) {
                 row.distinct.clear();
+            }
+            for (d, seen) in row.distinct.iter_mut().zip(&digests) {
+                d.0 = seen.len() as u64;
             }
             row
         })

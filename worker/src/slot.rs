@@ -113,6 +113,7 @@ impl Beats {
         heartbeat_ms: u64,
     ) {
         let period = Duration::from_millis(heartbeat_ms);
+        let due = att.started + period;
         let mut s = self.lock();
         s.current = Some(Current {
             att: att.clone(),
@@ -121,9 +122,8 @@ impl Beats {
             secret: secret.clone(),
             period,
             stall_ms: heartbeat_ms.saturating_mul(6),
-            due: att.started + period,
+            due,
         });
-        let due = att.started + period;
         if matches!(s.sleep, Sleep::Idle) || matches!(s.sleep, Sleep::Until(t) if t > due) {
             self.changed.notify_all();
         }
