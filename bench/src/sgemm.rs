@@ -40,7 +40,7 @@ pub const SQUARE: Shape = Shape { name: "1024^3", m: 1024, n: 1024, k: 1024 };
 /// frames').
 pub fn model_shapes(m: &ModelConfig, batch: usize, group: usize) -> Vec<Shape> {
     let frames = batch as f64 * m.frames_per_sample(Conditioning::Video, group);
-    let tokens = frames as usize * (m.image / m.patch).pow(2);
+    let tokens = frames as usize * m.frame_tokens();
     let d = m.width;
     vec![
         Shape { name: "vit qkv", m: tokens, n: 3 * d, k: d },

@@ -89,7 +89,7 @@ fn transformer(s: usize, d: usize, ratio: usize, layers: usize) -> f64 {
 
 fn resampler(m: &ModelConfig, frames: usize) -> f64 {
     let (d, n) = (m.width, m.latents);
-    let s = frames * (m.image / m.patch).pow(2) + n;
+    let s = frames * m.frame_tokens() + n;
     m.resampler_layers as f64
         * (linear(n, d, d)
             + 2.0 * linear(s, d, d)
@@ -100,8 +100,13 @@ fn resampler(m: &ModelConfig, frames: usize) -> f64 {
 
 /// FLOPs of chi over one frame.
 fn vit_frame(m: &ModelConfig) -> f64 {
-    let p = (m.image / m.patch).pow(2);
-    linear(p, 3 * m.patch * m.patch, m.width) + transformer(p, m.width, m.mlp_ratio, m.vit_layers)
+    let (p, tokens) = (m.patches(), m.frame_tokens());
+    let stem: f64 = m.keypoint_layers().into_iter().map(|(at, inputs, outputs)| linear(at, inputs, outputs)).sum();
+    let keypoint = if m.keypoints > 0 { linear(1, 2 * m.keypoints, m.width) } else { 0.0 };
+    linear(p, 3 * m.patch * m.patch, m.width)
+        + stem
+        + keypoint
+        + transformer(tokens, m.width, m.mlp_ratio, m.vit_layers)
 }
 
 /// FLOPs of the policy transformer and its action heads over one sample's tokens.
@@ -114,7 +119,7 @@ fn policy_head(m: &ModelConfig, conditioning: Conditioning) -> f64 {
 /// Forward FLOPs of one sample (policy, and the track heads when `tracks`), of `group` that
 /// share their episode's encoded images (`train.episode_samples`; 1 at inference).
 pub fn forward_flops(m: &ModelConfig, conditioning: Conditioning, tracks: bool, group: usize) -> f64 {
-    let p = (m.image / m.patch).pow(2);
+    let p = m.frame_tokens();
     let d = m.width;
     let mut f = m.frames_per_sample(conditioning, group) * vit_frame(m) + resampler(m, m.history);
     f += match conditioning {

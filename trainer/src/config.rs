@@ -45,6 +45,19 @@ pub struct ModelConfig {
     pub track_points: usize,
     /// Words of the instruction the language baseline reads.
     pub text_tokens: usize,
+    /// K: spatial-softmax keypoints a frame (robomimic's visual encoder). A small network over
+    /// each frame's 4x4-pixel cells ends in K feature maps; each map's softmax over its positions
+    /// gives one expected image position, and the K positions, as one token, join the ViT's
+    /// patch tokens before its transformer blocks. A patch token carries where in its patch
+    /// the pixels are only through its linear embedding; a keypoint is a coordinate. 0 (the
+    /// default) is off and is left out of the serialized configuration, so configurations
+    /// made before it keep their digests.
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub keypoints: usize,
+}
+
+fn is_zero_usize(v: &usize) -> bool {
+    *v == 0
 }
 
 /// Optimisation settings.
@@ -162,6 +175,27 @@ impl ShiftScope {
 }
 
 impl ModelConfig {
+    /// P: the ViT's patches a frame.
+    pub fn patches(&self) -> usize {
+        (self.image / self.patch).pow(2)
+    }
+
+    /// The tokens chi gives a frame: its patches, and the keypoint token with keypoints.
+    pub fn frame_tokens(&self) -> usize {
+        self.patches() + usize::from(self.keypoints > 0)
+    }
+
+    /// The keypoint stem's layers over a frame (see `model::Keypoints`), as `(cells, inputs a
+    /// cell, outputs a cell)` each: none without keypoints.
+    pub fn keypoint_layers(&self) -> Vec<(usize, usize, usize)> {
+        if self.keypoints == 0 {
+            return Vec::new();
+        }
+        let (c, hidden) = (crate::model::KEYPOINT_CELL, crate::model::KEYPOINT_HIDDEN);
+        let cells = (self.image / c).pow(2);
+        vec![(cells, 3 * c * c, hidden), (cells, hidden, hidden), (cells, hidden, self.keypoints)]
+    }
+
     /// Images of an episode's conditioning: the video's sampled frames, the goal image, or
     /// none (words).
     pub fn cond_frames(&self, conditioning: Conditioning) -> usize {
@@ -292,6 +326,13 @@ impl TrainerConfig {
             return Err(format!(
                 "train.episode_samples ({}) must divide train.batch ({}): a batch is whole episodes' samples",
                 t.episode_samples, t.batch
+            ));
+        }
+        let cell = crate::model::KEYPOINT_CELL;
+        if m.keypoints > 0 && !m.image.is_multiple_of(cell) {
+            return Err(format!(
+                "model.image ({}) must be a multiple of {cell} with model.keypoints: the keypoint stem cuts frames into cells of {cell} pixels",
+                m.image
             ));
         }
         if m.video_frames < 2 {

@@ -39,7 +39,8 @@ fn stack_params(m: &ModelConfig, layers: usize) -> f64 {
 /// The estimated parameter count of a variant (the track heads included where it trains them).
 pub fn parameters(m: &ModelConfig, variant: Variant) -> f64 {
     let d = m.width as f64;
-    let vit = stack_params(m, m.vit_layers) + 3.0 * (m.patch * m.patch) as f64 * d;
+    let stem: f64 = m.keypoint_layers().iter().map(|&(_, inputs, outputs)| (inputs * outputs) as f64).sum();
+    let vit = stack_params(m, m.vit_layers) + 3.0 * (m.patch * m.patch) as f64 * d + stem;
     let resampler = stack_params(m, m.resampler_layers);
     let resamplers = match variant.conditioning {
         Conditioning::Language => resampler + stack_params(m, 1),
@@ -52,10 +53,12 @@ pub fn parameters(m: &ModelConfig, variant: Variant) -> f64 {
 
 /// Activation floats of one training sample.
 fn activations(m: &ModelConfig, variant: Variant, group: usize) -> f64 {
-    let p = (m.image / m.patch).pow(2);
+    let p = m.frame_tokens();
     let g = group as f64;
     let cond_frames = m.cond_frames(variant.conditioning);
-    let vit = m.frames_per_sample(variant.conditioning, group) * stack(m, p, p, m.vit_heads, m.vit_layers);
+    // The keypoint stem keeps each layer's output and its GELU's.
+    let stem: f64 = m.keypoint_layers().iter().map(|&(at, _, outputs)| 2.0 * (at * outputs) as f64).sum();
+    let vit = m.frames_per_sample(variant.conditioning, group) * (stack(m, p, p, m.vit_heads, m.vit_layers) + stem);
     let resample = |frames: usize| stack(m, m.latents, frames * p + m.latents, m.resampler_heads, m.resampler_layers);
     let cond = match variant.conditioning {
         Conditioning::Language => stack(m, m.text_tokens, m.text_tokens, m.policy_heads, 1),

@@ -22,6 +22,7 @@ use burn::module::{Module, Param};
 use burn::nn::attention::{MultiHeadAttention, MultiHeadAttentionConfig};
 use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig};
 use burn::nn::{Embedding, EmbeddingConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::config::{Conditioning, ModelConfig};
@@ -82,9 +83,60 @@ fn attend(mha: &MultiHeadAttention, q: Tensor<3>, kv: Tensor<3>) -> Tensor<3> {
 pub struct Vit {
     patch_embed: Linear,
     pos: Param<Tensor<2>>,
+    /// The spatial-softmax keypoint token, with `model.keypoints`.
+    keypoints: Option<Keypoints>,
     blocks: TransformerEncoder,
     norm: LayerNorm,
     patch: usize,
+}
+
+/// Spatial-softmax keypoints (Levine et al. 2016; robomimic's visual core): each frame cut
+/// into cells of [`KEYPOINT_CELL`] pixels a side, a small per-cell network (a 1x1-convolution
+/// stack over the cells, `3 c c -> 32 -> 32 -> K`, GELU between) giving K feature maps on the
+/// `H/c x W/c` grid, a softmax over each map's positions, and each map's expected position in
+/// [-1, 1]: `[B, 2K]` coordinates, embedded as one token. The cells do not overlap, so every
+/// layer is one matrix product over all cells of all frames: a first trial with burn's
+/// overlapping convolutions (5x5 and 3x3, strides 2) was several times slower on the CPU
+/// backend than this stem.
+#[derive(Module, Debug)]
+pub struct Keypoints {
+    layers: Vec<Linear>,
+    embed: Linear,
+    /// Added to the token: its place among the patch tokens, as `pos` is theirs.
+    pos: Param<Tensor<2>>,
+}
+
+/// The keypoint stem's cell, pixels a side.
+pub const KEYPOINT_CELL: usize = 4;
+
+/// The keypoint stem's hidden features a cell.
+pub const KEYPOINT_HIDDEN: usize = 32;
+
+impl Keypoints {
+    fn new(m: &ModelConfig, device: &Device) -> Self {
+        let c = KEYPOINT_CELL;
+        let sizes = [3 * c * c, KEYPOINT_HIDDEN, KEYPOINT_HIDDEN, m.keypoints];
+        Keypoints {
+            layers: sizes.windows(2).map(|io| LinearConfig::new(io[0], io[1]).init(device)).collect(),
+            embed: LinearConfig::new(2 * m.keypoints, m.width).init(device),
+            pos: normal([1, m.width], device),
+        }
+    }
+
+    /// `[B, 3, H, W]` -> the keypoint token `[B, 1, d]`.
+    fn forward(&self, x: Tensor<4>) -> Tensor<3> {
+        let [b, _, h, w] = x.dims();
+        let (gh, gw) = (h / KEYPOINT_CELL, w / KEYPOINT_CELL);
+        let last = self.layers.len() - 1;
+        let maps = self.layers.iter().enumerate().fold(fused::patches(x, KEYPOINT_CELL), |x, (i, layer)| {
+            let y = dense(layer, x);
+            if i < last { fused::gelu(y) } else { y }
+        });
+        let k = maps.dims()[2];
+        let maps: Tensor<4> = maps.swap_dims(1, 2).reshape([b, k, gh, gw]);
+        let token = self.embed.forward(spatial_softmax(maps)) + self.pos.val();
+        token.unsqueeze_dim::<3>(1)
+    }
 }
 
 impl Vit {
@@ -94,16 +146,21 @@ impl Vit {
         Vit {
             patch_embed: LinearConfig::new(3 * p * p, m.width).init(device),
             pos: normal([n, m.width], device),
+            keypoints: (m.keypoints > 0).then(|| Keypoints::new(m, device)),
             blocks: blocks(m.width, m.vit_heads, m.vit_layers, m.mlp_ratio, device),
             norm: layer_norm(m.width, device),
             patch: p,
         }
     }
 
-    /// `[B, 3, H, W]` -> `[B, P, d]`.
+    /// `[B, 3, H, W]` -> `[B, P, d]`, or `[B, P + 1, d]` with keypoints (their token last).
     pub fn forward(&self, x: Tensor<4>) -> Tensor<3> {
-        let x = self.embed(fused::patches(x, self.patch)) + self.pos.val().unsqueeze::<3>();
-        fused::layer_norm(&self.norm, encode(&self.blocks, x))
+        let tokens = self.embed(fused::patches(x.clone(), self.patch)) + self.pos.val().unsqueeze::<3>();
+        let tokens = match &self.keypoints {
+            Some(kp) => Tensor::cat(vec![tokens, kp.forward(x)], 1),
+            None => tokens,
+        };
+        fused::layer_norm(&self.norm, encode(&self.blocks, tokens))
     }
 
     /// The patch embedding, `[B, P, 3 p p]` -> `[B, P, d]`, as a sum of products over at most
@@ -132,6 +189,25 @@ impl Vit {
         };
         y.reshape([b, n, d])
     }
+}
+
+/// Each of `[B, K, H, W]` maps' expected position under the softmax over its H W positions:
+/// `[B, 2K]`, the K x coordinates then the K y coordinates, in [-1, 1] from the left (top)
+/// edge to the right (bottom) one, a position at its pixel's centre.
+pub fn spatial_softmax(maps: Tensor<4>) -> Tensor<2> {
+    let [b, k, h, w] = maps.dims();
+    let p: Tensor<3> = softmax(maps.reshape([b * k, h * w]), 1).reshape([b * k, h, w]);
+    let device = p.device();
+    let centres = |n: usize| -> Tensor<2> {
+        let at: Vec<f32> = (0..n).map(|i| (2 * i + 1) as f32 / n as f32 - 1.0).collect();
+        Tensor::from_data(TensorData::new(at, [1, n]), &device)
+    };
+    // x: the column marginal against the column centres; y: the row marginal.
+    let px: Tensor<2> = p.clone().sum_dim(1).reshape([b * k, w]);
+    let py: Tensor<2> = p.sum_dim(2).reshape([b * k, h]);
+    let x: Tensor<2> = (px * centres(w)).sum_dim(1).reshape([b, k]);
+    let y: Tensor<2> = (py * centres(h)).sum_dim(1).reshape([b, k]);
+    Tensor::cat(vec![x, y], 1)
 }
 
 /// The longest dot product the policy's matrix products take in one piece. The CPU backend's
@@ -512,4 +588,25 @@ pub struct Trainee {
     pub net: PolicyNet,
     /// The track heads (absent without the track loss).
     pub tracks: Option<TrackHeads>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A map with one high peak puts its keypoint at that pixel's centre; a flat map, at
+    /// the image's centre.
+    #[test]
+    fn a_keypoint_is_where_its_map_peaks() {
+        let device = crate::train::train_device().expect("device");
+        let (h, w) = (8, 16);
+        let mut v = vec![0.0f32; 2 * h * w];
+        v[3 * w + 12] = 40.0; // map 0: row 3, column 12
+        let maps = Tensor::<4>::from_data(TensorData::new(v, [1, 2, h, w]), &device);
+        let got: Vec<f32> = spatial_softmax(maps).into_data().try_to_vec::<f32>().expect("f32");
+        let want = [(2.0 * 12.0 + 1.0) / 16.0 - 1.0, 0.0, (2.0 * 3.0 + 1.0) / 8.0 - 1.0, 0.0];
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-4, "{got:?} against {want:?}");
+        }
+    }
 }

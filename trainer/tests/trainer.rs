@@ -53,7 +53,7 @@ fn every_module_has_the_documented_shapes() {
     let batch = build_batch(&set, &mixture, m, &c.train, trainer::Conditioning::Video, 1);
     let bt = BatchTensors::new(&batch, m, trainer::Conditioning::Video, 2, &device);
     let frames = t.net.encode_frames(bt.history.clone());
-    let patches = (m.image / m.patch) * (m.image / m.patch);
+    let patches = m.patches();
     assert_eq!(frames.dims(), [4, m.history, patches, m.width]);
     let cond = t.net.condition(bt.cond.clone());
     assert_eq!(cond.z.dims(), [4, m.latents, m.width]);
@@ -90,6 +90,11 @@ fn every_module_has_the_documented_shapes() {
     assert!(lang.tracks.is_none());
     let ids = Tensor::<2, Int>::from_data(TensorData::new(vec![2i64; 4 * m.text_tokens], [4, m.text_tokens]), &device);
     assert_eq!(lang.net.condition(CondTensor::Words(ids)).z.dims(), [4, m.text_tokens, m.width]);
+    // Keypoints add one token a frame, after the patches'.
+    let mut kc = c.clone();
+    kc.model.keypoints = 6;
+    let kt = init_trainee(&kc, Variant::named("gen2act").expect("variant"), &set, &device);
+    assert_eq!(kt.net.encode_frames(bt.history.clone()).dims(), [4, m.history, patches + 1, m.width]);
     let goal = init_trainee(&c, Variant::named("rt1-gc").expect("rt1-gc"), &set, &device);
     let gb = build_batch(&set, &mixture, m, &c.train, trainer::Conditioning::Goal, 1);
     let gt = BatchTensors::new(&gb, m, trainer::Conditioning::Goal, 2, &device);
@@ -424,7 +429,13 @@ fn the_track_loss_is_all_that_separates_gen2act_from_gen2act_without_tracks() {
 /// A Gen2Act policy of the `tiny` configuration trained two steps (batch 2) on `n` synthetic
 /// demos of 10 frames, and the demos.
 fn tiny_policy(n: usize) -> (Policy, trainer::TrainSet) {
+    tiny_policy_with(n, 0)
+}
+
+/// [`tiny_policy`] with `keypoints` spatial-softmax keypoints a frame.
+fn tiny_policy_with(n: usize, keypoints: usize) -> (Policy, trainer::TrainSet) {
     let mut c = TrainerConfig::named_or_file("tiny").expect("tiny");
+    c.model.keypoints = keypoints;
     c.train.steps = 2;
     c.train.checkpoint_every = 2;
     c.train.batch = 2;
@@ -465,7 +476,13 @@ fn inference_is_bit_for_bit_repeatable_under_concurrent_load() {
 /// before the patch embedding's products were kept to [`trainer::model::MAX_DOT`] inputs.
 #[test]
 fn an_episode_gets_the_same_logits_alone_and_in_any_batch() {
-    let (p, set) = tiny_policy(9);
+    for keypoints in [0, 16] {
+        an_episode_alone_and_in_batches(keypoints);
+    }
+}
+
+fn an_episode_alone_and_in_batches(keypoints: usize) {
+    let (p, set) = tiny_policy_with(9, keypoints);
     let conds: Vec<_> = set.demos.iter().map(|d| p.condition(&d.video, "").expect("condition")).collect();
     // Histories of several lengths, so that rows differ in what they repeat too.
     let envs: Vec<(&[trainer::Image], &trainer::EnvCondition)> =
@@ -484,7 +501,10 @@ fn an_episode_gets_the_same_logits_alone_and_in_any_batch() {
         for (i, one) in alone.iter().enumerate().take(b) {
             let got = &all[i * n..(i + 1) * n];
             let differ = got.iter().zip(one).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
-            assert_eq!(differ, 0, "episode {i} in a batch of {b}: {differ} of {n} logits differ from its logits alone");
+            assert_eq!(
+                differ, 0,
+                "{keypoints} keypoints, episode {i} in a batch of {b}: {differ} of {n} logits differ from its logits alone"
+            );
         }
     }
     // In another order too.
@@ -621,7 +641,13 @@ fn the_libtorch_backend_gives_the_losses_and_gradients_of_flex() {
 /// history slid by one frame, grew, jumped to other frames, or one environment came twice.
 #[test]
 fn kept_frame_tokens_give_the_logits_of_frames_encoded_afresh() {
-    let (p, set) = tiny_policy(3);
+    for keypoints in [0, 16] {
+        kept_frame_tokens_with(keypoints);
+    }
+}
+
+fn kept_frame_tokens_with(keypoints: usize) {
+    let (p, set) = tiny_policy_with(3, keypoints);
     let (a, b) = (&set.demos[0], &set.demos[1]);
     let ca = p.condition(&a.video, "").expect("condition a");
     let cb = p.condition(&b.video, "").expect("condition b");
