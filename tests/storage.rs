@@ -71,13 +71,17 @@ fn completed_once_on_the_accepted_inputs(c: &mut Cluster) {
     assert_eq!(read, accepted, "the reduce task read other outputs than the store accepted");
 }
 
+/// The 15th write, as the flush test's 15th flush: the coordinator writes each batch of the
+/// events it takes together once, so a loaded host (CI's, running the other tests beside this
+/// one) takes more events a write and makes fewer writes for the whole pipeline; at `write:40`
+/// one CI run finished all 41 tasks before a 40th write.
 #[test]
 fn a_failed_store_write_stops_the_coordinator_and_a_restart_finishes_the_work_once() {
-    let mut c = Cluster::configured("failwrite", &[], &[("G2A_FAULT_STORE", "write:40")], None);
+    let mut c = Cluster::configured("failwrite", &[], &[("G2A_FAULT_STORE", "write:15")], None);
     c.add_worker("w0", "test");
     c.add_worker("w1", "test");
     c.submit(&common::work_then_reduce("durable", 40, 150));
-    stops_then_resumes(&mut c, "write 40 failed on purpose");
+    stops_then_resumes(&mut c, "write 15 failed on purpose");
 }
 
 #[test]
