@@ -133,6 +133,16 @@ pub struct TrainConfig {
     /// keep their digests.
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub episode_samples: usize,
+    /// The share of samples whose step is drawn from their demo's first `early_steps` steps
+    /// instead of from all of them: the approach, where the object's place decides the
+    /// action, is a tenth of a tabletop demo's steps, and drawn uniformly it is seen too
+    /// rarely for any policy to fit it (docs/results/tabletop.md). 0 (the default) draws
+    /// every step alike, as before, and is left out of the serialized configuration.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub early_share: f64,
+    /// How many of each demo's first steps `early_share` draws from.
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub early_steps: usize,
 }
 
 fn one() -> usize {
@@ -321,6 +331,12 @@ impl TrainerConfig {
         ];
         if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
             return Err(format!("{name} must be at least 1"));
+        }
+        if !(0.0..=1.0).contains(&t.early_share) {
+            return Err(format!("train.early_share ({}) must be a share, from 0 to 1", t.early_share));
+        }
+        if t.early_share > 0.0 && t.early_steps == 0 {
+            return Err("train.early_share needs train.early_steps, the first steps it draws from (1 or more)".into());
         }
         if !t.batch.is_multiple_of(t.episode_samples) {
             return Err(format!(

@@ -430,7 +430,11 @@ pub fn build_batch(
             // The first of `g` consecutive steps, so early that only the last of them is the
             // episode's first step: every step of the episode is then in `g` of the equally
             // likely starts. Steps outside the episode are masked out.
-            let first = rng.index(d.actions.len() + g - 1) as i64 - (g as i64 - 1);
+            // With `early_share`, that share of them from the episode's first steps only
+            // (no draw for it when it is 0, so the draws stay those of before).
+            let early = train.early_share > 0.0 && rng.chance(train.early_share);
+            let span = if early { train.early_steps.min(d.actions.len()) } else { d.actions.len() };
+            let first = rng.index(span + g - 1) as i64 - (g as i64 - 1);
             episode_samples(set, d, first, g, model, train, conditioning, &mut rng, true)
         })
         .collect();
@@ -642,6 +646,46 @@ mod tests {
             }
         }
         assert!(changed >= 18, "only {changed} of 20 draws changed the image");
+    }
+
+    /// `early_share` of the samples come from the first `early_steps` steps, and with it at 0
+    /// the batches are the bits of before.
+    #[test]
+    fn early_steps_draw_their_share_of_the_samples_and_off_changes_nothing() {
+        let mut c = crate::TrainerConfig::named_or_file("tiny").expect("tiny");
+        c.model.image = 16;
+        c.model.patch = 8;
+        let mut set = crate::synthetic::demos(1, c.model.image, 12, 3);
+        let d = &mut set.demos[0];
+        let dims = d.actions[0].len();
+        // Each step's action says which step it is.
+        d.actions = (0..d.actions.len() as u32).map(|t| vec![t; dims]).collect();
+        let steps = d.actions.len();
+        let mixture = Mixture::new(&set.demos, &[]).expect("mixture");
+        let drawn = |train: &TrainConfig| -> Vec<i64> {
+            (0..40)
+                .flat_map(|step| {
+                    let b = build_batch(&set, &mixture, &c.model, train, Conditioning::Video, step);
+                    b.actions.chunks(dims).map(|a| a[0]).collect::<Vec<_>>()
+                })
+                .collect()
+        };
+        let plain = drawn(&c.train);
+        let mut off = c.train.clone();
+        off.early_steps = 3;
+        assert_eq!(drawn(&off), plain, "early_steps alone draws nothing more");
+        let mut all_early = off.clone();
+        all_early.early_share = 1.0;
+        let early = drawn(&all_early);
+        assert!(early.iter().all(|&t| t < 3) && (0..3).all(|t| early.contains(&t)), "{early:?}");
+        let mut half = off;
+        half.early_share = 0.5;
+        let mixed = drawn(&half);
+        let share = mixed.iter().filter(|&&t| t < 3).count() as f64 / mixed.len() as f64;
+        // Half from the first 3 steps, half from all `steps`: 0.5 + 0.5 * 3 / steps of them early.
+        let want = 0.5 + 0.5 * 3.0 / steps as f64;
+        assert!((share - want).abs() < 0.1, "{share} of the samples early, against {want}");
+        assert!(mixed.iter().any(|&t| t >= 3), "the rest of the steps still drawn");
     }
 
     #[test]
