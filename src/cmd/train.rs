@@ -5,7 +5,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
 use clap::Args;
-use sim_workers::datagen::Manifest;
 use trainer::{MixtureComponent, Observer, StepReport, TrainRun, TrainerConfig};
 
 use super::sim::SuiteArg;
@@ -94,17 +93,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     let mut sets = Vec::new();
     for d in &a.data {
         let dir = dataset_dir(d);
-        let manifest = Manifest::read(&dir).with_context(|| format!("dataset {}", dir.display()))?;
-        let splits: Vec<String> = {
-            let mut s: Vec<String> = manifest.pairs.iter().map(|p| p.split.clone()).collect();
-            s.sort();
-            s.dedup();
-            s
-        };
-        let files = |rec: &sim_workers::datagen::PairRecord| -> Result<(PathBuf, PathBuf), worker::ExecError> {
-            Ok((dir.join("episodes").join(&rec.episode), dir.join("pairs").join(&rec.pair)))
-        };
-        let set = training::load_set(&suite, &manifest, &splits, cfg.model.image, dir.display().to_string(), &files)
+        let set = training::load_folder(&suite, &dir, cfg.model.image)
             .map_err(|e| anyhow::anyhow!("dataset {}: {e}", dir.display()))?;
         sets.push(set);
     }

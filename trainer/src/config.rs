@@ -195,8 +195,9 @@ impl ModelConfig {
         self.patches() + usize::from(self.keypoints > 0)
     }
 
-    /// The keypoint stem's layers over a frame (see `model::Keypoints`), as `(cells, inputs a
-    /// cell, outputs a cell)` each: none without keypoints.
+    /// The keypoint stem's layers over a frame, as `(cells, inputs a cell, outputs a cell)`
+    /// each: none without keypoints. `model::Keypoints` is built from them, and the FLOP and
+    /// memory estimates count them.
     pub fn keypoint_layers(&self) -> Vec<(usize, usize, usize)> {
         if self.keypoints == 0 {
             return Vec::new();

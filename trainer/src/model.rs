@@ -114,10 +114,12 @@ pub const KEYPOINT_HIDDEN: usize = 32;
 
 impl Keypoints {
     fn new(m: &ModelConfig, device: &Device) -> Self {
-        let c = KEYPOINT_CELL;
-        let sizes = [3 * c * c, KEYPOINT_HIDDEN, KEYPOINT_HIDDEN, m.keypoints];
         Keypoints {
-            layers: sizes.windows(2).map(|io| LinearConfig::new(io[0], io[1]).init(device)).collect(),
+            layers: m
+                .keypoint_layers()
+                .into_iter()
+                .map(|(_, inputs, outputs)| LinearConfig::new(inputs, outputs).init(device))
+                .collect(),
             embed: LinearConfig::new(2 * m.keypoints, m.width).init(device),
             pos: normal([1, m.width], device),
         }
@@ -141,8 +143,7 @@ impl Keypoints {
 
 impl Vit {
     fn new(m: &ModelConfig, device: &Device) -> Self {
-        let p = m.patch;
-        let n = (m.image / p) * (m.image / p);
+        let (p, n) = (m.patch, m.patches());
         Vit {
             patch_embed: LinearConfig::new(3 * p * p, m.width).init(device),
             pos: normal([n, m.width], device),

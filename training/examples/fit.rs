@@ -21,24 +21,15 @@
 //! bin.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use sim_workers::datagen::{Manifest, PairRecord};
 use trainer::{Decode, EnvCondition, Image, Policy, TrainSet};
 
 type Fail = Box<dyn std::error::Error>;
 
 fn load(dir: &Path, size: usize) -> Result<TrainSet, Fail> {
     let suite = sim_workers::suite::Suite::builtin()?;
-    let manifest = Manifest::read(dir).map_err(|e| format!("dataset {}: {e}", dir.display()))?;
-    let mut splits: Vec<String> = manifest.pairs.iter().map(|p| p.split.clone()).collect();
-    splits.sort();
-    splits.dedup();
-    let files = |rec: &PairRecord| -> Result<(PathBuf, PathBuf), worker::ExecError> {
-        Ok((dir.join("episodes").join(&rec.episode), dir.join("pairs").join(&rec.pair)))
-    };
-    training::load_set(&suite, &manifest, &splits, size, dir.display().to_string(), &files)
-        .map_err(|e| format!("dataset {}: {e}", dir.display()).into())
+    training::load_folder(&suite, dir, size).map_err(|e| format!("dataset {}: {e}", dir.display()).into())
 }
 
 /// The task a demo belongs to, for grouping: its instruction's first word.

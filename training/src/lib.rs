@@ -136,6 +136,20 @@ pub fn load_set(
     Ok(TrainSet { demos, action_space: space, vocabulary, identity })
 }
 
+/// A `g2a datagen` folder's pairs, of every split it holds, decoded into a training set at
+/// `size` pixels; the folder names the set.
+pub fn load_folder(suite: &Suite, dir: &Path, size: usize) -> Result<TrainSet, ExecError> {
+    // The manifest's error names its file.
+    let manifest = Manifest::read(dir).map_err(|e| ExecError::BadInput(e.to_string()))?;
+    let mut splits: Vec<String> = manifest.pairs.iter().map(|p| p.split.clone()).collect();
+    splits.sort();
+    splits.dedup();
+    let files = |rec: &PairRecord| -> Result<(PathBuf, PathBuf), ExecError> {
+        Ok((dir.join("episodes").join(&rec.episode), dir.join("pairs").join(&rec.pair)))
+    };
+    load_set(suite, &manifest, &splits, size, dir.display().to_string(), &files)
+}
+
 /// The training settings of a stage named `stage`: a named configuration (or a file), with
 /// any setting overridden by `set = ["model.patch=8", ...]` (`section.field=value`, as `g2a
 /// bench follow --set`; the configuration's name then records them, `tiny+model.patch=8`),
