@@ -95,9 +95,8 @@ pub struct Vit {
 /// stack over the cells, `3 c c -> 32 -> 32 -> K`, GELU between) giving K feature maps on the
 /// `H/c x W/c` grid, a softmax over each map's positions, and each map's expected position in
 /// [-1, 1]: `[B, 2K]` coordinates, embedded as one token. The cells do not overlap, so every
-/// layer is one matrix product over all cells of all frames: a first trial with burn's
-/// overlapping convolutions (5x5 and 3x3, strides 2) was several times slower on the CPU
-/// backend than this stem.
+/// layer is one matrix product over all cells of all frames (burn's overlapping convolutions
+/// were tried first; the two were not timed side by side).
 #[derive(Module, Debug)]
 pub struct Keypoints {
     layers: Vec<Linear>,
