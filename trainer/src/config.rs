@@ -56,6 +56,10 @@ pub struct ModelConfig {
     pub keypoints: usize,
 }
 
+fn is_zero_u64(v: &u64) -> bool {
+    *v == 0
+}
+
 fn is_zero_usize(v: &usize) -> bool {
     *v == 0
 }
@@ -143,6 +147,11 @@ pub struct TrainConfig {
     /// How many of each demo's first steps `early_share` draws from.
     #[serde(default, skip_serializing_if = "is_zero_usize")]
     pub early_steps: usize,
+    /// The optimizer step at which `early_share` stops: a curriculum, the first steps first
+    /// (say `early_share = 1` until step 1000), then every step alike. 0 (the default) keeps
+    /// the share for the whole run and is left out of the serialized configuration.
+    #[serde(default, skip_serializing_if = "is_zero_u64")]
+    pub early_until: u64,
 }
 
 fn one() -> usize {
@@ -335,6 +344,9 @@ impl TrainerConfig {
         }
         if !(0.0..=1.0).contains(&t.early_share) {
             return Err(format!("train.early_share ({}) must be a share, from 0 to 1", t.early_share));
+        }
+        if t.early_until > 0 && t.early_share == 0.0 {
+            return Err("train.early_until ends train.early_share, which is 0: set the share too".into());
         }
         if t.early_share > 0.0 && t.early_steps == 0 {
             return Err("train.early_share needs train.early_steps, the first steps it draws from (1 or more)".into());

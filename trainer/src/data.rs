@@ -431,8 +431,10 @@ pub fn build_batch(
             // episode's first step: every step of the episode is then in `g` of the equally
             // likely starts. Steps outside the episode are masked out.
             // With `early_share`, that share of them from the episode's first steps only
-            // (no draw for it when it is 0, so the draws stay those of before).
-            let early = train.early_share > 0.0 && rng.chance(train.early_share);
+            // (no draw for it when it is 0, or past `early_until`, so the draws stay those of
+            // before).
+            let on = train.early_share > 0.0 && (train.early_until == 0 || step < train.early_until);
+            let early = on && rng.chance(train.early_share);
             let span = if early { train.early_steps.min(d.actions.len()) } else { d.actions.len() };
             let first = rng.index(span + g - 1) as i64 - (g as i64 - 1);
             episode_samples(set, d, first, g, model, train, conditioning, &mut rng, true)
@@ -686,6 +688,14 @@ mod tests {
         let want = 0.5 + 0.5 * 3.0 / steps as f64;
         assert!((share - want).abs() < 0.1, "{share} of the samples early, against {want}");
         assert!(mixed.iter().any(|&t| t >= 3), "the rest of the steps still drawn");
+        // A curriculum: the first steps only until step 20, then every step as without it.
+        let mut until = all_early;
+        until.early_until = 20;
+        let curriculum = drawn(&until);
+        let per_step = c.train.batch;
+        assert!(curriculum[..20 * per_step].iter().all(|&t| t < 3), "{curriculum:?}");
+        assert_eq!(curriculum[20 * per_step..], plain[20 * per_step..], "past early_until the draws of before");
+        assert_eq!(curriculum[..20 * per_step], early[..20 * per_step]);
     }
 
     #[test]
