@@ -138,8 +138,9 @@ fn cut_off_mid_task(name: &str, cut_for: Duration) -> (Cluster, std::path::PathB
 /// completing; and whether wa's outbox is empty.
 fn settle(mut c: Cluster, name: &str) -> (u32, Vec<u32>) {
     let outbox = c.store.path().join("worker-wa").join("outbox");
-    let left: Vec<_> =
-        std::fs::read_dir(&outbox).map(|d| d.flatten().map(|e| e.file_name()).collect()).unwrap_or_default();
+    let mut left = worker::outbox_waiting(&outbox).expect("wa's outbox");
+    let folders = std::fs::read_dir(&outbox).into_iter().flatten().flatten().filter(|e| e.path().is_dir());
+    left.extend(folders.map(|e| e.file_name().to_string_lossy().into_owned()));
     assert!(left.is_empty(), "wa kept a report it cannot send: {left:?}");
     c.kill_coordinator();
     let history = History::open(c.store.path());

@@ -561,11 +561,7 @@ fn finished_work_waits_in_the_outbox_across_a_coordinator_outage_and_a_worker_re
     c.kill_coordinator();
     // The three attempts finish with no coordinator to report or upload to, and wait on disk.
     let outbox = c.store.path().join("worker-w").join("outbox");
-    let waiting = || {
-        std::fs::read_dir(&outbox)
-            .map(|d| d.flatten().filter(|e| e.file_name().to_string_lossy().ends_with(".entry")).count())
-            .unwrap_or(0)
-    };
+    let waiting = || worker::outbox_waiting(&outbox).map(|w| w.len()).unwrap_or(0);
     let t = Instant::now();
     while waiting() < 3 {
         assert!(t.elapsed() < Duration::from_secs(30), "{} attempts wait in {}", waiting(), outbox.display());
@@ -602,7 +598,11 @@ fn finished_work_waits_in_the_outbox_across_a_coordinator_outage_and_a_worker_re
     let bytes = std::fs::read(&out).expect("the big output");
     assert_eq!((bytes.len(), protocol::ArtifactId::of(&bytes).to_string()), (5_000_000, id));
     let t = Instant::now();
-    while std::fs::read_dir(&outbox).map(|d| d.count()).unwrap_or(0) > 0 {
+    // Nothing waits, and no output folder is left.
+    let left = || {
+        waiting() + std::fs::read_dir(&outbox).map(|d| d.flatten().filter(|e| e.path().is_dir()).count()).unwrap_or(0)
+    };
+    while left() > 0 {
         assert!(t.elapsed() < Duration::from_secs(10), "answered attempts stay in the outbox");
         std::thread::sleep(Duration::from_millis(100));
     }

@@ -35,6 +35,7 @@ pub mod transfer;
 pub use context::{Context, ExecError, Executor, Output, TaskContext};
 pub use courier::PREFETCH_BELOW;
 pub use metrics::WorkerMetrics;
+pub use outbox::waiting_in as outbox_waiting;
 
 /// How to run a worker.
 #[derive(Debug, Clone)]

@@ -6,22 +6,25 @@
 //! on them); what no coordinator answered then is sent by the outbox's thread, again and
 //! again, until one does.
 //!
-//! An entry is one file, `attempt-*.entry`: the report without its outputs' bytes (a JSON
-//! line), then the small outputs' bytes one after the other. Outputs too large to ride in the
-//! report wait beside it in `attempt-*.files/` until they are uploaded. The entry file is
-//! written under a temporary name and renamed into place, so it is whole or absent, and its
-//! appearing is what makes the attempt wait (a `.files` folder without its entry is left
-//! over from a worker killed while writing, and goes at the next start). An entry is synced
-//! to disk once its report goes unanswered (it will wait), so one that waits survives the
-//! host's crash as well as the worker's; the happy path pays no `fsync`, and no folder is
-//! made or removed for an attempt whose outputs all ride in its report. A report sent twice
-//! (a reply lost, or the courier and the thread both sending) is answered as the first was:
-//! the coordinator applies it once.
+//! The entries live in one append-only log, `outbox.log`: each entry is a record (the report
+//! without its outputs' bytes as a JSON line, then the small outputs' bytes one after the
+//! other), written with one `write` and checked by its hash, and answered entries are
+//! forgotten by a short record of their name. A worker killed mid-write leaves a torn last
+//! record, which the next start cuts off, so an entry is whole or absent; the log is written
+//! anew, with only what waits, once it grows past [`COMPACT_BYTES`]. Outputs too large to ride
+//! in the report wait beside it in `attempt-*.files/` until they are uploaded (a `.files`
+//! folder without its entry is left over from a worker killed while writing, and goes at the
+//! next start). The log is synced to disk once a report goes unanswered (it will wait), so
+//! an entry that waits survives the host's crash as well as the worker's; the happy path pays
+//! no `fsync` and makes or removes no file: a file an attempt cost the kernel an inode made,
+//! renamed and removed (#39). A report sent twice (a reply lost, the courier and the
+//! thread both sending, or an answered entry whose forgetting a crash undid) is answered as
+//! the first was: the coordinator applies it once.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use protocol::msg::{self, Ack, FailureKind, InlineOutput, Lease, Outcome, Report, ReportCall, ReportItem, keys};
@@ -34,9 +37,16 @@ use crate::{Ctx, ExecError, Output, call};
 /// How often the outbox's thread sends what waits.
 const RESEND_EVERY: Duration = Duration::from_millis(500);
 
+/// The log is written anew, with only the entries that wait, once it is this long.
+const COMPACT_BYTES: u64 = 4 << 20;
+
+/// The log's file name in the outbox folder.
+const LOG: &str = "outbox.log";
+
 /// The finished attempts on disk, and which of them a sender holds now.
 pub(crate) struct Outbox {
     dir: PathBuf,
+    log: Mutex<Log>,
     sending: Mutex<BTreeSet<String>>,
     /// The entries that may have a `.files` folder: so an attempt whose outputs all ride in
     /// its report costs no look for one.
@@ -95,24 +105,46 @@ impl Waiting {
 }
 
 impl Outbox {
-    /// The outbox in `dir`; what a worker killed while writing an entry left goes.
+    /// The outbox in `dir`: its log read back (a torn last record, from a worker killed while
+    /// writing it, cut off), entries of the one-file-an-entry layout of before moved into
+    /// it, and `.files` folders without an entry removed.
     pub(crate) fn open(dir: PathBuf) -> std::io::Result<Self> {
         std::fs::create_dir_all(&dir)?;
-        let mut with_files = BTreeSet::new();
+        let mut log = Log::open(&dir)?;
         for e in std::fs::read_dir(&dir)? {
             let e = e?;
             let name = e.file_name().to_string_lossy().into_owned();
             if name.starts_with("tmp-") {
                 std::fs::remove_file(e.path())?;
-            } else if let Some(stem) = name.strip_suffix(".files") {
-                if dir.join(format!("{stem}.entry")).exists() {
+            } else if let Some(stem) = name.strip_suffix(".entry") {
+                // The layout before the log: one whole file an entry.
+                log.put(stem, std::fs::read(e.path())?)?;
+                log.file.sync_data()?;
+                std::fs::remove_file(e.path())?;
+            }
+        }
+        let mut with_files = BTreeSet::new();
+        for e in std::fs::read_dir(&dir)? {
+            let e = e?;
+            let name = e.file_name().to_string_lossy().into_owned();
+            if let Some(stem) = name.strip_suffix(".files") {
+                if log.live.contains_key(stem) {
                     with_files.insert(stem.to_string());
                 } else {
                     std::fs::remove_dir_all(e.path())?;
                 }
             }
         }
-        Ok(Outbox { dir, sending: Mutex::new(BTreeSet::new()), with_files: Mutex::new(with_files) })
+        Ok(Outbox {
+            dir,
+            log: Mutex::new(log),
+            sending: Mutex::new(BTreeSet::new()),
+            with_files: Mutex::new(with_files),
+        })
+    }
+
+    fn log(&self) -> std::sync::MutexGuard<'_, Log> {
+        self.log.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
     /// Entry `name` may have a `.files` folder from now on.
@@ -133,16 +165,7 @@ impl Outbox {
     }
 
     fn names(&self) -> Vec<String> {
-        let Ok(entries) = std::fs::read_dir(&self.dir) else { return Vec::new() };
-        let mut names: Vec<String> = entries
-            .filter_map(|e| e.ok()?.file_name().into_string().ok()?.strip_suffix(".entry").map(str::to_string))
-            .collect();
-        names.sort();
-        names
-    }
-
-    fn entry_path(&self, name: &str) -> PathBuf {
-        self.dir.join(format!("{name}.entry"))
+        self.log().live.keys().cloned().collect()
     }
 
     fn files_dir(&self, name: &str) -> PathBuf {
@@ -214,43 +237,39 @@ impl Outbox {
         }
     }
 
-    /// Writes (or rewrites) the entry file, whole or not at all.
+    /// Writes (or rewrites) the entry, whole or not at all.
     fn write(&self, w: &Waiting) -> Result<(), ExecError> {
-        static TMP: AtomicU64 = AtomicU64::new(0);
-        let tmp = self.dir.join(format!("tmp-{}-{}", std::process::id(), TMP.fetch_add(1, Ordering::Relaxed)));
         let mut bytes =
             serde_json::to_vec(&w.entry).map_err(|e| ExecError::Storage(format!("encoding an outbox entry: {e}")))?;
         bytes.push(b'\n');
         bytes.extend_from_slice(&w.inline);
-        let at = self.entry_path(&w.name);
-        let written =
-            std::fs::write(&tmp, &bytes).map_err(|e| ExecError::storage("writing the outbox entry", &tmp, e)).and_then(
-                |()| std::fs::rename(&tmp, &at).map_err(|e| ExecError::storage("placing the outbox entry", &at, e)),
-            );
-        if written.is_err() {
-            let _ = std::fs::remove_file(&tmp);
-        }
-        written
+        let path = self.dir.join(LOG);
+        self.log().put(&w.name, bytes).map_err(|e| ExecError::storage("writing the outbox entry", &path, e))
     }
 
-    /// Entry `name` read from disk.
+    /// Entry `name` as it waits.
     fn load(&self, name: &str) -> Option<Waiting> {
-        let bytes = std::fs::read(self.entry_path(name)).ok()?;
+        let log = self.log();
+        let bytes = log.live.get(name)?;
         let cut = bytes.iter().position(|b| *b == b'\n')?;
         let entry: Entry = serde_json::from_slice(&bytes[..cut]).ok()?;
         Some(Waiting { name: name.to_string(), entry, inline: bytes[cut + 1..].to_vec() })
     }
 
     /// Makes entry `name` survive the host's crash too (a worker process killed keeps it
-    /// without): done for an entry that waits, not on the way of every report.
+    /// without): done for an entry that waits, not on the way of every report. The log is
+    /// synced whole, so every entry written before it is too.
     pub(crate) fn sync(&self, name: &str) {
         let files = self.files_dir(name);
         let uploads = std::fs::read_dir(&files).into_iter().flatten().filter_map(|e| Some(e.ok()?.path()));
-        let all: Vec<PathBuf> = uploads.chain([files.clone(), self.entry_path(name), self.dir.clone()]).collect();
+        let all: Vec<PathBuf> = uploads.chain([files.clone(), self.dir.clone()]).collect();
         for f in all.iter().filter(|f| f.exists()) {
             if let Err(e) = std::fs::File::open(f).and_then(|f| f.sync_all()) {
                 tracing::warn!("syncing the outbox entry {}: {e}", f.display());
             }
+        }
+        if let Err(e) = self.log().sync() {
+            tracing::warn!("syncing the outbox log {}: {e}", self.dir.join(LOG).display());
         }
     }
 
@@ -345,10 +364,8 @@ impl Outbox {
 
     /// Forgets entry `name`: answered, or its attempt fenced (another attempt owns the task).
     pub(crate) fn drop_entry(&self, name: &str) {
-        if let Err(e) = std::fs::remove_file(self.entry_path(name))
-            && e.kind() != std::io::ErrorKind::NotFound
-        {
-            tracing::warn!("removing the outbox entry {name}: {e}");
+        if let Err(e) = self.log().forget(name) {
+            tracing::warn!("forgetting the outbox entry {name} in {}: {e}", self.dir.join(LOG).display());
         }
         self.remove_files(name);
     }
@@ -369,6 +386,172 @@ impl Outbox {
             std::thread::sleep(RESEND_EVERY);
         }
     }
+}
+
+/// The append-only log of entries, and the entries it holds now.
+///
+/// A record is `len: u32` (of what follows, hash included), `kind: u8` (1 an entry, 2 an
+/// entry forgotten), `name_len: u16`, the name, the entry's bytes (none for a forgotten
+/// one), and the first 8 bytes of the blake3 hash of everything from `kind` on; integers
+/// little-endian.
+struct Log {
+    dir: PathBuf,
+    file: std::fs::File,
+    len: u64,
+    /// Each waiting entry's bytes, by name: what the log says now.
+    live: std::collections::BTreeMap<String, Vec<u8>>,
+    /// Whether an entry now in `live` was synced: a log written anew is synced before it
+    /// replaces the old one.
+    synced: bool,
+}
+
+const ENTRY: u8 = 1;
+const FORGOTTEN: u8 = 2;
+
+impl Log {
+    /// Reads `dir`'s log back to its last whole record, and cuts off what follows it.
+    fn open(dir: &Path) -> std::io::Result<Log> {
+        let path = dir.join(LOG);
+        let bytes = match std::fs::read(&path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+            Err(e) => return Err(e),
+        };
+        let (live, at) = replay(&bytes);
+        let file = std::fs::OpenOptions::new().create(true).append(true).open(&path)?;
+        if at < bytes.len() {
+            tracing::warn!(
+                "the outbox log {} ends in {} bytes of a record a worker did not finish writing: cut off",
+                path.display(),
+                bytes.len() - at
+            );
+            file.set_len(at as u64)?;
+            file.sync_data()?;
+        }
+        // Entries read back were written by a worker before this one: as if synced, since a
+        // host crash before they were may have lost them, and what is left must stay.
+        Ok(Log { dir: dir.to_path_buf(), file, len: at as u64, synced: !live.is_empty(), live })
+    }
+
+    fn append(&mut self, kind: u8, name: &str, body: &[u8]) -> std::io::Result<()> {
+        use std::io::Write;
+        let name_len =
+            u16::try_from(name.len()).map_err(|_| std::io::Error::other("an outbox entry's name is too long"))?;
+        let mut rec = Vec::with_capacity(4 + 1 + 2 + name.len() + body.len() + 8);
+        let len = u32::try_from(1 + 2 + name.len() + body.len() + 8)
+            .map_err(|_| std::io::Error::other("an outbox entry is too large for one record"))?;
+        rec.extend_from_slice(&len.to_le_bytes());
+        rec.push(kind);
+        rec.extend_from_slice(&name_len.to_le_bytes());
+        rec.extend_from_slice(name.as_bytes());
+        rec.extend_from_slice(body);
+        let hash = blake3::hash(&rec[4..]);
+        rec.extend_from_slice(&hash.as_bytes()[..8]);
+        if let Err(e) = self.file.write_all(&rec) {
+            // A part written is cut off, so the next record starts where this one did.
+            let _ = self.file.set_len(self.len);
+            return Err(e);
+        }
+        self.len += rec.len() as u64;
+        Ok(())
+    }
+
+    /// Entry `name` is `body` from now on.
+    fn put(&mut self, name: &str, body: Vec<u8>) -> std::io::Result<()> {
+        self.append(ENTRY, name, &body)?;
+        self.live.insert(name.to_string(), body);
+        Ok(())
+    }
+
+    /// Entry `name` no longer waits; the log is written anew once it is long.
+    fn forget(&mut self, name: &str) -> std::io::Result<()> {
+        if self.live.remove(name).is_none() {
+            return Ok(());
+        }
+        self.append(FORGOTTEN, name, &[])?;
+        if self.live.is_empty() {
+            self.synced = false;
+        }
+        if self.len >= COMPACT_BYTES { self.compact() } else { Ok(()) }
+    }
+
+    fn sync(&mut self) -> std::io::Result<()> {
+        self.file.sync_data()?;
+        self.synced = true;
+        Ok(())
+    }
+
+    /// Writes the log anew with only the entries that wait, under a temporary name, then
+    /// moves it over the old one: the old log stays whole until the new one replaces it.
+    fn compact(&mut self) -> std::io::Result<()> {
+        let path = self.dir.join(LOG);
+        let tmp = self.dir.join(format!("tmp-{}-log", std::process::id()));
+        let file = std::fs::OpenOptions::new().create(true).write(true).truncate(true).open(&tmp)?;
+        let mut fresh = Log { dir: self.dir.clone(), file, len: 0, live: Default::default(), synced: false };
+        let written = (|| {
+            for (name, body) in &self.live {
+                fresh.append(ENTRY, name, body)?;
+            }
+            if self.synced {
+                fresh.file.sync_data()?;
+            }
+            std::fs::rename(&tmp, &path)?;
+            if self.synced {
+                std::fs::File::open(&self.dir)?.sync_all()?;
+            }
+            Ok(())
+        })();
+        if let Err(e) = written {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(e);
+        }
+        self.file = std::fs::OpenOptions::new().append(true).open(&path)?;
+        self.len = fresh.len;
+        Ok(())
+    }
+}
+
+/// The entries a log's `bytes` hold, and the length of its whole records.
+fn replay(bytes: &[u8]) -> (std::collections::BTreeMap<String, Vec<u8>>, usize) {
+    let mut live = std::collections::BTreeMap::new();
+    let mut at = 0;
+    while let Some((kind, name, body, next)) = record(bytes, at) {
+        match kind {
+            ENTRY => live.insert(name, body.to_vec()),
+            _ => live.remove(&name),
+        };
+        at = next;
+    }
+    (live, at)
+}
+
+/// The names of the finished attempts that wait in the outbox folder `dir` (a worker's
+/// `outbox/`), read without changing it: for operators and tests, while its worker runs or
+/// after it stopped.
+pub fn waiting_in(dir: &Path) -> std::io::Result<Vec<String>> {
+    match std::fs::read(dir.join(LOG)) {
+        Ok(bytes) => Ok(replay(&bytes).0.into_keys().collect()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
+        Err(e) => Err(e),
+    }
+}
+
+/// The whole record at `at` of `bytes` (its kind, name, body and where the next starts), or
+/// `None` for an end, a torn record or a damaged one.
+fn record(bytes: &[u8], at: usize) -> Option<(u8, String, &[u8], usize)> {
+    let len = u32::from_le_bytes(bytes.get(at..at + 4)?.try_into().ok()?) as usize;
+    let rec = bytes.get(at + 4..(at + 4).checked_add(len)?)?;
+    let (content, hash) = rec.split_at_checked(rec.len().checked_sub(8)?)?;
+    if blake3::hash(content).as_bytes()[..8] != *hash {
+        return None;
+    }
+    let (&kind, rest) = content.split_first()?;
+    let name_len = u16::from_le_bytes(rest.get(..2)?.try_into().ok()?) as usize;
+    let name = std::str::from_utf8(rest.get(2..2 + name_len)?).ok()?.to_string();
+    if kind != ENTRY && kind != FORGOTTEN {
+        return None;
+    }
+    Some((kind, name, &rest[2 + name_len..], at + 4 + len))
 }
 
 /// What uploading an entry's files came to.
@@ -514,8 +697,63 @@ mod tests {
         assert_eq!((&read.entry.task, read.entry.attempt, &read.entry.log), (&task, 2, &vec!["line".to_string()]));
         assert_eq!(read.inline, b"out");
         assert_eq!(std::fs::read(outbox.files_dir(w.name()).join("output-1")).expect("the big output"), big);
+        assert_eq!(waiting_in(&outbox_dir).expect("read"), vec![w.name().to_string()]);
         outbox.drop_entry(w.name());
         assert_eq!(outbox.len(), 0);
         assert!(!outbox.files_dir(w.name()).exists());
+        assert!(waiting_in(&outbox_dir).expect("read").is_empty());
+    }
+
+    /// Entries put and forgotten read back as they were left; a record a worker was killed
+    /// writing is cut off (and the log goes on after the last whole one); a long log is
+    /// written anew with only what waits; entries of the layout before move into the log.
+    #[test]
+    fn the_log_reads_back_its_whole_records_cuts_a_torn_one_and_is_written_anew_when_long() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let path = dir.path().join(LOG);
+        let mut log = Log::open(dir.path()).expect("open");
+        log.put("a", b"{}\nA".to_vec()).expect("a");
+        log.put("b", b"{}\nB".to_vec()).expect("b");
+        log.put("a", b"{}\nA2".to_vec()).expect("a again");
+        log.forget("b").expect("forget b");
+        let whole = std::fs::metadata(&path).expect("log").len();
+        // A record cut short, as by a kill mid-write.
+        let mut torn = std::fs::read(&path).expect("log");
+        let keep = torn.len();
+        log.put("c", b"{}\nC".to_vec()).expect("c");
+        torn.extend_from_slice(&std::fs::read(&path).expect("log")[keep..][..9]);
+        std::fs::write(&path, &torn).expect("tear");
+        drop(log);
+        let mut log = Log::open(dir.path()).expect("reopen");
+        assert_eq!(log.live.keys().collect::<Vec<_>>(), ["a"]);
+        assert_eq!(log.live["a"], b"{}\nA2");
+        assert_eq!(std::fs::metadata(&path).expect("log").len(), whole, "the torn record was not cut off");
+        log.put("d", b"{}\nD".to_vec()).expect("d after the cut");
+        // A damaged record is not read back either, nor what follows it.
+        let mut bytes = std::fs::read(&path).expect("log");
+        let end = bytes.len();
+        bytes[end - 3] ^= 1;
+        std::fs::write(&path, &bytes).expect("damage");
+        assert_eq!(waiting_in(dir.path()).expect("read"), ["a"]);
+        std::fs::write(&path, &torn[..whole as usize]).expect("undamaged");
+        drop(log);
+        // Long: written anew with only the entry that waits.
+        let mut log = Log::open(dir.path()).expect("reopen");
+        let big = vec![7u8; 1 << 20];
+        for k in 0..5 {
+            log.put(&format!("big-{k}"), big.clone()).expect("big");
+            log.forget(&format!("big-{k}")).expect("forget big");
+        }
+        let len = std::fs::metadata(&path).expect("log").len();
+        assert!(len < 2 << 20, "a log of {len} bytes was not written anew");
+        assert_eq!(len, log.len);
+        drop(log);
+        assert_eq!(waiting_in(dir.path()).expect("read"), ["a"]);
+        // An entry of the layout before (one file an entry) moves into the log.
+        std::fs::write(dir.path().join("attempt-old-1.entry"), b"{}\nOLD").expect("old entry");
+        let outbox = Outbox::open(dir.path().to_path_buf()).expect("open");
+        assert_eq!(outbox.names(), ["a", "attempt-old-1"]);
+        assert!(!dir.path().join("attempt-old-1.entry").exists());
+        assert_eq!(outbox.log().live["attempt-old-1"], b"{}\nOLD");
     }
 }
