@@ -650,10 +650,11 @@ mod tests {
         assert!(changed >= 18, "only {changed} of 20 draws changed the image");
     }
 
-    /// `early_share` of the samples come from the first `early_steps` steps, and with it at 0
-    /// the batches are the bits of before.
+    /// `early_share` of the samples come from the first `early_steps` steps until
+    /// `early_until`, and with the share at 0 (or past `early_until`) the batches are the bits
+    /// of before.
     #[test]
-    fn early_steps_draw_their_share_of_the_samples_and_off_changes_nothing() {
+    fn early_steps_draw_their_share_of_the_samples_until_early_until_and_off_changes_nothing() {
         let mut c = crate::TrainerConfig::named_or_file("tiny").expect("tiny");
         c.model.image = 16;
         c.model.patch = 8;

@@ -15,11 +15,12 @@
 //! in the report wait beside it in `attempt-*.files/` until they are uploaded (a `.files`
 //! folder without its entry is left over from a worker killed while writing, and goes at the
 //! next start). The log is synced to disk once a report goes unanswered (it will wait), so
-//! an entry that waits survives the host's crash as well as the worker's; the happy path pays
-//! no `fsync` and makes or removes no file: a file an attempt cost the kernel an inode made,
-//! renamed and removed (#39). A report sent twice (a reply lost, the courier and the
-//! thread both sending, or an answered entry whose forgetting a crash undid) is answered as
-//! the first was: the coordinator applies it once.
+//! an entry that waits survives the host's crash as well as the worker's. The happy path pays
+//! no `fsync` and makes or removes no file (one file an attempt, made, renamed and removed,
+//! was a sixth of the host's time in the scheduler benchmark: docs/benchmarks.md). A report
+//! sent twice (a reply lost, the courier and the thread both sending, or an answered entry
+//! whose forgetting a crash undid) is answered as the first was: the coordinator applies it
+//! once.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
