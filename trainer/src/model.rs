@@ -155,9 +155,11 @@ impl Vit {
 
     /// `[B, 3, H, W]` -> `[B, P, d]`, or `[B, P + 1, d]` with keypoints (their token last).
     pub fn forward(&self, x: Tensor<4>) -> Tensor<3> {
-        let tokens = self.embed(fused::patches(x.clone(), self.patch)) + self.pos.val().unsqueeze::<3>();
-        let tokens = match &self.keypoints {
-            Some(kp) => Tensor::cat(vec![tokens, kp.forward(x)], 1),
+        // The keypoint stem reads the frames too; without it they are not kept past the patches.
+        let keypoint = self.keypoints.as_ref().map(|kp| kp.forward(x.clone()));
+        let tokens = self.embed(fused::patches(x, self.patch)) + self.pos.val().unsqueeze::<3>();
+        let tokens = match keypoint {
+            Some(k) => Tensor::cat(vec![tokens, k], 1),
             None => tokens,
         };
         fused::layer_norm(&self.norm, encode(&self.blocks, tokens))
